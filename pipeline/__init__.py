@@ -1,0 +1,1 @@
+"""handpipe.pipeline: CLI, stage runner and table I/O."""

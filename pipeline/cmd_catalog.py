@@ -1,0 +1,93 @@
+"""``handpipe catalog`` (the stage/table declaration) and ``handpipe report card`` (what a dataset holds)."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import typer
+from rich.table import Table
+
+from . import catalog, io, runner, ui
+from .errors import HandpipeError
+
+
+def catalog_cmd(
+    as_json: bool = typer.Option(False, "--json", help="Print the declaration as JSON (for scripts and the Makefile)."),
+) -> None:
+    """List every stage with the tables it reads and writes (paths relative to a dataset)."""
+    if as_json:
+        ui.out.print_json(json.dumps({
+            "stages": {n: {"command": s.command, "description": s.description,
+                           "inputs": {k: v.path for k, v in s.inputs.items()},
+                           "outputs": {k: v.path for k, v in s.outputs.items()}} for n, s in catalog.STAGES.items()},
+            "tables": {n: {"path": t.path, "schema": t.schema, "description": t.description} for n, t in catalog.TABLES.items()},
+        }))
+        return
+    t = Table(title="handpipe stages")
+    for c in ("stage", "command", "reads", "writes"):
+        t.add_column(c)
+    for n, s in catalog.STAGES.items():
+        t.add_row(n, s.command, "\n".join(v.path for v in s.inputs.values()) or "(files)",
+                  "\n".join(v.path for v in s.outputs.values()))
+    ui.out.print(t)
+
+
+def dataset_summary(dataset: Path) -> dict:
+    """Tables present/missing (with row counts) and the stage runs of the manifest."""
+    if not dataset.is_dir():
+        raise HandpipeError(f"{dataset}: expected a handpipe dataset directory, found nothing there")
+    manifest = runner.load_manifest(dataset)
+    present, missing = {}, []
+    for name, ref in catalog.TABLES.items():
+        if "{" in ref.path:
+            head = ref.path.split("{")[0]
+            base = dataset / head
+            matches = sorted(p for p in base.glob("*") if not p.name.startswith(".")) if base.is_dir() else []
+            tail = ref.path.split("}")[-1]
+            found = [p for p in (m for m in matches) if io.table_exists(Path(str(p) + tail) if tail.startswith("/") else p)]
+            if found:
+                for p in found:
+                    tp = Path(str(p) + tail) if tail.startswith("/") else p
+                    present[str(tp.relative_to(dataset))] = _rows(tp)
+            else:
+                missing.append(ref.path)
+        else:
+            p = dataset / ref.path
+            if io.table_exists(p):
+                present[ref.path] = _rows(p)
+            else:
+                missing.append(ref.path)
+    return {"dataset": str(dataset), "tables": present, "missing": missing, "runs": manifest["runs"]}
+
+
+def _rows(path: Path) -> int:
+    import pyarrow.parquet as pq
+    files = [path] if path.is_file() else sorted(path.rglob("*.parquet"))
+    return sum(pq.ParquetFile(f).metadata.num_rows for f in files)
+
+
+def card_cmd(
+    dataset: Path = typer.Option(..., "--in", help="Dataset directory."),
+    as_json: bool = typer.Option(False, "--json", help="Print as JSON."),
+) -> None:
+    """Dataset card: which tables exist (rows), which are missing, and the stage runs recorded in manifest.json."""
+    s = dataset_summary(dataset)
+    if as_json:
+        ui.out.print_json(json.dumps(s, default=str))
+        return
+    t = Table(title=f"dataset {dataset}")
+    t.add_column("table")
+    t.add_column("rows", justify="right")
+    for k, v in s["tables"].items():
+        t.add_row(k, str(v))
+    for k in s["missing"]:
+        t.add_row(f"[dim]{k}[/dim]", "[dim]missing[/dim]")
+    ui.out.print(t)
+    for r in s["runs"]:
+        ui.out.print(f"{r['finished']}  {r['stage']:<14} {r.get('key') or '':<10} {r['timings_s']['total']:8.2f} s  "
+                     + ", ".join(f"{n}={o['rows']}" for n, o in r["outputs"].items()))
+
+
+def register(groups: dict) -> None:
+    groups["app"].command("catalog")(catalog_cmd)
+    groups["report"].command("card")(card_cmd)

@@ -1,0 +1,180 @@
+"""Reading and writing handpipe tables: Parquet with the schema in the metadata.
+
+A table path ending in ``.parquet`` is one file; any other path is a Parquet
+dataset directory, hive-partitioned by the schema's ``partition_by`` columns
+(``glove/subject=S01/session=1/part-0.parquet``).  Writes go to a temporary
+sibling and are renamed into place, so a crash never leaves half a table.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import uuid
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+import pyarrow as pa
+import pyarrow.dataset as pads
+import pyarrow.parquet as pq
+
+from handpipe.schemas import SCHEMA_METADATA_KEY, SchemaError, TableSchema, load_table_schema, schema_from_arrow
+
+from .errors import HandpipeError
+
+
+def _tmp_sibling(path: Path) -> Path:
+    return path.with_name(f".{path.name}.tmp-{uuid.uuid4().hex[:8]}")
+
+
+def replace_path(tmp: Path, final: Path) -> None:
+    """Move ``tmp`` onto ``final`` (file or directory) with no moment where a half table is visible."""
+    final.parent.mkdir(parents=True, exist_ok=True)
+    if final.is_dir() and not final.is_symlink():
+        trash = final.with_name(f".{final.name}.old-{uuid.uuid4().hex[:8]}")
+        os.replace(final, trash)
+        os.replace(tmp, final)
+        shutil.rmtree(trash, ignore_errors=True)
+    else:
+        os.replace(tmp, final)
+
+
+def write_json_atomic(path: Path, obj: Any) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = _tmp_sibling(path)
+    tmp.write_text(json.dumps(obj, indent=2, sort_keys=False, default=str) + "\n")
+    os.replace(tmp, path)
+
+
+def to_arrow(df: pd.DataFrame, schema: TableSchema, extra_metadata: dict[str, Any] | None = None) -> pa.Table:
+    df = schema.conform(df)
+    aschema = schema.arrow_schema(list(df.columns))
+    if extra_metadata:
+        meta = dict(aschema.metadata)
+        meta[b"handpipe.extra"] = json.dumps(extra_metadata, default=str).encode()
+        aschema = aschema.with_metadata(meta)
+    return pa.Table.from_pandas(df, schema=aschema, preserve_index=False)
+
+
+def write_table(path: Path | str, df: pd.DataFrame, schema: TableSchema | str,
+                extra_metadata: dict[str, Any] | None = None, *, atomic: bool = True) -> int:
+    """Write ``df`` as table ``schema`` at ``path``; returns the row count."""
+    path = Path(path)
+    if isinstance(schema, str):
+        schema = load_table_schema(schema)
+    table = to_arrow(df, schema, extra_metadata)
+    target = _tmp_sibling(path) if atomic else path
+    target.parent.mkdir(parents=True, exist_ok=True)
+    if path.suffix == ".parquet":
+        pq.write_table(table, target, compression="zstd")
+    else:
+        target.mkdir(parents=True, exist_ok=True)
+        part = [c for c in schema.partition_by if c in table.column_names]
+        if part and table.num_rows:
+            # partition values must be non-null strings for hive paths
+            for c in part:
+                if table.column(c).null_count:
+                    raise SchemaError(f"table {schema.name!r}: partition column {c!r} has nulls")
+            pads.write_dataset(
+                table, target, format="parquet", partitioning=part, partitioning_flavor="hive",
+                basename_template="part-{i}.parquet", existing_data_behavior="overwrite_or_ignore",
+                file_options=pads.ParquetFileFormat().make_write_options(compression="zstd"),
+            )
+        else:
+            pq.write_table(table, target / "part-0.parquet", compression="zstd")
+    if atomic:
+        replace_path(target, path)
+    return table.num_rows
+
+
+def _stored_schema(path: Path) -> pa.Schema:
+    if path.is_file():
+        return pq.read_schema(path)
+    files = sorted(path.rglob("*.parquet"))
+    if not files:
+        raise HandpipeError(f"{path}: expected Parquet files in the table directory, found none")
+    return pq.read_schema(files[0])
+
+
+def table_exists(path: Path | str) -> bool:
+    path = Path(path)
+    return path.is_file() or (path.is_dir() and any(path.rglob("*.parquet")))
+
+
+def read_table(path: Path | str, schema: TableSchema | str | None = None, columns: list[str] | None = None,
+               filters: list | None = None) -> pd.DataFrame:
+    """Read a handpipe table; validates it against its stored (or the given) schema."""
+    path = Path(path)
+    if not table_exists(path):
+        raise HandpipeError(f"{path}: table not found (expected a .parquet file or a directory of Parquet files)")
+    stored = _stored_schema(path)
+    if isinstance(schema, str):
+        schema = load_table_schema(schema)
+    found = schema_from_arrow(stored)
+    if schema is None:
+        schema = found
+    elif found is not None and found.name != schema.name:
+        raise SchemaError(f"{path}: expected table {schema.name!r}, found table {found.name!r}")
+    if path.is_file():
+        df = pq.read_table(path, columns=columns, filters=filters).to_pandas()
+    else:
+        part = [c for c in (schema.partition_by if schema else ()) ]
+        ds = pads.dataset(path, format="parquet",
+                          partitioning=pads.partitioning(pa.schema([(c, pa.string()) for c in part]), flavor="hive") if part else None,
+                          exclude_invalid_files=True)
+        flt = pq.filters_to_expression(filters) if filters else None
+        df = ds.to_table(columns=columns, filter=flt).to_pandas()
+        # restore the schema's column order (partition columns come last from the dataset)
+        if schema is not None:
+            order = [c for c in schema.column_names if c in df.columns] + [c for c in df.columns if c not in schema.column_names]
+            df = df[order]
+    if schema is not None:
+        for c in df.columns:
+            if isinstance(df[c].dtype, pd.CategoricalDtype):
+                df[c] = df[c].astype(object)
+        if columns is None:
+            schema.validate(df, source=str(path))
+            df = schema.conform(df)
+    return df
+
+
+def table_metadata(path: Path | str) -> dict[str, Any]:
+    """The handpipe schema dict and extra metadata stored with a table."""
+    stored = _stored_schema(Path(path))
+    meta = stored.metadata or {}
+    out: dict[str, Any] = {}
+    if SCHEMA_METADATA_KEY in meta:
+        out["schema"] = json.loads(meta[SCHEMA_METADATA_KEY])
+    if b"handpipe.extra" in meta:
+        out["extra"] = json.loads(meta[b"handpipe.extra"])
+    return out
+
+
+def sha256_file(path: Path, chunk: int = 1 << 22) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while True:
+            b = f.read(chunk)
+            if not b:
+                break
+            h.update(b)
+    return h.hexdigest()
+
+
+def file_record(path: Path) -> dict[str, Any]:
+    path = Path(path)
+    return {"path": str(path), "size": path.stat().st_size, "sha256": sha256_file(path)}
+
+
+def table_fingerprint(path: Path) -> str:
+    """A content hash of a table (all its Parquet files)."""
+    path = Path(path)
+    h = hashlib.sha256()
+    files = [path] if path.is_file() else sorted(path.rglob("*.parquet"))
+    for f in files:
+        h.update(str(f.relative_to(path) if f != path else f.name).encode())
+        h.update(sha256_file(f).encode())
+    return h.hexdigest()

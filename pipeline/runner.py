@@ -1,0 +1,232 @@
+"""The stage runner: fingerprints, skip-if-unchanged, atomic outputs, manifest.
+
+A stage run is
+    run_stage("ingest.glove", dataset, params, input_files, compute)
+where ``compute()`` returns ``StageOutput`` (or a plain ``{table: DataFrame}``).
+All outputs are first written under ``DATASET/.handpipe-tmp/<run id>/`` and
+then renamed into place; the manifest is rewritten (atomically) only after
+every output is in place, so it never describes tables that are not there.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import platform
+import shutil
+import sys
+import time
+import uuid
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+from importlib import metadata
+from pathlib import Path
+from typing import Any, Callable, Iterable, Sequence
+
+import pandas as pd
+
+from handpipe.schemas import load_table_schema
+
+from . import catalog, io
+from .errors import HandpipeError
+
+MANIFEST = "manifest.json"
+TMP_DIR = ".handpipe-tmp"
+_DEPENDENCIES = ("numpy", "pandas", "pyarrow", "scikit-learn", "scipy", "opencv-python-headless", "open3d", "rerun-sdk", "yourdfpy")
+
+
+def handpipe_version() -> str:
+    try:
+        return metadata.version("handpipe")
+    except metadata.PackageNotFoundError:  # running from a source tree
+        return "0+unknown"
+
+
+def dependency_versions() -> dict[str, str]:
+    out = {"python": platform.python_version()}
+    for d in _DEPENDENCIES:
+        try:
+            out[d] = metadata.version(d)
+        except metadata.PackageNotFoundError:
+            pass
+    return out
+
+
+@dataclass
+class StageOutput:
+    tables: dict[str, pd.DataFrame]
+    # table name -> extra metadata stored in its Parquet footer (e.g. the PCA mean posture)
+    metadata: dict[str, dict[str, Any]] = field(default_factory=dict)
+    # summary printed by the CLI and kept in the manifest (e.g. {"quarantined": 3})
+    summary: dict[str, Any] = field(default_factory=dict)
+    # extra files to place in the dataset: relative path -> bytes
+    files: dict[str, bytes] = field(default_factory=dict)
+
+
+@dataclass
+class RunResult:
+    stage: str
+    skipped: bool
+    outputs: dict[str, Path]
+    rows: dict[str, int]
+    summary: dict[str, Any]
+    seconds: float
+
+
+def load_manifest(dataset: Path) -> dict[str, Any]:
+    p = Path(dataset) / MANIFEST
+    if not p.exists():
+        return {"handpipe_manifest": 1, "runs": []}
+    try:
+        return json.loads(p.read_text())
+    except json.JSONDecodeError as e:
+        raise HandpipeError(f"{p}:{e.lineno}: expected a JSON manifest, found invalid JSON ({e.msg}); move it away to start a fresh one") from e
+
+
+def last_run(dataset: Path, stage: str, key: str | None = None) -> dict[str, Any] | None:
+    for run in reversed(load_manifest(dataset)["runs"]):
+        if run["stage"] == stage and (key is None or run.get("key") == key):
+            return run
+    return None
+
+
+def _canonical(obj: Any) -> str:
+    return json.dumps(obj, sort_keys=True, default=str)
+
+
+def fingerprint(stage: str, params: dict[str, Any], inputs: Sequence[dict[str, Any]], input_tables: dict[str, str]) -> str:
+    h = hashlib.sha256()
+    h.update(stage.encode())
+    h.update(_canonical(params).encode())
+    h.update(_canonical([(i["path"], i["sha256"]) for i in inputs]).encode())
+    h.update(_canonical(input_tables).encode())
+    h.update(handpipe_version().encode())
+    return h.hexdigest()
+
+
+def run_stage(
+    stage: str,
+    dataset: Path | str,
+    params: dict[str, Any],
+    input_files: Iterable[Path],
+    compute: Callable[[], StageOutput | dict[str, pd.DataFrame]],
+    *,
+    force: bool = False,
+    input_tables: Sequence[str] = (),
+    path_vars: dict[str, str] | None = None,
+    key: str | None = None,
+    log: Callable[[str], None] = lambda s: None,
+) -> RunResult:
+    """Run ``compute`` as stage ``stage`` of ``dataset`` unless nothing changed.
+
+    ``input_tables`` names catalog tables of the dataset that the stage reads
+    (their content hashes enter the fingerprint). ``path_vars`` fill the
+    ``{placeholders}`` of output paths; ``key`` distinguishes several runs of
+    one stage in the manifest (e.g. one per robot).
+    """
+    spec = catalog.STAGES[stage]
+    dataset = Path(dataset)
+    path_vars = path_vars or {}
+    t0 = time.perf_counter()
+    files = [io.file_record(Path(p)) for p in input_files]
+    table_hashes = {}
+    for name in input_tables:
+        p = dataset / catalog.TABLES[name].resolve(**path_vars)
+        if io.table_exists(p):
+            table_hashes[name] = io.table_fingerprint(p)
+    fp = fingerprint(stage, params, files, table_hashes)
+    out_paths = {n: dataset / ref.resolve(**path_vars) for n, ref in spec.outputs.items()}
+
+    prev = last_run(dataset, stage, key) if dataset.exists() else None
+    if prev and not force and prev.get("fingerprint") == fp and all(
+        io.table_exists(dataset / o["path"]) for o in prev["outputs"].values()
+    ):
+        log(f"{stage}: inputs and parameters unchanged since {prev['finished']}; skipped (use --force to re-run)")
+        return RunResult(stage, True, {n: dataset / o["path"] for n, o in prev["outputs"].items()},
+                         {n: o["rows"] for n, o in prev["outputs"].items()}, prev.get("summary", {}), 0.0)
+
+    started = datetime.now(timezone.utc)
+    result = compute()
+    if not isinstance(result, StageOutput):
+        result = StageOutput(tables=dict(result))
+    unknown = set(result.tables) - set(spec.outputs)
+    if unknown:
+        raise RuntimeError(f"stage {stage} produced undeclared tables {sorted(unknown)}; declare them in pipeline/catalog.py")
+    t_compute = time.perf_counter() - t0
+
+    dataset.mkdir(parents=True, exist_ok=True)
+    tmp_root = dataset / TMP_DIR / uuid.uuid4().hex[:12]
+    tmp_root.mkdir(parents=True)
+    rows: dict[str, int] = {}
+    try:
+        staged: list[tuple[Path, Path]] = []
+        for name, df in result.tables.items():
+            ref = spec.outputs[name]
+            rel = ref.resolve(**path_vars)
+            tmp = tmp_root / rel
+            rows[name] = io.write_table(tmp, df, load_table_schema(ref.schema), result.metadata.get(name), atomic=False)
+            staged.append((tmp, dataset / rel))
+        for rel, data in result.files.items():
+            tmp = tmp_root / rel
+            tmp.parent.mkdir(parents=True, exist_ok=True)
+            tmp.write_bytes(data)
+            staged.append((tmp, dataset / rel))
+        for tmp, final in staged:
+            io.replace_path(tmp, final)
+    finally:
+        shutil.rmtree(tmp_root, ignore_errors=True)
+        try:
+            (dataset / TMP_DIR).rmdir()
+        except OSError:
+            pass
+
+    record = {
+        "stage": stage,
+        "key": key,
+        "command": spec.command,
+        "argv": sys.argv[1:],
+        "started": started.isoformat(timespec="seconds"),
+        "finished": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "fingerprint": fp,
+        "parameters": params,
+        "inputs": files,
+        "input_tables": table_hashes,
+        "outputs": {n: {"path": spec.outputs[n].resolve(**path_vars), "rows": rows[n]} for n in rows},
+        "extra_files": sorted(result.files),
+        "summary": result.summary,
+        "timings_s": {"compute": round(t_compute, 4), "total": round(time.perf_counter() - t0, 4)},
+        "handpipe_version": handpipe_version(),
+        "dependencies": dependency_versions(),
+        "host": {"platform": platform.platform(), "cpus": os.cpu_count()},
+    }
+    manifest = load_manifest(dataset)
+    manifest["runs"].append(record)
+    io.write_json_atomic(dataset / MANIFEST, manifest)
+    log(f"{stage}: wrote " + ", ".join(f"{n} ({rows[n]} rows)" for n in rows))
+    return RunResult(stage, False, {n: out_paths[n] for n in rows}, rows, result.summary, time.perf_counter() - t0)
+
+
+def map_partitions(fn: Callable[[Any], Any], items: Sequence[Any], jobs: int = 1,
+                   progress: Callable[[int], None] | None = None) -> list[Any]:
+    """Apply ``fn`` to independent partitions, on ``jobs`` processes (order kept).
+
+    ``fn`` must be a module-level function so it pickles; this is the seam where
+    a cluster engine could take over.
+    """
+    if jobs <= 1 or len(items) <= 1:
+        out = []
+        for it in items:
+            out.append(fn(it))
+            if progress:
+                progress(1)
+        return out
+    results: list[Any] = [None] * len(items)
+    with ProcessPoolExecutor(max_workers=min(jobs, len(items))) as ex:
+        futs = {ex.submit(fn, it): i for i, it in enumerate(items)}
+        from concurrent.futures import as_completed
+        for f in as_completed(futs):
+            results[futs[f]] = f.result()
+            if progress:
+                progress(1)
+    return results

@@ -1,0 +1,65 @@
+"""Console output shared by all commands: --quiet / --verbose, progress bars."""
+from __future__ import annotations
+
+from contextlib import contextmanager
+from typing import Iterator
+
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+console = Console(stderr=True, highlight=False)
+out = Console(highlight=False)  # results (tables, paths) go to stdout
+_level = 1  # 0 quiet, 1 normal, 2 verbose
+
+
+def set_level(quiet: bool, verbose: bool) -> None:
+    global _level
+    _level = 0 if quiet else (2 if verbose else 1)
+
+
+def level() -> int:
+    return _level
+
+
+def info(msg: str) -> None:
+    if _level >= 1:
+        console.print(msg)
+
+
+def detail(msg: str) -> None:
+    if _level >= 2:
+        console.print(f"[dim]{msg}[/dim]")
+
+
+def warn(msg: str) -> None:
+    console.print(f"[yellow]warning:[/yellow] {msg}")
+
+
+class _NullProgress:
+    def advance(self, n: int = 1) -> None:
+        pass
+
+    def update_total(self, total: int) -> None:
+        pass
+
+
+class _Bar:
+    def __init__(self, progress: Progress, task) -> None:
+        self._p, self._t = progress, task
+
+    def advance(self, n: int = 1) -> None:
+        self._p.advance(self._t, n)
+
+    def update_total(self, total: int) -> None:
+        self._p.update(self._t, total=total)
+
+
+@contextmanager
+def progress(description: str, total: int | None) -> Iterator[_Bar | _NullProgress]:
+    """A rich progress bar (hidden with --quiet or when not on a terminal)."""
+    if _level == 0 or not console.is_terminal:
+        yield _NullProgress()
+        return
+    with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                  TimeRemainingColumn(), console=console, transient=True) as p:
+        yield _Bar(p, p.add_task(description, total=total))

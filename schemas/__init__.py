@@ -1,0 +1,248 @@
+"""Schemas as data: table schemas, hand models, glove layouts and marker configs.
+
+Everything here is JSON/YAML shipped as package data; this module only loads
+and validates it.  Table schemas are written into every Parquet file handpipe
+writes (key ``handpipe.schema``) and checked again on read.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+import pyarrow as pa
+
+SCHEMA_METADATA_KEY = b"handpipe.schema"
+
+DTYPES: dict[str, pa.DataType] = {
+    "string": pa.string(),
+    "int64": pa.int64(),
+    "int32": pa.int32(),
+    "float64": pa.float64(),
+    "float32": pa.float32(),
+    "bool": pa.bool_(),
+}
+_PANDAS_DTYPES = {
+    "string": "string",
+    "int64": "Int64",
+    "int32": "Int32",
+    "float64": "float64",
+    "float32": "float32",
+    "bool": "boolean",
+}
+
+
+class SchemaError(ValueError):
+    """A table or data file does not match its schema (message names the column/field)."""
+
+
+def resource_dir(kind: str) -> Path:
+    """Folder of shipped data files of one kind (``tables``, ``hands``, ``gloves``, ``markers``)."""
+    return Path(str(resources.files("handpipe.schemas").joinpath(kind)))
+
+
+def load_json_resource(kind: str, name: str) -> dict[str, Any]:
+    path = resource_dir(kind) / (name if name.endswith(".json") else f"{name}.json")
+    if not path.exists():
+        known = sorted(p.stem for p in resource_dir(kind).glob("*.json"))
+        raise SchemaError(f"no {kind[:-1]} named {name!r}; known: {', '.join(known) or 'none'}")
+    return json.loads(path.read_text())
+
+
+@dataclass(frozen=True)
+class Column:
+    name: str
+    dtype: str
+    unit: str | None = None
+    nullable: bool = True
+    description: str = ""
+
+    def __post_init__(self) -> None:
+        if self.dtype not in DTYPES:
+            raise SchemaError(f"column {self.name!r}: dtype {self.dtype!r} not one of {sorted(DTYPES)}")
+
+
+@dataclass(frozen=True)
+class TableSchema:
+    name: str
+    version: str
+    columns: tuple[Column, ...]
+    description: str = ""
+    partition_by: tuple[str, ...] = ()
+    # dynamic columns (robot joint names, alpha_1..K, ...): dtype and unit
+    extra_columns: dict[str, Any] | None = None
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    # -- construction -----------------------------------------------------
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "TableSchema":
+        for key in ("name", "version", "columns"):
+            if key not in d:
+                raise SchemaError(f"table schema is missing field {key!r}")
+        cols = []
+        for i, c in enumerate(d["columns"]):
+            if "name" not in c or "dtype" not in c:
+                raise SchemaError(f"table schema {d['name']!r}: column #{i} needs 'name' and 'dtype'")
+            cols.append(Column(c["name"], c["dtype"], c.get("unit"), c.get("nullable", True), c.get("description", "")))
+        names = [c.name for c in cols]
+        dup = {n for n in names if names.count(n) > 1}
+        if dup:
+            raise SchemaError(f"table schema {d['name']!r}: duplicate columns {sorted(dup)}")
+        part = tuple(d.get("partition_by", ()))
+        for p in part:
+            if p not in names:
+                raise SchemaError(f"table schema {d['name']!r}: partition column {p!r} is not a column")
+        known = {"name", "version", "columns", "description", "partition_by", "extra_columns"}
+        return cls(
+            name=d["name"], version=str(d["version"]), columns=tuple(cols),
+            description=d.get("description", ""), partition_by=part,
+            extra_columns=d.get("extra_columns"),
+            extra={k: v for k, v in d.items() if k not in known},
+        )
+
+    def to_dict(self) -> dict[str, Any]:
+        d: dict[str, Any] = {
+            "name": self.name, "version": self.version, "description": self.description,
+            "partition_by": list(self.partition_by),
+            "columns": [c.__dict__.copy() for c in self.columns],
+        }
+        if self.extra_columns is not None:
+            d["extra_columns"] = self.extra_columns
+        d.update(self.extra)
+        return d
+
+    # -- queries ----------------------------------------------------------
+    @property
+    def column_names(self) -> list[str]:
+        return [c.name for c in self.columns]
+
+    def column(self, name: str) -> Column:
+        for c in self.columns:
+            if c.name == name:
+                return c
+        if self.extra_columns is not None:
+            return Column(name, self.extra_columns.get("dtype", "float64"), self.extra_columns.get("unit"))
+        raise KeyError(name)
+
+    def units(self, df_columns: list[str] | None = None) -> dict[str, str | None]:
+        names = df_columns if df_columns is not None else self.column_names
+        return {n: self.column(n).unit for n in names}
+
+    # -- validation -------------------------------------------------------
+    def validate(self, df: pd.DataFrame, source: str | None = None) -> None:
+        """Raise SchemaError naming the first missing/mistyped/null column."""
+        where = f"{source}: " if source else ""
+        cols = list(df.columns)
+        for c in self.columns:
+            if c.name not in cols:
+                raise SchemaError(f"{where}table {self.name!r} is missing column {c.name!r} ({c.dtype}, unit {c.unit})")
+            s = df[c.name]
+            if not _dtype_compatible(s, c.dtype):
+                raise SchemaError(f"{where}table {self.name!r} column {c.name!r}: expected {c.dtype}, found {s.dtype}")
+            if not c.nullable and s.isna().any():
+                n = int(s.isna().sum())
+                raise SchemaError(f"{where}table {self.name!r} column {c.name!r}: {n} null values in a non-nullable column")
+        extras = [c for c in cols if c not in self.column_names]
+        if extras and self.extra_columns is None:
+            raise SchemaError(f"{where}table {self.name!r} has unexpected column(s) {extras}; schema {self.version} allows only {self.column_names}")
+        if extras:
+            want = self.extra_columns.get("dtype", "float64")
+            for c in extras:
+                if not _dtype_compatible(df[c], want):
+                    raise SchemaError(f"{where}table {self.name!r} column {c!r}: expected {want}, found {df[c].dtype}")
+
+    def conform(self, df: pd.DataFrame) -> pd.DataFrame:
+        """Columns in schema order (extras after), cast to the declared dtypes."""
+        self.validate(df)
+        out = {}
+        for c in self.columns:
+            out[c.name] = _cast(df[c.name], c.dtype)
+        for c in df.columns:
+            if c not in out:
+                out[c] = _cast(df[c], self.extra_columns.get("dtype", "float64"))  # type: ignore[union-attr]
+        return pd.DataFrame(out, index=pd.RangeIndex(len(df)))
+
+    def arrow_schema(self, df_columns: list[str]) -> pa.Schema:
+        fields = [pa.field(n, DTYPES[self.column(n).dtype], nullable=True) for n in df_columns]
+        meta = {SCHEMA_METADATA_KEY: json.dumps(self.metadata_for(df_columns)).encode()}
+        return pa.schema(fields, metadata=meta)
+
+    def metadata_for(self, df_columns: list[str]) -> dict[str, Any]:
+        d = self.to_dict()
+        d["units"] = self.units(df_columns)
+        return d
+
+
+def _dtype_compatible(s: pd.Series, dtype: str) -> bool:
+    if s.isna().all():
+        return True  # an all-null column fits any declared type
+    if dtype == "string":
+        return pd.api.types.is_string_dtype(s) or pd.api.types.is_object_dtype(s) or isinstance(s.dtype, pd.CategoricalDtype)
+    if dtype in ("int64", "int32"):
+        if pd.api.types.is_integer_dtype(s):
+            return True
+        if pd.api.types.is_float_dtype(s):  # nullable ints read back as float with NaN
+            v = s.dropna().to_numpy()
+            return bool(np.all(v == np.round(v)))
+        return False
+    if dtype in ("float64", "float32"):
+        return pd.api.types.is_numeric_dtype(s) and not pd.api.types.is_bool_dtype(s)
+    if dtype == "bool":
+        return pd.api.types.is_bool_dtype(s) or (pd.api.types.is_object_dtype(s) and s.dropna().map(type).eq(bool).all())
+    return False
+
+
+def _cast(s: pd.Series, dtype: str) -> pd.Series:
+    if dtype == "string":
+        if isinstance(s.dtype, pd.CategoricalDtype):
+            s = s.astype(object)
+        return s.astype("string")
+    if dtype in ("float64", "float32"):
+        return s.astype(dtype)
+    if dtype in ("int64", "int32"):
+        return s.astype(_PANDAS_DTYPES[dtype]) if s.isna().any() else s.astype(dtype)
+    if dtype == "bool":
+        return s.astype("boolean") if s.isna().any() else s.astype(bool)
+    raise SchemaError(dtype)
+
+
+_SCHEMA_CACHE: dict[str, TableSchema] = {}
+
+
+def load_table_schema(name: str) -> TableSchema:
+    """The shipped schema ``schemas/tables/<name>.json``."""
+    if name not in _SCHEMA_CACHE:
+        _SCHEMA_CACHE[name] = TableSchema.from_dict(load_json_resource("tables", name))
+    return _SCHEMA_CACHE[name]
+
+
+def list_table_schemas() -> list[str]:
+    return sorted(p.stem for p in resource_dir("tables").glob("*.json"))
+
+
+def schema_from_arrow(schema: pa.Schema) -> TableSchema | None:
+    meta = schema.metadata or {}
+    raw = meta.get(SCHEMA_METADATA_KEY)
+    if raw is None:
+        return None
+    d = json.loads(raw)
+    d.pop("units", None)
+    return TableSchema.from_dict(d)
+
+
+# --- joint names of the 24-DoF human model (SPEC §3) -------------------------
+FINGERS = ("thumb", "index", "middle", "ring", "little")
+HUMAN24_JOINTS: tuple[str, ...] = (
+    "thumb_tmc_aa", "thumb_tmc_fe", "thumb_mcp_fe", "thumb_ip",
+    *[f"{f}_{j}" for f in FINGERS[1:] for j in ("cmc", "mcp_aa", "mcp_fe", "pip", "dip")],
+)
+WRIST_JOINTS = ("wrist_fe", "wrist_aa")
+
+# Grasp vocabulary (SPEC §2): the five Cobos families, kept in one place.
+GRASP_FAMILIES = (
+    "prismatic_precision", "prismatic_power", "circular_power", "circular_precision", "heavy_power",
+)

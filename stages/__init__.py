@@ -1,0 +1,1 @@
+"""handpipe.stages: the computations (no file writing)."""

@@ -1,0 +1,90 @@
+"""Table I/O and the stage runner: schemas in metadata, atomic writes, skip-if-unchanged, manifest."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from handpipe.pipeline import io, runner
+from handpipe.schemas import HUMAN24_JOINTS, SchemaError, load_table_schema
+
+
+def _glove_df(n=10, subject="S01"):
+    rng = np.random.default_rng(0)
+    d = {"subject": [subject] * n, "session": ["1"] * n, "trial": ["t1"] * n, "frame": np.arange(n),
+         "t": np.arange(n) / 100.0, "grasp": [None] * n, "object": [None] * n, "phase": ["rest"] * n}
+    for j in HUMAN24_JOINTS + ("wrist_fe", "wrist_aa"):
+        d[j] = rng.normal(size=n)
+    d["estimated"] = [""] * n
+    return pd.DataFrame(d)
+
+
+def test_write_read_partitioned_roundtrip(tmp_path):
+    df = pd.concat([_glove_df(5, "S01"), _glove_df(7, "S02")], ignore_index=True)
+    io.write_table(tmp_path / "glove", df, "glove")
+    assert (tmp_path / "glove" / "subject=S01" / "session=1").is_dir()
+    back = io.read_table(tmp_path / "glove")
+    assert len(back) == 12 and list(back.columns) == list(load_table_schema("glove").column_names)
+    assert back["frame"].dtype == np.int64
+    # plain pandas reads it too, and the schema (with units) is in the metadata
+    assert len(pd.read_parquet(tmp_path / "glove")) == 12
+    meta = io.table_metadata(tmp_path / "glove")
+    assert meta["schema"]["units"]["t"] == "s" and meta["schema"]["units"]["index_pip"] == "rad"
+
+
+def test_schema_errors_name_the_column(tmp_path):
+    df = _glove_df().drop(columns=["index_pip"])
+    with pytest.raises(SchemaError, match="index_pip"):
+        io.write_table(tmp_path / "glove", df, "glove")
+    df = _glove_df()
+    df["t"] = "x"
+    with pytest.raises(SchemaError, match="'t'"):
+        io.write_table(tmp_path / "g.parquet", df, "glove")
+    assert not any(tmp_path.iterdir()), "nothing half-written"
+
+
+def test_runner_skips_unchanged_and_force_reruns(tmp_path):
+    src = tmp_path / "in.txt"
+    src.write_text("x")
+    calls = []
+
+    def compute():
+        calls.append(1)
+        return {"glove": _glove_df(), "glove_quarantine": pd.DataFrame({"source": [], "line": [], "reason": [], "content": []})}
+
+    ds = tmp_path / "ds"
+    r1 = runner.run_stage("ingest.glove", ds, {"a": 1}, [src], compute)
+    assert not r1.skipped and r1.rows["glove"] == 10
+    r2 = runner.run_stage("ingest.glove", ds, {"a": 1}, [src], compute)
+    assert r2.skipped and len(calls) == 1
+    r3 = runner.run_stage("ingest.glove", ds, {"a": 2}, [src], compute)
+    assert not r3.skipped and len(calls) == 2
+    src.write_text("y")
+    assert not runner.run_stage("ingest.glove", ds, {"a": 2}, [src], compute).skipped
+    assert runner.run_stage("ingest.glove", ds, {"a": 2}, [src], compute, force=True).skipped is False
+    m = json.loads((ds / "manifest.json").read_text())
+    assert len(m["runs"]) == 4
+    rec = m["runs"][-1]
+    assert rec["inputs"][0]["sha256"] and rec["inputs"][0]["size"] == 1
+    assert rec["outputs"]["glove"]["rows"] == 10 and "numpy" in rec["dependencies"]
+
+
+def test_crash_leaves_previous_outputs_and_manifest(tmp_path):
+    src = tmp_path / "in.txt"
+    src.write_text("x")
+    ds = tmp_path / "ds"
+    runner.run_stage("ingest.glove", ds, {}, [src], lambda: {"glove": _glove_df(3)})
+    before = (ds / "manifest.json").read_text()
+
+    def bad():
+        df = _glove_df(4)
+        df["t"] = "not a number"  # fails schema validation while writing
+        return {"glove": _glove_df(4), "glove_sensors": df}
+
+    with pytest.raises(Exception):
+        runner.run_stage("ingest.glove", ds, {"b": 1}, [src], bad)
+    assert (ds / "manifest.json").read_text() == before
+    assert len(io.read_table(ds / "glove")) == 3
+    assert not (ds / runner.TMP_DIR).exists()
