@@ -10,8 +10,12 @@ import sys
 from pathlib import Path
 from typing import Optional
 
-import click
 import typer
+
+try:  # typer >= 0.29 ships its own copy of click
+    from typer._click.exceptions import ClickException
+except ImportError:  # pragma: no cover - older typer uses click itself
+    from click.exceptions import ClickException
 
 from . import config as config_mod
 from . import ui
@@ -71,7 +75,7 @@ def _main(
     cfg = config_mod.load_config(cfg_path)
     if cfg:
         ui.detail(f"config: {cfg_path}")
-        ctx.default_map = {**(ctx.default_map or {}), **config_mod.to_default_map(cfg)}
+        ctx.default_map = {**(ctx.default_map or {}), **config_mod.to_default_map(cfg, ctx.command, ctx)}
     ctx.obj = {"config_path": cfg_path, "config": cfg}
 
 
@@ -85,15 +89,15 @@ def main(argv: list[str] | None = None) -> int:
     except HandpipeError as e:
         ui.console.print(f"[red]error:[/red] {e}", soft_wrap=True)
         return e.exit_code
-    except click.exceptions.Abort:
+    except typer.Abort:
         ui.console.print("aborted")
         return 130
     except KeyboardInterrupt:
         ui.console.print("interrupted: no partial outputs were kept")
         return 130
-    except click.exceptions.Exit as e:
+    except typer.Exit as e:
         return e.exit_code
-    except click.ClickException as e:
+    except ClickException as e:
         e.show()
         return e.exit_code
     return 0

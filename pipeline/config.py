@@ -43,14 +43,36 @@ def load_config(path: Path | None) -> dict[str, Any]:
         raise HandpipeError(f"{path}: expected TOML, found a syntax error: {e}") from e
 
 
-def to_default_map(cfg: dict[str, Any]) -> dict[str, Any]:
-    """Nested TOML tables → Click default_map (option names with underscores)."""
-    def conv(d: dict[str, Any]) -> dict[str, Any]:
+def to_default_map(cfg: dict[str, Any], root: Any, ctx: Any) -> dict[str, Any]:
+    """Nested TOML tables → Click ``default_map``.
+
+    Keys may be written as the flag (``max-bad-fraction``, ``in``) or the
+    parameter name (``max_bad_fraction``); an unknown section or option is an
+    error, so a typo in a study config never passes silently.
+    """
+    def conv(d: dict[str, Any], cmd: Any, where: str) -> dict[str, Any]:
         out: dict[str, Any] = {}
         for k, v in d.items():
-            key = k.replace("-", "_")
-            out[key] = conv(v) if isinstance(v, dict) else v
+            path = f"{where}.{k}" if where else k
             if isinstance(v, dict):
-                out[k] = out[key]  # sub-commands keep their dashed names
+                sub = cmd.get_command(ctx, k) if hasattr(cmd, "get_command") else None
+                if sub is None:
+                    raise HandpipeError(f"config [{path}]: no such command 'handpipe {path.replace('.', ' ')}'")
+                out[k] = conv(v, sub, path)
+                continue
+            param = _find_param(cmd, k)
+            if param is None:
+                opts = sorted(o for p in cmd.params for o in getattr(p, "opts", []) if o.startswith("--"))
+                raise HandpipeError(f"config [{where or 'handpipe'}] {k}: not an option of 'handpipe {where.replace('.', ' ')}' (options: {', '.join(opts)})")
+            out[param.name] = v
         return out
-    return conv(cfg)
+
+    return conv(cfg, root, "")
+
+
+def _find_param(cmd: Any, key: str) -> Any:
+    for p in getattr(cmd, "params", []):
+        names = {p.name, *(o.lstrip("-") for o in getattr(p, "opts", []))}
+        if key in names or key.replace("_", "-") in names or key.replace("-", "_") in names:
+            return p
+    return None

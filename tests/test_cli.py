@@ -1,0 +1,99 @@
+"""CLI contract: help everywhere, one-line errors with exit 1, study config with flag override."""
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pandas as pd
+import pytest
+import typer.main
+
+from conftest import run_cli
+from handpipe.pipeline import cli, runner
+
+
+def _walk(cmd, path: tuple[str, ...] = ()):
+    yield path, cmd
+    if hasattr(cmd, "commands"):
+        for name, sub in cmd.commands.items():
+            yield from _walk(sub, path + (name,))
+
+
+def test_help_on_every_command():
+    root = typer.main.get_command(cli.app)
+    paths = [p for p, _ in _walk(root)]
+    assert ("ingest",) in paths and ("fit",) in paths and ("report",) in paths
+    for path, cmd in _walk(root):
+        code, out, err = run_cli(*path, "--help")
+        assert code == 0, (path, err)
+        assert "Usage" in out, path
+        if not hasattr(cmd, "commands"):
+            # every option documents itself
+            for p in cmd.params:
+                if getattr(p, "param_type_name", "") == "option" and not p.hidden:
+                    assert p.help, f"handpipe {' '.join(path)} {p.opts[0]} has no help text"
+
+
+def test_console_script_installed():
+    exe = Path(sys.executable).with_name("handpipe")
+    r = subprocess.run([str(exe) if exe.exists() else "handpipe", "--help"], capture_output=True, text=True)
+    assert r.returncode == 0 and "ingest" in r.stdout
+
+
+def test_errors_are_one_line_and_exit_1(tmp_path):
+    code, out, err = run_cli("report", "card", "--in", str(tmp_path / "nope"))
+    assert code == 1
+    lines = [l for l in err.strip().splitlines() if l.strip()]
+    assert len(lines) == 1 and str(tmp_path / "nope") in lines[0] and "expected" in lines[0]
+
+
+def test_usage_error_is_nonzero():
+    code, _, _ = run_cli("no-such-command")
+    assert code != 0
+
+
+def _dataset(tmp_path: Path) -> Path:
+    ds = tmp_path / "ds"
+    src = tmp_path / "x.txt"
+    src.write_text("x")
+    q = pd.DataFrame({"source": ["x.txt"], "line": [3], "reason": ["expected 30 fields, found 29"], "content": ["1 2"]})
+    runner.run_stage("ingest.glove", ds, {}, [src], lambda: {"glove_quarantine": q})
+    return ds
+
+
+def test_study_config_gives_defaults_and_flags_override(tmp_path, monkeypatch):
+    ds = _dataset(tmp_path)
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "handpipe.toml").write_text(f'[report.card]\nin = "{tmp_path / "missing"}"\n')
+    code, _, err = run_cli("report", "card")
+    assert code == 1 and "missing" in err  # the config value was used
+    code, out, err = run_cli("report", "card", "--in", str(ds))
+    assert code == 0, err
+    assert "quarantine/glove.parquet" in out
+    (tmp_path / "other.toml").write_text(f'[report.card]\nin = "{ds}"\njson = true\n')
+    code, out, err = run_cli("--config", str(tmp_path / "other.toml"), "report", "card")
+    assert code == 0 and '"tables"' in out
+
+
+def test_study_config_typos_are_errors(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "handpipe.toml").write_text('[report.card]\nnot-an-option = 1\n')
+    code, _, err = run_cli("report", "card", "--in", str(tmp_path))
+    assert code == 1 and "not-an-option" in err
+    (tmp_path / "handpipe.toml").write_text('[report.nope]\nx = 1\n')
+    code, _, err = run_cli("report", "card", "--in", str(tmp_path))
+    assert code == 1 and "report nope" in err
+    (tmp_path / "handpipe.toml").write_text('[report\n')
+    code, _, err = run_cli("catalog")
+    assert code == 1 and "TOML" in err
+
+
+def test_catalog_json_lists_every_stage():
+    import json
+    code, out, _ = run_cli("catalog", "--json")
+    assert code == 0
+    d = json.loads(out)
+    assert d["stages"]["ingest.glove"]["outputs"]["glove"] == "glove"

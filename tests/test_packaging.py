@@ -1,0 +1,41 @@
+"""A non-editable wheel holds all three packages (and every sub-package) plus the schema data."""
+from __future__ import annotations
+
+import subprocess
+import sys
+import zipfile
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+TOP = {"pipeline": "handpipe/pipeline", "stages": "handpipe/stages", "schemas": "handpipe/schemas"}
+
+
+@pytest.fixture(scope="module")
+def wheel(tmp_path_factory) -> zipfile.ZipFile:
+    out = tmp_path_factory.mktemp("wheel")
+    r = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w", str(out), str(REPO)],
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    whl = next(out.glob("handpipe-*.whl"))
+    return zipfile.ZipFile(whl)
+
+
+def test_wheel_contains_every_package_and_data(wheel):
+    names = set(wheel.namelist())
+    for src, dst in TOP.items():
+        for init in (REPO / src).rglob("__init__.py"):
+            rel = init.relative_to(REPO / src)
+            assert f"{dst}/{rel.as_posix()}" in names, f"sub-package {init.parent} missing from the wheel: list it in pyproject.toml"
+        for py in (REPO / src).rglob("*.py"):
+            if "__pycache__" in py.parts:
+                continue
+            assert f"{dst}/{py.relative_to(REPO / src).as_posix()}" in names, f"{py} missing from the wheel"
+    for data in (REPO / "schemas").rglob("*"):
+        if data.is_file() and data.suffix in (".json", ".yaml"):
+            assert f"handpipe/schemas/{data.relative_to(REPO / 'schemas').as_posix()}" in names, f"package data {data} missing"
+    # no top-level handpipe/__init__.py: handpipe is an implicit namespace
+    assert "handpipe/__init__.py" not in names
+    eps = [n for n in names if n.endswith("entry_points.txt")]
+    assert eps and "handpipe = handpipe.pipeline.cli:main" in wheel.read(eps[0]).decode()
