@@ -1,0 +1,1 @@
+"""handpipe.stages.glove"""
