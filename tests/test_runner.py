@@ -88,3 +88,14 @@ def test_crash_leaves_previous_outputs_and_manifest(tmp_path):
     assert (ds / "manifest.json").read_text() == before
     assert len(io.read_table(ds / "glove")) == 3
     assert not (ds / runner.TMP_DIR).exists()
+
+
+def test_tables_readable_by_duckdb_and_polars(tmp_path):
+    duckdb = pytest.importorskip("duckdb")
+    pl = pytest.importorskip("polars")
+    df = pd.concat([_glove_df(5, "S01"), _glove_df(7, "S02")], ignore_index=True)
+    io.write_table(tmp_path / "glove", df, "glove")
+    n = duckdb.sql(f"select count(*), count(distinct subject) from read_parquet('{tmp_path}/glove/**/*.parquet', hive_partitioning=true)").fetchall()[0]
+    assert n == (12, 2)
+    p = pl.read_parquet(str(tmp_path / "glove" / "**" / "*.parquet"), hive_partitioning=True)
+    assert p.height == 12 and set(p["subject"].unique().to_list()) == {"S01", "S02"}
