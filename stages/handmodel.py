@@ -1,0 +1,622 @@
+"""Hand models as data: loading/validation, batched forward kinematics, Jacobians, scaling, couplings.
+
+A hand model file (``schemas/hands/<name>.json``) lists the independent joint
+variables (names, limits), one kinematic chain per finger (a base transform, then
+standard-DH rows ``T = Rz(theta)·Tz(d)·Tx(a)·Rx(alpha)``, fixed rows allowed) and
+couplings: a linear (affine) map from the independent variables to the chain
+joints (DEXMART distal = medial, DIP = 2/3·PIP, mimic joints, one motor driving a
+whole hand).  Lengths/angles in the file may be mm/deg (``"units"``); everything
+in memory is SI (m, rad).
+
+Internally every chain — from DH rows or from a URDF (``stages.urdf_hand``) — is
+compiled into the same form: fixed 4×4 transforms interleaved with joints that
+rotate about / slide along their local z axis.  FK then is a short sequence of
+batched (n_frames, 3, 3) products, with no Python loop over frames.
+"""
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any, Iterable, Mapping, Sequence
+
+import numpy as np
+
+from handpipe.pipeline.errors import HandpipeError
+from handpipe.schemas import resource_dir
+
+HUMAN_FINGERS = ("thumb", "index", "middle", "ring", "little")
+_LENGTH = {"m": 1.0, "mm": 1e-3, "cm": 1e-2}
+_ANGLE = {"rad": 1.0, "deg": math.pi / 180.0}
+
+
+class HandModelError(HandpipeError):
+    """A hand-model file does not match the expected structure (message names the field)."""
+
+
+# --------------------------------------------------------------------------- transforms
+def rot(axis: str, angle: float) -> np.ndarray:
+    c, s = math.cos(angle), math.sin(angle)
+    T = np.eye(4)
+    if axis == "x":
+        T[1:3, 1:3] = [[c, -s], [s, c]]
+    elif axis == "y":
+        T[0, 0], T[0, 2], T[2, 0], T[2, 2] = c, s, -s, c
+    elif axis == "z":
+        T[0:2, 0:2] = [[c, -s], [s, c]]
+    else:
+        raise ValueError(axis)
+    return T
+
+
+def trans(x: float = 0.0, y: float = 0.0, z: float = 0.0) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, 3] = (x, y, z)
+    return T
+
+
+def dh(alpha: float, a: float, theta: float, d: float) -> np.ndarray:
+    """Standard DH: Rz(theta)·Tz(d)·Tx(a)·Rx(alpha)."""
+    return rot("z", theta) @ trans(z=d) @ trans(x=a) @ rot("x", alpha)
+
+
+def axis_to_z(axis: np.ndarray) -> np.ndarray:
+    """A rotation R with R·ez = axis (unit), so a joint about ``axis`` is R·Rz(q)·Rᵀ."""
+    z = np.asarray(axis, float)
+    z = z / np.linalg.norm(z)
+    if abs(z[2]) > 1 - 1e-12:
+        return np.diag([1.0, np.sign(z[2]), np.sign(z[2])])
+    x = np.cross([0.0, 0.0, 1.0], z)
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    return np.column_stack([x, y, z])
+
+
+# --------------------------------------------------------------------------- compiled chains
+@dataclass(frozen=True)
+class Step:
+    """One element of a compiled chain: kind 'M' fixed transform, 'R' revolute about z, 'P' prismatic along z,
+    'F' marks a link frame (for drawing)."""
+    kind: str
+    M: np.ndarray | None = None   # 4x4 for 'M'
+    joint: int = -1               # index into the chain's joints for 'R'/'P'
+    scalable: bool = True         # translations of 'M' scale with the finger (False for the palm/base part)
+
+
+@dataclass(frozen=True)
+class Chain:
+    finger: str
+    steps: tuple[Step, ...]
+    joint_names: tuple[str, ...]      # chain joint names (may be coupled)
+    C: np.ndarray                     # (n_chain, n_indep): chain joint = C @ q + c0
+    c0: np.ndarray                    # (n_chain,)
+    tip_link: str = ""
+
+    @property
+    def vars(self) -> np.ndarray:
+        """Independent variables that move this finger."""
+        return np.flatnonzero(np.any(self.C != 0, axis=0))
+
+
+def _compile(steps: list[Step]) -> tuple[Step, ...]:
+    """Fold consecutive fixed transforms (keeping frame marks and the base/scalable boundary)."""
+    out: list[Step] = []
+    for s in steps:
+        if s.kind == "M" and out and out[-1].kind == "M" and out[-1].scalable == s.scalable:
+            out[-1] = Step("M", out[-1].M @ s.M, scalable=s.scalable)
+        else:
+            out.append(s)
+    return tuple(out)
+
+
+# --------------------------------------------------------------------------- the model
+@dataclass
+class HandModel:
+    name: str
+    joint_names: tuple[str, ...]
+    lower: np.ndarray
+    upper: np.ndarray
+    chains: tuple[Chain, ...]
+    joint_types: tuple[str, ...] = ()          # 'revolute' | 'prismatic' per independent joint
+    description: str = ""
+    source: str = ""
+    actuation: dict[str, Any] | None = None    # {"actuators": [...], "joints": [...], "matrix": ndarray}
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    # -- basic queries ---------------------------------------------------------
+    @property
+    def fingers(self) -> tuple[str, ...]:
+        return tuple(c.finger for c in self.chains)
+
+    @property
+    def n_joints(self) -> int:
+        return len(self.joint_names)
+
+    def chain(self, finger: str) -> Chain:
+        for c in self.chains:
+            if c.finger == finger:
+                return c
+        raise KeyError(f"hand {self.name!r} has no finger {finger!r}; fingers: {', '.join(self.fingers)}")
+
+    def zero(self) -> np.ndarray:
+        """All independent joints at zero, clipped into the limits."""
+        return np.clip(np.zeros(self.n_joints), self.lower, self.upper)
+
+    def mid(self) -> np.ndarray:
+        return 0.5 * (self.lower + self.upper)
+
+    def _q(self, q) -> np.ndarray:
+        q = np.asarray(q, dtype=float)
+        if q.ndim == 1:
+            q = q[None, :]
+        if q.ndim != 2 or q.shape[1] != self.n_joints:
+            raise ValueError(f"hand {self.name!r}: expected q of shape (n_frames, {self.n_joints}), found {q.shape}")
+        return q
+
+    # -- kinematics --------------------------------------------------------------
+    def _chain_fk(self, ch: Chain, q: np.ndarray, want_frames: bool = False, want_axes: bool = False):
+        """Batched FK of one chain. Returns tip position (N,3) and optionally link frames and joint axes."""
+        N = q.shape[0]
+        qc = q @ ch.C.T + ch.c0  # (N, n_chain)
+        R = np.broadcast_to(np.eye(3), (N, 3, 3)).copy()
+        p = np.zeros((N, 3))
+        frames = []
+        axes = np.empty((N, len(ch.joint_names), 3)) if want_axes else None
+        origins = np.empty((N, len(ch.joint_names), 3)) if want_axes else None
+        kinds = ["R"] * len(ch.joint_names)
+        first = True
+        for s in ch.steps:
+            if s.kind == "M":
+                if first:  # start from the constant base without a batched product
+                    R = np.broadcast_to(s.M[:3, :3], (N, 3, 3)).copy()
+                    p = np.broadcast_to(s.M[:3, 3], (N, 3)).copy()
+                else:
+                    p = p + R @ s.M[:3, 3]
+                    R = R @ s.M[:3, :3]
+                first = False
+            elif s.kind == "R":
+                first = False
+                if want_axes:
+                    axes[:, s.joint] = R[:, :, 2]
+                    origins[:, s.joint] = p
+                th = qc[:, s.joint]
+                c, sn = np.cos(th)[:, None], np.sin(th)[:, None]
+                x, y = R[:, :, 0].copy(), R[:, :, 1]
+                R[:, :, 0] = c * x + sn * y
+                R[:, :, 1] = c * y - sn * x
+            elif s.kind == "P":
+                first = False
+                kinds[s.joint] = "P"
+                if want_axes:
+                    axes[:, s.joint] = R[:, :, 2]
+                    origins[:, s.joint] = p
+                p = p + qc[:, s.joint][:, None] * R[:, :, 2]
+            elif s.kind == "F" and want_frames:
+                T = np.zeros((N, 4, 4))
+                T[:, :3, :3], T[:, :3, 3], T[:, 3, 3] = R, p, 1.0
+                frames.append(T)
+        if want_frames:
+            T = np.zeros((N, 4, 4))
+            T[:, :3, :3], T[:, :3, 3], T[:, 3, 3] = R, p, 1.0
+            frames.append(T)
+        return p, frames, axes, origins, kinds
+
+    def _chain_fk_jac(self, ch: Chain, q: np.ndarray, cols: np.ndarray | None = None):
+        """Tip position (N,3) and translational Jacobian (N,3,len(cols)) w.r.t. independent joints ``cols``."""
+        p, _, axes, origins, kinds = self._chain_fk(ch, q, want_axes=True)
+        Jc = np.empty((q.shape[0], 3, len(kinds)))
+        for k, kind in enumerate(kinds):
+            if kind == "R":
+                Jc[:, :, k] = np.cross(axes[:, k], p - origins[:, k])
+            else:
+                Jc[:, :, k] = axes[:, k]
+        C = ch.C if cols is None else ch.C[:, cols]
+        return p, Jc @ C  # chain rule through the couplings
+
+    def fingertips(self, q) -> np.ndarray:
+        """q (n_frames, n_joints) rad → fingertip positions (n_frames, n_fingers, 3) m in the hand frame."""
+        q = self._q(q)
+        return np.stack([self._chain_fk(ch, q)[0] for ch in self.chains], axis=1)
+
+    def link_frames(self, q) -> dict[str, np.ndarray]:
+        """finger → (n_frames, n_links+1, 4, 4) transforms from the finger base to the tip (hand frame)."""
+        q = self._q(q)
+        return {ch.finger: np.stack(self._chain_fk(ch, q, want_frames=True)[1], axis=1) for ch in self.chains}
+
+    def jacobians(self, q) -> np.ndarray:
+        """(n_frames, n_fingers, 3, n_joints) translational fingertip Jacobians w.r.t. the independent joints."""
+        q = self._q(q)
+        return np.stack([self._chain_fk_jac(ch, q)[1] for ch in self.chains], axis=1)
+
+    def chain_joints(self, q) -> dict[str, np.ndarray]:
+        """Values of every chain joint (coupled ones included): name → (n_frames,)."""
+        q = self._q(q)
+        out: dict[str, np.ndarray] = {}
+        for ch in self.chains:
+            qc = q @ ch.C.T + ch.c0
+            for i, n in enumerate(ch.joint_names):
+                out.setdefault(n, qc[:, i])
+        return out
+
+    # -- sizes and scaling ---------------------------------------------------------
+    def _base_origin(self, ch: Chain, q: np.ndarray) -> np.ndarray:
+        """Origin of the finger's own (scalable) part: where the palm/base transform ends."""
+        sub = []
+        for s in ch.steps:
+            if s.kind == "M" and not s.scalable:
+                sub.append(s)
+            else:
+                break
+        T = np.eye(4)
+        for s in sub:
+            T = T @ s.M
+        return np.broadcast_to(T[:3, 3], (q.shape[0], 3))
+
+    def finger_bases(self) -> dict[str, np.ndarray]:
+        q = self.zero()[None] * 0
+        return {ch.finger: self._base_origin(ch, q)[0].copy() for ch in self.chains}
+
+    def finger_lengths(self, q=None) -> dict[str, float]:
+        """finger → metres from the finger base to the tip with all joints at zero (or at ``q``)."""
+        q = np.zeros((1, self.n_joints)) if q is None else self._q(q)[:1]
+        out = {}
+        for ch in self.chains:
+            tip = self._chain_fk(ch, q)[0][0]
+            out[ch.finger] = float(np.linalg.norm(tip - self._base_origin(ch, q)[0]))
+        return out
+
+    def scaled(self, lengths: Mapping[str, float] | None = None, factors: Mapping[str, float] | None = None) -> "HandModel":
+        """A copy with each finger's linear parameters (the DH a, d of its chain) multiplied by
+        target length / model length (SPEC §5).  Pass ``lengths`` (m) or direct ``factors``."""
+        lengths = dict(lengths or {})
+        factors = dict(factors or {})
+        unknown = (set(lengths) | set(factors)) - set(self.fingers)
+        if unknown:
+            raise HandModelError(f"hand {self.name!r}: cannot scale unknown finger(s) {sorted(unknown)}; fingers: {', '.join(self.fingers)}")
+        own = self.finger_lengths()
+        for f, L in lengths.items():
+            if not (np.isfinite(L) and L > 0):
+                raise HandModelError(f"hand {self.name!r}: finger length of {f!r} must be a positive number of metres, found {L!r}")
+            if own[f] <= 0:
+                raise HandModelError(f"hand {self.name!r}: finger {f!r} has zero length at q=0 and cannot be scaled to a length")
+            factors[f] = float(L) / own[f]
+        chains = []
+        for ch in self.chains:
+            k = factors.get(ch.finger, 1.0)
+            if k == 1.0:
+                chains.append(ch)
+                continue
+            steps = []
+            for s in ch.steps:
+                if s.kind == "M" and s.scalable:
+                    M = s.M.copy()
+                    M[:3, 3] *= k
+                    steps.append(Step("M", M, scalable=True))
+                else:
+                    steps.append(s)
+            chains.append(replace(ch, steps=tuple(steps)))
+        out = replace(self, chains=tuple(chains), meta={**self.meta, "scale_factors": {f: factors.get(f, 1.0) for f in self.fingers}})
+        return out
+
+    def with_joint_limits(self, lower=None, upper=None) -> "HandModel":
+        return replace(self, lower=np.asarray(self.lower if lower is None else lower, float).copy(),
+                       upper=np.asarray(self.upper if upper is None else upper, float).copy())
+
+    # -- sampling / checks ------------------------------------------------------------
+    def random_q(self, n: int, rng: np.random.Generator | int | None = 0, margin: float = 0.0) -> np.ndarray:
+        """Uniform random in-limit configurations (``margin`` is a fraction of each range kept off the limits)."""
+        rng = np.random.default_rng(rng)
+        lo = self.lower + margin * (self.upper - self.lower)
+        hi = self.upper - margin * (self.upper - self.lower)
+        return lo + rng.random((n, self.n_joints)) * (hi - lo)
+
+    def check(self) -> list[str]:
+        """Sanity checks of a loaded model; returns a list of problems (empty when fine)."""
+        problems = []
+        bad = np.flatnonzero(self.lower > self.upper)
+        for i in bad:
+            problems.append(f"joint {self.joint_names[i]}: lower {self.lower[i]:.4g} > upper {self.upper[i]:.4g}")
+        for ch in self.chains:
+            if not len(ch.vars):
+                problems.append(f"finger {ch.finger}: no independent joint moves it")
+        # Jacobian against finite differences at a random in-limit pose
+        q = self.random_q(3, 1, margin=0.05)
+        J = self.jacobians(q)
+        eps = 1e-6
+        Jn = np.empty_like(J)
+        for j in range(self.n_joints):
+            dq = np.zeros(self.n_joints)
+            dq[j] = eps
+            Jn[:, :, :, j] = (self.fingertips(q + dq) - self.fingertips(q - dq)) / (2 * eps)
+        err = float(np.max(np.abs(J - Jn))) if J.size else 0.0
+        if err > 1e-6:
+            problems.append(f"analytic Jacobian differs from finite differences by {err:.3g} m/rad")
+        if not np.all(np.isfinite(self.fingertips(q))):
+            problems.append("forward kinematics gives non-finite fingertips")
+        return problems
+
+    def summary(self) -> dict[str, Any]:
+        tips0 = self.fingertips(np.zeros((1, self.n_joints)))[0]
+        return {
+            "name": self.name, "description": self.description, "source": self.source,
+            "joints": [{"name": n, "type": (self.joint_types[i] if self.joint_types else "revolute"),
+                        "lower": float(self.lower[i]), "upper": float(self.upper[i])} for i, n in enumerate(self.joint_names)],
+            "fingers": {ch.finger: {"joints": [self.joint_names[i] for i in ch.vars], "chain_joints": list(ch.joint_names),
+                                    "tip_link": ch.tip_link, "tip_at_zero_m": tips0[k].tolist()}
+                        for k, ch in enumerate(self.chains)},
+            "finger_lengths_m": self.finger_lengths(),
+            "actuation": None if self.actuation is None else {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in self.actuation.items()},
+        }
+
+
+# --------------------------------------------------------------------------- loading model files
+class _V:
+    """Field-path aware validation helpers: every error names the file and the field."""
+
+    def __init__(self, src: str):
+        self.src = src
+
+    def fail(self, path: str, expected: str, found: Any) -> HandModelError:
+        f = repr(found)
+        if len(f) > 60:
+            f = f[:57] + "..."
+        return HandModelError(f"{self.src}: field {path}: expected {expected}, found {f}")
+
+    def get(self, d: Mapping, key: str, path: str, kind=None, default=...):
+        if not isinstance(d, Mapping):
+            raise self.fail(path, "an object", d)
+        if key not in d:
+            if default is ...:
+                raise self.fail(f"{path}.{key}" if path else key, "a value (required field is missing)", None)
+            return default
+        v = d[key]
+        p = f"{path}.{key}" if path else key
+        if kind == "number":
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise self.fail(p, "a finite number", v)
+            return float(v)
+        if kind == "string":
+            if not isinstance(v, str) or not v:
+                raise self.fail(p, "a non-empty string", v)
+            return v
+        if kind == "list":
+            if not isinstance(v, list):
+                raise self.fail(p, "a list", v)
+            return v
+        if kind == "object":
+            if not isinstance(v, Mapping):
+                raise self.fail(p, "an object", v)
+            return v
+        return v
+
+
+_TRANSFORM_OPS = {"tx", "ty", "tz", "rx", "ry", "rz"}
+
+
+def _parse_transform(v: _V, spec: Any, path: str, L: float, A: float) -> np.ndarray:
+    """A transform: list of [op, value] (ops tx ty tz in length units, rx ry rz in angle units, applied left to right),
+    or {"matrix": 4x4 (translation in length units)}, or {"dh": {alpha, a, theta, d}}."""
+    if spec is None:
+        return np.eye(4)
+    if isinstance(spec, Mapping) and "matrix" in spec:
+        M = np.asarray(spec["matrix"], dtype=float) if _is_num_matrix(spec["matrix"]) else None
+        if M is None or M.shape != (4, 4):
+            raise v.fail(f"{path}.matrix", "a 4x4 list of numbers", spec["matrix"])
+        Rm = M[:3, :3]
+        if np.max(np.abs(Rm @ Rm.T - np.eye(3))) > 1e-6 or np.linalg.det(Rm) < 0:
+            raise v.fail(f"{path}.matrix", "a rigid transform (orthonormal rotation, det +1)", M.tolist())
+        M = M.copy()
+        M[:3, 3] *= L
+        return M
+    if not isinstance(spec, list):
+        raise v.fail(path, "a list of [op, value] pairs or {\"matrix\": 4x4}", spec)
+    T = np.eye(4)
+    for i, item in enumerate(spec):
+        p = f"{path}[{i}]"
+        if not (isinstance(item, list) and len(item) == 2 and item[0] in _TRANSFORM_OPS
+                and isinstance(item[1], (int, float)) and not isinstance(item[1], bool)):
+            raise v.fail(p, f"[op, number] with op one of {sorted(_TRANSFORM_OPS)}", item)
+        op, val = item
+        T = T @ (trans(**{op[1]: val * L}) if op[0] == "t" else rot(op[1], val * A))
+    return T
+
+
+def _is_num_matrix(m) -> bool:
+    try:
+        a = np.asarray(m, dtype=float)
+    except (TypeError, ValueError):
+        return False
+    return np.all(np.isfinite(a))
+
+
+def _coupling_map(v: _V, d: Mapping, names: list[str], L: float, A: float, types: dict[str, str]) -> dict[str, tuple[np.ndarray, float]]:
+    """couplings: {chain_joint: {"terms": {indep: coeff}, "offset": x}} or {chain_joint: {indep: coeff}}."""
+    out = {}
+    raw = v.get(d, "couplings", "", "object", default={})
+    for cj, spec in raw.items():
+        p = f"couplings.{cj}"
+        if not isinstance(spec, Mapping):
+            raise v.fail(p, "an object {independent_joint: coefficient}", spec)
+        terms = spec.get("terms", spec) if "terms" in spec else {k: val for k, val in spec.items() if k != "offset"}
+        if not isinstance(terms, Mapping) or not terms:
+            raise v.fail(f"{p}.terms", "a non-empty object {independent_joint: coefficient}", terms)
+        row = np.zeros(len(names))
+        for jn, c in terms.items():
+            if jn not in names:
+                raise v.fail(f"{p}.terms.{jn}", f"an independent joint name (one of {', '.join(names)})", jn)
+            if isinstance(c, bool) or not isinstance(c, (int, float)):
+                raise v.fail(f"{p}.terms.{jn}", "a number (coefficient)", c)
+            row[names.index(jn)] = float(c)
+        off = spec.get("offset", 0.0)
+        if isinstance(off, bool) or not isinstance(off, (int, float)):
+            raise v.fail(f"{p}.offset", "a number", off)
+        unit = L if types.get(cj) == "prismatic" else A
+        out[cj] = (row, float(off) * unit)
+    return out
+
+
+def hand_from_dict(d: Mapping[str, Any], source: str = "<dict>") -> HandModel:
+    """Build (and validate) a HandModel from a parsed model file."""
+    v = _V(source)
+    name = v.get(d, "name", "", "string")
+    units = v.get(d, "units", "", "object", default={"length": "m", "angle": "rad"})
+    lu, au = units.get("length", "m"), units.get("angle", "rad")
+    if lu not in _LENGTH:
+        raise v.fail("units.length", f"one of {sorted(_LENGTH)}", lu)
+    if au not in _ANGLE:
+        raise v.fail("units.angle", f"one of {sorted(_ANGLE)}", au)
+    L, A = _LENGTH[lu], _ANGLE[au]
+
+    joints = v.get(d, "joints", "", "list")
+    if not joints:
+        raise v.fail("joints", "a non-empty list of {name, lower, upper}", joints)
+    names, lower, upper, jtypes = [], [], [], []
+    for i, j in enumerate(joints):
+        p = f"joints[{i}]"
+        n = v.get(j, "name", p, "string")
+        if n in names:
+            raise v.fail(f"{p}.name", "a unique joint name", n)
+        t = v.get(j, "type", p, "string", default="revolute")
+        if t not in ("revolute", "prismatic"):
+            raise v.fail(f"{p}.type", "'revolute' or 'prismatic'", t)
+        unit = L if t == "prismatic" else A
+        lo, hi = v.get(j, "lower", p, "number") * unit, v.get(j, "upper", p, "number") * unit
+        if lo > hi:
+            raise v.fail(f"{p}.upper", f"a value >= lower ({v.get(j, 'lower', p)})", j["upper"])
+        names.append(n)
+        lower.append(lo)
+        upper.append(hi)
+        jtypes.append(t)
+
+    fingers = v.get(d, "fingers", "", "list")
+    if not fingers:
+        raise v.fail("fingers", "a non-empty list of finger chains", fingers)
+    # chain joint types (for offset units of couplings)
+    ctypes: dict[str, str] = {}
+    for fi, f in enumerate(fingers):
+        for li, link in enumerate(v.get(f, "links", f"fingers[{fi}]", "list")):
+            if isinstance(link, Mapping) and link.get("joint"):
+                ctypes[link["joint"]] = link.get("type", "revolute")
+    couplings = _coupling_map(v, d, names, L, A, ctypes)
+
+    chains = []
+    seen_f = set()
+    for fi, f in enumerate(fingers):
+        p = f"fingers[{fi}]"
+        fname = v.get(f, "name", p, "string")
+        if fname in seen_f:
+            raise v.fail(f"{p}.name", "a unique finger name", fname)
+        seen_f.add(fname)
+        steps: list[Step] = [Step("M", _parse_transform(v, f.get("base"), f"{p}.base", L, A), scalable=False), Step("F")]
+        cj_names: list[str] = []
+        rows, offs = [], []
+        links = v.get(f, "links", p, "list")
+        if not links:
+            raise v.fail(f"{p}.links", "a non-empty list of DH rows", links)
+        for li, link in enumerate(links):
+            lp = f"{p}.links[{li}]"
+            alpha = v.get(link, "alpha", lp, "number", default=0.0) * A
+            a = v.get(link, "a", lp, "number", default=0.0) * L
+            theta = v.get(link, "theta", lp, "number", default=0.0) * A
+            dd = v.get(link, "d", lp, "number", default=0.0) * L
+            jn = link.get("joint")
+            ltype = link.get("type", "revolute" if jn else "fixed")
+            if ltype not in ("revolute", "prismatic", "fixed"):
+                raise v.fail(f"{lp}.type", "'revolute', 'prismatic' or 'fixed'", ltype)
+            if ltype == "fixed":
+                if jn:
+                    raise v.fail(f"{lp}.joint", "no joint on a fixed link", jn)
+                steps.append(Step("M", dh(alpha, a, theta, dd)))
+            else:
+                if not isinstance(jn, str) or not jn:
+                    raise v.fail(f"{lp}.joint", "a joint name (independent joint or a coupled chain joint)", jn)
+                if jn in couplings:
+                    row, off = couplings[jn]
+                elif jn in names:
+                    row, off = np.eye(len(names))[names.index(jn)], 0.0
+                else:
+                    raise v.fail(f"{lp}.joint", f"an independent joint ({', '.join(names)}) or a key of 'couplings'", jn)
+                if jn in names and jtypes[names.index(jn)] != ltype and jn not in couplings:
+                    raise v.fail(f"{lp}.type", f"the type of joint {jn!r} ({jtypes[names.index(jn)]})", ltype)
+                k = len(cj_names)
+                cj_names.append(jn)
+                rows.append(row)
+                offs.append(off)
+                if ltype == "revolute":  # theta = offset + q: Rz(offset)·Rz(q)·Tz(d)·Tx(a)·Rx(alpha)
+                    steps += [Step("M", rot("z", theta)), Step("R", joint=k), Step("M", trans(z=dd) @ trans(x=a) @ rot("x", alpha))]
+                else:                    # d = d0 + q: Tz(q)·Rz(theta)·Tz(d0)·Tx(a)·Rx(alpha)
+                    steps += [Step("P", joint=k), Step("M", rot("z", theta) @ trans(z=dd) @ trans(x=a) @ rot("x", alpha))]
+            steps.append(Step("F"))
+        if f.get("tip") is not None:
+            steps.append(Step("M", _parse_transform(v, f["tip"], f"{p}.tip", L, A)))
+            steps.append(Step("F"))
+        steps = steps[:-1]  # the final frame is the tip, added by _chain_fk
+        chains.append(Chain(fname, _compile(steps), tuple(cj_names), np.array(rows).reshape(len(rows), len(names)),
+                            np.array(offs, float), tip_link=str(f.get("tip_link", f"{fname}_tip"))))
+
+    actuation = None
+    if "actuation" in d:
+        act = v.get(d, "actuation", "", "object")
+        acts = v.get(act, "actuators", "actuation", "list")
+        ajoints = v.get(act, "joints", "actuation", "list")
+        for i, jn in enumerate(ajoints):
+            if jn not in names:
+                raise v.fail(f"actuation.joints[{i}]", f"an independent joint name ({', '.join(names)})", jn)
+        M = act.get("matrix")
+        if not _is_num_matrix(M) or np.asarray(M, float).shape != (len(ajoints), len(acts)):
+            raise v.fail("actuation.matrix", f"a {len(ajoints)}x{len(acts)} matrix of numbers (joints x actuators)", M)
+        actuation = {"actuators": list(acts), "joints": list(ajoints), "matrix": np.asarray(M, float),
+                     "description": act.get("description", "")}
+
+    for key in d:
+        if key not in {"name", "description", "source", "units", "joints", "fingers", "couplings", "actuation", "notes", "meta", "$schema"}:
+            raise v.fail(key, "a known top-level field (name, description, source, units, joints, fingers, couplings, actuation, notes, meta)", key)
+    return HandModel(name=name, joint_names=tuple(names), lower=np.array(lower), upper=np.array(upper), chains=tuple(chains),
+                     joint_types=tuple(jtypes), description=str(d.get("description", "")), source=str(d.get("source", "")),
+                     actuation=actuation, meta={"notes": d.get("notes", ""), "file": source, **dict(d.get("meta", {}))})
+
+
+def list_hands() -> list[str]:
+    return sorted(p.stem for p in resource_dir("hands").glob("*.json"))
+
+
+_CACHE: dict[str, HandModel] = {}
+
+
+def load_hand(name_or_path: str | Path, tips: Mapping[str, str] | None = None, **urdf_kw) -> HandModel:
+    """A shipped model by name (``human24``, ``dexmart``, ``modular3``, ``dexco``, …), a model JSON path, or a URDF path."""
+    s = str(name_or_path)
+    if s.lower().endswith(".urdf") or s.lower().endswith(".xml"):
+        from .urdf_hand import load_urdf_hand
+        return load_urdf_hand(s, tips=tips, **urdf_kw)
+    p = Path(s)
+    if p.suffix == ".json" or p.exists():
+        if not p.exists():
+            raise HandModelError(f"{p}: hand model file not found")
+        try:
+            d = json.loads(p.read_text())
+        except json.JSONDecodeError as e:
+            raise HandModelError(f"{p}:{e.lineno}: expected a JSON hand model, found invalid JSON ({e.msg})") from e
+        return hand_from_dict(d, source=str(p))
+    if s not in _CACHE:
+        path = resource_dir("hands") / f"{s}.json"
+        if not path.exists():
+            raise HandModelError(f"unknown hand {s!r}: expected one of {', '.join(list_hands())} or a path to a .json model / .urdf file")
+        _CACHE[s] = hand_from_dict(json.loads(path.read_text()), source=f"schemas/hands/{s}.json")
+    return _CACHE[s]
+
+
+# --------------------------------------------------------------------------- manipulability
+def manipulability(J: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """σ1 = 1/cond(J) = s_min/s_max and σ2 = sqrt(det(J·Jᵀ)) for stacked Jacobians (..., 3, n) (SPEC §10).
+    With fewer than 3 independent columns the finger cannot move in every direction: σ1 = σ2 = 0."""
+    s = np.linalg.svd(J, compute_uv=False)
+    m = J.shape[-2]
+    if J.shape[-1] < m:
+        z = np.zeros(J.shape[:-2])
+        return z, z
+    smax = s[..., 0]
+    s1 = np.where(smax > 0, s[..., m - 1] / np.where(smax > 0, smax, 1.0), 0.0)
+    s2 = np.prod(s[..., :m], axis=-1)  # sqrt(det(JJᵀ)) = product of the singular values
+    return s1, s2

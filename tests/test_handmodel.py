@@ -1,0 +1,166 @@
+"""Hand models as data: SPEC check values, batched FK/Jacobians, scaling, couplings, validation errors."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from handpipe.schemas import HUMAN24_JOINTS
+from handpipe.stages.handmodel import HandModelError, hand_from_dict, list_hands, load_hand, manipulability
+
+MM = 1e-3
+
+
+def test_human24_check_values_spec3():
+    h = load_hand("human24")
+    assert h.name == "human24" and h.joint_names == HUMAN24_JOINTS
+    assert h.fingers == ("thumb", "index", "middle", "ring", "little")
+    tips = h.fingertips(np.zeros((1, 24)))[0] / MM
+    want = [(-42.5, 73.6, 0), (-28.4, 139.1, 0), (0, 152.5, 0), (28.4, 139.1, 0), (49.0, 109.0, 0)]
+    np.testing.assert_allclose(tips, want, atol=0.06)
+    # limits in radians, published ring/little MCP_aa swapped to [-30, 0] deg
+    i = HUMAN24_JOINTS.index("ring_mcp_aa")
+    assert np.isclose(h.lower[i], np.deg2rad(-30)) and h.upper[i] == 0
+    assert np.isclose(h.upper[HUMAN24_JOINTS.index("little_pip")], np.deg2rad(135))
+
+
+def test_fk_shapes_batched_and_link_frames():
+    h = load_hand("human24")
+    q = h.random_q(7, 3)
+    tips = h.fingertips(q)
+    assert tips.shape == (7, 5, 3)
+    frames = h.link_frames(q)
+    assert set(frames) == set(h.fingers)
+    assert frames["index"].shape == (7, 5 + 1, 4, 4) and frames["thumb"].shape == (7, 4 + 1, 4, 4)
+    np.testing.assert_allclose(frames["index"][:, -1, :3, 3], tips[:, 1])
+    # batched equals one frame at a time
+    for k in range(7):
+        np.testing.assert_allclose(h.fingertips(q[k:k + 1])[0], tips[k], atol=1e-15)
+    # rotations stay orthonormal
+    R = frames["little"][:, :, :3, :3]
+    np.testing.assert_allclose(R @ np.swapaxes(R, -1, -2), np.broadcast_to(np.eye(3), R.shape), atol=1e-12)
+
+
+@pytest.mark.parametrize("name", list_hands())
+def test_shipped_models_check_and_jacobian_matches_finite_differences(name):
+    h = load_hand(name)
+    assert h.check() == []
+    q = h.random_q(5, 11, margin=0.02)
+    J = h.jacobians(q)
+    assert J.shape == (5, len(h.fingers), 3, h.n_joints)
+    eps = 1e-7
+    for j in range(h.n_joints):
+        dq = np.zeros(h.n_joints)
+        dq[j] = eps
+        num = (h.fingertips(q + dq) - h.fingertips(q - dq)) / (2 * eps)
+        np.testing.assert_allclose(J[..., j], num, atol=1e-7)
+
+
+def test_scaling_sets_finger_lengths_and_scales_tips_about_base():
+    h = load_hand("human24")
+    want = {"thumb": 0.115, "index": 0.165, "middle": 0.170, "ring": 0.160, "little": 0.140}
+    s = h.scaled(want)
+    got = s.finger_lengths()
+    for f in want:
+        assert got[f] == pytest.approx(want[f], rel=1e-12)
+    # any configuration: tip - base scales by the factor (rotations are unchanged)
+    q = h.random_q(20, 5)
+    base = h.finger_bases()
+    k = {f: want[f] / h.finger_lengths()[f] for f in want}
+    t0, t1 = h.fingertips(q), s.fingertips(q)
+    for i, f in enumerate(h.fingers):
+        np.testing.assert_allclose(t1[:, i] - base[f], k[f] * (t0[:, i] - base[f]), atol=1e-12)
+    # the original is untouched
+    assert h.finger_lengths()["index"] == pytest.approx(0.127)
+
+
+def test_scaling_rejects_bad_lengths():
+    h = load_hand("human24")
+    with pytest.raises(HandModelError, match="index"):
+        h.scaled({"index": -1.0})
+    with pytest.raises(HandModelError, match="pinky"):
+        h.scaled({"pinky": 0.1})
+
+
+def test_dexmart_check_values_spec6_and_coupling():
+    h = load_hand("dexmart")
+    assert h.n_joints == 15 and h.fingers == ("thumb", "index", "middle", "ring", "little")
+    tips0 = h.fingertips(np.zeros((1, 15)))[0] / MM
+    want0 = [(-18.4, 35.6, 107.4), (187.7, 0.5, 79.3), (200.5, -4.9, 14.0), (194.1, -3.6, -1.8), (173.8, 11.4, -62.4)]
+    np.testing.assert_allclose(tips0, want0, atol=0.06)
+    # distal = medial: the chain joint values of the coupled distal joints equal the medial variables
+    q = h.random_q(10, 2)
+    cj = h.chain_joints(q)
+    for f in h.fingers:
+        np.testing.assert_array_equal(cj[f"{f}_dist"], q[:, h.joint_names.index(f"{f}_med")])
+
+
+def test_dexmart_mean_posture_check_values():
+    h = load_hand("dexmart")
+    # Table 3 zero offset c̄ (deg), joint order f_abd f_prox f_med, stored with the model
+    want = [(42.9, 91.5, 34.8), (132.6, 64.0, 54.8), (127.0, 79.8, 21.3), (115.0, 82.6, 7.2), (109.1, 82.5, -22.4)]
+    q = np.deg2rad(np.array(h.meta["zero_offset_deg"], float))[None]
+    np.testing.assert_allclose(h.fingertips(q)[0] / MM, want, atol=0.06)
+
+
+def test_manipulability_indices():
+    J = np.diag([2.0, 1.0, 0.5])[None]
+    s1, s2 = manipulability(J)
+    assert s1[0] == pytest.approx(0.25) and s2[0] == pytest.approx(np.sqrt(np.linalg.det(J[0] @ J[0].T)))
+    Jr = np.random.default_rng(0).normal(size=(4, 3, 5))
+    s1, s2 = manipulability(Jr)
+    sv = np.linalg.svd(Jr, compute_uv=False)
+    np.testing.assert_allclose(s1, sv[:, 2] / sv[:, 0])
+    np.testing.assert_allclose(s2, np.sqrt(np.linalg.det(Jr @ np.swapaxes(Jr, 1, 2))))
+    z1, z2 = manipulability(np.ones((2, 3, 1)))
+    assert np.all(z1 == 0) and np.all(z2 == 0)
+
+
+def _tiny():
+    return {"name": "tiny", "units": {"length": "mm", "angle": "deg"},
+            "joints": [{"name": "a", "lower": -90, "upper": 90}, {"name": "b", "lower": 0, "upper": 90}],
+            "couplings": {"c": {"b": 0.5}},
+            "fingers": [{"name": "index", "base": [["tx", 10]],
+                         "links": [{"joint": "a", "alpha": 90, "a": 0}, {"joint": "b", "a": 40}, {"joint": "c", "a": 30}]}]}
+
+
+def test_coupling_chain_rule_and_tiny_model():
+    h = hand_from_dict(_tiny())
+    q = np.array([[0.0, np.pi / 2]])
+    # b = 90 deg, c = 45 deg in the plane of the finger
+    tip = h.fingertips(q)[0, 0]
+    x = 0.010 + 0.040 * np.cos(np.pi / 2) + 0.030 * np.cos(3 * np.pi / 4)
+    z = 0.040 * np.sin(np.pi / 2) + 0.030 * np.sin(3 * np.pi / 4)
+    np.testing.assert_allclose(tip, [x, 0, z], atol=1e-12)
+    assert h.check() == []
+
+
+@pytest.mark.parametrize("path,value,match", [
+    (("joints", 0, "lower"), "x", r"joints\[0\]\.lower: expected a finite number"),
+    (("joints", 1, "upper"), -10, r"joints\[1\]\.upper"),
+    (("fingers", 0, "links", 1, "joint"), "nope", r"fingers\[0\]\.links\[1\]\.joint"),
+    (("fingers", 0, "base"), [["tq", 3]], r"fingers\[0\]\.base\[0\]"),
+    (("couplings", "c"), {"zz": 1}, r"couplings\.c\.terms\.zz"),
+    (("units", "length"), "inch", r"units\.length"),
+])
+def test_validation_errors_name_the_field(path, value, match):
+    d = _tiny()
+    node = d
+    for p in path[:-1]:
+        node = node[p]
+    node[path[-1]] = value
+    with pytest.raises(HandModelError, match=match):
+        hand_from_dict(d, source="tiny.json")
+
+
+def test_load_from_path_and_unknown_name(tmp_path):
+    p = tmp_path / "tiny.json"
+    p.write_text(json.dumps(_tiny()))
+    assert load_hand(p).name == "tiny"
+    bad = tmp_path / "bad.json"
+    bad.write_text("{\n  nope")
+    with pytest.raises(HandModelError, match=r"bad.json:2"):
+        load_hand(bad)
+    with pytest.raises(HandModelError, match="human24"):
+        load_hand("no_such_hand")
