@@ -527,7 +527,9 @@ def hand_from_dict(d: Mapping[str, Any], source: str = "<dict>") -> HandModel:
             if ltype == "fixed":
                 if jn:
                     raise v.fail(f"{lp}.joint", "no joint on a fixed link", jn)
-                steps.append(Step("M", dh(alpha, a, theta, dd)))
+                # a fixed link is a DH row or an explicit transform (ops list / matrix)
+                M = _parse_transform(v, link["transform"], f"{lp}.transform", L, A) if "transform" in link else dh(alpha, a, theta, dd)
+                steps.append(Step("M", M))
             else:
                 if not isinstance(jn, str) or not jn:
                     raise v.fail(f"{lp}.joint", "a joint name (independent joint or a coupled chain joint)", jn)
