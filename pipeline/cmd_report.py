@@ -1,0 +1,207 @@
+"""``handpipe report --in DATASET``: a Rerun recording (.rrd) and a static HTML report of whatever the dataset holds.
+
+Reading tables and writing the report files happens here; the logging and the
+figures are in ``stages/viz_rerun.py`` and ``stages/report_html.py``.  Missing
+tables are reported as missing, never an error.  Both outputs are written to a
+temporary sibling and renamed into place.
+"""
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+import time
+import uuid
+from pathlib import Path
+from typing import Any, Optional
+
+import pandas as pd
+import pyarrow.parquet as pq
+import typer
+
+from . import catalog, io, ui
+from .cmd_catalog import dataset_summary
+from .errors import HandpipeError
+
+DEFAULT_RRD = "report/handpipe.rrd"
+DEFAULT_HTML = "report/html"
+
+# tables with one value per dataset (not per robot/fit); read whole
+_PLAIN = ("glove", "frames", "markers", "palm_pose", "fingertips", "subjects", "glove_quarantine", "rgbd_quarantine")
+_FIT_TABLES = ("synergies", "synergy_weights", "synergy_ranges", "synergy_trajectories", "joint_ranking", "shm",
+               "shm_constraints")
+
+
+def _columns(path: Path) -> list[str]:
+    files = [path] if path.is_file() else sorted(path.rglob("*.parquet"))
+    names = list(pq.read_schema(files[0]).names)
+    # hive partition columns are in the directory names, not the files
+    if path.is_dir():
+        for part in files[0].relative_to(path).parts[:-1]:
+            if "=" in part:
+                names.append(part.split("=", 1)[0])
+    return names
+
+
+def read_selected(path: Path, subjects: list[str] | None, trials: list[str] | None) -> pd.DataFrame:
+    """Read a table, keeping only the selected subjects/trials when it has those columns (pushed down to Parquet)."""
+    cols = _columns(path)
+    flt = []
+    if subjects and "subject" in cols:
+        flt.append(("subject", "in", list(subjects)))
+    if trials and "trial" in cols:
+        flt.append(("trial", "in", list(trials)))
+    return io.read_table(path, filters=flt or None)
+
+
+def _robot_names(dataset: Path, wanted: list[str] | None) -> list[str]:
+    found = sorted(p.stem for p in (dataset / "retarget").glob("*.parquet")) if (dataset / "retarget").is_dir() else []
+    found += [p.stem for p in (dataset / "workspace").glob("*.parquet")] if (dataset / "workspace").is_dir() else []
+    found = sorted(set(found))
+    if wanted:
+        unknown = [r for r in wanted if r not in found]
+        if unknown:
+            raise HandpipeError(f"{dataset}: expected retarget/<robot>.parquet or workspace/<robot>.parquet for "
+                                f"--robot {', '.join(unknown)}, found {', '.join(found) or 'none'} "
+                                "(run `handpipe fit retarget --robot NAME` first)")
+        return list(wanted)
+    return found
+
+
+def _fit_names(dataset: Path) -> list[str]:
+    base = dataset / "synergies"
+    if not base.is_dir():
+        return []
+    return sorted(p.name for p in base.iterdir() if p.is_dir() and not p.name.startswith("."))
+
+
+def load_report_tables(dataset: Path, subjects: list[str] | None, trials: list[str] | None,
+                       robots: list[str] | None) -> tuple[dict, dict, dict]:
+    """(plain tables, {robot: {retarget, workspace}}, {fit: {synergies, …}}) for the tables that exist."""
+    tables: dict[str, pd.DataFrame] = {}
+    for name in _PLAIN:
+        p = dataset / catalog.TABLES[name].path
+        if io.table_exists(p):
+            tables[name] = read_selected(p, subjects, trials)
+    rob: dict[str, dict[str, pd.DataFrame]] = {}
+    for r in _robot_names(dataset, robots):
+        rob[r] = {}
+        for name in ("retarget", "workspace"):
+            p = dataset / catalog.TABLES[name].resolve(robot=r)
+            if io.table_exists(p):
+                rob[r][name] = read_selected(p, subjects, trials)
+    fits: dict[str, dict[str, pd.DataFrame]] = {}
+    for f in _fit_names(dataset):
+        fits[f] = {}
+        for name in _FIT_TABLES:
+            p = dataset / catalog.TABLES[name].resolve(fit=f)
+            if io.table_exists(p):
+                # synergy tables describe the whole fit; only per-frame ones are cut to the selection
+                fits[f][name] = read_selected(p, subjects, trials) if name in ("synergy_weights",) else io.read_table(p)
+    return tables, rob, fits
+
+
+def _hand_loader():
+    try:
+        from handpipe.stages.handmodel import load_hand
+    except ModuleNotFoundError:
+        return None
+    return load_hand
+
+
+def write_rrd(path: Path, tables: dict, robots: dict, fits: dict, *, image_stride: int, image_root: Path,
+              app_id: str, progress) -> Any:
+    import rerun as rr
+
+    from handpipe.stages import viz_rerun
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp-{uuid.uuid4().hex[:8]}")
+    rec = rr.RecordingStream("handpipe", recording_id=app_id)
+    try:
+        rec.save(tmp)
+        res = viz_rerun.log_dataset(rec, tables, robots=robots, fits=fits, load_hand=_hand_loader(),
+                                    image_stride=image_stride, image_root=image_root, progress=progress)
+        rec.send_blueprint(viz_rerun.make_blueprint(res), make_active=True, make_default=True)
+        rec.flush()
+        rec.disconnect()  # closes the file sink: writes the footer the readers index by
+        del rec
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    return res
+
+
+def write_html(out_dir: Path, summary: dict, tables: dict, robots: dict, fits: dict, progress) -> list:
+    from handpipe.stages import report_html
+
+    files, sections = report_html.build_report(summary, tables, robots=robots, fits=fits, progress=progress)
+    tmp = out_dir.with_name(f".{out_dir.name}.tmp-{uuid.uuid4().hex[:8]}")
+    try:
+        for rel, data in files.items():
+            p = tmp / rel
+            p.parent.mkdir(parents=True, exist_ok=True)
+            p.write_bytes(data)
+        io.replace_path(tmp, out_dir)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return sections
+
+
+def report_cmd(
+    ctx: typer.Context,
+    dataset: Optional[Path] = typer.Option(None, "--in", help="Dataset directory (required unless a sub-command such as `card` is given)."),
+    save: Optional[Path] = typer.Option(None, "--save", help=f"Rerun recording to write (.rrd). Default: DATASET/{DEFAULT_RRD}."),
+    spawn: bool = typer.Option(False, "--spawn", help="Also open the recording in the Rerun viewer (needs a display)."),
+    html_dir: Optional[Path] = typer.Option(None, "--html", help=f"Directory for the static HTML report (index.html + figures/*.png). Default: DATASET/{DEFAULT_HTML}."),
+    no_html: bool = typer.Option(False, "--no-html", help="Write only the Rerun recording."),
+    robot: Optional[list[str]] = typer.Option(None, "--robot", help="Robot hand(s) to show (retarget/<NAME>.parquet); repeat for several. Default: every robot in the dataset."),
+    subject: Optional[list[str]] = typer.Option(None, "--subject", help="Only these subject ids (repeatable). Default: all."),
+    trial: Optional[list[str]] = typer.Option(None, "--trial", help="Only these trial ids (repeatable). Default: all."),
+    image_stride: int = typer.Option(1, "--image-stride", min=1, help="Log every N-th RGB-D image (colour + depth) to keep big recordings small; markers and poses are logged for every frame."),
+) -> None:
+    """Rerun recording + static HTML report of a dataset (whatever tables it has; missing ones are listed).
+
+    3D: camera with colour and back-projected depth, markers, palm frame, the human24 skeleton from the
+    glove angles and the scaled robot hand(s) beside it with fingertip residuals. Time series (deg, mm)
+    with annotated phases on the `frame` and `time` (s) timelines; synergy sweeps, scree, loadings,
+    joint ranking, SHM errors and workspace clouds. Open the result with `rerun DATASET/report/handpipe.rrd`.
+    """
+    if ctx.invoked_subcommand is not None:
+        return
+    if dataset is None:
+        raise HandpipeError("handpipe report: expected --in DATASET (or a sub-command: `handpipe report card --in DATASET`), found neither")
+    t0 = time.perf_counter()
+    summary = dataset_summary(dataset)
+    tables, robots, fits = load_report_tables(dataset, subject, trial, robot)
+    if (subject or trial) and not any(len(d) for n, d in tables.items() if n in ("glove", "frames")):
+        sel = ", ".join([f"subject {s}" for s in subject or []] + [f"trial {t}" for t in trial or []])
+        raise HandpipeError(f"{dataset}: expected frames of {sel}, found none in the glove/frames tables")
+    rrd = save or dataset / DEFAULT_RRD
+    if rrd.suffix != ".rrd":
+        raise HandpipeError(f"--save {rrd}: expected a file name ending in .rrd, found {rrd.suffix or 'no suffix'}")
+    with ui.progress("report", total=4) as bar:
+        res = write_rrd(rrd, tables, robots, fits, image_stride=image_stride, image_root=dataset,
+                        app_id=f"handpipe-{dataset.resolve().name}", progress=bar.advance)
+        sections = None
+        if not no_html:
+            out_dir = html_dir or dataset / DEFAULT_HTML
+            sections = write_html(out_dir, summary, tables, robots, fits, bar.advance)
+    for n in res.notes:
+        ui.detail(n)
+    if summary["missing"]:
+        ui.info("missing tables (not in the report): " + ", ".join(summary["missing"]))
+    ui.info(f"recording: {len(res.entities)} entities, {res.n_frames} frames ({time.perf_counter() - t0:.1f} s)")
+    ui.out.print(f"open the recording:  rerun {rrd}", soft_wrap=True)
+    if sections is not None:
+        ui.out.print(f"open the report:     {(out_dir / 'index.html').resolve()}", soft_wrap=True)
+    if spawn:
+        # the viewer reads the finished file; detached so the command returns
+        subprocess.Popen([sys.executable, "-m", "rerun", str(rrd)], start_new_session=True,
+                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+
+def register(groups: dict) -> None:
+    groups["report"].callback(invoke_without_command=True)(report_cmd)

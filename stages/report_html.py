@@ -1,0 +1,318 @@
+"""The static report: matplotlib figures (PNG) and one self-contained HTML page.
+
+Input is plain data (``{table name: DataFrame}`` plus the dataset summary of
+``handpipe report card``); output is ``{relative file name: bytes}`` — the
+caller writes it (atomically).  Angles are shown in degrees, lengths in mm,
+every figure has a caption saying what it shows and where it comes from, and
+every section whose table is missing says so and which command makes it.
+No network resources: styles are inline, figures are local PNG files.
+"""
+from __future__ import annotations
+
+import html
+import io
+import re
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+from typing import Any, Callable
+
+import matplotlib
+
+matplotlib.use("Agg")  # headless: never needs a display
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import pandas as pd  # noqa: E402
+
+from handpipe.schemas import FINGERS, HUMAN24_JOINTS, WRIST_JOINTS  # noqa: E402
+
+KEYS = ("subject", "session", "trial")
+DPI = 110
+
+
+@dataclass
+class Figure:
+    name: str  # file stem
+    title: str
+    caption: str
+    png: bytes
+
+
+@dataclass
+class Section:
+    title: str
+    figures: list[Figure] = field(default_factory=list)
+    html: str = ""  # extra HTML (tables)
+    missing: str = ""  # why the section is empty, and how to fill it
+
+
+def _png(fig) -> bytes:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=DPI, bbox_inches="tight")
+    plt.close(fig)
+    return buf.getvalue()
+
+
+def _esc(x: Any) -> str:
+    return html.escape(str(x))
+
+
+def _table_html(rows: list[tuple], header: tuple, cls: str = "") -> str:
+    h = "".join(f"<th>{_esc(c)}</th>" for c in header)
+    body = "".join("<tr>" + "".join(f"<td>{_esc(c)}</td>" for c in r) + "</tr>" for r in rows)
+    return f'<table class="{cls}"><thead><tr>{h}</tr></thead><tbody>{body}</tbody></table>'
+
+
+# --- dataset card --------------------------------------------------------------------------------
+_NUM = re.compile(r"-?\d+(\.\d+)?(e-?\d+)?")
+
+
+def reason_kind(reason: str) -> str:
+    """Group quarantine reasons by their wording with numbers and quoted values blanked out."""
+    r = re.sub(r"'[^']*'|\"[^\"]*\"", "'…'", str(reason))
+    r = _NUM.sub("#", r)
+    return r[:160]
+
+
+def dataset_card(summary: dict, tables: dict[str, pd.DataFrame]) -> dict[str, Any]:
+    """Counts a reader wants first: subjects, sessions, trials, grasps, frames, quarantined rows and why."""
+    card: dict[str, Any] = {"dataset": summary.get("dataset", "")}
+    per_frame = [n for n in ("glove", "frames") if n in tables and len(tables[n])]
+    keyed = [tables[n] for n in per_frame if all(k in tables[n].columns for k in KEYS)]
+    if keyed:
+        allk = pd.concat([d[list(KEYS)].astype(str) for d in keyed], ignore_index=True).drop_duplicates()
+        card["subjects"] = int(allk["subject"].nunique())
+        card["sessions"] = int(allk[["subject", "session"]].drop_duplicates().shape[0])
+        card["trials"] = int(len(allk))
+    grasps: set[str] = set()
+    for d in keyed:
+        if "grasp" in d.columns:
+            grasps |= {str(g) for g in d["grasp"].dropna().unique()}
+    card["grasps"] = sorted(grasps)
+    card["frames"] = {n: int(len(tables[n])) for n in per_frame}
+    q = []
+    for name in ("glove_quarantine", "rgbd_quarantine"):
+        d = tables.get(name)
+        if d is None or not len(d):
+            continue
+        kinds = d["reason"].map(reason_kind).value_counts()
+        for kind, n in kinds.items():
+            example = d.loc[d["reason"].map(reason_kind) == kind].iloc[0]
+            where = f"{example['source']}:{int(example['line'])}" if pd.notna(example.get("line")) else str(example["source"])
+            q.append((name.removesuffix("_quarantine"), int(n), kind, where))
+    card["quarantine"] = q
+    card["quarantined_rows"] = {n.removesuffix("_quarantine"): int(len(tables[n]))
+                                for n in ("glove_quarantine", "rgbd_quarantine") if n in tables}
+    card["tables"] = summary.get("tables", {})
+    card["missing"] = summary.get("missing", [])
+    card["runs"] = [(r.get("finished", ""), r.get("stage", ""), r.get("key") or "",
+                     f"{r.get('timings_s', {}).get('total', float('nan')):.2f}") for r in summary.get("runs", [])]
+    return card
+
+
+def card_section(card: dict[str, Any]) -> Section:
+    s = Section("Dataset card")
+    rows = [("subjects", card.get("subjects", "—")), ("sessions", card.get("sessions", "—")),
+            ("trials", card.get("trials", "—")),
+            ("grasps", f"{len(card['grasps'])}: " + ", ".join(card["grasps"]) if card["grasps"] else "—")]
+    rows += [(f"frames ({n})", v) for n, v in card["frames"].items()]
+    rows += [(f"rows quarantined ({n})", v) for n, v in card["quarantined_rows"].items()]
+    parts = [_table_html(rows, ("", ""), "card")]
+    if card["quarantine"]:
+        parts.append("<h3>Why rows were quarantined</h3>")
+        parts.append(_table_html(card["quarantine"], ("stage", "rows", "reason (numbers as #)", "first at"), "small"))
+    parts.append("<h3>Tables</h3>")
+    trows = [(k, v, "present") for k, v in card["tables"].items()] + [(k, "", "missing") for k in card["missing"]]
+    parts.append(_table_html(trows, ("table", "rows", "")))
+    if card["runs"]:
+        parts.append("<h3>Stage runs (manifest.json)</h3>")
+        parts.append(_table_html(card["runs"], ("finished (UTC)", "stage", "key", "seconds"), "small"))
+    s.html = "\n".join(parts)
+    return s
+
+
+# --- figures ------------------------------------------------------------------------------------
+def fig_glove_ranges(glove: pd.DataFrame) -> Figure | None:
+    joints = [j for j in (*HUMAN24_JOINTS, *WRIST_JOINTS) if j in glove.columns and glove[j].notna().any()]
+    if not joints:
+        return None
+    data = [_finite(np.degrees(glove[j].to_numpy(dtype=float))) for j in joints]
+    fig, ax = plt.subplots(figsize=(10, 4.2))
+    ax.boxplot(data, whis=(1, 99), showfliers=False)
+    ax.set_xticks(range(1, len(joints) + 1), joints, rotation=70, ha="right", fontsize=8)
+    ax.set_ylabel("joint angle (deg)")
+    ax.grid(axis="y", alpha=0.3)
+    ax.set_title("Glove joint angles, all selected frames")
+    return Figure("glove_ranges", "Joint-angle ranges",
+                  f"Distribution of each human24 joint angle (and the wrist) over {len(glove)} glove frames: "
+                  "box = quartiles, whiskers = 1st–99th percentile, degrees. From the glove table.", _png(fig))
+
+
+def _finite(x: np.ndarray) -> np.ndarray:
+    return x[np.isfinite(x)]
+
+
+def glove_section(tables: dict[str, pd.DataFrame]) -> Section:
+    s = Section("Glove joint angles")
+    g = tables.get("glove")
+    if g is None or not len(g):
+        s.missing = "The glove table is missing: run `handpipe ingest glove`."
+        return s
+    f = fig_glove_ranges(g)
+    if f:
+        s.figures.append(f)
+    return s
+
+
+# --- synergies, ranking ------------------------------------------------------------------------
+def _syn_arrays(df: pd.DataFrame):
+    df = df.sort_values(["component"], kind="stable")
+    comps = sorted(int(c) for c in df["component"].unique())
+    joints = [str(j) for j in df[df["component"] == comps[0]]["joint"]]
+    piv = df.pivot_table(index="joint", columns="component", values="loading", aggfunc="first")
+    E = piv.loc[joints, comps].to_numpy(dtype=float)
+    evr = df.groupby("component")["explained_variance_ratio"].first().loc[comps].to_numpy(dtype=float)
+    kept = int(df.loc[df["kept"].astype(bool), "component"].max()) if "kept" in df and df["kept"].astype(bool).any() else len(comps)
+    return comps, joints, E, evr, kept
+
+
+def fig_scree(fit: str, df: pd.DataFrame) -> Figure:
+    comps, joints, E, evr, kept = _syn_arrays(df)
+    n = min(len(comps), 15)
+    fig, ax = plt.subplots(figsize=(7, 3.6))
+    x = np.arange(1, n + 1)
+    ax.bar(x, evr[:n] * 100, color=["#3c8ce6" if k <= kept else "#b8cfe8" for k in x], label="per synergy")
+    cum = np.cumsum(evr)[:n] * 100
+    ax.plot(x, cum, "o-", color="#d9534f", label="cumulative")
+    for k in (1, 2, 3):
+        if k <= n:
+            ax.annotate(f"{cum[k - 1]:.0f}%", (k, cum[k - 1]), textcoords="offset points", xytext=(0, 6), ha="center", fontsize=8)
+    ax.set_xlabel("synergy (principal component)")
+    ax.set_ylabel("variance explained (%)")
+    ax.set_ylim(0, 105)
+    ax.set_xticks(x)
+    ax.grid(axis="y", alpha=0.3)
+    ax.legend(loc="center right", fontsize=8)
+    k3 = cum[min(2, n - 1)]
+    return Figure(f"scree_{fit}", f"Scree plot, fit {fit}",
+                  f"Share of the posture variance explained by each synergy of fit `{fit}` ({len(joints)} joints); "
+                  f"dark bars: the {kept} synergies kept. The first {min(3, n)} explain {k3:.1f}% "
+                  "(published for DEXMART: ≈86% with three). From synergies.parquet.", _png(fig))
+
+
+def fig_loadings(fit: str, df: pd.DataFrame) -> Figure:
+    comps, joints, E, evr, kept = _syn_arrays(df)
+    k = min(max(kept, 1), len(comps), 10)
+    fig, ax = plt.subplots(figsize=(1.6 + 0.55 * k, 0.6 + 0.22 * len(joints)))
+    v = float(np.nanmax(np.abs(E[:, :k]))) or 1.0
+    im = ax.imshow(E[:, :k], cmap="RdBu_r", vmin=-v, vmax=v, aspect="auto")
+    ax.set_yticks(range(len(joints)), joints, fontsize=7)
+    ax.set_xticks(range(k), [f"{i + 1}\n{evr[i] * 100:.0f}%" for i in range(k)], fontsize=7)
+    ax.set_xlabel("synergy (variance %)")
+    fig.colorbar(im, ax=ax, fraction=0.05, label="loading (unit-norm eigenposture)")
+    return Figure(f"loadings_{fit}", f"Synergy loadings, fit {fit}",
+                  f"Eigenposture loadings e_jk of the {k} kept synergies (columns) on each joint (rows); red closes "
+                  "(positive angle), blue opens. A unit weight on synergy k moves joint j by e_jk rad "
+                  "(times the joint's standard deviation for standardised fits). From synergies.parquet.", _png(fig))
+
+
+def fig_ranking(fit: str, rk: pd.DataFrame, method: str) -> Figure:
+    t = rk[rk["method"] == method].sort_values("rank") if "method" in rk else rk.sort_values("rank")
+    fig, ax = plt.subplots(figsize=(6.5, 0.6 + 0.22 * len(t)))
+    y = np.arange(len(t))
+    ax.barh(y, t["importance"].to_numpy(dtype=float), color="#5cb85c")
+    ax.set_yticks(y, [f"{int(r)}. {j}" for r, j in zip(t["rank"], t["joint"])], fontsize=7)
+    ax.invert_yaxis()
+    ax.set_xlabel("importance (dimensionless)")
+    ax.grid(axis="x", alpha=0.3)
+    m = int(t["n_components"].iloc[0]) if "n_components" in t and len(t) else None
+    return Figure(f"ranking_{fit}_{method}", f"Joint ranking, fit {fit} ({method})",
+                  f"Joints ordered by importance (rank 1 = most important), method `{method}`"
+                  + (f", from the first {m} principal components" if m else "")
+                  + ". Cobos et al. (Table I) find thumb TMC aa/fe, index MCP aa and PIP, and the MCP fe/PIP of the "
+                  "other fingers most important, the CMC joints least. From joint_ranking.parquet.", _png(fig))
+
+
+def synergy_sections(fits: dict[str, dict[str, pd.DataFrame]]) -> list[Section]:
+    out = []
+    if not fits:
+        s = Section("Postural synergies")
+        s.missing = "No synergy fit in the dataset (synergies/<fit>/): run `handpipe fit synergies`."
+        return [s]
+    for fit, tabs in fits.items():
+        s = Section(f"Postural synergies: {fit}")
+        syn = tabs.get("synergies")
+        if syn is not None and len(syn):
+            s.figures += [fig_scree(fit, syn), fig_loadings(fit, syn)]
+        else:
+            s.missing = f"synergies/{fit}/synergies.parquet is missing: run `handpipe fit synergies`."
+        out.append(s)
+        r = Section(f"Joint ranking: {fit}")
+        rk = tabs.get("joint_ranking")
+        if rk is not None and len(rk):
+            methods = list(dict.fromkeys(rk["method"])) if "method" in rk else ["ranking"]
+            r.figures += [fig_ranking(fit, rk, m) for m in methods[:1]]
+            if len(methods) > 1:
+                # the other methods side by side as a table: top 10
+                tops = {m: list(rk[rk["method"] == m].sort_values("rank")["joint"])[:10] for m in methods}
+                rows = [tuple([i + 1] + [tops[m][i] if i < len(tops[m]) else "" for m in methods]) for i in range(10)]
+                r.html = "<p>Top 10 joints by each ranking method:</p>" + _table_html(rows, ("rank", *methods), "small")
+        else:
+            r.missing = f"synergies/{fit}/joint_ranking.parquet is missing: run `handpipe fit shm`."
+        out.append(r)
+    return out
+
+
+# --- the page -----------------------------------------------------------------------------------
+_CSS = """
+body{font-family:-apple-system,Segoe UI,Helvetica,Arial,sans-serif;margin:2em auto;max-width:1100px;color:#222;line-height:1.4}
+h1{font-size:1.6em;margin-bottom:.2em} h2{border-bottom:1px solid #ccc;padding-bottom:.2em;margin-top:1.6em}
+table{border-collapse:collapse;margin:.5em 0} td,th{border:1px solid #ddd;padding:.2em .6em;text-align:left;font-size:.92em}
+th{background:#f3f3f3} table.small td{font-size:.82em} table.card td:first-child{font-weight:600}
+figure{margin:1em 0} figure img{max-width:100%;border:1px solid #eee} figcaption{font-size:.9em;color:#444;margin-top:.3em}
+.missing{color:#8a5a00;background:#fff6e0;border-left:4px solid #e0a000;padding:.4em .8em}
+.meta{color:#666;font-size:.9em} code{background:#f4f4f4;padding:0 .2em}
+"""
+
+
+def render_html(title: str, sections: list[Section], meta: str = "") -> str:
+    body = [f"<h1>{_esc(title)}</h1>", f'<p class="meta">{_esc(meta)}</p>']
+    toc = "".join(f'<li><a href="#s{i}">{_esc(s.title)}</a></li>' for i, s in enumerate(sections))
+    body.append(f"<ul>{toc}</ul>")
+    n = 0
+    for i, s in enumerate(sections):
+        body.append(f'<h2 id="s{i}">{_esc(s.title)}</h2>')
+        if s.missing:
+            body.append(f'<p class="missing">{_md_code(_esc(s.missing))}</p>')
+        if s.html:
+            body.append(s.html)
+        for f in s.figures:
+            n += 1
+            body.append(f'<figure id="{_esc(f.name)}"><img src="figures/{_esc(f.name)}.png" alt="{_esc(f.title)}">'
+                        f"<figcaption><b>Figure {n}. {_esc(f.title)}.</b> {_md_code(_esc(f.caption))}</figcaption></figure>")
+    return ("<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">"
+            f"<title>{_esc(title)}</title><style>{_CSS}</style></head><body>\n" + "\n".join(body) + "\n</body></html>\n")
+
+
+def _md_code(s: str) -> str:
+    return re.sub(r"`([^`]+)`", r"<code>\1</code>", s)
+
+
+def build_report(summary: dict, tables: dict[str, pd.DataFrame], *,
+                 robots: dict[str, dict[str, pd.DataFrame]] | None = None,
+                 fits: dict[str, dict[str, pd.DataFrame]] | None = None,
+                 progress: Callable[[int], None] = lambda n: None) -> tuple[dict[str, bytes], list[Section]]:
+    """All sections of the report; returns ``{"index.html": …, "figures/<name>.png": …}`` and the sections."""
+    robots = robots or {}
+    fits = fits or {}
+    sections = [card_section(dataset_card(summary, tables))]
+    progress(1)
+    sections.append(glove_section(tables))
+    progress(1)
+    sections += synergy_sections(fits)
+    files: dict[str, bytes] = {}
+    for s in sections:
+        for f in s.figures:
+            files[f"figures/{f.name}.png"] = f.png
+    meta = f"dataset {summary.get('dataset', '')} · generated {datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC by handpipe report"
+    files["index.html"] = render_html("handpipe report", sections, meta).encode()
+    return files, sections

@@ -1,0 +1,497 @@
+"""Rerun logging of a handpipe dataset: every Rerun call of handpipe lives here.
+
+Input is plain data — ``{catalog table name: DataFrame}`` as read by
+``pipeline/cmd_report.py`` — plus a ``rerun.RecordingStream`` whose sink (file,
+viewer) the caller chose.  Nothing here writes files.
+
+Entity paths follow the physical setup (the camera is the world origin, the
+hand frame hangs below it through the palm pose):
+
+    world                                   camera frame (RDF), static
+    world/camera/image                      pinhole + colour (``/rgb``) + depth (``/depth``, back-projected in 3D)
+    world/camera/image/markers              2D marker detections with labels
+    world/markers                           3D markers (camera frame, m)
+    world/hand                              palm frame (camera → hand transform per frame), axes
+    world/hand/human/<finger>               human24 skeleton (FK of the glove angles), hand frame
+    world/hand/human/fingertips             its fingertips
+    world/hand/measured/fingertips          RGB-D fingertips in the hand frame
+    world/hand/robot/<name>/...             scaled robot hand from the retargeted joints, set beside
+                                            the human hand; ``targets`` and ``residuals`` (target → tip)
+    plots/glove/<finger>                    joint angles (deg) per finger, ``plots/phase`` annotated phases
+    plots/synergies/<fit>/weights           synergy weights over the trial
+    plots/retarget/<name>/residual          fingertip residual per finger (mm)
+    synergies/<fit>/...                     scree, loadings, sweep (timeline ``sweep``), ranking, SHM errors
+    workspace/<name>/<finger>               workspace clouds coloured by manipulability
+
+Timelines: ``frame`` (a running frame index over the selected trials, in
+order) and ``time`` (seconds, trials laid end to end with a 1 s gap), plus
+``sweep`` for the synergy sweeps.  Static things (intrinsics, labels, colours,
+scree, loadings, ranking, workspace) are logged once.  Long series go through
+``send_columns`` — one call per entity, no per-frame Python loop.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+import numpy as np
+import pandas as pd
+import rerun as rr
+import rerun.blueprint as rrb
+
+from handpipe.schemas import FINGERS, HUMAN24_JOINTS, WRIST_JOINTS
+
+KEYS = ("subject", "session", "trial")
+TRIAL_GAP_S = 1.0  # gap between trials on the ``time`` timeline
+SWEEP_STEPS = 60
+ROBOT_OFFSET_M = 0.25  # robot hands are drawn beside the human hand, along the hand's +x
+
+FINGER_COLORS = {
+    "thumb": (230, 80, 60), "index": (240, 170, 40), "middle": (80, 180, 80),
+    "ring": (60, 140, 230), "little": (170, 90, 210),
+}
+_PALETTE = [(230, 80, 60), (240, 170, 40), (80, 180, 80), (60, 140, 230), (170, 90, 210),
+            (40, 190, 190), (200, 120, 80), (120, 120, 120)]
+
+
+def finger_of(joint: str) -> str:
+    """Finger a joint name belongs to (``index_pip`` → ``index``; robot names like ``ff_j2`` → first token)."""
+    head = joint.split("_")[0]
+    return head
+
+
+def _color(i: int) -> tuple[int, int, int]:
+    return _PALETTE[i % len(_PALETTE)]
+
+
+# --- the shared frame/time index -----------------------------------------------------------------
+@dataclass
+class TrialIndex:
+    """Maps (subject, session, trial, frame) of every per-frame table onto the ``frame``/``time`` timelines."""
+
+    trials: pd.DataFrame  # one row per trial: KEYS, n_frames, frame_offset, t0, t_offset, grasp, object
+    frame_time: dict[tuple, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)  # trial → (frames, t)
+
+    @property
+    def n_frames(self) -> int:
+        return int(self.trials["n_frames"].sum()) if len(self.trials) else 0
+
+    def locate(self, df: pd.DataFrame) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
+        """(global frame, global time or None, mask of rows that map) for a table with KEYS + ``frame``."""
+        n = len(df)
+        gframe = np.zeros(n, dtype=np.int64)
+        gtime = np.full(n, np.nan)
+        ok = np.zeros(n, dtype=bool)
+        if n == 0 or not all(k in df.columns for k in (*KEYS, "frame")):
+            return gframe, None, ok
+        key = df[list(KEYS)].astype(str).agg("\x1f".join, axis=1).to_numpy()
+        fr = df["frame"].to_numpy(dtype=np.int64)
+        for _, row in self.trials.iterrows():
+            m = key == row["_key"]
+            if not m.any():
+                continue
+            ok |= m
+            gframe[m] = row["frame_offset"] + fr[m]
+            ft = self.frame_time.get(row["_key"])
+            if ft is not None:
+                # frames without their own timestamp get one by linear interpolation over the trial's clock
+                gtime[m] = row["t_offset"] + np.interp(fr[m], ft[0], ft[1]) - row["t0"]
+        has_time = bool(self.frame_time) and np.isfinite(gtime[ok]).all()
+        return gframe, (gtime if has_time else None), ok
+
+    def indexes(self, df: pd.DataFrame) -> tuple[list, np.ndarray]:
+        gframe, gtime, ok = self.locate(df)
+        order = np.argsort(gframe[ok], kind="stable")
+        idx = [rr.TimeColumn("frame", sequence=gframe[ok][order])]
+        if gtime is not None:
+            idx.append(rr.TimeColumn("time", duration=gtime[ok][order]))
+        rows = np.flatnonzero(ok)[order]
+        return idx, rows
+
+
+def build_trial_index(tables: dict[str, pd.DataFrame]) -> TrialIndex:
+    """Trials of all per-frame tables, in (subject, session, trial) order, laid end to end."""
+    parts = []
+    for name in ("glove", "frames", "markers", "palm_pose", "fingertips", "retarget", "synergy_weights"):
+        df = tables.get(name)
+        if df is not None and len(df) and all(k in df.columns for k in (*KEYS, "frame")):
+            cols = [*KEYS, "frame"] + [c for c in ("t", "grasp", "object") if c in df.columns]
+            parts.append((name, df[cols]))
+    if not parts:
+        return TrialIndex(pd.DataFrame(columns=[*KEYS, "n_frames", "frame_offset", "t0", "t_offset", "_key"]))
+    allk = pd.concat([p[[*KEYS, "frame"]] for _, p in parts], ignore_index=True)
+    for k in KEYS:
+        allk[k] = allk[k].astype(str)
+    g = allk.groupby(list(KEYS), sort=True)["frame"].agg(["max"]).reset_index()
+    g["n_frames"] = g["max"].astype(np.int64) + 1
+    g["_key"] = g[list(KEYS)].agg("\x1f".join, axis=1)
+    g["frame_offset"] = np.concatenate([[0], np.cumsum(g["n_frames"].to_numpy())[:-1]]).astype(np.int64)
+    # per-trial clock: the first table that has timestamps (glove, then frames)
+    frame_time: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    labels: dict[str, tuple[Any, Any]] = {}
+    for name, p in parts:
+        if "t" not in p.columns:
+            continue
+        q = p.copy()
+        for k in KEYS:
+            q[k] = q[k].astype(str)
+        q["_key"] = q[list(KEYS)].agg("\x1f".join, axis=1)
+        for key, sub in q.groupby("_key", sort=False):
+            if key in frame_time:
+                continue
+            sub = sub.drop_duplicates("frame").sort_values("frame")
+            t = sub["t"].to_numpy(dtype=float)
+            if np.isfinite(t).all() and len(t):
+                frame_time[key] = (sub["frame"].to_numpy(dtype=np.int64), t)
+            if key not in labels and "grasp" in sub.columns:
+                labels[key] = (sub["grasp"].iloc[0], sub["object"].iloc[0] if "object" in sub.columns else None)
+    t0, dur = [], []
+    for key, n in zip(g["_key"], g["n_frames"]):
+        ft = frame_time.get(key)
+        if ft is None:
+            t0.append(0.0)
+            dur.append(0.0)
+        else:
+            t0.append(float(ft[1][0]))
+            # duration reaches the last frame of the trial even when the clock table stops earlier
+            dur.append(float(np.interp(n - 1, ft[0], ft[1]) - ft[1][0]) if len(ft[0]) > 1 else 0.0)
+    g["t0"] = t0
+    g["t_offset"] = np.concatenate([[0.0], np.cumsum(np.asarray(dur) + TRIAL_GAP_S)[:-1]])
+    g["grasp"] = [labels.get(k, (None, None))[0] for k in g["_key"]]
+    g["object"] = [labels.get(k, (None, None))[1] for k in g["_key"]]
+    return TrialIndex(g.drop(columns=["max"]), frame_time)
+
+
+# --- the recording -------------------------------------------------------------------------------
+@dataclass
+class LogResult:
+    entities: list[str] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)  # what was skipped and why
+    n_frames: int = 0
+    views: dict[str, list] = field(default_factory=dict)  # blueprint tab → views
+
+
+def _deg(x: np.ndarray) -> np.ndarray:
+    return np.degrees(np.asarray(x, dtype=float))
+
+
+def log_trials(rec: rr.RecordingStream, index: TrialIndex, res: LogResult) -> None:
+    """Which trial is where on the timelines (a state track) — so concatenated trials stay readable."""
+    tr = index.trials
+    if not len(tr):
+        return
+    labels = [f"{s}/{se}/{t}" + (f" · {g}" if isinstance(g, str) and g else "")
+              for s, se, t, g in zip(tr["subject"], tr["session"], tr["trial"], tr["grasp"])]
+    idx = [rr.TimeColumn("frame", sequence=tr["frame_offset"].to_numpy())]
+    if index.frame_time:
+        idx.append(rr.TimeColumn("time", duration=tr["t_offset"].to_numpy()))
+    rec.send_columns("plots/trial", indexes=idx, columns=rr.StateChange.columns(state=labels))
+    res.entities.append("plots/trial")
+
+
+def log_glove(rec: rr.RecordingStream, glove: pd.DataFrame, index: TrialIndex, res: LogResult) -> None:
+    """Joint angles (deg) per finger over each trial, and the annotated phases as a state track."""
+    idx, rows = index.indexes(glove)
+    g = glove.iloc[rows]
+    groups = {f: [j for j in HUMAN24_JOINTS if j.startswith(f + "_")] for f in FINGERS}
+    groups["wrist"] = [j for j in WRIST_JOINTS if j in g.columns]
+    for f, joints in groups.items():
+        joints = [j for j in joints if j in g.columns]
+        if not joints:
+            continue
+        path = f"plots/glove/{f}"
+        base = FINGER_COLORS.get(f, (120, 120, 120))
+        # shades of the finger's colour, distal joints lighter
+        cols = [tuple(int(c + (255 - c) * k / (len(joints) + 1)) for c in base) for k in range(len(joints))]
+        rec.log(path, rr.SeriesLines(names=[f"{j} (deg)" for j in joints], colors=cols), static=True)
+        vals = _deg(g[joints].to_numpy(dtype=float))
+        rec.send_columns(path, indexes=idx, columns=rr.Scalars.columns(scalars=vals))
+        res.entities.append(path)
+    if "phase" in g.columns:
+        ph = g["phase"].astype(object).where(g["phase"].notna(), "").to_numpy()
+        change = np.ones(len(ph), dtype=bool)
+        change[1:] = ph[1:] != ph[:-1]
+        # a new trial always restarts the phase track
+        key = g[list(KEYS)].astype(str).agg("\x1f".join, axis=1).to_numpy()
+        change[1:] |= key[1:] != key[:-1]
+        sel = np.flatnonzero(change)
+        gf, gt, _ = index.locate(g)
+        pidx = [rr.TimeColumn("frame", sequence=gf[sel])]
+        if gt is not None:
+            pidx.append(rr.TimeColumn("time", duration=gt[sel]))
+        rec.send_columns("plots/phase", indexes=pidx,
+                         columns=rr.StateChange.columns(state=[p if p else "(none)" for p in ph[sel]]))
+        res.entities.append("plots/phase")
+
+
+def _skeleton_points(frames: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """Link-frame origins per finger, prefixed by the wrist (hand-frame origin): (n, n_links+2, 3)."""
+    out = {}
+    for f, T in frames.items():
+        p = T[:, :, :3, 3]
+        origin = np.zeros((p.shape[0], 1, 3))
+        out[f] = np.concatenate([origin, p], axis=1)
+    return out
+
+
+def log_hand_skeleton(rec: rr.RecordingStream, path: str, hand: Any, q: np.ndarray, idx: list,
+                      res: LogResult, radius: float = 0.002, tips_path: str | None = None) -> np.ndarray:
+    """Skeleton strips (one entity per finger) and fingertips of ``hand`` at postures ``q``; returns tips (n, F, 3)."""
+    frames = hand.link_frames(q)
+    pts = _skeleton_points(frames)
+    for i, f in enumerate(hand.fingers):
+        ep = f"{path}/{f}"
+        rec.log(ep, rr.LineStrips3D.from_fields(radii=[radius], colors=[FINGER_COLORS.get(f, _color(i))]), static=True)
+        rec.send_columns(ep, indexes=idx, columns=rr.LineStrips3D.columns(strips=pts[f].astype(np.float32)))
+        res.entities.append(ep)
+    tips = np.stack([pts[f][:, -1] for f in hand.fingers], axis=1)
+    tp = tips_path or f"{path}/fingertips"
+    rec.log(tp, rr.Points3D.from_fields(radii=[radius * 2], labels=list(hand.fingers),
+                                        colors=[FINGER_COLORS.get(f, _color(i)) for i, f in enumerate(hand.fingers)]),
+            static=True)
+    nf = len(hand.fingers)
+    rec.send_columns(tp, indexes=idx,
+                     columns=rr.Points3D.columns(positions=tips.reshape(-1, 3).astype(np.float32)).partition([nf] * len(q)))
+    res.entities.append(tp)
+    return tips
+
+
+def log_human_hand(rec: rr.RecordingStream, glove: pd.DataFrame, index: TrialIndex, hand: Any, res: LogResult) -> None:
+    idx, rows = index.indexes(glove)
+    q = glove.iloc[rows][list(hand.joint_names)].to_numpy(dtype=float)
+    q = np.nan_to_num(q)  # a missing joint is drawn straight rather than dropping the frame
+    log_hand_skeleton(rec, "world/hand/human", hand, q, idx, res)
+
+
+# --- synergies -----------------------------------------------------------------------------------
+@dataclass
+class SynergyFit:
+    """A ``synergies`` table as arrays: ĉ = c̄ + s ⊙ (E α) (SPEC §8)."""
+
+    joints: list[str]
+    mean: np.ndarray        # (J,) zero offset c̄, rad
+    scale: np.ndarray       # (J,) 1 or joint std (standardised PCA)
+    E: np.ndarray           # (J, K_all) eigenpostures as columns
+    evr: np.ndarray         # (K_all,) explained variance ratio
+    kept: int
+
+    @classmethod
+    def from_table(cls, df: pd.DataFrame) -> "SynergyFit":
+        df = df.sort_values(["component"], kind="stable")
+        comps = sorted(int(c) for c in df["component"].unique())
+        first = df[df["component"] == comps[0]]
+        joints = [str(j) for j in first["joint"]]
+        piv = df.pivot_table(index="joint", columns="component", values="loading", aggfunc="first")
+        E = piv.loc[joints, comps].to_numpy(dtype=float)
+        evr = df.groupby("component")["explained_variance_ratio"].first().loc[comps].to_numpy(dtype=float)
+        kept = int(df.loc[df["kept"].astype(bool), "component"].max()) if "kept" in df and df["kept"].astype(bool).any() else len(comps)
+        scale = first["scale"].to_numpy(dtype=float) if "scale" in first else np.ones(len(joints))
+        return cls(joints, first["mean"].to_numpy(dtype=float), scale, E, evr, kept)
+
+    def posture(self, alpha: np.ndarray, k: int) -> np.ndarray:
+        """Postures (n, J) with weight ``alpha`` (n,) on synergy ``k`` (1-based), all others 0."""
+        return self.mean[None, :] + np.asarray(alpha, float)[:, None] * (self.scale * self.E[:, k - 1])[None, :]
+
+
+def hand_for_joints(joints: list[str], candidates: list[Any]) -> Any | None:
+    """The first hand model whose joint variables include all ``joints``."""
+    for h in candidates:
+        if h is not None and set(joints) <= set(h.joint_names):
+            return h
+    return None
+
+
+def _q_for(hand: Any, joints: list[str], X: np.ndarray) -> np.ndarray:
+    """Full joint vectors of ``hand`` with the given joints set (others at 0, clipped into the limits)."""
+    q = np.zeros((len(X), len(hand.joint_names)))
+    q[:] = np.clip(0.0, hand.lower, hand.upper)
+    pos = {j: i for i, j in enumerate(hand.joint_names)}
+    q[:, [pos[j] for j in joints]] = X
+    return q
+
+
+def log_synergies(rec: rr.RecordingStream, fit: str, tabs: dict[str, pd.DataFrame], index: TrialIndex,
+                  hands: list[Any], res: LogResult) -> None:
+    base = f"synergies/{fit}"
+    syn_df = tabs.get("synergies")
+    if syn_df is None or not len(syn_df):
+        res.notes.append(f"{base}/synergies.parquet missing: no scree, loadings or sweeps for fit {fit!r}")
+    else:
+        S = SynergyFit.from_table(syn_df)
+        K = len(S.evr)
+        rec.log(f"{base}/scree", rr.BarChart(S.evr * 100.0, abscissa=np.arange(1, K + 1), color=(60, 140, 230)),
+                static=True)
+        kk = min(max(S.kept, 1), K)
+        rec.log(f"{base}/loadings", rr.Tensor(S.E[:, :kk], dim_names=["joint", "synergy"]), static=True)
+        cum = np.cumsum(S.evr) * 100.0
+        lines = [f"# Synergies of fit `{fit}`", "", f"{len(S.joints)} joints, {S.kept} synergies kept.", "",
+                 "| synergy | variance % | cumulative % |", "|---|---|---|"]
+        lines += [f"| {k + 1} | {S.evr[k] * 100:.1f} | {cum[k]:.1f} |" for k in range(min(K, 10))]
+        lines += ["", "Loadings rows (tensor dim 0): " + ", ".join(S.joints)]
+        rec.log(f"{base}/summary", rr.TextDocument("\n".join(lines), media_type=rr.MediaType.MARKDOWN), static=True)
+        res.entities += [f"{base}/scree", f"{base}/loadings", f"{base}/summary"]
+        _log_sweeps(rec, base, S, tabs.get("synergy_ranges"), hands, res)
+    rk = tabs.get("joint_ranking")
+    if rk is not None and len(rk):
+        methods = list(dict.fromkeys(rk["method"])) if "method" in rk else [None]
+        for m in methods:
+            t = (rk[rk["method"] == m] if m is not None else rk).sort_values("rank")
+            name = m or "ranking"
+            rec.log(f"{base}/ranking/{name}", rr.BarChart(t["importance"].to_numpy(dtype=float),
+                                                        abscissa=t["rank"].to_numpy(dtype=float)), static=True)
+            doc = [f"# Joint ranking `{name}` (fit `{fit}`)", "", "| rank | joint | importance |", "|---|---|---|"]
+            doc += [f"| {int(r)} | {j} | {v:.3f} |" for r, j, v in zip(t["rank"], t["joint"], t["importance"])]
+            rec.log(f"{base}/ranking/{name}/table", rr.TextDocument("\n".join(doc), media_type=rr.MediaType.MARKDOWN),
+                    static=True)
+            res.entities += [f"{base}/ranking/{name}", f"{base}/ranking/{name}/table"]
+    w = tabs.get("synergy_weights")
+    if w is not None and len(w):
+        acols = sorted((c for c in w.columns if c.startswith("alpha_")), key=lambda c: int(c.split("_")[1]) if c.split("_")[1].isdigit() else 0)
+        if acols and all(k in w.columns for k in (*KEYS, "frame")):
+            idx, rows = index.indexes(w)
+            if len(rows):
+                ep = f"plots/synergies/{fit}/weights"
+                rec.log(ep, rr.SeriesLines(names=[c.replace("alpha_", "synergy ") for c in acols],
+                                           colors=[_color(i) for i in range(len(acols))]), static=True)
+                rec.send_columns(ep, indexes=idx, columns=rr.Scalars.columns(
+                    scalars=w.iloc[rows][acols].to_numpy(dtype=float)))
+                res.entities.append(ep)
+
+
+def _log_sweeps(rec, base: str, S: SynergyFit, ranges: pd.DataFrame | None, hands: list[Any], res: LogResult) -> None:
+    """Each kept synergy swept from its min to its max weight on the hand its joints belong to (timeline ``sweep``)."""
+    hand = hand_for_joints(S.joints, hands)
+    if hand is None:
+        res.notes.append(f"{base}: no hand model has joints {S.joints[:3]}…; no synergy sweep")
+        return
+    n_sweep = min(S.kept, 6)
+    steps = np.arange(SWEEP_STEPS)
+    for k in range(1, n_sweep + 1):
+        lo = hi = np.nan
+        if ranges is not None and len(ranges):
+            r = ranges[ranges["component"] == k]
+            for a, b in (("alpha_min_limits", "alpha_max_limits"), ("alpha_min_data", "alpha_max_data"),
+                         ("alpha_min_polytope", "alpha_max_polytope")):
+                if len(r) and a in r and np.isfinite(r[a].iloc[0]) and np.isfinite(r[b].iloc[0]):
+                    lo, hi = float(r[a].iloc[0]), float(r[b].iloc[0])
+                    break
+        if not np.isfinite(lo):
+            # no ranges table: ±2 standard deviations of the weight
+            sd = float(np.sqrt(S.evr[k - 1])) if S.evr[k - 1] > 0 else 1.0
+            lo, hi = -2 * sd, 2 * sd
+            res.notes.append(f"{base}: no synergy range for synergy {k}; swept ±2 sd of variance ratio")
+        alpha = lo + (hi - lo) * steps / (SWEEP_STEPS - 1)
+        q = _q_for(hand, S.joints, S.posture(alpha, k))
+        ep = f"{base}/sweep/synergy{k}"
+        rec.log(ep, rr.Transform3D(translation=[ROBOT_OFFSET_M * 0.8 * (k - 1), 0.0, 0.0]), static=True)
+        log_hand_skeleton(rec, ep, hand, q, [rr.TimeColumn("sweep", sequence=steps)], res)
+        rec.send_columns(f"{ep}/alpha", indexes=[rr.TimeColumn("sweep", sequence=steps)],
+                         columns=rr.Scalars.columns(scalars=alpha))
+        res.entities.append(f"{ep}/alpha")
+
+
+def log_dataset(
+    rec: rr.RecordingStream,
+    tables: dict[str, pd.DataFrame],
+    *,
+    robots: dict[str, dict[str, pd.DataFrame]] | None = None,
+    fits: dict[str, dict[str, pd.DataFrame]] | None = None,
+    load_hand: Callable[[str], Any] | None = None,
+    image_stride: int = 1,
+    image_root: Any = None,
+    progress: Callable[[int], None] = lambda n: None,
+) -> LogResult:
+    """Log everything the dataset has; returns the entities logged and notes on what was left out."""
+    res = LogResult()
+    robots = robots or {}
+    fits = fits or {}
+    rec.log("world", rr.ViewCoordinates.RDF, static=True)  # camera convention: x right, y down, z forward
+    index = build_trial_index({**tables, **{"retarget": r["retarget"] for r in robots.values() if "retarget" in r}})
+    res.n_frames = index.n_frames
+    log_trials(rec, index, res)
+    glove = tables.get("glove")
+    human = None
+    if load_hand is not None:
+        try:
+            human = load_hand("human24")
+        except Exception as e:  # the hand-model module may be absent in a partial install
+            res.notes.append(f"human24 hand model unavailable ({e}); no 3D human skeleton")
+    if glove is not None and len(glove):
+        log_glove(rec, glove, index, res)
+        if human is not None:
+            log_human_hand(rec, glove, index, human, res)
+    else:
+        res.notes.append("glove table missing: no joint-angle plots and no human skeleton")
+    progress(1)
+    hands = [human]
+    for fit, tabs in fits.items():
+        log_synergies(rec, fit, tabs, index, hands, res)
+    progress(1)
+    res.views = default_views(res)
+    return res
+
+
+# --- blueprint -----------------------------------------------------------------------------------
+def default_views(res: LogResult) -> dict[str, list]:
+    ents = set(res.entities)
+    has = lambda prefix: any(e == prefix or e.startswith(prefix + "/") for e in ents)  # noqa: E731
+    tabs: dict[str, list] = {}
+    trial: list = []
+    if has("world"):
+        trial.append(rrb.Spatial3DView(origin="world", name="3D: camera, markers, human and robot hands"))
+    if has("world/camera/image"):
+        trial.append(rrb.Vertical(
+            rrb.Spatial2DView(origin="world/camera/image", name="colour + markers",
+                              contents=["$origin/rgb", "$origin/markers"]),
+            rrb.Spatial2DView(origin="world/camera/image", name="depth", contents=["$origin/depth"]),
+        ))
+    series = []
+    for f in (*FINGERS, "wrist"):
+        if has(f"plots/glove/{f}"):
+            series.append(rrb.TimeSeriesView(origin=f"plots/glove/{f}", name=f"glove {f} (deg)"))
+    for e in sorted(ents):
+        if e.startswith("plots/synergies/"):
+            series.append(rrb.TimeSeriesView(origin=e, name=e.removeprefix("plots/")))
+        if e.startswith("plots/retarget/"):
+            series.append(rrb.TimeSeriesView(origin=e, name=e.removeprefix("plots/") + " (mm)"))
+    states = [p for p in ("plots/trial", "plots/phase") if p in ents]
+    if states:
+        series.append(rrb.StateTimelineView(origin="plots", contents=states, name="trial and phase"))
+    if series:
+        trial.append(rrb.Vertical(*series))
+    if trial:
+        tabs["trial"] = trial
+    fits = sorted({e.split("/")[1] for e in ents if e.startswith("synergies/")})
+    for fit in fits:
+        b = f"synergies/{fit}"
+        left, right = [], []
+        if has(f"{b}/sweep"):
+            left.append(rrb.Spatial3DView(origin=f"{b}/sweep", name=f"{fit}: synergies swept min → max (timeline 'sweep')"))
+        if f"{b}/summary" in ents:
+            left.append(rrb.TextDocumentView(origin=f"{b}/summary", name=f"{fit}: variance"))
+        if f"{b}/scree" in ents:
+            right.append(rrb.BarChartView(origin=f"{b}/scree", name=f"{fit}: explained variance % (scree)"))
+        if f"{b}/loadings" in ents:
+            right.append(rrb.TensorView(origin=f"{b}/loadings", name=f"{fit}: loadings (joint × synergy)"))
+        for e in sorted(ents):
+            if e.startswith(f"{b}/ranking/") and not e.endswith("/table"):
+                right.append(rrb.BarChartView(origin=e, contents=["$origin"], name=f"{fit}: importance by rank ({e.rsplit('/', 1)[-1]})"))
+                left.append(rrb.TextDocumentView(origin=f"{e}/table", name=f"{fit}: ranking {e.rsplit('/', 1)[-1]}"))
+        if has(f"{b}/shm"):
+            right.append(rrb.BarChartView(origin=f"{b}/shm", name=f"{fit}: SHM error (deg) vs DoF, per grasp family"))
+        views = [v for v in (rrb.Vertical(*left) if left else None, rrb.Vertical(*right) if right else None) if v is not None]
+        if views:
+            tabs[f"synergies {fit}"] = views
+    ws = [e for e in ents if e.startswith("workspace/")]
+    if ws:
+        tabs["workspace"] = [rrb.Spatial3DView(origin="workspace", name="fingertip workspace coloured by manipulability")]
+    return tabs
+
+
+def make_blueprint(res: LogResult) -> rrb.Blueprint:
+    tabs = []
+    for name, views in res.views.items():
+        tabs.append(rrb.Horizontal(*views, name=name) if len(views) > 1 else views[0])
+    if not tabs:
+        return rrb.Blueprint(rrb.TextDocumentView(origin="/", name="empty dataset"))
+    return rrb.Blueprint(rrb.Tabs(*tabs) if len(tabs) > 1 else tabs[0], collapse_panels=False)

@@ -1,0 +1,279 @@
+"""handpipe report: the .rrd read back with Rerun's own reader, the HTML report with its figures."""
+from __future__ import annotations
+
+import re
+import shutil
+import subprocess
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+import rerun as rr
+from rerun.chunk import RrdReader
+
+from conftest import run_cli
+from handpipe.pipeline import io
+from handpipe.schemas import HUMAN24_JOINTS, WRIST_JOINTS
+from handpipe.stages import report_html, viz_rerun
+from handpipe.stages.handmodel import load_hand
+
+CHROMIUM = shutil.which("chromium") or ("/usr/bin/chromium" if Path("/usr/bin/chromium").exists() else None)
+
+
+# --- synthetic data conforming to the table schemas ----------------------------------------------
+def glove_df(seed: int = 0) -> pd.DataFrame:
+    """Two subjects, three trials of different lengths and rates, reach/grasp/release phases."""
+    hand = load_hand("human24")
+    rng = np.random.default_rng(seed)
+    parts = []
+    for subject, trial, n, rate, grasp in (("S01", "t1", 90, 60.0, "circular_power"),
+                                           ("S01", "t2", 60, 60.0, "prismatic_precision"),
+                                           ("S02", "t1", 75, 33.0, "circular_power")):
+        q = hand.random_q(n, rng)
+        d = pd.DataFrame(q, columns=list(hand.joint_names))
+        for j in WRIST_JOINTS:
+            d[j] = rng.normal(scale=0.1, size=n)
+        d.insert(0, "subject", subject)
+        d.insert(1, "session", "1")
+        d.insert(2, "trial", trial)
+        d.insert(3, "frame", np.arange(n))
+        d.insert(4, "t", 2.0 + np.arange(n) / rate)  # a recording clock that does not start at 0
+        d.insert(5, "grasp", grasp)
+        d.insert(6, "object", "mug")
+        d.insert(7, "phase", np.where(np.arange(n) < n // 3, "reach", np.where(np.arange(n) < 2 * n // 3, "grasp", "release")))
+        d["estimated"] = ""
+        parts.append(d)
+    return pd.concat(parts, ignore_index=True)
+
+
+def quarantine_df() -> pd.DataFrame:
+    return pd.DataFrame({"source": ["a.txt", "a.txt", "b.txt"], "line": [3, 9, 2],
+                         "reason": ["expected 23 angles, found 22", "expected 23 angles, found 21",
+                                    "expected a number, found 'x'"], "content": ["", "", ""]})
+
+
+def synergy_tables(glove: pd.DataFrame, k: int = 3) -> dict[str, pd.DataFrame]:
+    """synergies / synergy_ranges / joint_ranking tables of a covariance PCA, computed here with numpy."""
+    X = glove[list(HUMAN24_JOINTS)].to_numpy(dtype=float)
+    mu = X.mean(0)
+    w, V = np.linalg.eigh(np.cov(X.T))
+    order = np.argsort(w)[::-1]
+    w, V = np.clip(w[order], 0, None), V[:, order]
+    J = len(HUMAN24_JOINTS)
+    evr = w / w.sum()
+    syn = pd.DataFrame({
+        "component": np.repeat(np.arange(1, J + 1), J), "joint": np.tile(HUMAN24_JOINTS, J),
+        "loading": V.T.reshape(-1), "explained_variance_ratio": np.repeat(evr, J),
+        "cumulative_explained_variance_ratio": np.repeat(np.cumsum(evr), J), "eigenvalue": np.repeat(w, J),
+        "kept": np.repeat(np.arange(1, J + 1) <= k, J), "mean": np.tile(mu, J), "scale": 1.0,
+    })
+    ranges = pd.DataFrame({"component": np.arange(1, k + 1), "alpha_min_limits": -0.5 * np.arange(1, k + 1),
+                           "alpha_max_limits": 0.5 * np.arange(1, k + 1)})
+    imp = np.abs(V[:, :5]) @ (w[:5] / w[:5].sum())
+    rank = np.empty(J, dtype=np.int64)
+    rank[np.argsort(-imp, kind="stable")] = np.arange(1, J + 1)
+    rk = pd.DataFrame({"joint": HUMAN24_JOINTS, "importance": imp, "rank": rank, "method": "loading", "n_components": 5})
+    return {"synergies": syn, "synergy_ranges": ranges, "joint_ranking": rk}
+
+
+def write_glove_dataset(root: Path, glove: pd.DataFrame) -> Path:
+    io.write_table(root / "glove", glove, "glove")
+    io.write_table(root / "quarantine" / "glove.parquet", quarantine_df(), "quarantine")
+    return root
+
+
+# --- reading a recording back -------------------------------------------------------------------
+def read_rrd(path: Path) -> dict[str, list]:
+    """entity path → list of (is_static, record batch), from Rerun's own RRD reader."""
+    out: dict[str, list] = defaultdict(list)
+    for ch in RrdReader(path).store().stream():
+        out[ch.entity_path].append((ch.is_static, ch.to_record_batch()))
+    return out
+
+
+def frames_of(chunks: list, timeline: str = "frame") -> np.ndarray:
+    vals = [rb.column(timeline).to_numpy() for static, rb in chunks if not static and timeline in rb.schema.names]
+    return np.sort(np.concatenate(vals)) if vals else np.array([], dtype=np.int64)
+
+
+def log_to_file(path: Path, tables, **kw) -> viz_rerun.LogResult:
+    rec = rr.RecordingStream("handpipe", recording_id="test")
+    rec.save(path)
+    res = viz_rerun.log_dataset(rec, tables, load_hand=load_hand, **kw)
+    rec.send_blueprint(viz_rerun.make_blueprint(res))
+    rec.flush()
+    rec.disconnect()
+    return res
+
+
+# --- tests --------------------------------------------------------------------------------------
+def test_trial_index_lays_trials_end_to_end():
+    g = glove_df()
+    idx = viz_rerun.build_trial_index({"glove": g})
+    assert idx.n_frames == len(g) == 225
+    gf, gt, ok = idx.locate(g)
+    assert ok.all() and len(np.unique(gf)) == len(g) and gf.min() == 0 and gf.max() == len(g) - 1
+    # time starts at 0, is strictly increasing across trials, and each trial keeps its own rate
+    order = np.argsort(gf)
+    assert gt[order][0] == 0 and np.all(np.diff(gt[order]) > 0)
+    t2 = gt[(g["subject"] == "S02").to_numpy()]
+    assert np.allclose(np.diff(t2), 1 / 33.0)
+    # the gap between trials is TRIAL_GAP_S on top of the last frame's time
+    s01t1 = gt[((g["subject"] == "S01") & (g["trial"] == "t1")).to_numpy()]
+    s01t2 = gt[((g["subject"] == "S01") & (g["trial"] == "t2")).to_numpy()]
+    assert s01t2.min() == pytest.approx(s01t1.max() + viz_rerun.TRIAL_GAP_S)
+
+
+def test_rrd_has_entities_and_frame_counts(tmp_path):
+    g = glove_df()
+    fits = {"glove": synergy_tables(g)}
+    res = log_to_file(tmp_path / "r.rrd", {"glove": g}, fits=fits)
+    ch = read_rrd(tmp_path / "r.rrd")
+    for f in ("thumb", "index", "middle", "ring", "little"):
+        assert len(frames_of(ch[f"/plots/glove/{f}"])) == len(g)
+        # the human skeleton: one strip per frame, all frames, through FK of the glove angles
+        fr = frames_of(ch[f"/world/hand/human/{f}"])
+        assert np.array_equal(fr, np.arange(len(g)))
+    assert len(frames_of(ch["/plots/glove/wrist"])) == len(g)
+    # both timelines on the series
+    assert len(frames_of(ch["/plots/glove/index"], "time")) == len(g)
+    # phases: 3 per trial, 3 trials; trials: 3
+    assert len(frames_of(ch["/plots/phase"])) == 9
+    assert len(frames_of(ch["/plots/trial"])) == 3
+    # static things are logged once and are static
+    assert all(static for static, _ in ch["/synergies/glove/scree"])
+    assert all(static for static, _ in ch["/world"])
+    # sweeps of the 3 kept synergies on their own timeline
+    for k in (1, 2, 3):
+        assert len(frames_of(ch[f"/synergies/glove/sweep/synergy{k}/index"], "sweep")) == viz_rerun.SWEEP_STEPS
+    assert "/synergies/glove/sweep/synergy4/index" not in ch
+    assert "/synergies/glove/ranking/loading" in ch and "/synergies/glove/loadings" in ch
+    assert set(res.views) == {"trial", "synergies glove"}
+    # a blueprint store is in the file too
+    assert RrdReader(tmp_path / "r.rrd").blueprints()
+
+
+def test_rrd_values_are_degrees_and_fk(tmp_path):
+    g = glove_df()
+    log_to_file(tmp_path / "r.rrd", {"glove": g})
+    ch = read_rrd(tmp_path / "r.rrd")
+    # index series: first frame's values equal the glove angles in degrees
+    rb = [rb for s, rb in ch["/plots/glove/index"] if not s][0]
+    first = np.asarray(rb.column("Scalars:scalars")[0].as_py())
+    cols = [j for j in HUMAN24_JOINTS if j.startswith("index_")]
+    assert np.allclose(first, np.degrees(g.loc[0, cols].to_numpy(dtype=float)))
+    # fingertip points equal FK of the glove angles (m)
+    hand = load_hand("human24")
+    tips = hand.fingertips(g[list(hand.joint_names)].to_numpy(dtype=float)[:1])[0]
+    rb = [rb for s, rb in ch["/world/hand/human/fingertips"] if not s][0]
+    logged = np.asarray(rb.column("Points3D:positions")[0].as_py())
+    assert np.allclose(logged, tips, atol=1e-6)
+
+
+def test_synergy_sweep_spans_the_range(tmp_path):
+    g = glove_df()
+    tabs = synergy_tables(g)
+    log_to_file(tmp_path / "r.rrd", {"glove": g}, fits={"glove": tabs})
+    ch = read_rrd(tmp_path / "r.rrd")
+    rb = [rb for s, rb in ch["/synergies/glove/sweep/synergy2/alpha"] if not s][0]
+    a = np.array([v[0] for v in rb.column("Scalars:scalars").to_pylist()])
+    assert a[0] == pytest.approx(-1.0) and a[-1] == pytest.approx(1.0) and np.all(np.diff(a) > 0)
+
+
+def test_html_report_has_figures(tmp_path):
+    g = glove_df()
+    summary = {"dataset": "x", "tables": {"glove": len(g)}, "missing": ["frames"], "runs": []}
+    files, sections = report_html.build_report(summary, {"glove": g, "glove_quarantine": quarantine_df()},
+                                               fits={"glove": synergy_tables(g)})
+    html = files["index.html"].decode()
+    imgs = re.findall(r'<img src="([^"]+)"', html)
+    assert {"figures/glove_ranges.png", "figures/scree_glove.png", "figures/loadings_glove.png",
+            "figures/ranking_glove_loading.png"} <= set(imgs)
+    for i in imgs:
+        assert files[i][:8] == b"\x89PNG\r\n\x1a\n"
+    assert len(re.findall("<figcaption>", html)) == len(imgs)
+    assert "http://" not in html and "https://" not in html, "no network resources"
+    # the card counts subjects, trials, quarantined rows grouped by reason
+    assert re.search(r"<td>subjects</td><td>2</td>", html) and re.search(r"<td>trials</td><td>3</td>", html)
+    card = report_html.dataset_card(summary, {"glove": g, "glove_quarantine": quarantine_df()})
+    assert card["quarantined_rows"] == {"glove": 3}
+    assert {(k, n) for _, n, k, _ in card["quarantine"]} == {("expected # angles, found #", 2), ("expected a number, found '…'", 1)}
+    # a missing table is said to be missing, with the command that makes it
+    assert "handpipe fit synergies" not in html  # the fit is present
+    files2, _ = report_html.build_report(summary, {"glove": g})
+    assert "handpipe fit synergies" in files2["index.html"].decode()
+
+
+def test_cli_report_writes_rrd_and_html(tmp_path):
+    g = glove_df()
+    ds = write_glove_dataset(tmp_path / "ds", g)
+    code, out, err = run_cli("report", "--in", str(ds))
+    assert code == 0, err
+    rrd = ds / "report" / "handpipe.rrd"
+    assert f"rerun {rrd}" in out and "index.html" in out
+    ch = read_rrd(rrd)
+    assert len(frames_of(ch["/plots/glove/middle"])) == len(g)
+    html = (ds / "report" / "html" / "index.html").read_text()
+    for src in re.findall(r'<img src="([^"]+)"', html):
+        assert (ds / "report" / "html" / src).is_file()
+    assert "missing" in err  # missing tables are listed, not an error
+    assert not list((ds / "report").glob(".*tmp*")), "no temporary files left"
+    # the card sub-command still works next to the group's own options
+    code, out, err = run_cli("report", "card", "--in", str(ds))
+    assert code == 0 and "glove" in out
+
+
+def test_cli_report_selects_subject_and_trial(tmp_path):
+    g = glove_df()
+    ds = write_glove_dataset(tmp_path / "ds", g)
+    rrd = tmp_path / "sel.rrd"
+    code, out, err = run_cli("report", "--in", str(ds), "--save", str(rrd), "--no-html", "--subject", "S01", "--trial", "t2")
+    assert code == 0, err
+    ch = read_rrd(rrd)
+    assert len(frames_of(ch["/plots/glove/ring"])) == 60
+    assert not (ds / "report" / "html").exists()
+    code, out, err = run_cli("report", "--in", str(ds), "--save", str(rrd), "--subject", "S09")
+    assert code == 1 and "S09" in out + err
+
+
+def test_cli_report_errors_are_one_line(tmp_path):
+    code, out, err = run_cli("report", "--in", str(tmp_path / "nope"))
+    assert code == 1 and "expected a handpipe dataset directory" in out + err
+    ds = write_glove_dataset(tmp_path / "ds", glove_df())
+    code, out, err = run_cli("report", "--in", str(ds), "--save", str(tmp_path / "x.txt"))
+    assert code == 1 and ".rrd" in out + err
+    code, out, err = run_cli("report", "--in", str(ds), "--robot", "dexmart")
+    assert code == 1 and "dexmart" in out + err
+
+
+def test_cli_report_on_an_empty_dataset(tmp_path):
+    ds = tmp_path / "empty"
+    ds.mkdir()
+    code, out, err = run_cli("report", "--in", str(ds))
+    assert code == 0, err
+    assert (ds / "report" / "handpipe.rrd").is_file()
+    html = (ds / "report" / "html" / "index.html").read_text()
+    assert "handpipe ingest glove" in html
+
+
+@pytest.mark.skipif(CHROMIUM is None, reason="no headless Chromium to render the report")
+def test_html_report_renders_in_headless_chromium(tmp_path):
+    g = glove_df()
+    ds = write_glove_dataset(tmp_path / "ds", g)
+    code, out, err = run_cli("report", "--in", str(ds), "--no-html")
+    code, out, err = run_cli("report", "--in", str(ds), "--html", str(tmp_path / "html"))
+    assert code == 0, err
+    shot = tmp_path / "shot.png"
+    r = subprocess.run([CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+                        "--no-first-run", f"--user-data-dir={tmp_path / 'chrome'}", "--window-size=1100,1400",
+                        f"--screenshot={shot}", (tmp_path / "html" / "index.html").as_uri()],
+                       capture_output=True, timeout=120)
+    assert shot.is_file(), r.stderr.decode()[-500:]
+    import matplotlib.image as mpimg
+
+    img = mpimg.imread(shot)
+    # rendered, not blank: many distinct colours (text, figures), mostly white page
+    assert img.shape[0] >= 1000 and img.shape[1] >= 1000
+    assert len(np.unique((img[..., :3] * 255).astype(np.uint8).reshape(-1, 3), axis=0)) > 50
