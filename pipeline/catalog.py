@@ -52,6 +52,7 @@ TABLES: dict[str, TableRef] = {
     "joint_ranking": _t("synergies/{fit}/joint_ranking.parquet", "joint_ranking", "joint importance ranking"),
     "shm": _t("synergies/{fit}/shm.parquet", "shm", "simplified hand models and their errors"),
     "shm_constraints": _t("synergies/{fit}/shm_constraints.parquet", "shm_constraints", "SHM dependent-joint coefficients"),
+    "synergy_comparison": _t("synergies/comparisons/{pair}.parquet", "synergy_comparison", "principal angles between two synergy fits"),
 }
 
 
@@ -84,5 +85,9 @@ STAGES: dict[str, StageSpec] = {
     "fit.shm": StageSpec(
         "fit.shm", "handpipe fit shm", "joint ranking and simplified hand models",
         inputs=_pick("glove"), outputs=_pick("joint_ranking", "shm", "shm_constraints"),
+    ),
+    "fit.compare_synergies": StageSpec(
+        "fit.compare_synergies", "handpipe fit compare-synergies", "principal angles between the synergies of two fits",
+        inputs=_pick("synergies"), outputs=_pick("synergy_comparison"),
     ),
 }
