@@ -1,0 +1,333 @@
+"""RGB-D recordings on disk: discovery of the three folder layouts, image reading, and handpipe's own layout writer.
+
+handpipe recording layout (what ``RecordingWriter`` writes and the simulator uses)::
+
+    REC/
+      intrinsics.json     {"format": "handpipe-rgbd", "version": 1, "fx", "fy", "cx", "cy",
+                           "width", "height", "depth_scale"}   (depth_scale: PNG units per metre)
+      frames.csv          frame,t,color,depth[,subject,session,trial,grasp,object,open_hand]
+                          one row per frame; t in seconds; color/depth relative to REC;
+                          open_hand = 1 marks the subject's open-hand calibration frame
+      color/000000.png    8-bit colour (RGB content, written with OpenCV so BGR byte order on disk as usual)
+      depth/000000.png    16-bit depth registered to colour: z = value / depth_scale (m); 0 = no reading
+
+Also read:
+- Open3D's RGBD folder convention: ``color/`` and ``depth/`` image folders paired by file stem (or by
+  sorted order when the counts agree), ``intrinsic.json`` / ``camera_intrinsic.json`` (Open3D JSON);
+- TUM RGB-D: ``rgb.txt`` and ``depth.txt`` (``timestamp path`` lines, ``#`` comments), associated by
+  nearest timestamp within ``max_dt`` (or ``associations.txt``: ``t_rgb rgb t_depth depth``); depth
+  scale 5000 per metre unless told otherwise; intrinsics must come from ``--intrinsics``.
+"""
+from __future__ import annotations
+
+import csv
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterable
+
+import cv2
+import numpy as np
+import pandas as pd
+
+from handpipe.pipeline.errors import InputError
+
+from .intrinsics import Intrinsics, intrinsics_from_dict, load_intrinsics
+
+LAYOUT_FORMAT = "handpipe-rgbd"
+IMAGE_EXT = (".png", ".jpg", ".jpeg")
+META_COLUMNS = ("subject", "session", "trial", "grasp", "object")
+DEFAULT_DEPTH_SCALE = {"handpipe": 1000.0, "open3d": 1000.0, "tum": 5000.0}
+
+
+@dataclass
+class Recording:
+    """One folder of colour/depth pairs."""
+
+    root: Path
+    kind: str                      # "handpipe", "open3d" or "tum"
+    frames: pd.DataFrame           # frame, t, color, depth (absolute paths) + known meta columns
+    intrinsics: Intrinsics | None  # from the folder itself, if it has a file
+    index_files: list[Path] = field(default_factory=list)  # the listing files read (hashed as inputs)
+
+    @property
+    def name(self) -> str:
+        return self.root.name
+
+
+# --------------------------------------------------------------------------- writer
+class RecordingWriter:
+    """Write frames in handpipe's recording layout (see the module doc).
+
+    >>> with RecordingWriter(folder, intrinsics, depth_scale=1000) as w:
+    ...     w.write(color_rgb, depth_m, t=0.0, subject="S1", trial="grasp_03", open_hand=True)
+
+    ``color_rgb``: (h, w, 3) uint8 RGB; ``depth_m``: (h, w) float metres (0 = no reading),
+    quantised to ``1/depth_scale`` and clipped to the 16-bit range. ``frames.csv`` and
+    ``intrinsics.json`` are written on ``close()`` (temp file + rename).
+    """
+
+    def __init__(self, folder: str | Path, intrinsics: Intrinsics, depth_scale: float = 1000.0):
+        self.root = Path(folder)
+        self.intr = intrinsics
+        self.depth_scale = float(depth_scale)
+        (self.root / "color").mkdir(parents=True, exist_ok=True)
+        (self.root / "depth").mkdir(parents=True, exist_ok=True)
+        self.rows: list[dict[str, Any]] = []
+
+    def write(self, color_rgb: np.ndarray, depth_m: np.ndarray, t: float, **meta: Any) -> int:
+        i = len(self.rows)
+        h, w = depth_m.shape
+        if color_rgb.shape != (h, w, 3) or color_rgb.dtype != np.uint8:
+            raise ValueError(f"colour must be (h, w, 3) uint8 matching depth {depth_m.shape}, got {color_rgb.shape} {color_rgb.dtype}")
+        if (self.intr.width, self.intr.height) not in ((w, h), (None, None)):
+            raise ValueError(f"frame is {w}x{h}, intrinsics say {self.intr.width}x{self.intr.height}")
+        raw = np.clip(np.round(np.nan_to_num(depth_m, nan=0.0) * self.depth_scale), 0, 65535).astype(np.uint16)
+        cpath, dpath = f"color/{i:06d}.png", f"depth/{i:06d}.png"
+        if not cv2.imwrite(str(self.root / cpath), cv2.cvtColor(color_rgb, cv2.COLOR_RGB2BGR)):
+            raise OSError(f"could not write {self.root / cpath}")
+        if not cv2.imwrite(str(self.root / dpath), raw):
+            raise OSError(f"could not write {self.root / dpath}")
+        row = {"frame": i, "t": float(t), "color": cpath, "depth": dpath}
+        for k, v in meta.items():
+            row[k] = int(bool(v)) if k == "open_hand" else v
+        self.rows.append(row)
+        return i
+
+    def close(self) -> None:
+        cols = ["frame", "t", "color", "depth"]
+        for r in self.rows:
+            cols += [k for k in r if k not in cols]
+        tmp = self.root / ".frames.csv.tmp"
+        with open(tmp, "w", newline="") as f:
+            wr = csv.DictWriter(f, fieldnames=cols)
+            wr.writeheader()
+            for r in self.rows:
+                wr.writerow({k: ("" if r.get(k) is None else r.get(k)) for k in cols})
+        os.replace(tmp, self.root / "frames.csv")
+        d = {"format": LAYOUT_FORMAT, "version": 1, "fx": self.intr.fx, "fy": self.intr.fy, "cx": self.intr.cx,
+             "cy": self.intr.cy, "width": self.intr.width, "height": self.intr.height, "depth_scale": self.depth_scale}
+        tmp = self.root / ".intrinsics.json.tmp"
+        tmp.write_text(json.dumps(d, indent=1) + "\n")
+        os.replace(tmp, self.root / "intrinsics.json")
+
+    def __enter__(self) -> "RecordingWriter":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if exc[0] is None:
+            self.close()
+
+
+# --------------------------------------------------------------------------- readers
+def _read_handpipe(root: Path) -> Recording:
+    src = root / "frames.csv"
+    try:
+        df = pd.read_csv(src, dtype={c: "string" for c in META_COLUMNS}, keep_default_na=True)
+    except (pd.errors.ParserError, UnicodeDecodeError, ValueError) as e:
+        raise InputError(f"{src}: expected a CSV with columns frame,t,color,depth, found unreadable content ({e})") from None
+    missing = [c for c in ("frame", "t", "color", "depth") if c not in df.columns]
+    if missing:
+        raise InputError(f"{src}:1: expected columns frame,t,color,depth, found {list(df.columns)} (missing {missing})")
+    for c in ("frame", "t"):
+        bad = pd.to_numeric(df[c], errors="coerce").isna()
+        if bad.any():
+            i = int(np.argmax(bad.to_numpy()))
+            raise InputError.at(src, i + 2, f"a number in column {c}", repr(df[c].iloc[i]))
+    out = pd.DataFrame({"frame": df["frame"].astype(np.int64), "t": df["t"].astype(float),
+                        "color": [str(root / p) for p in df["color"]], "depth": [str(root / p) for p in df["depth"]]})
+    for c in META_COLUMNS:
+        if c in df.columns:
+            out[c] = df[c]
+    if "open_hand" in df.columns:
+        out["open_hand"] = pd.to_numeric(df["open_hand"], errors="coerce").fillna(0).astype(int).astype(bool)
+    intr_path = root / "intrinsics.json"
+    intr = load_intrinsics(intr_path) if intr_path.exists() else None
+    return Recording(root, "handpipe", out, intr, [src] + ([intr_path] if intr else []))
+
+
+def _images(folder: Path) -> list[Path]:
+    return sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_EXT and not p.name.startswith("."))
+
+
+def _read_open3d(root: Path) -> Recording:
+    col, dep = _images(root / "color"), _images(root / "depth")
+    if not col or not dep:
+        raise InputError(f"{root}: expected images in color/ and depth/, found {len(col)} colour and {len(dep)} depth files")
+    ds = {p.stem: p for p in dep}
+    if all(p.stem in ds for p in col) and len(col) == len(dep):
+        pairs = [(c, ds[c.stem]) for c in col]
+    elif len(col) == len(dep):
+        pairs = list(zip(col, dep))
+    else:
+        extra = sorted(set(p.stem for p in col) ^ set(ds))[:3]
+        raise InputError(f"{root}: expected one depth image per colour image, found {len(col)} colour and {len(dep)} depth "
+                         f"(unpaired: {', '.join(extra)}); remove the extra files")
+    intr = None
+    files = []
+    for name in ("intrinsic.json", "camera_intrinsic.json", "intrinsics.json"):
+        if (root / name).exists():
+            intr = load_intrinsics(root / name)
+            files.append(root / name)
+            break
+    df = pd.DataFrame({"frame": np.arange(len(pairs), dtype=np.int64), "t": np.nan,
+                       "color": [str(c) for c, _ in pairs], "depth": [str(d) for _, d in pairs]})
+    return Recording(root, "open3d", df, intr, files)
+
+
+def _tum_list(path: Path) -> tuple[np.ndarray, list[str]]:
+    ts, files = [], []
+    for i, line in enumerate(path.read_text().splitlines(), 1):
+        s = line.strip()
+        if not s or s.startswith("#"):
+            continue
+        parts = s.split()
+        try:
+            ts.append(float(parts[0]))
+            files.append(parts[1])
+        except (ValueError, IndexError):
+            raise InputError.at(path, i, "'timestamp path'", repr(line[:80])) from None
+    return np.asarray(ts), files
+
+
+def _read_tum(root: Path, max_dt: float = 0.02) -> Recording:
+    assoc = root / "associations.txt"
+    if assoc.exists():
+        rows = []
+        for i, line in enumerate(assoc.read_text().splitlines(), 1):
+            s = line.strip()
+            if not s or s.startswith("#"):
+                continue
+            p = s.split()
+            try:
+                rows.append((float(p[0]), p[1], float(p[2]), p[3]))
+            except (ValueError, IndexError):
+                raise InputError.at(assoc, i, "'t_rgb rgb t_depth depth'", repr(line[:80])) from None
+        t = np.array([r[0] for r in rows])
+        cf, dfl = [r[1] for r in rows], [r[3] for r in rows]
+        files = [assoc]
+    else:
+        tr, fr = _tum_list(root / "rgb.txt")
+        td, fd = _tum_list(root / "depth.txt")
+        if len(tr) == 0 or len(td) == 0:
+            raise InputError(f"{root}: expected entries in rgb.txt and depth.txt, found {len(tr)} and {len(td)}")
+        order = np.argsort(td)
+        tds = td[order]
+        j = np.clip(np.searchsorted(tds, tr), 1, len(tds) - 1) if len(tds) > 1 else np.zeros(len(tr), int)
+        if len(tds) > 1:
+            j = np.where(np.abs(tds[j - 1] - tr) <= np.abs(tds[j] - tr), j - 1, j)
+        dt = np.abs(tds[j] - tr)
+        ok = dt <= max_dt
+        # each depth image is used once: keep the colour frame closest to it
+        best: dict[int, int] = {}
+        for i in np.flatnonzero(ok):
+            k = int(j[i])
+            if k not in best or dt[i] < dt[best[k]]:
+                best[k] = int(i)
+        keep = sorted(best.values())
+        if not keep:
+            raise InputError(f"{root}: expected rgb.txt and depth.txt timestamps within {max_dt} s of each other, found no pairs")
+        t = tr[keep]
+        cf = [fr[i] for i in keep]
+        dfl = [fd[order[j[i]]] for i in keep]
+        files = [root / "rgb.txt", root / "depth.txt"]
+    df = pd.DataFrame({"frame": np.arange(len(t), dtype=np.int64), "t": t - t[0] if len(t) else t,
+                       "color": [str(root / c) for c in cf], "depth": [str(root / d) for d in dfl]})
+    df.attrs["t0"] = float(t[0]) if len(t) else 0.0
+    return Recording(root, "tum", df, None, files)
+
+
+def recording_kind(root: Path) -> str | None:
+    if (root / "frames.csv").is_file():
+        return "handpipe"
+    if (root / "associations.txt").is_file() or ((root / "rgb.txt").is_file() and (root / "depth.txt").is_file()):
+        return "tum"
+    if (root / "color").is_dir() and (root / "depth").is_dir():
+        return "open3d"
+    return None
+
+
+def read_recording(root: str | Path) -> Recording:
+    root = Path(root)
+    kind = recording_kind(root)
+    if kind == "handpipe":
+        return _read_handpipe(root)
+    if kind == "tum":
+        return _read_tum(root)
+    if kind == "open3d":
+        return _read_open3d(root)
+    raise InputError(f"{root}: expected an RGB-D recording (frames.csv, color/ + depth/, or rgb.txt + depth.txt), found none")
+
+
+def discover(paths: Iterable[str | Path]) -> list[Recording]:
+    """Recordings at or below each path (a path that is itself a recording is not searched further)."""
+    out: list[Recording] = []
+    for p in paths:
+        p = Path(p)
+        if not p.exists():
+            raise InputError(f"{p}: expected a folder of RGB-D frames, found nothing there")
+        if not p.is_dir():
+            raise InputError(f"{p}: expected a folder of RGB-D frames, found a file")
+        if recording_kind(p):
+            out.append(read_recording(p))
+            continue
+        found = []
+        for dirpath, dirnames, _ in os.walk(p):
+            dirnames[:] = sorted(d for d in dirnames if not d.startswith("."))
+            d = Path(dirpath)
+            if d != p and recording_kind(d):
+                found.append(d)
+                dirnames[:] = []
+        if not found:
+            raise InputError(f"{p}: expected an RGB-D recording (frames.csv, color/ + depth/, or rgb.txt + depth.txt) in it or below, found none")
+        out.extend(read_recording(d) for d in found)
+    return out
+
+
+# --------------------------------------------------------------------------- images
+def read_pair(color_path: str | Path, depth_path: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    """Decode one pair: (h, w, 3) uint8 BGR colour and (h, w) uint16 depth; InputError on anything else."""
+    c = cv2.imread(str(color_path), cv2.IMREAD_UNCHANGED)
+    if c is None:
+        what = "nothing there" if not Path(color_path).exists() else "an unreadable image"
+        raise InputError(f"{color_path}: expected a colour image, found {what}")
+    if c.ndim == 2:
+        raise InputError(f"{color_path}: expected a 3-channel colour image, found a single-channel image")
+    if c.shape[2] == 4:
+        c = c[:, :, :3]
+    if c.dtype != np.uint8:
+        raise InputError(f"{color_path}: expected 8-bit colour, found {c.dtype}")
+    d = cv2.imread(str(depth_path), cv2.IMREAD_UNCHANGED)
+    if d is None:
+        what = "nothing there" if not Path(depth_path).exists() else "an unreadable image"
+        raise InputError(f"{depth_path}: expected a 16-bit depth PNG, found {what}")
+    if d.dtype != np.uint16:
+        raise InputError(f"{depth_path}: expected a 16-bit depth image, found {d.dtype} "
+                         f"({'8-bit depth loses the range: export 16-bit PNGs' if d.dtype == np.uint8 else 'convert to 16-bit PNG'})")
+    if d.ndim != 2:
+        raise InputError(f"{depth_path}: expected a single-channel depth image, found {d.shape[2]} channels")
+    if d.shape != c.shape[:2]:
+        raise InputError(f"{depth_path}: expected depth of the colour image's size {c.shape[1]}x{c.shape[0]}, "
+                         f"found {d.shape[1]}x{d.shape[0]} (register depth to colour first)")
+    return c, d
+
+
+def image_size(path: str | Path) -> tuple[int, int]:
+    """(width, height) of an image without keeping it."""
+    im = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if im is None:
+        raise InputError(f"{path}: expected an image, found an unreadable file")
+    return im.shape[1], im.shape[0]
+
+
+def point_cloud(color_bgr: np.ndarray, depth_raw: np.ndarray, intr: Intrinsics, depth_scale: float,
+                depth_trunc: float = 3.0):
+    """An Open3D coloured point cloud of one frame (camera frame, m) — for inspecting a frame."""
+    import open3d as o3d
+    h, w = depth_raw.shape
+    rgbd = o3d.geometry.RGBDImage.create_from_color_and_depth(
+        o3d.geometry.Image(np.ascontiguousarray(color_bgr[:, :, ::-1])), o3d.geometry.Image(depth_raw),
+        depth_scale=depth_scale, depth_trunc=depth_trunc, convert_rgb_to_intensity=False)
+    return o3d.geometry.PointCloud.create_from_rgbd_image(rgbd, intr.with_size(w, h).to_open3d())
+
