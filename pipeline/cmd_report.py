@@ -73,12 +73,14 @@ def _fit_names(dataset: Path) -> list[str]:
     base = dataset / "synergies"
     if not base.is_dir():
         return []
-    return sorted(p.name for p in base.iterdir() if p.is_dir() and not p.name.startswith("."))
+    # a fit is a folder holding at least one of the fit tables (synergies/comparisons/ is not a fit)
+    return sorted(p.name for p in base.iterdir() if p.is_dir() and not p.name.startswith(".")
+                  and any(io.table_exists(p / Path(catalog.TABLES[n].path).name) for n in _FIT_TABLES))
 
 
 def load_report_tables(dataset: Path, subjects: list[str] | None, trials: list[str] | None,
-                       robots: list[str] | None) -> tuple[dict, dict, dict]:
-    """(plain tables, {robot: {retarget, workspace}}, {fit: {synergies, …}}) for the tables that exist."""
+                       robots: list[str] | None) -> tuple[dict, dict, dict, dict]:
+    """(plain tables, {robot: {retarget, workspace}}, {fit: {synergies, …}}, {comparison: table}) that exist."""
     tables: dict[str, pd.DataFrame] = {}
     for name in _PLAIN:
         p = dataset / catalog.TABLES[name].path
@@ -99,7 +101,9 @@ def load_report_tables(dataset: Path, subjects: list[str] | None, trials: list[s
             if io.table_exists(p):
                 # synergy tables describe the whole fit; only per-frame ones are cut to the selection
                 fits[f][name] = read_selected(p, subjects, trials) if name in ("synergy_weights",) else io.read_table(p)
-    return tables, rob, fits
+    cmp_dir = dataset / "synergies" / "comparisons"
+    comparisons = {p.stem: io.read_table(p) for p in sorted(cmp_dir.glob("*.parquet"))} if cmp_dir.is_dir() else {}
+    return tables, rob, fits, comparisons
 
 
 def _hand_loader():
@@ -134,10 +138,11 @@ def write_rrd(path: Path, tables: dict, robots: dict, fits: dict, *, image_strid
     return res
 
 
-def write_html(out_dir: Path, summary: dict, tables: dict, robots: dict, fits: dict, progress) -> list:
+def write_html(out_dir: Path, summary: dict, tables: dict, robots: dict, fits: dict, comparisons: dict, progress) -> list:
     from handpipe.stages import report_html
 
-    files, sections = report_html.build_report(summary, tables, robots=robots, fits=fits, progress=progress)
+    files, sections = report_html.build_report(summary, tables, robots=robots, fits=fits, comparisons=comparisons,
+                                               progress=progress)
     tmp = out_dir.with_name(f".{out_dir.name}.tmp-{uuid.uuid4().hex[:8]}")
     try:
         for rel, data in files.items():
@@ -175,7 +180,7 @@ def report_cmd(
         raise HandpipeError("handpipe report: expected --in DATASET (or a sub-command: `handpipe report card --in DATASET`), found neither")
     t0 = time.perf_counter()
     summary = dataset_summary(dataset)
-    tables, robots, fits = load_report_tables(dataset, subject, trial, robot)
+    tables, robots, fits, comparisons = load_report_tables(dataset, subject, trial, robot)
     if (subject or trial) and not any(len(d) for n, d in tables.items() if n in ("glove", "frames")):
         sel = ", ".join([f"subject {s}" for s in subject or []] + [f"trial {t}" for t in trial or []])
         raise HandpipeError(f"{dataset}: expected frames of {sel}, found none in the glove/frames tables")
@@ -188,7 +193,7 @@ def report_cmd(
         sections = None
         if not no_html:
             out_dir = html_dir or dataset / DEFAULT_HTML
-            sections = write_html(out_dir, summary, tables, robots, fits, bar.advance)
+            sections = write_html(out_dir, summary, tables, robots, fits, comparisons, bar.advance)
     for n in res.notes:
         ui.detail(n)
     if summary["missing"]:

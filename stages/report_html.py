@@ -232,6 +232,60 @@ def fig_ranking(fit: str, rk: pd.DataFrame, method: str) -> Figure:
                   "other fingers most important, the CMC joints least. From joint_ranking.parquet.", _png(fig))
 
 
+def fig_shm(fit: str, shm: pd.DataFrame) -> Figure | None:
+    """RMS joint error (deg) and fingertip error (mm) vs number of DoF, one line per grasp family."""
+    if not {"k", "scope", "rms_joint_error"} <= set(shm.columns) or not len(shm):
+        return None
+    sel = shm["selection"] if "selection" in shm else pd.Series("all", index=shm.index)
+    # curves for the selection with the most model sizes (ranking/greedy); Cobos Table III models as markers
+    counts = shm.assign(_s=sel).groupby("_s")["k"].nunique()
+    main = str(counts.idxmax())
+    has_tip = "rms_fingertip_error" in shm and shm["rms_fingertip_error"].notna().any()
+    fig, axes = plt.subplots(1, 2 if has_tip else 1, figsize=(11 if has_tip else 6.5, 3.8), squeeze=False)
+    scopes = sorted(set(shm["scope"]), key=lambda x: (x != "all", x))
+    for i, scope in enumerate(scopes):
+        t = shm[(sel == main) & (shm["scope"] == scope)].sort_values("k")
+        style = dict(color="black", lw=2.2) if scope == "all" else dict(color=plt.cm.tab10(i % 10), lw=1.3)
+        axes[0, 0].plot(t["k"], np.degrees(t["rms_joint_error"]), "o-", ms=3, label=scope, **style)
+        if has_tip:
+            axes[0, 1].plot(t["k"], t["rms_fingertip_error"] * 1000, "o-", ms=3, label=scope, **style)
+    other = shm[(sel != main) & (shm["scope"] == "all")]
+    for s_name, t in other.assign(_s=sel[other.index]).groupby("_s"):
+        axes[0, 0].plot(t["k"], np.degrees(t["rms_joint_error"]), "s", ms=6, mfc="none", label=f"{s_name} (all)")
+        if has_tip:
+            axes[0, 1].plot(t["k"], t["rms_fingertip_error"] * 1000, "s", ms=6, mfc="none", label=f"{s_name} (all)")
+    axes[0, 0].set_ylabel("RMS joint error (deg)")
+    if has_tip:
+        axes[0, 1].set_ylabel("RMS fingertip error (mm)")
+    for ax in axes[0]:
+        ax.set_xlabel("independent joints k (DoF)")
+        ax.grid(alpha=0.3)
+    axes[0, -1].legend(fontsize=7, loc="upper right")
+    n = int(shm["n_frames"].max()) if "n_frames" in shm else None
+    return Figure(f"shm_{fit}", f"Simplified hand models, fit {fit}",
+                  f"Reconstruction error of simplified hand models with k independent joints (selection `{main}`; "
+                  "squares: other selections such as Cobos Table III models and fixed rules), per grasp family and "
+                  "over all frames (black), cross-validated: errors on frames the constraints were not fitted on"
+                  + (f" (up to {n} frames)" if n else "") + ". Joint error: RMS over all joints of the 24-DoF "
+                  "model, degrees; fingertip error: FK of the hand model, mm. From shm.parquet.", _png(fig))
+
+
+def comparison_section(comparisons: dict[str, pd.DataFrame]) -> Section | None:
+    if not comparisons:
+        return None
+    s = Section("Synergy subspace comparisons")
+    rows = []
+    for name, d in comparisons.items():
+        d = d.sort_values("index")
+        ang = ", ".join(f"{np.degrees(a):.1f}" for a in d["principal_angle"])
+        rows.append((name, str(d["a"].iloc[0]), str(d["b"].iloc[0]), int(d["n_components"].iloc[0]),
+                     f"{float(d['subspace_similarity'].iloc[0]):.3f}", ang))
+    s.html = ("<p>Principal angles between the spans of the first K synergies of two fits (0° = a shared "
+              "direction); similarity = mean squared cosine (1 = identical subspaces).</p>"
+              + _table_html(rows, ("comparison", "fit A", "fit B", "K", "similarity", "principal angles (deg)"), "small"))
+    return s
+
+
 def synergy_sections(fits: dict[str, dict[str, pd.DataFrame]]) -> list[Section]:
     out = []
     if not fits:
@@ -259,6 +313,21 @@ def synergy_sections(fits: dict[str, dict[str, pd.DataFrame]]) -> list[Section]:
         else:
             r.missing = f"synergies/{fit}/joint_ranking.parquet is missing: run `handpipe fit shm`."
         out.append(r)
+        m = Section(f"Simplified hand models: {fit}")
+        shm = tabs.get("shm")
+        f = fig_shm(fit, shm) if shm is not None else None
+        if f is not None:
+            m.figures.append(f)
+            if "model" in shm and "independent" in shm:
+                t = shm[shm["scope"] == "all"].drop_duplicates("model").sort_values("k")
+                rows = [(r["model"], int(r["k"]), r.get("selection", ""), f"{np.degrees(r['rms_joint_error']):.2f}",
+                         "" if pd.isna(r.get("rms_fingertip_error")) else f"{r['rms_fingertip_error'] * 1000:.1f}",
+                         r["independent"]) for _, r in t.iterrows()]
+                m.html = _table_html(rows, ("model", "k", "selection", "RMS joint err (deg)", "RMS tip err (mm)",
+                                            "independent joints"), "small")
+        else:
+            m.missing = f"synergies/{fit}/shm.parquet is missing: run `handpipe fit shm`."
+        out.append(m)
     return out
 
 
@@ -300,6 +369,7 @@ def _md_code(s: str) -> str:
 def build_report(summary: dict, tables: dict[str, pd.DataFrame], *,
                  robots: dict[str, dict[str, pd.DataFrame]] | None = None,
                  fits: dict[str, dict[str, pd.DataFrame]] | None = None,
+                 comparisons: dict[str, pd.DataFrame] | None = None,
                  progress: Callable[[int], None] = lambda n: None) -> tuple[dict[str, bytes], list[Section]]:
     """All sections of the report; returns ``{"index.html": …, "figures/<name>.png": …}`` and the sections."""
     robots = robots or {}
@@ -309,6 +379,9 @@ def build_report(summary: dict, tables: dict[str, pd.DataFrame], *,
     sections.append(glove_section(tables))
     progress(1)
     sections += synergy_sections(fits)
+    cmp_section = comparison_section(comparisons or {})
+    if cmp_section is not None:
+        sections.append(cmp_section)
     files: dict[str, bytes] = {}
     for s in sections:
         for f in s.figures:

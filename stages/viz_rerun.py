@@ -116,7 +116,10 @@ def build_trial_index(tables: dict[str, pd.DataFrame]) -> TrialIndex:
         df = tables.get(name)
         if df is not None and len(df) and all(k in df.columns for k in (*KEYS, "frame")):
             cols = [*KEYS, "frame"] + [c for c in ("t", "grasp", "object") if c in df.columns]
-            parts.append((name, df[cols]))
+            d = df[cols]
+            d = d[d[[*KEYS, "frame"]].notna().all(axis=1)]  # rows averaged over subjects/frames have no trial
+            if len(d):
+                parts.append((name, d))
     if not parts:
         return TrialIndex(pd.DataFrame(columns=[*KEYS, "n_frames", "frame_offset", "t0", "t_offset", "_key"]))
     allk = pd.concat([p[[*KEYS, "frame"]] for _, p in parts], ignore_index=True)
@@ -344,6 +347,25 @@ def log_synergies(rec: rr.RecordingStream, fit: str, tabs: dict[str, pd.DataFram
             rec.log(f"{base}/ranking/{name}/table", rr.TextDocument("\n".join(doc), media_type=rr.MediaType.MARKDOWN),
                     static=True)
             res.entities += [f"{base}/ranking/{name}", f"{base}/ranking/{name}/table"]
+    shm = tabs.get("shm")
+    if shm is not None and len(shm) and {"k", "scope", "rms_joint_error"} <= set(shm.columns):
+        sel_col = shm["selection"] if "selection" in shm else pd.Series("all", index=shm.index)
+        lines = [f"# Simplified hand models (fit `{fit}`)", "",
+                 "RMS joint error over all joints (deg) and fingertip error (mm), cross-validated.", "",
+                 "| model | k | selection | scope | joint err (deg) | fingertip err (mm) |", "|---|---|---|---|---|---|"]
+        for (sel, scope), t in shm.assign(_sel=sel_col).groupby(["_sel", "scope"], sort=True):
+            t = t.sort_values("k")
+            ci = sorted(set(shm["scope"])).index(scope)
+            ep = f"{base}/shm/{sel}/{scope}"
+            rec.log(ep, rr.BarChart(_deg(t["rms_joint_error"].to_numpy(dtype=float)),
+                                    abscissa=t["k"].to_numpy(dtype=float), color=_color(ci)), static=True)
+            res.entities.append(ep)
+        for _, r in shm.sort_values(["k"]).iterrows():
+            tip = r.get("rms_fingertip_error")
+            lines.append(f"| {r.get('model', '')} | {int(r['k'])} | {r.get('selection', '')} | {r['scope']} | "
+                         f"{np.degrees(r['rms_joint_error']):.2f} | {'' if pd.isna(tip) else f'{tip * 1000:.1f}'} |")
+        rec.log(f"{base}/shm_table", rr.TextDocument("\n".join(lines[:400]), media_type=rr.MediaType.MARKDOWN), static=True)
+        res.entities.append(f"{base}/shm_table")
     w = tabs.get("synergy_weights")
     if w is not None and len(w):
         acols = sorted((c for c in w.columns if c.startswith("alpha_")), key=lambda c: int(c.split("_")[1]) if c.split("_")[1].isdigit() else 0)
@@ -477,8 +499,11 @@ def default_views(res: LogResult) -> dict[str, list]:
             if e.startswith(f"{b}/ranking/") and not e.endswith("/table"):
                 right.append(rrb.BarChartView(origin=e, contents=["$origin"], name=f"{fit}: importance by rank ({e.rsplit('/', 1)[-1]})"))
                 left.append(rrb.TextDocumentView(origin=f"{e}/table", name=f"{fit}: ranking {e.rsplit('/', 1)[-1]}"))
-        if has(f"{b}/shm"):
-            right.append(rrb.BarChartView(origin=f"{b}/shm", name=f"{fit}: SHM error (deg) vs DoF, per grasp family"))
+        sels = sorted({e.split("/")[3] for e in ents if e.startswith(f"{b}/shm/")})
+        for sel in sels:
+            right.append(rrb.BarChartView(origin=f"{b}/shm/{sel}", name=f"{fit}: SHM ({sel}) RMS joint error (deg) vs DoF, per grasp family"))
+        if f"{b}/shm_table" in ents:
+            left.append(rrb.TextDocumentView(origin=f"{b}/shm_table", name=f"{fit}: simplified hand models"))
         views = [v for v in (rrb.Vertical(*left) if left else None, rrb.Vertical(*right) if right else None) if v is not None]
         if views:
             tabs[f"synergies {fit}"] = views

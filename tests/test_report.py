@@ -69,13 +69,48 @@ def synergy_tables(glove: pd.DataFrame, k: int = 3) -> dict[str, pd.DataFrame]:
         "cumulative_explained_variance_ratio": np.repeat(np.cumsum(evr), J), "eigenvalue": np.repeat(w, J),
         "kept": np.repeat(np.arange(1, J + 1) <= k, J), "mean": np.tile(mu, J), "scale": 1.0,
     })
+    nan = np.full(k, np.nan)
     ranges = pd.DataFrame({"component": np.arange(1, k + 1), "alpha_min_limits": -0.5 * np.arange(1, k + 1),
-                           "alpha_max_limits": 0.5 * np.arange(1, k + 1)})
+                           "alpha_max_limits": 0.5 * np.arange(1, k + 1), "alpha_min_polytope": nan,
+                           "alpha_max_polytope": nan, "limiting_joint_min": [None] * k, "limiting_joint_max": [None] * k,
+                           "alpha_min_data": nan, "alpha_max_data": nan})
     imp = np.abs(V[:, :5]) @ (w[:5] / w[:5].sum())
     rank = np.empty(J, dtype=np.int64)
     rank[np.argsort(-imp, kind="stable")] = np.arange(1, J + 1)
     rk = pd.DataFrame({"joint": HUMAN24_JOINTS, "importance": imp, "rank": rank, "method": "loading", "n_components": 5})
-    return {"synergies": syn, "synergy_ranges": ranges, "joint_ranking": rk}
+    alpha = (X - mu) @ V[:, :k]
+    wts = glove[["subject", "session", "trial", "frame", "t", "grasp", "object", "phase"]].copy()
+    wts.insert(0, "row", np.arange(len(glove)))
+    wts["group"] = None
+    wts["n_frames"] = 1
+    wts["n_subjects"] = 1
+    err = X - (mu + alpha @ V[:, :k].T)
+    wts["reconstruction_rms"] = np.sqrt((err ** 2).mean(1))
+    wts["reconstruction_max"] = np.abs(err).max(1)
+    for i in range(k):
+        wts[f"alpha_{i + 1}"] = alpha[:, i]
+    return {"synergies": syn, "synergy_ranges": ranges, "joint_ranking": rk, "synergy_weights": wts, "shm": shm_df()}
+
+
+def shm_df() -> pd.DataFrame:
+    """Errors falling with k, per grasp family, plus Cobos Table III models."""
+    rows = []
+    for scope in ("all", "circular_power", "prismatic_precision"):
+        for k in range(1, 25):
+            e = 0.2 * (1 - k / 24) + (0.01 if scope != "all" else 0)
+            rows.append(dict(model=f"k{k}", k=k, selection="ranking", independent="a", dependent="b", intended_for="",
+                             scope=scope, n_frames=100, rms_joint_error=e, rms_dependent_error=e, max_joint_error=2 * e,
+                             rms_fingertip_error=e / 10, max_fingertip_error=e / 5, n_fingertip_frames=20, cv="5-fold"))
+    for k in range(9, 15):
+        rows.append(dict(model=f"SHM{k}", k=k, selection="cobos_table_iii", independent="a", dependent="b",
+                         intended_for="all", scope="all", n_frames=100, rms_joint_error=0.1, rms_dependent_error=0.1,
+                         max_joint_error=0.2, rms_fingertip_error=None, max_fingertip_error=None, n_fingertip_frames=0, cv="5-fold"))
+    return pd.DataFrame(rows)
+
+
+def write_fit(root: Path, fit: str, tabs: dict[str, pd.DataFrame]) -> None:
+    for name, df in tabs.items():
+        io.write_table(root / "synergies" / fit / f"{name}.parquet", df, name)
 
 
 def write_glove_dataset(root: Path, glove: pd.DataFrame) -> Path:
@@ -277,3 +312,28 @@ def test_html_report_renders_in_headless_chromium(tmp_path):
     # rendered, not blank: many distinct colours (text, figures), mostly white page
     assert img.shape[0] >= 1000 and img.shape[1] >= 1000
     assert len(np.unique((img[..., :3] * 255).astype(np.uint8).reshape(-1, 3), axis=0)) > 50
+
+
+def test_cli_report_with_a_synergy_fit(tmp_path):
+    g = glove_df()
+    ds = write_glove_dataset(tmp_path / "ds", g)
+    write_fit(ds, "glove", synergy_tables(g))
+    (ds / "synergies" / "comparisons").mkdir()  # not a fit
+    code, out, err = run_cli("report", "--in", str(ds))
+    assert code == 0, err
+    ch = read_rrd(ds / "report" / "handpipe.rrd")
+    assert not any(e.startswith("/synergies/comparisons") for e in ch)
+    # synergy weights over the trials: one row per glove frame, on both timelines
+    assert len(frames_of(ch["/plots/synergies/glove/weights"])) == len(g)
+    assert len(frames_of(ch["/plots/synergies/glove/weights"], "time")) == len(g)
+    # SHM error vs DoF per grasp family, for each selection
+    for scope in ("all", "circular_power", "prismatic_precision"):
+        rb = ch[f"/synergies/glove/shm/ranking/{scope}"][0][1]
+        vals = rb.column("BarChart:values")[0].as_py()[0]
+        assert vals["shape"] == [24]
+        expected = np.degrees(shm_df().query("scope == @scope and selection == 'ranking'").sort_values("k")["rms_joint_error"])
+        assert np.allclose(vals["buffer"], expected), "SHM errors are logged in degrees, in k order"
+    assert "/synergies/glove/shm/cobos_table_iii/all" in ch
+    html = (ds / "report" / "html" / "index.html").read_text()
+    for f in ("scree_glove", "loadings_glove", "ranking_glove_loading", "shm_glove"):
+        assert f'figures/{f}.png' in html and (ds / "report" / "html" / "figures" / f"{f}.png").is_file()
