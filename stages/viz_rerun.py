@@ -65,6 +65,14 @@ def _color(i: int) -> tuple[int, int, int]:
 
 
 # --- the shared frame/time index -----------------------------------------------------------------
+def trial_keys(df: pd.DataFrame) -> np.ndarray:
+    """One string per row naming its trial (vectorised string concatenation, not a per-row join)."""
+    k = df[KEYS[0]].astype(str)
+    for c in KEYS[1:]:
+        k = k + "\x1f" + df[c].astype(str)
+    return k.to_numpy(dtype=object)
+
+
 @dataclass
 class TrialIndex:
     """Maps (subject, session, trial, frame) of every per-frame table onto the ``frame``/``time`` timelines."""
@@ -84,7 +92,7 @@ class TrialIndex:
         ok = np.zeros(n, dtype=bool)
         if n == 0 or not all(k in df.columns for k in (*KEYS, "frame")):
             return gframe, None, ok
-        key = df[list(KEYS)].astype(str).agg("\x1f".join, axis=1).to_numpy()
+        key = trial_keys(df)
         fr = df["frame"].to_numpy(dtype=np.int64)
         for _, row in self.trials.iterrows():
             m = key == row["_key"]
@@ -127,7 +135,7 @@ def build_trial_index(tables: dict[str, pd.DataFrame]) -> TrialIndex:
         allk[k] = allk[k].astype(str)
     g = allk.groupby(list(KEYS), sort=True)["frame"].agg(["max"]).reset_index()
     g["n_frames"] = g["max"].astype(np.int64) + 1
-    g["_key"] = g[list(KEYS)].agg("\x1f".join, axis=1)
+    g["_key"] = trial_keys(g)
     g["frame_offset"] = np.concatenate([[0], np.cumsum(g["n_frames"].to_numpy())[:-1]]).astype(np.int64)
     # per-trial clock: the first table that has timestamps (glove, then frames)
     frame_time: dict[str, tuple[np.ndarray, np.ndarray]] = {}
@@ -138,7 +146,7 @@ def build_trial_index(tables: dict[str, pd.DataFrame]) -> TrialIndex:
         q = p.copy()
         for k in KEYS:
             q[k] = q[k].astype(str)
-        q["_key"] = q[list(KEYS)].agg("\x1f".join, axis=1)
+        q["_key"] = trial_keys(q)
         for key, sub in q.groupby("_key", sort=False):
             if key in frame_time:
                 continue
@@ -215,7 +223,7 @@ def log_glove(rec: rr.RecordingStream, glove: pd.DataFrame, index: TrialIndex, r
         change = np.ones(len(ph), dtype=bool)
         change[1:] = ph[1:] != ph[:-1]
         # a new trial always restarts the phase track
-        key = g[list(KEYS)].astype(str).agg("\x1f".join, axis=1).to_numpy()
+        key = trial_keys(g)
         change[1:] |= key[1:] != key[:-1]
         sel = np.flatnonzero(change)
         gf, gt, _ = index.locate(g)
