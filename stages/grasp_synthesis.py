@@ -1,0 +1,740 @@
+"""Grasp synthesis after Peña-Pitarch, Yang & Abdel-Malek (SPEC §11), on the 24-DoF human model.
+
+Pipeline for one (object, task) pair, each step a plain function:
+
+1. ``attributes(obj, task, part)`` -> the six ternary attributes (SPEC order)
+   ``task, weight, surface, temperature, stability, fragility`` in {-1, 0, 1}.
+2. ``choose_site(obj, task)`` -> which part of the object to grasp (mug: handle
+   or side; joystick: side or top) by the paper's perceptron.
+3. ``decide_grasp_type(p)`` -> power / precision / pinch / pull / push by a small
+   perceptron network with symmetric saturating linear activation (satlins).
+4. ``hands_needed`` (D > 0.8·hand length -> two hands) and ``precision_fingers``
+   (how many fingers join the thumb in precision handling, by object radius).
+5. Joint angles: power grasp by wrapping each finger's phalanges round the
+   cross-section (chords of a circle); precision grasp of a sphere by fingertips
+   on the equator and Newton–Raphson IK with DIP = 2/3·PIP (hyperextended
+   solutions rejected); prismatic precision and pinch by the same IK; pull (hook)
+   and push (press) as positioning postures.
+6. ``cobos_family`` -> one of the five Cobos families (SPEC §2), or None for the
+   non-prehensile pull/push.
+7. ``reach_to_grasp`` -> rest -> open -> close -> hold -> release trajectory
+   (≈3 s opening, ≈3 s closing as in the DEXMART paper).
+
+The perceptron weights (documented so results can be reproduced)
+-----------------------------------------------------------------
+Attribute coding (each in {-1, 0, 1}; computed by ``attributes``):
+
+=========== ===================================== =========== =====================
+attribute   +1                                    0           -1
+=========== ===================================== =========== =====================
+task        force task (hold, lift, move)          dexterous   non-prehensile
+                                                   use          (push / pull)
+weight      heavy (> 1 kg)                         0.25–1 kg   light (< 0.25 kg)
+surface     large: grasped dimension ≥ 60 mm       30–60 mm    small: < 30 mm
+temperature hot                                    ambient     cold
+stability   anchored (drawer, joystick base)       stands      rolls / tips over
+fragility   fragile                                normal      robust
+=========== ===================================== =========== =====================
+
+*Grasp site* (the paper's two examples).  The paper's perceptron has the weight
+vector w = (1, 0, 0, 0, 0, 0) and bias 0 on an input whose task slot is the
+task's binary site code (mug: drink = +1, move = -1; joystick: push the rear
+button = +1, move it up/down by the top = -1):  a_task = satlins(w·p).  The
+paper notes that a single perceptron would let the VH grasp a *hot* mug by its
+side when the task is "move", and adds perceptrons; we add one:
+a_hot = satlins(2·temperature - 1) (+1 only when hot), and the output neuron
+site = satlins(a_task + a_hot + 1).  So: drink + hot + light -> n = 1 -> +1 ->
+handle (the paper's result); move + hot -> handle; move + ambient -> side;
+joystick: push button -> +1 -> side, move by the top -> -1 -> top.
+
+*Grasp type*.  Layer 1: prehensile h = satlins(3·task + 1) (+1 unless the task
+is non-prehensile).  Layer 2 on x = (task, weight, surface, temperature,
+stability, fragility, h), one satlins neuron per grasp type; the decision is
+the neuron with the largest output, ties (saturation) broken by the larger net
+input:
+
+=========== ==== ====== ======= ==== ===== ===== === ====
+neuron      task weight surface temp stab. frag. h   bias
+=========== ==== ====== ======= ==== ===== ===== === ====
+power        2    1      1      -1    0    -1    2   -2
+precision   -2   -1      0       0    0     1    2   -1
+pinch       -2   -1     -3       0    0     1    2   -3
+pull         0    0      0       0    2     0   -2   -1
+push         0    0      0       0   -2     0   -2    0
+=========== ==== ====== ======= ==== ===== ===== === ====
+
+e.g. a 70 mm bottle to move (1, 0, 1, 0, 0, 0) -> power; a 55 mm light ball
+to handle (0, -1, 0, 0, 0, 0) -> precision; a pen (0, -1, -1, ...) -> pinch; a
+drawer handle to pull (-1, ., ., ., 1, .) -> pull; a box to push (stability 0)
+-> push.  ``tests/test_grasp_synthesis.py`` checks these and the paper's two
+examples.
+
+Number of fingers for precision handling (the paper's formula is lost in the
+available text; we use thresholds on the sphere radius ρ scaled by hand length
+HL/200 mm, chosen so that the paper's ρ = 27.5 mm ball uses thumb + index,
+middle, ring as in its Fig. 4–5): ρ < 15 mm -> PH1 (thumb + index); < 25 mm ->
+PH2; < 40 mm -> PH3; otherwise PH4.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Iterable
+
+import numpy as np
+
+from handpipe.schemas import FINGERS, GRASP_FAMILIES, HUMAN24_JOINTS
+
+ATTRIBUTES = ("task", "weight", "surface", "temperature", "stability", "fragility")
+GRASP_TYPES = ("power", "precision", "pinch", "pull", "push")
+TASK_KINDS = {"force": 1, "dexterous": 0, "push": -1, "pull": -1}
+PHASES = ("rest", "open", "close", "hold", "release")
+# DEXMART (Ficuciello et al.): 3 s opening, 3 s closing; rest/hold/release are ours.
+DEFAULT_DURATIONS = {"rest": 1.0, "open": 3.0, "close": 3.0, "hold": 1.5, "release": 1.5}
+FINGER_HALF_THICKNESS = 0.009  # m: bone axis to skin on the palmar side (adult, ~18 mm thick finger)
+PAD = 0.008  # m: bone axis to fingertip pad contact
+REFERENCE_HAND_LENGTH = 0.200  # m: Peña-Pitarch's hand length
+J = {n: i for i, n in enumerate(HUMAN24_JOINTS)}
+
+
+def satlins(n):
+    """Symmetric saturating linear activation: clip to [-1, 1]."""
+    return np.clip(n, -1.0, 1.0)
+
+
+# --------------------------------------------------------------------------- objects
+@dataclass(frozen=True)
+class Primitive:
+    """A geometric part, in the object frame (metres).  ``axis`` is the cylinder/box long axis."""
+
+    shape: str  # "cylinder" | "sphere" | "box"
+    radius: float = 0.0  # cylinder/sphere
+    length: float = 0.0  # cylinder height
+    size: tuple[float, float, float] = (0.0, 0.0, 0.0)  # box edges (x, y, z); z is the long axis
+    center: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    def __post_init__(self) -> None:
+        if self.shape not in ("cylinder", "sphere", "box"):
+            raise ValueError(f"primitive shape: expected cylinder, sphere or box, found {self.shape!r}")
+
+    @property
+    def grasp_dimension(self) -> float:
+        """The side D the hand spans (m): diameter, or the smaller box edge across the grasp."""
+        if self.shape == "box":
+            return float(min(self.size[0], self.size[1]))
+        return 2.0 * self.radius
+
+    @property
+    def grasp_radius(self) -> float:
+        """Radius of the cross-section the fingers wrap (box: half the grasped side)."""
+        return 0.5 * self.grasp_dimension
+
+
+@dataclass(frozen=True)
+class Task:
+    name: str
+    kind: str  # "force" | "dexterous" | "push" | "pull"
+    site_code: int = 0  # the paper's task input for the grasp-site perceptron (+1 / -1)
+
+    def __post_init__(self) -> None:
+        if self.kind not in TASK_KINDS:
+            raise ValueError(f"task {self.name!r}: kind expected one of {sorted(TASK_KINDS)}, found {self.kind!r}")
+
+
+@dataclass(frozen=True)
+class GraspObject:
+    """An object with attributes (SPEC §11) and geometry (parts in the object frame)."""
+
+    name: str
+    mass: float  # kg
+    parts: dict[str, Primitive]
+    tasks: tuple[Task, ...]
+    temperature: int = 0
+    stability: int = 0
+    fragility: int = 0
+    sites: dict[int, str] = field(default_factory=dict)  # site perceptron output -> part (multi-site objects)
+    colour: tuple[int, int, int] = (150, 150, 160)
+
+    def task(self, name: str | None) -> Task:
+        if name is None:
+            return self.tasks[0]
+        for t in self.tasks:
+            if t.name == name:
+                return t
+        raise KeyError(f"object {self.name!r} has no task {name!r}; tasks: {[t.name for t in self.tasks]}")
+
+    @property
+    def main_part(self) -> str:
+        return next(iter(self.parts))
+
+
+def _cyl(r, h, **kw):
+    return Primitive("cylinder", radius=r, length=h, **kw)
+
+
+HOLD = Task("hold", "force")
+USE = Task("handle", "dexterous")
+
+# The object library: cylinders and boxes of several sizes, spheres, a mug with a handle, a joystick.
+OBJECTS: dict[str, GraspObject] = {o.name: o for o in (
+    GraspObject("cylinder_d20", 0.05, {"body": _cyl(0.010, 0.15)}, (USE, HOLD), colour=(200, 160, 60)),
+    GraspObject("cylinder_d40", 0.20, {"body": _cyl(0.020, 0.18)}, (HOLD, USE), colour=(60, 160, 200)),
+    GraspObject("cylinder_d60", 0.45, {"body": _cyl(0.030, 0.20)}, (HOLD,), colour=(70, 190, 90)),
+    GraspObject("cylinder_d80", 1.20, {"body": _cyl(0.040, 0.22)}, (HOLD,), colour=(190, 80, 80)),
+    GraspObject("pen", 0.015, {"body": _cyl(0.0045, 0.14)}, (Task("write", "dexterous"),), colour=(30, 30, 140)),
+    GraspObject("box_small", 0.10, {"body": Primitive("box", size=(0.025, 0.040, 0.060))}, (USE, HOLD), colour=(210, 190, 60)),
+    GraspObject("box_medium", 0.50, {"body": Primitive("box", size=(0.055, 0.080, 0.150))}, (HOLD,), colour=(120, 90, 200)),
+    GraspObject("box_large", 3.0, {"body": Primitive("box", size=(0.300, 0.200, 0.200))}, (HOLD, Task("push", "push")), colour=(160, 110, 70)),
+    GraspObject("sphere_d30", 0.03, {"body": Primitive("sphere", radius=0.015)}, (USE,), stability=-1, colour=(220, 220, 60)),
+    GraspObject("sphere_d55", 0.10, {"body": Primitive("sphere", radius=0.0275)}, (USE, HOLD), stability=-1, colour=(240, 120, 40)),
+    GraspObject("sphere_d70", 0.20, {"body": Primitive("sphere", radius=0.035)}, (USE, HOLD), stability=-1, colour=(40, 200, 200)),
+    GraspObject("sphere_d90", 0.60, {"body": Primitive("sphere", radius=0.045)}, (HOLD, USE), stability=-1, colour=(200, 60, 160)),
+    GraspObject(
+        "hot_mug", 0.35,
+        {"body": _cyl(0.040, 0.095), "handle": _cyl(0.006, 0.055, center=(0.052, 0.0, 0.0))},
+        (Task("drink", "dexterous", +1), Task("move", "force", -1)),
+        temperature=1, fragility=1, sites={+1: "handle", -1: "body"}, colour=(235, 235, 225),
+    ),
+    GraspObject(
+        "mug", 0.35,
+        {"body": _cyl(0.040, 0.095), "handle": _cyl(0.006, 0.055, center=(0.052, 0.0, 0.0))},
+        (Task("drink", "dexterous", +1), Task("move", "force", -1)),
+        fragility=1, sites={+1: "handle", -1: "body"}, colour=(200, 60, 50),
+    ),
+    GraspObject(
+        "joystick", 0.25,
+        {"stick": _cyl(0.014, 0.12), "knob": Primitive("sphere", radius=0.020, center=(0.0, 0.0, 0.07))},
+        (Task("push_rear_button", "force", +1), Task("move_top", "force", -1)),
+        stability=1, fragility=-1, sites={+1: "stick", -1: "knob"}, colour=(40, 40, 40),
+    ),
+    GraspObject("drawer_handle", 2.0, {"bar": _cyl(0.006, 0.12)}, (Task("open", "pull"),), stability=1, fragility=-1, colour=(170, 170, 170)),
+)}
+
+
+# --------------------------------------------------------------------------- decisions
+def attributes(obj: GraspObject, task: Task, part: str | None = None) -> np.ndarray:
+    """The six ternary attributes in SPEC order for grasping ``part`` of ``obj`` for ``task``."""
+    prim = obj.parts[part or obj.main_part]
+    w = 1 if obj.mass > 1.0 else (-1 if obj.mass < 0.25 else 0)
+    d = prim.grasp_dimension
+    s = 1 if d >= 0.060 else (-1 if d < 0.030 else 0)
+    return np.array([TASK_KINDS[task.kind], w, s, obj.temperature, obj.stability, obj.fragility], dtype=float)
+
+
+SITE_TASK_WEIGHTS = np.array([1.0, 0, 0, 0, 0, 0])  # the paper's weight vector (Peña-Pitarch §3.1)
+SITE_TASK_BIAS = 0.0
+
+
+def site_perceptron(site_code: int, temperature: int) -> int:
+    """Grasp-site network: +1 / -1 (mug: handle / side; joystick: side / top)."""
+    p = np.array([site_code, 0, 0, temperature, 0, 0], dtype=float)
+    a_task = satlins(SITE_TASK_WEIGHTS @ p + SITE_TASK_BIAS)
+    a_hot = satlins(2.0 * temperature - 1.0)
+    return int(satlins(a_task + a_hot + 1.0)) or 1
+
+
+def choose_site(obj: GraspObject, task: Task) -> str:
+    """Which part to grasp: the site perceptron for multi-site objects, else the main part."""
+    if not obj.sites:
+        return obj.main_part
+    return obj.sites[site_perceptron(task.site_code, obj.temperature)]
+
+
+PREHENSILE_W, PREHENSILE_B = 3.0, 1.0
+TYPE_WEIGHTS = np.array([
+    # task weight surface temp stab frag  h
+    [2, 1, 1, -1, 0, -1, 2],     # power
+    [-2, -1, 0, 0, 0, 1, 2],     # precision
+    [-2, -1, -3, 0, 0, 1, 2],    # pinch
+    [0, 0, 0, 0, 2, 0, -2],      # pull
+    [0, 0, 0, 0, -2, 0, -2],     # push
+], dtype=float)
+TYPE_BIAS = np.array([-2, -1, -3, -1, 0], dtype=float)
+
+
+def type_network(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Net inputs and satlins outputs of the five grasp-type neurons for attributes ``p`` (6,) or (n, 6)."""
+    p = np.atleast_2d(np.asarray(p, dtype=float))
+    h = satlins(PREHENSILE_W * p[:, :1] + PREHENSILE_B)
+    x = np.hstack([p, h])
+    n = x @ TYPE_WEIGHTS.T + TYPE_BIAS
+    return n, satlins(n)
+
+
+def decide_grasp_type(p: np.ndarray) -> str:
+    """Grasp type for one attribute vector: largest neuron output, ties broken by net input."""
+    n, a = type_network(p)
+    order = np.lexsort((-np.arange(5), n[0], a[0]))  # last key primary: output, then net input, then list order
+    return GRASP_TYPES[int(order[-1])]
+
+
+def hand_length(model) -> float:
+    """Wrist to middle fingertip, open hand (m): the HL of Peña-Pitarch's two-hand rule."""
+    tips = model.fingertips(np.zeros((1, len(model.joint_names))))[0]
+    return float(np.linalg.norm(tips[list(model.fingers).index("middle")]))
+
+
+def hands_needed(grasp_dimension: float, hand_len: float) -> int:
+    """Peña-Pitarch §2.2: two hands when the side to grasp D > 0.8 · hand length."""
+    return 2 if grasp_dimension > 0.8 * hand_len else 1
+
+
+def precision_fingers(radius: float, hand_len: float = REFERENCE_HAND_LENGTH) -> tuple[str, ...]:
+    """Fingers joining the thumb in precision handling of a sphere of radius ``radius`` (m)."""
+    r = radius * REFERENCE_HAND_LENGTH / hand_len  # thresholds are for a 200 mm hand
+    k = 1 if r < 0.015 else 2 if r < 0.025 else 3 if r < 0.040 else 4
+    return ("index", "middle", "ring", "little")[:k]
+
+
+def cobos_family(grasp_type: str, shape: str, weight: int, hands: int = 1) -> str | None:
+    """The Cobos family (SPEC §2) of a synthesised grasp; None for non-prehensile pull/push."""
+    if grasp_type in ("pull", "push"):
+        return None
+    if grasp_type == "power":
+        if shape == "sphere":
+            return "circular_power"
+        return "heavy_power" if (weight > 0 or hands > 1) else "prismatic_power"
+    if grasp_type == "pinch":
+        return "prismatic_precision"
+    return "circular_precision" if shape == "sphere" else "prismatic_precision"
+
+
+# --------------------------------------------------------------------------- postures
+def _deg(*a):
+    return np.deg2rad(np.array(a, dtype=float))
+
+
+def _posture(thumb, fingers: dict[str, Iterable[float]], default=(0, 0, 0, 0, 0)) -> np.ndarray:
+    """Build a (24,) posture from degrees: thumb (aa, tmc_fe, mcp, ip); fingers (cmc, aa, mcp, pip, dip)."""
+    q = np.zeros(len(HUMAN24_JOINTS))
+    q[0:4] = _deg(*thumb)
+    for k, f in enumerate(FINGERS[1:]):
+        q[4 + 5 * k: 9 + 5 * k] = _deg(*fingers.get(f, default))
+    return q
+
+
+def rest_posture() -> np.ndarray:
+    """Relaxed hand (flexion cascades towards the little finger)."""
+    return _posture((15, 10, 15, 10), {"index": (0, 0, 20, 25, 15), "middle": (0, 0, 25, 30, 20),
+                                       "ring": (2, 0, 30, 35, 22), "little": (4, 0, 35, 40, 25)})
+
+
+def open_posture() -> np.ndarray:
+    """Open hand before closing: fingers extended and spread (signs of spread taken from the limits later)."""
+    return _posture((10, 0, 0, 0), {"index": (0, 0, 0, 5, 3), "middle": (0, 0, 0, 5, 3),
+                                    "ring": (0, 0, 0, 5, 3), "little": (0, 0, 0, 5, 3)})
+
+
+def _finger_slices(model) -> dict[str, np.ndarray]:
+    names = list(model.joint_names)
+    return {f: np.array([i for i, n in enumerate(names) if n.startswith(f + "_")]) for f in model.fingers}
+
+
+def phalanx_lengths(model) -> dict[str, np.ndarray]:
+    """The three distal segment lengths per finger (m) from the model at zero (thumb: metacarpal, proximal, distal)."""
+    frames = model.link_frames(np.zeros((1, len(model.joint_names))))
+    out = {}
+    for f, T in frames.items():
+        p = T[0, :, :3, 3]
+        seg = np.linalg.norm(np.diff(p, axis=0), axis=1)
+        seg = seg[seg > 1e-6]
+        out[f] = seg[-3:]
+    return out
+
+
+def _spread_sign(model, joint: str) -> float:
+    """Direction of abduction away from the middle finger for a finger's aa joint (from its limits)."""
+    i = list(model.joint_names).index(joint)
+    lo, hi = float(model.lower[i]), float(model.upper[i])
+    if max(abs(lo), abs(hi)) < 1e-9:
+        return 0.0
+    return 1.0 if abs(hi) >= abs(lo) else -1.0
+
+
+def wrap_angles(lengths: np.ndarray, R: float) -> np.ndarray:
+    """Flexion angles (rad) of three phalanges laid as chords on a circle of radius R.
+
+    The proximal joint sits on the circle where the palm is tangent to it, so each
+    segment of length L turns by asin(L / 2R) at both of its ends:
+    θ1 = γ1, θ2 = γ1 + γ2, θ3 = γ2 + γ3 with γi = asin(min(1, Li / 2R)).
+    """
+    g = np.arcsin(np.clip(np.asarray(lengths) / (2.0 * R), 0.0, 1.0))
+    return np.array([g[0], g[0] + g[1], g[1] + g[2]])
+
+
+def power_cylinder(model, radius: float, circular: bool = False) -> np.ndarray:
+    """Power grasp of a cylinder (or, ``circular``, a sphere) of ``radius`` by per-finger wrapping geometry."""
+    R = radius + FINGER_HALF_THICKNESS
+    lengths = phalanx_lengths(model)
+    q = np.zeros(len(model.joint_names))
+    names = list(model.joint_names)
+    lo, hi = np.asarray(model.lower, float), np.asarray(model.upper, float)
+    for k, f in enumerate(("index", "middle", "ring", "little")):
+        th = wrap_angles(lengths[f], R)
+        q[names.index(f"{f}_mcp_fe")], q[names.index(f"{f}_pip")], q[names.index(f"{f}_dip")] = th
+        # palm arch: ring and little metacarpals cup more the tighter the wrap (index/middle CMC are rigid)
+        if f in ("ring", "little"):
+            q[names.index(f"{f}_cmc")] = hi[names.index(f"{f}_cmc")] * min(1.0, th[1] / np.pi * 1.5)
+        if circular:  # fingers spread round a sphere, more for bigger spheres
+            aa = names.index(f"{f}_mcp_aa")
+            q[aa] = _spread_sign(model, f"{f}_mcp_aa") * min(np.deg2rad(5 + 4 * k), radius * 0.5 * k / 0.02 * np.deg2rad(3))
+    th = wrap_angles(lengths["thumb"], R)
+    q[names.index("thumb_tmc_aa")] = hi[names.index("thumb_tmc_aa")] * (0.8 if circular else 0.55)
+    q[names.index("thumb_tmc_fe")] = 0.6 * th[0]
+    q[names.index("thumb_mcp_fe")] = th[1]
+    q[names.index("thumb_ip")] = th[2]
+    return np.clip(q, lo, hi)
+
+
+def hook_posture(model) -> np.ndarray:
+    """Pull (hook grasp): MCP nearly straight, PIP flexed, DIP = 2/3 PIP; thumb relaxed alongside."""
+    q = _posture((10, 5, 10, 10), {f: (0, 0, 10, 85, 85 * 2 / 3) for f in FINGERS[1:]})
+    return np.clip(q, model.lower, model.upper)
+
+
+def press_posture(model) -> np.ndarray:
+    """Push (press with the index): index almost straight, other fingers curled, thumb over the middle."""
+    q = _posture((20, 25, 35, 30), {"index": (0, 0, 10, 10, 10 * 2 / 3), "middle": (0, 0, 75, 95, 60),
+                                     "ring": (3, 0, 80, 95, 60), "little": (6, 0, 80, 95, 60)})
+    return np.clip(q, model.lower, model.upper)
+
+
+def flat_press_posture(model) -> np.ndarray:
+    """One hand of a two-handed grasp of a large object: palm pressed on a side, fingers nearly straight."""
+    q = _posture((25, 5, 5, 5), {f: (0, 0, 10, 10, 5) for f in FINGERS[1:]})
+    return np.clip(q, model.lower, model.upper)
+
+
+# --------------------------------------------------------------------------- Newton–Raphson IK
+@dataclass
+class IKResult:
+    q: np.ndarray  # (n, 24) rad
+    residual: np.ndarray  # (n, n_fingers) m, fingertip error of the active fingers (0 for passive)
+    converged: np.ndarray  # (n,) bool
+    iterations: int
+    shift: np.ndarray | None = None  # (n, 3) m: how far a floating object moved
+
+
+def _reduced_map(model, finger: str, couple_dip: bool, fixed: Iterable[str]) -> tuple[np.ndarray, np.ndarray]:
+    """Joint indices of ``finger`` and the matrix M (n_joints_f, k) from reduced variables to its joints.
+
+    Coupling DIP = 2/3·PIP puts the DIP column into the PIP variable (chain rule)."""
+    names = list(model.joint_names)
+    idx = np.array([i for i, n in enumerate(names) if n.startswith(finger + "_")])
+    local = [names[i] for i in idx]
+    fixed = set(fixed)
+    cols = []
+    for j, n in enumerate(local):
+        if n in fixed or (couple_dip and n.endswith("_dip")):
+            continue
+        c = np.zeros(len(local))
+        c[j] = 1.0
+        if couple_dip and n.endswith("_pip"):
+            c[local.index(n[:-3] + "dip")] = 2.0 / 3.0
+        cols.append(c)
+    return idx, np.stack(cols, axis=1)
+
+
+def newton_raphson_ik(model, targets: np.ndarray, q0: np.ndarray, active: Iterable[str],
+                      fixed: Iterable[str] = (), couple_dip: bool = True, tol: float = 1e-5,
+                      max_iter: int = 60, float_object: bool = False) -> IKResult:
+    """Fingertips of the ``active`` fingers to ``targets`` (n, n_fingers, 3) m, from ``q0`` (n, 24).
+
+    Newton–Raphson on each finger's reduced variables (square systems are
+    solved exactly, others by the minimum-norm / least-squares Newton step),
+    step limited to 0.3 rad, clamped to the joint limits, batched over grasps.
+    ``float_object``: the targets are contacts on a free object, which is moved
+    each iteration by the mean fingertip error (so the object settles where the
+    hand can hold it); the shift is returned in ``IKResult.shift``.
+    """
+    q = np.array(q0, dtype=float, copy=True)
+    targets = np.array(targets, dtype=float, copy=True)
+    lo, hi = np.asarray(model.lower, float), np.asarray(model.upper, float)
+    fingers = list(model.fingers)
+    act = [fingers.index(f) for f in active]
+    maps = {f: _reduced_map(model, f, couple_dip and f != "thumb", fixed) for f in active}
+    names = list(model.joint_names)
+    if couple_dip:  # start on the coupling; the Newton steps keep it (DIP moves with PIP through M)
+        for f in active:
+            if f != "thumb" and f"{f}_dip" in names:
+                q[:, names.index(f"{f}_dip")] = 2.0 / 3.0 * q[:, names.index(f"{f}_pip")]
+    shift = np.zeros((len(q), 3))
+    it = 0
+    for it in range(1, max_iter + 1):
+        err = targets - model.fingertips(q)  # (n, F, 3)
+        if float_object:
+            d = err[:, act].mean(axis=1)
+            targets -= 0.5 * d[:, None, :]
+            shift -= 0.5 * d
+            err = targets - model.fingertips(q)
+        res = np.linalg.norm(err[:, act], axis=2)
+        if np.all(res < tol):
+            break
+        Jall = model.jacobians(q)  # (n, F, 3, n_joints)
+        for f in active:
+            fi = fingers.index(f)
+            idx, M = maps[f]
+            Jr = Jall[:, fi][:, :, idx] @ M  # (n, 3, k)
+            dz = np.einsum("nkj,nj->nk", np.linalg.pinv(Jr, rcond=1e-6), err[:, fi])
+            dz = np.clip(dz, -0.3, 0.3)
+            q[:, idx] += dz @ M.T
+        q = np.clip(q, lo, hi)
+    err = np.linalg.norm(targets - model.fingertips(q), axis=2)
+    mask = np.zeros(len(fingers), bool)
+    mask[act] = True
+    err[:, ~mask] = 0.0
+    out = IKResult(q, err, np.all(err < max(tol, 1e-4), axis=1), it)
+    out.shift = shift
+    return out
+
+
+def _finger_joint(f: str, j: str) -> int:
+    return J[f"{f}_{j}"]
+
+
+def _hand_axes(model) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Unit vectors of the hand frame from the model: across (index -> little), along the fingers, palmar normal."""
+    z = np.zeros((1, len(model.joint_names)))
+    tips0 = model.fingertips(z)[0]
+    fi = list(model.fingers)
+    along = tips0[fi.index("middle")] / np.linalg.norm(tips0[fi.index("middle")])
+    across = tips0[fi.index("little")] - tips0[fi.index("index")]
+    across -= along * (across @ along)
+    across /= np.linalg.norm(across)
+    # palmar side: where the middle fingertip goes when the fingers flex
+    z2 = z.copy()
+    z2[0, list(model.joint_names).index("middle_mcp_fe")] = 0.3
+    d = model.fingertips(z2)[0, fi.index("middle")] - tips0[fi.index("middle")]
+    normal = d - along * (d @ along) - across * (d @ across)
+    return across, along, normal / np.linalg.norm(normal)
+
+
+def _scaled_ref(model, k: float) -> np.ndarray:
+    """Reference precision posture, k in [0, 1] from open to closed."""
+    q = _posture((25, 10 + 25 * k, 25 * k, 20 * k),
+                 {f: (0, 0, 10 + 40 * k, 5 + 50 * k, (5 + 50 * k) * 2 / 3) for f in FINGERS[1:]})
+    return np.clip(q, model.lower, model.upper)
+
+
+def _reference_for_span(model, span: float, finger: str) -> tuple[np.ndarray, np.ndarray]:
+    """The reference posture whose thumb–``finger`` tip distance is closest to ``span`` (m)."""
+    fi = list(model.fingers)
+    cands = np.stack([_scaled_ref(model, k) for k in np.linspace(0.0, 1.0, 41)])
+    tips = model.fingertips(cands)
+    d = np.linalg.norm(tips[:, fi.index("thumb")] - tips[:, fi.index(finger)], axis=1)
+    best = int(np.argmin(np.abs(d - span)))
+    return cands[best], tips[best]
+
+
+def _solve_with_restarts(model, targets: np.ndarray, q_ref: np.ndarray, active: tuple[str, ...],
+                         fixed: tuple[str, ...] = ()) -> tuple[np.ndarray, dict]:
+    """Newton–Raphson from several initial guesses (the reference, more extended, more flexed), as in
+    Peña-Pitarch's Table 1, with the object free to settle; solutions with DIP hyperextension
+    (DIP < 0) are rejected and, among the rest, the lowest residual (then nearest q_ref) is kept."""
+    lo, hi = np.asarray(model.lower, float), np.asarray(model.upper, float)
+    starts = np.stack([q_ref, np.clip(q_ref * 0.4, lo, hi), np.clip(q_ref * 1.5, lo, hi)])
+    n = len(starts)
+    res = newton_raphson_ik(model, np.repeat(targets[None], n, 0), starts, active, fixed=fixed, float_object=True)
+    names = list(model.joint_names)
+    fi = list(model.fingers)
+    act = [fi.index(f) for f in active]
+    dips = [names.index(f"{f}_dip") for f in active if f != "thumb"]
+    hyper = np.any(res.q[:, dips] < -1e-9, axis=1) if dips else np.zeros(n, bool)
+    worst = res.residual[:, act].max(axis=1)
+    score = np.where(hyper, np.inf, np.round(worst, 4) * 1e3 + np.linalg.norm(res.q - q_ref, axis=1) * 1e-3)
+    pick = int(np.argmin(score)) if np.isfinite(score).any() else int(np.argmin(worst))
+    info = {"residual": {f: float(res.residual[pick, fi.index(f)]) for f in active},
+            "rejected_hyperextension": int(hyper.sum()), "shift": res.shift[pick]}
+    return res.q[pick], info
+
+
+def _no_hyperextension(model) -> np.ndarray:
+    """Lower limits with DIP >= 0: humans do not grasp with a hyperextended DIP (Peña-Pitarch §2.3)."""
+    lo = np.asarray(model.lower, float).copy()
+    for i, n in enumerate(model.joint_names):
+        if n.endswith("_dip"):
+            lo[i] = max(lo[i], 0.0)
+    return lo
+
+
+def precision_sphere(model, radius: float, alpha: float = np.deg2rad(60.0), beta: float = 0.0,
+                     fingers: tuple[str, ...] | None = None) -> tuple[np.ndarray, dict]:
+    """Precision grasp of a sphere: fingertips on its equator, joint angles by Newton–Raphson IK.
+
+    The thumb opposes the middle finger (no middle abduction), the sphere centre
+    lies between their reference tips; index and ring sit on the equator at
+    ``alpha`` either side of the middle (little at 2·alpha when it joins), the
+    thumb opposite the middle rotated by ``beta`` (Peña-Pitarch Fig. 5:
+    ρ = 27.5 mm, α = 60°, β = 0).  Fingers not in contact keep the reference
+    posture.  Each finger is solved with DIP = 2/3·PIP.
+    Returns the posture and a dict with the sphere centre (hand frame, m), the IK
+    residual per finger and which fingers touch.
+    """
+    fingers = tuple(fingers or precision_fingers(radius, hand_length(model)))
+    across, _, _ = _hand_axes(model)
+    fi = list(model.fingers)
+    reach = radius + PAD
+    ref_f = "middle" if "middle" in fingers else fingers[0]
+    q_ref, t_ref = _reference_for_span(model, 2 * reach, ref_f)
+    u = t_ref[fi.index("thumb")] - t_ref[fi.index(ref_f)]
+    u /= np.linalg.norm(u)
+    centre = t_ref[fi.index(ref_f)] + reach * u
+    v = across - u * (across @ u)
+    v /= np.linalg.norm(v)
+    eq = lambda ang: -np.cos(ang) * u + np.sin(ang) * v  # noqa: E731  equator direction, angle from the middle
+    offs = {"index": -alpha, "middle": 0.0, "ring": alpha, "little": 2 * alpha}
+    if ref_f != "middle":  # PH1: thumb against the index
+        offs = {"index": 0.0}
+    targets = t_ref.copy()
+    for f in fingers:
+        targets[fi.index(f)] = centre + reach * eq(offs[f])
+    targets[fi.index("thumb")] = centre + reach * (np.cos(beta) * u + np.sin(beta) * v)
+    active = ("thumb",) + fingers
+    fixed = ("middle_mcp_aa",) + tuple(f"{f}_cmc" for f in FINGERS[1:])
+    q, info = _solve_with_restarts(model.with_joint_limits(lower=_no_hyperextension(model)), targets, q_ref, active, fixed)
+    info.update(centre=centre + info["shift"], touching=active, radius=radius)
+    return q, info
+
+
+def precision_prismatic(model, radius: float, fingers: tuple[str, ...] = ("index", "middle", "ring", "little")) -> tuple[np.ndarray, dict]:
+    """Prismatic precision / pinch: the thumb opposes 1–4 fingertips placed along a cylinder or box side, by IK."""
+    across, _, _ = _hand_axes(model)
+    fi = list(model.fingers)
+    reach = radius + PAD
+    ref_f = "middle" if "middle" in fingers else fingers[0]
+    q_ref, t_ref = _reference_for_span(model, 2 * reach, ref_f)
+    u = t_ref[fi.index("thumb")] - t_ref[fi.index(ref_f)]
+    u /= np.linalg.norm(u)
+    centre = t_ref[fi.index(ref_f)] + reach * u
+    axis = across - u * (across @ u)
+    axis /= np.linalg.norm(axis)
+    targets = t_ref.copy()
+    for f in fingers:
+        # fingers on the far side along the object axis, at their natural spacing
+        off = (t_ref[fi.index(f)] - t_ref[fi.index(ref_f)]) @ axis
+        targets[fi.index(f)] = centre - reach * u + off * axis
+    # the thumb opposes the middle of the finger row
+    mid_off = np.mean([(t_ref[fi.index(f)] - t_ref[fi.index(ref_f)]) @ axis for f in fingers])
+    targets[fi.index("thumb")] = centre + reach * u + mid_off * axis
+    active = ("thumb",) + tuple(fingers)
+    fixed = ("middle_mcp_aa",) + tuple(f"{f}_cmc" for f in FINGERS[1:])
+    q, info = _solve_with_restarts(model.with_joint_limits(lower=_no_hyperextension(model)), targets, q_ref, active, fixed)
+    info.update(centre=centre + info["shift"] + mid_off * axis, touching=active, radius=radius, axis=axis)
+    return q, info
+
+
+# --------------------------------------------------------------------------- one grasp
+@dataclass
+class Grasp:
+    """A synthesised grasp: the decision trail, the posture and the object pose in the hand frame."""
+
+    object: str
+    task: str
+    site: str
+    attributes: np.ndarray  # (6,)
+    grasp_type: str
+    family: str | None
+    hands: int
+    fingers: tuple[str, ...]  # fingers in contact
+    q: np.ndarray  # (24,) rad
+    object_centre: np.ndarray  # (3,) m, hand frame: centre of the grasped part
+    object_axis: np.ndarray  # (3,) unit: the grasped part's long axis in the hand frame
+    ik_residual: float = 0.0  # max fingertip IK error (m), 0 for geometric postures
+    rejected_hyperextension: int = 0
+
+
+def synthesize_grasp(model, obj: GraspObject | str, task: str | None = None) -> Grasp:
+    """Decide and synthesise one grasp of ``obj`` for ``task`` on hand ``model`` (human24, scaled or not)."""
+    obj = OBJECTS[obj] if isinstance(obj, str) else obj
+    t = obj.task(task)
+    site = choose_site(obj, t)
+    prim = obj.parts[site]
+    p = attributes(obj, t, site)
+    gtype = decide_grasp_type(p)
+    hl = hand_length(model)
+    hands = hands_needed(prim.grasp_dimension, hl)
+    across, along, normal = _hand_axes(model)
+    names = list(model.joint_names)
+    frames = model.link_frames(np.zeros((1, len(names))))
+    mcp_mid = frames["middle"][0, 2, :3, 3]  # origin of the middle MCP (after CMC)
+    r = prim.grasp_radius
+    resid, rej = 0.0, 0
+    if hands == 2:
+        q = flat_press_posture(model)
+        fingers = tuple(model.fingers)
+        centre = mcp_mid + normal * (r + FINGER_HALF_THICKNESS)
+        axis = across
+    elif gtype == "power":
+        q = power_cylinder(model, r, circular=prim.shape == "sphere")
+        fingers = tuple(model.fingers)
+        # the wrapped circle is tangent to the palm at the MCP row
+        centre = mcp_mid + normal * (r + FINGER_HALF_THICKNESS)
+        axis = across
+    elif gtype in ("precision", "pinch"):
+        if gtype == "pinch":
+            use = ("index",)
+        elif prim.shape == "sphere":
+            use = precision_fingers(r, hl)
+        else:
+            use = precision_fingers(r, hl) if r < 0.03 else ("index", "middle", "ring", "little")
+        if prim.shape == "sphere" and gtype == "precision":
+            q, info = precision_sphere(model, r, fingers=use)
+            axis = across
+        else:
+            q, info = precision_prismatic(model, r, fingers=use)
+            axis = info["axis"]
+        centre = info["centre"]
+        fingers = info["touching"]
+        resid = max(info["residual"].values())
+        rej = info["rejected_hyperextension"]
+    elif gtype == "pull":
+        q = hook_posture(model)
+        fingers = ("index", "middle", "ring", "little")
+        tips = model.fingertips(q[None])[0]
+        centre = tips[1:].mean(axis=0) + normal * 0.0
+        axis = across
+    else:  # push
+        q = press_posture(model)
+        fingers = ("index",)
+        tip = model.fingertips(q[None])[0][list(model.fingers).index("index")]
+        centre = tip + along * (r + PAD)
+        axis = across
+    fam = cobos_family(gtype, prim.shape, int(p[1]), hands)
+    return Grasp(obj.name, t.name, site, p, gtype, fam, hands, tuple(fingers), q,
+                 np.asarray(centre, float), np.asarray(axis, float), float(resid), int(rej))
+
+
+# --------------------------------------------------------------------------- trajectories
+def min_jerk(s: np.ndarray) -> np.ndarray:
+    """Minimum-jerk time scaling 10s³ − 15s⁴ + 6s⁵ on [0, 1] (smooth start and stop, as human reaches)."""
+    s = np.clip(s, 0.0, 1.0)
+    return s ** 3 * (10 - 15 * s + 6 * s * s)
+
+
+def reach_to_grasp(q_rest: np.ndarray, q_open: np.ndarray, q_grasp: np.ndarray, rate: float,
+                   durations: dict[str, float] | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Rest -> open -> close -> hold -> release trajectory sampled at ``rate`` Hz.
+
+    Returns t (n,) s from 0, q (n, 24) rad and the phase label per sample.
+    Opening and closing follow a minimum-jerk profile (default 3 s each, as the
+    DEXMART paper's reach-to-grasp); release returns to rest.
+    """
+    d = {**DEFAULT_DURATIONS, **(durations or {})}
+    keys = [(q_rest, q_rest), (q_rest, q_open), (q_open, q_grasp), (q_grasp, q_grasp), (q_grasp, q_rest)]
+    total = sum(d[p] for p in PHASES)
+    n = int(round(total * rate))
+    t = np.arange(n) / rate
+    bounds = np.cumsum([0.0] + [d[p] for p in PHASES])
+    ph = np.clip(np.searchsorted(bounds, t, side="right") - 1, 0, len(PHASES) - 1)
+    s = min_jerk((t - bounds[ph]) / np.array([d[p] for p in PHASES])[ph])
+    a = np.stack([k[0] for k in keys])[ph]
+    b = np.stack([k[1] for k in keys])[ph]
+    q = a + (b - a) * s[:, None]
+    return t, q, np.array(PHASES, dtype=object)[ph]
+
+
+def family_counts(grasps: Iterable[Grasp]) -> dict[str, int]:
+    out = {f: 0 for f in GRASP_FAMILIES}
+    for g in grasps:
+        if g.family:
+            out[g.family] += 1
+    return out
