@@ -1,0 +1,753 @@
+"""``handpipe fit synergies``, ``handpipe fit shm`` (incl. ``--apply``) and ``handpipe fit compare-synergies``.
+
+Input: a dataset (``--in DATASET --table glove|glove_sensors|retarget/NAME``) or a Parquet/CSV
+table given directly (``--in FILE --joints a,b,…``).  Tables are streamed file by file and
+batch by batch (``pyarrow.parquet.ParquetFile.iter_batches``), in a fixed order, so frame-level
+fits of any length run in bounded memory and reruns give identical files.
+
+Output: into a dataset, through the stage runner (``DATASET/synergies/<fit>/…``, manifest,
+skip-if-unchanged).  With ``--out DIR`` (or a direct table as input, default
+``<table folder>/synergies/<fit>/``) the tables are written straight into DIR: all are
+computed first, each is written to a temporary file and renamed, so nothing half-written is
+ever visible; there is no manifest there.
+"""
+from __future__ import annotations
+
+import json
+import os
+import re
+import uuid
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterator, Optional
+
+import numpy as np
+import pandas as pd
+import pyarrow as pa
+import pyarrow.parquet as pq
+import typer
+
+from handpipe.schemas import HUMAN24_JOINTS, load_table_schema, schema_from_arrow
+
+from . import catalog, io, runner, ui
+from .errors import HandpipeError, InputError
+
+ID_COLUMNS = ("subject", "session", "trial", "frame", "t", "grasp", "object", "phase")
+BATCH_ROWS = 1 << 19
+
+
+# =========================================================================== input tables
+@dataclass
+class Source:
+    path: Path                      # the table: .parquet file, table directory or .csv
+    dataset: Optional[Path]         # dataset root when the table is a catalog table
+    table: Optional[str]            # catalog table name (glove, glove_sensors, retarget)
+    robot: Optional[str] = None
+    columns: list[str] = field(default_factory=list)
+    n_rows: int = 0
+    files: list[tuple[Path, dict[str, str]]] = field(default_factory=list)  # parquet files + hive partition values
+    schema_joints: Optional[list[str]] = None
+    schema_name: Optional[str] = None
+
+    @property
+    def label(self) -> str:
+        return str(self.path)
+
+
+def _is_dataset(p: Path) -> bool:
+    return p.is_dir() and ((p / runner.MANIFEST).exists() or any(
+        io.table_exists(p / catalog.TABLES[t].path) for t in ("glove", "glove_sensors")) or (p / "retarget").is_dir())
+
+
+def resolve_source(inp: Path, table: Optional[str]) -> Source:
+    inp = Path(inp)
+    if not inp.exists():
+        raise HandpipeError(f"{inp}: expected a dataset directory or a Parquet/CSV table, found nothing there")
+    if table is not None or _is_dataset(inp):
+        table = table or "glove"
+        robot = None
+        if table in ("glove", "glove_sensors"):
+            rel = catalog.TABLES[table].path
+        elif table.startswith("retarget/"):
+            robot = table.split("/", 1)[1].removesuffix(".parquet")
+            rel = catalog.TABLES["retarget"].resolve(robot=robot)
+        else:
+            raise HandpipeError(f"--table: expected glove, glove_sensors or retarget/NAME, found {table!r}")
+        path = inp / rel
+        if not io.table_exists(path):
+            raise HandpipeError(f"{path}: table {table!r} not found in dataset {inp} (run the stage that writes it first)")
+        src = Source(path, inp, table.split("/")[0], robot)
+    else:
+        src = Source(inp, None, None)
+    _inspect(src)
+    return src
+
+
+def _inspect(src: Source) -> None:
+    p = src.path
+    if p.is_file() and p.suffix.lower() == ".csv":
+        head = pd.read_csv(p, nrows=0)
+        src.columns = list(head.columns)
+        with open(p, "rb") as f:
+            src.n_rows = max(sum(1 for _ in f) - 1, 0)
+        return
+    files = [p] if p.is_file() else sorted(f for f in p.rglob("*.parquet") if not any(part.startswith(".") for part in f.relative_to(p).parts))
+    if not files:
+        raise HandpipeError(f"{p}: expected Parquet files (or a .csv), found none")
+    for f in files:
+        parts = {}
+        if f != p:
+            for part in f.relative_to(p).parts[:-1]:
+                if "=" in part:
+                    k, v = part.split("=", 1)
+                    parts[k] = v
+        src.files.append((f, parts))
+    try:
+        sch = pq.read_schema(files[0])
+    except Exception as e:  # noqa: BLE001 — pyarrow raises several types for corrupt files
+        raise HandpipeError(f"{files[0]}: expected a Parquet file, found unreadable data ({e})") from e
+    cols = list(sch.names) + [k for k in src.files[0][1] if k not in sch.names]
+    src.columns = cols
+    src.n_rows = sum(pq.ParquetFile(f).metadata.num_rows for f, _ in src.files)
+    ts = schema_from_arrow(sch)
+    if ts is not None:
+        src.schema_name = ts.name
+        src.schema_joints = ts.extra.get("joints")
+
+
+def _csv_list(s: Optional[str]) -> Optional[list[str]]:
+    if s is None:
+        return None
+    out = [x.strip() for x in s.split(",") if x.strip()]
+    return out or None
+
+
+def choose_joints(src: Source, joints: Optional[str]) -> list[str]:
+    want = _csv_list(joints)
+    if want is None:
+        if src.table == "glove" or set(HUMAN24_JOINTS) <= set(src.columns):
+            want = list(HUMAN24_JOINTS)
+        elif src.table == "retarget" and src.robot:
+            hand = _load_hand(src.robot)
+            want = list(hand.joint_names) if hand is not None else None
+        elif src.table == "glove_sensors":
+            fixed = set(load_table_schema("glove_sensors").column_names)
+            want = [c for c in src.columns if c not in fixed]
+        elif src.schema_joints:
+            want = list(src.schema_joints)
+        if not want:
+            raise HandpipeError(f"{src.label}: expected --joints naming the joint-angle columns, found no default for this table "
+                                f"(columns: {', '.join(src.columns[:30])})")
+    missing = [j for j in want if j not in src.columns]
+    if missing:
+        raise HandpipeError(f"{src.label}: expected joint column(s) {', '.join(missing)}, found columns {', '.join(src.columns[:40])}")
+    if len(set(want)) != len(want):
+        raise HandpipeError(f"--joints: expected distinct names, found duplicates in {want}")
+    if len(want) < 2:
+        raise HandpipeError(f"--joints: expected at least 2 joints, found {want}")
+    return want
+
+
+def iter_batches(src: Source, columns: list[str]) -> Iterator[pd.DataFrame]:
+    """The table in a fixed order, as DataFrames of at most BATCH_ROWS rows (columns that exist only)."""
+    if src.path.suffix.lower() == ".csv":
+        for df in pd.read_csv(src.path, usecols=[c for c in columns if c in src.columns], chunksize=BATCH_ROWS):
+            yield df
+        return
+    for f, parts in src.files:
+        pf = pq.ParquetFile(f)
+        have = [c for c in columns if c in pf.schema_arrow.names]
+        for b in pf.iter_batches(batch_size=BATCH_ROWS, columns=have):
+            df = b.to_pandas()
+            for k, v in parts.items():
+                if k in columns and k not in df.columns:
+                    df[k] = v
+            yield df
+
+
+@dataclass
+class Batch:
+    X: np.ndarray
+    ids: pd.DataFrame
+    row0: int
+    n_read: int = 0  # rows of the table this batch covers (kept or not)
+
+
+def iter_rows(src: Source, joints: list[str], id_cols: list[str], phases: Optional[list[str]], counter: dict) -> Iterator[Batch]:
+    """Joint matrix + id columns per batch; rows outside --phase or with non-finite joints are left out (counted)."""
+    cols = list(dict.fromkeys(joints + id_cols + (["phase"] if phases else [])))
+    row0 = 0
+    for df in iter_batches(src, cols):
+        n = len(df)
+        try:
+            X = df[joints].to_numpy(dtype=np.float64)
+        except (ValueError, TypeError) as e:
+            raise HandpipeError(f"{src.label}: expected numeric joint columns {joints}, found non-numeric values ({e})") from e
+        keep = np.isfinite(X).all(axis=1)
+        counter["nonfinite"] = counter.get("nonfinite", 0) + int((~keep).sum())
+        if phases:
+            ph = df["phase"].astype(object).to_numpy() if "phase" in df.columns else np.full(n, None)
+            inphase = np.isin(ph, np.array(phases, dtype=object))
+            counter["phase_excluded"] = counter.get("phase_excluded", 0) + int((keep & ~inphase).sum())
+            keep &= inphase
+        idx = np.flatnonzero(keep)
+        ids = df[[c for c in id_cols if c in df.columns]].iloc[idx].reset_index(drop=True)
+        counter["rows"] = counter.get("rows", 0) + len(idx)
+        # global row positions of the kept rows (row0 of a batch = position of its first row in the whole table)
+        yield Batch(X[idx], ids, row0, n) if len(idx) == n else _Positional(X[idx], ids, row0, n, idx)
+        row0 += n
+
+
+class _Positional(Batch):
+    """A batch with some rows left out: ``pos`` are the original positions within the batch."""
+
+    def __init__(self, X, ids, row0, n_read, pos):
+        super().__init__(X, ids, row0, n_read)
+        self.pos = pos
+
+
+def _positions(b: Batch) -> np.ndarray:
+    return b.row0 + (b.pos if isinstance(b, _Positional) else np.arange(len(b.X)))
+
+
+# =========================================================================== hands, limits
+def _load_hand(name: Optional[str]):
+    if not name:
+        return None
+    try:
+        from handpipe.stages.handmodel import load_hand
+    except ModuleNotFoundError:
+        ui.warn("handpipe.stages.handmodel is not available: no joint limits or fingertip errors")
+        return None
+    return load_hand(name)
+
+
+def hand_for(src: Source, joints: list[str], hand: Optional[str], by_names: bool = False):
+    """The table's hand model: --hand, the robot of retarget/NAME, human24 for glove (and, with ``by_names``,
+    for any table whose joints are all human24 names)."""
+    if hand:
+        return _load_hand(hand)
+    if src.table == "retarget" and src.robot:
+        try:
+            return _load_hand(src.robot)
+        except HandpipeError as e:
+            ui.warn(f"{e}; no joint limits or fingertip errors for {src.robot}")
+            return None
+    if src.table == "glove" or (by_names and src.table is None and set(joints) <= set(HUMAN24_JOINTS)):
+        return _load_hand("human24")
+    return None
+
+
+def limits_for(joints: list[str], hand, limits_file: Optional[Path]) -> tuple[Optional[np.ndarray], Optional[np.ndarray], str]:
+    """(lower, upper) in rad per joint, -inf/inf where unknown; None when nothing is known."""
+    lo = np.full(len(joints), -np.inf)
+    hi = np.full(len(joints), np.inf)
+    what = "none"
+    if hand is not None:
+        names = list(hand.joint_names)
+        for i, j in enumerate(joints):
+            if j in names:
+                lo[i], hi[i] = hand.lower[names.index(j)], hand.upper[names.index(j)]
+        what = f"hand model {hand.name}"
+    if limits_file is not None:
+        lim = read_limits(limits_file)
+        for i, j in enumerate(joints):
+            if j in lim:
+                lo[i], hi[i] = lim[j]
+        what = str(limits_file)
+    if not (np.isfinite(lo).any() or np.isfinite(hi).any()):
+        return None, None, "none"
+    return lo, hi, what
+
+
+def read_limits(path: Path) -> dict[str, tuple[float, float]]:
+    """Joint limits in rad: JSON ``{"joint": [lower, upper], …}`` or CSV with columns joint, lower, upper."""
+    path = Path(path)
+    if not path.exists():
+        raise HandpipeError(f"{path}: limits file not found")
+    out: dict[str, tuple[float, float]] = {}
+    if path.suffix.lower() == ".json":
+        try:
+            d = json.loads(path.read_text())
+        except json.JSONDecodeError as e:
+            raise InputError.at(path, e.lineno, "JSON {joint: [lower, upper]} in rad", f"invalid JSON ({e.msg})") from e
+        for j, v in d.items():
+            if not (isinstance(v, (list, tuple)) and len(v) == 2):
+                raise InputError.at(path, None, f"[lower, upper] for joint {j!r}", repr(v))
+            out[j] = (float(v[0]), float(v[1]))
+    else:
+        df = pd.read_csv(path)
+        for c in ("joint", "lower", "upper"):
+            if c not in df.columns:
+                raise InputError.at(path, 1, "CSV columns joint, lower, upper (rad)", f"columns {list(df.columns)}")
+        for i, r in df.iterrows():
+            out[str(r["joint"])] = (float(r["lower"]), float(r["upper"]))
+    for j, (a, b) in out.items():
+        if a > b:
+            raise InputError.at(path, None, f"lower <= upper for joint {j!r}", f"{a} > {b}")
+    return out
+
+
+# =========================================================================== writing
+def _default_name(src: Source) -> str:
+    if src.table == "retarget":
+        return f"retarget-{src.robot}"
+    if src.table:
+        return src.table
+    return re.sub(r"[^A-Za-z0-9_.-]+", "-", src.path.stem if src.path.is_file() else src.path.name)
+
+
+def emit(stage: str, src: Source, out: Optional[Path], name: str, params: dict, compute: Callable[[], runner.StageOutput],
+         force: bool) -> tuple[dict[str, Path], dict[str, Any]]:
+    """Write the stage's tables into the dataset (runner) or into ``out`` (atomic per file)."""
+    if out is None and src.dataset is not None:
+        pv = {"fit": name}
+        if src.robot:
+            pv["robot"] = src.robot
+        res = runner.run_stage(stage, src.dataset, params, [], compute, force=force, input_tables=[src.table],
+                               path_vars=pv, key=name, log=ui.info)
+        return res.outputs, res.summary
+    if out is None:
+        base = src.path.parent if src.path.is_file() else src.path.parent
+        out = base / "synergies" / name
+    result = compute()
+    written = write_dir(Path(out), result, stage)
+    return written, result.summary
+
+
+def write_dir(out: Path, result: runner.StageOutput, stage: str) -> dict[str, Path]:
+    spec = catalog.STAGES[stage]
+    out.mkdir(parents=True, exist_ok=True)
+    staged = []
+    try:
+        for tname, df in result.tables.items():
+            final = out / Path(spec.outputs[tname].path).name
+            tmp = out / f".{final.name}.tmp-{uuid.uuid4().hex[:8]}"
+            io.write_table(tmp, df, load_table_schema(spec.outputs[tname].schema), result.metadata.get(tname), atomic=False)
+            staged.append((tmp, final))
+    except BaseException:
+        for tmp, _ in staged:
+            tmp.unlink(missing_ok=True)
+        raise
+    for tmp, final in staged:
+        os.replace(tmp, final)
+    for tname, (tmp, final) in zip(result.tables, staged):
+        ui.info(f"wrote {final} ({len(result.tables[tname])} rows)")
+    return {t: f for t, (_, f) in zip(result.tables, staged)}
+
+
+# =========================================================================== fit synergies
+def synergy_tables(src: Source, joints: list[str], group_by: Optional[list[str]], phases: Optional[list[str]],
+                   n_components: int, standardize: bool, lower, upper, open_posture: str,
+                   t_open: float, t_close: float, rate: float, weights: bool) -> runner.StageOutput:
+    from handpipe.stages.synergies import Moments, Synergies, reach_to_grasp, weight_ranges
+
+    counter: dict[str, int] = {}
+    J = len(joints)
+    id_cols = [c for c in ID_COLUMNS if c in src.columns]
+    if group_by:
+        bad = [g for g in group_by if g not in src.columns]
+        if bad:
+            raise HandpipeError(f"--group-by: expected column(s) of {src.label}, found no {', '.join(bad)} (columns: {', '.join(src.columns[:30])})")
+        id_cols = list(dict.fromkeys(id_cols + group_by))
+    grasp_sums: dict[Any, list] = {}
+    with ui.progress("synergies: reading", src.n_rows) as bar:
+        if group_by:
+            keys = list(group_by) + (["subject"] if "subject" in src.columns and "subject" not in group_by else [])
+            sums: dict[tuple, list] = {}
+            for b in iter_rows(src, joints, id_cols, phases, counter):
+                if len(b.X):
+                    g = pd.DataFrame(b.X, columns=range(J))
+                    kdf = b.ids[keys].astype(object).where(b.ids[keys].notna(), None)
+                    grp = g.groupby([kdf[k] for k in keys], dropna=False, sort=False)
+                    s, c = grp.sum(), grp.size()
+                    for key, row in zip(s.index, s.to_numpy()):
+                        key = key if isinstance(key, tuple) else (key,)
+                        acc = sums.setdefault(key, [np.zeros(J), 0])
+                        acc[0] += row
+                        acc[1] += int(c.loc[key] if len(keys) > 1 else c.loc[key[0]])
+                bar.advance(b.n_read)
+            C, rows = _group_matrix(sums, group_by, keys)
+            syn = Synergies(n_components=n_components, standardize=standardize, solver="svd").fit(C, joints)
+        else:
+            mom = Moments.zeros(J)
+            for b in iter_rows(src, joints, id_cols, phases, counter):
+                mom = mom + Moments.of(b.X)
+                if "grasp" in b.ids.columns and len(b.X):
+                    gk = b.ids["grasp"].astype(object).where(b.ids["grasp"].notna(), None)
+                    s = pd.DataFrame(b.X).groupby(gk, dropna=False, sort=False)
+                    for key, row, cnt in zip(s.sum().index, s.sum().to_numpy(), s.size().to_numpy()):
+                        acc = grasp_sums.setdefault(key, [np.zeros(J), 0])
+                        acc[0] += row
+                        acc[1] += int(cnt)
+                bar.advance(b.n_read)
+            if mom.n < 2:
+                raise HandpipeError(f"{src.label}: expected at least 2 usable rows, found {mom.n} "
+                                    f"({counter.get('nonfinite', 0)} non-finite, {counter.get('phase_excluded', 0)} outside --phase)")
+            syn = Synergies(n_components=n_components, standardize=standardize, solver="moments").fit_moments(mom, joints)
+    K = syn.n_components_
+    acols = [f"alpha_{k}" for k in range(1, K + 1)]
+    # weights of the rows of C
+    if group_by:
+        alpha = syn.transform(C)
+        rms, mx = syn.reconstruction_error(C)
+        w = rows.copy()
+        for i, c in enumerate(acols):
+            w[c] = alpha[:, i]
+        w["reconstruction_rms"], w["reconstruction_max"] = rms, mx
+        amin, amax = alpha.min(axis=0), alpha.max(axis=0)
+    else:
+        parts, amin, amax = [], np.full(K, np.inf), np.full(K, -np.inf)
+        with ui.progress("synergies: weights", src.n_rows) as bar:
+            for b in iter_rows(src, joints, id_cols, phases, {}):
+                if not len(b.X):
+                    continue
+                alpha = syn.transform(b.X)
+                amin, amax = np.minimum(amin, alpha.min(axis=0)), np.maximum(amax, alpha.max(axis=0))
+                if weights:
+                    rms, mx = syn.reconstruction_error(b.X)
+                    d = b.ids.copy()
+                    d.insert(0, "row", _positions(b))
+                    for i, c in enumerate(acols):
+                        d[c] = alpha[:, i]
+                    d["reconstruction_rms"], d["reconstruction_max"] = rms, mx
+                    parts.append(d)
+                bar.advance(b.n_read)
+        w = pd.concat(parts, ignore_index=True) if parts else pd.DataFrame({"row": pd.Series([], dtype="int64")})
+        w["n_frames"], w["n_subjects"] = 1, 1
+    weights_df = _conform_ids(w, "synergy_weights", acols + ["reconstruction_rms", "reconstruction_max"]) if (weights or group_by) else \
+        _conform_ids(pd.DataFrame({"row": pd.Series([], dtype="int64")}), "synergy_weights", acols + ["reconstruction_rms", "reconstruction_max"])
+    ranges = weight_ranges(syn, lower, upper, np.vstack([amin, amax]) if np.isfinite(amin).all() else None)
+    # reach-to-grasp trajectories
+    if open_posture == "zeros":
+        c_open = np.zeros(J)
+        if lower is not None:
+            c_open = np.clip(c_open, lower, upper)
+    else:
+        if group_by:
+            hit = [i for i, g in enumerate(rows["group"]) if open_posture in (g, *(str(rows.iloc[i].get(k)) for k in group_by))]
+            if not hit:
+                raise HandpipeError(f"--open: expected 'zeros' or a value of --group-by {','.join(group_by)}, found {open_posture!r}")
+            c_open = C[hit[0]]
+        else:
+            if open_posture not in grasp_sums:
+                raise HandpipeError(f"--open: expected 'zeros' or a grasp label of the table, found {open_posture!r}")
+            s, n = grasp_sums[open_posture]
+            c_open = s / n
+    a_open = syn.transform(c_open[None])[0]
+    if group_by:
+        tgt_alpha, tgt_grasp, tgt_group = alpha, rows.get("grasp", pd.Series([None] * len(rows))), rows["group"]
+    else:
+        labels = [k for k in grasp_sums if k is not None and k != open_posture]
+        labels.sort(key=str)
+        Cg = np.array([grasp_sums[k][0] / grasp_sums[k][1] for k in labels]).reshape(len(labels), J)
+        tgt_alpha = syn.transform(Cg) if len(labels) else np.zeros((0, K))
+        tgt_grasp, tgt_group = pd.Series(labels, dtype=object), pd.Series([None] * len(labels), dtype=object)
+    tr = reach_to_grasp(syn, tgt_alpha, a_open, t_open, t_close, rate)
+    traj = pd.DataFrame({"row": tr["row"], "grasp": np.asarray(tgt_grasp, dtype=object)[tr["row"]] if len(tgt_alpha) else [],
+                         "group": np.asarray(tgt_group, dtype=object)[tr["row"]] if len(tgt_alpha) else [],
+                         "t": tr["t"], "phase": tr["phase"]})
+    for i, c in enumerate(acols):
+        traj[c] = tr["alpha"][:, i]
+    for i, j in enumerate(joints):
+        traj[j] = tr["joints"][:, i]
+    meta = {"joints": joints, "mean": dict(zip(joints, syn.mean_.tolist())), "scale": dict(zip(joints, syn.scale_.tolist())),
+            "n_components": K, "standardize": standardize, "n_rows_of_C": int(len(C) if group_by else syn.n_samples_),
+            "group_by": group_by, "phase": phases, "source": src.label, "open_posture": dict(zip(joints, c_open.tolist()))}
+    summary = {"rows_of_C": meta["n_rows_of_C"], "frames_used": counter.get("rows", 0),
+               "nonfinite_rows_skipped": counter.get("nonfinite", 0), "rows_outside_phase": counter.get("phase_excluded", 0),
+               "explained_variance_ratio": [round(float(x), 6) for x in syn.explained_variance_ratio_[:K]]}
+    return runner.StageOutput(
+        tables={"synergies": syn.to_frame(), "synergy_weights": weights_df, "synergy_ranges": ranges, "synergy_trajectories": traj},
+        metadata={"synergies": meta, "synergy_weights": {"n_components": K}, "synergy_trajectories": {"t_open": t_open, "t_close": t_close, "rate_hz": rate}},
+        summary=summary,
+    )
+
+
+def _group_matrix(sums: dict[tuple, list], group_by: list[str], keys: list[str]) -> tuple[np.ndarray, pd.DataFrame]:
+    """C: one row per --group-by value; with a subject column, the mean over subjects of each subject's mean."""
+    ng = len(group_by)
+    per: dict[tuple, list] = {}
+    for key, (s, n) in sums.items():
+        g = key[:ng]
+        acc = per.setdefault(g, [[], 0])
+        acc[0].append(s / n)
+        acc[1] += n
+    groups = sorted(per, key=lambda g: tuple("" if v is None else str(v) for v in g))
+    if len(groups) < 2:
+        raise HandpipeError(f"--group-by {','.join(group_by)}: expected at least 2 groups to fit synergies, found {len(groups)}")
+    C = np.array([np.mean(per[g][0], axis=0) for g in groups])
+    rows = pd.DataFrame({"row": np.arange(len(groups))})
+    for i, col in enumerate(group_by):
+        rows[col] = [g[i] for g in groups]
+    rows["group"] = [",".join(f"{c}={v}" for c, v in zip(group_by, g)) for g in groups]
+    rows["n_frames"] = [per[g][1] for g in groups]
+    rows["n_subjects"] = [len(per[g][0]) for g in groups]
+    return C, rows
+
+
+def _conform_ids(df: pd.DataFrame, schema: str, value_cols: list[str]) -> pd.DataFrame:
+    """Put every declared column in place (null where the row has no such id) and order them."""
+    sch = load_table_schema(schema)
+    out = {}
+    n = len(df)
+    for c in sch.columns:
+        if c.name in df.columns:
+            out[c.name] = df[c.name]
+        elif c.name in ("n_frames", "n_subjects"):
+            out[c.name] = np.ones(n, dtype=np.int64)
+        else:
+            out[c.name] = pd.Series([None] * n, dtype=object)
+    for c in value_cols:
+        out[c] = df[c] if c in df.columns else np.zeros(n)
+    res = pd.DataFrame(out)
+    for c in ("subject", "session", "trial", "grasp", "object", "phase", "group"):
+        if c in res.columns:
+            res[c] = res[c].astype(object).where(res[c].notna(), None)
+            res[c] = res[c].map(lambda v: v if v is None else str(v))
+    return res
+
+
+# =========================================================================== fit shm
+def shm_tables(src: Source, joints: list[str], phases, hand, family_col: Optional[str], rank_components: int,
+               variance_threshold: Optional[float], rank_method: str, selection: str, cv: str, fingertip_frames: int):
+    from handpipe.stages.shm import Chunk, GroupedMoments, SimplifiedHandModels
+
+    id_cols = [c for c in ("subject", "trial") if c in src.columns]
+    if family_col:
+        if family_col not in src.columns:
+            raise HandpipeError(f"--family-column: expected a column of {src.label}, found no {family_col!r}")
+        id_cols.append(family_col)
+    counter: dict[str, int] = {}
+
+    def chunks():
+        for b in iter_rows(src, joints, id_cols, phases, counter):
+            if not len(b.X):
+                continue
+            sub = b.ids["subject"].to_numpy(dtype=object) if "subject" in b.ids else None
+            tri = b.ids["trial"].to_numpy(dtype=object) if "trial" in b.ids else None
+            fam = b.ids[family_col].to_numpy(dtype=object) if family_col else None
+            # positions must be contiguous for block folds: kept rows take their original positions
+            if isinstance(b, _Positional):
+                for lo in _runs(b.pos):
+                    yield Chunk(b.X[lo[0]:lo[1]], _sl(sub, lo), _sl(tri, lo), _sl(fam, lo), b.row0 + int(b.pos[lo[0]]))
+            else:
+                yield Chunk(b.X, sub, tri, fam, b.row0)
+
+    model = SimplifiedHandModels(joints, hand=hand, rank_method=rank_method, rank_components=rank_components,
+                                 variance_threshold=variance_threshold, selection=selection, cv=cv,
+                                 max_fingertip_frames=fingertip_frames)
+    gm = GroupedMoments(len(joints), src.n_rows, model.n_blocks)
+    with ui.progress("shm: moments", src.n_rows) as bar:
+        for ch in chunks():
+            gm.update(ch)
+            bar.advance(len(ch.X))
+    n_used, n_bad = counter.get("rows", 0), counter.get("nonfinite", 0)
+    model.fit_grouped(gm)
+    with ui.progress("shm: held-out errors", src.n_rows) as bar:
+        def counted():
+            for ch in chunks():
+                yield ch
+                bar.advance(len(ch.X))
+        model.evaluate(counted)
+    summary = {"frames_used": n_used, "nonfinite_rows_skipped": n_bad,
+               "cv": model.cv_, "ranking_components": int(model.ranking_["n_components"].iloc[0]),
+               "fingertip_errors": "FK of hand model " + hand.name if model._tip[3] else "none (no hand model with these joints)"}
+    meta = {"joints": joints, "source": src.label, "cv": model.cv_, "selection": selection, "rank_method": rank_method,
+            "order": model.order_, "hand": getattr(hand, "name", None)}
+    return runner.StageOutput(tables={"joint_ranking": model.ranking_, "shm": model.table_, "shm_constraints": model.constraints_},
+                              metadata={"shm": meta, "shm_constraints": meta, "joint_ranking": meta}, summary=summary)
+
+
+def _runs(pos: np.ndarray) -> list[tuple[int, int]]:
+    """Index ranges [a, b) of ``pos`` where positions are consecutive."""
+    if not len(pos):
+        return []
+    cut = np.flatnonzero(np.diff(pos) != 1) + 1
+    starts = np.concatenate([[0], cut])
+    ends = np.concatenate([cut, [len(pos)]])
+    return list(zip(starts.tolist(), ends.tolist()))
+
+
+def _sl(a, r):
+    return None if a is None else a[r[0]:r[1]]
+
+
+# =========================================================================== commands
+_IN_HELP = "Dataset directory (with --table) or a Parquet/CSV table of joint angles (then --joints names the columns)."
+_TABLE_HELP = "Table of the dataset: glove (human24 joints, rad), glove_sensors (calibrated sensor angles, rad) or retarget/NAME (robot joints). Default: glove."
+_JOINTS_HELP = "Comma-separated joint columns (rad). Default: the human24 joints for glove, the sensor columns for glove_sensors, the robot's joints for retarget/NAME."
+
+
+def synergies_cmd(
+    inp: Path = typer.Option(..., "--in", help=_IN_HELP),
+    table: Optional[str] = typer.Option(None, "--table", help=_TABLE_HELP),
+    joints: Optional[str] = typer.Option(None, "--joints", help=_JOINTS_HELP),
+    group_by: Optional[str] = typer.Option(None, "--group-by", help="Comma-separated columns: one row of C per group (the mean over subjects of each subject's mean, DEXMART style). Default: one row per frame."),
+    phase: Optional[str] = typer.Option(None, "--phase", help="Use only frames whose phase is one of these (comma-separated, e.g. hold). Default: all frames."),
+    components: int = typer.Option(3, "--components", "-k", help="Synergies K kept for weights, ranges and trajectories (synergies.parquet lists all)."),
+    standardize: bool = typer.Option(False, "--standardize/--covariance", help="PCA on the correlation matrix (joints scaled by their std) instead of the covariance."),
+    limits: Optional[Path] = typer.Option(None, "--limits", help="Joint limits file (JSON {joint: [lower, upper]} or CSV joint,lower,upper; rad). Default: the table's hand model (human24 for glove, the robot for retarget/NAME); none for glove_sensors and direct tables."),
+    hand: Optional[str] = typer.Option(None, "--hand", help="Hand model for the joint limits (name or path). Default: from the table."),
+    open_posture: str = typer.Option("zeros", "--open", help="Open-hand posture of the reach-to-grasp: 'zeros' (all joints 0 rad, clipped to the limits) or a grasp label / group value of C."),
+    t_open: float = typer.Option(3.0, "--t-open", help="Seconds from the zero offset to the open hand."),
+    t_close: float = typer.Option(3.0, "--t-close", help="Seconds from the open hand to the grasp."),
+    rate: float = typer.Option(10.0, "--rate", help="Samples per second of the trajectories (Hz)."),
+    weights: bool = typer.Option(True, "--weights/--no-weights", help="Write the weights of every row of C (for frame-level fits of long recordings, --no-weights keeps memory bounded)."),
+    name: Optional[str] = typer.Option(None, "--name", help="Fit name: outputs go to DATASET/synergies/NAME/. Default: the table name (glove, glove_sensors, retarget-NAME) or the file stem."),
+    out: Optional[Path] = typer.Option(None, "--out", help="Write the tables into this folder instead (no manifest). Default for direct tables: <table folder>/synergies/NAME/."),
+    force: bool = typer.Option(False, "--force", help="Re-run even if inputs and parameters are unchanged."),
+) -> None:
+    """Postural synergies (PCA) of a joint-angle table: synergies, synergy_weights, synergy_ranges, synergy_trajectories (Parquet, rad)."""
+    src = resolve_source(inp, table)
+    js = choose_joints(src, joints)
+    gb = _csv_list(group_by)
+    ph = _csv_list(phase)
+    h = hand_for(src, js, hand)
+    lo, hi, lim_src = limits_for(js, h, limits)
+    fit = name or _default_name(src)
+    params = {"joints": js, "group_by": gb, "phase": ph, "components": components, "standardize": standardize,
+              "limits": lim_src, "open": open_posture, "t_open": t_open, "t_close": t_close, "rate": rate,
+              "weights": weights, "source": str(src.path) if src.dataset is None else src.table}
+    if src.dataset is None or out is not None:
+        params["input_rows"] = src.n_rows
+    outputs, summary = emit("fit.synergies", src, out, fit, params,
+                            lambda: synergy_tables(src, js, gb, ph, components, standardize, lo, hi, open_posture,
+                                                   t_open, t_close, rate, weights), force)
+    evr = summary.get("explained_variance_ratio", [])
+    ui.out.print(f"synergies {fit}: {len(js)} joints, {summary.get('rows_of_C', '?')} rows of C; variance explained by the first "
+                 f"{len(evr)}: " + ", ".join(f"{100 * v:.1f}%" for v in evr) + f" (cumulative {100 * sum(evr):.1f}%)")
+    if summary.get("nonfinite_rows_skipped"):
+        ui.warn(f"{summary['nonfinite_rows_skipped']} rows with NaN/inf joint angles were left out")
+    ui.out.print(f"outputs: {Path(outputs['synergies']).parent}")
+
+
+def shm_cmd(
+    inp: Path = typer.Option(..., "--in", help=_IN_HELP),
+    table: Optional[str] = typer.Option(None, "--table", help=_TABLE_HELP),
+    joints: Optional[str] = typer.Option(None, "--joints", help=_JOINTS_HELP),
+    phase: Optional[str] = typer.Option(None, "--phase", help="Use only frames whose phase is one of these (comma-separated). Default: all frames."),
+    family_column: Optional[str] = typer.Option("grasp", "--family-column", help="Column with the grasp family / label: errors are also reported per value. Default: grasp (ignored if absent)."),
+    rank_components: int = typer.Option(5, "--rank-components", help="Principal components m used for the joint ranking (the paper: 5)."),
+    variance_threshold: Optional[float] = typer.Option(None, "--variance-threshold", help="Instead of --rank-components: the smallest m whose cumulative explained variance reaches this fraction (e.g. 0.88)."),
+    rank_method: str = typer.Option("cobos", "--rank-method", help="Ranking that orders the joints of the k1..kN models: cobos (weighted standardised loadings), communality or loading."),
+    selection: str = typer.Option("ranking", "--selection", help="How the k1..kN models pick their independent joints after the mandatory ones: ranking (the paper) or greedy (forward selection, least training error)."),
+    cv: str = typer.Option("auto", "--cv", help="Cross-validation: auto (leave one subject out if >= 2 subjects, else one trial, else 5 contiguous blocks), subject, trial, block or none."),
+    fingertip_frames: int = typer.Option(20000, "--fingertip-frames", help="Evenly spaced frames on which fingertip errors are computed by FK (0: none)."),
+    hand: Optional[str] = typer.Option(None, "--hand", help="Hand model for fingertip errors (name or path). Default: human24 for human24 joints, the robot for retarget/NAME."),
+    apply: Optional[str] = typer.Option(None, "--apply", help="Instead of fitting: reconstruct every joint of --in from the independent joints of this model (e.g. SHM9, k6, rules12) and write it to --out."),
+    constraints: Optional[Path] = typer.Option(None, "--constraints", help="With --apply: the shm_constraints.parquet to use. Default: DATASET/synergies/NAME/shm_constraints.parquet."),
+    name: Optional[str] = typer.Option(None, "--name", help="Fit name: outputs go to DATASET/synergies/NAME/. Default: the table name or the file stem."),
+    out: Optional[Path] = typer.Option(None, "--out", help="Folder for the tables (fit) or the output table file/folder (--apply). Default for direct tables: <table folder>/synergies/NAME/."),
+    force: bool = typer.Option(False, "--force", help="Re-run even if inputs and parameters are unchanged."),
+) -> None:
+    """Joint ranking and simplified hand models (1..N DoF, Cobos Table III presets, fixed rules) with cross-validated errors; or --apply one."""
+    src = resolve_source(inp, table)
+    fit = name or _default_name(src)
+    if apply:
+        return _apply(src, apply, constraints, fit, out)
+    js = choose_joints(src, joints)
+    h = hand_for(src, js, hand, by_names=True)
+    fam = family_column if family_column and family_column in src.columns else None
+    params = {"joints": js, "phase": _csv_list(phase), "family_column": fam, "rank_components": rank_components,
+              "variance_threshold": variance_threshold, "rank_method": rank_method, "selection": selection, "cv": cv,
+              "fingertip_frames": fingertip_frames, "hand": getattr(h, "name", None),
+              "source": str(src.path) if src.dataset is None else src.table}
+    outputs, summary = emit("fit.shm", src, out, fit, params,
+                            lambda: shm_tables(src, js, _csv_list(phase), h, fam, rank_components, variance_threshold,
+                                               rank_method, selection, cv, fingertip_frames), force)
+    shm = io.read_table(outputs["shm"])
+    top = io.read_table(outputs["joint_ranking"])
+    top = top[top["method"] == rank_method].sort_values("rank")["joint"].head(10).tolist()
+    ui.out.print(f"shm {fit}: most important joints ({rank_method}): {', '.join(top)}")
+    ui.out.print(f"cross-validation: {shm['cv'].iloc[0]}")
+    allrows = shm[shm["scope"] == "all"]
+    show = allrows[allrows["model"].isin(["k1", "k3", "k6", "k9", "SHM9", "SHM14", "rules12", f"k{len(js)}"])]
+    for _, r in show.iterrows():
+        tip = "" if pd.isna(r["rms_fingertip_error"]) else f", fingertip RMS {1000 * r['rms_fingertip_error']:.1f} mm"
+        ui.out.print(f"  {r['model']:<8} {int(r['k']):>2} DoF: joint RMS {np.degrees(r['rms_joint_error']):.2f} deg, "
+                     f"max {np.degrees(r['max_joint_error']):.1f} deg{tip}")
+    ui.out.print(f"outputs: {Path(outputs['shm']).parent}")
+
+
+def _apply(src: Source, model: str, constraints: Optional[Path], fit: str, out: Optional[Path]) -> None:
+    from handpipe.stages.shm import apply_model
+
+    if constraints is None:
+        if src.dataset is None:
+            raise HandpipeError("--apply: expected --constraints PATH/shm_constraints.parquet (the input is not a dataset)")
+        constraints = src.dataset / catalog.TABLES["shm_constraints"].resolve(fit=fit)
+    if out is None:
+        raise HandpipeError("--apply: expected --out FILE.parquet (or a folder) for the reconstructed table")
+    cons = io.read_table(constraints, "shm_constraints")
+    if src.path.suffix.lower() == ".csv":
+        df = pd.read_csv(src.path)
+        schema = None
+    else:
+        df = io.read_table(src.path)
+        sch = schema_from_arrow(pq.read_schema(src.files[0][0]))
+        schema = sch
+    rec, dep = apply_model(cons, model, df, source=src.label)
+    if "estimated" in rec.columns:
+        prev = rec["estimated"].fillna("").astype(str)
+        rec["estimated"] = [",".join(dict.fromkeys([x for x in p.split(",") if x] + dep)) for p in prev]
+    if schema is not None:
+        n = io.write_table(out, rec, schema, {"shm_model": model, "constraints": str(constraints), "dependent": dep})
+    else:
+        out = Path(out)
+        tmp = out.with_name(f".{out.name}.tmp-{uuid.uuid4().hex[:8]}")
+        out.parent.mkdir(parents=True, exist_ok=True)
+        (rec.to_csv(tmp, index=False) if out.suffix.lower() == ".csv" else rec.to_parquet(tmp, index=False))
+        os.replace(tmp, out)
+        n = len(rec)
+    ui.out.print(f"applied {model}: {len(dep)} dependent joints recomputed from {len(cons[(cons['model'] == model) & (cons['kind'] == 'independent')])} "
+                 f"independent ones; wrote {out} ({n} rows)")
+
+
+def compare_cmd(
+    a: Path = typer.Argument(..., help="Fit A: a synergies.parquet or its folder (DATASET/synergies/NAME)."),
+    b: Path = typer.Argument(..., help="Fit B: a synergies.parquet or its folder."),
+    components: Optional[int] = typer.Option(None, "--components", "-k", help="K: compare the first K synergies. Default: the smaller number kept by the two fits."),
+    out: Optional[Path] = typer.Option(None, "--out", help="Output .parquet. Default: DATASET/synergies/comparisons/A__B.parquet when both fits are in one dataset."),
+    force: bool = typer.Option(False, "--force", help="Re-run even if inputs and parameters are unchanged."),
+) -> None:
+    """Principal angles between the first K synergies of two fits over the same joints (synergy_comparison table, rad)."""
+    from handpipe.stages.compare import compare_loadings
+    from handpipe.stages.synergies import Synergies
+
+    pa_, pb_ = (p / "synergies.parquet" if p.is_dir() else p for p in (a, b))
+    fits = []
+    for p in (pa_, pb_):
+        if not p.exists():
+            raise HandpipeError(f"{p}: expected a synergies.parquet (from handpipe fit synergies), found nothing there")
+        fits.append(Synergies.from_frame(io.read_table(p, "synergies")))
+    A, B = fits
+    K = components or min(A.n_components_, B.n_components_)
+    la, lb = pa_.parent.name, pb_.parent.name
+
+    def compute():
+        t = compare_loadings(A.components_.T, A.joint_names_, B.components_.T, B.joint_names_, K, str(pa_), str(pb_))
+        return runner.StageOutput(tables={"synergy_comparison": t}, summary={"similarity": float(t["subspace_similarity"].iloc[0])})
+
+    ds_a = pa_.parent.parent.parent
+    same_ds = pa_.parent.parent.name == "synergies" and pb_.parent.parent.resolve() == pa_.parent.parent.resolve()
+    if out is None and same_ds:
+        res = runner.run_stage("fit.compare_synergies", ds_a, {"a": la, "b": lb, "components": K},
+                               [pa_, pb_], compute, force=force, path_vars={"pair": f"{la}__{lb}"}, key=f"{la}__{lb}", log=ui.info)
+        path = res.outputs["synergy_comparison"]
+    else:
+        if out is None:
+            raise HandpipeError("compare-synergies: expected --out FILE.parquet (the two fits are not in the same dataset)")
+        path = Path(out)
+        io.write_table(path, compute().tables["synergy_comparison"], "synergy_comparison")
+    t = io.read_table(path)
+    ui.out.print(f"principal angles between the first {K} synergies of {la} and {lb}: "
+                 + ", ".join(f"{np.degrees(x):.1f}°" for x in t["principal_angle"])
+                 + f"; similarity (mean cos²) {t['subspace_similarity'].iloc[0]:.3f}")
+    ui.out.print(f"output: {path}")
+
+
+def register(groups: dict) -> None:
+    groups["fit"].command("synergies")(synergies_cmd)
+    groups["fit"].command("shm")(shm_cmd)
+    groups["fit"].command("compare-synergies")(compare_cmd)

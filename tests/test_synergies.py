@@ -1,0 +1,298 @@
+"""Postural synergies: PCA round trips, streaming moments, sign convention, ranges, trajectories,
+the West & Hogan reference values, and the ``handpipe fit synergies`` / ``compare-synergies`` CLI."""
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+import scipy.io as sio
+
+from conftest import run_cli
+from handpipe.pipeline import io
+from handpipe.schemas import HUMAN24_JOINTS
+from handpipe.stages.compare import compare_loadings, principal_angles
+from handpipe.stages.synergies import Moments, Synergies, reach_to_grasp, sign_convention, weight_ranges
+
+J24 = list(HUMAN24_JOINTS)
+FAMILIES = ("circular_power", "prismatic_precision", "prismatic_power")
+
+
+def human24_limits():
+    from handpipe.stages.handmodel import load_hand
+    h = load_hand("human24")
+    return np.asarray(h.lower, float), np.asarray(h.upper, float)
+
+
+def make_glove(n_subjects=4, trials_per_grasp=2, frames=120, seed=0, noise=0.01, rank=4) -> pd.DataFrame:
+    """A glove table with known low-rank structure: q = mid + W z + noise, z per grasp (reach → hold), subject offsets."""
+    rng = np.random.default_rng(seed)
+    lo, hi = human24_limits()
+    mid, span = (lo + hi) / 2, (hi - lo)
+    W = rng.normal(size=(24, rank)) * (0.18 * span[:, None])
+    g_mean = {g: rng.normal(size=rank) for g in FAMILIES}
+    rows = []
+    for s in range(n_subjects):
+        off = rng.normal(size=24) * 0.02 * span
+        for g in FAMILIES:
+            for tr in range(trials_per_grasp):
+                ramp = np.clip(np.linspace(-0.2, 1.6, frames), 0, 1)[:, None]
+                z = ramp * (g_mean[g] + 0.25 * rng.normal(size=rank)) + 0.1 * rng.normal(size=(frames, rank))
+                q = mid + off + z @ W.T + noise * rng.normal(size=(frames, 24))
+                d = pd.DataFrame(q, columns=J24)
+                d.insert(0, "subject", f"S{s + 1:02d}")
+                d.insert(1, "session", "1")
+                d.insert(2, "trial", f"{g}-{tr}")
+                d.insert(3, "frame", np.arange(frames))
+                d.insert(4, "t", np.arange(frames) / 50.0)
+                d.insert(5, "grasp", g)
+                d.insert(6, "object", "obj")
+                d.insert(7, "phase", np.where(np.arange(frames) < frames // 2, "reach", "hold"))
+                rows.append(d)
+    df = pd.concat(rows, ignore_index=True)
+    df["wrist_fe"] = 0.0
+    df["wrist_aa"] = 0.0
+    df["estimated"] = ""
+    return df
+
+
+def write_dataset(tmp_path, df=None):
+    ds = tmp_path / "ds"
+    io.write_table(ds / "glove", make_glove() if df is None else df, "glove")
+    return ds
+
+
+# --------------------------------------------------------------------------- maths
+def test_pca_roundtrips_and_weights():
+    rng = np.random.default_rng(1)
+    X = rng.normal(size=(500, 10)) @ rng.normal(size=(10, 10)) + 3.0
+    for standardize in (False, True):
+        syn = Synergies(n_components=10, standardize=standardize).fit(X)
+        # all components: inverse transform recovers the data
+        np.testing.assert_allclose(syn.inverse_transform(syn.transform(X)), X, atol=1e-10)
+        # a posture built as c̄ + s⊙Eα returns α
+        syn3 = Synergies(n_components=3, standardize=standardize).fit(X)
+        alpha = rng.normal(size=(20, 3))
+        np.testing.assert_allclose(syn3.transform(syn3.inverse_transform(alpha)), alpha, atol=1e-10)
+        # eigenvalues are the variances of the weights
+        a_all = syn.transform(X)
+        np.testing.assert_allclose(a_all.var(axis=0, ddof=1), syn.eigenvalues_, rtol=1e-9)
+        assert np.isclose(syn.explained_variance_ratio_.sum(), 1.0)
+
+
+def test_reconstruction_error_falls_with_k():
+    rng = np.random.default_rng(2)
+    X = rng.normal(size=(300, 8)) @ rng.normal(size=(8, 8))
+    errs = [Synergies(n_components=k).fit(X).reconstruction_error(X)[0].mean() for k in range(1, 9)]
+    assert all(b <= a + 1e-12 for a, b in zip(errs, errs[1:])) and errs[-1] < 1e-10
+
+
+def test_streaming_moments_equal_batch_fit_and_svd():
+    rng = np.random.default_rng(3)
+    X = rng.normal(size=(10_000, 24)) @ rng.normal(size=(24, 24)) * 0.1 + 0.5
+    m = Moments.zeros(24)
+    for part in np.array_split(X, 37):
+        m = m + Moments.of(part)
+    np.testing.assert_allclose(m.mean, X.mean(axis=0), atol=1e-12)
+    np.testing.assert_allclose(m.cov, np.cov(X, rowvar=False), atol=1e-12)
+    a = Synergies(solver="svd").fit(X)
+    b = Synergies(solver="moments").fit_moments(m)
+    c = Synergies()
+    for part in np.array_split(X, 5):
+        c.partial_fit(part)
+    for other in (b, c):
+        np.testing.assert_allclose(other.explained_variance_ratio_, a.explained_variance_ratio_, atol=1e-12)
+        np.testing.assert_allclose(np.abs(np.sum(other.components_[:20] * a.components_[:20], axis=1)), 1.0, atol=1e-8)
+        # the sign convention makes the two solvers agree exactly in sign too
+        np.testing.assert_allclose(other.components_[:20], a.components_[:20], atol=1e-6)
+    # removing a part of the rows gives the moments of the rest
+    rest = m - Moments.of(X[:1234])
+    np.testing.assert_allclose(rest.cov, np.cov(X[1234:], rowvar=False), atol=1e-11)
+
+
+def test_sign_convention_is_deterministic():
+    rng = np.random.default_rng(4)
+    C = rng.normal(size=(5, 7))
+    s = sign_convention(C)
+    assert (s.sum(axis=1) > 0).all()
+    np.testing.assert_array_equal(sign_convention(-C), s)
+    X = rng.normal(size=(200, 7))
+    a, b = Synergies().fit(X), Synergies().fit(X.copy())
+    np.testing.assert_array_equal(a.components_, b.components_)
+
+
+def test_weight_ranges_interval_and_polytope():
+    rng = np.random.default_rng(5)
+    X = rng.uniform(-0.5, 0.5, size=(400, 6)) @ np.diag([1, 0.8, 0.6, 0.4, 0.2, 0.1])
+    syn = Synergies(n_components=2).fit(X)
+    lo, hi = np.full(6, -0.6), np.full(6, 0.6)
+    r = weight_ranges(syn, lo, hi, syn.transform(X))
+    for k in range(2):
+        amin, amax = r.loc[k, "alpha_min_limits"], r.loc[k, "alpha_max_limits"]
+        alpha = np.zeros((1, 2))
+        for a in (amin, amax):
+            alpha[0, k] = a
+            q = syn.inverse_transform(alpha)[0]
+            assert np.all(q >= lo - 1e-9) and np.all(q <= hi + 1e-9)
+            assert np.isclose(np.abs(q).max(), 0.6)  # a limit is active at the extreme
+        # the polytope range (other weights free) contains the single-synergy range
+        assert r.loc[k, "alpha_min_polytope"] <= amin + 1e-9 and r.loc[k, "alpha_max_polytope"] >= amax - 1e-9
+        assert r.loc[k, "alpha_min_data"] <= r.loc[k, "alpha_max_data"]
+    assert weight_ranges(syn, None, None)["alpha_min_limits"].isna().all()
+
+
+def test_reach_to_grasp_linear_interpolation():
+    rng = np.random.default_rng(6)
+    syn = Synergies(n_components=3).fit(rng.normal(size=(100, 5)))
+    ag = np.array([[1.0, 2.0, 3.0], [-1.0, 0.0, 0.5]])
+    ao = np.array([0.5, -0.5, 0.0])
+    tr = reach_to_grasp(syn, ag, ao, 3.0, 3.0, 10.0)
+    n = 61
+    assert len(tr["t"]) == 2 * n
+    t0 = tr["t"][:n]
+    a0 = tr["alpha"][:n]
+    np.testing.assert_allclose(a0[0], 0)
+    np.testing.assert_allclose(a0[t0 == 3.0][0], ao)
+    np.testing.assert_allclose(a0[-1], ag[0])
+    np.testing.assert_allclose(tr["alpha"][n + 45], ao + 0.5 * (ag[1] - ao))  # half way through the closing
+    np.testing.assert_allclose(tr["joints"], syn.inverse_transform(tr["alpha"]))
+
+
+def test_principal_angles():
+    rng = np.random.default_rng(7)
+    Q = np.linalg.qr(rng.normal(size=(10, 10)))[0]
+    A, B = Q[:, :3], Q[:, [0, 1, 5]]
+    th = principal_angles(A, B)
+    np.testing.assert_allclose(th, [0, 0, np.pi / 2], atol=1e-10)
+    names = [f"j{i}" for i in range(10)]
+    perm = rng.permutation(10)
+    t = compare_loadings(A, names, B[perm], [names[i] for i in perm], 3)
+    np.testing.assert_allclose(t["principal_angle"], [0, 0, np.pi / 2], atol=1e-10)
+    assert np.isclose(t["subspace_similarity"].iloc[0], 2 / 3)
+    assert np.allclose(compare_loadings(A, names, A @ np.linalg.qr(rng.normal(size=(3, 3)))[0], names, 3)["principal_angle"], 0, atol=1e-7)
+
+
+# --------------------------------------------------------------------------- West & Hogan reference
+def _wh(shared, name):
+    p = shared / "west-hogan-synergies" / f"{name}.mat"
+    if not p.exists():
+        pytest.skip(f"{p} not present")
+    return sio.loadmat(p)[name]
+
+
+def test_west_hogan_vaf_and_synergies(shared_data):
+    X, V, VAF = (_wh(shared_data, n) for n in ("X_R2G_bySubject", "V_R2G_bySubject", "VAF_R2G_bySubject"))
+    # their SVD is mean-centred: VAF = s²/Σs² of X − mean, V the right singular vectors
+    for s in range(X.shape[2]):
+        syn = Synergies().fit(X[:, :, s])
+        np.testing.assert_allclose(syn.explained_variance_ratio_, VAF[:, s], atol=1e-4)
+        cos = np.abs(np.sum(syn.components_ * V[:, :, s].T, axis=1))
+        np.testing.assert_allclose(cos, 1.0, atol=1e-6)
+        # the streaming path gives the same answer
+        m = Moments.zeros(23)
+        for part in np.array_split(X[:, :, s], 7):
+            m = m + Moments.of(part)
+        np.testing.assert_allclose(Synergies().fit_moments(m).explained_variance_ratio_, VAF[:, s], atol=1e-10)
+
+
+def test_west_hogan_r2g_vs_manipulation_angles(shared_data):
+    R = _wh(shared_data, "X_R2G_bySubject")
+    M = _wh(shared_data, "X_Manipulation_bySubject")
+    names = [f"dof{i}" for i in range(23)]
+    same = compare_loadings(Synergies().fit(R[:2000, :, 0]).components_.T, names,
+                            Synergies().fit(R[2000:, :, 0]).components_.T, names, 3)
+    diff = compare_loadings(Synergies().fit(R[:, :, 0]).components_.T, names,
+                            Synergies().fit(M[:, :, 0]).components_.T, names, 3)
+    assert 0 < diff["subspace_similarity"].iloc[0] <= 1 and same["subspace_similarity"].iloc[0] <= 1
+
+
+# --------------------------------------------------------------------------- CLI
+def test_cli_fit_synergies_grouped(tmp_path):
+    ds = write_dataset(tmp_path)
+    code, out, err = run_cli("fit", "synergies", "--in", str(ds), "--group-by", "grasp", "--components", "2", "--phase", "hold")
+    assert code == 0, err
+    base = ds / "synergies" / "glove"
+    syn = io.read_table(base / "synergies.parquet")
+    assert set(syn["component"]) == set(range(1, 25)) and syn["kept"].sum() == 2 * 24
+    w = io.read_table(base / "synergy_weights.parquet")
+    assert len(w) == 3 and list(w["grasp"]) == sorted(FAMILIES) and (w["n_subjects"] == 4).all()
+    assert {"alpha_1", "alpha_2"} <= set(w.columns)
+    # C = mean over subjects of each subject's mean hold posture, recomputed here
+    df = make_glove()
+    hold = df[df["phase"] == "hold"]
+    C = hold.groupby(["grasp", "subject"])[J24].mean().groupby("grasp").mean().loc[sorted(FAMILIES)].to_numpy()
+    mean = syn[syn["component"] == 1].set_index("joint").loc[J24, "mean"].to_numpy()
+    np.testing.assert_allclose(mean, C.mean(axis=0), atol=1e-12)
+    fit = Synergies.from_frame(syn)
+    np.testing.assert_allclose(w[["alpha_1", "alpha_2"]].to_numpy(), fit.transform(C, 2), atol=1e-10)
+    r = io.read_table(base / "synergy_ranges.parquet")
+    assert len(r) == 2 and r["alpha_min_limits"].notna().all()
+    tr = io.read_table(base / "synergy_trajectories.parquet")
+    assert len(tr) == 3 * 61 and set(J24) <= set(tr.columns)
+    # rerun: skipped; --force: identical files
+    code, out, err = run_cli("fit", "synergies", "--in", str(ds), "--group-by", "grasp", "--components", "2", "--phase", "hold")
+    assert code == 0 and "skipped" in err
+    before = (base / "synergies.parquet").read_bytes()
+    code, _, err = run_cli("fit", "synergies", "--in", str(ds), "--group-by", "grasp", "--components", "2", "--phase", "hold", "--force")
+    assert code == 0, err
+    assert pd.read_parquet(base / "synergies.parquet").equals(pd.read_parquet(pd.io.common.BytesIO(before)))
+
+
+def test_cli_frame_level_streams_and_matches_in_memory(tmp_path, monkeypatch):
+    from handpipe.pipeline import cmd_synergies
+
+    monkeypatch.setattr(cmd_synergies, "BATCH_ROWS", 257)  # many small batches
+    df = make_glove()
+    df.loc[5, "index_pip"] = np.nan  # a bad row is left out and counted
+    ds = write_dataset(tmp_path, df)
+    code, out, err = run_cli("fit", "synergies", "--in", str(ds), "--name", "frames", "--components", "4")
+    assert code == 0, err
+    assert "1 rows with NaN" in err
+    base = ds / "synergies" / "frames"
+    syn = Synergies.from_frame(io.read_table(base / "synergies.parquet"))
+    good = io.read_table(ds / "glove")
+    good = good[good[J24].notna().all(axis=1)]
+    ref = Synergies(n_components=4).fit(good[J24].to_numpy())
+    np.testing.assert_allclose(syn.explained_variance_ratio_, ref.explained_variance_ratio_, atol=1e-12)
+    np.testing.assert_allclose(syn.components_[:4], ref.components_[:4], atol=1e-8)
+    w = io.read_table(base / "synergy_weights.parquet")
+    assert len(w) == len(good)
+    np.testing.assert_allclose(w[[f"alpha_{k}" for k in range(1, 5)]].to_numpy(), ref.transform(good[J24].to_numpy()), atol=1e-8)
+    tr = io.read_table(base / "synergy_trajectories.parquet")
+    assert sorted(set(tr["grasp"])) == sorted(FAMILIES)
+
+
+def test_cli_direct_table_and_compare(tmp_path):
+    df = make_glove()
+    a = tmp_path / "a.parquet"
+    df[df["subject"].isin(["S01", "S02"])][["subject", "grasp"] + J24[:10]].to_parquet(a)
+    b = tmp_path / "b.csv"
+    df[df["subject"].isin(["S03", "S04"])][["subject", "grasp"] + J24[:10]].to_csv(b, index=False)
+    for p, o in ((a, "fa"), (b, "fb")):
+        code, out, err = run_cli("fit", "synergies", "--in", str(p), "--joints", ",".join(J24[:10]), "--out", str(tmp_path / o))
+        assert code == 0, err
+    assert io.read_table(tmp_path / "fa" / "synergy_ranges.parquet")["alpha_min_limits"].isna().all()  # no limits for direct tables
+    code, out, err = run_cli("fit", "compare-synergies", str(tmp_path / "fa"), str(tmp_path / "fb"), "--out", str(tmp_path / "cmp.parquet"))
+    assert code == 0, err
+    t = io.read_table(tmp_path / "cmp.parquet")
+    assert len(t) == 3 and (np.diff(t["principal_angle"]) >= 0).all()
+    assert t["subspace_similarity"].iloc[0] > 0.5  # same generating structure in both groups
+    # different joints: one-line error
+    code, out, err = run_cli("fit", "synergies", "--in", str(a), "--joints", ",".join(J24[:6]), "--out", str(tmp_path / "fc"))
+    code, out, err = run_cli("fit", "compare-synergies", str(tmp_path / "fa"), str(tmp_path / "fc"), "--out", str(tmp_path / "x.parquet"))
+    assert code == 1 and "same joints" in err and len(err.strip().splitlines()) == 1
+
+
+def test_cli_compare_in_dataset_and_errors(tmp_path):
+    ds = write_dataset(tmp_path)
+    for name, sub in (("ga", "S01,S02"), ("gb", "S03,S04")):
+        code, _, err = run_cli("fit", "synergies", "--in", str(ds), "--name", name, "--phase", "hold", "--no-weights")
+        assert code == 0, err
+    code, out, err = run_cli("fit", "compare-synergies", str(ds / "synergies" / "ga"), str(ds / "synergies" / "gb"))
+    assert code == 0, err
+    t = io.read_table(ds / "synergies" / "comparisons" / "ga__gb.parquet")
+    np.testing.assert_allclose(t["principal_angle"], 0, atol=1e-6)  # same data, same fit
+    code, _, err = run_cli("fit", "synergies", "--in", str(ds), "--joints", "index_pip,nope")
+    assert code == 1 and "nope" in err and len(err.strip().splitlines()) == 1
+    code, _, err = run_cli("fit", "synergies", "--in", str(ds), "--group-by", "colour")
+    assert code == 1 and "colour" in err
+    assert not (ds / "synergies" / "glove").exists()
