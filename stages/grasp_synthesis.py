@@ -152,7 +152,7 @@ class GraspObject:
     stability: int = 0
     fragility: int = 0
     sites: dict[int, str] = field(default_factory=dict)  # site perceptron output -> part (multi-site objects)
-    colour: tuple[int, int, int] = (150, 150, 160)
+    colour: tuple[int, int, int] = (150, 150, 160)  # RGB, saturation < 0.5 so no marker detector mistakes it
 
     def task(self, name: str | None) -> Task:
         if name is None:
@@ -176,18 +176,18 @@ USE = Task("handle", "dexterous")
 
 # The object library: cylinders and boxes of several sizes, spheres, a mug with a handle, a joystick.
 OBJECTS: dict[str, GraspObject] = {o.name: o for o in (
-    GraspObject("cylinder_d20", 0.05, {"body": _cyl(0.010, 0.15)}, (USE, HOLD), colour=(200, 160, 60)),
-    GraspObject("cylinder_d40", 0.20, {"body": _cyl(0.020, 0.18)}, (HOLD, USE), colour=(60, 160, 200)),
-    GraspObject("cylinder_d60", 0.45, {"body": _cyl(0.030, 0.20)}, (HOLD,), colour=(70, 190, 90)),
-    GraspObject("cylinder_d80", 1.20, {"body": _cyl(0.040, 0.22)}, (HOLD,), colour=(190, 80, 80)),
-    GraspObject("pen", 0.015, {"body": _cyl(0.0045, 0.14)}, (Task("write", "dexterous"),), colour=(30, 30, 140)),
-    GraspObject("box_small", 0.10, {"body": Primitive("box", size=(0.025, 0.040, 0.060))}, (USE, HOLD), colour=(210, 190, 60)),
-    GraspObject("box_medium", 0.50, {"body": Primitive("box", size=(0.055, 0.080, 0.150))}, (HOLD,), colour=(120, 90, 200)),
-    GraspObject("box_large", 3.0, {"body": Primitive("box", size=(0.300, 0.200, 0.200))}, (HOLD, Task("push", "push")), colour=(160, 110, 70)),
-    GraspObject("sphere_d30", 0.03, {"body": Primitive("sphere", radius=0.015)}, (USE,), stability=-1, colour=(220, 220, 60)),
-    GraspObject("sphere_d55", 0.10, {"body": Primitive("sphere", radius=0.0275)}, (USE, HOLD), stability=-1, colour=(240, 120, 40)),
-    GraspObject("sphere_d70", 0.20, {"body": Primitive("sphere", radius=0.035)}, (USE, HOLD), stability=-1, colour=(40, 200, 200)),
-    GraspObject("sphere_d90", 0.60, {"body": Primitive("sphere", radius=0.045)}, (HOLD, USE), stability=-1, colour=(200, 60, 160)),
+    GraspObject("cylinder_d20", 0.05, {"body": _cyl(0.010, 0.15)}, (USE, HOLD), colour=(170, 140, 110)),
+    GraspObject("cylinder_d40", 0.20, {"body": _cyl(0.020, 0.18)}, (HOLD, USE), colour=(140, 160, 190)),
+    GraspObject("cylinder_d60", 0.45, {"body": _cyl(0.030, 0.20)}, (HOLD,), colour=(140, 180, 140)),
+    GraspObject("cylinder_d80", 1.20, {"body": _cyl(0.040, 0.22)}, (HOLD,), colour=(180, 140, 140)),
+    GraspObject("pen", 0.015, {"body": _cyl(0.0045, 0.14)}, (Task("write", "dexterous"),), colour=(60, 60, 80)),
+    GraspObject("box_small", 0.10, {"body": Primitive("box", size=(0.025, 0.040, 0.060))}, (USE, HOLD), colour=(190, 180, 140)),
+    GraspObject("box_medium", 0.50, {"body": Primitive("box", size=(0.055, 0.080, 0.150))}, (HOLD,), colour=(160, 150, 185)),
+    GraspObject("box_large", 3.0, {"body": Primitive("box", size=(0.200, 0.300, 0.200))}, (HOLD, Task("push", "push")), colour=(165, 135, 105)),
+    GraspObject("sphere_d30", 0.03, {"body": Primitive("sphere", radius=0.015)}, (USE,), stability=-1, colour=(200, 200, 150)),
+    GraspObject("sphere_d55", 0.10, {"body": Primitive("sphere", radius=0.0275)}, (USE, HOLD), stability=-1, colour=(215, 175, 150)),
+    GraspObject("sphere_d70", 0.20, {"body": Primitive("sphere", radius=0.035)}, (USE, HOLD), stability=-1, colour=(150, 190, 190)),
+    GraspObject("sphere_d90", 0.60, {"body": Primitive("sphere", radius=0.045)}, (HOLD, USE), stability=-1, colour=(190, 150, 180)),
     GraspObject(
         "hot_mug", 0.35,
         {"body": _cyl(0.040, 0.095), "handle": _cyl(0.006, 0.055, center=(0.052, 0.0, 0.0))},
@@ -198,7 +198,7 @@ OBJECTS: dict[str, GraspObject] = {o.name: o for o in (
         "mug", 0.35,
         {"body": _cyl(0.040, 0.095), "handle": _cyl(0.006, 0.055, center=(0.052, 0.0, 0.0))},
         (Task("drink", "dexterous", +1), Task("move", "force", -1)),
-        fragility=1, sites={+1: "handle", -1: "body"}, colour=(200, 60, 50),
+        fragility=1, sites={+1: "handle", -1: "body"}, colour=(200, 150, 140),
     ),
     GraspObject(
         "joystick", 0.25,

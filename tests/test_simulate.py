@@ -1,0 +1,201 @@
+"""handpipe simulate: determinism, glove truth recovery within the stated bound, RGB-D truth consistency."""
+from __future__ import annotations
+
+import csv
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from handpipe.pipeline import io
+from handpipe.pipeline.cmd_simulate import run_simulation
+from handpipe.pipeline.errors import InputError
+from handpipe.schemas import HUMAN24_JOINTS, WRIST_JOINTS
+
+GRASPS = "cylinder_d40:hold,sphere_d55:handle,hot_mug:drink"
+
+
+def _tree_hashes(root: Path) -> dict[str, str]:
+    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+@pytest.fixture(scope="module")
+def sim22(tmp_path_factory):
+    out = tmp_path_factory.mktemp("sim22")
+    run_simulation(out, n_subjects=2, grasps=GRASPS, seed=11, rgbd=True, glove=22, rate=40.0, image_size="160x120")
+    return out
+
+
+def _recover(root: Path, row: dict, layout_name: str) -> np.ndarray:
+    """What ingest glove computes, with the glove package's own readers, calibration and mapping."""
+    from handpipe.stages.glove.calibration import load_calibration
+    from handpipe.stages.glove.formats import read_graspdb, read_serial_capture
+    from handpipe.stages.glove.layouts import load_layout
+    from handpipe.stages.glove.mapping import load_mapping
+
+    layout = load_layout(layout_name)
+    path = root / "glove" / row["file"]
+    if row["format"] == "graspdb":
+        rec = read_graspdb(path)
+        assert not rec.bad
+        sensors = rec.values[:, layout.active_slots]
+    else:
+        rec = read_serial_capture(path)
+        assert not rec.bad and rec.values.dtype == np.uint8
+        sensors = load_calibration(root / "glove" / row["calibration"], layout).apply(rec.values)
+    return load_mapping("default", layout).apply(sensors)
+
+
+def _check_recovery(root: Path, layout_name: str) -> dict[str, float]:
+    summary = json.loads((root / "simulation.json").read_text())
+    truth = io.read_table(root / "truth" / "joints.parquet")
+    rows = list(csv.DictReader(open(root / "glove" / "trials.csv")))
+    assert {r["format"] for r in rows} == {"graspdb", "serial"}
+    names = list(HUMAN24_JOINTS + WRIST_JOINTS)
+    worst_ratio, sq, pred = 0.0, {}, {}
+    for r in rows:
+        got = _recover(root, r, layout_name)
+        t = truth[truth.trial == r["trial"]].sort_values("frame")
+        assert len(t) == len(got)
+        ref = t[names].to_numpy()
+        bound = summary["recovery"]["subjects"][r["subject"]]["bound_rad"]
+        rms = summary["recovery"]["subjects"][r["subject"]]["rms_rad"]
+        for j, n in enumerate(names):
+            if n not in bound:  # estimated, not measured by this glove
+                continue
+            err = np.abs(got[:, j] - ref[:, j])
+            worst_ratio = max(worst_ratio, float(err.max() / max(bound[n], 1e-12)) if bound[n] > 0 else float(err.max() > 1e-12))
+            sq.setdefault(n, []).append(err ** 2)
+            pred.setdefault(n, []).append(np.full(len(err), rms[n] ** 2))
+    assert worst_ratio <= 1.0, f"recovered joints exceed the stated bound by x{worst_ratio:.2f}"
+    # the RMS error is what the quantisation + noise model predicts (so the bound is not vacuous)
+    ratios = {}
+    for n in sq:
+        p = np.sqrt(np.concatenate(pred[n]).mean())
+        if p > 0:
+            ratios[n] = float(np.sqrt(np.concatenate(sq[n]).mean()) / p)
+    assert all(0.8 < v < 1.2 for v in ratios.values()), ratios
+    return ratios
+
+
+def test_glove_truth_recovered_within_bound_22(sim22):
+    ratios = _check_recovery(sim22, "cyberglove22")
+    assert len(ratios) >= 20
+
+
+def test_glove_truth_recovered_within_bound_18(tmp_path):
+    run_simulation(tmp_path, n_subjects=2, grasps="cylinder_d60:hold,pen:write", seed=5, rgbd=False, glove=18, rate=40.0)
+    ratios = _check_recovery(tmp_path, "cyberglove18")
+    assert "index_dip" not in ratios and "index_pip" in ratios
+    assert not (tmp_path / "rgbd").exists() and not (tmp_path / "truth" / "markers.parquet").exists()
+
+
+def test_same_seed_same_files_other_seed_other_files(sim22, tmp_path):
+    again = tmp_path / "again"
+    run_simulation(again, n_subjects=2, grasps=GRASPS, seed=11, rgbd=True, glove=22, rate=40.0, image_size="160x120")
+    a, b = _tree_hashes(sim22), _tree_hashes(again)
+    assert a == b and len(a) > 30
+    other = tmp_path / "other"
+    run_simulation(other, n_subjects=2, grasps=GRASPS, seed=12, rgbd=True, glove=22, rate=40.0, image_size="160x120")
+    c = _tree_hashes(other)
+    assert set(c) == set(a)
+    assert sum(a[k] != c[k] for k in a) > 0.8 * len(a)
+
+
+def test_layout_labels_and_truth_tables(sim22):
+    from handpipe.stages.glove.formats import read_graspdb_annotations
+
+    rows = list(csv.DictReader(open(sim22 / "glove" / "trials.csv")))
+    assert len(rows) == 6 and {r["subject"] for r in rows} == {"S1", "S2"}
+    g = next(r for r in rows if r["format"] == "graspdb")
+    ann = read_graspdb_annotations(sim22 / "glove" / g["file"].replace(".txt", "_annot-.txt"))
+    assert [a[2] for a in ann] == ["rest", "open", "close", "hold", "release"]
+    truth = io.read_table(sim22 / "truth" / "joints.parquet")
+    t = truth[truth.trial == g["trial"]]
+    assert ann[-1][1] == len(t) and (t.phase == "open").sum() == ann[1][1] - ann[1][0] + 1
+    grasps = io.read_table(sim22 / "truth" / "grasps.parquet")
+    assert set(grasps.family) == {"prismatic_power", "circular_precision", "prismatic_precision"}
+    assert set(grasps.site[grasps.object == "hot_mug"]) == {"handle"}
+    subj = io.read_table(sim22 / "truth" / "subjects.parquet")
+    assert subj.set_index("subject").loc["S1", "index_length"] == pytest.approx(0.165)
+    for name in ("rgbd_frames", "palm_pose", "markers"):
+        assert len(io.read_table(sim22 / "truth" / f"{name}.parquet")) > 0
+
+
+def test_rgbd_frames_match_their_truth(sim22):
+    from handpipe.stages.rgbd.frames import read_pair, read_recording
+    from handpipe.stages.rgbd.palm import quaternion_to_rotation
+
+    rec = read_recording(sim22 / "rgbd" / "su01")
+    assert rec.intrinsics.width == 160 and rec.intrinsics.depth_scale == 1000.0
+    assert int(rec.frames["open_hand"].sum()) == 1 and len(rec.frames) == 4
+    o3d = json.loads((sim22 / "rgbd" / "su01" / "camera_intrinsic.json").read_text())
+    assert o3d["intrinsic_matrix"][0] == pytest.approx(rec.intrinsics.fx)
+    markers = io.read_table(sim22 / "truth" / "markers.parquet")
+    poses = io.read_table(sim22 / "truth" / "palm_pose.parquet")
+    m = markers[markers.recording == "rgbd/su01"]
+    checked = 0
+    for _, fr in rec.frames.iterrows():
+        bgr, depth = read_pair(fr["color"], fr["depth"])
+        mf = m[m.frame == fr["frame"]]
+        # hand-frame and camera-frame truth agree through the palm pose
+        p = poses[(poses.recording == "rgbd/su01") & (poses.frame == fr["frame"])].iloc[0]
+        R = quaternion_to_rotation(np.array([p.qw, p.qx, p.qy, p.qz]))
+        cam = mf[["x_cam", "y_cam", "z_cam"]].to_numpy()
+        hand = mf[["x_hand", "y_hand", "z_hand"]].to_numpy()
+        assert np.allclose(hand @ R.T + [p.tx, p.ty, p.tz], cam, atol=1e-9)
+        # a visible fingertip marker shows its own colour, and depth near the sphere's front surface
+        for _, mk in mf[(mf.kind == "fingertip") & (mf.visible > 0.6) & mf.in_image].iterrows():
+            u, v = int(round(mk.u)), int(round(mk.v))
+            z = depth[v - 1:v + 2, u - 1:u + 2].astype(float) / 1000.0
+            z = z[z > 0]
+            if len(z):
+                assert np.median(z) == pytest.approx(mk.z_cam - 0.009, abs=0.006)
+                checked += 1
+    assert checked >= 5  # the open-hand frame shows all five fingertips
+    open_hand = m[(m.frame == 0) & (m.kind == "fingertip")]
+    assert (open_hand.visible > 0.5).all()
+
+
+def test_bad_options_leave_nothing(tmp_path):
+    out = tmp_path / "o"
+    with pytest.raises(InputError, match="--glove"):
+        run_simulation(out, glove=20)
+    with pytest.raises(InputError, match="teapot"):
+        run_simulation(out, grasps="teapot")
+    with pytest.raises(InputError, match="image-size"):
+        run_simulation(out, image_size="1920x1080")
+    assert not out.exists() or not any(out.iterdir())
+
+
+def test_failure_midway_keeps_the_previous_session(sim22, tmp_path, monkeypatch):
+    import shutil
+
+    from handpipe.stages.glove import formats
+
+    out = tmp_path / "copy"
+    shutil.copytree(sim22, out)
+    before = _tree_hashes(out)
+
+    def boom(*a, **k):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(formats, "write_serial_capture", boom)
+    with pytest.raises(OSError):
+        run_simulation(out, n_subjects=2, grasps=GRASPS, seed=99, rgbd=False, glove=22, rate=40.0)
+    assert _tree_hashes(out) == before
+    assert not [p for p in out.iterdir() if p.name.startswith(".")]
+
+
+def test_cli_simulate(tmp_path):
+    from conftest import run_cli
+
+    code, out, err = run_cli("simulate", "--out", str(tmp_path), "--subjects", "1", "--grasps", "pen", "--no-rgbd", "--rate", "30")
+    assert code == 0, err
+    assert "1 subjects, 1 trials" in out
+    code, out, err = run_cli("simulate", "--out", str(tmp_path), "--glove", "19")
+    assert code == 1 and "expected 18 or 22" in (out + err)
