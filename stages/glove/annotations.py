@@ -1,0 +1,140 @@
+"""Labels for glove frames: interval annotations, trials sidecars, recording sidecars, GraspDB14 names.
+
+* Interval annotations (GraspDB14 ``<stem>_annot-.txt``): ``start end label``
+  per line, 1-based inclusive frame indices -> the ``phase`` of those frames.
+* Trials sidecar (``trials.csv`` next to the recordings, or ``--annotations``
+  FILE.csv): a header with ``trial`` (file stem) and any of ``subject``,
+  ``session``, ``grasp``, ``object`` -> per-trial labels.
+* Recording sidecar ``<stem>.json``: ``rate_hz``, ``layout``, ``calibration``
+  (path relative to the sidecar), ``units``, ``subject``, ``session``,
+  ``trial``, ``grasp``, ``object``.
+* GraspDB14 file names (``01_ex01-rad-002-grasp-su01``): object id, experiment
+  (-> session ``ex01``) and subject (``su01``), after the H-BRS parsing tool.
+"""
+from __future__ import annotations
+
+import csv
+import json
+import re
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from handpipe.pipeline.errors import InputError
+
+from .formats import read_graspdb_annotations
+
+ANNOTATION_SUFFIXES = ("_annot-.txt", "_annot.txt", ".annot.txt", "_annot-.csv")
+TRIALS_SIDECAR = "trials.csv"
+TRIAL_FIELDS = ("subject", "session", "grasp", "object")
+
+# GraspDB14 object ids (H-BRS parsing tool, filename2description.m, English list)
+GRASPDB_OBJECTS = (
+    "ball", "pen", "bottle", "mug", "glass", "bowl", "cube", "business card", "oval jar", "bottle crate",
+    "classic notebook", "cylinder small dia.", "cylinder larger dia.", "carton lying flat", "carton standing", "bottle-cap",
+)
+
+
+def is_annotation_file(path: Path) -> bool:
+    n = path.name.lower()
+    return any(n.endswith(s) for s in ANNOTATION_SUFFIXES) or "_annot" in n
+
+
+def find_interval_annotations(recording: Path) -> Path | None:
+    stem = recording.name[: -len(recording.suffix)] if recording.suffix else recording.name
+    for suf in ANNOTATION_SUFFIXES:
+        p = recording.with_name(stem + suf)
+        if p.exists():
+            return p
+    return None
+
+
+def phase_from_intervals(frame: np.ndarray, intervals: Sequence[tuple[int, int, str]]) -> np.ndarray:
+    """Label of each 0-based frame (``None`` outside every interval); later intervals win."""
+    out = np.full(len(frame), None, dtype=object)
+    f1 = np.asarray(frame) + 1
+    for a, b, lab in intervals:  # few intervals: vectorised over frames
+        out[(f1 >= a) & (f1 <= b)] = lab
+    return out
+
+
+def read_trials_sidecar(path: Path) -> dict[str, dict[str, str]]:
+    """``trial`` -> {subject, session, grasp, object} from a CSV with a header."""
+    try:
+        text = path.read_text(errors="replace")
+    except OSError as e:
+        raise InputError.at(path, None, "a readable trials CSV", str(e)) from e
+    rows = [r for r in csv.reader(ln for ln in text.splitlines() if ln.strip() and not ln.lstrip().startswith("#"))]
+    if not rows:
+        raise InputError.at(path, None, "a trials CSV with a header", "an empty file")
+    header = [h.strip().lower() for h in rows[0]]
+    if "trial" not in header:
+        raise InputError.at(path, 1, "a header with a 'trial' column (and any of subject, session, grasp, object)", f"{rows[0]}")
+    unknown = [h for h in header if h not in ("trial",) + TRIAL_FIELDS]
+    if unknown:
+        raise InputError.at(path, 1, "columns trial, subject, session, grasp, object", f"unknown column(s) {unknown}")
+    out: dict[str, dict[str, str]] = {}
+    for i, r in enumerate(rows[1:], start=2):
+        if len(r) != len(header):
+            raise InputError.at(path, i, f"{len(header)} fields", f"{len(r)}")
+        d = {h: v.strip() for h, v in zip(header, r)}
+        trial = d.pop("trial")
+        out[trial] = {k: v for k, v in d.items() if v}
+    return out
+
+
+def find_trials_sidecar(recording: Path, root: Path | None) -> Path | None:
+    """``trials.csv`` in the recording's folder or a parent, up to ``root``."""
+    d = recording.parent
+    stop = root.resolve() if root is not None else d.resolve()
+    while True:
+        p = d / TRIALS_SIDECAR
+        if p.exists():
+            return p
+        if d.resolve() == stop or d.parent == d:
+            return None
+        d = d.parent
+
+
+def read_recording_sidecar(recording: Path) -> dict[str, Any]:
+    p = recording.with_suffix(".json") if recording.suffix else recording.with_name(recording.name + ".json")
+    if p == recording or not p.exists():
+        return {}
+    try:
+        d = json.loads(p.read_text())
+    except json.JSONDecodeError as e:
+        raise InputError.at(p, e.lineno, "a JSON recording sidecar", f"invalid JSON ({e.msg})") from e
+    if not isinstance(d, dict) or d.get("kind") == "glove_calibration":
+        return {}
+    allowed = {"kind", "rate_hz", "layout", "calibration", "units", "subject", "session", "trial", "grasp", "object", "format", "description"}
+    unknown = sorted(set(d) - allowed)
+    if unknown:
+        raise InputError.at(p, None, f"recording sidecar keys {sorted(allowed)}", f"unknown key(s) {unknown}")
+    if "calibration" in d:
+        d["calibration"] = str((p.parent / d["calibration"]).resolve())
+    d["_path"] = str(p)
+    return d
+
+
+def parse_graspdb_name(stem: str) -> dict[str, str]:
+    """Subject, session (experiment), object from a GraspDB14 file name; {} if it is not one."""
+    s = stem.lower()
+    out: dict[str, str] = {}
+    m = re.search(r"su(\d+)", s)
+    if m and re.search(r"ra[dw]", s):
+        out["subject"] = f"su{m.group(1)}"
+    m = re.search(r"ex(\d\d)", s)
+    if m:
+        out["session"] = f"ex{m.group(1)}"
+    elif "calib" in s:
+        out["session"] = "calib"
+    m = re.match(r"^(\d\d)_", s)
+    if m and "ex" in s and "calib" not in s:
+        k = int(m.group(1))
+        if 1 <= k <= len(GRASPDB_OBJECTS):
+            out["object"] = GRASPDB_OBJECTS[k - 1]
+        m3 = re.match(r"^\d\d_(\d\d)_ex03", s)
+        if m3:
+            out["grasp"] = f"feix_{int(m3.group(1))}"   # experiment 3: Feix taxonomy grasp id
+    return out

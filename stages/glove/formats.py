@@ -1,0 +1,1064 @@
+"""Readers and writers of CyberGlove recording formats.
+
+Readers return ``RawRecording`` objects (arrays + the rejected rows with their
+reasons); they never write anything.  Formats (SPEC §4):
+
+* ``graspdb``: GraspDB14 text: ``YYYY MM DD hh mm ss.sssss switch`` + 23 angles
+  (CyberGlove slot order), fixed width.  A vectorised fixed-width decoder works
+  on the raw bytes (``np.frombuffer`` -> ``(n, line_len)`` -> digit arithmetic)
+  and checks the fixed-width assumption per chunk; any line that breaks it goes
+  through the general tokenizer, which reports ``file:line`` problems.
+* ``csv``: generic delimited text (comma, tab, semicolon or whitespace; with
+  or without a header; LF, CRLF or CR line ends; ``#``/``%``/``//`` comments;
+  a time column or ``rate``).
+* ``serial``: raw CyberGlove serial capture: records ``echo byte ('G' or 'S'),
+  one uint8 per sensor, NUL``, concatenated.
+* ``mat``: MATLAB (v5 via scipy, v7.3/HDF5 via h5py): NinaPro (``glove`` +
+  ``restimulus``/``rerepetition``) or ``var=NAME`` for samples x channels
+  matrices (3-D: samples x channels x subjects; cell arrays: subjects x trials).
+
+Writers (used by the simulator, round-trip tested): ``write_graspdb``,
+``write_graspdb_annotations``, ``write_serial_capture``, ``write_delimited``.
+"""
+from __future__ import annotations
+
+import io
+import math
+import os
+import re
+from dataclasses import dataclass, field
+from datetime import datetime
+from pathlib import Path
+from typing import Any, Iterator, Sequence
+
+import numpy as np
+
+from handpipe.pipeline.errors import InputError
+
+FORMATS = ("graspdb", "csv", "serial", "mat")
+N_SLOTS = 23
+_CONTENT_CHARS = 200
+
+
+@dataclass
+class BadRow:
+    line: int            # 1-based line (text) or record (binary)
+    reason: str          # "expected ..., found ..."
+    content: str = ""
+
+
+@dataclass
+class RawRecording:
+    """One recording as read from a file: channel values, time, labels, rejects."""
+
+    source: str
+    format: str
+    values: np.ndarray                      # (n, n_channels): float64 angles or uint8/float raw readings
+    line: np.ndarray                        # (n,) int64: 1-based line/record of each row in the source
+    frame: np.ndarray                       # (n,) int64: 0-based data-row index (counts rejected rows too)
+    t: np.ndarray | None = None             # (n,) float64 seconds since the first data row, if the file has time
+    units: str = "rad"                      # rad | deg | raw
+    bad: list[BadRow] = field(default_factory=list)
+    n_rows: int = 0                         # data rows seen (kept + rejected)
+    labels: dict[str, np.ndarray] = field(default_factory=dict)   # grasp/object/phase per row (object arrays)
+    channel_names: list[str] | None = None  # from a header, if any
+    meta: dict[str, Any] = field(default_factory=dict)            # start_datetime, rate_hz, subject, trial suffix, ...
+
+    @property
+    def n(self) -> int:
+        return len(self.values)
+
+
+def _content(b: bytes | str) -> str:
+    s = b.decode("latin-1") if isinstance(b, (bytes, bytearray)) else str(b)
+    s = s.rstrip("\r\n")
+    return s[:_CONTENT_CHARS]
+
+
+# ===================================================================================
+# GraspDB14 text
+# ===================================================================================
+# byte layout of one line (0-based): "YYYY MM DD hh mm ss.fffff S" then 23 x " ±d.ddddd"
+_DATE_FIELDS = ((0, 4), (5, 2), (8, 2), (11, 2), (14, 2), (17, 2))   # (start, width): Y M D h m s
+_FRAC = (20, 5)
+_SWITCH = 26
+_VAL0 = 27
+_VAL_W = 9
+_CONTENT_LEN = _VAL0 + _VAL_W * N_SLOTS                              # 234 (without trailing space / EOL)
+
+
+def _template() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Positions of fixed characters (with their values), digits, and signs of one line."""
+    fixed_pos, fixed_val, digit_pos, sign_pos = [], [], [], []
+    for s, w in _DATE_FIELDS:
+        digit_pos += range(s, s + w)
+    for p in (4, 7, 10, 13, 16, 25):
+        fixed_pos.append(p)
+        fixed_val.append(32)
+    fixed_pos.append(19)
+    fixed_val.append(46)
+    digit_pos += range(_FRAC[0], _FRAC[0] + _FRAC[1])
+    digit_pos.append(_SWITCH)
+    for k in range(N_SLOTS):
+        b = _VAL0 + _VAL_W * k
+        fixed_pos += [b, b + 3]
+        fixed_val += [32, 46]
+        sign_pos.append(b + 1)
+        digit_pos += [b + 2] + list(range(b + 4, b + 9))
+    return (np.array(fixed_pos), np.array(fixed_val, dtype=np.uint8), np.array(digit_pos), np.array(sign_pos))
+
+
+_FIXED_POS, _FIXED_VAL, _DIGIT_POS, _SIGN_POS = _template()
+_N_HEAD_DIGITS = 4 + 2 * 5 + 5 + 1   # date/time digits + fraction + switch = 20
+_VAL_WEIGHTS = np.array([100000, 10000, 1000, 100, 10, 1], dtype=np.float64)
+
+
+def _days_from_civil(y: np.ndarray, m: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """Days since 1970-01-01 of a proleptic Gregorian date (vectorised; H. Hinnant's algorithm)."""
+    y = y - (m <= 2)
+    era = np.floor_divide(y, 400)
+    yoe = y - era * 400
+    mp = (m + 9) % 12
+    doy = (153 * mp + 2) // 5 + d - 1
+    doe = yoe * 365 + yoe // 4 - yoe // 100 + doy
+    return era * 146097 + doe - 719468
+
+
+@dataclass
+class _GraspdbChunk:
+    values: np.ndarray      # (n, 23) float64 rad
+    ticks: np.ndarray       # (n,) int64 time in 1e-5 s since 1970
+    switch: np.ndarray      # (n,) int8
+    line: np.ndarray        # (n,) int64 1-based line numbers
+    bad: list[BadRow]
+    n_rows: int             # data rows seen in this chunk (kept + bad)
+    data_index: np.ndarray  # (n,) int64 0-based data row of each kept row
+    n_lines: int = 0        # physical lines in the block (for line numbering of the next block)
+
+
+_U = np.uint64
+_NOT_SD = ~_U(0xFF00FF)                 # everything but the sign (byte 0) and '.' (byte 2) of a field
+_Z_SD = _U(0x300030)                    # ... replaced by '0' for the digit check
+_C30, _CF0, _C06 = _U(0x3030303030303030), _U(0xF0F0F0F0F0F0F0F0), _U(0x0606060606060606)
+_M8, _M32 = _U(0x00FF00FF00FF00FF), _U(0x000000FF000000FF)
+_K1, _K2 = _U(100 + (100000 << 32)), _U(1 + (10000 << 32))
+_SCALE = np.array([1e-5, -1e-5])
+_SUB = 1024                              # lines per SWAR step: temporaries stay in L2 cache
+
+
+_scratch = __import__("threading").local()
+
+
+def _scratch_words(m: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per-thread reusable uint64 work arrays (fresh temporaries would page-fault on every call)."""
+    ws = getattr(_scratch, "w", None)
+    if ws is None:
+        ws = _scratch.w = tuple(np.empty((_SUB, N_SLOTS), dtype=np.uint64) for _ in range(3))
+    return ws[0][:m], ws[1][:m], ws[2][:m]
+
+
+def _swar_values(buf, n: int, off: int, L: int, out: np.ndarray) -> np.ndarray | None:
+    """Decode the 23 angle fields of ``n`` (<= _SUB) lines at byte ``off`` into ``out`` (n, 23).
+
+    Each field " ±d.ddddd" is read as one little-endian uint64 (sign, d, '.', 5
+    digits) and parsed with SIMD-within-a-register arithmetic; returns None when
+    every field is well formed, else a per-line ok mask.
+    """
+    x = np.ndarray((n, N_SLOTS), dtype="<u8", buffer=buf, offset=off + _VAL0 + 1, strides=(L, _VAL_W))
+    z, e, t = _scratch_words(n)
+    np.bitwise_and(x, _NOT_SD, out=z)
+    z |= _Z_SD
+    np.bitwise_and(z, _CF0, out=e)
+    e ^= _C30                              # high nibble of every byte must be 3 ...
+    np.add(z, _C06, out=t)
+    t &= _CF0
+    t ^= _C30                              # ... and stay 3 after +6: a digit 0-9
+    e |= t
+    np.bitwise_xor(x, _U(0x2E0000), out=t)
+    t &= _U(0xFF0000)                      # the decimal point
+    e |= t
+    sg = np.ndarray((n, N_SLOTS), dtype=np.uint8, buffer=buf, offset=off + _VAL0 + 1, strides=(L, _VAL_W))
+    sep = np.ndarray((n, N_SLOTS), dtype=np.uint8, buffer=buf, offset=off + _VAL0, strides=(L, _VAL_W))
+    neg = sg == 45
+    sign_ok = neg | (sg == 32)
+    sep_ok = sep == 32
+    z -= _C30
+    np.multiply(z, _U(10), out=t)          # pairs of bytes -> 16-bit lanes
+    z >>= _U(8)
+    z += t
+    z &= _M8
+    np.right_shift(z, _U(16), out=t)       # lanes -> d0*1e5 + d1*1e4 + d2d3*100 + d4d5
+    t &= _M32
+    t *= _K2
+    z &= _M32
+    z *= _K1
+    z += t
+    z >>= _U(32)
+    np.multiply(z, _SCALE[neg.view(np.uint8)], out=out)
+    if np.bitwise_or.reduce(e, axis=None) == 0 and sign_ok.all() and sep_ok.all():
+        return None
+    return (e == 0).all(axis=1) & sign_ok.all(axis=1) & sep_ok.all(axis=1)
+
+
+def _decode_fixed_block(buf, n: int, L: int, values: np.ndarray, pool=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Decode ``n`` fixed-width lines of length ``L`` from ``buf``; fills ``values``; returns ticks, switch, ok."""
+    a = np.frombuffer(buf, dtype=np.uint8, count=n * L).reshape(n, L)
+    ok = np.ones(n, dtype=bool)
+
+    def run(s: int) -> None:
+        m = min(_SUB, n - s)
+        r = _swar_values(buf, m, s * L, L, values[s:s + m])
+        if r is not None:
+            ok[s:s + m] &= r
+
+    starts = range(0, n, _SUB)
+    if pool is not None and n > 4 * _SUB:
+        list(pool.map(run, starts, chunksize=8))
+    else:
+        for s in starts:
+            run(s)
+    # date, time, switch: once per line, on a transposed copy of the 27-byte heads
+    # (one pass over the block; the per-field arithmetic then runs on contiguous rows)
+    h = np.empty((_VAL0 + 1, n), dtype=np.uint8)
+    h[:_VAL0] = a[:, :_VAL0].T
+    h[_VAL0] = a[:, L - 1]
+    hd = h[_HEAD_DIGIT_ROWS]
+    hd -= np.uint8(48)
+    bad_head = (hd > 9).any(axis=0)
+    bad_head |= (h[_HEAD_FIXED_ROWS] != _HEAD_FIXED_VALS[:, None]).any(axis=0)
+    if bad_head.any():
+        ok &= ~bad_head
+
+    def num(rows: np.ndarray) -> np.ndarray:
+        v = hd[rows[0]].astype(np.int64)
+        for r in rows[1:]:
+            v *= 10
+            v += hd[r]
+        return v
+
+    y, mo, dd, hh, mi, ss, frac = (num(r) for r in _HEAD_FIELD_ROWS)
+    sw = hd[-1].astype(np.int8)
+    ok &= (mo >= 1) & (mo <= 12) & (dd >= 1) & (dd <= 31) & (hh < 24) & (mi < 60) & (ss < 61)
+    ticks = (((_days_from_civil(y, mo, dd) * 24 + hh) * 60 + mi) * 60 + ss) * 100000 + frac
+    return ticks, sw, ok
+
+
+def _head_rows() -> tuple[np.ndarray, np.ndarray, np.ndarray, list[np.ndarray]]:
+    digit_rows = [p for s0, wd in list(_DATE_FIELDS) + [_FRAC, (_SWITCH, 1)] for p in range(s0, s0 + wd)]
+    fixed_rows = list(_FIXED_POS[:7]) + [_VAL0]            # spaces, '.', and the line end (row 27)
+    fixed_vals = list(_FIXED_VAL[:7]) + [10]
+    fields, k = [], 0
+    for s0, wd in list(_DATE_FIELDS) + [_FRAC]:
+        fields.append(np.arange(k, k + wd))
+        k += wd
+    return np.array(digit_rows), np.array(fixed_rows), np.array(fixed_vals, dtype=np.uint8), fields
+
+
+_HEAD_DIGIT_ROWS, _HEAD_FIXED_ROWS, _HEAD_FIXED_VALS, _HEAD_FIELD_ROWS = _head_rows()
+
+
+
+
+def _decode_fixed(a: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Decode the rows of a (n, L) uint8 array (L >= 234) in the GraspDB layout (values, ticks, switch, ok)."""
+    a = np.ascontiguousarray(a)
+    n, L = a.shape
+    if L < _CONTENT_LEN + 1:
+        a = np.concatenate([a, np.full((n, _CONTENT_LEN + 1 - L), 10, dtype=np.uint8)], axis=1)
+        n, L = a.shape
+    buf = a.tobytes() + b"\0" * 8           # SWAR reads 8 bytes from the last field's sign
+    vals = np.empty((n, N_SLOTS))
+    ticks, sw, ok = _decode_fixed_block(buf, n, L, vals)
+    return vals, ticks, sw, ok
+
+
+def _parse_graspdb_line(line: bytes) -> tuple[np.ndarray, int, int] | str:
+    """General tokenizer for one GraspDB line: (values, ticks, switch) or a reason string."""
+    toks = line.split()
+    if len(toks) != 7 + N_SLOTS:
+        return f"expected {7 + N_SLOTS} space-separated fields (6 date/time, switch, {N_SLOTS} angles), found {len(toks)}"
+    try:
+        y, mo, d, hh, mi = (int(x) for x in toks[:5])
+        sec = float(toks[5])
+    except ValueError:
+        return f"expected a date and time 'YYYY MM DD hh mm ss.sssss', found {b' '.join(toks[:6]).decode('latin-1')!r}"
+    if not (1 <= mo <= 12 and 1 <= d <= 31 and hh < 24 and mi < 60 and 0 <= sec < 61):
+        return f"expected a valid date and time, found {b' '.join(toks[:6]).decode('latin-1')!r}"
+    try:
+        sw = int(float(toks[6]))
+    except ValueError:
+        return f"expected a numeric switch in field 7, found {toks[6].decode('latin-1')!r}"
+    vals = np.empty(N_SLOTS)
+    for k, tok in enumerate(toks[7:]):
+        try:
+            vals[k] = float(tok)
+        except ValueError:
+            return f"expected a number in field {8 + k} (angle {k + 1}), found {tok.decode('latin-1')!r}"
+    days = int(_days_from_civil(np.array([y]), np.array([mo]), np.array([d]))[0])
+    ticks = int(round((((days * 24 + hh) * 60 + mi) * 60) * 100000 + sec * 100000))
+    return vals, ticks, sw
+
+
+def _general_graspdb_lines(lines: Sequence[bytes], line_nos: Sequence[int]) -> tuple[list, list, list, list, list[BadRow], list[int]]:
+    """Slow path, one line at a time (only lines that break the fixed-width layout).
+
+    Returns kept (values, ticks, switch, line numbers), bad rows and the line
+    numbers of blank/comment lines (not data rows)."""
+    vals, ticks, sws, lns, bad, skipped = [], [], [], [], [], []
+    for ln, no in zip(lines, line_nos):
+        s = ln.strip()
+        if not s or s.startswith((b"#", b"%")):
+            skipped.append(no)
+            continue
+        r = _parse_graspdb_line(s)
+        if isinstance(r, str):
+            bad.append(BadRow(no, r, _content(ln)))
+        else:
+            vals.append(r[0])
+            ticks.append(r[1])
+            sws.append(r[2])
+            lns.append(no)
+    return vals, ticks, sws, lns, bad, skipped
+
+
+def _graspdb_block(buf, line0: int, data0: int, L: int | None, tail: bytes = b"", pool=None) -> _GraspdbChunk:
+    """Parse a block of whole lines (bytes or memoryview, ending in LF) starting at 1-based line ``line0``."""
+    arr = np.frombuffer(buf, dtype=np.uint8)
+    nb = len(arr)
+    if L is not None and nb % L == 0 and nb and np.all(arr[L - 1::L] == 10):
+        n = nb // L
+        vals = np.empty((n, N_SLOTS))
+        ticks, sw, ok = _decode_fixed_block(buf, n, L, vals, pool)
+        if tail:
+            ok &= (arr.reshape(n, L)[:, _CONTENT_LEN:L - 1] == np.frombuffer(tail, np.uint8)).all(axis=1)
+        if ok.all():
+            return _GraspdbChunk(vals, ticks, sw, np.arange(line0, line0 + n, dtype=np.int64), [], n,
+                                 np.arange(data0, data0 + n, dtype=np.int64), n)
+        fast_idx = np.flatnonzero(ok)
+        other = np.flatnonzero(~ok)
+        other_lines = [bytes(arr[i * L:(i + 1) * L]) for i in other]
+        ch = _merge_block(vals[ok], ticks[ok], sw[ok], fast_idx, other, other_lines, line0, data0)
+        ch.n_lines = n
+        return ch
+    data = bytes(buf)
+    if b"\r" in data:
+        # CR-only / CRLF line ends outside the template: general path on normalised lines
+        lines = _split_lines(data)
+        ch = _merge_block(np.zeros((0, N_SLOTS)), np.zeros(0, np.int64), np.zeros(0, np.int8), np.zeros(0, np.int64),
+                          np.arange(len(lines)), lines, line0, data0)
+        ch.n_lines = data.count(b"\n")
+        return ch
+    # lines of different lengths: the template-length ones still go through the fast decoder
+    nl = np.flatnonzero(arr == 10)
+    starts = np.concatenate([[0], nl[:-1] + 1])
+    lens = nl - starts + 1
+    fast = np.flatnonzero(lens == L) if L is not None else np.zeros(0, np.int64)
+    if len(fast):
+        gathered = arr[starts[fast][:, None] + np.arange(L)].tobytes()
+        fv = np.empty((len(fast), N_SLOTS))
+        ft, fs, fok = _decode_fixed_block(gathered, len(fast), L, fv, pool)
+        if tail:
+            fok &= (np.frombuffer(gathered, np.uint8).reshape(-1, L)[:, _CONTENT_LEN:L - 1] == np.frombuffer(tail, np.uint8)).all(axis=1)
+    else:
+        fv, ft, fs, fok = np.zeros((0, N_SLOTS)), np.zeros(0, np.int64), np.zeros(0, np.int8), np.zeros(0, bool)
+    is_fast = np.zeros(len(nl), dtype=bool)
+    is_fast[fast[fok]] = True
+    other = np.flatnonzero(~is_fast)
+    other_lines = [data[starts[i]:nl[i] + 1] for i in other]
+    ch = _merge_block(fv[fok], ft[fok], fs[fok], fast[fok], other, other_lines, line0, data0)
+    ch.n_lines = len(nl)
+    return ch
+
+
+def _merge_block(fv, ft, fs, fast_idx, other_idx, other_lines, line0: int, data0: int) -> _GraspdbChunk:
+    """Combine fast-decoded lines with general-path lines, in line order."""
+    gv, gt, gs, gl, bad, skipped = _general_graspdb_lines(other_lines, [line0 + int(i) for i in other_idx])
+    lines = np.concatenate([fast_idx.astype(np.int64) + line0, np.asarray(gl, dtype=np.int64)])
+    order = np.argsort(lines, kind="stable")
+    vals = np.concatenate([fv, np.asarray(gv, dtype=np.float64).reshape(-1, N_SLOTS)])[order]
+    ticks = np.concatenate([ft, np.asarray(gt, dtype=np.int64)])[order]
+    sw = np.concatenate([fs, np.asarray(gs, dtype=np.int8)])[order]
+    lines = lines[order]
+    data_lines = np.sort(np.concatenate([lines, np.asarray([b.line for b in bad], dtype=np.int64)]))
+    return _GraspdbChunk(vals, ticks, sw, lines, bad, len(data_lines), data0 + np.searchsorted(data_lines, lines))
+
+
+def _detect_line_length(head: bytes) -> tuple[int, bytes] | None:
+    """(line length incl. LF, bytes between the last angle and the LF) if the first line is fixed-width GraspDB."""
+    nl = head.find(b"\n")
+    if nl < 0:
+        return None
+    line = head[:nl]
+    content = line.rstrip(b" \r")
+    if len(content) != _CONTENT_LEN:
+        return None
+    a = np.frombuffer(content, dtype=np.uint8)[None, :].copy()
+    *_, ok = _decode_fixed(a)
+    return (nl + 1, line[_CONTENT_LEN:]) if ok[0] else None
+
+
+def iter_graspdb(path: Path | str, chunk_bytes: int = 1 << 23, threads: int | None = None) -> Iterator[_GraspdbChunk]:
+    """Stream a GraspDB14 file in blocks of whole lines (bounded memory: one block at a time).
+
+    The file is read into one reused buffer (no per-block copies).  ``threads``
+    (default: CPU count, at most 2) decode sub-blocks in parallel: numpy
+    releases the GIL inside its loops.
+    """
+    from concurrent.futures import ThreadPoolExecutor
+
+    path = Path(path)
+    threads = min(2, os.cpu_count() or 1) if threads is None else threads
+    pool = ThreadPoolExecutor(threads) if threads > 1 else None
+    line0, data0 = 1, 0
+    try:
+        with open(path, "rb", buffering=0) as f:
+            head = f.read(1 << 16)
+            det = _detect_line_length(head)
+            L, tail = det if det else (None, b"")
+            if L is not None:
+                chunk_bytes = max(L, (chunk_bytes // L) * L)   # keep fast-path blocks line-aligned
+            buf = bytearray(max(chunk_bytes, len(head)))
+            mv = memoryview(buf)
+            filled = len(head)
+            buf[:filled] = head
+            eof = False
+            while True:
+                while not eof and filled < len(buf):
+                    k = f.readinto(mv[filled:])
+                    if not k:
+                        eof = True
+                        break
+                    filled += k
+                if filled == 0:
+                    break
+                if eof:
+                    cut = filled
+                    if buf[filled - 1] != 10:   # last line without a line end
+                        if filled == len(buf):
+                            buf.append(10)
+                            mv.release()
+                            mv = memoryview(buf)
+                        else:
+                            buf[filled] = 10
+                        filled += 1
+                        cut = filled
+                else:
+                    cut = buf.rfind(b"\n", 0, filled) + 1
+                    if cut == 0:  # a line longer than the buffer: grow it
+                        if len(buf) > (1 << 28):
+                            raise InputError.at(path, line0, "lines ending in LF, CRLF or CR", "no line end in 256 MB")
+                        mv.release()
+                        buf.extend(bytes(len(buf)))
+                        mv = memoryview(buf)
+                        continue
+                block = mv[:cut]
+                ch = _graspdb_block(block, line0, data0, L, tail, pool)
+                line0 += ch.n_lines
+                data0 += ch.n_rows
+                yield ch
+                rest = filled - cut
+                if rest:
+                    buf[:rest] = mv[cut:filled]
+                filled = rest
+                if eof and not filled:
+                    break
+            mv.release()
+    finally:
+        if pool is not None:
+            pool.shutdown()
+
+
+def read_graspdb(path: Path | str, chunk_bytes: int = 1 << 23, threads: int | None = None) -> RawRecording:
+    """Read a whole GraspDB14 file (angles in rad; units 'raw' when the name says ``-raw-``)."""
+    path = Path(path)
+    try:
+        size = path.stat().st_size
+    except OSError as e:
+        raise InputError.at(path, None, "a readable file", f"{type(e).__name__}: {e}") from e
+    if size == 0:
+        raise InputError.at(path, None, "GraspDB14 lines", "an empty file")
+    # preallocate from the size so big files are not copied again when the chunks are joined
+    parts = list(iter_graspdb(path, chunk_bytes, threads))
+    vals = parts[0].values if len(parts) == 1 else np.concatenate([c.values for c in parts])
+    ticks = np.concatenate([c.ticks for c in parts])
+    sw = np.concatenate([c.switch for c in parts])
+    line = np.concatenate([c.line for c in parts])
+    frame = np.concatenate([c.data_index for c in parts])
+    bad = [b for c in parts for b in c.bad]
+    n_rows = sum(c.n_rows for c in parts)
+    del parts
+    if n_rows == 0:
+        raise InputError.at(path, None, "GraspDB14 data lines", "none (only blank or comment lines)")
+    start = None
+    t = None
+    if len(ticks):
+        t = (ticks - ticks[0]).astype(np.float64) * 1e-5
+        start = (np.datetime64("1970-01-01T00:00:00", "us") + np.timedelta64(int(ticks[0]) * 10, "us")).item().isoformat()
+    units = "raw" if re.search(r"(^|[-_])raw([-_.]|$)", path.stem.lower()) else "rad"
+    return RawRecording(str(path), "graspdb", vals, line, frame, t, units, bad, n_rows,
+                        meta={"start_datetime": start, "switch": sw})
+
+
+def _encode_fixed_field(values: np.ndarray, int_digits: int, frac_digits: int) -> np.ndarray:
+    """(n,) non-negative values -> (n, int_digits + 1 + frac_digits) ASCII digits with a '.'."""
+    scale = 10 ** frac_digits
+    q = np.rint(np.asarray(values, dtype=np.float64) * scale).astype(np.int64)
+    w = int_digits + frac_digits
+    out = np.empty((len(q), w + 1), dtype=np.uint8)
+    digits = np.empty((len(q), w), dtype=np.int64)
+    for i in range(w - 1, -1, -1):
+        digits[:, i] = q % 10
+        q //= 10
+    out[:, :int_digits] = digits[:, :int_digits] + 48
+    out[:, int_digits] = 46
+    out[:, int_digits + 1:] = digits[:, int_digits:] + 48
+    return out
+
+
+def write_graspdb(path: Path | str, raw_angles_rad: np.ndarray, t: np.ndarray, start_datetime: datetime | str,
+                  switch: int | np.ndarray = 1) -> None:
+    """Write a GraspDB14 text file: date-time of ``start_datetime + t``, switch, 23 angles (rad).
+
+    Vectorised byte encoding (fast enough to generate benchmark files); every
+    angle must be within (-10, 10) rad so lines stay fixed-width like the real files.
+    """
+    v = np.asarray(raw_angles_rad, dtype=np.float64)
+    t = np.asarray(t, dtype=np.float64).reshape(-1)
+    if v.ndim != 2 or v.shape[1] != N_SLOTS:
+        raise ValueError(f"write_graspdb: expected angles of shape (n, {N_SLOTS}), found {v.shape}")
+    if len(t) != len(v):
+        raise ValueError(f"write_graspdb: expected {len(v)} timestamps, found {len(t)}")
+    if not np.all(np.isfinite(v)) or np.any(np.abs(np.rint(v * 1e5)) >= 1e6):
+        raise ValueError("write_graspdb: angles must be finite and within (-10, 10) rad")
+    if isinstance(start_datetime, str):
+        start_datetime = datetime.fromisoformat(start_datetime)
+    n = len(v)
+    sw = np.broadcast_to(np.asarray(switch, dtype=np.int64), (n,))
+    if np.any((sw < 0) | (sw > 9)):
+        raise ValueError("write_graspdb: switch must be a single digit 0-9")
+    L = _CONTENT_LEN + 2
+    out = np.full((n, L), 32, dtype=np.uint8)
+    out[:, -1] = 10
+    # time: ticks of 1e-5 s since 1970, split into calendar fields
+    base = np.datetime64(start_datetime.replace(tzinfo=None), "us")
+    ticks = np.int64((base - np.datetime64("1970-01-01T00:00:00", "us")) // np.timedelta64(10, "us")) + np.rint(t * 1e5).astype(np.int64)
+    days, rem = np.divmod(ticks, 86400 * 100000)
+    dates = (np.datetime64("1970-01-01", "D") + days.astype("timedelta64[D]"))
+    y = dates.astype("datetime64[Y]").astype(np.int64) + 1970
+    mo = dates.astype("datetime64[M]").astype(np.int64) % 12 + 1
+    d = (dates - dates.astype("datetime64[M]").astype("datetime64[D]")).astype(np.int64) + 1
+    hh, rem = np.divmod(rem, 3600 * 100000)
+    mi, rem = np.divmod(rem, 60 * 100000)
+    for (s, w), val in zip(_DATE_FIELDS[:5], (y, mo, d, hh, mi)):
+        q = val.copy()
+        for i in range(w - 1, -1, -1):
+            out[:, s + i] = q % 10 + 48
+            q //= 10
+    out[:, 17:25] = _encode_fixed_field(rem / 1e5, 2, 5)
+    out[:, _SWITCH] = sw + 48
+    for k in range(N_SLOTS):
+        b = _VAL0 + _VAL_W * k
+        col = v[:, k]
+        out[:, b + 1] = np.where(np.signbit(col) & (np.rint(np.abs(col) * 1e5) > 0), 45, 32)
+        out[:, b + 2:b + 9] = _encode_fixed_field(np.abs(col), 1, 5)
+    with open(path, "wb") as f:
+        f.write(out.tobytes())
+
+
+# --- annotations (interval sidecar) ----------------------------------------------------
+
+def read_graspdb_annotations(path: Path | str) -> list[tuple[int, int, str]]:
+    """``start end label`` lines (1-based inclusive frame indices; ``#`` comments)."""
+    path = Path(path)
+    try:
+        text = path.read_text(errors="replace")
+    except OSError as e:
+        raise InputError.at(path, None, "a readable annotation file", str(e)) from e
+    out = []
+    for i, ln in enumerate(text.replace("\r\n", "\n").replace("\r", "\n").split("\n"), start=1):
+        s = ln.strip()
+        if not s or s.startswith("#"):
+            continue
+        toks = s.split(None, 2)
+        if len(toks) < 3:
+            raise InputError.at(path, i, "'start end label'", repr(s))
+        try:
+            a, b = int(toks[0]), int(toks[1])
+        except ValueError as e:
+            raise InputError.at(path, i, "integer start and end frames", repr(s)) from e
+        if a < 1 or b < a:
+            raise InputError.at(path, i, "1 <= start <= end", f"start {a}, end {b}")
+        out.append((a, b, toks[2].strip()))
+    return out
+
+
+def write_graspdb_annotations(path: Path | str, intervals: Sequence[tuple[int, int, str]]) -> None:
+    """Write ``(start_frame_1based, end_frame_1based, label)`` intervals in the GraspDB14 sidecar format."""
+    lines = ["# interval   annotation"]
+    for a, b, lab in intervals:
+        if int(a) < 1 or int(b) < int(a):
+            raise ValueError(f"write_graspdb_annotations: expected 1 <= start <= end, found {a}, {b}")
+        if not str(lab).strip() or "\n" in str(lab):
+            raise ValueError(f"write_graspdb_annotations: expected a one-line label, found {lab!r}")
+        lines.append(f"{int(a):4d} {int(b):4d}    {lab}")
+    Path(path).write_text("\n".join(lines) + "\n")
+
+
+# ===================================================================================
+# Generic delimited text
+# ===================================================================================
+_COMMENT_PREFIXES = (b"#", b"%", b"//", b";")
+_TIME_NAMES = ("t", "time", "time_s", "timestamp", "seconds", "sec", "t_s", "time_sec")
+_LABEL_NAMES = ("grasp", "object", "phase")
+
+
+def _split_lines(data: bytes) -> list[bytes]:
+    if b"\r" in data:
+        data = data.replace(b"\r\n", b"\n").replace(b"\r", b"\n")
+    lines = data.split(b"\n")
+    if lines and lines[-1] == b"":
+        lines.pop()
+    return lines
+
+
+def _sniff_delimiter(lines: Sequence[bytes]) -> bytes | None:
+    """Comma, tab, semicolon (consistent count per line) or None for whitespace."""
+    for d in (b",", b"\t", b";", b"|"):
+        counts = {ln.count(d) for ln in lines}
+        if len(counts) == 1 and counts.pop() > 0:
+            return d
+    return None
+
+
+def _is_number(tok: bytes) -> bool:
+    try:
+        float(tok)
+        return True
+    except ValueError:
+        return False
+
+
+def read_delimited(path: Path | str, *, rate: float | None = None, time_column: str | int | None = None,
+                   units: str = "rad") -> RawRecording:
+    """Generic delimited text; one row per frame.  Time from a time column, else ``rate`` (Hz)."""
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except OSError as e:
+        raise InputError.at(path, None, "a readable file", f"{type(e).__name__}: {e}") from e
+    all_lines = _split_lines(data)
+    idx = [i for i, ln in enumerate(all_lines) if ln.strip() and not ln.lstrip().startswith(_COMMENT_PREFIXES)]
+    if not idx:
+        raise InputError.at(path, None, "delimited data rows", "an empty file (no data lines)")
+    sample = [all_lines[i].strip() for i in idx[:50]]
+    delim = _sniff_delimiter(sample[1:] or sample)
+
+    def split(ln: bytes) -> list[bytes]:
+        return [t.strip() for t in ln.strip().split(delim)] if delim else ln.split()
+
+    first = split(all_lines[idx[0]])
+    header: list[str] | None = None
+    if not all(_is_number(t) for t in first):
+        header = [t.decode("utf-8", "replace").strip().strip('"') for t in first]
+        idx = idx[1:]
+        if not idx:
+            raise InputError.at(path, None, "data rows after the header", "none")
+    ncols = len(header) if header else len(split(all_lines[idx[0]]))
+    # which columns are time / labels / channels
+    tcol: int | None = None
+    label_cols: dict[str, int] = {}
+    if header:
+        low = [h.lower() for h in header]
+        for k in _LABEL_NAMES:
+            if k in low:
+                label_cols[k] = low.index(k)
+        if time_column is not None:
+            if isinstance(time_column, int) or str(time_column).isdigit():
+                tcol = int(time_column)
+            elif str(time_column).lower() in low:
+                tcol = low.index(str(time_column).lower())
+            else:
+                raise InputError.at(path, idx[0], f"a time column named {time_column!r} in the header", f"columns {header}")
+        else:
+            tcol = next((low.index(n) for n in _TIME_NAMES if n in low), None)
+        for skip in ("frame", "index", "sample", "subject", "session", "trial", "switch"):
+            if skip in low:
+                label_cols.setdefault("_" + skip, low.index(skip))
+    elif time_column is not None:
+        tcol = int(time_column)
+    str_cols = set(label_cols.values())
+    num_cols = [c for c in range(ncols) if c not in str_cols]
+    # per-line field counts (vectorised enough: one C call per line)
+    data_lines = [all_lines[i] for i in idx]
+    if delim:
+        counts = np.fromiter((ln.count(delim) + 1 for ln in data_lines), dtype=np.int64, count=len(data_lines))
+    else:
+        counts = np.fromiter((len(ln.split()) for ln in data_lines), dtype=np.int64, count=len(data_lines))
+    line_no = np.asarray(idx, dtype=np.int64) + 1
+    good = counts == ncols
+    bad = [BadRow(int(line_no[i]), f"expected {ncols} fields, found {int(counts[i])}", _content(data_lines[i]))
+           for i in np.flatnonzero(~good)]
+    keep = np.flatnonzero(good)
+    vals = np.empty((len(keep), len(num_cols)), dtype=np.float64)
+    labels_raw: dict[str, list] = {k: [] for k in label_cols}
+    parsed = False
+    if not label_cols and len(keep):
+        try:
+            import pandas as pd
+
+            blob = b"\n".join(data_lines[i] for i in keep)
+            df = pd.read_csv(io.BytesIO(blob), sep=(delim.decode() if delim else r"\s+"), header=None,
+                             dtype=np.float64, engine="c", skipinitialspace=True, na_filter=True)
+            if df.shape == (len(keep), ncols):
+                vals = df.to_numpy()[:, num_cols]
+                parsed = True
+        except (ValueError, TypeError):
+            parsed = False
+    if not parsed:
+        ok = np.ones(len(keep), dtype=bool)
+        for r, i in enumerate(keep):
+            toks = split(data_lines[i])
+            for j, c in enumerate(num_cols):
+                try:
+                    vals[r, j] = float(toks[c])
+                except ValueError:
+                    name = header[c] if header else f"{c + 1}"
+                    bad.append(BadRow(int(line_no[i]), f"expected a number in column {name}, found {toks[c].decode('latin-1')!r}",
+                                      _content(data_lines[i])))
+                    ok[r] = False
+                    break
+            if ok[r]:
+                for k, c in label_cols.items():
+                    s = toks[c].decode("utf-8", "replace").strip().strip('"')
+                    labels_raw[k].append(s if s else None)
+        vals = vals[ok]
+        keep = keep[ok]
+    frame_all = np.arange(len(idx), dtype=np.int64)
+    t = None
+    ch_cols = list(range(len(num_cols)))
+    if tcol is not None:
+        if tcol in str_cols or not 0 <= tcol < ncols:
+            raise InputError.at(path, idx[0], f"a numeric time column (0..{ncols - 1})", f"{time_column!r}")
+        j = num_cols.index(tcol)
+        t = vals[:, j].copy()
+        ch_cols.remove(j)
+    names = [header[num_cols[j]] for j in ch_cols] if header else None
+    rec = RawRecording(str(path), "csv", np.ascontiguousarray(vals[:, ch_cols]), line_no[keep], frame_all[keep], t, units,
+                       sorted(bad, key=lambda b: b.line), len(idx),
+                       labels={k: np.array(v, dtype=object) for k, v in labels_raw.items() if not k.startswith("_")},
+                       channel_names=names, meta={"rate_hz": rate, "header": header})
+    if t is not None and len(t):
+        rec.meta["t0"] = float(t[np.isfinite(t)][0]) if np.isfinite(t).any() else 0.0
+    return rec
+
+
+def write_delimited(path: Path | str, values: np.ndarray, *, t: np.ndarray | None = None,
+                    names: Sequence[str] | None = None, delimiter: str = ",", line_end: str = "\n",
+                    comment: str | None = None) -> None:
+    """Write a delimited text recording (used by tests and the simulator)."""
+    v = np.asarray(values, dtype=np.float64)
+    cols = [v[:, j] for j in range(v.shape[1])]
+    hdr = list(names) if names is not None else None
+    if t is not None:
+        cols = [np.asarray(t, dtype=np.float64)] + cols
+        if hdr is not None:
+            hdr = ["t"] + hdr
+    lines = []
+    if comment:
+        lines.append(f"# {comment}")
+    if hdr is not None:
+        lines.append(delimiter.join(hdr))
+    m = np.column_stack(cols)
+    lines += [delimiter.join(f"{x:.6f}" for x in row) for row in m]
+    Path(path).write_bytes((line_end.join(lines) + line_end).encode())
+
+
+# ===================================================================================
+# Raw serial capture
+# ===================================================================================
+_ECHO = (ord("G"), ord("S"))
+
+
+def write_serial_capture(path: Path | str, raw_uint8: np.ndarray, echo: bytes = b"G") -> None:
+    """Concatenated CyberGlove records: echo byte, one uint8 per sensor, NUL."""
+    raw = np.asarray(raw_uint8)
+    if raw.ndim != 2 or raw.dtype != np.uint8:
+        raise ValueError(f"write_serial_capture: expected a (n, n_sensors) uint8 array, found {raw.shape} {raw.dtype}")
+    n, k = raw.shape
+    rec = np.empty((n, k + 2), dtype=np.uint8)
+    rec[:, 0] = echo[0]
+    rec[:, 1:-1] = raw
+    rec[:, -1] = 0
+    with open(path, "wb") as f:
+        f.write(rec.tobytes())
+
+
+def _serial_record_len(head: np.ndarray, candidates: Sequence[int]) -> int | None:
+    for k in candidates:
+        r = k + 2
+        if len(head) >= r and head[0] in _ECHO and head[r - 1] == 0:
+            m = min(len(head) // r, 64)
+            a = head[: m * r].reshape(m, r)
+            good = np.isin(a[:, 0], _ECHO) & (a[:, -1] == 0)
+            # the first records of a capture must frame cleanly (later damage is quarantined)
+            if good[: min(m, 4)].all():
+                return r
+    return None
+
+
+def detect_serial(path: Path | str, candidates: Sequence[int] = (22, 18, 23)) -> int | None:
+    """Number of sensors per record if ``path`` looks like a raw serial capture, else None."""
+    with open(path, "rb") as f:
+        head = np.frombuffer(f.read(4096), dtype=np.uint8)
+    r = _serial_record_len(head, candidates)
+    return None if r is None else r - 2
+
+
+def iter_serial(path: Path | str, n_sensors: int, chunk_records: int = 1 << 20) -> Iterator[tuple[np.ndarray, np.ndarray, list[BadRow], int]]:
+    """Stream records: yields (raw (m, n_sensors) uint8, record numbers (1-based), bad, records seen)."""
+    R = n_sensors + 2
+    rec_no = 1
+    carry = b""
+    with open(path, "rb", buffering=0) as f:
+        while True:
+            more = f.read(chunk_records * R)
+            buf = carry + more
+            if not buf:
+                break
+            eof = not more
+            arr = np.frombuffer(buf, dtype=np.uint8)
+            m = len(arr) // R
+            a = arr[: m * R].reshape(m, R)
+            good = np.isin(a[:, 0], _ECHO) & (a[:, -1] == 0)
+            if good.all():
+                out, pos = a[:, 1:-1], m * R
+                yield out, np.arange(rec_no, rec_no + m, dtype=np.int64), [], m
+                rec_no += m
+                carry = buf[pos:]
+                if eof:
+                    if carry:
+                        yield (np.zeros((0, n_sensors), np.uint8), np.zeros(0, np.int64),
+                               [BadRow(rec_no, f"expected a complete {R}-byte record, found a truncated record of {len(carry)} bytes at the end of the file",
+                                       carry.hex()[:_CONTENT_CHARS])], 1)
+                    break
+                continue
+            # resynchronise around broken records (rare: a loop over breaks, not over frames)
+            pieces, nums, bad = [], [], []
+            p, seen = 0, 0
+            limit = len(arr) if eof else max(0, len(arr) - R)  # keep a tail for the next read
+            while p + R <= len(arr) and (p < limit or eof):
+                # take the longest aligned run of good records from p
+                mm = (len(arr) - p) // R
+                aa = arr[p: p + mm * R].reshape(mm, R)
+                gg = np.isin(aa[:, 0], _ECHO) & (aa[:, -1] == 0)
+                run = mm if gg.all() else int(np.argmin(gg))
+                if run:
+                    pieces.append(aa[:run, 1:-1])
+                    nums.append(np.arange(rec_no, rec_no + run, dtype=np.int64))
+                    rec_no += run
+                    seen += run
+                    p += run * R
+                    continue
+                # broken record at p: find the next start q > p where a record (and the following one) is valid
+                cand = np.flatnonzero(np.isin(arr[p + 1:], _ECHO)) + p + 1
+                cand = cand[cand + R - 1 < len(arr)]
+                valid = cand[arr[cand + R - 1] == 0]
+                nxt = None
+                for q in valid[:1000]:
+                    if q + 2 * R - 1 >= len(arr) or (arr[q + R] in _ECHO and arr[q + 2 * R - 1] == 0):
+                        nxt = int(q)
+                        break
+                q = nxt if nxt is not None else len(arr)
+                if nxt is None and not eof:
+                    break
+                junk = bytes(arr[p:q])
+                bad.append(BadRow(rec_no, f"expected a {R}-byte record '{chr(_ECHO[0])}' + {n_sensors} sensor bytes + NUL at byte offset "
+                                          f"{p}, found {len(junk)} bytes that are not one (truncated or corrupt record)", junk.hex()[:_CONTENT_CHARS]))
+                rec_no += 1
+                seen += 1
+                p = q
+            carry = bytes(arr[p:])
+            out = np.concatenate(pieces) if pieces else np.zeros((0, n_sensors), np.uint8)
+            yield out, (np.concatenate(nums) if nums else np.zeros(0, np.int64)), bad, seen
+            if eof:
+                if carry:
+                    yield (np.zeros((0, n_sensors), np.uint8), np.zeros(0, np.int64),
+                           [BadRow(rec_no, f"expected a complete {R}-byte record, found a truncated record of {len(carry)} bytes at the end of the file",
+                                   carry.hex()[:_CONTENT_CHARS])], 1)
+                break
+
+
+def read_serial_capture(path: Path | str, n_sensors: int | None = None, *, rate: float | None = None) -> RawRecording:
+    path = Path(path)
+    size = path.stat().st_size
+    if size == 0:
+        raise InputError.at(path, None, "serial records", "an empty file")
+    if n_sensors is None:
+        n_sensors = detect_serial(path)
+        if n_sensors is None:
+            with open(path, "rb") as f:
+                head = f.read(8)
+            raise InputError.at(path, 1, "CyberGlove serial records ('G'/'S', 18 or 22 sensor bytes, NUL)", f"bytes {head.hex()}",
+                                "give --layout for another sensor count")
+    parts = list(iter_serial(path, n_sensors))
+    raw = np.concatenate([p[0] for p in parts]) if parts else np.zeros((0, n_sensors), np.uint8)
+    nums = np.concatenate([p[1] for p in parts]) if parts else np.zeros(0, np.int64)
+    bad = [b for p in parts for b in p[2]]
+    n_rows = sum(p[3] for p in parts)
+    return RawRecording(str(path), "serial", raw, nums, nums - 1, None, "raw", bad, n_rows, meta={"rate_hz": rate})
+
+
+# ===================================================================================
+# MATLAB .mat
+# ===================================================================================
+
+def _loadmat(path: Path) -> dict[str, Any]:
+    import scipy.io as sio
+
+    try:
+        return {k: v for k, v in sio.loadmat(path).items() if not k.startswith("__")}
+    except NotImplementedError:
+        pass  # MATLAB v7.3 = HDF5
+    except Exception as e:  # scipy raises many types on garbage
+        raise InputError.at(path, None, "a MATLAB .mat file", f"{type(e).__name__}: {e}") from e
+    import h5py
+
+    out: dict[str, Any] = {}
+    with h5py.File(path, "r") as h:
+        for k, ds in h.items():
+            if isinstance(ds, h5py.Dataset):
+                if ds.dtype == object:  # cell array of references
+                    refs = ds[()]
+                    cells = np.empty(refs.shape, dtype=object)
+                    for idx in np.ndindex(refs.shape):
+                        cells[idx] = np.asarray(h[refs[idx]][()]).T
+                    out[k] = cells.T
+                else:
+                    out[k] = np.asarray(ds[()]).T  # HDF5 stores MATLAB arrays transposed
+    return out
+
+
+def list_mat_variables(path: Path | str) -> dict[str, tuple]:
+    d = _loadmat(Path(path))
+    return {k: getattr(v, "shape", ()) for k, v in d.items()}
+
+
+def _sibling_time(path: Path, var: str, n_shape: tuple) -> Any | None:
+    """West & Hogan keep timestamps in ``t_<rest>`` next to ``X_<rest>``."""
+    if not re.match(r"^[A-Za-z]_", var):
+        return None
+    tvar = "t_" + var[2:]
+    for cand in (path.with_name("t_" + path.name[2:]) if path.name[:2] == var[:2] else None, path):
+        if cand is None or not cand.exists():
+            continue
+        try:
+            d = _loadmat(cand)
+        except InputError:
+            continue
+        if tvar in d and getattr(d[tvar], "shape", None) == n_shape:
+            return d[tvar]
+    return None
+
+
+def read_mat(path: Path | str, var: str | None = None, *, rate: float | None = None) -> list[RawRecording]:
+    """Recordings in a .mat file: NinaPro (``glove``) or the matrix/cells in ``var``."""
+    path = Path(path)
+    if path.stat().st_size == 0:
+        raise InputError.at(path, None, "a MATLAB .mat file", "an empty file")
+    d = _loadmat(path)
+    if var is None:
+        if "glove" not in d:
+            raise InputError.at(path, None, "a NinaPro 'glove' variable (or give --var NAME)",
+                                f"variables {sorted(d)}")
+        g = np.asarray(d["glove"], dtype=np.float64)
+        if g.ndim != 2:
+            raise InputError.at(path, None, "'glove' as samples x channels", f"shape {g.shape}")
+        n = len(g)
+        labels: dict[str, np.ndarray] = {}
+        stim = next((d[k] for k in ("restimulus", "stimulus") if k in d), None)
+        rep = next((d[k] for k in ("rerepetition", "repetition") if k in d), None)
+        if stim is not None:
+            s = np.asarray(stim).reshape(-1)[:n].astype(np.int64)
+            labels["grasp"] = np.where(s > 0, np.char.add("ninapro_", s.astype(str)), None).astype(object)
+            ph = np.where(s > 0, "movement", "rest").astype(object)
+            if rep is not None:
+                r = np.asarray(rep).reshape(-1)[:n].astype(np.int64)
+                ph = np.where(s > 0, np.char.add("movement_rep", r.astype(str)), "rest").astype(object)
+            labels["phase"] = ph
+        freq = next((float(np.asarray(d[k]).reshape(-1)[0]) for k in ("frequency", "fs") if k in d), None)
+        rec = RawRecording(str(path), "mat", g, np.arange(1, n + 1, dtype=np.int64), np.arange(n, dtype=np.int64), None, "raw",
+                           [], n, labels=labels, meta={"rate_hz": rate or freq, "var": "glove"})
+        return [rec]
+    if var not in d:
+        raise InputError.at(path, None, f"a variable named {var!r}", f"variables {sorted(d)}")
+    x = d[var]
+    tx = _sibling_time(path, var, getattr(x, "shape", ()))
+    recs: list[RawRecording] = []
+
+    def one(arr: np.ndarray, t: np.ndarray | None, suffix: str, subject: str | None) -> RawRecording:
+        arr = np.asarray(arr, dtype=np.float64)
+        if arr.ndim != 2:
+            raise InputError.at(path, None, f"{var}{suffix} as samples x channels", f"shape {arr.shape}")
+        n = len(arr)
+        tt = None
+        if t is not None:
+            tt = np.asarray(t, dtype=np.float64).reshape(-1)
+            if len(tt) != n:
+                tt = None
+        meta = {"rate_hz": rate, "var": var, "trial_suffix": suffix}
+        if subject is not None:
+            meta["subject"] = subject
+        return RawRecording(str(path), "mat", arr, np.arange(1, n + 1, dtype=np.int64), np.arange(n, dtype=np.int64), tt, "rad",
+                            [], n, meta=meta)
+
+    if isinstance(x, np.ndarray) and x.dtype == object:
+        for i, j in np.ndindex(x.shape if x.ndim == 2 else (x.size, 1)):
+            cell = x[i, j] if x.ndim == 2 else x.reshape(-1)[i]
+            tc = None
+            if tx is not None:
+                tc = tx[i, j] if x.ndim == 2 else tx.reshape(-1)[i]
+            recs.append(one(cell, tc, f"_c{j + 1}" if x.ndim == 2 else f"_c{i + 1}", str(i + 1) if x.ndim == 2 else None))
+    else:
+        x = np.asarray(x)
+        if x.ndim == 2:
+            recs.append(one(x, tx, "", None))
+        elif x.ndim == 3:
+            for s in range(x.shape[2]):
+                recs.append(one(x[:, :, s], None if tx is None else np.asarray(tx)[..., s], "", str(s + 1)))
+        else:
+            raise InputError.at(path, None, f"{var} as samples x channels (2-D), x subjects (3-D) or a cell array", f"shape {x.shape}")
+    return recs
+
+
+# ===================================================================================
+# Format detection
+# ===================================================================================
+
+def detect_format(path: Path | str) -> str | None:
+    """'graspdb', 'csv', 'serial', 'mat' from the file content (None: not a recording)."""
+    path = Path(path)
+    if path.suffix.lower() == ".mat":
+        return "mat"
+    with open(path, "rb") as f:
+        head = f.read(4096)
+    if not head:
+        return None
+    if head.startswith(b"MATLAB") or head[:8] == b"\x89HDF\r\n\x1a\n":
+        return "mat"
+    if detect_serial(path) is not None:
+        return "serial"
+    try:
+        text = head.decode("utf-8")
+    except UnicodeDecodeError:
+        return None
+    lines = [ln for ln in text.replace("\r\n", "\n").replace("\r", "\n").split("\n")[:-1 if len(head) == 4096 else None]
+             if ln.strip() and not ln.lstrip().startswith(("#", "%", "//"))]
+    if not lines:
+        return None
+    toks = lines[0].split()
+    if len(toks) == 7 + N_SLOTS and re.match(r"^\d{4}$", toks[0]) and all(_is_number(t.encode()) for t in toks):
+        return "graspdb"
+    # interval-annotation sidecars look like "start end label"
+    if all(re.match(r"^\s*\d+\s+\d+\s+\S", ln) for ln in lines) and not all(_is_number(t.encode()) for t in toks):
+        return None
+    return "csv"

@@ -1,0 +1,184 @@
+"""Raw glove arrays -> ``glove_sensors`` / ``glove`` DataFrames + quarantine rows (pure: no file writing).
+
+``ingest_recording`` takes a ``RawRecording`` (from ``formats``), selects the
+layout's channels, calibrates (raw readings) or converts (deg) to radians,
+rejects non-finite rows and timestamps going backwards, maps sensors onto the
+24-DoF human model (+ wrist) and attaches labels.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import numpy as np
+import pandas as pd
+
+from handpipe.pipeline.errors import InputError
+
+from .annotations import phase_from_intervals
+from .calibration import Calibration, IdentityCalibration
+from .formats import N_SLOTS, RawRecording
+from .layouts import Layout, load_layout
+from .mapping import SensorMapping
+
+QUARANTINE_COLUMNS = ("source", "line", "reason", "content")
+_DIP_PIP_SLOTS = ((6, 5), (10, 9), (14, 13), (18, 17))   # 0-based (dip, pip) slots
+
+
+@dataclass
+class IngestResult:
+    sensors: pd.DataFrame
+    glove: pd.DataFrame
+    quarantine: pd.DataFrame
+    n_rows: int           # data rows seen (kept + quarantined)
+    n_bad: int
+    info: dict = field(default_factory=dict)
+
+
+def dips_are_estimates(slots23: np.ndarray) -> bool:
+    """True when every DIP slot is a function of its PIP slot (or constant): an 18-sensor glove
+    whose software filled the DIP slots in (as in GraspDB14)."""
+    v = np.asarray(slots23)
+    if len(v) < 10:
+        return False
+    for d, p in _DIP_PIP_SLOTS:
+        pip, dip = v[:, p], v[:, d]
+        if np.ptp(dip) == 0:
+            continue
+        if len(np.unique(pip)) < 5:
+            return False
+        o = np.argsort(pip, kind="stable")
+        ps, ds = pip[o], dip[o]
+        same = ps[1:] == ps[:-1]
+        if not np.all(ds[1:][same] == ds[:-1][same]):
+            return False
+    return True
+
+
+def auto_layout(rec: RawRecording) -> Layout:
+    """Layout from the channel count; 23-slot data is 18-sensor when its DIPs are functions of PIPs."""
+    k = rec.values.shape[1]
+    if k == 18:
+        return load_layout("cyberglove18")
+    if k == 22:
+        return load_layout("cyberglove22")
+    if k == N_SLOTS:
+        finite = rec.values[np.isfinite(rec.values).all(axis=1)]
+        return load_layout("cyberglove18" if dips_are_estimates(finite) else "cyberglove22")
+    raise InputError.at(rec.source, None, "18, 22 or 23 glove channels (or --layout FILE)", f"{k} channels")
+
+
+def select_channels(rec: RawRecording, layout: Layout) -> np.ndarray:
+    """(n, layout.n_sensors) channel values in layout order."""
+    v = rec.values
+    k = v.shape[1]
+    if rec.channel_names:
+        names = [layout.resolve(c) for c in rec.channel_names]
+        if all(n is not None for n in names):
+            missing = [s for s in layout.sensors if s not in names]
+            if missing:
+                raise InputError.at(rec.source, int(rec.line[0]) - 1 if len(rec.line) else None,
+                                    f"a column for every sensor of {layout.name}", f"no column for {', '.join(missing)}")
+            return v[:, [names.index(s) for s in layout.sensors]]
+    if k == N_SLOTS:
+        return v[:, layout.active_slots]
+    if k == layout.n_sensors:
+        return v
+    raise InputError.at(rec.source, None, f"{layout.n_sensors} sensor channels ({layout.name}) or {N_SLOTS} CyberGlove slots",
+                        f"{k} channels", "give the matching --layout")
+
+
+def _bad_frame(source: str, line: np.ndarray, idx: np.ndarray, reasons: Sequence[str], content: Sequence[str]) -> pd.DataFrame:
+    return pd.DataFrame({"source": [source] * len(idx), "line": line[idx].astype(np.int64),
+                         "reason": list(reasons), "content": list(content)})
+
+
+def ingest_recording(rec: RawRecording, *, layout: Layout, calibration: Calibration | None, mapping: SensorMapping,
+                     subject: str, session: str, trial: str, rate: float | None = None,
+                     intervals: Sequence[tuple[int, int, str]] | None = None,
+                     labels: dict[str, str | None] | None = None) -> IngestResult:
+    """One recording -> (glove_sensors, glove, quarantine) DataFrames; see the module docstring."""
+    src = rec.source
+    ch = select_channels(rec, layout)
+    if rec.units == "raw":
+        if calibration is None:
+            raise InputError.at(src, None, "--calibration FILE for raw (uncalibrated) sensor readings",
+                                "no calibration", "Shadow .yaml/.cal, GraspIt! .txt or handpipe .json")
+        cal = calibration
+    else:
+        if calibration is not None and not isinstance(calibration, IdentityCalibration):
+            raise InputError.at(src, None, "raw readings for --calibration", f"angles in {rec.units}",
+                                "drop --calibration, or say --units raw")
+        cal = IdentityCalibration(layout.sensors, "deg" if rec.units == "deg" else "rad")
+    n = len(ch)
+    quarantine = [pd.DataFrame({"source": [src] * len(rec.bad), "line": [b.line for b in rec.bad],
+                                "reason": [b.reason for b in rec.bad], "content": [b.content for b in rec.bad]})]
+    keep = np.ones(n, dtype=bool)
+    sens = cal.apply(ch) if n else np.zeros((0, len(cal.outputs)))
+    # non-finite readings
+    fin = np.isfinite(sens)
+    bad_nf = ~fin.all(axis=1)
+    if bad_nf.any():
+        idx = np.flatnonzero(bad_nf)
+        names = cal.outputs
+        reasons = [f"expected finite sensor values, found {ch[i][~fin[i]][0] if np.any(~np.isfinite(ch[i])) else 'a non-finite angle'} "
+                   f"in {names[int(np.flatnonzero(~fin[i])[0])]}" for i in idx]
+        quarantine.append(_bad_frame(src, rec.line, idx, reasons, [" ".join(f"{x:g}" for x in ch[i])[:200] for i in idx]))
+        keep &= ~bad_nf
+    # time
+    if rec.t is not None:
+        t = np.asarray(rec.t, dtype=np.float64).copy()
+        bad_t = ~np.isfinite(t) & keep
+        if bad_t.any():
+            idx = np.flatnonzero(bad_t)
+            quarantine.append(_bad_frame(src, rec.line, idx, [f"expected a finite timestamp, found {t[i]}" for i in idx],
+                                         [f"t={t[i]}" for i in idx]))
+            keep &= ~bad_t
+        tk = np.where(keep, t, -np.inf)
+        prev = np.concatenate([[-np.inf], np.maximum.accumulate(tk)[:-1]])
+        back = keep & (t < prev)
+        if back.any():
+            idx = np.flatnonzero(back)
+            quarantine.append(_bad_frame(src, rec.line, idx,
+                                         [f"expected timestamps not going backwards, found t={t[i]:.6f} s after {prev[i]:.6f} s" for i in idx],
+                                         [f"t={t[i]:.6f}" for i in idx]))
+            keep &= ~back
+        if keep.any():
+            t = t - t[np.flatnonzero(keep)[0]]   # seconds since the first kept row of the recording
+        rate_hz = float(1.0 / np.median(np.diff(t[keep]))) if keep.sum() > 1 and np.median(np.diff(t[keep])) > 0 else None
+    else:
+        r = rate or rec.meta.get("rate_hz")
+        if not r or r <= 0:
+            raise InputError.at(src, None, "timestamps in the file or --rate HZ", "neither", "add --rate (samples per second)")
+        t = rec.frame.astype(np.float64) / float(r)
+        rate_hz = float(r)
+    qdf = pd.concat([q for q in quarantine if len(q)], ignore_index=True) if any(len(q) for q in quarantine) else \
+        pd.DataFrame({c: pd.Series(dtype="object" if c != "line" else "int64") for c in QUARANTINE_COLUMNS})
+    ki = np.flatnonzero(keep) if not keep.all() else None
+    sel = (lambda a: a[ki]) if ki is not None else (lambda a: a)
+    sens_k = sel(sens)
+    frame_k = sel(rec.frame).astype(np.int64)
+    t_k = sel(t)
+    m = len(frame_k)
+    joints = mapping.apply(sens_k) if m else np.zeros((0, len(mapping.outputs)))
+    labels = dict(labels or {})
+    lab_cols: dict[str, object] = {}
+    for k in ("grasp", "object", "phase"):
+        if k in rec.labels and len(rec.labels[k]) == n:
+            lab_cols[k] = sel(rec.labels[k])
+        elif k == "phase" and intervals:
+            lab_cols[k] = phase_from_intervals(frame_k, intervals)
+        else:
+            lab_cols[k] = labels.get(k)
+        if k in labels and labels[k] is not None and k != "phase":
+            lab_cols[k] = labels[k]   # an explicit sidecar value wins over per-row file labels
+    base = {"subject": pd.Categorical([subject]).repeat(m) if m else [], "session": pd.Categorical([session]).repeat(m) if m else [],
+            "trial": pd.Categorical([trial]).repeat(m) if m else [], "frame": frame_k, "t": t_k}
+    for k, v in lab_cols.items():
+        base[k] = v if isinstance(v, np.ndarray) else ([v] * m)
+    sdf = pd.DataFrame({**base, **{s: sens_k[:, j] for j, s in enumerate(cal.outputs)}})
+    gdf = pd.DataFrame({**base, **{j: joints[:, i] for i, j in enumerate(mapping.outputs)},
+                        "estimated": [mapping.estimated_label] * m})
+    info = {"layout": layout.name, "calibration": cal.model, "rate_hz": rate_hz, "frames": m,
+            "duration_s": float(t_k[-1] - t_k[0]) if m > 1 else 0.0, "estimated": list(mapping.estimated)}
+    return IngestResult(sdf, gdf, qdf, rec.n_rows, rec.n_rows - m, info)

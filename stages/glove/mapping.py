@@ -1,0 +1,122 @@
+"""The sensor -> 24-DoF human model (+ wrist) map, as data (SPEC §3–4).
+
+A mapping file (``schemas/gloves/mapping_human24_default.json`` is the
+documented default) gives each output joint as a linear combination of
+calibrated sensor angles, and optionally an ``estimate`` rule in terms of other
+output joints, used when one of its sensors is not in the glove layout (DIP =
+2/3·PIP on an 18-sensor glove).  For a given layout everything composes into
+one matrix ``A`` (outputs × sensors), so ``apply`` is a single matmul and
+``to_sensors`` is its least-squares inverse.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from handpipe.pipeline.errors import InputError
+from handpipe.schemas import HUMAN24_JOINTS, WRIST_JOINTS, SchemaError, resource_dir
+
+from .layouts import Layout
+
+DEFAULT_MAPPING = "mapping_human24_default"
+OUTPUTS = HUMAN24_JOINTS + WRIST_JOINTS
+
+
+@dataclass
+class SensorMapping:
+    name: str
+    layout: Layout
+    inputs: tuple[str, ...]          # sensor names (layout order)
+    outputs: tuple[str, ...]         # joint names
+    matrix: np.ndarray               # (n_out, n_in)
+    estimated: tuple[str, ...]       # outputs not measured with this layout
+
+    def apply(self, sensor_rad: np.ndarray) -> np.ndarray:
+        """(n, n_sensors) calibrated sensor angles -> (n, n_outputs) joint angles (rad)."""
+        s = np.asarray(sensor_rad, dtype=np.float64)
+        if s.ndim != 2 or s.shape[1] != len(self.inputs):
+            raise InputError(f"mapping {self.name}: expected sensor angles of shape (n, {len(self.inputs)}), found {s.shape}")
+        return s @ self.matrix.T
+
+    def to_sensors(self, joints: np.ndarray) -> np.ndarray:
+        """Least-squares sensor angles whose mapping is closest to ``joints`` (n, n_outputs)."""
+        j = np.asarray(joints, dtype=np.float64)
+        if j.ndim != 2 or j.shape[1] != len(self.outputs):
+            raise InputError(f"mapping {self.name}: expected joint angles of shape (n, {len(self.outputs)}), found {j.shape}")
+        return j @ np.linalg.pinv(self.matrix).T
+
+    @property
+    def estimated_label(self) -> str:
+        return ",".join(self.estimated)
+
+
+def _read(spec: str | Path) -> tuple[dict, str]:
+    s = str(spec)
+    if s in (DEFAULT_MAPPING, "default"):
+        p = resource_dir("gloves") / f"{DEFAULT_MAPPING}.json"
+    else:
+        p = Path(s)
+        if not p.exists():
+            raise InputError(f"{s}: expected a glove mapping JSON file (or 'default'), found nothing there")
+    text = p.read_text()
+    try:
+        return json.loads(text), str(p)
+    except json.JSONDecodeError as e:
+        raise InputError.at(p, e.lineno, "a JSON glove mapping", f"invalid JSON ({e.msg})") from e
+
+
+def load_mapping(spec: str | Path, layout: Layout, sensors: Sequence[str] | None = None) -> SensorMapping:
+    """Compose the mapping for ``layout`` (inputs: ``sensors``, default the layout's active sensors)."""
+    d, source = _read(spec)
+    for key in ("outputs", "joints"):
+        if key not in d:
+            raise SchemaError(f"{source}: glove mapping is missing field {key!r}")
+    outputs = tuple(d["outputs"])
+    inputs = tuple(sensors) if sensors is not None else layout.sensors
+    col = {s: i for i, s in enumerate(inputs)}
+    rows: dict[str, np.ndarray] = {}
+    est: set[str] = set()
+    joints = d["joints"]
+    unknown = [j for j in joints if j not in outputs]
+    if unknown:
+        raise SchemaError(f"{source}: joints {unknown} are not in the mapping's 'outputs'")
+
+    def row(j: str, stack: tuple[str, ...] = ()) -> np.ndarray:
+        if j in rows:
+            return rows[j]
+        if j in stack:
+            raise SchemaError(f"{source}: estimate rules form a cycle through {j!r}")
+        spec_j = joints.get(j)
+        if spec_j is None:
+            raise SchemaError(f"{source}: output joint {j!r} has no entry in 'joints'")
+        r = np.zeros(len(inputs))
+        terms = spec_j.get("terms", {})
+        names = {t: (layout.resolve(t) or t) for t in terms}
+        bad = [t for t, n in names.items() if n not in layout.slot_names and n not in col]
+        if bad:
+            raise SchemaError(f"{source}: joint {j!r}: unknown sensor(s) {bad} (layout {layout.name} names them {list(layout.sensors)[:4]}...)")
+        if all(n in col for n in names.values()):
+            for t, w in terms.items():
+                r[col[names[t]]] += float(w)
+            if spec_j.get("estimated"):
+                est.add(j)
+        elif "estimate" in spec_j:
+            for other, w in spec_j["estimate"].items():
+                if other not in outputs:
+                    raise SchemaError(f"{source}: joint {j!r}: estimate uses {other!r}, which is not an output")
+                r += float(w) * row(other, stack + (j,))
+            est.add(j)
+        else:
+            missing = [n for n in names.values() if n not in col]
+            raise InputError(f"{source}: joint {j!r} needs sensor(s) {missing}, which layout {layout.name} does not measure, "
+                             "and has no 'estimate' rule; add one to the mapping")
+        rows[j] = r
+        return r
+
+    m = np.vstack([row(j) for j in outputs]) if outputs else np.zeros((0, len(inputs)))
+    return SensorMapping(d.get("name", Path(source).stem), layout, inputs, outputs, m,
+                         tuple(j for j in outputs if j in est))
