@@ -245,33 +245,273 @@ def _skeleton_points(frames: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     return out
 
 
-def log_hand_skeleton(rec: rr.RecordingStream, path: str, hand: Any, q: np.ndarray, idx: list,
-                      res: LogResult, radius: float = 0.002, tips_path: str | None = None) -> np.ndarray:
-    """Skeleton strips (one entity per finger) and fingertips of ``hand`` at postures ``q``; returns tips (n, F, 3)."""
-    frames = hand.link_frames(q)
-    pts = _skeleton_points(frames)
-    for i, f in enumerate(hand.fingers):
+def skeleton(hand: Any, q: np.ndarray) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """Skeleton points per finger (n, links+2, 3) and fingertips (n, F, 3) of ``hand`` at postures ``q``."""
+    pts = _skeleton_points(hand.link_frames(q))
+    tips = np.stack([pts[f][:, -1] for f in hand.fingers], axis=1)
+    return pts, tips
+
+
+def emit_skeleton(rec: rr.RecordingStream, path: str, fingers: tuple[str, ...], pts: dict[str, np.ndarray],
+                  tips: np.ndarray, idx: list, res: LogResult, radius: float = 0.002) -> None:
+    """One line-strip entity per finger and a fingertip entity, one row per frame (``send_columns``)."""
+    for i, f in enumerate(fingers):
         ep = f"{path}/{f}"
         rec.log(ep, rr.LineStrips3D.from_fields(radii=[radius], colors=[FINGER_COLORS.get(f, _color(i))]), static=True)
         rec.send_columns(ep, indexes=idx, columns=rr.LineStrips3D.columns(strips=pts[f].astype(np.float32)))
         res.entities.append(ep)
-    tips = np.stack([pts[f][:, -1] for f in hand.fingers], axis=1)
-    tp = tips_path or f"{path}/fingertips"
-    rec.log(tp, rr.Points3D.from_fields(radii=[radius * 2], labels=list(hand.fingers),
-                                        colors=[FINGER_COLORS.get(f, _color(i)) for i, f in enumerate(hand.fingers)]),
+    tp = f"{path}/fingertips"
+    rec.log(tp, rr.Points3D.from_fields(radii=[radius * 2], labels=list(fingers),
+                                        colors=[FINGER_COLORS.get(f, _color(i)) for i, f in enumerate(fingers)]),
             static=True)
-    nf = len(hand.fingers)
-    rec.send_columns(tp, indexes=idx,
-                     columns=rr.Points3D.columns(positions=tips.reshape(-1, 3).astype(np.float32)).partition([nf] * len(q)))
+    rec.send_columns(tp, indexes=idx, columns=rr.Points3D.columns(
+        positions=tips.reshape(-1, 3).astype(np.float32)).partition([len(fingers)] * len(tips)))
     res.entities.append(tp)
+
+
+def log_hand_skeleton(rec: rr.RecordingStream, path: str, hand: Any, q: np.ndarray, idx: list,
+                      res: LogResult, radius: float = 0.002) -> np.ndarray:
+    """Skeleton and fingertips of ``hand`` at postures ``q``; returns the tips (n, F, 3)."""
+    pts, tips = skeleton(hand, q)
+    emit_skeleton(rec, path, tuple(hand.fingers), pts, tips, idx, res, radius)
     return tips
 
 
-def log_human_hand(rec: rr.RecordingStream, glove: pd.DataFrame, index: TrialIndex, hand: Any, res: LogResult) -> None:
+def subject_lengths(subjects: pd.DataFrame | None) -> dict[str, dict[str, float]]:
+    """Finger lengths (m) per calibrated subject, from the ``subjects`` table."""
+    out: dict[str, dict[str, float]] = {}
+    if subjects is None or not len(subjects):
+        return out
+    for _, r in subjects.iterrows():  # one row per subject, not per frame
+        L = {f: float(r[f"{f}_length_m"]) for f in FINGERS if f"{f}_length_m" in r and pd.notna(r[f"{f}_length_m"])}
+        if L:
+            out[str(r["subject"])] = L
+    return out
+
+
+def per_subject_skeleton(hand: Any, df: pd.DataFrame, q: np.ndarray, lengths: dict[str, dict[str, float]],
+                         res: LogResult, what: str) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """FK with the hand scaled to each subject's finger lengths (SPEC §5) where the subjects table has them."""
+    subj = df["subject"].astype(str).to_numpy() if "subject" in df else np.full(len(df), "")
+    pts = {f: np.zeros((len(df), hand.link_frames(q[:1])[f].shape[1] + 1, 3)) for f in hand.fingers}
+    tips = np.zeros((len(df), len(hand.fingers), 3))
+    scaled = []
+    for s in np.unique(subj):
+        m = subj == s
+        h = hand
+        if s in lengths:
+            try:
+                h = hand.scaled({f: v for f, v in lengths[s].items() if f in hand.fingers})
+                scaled.append(s)
+            except Exception as e:  # a model without per-finger scaling: draw it unscaled, say so
+                res.notes.append(f"{what}: could not scale {hand.name} to subject {s} ({e}); drawn unscaled")
+        p, t = skeleton(h, q[m])
+        for f in hand.fingers:
+            pts[f][m] = p[f]
+        tips[m] = t
+    if scaled:
+        res.notes.append(f"{what}: {hand.name} scaled to the finger lengths of subject(s) {', '.join(scaled)}")
+    return pts, tips
+
+
+def log_human_hand(rec: rr.RecordingStream, glove: pd.DataFrame, index: TrialIndex, hand: Any, res: LogResult,
+                   lengths: dict[str, dict[str, float]] | None = None) -> None:
     idx, rows = index.indexes(glove)
-    q = glove.iloc[rows][list(hand.joint_names)].to_numpy(dtype=float)
-    q = np.nan_to_num(q)  # a missing joint is drawn straight rather than dropping the frame
-    log_hand_skeleton(rec, "world/hand/human", hand, q, idx, res)
+    g = glove.iloc[rows]
+    q = np.nan_to_num(g[list(hand.joint_names)].to_numpy(dtype=float))  # a missing joint is drawn straight
+    pts, tips = per_subject_skeleton(hand, g, q, lengths or {}, res, "human skeleton")
+    emit_skeleton(rec, "world/hand/human", tuple(hand.fingers), pts, tips, idx, res)
+
+
+# --- RGB-D: camera, images, markers, palm frame, fingertips -------------------------------------
+MARKER_STATUS_COLORS = {"ok": (40, 200, 80), "low_confidence": (240, 170, 40), "no_depth": (150, 150, 150)}
+# per-frame entities that must not show a previous trial's data (latest-at) when a trial lacks them
+PER_FRAME_ROOTS = ("world/camera/image/rgb", "world/camera/image/depth", "world/camera/image/markers",
+                   "world/markers", "world/hand")
+
+
+def log_trial_clears(rec: rr.RecordingStream, index: TrialIndex, res: LogResult) -> None:
+    """A recursive Clear of the per-frame 3D/2D entities at each trial start (logged before the data, so a
+    trial's own first frame wins at equal time; static data is never cleared)."""
+    tr = index.trials
+    if len(tr) < 2:
+        return
+    tr = tr.iloc[1:]  # nothing to clear before the first trial
+    idx = [rr.TimeColumn("frame", sequence=tr["frame_offset"].to_numpy())]
+    if index.frame_time:
+        idx.append(rr.TimeColumn("time", duration=tr["t_offset"].to_numpy()))
+    for ep in PER_FRAME_ROOTS:
+        rec.send_columns(ep, indexes=idx, columns=rr.Clear.columns(is_recursive=[True] * len(tr)))
+
+
+def _rows_per_frame(gframe: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Unique frames (sorted) and how many rows each has — for ``partition`` of multi-point rows."""
+    return np.unique(gframe, return_counts=True)
+
+
+def _frame_indexes(index: TrialIndex, df: pd.DataFrame, sel: np.ndarray) -> tuple[list, np.ndarray]:
+    """Indexes for the unique frames of ``df.iloc[sel]`` and the row counts per frame (rows must be frame-sorted)."""
+    gf, gt, _ = index.locate(df.iloc[sel])
+    frames, counts = _rows_per_frame(gf)
+    first = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    idx = [rr.TimeColumn("frame", sequence=frames)]
+    if gt is not None:
+        idx.append(rr.TimeColumn("time", duration=gt[first]))
+    return idx, counts
+
+
+def log_camera(rec: rr.RecordingStream, frames: pd.DataFrame, index: TrialIndex, res: LogResult,
+               image_stride: int = 1, image_root: Any = None) -> None:
+    """Pinhole (static when every frame shares the intrinsics), colour and depth images (every N-th frame)."""
+    import cv2
+    from pathlib import Path
+
+    idx, rows = index.indexes(frames)
+    f = frames.iloc[rows]
+    K = np.zeros((len(f), 3, 3))
+    K[:, 0, 0], K[:, 1, 1] = f["fx"], f["fy"]
+    K[:, 0, 2], K[:, 1, 2] = f["cx"], f["cy"]
+    K[:, 2, 2] = 1.0
+    wh = f[["width", "height"]].to_numpy(dtype=float)
+    ep = "world/camera/image"
+    if len(np.unique(np.c_[K.reshape(len(f), -1), wh], axis=0)) == 1:
+        rec.log(ep, rr.Pinhole(image_from_camera=K[0], resolution=wh[0], camera_xyz=rr.ViewCoordinates.RDF,
+                               image_plane_distance=0.1), static=True)
+    else:
+        rec.send_columns(ep, indexes=idx, columns=rr.Pinhole.columns(image_from_camera=K, resolution=wh))
+    res.entities.append(ep)
+    pick = np.arange(0, len(f), max(int(image_stride), 1))
+    root = Path(image_root) if image_root is not None else None
+
+    def resolve(p: str) -> Path:
+        q = Path(p)
+        return q if q.is_absolute() or root is None else root / q
+
+    gf, gt, _ = index.locate(f)
+    n_bad = 0
+    for i in pick:  # one image pair per iteration: file I/O and PNG decoding, no per-joint work
+        r = f.iloc[i]
+        rec.set_time("frame", sequence=int(gf[i]))
+        if gt is not None:
+            rec.set_time("time", duration=float(gt[i]))
+        cp, dp = resolve(r["color_path"]), resolve(r["depth_path"])
+        if cp.is_file():
+            rec.log(f"{ep}/rgb", rr.EncodedImage(path=cp))
+        else:
+            n_bad += 1
+        if dp.is_file():
+            depth = cv2.imread(str(dp), cv2.IMREAD_UNCHANGED)
+            if depth is not None:
+                rec.log(f"{ep}/depth", rr.DepthImage(depth, meter=float(r["depth_scale"]), colormap="turbo",
+                                                     point_fill_ratio=0.5))
+            else:
+                n_bad += 1
+        else:
+            n_bad += 1
+    rec.reset_time()
+    if len(pick):
+        res.entities += [f"{ep}/rgb", f"{ep}/depth"]
+    if n_bad:
+        res.notes.append(f"{n_bad} colour/depth files of the frames table were missing or unreadable")
+
+
+def log_markers(rec: rr.RecordingStream, markers: pd.DataFrame, index: TrialIndex, res: LogResult) -> None:
+    """2D detections with labels on the colour image; 3D positions in the camera frame (m)."""
+    _, rows = index.indexes(markers)
+    m = markers.iloc[rows]
+    found = (m["source"].astype(str) != "none").to_numpy() if "source" in m else np.ones(len(m), bool)
+    status = m["status"].astype(str).to_numpy() if "status" in m else np.full(len(m), "ok")
+    colors = np.array([MARKER_STATUS_COLORS.get(s, (230, 60, 60)) for s in status], dtype=np.uint8)
+    labels = m["label"].astype(str).to_numpy()
+    uv = m[["u", "v"]].to_numpy(dtype=float)
+    ok2 = found & np.isfinite(uv).all(axis=1)
+    if ok2.any():
+        sel = np.flatnonzero(ok2)
+        idx, counts = _frame_indexes(index, m, sel)
+        rec.send_columns("world/camera/image/markers", indexes=idx, columns=rr.Points2D.columns(
+            positions=uv[sel].astype(np.float32), labels=labels[sel], colors=colors[sel],
+            radii=np.full(len(sel), 4.0, np.float32)).partition(counts))
+        res.entities.append("world/camera/image/markers")
+    xyz = m[["x", "y", "z"]].to_numpy(dtype=float)
+    ok3 = found & np.isfinite(xyz).all(axis=1)
+    if ok3.any():
+        sel = np.flatnonzero(ok3)
+        idx, counts = _frame_indexes(index, m, sel)
+        rec.send_columns("world/markers", indexes=idx, columns=rr.Points3D.columns(
+            positions=xyz[sel].astype(np.float32), labels=labels[sel], colors=colors[sel],
+            radii=np.full(len(sel), 0.004, np.float32)).partition(counts))
+        res.entities.append("world/markers")
+
+
+def quat_to_matrix(q_wxyz: np.ndarray) -> np.ndarray:
+    """(n, 4) unit quaternions (w, x, y, z) → (n, 3, 3) rotation matrices."""
+    q = np.asarray(q_wxyz, dtype=float)
+    q = q / np.linalg.norm(q, axis=1, keepdims=True)
+    w, x, y, z = q.T
+    return np.stack([
+        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
+        np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
+        np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
+    ], axis=1)
+
+
+def log_palm(rec: rr.RecordingStream, palm: pd.DataFrame, index: TrialIndex, res: LogResult) -> None:
+    """The hand frame in the camera: palm_pose stores camera → hand (p_hand = R p_cam + t); Rerun wants the
+    child's pose in the parent, so log the inverse (Rᵀ, −Rᵀt).  Frames without a pose keep none."""
+    idx0, rows = index.indexes(palm)
+    p = palm.iloc[rows]
+    qv = p[["qw", "qx", "qy", "qz"]].to_numpy(dtype=float)
+    t = p[["tx", "ty", "tz"]].to_numpy(dtype=float)
+    ok = np.isfinite(qv).all(axis=1) & np.isfinite(t).all(axis=1) & (np.linalg.norm(qv, axis=1) > 0)
+    if "status" in p:
+        ok &= (p["status"].astype(str) == "ok").to_numpy()
+    rec.log("world/hand", rr.TransformAxes3D(0.05), static=True)
+    if not ok.any():
+        res.notes.append("palm_pose has no valid pose: the hand frame stays at the camera")
+        return
+    sel = np.flatnonzero(ok)
+    R = quat_to_matrix(qv[sel])
+    Rt = np.transpose(R, (0, 2, 1))
+    trans = -np.einsum("nij,nj->ni", Rt, t[sel])
+    idx, _ = _frame_indexes(index, p, sel)
+    rec.send_columns("world/hand", indexes=idx, columns=rr.Transform3D.columns(translation=trans, mat3x3=Rt))
+    res.entities.append("world/hand")
+    if "residual_m" in p:
+        ep = "plots/rgbd/palm_residual"
+        rec.log(ep, rr.SeriesPoints(names=["palm fit residual (mm)"], colors=[(120, 120, 120)], marker_sizes=[3]),
+                static=True)
+        rr_res = p["residual_m"].to_numpy(dtype=float)[sel] * 1000.0
+        rec.send_columns(ep, indexes=idx, columns=rr.Scalars.columns(scalars=rr_res))
+        res.entities.append(ep)
+
+
+def tip_columns(df: pd.DataFrame, fingers=FINGERS) -> tuple[list[str], np.ndarray]:
+    """Fingers with ``<finger>_tip_{x,y,z}`` columns and their positions (n, F, 3)."""
+    fs = [f for f in fingers if all(f"{f}_tip_{a}" in df.columns for a in "xyz")]
+    X = np.stack([df[[f"{f}_tip_{a}" for a in "xyz"]].to_numpy(dtype=float) for f in fs], axis=1) if fs else np.zeros((len(df), 0, 3))
+    return fs, X
+
+
+def log_measured_tips(rec: rr.RecordingStream, tips: pd.DataFrame, index: TrialIndex, res: LogResult) -> None:
+    """RGB-D fingertips in the hand frame (what retargeting aims at); missing markers are left out."""
+    _, rows = index.indexes(tips)
+    d = tips.iloc[rows]
+    fs, X = tip_columns(d)
+    if not fs:
+        return
+    flat = X.reshape(-1, 3)
+    lab = np.tile(np.array(fs, dtype=object), len(d))
+    ok = np.isfinite(flat).all(axis=1)
+    if not ok.any():
+        return
+    row_of = np.repeat(np.arange(len(d)), len(fs))
+    sel_pts = np.flatnonzero(ok)
+    idx, counts = _frame_indexes(index, d, row_of[sel_pts])
+    cols = np.array([FINGER_COLORS.get(f, (200, 200, 200)) for f in lab[sel_pts]], dtype=np.uint8)
+    rec.send_columns("world/hand/measured/fingertips", indexes=idx, columns=rr.Points3D.columns(
+        positions=flat[sel_pts].astype(np.float32), labels=lab[sel_pts], colors=cols,
+        radii=np.full(len(sel_pts), 0.005, np.float32)).partition(counts))
+    res.entities.append("world/hand/measured/fingertips")
 
 
 # --- synergies -----------------------------------------------------------------------------------
@@ -439,6 +679,7 @@ def log_dataset(
     index = build_trial_index({**tables, **{"retarget": r["retarget"] for r in robots.values() if "retarget" in r}})
     res.n_frames = index.n_frames
     log_trials(rec, index, res)
+    log_trial_clears(rec, index, res)  # before any per-frame data: see the function
     glove = tables.get("glove")
     human = None
     if load_hand is not None:
@@ -449,9 +690,21 @@ def log_dataset(
     if glove is not None and len(glove):
         log_glove(rec, glove, index, res)
         if human is not None:
-            log_human_hand(rec, glove, index, human, res)
+            log_human_hand(rec, glove, index, human, res, subject_lengths(tables.get("subjects")))
     else:
         res.notes.append("glove table missing: no joint-angle plots and no human skeleton")
+    progress(1)
+    frames = tables.get("frames")
+    if frames is not None and len(frames):
+        log_camera(rec, frames, index, res, image_stride, image_root)
+    else:
+        res.notes.append("frames table missing: no camera, colour or depth")
+    for name, fn in (("markers", log_markers), ("palm_pose", log_palm), ("fingertips", log_measured_tips)):
+        d = tables.get(name)
+        if d is not None and len(d):
+            fn(rec, d, index, res)
+        else:
+            res.notes.append(f"{name} table missing")
     progress(1)
     hands = [human]
     for fit, tabs in fits.items():

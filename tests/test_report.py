@@ -119,6 +119,70 @@ def write_glove_dataset(root: Path, glove: pd.DataFrame) -> Path:
     return root
 
 
+def rgbd_tables(root: Path, n: int = 4) -> dict[str, pd.DataFrame]:
+    """One RGB-D trial of n frames (PNG files under root/rgbd), markers, palm poses and fingertips."""
+    import cv2
+
+    from handpipe.schemas import load_table_schema
+
+    rng = np.random.default_rng(1)
+    img_dir = root / "rgbd" / "r1"
+    img_dir.mkdir(parents=True, exist_ok=True)
+    rows = []
+    for i in range(n):
+        c = (rng.random((48, 64, 3)) * 255).astype(np.uint8)
+        d = np.full((48, 64), 500 + 10 * i, np.uint16)  # 0.5 m + 1 cm per frame (depth_scale 1000)
+        cv2.imwrite(str(img_dir / f"color_{i}.png"), c)
+        cv2.imwrite(str(img_dir / f"depth_{i}.png"), d)
+        rows.append(dict(subject="S01", session="1", trial="rgbd1", frame=i, sample=i, t=0.5 * i, grasp="circular_power",
+                         object="mug", open_hand=i == 0, format="handpipe", color_path=f"rgbd/r1/color_{i}.png",
+                         depth_path=f"rgbd/r1/depth_{i}.png", fx=60.0, fy=60.0, cx=32.0, cy=24.0, depth_scale=1000.0,
+                         width=64, height=48))
+    frames = pd.DataFrame(rows)
+    labels = [f"{f}_tip" for f in ("thumb", "index", "middle", "ring", "little")] + [f"panel_{k}" for k in range(1, 6)]
+    mk = []
+    for i in range(n):
+        for j, lab in enumerate(labels):
+            missing = (i == 1 and lab == "ring_tip")  # one marker not found in frame 1
+            mk.append(dict(subject="S01", session="1", trial="rgbd1", frame=i, sample=i, label=lab,
+                           source="none" if missing else "detect", status="no_depth" if missing else ("low_confidence" if j == 9 else "ok"),
+                           u=np.nan if missing else 10.0 + 4 * j, v=np.nan if missing else 20.0,
+                           depth=np.nan if missing else 0.5, x=np.nan if missing else 0.01 * j, y=np.nan if missing else 0.0,
+                           z=np.nan if missing else 0.5, confidence=0.0 if missing else 0.9, area_px=np.nan if missing else 30.0))
+    markers = pd.DataFrame(mk)
+    th = np.linspace(0, 0.3, n)  # hand rotating about the camera z axis, 0.5 m ahead
+    palm = pd.DataFrame(dict(subject="S01", session="1", trial="rgbd1", frame=np.arange(n), sample=np.arange(n),
+                             qw=np.cos(th / 2), qx=0.0, qy=0.0, qz=np.sin(th / 2), tx=0.0, ty=0.0, tz=-0.5,
+                             residual_m=0.001, n_points=5, method="rigid", status="ok"))
+    palm.loc[n - 1, ["qw", "qx", "qy", "qz", "tx", "ty", "tz"]] = np.nan
+    palm.loc[n - 1, "status"] = "too_few_points"
+    hand = load_hand("human24")
+    q = hand.random_q(n, rng)
+    tips = hand.fingertips(q)
+    ft = frames[["subject", "session", "trial", "frame", "sample", "t", "grasp", "object", "open_hand"]].copy()
+    for k, f in enumerate(hand.fingers):
+        for a, ax in enumerate("xyz"):
+            ft[f"{f}_tip_{ax}"] = tips[:, k, a]
+        ft[f"{f}_tip_conf"] = 0.9
+    ft.loc[1, ["ring_tip_x", "ring_tip_y", "ring_tip_z"]] = np.nan
+    ft["palm_residual_m"] = 0.001
+    sub = {"subject": ["S01"], "calibrated": [True], "hand_model": ["human24"], "open_hand_trial": ["rgbd1"],
+           "open_hand_frames": [1], "calib_residual_m": [0.002]}
+    for f, L in zip(hand.fingers, (0.115, 0.165, 0.170, 0.160, 0.140)):
+        sub[f"{f}_length_m"] = [L]
+    for c in ("mount_qw", "mount_qx", "mount_qy", "mount_qz", "mount_tx", "mount_ty", "mount_tz"):
+        sub[c] = [1.0 if c == "mount_qw" else 0.0]
+    subjects = pd.DataFrame(sub)[load_table_schema("subjects").column_names]
+    return {"frames": frames, "markers": markers, "palm_pose": palm, "fingertips": ft, "subjects": subjects}
+
+
+def write_tables(root: Path, tabs: dict[str, pd.DataFrame]) -> None:
+    from handpipe.pipeline import catalog
+
+    for name, df in tabs.items():
+        io.write_table(root / catalog.TABLES[name].path, df, catalog.TABLES[name].schema)
+
+
 # --- reading a recording back -------------------------------------------------------------------
 def read_rrd(path: Path) -> dict[str, list]:
     """entity path → list of (is_static, record batch), from Rerun's own RRD reader."""
@@ -129,8 +193,16 @@ def read_rrd(path: Path) -> dict[str, list]:
 
 
 def frames_of(chunks: list, timeline: str = "frame") -> np.ndarray:
-    vals = [rb.column(timeline).to_numpy() for static, rb in chunks if not static and timeline in rb.schema.names]
+    vals = [rb.column(timeline).to_numpy() for static, rb in chunks
+            if not static and timeline in rb.schema.names and "Clear:is_recursive" not in rb.schema.names]
     return np.sort(np.concatenate(vals)) if vals else np.array([], dtype=np.int64)
+
+
+def batch(chunks: list, column: str):
+    """The (single) temporal record batch of an entity holding ``column``."""
+    found = [rb for static, rb in chunks if not static and column in rb.schema.names]
+    assert len(found) == 1, f"expected one chunk with {column}, found {len(found)}"
+    return found[0]
 
 
 def log_to_file(path: Path, tables, **kw) -> viz_rerun.LogResult:
@@ -195,14 +267,14 @@ def test_rrd_values_are_degrees_and_fk(tmp_path):
     log_to_file(tmp_path / "r.rrd", {"glove": g})
     ch = read_rrd(tmp_path / "r.rrd")
     # index series: first frame's values equal the glove angles in degrees
-    rb = [rb for s, rb in ch["/plots/glove/index"] if not s][0]
+    rb = batch(ch["/plots/glove/index"], "Scalars:scalars")
     first = np.asarray(rb.column("Scalars:scalars")[0].as_py())
     cols = [j for j in HUMAN24_JOINTS if j.startswith("index_")]
     assert np.allclose(first, np.degrees(g.loc[0, cols].to_numpy(dtype=float)))
     # fingertip points equal FK of the glove angles (m)
     hand = load_hand("human24")
     tips = hand.fingertips(g[list(hand.joint_names)].to_numpy(dtype=float)[:1])[0]
-    rb = [rb for s, rb in ch["/world/hand/human/fingertips"] if not s][0]
+    rb = batch(ch["/world/hand/human/fingertips"], "Points3D:positions")
     logged = np.asarray(rb.column("Points3D:positions")[0].as_py())
     assert np.allclose(logged, tips, atol=1e-6)
 
@@ -212,7 +284,7 @@ def test_synergy_sweep_spans_the_range(tmp_path):
     tabs = synergy_tables(g)
     log_to_file(tmp_path / "r.rrd", {"glove": g}, fits={"glove": tabs})
     ch = read_rrd(tmp_path / "r.rrd")
-    rb = [rb for s, rb in ch["/synergies/glove/sweep/synergy2/alpha"] if not s][0]
+    rb = batch(ch["/synergies/glove/sweep/synergy2/alpha"], "Scalars:scalars")
     a = np.array([v[0] for v in rb.column("Scalars:scalars").to_pylist()])
     assert a[0] == pytest.approx(-1.0) and a[-1] == pytest.approx(1.0) and np.all(np.diff(a) > 0)
 
@@ -337,3 +409,48 @@ def test_cli_report_with_a_synergy_fit(tmp_path):
     html = (ds / "report" / "html" / "index.html").read_text()
     for f in ("scree_glove", "loadings_glove", "ranking_glove_loading", "shm_glove"):
         assert f'figures/{f}.png' in html and (ds / "report" / "html" / "figures" / f"{f}.png").is_file()
+
+
+def test_rgbd_camera_markers_palm_fingertips(tmp_path):
+    g = glove_df()
+    ds = write_glove_dataset(tmp_path / "ds", g)
+    rgbd = rgbd_tables(ds)
+    write_tables(ds, rgbd)
+    code, out, err = run_cli("report", "--in", str(ds), "--no-html")
+    assert code == 0, err
+    ch = read_rrd(ds / "report" / "handpipe.rrd")
+    n_all = len(g) + 4
+    # the RGB-D trial is laid after the glove trials: frames of its own on the same timelines
+    assert len(frames_of(ch["/plots/trial"])) == 4
+    for ep in ("/world/camera/image/rgb", "/world/camera/image/depth"):
+        fr = frames_of(ch[ep])
+        assert len(fr) == 4 and fr.max() < n_all
+    # intrinsics shared by all frames: one static pinhole
+    assert all(s for s, _ in ch["/world/camera/image"])
+    # markers: 10 per frame, one missing in frame 1 → 39 points in 4 rows, with labels
+    rb = batch(ch["/world/camera/image/markers"], "Points2D:positions")
+    assert rb.num_rows == 4 and sum(len(x) for x in rb.column("Points2D:positions").to_pylist()) == 39
+    assert "ring_tip" not in rb.column("Points2D:labels")[1].as_py()
+    assert len(frames_of(ch["/world/markers"])) == 4
+    # palm frame: 3 valid poses (the last frame has none); the logged transform is the hand's pose in the camera
+    rb = batch(ch["/world/hand"], "Transform3D:translation")
+    assert rb.num_rows == 3
+    tr = np.asarray(rb.column("Transform3D:translation")[0].as_py()[0])
+    assert np.allclose(tr, [0, 0, 0.5]), "camera → hand (t = -0.5 z) inverted: the hand sits 0.5 m in front"
+    # measured fingertips: 5, 5 − 1 missing, 5, 5
+    rb = batch(ch["/world/hand/measured/fingertips"], "Points3D:positions")
+    assert [len(x) for x in rb.column("Points3D:positions").to_pylist()] == [5, 4, 5, 5]
+    # trial starts clear the per-frame camera/hand entities so a glove trial never shows a stale image
+    assert len(frames_of(ch["/world/camera/image/rgb"])) == 4
+    clears = [rb for s, rb in ch["/world/hand"] if not s and "Clear:is_recursive" in rb.schema.names]
+    assert clears and clears[0].num_rows == 3  # 4 trials → 3 starts after the first
+
+
+def test_quat_to_matrix_round_trip():
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(3)
+    R = Rotation.random(50, random_state=rng)
+    xyzw = R.as_quat()
+    wxyz = np.c_[xyzw[:, 3], xyzw[:, :3]]
+    assert np.allclose(viz_rerun.quat_to_matrix(wxyz), R.as_matrix(), atol=1e-12)
