@@ -78,39 +78,63 @@ def _read(path: Path, f: str, o: dict[str, Any], side: dict[str, Any]) -> list[f
     return recs
 
 
+def _sidecars(path: Path, root: Path, o: dict[str, Any]) -> dict[str, Any]:
+    """Per-recording settings: recording sidecar <stem>.json over the trials CSV row."""
+    trials_file = o["annotations"] if o["annotations"] and not _is_interval_file(Path(o["annotations"])) else None
+    trials_file = Path(trials_file) if trials_file else ann.find_trials_sidecar(path, root)
+    row: dict[str, Any] = {}
+    if trials_file:
+        t = ann.read_trials_sidecar(trials_file)
+        row = dict(t.get(str(path.resolve())) or t.get(path.stem) or {})
+        if not row and path.name in t and list(t).count(path.name) == 1:
+            row = dict(t[path.name])
+        if "rate_hz" in row:
+            row["rate_hz"] = float(row["rate_hz"])
+        row["_trials"] = str(trials_file)
+    side = ann.read_recording_sidecar(path)
+    row.update({k: v for k, v in side.items() if v is not None})
+    if "calibration" not in row:
+        for d in (path.parent, *path.parent.parents):
+            c = d / "calibration.json"
+            if c.exists():
+                row["calibration"] = str(c)
+                break
+            if d.resolve() == root.resolve():
+                break
+    return row
+
+
 def process_file(task: dict[str, Any]) -> list[IngestResult]:
     """Read and ingest one input file (module level: runs in worker processes with --jobs)."""
     path, f, root, o = Path(task["path"]), task["format"], Path(task["root"]), task["options"]
-    side = ann.read_recording_sidecar(path)
+    side = _sidecars(path, root, o)
+    if task.get("auto_format") and side.get("format") in fmt.FORMATS:
+        f = side["format"]
     recs = _read(path, f, o, side)
     names = ann.parse_graspdb_name(path.stem) if f == "graspdb" else {}
-    trials = {}
-    trials_file = o["annotations"] if o["annotations"] and not _is_interval_file(Path(o["annotations"])) else None
-    trials_file = Path(trials_file) if trials_file else ann.find_trials_sidecar(path, root)
-    if trials_file:
-        trials = ann.read_trials_sidecar(trials_file)
     intervals_file = Path(o["annotations"]) if o["annotations"] and _is_interval_file(Path(o["annotations"])) else ann.find_interval_annotations(path)
     intervals = fmt.read_graspdb_annotations(intervals_file) if intervals_file else None
     out = []
     for rec in recs:
         lay_spec = o["layout"] or side.get("layout") or "auto"
         layout = auto_layout(rec) if lay_spec == "auto" else load_layout(lay_spec)
-        cal_path = o["calibration"] or side.get("calibration")
-        cal = load_calibration(cal_path, layout) if cal_path and rec.units == "raw" else None
-        if cal_path and rec.units != "raw" and o["calibration"]:
+        if o["calibration"] and rec.units != "raw":
             raise InputError.at(path, None, "raw readings for --calibration", f"angles in {rec.units}",
                                 "drop --calibration, or say --units raw")
+        cal_path = o["calibration"] or side.get("calibration")
+        cal = load_calibration(cal_path, layout) if cal_path and rec.units == "raw" else None
         sensors = cal.outputs if cal is not None else None
         mapping = load_mapping(o["mapping"] or DEFAULT_MAPPING, layout, sensors)
-        trial = side.get("trial") or (path.stem + rec.meta.get("trial_suffix", ""))
-        tl = trials.get(trial) or trials.get(path.name) or trials.get(path.stem) or {}
-        subject = o["subject"] or side.get("subject") or tl.get("subject") or rec.meta.get("subject") or names.get("subject") or "unknown"
-        session = o["session"] or side.get("session") or tl.get("session") or names.get("session") or "1"
-        labels = {k: side.get(k) or tl.get(k) or names.get(k) for k in ("grasp", "object")}
+        trial = str(side.get("trial") or path.stem) + rec.meta.get("trial_suffix", "")
+        subject = o["subject"] or side.get("subject") or rec.meta.get("subject") or names.get("subject") or "unknown"
+        session = o["session"] or side.get("session") or names.get("session") or "1"
+        labels = {k: side.get(k) or names.get(k) for k in ("grasp", "object")}
+        if side.get("phase"):
+            labels["phase"] = side["phase"]
         res = ingest_recording(rec, layout=layout, calibration=cal, mapping=mapping, subject=str(subject), session=str(session),
-                               trial=str(trial), rate=o["rate"] or side.get("rate_hz"), intervals=intervals, labels=labels)
-        res.info.update({"file": str(path), "format": f, "trial": str(trial), "subject": str(subject), "session": str(session),
-                         "rows": res.n_rows, "quarantined": res.n_bad,
+                               trial=trial, rate=o["rate"] or side.get("rate_hz"), intervals=intervals, labels=labels)
+        res.info.update({"file": str(path), "format": f, "trial": trial, "subject": str(subject), "session": str(session),
+                         "rows": res.n_rows, "quarantined": res.n_bad, "calibration_file": cal_path if cal is not None else None,
                          "annotations": str(intervals_file) if intervals_file else None})
         out.append(res)
     return out
@@ -120,15 +144,16 @@ def _is_interval_file(p: Path) -> bool:
     return not (p.suffix.lower() == ".csv" and "trial" in p.read_text(errors="replace").splitlines()[0].lower()) if p.exists() else False
 
 
-def _sidecar_inputs(files: list[Path]) -> list[Path]:
+def _sidecar_inputs(found: list[tuple[Path, str, Path]]) -> list[Path]:
     extra = set()
-    for f in files:
+    for f, _, root in found:
         for c in (ann.find_interval_annotations(f), f.with_suffix(".json") if f.suffix else None, f.parent / ann.TRIALS_SIDECAR):
             if c is not None and c.exists() and c != f:
                 extra.add(c)
-        side = ann.read_recording_sidecar(f)
-        if side.get("calibration") and Path(side["calibration"]).exists():
-            extra.add(Path(side["calibration"]))
+        side = _sidecars(f, root, {"annotations": None})
+        for k in ("calibration", "_trials", "_path"):
+            if side.get(k) and Path(side[k]).exists():
+                extra.add(Path(side[k]))
     return sorted(extra)
 
 
@@ -175,9 +200,9 @@ def ingest_glove_cmd(
             "mapping": str(mapping.resolve()) if mapping else None, "annotations": str(annotations.resolve()) if annotations else None,
             "subject": subject, "session": session, "rate": rate, "var": var, "units": units, "time_column": time_column}
     files = [p for p, _, _ in found]
-    inputs = files + _sidecar_inputs(files) + [Path(v) for v in (opts["calibration"], opts["mapping"], opts["annotations"]) if v]
+    inputs = files + _sidecar_inputs(found) + [Path(v) for v in (opts["calibration"], opts["mapping"], opts["annotations"]) if v]
     params = {**opts, "paths": [str(p.resolve()) for p in files], "formats": [f for _, f, _ in found], "max_bad_fraction": max_bad_fraction}
-    tasks = [{"path": str(p), "format": f, "root": str(r), "options": opts} for p, f, r in found]
+    tasks = [{"path": str(p), "format": f, "root": str(r), "options": opts, "auto_format": format == "auto"} for p, f, r in found]
     njobs = (os.cpu_count() or 1) if jobs == 0 else max(1, jobs)
 
     def compute() -> runner.StageOutput:

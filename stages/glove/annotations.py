@@ -59,28 +59,50 @@ def phase_from_intervals(frame: np.ndarray, intervals: Sequence[tuple[int, int, 
     return out
 
 
+TRIALS_COLUMNS = ("trial", "file", "subject", "session", "grasp", "object", "phase", "rate_hz", "calibration", "layout", "units", "format")
+
+
 def read_trials_sidecar(path: Path) -> dict[str, dict[str, str]]:
-    """``trial`` -> {subject, session, grasp, object} from a CSV with a header."""
+    """Per-trial labels and settings from a CSV with a header.
+
+    Key columns: ``trial`` (file stem) and/or ``file`` (path relative to the
+    CSV); value columns: subject, session, grasp, object, phase, rate_hz,
+    calibration (path relative to the CSV), layout, units, format.  Other
+    columns (e.g. ``task``) are ignored.  Returned keys: trial ids, file paths
+    (resolved) and file names."""
     try:
         text = path.read_text(errors="replace")
     except OSError as e:
         raise InputError.at(path, None, "a readable trials CSV", str(e)) from e
-    rows = [r for r in csv.reader(ln for ln in text.splitlines() if ln.strip() and not ln.lstrip().startswith("#"))]
-    if not rows:
+    lines = [(i + 1, ln) for i, ln in enumerate(text.splitlines()) if ln.strip() and not ln.lstrip().startswith("#")]
+    if not lines:
         raise InputError.at(path, None, "a trials CSV with a header", "an empty file")
+    rows = list(csv.reader(ln for _, ln in lines))
     header = [h.strip().lower() for h in rows[0]]
-    if "trial" not in header:
-        raise InputError.at(path, 1, "a header with a 'trial' column (and any of subject, session, grasp, object)", f"{rows[0]}")
-    unknown = [h for h in header if h not in ("trial",) + TRIAL_FIELDS]
-    if unknown:
-        raise InputError.at(path, 1, "columns trial, subject, session, grasp, object", f"unknown column(s) {unknown}")
+    if "trial" not in header and "file" not in header:
+        raise InputError.at(path, lines[0][0], "a header with a 'trial' or 'file' column (and any of subject, session, grasp, object, rate_hz, calibration, layout)",
+                            f"{rows[0]}")
     out: dict[str, dict[str, str]] = {}
-    for i, r in enumerate(rows[1:], start=2):
+    for (no, _), r in zip(lines[1:], rows[1:]):
         if len(r) != len(header):
-            raise InputError.at(path, i, f"{len(header)} fields", f"{len(r)}")
-        d = {h: v.strip() for h, v in zip(header, r)}
-        trial = d.pop("trial")
-        out[trial] = {k: v for k, v in d.items() if v}
+            raise InputError.at(path, no, f"{len(header)} comma-separated fields", f"{len(r)}")
+        d = {h: v.strip() for h, v in zip(header, r) if h in TRIALS_COLUMNS and v.strip()}
+        if "rate_hz" in d:
+            try:
+                if float(d["rate_hz"]) <= 0:
+                    raise ValueError
+            except ValueError as e:
+                raise InputError.at(path, no, "a positive rate_hz", repr(d["rate_hz"])) from e
+        if "calibration" in d:
+            d["calibration"] = str((path.parent / d["calibration"]).resolve())
+        keys = []
+        if "trial" in d:
+            keys.append(d["trial"])
+        if "file" in d:
+            fp = (path.parent / d["file"]).resolve()
+            keys += [str(fp), fp.name]
+        for k in keys:
+            out[k] = d
     return out
 
 
