@@ -324,7 +324,7 @@ def simulate_cmd(
     c = s["counts"]
     size = sum(p.stat().st_size for p in Path(out).rglob("*") if p.is_file())
     ui.out.print(f"{out}: {c['subjects']} subjects, {c['trials']} trials ({c['glove_frames']} glove frames), "
-                 f"{c['rgbd_frames']} RGB-D frames, {size / 1e6:.1f} MB")
+                 f"{c['rgbd_frames']} RGB-D frames, {size / 1e6:.1f} MB", soft_wrap=True)
 
 
 def register(groups: dict) -> None:
