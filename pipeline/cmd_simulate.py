@@ -9,7 +9,8 @@ Layout of ``--out DIR`` (everything deterministic for a given ``--seed``)::
         trials.csv                 one row per recording: file, trial, subject, session, grasp, object, task,
                                    format, rate_hz, calibration, layout
         graspdb/NN_ex01-rad-TTT-grasp-suSS.txt        GraspDB14 text (rad) + ..._annot-.txt phase intervals
-        serial/suSS/NN_<object>-<task>.raw             raw CyberGlove serial records ('G' + sensor bytes + NUL)
+        serial/suSS/suSS_NN_<object>-<task>.raw        raw CyberGlove serial records ('G' + sensor bytes + NUL)
+                                                       + ..._annot-.txt phase intervals
         serial/suSS/calibration.json                   the subject's calibration (native matrix format)
       rgbd/suSS/                   handpipe RGB-D layout: frames.csv, intrinsics.json (depth_scale),
                                    camera_intrinsic.json (Open3D), color/*.png, depth/*.png (16-bit)
@@ -176,6 +177,7 @@ def _simulate_into(root: Path, n_subjects, pairs, seed, rgbd, layout, rate, widt
                     write_graspdb_annotations(root / "glove" / f"graspdb/{stem}_annot-.txt", _intervals(tr.phase))
                 else:
                     write_serial_capture(root / "glove" / rel, raw)
+                    write_graspdb_annotations(root / "glove" / f"serial/su{snum:02d}/{stem}_annot-.txt", _intervals(tr.phase))
                 label = g.family or g.grasp_type
                 trials_rows.append({"file": rel, "trial": stem, "subject": s.id, "session": "1", "grasp": label,
                                     "object": g.object, "task": g.task, "format": fmt, "rate_hz": rate,

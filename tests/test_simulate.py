@@ -199,3 +199,30 @@ def test_cli_simulate(tmp_path):
     assert "1 subjects, 1 trials" in out
     code, out, err = run_cli("simulate", "--out", str(tmp_path), "--glove", "19")
     assert code == 1 and "expected 18 or 22" in (out + err)
+
+
+@pytest.mark.parametrize("glove", [22, 18])
+def test_simulate_then_ingest_glove_recovers_truth(tmp_path, glove):
+    """The contract of the issue: simulate -> handpipe ingest glove gives back the true joint angles within the bound."""
+    from conftest import run_cli
+
+    sim = tmp_path / "sim"
+    run_simulation(sim, n_subjects=2, grasps="cylinder_d60:hold,sphere_d30:handle", seed=21, rgbd=False, glove=glove, rate=40.0)
+    code, out, err = run_cli("ingest", "glove", str(sim / "glove"), "--out", str(tmp_path / "ds"))
+    assert code == 0, out + err
+    got = io.read_table(tmp_path / "ds" / "glove")
+    truth = io.read_table(sim / "truth" / "joints.parquet")
+    m = got.merge(truth, on=["subject", "trial", "frame"], suffixes=("", "_true"))
+    assert len(m) == len(truth) == len(got)
+    assert np.allclose(m["t"], m["t_true"], atol=1e-6)
+    assert (m["phase"] == m["phase_true"]).all() and (m["grasp"] == m["grasp_true"]).all()
+    summary = json.loads((sim / "simulation.json").read_text())
+    n_checked = 0
+    for subject, g in m.groupby("subject"):
+        bound = summary["recovery"]["subjects"][subject]["bound_rad"]
+        for j, b in bound.items():
+            assert np.abs(g[j] - g[f"{j}_true"]).max() <= b + 1e-12, (subject, j)
+            n_checked += 1
+        est = set(str(g["estimated"].iloc[0]).split(","))
+        assert set(HUMAN24_JOINTS + WRIST_JOINTS) - set(bound) <= est | {"middle_mcp_aa"}
+    assert n_checked == 2 * (24 if glove == 22 else 20)  # 26 outputs minus the estimated CMC (and DIP) joints
