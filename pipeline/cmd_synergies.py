@@ -16,6 +16,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import shutil
 import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -33,7 +34,7 @@ from . import catalog, io, runner, ui
 from .errors import HandpipeError, InputError
 
 ID_COLUMNS = ("subject", "session", "trial", "frame", "t", "grasp", "object", "phase")
-BATCH_ROWS = 1 << 19
+BATCH_ROWS = 1 << 17  # rows per batch: bounds memory (~30 MB of float64 per batch for 24 joints)
 
 
 # =========================================================================== input tables
@@ -155,7 +156,8 @@ def iter_batches(src: Source, columns: list[str]) -> Iterator[pd.DataFrame]:
             yield df
         return
     for f, parts in src.files:
-        pf = pq.ParquetFile(f)
+        # no pre-buffering: read column chunks in 1 MiB pieces, so memory stays at one batch, not one row group
+        pf = pq.ParquetFile(f, pre_buffer=False, buffer_size=1 << 20)
         have = [c for c in columns if c in pf.schema_arrow.names]
         for b in pf.iter_batches(batch_size=BATCH_ROWS, columns=have):
             df = b.to_pandas()
@@ -190,11 +192,15 @@ def iter_rows(src: Source, joints: list[str], id_cols: list[str], phases: Option
             inphase = np.isin(ph, np.array(phases, dtype=object))
             counter["phase_excluded"] = counter.get("phase_excluded", 0) + int((keep & ~inphase).sum())
             keep &= inphase
-        idx = np.flatnonzero(keep)
-        ids = df[[c for c in id_cols if c in df.columns]].iloc[idx].reset_index(drop=True)
-        counter["rows"] = counter.get("rows", 0) + len(idx)
-        # global row positions of the kept rows (row0 of a batch = position of its first row in the whole table)
-        yield Batch(X[idx], ids, row0, n) if len(idx) == n else _Positional(X[idx], ids, row0, n, idx)
+        ids = df[[c for c in id_cols if c in df.columns]]
+        if keep.all():
+            counter["rows"] = counter.get("rows", 0) + n
+            yield Batch(X, ids.reset_index(drop=True), row0, n)
+        else:
+            # global row positions of the kept rows (row0 of a batch = position of its first row in the whole table)
+            idx = np.flatnonzero(keep)
+            counter["rows"] = counter.get("rows", 0) + len(idx)
+            yield _Positional(X[idx], ids.iloc[idx].reset_index(drop=True), row0, n, idx)
         row0 += n
 
 
@@ -322,15 +328,15 @@ def write_dir(out: Path, result: runner.StageOutput, stage: str) -> dict[str, Pa
     try:
         for tname, df in result.tables.items():
             final = out / Path(spec.outputs[tname].path).name
-            tmp = out / f".{final.name}.tmp-{uuid.uuid4().hex[:8]}"
+            tmp = out / f".{final.stem}.tmp-{uuid.uuid4().hex[:8]}{final.suffix}"  # keep the suffix: .parquet = one file
             io.write_table(tmp, df, load_table_schema(spec.outputs[tname].schema), result.metadata.get(tname), atomic=False)
             staged.append((tmp, final))
     except BaseException:
         for tmp, _ in staged:
-            tmp.unlink(missing_ok=True)
+            shutil.rmtree(tmp, ignore_errors=True) if tmp.is_dir() else tmp.unlink(missing_ok=True)
         raise
     for tmp, final in staged:
-        os.replace(tmp, final)
+        io.replace_path(tmp, final)
     for tname, (tmp, final) in zip(result.tables, staged):
         ui.info(f"wrote {final} ({len(result.tables[tname])} rows)")
     return {t: f for t, (_, f) in zip(result.tables, staged)}
@@ -374,9 +380,9 @@ def synergy_tables(src: Source, joints: list[str], group_by: Optional[list[str]]
             for b in iter_rows(src, joints, id_cols, phases, counter):
                 mom = mom + Moments.of(b.X)
                 if "grasp" in b.ids.columns and len(b.X):
-                    gk = b.ids["grasp"].astype(object).where(b.ids["grasp"].notna(), None)
-                    s = pd.DataFrame(b.X).groupby(gk, dropna=False, sort=False)
-                    for key, row, cnt in zip(s.sum().index, s.sum().to_numpy(), s.size().to_numpy()):
+                    codes, labels = pd.factorize(b.ids["grasp"], use_na_sentinel=False)
+                    sums_g, cnts = _group_sums(b.X, codes, len(labels))
+                    for key, row, cnt in zip([None if pd.isna(v) else v for v in labels], sums_g, cnts):
                         acc = grasp_sums.setdefault(key, [np.zeros(J), 0])
                         acc[0] += row
                         acc[1] += int(cnt)
@@ -462,6 +468,18 @@ def synergy_tables(src: Source, joints: list[str], group_by: Optional[list[str]]
         metadata={"synergies": meta, "synergy_weights": {"n_components": K}, "synergy_trajectories": {"t_open": t_open, "t_close": t_close, "rate_hz": rate}},
         summary=summary,
     )
+
+
+def _group_sums(X: np.ndarray, codes: np.ndarray, n_groups: int) -> tuple[np.ndarray, np.ndarray]:
+    """Row sums and counts per group code (one sort + reduceat, no Python loop over rows)."""
+    if n_groups == 1:
+        return X.sum(axis=0, keepdims=True), np.array([len(X)])
+    order = np.argsort(codes, kind="stable")
+    cnts = np.bincount(codes, minlength=n_groups)
+    starts = np.concatenate([[0], np.cumsum(cnts)[:-1]])
+    sums = np.add.reduceat(X[order], starts, axis=0)
+    sums[cnts == 0] = 0  # reduceat of an empty slice repeats the next row
+    return sums, cnts
 
 
 def _group_matrix(sums: dict[tuple, list], group_by: list[str], keys: list[str]) -> tuple[np.ndarray, pd.DataFrame]:
@@ -633,7 +651,7 @@ def shm_cmd(
     rank_method: str = typer.Option("cobos", "--rank-method", help="Ranking that orders the joints of the k1..kN models: cobos (weighted standardised loadings), communality or loading."),
     selection: str = typer.Option("ranking", "--selection", help="How the k1..kN models pick their independent joints after the mandatory ones: ranking (the paper) or greedy (forward selection, least training error)."),
     cv: str = typer.Option("auto", "--cv", help="Cross-validation: auto (leave one subject out if >= 2 subjects, else one trial, else 5 contiguous blocks), subject, trial, block or none."),
-    fingertip_frames: int = typer.Option(20000, "--fingertip-frames", help="Evenly spaced frames on which fingertip errors are computed by FK (0: none)."),
+    fingertip_frames: int = typer.Option(5000, "--fingertip-frames", help="Evenly spaced frames on which fingertip errors are computed by FK (0: none)."),
     hand: Optional[str] = typer.Option(None, "--hand", help="Hand model for fingertip errors (name or path). Default: human24 for human24 joints, the robot for retarget/NAME."),
     apply: Optional[str] = typer.Option(None, "--apply", help="Instead of fitting: reconstruct every joint of --in from the independent joints of this model (e.g. SHM9, k6, rules12) and write it to --out."),
     constraints: Optional[Path] = typer.Option(None, "--constraints", help="With --apply: the shm_constraints.parquet to use. Default: DATASET/synergies/NAME/shm_constraints.parquet."),

@@ -207,7 +207,7 @@ class SimplifiedHandModels:
     def __init__(self, joint_names: Sequence[str], hand=None, rank_method: str = "cobos",
                  rank_components: int | None = 5, variance_threshold: float | None = None,
                  selection: str = "ranking", cv: str = "auto", n_blocks: int = 5,
-                 presets: bool = True, rules: bool = True, max_fingertip_frames: int = 50_000):
+                 presets: bool = True, rules: bool = True, max_fingertip_frames: int = 5_000):
         self.joint_names = list(joint_names)
         self.hand = hand
         self.rank_method = rank_method
@@ -358,33 +358,41 @@ class SimplifiedHandModels:
         fk = self._fk()
         stride = max(1, -(-self.n_rows_ // self.max_fingertip_frames)) if fk is not None and self.max_fingertip_frames else 0
         splits = [self._split(m, idx) for m in self.models_]
+        samples: list[tuple[np.ndarray, int, int]] = []  # (rows, fold, family) kept for one batched FK per model
         for chunk in chunks():
             X = np.asarray(chunk.X, dtype=np.float64)
             for key, rows in group_rows(Chunk(X, chunk.subject, chunk.trial, chunk.family, chunk.row0), self.n_rows_, self.n_blocks):
                 f = self._fold_of(key) if self.cv_mode_ != "none" else 0
                 c = fam_pos[key[3]]
                 Xg = X[rows]
-                sample = None
                 if stride:
                     sample = np.flatnonzero((chunk.row0 + rows) % stride == 0)
                     if len(sample):
-                        Xs = Xg[sample]
-                        tips0 = fk(Xs)
-                        tip_n[c] += len(sample)
+                        samples.append((Xg[sample], f, c))
                 for mi, (model, (I, D)) in enumerate(zip(self.models_, splits)):
                     if len(D) == 0:
                         continue
                     A, b = self.fold_maps_[model.name][f]
-                    pred = Xg[:, I] @ A.T + b
-                    e = np.abs(Xg[:, D] - pred).max()
+                    e = np.abs(Xg[:, D] - (Xg[:, I] @ A.T + b)).max()
                     if e > self.max_err_[mi, c]:
                         self.max_err_[mi, c] = e
-                    if sample is not None and len(sample):
-                        Xr = Xs.copy()
-                        Xr[:, D] = pred[sample]
-                        d = np.linalg.norm(fk(Xr) - tips0, axis=-1)  # frames × fingers
-                        tip_sq[mi, c] += float((d ** 2).sum())
-                        tip_max[mi, c] = max(tip_max[mi, c], float(d.max()))
+        if samples:
+            Xs = np.vstack([x for x, _, _ in samples])
+            fold = np.concatenate([np.full(len(x), f) for x, f, _ in samples])
+            fam = np.concatenate([np.full(len(x), c) for x, _, c in samples])
+            tip_n[:] = np.bincount(fam, minlength=nf)
+            tips0 = fk(Xs)
+            for mi, (model, (I, D)) in enumerate(zip(self.models_, splits)):
+                if len(D) == 0:
+                    continue
+                Xr = Xs.copy()
+                for f in np.unique(fold):
+                    sel = fold == f
+                    A, b = self.fold_maps_[model.name][f]
+                    Xr[np.ix_(sel, D)] = Xs[sel][:, I] @ A.T + b
+                d = np.linalg.norm(fk(Xr) - tips0, axis=-1).reshape(len(Xs), -1)  # frames × fingers
+                tip_sq[mi] = np.bincount(fam, weights=(d ** 2).sum(axis=1), minlength=nf)
+                np.maximum.at(tip_max[mi], fam, d.max(axis=1))
         self._tip = (tip_sq, tip_max, tip_n, fk is not None)
         self.table_ = self._shm_table()
         return self

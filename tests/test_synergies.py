@@ -270,6 +270,7 @@ def test_cli_direct_table_and_compare(tmp_path):
     for p, o in ((a, "fa"), (b, "fb")):
         code, out, err = run_cli("fit", "synergies", "--in", str(p), "--joints", ",".join(J24[:10]), "--out", str(tmp_path / o))
         assert code == 0, err
+    assert (tmp_path / "fa" / "synergies.parquet").is_file() and not [p for p in (tmp_path / "fa").iterdir() if p.name.startswith(".")]
     assert io.read_table(tmp_path / "fa" / "synergy_ranges.parquet")["alpha_min_limits"].isna().all()  # no limits for direct tables
     code, out, err = run_cli("fit", "compare-synergies", str(tmp_path / "fa"), str(tmp_path / "fb"), "--out", str(tmp_path / "cmp.parquet"))
     assert code == 0, err
