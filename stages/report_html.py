@@ -82,7 +82,10 @@ def dataset_card(summary: dict, tables: dict[str, pd.DataFrame]) -> dict[str, An
         allk = pd.concat([d[list(KEYS)].astype(str) for d in keyed], ignore_index=True).drop_duplicates()
         card["subjects"] = int(allk["subject"].nunique())
         card["sessions"] = int(allk[["subject", "session"]].drop_duplicates().shape[0])
-        card["trials"] = int(len(allk))
+        # glove trials when there is a glove table (RGB-D shots name the glove trial they were taken in)
+        first = keyed[0][list(KEYS)].astype(str).drop_duplicates()
+        card["trials"] = int(len(first))
+        card["trials_from"] = per_frame[0]
     grasps: set[str] = set()
     for d in keyed:
         if "grasp" in d.columns:
@@ -112,7 +115,7 @@ def dataset_card(summary: dict, tables: dict[str, pd.DataFrame]) -> dict[str, An
 def card_section(card: dict[str, Any]) -> Section:
     s = Section("Dataset card")
     rows = [("subjects", card.get("subjects", "—")), ("sessions", card.get("sessions", "—")),
-            ("trials", card.get("trials", "—")),
+            (f"trials ({card['trials_from']})" if "trials_from" in card else "trials", card.get("trials", "—")),
             ("grasps", f"{len(card['grasps'])}: " + ", ".join(card["grasps"]) if card["grasps"] else "—")]
     rows += [(f"frames ({n})", v) for n, v in card["frames"].items()]
     rows += [(f"rows quarantined ({n})", v) for n, v in card["quarantined_rows"].items()]
@@ -160,6 +163,85 @@ def glove_section(tables: dict[str, pd.DataFrame]) -> Section:
     f = fig_glove_ranges(g)
     if f:
         s.figures.append(f)
+    return s
+
+
+# --- RGB-D ---------------------------------------------------------------------------------------
+_STATUS_ORDER = (("ok", "#5cb85c"), ("low_confidence", "#f0ad4e"), ("no_depth", "#999999"))
+
+
+def fig_detection(markers: pd.DataFrame) -> Figure | None:
+    if not len(markers) or "label" not in markers:
+        return None
+    found = markers["source"].astype(str) != "none" if "source" in markers else pd.Series(True, index=markers.index)
+    status = markers["status"].astype(str).where(found, "missing") if "status" in markers else found.map({True: "ok", False: "missing"})
+    tab = pd.crosstab(markers["label"].astype(str), status)
+    labels = list(dict.fromkeys(markers["label"].astype(str)))  # config order
+    tab = tab.reindex(labels).fillna(0)
+    n = tab.sum(axis=1).replace(0, 1)
+    fig, ax = plt.subplots(figsize=(8, 3.8))
+    bottom = np.zeros(len(tab))
+    cats = list(_STATUS_ORDER) + [(c, "#d9534f") for c in tab.columns if c not in dict(_STATUS_ORDER) and c != "missing"]
+    cats.append(("missing", "#f2dede"))
+    for cat, color in cats:
+        if cat not in tab.columns:
+            continue
+        v = tab[cat].to_numpy() / n.to_numpy() * 100
+        ax.bar(range(len(tab)), v, bottom=bottom, color=color, label=cat, edgecolor="white", linewidth=0.5)
+        bottom += v
+    ax.set_xticks(range(len(tab)), tab.index, rotation=45, ha="right", fontsize=8)
+    ax.set_ylabel("frames (%)")
+    ax.set_ylim(0, 100)
+    ax.legend(fontsize=7, loc="lower right")
+    ok = float(tab["ok"].sum() / n.sum() * 100) if "ok" in tab else 0.0
+    nf = markers[["subject", "session", "trial", "frame"]].drop_duplicates().shape[0] if {"subject", "session", "trial", "frame"} <= set(markers.columns) else len(markers)
+    return Figure("detection_rates", "Marker detection rates",
+                  f"Per marker label, the share of {nf} RGB-D frames in which it was detected and trusted (ok), found "
+                  "with low confidence, seen without depth, or not found. "
+                  f"Overall {ok:.1f}% ok. From markers (ingest rgbd).", _png(fig))
+
+
+def fig_palm_residual(palm: pd.DataFrame) -> Figure | None:
+    if "residual_m" not in palm or not len(palm):
+        return None
+    r = palm["residual_m"].to_numpy(dtype=float) * 1000
+    ok = np.isfinite(r)
+    if not ok.any():
+        return None
+    fig, ax = plt.subplots(figsize=(6, 3.2))
+    ax.hist(r[ok], bins=min(40, max(5, ok.sum() // 3)), color="#3c8ce6")
+    ax.set_xlabel("palm-panel fit residual (mm, RMS over panel points)")
+    ax.set_ylabel("frames")
+    ax.grid(alpha=0.3)
+    n_bad = int((~ok).sum())
+    return Figure("palm_residual", "Palm pose fit residual",
+                  f"RMS distance of the detected panel points from the fitted panel layout, {int(ok.sum())} frames "
+                  f"with a pose (median {np.median(r[ok]):.2f} mm); {n_bad} frames had too few panel points for a pose. "
+                  "From palm_pose (ingest rgbd).", _png(fig))
+
+
+def rgbd_section(tables: dict[str, pd.DataFrame]) -> Section:
+    s = Section("RGB-D: markers and palm frame")
+    mk, palm, ft = tables.get("markers"), tables.get("palm_pose"), tables.get("fingertips")
+    if mk is None and palm is None:
+        s.missing = "No RGB-D tables (markers/, palm_pose/): run `handpipe ingest rgbd`."
+        return s
+    for f in (fig_detection(mk) if mk is not None else None, fig_palm_residual(palm) if palm is not None else None):
+        if f is not None:
+            s.figures.append(f)
+    if ft is not None and len(ft):
+        fs = [f for f in FINGERS if f"{f}_tip_x" in ft]
+        rows = [(f, int(ft[f"{f}_tip_x"].notna().sum()), len(ft), f"{ft[f'{f}_tip_x'].notna().mean() * 100:.1f}") for f in fs]
+        s.html = "<p>Fingertips in the hand frame available to retargeting (marker trusted and palm pose known):</p>" + \
+            _table_html(rows, ("finger", "frames", "of", "%"), "small")
+    sub = tables.get("subjects")
+    if sub is not None and len(sub):
+        cols = [c for c in (f"{f}_length_m" for f in FINGERS) if c in sub]
+        rows = [tuple([r["subject"]] + [("" if pd.isna(r[c]) else f"{r[c] * 1000:.1f}") for c in cols]
+                      + [("" if pd.isna(r.get("calib_residual_m")) else f"{r['calib_residual_m'] * 1000:.2f}")])
+                for _, r in sub.iterrows()]
+        s.html += "<p>Subject finger lengths from the open-hand frame (mm; SPEC §5 scaling):</p>" + _table_html(
+            rows, ("subject", *[c.removesuffix("_length_m") for c in cols], "calib. residual"), "small")
     return s
 
 
@@ -377,6 +459,7 @@ def build_report(summary: dict, tables: dict[str, pd.DataFrame], *,
     sections = [card_section(dataset_card(summary, tables))]
     progress(1)
     sections.append(glove_section(tables))
+    sections.append(rgbd_section(tables))
     progress(1)
     sections += synergy_sections(fits)
     cmp_section = comparison_section(comparisons or {})

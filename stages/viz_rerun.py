@@ -360,6 +360,42 @@ def _frame_indexes(index: TrialIndex, df: pd.DataFrame, sel: np.ndarray) -> tupl
     return idx, counts
 
 
+RGBD_TABLES = ("frames", "markers", "palm_pose", "fingertips")
+RGBD_SESSION, RGBD_TRIAL = "*", "rgbd"
+
+
+def rgbd_sequence(df: pd.DataFrame) -> pd.DataFrame:
+    """RGB-D rows re-keyed onto one sequence per subject, in ``sample`` order.
+
+    An RGB-D frame's ``frame`` counts shots in its recording, not glove samples of the trial it was taken in,
+    so it cannot share the glove trial's frames; ``sample`` is unique within the subject.  The original
+    session/trial stay in ``rgbd_session``/``rgbd_trial``.  Tables without ``sample`` are returned unchanged."""
+    if "sample" not in df.columns or not len(df):
+        return df
+    out = df.copy()
+    out["rgbd_session"] = df["session"]
+    out["rgbd_trial"] = df["trial"]
+    out["session"] = RGBD_SESSION
+    out["trial"] = RGBD_TRIAL
+    out["frame"] = df["sample"].astype(np.int64)
+    return out
+
+
+def log_shots(rec: rr.RecordingStream, frames: pd.DataFrame, index: TrialIndex, res: LogResult) -> None:
+    """Which trial / grasp each RGB-D frame shows (a state track), open-hand calibration frames marked."""
+    if "rgbd_trial" not in frames.columns:
+        return
+    idx, rows = index.indexes(frames)
+    f = frames.iloc[rows]
+    lab = f["rgbd_trial"].astype(str)
+    if "grasp" in f:
+        lab = lab + np.where(f["grasp"].notna(), " · " + f["grasp"].astype(str), "")
+    if "open_hand" in f:
+        lab = np.where(f["open_hand"].fillna(False).astype(bool), "open hand (calibration)", lab)
+    rec.send_columns("plots/rgbd_shot", indexes=idx, columns=rr.StateChange.columns(state=list(np.asarray(lab, dtype=str))))
+    res.entities.append("plots/rgbd_shot")
+
+
 def log_camera(rec: rr.RecordingStream, frames: pd.DataFrame, index: TrialIndex, res: LogResult,
                image_stride: int = 1, image_root: Any = None) -> None:
     """Pinhole (static when every frame shares the intrinsics), colour and depth images (every N-th frame)."""
@@ -381,11 +417,17 @@ def log_camera(rec: rr.RecordingStream, frames: pd.DataFrame, index: TrialIndex,
         rec.send_columns(ep, indexes=idx, columns=rr.Pinhole.columns(image_from_camera=K, resolution=wh))
     res.entities.append(ep)
     pick = np.arange(0, len(f), max(int(image_stride), 1))
-    root = Path(image_root) if image_root is not None else None
+    # relative image paths: as the ingest wrote them (its working directory), or relative to the dataset
+    bases = [Path.cwd()] + ([Path(image_root), *Path(image_root).resolve().parents] if image_root is not None else [])
 
     def resolve(p: str) -> Path:
         q = Path(p)
-        return q if q.is_absolute() or root is None else root / q
+        if q.is_absolute():
+            return q
+        for b in bases:
+            if (b / q).is_file():
+                return b / q
+        return q
 
     gf, gt, _ = index.locate(f)
     n_bad = 0
@@ -676,6 +718,8 @@ def log_dataset(
     robots = robots or {}
     fits = fits or {}
     rec.log("world", rr.ViewCoordinates.RDF, static=True)  # camera convention: x right, y down, z forward
+    tables = {n: (rgbd_sequence(d) if n in RGBD_TABLES and d is not None else d) for n, d in tables.items()}
+    robots = {r: {n: (rgbd_sequence(d) if n == "retarget" else d) for n, d in t.items()} for r, t in robots.items()}
     index = build_trial_index({**tables, **{"retarget": r["retarget"] for r in robots.values() if "retarget" in r}})
     res.n_frames = index.n_frames
     log_trials(rec, index, res)
@@ -697,6 +741,7 @@ def log_dataset(
     frames = tables.get("frames")
     if frames is not None and len(frames):
         log_camera(rec, frames, index, res, image_stride, image_root)
+        log_shots(rec, frames, index, res)
     else:
         res.notes.append("frames table missing: no camera, colour or depth")
     for name, fn in (("markers", log_markers), ("palm_pose", log_palm), ("fingertips", log_measured_tips)):
@@ -737,9 +782,11 @@ def default_views(res: LogResult) -> dict[str, list]:
             series.append(rrb.TimeSeriesView(origin=e, name=e.removeprefix("plots/")))
         if e.startswith("plots/retarget/"):
             series.append(rrb.TimeSeriesView(origin=e, name=e.removeprefix("plots/") + " (mm)"))
-    states = [p for p in ("plots/trial", "plots/phase") if p in ents]
+    if "plots/rgbd/palm_residual" in ents:
+        series.append(rrb.TimeSeriesView(origin="plots/rgbd", name="palm fit residual (mm)"))
+    states = [p for p in ("plots/trial", "plots/phase", "plots/rgbd_shot") if p in ents]
     if states:
-        series.append(rrb.StateTimelineView(origin="plots", contents=states, name="trial and phase"))
+        series.append(rrb.StateTimelineView(origin="plots", contents=states, name="trial, phase, RGB-D shot"))
     if series:
         trial.append(rrb.Vertical(*series))
     if trial:

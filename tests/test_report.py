@@ -303,10 +303,15 @@ def test_html_report_has_figures(tmp_path):
     assert len(re.findall("<figcaption>", html)) == len(imgs)
     assert "http://" not in html and "https://" not in html, "no network resources"
     # the card counts subjects, trials, quarantined rows grouped by reason
-    assert re.search(r"<td>subjects</td><td>2</td>", html) and re.search(r"<td>trials</td><td>3</td>", html)
+    assert re.search(r"<td>subjects</td><td>2</td>", html) and re.search(r"<td>trials \(glove\)</td><td>3</td>", html)
     card = report_html.dataset_card(summary, {"glove": g, "glove_quarantine": quarantine_df()})
     assert card["quarantined_rows"] == {"glove": 3}
     assert {(k, n) for _, n, k, _ in card["quarantine"]} == {("expected # angles, found #", 2), ("expected a number, found '…'", 1)}
+    # the RGB-D section: detection rates and palm residual figures from the markers/palm_pose tables
+    files3, _ = report_html.build_report(summary, {"glove": g, **rgbd_tables(tmp_path)})
+    for f in ("detection_rates", "palm_residual"):
+        assert files3[f"figures/{f}.png"][:4] == b"\x89PNG"
+    assert "<td>ring</td><td>3</td><td>4</td><td>75.0</td>" in files3["index.html"].decode()
     # a missing table is said to be missing, with the command that makes it
     assert "handpipe fit synergies" not in html  # the fit is present
     files2, _ = report_html.build_report(summary, {"glove": g})
