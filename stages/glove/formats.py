@@ -142,7 +142,7 @@ _Z_SD = _U(0x300030)                    # ... replaced by '0' for the digit chec
 _C30, _CF0, _C06 = _U(0x3030303030303030), _U(0xF0F0F0F0F0F0F0F0), _U(0x0606060606060606)
 _M8, _M32 = _U(0x00FF00FF00FF00FF), _U(0x000000FF000000FF)
 _K1, _K2 = _U(100 + (100000 << 32)), _U(1 + (10000 << 32))
-_SCALE = np.array([1e-5, -1e-5])
+_SCALE = np.array([1e5, -1e5])   # divide: int / 1e5 is the correctly rounded decimal
 _SUB = 1024                              # lines per SWAR step: temporaries stay in L2 cache
 
 
@@ -194,7 +194,7 @@ def _swar_values(buf, n: int, off: int, L: int, out: np.ndarray) -> np.ndarray |
     z *= _K1
     z += t
     z >>= _U(32)
-    np.multiply(z, _SCALE[neg.view(np.uint8)], out=out)
+    np.divide(z, _SCALE[neg.view(np.uint8)], out=out)
     if np.bitwise_or.reduce(e, axis=None) == 0 and sign_ok.all() and sep_ok.all():
         return None
     return (e == 0).all(axis=1) & sign_ok.all(axis=1) & sep_ok.all(axis=1)
@@ -412,7 +412,7 @@ def iter_graspdb(path: Path | str, chunk_bytes: int = 1 << 23, threads: int | No
     line0, data0 = 1, 0
     try:
         with open(path, "rb", buffering=0) as f:
-            head = f.read(1 << 16)
+            head = f.read(min(1 << 16, max(chunk_bytes, 4096)))
             det = _detect_line_length(head)
             L, tail = det if det else (None, b"")
             if L is not None:
@@ -623,9 +623,12 @@ def _split_lines(data: bytes) -> list[bytes]:
 
 def _sniff_delimiter(lines: Sequence[bytes]) -> bytes | None:
     """Comma, tab, semicolon (consistent count per line) or None for whitespace."""
+    from collections import Counter
+
     for d in (b",", b"\t", b";", b"|"):
-        counts = {ln.count(d) for ln in lines}
-        if len(counts) == 1 and counts.pop() > 0:
+        c = Counter(ln.count(d) for ln in lines)
+        k, m = c.most_common(1)[0]
+        if k > 0 and m >= 0.8 * len(lines):   # tolerate a few malformed lines
             return d
     return None
 
@@ -915,13 +918,15 @@ def read_serial_capture(path: Path | str, n_sensors: int | None = None, *, rate:
 def _loadmat(path: Path) -> dict[str, Any]:
     import scipy.io as sio
 
+    import h5py
+
     try:
         return {k: v for k, v in sio.loadmat(path).items() if not k.startswith("__")}
     except NotImplementedError:
         pass  # MATLAB v7.3 = HDF5
     except Exception as e:  # scipy raises many types on garbage
-        raise InputError.at(path, None, "a MATLAB .mat file", f"{type(e).__name__}: {e}") from e
-    import h5py
+        if not h5py.is_hdf5(path):
+            raise InputError.at(path, None, "a MATLAB .mat file", f"{type(e).__name__}: {e}") from e
 
     out: dict[str, Any] = {}
     with h5py.File(path, "r") as h:
@@ -1011,13 +1016,27 @@ def read_mat(path: Path | str, var: str | None = None, *, rate: float | None = N
         return RawRecording(str(path), "mat", arr, np.arange(1, n + 1, dtype=np.int64), np.arange(n, dtype=np.int64), tt, "rad",
                             [], n, meta=meta)
 
+    def segments(arr: np.ndarray, t: np.ndarray | None, suffix: str, subject: str | None) -> list[RawRecording]:
+        """West & Hogan cells concatenate repetitions whose clocks restart: one recording per repetition."""
+        if t is None:
+            return [one(arr, None, suffix, subject)]
+        tt = np.asarray(t, dtype=np.float64).reshape(-1)
+        arr = np.asarray(arr)
+        if len(tt) != len(arr):
+            return [one(arr, None, suffix, subject)]
+        cuts = np.flatnonzero(np.diff(tt) < 0) + 1
+        if not len(cuts):
+            return [one(arr, tt, suffix, subject)]
+        bounds = np.concatenate([[0], cuts, [len(tt)]])
+        return [one(arr[a:b], tt[a:b], f"{suffix}_rep{k + 1}", subject) for k, (a, b) in enumerate(zip(bounds[:-1], bounds[1:]))]
+
     if isinstance(x, np.ndarray) and x.dtype == object:
         for i, j in np.ndindex(x.shape if x.ndim == 2 else (x.size, 1)):
             cell = x[i, j] if x.ndim == 2 else x.reshape(-1)[i]
             tc = None
             if tx is not None:
                 tc = tx[i, j] if x.ndim == 2 else tx.reshape(-1)[i]
-            recs.append(one(cell, tc, f"_c{j + 1}" if x.ndim == 2 else f"_c{i + 1}", str(i + 1) if x.ndim == 2 else None))
+            recs += segments(cell, tc, f"_c{j + 1}" if x.ndim == 2 else f"_c{i + 1}", str(i + 1) if x.ndim == 2 else None)
     else:
         x = np.asarray(x)
         if x.ndim == 2:

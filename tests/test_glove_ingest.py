@@ -1,0 +1,170 @@
+"""``handpipe ingest glove`` end to end: tables, labels, quarantine, --max-bad-fraction, skip/force, real data."""
+from __future__ import annotations
+
+import json
+from datetime import datetime
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from conftest import run_cli
+from handpipe.pipeline import io
+from handpipe.schemas import HUMAN24_JOINTS
+from handpipe.stages.glove import formats as F
+from handpipe.stages.glove.calibration import GainOffsetCalibration
+from handpipe.stages.glove.layouts import load_layout
+from handpipe.stages.glove.mapping import load_mapping
+
+START = datetime(2014, 11, 28, 8, 42, 28, 39000)
+L22 = load_layout("cyberglove22")
+
+
+def _session(root, n=400):
+    """A GraspDB text recording with annotations + a serial capture with its calibration and a trials CSV."""
+    rng = np.random.default_rng(0)
+    m = load_mapping("default", L22)
+    sens = np.radians(30) * np.sin(np.linspace(0, 3, n))[:, None] * rng.uniform(0.2, 1, 22)
+    joints = m.apply(sens)
+    slots = np.zeros((n, 23))
+    slots[:, L22.active_slots] = sens
+    (root / "gdb").mkdir(parents=True)
+    F.write_graspdb(root / "gdb" / "03_ex01-rad-007-grasp-su02.txt", slots, np.arange(n) * 0.016, START)
+    F.write_graspdb_annotations(root / "gdb" / "03_ex01-rad-007-grasp-su02_annot-.txt", [(1, 100, "rest"), (101, 250, "reach")])
+    cal = GainOffsetCalibration(L22.sensors, np.full(22, 0.01), np.full(22, 128.0))
+    raw = np.clip(np.rint(cal.invert(sens)), 1, 255).astype(np.uint8)
+    (root / "ser").mkdir()
+    F.write_serial_capture(root / "ser" / "s05_t1.raw", raw)
+    cal.save(root / "ser" / "calibration.json")
+    (root / "ser" / "trials.csv").write_text("file,trial,subject,grasp,object,rate_hz,task\ns05_t1.raw,s05_t1,S5,circular_power,ball,100,hold\n")
+    return joints, cal.apply(raw)
+
+
+def test_ingest_session_tables_and_labels(tmp_path):
+    joints, ser_sensors = _session(tmp_path / "in")
+    ds = tmp_path / "ds"
+    code, out, err = run_cli("ingest", "glove", str(tmp_path / "in"), "--out", str(ds))
+    assert code == 0, err
+    g = io.read_table(ds / "glove")
+    s = io.read_table(ds / "glove_sensors")
+    assert len(g) == len(s) == 800
+    assert list(g.columns[:8]) == ["subject", "session", "trial", "frame", "t", "grasp", "object", "phase"]
+    gd = g[g.trial == "03_ex01-rad-007-grasp-su02"].sort_values("frame")
+    # GraspDB names give subject, session and object; the annotation sidecar gives the phase
+    assert set(gd.subject) == {"su02"} and set(gd.session) == {"ex01"} and set(gd.object) == {"bottle"}
+    assert gd.phase.iloc[0] == "rest" and gd.phase.iloc[150] == "reach" and pd.isna(gd.phase.iloc[300])
+    np.testing.assert_allclose(gd[list(HUMAN24_JOINTS)].to_numpy(), joints[:, :24], atol=2e-5)  # 1e-5 rad text quantisation
+    assert gd.t.iloc[-1] == pytest.approx(399 * 0.016)
+    assert set(gd.estimated) == {"index_cmc,middle_cmc"}
+    sd = s[s.trial == "s05_t1"].sort_values("frame")
+    assert set(sd.subject) == {"S5"} and set(sd.grasp) == {"circular_power"} and set(sd.object) == {"ball"}
+    np.testing.assert_allclose(sd[list(L22.sensors)].to_numpy(), ser_sensors)
+    assert sd.t.iloc[1] == pytest.approx(0.01)  # trials.csv rate_hz
+    assert g.frame.dtype == np.int64 and g.t.dtype == np.float64
+    # readable by pandas, DuckDB and Polars directly
+    import duckdb
+    import polars as pl
+
+    assert len(pd.read_parquet(ds / "glove")) == 800
+    assert duckdb.sql(f"select count(*) from read_parquet('{ds}/glove/**/*.parquet', hive_partitioning=1)").fetchall()[0][0] == 800
+    assert pl.scan_parquet(f"{ds}/glove_sensors/**/*.parquet").select(pl.len()).collect().item() == 800
+    meta = io.table_metadata(ds / "glove_sensors")
+    assert meta["extra"]["glove_layouts"] == ["cyberglove22"] and meta["schema"]["units"]["index_pipj"] == "rad"
+    m = json.loads((ds / "manifest.json").read_text())["runs"][-1]
+    assert m["stage"] == "ingest.glove" and m["outputs"]["glove"]["rows"] == 800
+    assert any(i["path"].endswith("calibration.json") for i in m["inputs"]) and any(i["path"].endswith("_annot-.txt") for i in m["inputs"])
+    # unchanged inputs: skipped; --force re-runs
+    code, out, err = run_cli("ingest", "glove", str(tmp_path / "in"), "--out", str(ds))
+    assert code == 0 and "skipped" in err
+    code, out, err = run_cli("ingest", "glove", str(tmp_path / "in"), "--out", str(ds), "--force")
+    assert code == 0 and "skipped" not in err
+    # worker processes give the same tables
+    code, _, err = run_cli("ingest", "glove", str(tmp_path / "in"), "--out", str(tmp_path / "ds2"), "--jobs", "2")
+    assert code == 0, err
+    pd.testing.assert_frame_equal(io.read_table(tmp_path / "ds2" / "glove").sort_values(["trial", "frame"]).reset_index(drop=True),
+                                  g.sort_values(["trial", "frame"]).reset_index(drop=True))
+
+
+def _bad_file(path, n=300, bad_lines=(21, 31), backwards=()):
+    v = np.round(np.random.default_rng(1).uniform(-1, 1, (n, 23)), 5)
+    t = np.arange(n) * 0.016
+    for i in backwards:
+        t[i - 1] = t[i - 1] - 1.0
+    F.write_graspdb(path, v, np.maximum(t, 0), START)
+    lines = path.read_bytes().split(b"\n")
+    for ln in bad_lines:
+        lines[ln - 1] = lines[ln - 1][:31] + b"x" + lines[ln - 1][32:]   # a digit of the first angle
+    path.write_bytes(b"\n".join(lines))
+
+
+def test_quarantine_and_max_bad_fraction(tmp_path):
+    p = tmp_path / "in" / "rec.txt"
+    p.parent.mkdir()
+    _bad_file(p, backwards=(101,))
+    ds = tmp_path / "ds"
+    code, out, err = run_cli("ingest", "glove", str(p), "--out", str(ds), "--max-bad-fraction", "0.001")
+    assert code == 1 and "3 of 300 rows" in err and "nothing written" in err
+    assert not ds.exists()
+    code, out, err = run_cli("ingest", "glove", str(p), "--out", str(ds))
+    assert code == 0, err
+    assert "quarantined 3 row(s)" in out
+    q = io.read_table(ds / "quarantine" / "glove.parquet")
+    assert sorted(q.line.tolist()) == [21, 31, 101]
+    r = dict(zip(q.line, q.reason))
+    assert "expected a number" in r[21] and "backwards" in r[101]
+    g = io.read_table(ds / "glove")
+    assert len(g) == 297 and 20 not in set(g.frame) and 100 not in set(g.frame)  # frame = data-row index, gaps kept
+    assert (np.diff(g.sort_values("frame").t.to_numpy()) >= 0).all()
+
+
+def test_empty_and_unknown_inputs_fail_cleanly(tmp_path):
+    (tmp_path / "empty.txt").write_bytes(b"")
+    code, out, err = run_cli("ingest", "glove", str(tmp_path / "empty.txt"), "--out", str(tmp_path / "ds"))
+    assert code == 1 and "empty" in err and not (tmp_path / "ds").exists()
+    code, out, err = run_cli("ingest", "glove", str(tmp_path / "missing.txt"), "--out", str(tmp_path / "ds"))
+    assert code == 1 and "found nothing there" in err
+    raw = np.random.default_rng(2).integers(1, 255, (10, 22)).astype(np.uint8)
+    F.write_serial_capture(tmp_path / "c.raw", raw)
+    code, out, err = run_cli("ingest", "glove", str(tmp_path / "c.raw"), "--out", str(tmp_path / "ds"), "--rate", "100")
+    assert code == 1 and "--calibration" in err and not (tmp_path / "ds").exists()
+    code, out, err = run_cli("ingest", "glove", str(tmp_path / "c.raw"), "--out", str(tmp_path / "ds"))
+    assert code == 1
+
+
+def test_help_lists_units_and_defaults():
+    code, out, err = run_cli("ingest", "glove", "--help")
+    assert code == 0
+    for s in ("--max-bad-fraction", "Hz", "rad", "--layout", "--calibration", "--var", "0.01"):
+        assert s in out, s
+
+
+def test_real_graspdb14_ingest(shared_data, tmp_path):
+    ds = tmp_path / "ds"
+    code, out, err = run_cli("ingest", "glove", str(shared_data / "graspdb14"), "--out", str(ds))
+    assert code == 0, err
+    g = io.read_table(ds / "glove")
+    counts = g.groupby("trial").size().to_dict()
+    assert counts == {"00_calib-rad-su01": 6674, "01_ex01-rad-002-grasp-su01": 231, "02_i_r_ex02-rad-021-grasp-su01": 2131,
+                      "04_ex01-rad-045-grasp-su03": 276, "10_ex01-rad-003-grasp-su04": 1145}
+    assert set(g.subject) == {"su01", "su03", "su04"}
+    assert set(g[g.trial == "01_ex01-rad-002-grasp-su01"].object) == {"ball"}
+    d = g.sort_values(["trial", "frame"])
+    np.testing.assert_allclose(d.index_dip, 2 / 3 * d.index_pip)  # 18-sensor glove: DIP estimated
+    info = json.loads((ds / "manifest.json").read_text())["runs"][-1]["summary"]["recording_info"]
+    assert {i["layout"] for i in info} == {"cyberglove18"} and all(i["rate_hz"] == pytest.approx(62.5) for i in info)
+
+
+def test_real_west_hogan_via_cli(shared_data, tmp_path):
+    d = shared_data / "west-hogan-synergies"
+    ds = tmp_path / "ds"
+    code, out, err = run_cli("ingest", "glove", str(d / "X_R2G_SUBJECTbyOBJECT_raw.mat"), "--out", str(ds),
+                             "--format", "mat", "--var", "X_R2G_SUBJECTbyOBJECT")
+    assert code == 0, err
+    g = io.read_table(ds / "glove")
+    # each subject x object cell holds repetitions whose clocks restart: one trial per repetition
+    assert len(g.groupby(["subject", "trial"])) == 35 * 4 and g.subject.nunique() == 7 and g.t.min() == 0.0
+    assert "X_R2G_SUBJECTbyOBJECT_raw_c1_rep1" in set(g.trial)
+    code, out, err = run_cli("ingest", "glove", str(d / "X_R2G_bySubject.mat"), "--out", str(tmp_path / "ds2"),
+                             "--format", "mat", "--var", "X_R2G_bySubject", "--rate", "100")
+    assert code == 0, err
+    assert len(io.read_table(tmp_path / "ds2" / "glove")) == 7 * 4000
