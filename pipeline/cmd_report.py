@@ -187,7 +187,7 @@ def report_cmd(
     rrd = save or dataset / DEFAULT_RRD
     if rrd.suffix != ".rrd":
         raise HandpipeError(f"--save {rrd}: expected a file name ending in .rrd, found {rrd.suffix or 'no suffix'}")
-    with ui.progress("report", total=4) as bar:
+    with ui.progress("report", total=3 + (0 if no_html else 2)) as bar:
         res = write_rrd(rrd, tables, robots, fits, image_stride=image_stride, image_root=dataset,
                         app_id=f"handpipe-{dataset.resolve().name}", progress=bar.advance)
         sections = None
