@@ -727,10 +727,12 @@ def compare_cmd(
     b: Path = typer.Argument(..., help="Fit B: a synergies.parquet or its folder."),
     components: Optional[int] = typer.Option(None, "--components", "-k", help="K: compare the first K synergies. Default: the smaller number kept by the two fits."),
     out: Optional[Path] = typer.Option(None, "--out", help="Output .parquet. Default: DATASET/synergies/comparisons/A__B.parquet when both fits are in one dataset."),
+    retarget_onto: Optional[str] = typer.Option(None, "--retarget-onto", help="A is a human24 fit and B a fit of this robot's joints (hand name or path): A's synergy postures are retargeted onto the robot (scaled to human24 finger lengths, open hands matched, fingertip IK) and their synergies compared with B's."),
+    steps: int = typer.Option(9, "--steps", help="With --retarget-onto: postures per synergy, evenly spaced over its range (alpha_min/max_limits, else ±2 sd)."),
     force: bool = typer.Option(False, "--force", help="Re-run even if inputs and parameters are unchanged."),
 ) -> None:
     """Principal angles between the first K synergies of two fits over the same joints (synergy_comparison table, rad)."""
-    from handpipe.stages.compare import compare_loadings
+    from handpipe.stages.compare import compare_loadings, map_postures, synergy_postures
     from handpipe.stages.synergies import Synergies
 
     pa_, pb_ = (p / "synergies.parquet" if p.is_dir() else p for p in (a, b))
@@ -742,22 +744,42 @@ def compare_cmd(
     A, B = fits
     K = components or min(A.n_components_, B.n_components_)
     la, lb = pa_.parent.name, pb_.parent.name
+    extra: dict[str, Any] = {}
+    if retarget_onto:
+        human, robot = _load_hand("human24"), _load_hand(retarget_onto)
+        if human is None or robot is None:
+            raise HandpipeError("--retarget-onto: expected the hand models (handpipe.stages.handmodel), found none")
+        rng_path = pa_.parent / "synergy_ranges.parquet"
+        ranges = io.read_table(rng_path) if rng_path.exists() else None
+        lo, hi, _ = limits_for(A.joint_names_, human, None)
+        A.n_components_ = min(max(K, A.n_components_), len(A.joint_names_))
+        P = synergy_postures(A, steps, ranges, lo, hi)
+        Q, resid, fingers = map_postures(P, A.joint_names_, human, robot)
+        A = Synergies(n_components=K).fit(Q, list(robot.joint_names))
+        la = f"{la}@{robot.name}"
+        extra = {"postures": len(P), "fingers": fingers, "median_fingertip_residual_m": float(np.median(resid)),
+                 "max_fingertip_residual_m": float(np.max(resid))}
+        ui.info(f"retargeted {len(P)} synergy postures of {pa_.parent.name} onto {robot.name} ({', '.join(fingers)}): "
+                f"fingertip residual median {1000 * np.median(resid):.1f} mm, max {1000 * np.max(resid):.1f} mm")
 
     def compute():
-        t = compare_loadings(A.components_.T, A.joint_names_, B.components_.T, B.joint_names_, K, str(pa_), str(pb_))
-        return runner.StageOutput(tables={"synergy_comparison": t}, summary={"similarity": float(t["subspace_similarity"].iloc[0])})
+        t = compare_loadings(A.components_.T, A.joint_names_, B.components_.T, B.joint_names_, K,
+                             str(pa_) + (f" retargeted onto {retarget_onto}" if retarget_onto else ""), str(pb_))
+        return runner.StageOutput(tables={"synergy_comparison": t}, metadata={"synergy_comparison": extra},
+                                  summary={"similarity": float(t["subspace_similarity"].iloc[0]), **extra})
 
     ds_a = pa_.parent.parent.parent
     same_ds = pa_.parent.parent.name == "synergies" and pb_.parent.parent.resolve() == pa_.parent.parent.resolve()
     if out is None and same_ds:
-        res = runner.run_stage("fit.compare_synergies", ds_a, {"a": la, "b": lb, "components": K},
+        res = runner.run_stage("fit.compare_synergies", ds_a, {"a": la, "b": lb, "components": K, "retarget_onto": retarget_onto, "steps": steps},
                                [pa_, pb_], compute, force=force, path_vars={"pair": f"{la}__{lb}"}, key=f"{la}__{lb}", log=ui.info)
         path = res.outputs["synergy_comparison"]
     else:
         if out is None:
             raise HandpipeError("compare-synergies: expected --out FILE.parquet (the two fits are not in the same dataset)")
         path = Path(out)
-        io.write_table(path, compute().tables["synergy_comparison"], "synergy_comparison")
+        r = compute()
+        io.write_table(path, r.tables["synergy_comparison"], "synergy_comparison", r.metadata.get("synergy_comparison"))
     t = io.read_table(path)
     ui.out.print(f"principal angles between the first {K} synergies of {la} and {lb}: "
                  + ", ".join(f"{np.degrees(x):.1f}°" for x in t["principal_angle"])

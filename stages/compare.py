@@ -50,3 +50,69 @@ def compare_loadings(EA: np.ndarray, joints_a: Sequence[str], EB: np.ndarray, jo
         "subspace_similarity": float(np.mean(cos ** 2)),
         "a": a, "b": b, "n_components": K, "n_joints": len(ja),
     })
+
+
+# --------------------------------------------------------------------------- human synergies on a robot hand
+def synergy_postures(syn, n_steps: int = 9, ranges: pd.DataFrame | None = None,
+                     lower: np.ndarray | None = None, upper: np.ndarray | None = None) -> np.ndarray:
+    """Postures along each kept synergy: c̄ + s⊙e_k·α for α evenly spaced over the synergy's range.
+
+    The range is ``alpha_min/max_limits`` of a ``synergy_ranges`` table when known, else ±2 standard
+    deviations (±2√λ_k); postures are clipped into the limits when given.  Returns (K·n_steps, J).
+    """
+    K = syn.n_components_
+    out = []
+    for k in range(K):
+        lo = hi = np.nan
+        if ranges is not None and k < len(ranges):
+            lo, hi = float(ranges["alpha_min_limits"].iloc[k]), float(ranges["alpha_max_limits"].iloc[k])
+        if not (np.isfinite(lo) and np.isfinite(hi) and hi > lo):
+            sd = float(np.sqrt(max(syn.eigenvalues_[k], 0.0)))
+            lo, hi = -2 * sd, 2 * sd
+        alpha = np.zeros((n_steps, K))
+        alpha[:, k] = np.linspace(lo, hi, n_steps)
+        out.append(syn.inverse_transform(alpha))
+    P = np.vstack(out)
+    if lower is not None and upper is not None:
+        P = np.clip(P, lower, upper)
+    return P
+
+
+def kabsch(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rotation R and translation t minimising Σ‖R·src_i + t − dst_i‖² (no reflection)."""
+    cs, cd = src.mean(axis=0), dst.mean(axis=0)
+    U, _, Vt = np.linalg.svd((src - cs).T @ (dst - cd))
+    d = np.sign(np.linalg.det(Vt.T @ U.T))
+    R = Vt.T @ np.diag([1.0, 1.0, d]) @ U.T
+    return R, cd - R @ cs
+
+
+def map_postures(P: np.ndarray, joints: Sequence[str], human, robot, method: str = "dls") -> tuple[np.ndarray, np.ndarray, list[str]]:
+    """Human postures (rows of P over ``joints``) retargeted onto ``robot`` by fingertip IK (SPEC §5, §7).
+
+    The robot is scaled finger by finger to the human finger lengths; the human open hand (all joints 0)
+    is matched to the scaled robot at zero by a rigid (Kabsch) fit of the fingertips of the fingers both
+    hands have — the open-hand calibration of the paper — and every human fingertip is then a target.
+    Returns (robot postures (n, n_robot_joints), fingertip residual per posture (m), fingers used).
+    """
+    from .retarget import solve_ik
+
+    names = list(human.joint_names)
+    missing = [j for j in names if j not in joints]
+    if missing:
+        raise HandpipeError(f"--retarget-onto: expected fit A over the {human.name} joints, found no {', '.join(missing[:5])}")
+    q_h = P[:, [list(joints).index(j) for j in names]]
+    fingers = [f for f in robot.fingers if f in human.fingers]
+    if len(fingers) < 2:
+        raise HandpipeError(f"--retarget-onto: expected a robot with at least 2 of the fingers {', '.join(human.fingers)}, "
+                            f"found {', '.join(robot.fingers)}")
+    hl = human.finger_lengths()
+    rs = robot.scaled({f: hl[f] for f in fingers})
+    fi_h = [list(human.fingers).index(f) for f in fingers]
+    fi_r = [list(rs.fingers).index(f) for f in fingers]
+    h0 = human.fingertips(human.zero()[None])[0][fi_h]
+    r0 = rs.fingertips(rs.zero()[None])[0][fi_r]
+    R, t = kabsch(h0, r0)
+    targets = human.fingertips(q_h)[:, fi_h] @ R.T + t
+    res = solve_ik(rs, targets, fingers, q0=rs.zero(), method=method)
+    return res.q, res.residual, fingers

@@ -297,3 +297,40 @@ def test_cli_compare_in_dataset_and_errors(tmp_path):
     code, _, err = run_cli("fit", "synergies", "--in", str(ds), "--group-by", "colour")
     assert code == 1 and "colour" in err
     assert not (ds / "synergies" / "glove").exists()
+
+
+def test_synergy_postures_retargeted_onto_a_hand():
+    from handpipe.stages.compare import map_postures, synergy_postures
+    from handpipe.stages.handmodel import load_hand
+
+    human = load_hand("human24")
+    df = make_glove(n_subjects=2)
+    syn = Synergies(n_components=2).fit(df[J24].to_numpy(), J24)
+    lo, hi = human24_limits()
+    P = synergy_postures(syn, 5, None, lo, hi)
+    assert P.shape == (10, 24) and np.all(P >= lo - 1e-12) and np.all(P <= hi + 1e-12)
+    # onto the human model itself: every fingertip target is reachable, so the IK must reach it
+    Q, resid, fingers = map_postures(P, J24, human, human)
+    assert fingers == list(human.fingers) and resid.max() < 1e-3
+    np.testing.assert_allclose(human.fingertips(Q), human.fingertips(P), atol=1e-3)
+
+
+def test_cli_compare_retarget_onto_robot(tmp_path):
+    from handpipe.stages.handmodel import load_hand
+
+    ds = write_dataset(tmp_path, make_glove(n_subjects=2))
+    code, _, err = run_cli("fit", "synergies", "--in", str(ds), "--group-by", "grasp,subject", "--name", "human")
+    assert code == 0, err
+    robot = load_hand("dexmart")
+    q = robot.random_q(400, rng=1, margin=0.1)
+    rob = tmp_path / "robot.parquet"
+    pd.DataFrame(q, columns=list(robot.joint_names)).to_parquet(rob)
+    code, _, err = run_cli("fit", "synergies", "--in", str(rob), "--joints", ",".join(robot.joint_names), "--out", str(tmp_path / "rfit"))
+    assert code == 0, err
+    code, out, err = run_cli("fit", "compare-synergies", str(ds / "synergies" / "human"), str(tmp_path / "rfit"),
+                             "--retarget-onto", "dexmart", "--steps", "5", "--out", str(tmp_path / "cmp.parquet"))
+    assert code == 0, err
+    assert "fingertip residual" in err
+    t = io.read_table(tmp_path / "cmp.parquet")
+    assert len(t) == 3 and np.all((t["principal_angle"] >= 0) & (t["principal_angle"] <= np.pi / 2 + 1e-12))
+    assert io.table_metadata(tmp_path / "cmp.parquet")["extra"]["postures"] == 15
