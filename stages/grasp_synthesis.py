@@ -382,7 +382,30 @@ def power_cylinder(model, radius: float, circular: bool = False) -> np.ndarray:
     q[names.index("thumb_tmc_fe")] = 0.6 * th[0]
     q[names.index("thumb_mcp_fe")] = th[1]
     q[names.index("thumb_ip")] = th[2]
-    return np.clip(q, lo, hi)
+    q = np.clip(q, lo, hi)
+    return _close_thumb(model, q, radius, lengths)
+
+
+def _close_thumb(model, q: np.ndarray, radius: float, lengths: dict[str, np.ndarray]) -> np.ndarray:
+    """Close the ring: the thumb wraps the cross-section from the wrist side, its tip beyond the index
+    tip (on the object, or on the index when the fingers already wrap past it); Newton–Raphson on the
+    thumb's four joints from the geometric guess, closest approach if out of reach."""
+    R = radius + FINGER_HALF_THICKNESS
+    across, along, normal = _hand_axes(model)
+    fi = list(model.fingers)
+    frames = model.link_frames(q[None])
+    mcp = frames["middle"][0, 2, :3, 3]
+    c = mcp + normal * R  # the wrapped circle is tangent to the palm at the MCP row
+    psi_index = 2.0 * float(np.sum(np.arcsin(np.clip(lengths["index"] / (2 * R), 0, 1))))
+    psi = float(np.clip(psi_index + np.deg2rad(25), np.deg2rad(150), np.deg2rad(300)))
+    rr = R + (2 * FINGER_HALF_THICKNESS if psi >= np.deg2rad(300) else 0.0)
+    x_index = frames["index"][0, 2, :3, 3] @ across
+    target = c - rr * np.cos(psi) * normal + rr * np.sin(psi) * along
+    target = target + across * (x_index - target @ across)
+    targets = model.fingertips(q[None]).copy()
+    targets[0, fi.index("thumb")] = target
+    res = newton_raphson_ik(model, targets, q[None], ("thumb",), max_iter=40)
+    return res.q[0]
 
 
 def hook_posture(model) -> np.ndarray:

@@ -363,16 +363,18 @@ def object_primitives(grasp: gs.Grasp, palm_centre: np.ndarray, T_world_hand: np
     return prims
 
 
-def view_pose(rng: np.random.Generator, target_hand: np.ndarray, T_world_hand: np.ndarray, open_hand: bool) -> np.ndarray:
+def view_pose(rng: np.random.Generator, target_hand: np.ndarray, T_world_hand: np.ndarray, open_hand: bool,
+              elevation: tuple[float, float] | None = None) -> np.ndarray:
     """A camera pose (camera → world) looking at the back of the hand from where a lab camera would be.
 
-    Elevation above the palm plane 40–70° (open-hand frames: 70–85°, so every fingertip shows),
-    azimuth ±35° around the finger direction, 0.38–0.48 m away.
+    Elevation above the palm plane 10–70° and azimuth ±150° from the finger direction (open-hand
+    frames: 70–85° and ±45°, so every fingertip shows), 0.38–0.48 m away.
     """
     from handpipe.stages.rgbd import render as R
 
-    el = np.deg2rad(rng.uniform(70, 85) if open_hand else rng.uniform(40, 70))
-    az = np.deg2rad(rng.uniform(-35, 35))
+    lo, hi = elevation or ((70, 85) if open_hand else (10, 70))
+    el = np.deg2rad(rng.uniform(lo, hi))
+    az = np.deg2rad(rng.uniform(-45, 45) if open_hand else rng.uniform(-150, 150))
     dist = rng.uniform(0.38, 0.48)
     v = np.array([np.cos(el) * np.sin(az), np.cos(el) * np.cos(az), np.sin(el)])  # hand frame: x across, y fingers, z back
     Tw = np.asarray(T_world_hand, float)
@@ -380,6 +382,34 @@ def view_pose(rng: np.random.Generator, target_hand: np.ndarray, T_world_hand: n
     eye = target + Tw[:3, :3] @ (dist * v)
     up = Tw[:3, :3] @ np.array([0.0, 1.0, 0.0])  # fingers up in the image
     return R.look_at(eye, target, up)
+
+
+def presented_view(model, q: np.ndarray, extra: list, T_world_hand: np.ndarray, markers, rng: np.random.Generator,
+                   target_hand: np.ndarray, intr: dict, open_hand: bool, candidates: int = 10) -> np.ndarray:
+    """The view a subject would present to the camera: of ``candidates`` random views, the one showing the
+    panel and the most fingertip marker pixels (scored on a quick 1/4-size render).  Tips hidden behind the
+    object or the hand in every candidate stay hidden: those occlusions are real."""
+    from handpipe.stages.rgbd import render as R
+
+    lf = {f: v[0] for f, v in model.link_frames(np.asarray(q, float)[None]).items()}
+    prims = R.hand_scene(lf, T_world_hand, markers)
+    scene = list(prims) + list(extra)
+    tip_rgb = {markers.rgb(markers.marker(lab).color) for lab in markers.tip_labels}
+    pan_rgb = {markers.rgb(markers.marker(lab).color) for lab in markers.panel_labels}
+    tip_ids = [k for k, p in enumerate(prims) if isinstance(p, R.Sphere) and tuple(p.color) in tip_rgb]
+    pan_ids = [k for k, p in enumerate(prims) if isinstance(p, R.Cylinder) and tuple(p.color) in pan_rgb]
+    w, h = max(16, intr["width"] // 4), max(12, intr["height"] // 4)
+    best, best_score = None, -np.inf
+    for _ in range(candidates):
+        pose = view_pose(rng, target_hand, T_world_hand, open_hand)
+        cam = R.Camera(intr["fx"] / 4, intr["fy"] / 4, (w - 1) / 2, (h - 1) / 2, w, h, pose)
+        idx = R.render(scene, cam).index
+        tips = sum(min(1.0, np.count_nonzero(idx == k) / 2.0) for k in tip_ids)  # ≥ 2 px at 1/4 size ≈ a detectable blob
+        panel = sum(min(1.0, np.count_nonzero(idx == k) / 1.0) for k in pan_ids)
+        score = tips + 2.0 * panel  # the panel matters most: without it there is no palm pose
+        if score > best_score:
+            best, best_score = pose, score
+    return best
 
 
 def random_hand_pose(rng: np.random.Generator) -> np.ndarray:
@@ -424,9 +454,10 @@ def render_subject_frames(model, subject: Subject, trials: list[Trial], rng: np.
         shots.append(("grasp", tr, float(tr.t[k]), tr.q[k]))
     for kind, tr, t, q in shots:
         T_wh = random_hand_pose(rng)
-        pose = view_pose(rng, palm_centre + np.array([0, 0.03, 0.0]), T_wh, kind == "open_hand")
-        cam = R.Camera(intr["fx"], intr["fy"], intr["cx"], intr["cy"], width, height, pose)
         extra = object_primitives(tr.grasp, palm_centre, T_wh) if tr is not None else []
+        pose = presented_view(model, q, extra, T_wh, markers, rng, palm_centre + np.array([0, 0.03, 0.0]), intr,
+                              kind == "open_hand")
+        cam = R.Camera(intr["fx"], intr["fy"], intr["cx"], intr["cy"], width, height, pose)
         fr = R.render_hand_frame(model, q, cam, T_wh, markers, rng, extra=extra)
         out.append(RGBDFrame(subject.id, kind, tr.trial if tr is not None else None, t, np.asarray(q, float), fr, pose))
     return out
