@@ -516,11 +516,12 @@ def _encode_fixed_field(values: np.ndarray, int_digits: int, frac_digits: int) -
 
 
 def write_graspdb(path: Path | str, raw_angles_rad: np.ndarray, t: np.ndarray, start_datetime: datetime | str,
-                  switch: int | np.ndarray = 1) -> None:
+                  switch: int | np.ndarray = 1, *, append: bool = False) -> None:
     """Write a GraspDB14 text file: date-time of ``start_datetime + t``, switch, 23 angles (rad).
 
     Vectorised byte encoding (fast enough to generate benchmark files); every
     angle must be within (-10, 10) rad so lines stay fixed-width like the real files.
+    ``append`` adds the lines to an existing file (long files written in pieces).
     """
     v = np.asarray(raw_angles_rad, dtype=np.float64)
     t = np.asarray(t, dtype=np.float64).reshape(-1)
@@ -536,12 +537,21 @@ def write_graspdb(path: Path | str, raw_angles_rad: np.ndarray, t: np.ndarray, s
     sw = np.broadcast_to(np.asarray(switch, dtype=np.int64), (n,))
     if np.any((sw < 0) | (sw > 9)):
         raise ValueError("write_graspdb: switch must be a single digit 0-9")
+    base = np.datetime64(start_datetime.replace(tzinfo=None), "us")
+    t0_ticks = np.int64((base - np.datetime64("1970-01-01T00:00:00", "us")) // np.timedelta64(10, "us"))
+    with open(path, "ab" if append else "wb") as f:
+        for a in range(0, max(n, 1), 1 << 16):   # bounded memory: 64 k lines at a time
+            b = min(n, a + (1 << 16))
+            if b > a:
+                f.write(_encode_graspdb_lines(v[a:b], t0_ticks + np.rint(t[a:b] * 1e5).astype(np.int64), sw[a:b]))
+
+
+def _encode_graspdb_lines(v: np.ndarray, ticks: np.ndarray, sw: np.ndarray) -> bytes:
+    n = len(v)
     L = _CONTENT_LEN + 2
     out = np.full((n, L), 32, dtype=np.uint8)
     out[:, -1] = 10
     # time: ticks of 1e-5 s since 1970, split into calendar fields
-    base = np.datetime64(start_datetime.replace(tzinfo=None), "us")
-    ticks = np.int64((base - np.datetime64("1970-01-01T00:00:00", "us")) // np.timedelta64(10, "us")) + np.rint(t * 1e5).astype(np.int64)
     days, rem = np.divmod(ticks, 86400 * 100000)
     dates = (np.datetime64("1970-01-01", "D") + days.astype("timedelta64[D]"))
     y = dates.astype("datetime64[Y]").astype(np.int64) + 1970
@@ -549,20 +559,26 @@ def write_graspdb(path: Path | str, raw_angles_rad: np.ndarray, t: np.ndarray, s
     d = (dates - dates.astype("datetime64[M]").astype("datetime64[D]")).astype(np.int64) + 1
     hh, rem = np.divmod(rem, 3600 * 100000)
     mi, rem = np.divmod(rem, 60 * 100000)
-    for (s, w), val in zip(_DATE_FIELDS[:5], (y, mo, d, hh, mi)):
+    for (s0, w), val in zip(_DATE_FIELDS[:5], (y, mo, d, hh, mi)):
         q = val.copy()
         for i in range(w - 1, -1, -1):
-            out[:, s + i] = q % 10 + 48
+            out[:, s0 + i] = q % 10 + 48
             q //= 10
     out[:, 17:25] = _encode_fixed_field(rem / 1e5, 2, 5)
     out[:, _SWITCH] = sw + 48
-    for k in range(N_SLOTS):
-        b = _VAL0 + _VAL_W * k
-        col = v[:, k]
-        out[:, b + 1] = np.where(np.signbit(col) & (np.rint(np.abs(col) * 1e5) > 0), 45, 32)
-        out[:, b + 2:b + 9] = _encode_fixed_field(np.abs(col), 1, 5)
-    with open(path, "wb") as f:
-        f.write(out.tobytes())
+    # all 23 angle fields at once: (n, 23, 9) bytes " ±d.ddddd", then one block copy into the lines
+    q = np.rint(np.abs(v) * 1e5).astype(np.int32)
+    fields = np.empty((n, N_SLOTS, _VAL_W), dtype=np.uint8)
+    fields[:, :, 0] = 32
+    fields[:, :, 1] = np.where(np.signbit(v) & (q > 0), 45, 32)
+    fields[:, :, 3] = 46
+    for pos in (8, 7, 6, 5, 4):          # 5 decimals, last first (int32 divide chain)
+        q2 = q // 10
+        fields[:, :, pos] = q - q2 * 10 + 48
+        q = q2
+    fields[:, :, 2] = q + 48
+    out[:, _VAL0:_CONTENT_LEN] = fields.reshape(n, N_SLOTS * _VAL_W)
+    return out.tobytes()
 
 
 # --- annotations (interval sidecar) ----------------------------------------------------
