@@ -649,7 +649,7 @@ def shm_cmd(
     rank_components: int = typer.Option(5, "--rank-components", help="Principal components m used for the joint ranking (the paper: 5)."),
     variance_threshold: Optional[float] = typer.Option(None, "--variance-threshold", help="Instead of --rank-components: the smallest m whose cumulative explained variance reaches this fraction (e.g. 0.88)."),
     rank_method: str = typer.Option("cobos", "--rank-method", help="Ranking that orders the joints of the k1..kN models: cobos (weighted standardised loadings), communality or loading."),
-    selection: str = typer.Option("ranking", "--selection", help="How the k1..kN models pick their independent joints after the mandatory ones: ranking (the paper) or greedy (forward selection, least training error)."),
+    selection: str = typer.Option("greedy", "--selection", help="How the k1..kN models pick their independent joints after the mandatory ones: greedy (forward selection, least reconstruction error) or ranking (the order of the joint ranking, --rank-method)."),
     cv: str = typer.Option("auto", "--cv", help="Cross-validation: auto (leave one subject out if >= 2 subjects, else one trial, else 5 contiguous blocks), subject, trial, block or none."),
     fingertip_frames: int = typer.Option(5000, "--fingertip-frames", help="Evenly spaced frames on which fingertip errors are computed by FK (0: none)."),
     hand: Optional[str] = typer.Option(None, "--hand", help="Hand model for fingertip errors (name or path). Default: human24 for human24 joints, the robot for retarget/NAME."),

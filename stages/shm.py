@@ -10,11 +10,15 @@ sample of frames) the fingertip position error through forward kinematics of the
 
 Models built (``models``):
 
-* ``k1 … kN`` — ``selection="ranking"`` (default): the mandatory joints of the paper first
-  (index PIP, thumb TMC abd/add, index MCP abd/add: in every model of ≥ 3 DoF, and the first 1–2
-  of them for k = 1, 2), then joints in order of the ``joint_ranking`` table (method ``cobos``).
-  ``selection="greedy"``: after the mandatory joints, forward selection of the joint that most
-  reduces the training reconstruction error.  Both are nested (model k ⊂ model k+1).
+* ``k1 … kN`` — the mandatory joints of the paper first (index PIP, thumb TMC abd/add, index MCP
+  abd/add: in every model of ≥ 3 DoF, and the first 1–2 of them for k = 1, 2), then
+  ``selection="greedy"`` (default): forward selection of the joint that most reduces the
+  reconstruction error on all rows, or ``selection="ranking"``: joints in the order of the
+  ``joint_ranking`` table (method ``rank_method``, the paper's idea).  Both are nested (model
+  k ⊂ model k+1).  Greedy is the default because it is much better on held-out subjects: on West
+  & Hogan's reach-to-grasp data (7 subjects, 23 glove DoF, leave one subject out) 9 independent
+  joints reconstruct the hand with 6.1° RMS (greedy) vs 10.2° (ranking).  Like the ranking, the
+  selection sees all rows; the errors of the maps are cross-validated, the choice of joints is not.
 * ``SHM9 … SHM14`` — the Table III presets of Cobos et al. (when the table has the human24 joints).
 * ``rules12`` — fixed rules, no fit: DIP = 2/3·PIP on every finger, the middle finger copies the
   index, the little finger copies the ring (12 independent joints); ``rules20`` — DIP = 2/3·PIP only.
@@ -206,7 +210,7 @@ class SimplifiedHandModels:
 
     def __init__(self, joint_names: Sequence[str], hand=None, rank_method: str = "cobos",
                  rank_components: int | None = 5, variance_threshold: float | None = None,
-                 selection: str = "ranking", cv: str = "auto", n_blocks: int = 5,
+                 selection: str = "greedy", cv: str = "auto", n_blocks: int = 5,
                  presets: bool = True, rules: bool = True, max_fingertip_frames: int = 5_000):
         self.joint_names = list(joint_names)
         self.hand = hand

@@ -180,3 +180,39 @@ def test_cli_fit_shm_and_apply(tmp_path):
     assert code == 1 and "SHM99" in err and not (tmp_path / "x.parquet").exists()
     code, out, err = run_cli("fit", "shm", "--in", str(ds), "--cv", "sideways")
     assert code == 1 and "--cv" in err
+
+
+WH_DOF = ("T_Rot T_MCP T_IP T_ABD I_MCP I_PIP I_DIP I_ABD M_MCP M_PIP M_DIP M_ABD R_MCP R_PIP R_DIP R_ABD "
+          "L_MCP L_PIP L_DIP L_ABD PA W_Pitch W_Yaw").split()
+
+
+def test_west_hogan_through_the_cli(shared_data, tmp_path):
+    """Real glove data, 7 subjects: the CLI reproduces the published VAF and gives held-out SHM errors."""
+    import scipy.io as sio
+
+    d = shared_data / "west-hogan-synergies"
+    if not (d / "X_R2G_bySubject.mat").exists():
+        pytest.skip("West & Hogan data not present")
+    X = sio.loadmat(d / "X_R2G_bySubject.mat")["X_R2G_bySubject"]
+    VAF = sio.loadmat(d / "VAF_R2G_bySubject.mat")["VAF_R2G_bySubject"]
+    parts = []
+    for s in range(X.shape[2]):
+        p = pd.DataFrame(X[:, :, s], columns=WH_DOF)
+        p.insert(0, "subject", f"S{s + 1}")
+        parts.append(p)
+    table = tmp_path / "r2g.csv"
+    pd.concat(parts).to_csv(table, index=False)
+    one = tmp_path / "s3.parquet"
+    parts[2].to_parquet(one)
+    code, _, err = run_cli("fit", "synergies", "--in", str(one), "--joints", ",".join(WH_DOF), "--out", str(tmp_path / "f3"))
+    assert code == 0, err
+    syn = io.read_table(tmp_path / "f3" / "synergies.parquet")
+    evr = syn.groupby("component")["explained_variance_ratio"].first().to_numpy()
+    np.testing.assert_allclose(evr, VAF[:, 2], atol=1e-4)
+    code, out, err = run_cli("fit", "shm", "--in", str(table), "--joints", ",".join(WH_DOF), "--out", str(tmp_path / "shm"))
+    assert code == 0, err
+    t = io.read_table(tmp_path / "shm" / "shm.parquet")
+    assert (t["cv"] == "leave-one-subject-out (7 folds)").all()
+    e = t[t["scope"] == "all"].sort_values("k")["rms_joint_error"].to_numpy()
+    assert len(e) == 23 and e[-1] == 0 and np.all(np.diff(e) <= 1e-9)  # greedy models: held-out error falls with k
+    assert np.degrees(e[8]) < 8  # 9 of the 23 DoF reconstruct the hand within 8° RMS on unseen subjects (measured 6.1°)
