@@ -313,6 +313,9 @@ def weight_ranges(syn: Synergies, lower: np.ndarray | None, upper: np.ndarray | 
     K = syn.n_components_
     J = len(syn.mean_)
     E = syn.components_[:K].T * syn.scale_[:, None]  # J × K: joint change per unit weight
+    # joints that never move (e.g. unmeasured CMC joints at 0) get loadings of ~1e-18 from the eigensolver:
+    # they are zero, not a constraint that pins the weight to 0 when the joint sits on its limit
+    E = np.where(np.abs(E) <= 1e-9 * np.abs(E).max(axis=0, keepdims=True), 0.0, E)
     out = {"component": np.arange(1, K + 1)}
     nan = np.full(K, np.nan)
     cols = {c: nan.copy() for c in ("alpha_min_limits", "alpha_max_limits", "alpha_min_polytope", "alpha_max_polytope")}

@@ -334,3 +334,15 @@ def test_cli_compare_retarget_onto_robot(tmp_path):
     t = io.read_table(tmp_path / "cmp.parquet")
     assert len(t) == 3 and np.all((t["principal_angle"] >= 0) & (t["principal_angle"] <= np.pi / 2 + 1e-12))
     assert io.table_metadata(tmp_path / "cmp.parquet")["extra"]["postures"] == 15
+
+
+def test_ranges_ignore_joints_that_never_move():
+    """A constant joint sitting on its limit (an unmeasured CMC at 0) must not pin every weight to 0."""
+    rng = np.random.default_rng(8)
+    X = np.c_[rng.uniform(-0.3, 0.3, size=(300, 3)) @ rng.normal(size=(3, 3)), np.zeros(300)]
+    syn = Synergies(n_components=2).fit(X)
+    syn.components_[:, 3] = 1e-18  # what the eigensolver leaves for a constant joint
+    lo, hi = np.array([-2, -2, -2, 0.0]), np.array([2, 2, 2, 0.0])
+    r = weight_ranges(syn, lo, hi)
+    assert (r["alpha_max_limits"] - r["alpha_min_limits"] > 0.5).all()
+    assert (r["alpha_max_polytope"] - r["alpha_min_polytope"] > 0.5).all()
