@@ -84,7 +84,7 @@ STAGES: dict[str, StageSpec] = {
     ),
     "fit.shm": StageSpec(
         "fit.shm", "handpipe fit shm", "joint ranking and simplified hand models",
-        inputs=_pick("glove"), outputs=_pick("joint_ranking", "shm", "shm_constraints"),
+        inputs=_pick("glove", "glove_sensors", "retarget"), outputs=_pick("joint_ranking", "shm", "shm_constraints"),
     ),
     "fit.compare_synergies": StageSpec(
         "fit.compare_synergies", "handpipe fit compare-synergies", "principal angles between the synergies of two fits",
