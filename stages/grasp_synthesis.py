@@ -482,6 +482,7 @@ def newton_raphson_ik(model, targets: np.ndarray, q0: np.ndarray, active: Iterab
                 q[:, names.index(f"{f}_dip")] = 2.0 / 3.0 * q[:, names.index(f"{f}_pip")]
     shift = np.zeros((len(q), 3))
     it = 0
+    prev_worst = np.inf
     for it in range(1, max_iter + 1):
         err = targets - model.fingertips(q)  # (n, F, 3)
         if float_object:
@@ -492,6 +493,10 @@ def newton_raphson_ik(model, targets: np.ndarray, q0: np.ndarray, active: Iterab
         res = np.linalg.norm(err[:, act], axis=2)
         if np.all(res < tol):
             break
+        worst = float(res.max())
+        if not float_object and it > 5 and prev_worst - worst < 1e-7:
+            break  # stalled at the joint limits: the target is out of reach, this is the closest approach
+        prev_worst = worst
         Jall = model.jacobians(q)  # (n, F, 3, n_joints)
         for f in active:
             fi = fingers.index(f)
