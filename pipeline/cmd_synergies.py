@@ -149,22 +149,39 @@ def choose_joints(src: Source, joints: Optional[str]) -> list[str]:
     return want
 
 
-def iter_batches(src: Source, columns: list[str]) -> Iterator[pd.DataFrame]:
-    """The table in a fixed order, as DataFrames of at most BATCH_ROWS rows (columns that exist only)."""
+def iter_batches(src: Source, joints: list[str], others: list[str]) -> Iterator[tuple[np.ndarray, pd.DataFrame]]:
+    """The table in a fixed order, in batches of at most BATCH_ROWS rows: (joint matrix float64, other columns).
+
+    Joint columns go from Arrow straight into one float64 matrix (nulls become NaN); only the
+    id columns that are asked for are converted to pandas."""
     if src.path.suffix.lower() == ".csv":
-        for df in pd.read_csv(src.path, usecols=[c for c in columns if c in src.columns], chunksize=BATCH_ROWS):
-            yield df
+        for df in pd.read_csv(src.path, usecols=[c for c in joints + others if c in src.columns], chunksize=BATCH_ROWS):
+            yield _numeric(df[joints], src, joints), df[[c for c in others if c in df.columns]]
         return
     for f, parts in src.files:
         # no pre-buffering: read column chunks in 1 MiB pieces, so memory stays at one batch, not one row group
         pf = pq.ParquetFile(f, pre_buffer=False, buffer_size=1 << 20)
-        have = [c for c in columns if c in pf.schema_arrow.names]
-        for b in pf.iter_batches(batch_size=BATCH_ROWS, columns=have):
-            df = b.to_pandas()
+        names = pf.schema_arrow.names
+        have = [c for c in others if c in names]
+        for b in pf.iter_batches(batch_size=BATCH_ROWS, columns=list(dict.fromkeys(joints + have))):
+            X = np.empty((b.num_rows, len(joints)))
+            for i, j in enumerate(joints):
+                col = b.column(j)
+                if not (pa.types.is_floating(col.type) or pa.types.is_integer(col.type) or pa.types.is_decimal(col.type)):
+                    raise HandpipeError(f"{f}: expected a numeric joint column {j!r} (rad), found type {col.type}")
+                X[:, i] = col.to_numpy(zero_copy_only=False)
+            ids = b.select(have).to_pandas() if have else pd.DataFrame(index=pd.RangeIndex(b.num_rows))
             for k, v in parts.items():
-                if k in columns and k not in df.columns:
-                    df[k] = v
-            yield df
+                if k in others and k not in ids.columns:
+                    ids[k] = v
+            yield X, ids
+
+
+def _numeric(df: pd.DataFrame, src: Source, joints: list[str]) -> np.ndarray:
+    try:
+        return df.to_numpy(dtype=np.float64)
+    except (ValueError, TypeError) as e:
+        raise HandpipeError(f"{src.label}: expected numeric joint columns {joints}, found non-numeric values ({e})") from e
 
 
 @dataclass
@@ -177,14 +194,10 @@ class Batch:
 
 def iter_rows(src: Source, joints: list[str], id_cols: list[str], phases: Optional[list[str]], counter: dict) -> Iterator[Batch]:
     """Joint matrix + id columns per batch; rows outside --phase or with non-finite joints are left out (counted)."""
-    cols = list(dict.fromkeys(joints + id_cols + (["phase"] if phases else [])))
+    others = [c for c in dict.fromkeys(id_cols + (["phase"] if phases else [])) if c not in joints]
     row0 = 0
-    for df in iter_batches(src, cols):
-        n = len(df)
-        try:
-            X = df[joints].to_numpy(dtype=np.float64)
-        except (ValueError, TypeError) as e:
-            raise HandpipeError(f"{src.label}: expected numeric joint columns {joints}, found non-numeric values ({e})") from e
+    for X, df in iter_batches(src, joints, others):
+        n = len(X)
         keep = np.isfinite(X).all(axis=1)
         counter["nonfinite"] = counter.get("nonfinite", 0) + int((~keep).sum())
         if phases:
@@ -361,7 +374,7 @@ def synergy_tables(src: Source, joints: list[str], group_by: Optional[list[str]]
         if group_by:
             keys = list(group_by) + (["subject"] if "subject" in src.columns and "subject" not in group_by else [])
             sums: dict[tuple, list] = {}
-            for b in iter_rows(src, joints, id_cols, phases, counter):
+            for b in iter_rows(src, joints, keys, phases, counter):
                 if len(b.X):
                     g = pd.DataFrame(b.X, columns=range(J))
                     kdf = b.ids[keys].astype(object).where(b.ids[keys].notna(), None)
@@ -377,7 +390,7 @@ def synergy_tables(src: Source, joints: list[str], group_by: Optional[list[str]]
             syn = Synergies(n_components=n_components, standardize=standardize, solver="svd").fit(C, joints)
         else:
             mom = Moments.zeros(J)
-            for b in iter_rows(src, joints, id_cols, phases, counter):
+            for b in iter_rows(src, joints, [c for c in ("grasp",) if c in src.columns], phases, counter):
                 mom = mom + Moments.of(b.X)
                 if "grasp" in b.ids.columns and len(b.X):
                     codes, labels = pd.factorize(b.ids["grasp"], use_na_sentinel=False)
@@ -405,7 +418,7 @@ def synergy_tables(src: Source, joints: list[str], group_by: Optional[list[str]]
     else:
         parts, amin, amax = [], np.full(K, np.inf), np.full(K, -np.inf)
         with ui.progress("synergies: weights", src.n_rows) as bar:
-            for b in iter_rows(src, joints, id_cols, phases, {}):
+            for b in iter_rows(src, joints, id_cols if weights else [], phases, {}):
                 if not len(b.X):
                     continue
                 alpha = syn.transform(b.X)
