@@ -226,3 +226,52 @@ def test_simulate_then_ingest_glove_recovers_truth(tmp_path, glove):
         est = set(str(g["estimated"].iloc[0]).split(","))
         assert set(HUMAN24_JOINTS + WRIST_JOINTS) - set(bound) <= est | {"middle_mcp_aa"}
     assert n_checked == 2 * (24 if glove == 22 else 20)  # 26 outputs minus the estimated CMC (and DIP) joints
+
+
+def test_committed_sample_data_meets_the_issue(repo):
+    """sample_data/: ≥ 5 subjects × ≥ 12 grasps spanning the five families, both glove formats, RGB-D frames
+    (open hand + each grasp, ≤ 640 × 480), ≤ 20 MB, made by make_sample_data.py's arguments."""
+    import sys
+
+    from handpipe.schemas import GRASP_FAMILIES
+
+    sd = repo / "sample_data"
+    summary = json.loads((sd / "simulation.json").read_text())
+    sys.path.insert(0, str(sd))
+    try:
+        import make_sample_data as msd
+    finally:
+        sys.path.remove(str(sd))
+    args = dict(zip(msd.ARGS[::2], msd.ARGS[1::2]))
+    p = summary["parameters"]
+    assert (p["subjects"], p["seed"], p["rate_hz"]) == (int(args["--subjects"]), int(args["--seed"]), float(args["--rate"]))
+    size = sum((sd / k).stat().st_size for k in msd.tree(sd))
+    assert size <= msd.BUDGET_BYTES
+    grasps = io.read_table(sd / "truth" / "grasps.parquet")
+    assert grasps.subject.nunique() >= 5 and grasps.groupby("subject").size().min() >= 12
+    assert set(grasps.family.dropna()) == set(GRASP_FAMILIES)
+    rows = list(csv.DictReader(open(sd / "glove" / "trials.csv")))
+    assert {r["format"] for r in rows} == {"graspdb", "serial"} and len(rows) == len(grasps)
+    for r in rows:
+        assert (sd / "glove" / r["file"]).is_file()
+    frames = io.read_table(sd / "truth" / "rgbd_frames.parquet")
+    assert (frames.groupby("subject").kind.apply(lambda k: (k == "open_hand").sum()) == 1).all()
+    assert len(frames) == len(grasps) + grasps.subject.nunique()
+    w, h = p["image_size"]
+    assert w <= 640 and h <= 480
+
+
+def test_ingest_glove_of_sample_data_recovers_truth(repo, tmp_path):
+    from conftest import run_cli
+
+    sd = repo / "sample_data"
+    code, out, err = run_cli("--quiet", "ingest", "glove", str(sd / "glove"), "--out", str(tmp_path))
+    assert code == 0, out + err
+    got = io.read_table(tmp_path / "glove")
+    truth = io.read_table(sd / "truth" / "joints.parquet")
+    m = got.merge(truth, on=["subject", "trial", "frame"], suffixes=("", "_true"))
+    assert len(m) == len(truth)
+    summary = json.loads((sd / "simulation.json").read_text())
+    for subject, g in m.groupby("subject"):
+        for j, b in summary["recovery"]["subjects"][subject]["bound_rad"].items():
+            assert np.abs(g[j] - g[f"{j}_true"]).max() <= b + 1e-12, (subject, j)
