@@ -245,6 +245,59 @@ def rgbd_section(tables: dict[str, pd.DataFrame]) -> Section:
     return s
 
 
+# --- retargeting ---------------------------------------------------------------------------------
+def fig_retarget_residuals(robot: str, ret: pd.DataFrame) -> Figure | None:
+    from handpipe.stages.viz_rerun import finger_error_columns
+
+    fingers = [f for f in (*FINGERS, "f1", "f2", "f3") if any(c.startswith(f + "_") for c in ret.columns)]
+    ecols = finger_error_columns(ret, fingers)
+    overall = next((c for c in ("residual_m", "residual", "max_residual_m") if c in ret.columns), None)
+    if not ecols and overall is None:
+        return None
+    fig, ax = plt.subplots(figsize=(7, 3.6))
+    data = {f: ret[c].to_numpy(dtype=float) * 1000 for f, c in ecols.items()} or {"max over fingers": ret[overall].to_numpy(dtype=float) * 1000}
+    allv = np.concatenate([_finite(v) for v in data.values()])
+    if not len(allv):
+        plt.close(fig)
+        return None
+    top = np.percentile(allv, 99.5) if len(allv) > 10 else allv.max()
+    bins = np.linspace(0, max(top, 1e-3), 40)
+    for f, v in data.items():
+        ax.hist(np.clip(_finite(v), 0, bins[-1]), bins=bins, histtype="step", lw=1.5, label=f)
+    ax.set_xlabel("fingertip residual (mm; last bin holds everything above)")
+    ax.set_ylabel("frames")
+    ax.legend(fontsize=7)
+    ax.grid(alpha=0.3)
+    med = np.median(allv)
+    reached = ""
+    for c in ("reached", "converged"):
+        if c in ret.columns:
+            reached = f" {ret[c].astype(bool).mean() * 100:.1f}% of frames {c}."
+            break
+    return Figure(f"retarget_residuals_{robot}", f"Retargeting residuals, {robot}",
+                  f"Distance between each target fingertip and the fingertip of the retargeted, subject-scaled {robot} "
+                  f"hand, over {len(ret)} frames (median {med:.2f} mm, 99th percentile {np.percentile(allv, 99):.2f} mm)."
+                  + reached + " From retarget/" + robot + ".parquet (fit retarget).", _png(fig))
+
+
+def retarget_section(robots: dict[str, dict[str, pd.DataFrame]]) -> Section:
+    s = Section("Retargeting onto robot hands")
+    rets = {r: t["retarget"] for r, t in robots.items() if t.get("retarget") is not None and len(t["retarget"])}
+    if not rets:
+        s.missing = "No retarget/<robot>.parquet table: run `handpipe fit retarget --robot NAME`."
+        return s
+    rows = []
+    for r, d in rets.items():
+        f = fig_retarget_residuals(r, d)
+        if f is not None:
+            s.figures.append(f)
+        it = f"{d['iterations'].mean():.1f}" if "iterations" in d else ""
+        rc = next((c for c in ("reached", "converged") if c in d), None)
+        rows.append((r, len(d), f"{d[rc].astype(bool).mean() * 100:.1f}" if rc else "", it))
+    s.html = _table_html(rows, ("robot", "frames", "reached/converged (%)", "mean iterations"), "small")
+    return s
+
+
 # --- synergies, ranking ------------------------------------------------------------------------
 def _syn_arrays(df: pd.DataFrame):
     df = df.sort_values(["component"], kind="stable")
@@ -460,6 +513,7 @@ def build_report(summary: dict, tables: dict[str, pd.DataFrame], *,
     progress(1)
     sections.append(glove_section(tables))
     sections.append(rgbd_section(tables))
+    sections.append(retarget_section(robots))
     progress(1)
     sections += synergy_sections(fits)
     cmp_section = comparison_section(comparisons or {})

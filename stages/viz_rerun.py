@@ -556,6 +556,123 @@ def log_measured_tips(rec: rr.RecordingStream, tips: pd.DataFrame, index: TrialI
     res.entities.append("world/hand/measured/fingertips")
 
 
+# --- robot hands ---------------------------------------------------------------------------------
+import re as _re
+
+_ERR_RE = _re.compile(r"^(?P<f>[a-z0-9]+?)_(?:tip_)?(?:err|error|residual)(?:_m)?$")
+_TGT_RES = (_re.compile(r"^(?P<f>[a-z0-9]+?)_(?:tip_)?target_(?P<a>[xyz])$"), _re.compile(r"^target_(?P<f>[a-z0-9]+?)_(?P<a>[xyz])$"))
+
+
+def finger_error_columns(df: pd.DataFrame, fingers) -> dict[str, str]:
+    """finger → column of its fingertip residual (m), e.g. ``index_err_m`` / ``index_residual_m``."""
+    out = {}
+    for c in df.columns:
+        m = _ERR_RE.match(c)
+        if m and m.group("f") in fingers and pd.api.types.is_numeric_dtype(df[c]):
+            out.setdefault(m.group("f"), c)
+    return out
+
+
+def target_columns(df: pd.DataFrame, fingers) -> dict[str, list[str]]:
+    """finger → [x, y, z] target columns, when the retarget table stores its targets."""
+    found: dict[str, dict[str, str]] = {}
+    for c in df.columns:
+        for r in _TGT_RES:
+            m = r.match(c)
+            if m and m.group("f") in fingers:
+                found.setdefault(m.group("f"), {})[m.group("a")] = c
+    return {f: [d[a] for a in "xyz"] for f, d in found.items() if len(d) == 3}
+
+
+def log_robot(rec: rr.RecordingStream, name: str, slot: int, ret: pd.DataFrame, index: TrialIndex, hand: Any,
+              lengths: dict[str, dict[str, float]], tips_table: pd.DataFrame | None, res: LogResult) -> None:
+    """The scaled robot hand from the retargeted joints, beside the human hand; targets, residual segments
+    (target → reached fingertip) and the residual per finger (mm) over time."""
+    base = f"world/hand/robot/{name}"
+    missing = [j for j in hand.joint_names if j not in ret.columns]
+    if missing:
+        res.notes.append(f"retarget/{name}: no columns {missing[:4]}… of the {hand.name} model; robot hand not drawn")
+        return
+    idx, rows = index.indexes(ret)
+    r = ret.iloc[rows]
+    if not len(r):
+        return
+    rec.log(base, rr.Transform3D(translation=[ROBOT_OFFSET_M * (slot + 1), 0.0, 0.0]), static=True)
+    q = np.nan_to_num(r[list(hand.joint_names)].to_numpy(dtype=float))
+    pts, tips = per_subject_skeleton(hand, r, q, lengths, res, f"robot {name}")
+    emit_skeleton(rec, base, tuple(hand.fingers), pts, tips, idx, res, radius=0.0025)
+    # targets: stored with the retarget rows, else the RGB-D fingertips of the same frames
+    tcols = target_columns(r, hand.fingers)
+    T = np.full(tips.shape, np.nan)
+    for i, f in enumerate(hand.fingers):
+        if f in tcols:
+            T[:, i] = r[tcols[f]].to_numpy(dtype=float)
+    if not tcols and tips_table is not None and len(tips_table):
+        keys = [*KEYS, "frame"]
+        j = r[keys].reset_index(drop=True).merge(tips_table, on=keys, how="left")
+        fs, X = tip_columns(j, hand.fingers)
+        for k, f in enumerate(fs):
+            T[:, list(hand.fingers).index(f)] = X[:, k]
+    ok = np.isfinite(T).all(axis=2)
+    if ok.any():
+        flat_ok = ok.reshape(-1)
+        row_of = np.repeat(np.arange(len(r)), len(hand.fingers))[flat_ok]
+        tidx, counts = _frame_indexes(index, r, row_of)
+        lab = np.tile(np.array(hand.fingers, dtype=object), len(r))[flat_ok]
+        rec.log(f"{base}/targets", rr.Points3D.from_fields(radii=[0.004], colors=[(255, 255, 255)]), static=True)
+        rec.send_columns(f"{base}/targets", indexes=tidx, columns=rr.Points3D.columns(
+            positions=T.reshape(-1, 3)[flat_ok].astype(np.float32), labels=lab).partition(counts))
+        seg = np.stack([T.reshape(-1, 3)[flat_ok], tips.reshape(-1, 3)[flat_ok]], axis=1).astype(np.float32)
+        rec.log(f"{base}/residuals", rr.LineStrips3D.from_fields(radii=[0.001], colors=[(255, 40, 40)]), static=True)
+        rec.send_columns(f"{base}/residuals", indexes=tidx,
+                         columns=rr.LineStrips3D.columns(strips=seg).partition(counts))
+        res.entities += [f"{base}/targets", f"{base}/residuals"]
+    ecols = finger_error_columns(r, hand.fingers)
+    if ecols:
+        fs = [f for f in hand.fingers if f in ecols]
+        ep = f"plots/retarget/{name}/residual"
+        rec.log(ep, rr.SeriesLines(names=[f"{f} (mm)" for f in fs], colors=[FINGER_COLORS.get(f, _color(i)) for i, f in enumerate(fs)]),
+                static=True)
+        rec.send_columns(ep, indexes=idx, columns=rr.Scalars.columns(
+            scalars=r[[ecols[f] for f in fs]].to_numpy(dtype=float) * 1000.0))
+        res.entities.append(ep)
+    elif ok.any():
+        # no residual columns: the residual of the drawn pose against its targets
+        ep = f"plots/retarget/{name}/residual"
+        d = np.linalg.norm(tips - T, axis=2) * 1000.0
+        rec.log(ep, rr.SeriesLines(names=[f"{f} (mm)" for f in hand.fingers]), static=True)
+        rec.send_columns(ep, indexes=idx, columns=rr.Scalars.columns(scalars=d))
+        res.entities.append(ep)
+
+
+def log_workspace(rec: rr.RecordingStream, name: str, ws: pd.DataFrame, res: LogResult) -> None:
+    """Sampled fingertip workspace, coloured by manipulability (σ1 isotropy when present), static."""
+    xyz = [c for c in ("x", "y", "z") if c in ws.columns]
+    if len(xyz) < 3:
+        res.notes.append(f"workspace/{name}: no x, y, z columns; not drawn")
+        return
+    import matplotlib
+
+    cmap = matplotlib.colormaps["viridis"]
+    measure = next((c for c in ("sigma1", "isotropy", "manipulability", "sigma2", "volume") if c in ws.columns), None)
+    groups = ws.groupby("finger", sort=False) if "finger" in ws.columns else [("all", ws)]
+    for f, d in groups:
+        P = d[xyz].to_numpy(dtype=float)
+        if measure is not None:
+            v = d[measure].to_numpy(dtype=float)
+            lo, hi = np.nanmin(v), np.nanmax(v)
+            c = (cmap((v - lo) / (hi - lo) if hi > lo else np.zeros_like(v))[:, :3] * 255).astype(np.uint8)
+        else:
+            c = np.tile(np.array(FINGER_COLORS.get(str(f), (200, 200, 200)), np.uint8), (len(P), 1))
+        ep = f"workspace/{name}/{f}"
+        rec.log(ep, rr.Points3D(P, colors=c, radii=0.0015), static=True)
+        res.entities.append(ep)
+    if measure is not None:
+        rec.log(f"workspace/{name}/legend", rr.TextDocument(
+            f"Workspace of `{name}`: colour = `{measure}` (viridis, dark = low, yellow = high), per finger.",
+            media_type=rr.MediaType.MARKDOWN), static=True)
+
+
 # --- synergies -----------------------------------------------------------------------------------
 @dataclass
 class SynergyFit:
@@ -750,8 +867,24 @@ def log_dataset(
             fn(rec, d, index, res)
         else:
             res.notes.append(f"{name} table missing")
+    lengths = subject_lengths(tables.get("subjects"))
+    robot_hands = []
+    for slot, (name, tabs) in enumerate(sorted(robots.items())):
+        h = None
+        if load_hand is not None:
+            try:
+                h = load_hand(name)
+            except Exception as e:
+                res.notes.append(f"robot {name}: no hand model ({e}); not drawn")
+        robot_hands.append(h)
+        ret = tabs.get("retarget")
+        if h is not None and ret is not None and len(ret):
+            log_robot(rec, name, slot, ret, index, h, lengths, tables.get("fingertips"), res)
+        ws = tabs.get("workspace")
+        if ws is not None and len(ws):
+            log_workspace(rec, name, ws, res)
     progress(1)
-    hands = [human]
+    hands = [human, *robot_hands]
     for fit, tabs in fits.items():
         log_synergies(rec, fit, tabs, index, hands, res)
     progress(1)

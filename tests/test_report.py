@@ -459,3 +459,61 @@ def test_quat_to_matrix_round_trip():
     xyzw = R.as_quat()
     wxyz = np.c_[xyzw[:, 3], xyzw[:, :3]]
     assert np.allclose(viz_rerun.quat_to_matrix(wxyz), R.as_matrix(), atol=1e-12)
+
+
+def test_robot_hand_beside_the_human_with_residuals(tmp_path):
+    """A retarget table (dexmart joints + per-finger errors) for the RGB-D frames: robot skeleton, targets from
+    the fingertips table, residual segments target → tip, residual series in mm."""
+    rgbd = rgbd_tables(tmp_path)
+    dex = load_hand("dexmart")
+    rng = np.random.default_rng(5)
+    ft = rgbd["fingertips"]
+    q = dex.random_q(len(ft), rng)
+    ret = ft[["subject", "session", "trial", "frame", "sample", "t"]].copy()
+    for i, j in enumerate(dex.joint_names):
+        ret[j] = q[:, i]
+    for f in dex.fingers:
+        ret[f"{f}_err_m"] = 0.001 * (1 + np.arange(len(ft)))
+    res = log_to_file(tmp_path / "r.rrd", rgbd, robots={"dexmart": {"retarget": ret}})
+    ch = read_rrd(tmp_path / "r.rrd")
+    base = "/world/hand/robot/dexmart"
+    assert all(s for s, _ in ch[base])  # the side-by-side offset is static
+    assert len(frames_of(ch[f"{base}/index"])) == len(ft)
+    # targets: 5 + 4 (ring missing in frame 1) + 5 + 5; one residual segment per target
+    rb = batch(ch[f"{base}/targets"], "Points3D:positions")
+    assert [len(x) for x in rb.column("Points3D:positions").to_pylist()] == [5, 4, 5, 5]
+    seg = batch(ch[f"{base}/residuals"], "LineStrips3D:strips")
+    first = np.asarray(seg.column("LineStrips3D:strips")[0].as_py()[0])
+    X = ft[[f"thumb_tip_{a}" for a in "xyz"]].to_numpy()[0]
+    # scaled to the subject's finger lengths before FK
+    scaled = dex.scaled({f: L for f, L in zip(dex.fingers, (0.115, 0.165, 0.170, 0.160, 0.140))})
+    assert np.allclose(first[0], X, atol=1e-6) and np.allclose(first[1], scaled.fingertips(q[:1])[0, 0], atol=1e-6)
+    rb = batch(ch["/plots/retarget/dexmart/residual"], "Scalars:scalars")
+    assert np.allclose(rb.column("Scalars:scalars")[3].as_py(), 4.0)  # mm
+    assert any("scaled" in n and "dexmart" in n for n in res.notes)
+
+
+def test_html_retarget_residual_histogram(tmp_path):
+    rng = np.random.default_rng(0)
+    ret = pd.DataFrame({f"{f}_err_m": np.abs(rng.normal(0, 1e-3, 200)) for f in ("thumb", "index", "middle", "ring", "little")})
+    ret["reached"] = np.arange(200) % 10 != 0
+    ret["iterations"] = 7
+    files, _ = report_html.build_report({"dataset": "x"}, {}, robots={"dexmart": {"retarget": ret}})
+    html = files["index.html"].decode()
+    assert "figures/retarget_residuals_dexmart.png" in html and "90.0% of frames reached" in html
+    files, _ = report_html.build_report({"dataset": "x"}, {}, robots={})
+    assert "handpipe fit retarget" in files["index.html"].decode()
+
+
+def test_workspace_cloud_coloured_by_manipulability(tmp_path):
+    rng = np.random.default_rng(0)
+    ws = pd.DataFrame({"finger": np.repeat(["thumb", "index"], 50), "x": rng.random(100), "y": rng.random(100),
+                       "z": rng.random(100), "sigma1": np.linspace(0, 1, 100)})
+    res = log_to_file(tmp_path / "w.rrd", {}, robots={"dexco": {"workspace": ws}})
+    ch = read_rrd(tmp_path / "w.rrd")
+    for f in ("thumb", "index"):
+        (static, rb), = ch[f"/workspace/dexco/{f}"]
+        assert static and len(rb.column("Points3D:positions")[0].as_py()) == 50
+        col = rb.column("Points3D:colors")[0].as_py()
+        assert len(set(col)) > 10, "colour follows sigma1"
+    assert "workspace" in res.views
