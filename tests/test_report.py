@@ -15,10 +15,13 @@ from rerun.chunk import RrdReader
 
 from conftest import run_cli
 from handpipe.pipeline import io
-from handpipe.schemas import HUMAN24_JOINTS, WRIST_JOINTS
+from handpipe.schemas import HUMAN24_JOINTS, WRIST_JOINTS, list_table_schemas
 from handpipe.stages import report_html, viz_rerun
 from handpipe.stages.handmodel import load_hand
 
+# the RGB-D table schemas belong to the RGB-D ingest; skip its report tests while they are absent
+needs_rgbd = pytest.mark.skipif(not {"frames", "markers", "palm_pose", "fingertips", "subjects"} <= set(list_table_schemas()),
+                                reason="RGB-D table schemas not installed")
 CHROMIUM = shutil.which("chromium") or ("/usr/bin/chromium" if Path("/usr/bin/chromium").exists() else None)
 
 
@@ -307,11 +310,6 @@ def test_html_report_has_figures(tmp_path):
     card = report_html.dataset_card(summary, {"glove": g, "glove_quarantine": quarantine_df()})
     assert card["quarantined_rows"] == {"glove": 3}
     assert {(k, n) for _, n, k, _ in card["quarantine"]} == {("expected # angles, found #", 2), ("expected a number, found '…'", 1)}
-    # the RGB-D section: detection rates and palm residual figures from the markers/palm_pose tables
-    files3, _ = report_html.build_report(summary, {"glove": g, **rgbd_tables(tmp_path)})
-    for f in ("detection_rates", "palm_residual"):
-        assert files3[f"figures/{f}.png"][:4] == b"\x89PNG"
-    assert "<td>ring</td><td>3</td><td>4</td><td>75.0</td>" in files3["index.html"].decode()
     # a missing table is said to be missing, with the command that makes it
     assert "handpipe fit synergies" not in html  # the fit is present
     files2, _ = report_html.build_report(summary, {"glove": g})
@@ -416,6 +414,7 @@ def test_cli_report_with_a_synergy_fit(tmp_path):
         assert f'figures/{f}.png' in html and (ds / "report" / "html" / "figures" / f"{f}.png").is_file()
 
 
+@needs_rgbd
 def test_rgbd_camera_markers_palm_fingertips(tmp_path):
     g = glove_df()
     ds = write_glove_dataset(tmp_path / "ds", g)
@@ -461,6 +460,7 @@ def test_quat_to_matrix_round_trip():
     assert np.allclose(viz_rerun.quat_to_matrix(wxyz), R.as_matrix(), atol=1e-12)
 
 
+@needs_rgbd
 def test_robot_hand_beside_the_human_with_residuals(tmp_path):
     """A retarget table (dexmart joints + per-finger errors) for the RGB-D frames: robot skeleton, targets from
     the fingertips table, residual segments target → tip, residual series in mm."""
@@ -517,3 +517,14 @@ def test_workspace_cloud_coloured_by_manipulability(tmp_path):
         col = rb.column("Points3D:colors")[0].as_py()
         assert len(set(col)) > 10, "colour follows sigma1"
     assert "workspace" in res.views
+
+
+@needs_rgbd
+def test_html_rgbd_section(tmp_path):
+    """Detection rates and palm residual figures from the markers/palm_pose tables, fingertip availability."""
+    files, _ = report_html.build_report({"dataset": "x"}, {"glove": glove_df(), **rgbd_tables(tmp_path)})
+    for f in ("detection_rates", "palm_residual"):
+        assert files[f"figures/{f}.png"][:4] == b"\x89PNG"
+    html = files["index.html"].decode()
+    assert "<td>ring</td><td>3</td><td>4</td><td>75.0</td>" in html
+    assert "<td>S01</td><td>115.0</td><td>165.0</td>" in html  # subject finger lengths in mm
