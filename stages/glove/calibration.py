@@ -115,8 +115,8 @@ class GainOffsetCalibration(Calibration):
 
     def apply(self, raw: np.ndarray) -> np.ndarray:
         raw = self._check_shape(raw)
-        out = raw.astype(np.float64)
-        out -= self.offset
+        out = np.empty(raw.shape, dtype=np.float64)
+        np.subtract(raw, self.offset, out=out)   # casts uint8 on the fly: no extra copy
         out *= self.gain
         return out
 

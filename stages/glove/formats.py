@@ -321,13 +321,14 @@ def _general_graspdb_lines(lines: Sequence[bytes], line_nos: Sequence[int]) -> t
     return vals, ticks, sws, lns, bad, skipped
 
 
-def _graspdb_block(buf, line0: int, data0: int, L: int | None, tail: bytes = b"", pool=None) -> _GraspdbChunk:
+def _graspdb_block(buf, line0: int, data0: int, L: int | None, tail: bytes = b"", pool=None,
+                   out: np.ndarray | None = None) -> _GraspdbChunk:
     """Parse a block of whole lines (bytes or memoryview, ending in LF) starting at 1-based line ``line0``."""
     arr = np.frombuffer(buf, dtype=np.uint8)
     nb = len(arr)
     if L is not None and nb % L == 0 and nb and np.all(arr[L - 1::L] == 10):
         n = nb // L
-        vals = np.empty((n, N_SLOTS))
+        vals = out[:n] if out is not None and len(out) >= n else np.empty((n, N_SLOTS))
         ticks, sw, ok = _decode_fixed_block(buf, n, L, vals, pool)
         if tail:
             ok &= (arr.reshape(n, L)[:, _CONTENT_LEN:L - 1] == np.frombuffer(tail, np.uint8)).all(axis=1)
@@ -397,12 +398,15 @@ def _detect_line_length(head: bytes) -> tuple[int, bytes] | None:
     return (nl + 1, line[_CONTENT_LEN:]) if ok[0] else None
 
 
-def iter_graspdb(path: Path | str, chunk_bytes: int = 1 << 23, threads: int | None = None) -> Iterator[_GraspdbChunk]:
+def iter_graspdb(path: Path | str, chunk_bytes: int = 1 << 22, threads: int | None = None,
+                 reuse: bool = False) -> Iterator[_GraspdbChunk]:
     """Stream a GraspDB14 file in blocks of whole lines (bounded memory: one block at a time).
 
     The file is read into one reused buffer (no per-block copies).  ``threads``
     (default: CPU count, at most 2) decode sub-blocks in parallel: numpy
-    releases the GIL inside its loops.
+    releases the GIL inside its loops.  ``reuse=True`` decodes every block into
+    the same values array (no fresh memory per block): a block's ``values`` are
+    then only valid until the next block is requested.
     """
     from concurrent.futures import ThreadPoolExecutor
 
@@ -419,6 +423,7 @@ def iter_graspdb(path: Path | str, chunk_bytes: int = 1 << 23, threads: int | No
                 chunk_bytes = max(L, (chunk_bytes // L) * L)   # keep fast-path blocks line-aligned
             buf = bytearray(max(chunk_bytes, len(head)))
             mv = memoryview(buf)
+            vbuf = np.empty((len(buf) // L + 1, N_SLOTS)) if reuse and L else None
             filled = len(head)
             buf[:filled] = head
             eof = False
@@ -452,7 +457,7 @@ def iter_graspdb(path: Path | str, chunk_bytes: int = 1 << 23, threads: int | No
                         mv = memoryview(buf)
                         continue
                 block = mv[:cut]
-                ch = _graspdb_block(block, line0, data0, L, tail, pool)
+                ch = _graspdb_block(block, line0, data0, L, tail, pool, vbuf)
                 line0 += ch.n_lines
                 data0 += ch.n_rows
                 yield ch
@@ -477,16 +482,29 @@ def read_graspdb(path: Path | str, chunk_bytes: int = 1 << 23, threads: int | No
         raise InputError.at(path, None, "a readable file", f"{type(e).__name__}: {e}") from e
     if size == 0:
         raise InputError.at(path, None, "GraspDB14 lines", "an empty file")
-    # preallocate from the size so big files are not copied again when the chunks are joined
-    parts = list(iter_graspdb(path, chunk_bytes, threads))
-    vals = parts[0].values if len(parts) == 1 else np.concatenate([c.values for c in parts])
-    ticks = np.concatenate([c.ticks for c in parts])
-    sw = np.concatenate([c.switch for c in parts])
-    line = np.concatenate([c.line for c in parts])
-    frame = np.concatenate([c.data_index for c in parts])
-    bad = [b for c in parts for b in c.bad]
-    n_rows = sum(c.n_rows for c in parts)
-    del parts
+    # one output array sized from the file (fresh memory is costly: no per-block arrays, no final concatenate)
+    cap = size // _CONTENT_LEN + 1
+    vals = np.empty((cap, N_SLOTS))
+    ticks = np.empty(cap, dtype=np.int64)
+    sw = np.empty(cap, dtype=np.int8)
+    line = np.empty(cap, dtype=np.int64)
+    frame = np.empty(cap, dtype=np.int64)
+    bad: list[BadRow] = []
+    n_rows = pos = 0
+    for c in iter_graspdb(path, chunk_bytes, threads, reuse=True):
+        m = len(c.values)
+        if pos + m > cap:  # short lines (general path): grow
+            cap = max(2 * cap, pos + m)
+            vals, ticks, sw, line, frame = (np.resize(x, (cap,) + x.shape[1:]) for x in (vals, ticks, sw, line, frame))
+        vals[pos:pos + m] = c.values
+        ticks[pos:pos + m] = c.ticks
+        sw[pos:pos + m] = c.switch
+        line[pos:pos + m] = c.line
+        frame[pos:pos + m] = c.data_index
+        pos += m
+        bad += c.bad
+        n_rows += c.n_rows
+    vals, ticks, sw, line, frame = vals[:pos], ticks[:pos], sw[:pos], line[:pos], frame[:pos]
     if n_rows == 0:
         raise InputError.at(path, None, "GraspDB14 data lines", "none (only blank or comment lines)")
     start = None
@@ -833,7 +851,7 @@ def detect_serial(path: Path | str, candidates: Sequence[int] = (22, 18, 23)) ->
     return None if r is None else r - 2
 
 
-def iter_serial(path: Path | str, n_sensors: int, chunk_records: int = 1 << 20) -> Iterator[tuple[np.ndarray, np.ndarray, list[BadRow], int]]:
+def iter_serial(path: Path | str, n_sensors: int, chunk_records: int = 1 << 16) -> Iterator[tuple[np.ndarray, np.ndarray, list[BadRow], int]]:
     """Stream records: yields (raw (m, n_sensors) uint8, record numbers (1-based), bad, records seen)."""
     R = n_sensors + 2
     rec_no = 1
@@ -919,11 +937,19 @@ def read_serial_capture(path: Path | str, n_sensors: int | None = None, *, rate:
                 head = f.read(8)
             raise InputError.at(path, 1, "CyberGlove serial records ('G'/'S', 18 or 22 sensor bytes, NUL)", f"bytes {head.hex()}",
                                 "give --layout for another sensor count")
-    parts = list(iter_serial(path, n_sensors))
-    raw = np.concatenate([p[0] for p in parts]) if parts else np.zeros((0, n_sensors), np.uint8)
-    nums = np.concatenate([p[1] for p in parts]) if parts else np.zeros(0, np.int64)
-    bad = [b for p in parts for b in p[2]]
-    n_rows = sum(p[3] for p in parts)
+    cap = size // (n_sensors + 2) + 1
+    raw = np.empty((cap, n_sensors), dtype=np.uint8)
+    nums = np.empty(cap, dtype=np.int64)
+    bad: list[BadRow] = []
+    n_rows = pos = 0
+    for vals, rn, b, seen in iter_serial(path, n_sensors):
+        m = len(vals)
+        raw[pos:pos + m] = vals
+        nums[pos:pos + m] = rn
+        pos += m
+        bad += b
+        n_rows += seen
+    raw, nums = raw[:pos], nums[:pos]
     return RawRecording(str(path), "serial", raw, nums, nums - 1, None, "raw", bad, n_rows, meta={"rate_hz": rate})
 
 

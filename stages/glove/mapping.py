@@ -35,12 +35,24 @@ class SensorMapping:
     matrix: np.ndarray               # (n_out, n_in)
     estimated: tuple[str, ...]       # outputs not measured with this layout
 
-    def apply(self, sensor_rad: np.ndarray) -> np.ndarray:
-        """(n, n_sensors) calibrated sensor angles -> (n, n_outputs) joint angles (rad)."""
+    def apply(self, sensor_rad: np.ndarray, columns: Sequence[int] | None = None) -> np.ndarray:
+        """(n, n_sensors) calibrated sensor angles -> (n, n_outputs) joint angles (rad).
+
+        ``columns`` picks the sensor columns out of a wider array (e.g. the 23 CyberGlove
+        slots of a GraspDB file) block by block, without copying the whole input."""
         s = np.asarray(sensor_rad, dtype=np.float64)
-        if s.ndim != 2 or s.shape[1] != len(self.inputs):
+        k = s.shape[1] if s.ndim == 2 and columns is None else (len(columns) if columns is not None else -1)
+        if s.ndim != 2 or k != len(self.inputs):
             raise InputError(f"mapping {self.name}: expected sensor angles of shape (n, {len(self.inputs)}), found {s.shape}")
-        return s @ self.matrix.T
+        # 1024-row blocks: cache-resident, and small enough that OpenBLAS stays on one thread
+        # (its threads were 8x slower here on a busy 2-core machine); one output allocation
+        out = np.empty((len(s), len(self.outputs)))
+        mt = np.ascontiguousarray(self.matrix.T)
+        cols = None if columns is None else np.asarray(columns)
+        for r in range(0, len(s), 1024):
+            blk = s[r:r + 1024] if cols is None else s[r:r + 1024][:, cols]
+            np.matmul(blk, mt, out=out[r:r + 1024])
+        return out
 
     def to_sensors(self, joints: np.ndarray) -> np.ndarray:
         """Least-squares sensor angles whose mapping is closest to ``joints`` (n, n_outputs)."""
