@@ -476,10 +476,12 @@ def newton_raphson_ik(model, targets: np.ndarray, q0: np.ndarray, active: Iterab
     act = [fingers.index(f) for f in active]
     maps = {f: _reduced_map(model, f, couple_dip and f != "thumb", fixed) for f in active}
     names = list(model.joint_names)
-    if couple_dip:  # start on the coupling; the Newton steps keep it (DIP moves with PIP through M)
-        for f in active:
-            if f != "thumb" and f"{f}_dip" in names:
-                q[:, names.index(f"{f}_dip")] = 2.0 / 3.0 * q[:, names.index(f"{f}_pip")]
+    coupled = [(names.index(f"{f}_pip"), names.index(f"{f}_dip")) for f in active
+               if couple_dip and f != "thumb" and f"{f}_dip" in names]
+    pip_i, dip_i = (np.array([c[0] for c in coupled], int), np.array([c[1] for c in coupled], int))
+    # start on the coupling; the Newton steps keep it (DIP moves with PIP through M), and it is
+    # re-imposed after clamping so a PIP held at its limit drags its DIP along
+    q[:, dip_i] = 2.0 / 3.0 * q[:, pip_i]
     shift = np.zeros((len(q), 3))
     it = 0
     prev_worst = np.inf
@@ -506,6 +508,7 @@ def newton_raphson_ik(model, targets: np.ndarray, q0: np.ndarray, active: Iterab
             dz = np.clip(dz, -0.3, 0.3)
             q[:, idx] += dz @ M.T
         q = np.clip(q, lo, hi)
+        q[:, dip_i] = 2.0 / 3.0 * q[:, pip_i]
     err = np.linalg.norm(targets - model.fingertips(q), axis=2)
     mask = np.zeros(len(fingers), bool)
     mask[act] = True
@@ -554,15 +557,22 @@ def _reference_for_span(model, span: float, finger: str) -> tuple[np.ndarray, np
 
 
 def _solve_with_restarts(model, targets: np.ndarray, q_ref: np.ndarray, active: tuple[str, ...],
-                         fixed: tuple[str, ...] = ()) -> tuple[np.ndarray, dict]:
-    """Newton–Raphson from several initial guesses (the reference, more extended, more flexed), as in
-    Peña-Pitarch's Table 1, with the object free to settle; solutions with DIP hyperextension
-    (DIP < 0) are rejected and, among the rest, the lowest residual (then nearest q_ref) is kept."""
+                         fixed: tuple[str, ...] = (), couple_dip: bool = True) -> tuple[np.ndarray, dict]:
+    """Newton–Raphson from several initial guesses, as in Peña-Pitarch's Table 1 (the reference, more
+    extended, more flexed, and one with hyperextended DIPs), with the object free to settle; solutions
+    with DIP hyperextension (DIP < 0) are rejected and, among the rest, the lowest residual (then the
+    nearest to q_ref) is kept.  With ``couple_dip`` (default) every finger keeps DIP = 2/3·PIP; without
+    it DIP is a free variable (minimum-norm Newton steps) and the rejection is what keeps it human."""
     lo, hi = np.asarray(model.lower, float), np.asarray(model.upper, float)
-    starts = np.stack([q_ref, np.clip(q_ref * 0.4, lo, hi), np.clip(q_ref * 1.5, lo, hi)])
-    n = len(starts)
-    res = newton_raphson_ik(model, np.repeat(targets[None], n, 0), starts, active, fixed=fixed, float_object=True)
     names = list(model.joint_names)
+    hyper_start = q_ref.copy()
+    for f in active:
+        if f != "thumb":
+            hyper_start[names.index(f"{f}_dip")] = lo[names.index(f"{f}_dip")]
+    starts = np.stack([q_ref, np.clip(q_ref * 0.4, lo, hi), np.clip(q_ref * 1.5, lo, hi), hyper_start])
+    n = len(starts)
+    res = newton_raphson_ik(model, np.repeat(targets[None], n, 0), starts, active, fixed=fixed,
+                            couple_dip=couple_dip, float_object=True)
     fi = list(model.fingers)
     act = [fi.index(f) for f in active]
     dips = [names.index(f"{f}_dip") for f in active if f != "thumb"]
@@ -575,17 +585,8 @@ def _solve_with_restarts(model, targets: np.ndarray, q_ref: np.ndarray, active: 
     return res.q[pick], info
 
 
-def _no_hyperextension(model) -> np.ndarray:
-    """Lower limits with DIP >= 0: humans do not grasp with a hyperextended DIP (Peña-Pitarch §2.3)."""
-    lo = np.asarray(model.lower, float).copy()
-    for i, n in enumerate(model.joint_names):
-        if n.endswith("_dip"):
-            lo[i] = max(lo[i], 0.0)
-    return lo
-
-
 def precision_sphere(model, radius: float, alpha: float = np.deg2rad(60.0), beta: float = 0.0,
-                     fingers: tuple[str, ...] | None = None) -> tuple[np.ndarray, dict]:
+                     fingers: tuple[str, ...] | None = None, couple_dip: bool = True) -> tuple[np.ndarray, dict]:
     """Precision grasp of a sphere: fingertips on its equator, joint angles by Newton–Raphson IK.
 
     The thumb opposes the middle finger (no middle abduction), the sphere centre
@@ -593,7 +594,8 @@ def precision_sphere(model, radius: float, alpha: float = np.deg2rad(60.0), beta
     ``alpha`` either side of the middle (little at 2·alpha when it joins), the
     thumb opposite the middle rotated by ``beta`` (Peña-Pitarch Fig. 5:
     ρ = 27.5 mm, α = 60°, β = 0).  Fingers not in contact keep the reference
-    posture.  Each finger is solved with DIP = 2/3·PIP.
+    posture.  Each finger is solved with DIP = 2/3·PIP (``couple_dip=False``: DIP free, hyperextended
+    solutions rejected).
     Returns the posture and a dict with the sphere centre (hand frame, m), the IK
     residual per finger and which fingers touch.
     """
@@ -618,7 +620,7 @@ def precision_sphere(model, radius: float, alpha: float = np.deg2rad(60.0), beta
     targets[fi.index("thumb")] = centre + reach * (np.cos(beta) * u + np.sin(beta) * v)
     active = ("thumb",) + fingers
     fixed = ("middle_mcp_aa",) + tuple(f"{f}_cmc" for f in FINGERS[1:])
-    q, info = _solve_with_restarts(model.with_joint_limits(lower=_no_hyperextension(model)), targets, q_ref, active, fixed)
+    q, info = _solve_with_restarts(model, targets, q_ref, active, fixed, couple_dip)
     info.update(centre=centre + info["shift"], touching=active, radius=radius)
     return q, info
 
@@ -645,7 +647,7 @@ def precision_prismatic(model, radius: float, fingers: tuple[str, ...] = ("index
     targets[fi.index("thumb")] = centre + reach * u + mid_off * axis
     active = ("thumb",) + tuple(fingers)
     fixed = ("middle_mcp_aa",) + tuple(f"{f}_cmc" for f in FINGERS[1:])
-    q, info = _solve_with_restarts(model.with_joint_limits(lower=_no_hyperextension(model)), targets, q_ref, active, fixed)
+    q, info = _solve_with_restarts(model, targets, q_ref, active, fixed)
     info.update(centre=centre + info["shift"] + mid_off * axis, touching=active, radius=radius, axis=axis)
     return q, info
 

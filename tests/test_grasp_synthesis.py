@@ -183,3 +183,15 @@ def test_published_subjects_scale_the_model_per_finger(subjects):
     assert all(a.finger_lengths == b.finger_lengths for a, b in zip(subjects, again))
     assert subjects[5].finger_lengths != make_subjects(7, seed=4)[5].finger_lengths
     assert len(subjects[0].posture_offset) == len(HUMAN24_JOINTS)
+
+
+def test_free_dip_solutions_with_hyperextension_are_rejected(subjects):
+    """Peña-Pitarch Table 1: from some initial guesses Newton–Raphson lands on a hyperextended DIP; reject it."""
+    model = subjects[0].model()
+    q, info = gs.precision_sphere(model, 0.0275, couple_dip=False)
+    assert info["rejected_hyperextension"] >= 1  # the start with hyperextended DIPs converges to DIP < 0
+    for f in ("index", "middle", "ring"):
+        assert q[J[f"{f}_dip"]] >= 0.0
+    assert max(info["residual"].values()) < 1e-3
+    qc, infoc = gs.precision_sphere(model, 0.0275)
+    assert infoc["rejected_hyperextension"] == 0  # with DIP = 2/3 PIP (PIP >= 0) it cannot happen
