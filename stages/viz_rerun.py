@@ -90,21 +90,24 @@ class TrialIndex:
         gframe = np.zeros(n, dtype=np.int64)
         gtime = np.full(n, np.nan)
         ok = np.zeros(n, dtype=bool)
-        if n == 0 or not all(k in df.columns for k in (*KEYS, "frame")):
+        if n == 0 or not len(self.trials) or not all(k in df.columns for k in (*KEYS, "frame")):
             return gframe, None, ok
-        key = trial_keys(df)
+        code = pd.Index(self.trials["_key"]).get_indexer(trial_keys(df))  # -1: a trial we do not lay out
         fr = df["frame"].to_numpy(dtype=np.int64)
-        for _, row in self.trials.iterrows():
-            m = key == row["_key"]
-            if not m.any():
-                continue
-            ok |= m
-            gframe[m] = row["frame_offset"] + fr[m]
-            ft = self.frame_time.get(row["_key"])
-            if ft is not None:
-                # frames without their own timestamp get one by linear interpolation over the trial's clock
-                gtime[m] = row["t_offset"] + np.interp(fr[m], ft[0], ft[1]) - row["t0"]
-        has_time = bool(self.frame_time) and np.isfinite(gtime[ok]).all()
+        ok = code >= 0
+        offsets = self.trials["frame_offset"].to_numpy()
+        gframe[ok] = offsets[code[ok]] + fr[ok]
+        if self.frame_time:
+            order = np.argsort(code, kind="stable")
+            bounds = np.searchsorted(code[order], np.arange(len(self.trials) + 1))
+            t_off, t0 = self.trials["t_offset"].to_numpy(), self.trials["t0"].to_numpy()
+            for c, key in enumerate(self.trials["_key"]):  # one slice per trial, not per row
+                rows = order[bounds[c]:bounds[c + 1]]
+                ft = self.frame_time.get(key)
+                if len(rows) and ft is not None:
+                    # frames without their own timestamp get one by linear interpolation over the trial's clock
+                    gtime[rows] = t_off[c] + np.interp(fr[rows], ft[0], ft[1]) - t0[c]
+        has_time = bool(self.frame_time) and bool(ok.any()) and np.isfinite(gtime[ok]).all()
         return gframe, (gtime if has_time else None), ok
 
     def indexes(self, df: pd.DataFrame) -> tuple[list, np.ndarray]:
