@@ -528,3 +528,23 @@ def test_html_rgbd_section(tmp_path):
     html = files["index.html"].decode()
     assert "<td>ring</td><td>3</td><td>4</td><td>75.0</td>" in html
     assert "<td>S01</td><td>115.0</td><td>165.0</td>" in html  # subject finger lengths in mm
+
+
+def test_report_on_real_graspdb14_recordings(shared_data, tmp_path):
+    """Real CyberGlove files (H-BRS GraspDB14) through `ingest glove`, then the report."""
+    ds = tmp_path / "ds"
+    code, out, err = run_cli("-q", "ingest", "glove", str(shared_data / "graspdb14"), "--out", str(ds))
+    assert code == 0, err
+    g = io.read_table(ds / "glove")
+    code, out, err = run_cli("report", "--in", str(ds))
+    assert code == 0, err
+    ch = read_rrd(ds / "report" / "handpipe.rrd")
+    assert len(frames_of(ch["/plots/glove/index"])) == len(g)
+    assert len(frames_of(ch["/world/hand/human/index"])) == len(g)
+    n_trials = g[["subject", "session", "trial"]].drop_duplicates().shape[0]
+    assert len(frames_of(ch["/plots/trial"])) == n_trials
+    # time runs at the recordings' own clock (~62.5 Hz), trials end to end
+    t = frames_of(ch["/plots/glove/index"], "time").astype("int64") / 1e9
+    assert 0.5 * len(g) / 62.5 < t.max() < 2.0 * len(g) / 62.5 + n_trials
+    html = (ds / "report" / "html" / "index.html").read_text()
+    assert "figures/glove_ranges.png" in html
