@@ -238,3 +238,12 @@ def test_real_west_hogan_matrices(shared_data):
     assert len(recs) == 35 * 4 and sum(r.n for r in recs[:4]) == 1506 and recs[0].meta["subject"] == "1"
     # timestamps come from the sibling t_R2G_SUBJECTbyOBJECT_raw.mat (~31 Hz)
     assert recs[0].t is not None and 25 < 1 / np.median(np.diff(recs[0].t)) < 45 and np.all(np.diff(recs[0].t) >= 0)
+
+
+def test_graspdb_short_general_lines_beyond_size_estimate(tmp_path):
+    # a file of many short (but valid) lines: more lines than size / 234 -> unsized fallback
+    p = tmp_path / "short.txt"
+    line = "2014 11 28 08 33 09.9 1 " + " ".join(["0.1"] * 23) + "\n"
+    p.write_text(line * 50)
+    rec = F.read_graspdb(p)
+    assert rec.n == 50 and not rec.bad and np.all(rec.values == 0.1)

@@ -399,21 +399,22 @@ def _detect_line_length(head: bytes) -> tuple[int, bytes] | None:
 
 
 def iter_graspdb(path: Path | str, chunk_bytes: int = 1 << 22, threads: int | None = None,
-                 reuse: bool = False) -> Iterator[_GraspdbChunk]:
+                 reuse: bool = False, into: np.ndarray | None = None) -> Iterator[_GraspdbChunk]:
     """Stream a GraspDB14 file in blocks of whole lines (bounded memory: one block at a time).
 
     The file is read into one reused buffer (no per-block copies).  ``threads``
     (default: CPU count, at most 2) decode sub-blocks in parallel: numpy
     releases the GIL inside its loops.  ``reuse=True`` decodes every block into
     the same values array (no fresh memory per block): a block's ``values`` are
-    then only valid until the next block is requested.
+    then only valid until the next block is requested.  ``into`` (rows >= lines
+    in the file) receives all values consecutively: blocks decode in place.
     """
     from concurrent.futures import ThreadPoolExecutor
 
     path = Path(path)
     threads = min(2, os.cpu_count() or 1) if threads is None else threads
     pool = ThreadPoolExecutor(threads) if threads > 1 else None
-    line0, data0 = 1, 0
+    line0, data0, pos = 1, 0, 0
     try:
         with open(path, "rb", buffering=0) as f:
             head = f.read(min(1 << 16, max(chunk_bytes, 4096)))
@@ -457,7 +458,16 @@ def iter_graspdb(path: Path | str, chunk_bytes: int = 1 << 22, threads: int | No
                         mv = memoryview(buf)
                         continue
                 block = mv[:cut]
-                ch = _graspdb_block(block, line0, data0, L, tail, pool, vbuf)
+                target = into[pos:] if into is not None else vbuf
+                ch = _graspdb_block(block, line0, data0, L, tail, pool, target)
+                if into is not None:
+                    m = len(ch.values)
+                    if not np.shares_memory(ch.values, into):   # general-path block
+                        if pos + m > len(into):
+                            raise _IntoFull()
+                        into[pos:pos + m] = ch.values
+                        ch.values = into[pos:pos + m]
+                    pos += m
                 line0 += ch.n_lines
                 data0 += ch.n_rows
                 yield ch
@@ -473,6 +483,18 @@ def iter_graspdb(path: Path | str, chunk_bytes: int = 1 << 22, threads: int | No
             pool.shutdown()
 
 
+class _IntoFull(Exception):
+    """More lines than the preallocated output holds (short lines on the general path)."""
+
+
+def _read_graspdb_unsized(path: Path, chunk_bytes: int, threads: int | None) -> RawRecording:
+    parts = list(iter_graspdb(path, chunk_bytes, threads))
+    return _graspdb_recording(path, np.concatenate([c.values for c in parts]), np.concatenate([c.ticks for c in parts]),
+                              np.concatenate([c.switch for c in parts]), np.concatenate([c.line for c in parts]),
+                              np.concatenate([c.data_index for c in parts]), [b for c in parts for b in c.bad],
+                              sum(c.n_rows for c in parts))
+
+
 def read_graspdb(path: Path | str, chunk_bytes: int = 1 << 23, threads: int | None = None) -> RawRecording:
     """Read a whole GraspDB14 file (angles in rad; units 'raw' when the name says ``-raw-``)."""
     path = Path(path)
@@ -482,29 +504,28 @@ def read_graspdb(path: Path | str, chunk_bytes: int = 1 << 23, threads: int | No
         raise InputError.at(path, None, "a readable file", f"{type(e).__name__}: {e}") from e
     if size == 0:
         raise InputError.at(path, None, "GraspDB14 lines", "an empty file")
-    # one output array sized from the file (fresh memory is costly: no per-block arrays, no final concatenate)
+    # one output array sized from the file: blocks decode straight into it (fresh memory is costly:
+    # no per-block arrays, no final concatenate); lines are at least 234 bytes in the fast layout
     cap = size // _CONTENT_LEN + 1
     vals = np.empty((cap, N_SLOTS))
-    ticks = np.empty(cap, dtype=np.int64)
-    sw = np.empty(cap, dtype=np.int8)
-    line = np.empty(cap, dtype=np.int64)
-    frame = np.empty(cap, dtype=np.int64)
-    bad: list[BadRow] = []
+    tk, sws, lns, frs, bad = [], [], [], [], []
     n_rows = pos = 0
-    for c in iter_graspdb(path, chunk_bytes, threads, reuse=True):
-        m = len(c.values)
-        if pos + m > cap:  # short lines (general path): grow
-            cap = max(2 * cap, pos + m)
-            vals, ticks, sw, line, frame = (np.resize(x, (cap,) + x.shape[1:]) for x in (vals, ticks, sw, line, frame))
-        vals[pos:pos + m] = c.values
-        ticks[pos:pos + m] = c.ticks
-        sw[pos:pos + m] = c.switch
-        line[pos:pos + m] = c.line
-        frame[pos:pos + m] = c.data_index
-        pos += m
-        bad += c.bad
-        n_rows += c.n_rows
-    vals, ticks, sw, line, frame = vals[:pos], ticks[:pos], sw[:pos], line[:pos], frame[:pos]
+    try:
+        for c in iter_graspdb(path, chunk_bytes, threads, into=vals):
+            tk.append(c.ticks)
+            sws.append(c.switch)
+            lns.append(c.line)
+            frs.append(c.data_index)
+            pos += len(c.values)
+            bad += c.bad
+            n_rows += c.n_rows
+    except _IntoFull:  # short general-path lines can outnumber the size estimate
+        return _read_graspdb_unsized(path, chunk_bytes, threads)
+    ticks, sw, line, frame = (np.concatenate(x) if x else np.zeros(0, np.int64) for x in (tk, sws, lns, frs))
+    return _graspdb_recording(path, vals[:pos], ticks, sw, line, frame, bad, n_rows)
+
+
+def _graspdb_recording(path: Path, vals, ticks, sw, line, frame, bad, n_rows) -> RawRecording:
     if n_rows == 0:
         raise InputError.at(path, None, "GraspDB14 data lines", "none (only blank or comment lines)")
     start = None
