@@ -30,7 +30,7 @@ def discover(paths: list[Path], forced: str | None) -> list[tuple[Path, str, Pat
         if not p.exists():
             raise InputError(f"{p}: expected a recording file or a directory, found nothing there")
         if p.is_file():
-            f = forced or fmt.detect_format(p)
+            f = forced or _detect(p)
             if f is None:
                 if p.stat().st_size == 0:
                     raise InputError.at(p, None, "a glove recording", "an empty file")
@@ -45,7 +45,7 @@ def discover(paths: list[Path], forced: str | None) -> list[tuple[Path, str, Pat
                 continue
             if q.stat().st_size == 0:
                 raise InputError.at(q, None, "a glove recording", "an empty file")
-            f = fmt.detect_format(q)
+            f = _detect(q)
             if f is None:
                 ui.detail(f"skipped {q} (not a glove recording)")
                 continue
@@ -53,6 +53,13 @@ def discover(paths: list[Path], forced: str | None) -> list[tuple[Path, str, Pat
     if not out:
         raise InputError(f"{', '.join(map(str, paths))}: expected glove recordings ({', '.join(fmt.FORMATS)}), found none")
     return out
+
+
+def _detect(p: Path) -> str | None:
+    try:
+        return fmt.detect_format(p)
+    except OSError as e:
+        raise InputError.at(p, None, "a readable file", f"{type(e).__name__}: {e.strerror or e}") from e
 
 
 def _read(path: Path, f: str, o: dict[str, Any], side: dict[str, Any]) -> list[fmt.RawRecording]:
@@ -106,6 +113,13 @@ def _sidecars(path: Path, root: Path, o: dict[str, Any]) -> dict[str, Any]:
 
 def process_file(task: dict[str, Any]) -> list[IngestResult]:
     """Read and ingest one input file (module level: runs in worker processes with --jobs)."""
+    try:
+        return _process_file(task)
+    except OSError as e:  # unreadable file: one line, nothing written
+        raise InputError.at(e.filename or task["path"], None, "a readable file", f"{type(e).__name__}: {e.strerror or e}") from e
+
+
+def _process_file(task: dict[str, Any]) -> list[IngestResult]:
     path, f, root, o = Path(task["path"]), task["format"], Path(task["root"]), task["options"]
     side = _sidecars(path, root, o)
     if task.get("auto_format") and side.get("format") in fmt.FORMATS:

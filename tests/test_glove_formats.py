@@ -247,3 +247,11 @@ def test_graspdb_short_general_lines_beyond_size_estimate(tmp_path):
     p.write_text(line * 50)
     rec = F.read_graspdb(p)
     assert rec.n == 50 and not rec.bad and np.all(rec.values == 0.1)
+
+
+def test_every_west_hogan_x_matrix_reads(shared_data):
+    d = shared_data / "west-hogan-synergies"
+    for f in sorted(d.glob("X_*.mat")):
+        (var,) = [k for k in F.list_mat_variables(f)]
+        recs = F.read_mat(f, var)
+        assert recs and all(r.values.shape[1] == 23 and np.isfinite(r.values).all() for r in recs), f.name

@@ -168,3 +168,32 @@ def test_real_west_hogan_via_cli(shared_data, tmp_path):
                              "--format", "mat", "--var", "X_R2G_bySubject", "--rate", "100")
     assert code == 0, err
     assert len(io.read_table(tmp_path / "ds2" / "glove")) == 7 * 4000
+
+
+def test_unreadable_file_fails_with_one_line(tmp_path):
+    import os
+
+    p = tmp_path / "locked.txt"
+    F.write_graspdb(p, np.zeros((5, 23)), np.arange(5) * 0.01, START)
+    os.chmod(p, 0)
+    try:
+        if os.access(p, os.R_OK):
+            pytest.skip("running as a user that can read mode-000 files (root)")
+        code, out, err = run_cli("ingest", "glove", str(p), "--out", str(tmp_path / "ds"))
+        assert code == 1 and "expected a readable file" in err and not (tmp_path / "ds").exists()
+    finally:
+        os.chmod(p, 0o644)
+
+
+def test_config_file_sets_options(tmp_path, monkeypatch):
+    p = tmp_path / "in" / "rec.txt"
+    p.parent.mkdir()
+    _bad_file(p, bad_lines=(5, 6, 7, 8))          # 4 of 300 bad: above the default 1 %
+    code, out, err = run_cli("ingest", "glove", str(p), "--out", str(tmp_path / "ds"))
+    assert code == 1 and "--max-bad-fraction" in err
+    (tmp_path / "handpipe.toml").write_text('[ingest.glove]\nmax-bad-fraction = 0.05\nlayout = "cyberglove22"\n')
+    monkeypatch.chdir(tmp_path)
+    code, out, err = run_cli("ingest", "glove", str(p), "--out", str(tmp_path / "ds"))
+    assert code == 0, err
+    run = json.loads((tmp_path / "ds" / "manifest.json").read_text())["runs"][-1]
+    assert run["parameters"]["max_bad_fraction"] == 0.05 and run["summary"]["recording_info"][0]["layout"] == "cyberglove22"
