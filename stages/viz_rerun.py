@@ -909,10 +909,9 @@ def default_views(res: LogResult) -> dict[str, list]:
                               contents=["$origin/rgb", "$origin/markers"]),
             rrb.Spatial2DView(origin="world/camera/image", name="depth", contents=["$origin/depth"]),
         ))
-    series = []
-    for f in (*FINGERS, "wrist"):
-        if has(f"plots/glove/{f}"):
-            series.append(rrb.TimeSeriesView(origin=f"plots/glove/{f}", name=f"glove {f} (deg)"))
+    glove = [rrb.TimeSeriesView(origin=f"plots/glove/{f}", name=f"glove {f} (deg)")
+             for f in (*FINGERS, "wrist") if has(f"plots/glove/{f}")]
+    series = [rrb.Grid(*glove, grid_columns=2, name="glove joint angles (deg)")] if glove else []
     for e in sorted(ents):
         if e.startswith("plots/synergies/"):
             series.append(rrb.TimeSeriesView(origin=e, name=e.removeprefix("plots/")))
@@ -924,7 +923,7 @@ def default_views(res: LogResult) -> dict[str, list]:
     if states:
         series.append(rrb.StateTimelineView(origin="plots", contents=states, name="trial, phase, RGB-D shot"))
     if series:
-        trial.append(rrb.Vertical(*series))
+        trial.append(rrb.Vertical(*series, row_shares=[3] + [1] * (len(series) - 1) if glove else None))
     if trial:
         tabs["trial"] = trial
     fits = sorted({e.split("/")[1] for e in ents if e.startswith("synergies/")})
@@ -939,18 +938,26 @@ def default_views(res: LogResult) -> dict[str, list]:
             right.append(rrb.BarChartView(origin=f"{b}/scree", name=f"{fit}: explained variance % (scree)"))
         if f"{b}/loadings" in ents:
             right.append(rrb.TensorView(origin=f"{b}/loadings", name=f"{fit}: loadings (joint × synergy)"))
-        for e in sorted(ents):
-            if e.startswith(f"{b}/ranking/") and not e.endswith("/table"):
-                right.append(rrb.BarChartView(origin=e, contents=["$origin"], name=f"{fit}: importance by rank ({e.rsplit('/', 1)[-1]})"))
-                left.append(rrb.TextDocumentView(origin=f"{e}/table", name=f"{fit}: ranking {e.rsplit('/', 1)[-1]}"))
-        sels = sorted({e.split("/")[3] for e in ents if e.startswith(f"{b}/shm/")})
-        for sel in sels:
-            right.append(rrb.BarChartView(origin=f"{b}/shm/{sel}", name=f"{fit}: SHM ({sel}) RMS joint error (deg) vs DoF, per grasp family"))
-        if f"{b}/shm_table" in ents:
-            left.append(rrb.TextDocumentView(origin=f"{b}/shm_table", name=f"{fit}: simplified hand models"))
-        views = [v for v in (rrb.Vertical(*left) if left else None, rrb.Vertical(*right) if right else None) if v is not None]
+        views = [rrb.Vertical(*v) for v in (left, right) if v]
         if views:
             tabs[f"synergies {fit}"] = views
+        # ranking methods side by side as tabs (bar chart by rank + the named table), SHM selections likewise
+        ranks = [rrb.Vertical(rrb.BarChartView(origin=e, contents=["$origin"], name=f"importance by rank ({e.rsplit('/', 1)[-1]})"),
+                              rrb.TextDocumentView(origin=f"{e}/table", name="ranking"), name=e.rsplit("/", 1)[-1])
+                 for e in sorted(ents) if e.startswith(f"{b}/ranking/") and not e.endswith("/table")]
+        sels = sorted({e.split("/")[3] for e in ents if e.startswith(f"{b}/shm/")}, key=lambda x: (x != "ranking", x))
+        shm = [rrb.BarChartView(origin=f"{b}/shm/{sel}", name=f"SHM ({sel}): RMS joint error (deg) vs DoF, per grasp family")
+               for sel in sels]
+        rs = []
+        if ranks:
+            rs.append(rrb.Tabs(*ranks, name="joint ranking") if len(ranks) > 1 else ranks[0])
+        if shm or f"{b}/shm_table" in ents:
+            parts = ([rrb.Tabs(*shm) if len(shm) > 1 else shm[0]] if shm else [])
+            if f"{b}/shm_table" in ents:
+                parts.append(rrb.TextDocumentView(origin=f"{b}/shm_table", name="simplified hand models"))
+            rs.append(rrb.Vertical(*parts))
+        if rs:
+            tabs[f"ranking + SHM {fit}"] = rs
     ws = [e for e in ents if e.startswith("workspace/")]
     if ws:
         tabs["workspace"] = [rrb.Spatial3DView(origin="workspace", name="fingertip workspace coloured by manipulability")]

@@ -201,6 +201,18 @@ def frames_of(chunks: list, timeline: str = "frame") -> np.ndarray:
     return np.sort(np.concatenate(vals)) if vals else np.array([], dtype=np.int64)
 
 
+def blueprint_views(path: Path) -> set[tuple[str, str]]:
+    """(view class, origin) of every view in the recording's blueprint store."""
+    r = RrdReader(path)
+    out = set()
+    for ch in r.store(store=r.blueprints()[0]).stream():
+        rb = ch.to_record_batch()
+        if ch.entity_path.startswith("/view/") and "ViewBlueprint:class_identifier" in rb.schema.names:
+            out.add((rb.column("ViewBlueprint:class_identifier")[0].as_py()[0],
+                     rb.column("ViewBlueprint:space_origin")[0].as_py()[0]))
+    return out
+
+
 def batch(chunks: list, column: str):
     """The (single) temporal record batch of an entity holding ``column``."""
     found = [rb for static, rb in chunks if not static and column in rb.schema.names]
@@ -260,9 +272,13 @@ def test_rrd_has_entities_and_frame_counts(tmp_path):
         assert len(frames_of(ch[f"/synergies/glove/sweep/synergy{k}/index"], "sweep")) == viz_rerun.SWEEP_STEPS
     assert "/synergies/glove/sweep/synergy4/index" not in ch
     assert "/synergies/glove/ranking/loading" in ch and "/synergies/glove/loadings" in ch
-    assert set(res.views) == {"trial", "synergies glove"}
-    # a blueprint store is in the file too
-    assert RrdReader(tmp_path / "r.rrd").blueprints()
+    assert set(res.views) == {"trial", "synergies glove", "ranking + SHM glove"}
+    # the blueprint is in the file too: its views point at the logged entities
+    views = blueprint_views(tmp_path / "r.rrd")
+    assert ("3D", "world") in views and ("TimeSeries", "plots/glove/thumb") in views
+    assert ("3D", "synergies/glove/sweep") in views and ("BarChart", "synergies/glove/scree") in views
+    assert ("Tensor", "synergies/glove/loadings") in views and ("StateTimeline", "plots") in views
+    assert ("BarChart", "synergies/glove/shm/ranking") in views
 
 
 def test_rrd_values_are_degrees_and_fk(tmp_path):
