@@ -52,6 +52,11 @@ def _png(fig) -> bytes:
     return buf.getvalue()
 
 
+def _str(x: Any) -> str:
+    """A table cell: '' for None/NA/NaN."""
+    return "" if x is None or (not isinstance(x, str) and pd.isna(x)) else str(x)
+
+
 def _esc(x: Any) -> str:
     return html.escape(str(x))
 
@@ -154,15 +159,57 @@ def _finite(x: np.ndarray) -> np.ndarray:
     return x[np.isfinite(x)]
 
 
+_PHASE_COLORS = {"rest": "#eeeeee", "reach": "#dbe9f8", "grasp": "#dff0d8", "hold": "#dff0d8", "release": "#fcf1dc",
+                 "open": "#dbe9f8", "close": "#dff0d8"}
+
+
+def fig_trial(glove: pd.DataFrame) -> Figure | None:
+    """One trial's joint angles per finger over time with its annotated phases shaded."""
+    if not all(k in glove.columns for k in (*KEYS, "t")) or not len(glove):
+        return None
+    sizes = glove.groupby(list(KEYS), sort=True).size()
+    key = sizes.index[int(np.argmax(sizes.to_numpy()))] if len(sizes) else None  # the longest trial
+    if key is None:
+        return None
+    m = np.ones(len(glove), bool)
+    for k, v in zip(KEYS, key):
+        m &= (glove[k].astype(str) == str(v)).to_numpy()
+    d = glove[m].sort_values("frame" if "frame" in glove else "t")
+    t = d["t"].to_numpy(dtype=float)
+    fig, axes = plt.subplots(len(FINGERS), 1, figsize=(10, 8), sharex=True)
+    for ax, f in zip(axes, FINGERS):
+        js = [j for j in HUMAN24_JOINTS if j.startswith(f + "_") and j in d.columns]
+        for j in js:
+            ax.plot(t, np.degrees(d[j].to_numpy(dtype=float)), lw=1, label=j.removeprefix(f + "_"))
+        if "phase" in d.columns:
+            ph = d["phase"].astype(object).where(d["phase"].notna(), "").to_numpy()
+            edges = np.flatnonzero(np.r_[True, ph[1:] != ph[:-1], True])
+            for a, b in zip(edges[:-1], edges[1:]):
+                if ph[a]:
+                    ax.axvspan(t[a], t[min(b, len(t) - 1)], color=_PHASE_COLORS.get(str(ph[a]), "#f5f5f5"), zorder=0)
+                    if f == FINGERS[0]:
+                        ax.text((t[a] + t[min(b, len(t) - 1)]) / 2, 1.02, str(ph[a]), transform=ax.get_xaxis_transform(),
+                                ha="center", va="bottom", fontsize=7)
+        ax.set_ylabel(f"{f} (deg)", fontsize=8)
+        ax.legend(fontsize=6, loc="upper left", ncol=5, frameon=False)
+        ax.grid(alpha=0.3)
+    axes[-1].set_xlabel("time (s)")
+    grasp = d["grasp"].iloc[0] if "grasp" in d and d["grasp"].notna().any() else None
+    return Figure("trial_example", "One trial over time",
+                  f"Joint angles (deg) of trial {'/'.join(map(str, key))}" + (f" ({grasp})" if grasp else "")
+                  + ", the longest selected, per finger over time (s); shaded: the annotated phases "
+                  "(reach, grasp, release, …). All trials are in the Rerun recording. From the glove table.", _png(fig))
+
+
 def glove_section(tables: dict[str, pd.DataFrame]) -> Section:
     s = Section("Glove joint angles")
     g = tables.get("glove")
     if g is None or not len(g):
         s.missing = "The glove table is missing: run `handpipe ingest glove`."
         return s
-    f = fig_glove_ranges(g)
-    if f:
-        s.figures.append(f)
+    for f in (fig_glove_ranges(g), fig_trial(g)):
+        if f:
+            s.figures.append(f)
     return s
 
 
@@ -310,6 +357,28 @@ def _syn_arrays(df: pd.DataFrame):
     return comps, joints, E, evr, kept
 
 
+def fig_trajectories(fit: str, tr: pd.DataFrame) -> Figure | None:
+    """Reach-to-grasp in the plane of the first two synergies (Ficuciello et al. Fig. 9 style)."""
+    if not {"alpha_1", "alpha_2", "t"} <= set(tr.columns) or not len(tr):
+        return None
+    fig, ax = plt.subplots(figsize=(6.5, 5))
+    key = "grasp" if "grasp" in tr and tr["grasp"].notna().any() else "row"
+    for i, (g, d) in enumerate(tr.groupby(key, sort=True)):
+        first = d[d["row"] == d["row"].iloc[0]] if "row" in d else d
+        first = first.sort_values("t")
+        ax.plot(first["alpha_1"], first["alpha_2"], "-", lw=1.2, color=plt.cm.tab10(i % 10), label=str(g))
+        ax.plot(first["alpha_1"].iloc[-1], first["alpha_2"].iloc[-1], "o", color=plt.cm.tab10(i % 10))
+    ax.plot(0, 0, "k+", ms=12, label="zero offset")
+    ax.set_xlabel("α₁ (synergy 1 weight, rad)")
+    ax.set_ylabel("α₂ (synergy 2 weight, rad)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="best")
+    T = float(tr["t"].max())
+    return Figure(f"trajectories_{fit}", f"Reach-to-grasp in synergy space, fit {fit}",
+                  f"From the zero offset (+) the hand opens, then closes to each grasp's weights (dots), by linear "
+                  f"interpolation over {T:.1f} s; first two synergy weights. From synergy_trajectories.parquet.", _png(fig))
+
+
 def fig_scree(fit: str, df: pd.DataFrame) -> Figure:
     comps, joints, E, evr, kept = _syn_arrays(df)
     n = min(len(comps), 15)
@@ -432,6 +501,19 @@ def synergy_sections(fits: dict[str, dict[str, pd.DataFrame]]) -> list[Section]:
         syn = tabs.get("synergies")
         if syn is not None and len(syn):
             s.figures += [fig_scree(fit, syn), fig_loadings(fit, syn)]
+            rng = tabs.get("synergy_ranges")
+            if rng is not None and len(rng):
+                rows = [(int(r["component"]), *(("" if pd.isna(r.get(c)) else f"{r[c]:.3f}") for c in
+                        ("alpha_min_limits", "alpha_max_limits", "alpha_min_data", "alpha_max_data")),
+                         _str(r.get("limiting_joint_min")), _str(r.get("limiting_joint_max"))) for _, r in rng.iterrows()]
+                s.html = ("<p>Synergy weight ranges (α, rad for covariance fits): inside the joint limits with the "
+                          "other weights at 0, and as seen in the data; the joint whose limit binds.</p>"
+                          + _table_html(rows, ("synergy", "min (limits)", "max (limits)", "min (data)", "max (data)",
+                                               "limiting joint (min)", "limiting joint (max)"), "small"))
+            tr = tabs.get("synergy_trajectories")
+            f = fig_trajectories(fit, tr) if tr is not None else None
+            if f is not None:
+                s.figures.append(f)
         else:
             s.missing = f"synergies/{fit}/synergies.parquet is missing: run `handpipe fit synergies`."
         out.append(s)

@@ -838,6 +838,9 @@ def log_dataset(
     robots = robots or {}
     fits = fits or {}
     rec.log("world", rr.ViewCoordinates.RDF, static=True)  # camera convention: x right, y down, z forward
+    # hand-frame scenes upright: hand x right, fingers (+y) up, back of the hand (+z) towards the viewer
+    rec.log("synergies", rr.ViewCoordinates.RUB, static=True)
+    rec.log("workspace", rr.ViewCoordinates.RUB, static=True)
     tables = {n: (rgbd_sequence(d) if n in RGBD_TABLES and d is not None else d) for n, d in tables.items()}
     robots = {r: {n: (rgbd_sequence(d) if n == "retarget" else d) for n, d in t.items()} for r, t in robots.items()}
     index = build_trial_index({**tables, **{"retarget": r["retarget"] for r in robots.values() if "retarget" in r}})
