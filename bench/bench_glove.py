@@ -92,6 +92,7 @@ def child(case: str, path: str) -> dict:
 
     layout, mapping, cal = _setup()
     slots = layout.active_slots
+    hp = F.avoid_hugepage_stalls()   # as the CLI does; applies to every case, the baseline too
     t0, c0 = time.perf_counter(), time.process_time()
     frames, check = 0, 0.0
     if case == "text":
@@ -124,7 +125,8 @@ def child(case: str, path: str) -> dict:
     elif case != "idle":
         raise SystemExit(f"unknown case {case}")
     dt, cpu = time.perf_counter() - t0, time.process_time() - c0
-    return {"case": case, "s": dt, "cpu": cpu, "frames": frames, "check": check, "rss_mb": _peak_rss_mb(resource)}
+    return {"case": case, "s": dt, "cpu": cpu, "frames": frames, "check": check, "rss_mb": _peak_rss_mb(resource),
+            "hugepage_madvise_off": hp}
 
 
 def _peak_rss_mb(resource) -> float:

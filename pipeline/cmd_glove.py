@@ -209,6 +209,8 @@ def ingest_glove_cmd(
         raise HandpipeError(f"--rate: expected a positive sample rate in Hz, found {rate}")
     if layout != "auto":
         load_layout(layout)  # fail early on a bad layout
+    if fmt.avoid_hugepage_stalls():
+        ui.detail("numpy huge-page madvise off (THP defrag would compact memory on every first touch)")
     found = discover(list(paths), None if format == "auto" else format)
     opts = {"layout": None if layout == "auto" else layout, "calibration": str(calibration.resolve()) if calibration else None,
             "mapping": str(mapping.resolve()) if mapping else None, "annotations": str(annotations.resolve()) if annotations else None,

@@ -255,3 +255,25 @@ def test_every_west_hogan_x_matrix_reads(shared_data):
         (var,) = [k for k in F.list_mat_variables(f)]
         recs = F.read_mat(f, var)
         assert recs and all(r.values.shape[1] == 23 and np.isfinite(r.values).all() for r in recs), f.name
+
+
+def test_fixed_width_check_catches_every_bad_byte(tmp_path):
+    """Any non-digit byte in any digit position of any field sends the line to the general path."""
+    v = _angles(64, 8)
+    p = tmp_path / "w.txt"
+    F.write_graspdb(p, v, np.arange(64) * 0.01, START)
+    raw = bytearray(p.read_bytes())
+    rng = np.random.default_rng(9)
+    digit_cols = [27 + 9 * k + o for k in range(23) for o in (2, 4, 5, 6, 7, 8)]
+    bad_lines = {}
+    for line in range(0, 64, 2):
+        col = int(rng.choice(digit_cols))
+        byte = int(rng.choice([0x00, 0x2F, 0x3A, 0x41, 0x7F, 0x80, 0xBA, 0xFF]))  # (a space would just split the field)
+        raw[line * 236 + col] = byte
+        bad_lines[line + 1] = (col, byte)
+    p.write_bytes(bytes(raw))
+    rec = F.read_graspdb(p)
+    got_bad = {b.line for b in rec.bad}
+    assert got_bad == set(bad_lines), sorted(set(bad_lines) ^ got_bad)
+    good = np.setdiff1d(np.arange(64), np.array(sorted(bad_lines)) - 1)
+    np.testing.assert_array_equal(rec.values, np.round(v, 5)[good])

@@ -69,6 +69,30 @@ class RawRecording:
         return len(self.values)
 
 
+def avoid_hugepage_stalls() -> bool:
+    """Stop numpy from madvising huge pages when the kernel would compact memory synchronously for them.
+
+    With THP ``defrag`` = ``madvise`` (or ``always``), every first touch of a madvised
+    huge page may run direct compaction; reading 1M GraspDB frames spent 0.8-1.1 s of
+    system time on it here against 0.2-0.3 s with ordinary pages.  A process-wide numpy
+    setting, so only the CLI (which owns its process) and the benchmark call it.
+    Returns True if it changed the setting."""
+    try:
+        mode = Path("/sys/kernel/mm/transparent_hugepage/defrag").read_text()
+    except OSError:
+        return False
+    if "[madvise]" not in mode and "[always]" not in mode:
+        return False
+    try:
+        from numpy._core import multiarray as _ma
+    except ImportError:  # numpy < 2
+        from numpy.core import multiarray as _ma  # type: ignore[no-redef]
+    if not hasattr(_ma, "_set_madvise_hugepage"):
+        return False
+    _ma._set_madvise_hugepage(False)
+    return True
+
+
 def _content(b: bytes | str) -> str:
     s = b.decode("latin-1") if isinstance(b, (bytes, bytearray)) else str(b)
     s = s.rstrip("\r\n")
@@ -140,6 +164,7 @@ _U = np.uint64
 _NOT_SD = ~_U(0xFF00FF)                 # everything but the sign (byte 0) and '.' (byte 2) of a field
 _Z_SD = _U(0x300030)                    # ... replaced by '0' for the digit check
 _C30, _CF0, _C06 = _U(0x3030303030303030), _U(0xF0F0F0F0F0F0F0F0), _U(0x0606060606060606)
+_C46, _C80 = _U(0x4646464646464646), _U(0x8080808080808080)
 _M8, _M32 = _U(0x00FF00FF00FF00FF), _U(0x000000FF000000FF)
 _K1, _K2 = _U(100 + (100000 << 32)), _U(1 + (10000 << 32))
 _SCALE = np.array([1e5, -1e5])   # divide: int / 1e5 is the correctly rounded decimal
@@ -167,22 +192,18 @@ def _swar_values(buf, n: int, off: int, L: int, out: np.ndarray) -> np.ndarray |
     x = np.ndarray((n, N_SLOTS), dtype="<u8", buffer=buf, offset=off + _VAL0 + 1, strides=(L, _VAL_W))
     z, e, t = _scratch_words(n)
     np.bitwise_and(x, _NOT_SD, out=z)
-    z |= _Z_SD
-    np.bitwise_and(z, _CF0, out=e)
-    e ^= _C30                              # high nibble of every byte must be 3 ...
-    np.add(z, _C06, out=t)
-    t &= _CF0
-    t ^= _C30                              # ... and stay 3 after +6: a digit 0-9
-    e |= t
-    np.bitwise_xor(x, _U(0x2E0000), out=t)
-    t &= _U(0xFF0000)                      # the decimal point
-    e |= t
+    z |= _Z_SD                             # sign and '.' -> '0'
+    np.add(z, _C46, out=e)                 # a byte > '9' sets its top bit here ...
+    z -= _C30                              # ... a byte < '0' sets it here (digit values otherwise)
+    e |= z
+    e &= _C80
     sg = np.ndarray((n, N_SLOTS), dtype=np.uint8, buffer=buf, offset=off + _VAL0 + 1, strides=(L, _VAL_W))
     sep = np.ndarray((n, N_SLOTS), dtype=np.uint8, buffer=buf, offset=off + _VAL0, strides=(L, _VAL_W))
+    dot = np.ndarray((n, N_SLOTS), dtype=np.uint8, buffer=buf, offset=off + _VAL0 + 3, strides=(L, _VAL_W))
     neg = sg == 45
     sign_ok = neg | (sg == 32)
     sep_ok = sep == 32
-    z -= _C30
+    sep_ok &= dot == 46
     np.multiply(z, _U(10), out=t)          # pairs of bytes -> 16-bit lanes
     z >>= _U(8)
     z += t
