@@ -20,7 +20,7 @@ import pandas as pd
 import pyarrow.parquet as pq
 import typer
 
-from . import catalog, io, ui
+from . import catalog, io, runner, ui
 from .cmd_catalog import dataset_summary
 from .errors import HandpipeError
 
@@ -79,31 +79,85 @@ def _fit_names(dataset: Path) -> list[str]:
 
 
 def load_report_tables(dataset: Path, subjects: list[str] | None, trials: list[str] | None,
-                       robots: list[str] | None) -> tuple[dict, dict, dict, dict]:
-    """(plain tables, {robot: {retarget, workspace}}, {fit: {synergies, …}}, {comparison: table}) that exist."""
+                       robots: list[str] | None, unreadable: dict[str, str] | None = None) -> tuple[dict, dict, dict, dict]:
+    """(plain tables, {robot: {retarget, workspace}}, {fit: {synergies, …}}, {comparison: table}) that exist.
+
+    A table that exists but cannot be read (schema mismatch, damaged file) is left out of the report and
+    recorded in ``unreadable`` (relative path → reason) — the report says so instead of failing."""
+    import pyarrow as pa
+
+    from handpipe.schemas import SchemaError
+
+    unreadable = {} if unreadable is None else unreadable
+
+    def read(p: Path, select: bool = True):
+        try:
+            return read_selected(p, subjects, trials) if select else io.read_table(p)
+        except (HandpipeError, SchemaError, OSError, pa.ArrowException) as e:
+            unreadable[str(p.relative_to(dataset))] = str(e).splitlines()[0][:300]
+            return None
+
     tables: dict[str, pd.DataFrame] = {}
     for name in _PLAIN:
         p = dataset / catalog.TABLES[name].path
-        if io.table_exists(p):
-            tables[name] = read_selected(p, subjects, trials)
+        if io.table_exists(p) and (d := read(p)) is not None:
+            tables[name] = d
     rob: dict[str, dict[str, pd.DataFrame]] = {}
     for r in _robot_names(dataset, robots):
         rob[r] = {}
         for name in ("retarget", "workspace"):
             p = dataset / catalog.TABLES[name].resolve(robot=r)
-            if io.table_exists(p):
-                rob[r][name] = read_selected(p, subjects, trials)
+            if io.table_exists(p) and (d := read(p)) is not None:
+                rob[r][name] = d
     fits: dict[str, dict[str, pd.DataFrame]] = {}
     for f in _fit_names(dataset):
         fits[f] = {}
         for name in _FIT_TABLES:
             p = dataset / catalog.TABLES[name].resolve(fit=f)
-            if io.table_exists(p):
-                # synergy tables describe the whole fit; only per-frame ones are cut to the selection
-                fits[f][name] = read_selected(p, subjects, trials) if name in ("synergy_weights",) else io.read_table(p)
+            # synergy tables describe the whole fit; only per-frame ones are cut to the selection
+            if io.table_exists(p) and (d := read(p, select=name == "synergy_weights")) is not None:
+                fits[f][name] = d
     cmp_dir = dataset / "synergies" / "comparisons"
-    comparisons = {p.stem: io.read_table(p) for p in sorted(cmp_dir.glob("*.parquet"))} if cmp_dir.is_dir() else {}
+    comparisons = {}
+    for p in sorted(cmp_dir.glob("*.parquet")) if cmp_dir.is_dir() else []:
+        if (d := read(p, select=False)) is not None:
+            comparisons[p.stem] = d
     return tables, rob, fits, comparisons
+
+
+def robust_summary(dataset: Path) -> dict:
+    """``dataset_summary`` (the ``report card`` numbers), still answering when a table file is damaged:
+    such a table is listed with rows ``None`` and the reason goes to ``unreadable``."""
+    import pyarrow as pa
+
+    try:
+        return dataset_summary(dataset)
+    except (pa.ArrowException, OSError):
+        pass
+    manifest = runner.load_manifest(dataset)
+    present: dict[str, Any] = {}
+    missing, unreadable = [], {}
+    for ref in catalog.TABLES.values():
+        if "{" in ref.path:
+            head, tail = ref.path.split("{")[0], ref.path.split("}")[-1]
+            base = dataset / head
+            cands = [Path(str(p) + tail) if tail.startswith("/") else p
+                     for p in sorted(base.glob("*")) if not p.name.startswith(".")] if base.is_dir() else []
+            paths = [c for c in cands if io.table_exists(c)]
+        else:
+            paths = [dataset / ref.path] if io.table_exists(dataset / ref.path) else []
+        if not paths:
+            missing.append(ref.path)
+        for tp in paths:
+            rel = str(tp.relative_to(dataset))
+            try:
+                files = [tp] if tp.is_file() else sorted(tp.rglob("*.parquet"))
+                present[rel] = sum(pq.ParquetFile(f).metadata.num_rows for f in files)
+            except (pa.ArrowException, OSError) as e:
+                present[rel] = None
+                unreadable[rel] = str(e).splitlines()[0][:300]
+    return {"dataset": str(dataset), "tables": present, "missing": missing, "runs": manifest["runs"],
+            "unreadable": unreadable}
 
 
 def _hand_loader():
@@ -179,8 +233,12 @@ def report_cmd(
     if dataset is None:
         raise HandpipeError("handpipe report: expected --in DATASET (or a sub-command: `handpipe report card --in DATASET`), found neither")
     t0 = time.perf_counter()
-    summary = dataset_summary(dataset)
-    tables, robots, fits, comparisons = load_report_tables(dataset, subject, trial, robot)
+    summary = robust_summary(dataset)
+    unreadable: dict[str, str] = {}
+    tables, robots, fits, comparisons = load_report_tables(dataset, subject, trial, robot, unreadable)
+    summary["unreadable"] = {**summary.get("unreadable", {}), **unreadable}
+    for rel, why in unreadable.items():
+        ui.warn(f"{dataset / rel}: left out of the report: {why}")
     if (subject or trial) and not any(len(d) for n, d in tables.items() if n in ("glove", "frames")):
         sel = ", ".join([f"subject {s}" for s in subject or []] + [f"trial {t}" for t in trial or []])
         raise HandpipeError(f"{dataset}: expected frames of {sel}, found none in the glove/frames tables")

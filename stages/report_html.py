@@ -112,6 +112,7 @@ def dataset_card(summary: dict, tables: dict[str, pd.DataFrame]) -> dict[str, An
                                 for n in ("glove_quarantine", "rgbd_quarantine") if n in tables}
     card["tables"] = summary.get("tables", {})
     card["missing"] = summary.get("missing", [])
+    card["unreadable"] = summary.get("unreadable", {})
     card["runs"] = [(r.get("finished", ""), r.get("stage", ""), r.get("key") or "",
                      f"{r.get('timings_s', {}).get('total', float('nan')):.2f}") for r in summary.get("runs", [])]
     return card
@@ -129,8 +130,13 @@ def card_section(card: dict[str, Any]) -> Section:
         parts.append("<h3>Why rows were quarantined</h3>")
         parts.append(_table_html(card["quarantine"], ("stage", "rows", "reason (numbers as #)", "first at"), "small"))
     parts.append("<h3>Tables</h3>")
-    trows = [(k, v, "present") for k, v in card["tables"].items()] + [(k, "", "missing") for k in card["missing"]]
+    bad = card.get("unreadable", {})
+    trows = [(k, _str(v), "unreadable" if k in bad else "present") for k, v in card["tables"].items()] + \
+        [(k, "", "missing") for k in card["missing"]]
     parts.append(_table_html(trows, ("table", "rows", "")))
+    if card.get("unreadable"):
+        parts.append('<p class="missing">Tables present but not readable, left out of this report:</p>')
+        parts.append(_table_html(sorted(card["unreadable"].items()), ("table", "reason"), "small"))
     if card["runs"]:
         parts.append("<h3>Stage runs (manifest.json)</h3>")
         parts.append(_table_html(card["runs"], ("finished (UTC)", "stage", "key", "seconds"), "small"))

@@ -564,3 +564,16 @@ def test_report_on_real_graspdb14_recordings(shared_data, tmp_path):
     assert 0.5 * len(g) / 62.5 < t.max() < 2.0 * len(g) / 62.5 + n_trials
     html = (ds / "report" / "html" / "index.html").read_text()
     assert "figures/glove_ranges.png" in html
+
+
+def test_cli_report_leaves_out_an_unreadable_table(tmp_path):
+    g = glove_df()
+    ds = write_glove_dataset(tmp_path / "ds", g)
+    write_fit(ds, "glove", synergy_tables(g))
+    (ds / "synergies" / "glove" / "shm.parquet").write_bytes(b"PAR1 not really parquet")
+    code, out, err = run_cli("report", "--in", str(ds))
+    assert code == 0, err
+    assert "shm.parquet" in err and "left out" in err
+    html = (ds / "report" / "html" / "index.html").read_text()
+    assert "not readable" in html and "synergies/glove/shm.parquet" in html
+    assert "figures/scree_glove.png" in html  # the rest of the fit is still reported
