@@ -235,8 +235,9 @@ def ingest_glove_cmd(
         kept = [r for r in results if len(r.glove)]
         if not kept:
             raise InputError(f"{', '.join(map(str, paths))}: expected at least one valid frame, found none")
-        sensors = pd.concat([r.sensors for r in kept], ignore_index=True, sort=False)
-        glove = pd.concat([r.glove for r in kept], ignore_index=True, sort=False)
+        one = len(kept) == 1   # a single recording needs no concatenation copy
+        sensors = kept[0].sensors if one else pd.concat([r.sensors for r in kept], ignore_index=True, sort=False)
+        glove = kept[0].glove if one else pd.concat([r.glove for r in kept], ignore_index=True, sort=False)
         qs = [r.quarantine for r in results if len(r.quarantine)]
         quarantine = pd.concat(qs, ignore_index=True) if qs else pd.DataFrame({"source": pd.Series(dtype=str), "line": pd.Series(dtype="int64"),
                                                                              "reason": pd.Series(dtype=str), "content": pd.Series(dtype=str)})
