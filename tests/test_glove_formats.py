@@ -277,3 +277,20 @@ def test_fixed_width_check_catches_every_bad_byte(tmp_path):
     assert got_bad == set(bad_lines), sorted(set(bad_lines) ^ got_bad)
     good = np.setdiff1d(np.arange(64), np.array(sorted(bad_lines)) - 1)
     np.testing.assert_array_equal(rec.values, np.round(v, 5)[good])
+
+
+def test_fixed_width_head_checks(tmp_path):
+    v = _angles(20, 10)
+    p = tmp_path / "h.txt"
+    F.write_graspdb(p, v, np.arange(20) * 0.01, START)
+    raw = bytearray(p.read_bytes())
+    raw[2 * 236 + 6] = ord("x")        # line 3: month "1x"
+    raw[4 * 236 + 19] = ord(",")       # line 5: seconds "09,90100"
+    raw[6 * 236 + 5:6 * 236 + 7] = b"13"  # line 7: month 13
+    raw[8 * 236 + 26] = ord("a")       # line 9: switch
+    p.write_bytes(bytes(raw))
+    rec = F.read_graspdb(p)
+    reasons = {b.line: b.reason for b in rec.bad}
+    assert set(reasons) == {3, 5, 7, 9}, reasons
+    assert "date and time" in reasons[3] and "valid date" in reasons[7] and "switch" in reasons[9]
+    assert rec.n == 16

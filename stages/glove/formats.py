@@ -133,8 +133,6 @@ def _template() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
 
 
 _FIXED_POS, _FIXED_VAL, _DIGIT_POS, _SIGN_POS = _template()
-_N_HEAD_DIGITS = 4 + 2 * 5 + 5 + 1   # date/time digits + fraction + switch = 20
-_VAL_WEIGHTS = np.array([100000, 10000, 1000, 100, 10, 1], dtype=np.float64)
 
 
 def _days_from_civil(y: np.ndarray, m: np.ndarray, d: np.ndarray) -> np.ndarray:
@@ -163,7 +161,7 @@ class _GraspdbChunk:
 _U = np.uint64
 _NOT_SD = ~_U(0xFF00FF)                 # everything but the sign (byte 0) and '.' (byte 2) of a field
 _Z_SD = _U(0x300030)                    # ... replaced by '0' for the digit check
-_C30, _CF0, _C06 = _U(0x3030303030303030), _U(0xF0F0F0F0F0F0F0F0), _U(0x0606060606060606)
+_C30 = _U(0x3030303030303030)
 _C46, _C80 = _U(0x4646464646464646), _U(0x8080808080808080)
 _M8, _M32 = _U(0x00FF00FF00FF00FF), _U(0x000000FF000000FF)
 _K1, _K2 = _U(100 + (100000 << 32)), _U(1 + (10000 << 32))
@@ -238,46 +236,56 @@ def _decode_fixed_block(buf, n: int, L: int, values: np.ndarray, pool=None) -> t
     else:
         for s in starts:
             run(s)
-    # date, time, switch: once per line, on a transposed copy of the 27-byte heads
-    # (one pass over the block; the per-field arithmetic then runs on contiguous rows)
-    h = np.empty((_VAL0 + 1, n), dtype=np.uint8)
-    h[:_VAL0] = a[:, :_VAL0].T
-    h[_VAL0] = a[:, L - 1]
-    hd = h[_HEAD_DIGIT_ROWS]
+    # date, time, switch: once per line, on a compact copy of the first 32 bytes of each line
+    hc = a[:, :32].copy()
+    w = hc.view("<u8")                      # (n, 4) words: SWAR check of digits and fixed characters
+    z = w & _HEAD_KEEP
+    z |= _HEAD_ZERO                         # non-digit bytes -> '0' ...
+    e = z + _C46
+    z -= _C30
+    e |= z
+    e &= _C80                               # ... digits checked like the angle fields
+    np.bitwise_xor(w, _HEAD_TMPL, out=z)
+    z &= _HEAD_FIX                          # spaces and '.' where the layout has them
+    e |= z
+    if np.bitwise_or.reduce(e, axis=None) != 0:
+        ok &= (e == 0).all(axis=1)
+    ok &= a[:, L - 1] == 10
+    hd = hc
     hd -= np.uint8(48)
-    bad_head = (hd > 9).any(axis=0)
-    bad_head |= (h[_HEAD_FIXED_ROWS] != _HEAD_FIXED_VALS[:, None]).any(axis=0)
-    if bad_head.any():
-        ok &= ~bad_head
 
-    def num(rows: np.ndarray) -> np.ndarray:
-        v = hd[rows[0]].astype(np.int64)
-        for r in rows[1:]:
+    def num(s0: int, wd: int) -> np.ndarray:
+        v = hd[:, s0].astype(np.int64)
+        for p in range(s0 + 1, s0 + wd):
             v *= 10
-            v += hd[r]
+            v += hd[:, p]
         return v
 
-    y, mo, dd, hh, mi, ss, frac = (num(r) for r in _HEAD_FIELD_ROWS)
-    sw = hd[-1].astype(np.int8)
+    y, mo, dd, hh, mi, ss = (num(s0, wd) for s0, wd in _DATE_FIELDS)
+    frac = num(*_FRAC)
+    sw = hd[:, _SWITCH].astype(np.int8)
     ok &= (mo >= 1) & (mo <= 12) & (dd >= 1) & (dd <= 31) & (hh < 24) & (mi < 60) & (ss < 61)
     ticks = (((_days_from_civil(y, mo, dd) * 24 + hh) * 60 + mi) * 60 + ss) * 100000 + frac
     return ticks, sw, ok
 
 
-def _head_rows() -> tuple[np.ndarray, np.ndarray, np.ndarray, list[np.ndarray]]:
-    digit_rows = [p for s0, wd in list(_DATE_FIELDS) + [_FRAC, (_SWITCH, 1)] for p in range(s0, s0 + wd)]
-    fixed_rows = list(_FIXED_POS[:7]) + [_VAL0]            # spaces, '.', and the line end (row 27)
-    fixed_vals = list(_FIXED_VAL[:7]) + [10]
-    fields, k = [], 0
-    for s0, wd in list(_DATE_FIELDS) + [_FRAC]:
-        fields.append(np.arange(k, k + wd))
-        k += wd
-    return np.array(digit_rows), np.array(fixed_rows), np.array(fixed_vals, dtype=np.uint8), fields
+def _head_tables() -> tuple[np.ndarray, ...]:
+    """uint64 masks over bytes 0..31 of a line: digit bytes kept (others become '0'), and the
+    fixed characters with their values (bytes 27..31 belong to the first angle: ignored here)."""
+    keep = np.zeros(32, dtype=np.uint8)
+    fix = np.zeros(32, dtype=np.uint8)
+    tmpl = np.zeros(32, dtype=np.uint8)
+    for s0, wd in list(_DATE_FIELDS) + [_FRAC, (_SWITCH, 1)]:
+        keep[s0:s0 + wd] = 0xFF
+    for p, v in zip(_FIXED_POS[:7], _FIXED_VAL[:7]):
+        fix[p] = 0xFF
+        tmpl[p] = v
+    zero = np.where(keep == 0, 0x30, 0).astype(np.uint8)
+    as64 = lambda b: np.frombuffer(b.tobytes(), dtype="<u8")
+    return as64(keep), as64(zero), as64(fix), as64(tmpl)
 
 
-_HEAD_DIGIT_ROWS, _HEAD_FIXED_ROWS, _HEAD_FIXED_VALS, _HEAD_FIELD_ROWS = _head_rows()
-
-
+_HEAD_KEEP, _HEAD_ZERO, _HEAD_FIX, _HEAD_TMPL = _head_tables()
 
 
 def _decode_fixed(a: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
