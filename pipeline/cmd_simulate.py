@@ -111,6 +111,8 @@ def run_simulation(out: Path, n_subjects: int = 5, grasps: str = "default", seed
     pairs = parse_grasps(grasps)
     layout = load_layout(f"cyberglove{glove}")
     out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"{out}: expected a folder to write the session into (--out), found a file")
     out.mkdir(parents=True, exist_ok=True)
     tmp = out / f".simulate-tmp-{uuid.uuid4().hex[:8]}"
     tmp.mkdir()

@@ -169,6 +169,9 @@ def test_bad_options_leave_nothing(tmp_path):
         run_simulation(out, grasps="teapot")
     with pytest.raises(InputError, match="image-size"):
         run_simulation(out, image_size="1920x1080")
+    (tmp_path / "f").write_text("x")
+    with pytest.raises(InputError, match="found a file"):
+        run_simulation(tmp_path / "f")
     assert not out.exists() or not any(out.iterdir())
 
 
