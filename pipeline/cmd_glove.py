@@ -20,6 +20,8 @@ from . import runner, ui
 from .errors import HandpipeError, InputError, TooManyBadRows
 
 STAGE = "ingest.glove"
+# byte-progress callback of the running command (in-process runs only; worker processes report per file)
+_PROGRESS: list = []
 _SKIP_SUFFIXES = {".json", ".yaml", ".yml", ".cal", ".xml", ".md", ".py", ".toml", ".xmlskel", ".parquet", ".png", ".jpg", ".html"}
 
 
@@ -64,14 +66,15 @@ def _detect(p: Path) -> str | None:
 
 def _read(path: Path, f: str, o: dict[str, Any], side: dict[str, Any]) -> list[fmt.RawRecording]:
     rate = o["rate"] or side.get("rate_hz")
+    prog = _PROGRESS[0] if _PROGRESS else None
     if f == "graspdb":
-        recs = [fmt.read_graspdb(path)]
+        recs = [fmt.read_graspdb(path, progress=prog)]
     elif f == "csv":
         recs = [fmt.read_delimited(path, rate=rate, time_column=o["time_column"], units="rad")]
     elif f == "serial":
         lay = o["layout"] or side.get("layout")
         n = load_layout(lay).n_sensors if lay and lay != "auto" else None
-        recs = [fmt.read_serial_capture(path, n, rate=rate)]
+        recs = [fmt.read_serial_capture(path, n, rate=rate, progress=prog)]
     elif f == "mat":
         recs = fmt.read_mat(path, o["var"], rate=rate)
     else:
@@ -222,8 +225,28 @@ def ingest_glove_cmd(
     njobs = (os.cpu_count() or 1) if jobs == 0 else max(1, jobs)
 
     def compute() -> runner.StageOutput:
-        with ui.progress("ingest glove", total=len(tasks)) as bar:
-            per_file = runner.map_partitions(process_file, tasks, njobs, progress=bar.advance)
+        if njobs == 1 or len(tasks) == 1:
+            # one process: a bar in MB, advanced block by block inside each file
+            sizes = [Path(t["path"]).stat().st_size for t in tasks]
+            with ui.progress("ingest glove (MB)", total=max(1, round(sum(sizes) / 1e6))) as bar:
+                done = [0.0]
+
+                def adv(nbytes: int) -> None:
+                    done[0] += nbytes
+                    bar.advance(nbytes / 1e6)
+
+                _PROGRESS[:] = [adv]
+                per_file = []
+                try:
+                    for t, size in zip(tasks, sizes):
+                        before = done[0]
+                        per_file.append(process_file(t))
+                        bar.advance(max(0.0, size - (done[0] - before)) / 1e6)   # formats without block progress
+                finally:
+                    _PROGRESS.clear()
+        else:
+            with ui.progress("ingest glove (files)", total=len(tasks)) as bar:
+                per_file = runner.map_partitions(process_file, tasks, njobs, progress=bar.advance)
         results = [r for rs in per_file for r in rs]
         rows = sum(r.n_rows for r in results)
         bad = sum(r.n_bad for r in results)

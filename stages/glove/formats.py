@@ -29,7 +29,7 @@ import re
 from dataclasses import dataclass, field
 from datetime import datetime
 from pathlib import Path
-from typing import Any, Iterator, Sequence
+from typing import Any, Callable, Iterator, Sequence
 
 import numpy as np
 
@@ -156,6 +156,7 @@ class _GraspdbChunk:
     n_rows: int             # data rows seen in this chunk (kept + bad)
     data_index: np.ndarray  # (n,) int64 0-based data row of each kept row
     n_lines: int = 0        # physical lines in the block (for line numbering of the next block)
+    n_bytes: int = 0        # bytes of the file in the block (progress)
 
 
 _U = np.uint64
@@ -489,6 +490,7 @@ def iter_graspdb(path: Path | str, chunk_bytes: int = 1 << 22, threads: int | No
                 block = mv[:cut]
                 target = into[pos:] if into is not None else vbuf
                 ch = _graspdb_block(block, line0, data0, L, tail, pool, target)
+                ch.n_bytes = cut
                 if into is not None:
                     m = len(ch.values)
                     if not np.shares_memory(ch.values, into):   # general-path block
@@ -524,8 +526,11 @@ def _read_graspdb_unsized(path: Path, chunk_bytes: int, threads: int | None) -> 
                               sum(c.n_rows for c in parts))
 
 
-def read_graspdb(path: Path | str, chunk_bytes: int = 1 << 23, threads: int | None = None) -> RawRecording:
-    """Read a whole GraspDB14 file (angles in rad; units 'raw' when the name says ``-raw-``)."""
+def read_graspdb(path: Path | str, chunk_bytes: int = 1 << 23, threads: int | None = None,
+                 progress: Callable[[int], None] | None = None) -> RawRecording:
+    """Read a whole GraspDB14 file (angles in rad; units 'raw' when the name says ``-raw-``).
+
+    ``progress(n_bytes)`` is called after every block."""
     path = Path(path)
     try:
         size = path.stat().st_size
@@ -548,6 +553,8 @@ def read_graspdb(path: Path | str, chunk_bytes: int = 1 << 23, threads: int | No
             pos += len(c.values)
             bad += c.bad
             n_rows += c.n_rows
+            if progress:
+                progress(c.n_bytes)
     except _IntoFull:  # short general-path lines can outnumber the size estimate
         return _read_graspdb_unsized(path, chunk_bytes, threads)
     ticks, sw, line, frame = (np.concatenate(x) if x else np.zeros(0, np.int64) for x in (tk, sws, lns, frs))
@@ -975,7 +982,8 @@ def iter_serial(path: Path | str, n_sensors: int, chunk_records: int = 1 << 16) 
                 break
 
 
-def read_serial_capture(path: Path | str, n_sensors: int | None = None, *, rate: float | None = None) -> RawRecording:
+def read_serial_capture(path: Path | str, n_sensors: int | None = None, *, rate: float | None = None,
+                        progress: Callable[[int], None] | None = None) -> RawRecording:
     path = Path(path)
     size = path.stat().st_size
     if size == 0:
@@ -999,6 +1007,8 @@ def read_serial_capture(path: Path | str, n_sensors: int | None = None, *, rate:
         pos += m
         bad += b
         n_rows += seen
+        if progress:
+            progress(seen * (n_sensors + 2))
     raw, nums = raw[:pos], nums[:pos]
     return RawRecording(str(path), "serial", raw, nums, nums - 1, None, "raw", bad, n_rows, meta={"rate_hz": rate})
 
