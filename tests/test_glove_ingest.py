@@ -197,3 +197,19 @@ def test_config_file_sets_options(tmp_path, monkeypatch):
     assert code == 0, err
     run = json.loads((tmp_path / "ds" / "manifest.json").read_text())["runs"][-1]
     assert run["parameters"]["max_bad_fraction"] == 0.05 and run["summary"]["recording_info"][0]["layout"] == "cyberglove22"
+
+
+def test_nan_and_inf_rows_quarantined(tmp_path):
+    from handpipe.stages.glove.ingest import ingest_recording
+
+    v = np.random.default_rng(3).normal(size=(200, 22))
+    v[10, 3] = np.nan
+    v[20, 0] = np.inf
+    p = tmp_path / "r.csv"
+    F.write_delimited(p, v, t=np.arange(200) * 0.01, names=list(L22.sensors))
+    rec = F.read_delimited(p)
+    res = ingest_recording(rec, layout=L22, calibration=None, mapping=load_mapping("default", L22),
+                           subject="S1", session="1", trial="r")
+    assert res.n_bad == 2 and len(res.glove) == 198
+    q = dict(zip(res.quarantine.line, res.quarantine.reason))
+    assert "nan in thumb_abduction" in q[12] and "inf in thumb_rotation" in q[22]   # header = line 1

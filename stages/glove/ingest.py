@@ -136,9 +136,14 @@ def ingest_recording(rec: RawRecording, *, layout: Layout, calibration: Calibrat
     bad_nf = ~fin.all(axis=1)
     if bad_nf.any():
         idx = np.flatnonzero(bad_nf)
-        names = cal.outputs
-        reasons = [f"expected finite sensor values, found {ch[i][~fin[i]][0] if np.any(~np.isfinite(ch[i])) else 'a non-finite angle'} "
-                   f"in {names[int(np.flatnonzero(~fin[i])[0])]}" for i in idx]
+        reasons = []
+        for i in idx:   # only the rejected rows: a loop over failures, not frames
+            raw_bad = np.flatnonzero(~np.isfinite(ch[i])) if np.issubdtype(ch.dtype, np.floating) else np.zeros(0, int)
+            if len(raw_bad):
+                reasons.append(f"expected finite sensor values, found {ch[i, raw_bad[0]]} in {layout.sensors[raw_bad[0]]}")
+            else:
+                j = int(np.flatnonzero(~fin[i])[0])
+                reasons.append(f"expected a finite calibrated angle, found {sens[i, j]} in {cal.outputs[j]}")
         quarantine.append(_bad_frame(src, rec.line, idx, reasons, [" ".join(f"{x:g}" for x in ch[i])[:200] for i in idx]))
         keep &= ~bad_nf
     # time
