@@ -367,8 +367,26 @@ RGBD_TABLES = ("frames", "markers", "palm_pose", "fingertips")
 RGBD_SESSION, RGBD_TRIAL = "*", "rgbd"
 
 
-def rgbd_sequence(df: pd.DataFrame) -> pd.DataFrame:
-    """RGB-D rows re-keyed onto one sequence per subject, in ``sample`` order.
+def rgbd_order(tables: dict[str, pd.DataFrame]) -> pd.DataFrame | None:
+    """(subject, sample) → position in the subject's RGB-D sequence, in recording-clock order.
+
+    ``sample`` numbers recordings in (session, trial) name order, which need not be the order they were
+    taken in (an open-hand folder named after the subject sorts last); ordering by ``t`` (then sample)
+    keeps the ``time`` timeline monotonic.  Frames without a timestamp keep sample order."""
+    src = next((tables[n] for n in ("frames", "fingertips") if tables.get(n) is not None and len(tables[n])
+                and {"subject", "sample", "t"} <= set(tables[n].columns)), None)
+    if src is None:
+        return None
+    d = src[["subject", "sample", "t"]].drop_duplicates(["subject", "sample"]).copy()
+    d["subject"] = d["subject"].astype(str)
+    d["_t"] = d["t"].astype(float).fillna(np.inf)
+    d = d.sort_values(["subject", "_t", "sample"], kind="stable")
+    d["seq_frame"] = d.groupby("subject").cumcount().astype(np.int64)
+    return d[["subject", "sample", "seq_frame"]]
+
+
+def rgbd_sequence(df: pd.DataFrame, order: pd.DataFrame | None = None) -> pd.DataFrame:
+    """RGB-D rows re-keyed onto one sequence per subject (see ``rgbd_order``).
 
     An RGB-D frame's ``frame`` counts shots in its recording, not glove samples of the trial it was taken in,
     so it cannot share the glove trial's frames; ``sample`` is unique within the subject.  The original
@@ -380,7 +398,12 @@ def rgbd_sequence(df: pd.DataFrame) -> pd.DataFrame:
     out["rgbd_trial"] = df["trial"]
     out["session"] = RGBD_SESSION
     out["trial"] = RGBD_TRIAL
-    out["frame"] = df["sample"].astype(np.int64)
+    seq = df["sample"].astype(np.int64).to_numpy()
+    if order is not None:
+        key = pd.MultiIndex.from_arrays([order["subject"], order["sample"].astype(np.int64)])
+        pos = key.get_indexer(pd.MultiIndex.from_arrays([df["subject"].astype(str), df["sample"].astype(np.int64)]))
+        seq = np.where(pos >= 0, order["seq_frame"].to_numpy()[np.maximum(pos, 0)], seq)
+    out["frame"] = seq
     return out
 
 
@@ -841,8 +864,9 @@ def log_dataset(
     # hand-frame scenes upright: hand x right, fingers (+y) up, back of the hand (+z) towards the viewer
     rec.log("synergies", rr.ViewCoordinates.RUB, static=True)
     rec.log("workspace", rr.ViewCoordinates.RUB, static=True)
-    tables = {n: (rgbd_sequence(d) if n in RGBD_TABLES and d is not None else d) for n, d in tables.items()}
-    robots = {r: {n: (rgbd_sequence(d) if n == "retarget" else d) for n, d in t.items()} for r, t in robots.items()}
+    order = rgbd_order(tables)
+    tables = {n: (rgbd_sequence(d, order) if n in RGBD_TABLES and d is not None else d) for n, d in tables.items()}
+    robots = {r: {n: (rgbd_sequence(d, order) if n == "retarget" else d) for n, d in t.items()} for r, t in robots.items()}
     index = build_trial_index({**tables, **{"retarget": r["retarget"] for r in robots.values() if "retarget" in r}})
     res.n_frames = index.n_frames
     log_trials(rec, index, res)

@@ -577,3 +577,18 @@ def test_cli_report_leaves_out_an_unreadable_table(tmp_path):
     html = (ds / "report" / "html" / "index.html").read_text()
     assert "not readable" in html and "synergies/glove/shm.parquet" in html
     assert "figures/scree_glove.png" in html  # the rest of the fit is still reported
+
+
+def test_rgbd_sequence_follows_the_recording_clock():
+    """The open-hand folder sorts last by name (sample 2) but was taken first (t = 0): it comes first."""
+    fr = pd.DataFrame({"subject": ["S1"] * 3, "session": "1", "trial": ["01_a", "02_b", "su01"], "frame": [1, 2, 0],
+                       "sample": [0, 1, 2], "t": [12.5, 24.0, 0.0]})
+    order = viz_rerun.rgbd_order({"frames": fr})
+    seq = viz_rerun.rgbd_sequence(fr, order)
+    assert list(seq["frame"]) == [1, 2, 0] and set(seq["trial"]) == {viz_rerun.RGBD_TRIAL}
+    assert list(seq["rgbd_trial"]) == ["01_a", "02_b", "su01"]
+    mk = pd.DataFrame({"subject": ["S1"] * 2, "session": "1", "trial": ["su01", "01_a"], "frame": [0, 1], "sample": [2, 0]})
+    assert list(viz_rerun.rgbd_sequence(mk, order)["frame"]) == [0, 1]
+    idx = viz_rerun.build_trial_index({"frames": seq})
+    gf, gt, ok = idx.locate(seq)
+    assert ok.all() and np.all(np.diff(gt[np.argsort(gf)]) > 0), "time increases along the sequence"
