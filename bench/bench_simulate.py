@@ -6,7 +6,6 @@ rendering rate, a full sample-size session, and the glove truth recovery through
 """
 from __future__ import annotations
 
-import json
 import sys
 import tempfile
 import time
@@ -24,10 +23,36 @@ def _t(fn, n=1):
     return (time.perf_counter() - t0) / n, out
 
 
+def _rgbd_accuracy(d: Path, run_cli, io) -> list[tuple[str, str, str]]:
+    """ingest rgbd of the simulated frames against their truth (informational: the RGB-D stage owns its targets)."""
+    t0 = time.perf_counter()
+    code, out, err = run_cli("--quiet", "ingest", "rgbd", str(d / "sim" / "rgbd"), "--out", str(d / "ds"))
+    rows = [("ingest rgbd of it", f"{time.perf_counter() - t0:.1f} s", f"exit {code}")]
+    if code:
+        return rows
+    ft = io.read_table(d / "ds" / "fingertips")
+    tm = io.read_table(d / "sim" / "truth" / "markers.parquet")
+    errs, vis = [], 0
+    for f in ("thumb", "index", "middle", "ring", "little"):
+        tr = tm[tm.label == f"{f}_tip"][["subject", "frame", "x_hand", "y_hand", "z_hand", "visible"]]
+        m = ft.merge(tr, on=["subject", "frame"])
+        e = np.linalg.norm(m[[f"{f}_tip_x", f"{f}_tip_y", f"{f}_tip_z"]].to_numpy() - m[["x_hand", "y_hand", "z_hand"]].to_numpy(), axis=1)
+        errs.append(e[np.isfinite(e)])
+        vis += int((m.visible > 0.5).sum())
+    e = np.concatenate(errs) * 1e3
+    rows.append(("rgbd fingertips in the hand frame vs truth", f"{np.median(e):.2f} mm", f"median; 95% {np.percentile(e, 95):.2f} mm; "
+                 f"{len(e)} found of {len(ft) * 5} ({vis} more than half visible)"))
+    a = io.read_table(d / "ds" / "subjects" / "subjects.parquet")
+    b = io.read_table(d / "sim" / "truth" / "subjects.parquet")
+    m = a.merge(b, on="subject")
+    fe = np.concatenate([(m[f"{f}_length_m"] - m[f"{f}_length"]).to_numpy() for f in ("thumb", "index", "middle", "ring", "little")]) * 1e3
+    rows.append(("rgbd finger lengths (open-hand frame) vs truth", f"{np.abs(fe).max():.2f} mm", f"max |error|, mean {fe.mean():+.2f} mm"))
+    return rows
+
+
 def main() -> int:
     from handpipe.pipeline import io
     from handpipe.pipeline.cmd_simulate import run_simulation
-    from handpipe.schemas import HUMAN24_JOINTS, WRIST_JOINTS
     from handpipe.stages import grasp_synthesis as gs
     from handpipe.stages import simulate as sim
     from handpipe.stages.glove.layouts import load_layout
@@ -91,6 +116,7 @@ def main() -> int:
         bmax = max(max(v["bound_rad"].values()) for v in summary["recovery"]["subjects"].values())
         rows.append(("glove truth recovery: max error / bound", f"{ratio:.2f}", f"max {worst_deg:.2f} deg, largest bound {np.rad2deg(bmax):.2f} deg"))
         rows.append(("glove truth recovery: RMS (all measured joints)", f"{rms:.3f} deg", f"predicted {prms:.3f} deg"))
+        rows += _rgbd_accuracy(d, run_cli, io)
 
     w = max(len(r[0]) for r in rows)
     print(f"{'bench_simulate':<{w}}  {'value':>16}  notes")

@@ -24,7 +24,6 @@ failed run leaves nothing half-written.
 from __future__ import annotations
 
 import csv
-import io as _io
 import json
 import shutil
 import uuid
@@ -39,7 +38,7 @@ import typer
 from handpipe.schemas import HUMAN24_JOINTS
 
 from . import io, ui
-from .errors import HandpipeError, InputError
+from .errors import InputError
 from .runner import handpipe_version
 
 START = datetime(2026, 3, 2, 9, 0, 0)  # the simulated lab day (fixed: files must not depend on the clock)

@@ -324,11 +324,6 @@ def open_posture() -> np.ndarray:
                                     "ring": (0, 0, 0, 5, 3), "little": (0, 0, 0, 5, 3)})
 
 
-def _finger_slices(model) -> dict[str, np.ndarray]:
-    names = list(model.joint_names)
-    return {f: np.array([i for i, n in enumerate(names) if n.startswith(f + "_")]) for f in model.fingers}
-
-
 def phalanx_lengths(model) -> dict[str, np.ndarray]:
     """The three distal segment lengths per finger (m) from the model at zero (thumb: metacarpal, proximal, distal)."""
     frames = model.link_frames(np.zeros((1, len(model.joint_names))))
@@ -516,10 +511,6 @@ def newton_raphson_ik(model, targets: np.ndarray, q0: np.ndarray, active: Iterab
     out = IKResult(q, err, np.all(err < max(tol, 1e-4), axis=1), it)
     out.shift = shift
     return out
-
-
-def _finger_joint(f: str, j: str) -> int:
-    return J[f"{f}_{j}"]
 
 
 def _hand_axes(model) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
