@@ -294,3 +294,12 @@ def test_fixed_width_head_checks(tmp_path):
     assert set(reasons) == {3, 5, 7, 9}, reasons
     assert "date and time" in reasons[3] and "valid date" in reasons[7] and "switch" in reasons[9]
     assert rec.n == 16
+
+
+def test_detect_format(tmp_path):
+    (tmp_path / "notes.txt").write_text("measured on monday\nglove felt loose\n")
+    assert F.detect_format(tmp_path / "notes.txt") is None
+    F.write_delimited(tmp_path / "r.csv", np.zeros((3, 22)), t=np.arange(3.0), names=[f"s{i}" for i in range(22)])
+    assert F.detect_format(tmp_path / "r.csv") == "csv"
+    F.write_graspdb(tmp_path / "g.txt", np.zeros((3, 23)), np.arange(3.0), START)
+    assert F.detect_format(tmp_path / "g.txt") == "graspdb"

@@ -1182,4 +1182,9 @@ def detect_format(path: Path | str) -> str | None:
     # interval-annotation sidecars look like "start end label"
     if all(re.match(r"^\s*\d+\s+\d+\s+\S", ln) for ln in lines) and not all(_is_number(t.encode()) for t in toks):
         return None
-    return "csv"
+    # delimited glove data: a numeric row with at least 18 fields (the smallest glove) near the top
+    for ln in lines[:3]:
+        fields = [f for f in re.split(r"[,;\t| ]+", ln.strip()) if f]
+        if len(fields) >= 18 and sum(_is_number(f.encode()) for f in fields) >= 18:
+            return "csv"
+    return None
