@@ -158,7 +158,12 @@ def _process_file(task: dict[str, Any]) -> list[IngestResult]:
 
 
 def _is_interval_file(p: Path) -> bool:
-    return not (p.suffix.lower() == ".csv" and "trial" in p.read_text(errors="replace").splitlines()[0].lower()) if p.exists() else False
+    """An interval sidecar ('start end label') rather than a trials CSV (header with 'trial'/'file')."""
+    if not p.exists():
+        return False
+    first = next((ln for ln in p.read_text(errors="replace").splitlines() if ln.strip() and not ln.lstrip().startswith("#")), "")
+    head = [h.strip().lower() for h in first.split(",")]
+    return not ("trial" in head or "file" in head)
 
 
 def _sidecar_inputs(found: list[tuple[Path, str, Path]]) -> list[Path]:
@@ -212,6 +217,9 @@ def ingest_glove_cmd(
         raise HandpipeError(f"--rate: expected a positive sample rate in Hz, found {rate}")
     if layout != "auto":
         load_layout(layout)  # fail early on a bad layout
+    for flag, v in (("--calibration", calibration), ("--mapping", mapping), ("--annotations", annotations)):
+        if v is not None and not v.is_file():
+            raise InputError(f"{v}: expected the {flag} file, found nothing there")
     if fmt.avoid_hugepage_stalls():
         ui.detail("numpy huge-page madvise off (THP defrag would compact memory on every first touch)")
     found = discover(list(paths), None if format == "auto" else format)

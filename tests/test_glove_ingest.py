@@ -213,3 +213,23 @@ def test_nan_and_inf_rows_quarantined(tmp_path):
     assert res.n_bad == 2 and len(res.glove) == 198
     q = dict(zip(res.quarantine.line, res.quarantine.reason))
     assert "nan in thumb_abduction" in q[12] and "inf in thumb_rotation" in q[22]   # header = line 1
+
+
+def test_annotations_flag_interval_and_trials_files(tmp_path):
+    p = tmp_path / "in" / "take1.txt"
+    p.parent.mkdir()
+    F.write_graspdb(p, np.zeros((50, 23)), np.arange(50) * 0.02, START)
+    iv = tmp_path / "phases.txt"
+    F.write_graspdb_annotations(iv, [(1, 10, "rest"), (11, 50, "grasp")])
+    code, out, err = run_cli("ingest", "glove", str(p), "--out", str(tmp_path / "a"), "--annotations", str(iv), "--subject", "P7")
+    assert code == 0, err
+    g = io.read_table(tmp_path / "a" / "glove").sort_values("frame")
+    assert g.phase.iloc[0] == "rest" and g.phase.iloc[-1] == "grasp" and set(g.subject) == {"P7"}
+    tr = tmp_path / "trials.csv"
+    tr.write_text("trial,grasp,object,session\ntake1,circular_precision,egg,2\n")
+    code, out, err = run_cli("ingest", "glove", str(p), "--out", str(tmp_path / "b"), "--annotations", str(tr))
+    assert code == 0, err
+    g = io.read_table(tmp_path / "b" / "glove")
+    assert set(g.grasp) == {"circular_precision"} and set(g.object) == {"egg"} and set(g.session) == {"2"}
+    code, out, err = run_cli("ingest", "glove", str(p), "--out", str(tmp_path / "c"), "--annotations", str(tmp_path / "nope.txt"))
+    assert code == 1 and "--annotations" in err
