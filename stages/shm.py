@@ -42,6 +42,7 @@ from handpipe.pipeline.errors import HandpipeError
 from .ranking import rank_joints, ranked_order
 from .synergies import Moments
 
+PIECE = 1024  # rows per product in evaluate: keeps the rows × Σ|D| temporaries in cache
 MANDATORY = ("index_pip", "thumb_tmc_aa", "index_mcp_aa")
 _SHM9 = ("index_pip", "thumb_tmc_aa", "thumb_tmc_fe", "index_mcp_aa", "middle_pip", "little_pip",
          "ring_pip", "little_mcp_aa", "little_cmc")
@@ -351,6 +352,13 @@ class SimplifiedHandModels:
     # -- pass 2: max errors, fingertip errors -----------------------------------
     def evaluate(self, chunks: Callable[[], Iterable[Chunk]]) -> "SimplifiedHandModels":
         """Max joint error over all rows and fingertip errors on an evenly spaced sample (``max_fingertip_frames``)."""
+        from threadpoolctl import threadpool_limits
+
+        # the products here are small (PIECE rows): BLAS threads only add start-up and spin-wait cost
+        with threadpool_limits(1, user_api="blas"):
+            return self._evaluate(chunks)
+
+    def _evaluate(self, chunks: Callable[[], Iterable[Chunk]]) -> "SimplifiedHandModels":
         J = len(self.joint_names)
         idx = {j: i for i, j in enumerate(self.joint_names)}
         fam_pos = {f: i for i, f in enumerate(self.families_)}
@@ -362,24 +370,54 @@ class SimplifiedHandModels:
         fk = self._fk()
         stride = max(1, -(-self.n_rows_ // self.max_fingertip_frames)) if fk is not None and self.max_fingertip_frames else 0
         splits = [self._split(m, idx) for m in self.models_]
+        # all models' predictions in one product per fold: q_D(all models) = X @ W_f + c_f, where the columns of
+        # model m are its dependent joints (W_f[I_m, cols_m] = A_mᵀ); one GEMM instead of one small product per model
+        with_dep = [mi for mi, (_, D) in enumerate(splits) if len(D)]
+        dcols = np.concatenate([splits[mi][1] for mi in with_dep]) if with_dep else np.zeros(0, dtype=int)
+        seg = np.cumsum([0] + [len(splits[mi][1]) for mi in with_dep])[:-1]
+        W = np.zeros((self.n_folds_, J, len(dcols)))
+        cvec = np.zeros((self.n_folds_, len(dcols)))
+        for f in range(self.n_folds_):
+            for s0, mi in zip(seg, with_dep):
+                I, D = splits[mi]
+                A, bb = self.fold_maps_[self.models_[mi].name][f]
+                W[f][np.ix_(I, np.arange(s0, s0 + len(D)))] = A.T
+                cvec[f, s0:s0 + len(D)] = bb
+        buf, gbuf = np.empty((PIECE, len(dcols))), np.empty((PIECE, len(dcols)))
         samples: list[tuple[np.ndarray, int, int]] = []  # (rows, fold, family) kept for one batched FK per model
         for chunk in chunks():
             X = np.asarray(chunk.X, dtype=np.float64)
+            n = len(X)
+            fold_r = np.zeros(n, dtype=np.int64)
+            fam_r = np.zeros(n, dtype=np.int64)
             for key, rows in group_rows(Chunk(X, chunk.subject, chunk.trial, chunk.family, chunk.row0), self.n_rows_, self.n_blocks):
-                f = self._fold_of(key) if self.cv_mode_ != "none" else 0
-                c = fam_pos[key[3]]
-                Xg = X[rows]
+                fold_r[rows] = self._fold_of(key) if self.cv_mode_ != "none" else 0
+                fam_r[rows] = fam_pos[key[3]]
+            # one block of rows per fold (sorted by family inside): few large products instead of one per group
+            order = np.lexsort((fam_r, fold_r))
+            Xo, fo, fa = X[order], fold_r[order], fam_r[order]
+            cuts = np.flatnonzero(np.diff(fo)) + 1
+            starts, ends = np.r_[0, cuts], np.r_[cuts, n]
+            # split fold blocks into pieces of ≤ PIECE rows: the temporaries of each product then stay in cache
+            pieces = [(int(x), int(min(x + PIECE, e))) for a0, e in zip(starts, ends) for x in range(int(a0), int(e), PIECE)]
+            for a, b in pieces:
+                f = int(fo[a])
+                Xg, fg = Xo[a:b], fa[a:b]
+                cb = np.r_[0, np.flatnonzero(np.diff(fg)) + 1]
+                cfam = fg[cb]
                 if stride:
-                    sample = np.flatnonzero((chunk.row0 + rows) % stride == 0)
-                    if len(sample):
-                        samples.append((Xg[sample], f, c))
-                for mi, (model, (I, D)) in enumerate(zip(self.models_, splits)):
-                    if len(D) == 0:
-                        continue
-                    A, b = self.fold_maps_[model.name][f]
-                    e = np.abs(Xg[:, D] - (Xg[:, I] @ A.T + b)).max()
-                    if e > self.max_err_[mi, c]:
-                        self.max_err_[mi, c] = e
+                    pos = chunk.row0 + order[a:b]
+                    sel = np.flatnonzero(pos % stride == 0)
+                    for c in np.unique(fg[sel]):
+                        samples.append((Xg[sel[fg[sel] == c]], f, int(c)))
+                if with_dep:
+                    E = np.matmul(Xg, W[f], out=buf[: len(Xg)])                      # rows × Σ|D_m|, in place
+                    E += cvec[f]
+                    np.subtract(np.take(Xg, dcols, axis=1, out=gbuf[: len(Xg)]), E, out=E)
+                    np.abs(E, out=E)
+                    rowmax = np.maximum.reduceat(E, seg, axis=1)                      # rows × models
+                    fmax = np.maximum.reduceat(rowmax, cb, axis=0)                    # families × models
+                    self.max_err_[np.ix_(with_dep, cfam)] = np.maximum(self.max_err_[np.ix_(with_dep, cfam)], fmax.T)
         if samples:
             Xs = np.vstack([x for x, _, _ in samples])
             fold = np.concatenate([np.full(len(x), f) for x, f, _ in samples])
