@@ -42,6 +42,7 @@ from handpipe.pipeline.errors import HandpipeError
 from .ranking import rank_joints, ranked_order
 from .synergies import Moments
 
+MAX_TRIAL_FOLDS = 20  # leave-one-trial-out up to this many trials, grouped k-fold beyond
 PIECE = 1024  # rows per product in evaluate: keeps the rows × Σ|D| temporaries in cache
 MANDATORY = ("index_pip", "thumb_tmc_aa", "index_mcp_aa")
 _SHM9 = ("index_pip", "thumb_tmc_aa", "thumb_tmc_fe", "index_mcp_aa", "middle_pip", "little_pip",
@@ -254,7 +255,12 @@ class SimplifiedHandModels:
         for key, m in gm.groups.items():
             fam_n[key[3]] += m.n
         self.family_n_ = fam_n
-        fold_totals = [Moments.sum((m for k, m in gm.groups.items() if self._fold_of(k) == f), J) for f in range(self.n_folds_)]
+        # moments per (fold, family): SSE is additive over rows, so these are all the held-out errors need
+        ff: dict[tuple[int, Any], Moments] = {}
+        for key, m in gm.groups.items():
+            k2 = (self._fold_of(key), key[3])
+            ff[k2] = ff[k2] + m if k2 in ff else m
+        fold_totals = [Moments.sum((m for (f2, _), m in ff.items() if f2 == f), J) for f in range(self.n_folds_)]
         for model in self.models_:
             I, D = self._split(model, idx)
             maps = []
@@ -268,9 +274,9 @@ class SimplifiedHandModels:
                         raise HandpipeError(f"cross-validation fold {f} leaves {train.n} training rows; use --cv none or more data")
                     A, b = linear_map(train, I, D)
                 maps.append((A, b))
-                for key, m in gm.groups.items():
-                    if self._fold_of(key) == f:
-                        sse[key[3]] += sse_from_moments(m, I, D, A, b)
+                for (f2, fam), m in ff.items():
+                    if f2 == f:
+                        sse[fam] += sse_from_moments(m, I, D, A, b)
             self.fold_maps_[model.name] = maps
             self.sse_[model.name] = sse
         # final maps on all rows
@@ -328,9 +334,16 @@ class SimplifiedHandModels:
         elif mode == "trial":
             if len(trials) < 2:
                 raise HandpipeError(f"--cv trial: expected at least 2 trials, found {len(trials)}; use --cv block")
-            units = trials
-            self._unit = lambda k: (k[0], k[1])
-            desc = f"leave-one-trial-out ({len(units)} folds{', one subject' if len(subjects) == 1 else ''})"
+            if len(trials) <= MAX_TRIAL_FOLDS:
+                units = trials
+                self._unit = lambda k: (k[0], k[1])
+                desc = f"leave-one-trial-out ({len(units)} folds{', one subject' if len(subjects) == 1 else ''})"
+            else:  # many trials: grouped k-fold, trial i (sorted) in fold i mod MAX_TRIAL_FOLDS
+                tf = {t: i % MAX_TRIAL_FOLDS for i, t in enumerate(trials)}
+                units = list(range(MAX_TRIAL_FOLDS))
+                self._unit = lambda k: tf[(k[0], k[1])]
+                desc = (f"{MAX_TRIAL_FOLDS}-fold by trial (whole trials held out; {len(trials)} trials"
+                        f"{', one subject' if len(subjects) == 1 else ''})")
         elif mode == "block":
             units = sorted({k[2] for k in gm.groups})
             self._unit = lambda k: k[2]

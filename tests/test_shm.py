@@ -216,3 +216,11 @@ def test_west_hogan_through_the_cli(shared_data, tmp_path):
     e = t[t["scope"] == "all"].sort_values("k")["rms_joint_error"].to_numpy()
     assert len(e) == 23 and e[-1] == 0 and np.all(np.diff(e) <= 1e-9)  # greedy models: held-out error falls with k
     assert np.degrees(e[8]) < 8  # 9 of the 23 DoF reconstruct the hand within 8° RMS on unseen subjects (measured 6.1°)
+
+
+def test_many_trials_use_grouped_folds():
+    df = make_glove(n_subjects=1, trials_per_grasp=8, frames=40, seed=9)  # 24 trials, one subject
+    m = _fit(df, max_fingertip_frames=0, presets=False, rules=False)
+    assert m.cv_.startswith("20-fold by trial") and m.n_folds_ == 20
+    t = m.table_
+    assert t[(t["model"] == "k24")]["rms_joint_error"].eq(0).all()
