@@ -303,3 +303,24 @@ def test_detect_format(tmp_path):
     assert F.detect_format(tmp_path / "r.csv") == "csv"
     F.write_graspdb(tmp_path / "g.txt", np.zeros((3, 23)), np.arange(3.0), START)
     assert F.detect_format(tmp_path / "g.txt") == "graspdb"
+
+
+def test_graspdb_other_writer_number_format_bulk_path(tmp_path):
+    """A GraspDB-like file written with another number format (not fixed-width) parses in bulk, with the same values."""
+    v = np.round(np.random.default_rng(11).uniform(-12, 12, (3000, 23)), 6)
+    t = np.arange(3000) * 0.016
+    lines = []
+    for i in range(3000):
+        sec = 9.901 + t[i]
+        lines.append(f"2014 11 28 08 {33 + int(sec // 60):02d} {sec % 60:.5f} 1 " + " ".join(f"{x:.6f}" for x in v[i]))
+    p = tmp_path / "other.txt"
+    p.write_text("\n".join(lines) + "\n")
+    rec = F.read_graspdb(p)
+    assert rec.n == 3000 and not rec.bad
+    np.testing.assert_array_equal(rec.values, v)
+    np.testing.assert_allclose(rec.t, t, atol=1e-5)
+    # one broken line among them is still reported with its line number
+    lines[1234] = lines[1234].replace(" 1 ", " x ", 1)
+    p.write_text("\n".join(lines) + "\n")
+    rec = F.read_graspdb(p)
+    assert [b.line for b in rec.bad] == [1235] and rec.n == 2999

@@ -401,9 +401,40 @@ def _graspdb_block(buf, line0: int, data0: int, L: int | None, tail: bytes = b""
     return ch
 
 
+def _bulk_graspdb_lines(lines: Sequence[bytes], line_nos: Sequence[int]):
+    """Many non-fixed-width lines (another writer's number format): one C tokenizer call.
+
+    Returns the same tuple as ``_general_graspdb_lines`` or None when any line is
+    not a clean 30-number row (then the per-line path finds and reports it)."""
+    import pandas as pd
+
+    try:
+        df = pd.read_csv(io.BytesIO(b"".join(ln if ln.endswith(b"\n") else ln + b"\n" for ln in lines)), sep=r"\s+",
+                         header=None, dtype=np.float64, engine="c", comment=None)
+    except (ValueError, pd.errors.ParserError):
+        return None
+    if df.shape != (len(lines), 7 + N_SLOTS):
+        return None
+    a = df.to_numpy()
+    if not np.isfinite(a[:, :7]).all():
+        return None
+    head = a[:, :5]
+    if np.any(head != np.round(head)):
+        return None
+    y, mo, d, hh, mi = (head[:, i].astype(np.int64) for i in range(5))
+    sec = a[:, 5]
+    if not np.all((mo >= 1) & (mo <= 12) & (d >= 1) & (d <= 31) & (hh < 24) & (mi < 60) & (sec >= 0) & (sec < 61)):
+        return None
+    ticks = (((_days_from_civil(y, mo, d) * 24 + hh) * 60 + mi) * 60) * 100000 + np.rint(sec * 1e5).astype(np.int64)
+    vals = np.ascontiguousarray(a[:, 7:])
+    return list(vals), list(ticks), list(a[:, 6].astype(np.int8)), list(line_nos), [], []
+
+
 def _merge_block(fv, ft, fs, fast_idx, other_idx, other_lines, line0: int, data0: int) -> _GraspdbChunk:
     """Combine fast-decoded lines with general-path lines, in line order."""
-    gv, gt, gs, gl, bad, skipped = _general_graspdb_lines(other_lines, [line0 + int(i) for i in other_idx])
+    nos = [line0 + int(i) for i in other_idx]
+    bulk = _bulk_graspdb_lines(other_lines, nos) if len(other_lines) > 256 else None
+    gv, gt, gs, gl, bad, skipped = bulk if bulk is not None else _general_graspdb_lines(other_lines, nos)
     lines = np.concatenate([fast_idx.astype(np.int64) + line0, np.asarray(gl, dtype=np.int64)])
     order = np.argsort(lines, kind="stable")
     vals = np.concatenate([fv, np.asarray(gv, dtype=np.float64).reshape(-1, N_SLOTS)])[order]
