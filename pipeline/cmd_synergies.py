@@ -618,7 +618,7 @@ def synergies_cmd(
     phase: Optional[str] = typer.Option(None, "--phase", help="Use only frames whose phase is one of these (comma-separated, e.g. hold). Default: all frames."),
     components: int = typer.Option(3, "--components", "-k", help="Synergies K kept for weights, ranges and trajectories (synergies.parquet lists all)."),
     standardize: bool = typer.Option(False, "--standardize/--covariance", help="PCA on the correlation matrix (joints scaled by their std) instead of the covariance."),
-    limits: Optional[Path] = typer.Option(None, "--limits", help="Joint limits file (JSON {joint: [lower, upper]} or CSV joint,lower,upper; rad). Default: the table's hand model (human24 for glove, the robot for retarget/NAME); none for glove_sensors and direct tables."),
+    limits: Optional[Path] = typer.Option(None, "--limits", help="Joint limits file, rad: JSON mapping each joint to a list (lower, upper), or CSV with columns joint,lower,upper. Default: the table's hand model (human24 for glove, the robot for retarget/NAME); none for glove_sensors and direct tables."),
     hand: Optional[str] = typer.Option(None, "--hand", help="Hand model for the joint limits (name or path). Default: from the table."),
     open_posture: str = typer.Option("zeros", "--open", help="Open-hand posture of the reach-to-grasp: 'zeros' (all joints 0 rad, clipped to the limits) or a grasp label / group value of C."),
     t_open: float = typer.Option(3.0, "--t-open", help="Seconds from the zero offset to the open hand."),

@@ -24,6 +24,7 @@ from typing import Iterable, Sequence
 
 import numpy as np
 import pandas as pd
+from sklearn.base import BaseEstimator, TransformerMixin
 
 from handpipe.pipeline.errors import HandpipeError
 
@@ -113,8 +114,8 @@ def sign_convention(components: np.ndarray) -> np.ndarray:
     return comp
 
 
-class Synergies:
-    """Postural synergies (PCA) of a configuration matrix, scikit-learn style.
+class Synergies(TransformerMixin, BaseEstimator):
+    """Postural synergies (PCA) of a configuration matrix, scikit-learn style (get_params, clone, pipelines).
 
     Parameters
     ----------

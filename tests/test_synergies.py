@@ -346,3 +346,27 @@ def test_ranges_ignore_joints_that_never_move():
     r = weight_ranges(syn, lo, hi)
     assert (r["alpha_max_limits"] - r["alpha_min_limits"] > 0.5).all()
     assert (r["alpha_max_polytope"] - r["alpha_min_polytope"] > 0.5).all()
+
+
+def test_sklearn_compatible_and_limits_files(tmp_path):
+    from sklearn.base import clone
+
+    rng = np.random.default_rng(9)
+    X = rng.normal(size=(50, 4))
+    est = clone(Synergies(n_components=2, standardize=True))
+    assert est.get_params()["n_components"] == 2
+    np.testing.assert_allclose(est.fit_transform(X), est.transform(X))
+    df = make_glove(n_subjects=2)
+    p = tmp_path / "t.parquet"
+    df[["grasp"] + J24[:6]].to_parquet(p)
+    (tmp_path / "lim.json").write_text('{"%s": [-1, 2], "%s": [-2, 3]}' % (J24[0], J24[1]))
+    pd.DataFrame({"joint": J24[:6], "lower": -5.0, "upper": 5.0}).to_csv(tmp_path / "lim.csv", index=False)
+    for lim in ("lim.json", "lim.csv"):
+        code, _, err = run_cli("fit", "synergies", "--in", str(p), "--joints", ",".join(J24[:6]), "--limits", str(tmp_path / lim),
+                               "--group-by", "grasp", "--components", "2", "--out", str(tmp_path / lim.replace(".", "_")))
+        assert code == 0, err
+        assert io.read_table(tmp_path / lim.replace(".", "_") / "synergy_ranges.parquet")["alpha_min_limits"].notna().all()
+    (tmp_path / "bad.json").write_text('{"%s": [3, 2]}' % J24[0])
+    code, _, err = run_cli("fit", "synergies", "--in", str(p), "--joints", ",".join(J24[:6]), "--limits", str(tmp_path / "bad.json"),
+                           "--out", str(tmp_path / "bad"))
+    assert code == 1 and "lower <= upper" in err and not (tmp_path / "bad").exists()
