@@ -92,13 +92,11 @@ def _open3d_intrinsic(intr: dict[str, float]) -> dict[str, Any]:
 
 
 def run_simulation(out: Path, n_subjects: int = 5, grasps: str = "default", seed: int = 0, rgbd: bool = True,
-                   glove: int = 22, rate: float = 50.0, image_size: str = "320x240") -> dict[str, Any]:
-    """Simulate a session into ``out``; returns the summary written to ``simulation.json``."""
-    from handpipe.stages import grasp_synthesis as gs
-    from handpipe.stages import simulate as sim
-    from handpipe.stages.glove.formats import write_graspdb, write_graspdb_annotations, write_serial_capture
+                   glove: int = 22, rate: float = 50.0, image_size: str = "320x240", jobs: int = 1) -> dict[str, Any]:
+    """Simulate a session into ``out``; returns the summary written to ``simulation.json``.
+
+    ``jobs`` > 1 simulates subjects in that many worker processes (same files as ``jobs=1``)."""
     from handpipe.stages.glove.layouts import load_layout
-    from handpipe.stages.subjects import make_subjects, subjects_frame
 
     if glove not in (18, 22):
         raise InputError(f"--glove: expected 18 or 22 sensors, found {glove}")
@@ -116,8 +114,7 @@ def run_simulation(out: Path, n_subjects: int = 5, grasps: str = "default", seed
     tmp = out / f".simulate-tmp-{uuid.uuid4().hex[:8]}"
     tmp.mkdir()
     try:
-        summary = _simulate_into(tmp, n_subjects, pairs, seed, rgbd, layout, rate, width, height, gs, sim,
-                                 write_graspdb, write_graspdb_annotations, write_serial_capture, make_subjects, subjects_frame)
+        summary = _simulate_into(tmp, n_subjects, pairs, seed, rgbd, layout, rate, width, height, jobs)
         summary["parameters"]["grasps"] = grasps
         io.write_json_atomic(tmp / "simulation.json", summary)
         (tmp / "README.md").write_text(_readme(summary))
@@ -132,65 +129,93 @@ def run_simulation(out: Path, n_subjects: int = 5, grasps: str = "default", seed
     return summary
 
 
-def _simulate_into(root: Path, n_subjects, pairs, seed, rgbd, layout, rate, width, height, gs, sim,
-                   write_graspdb, write_graspdb_annotations, write_serial_capture, make_subjects, subjects_frame) -> dict[str, Any]:
+def _simulate_subject(job: tuple) -> dict[str, Any]:
+    """Everything of one subject (its own RNG stream, its own files): picklable, for a process pool."""
+    from handpipe.stages import grasp_synthesis as gs
+    from handpipe.stages import simulate as sim
+    from handpipe.stages.glove import formats
+    from handpipe.stages.glove.layouts import load_layout
+
+    root, si, s, pairs, seed, rgbd, layout_name, rate, width, height = job
+    layout = load_layout(layout_name)
+    model = s.model()
+    rng = np.random.default_rng([seed, 7, si])
+    grasps = [gs.synthesize_grasp(model, o, t) for o, t in pairs]
+    fmt = "graspdb" if si % 2 == 0 else "serial"
+    snum = int(s.id[1:]) if s.id[1:].isdigit() else si + 1
+    sm = sim.make_sensor_model(model, layout, rng)
+    bounds = {"format": fmt, "bound_rad": sim.recovery_bound(sm, layout), "rms_rad": sim.recovery_rms(sm, layout)}
+    b_max, r_max = max(bounds["bound_rad"].values()), max(bounds["rms_rad"].values())
+    out: dict[str, Any] = {"subject": s.id, "bounds": bounds, "trials_rows": [], "trials": [], "fmt_of": {},
+                           "grasp_extra": {}, "frames_rows": [], "pose_rows": [], "marker_rows": []}
+    t_clock = 5.0  # s: the open-hand calibration shot comes first
+    gdir = Path(root) / "glove"
+    if fmt == "serial":
+        (gdir / "serial" / f"su{snum:02d}").mkdir(parents=True, exist_ok=True)
+        sm.calibration().save(gdir / "serial" / f"su{snum:02d}" / "calibration.json")
+        cal_rel = f"serial/su{snum:02d}/calibration.json"
+    else:
+        (gdir / "graspdb").mkdir(parents=True, exist_ok=True)
+        cal_rel = ""
+    for gi, (g, (o, task)) in enumerate(zip(grasps, pairs)):
+        if fmt == "graspdb":
+            stem = f"{gi + 1:02d}_ex01-rad-{gi + 1:03d}-grasp-su{snum:02d}"
+            rel = f"graspdb/{stem}.txt"
+        else:
+            stem = f"su{snum:02d}_{gi + 1:02d}_{o}-{task}"
+            rel = f"serial/su{snum:02d}/{stem}.raw"
+        tr = sim.simulate_trial(model, s, g, rate, rng, session="1", trial=stem, t0=t_clock)
+        t_clock = float(tr.t[-1]) + TRIAL_GAP
+        raw, angles = sim.glove_readings(tr, sm, rng)
+        if fmt == "graspdb":
+            # the GraspDB clock: session start (START + one hour per subject) + the trial's session time
+            start = START + timedelta(hours=si) + timedelta(seconds=float(tr.t[0]))
+            formats.write_graspdb(gdir / rel, sim.to_slots(angles, layout), tr.t - tr.t[0], start, switch=1)
+        else:
+            formats.write_serial_capture(gdir / rel, raw)
+        formats.write_graspdb_annotations(gdir / (rel.rsplit(".", 1)[0] + "_annot-.txt"), _intervals(tr.phase))
+        out["trials_rows"].append({"file": rel, "trial": stem, "subject": s.id, "session": "1", "grasp": g.family or g.grasp_type,
+                                   "object": g.object, "task": g.task, "format": fmt, "rate_hz": rate,
+                                   "calibration": cal_rel, "layout": layout.name})
+        out["fmt_of"][stem] = fmt
+        out["grasp_extra"][stem] = {"format": fmt, "file": f"glove/{rel}", "glove": layout.name, "rate": rate,
+                                    "bound_max": b_max, "rms_max": r_max}
+        out["trials"].append(tr)
+    if rgbd:
+        _rgbd_subject(Path(root), s, snum, model, out["trials"], rng, width, height, sim,
+                      out["frames_rows"], out["pose_rows"], out["marker_rows"])
+    return out
+
+
+def _simulate_into(root: Path, n_subjects, pairs, seed, rgbd, layout, rate, width, height, jobs: int) -> dict[str, Any]:
+    from handpipe.stages import simulate as sim
+    from handpipe.stages.subjects import make_subjects, subjects_frame
+
     subjects = make_subjects(n_subjects, seed)
-    trials_rows, all_trials, fmt_of, grasp_extra = [], [], {}, {}
-    frames_rows, pose_rows, marker_rows = [], [], []
-    bounds: dict[str, Any] = {}
-    models = {}
     (root / "glove").mkdir()
+    tasks = [(root, si, s, pairs, seed, rgbd, layout.name, rate, width, height) for si, s in enumerate(subjects)]
+    results = []
     with ui.progress("simulating subjects", total=len(subjects)) as bar:
-        for si, s in enumerate(subjects):
-            model = s.model()
-            models[s.id] = model
-            rng = np.random.default_rng([seed, 7, si])
-            grasps = [gs.synthesize_grasp(model, o, t) for o, t in pairs]
-            fmt = "graspdb" if si % 2 == 0 else "serial"
-            snum = int(s.id[1:]) if s.id[1:].isdigit() else si + 1
-            sm = sim.make_sensor_model(model, layout, rng)
-            bounds[s.id] = {"format": fmt, "bound_rad": sim.recovery_bound(sm, layout), "rms_rad": sim.recovery_rms(sm, layout)}
-            b_max = max(bounds[s.id]["bound_rad"].values())
-            r_max = max(bounds[s.id]["rms_rad"].values())
-            session_trials = []
-            t_clock = 5.0  # s: the open-hand calibration shot comes first
-            if fmt == "serial":
-                sdir = root / "glove" / "serial" / f"su{snum:02d}"
-                sdir.mkdir(parents=True)
-                sm.calibration().save(sdir / "calibration.json")
-                cal_rel = f"serial/su{snum:02d}/calibration.json"
-            else:
-                (root / "glove" / "graspdb").mkdir(parents=True, exist_ok=True)
-                cal_rel = ""
-            for gi, (g, (o, task)) in enumerate(zip(grasps, pairs)):
-                if fmt == "graspdb":
-                    stem = f"{gi + 1:02d}_ex01-rad-{gi + 1:03d}-grasp-su{snum:02d}"
-                    rel = f"graspdb/{stem}.txt"
-                else:
-                    stem = f"su{snum:02d}_{gi + 1:02d}_{o}-{task}"
-                    rel = f"serial/su{snum:02d}/{stem}.raw"
-                tr = sim.simulate_trial(model, s, g, rate, rng, session="1", trial=stem, t0=t_clock)
-                t_clock = float(tr.t[-1]) + TRIAL_GAP
-                raw, angles = sim.glove_readings(tr, sm, rng)
-                if fmt == "graspdb":
-                    start = START + timedelta(hours=si) + timedelta(seconds=float(tr.t[0]))
-                    write_graspdb(root / "glove" / rel, sim.to_slots(angles, layout), tr.t - tr.t[0], start, switch=1)
-                    write_graspdb_annotations(root / "glove" / f"graspdb/{stem}_annot-.txt", _intervals(tr.phase))
-                else:
-                    write_serial_capture(root / "glove" / rel, raw)
-                    write_graspdb_annotations(root / "glove" / f"serial/su{snum:02d}/{stem}_annot-.txt", _intervals(tr.phase))
-                label = g.family or g.grasp_type
-                trials_rows.append({"file": rel, "trial": stem, "subject": s.id, "session": "1", "grasp": label,
-                                    "object": g.object, "task": g.task, "format": fmt, "rate_hz": rate,
-                                    "calibration": cal_rel, "layout": layout.name})
-                fmt_of[stem] = fmt
-                grasp_extra[stem] = {"format": fmt, "file": f"glove/{rel}", "glove": layout.name, "rate": rate,
-                                     "bound_max": b_max, "rms_max": r_max}
-                session_trials.append(tr)
-            all_trials += session_trials
-            if rgbd:
-                _rgbd_subject(root, s, snum, model, session_trials, rng, width, height, sim, frames_rows, pose_rows, marker_rows)
-            bar.advance()
+        if jobs <= 1 or len(tasks) == 1:
+            for t in tasks:
+                results.append(_simulate_subject(t))
+                bar.advance()
+        else:
+            import multiprocessing as mp
+            from concurrent.futures import ProcessPoolExecutor
+
+            # spawn: workers start clean (no forked Arrow/BLAS threads); each subject has its own RNG stream,
+            # so the files do not depend on the number of workers
+            with ProcessPoolExecutor(max_workers=min(jobs, len(tasks)), mp_context=mp.get_context("spawn")) as ex:
+                for r in ex.map(_simulate_subject, tasks):
+                    results.append(r)
+                    bar.advance()
+    trials_rows = [row for r in results for row in r["trials_rows"]]
+    all_trials = [t for r in results for t in r["trials"]]
+    fmt_of = {k: v for r in results for k, v in r["fmt_of"].items()}
+    grasp_extra = {k: v for r in results for k, v in r["grasp_extra"].items()}
+    frames_rows = [row for r in results for row in r["frames_rows"]]
+    bounds = {r["subject"]: r["bounds"] for r in results}
     with open(root / "glove" / "trials.csv", "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(trials_rows[0]))
         w.writeheader()
@@ -198,12 +223,12 @@ def _simulate_into(root: Path, n_subjects, pairs, seed, rgbd, layout, rate, widt
     truth = {
         "joints": sim.truth_joints_frame(all_trials, fmt_of),
         "grasps": sim.truth_grasps_frame(all_trials, grasp_extra),
-        "subjects": subjects_frame(subjects, models),
+        "subjects": subjects_frame(subjects),
     }
     if rgbd:
         truth["rgbd_frames"] = pd.DataFrame(frames_rows)
-        truth["palm_pose"] = pd.DataFrame(pose_rows)
-        truth["markers"] = pd.DataFrame(marker_rows)
+        truth["palm_pose"] = pd.DataFrame([row for r in results for row in r["pose_rows"]])
+        truth["markers"] = pd.DataFrame([row for r in results for row in r["marker_rows"]])
     (root / "truth").mkdir()
     for name, df in truth.items():
         _write_truth(root / "truth" / f"{name}.parquet", df, f"truth_{name}")
@@ -320,10 +345,13 @@ def simulate_cmd(
     glove: int = typer.Option(22, "--glove", help="CyberGlove sensor count: 22 or 18 (no DIP sensors)."),
     rate: float = typer.Option(50.0, "--rate", help="Glove sampling rate, Hz."),
     image_size: str = typer.Option("320x240", "--image-size", help="RGB-D image size WIDTHxHEIGHT, pixels (≤ 640x480; fx = fy = 525·width/640 px)."),
+    jobs: int = typer.Option(0, "--jobs", help="Worker processes (one subject each); 0: one per CPU. The files do not depend on it."),
 ) -> None:
     """Simulate a recording session with known truth: CyberGlove logs (GraspDB14 text and raw serial captures with
     calibrations), Kinect-like RGB-D frames with markers, and ground-truth tables (joint angles in rad, positions in m)."""
-    s = run_simulation(out, subjects, grasps, seed, rgbd, glove, rate, image_size)
+    import os
+
+    s = run_simulation(out, subjects, grasps, seed, rgbd, glove, rate, image_size, jobs or os.cpu_count() or 1)
     c = s["counts"]
     size = sum(p.stat().st_size for p in Path(out).rglob("*") if p.is_file())
     ui.out.print(f"{out}: {c['subjects']} subjects, {c['trials']} trials ({c['glove_frames']} glove frames), "
