@@ -123,6 +123,8 @@ class HandModel:
     source: str = ""
     actuation: dict[str, Any] | None = None    # {"actuators": [...], "joints": [...], "matrix": ndarray}
     meta: dict[str, Any] = field(default_factory=dict)
+    # derived data (IK seed tables); not copied by dataclasses.replace, so a scaled model starts empty
+    _cache: dict[str, Any] = field(default_factory=dict, init=False, repr=False, compare=False)
 
     # -- basic queries ---------------------------------------------------------
     @property
@@ -244,6 +246,8 @@ class HandModel:
         """Origin of the finger's own (scalable) part: where the palm/base transform ends."""
         sub = []
         for s in ch.steps:
+            if s.kind == "F":
+                continue
             if s.kind == "M" and not s.scalable:
                 sub.append(s)
             else:

@@ -1,0 +1,342 @@
+"""Fingertip retargeting by closed-loop inverse kinematics, batched over frames (SPEC §7).
+
+Solvers (per group of fingers that share joint variables, so e.g. every human24 or
+DEXMART finger is solved on its own, the two DexCo fingers together):
+
+* ``dls`` (default): damped least squares / Levenberg–Marquardt,
+  Δq = Jᵀ(JJᵀ + μI)⁻¹e with a per-frame damping μ that shrinks after a successful
+  step and grows after a failed one; joint limits by projection plus an active
+  set (a joint sitting on a limit and pushed outwards drops out of the step).
+* ``clik``: Jacobian-transpose CLIK as in Ficuciello et al., q ← q + Δt·Jᵀ·K·e,
+  with K = I and Δt chosen per frame and iteration as the step that minimises the
+  error along Jᵀe (Buss & Kim) times ``gain`` — the fixed-gain version needs a
+  hand-tuned Δt per robot size; this one does not.
+
+Couplings are honoured exactly: the solvers work on the independent variables and
+the Jacobian columns of coupled chain joints are summed by the chain rule.
+
+Warm start: within one trial frames are solved coarse-to-fine — the first frame
+cold, every 128th frame from the 128th frame before it, then frames at stride 64,
+32, …, 1, each started from the solution of the frame ``stride`` rows before it in
+the same trial — so every frame starts from an earlier, nearby solution on the same
+branch (the last level is the previous frame) while each level is one batched
+solve across all trials.  Frames that end above the tolerance are retried from
+random in-limit starts and keep the best pose; an unreachable target ends at the
+closest pose found and is flagged ``reached = False``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from typing import Callable, Mapping, Sequence
+
+import numpy as np
+
+from .handmodel import Chain, HandModel, manipulability
+
+COARSE_STRIDE = 128
+
+
+@dataclass
+class IKResult:
+    q: np.ndarray            # (N, n_joints) rad (prismatic: m)
+    finger_err: np.ndarray   # (N, F) m, per targeted finger
+    residual: np.ndarray     # (N,) m, largest fingertip error
+    iterations: np.ndarray   # (N,) solver iterations (summed over finger groups and restarts)
+    reached: np.ndarray      # (N,) residual < tolerance
+    fingers: tuple[str, ...]
+
+
+@dataclass(frozen=True)
+class _Group:
+    fingers: tuple[int, ...]      # indices into the targeted fingers
+    chains: tuple[Chain, ...]     # chains with C restricted to ``vars``
+    vars: np.ndarray              # independent joint indices moved by these fingers
+
+
+def _groups(hand: HandModel, fingers: Sequence[str]) -> list[_Group]:
+    """Targeted fingers grouped by shared independent joints (union–find over joint sets)."""
+    chains = [hand.chain(f) for f in fingers]
+    sets = [set(c.vars.tolist()) for c in chains]
+    parent = list(range(len(chains)))
+
+    def find(i):
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+    for i in range(len(chains)):
+        for j in range(i + 1, len(chains)):
+            if sets[i] & sets[j]:
+                parent[find(i)] = find(j)
+    comps: dict[int, list[int]] = {}
+    for i in range(len(chains)):
+        comps.setdefault(find(i), []).append(i)
+    out = []
+    for members in comps.values():
+        v = np.array(sorted(set().union(*(sets[i] for i in members))), dtype=int)
+        sub = tuple(replace(chains[i], C=chains[i].C[:, v]) for i in members)
+        out.append(_Group(tuple(members), sub, v))
+    return out
+
+
+def _fk_jac(hand: HandModel, g: _Group, q: np.ndarray):
+    """Stacked tip positions (N, k, 3) and Jacobian (N, 3k, nv) of a group at its variables q (N, nv)."""
+    ps, Js = [], []
+    for ch in g.chains:
+        p, J = hand._chain_fk_jac(ch, q)
+        ps.append(p)
+        Js.append(J)
+    return np.stack(ps, axis=1), np.concatenate(Js, axis=1)
+
+
+def _fk(hand: HandModel, g: _Group, q: np.ndarray) -> np.ndarray:
+    return np.stack([hand._chain_fk(ch, q)[0] for ch in g.chains], axis=1)
+
+
+SEED_SAMPLES = 8192
+
+
+def _seed_table(hand: HandModel, g: _Group, seed: int = 12345):
+    """Random in-limit configurations of a finger group and a KD-tree of their fingertips: the nearest
+    samples to a target are cold starts that sit in the right basin far more often than a fixed start."""
+    from scipy.spatial import cKDTree
+
+    key = f"seed:{tuple(g.vars.tolist())}:{tuple(c.finger for c in g.chains)}"
+    if key not in hand._cache:
+        lo, hi = hand.lower[g.vars], hand.upper[g.vars]
+        rng = np.random.default_rng(seed)
+        n = SEED_SAMPLES if len(g.vars) > 1 else 512
+        Q = lo + rng.random((n, len(g.vars))) * (hi - lo)
+        Q = np.vstack([0.5 * (lo + hi), np.clip(0.0, lo, hi), Q])
+        P = _fk(hand, g, Q).reshape(len(Q), -1)
+        hand._cache[key] = (Q, cKDTree(P))
+    return hand._cache[key]
+
+
+def _dls_step(J: np.ndarray, e: np.ndarray, mu: np.ndarray) -> np.ndarray:
+    """Δq = Jᵀ(JJᵀ+μI)⁻¹e, solved in the smaller of the task/joint dimensions."""
+    m, n = J.shape[1], J.shape[2]
+    Jt = np.swapaxes(J, 1, 2)
+    if n <= m:
+        A = Jt @ J
+        A[:, np.arange(n), np.arange(n)] += mu[:, None]
+        return np.linalg.solve(A, (Jt @ e[:, :, None]))[:, :, 0]
+    A = J @ Jt
+    A[:, np.arange(m), np.arange(m)] += mu[:, None]
+    return (Jt @ np.linalg.solve(A, e[:, :, None]))[:, :, 0]
+
+
+def _solve_group(hand: HandModel, g: _Group, targets: np.ndarray, q0: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+                 method: str, max_iter: int, stop_tol: float, gain: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Solve one finger group for all frames. targets (N,k,3), q0 (N,nv). Returns q, per-finger error (N,k), iterations."""
+    N, k = targets.shape[:2]
+    q = np.clip(q0, lo, hi)
+    p, J = _fk_jac(hand, g, q)
+    e = (targets - p).reshape(N, 3 * k)
+    E = np.einsum("ij,ij->i", e, e)
+    ferr = np.linalg.norm((targets - p), axis=2)
+    iters = np.zeros(N, dtype=np.int64)
+    # initial damping relative to the Jacobian scale (m²/rad²): scale-free across hand sizes
+    scale = np.einsum("ijk,ijk->i", J, J) / max(1, J.shape[2]) + 1e-12
+    mu = 1e-3 * scale
+    active = np.flatnonzero(ferr.max(axis=1) > stop_tol)
+    eps_lim = 1e-12
+    for _ in range(max_iter):
+        if active.size == 0:
+            break
+        Ja, ea, qa = J[active], e[active], q[active]
+        if method == "dls":
+            dq = _dls_step(Ja, ea, mu[active])
+            # active set: joints on a limit and pushed outwards leave the step
+            out = ((qa <= lo + eps_lim) & (dq < 0)) | ((qa >= hi - eps_lim) & (dq > 0))
+            rows = np.flatnonzero(out.any(axis=1))
+            if rows.size:
+                Jm = Ja[rows] * (~out[rows])[:, None, :]
+                dq2 = _dls_step(Jm, ea[rows], mu[active][rows])
+                dq2[out[rows]] = 0.0
+                dq[rows] = dq2
+        else:  # Jacobian transpose with the error-minimising step length along Jᵀe
+            g_ = np.einsum("ijk,ij->ik", Ja, ea)
+            Jg = np.einsum("ijk,ik->ij", Ja, g_)
+            alpha = np.einsum("ij,ij->i", ea, Jg) / (np.einsum("ij,ij->i", Jg, Jg) + 1e-300)
+            dq = gain * alpha[:, None] * g_
+        qn = np.clip(qa + dq, lo, hi)
+        pn, Jn = _fk_jac(hand, g, qn)
+        en = (targets[active] - pn).reshape(active.size, 3 * k)
+        En = np.einsum("ij,ij->i", en, en)
+        iters[active] += 1
+        if method == "dls":
+            ok = En < E[active]
+            acc = active[ok]
+            mu[acc] = np.maximum(mu[acc] * 0.2, 1e-12 * scale[acc])
+            rej = active[~ok]
+            mu[rej] *= 8.0
+        else:
+            ok = En <= E[active]
+            acc = active[ok]
+        q[acc], J[acc], e[acc], E[acc] = qn[ok], Jn[ok], en[ok], En[ok]
+        ferr[acc] = np.linalg.norm(en[ok].reshape(-1, k, 3), axis=2)
+        step = np.max(np.abs(qn - qa), axis=1)
+        if method == "dls":
+            # done: converged, or damping so large that no step helps any more (a local minimum / unreachable target)
+            stalled = (mu[active] > 1e6 * scale[active]) | (ok & (step < 1e-13))
+        else:
+            stalled = step < 1e-13
+        done = (ferr[active].max(axis=1) <= stop_tol) | stalled
+        active = active[~done]
+    return q, ferr, iters
+
+
+def solve_ik(hand: HandModel, targets: np.ndarray, fingers: Sequence[str], q0: np.ndarray | None = None, *,
+             method: str = "dls", tol: float = 1e-3, stop_tol: float = 1e-6, max_iter: int | None = None,
+             gain: float = 1.0, restarts: int = 12, seed: int = 0) -> IKResult:
+    """Joint angles whose fingertips reach ``targets`` (N, F, 3) m for ``fingers`` (robot finger names).
+
+    ``q0`` (N, n) or (n,) is the start (default: the middle of the joint ranges); joints that move no
+    targeted finger keep their start value (clipped into the limits)."""
+    if method not in ("dls", "clik"):
+        raise ValueError(f"method must be 'dls' or 'clik', found {method!r}")
+    targets = np.asarray(targets, float)
+    N = targets.shape[0]
+    if targets.shape[1:] != (len(fingers), 3):
+        raise ValueError(f"targets: expected shape (N, {len(fingers)}, 3), found {targets.shape}")
+    max_iter = max_iter or (200 if method == "dls" else 3000)
+    cold = q0 is None
+    if cold:
+        q = np.broadcast_to(hand.mid(), (N, hand.n_joints)).copy()
+    else:
+        q = np.array(np.broadcast_to(q0, (N, hand.n_joints)), float)
+    q = np.clip(q, hand.lower, hand.upper)
+    ferr = np.zeros((N, len(fingers)))
+    iters = np.zeros(N, dtype=np.int64)
+    rng = np.random.default_rng(seed)
+    n_near = max(1, restarts // 2 + 1)
+    for g in _groups(hand, fingers):
+        lo, hi = hand.lower[g.vars], hand.upper[g.vars]
+        tg = targets[:, list(g.fingers)]
+        near = None
+        if cold or restarts:
+            Q, tree = _seed_table(hand, g)
+            near = tree.query(tg.reshape(N, -1), k=min(n_near, len(Q)))[1].reshape(N, -1)
+        start = Q[near[:, 0]] if cold else q[:, g.vars]
+        qg, fe, it = _solve_group(hand, g, tg, start, lo, hi, method, max_iter, stop_tol, gain)
+        iters += it
+        # frames that stopped above the convergence threshold sit in a local minimum (often on a joint limit) or
+        # have an unreachable target: retry them from random in-limit starts and keep the best pose.  A frame
+        # leaves the retry set when it converges or after 5 restarts in a row that did not improve it (an
+        # unreachable target lands in the same closest pose again and again).
+        retry = max(10 * stop_tol, 1e-5)
+        bad = np.flatnonzero(fe.max(axis=1) > retry)
+        stale = np.zeros(bad.size, dtype=np.int64)
+        for r in range(restarts if bad.size else 0):
+            # first the next-nearest seed samples, then uniform random starts
+            col = r + (1 if cold else 0)
+            if col < near.shape[1]:
+                starts = Q[near[bad, col]]
+            else:
+                starts = lo + rng.random((bad.size, len(g.vars))) * (hi - lo)
+            qr, fr, itr = _solve_group(hand, g, tg[bad], starts, lo, hi, method, max_iter, stop_tol, gain)
+            iters[bad] += itr
+            old = fe[bad].max(axis=1)
+            better = fr.max(axis=1) < old * (1 - 1e-3) - 1e-9
+            qg[bad[better]], fe[bad[better]] = qr[better], fr[better]
+            stale = np.where(better, 0, stale + 1)
+            keep = (fe[bad].max(axis=1) > retry) & (stale < 5)
+            bad, stale = bad[keep], stale[keep]
+            if not bad.size:
+                break
+        q[:, g.vars] = qg
+        ferr[:, list(g.fingers)] = fe
+    res = ferr.max(axis=1) if len(fingers) else np.zeros(N)
+    return IKResult(q, ferr, res, iters, res < tol, tuple(fingers))
+
+
+def sequence_positions(keys: np.ndarray) -> np.ndarray:
+    """Position of each row within its run of equal ``keys`` (rows already sorted by key, then frame)."""
+    N = len(keys)
+    if N == 0:
+        return np.zeros(0, dtype=np.int64)
+    start = np.r_[True, keys[1:] != keys[:-1]]
+    idx = np.arange(N)
+    first = np.maximum.accumulate(np.where(start, idx, 0))
+    return idx - first
+
+
+def solve_sequence(hand: HandModel, targets: np.ndarray, fingers: Sequence[str], seq: np.ndarray | None = None, *,
+                   q_cold: np.ndarray | None = None, progress: Callable[[int], None] | None = None, **kw) -> IKResult:
+    """``solve_ik`` with warm starts inside sequences: ``seq`` (N,) labels the trial of each row, rows of a trial
+    consecutive and in frame order.  ``seq=None`` treats every row as independent (all cold starts)."""
+    N = targets.shape[0]
+    if seq is None:
+        r = solve_ik(hand, targets, fingers, q_cold, **kw)
+        if progress:
+            progress(N)
+        return r
+    pos = sequence_positions(np.asarray(seq))
+    q = np.zeros((N, hand.n_joints))
+    ferr = np.zeros((N, len(fingers)))
+    iters = np.zeros(N, dtype=np.int64)
+    tol = kw.get("tol", 1e-3)
+    # coarse frames (every COARSE_STRIDE-th of a trial) one after another, each warm-started from the coarse
+    # frame before it (batched across trials); then the levels in between, each one batched solve
+    levels = [(pos == 0, 0)]
+    for c in range(1, int(pos.max()) // COARSE_STRIDE + 1 if N else 1):
+        levels.append((pos == c * COARSE_STRIDE, COARSE_STRIDE))
+    s = COARSE_STRIDE // 2
+    while s >= 1:
+        levels.append(((pos % (2 * s)) == s, s))
+        s //= 2
+    for mask, stride in levels:
+        rows = np.flatnonzero(mask)
+        if not rows.size:
+            continue
+        if stride == 0:
+            q0 = None if q_cold is None else np.broadcast_to(q_cold, (N, hand.n_joints))[rows]
+        else:
+            q0 = q[rows - stride]  # solved earlier, same trial (pos >= stride)
+        r = solve_ik(hand, targets[rows], fingers, q0, **(kw if stride == 0 else {**kw, "restarts": 0}))
+        # a warm start can sit in the wrong basin after a jump: retry those from the cold start (+ random restarts)
+        bad = np.flatnonzero(r.residual > max(10 * kw.get("stop_tol", 1e-6), 1e-5))
+        if bad.size and stride:
+            q0b = None if q_cold is None else np.broadcast_to(q_cold, (N, hand.n_joints))[rows[bad]]
+            rb = solve_ik(hand, targets[rows[bad]], fingers, q0b, **kw)
+            better = rb.residual < r.residual[bad]
+            sel = bad[better]
+            r.q[sel], r.finger_err[sel], r.residual[sel] = rb.q[better], rb.finger_err[better], rb.residual[better]
+            r.iterations[bad] += rb.iterations
+        q[rows], ferr[rows], iters[rows] = r.q, r.finger_err, r.iterations
+        if progress:
+            progress(rows.size)
+    res = ferr.max(axis=1) if len(fingers) else np.zeros(N)
+    return IKResult(q, ferr, res, iters, res < tol, tuple(fingers))
+
+
+def finger_manipulability(hand: HandModel, q: np.ndarray, fingers: Sequence[str]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """finger → (σ1, σ2) of its translational Jacobian w.r.t. the independent joints that move it (SPEC §10)."""
+    out = {}
+    for f in fingers:
+        ch = hand.chain(f)
+        v = ch.vars
+        _, J = hand._chain_fk_jac(ch, q, v)
+        out[f] = manipulability(J)
+    return out
+
+
+# --------------------------------------------------------------------------- joint-to-joint mapping
+def joint_map(q_src: np.ndarray, src_names: Sequence[str], mapping: Mapping[str, Mapping], hand: HandModel) -> np.ndarray:
+    """The DEXMART paper's baseline: robot joints as a linear map of human joints, q_r = A·q_h + b, clipped to limits.
+
+    ``mapping``: robot joint → {"terms": {human joint: coefficient}, "offset": rad}; robot joints not listed stay at
+    zero (clipped into the limits)."""
+    src = {n: i for i, n in enumerate(src_names)}
+    A = np.zeros((hand.n_joints, len(src_names)))
+    b = np.zeros(hand.n_joints)
+    for rj, spec in mapping.items():
+        if rj not in hand.joint_names:
+            raise KeyError(rj)
+        i = hand.joint_names.index(rj)
+        for hj, c in spec.get("terms", {}).items():
+            A[i, src[hj]] = float(c)
+        b[i] = float(spec.get("offset", 0.0))
+    q = np.asarray(q_src, float) @ A.T + b
+    return np.clip(q, hand.lower, hand.upper)

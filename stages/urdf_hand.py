@@ -1,0 +1,292 @@
+"""URDF robot hands → HandModel, through yourdfpy (a maintained parser; we do not write one).
+
+* Each human finger the robot stands for is a path from the palm to a fingertip link
+  (``tips={"thumb": "link_15.0_tip", ...}``).  Without ``tips``, leaf links below at
+  least two movable joints are proposed and named from their link names
+  (thumb/th, index/ff, middle/mf, ring/rf, little/pinky/lf); leaves whose names say
+  nothing (Allegro ``link_3.0_tip``, Barrett ``finger_1_dist_link``) are named by
+  geometry: the thumb is the finger whose base lies farthest from the others, the
+  rest go index → little starting next to the thumb.  ``proposal`` on the model
+  says what was chosen.
+* The hand frame is the deepest link common to every fingertip path (the palm):
+  joints above it (a Shadow hand's wrist) are held at zero (clipped into their
+  limits) and are not model joints.
+* Mimic joints are couplings: chain joint = multiplier · master + offset.
+* Revolute and continuous (limits ±π) joints, prismatic joints; joint limits are read.
+"""
+from __future__ import annotations
+
+import re
+from collections import defaultdict
+from pathlib import Path
+from typing import Mapping
+
+import numpy as np
+
+from .handmodel import HUMAN_FINGERS, Chain, HandModel, HandModelError, Step, _compile, axis_to_z
+
+_NAME_RULES = (
+    ("thumb", re.compile(r"thumb|(^|[_\W])th(tip|[_\W\d]|$)|^th", re.I)),
+    ("index", re.compile(r"index|(^|[_\W])ff(tip|[_\W\d]|$)|^ff|first", re.I)),
+    ("middle", re.compile(r"middle|(^|[_\W])mf(tip|[_\W\d]|$)|^mf", re.I)),
+    ("ring", re.compile(r"ring|(^|[_\W])rf(tip|[_\W\d]|$)|^rf", re.I)),
+    ("little", re.compile(r"little|pinky|(^|[_\W])lf(tip|[_\W\d]|$)|^lf", re.I)),
+)
+
+
+def _load(path: str):
+    import yourdfpy
+
+    p = Path(path)
+    if not p.exists():
+        raise HandModelError(f"{p}: URDF file not found")
+    try:
+        return yourdfpy.URDF.load(str(p), build_scene_graph=False, load_meshes=False,
+                                  build_collision_scene_graph=False, load_collision_meshes=False)
+    except Exception as e:  # yourdfpy raises lxml / assertion errors of its own
+        raise HandModelError(f"{p}: expected a valid URDF, found a parse error: {e}") from e
+
+
+def parse_tips(spec: str | None) -> dict[str, str] | None:
+    """``thumb=LINK,index=LINK`` → dict; fingers must be human finger names."""
+    if not spec:
+        return None
+    out = {}
+    for part in spec.split(","):
+        if "=" not in part:
+            raise HandModelError(f"--tips: expected FINGER=LINK pairs separated by commas, found {part!r}")
+        f, link = (s.strip() for s in part.split("=", 1))
+        if f not in HUMAN_FINGERS:
+            raise HandModelError(f"--tips: expected a finger name ({', '.join(HUMAN_FINGERS)}), found {f!r}")
+        out[f] = link
+    return out
+
+
+def load_urdf_hand(path: str | Path, tips: Mapping[str, str] | None = None, base_link: str | None = None,
+                   name: str | None = None) -> HandModel:
+    u = _load(str(path))
+    robot = u.robot
+    src = str(path)
+    by_child = {j.child: j for j in robot.joints}
+    children = defaultdict(list)
+    for j in robot.joints:
+        children[j.parent].append(j)
+    links = [l.name for l in robot.links]
+    for j in robot.joints:
+        if j.type not in ("revolute", "continuous", "prismatic", "fixed"):
+            raise HandModelError(f"{src}: joint {j.name!r}: expected a revolute, continuous, prismatic or fixed joint, found {j.type!r}")
+
+    def path_to(link: str) -> list:
+        out = []
+        while link in by_child:
+            j = by_child[link]
+            out.append(j)
+            link = j.parent
+        return out[::-1]
+
+    def movable(js) -> list:
+        return [j for j in js if j.type != "fixed"]
+
+    proposal = ""
+    if tips is None:
+        leaves = [l for l in links if not children[l] and len(movable(path_to(l))) >= 2]
+        if not leaves:
+            raise HandModelError(f"{src}: found no leaf link below two or more movable joints; name the fingertips with --tips thumb=LINK,index=LINK,...")
+        tips, proposal = _propose(leaves, path_to, src)
+    for f, link in tips.items():
+        if link not in links:
+            close = [l for l in links if "tip" in l.lower()][:8]
+            raise HandModelError(f"{src}: --tips {f}={link}: expected a link of the URDF, found no link {link!r}"
+                                 + (f" (links with 'tip': {', '.join(close)})" if close else ""))
+    fingers = [f for f in HUMAN_FINGERS if f in tips] + [f for f in tips if f not in HUMAN_FINGERS]
+    paths = {f: path_to(tips[f]) for f in fingers}
+
+    # palm = deepest common link of all fingertip paths (root if only the root is shared)
+    def link_chain(f):
+        ps = paths[f]
+        return ([ps[0].parent] if ps else [tips[f]]) + [j.child for j in ps]
+    chains_links = [link_chain(f) for f in fingers]
+    if base_link is None:
+        common = chains_links[0]
+        for cl in chains_links[1:]:
+            k = 0
+            while k < min(len(common), len(cl)) and common[k] == cl[k]:
+                k += 1
+            common = common[:k]
+        if not common:
+            raise HandModelError(f"{src}: the fingertip links share no common ancestor link")
+        base_link = common[-1]
+    elif base_link not in links:
+        raise HandModelError(f"{src}: base link {base_link!r} not found in the URDF")
+
+    # independent joints: movable, non-mimic joints below the palm on any finger path (URDF order)
+    jmap = {j.name: j for j in robot.joints}
+    below = {}
+    for f in fingers:
+        cl = link_chain(f)
+        if base_link not in cl:
+            raise HandModelError(f"{src}: fingertip {tips[f]!r} of {f} is not below base link {base_link!r}")
+        start = cl.index(base_link)
+        below[f] = paths[f][start:]
+    used = {j.name for f in fingers for j in below[f] if j.type != "fixed"}
+
+    def master(j):
+        seen = set()
+        mult, off = 1.0, 0.0
+        while j.mimic is not None:
+            if j.name in seen:
+                raise HandModelError(f"{src}: mimic joints form a cycle at {j.name!r}")
+            seen.add(j.name)
+            m = jmap.get(j.mimic.joint)
+            if m is None:
+                raise HandModelError(f"{src}: joint {j.name!r} mimics unknown joint {j.mimic.joint!r}")
+            mm = 1.0 if j.mimic.multiplier is None else float(j.mimic.multiplier)
+            oo = 0.0 if j.mimic.offset is None else float(j.mimic.offset)
+            # q_j = mult·q_cur + off and q_cur = mm·q_m + oo  ⇒  q_j = (mult·mm)·q_m + (mult·oo + off)
+            mult, off = mult * mm, mult * oo + off
+            j = m
+        return j, mult, off
+
+    indep = []
+    for j in robot.joints:
+        if j.name in used:
+            m, _, _ = master(j)
+            if m.name not in indep:
+                indep.append(m.name)
+    order = [j.name for j in robot.joints]
+    indep.sort(key=order.index)
+    lower, upper, types = [], [], []
+    for n in indep:
+        j = jmap[n]
+        if j.type == "continuous" or j.limit is None or j.limit.lower is None or j.limit.upper is None:
+            lo, hi = (-np.pi, np.pi) if j.type != "prismatic" else (-0.1, 0.1)
+        else:
+            lo, hi = float(j.limit.lower), float(j.limit.upper)
+        if lo > hi:
+            raise HandModelError(f"{src}: joint {n!r}: limit lower {lo} > upper {hi}")
+        lower.append(lo)
+        upper.append(hi)
+        types.append("prismatic" if j.type == "prismatic" else "revolute")
+
+    chains = []
+    for f in fingers:
+        steps: list[Step] = []
+        cj, rows, offs = [], [], []
+        seen_joint = False
+        for j in below[f]:
+            M = np.asarray(j.origin if j.origin is not None else np.eye(4), float)
+            if j.type == "fixed":
+                steps.append(Step("M", M, scalable=seen_joint))
+                steps.append(Step("F"))
+                continue
+            A = axis_to_z(np.asarray(j.axis if j.axis is not None else (1.0, 0.0, 0.0), float))
+            A4 = np.eye(4)
+            A4[:3, :3] = A
+            steps.append(Step("M", M @ A4, scalable=seen_joint))
+            m, mult, off = master(j)
+            row = np.zeros(len(indep))
+            row[indep.index(m.name)] = mult
+            k = len(cj)
+            cj.append(j.name)
+            rows.append(row)
+            offs.append(off)
+            steps.append(Step("P" if j.type == "prismatic" else "R", joint=k))
+            back = np.eye(4)
+            back[:3, :3] = A.T
+            steps.append(Step("M", back, scalable=True))
+            steps.append(Step("F"))
+            seen_joint = True
+        if steps and steps[-1].kind == "F":
+            steps = steps[:-1]
+        if not cj:
+            raise HandModelError(f"{src}: finger {f} ({tips[f]}) has no movable joint below {base_link!r}")
+        # the base (palm → first joint) must not scale: put a non-scalable identity first so
+        # _base_origin stops at the first joint's origin
+        steps = [Step("M", np.eye(4), scalable=False)] + steps
+        chains.append(Chain(f, _compile(_split_first(steps)), tuple(cj), np.array(rows), np.array(offs), tip_link=tips[f]))
+
+    hand = HandModel(name=name or Path(src).stem, joint_names=tuple(indep), lower=np.array(lower), upper=np.array(upper),
+                     chains=tuple(chains), joint_types=tuple(types), description=f"URDF hand {Path(src).name}", source=src,
+                     meta={"file": src, "base_link": base_link, "tips": dict(tips), "proposal": proposal})
+    return hand
+
+
+def _split_first(steps: list[Step]) -> list[Step]:
+    """Mark everything up to the first joint's origin as the (unscaled) base: the first joint origin
+    transform M·A is split so the translation part stays in the base."""
+    out = []
+    seen = False
+    for s in steps:
+        if s.kind in ("R", "P"):
+            seen = True
+        if s.kind == "M" and not seen:
+            out.append(Step("M", s.M, scalable=False))
+        else:
+            out.append(s)
+    return out
+
+
+# Allegro names links by joint index: 0-3 index, 4-7 middle, 8-11 ring, 12-15 thumb (Wonik convention).
+_ALLEGRO = re.compile(r"^link_(3|7|11|15)\.0_tip$")
+_ALLEGRO_FINGER = {"3": "index", "7": "middle", "11": "ring", "15": "thumb"}
+
+
+def _propose(leaves: list[str], path_to, src: str) -> tuple[dict[str, str], str]:
+    named: dict[str, str] = {}
+    unnamed = []
+    notes = []
+    for leaf in leaves:
+        m = _ALLEGRO.match(leaf)
+        hits = [_ALLEGRO_FINGER[m.group(1)]] if m else [f for f, rx in _NAME_RULES if rx.search(leaf)]
+        if len(hits) == 1:
+            if hits[0] in named:
+                notes.append(f"{leaf} also looks like the {hits[0]}, kept {named[hits[0]]}")
+                continue
+            named[hits[0]] = leaf
+        else:
+            unnamed.append(leaf)
+    if unnamed and len(named) < 5:
+        # name by geometry: bases (first movable joint origin) in the root frame at zero
+        def base_pos(leaf):
+            T = np.eye(4)
+            for j in path_to(leaf):
+                T = T @ np.asarray(j.origin if j.origin is not None else np.eye(4))
+                if j.type != "fixed":
+                    return T[:3, 3]
+            return T[:3, 3]
+        free = [f for f in HUMAN_FINGERS if f not in named]
+        P = np.array([base_pos(l) for l in unnamed])
+        order = list(range(len(unnamed)))
+        if "thumb" in free and len(unnamed) >= 2:
+            # the thumb's base lies off the line through the other finger bases
+            def off_line(i):
+                R = np.delete(P, i, 0)
+                c = R.mean(0)
+                if len(R) == 1:
+                    return float(np.linalg.norm(P[i] - c))
+                u = np.linalg.svd(R - c, full_matrices=False)[2][0]
+                res = R - c - np.outer((R - c) @ u, u)
+                d = P[i] - c - np.dot(P[i] - c, u) * u
+                return float(np.linalg.norm(d) - np.sqrt(np.mean(np.sum(res ** 2, axis=1))))
+            ti = int(np.argmax([off_line(i) for i in range(len(unnamed))]))
+            rest = [i for i in order if i != ti]
+            # order the others along their main spread direction, starting next to the thumb
+            Q = P[rest] - P[rest].mean(0)
+            axis = np.linalg.svd(Q, full_matrices=False)[2][0] if len(rest) > 1 else np.array([1.0, 0, 0])
+            s = Q @ axis
+            if np.dot(P[ti] - P[rest].mean(0), axis) > 0:
+                s = -s
+            rest = [rest[i] for i in np.argsort(s)]
+            seq = [ti] + rest
+        else:
+            seq = order
+        for f, i in zip(free, seq):
+            named[f] = unnamed[i]
+        extra = [unnamed[i] for i in seq[len(free):]]
+        if extra:
+            notes.append(f"leaf links left unassigned: {', '.join(extra)}")
+    tips = {f: named[f] for f in HUMAN_FINGERS if f in named}
+    text = "proposed fingertips (leaf links; override with --tips): " + ", ".join(f"{f}={l}" for f, l in tips.items())
+    if notes:
+        text += "; " + "; ".join(notes)
+    return tips, text

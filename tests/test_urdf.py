@@ -1,0 +1,82 @@
+"""URDF hands (../shared/data/dex-urdf): load through yourdfpy, mimic joints as couplings, FK/IK round trip."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from handpipe.stages.handmodel import HandModelError, load_hand
+from handpipe.stages.retarget import solve_ik
+from handpipe.stages.urdf_hand import parse_tips
+from conftest import SHARED_DATA
+
+URDFS = sorted((SHARED_DATA / "dex-urdf").glob("*/*.urdf")) if (SHARED_DATA / "dex-urdf").is_dir() else []
+
+
+@pytest.mark.parametrize("path", URDFS, ids=[p.name for p in URDFS])
+def test_every_dex_urdf_loads_and_round_trips(shared_data, path):
+    h = load_hand(path)
+    assert h.check() == []
+    assert len(h.fingers) >= 3 and h.meta["proposal"].startswith("proposed fingertips")
+    q = h.random_q(300, 4)
+    tips = h.fingertips(q)
+    r = solve_ik(h, tips, h.fingers)
+    assert np.median(r.residual) < 1e-4, np.median(r.residual)
+    assert np.percentile(r.residual, 99) < 1e-3, np.percentile(r.residual, 99)
+    assert np.all(r.q >= h.lower - 1e-12) and np.all(r.q <= h.upper + 1e-12)
+
+
+def test_fk_matches_yourdfpy(shared_data):
+    import yourdfpy
+
+    p = shared_data / "dex-urdf" / "schunk_hand" / "schunk_svh_hand_right.urdf"  # has mimic joints
+    h = load_hand(p)
+    u = yourdfpy.URDF.load(str(p), load_meshes=False, load_collision_meshes=False)
+    q = h.random_q(5, 2)
+    mine = h.fingertips(q)
+    base = h.meta["base_link"]
+    for k in range(5):
+        u.update_cfg({n: q[k, i] for i, n in enumerate(h.joint_names)})
+        Tb = u.get_transform(base, u.base_link)
+        for fi, f in enumerate(h.fingers):
+            T = np.linalg.inv(Tb) @ u.get_transform(h.meta["tips"][f], u.base_link)
+            np.testing.assert_allclose(mine[k, fi], T[:3, 3], atol=1e-9)
+
+
+def test_mimic_joints_become_couplings(shared_data):
+    h = load_hand(shared_data / "dex-urdf" / "inspire_hand" / "inspire_hand_right.urdf")
+    assert h.n_joints == 6  # 12 revolute joints, 6 of them mimic
+    ch = h.chain("index")
+    assert len(ch.joint_names) == 2 and len(ch.vars) == 1
+    assert ch.C[1, ch.vars[0]] != 0 and ch.C[1, ch.vars[0]] != 1.0  # multiplier from the URDF
+
+
+def test_allegro_proposal_and_explicit_tips(shared_data):
+    p = shared_data / "dex-urdf" / "allegro_hand" / "allegro_hand_right.urdf"
+    h = load_hand(p)
+    assert h.meta["tips"] == {"thumb": "link_15.0_tip", "index": "link_3.0_tip", "middle": "link_7.0_tip", "ring": "link_11.0_tip"}
+    h2 = load_hand(p, tips=parse_tips("thumb=link_15.0_tip,index=link_3.0_tip"))
+    assert h2.fingers == ("thumb", "index") and h2.n_joints == 8
+    with pytest.raises(HandModelError, match="link_99"):
+        load_hand(p, tips={"index": "link_99"})
+
+
+def test_barrett_named_by_geometry_and_shadow_wrist_locked(shared_data):
+    b = load_hand(shared_data / "dex-urdf" / "barrett_hand" / "bhand_model.urdf")
+    assert b.meta["tips"]["thumb"] == "finger_3_dist_link"
+    s = load_hand(shared_data / "dex-urdf" / "shadow_hand" / "shadow_hand_right.urdf")
+    assert s.meta["base_link"] == "palm" and not any("WRJ" in n.upper() for n in s.joint_names)
+
+
+def test_parse_tips_errors():
+    assert parse_tips("thumb=a, index=b") == {"thumb": "a", "index": "b"}
+    with pytest.raises(HandModelError, match="pinky"):
+        parse_tips("pinky=a")
+    with pytest.raises(HandModelError, match="FINGER=LINK"):
+        parse_tips("thumb")
+
+
+def test_bad_urdf_file(tmp_path):
+    p = tmp_path / "bad.urdf"
+    p.write_text("<robot name='x'><link name='a'/><joint name='j' type='revolute'>")
+    with pytest.raises(HandModelError, match="bad.urdf"):
+        load_hand(p)
