@@ -38,6 +38,7 @@ import numpy as np
 import pandas as pd
 
 from handpipe.pipeline.errors import HandpipeError
+from handpipe.schemas import HUMAN24_JOINTS
 
 from .ranking import rank_joints, ranked_order
 from .synergies import Moments
@@ -467,6 +468,7 @@ class SimplifiedHandModels:
         J = len(self.joint_names)
         tip_sq, tip_max, tip_n, has_fk = self._tip
         n_fingers = len(getattr(self.hand, "fingers", ())) or 1
+        human24 = set(self.joint_names) == set(HUMAN24_JOINTS)
         rows = []
         for mi, m in enumerate(self.models_):
             n_dep = J - m.k
@@ -482,7 +484,8 @@ class SimplifiedHandModels:
                     "model": m.name, "k": m.k, "selection": m.selection,
                     "independent": ",".join(m.independent),
                     "dependent": ",".join(j for j in self.joint_names if j not in set(m.independent)),
-                    "intended_for": intended_for(m.k, J), "scope": scope, "n_frames": n,
+                    "intended_for": intended_for(m.k, J) if human24 else "n/a (the paper's classes are for the 24-DoF human model)",
+                    "scope": scope, "n_frames": n,
                     "rms_joint_error": np.sqrt(sse / (n * J)) if n else np.nan,
                     "rms_dependent_error": np.sqrt(sse / (n * n_dep)) if n and n_dep else 0.0,
                     "max_joint_error": float(self.max_err_[mi, fams].max()),

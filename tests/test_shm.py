@@ -224,3 +224,13 @@ def test_many_trials_use_grouped_folds():
     assert m.cv_.startswith("20-fold by trial") and m.n_folds_ == 20
     t = m.table_
     assert t[(t["model"] == "k24")]["rms_joint_error"].eq(0).all()
+
+
+def test_intended_for_only_for_human24():
+    df = make_glove(n_subjects=2, seed=10)
+    t = _fit(df, max_fingertip_frames=0).table_
+    assert t.loc[t["k"] == 2, "intended_for"].eq("circular_power").all()
+    assert t.loc[t["k"] == 10, "intended_for"].str.contains("circular_precision").all()
+    sub = SimplifiedHandModels(J24[:8]).fit(df[J24[:8]].to_numpy(), subject=df["subject"].to_numpy())
+    assert sub.table_["intended_for"].str.startswith("n/a").all()
+    assert not any(m.selection in ("cobos_table_iii", "rules") for m in sub.models_)
