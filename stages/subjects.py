@@ -82,8 +82,9 @@ def make_subjects(n: int, seed: int = 0) -> list[Subject]:
 
 def hand_length(model) -> float:
     """Wrist to middle fingertip with the open hand (all joints zero), metres."""
-    tips = model.fingertips(np.zeros((1, len(model.joint_names))))[0]
-    return float(np.linalg.norm(tips[list(model.fingers).index("middle")]))
+    from .grasp_synthesis import hand_length as _hl
+
+    return _hl(model)
 
 
 def subjects_frame(subjects: list[Subject], models: dict | None = None) -> pd.DataFrame:
