@@ -370,3 +370,36 @@ def test_sklearn_compatible_and_limits_files(tmp_path):
     code, _, err = run_cli("fit", "synergies", "--in", str(p), "--joints", ",".join(J24[:6]), "--limits", str(tmp_path / "bad.json"),
                            "--out", str(tmp_path / "bad"))
     assert code == 1 and "lower <= upper" in err and not (tmp_path / "bad").exists()
+
+
+def test_cli_retarget_and_glove_sensors_tables(tmp_path):
+    """--table retarget/NAME takes the robot's joints and limits; glove_sensors its sensor columns, no limits."""
+    from handpipe.stages.handmodel import load_hand
+
+    ds = write_dataset(tmp_path, make_glove(n_subjects=2))
+    robot = load_hand("dexmart")
+    q = robot.random_q(600, rng=2, margin=0.1)
+    d = pd.DataFrame(q, columns=list(robot.joint_names))
+    d.insert(0, "subject", np.repeat(["S01", "S02"], 300))
+    d.insert(1, "trial", "t1")
+    d.insert(2, "grasp", np.tile(["circular_power", "prismatic_power"], 300))
+    d["residual"] = 0.0  # extra non-joint columns are ignored
+    (ds / "retarget").mkdir()
+    d.to_parquet(ds / "retarget" / "dexmart.parquet")
+    code, _, err = run_cli("fit", "synergies", "--in", str(ds), "--table", "retarget/dexmart", "--no-weights")
+    assert code == 0, err
+    syn = io.read_table(ds / "synergies" / "retarget-dexmart" / "synergies.parquet")
+    assert list(syn[syn["component"] == 1]["joint"]) == list(robot.joint_names)
+    assert io.read_table(ds / "synergies" / "retarget-dexmart" / "synergy_ranges.parquet")["alpha_min_limits"].notna().all()
+    code, out, err = run_cli("fit", "shm", "--in", str(ds), "--table", "retarget/dexmart", "--fingertip-frames", "200")
+    assert code == 0, err
+    shm = io.read_table(ds / "synergies" / "retarget-dexmart" / "shm.parquet")
+    assert shm["rms_fingertip_error"].notna().all() and set(shm["model"]) == {f"k{k}" for k in range(1, 16)}
+    sens = io.read_table(ds / "glove")[["subject", "session", "trial", "frame", "t", "grasp", "object", "phase"] + J24[:5]]
+    sens = sens.rename(columns={j: f"s{i}" for i, j in enumerate(J24[:5])})
+    io.write_table(ds / "glove_sensors", sens, "glove_sensors")
+    code, out, err = run_cli("fit", "synergies", "--in", str(ds), "--table", "glove_sensors", "--group-by", "grasp", "--components", "2")
+    assert code == 0, err
+    s2 = io.read_table(ds / "synergies" / "glove_sensors" / "synergies.parquet")
+    assert set(s2["joint"]) == {f"s{i}" for i in range(5)}
+    assert io.read_table(ds / "synergies" / "glove_sensors" / "synergy_ranges.parquet")["alpha_min_limits"].isna().all()
