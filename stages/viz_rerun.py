@@ -964,7 +964,7 @@ def default_views(res: LogResult) -> dict[str, list]:
         if f"{b}/scree" in ents:
             right.append(rrb.BarChartView(origin=f"{b}/scree", name=f"{fit}: explained variance % (scree)"))
         if f"{b}/loadings" in ents:
-            right.append(rrb.TensorView(origin=f"{b}/loadings", name=f"{fit}: loadings (joint × synergy)"))
+            right.append(rrb.TensorView(origin=f"{b}/loadings", name=f"{fit}: loadings (joint × synergy)", view_fit="Fill"))
         views = [rrb.Vertical(*v) for v in (left, right) if v]
         if views:
             tabs[f"synergies {fit}"] = views
@@ -997,4 +997,8 @@ def make_blueprint(res: LogResult) -> rrb.Blueprint:
         tabs.append(rrb.Horizontal(*views, name=name) if len(views) > 1 else views[0])
     if not tabs:
         return rrb.Blueprint(rrb.TextDocumentView(origin="/", name="empty dataset"))
-    return rrb.Blueprint(rrb.Tabs(*tabs) if len(tabs) > 1 else tabs[0], collapse_panels=False)
+    # open on the trial timeline (the viewer would otherwise pick one itself, e.g. 'sweep', where the
+    # trial views are empty); the sweep tab is read by switching the time panel to 'sweep'
+    timeline = "frame" if "trial" in res.views or not any(k.startswith("synergies") for k in res.views) else "sweep"
+    return rrb.Blueprint(rrb.Tabs(*tabs) if len(tabs) > 1 else tabs[0],
+                         rrb.TimePanel(timeline=timeline, play_state="paused"), collapse_panels=False)
