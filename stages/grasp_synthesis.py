@@ -319,9 +319,10 @@ def rest_posture() -> np.ndarray:
 
 
 def open_posture() -> np.ndarray:
-    """Open hand before closing: fingers extended and spread (signs of spread taken from the limits later)."""
-    return _posture((10, 0, 0, 0), {"index": (0, 0, 0, 5, 3), "middle": (0, 0, 0, 5, 3),
-                                    "ring": (0, 0, 0, 5, 3), "little": (0, 0, 0, 5, 3)})
+    """Open hand before closing (pre-shaping): fingers extended and spread away from the middle finger
+    (human24: index abducts +, ring and little −), thumb abducted and extended, as a hand opens to reach."""
+    return _posture((28, -8, 0, 0), {"index": (0, 12, -5, 5, 3), "middle": (0, 0, -5, 5, 3),
+                                     "ring": (0, -8, -5, 5, 3), "little": (0, -16, -5, 5, 3)})
 
 
 def phalanx_lengths(model) -> dict[str, np.ndarray]:
