@@ -25,6 +25,7 @@ brightness, which is what an HSV marker detector needs to be fair.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import lru_cache
 from typing import Sequence, Union
 
 import numpy as np
@@ -307,6 +308,32 @@ def _screen_rect(cam: Camera, T_cw: np.ndarray, p: Primitive) -> tuple[int, int,
     return u0, u1, v0, v1
 
 
+@lru_cache(maxsize=8)
+def _rays(fx: float, fy: float, cx: float, cy: float, w: int, h: int) -> np.ndarray:
+    """Unit ray directions (h, w, 3) through every pixel centre (cached per camera model)."""
+    u = (np.arange(w) - cx) / fx
+    v = (np.arange(h) - cy) / fy
+    d = np.empty((h, w, 3))
+    d[..., 0] = u[None, :]
+    d[..., 1] = v[:, None]
+    d[..., 2] = 1.0
+    d /= np.linalg.norm(d, axis=2, keepdims=True)
+    d.flags.writeable = False
+    return d
+
+
+def pixel_count(p: Primitive, camera: Camera) -> int:
+    """Pixels the primitive covers when rendered alone (for visibility truth)."""
+    T_cw = camera.world_to_camera
+    rect = _screen_rect(camera, T_cw, p)
+    if rect is None:
+        return 0
+    u0, u1, v0, v1 = rect
+    d = _rays(camera.fx, camera.fy, camera.cx, camera.cy, camera.width, camera.height)
+    t, _ = _intersect(p, d[v0:v1, u0:u1].reshape(-1, 3), T_cw)
+    return int(np.isfinite(t).sum())
+
+
 def render(scene: Sequence[Primitive], camera: Camera, *, background: Color = (24, 24, 28),
            ambient: float = 0.35) -> RenderResult:
     """Ray-cast ``scene`` (world coordinates, m) with ``camera``; nearest surface wins per pixel.
@@ -319,14 +346,7 @@ def render(scene: Sequence[Primitive], camera: Camera, *, background: Color = (2
     zbuf = np.full((h, w), np.inf)
     index = np.full((h, w), -1, dtype=np.int32)
     shade = np.zeros((h, w), dtype=np.float32)
-    # unit ray directions for every pixel, computed once
-    u = (np.arange(w) - camera.cx) / camera.fx
-    v = (np.arange(h) - camera.cy) / camera.fy
-    d = np.empty((h, w, 3))
-    d[..., 0] = u[None, :]
-    d[..., 1] = v[:, None]
-    d[..., 2] = 1.0
-    d /= np.linalg.norm(d, axis=2, keepdims=True)
+    d = _rays(camera.fx, camera.fy, camera.cx, camera.cy, w, h)
     for k, p in enumerate(scene):
         rect = _screen_rect(camera, T_cw, p)
         if rect is None:
@@ -519,3 +539,62 @@ def panel_primitives(markers, T_world_panel: np.ndarray, show: set[str] | None =
         top = W(p)
         prims.append(Cylinder(top - zax * m.thickness, top, m.radius, markers.rgb(m.color)))
     return prims
+
+
+# --------------------------------------------------------------------------- one frame with its truth
+@dataclass
+class HandFrame:
+    """A rendered, noisy RGB-D frame of a marked hand and what it shows (camera frame, m)."""
+
+    color: np.ndarray          # (h, w, 3) uint8 RGB
+    depth: np.ndarray          # (h, w) float32 m, noisy and quantised (0 = no reading)
+    clean: RenderResult
+    tips_cam: np.ndarray       # (n_fingers, 3) kinematic fingertips = tip-marker centres
+    tips_hand: np.ndarray      # (n_fingers, 3) the same in the hand frame
+    panel_cam: np.ndarray      # (n_panel, 3) panel reference points (disc top-face centres)
+    T_cam_hand: np.ndarray     # 4 × 4 hand → camera (its inverse is what ingest estimates)
+    visible: dict[str, float]  # marker label → fraction of its projected area that is visible
+
+
+def render_hand_frame(hand, q: np.ndarray, camera: Camera, T_world_hand: np.ndarray, markers, rng: np.random.Generator,
+                      *, extra: Sequence[Primitive] = (), noise: KinectNoise | None = KinectNoise(),
+                      T_hand_panel: np.ndarray | None = None, show_markers: Sequence[str] | None = None,
+                      **scene_kw) -> HandFrame:
+    """Render ``hand`` (a HandModel) at joint angles ``q`` (n_joints,) with its markers, plus ``extra`` primitives.
+
+    ``noise=None`` gives the clean depth (no noise, no quantisation). ``visible`` compares each marker's
+    visible pixels with a render of the marker alone, so occlusion truth is exact.
+    """
+    q = np.asarray(q, float).reshape(1, -1)
+    lf = {f: v[0] for f, v in hand.link_frames(q).items()}
+    prims = hand_scene(lf, T_world_hand, markers, T_hand_panel=T_hand_panel, show_markers=show_markers, **scene_kw)
+    scene = list(prims) + list(extra)
+    out = render(scene, camera)
+    T_cw = camera.world_to_camera
+    T_ch = T_cw @ np.asarray(T_world_hand, float)
+    tips_h = hand.fingertips(q)[0]
+    tips_c = tips_h @ T_ch[:3, :3].T + T_ch[:3, 3]
+    T_hp = markers.panel_mount if T_hand_panel is None else np.asarray(T_hand_panel, float)
+    pan_h = markers.panel_points() @ T_hp[:3, :3].T + T_hp[:3, 3]
+    pan_c = pan_h @ T_ch[:3, :3].T + T_ch[:3, 3]
+    # visibility: the marker's own primitive(s) alone vs in the scene
+    visible = {}
+    lab_prims: dict[str, list[int]] = {}
+    colors = {markers.rgb(markers.marker(lab).color): lab for lab in markers.tip_labels}
+    for k, p in enumerate(prims):
+        if isinstance(p, Sphere) and tuple(p.color) in colors:
+            lab_prims.setdefault(colors[tuple(p.color)], []).append(k)
+    pcol = {markers.rgb(markers.marker(lab).color) for lab in markers.panel_labels}
+    disc_ids = [k for k, p in enumerate(prims) if isinstance(p, Cylinder) and tuple(p.color) in pcol]
+    shown = [lab for lab in markers.panel_labels if show_markers is None or lab in show_markers]
+    for lab, k in zip(shown, disc_ids):
+        lab_prims[lab] = [k]
+    for lab, ks in lab_prims.items():
+        n_alone = sum(pixel_count(prims[k], camera) for k in ks)
+        n_vis = int(np.isin(out.index, ks).sum())
+        visible[lab] = n_vis / n_alone if n_alone else 0.0
+    for lab in markers.labels:
+        visible.setdefault(lab, 0.0)
+    color = color_noise(out.color, rng, noise.color_sigma) if noise is not None else out.color
+    depth = kinect_noise(out, rng, noise) if noise is not None else out.depth
+    return HandFrame(color, depth, out, tips_c, tips_h, pan_c, T_ch, visible)
