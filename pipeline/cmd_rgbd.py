@@ -1,0 +1,232 @@
+"""``handpipe ingest rgbd``: folders of RGB-D frames → frames, markers, palm_pose, fingertips, subjects tables."""
+from __future__ import annotations
+
+import csv
+import os
+import tempfile
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+import pandas as pd
+import typer
+
+from . import runner, ui
+from .errors import InputError
+
+FIT_METHODS = ("rigid", "affine")
+
+
+def _parse_clicks(path: Path, label_index: dict[str, int]):
+    """CSV frame,label,u,v[,trial][,subject] → {(subject|None, trial|None, frame): [(label idx, u, v)]}, quarantine rows."""
+    rows: dict = {}
+    bad = []
+    try:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as e:
+        raise InputError(f"{path}: expected a readable CSV of clicks, found {e.__class__.__name__}") from None
+    rd = csv.DictReader(text.splitlines())
+    need = {"frame", "label", "u", "v"}
+    if rd.fieldnames is None or not need <= {c.strip() for c in rd.fieldnames}:
+        raise InputError(f"{path}:1: expected a header with columns frame,label,u,v[,trial][,subject], found {rd.fieldnames}")
+    for i, r in enumerate(rd, start=2):
+        r = {k.strip(): (v.strip() if isinstance(v, str) else v) for k, v in r.items() if k is not None}
+        raw = ",".join(str(r.get(k, "")) for k in ("frame", "label", "u", "v"))
+        lab = r.get("label", "")
+        if lab not in label_index:
+            bad.append((str(path), i, f"expected a marker label ({', '.join(label_index)}), found {lab!r}", raw))
+            continue
+        try:
+            fr_, u, v = int(r["frame"]), float(r["u"]), float(r["v"])
+        except (TypeError, ValueError):
+            bad.append((str(path), i, "expected integer frame and numeric u, v", raw))
+            continue
+        if not (np.isfinite(u) and np.isfinite(v)) or fr_ < 0:
+            bad.append((str(path), i, "expected frame >= 0 and finite u, v", raw))
+            continue
+        key = (r.get("subject") or None, r.get("trial") or None, fr_)
+        rows.setdefault(key, []).append((label_index[lab], u, v, i))
+    return rows, bad
+
+
+def ingest_rgbd_cmd(
+    paths: list[Path] = typer.Argument(..., help="Recording folders (handpipe layout with frames.csv, Open3D color/ + depth/, "
+                                                 "or TUM rgb.txt + depth.txt), or folders holding them."),
+    out: Path = typer.Option(..., "--out", help="Dataset directory to write the tables into."),
+    intrinsics: Optional[Path] = typer.Option(None, "--intrinsics", help="Camera intrinsics file (Open3D JSON; JSON/YAML with "
+                                              "fx, fy, cx/ppx, cy/ppy, e.g. DexYCB/RealSense; ROS camera_info). "
+                                              "Default: the recording's own intrinsics.json / intrinsic.json."),
+    depth_scale: Optional[float] = typer.Option(None, "--depth-scale", help="Depth PNG units per metre (z = value / S). Default: "
+                                                "the intrinsics file's depth_scale, else 1000 (5000 for TUM)."),
+    markers: str = typer.Option("default", "--markers", help="Marker config: a shipped name or a JSON file (colours, HSV "
+                                "thresholds, marker sizes in mm, panel layout)."),
+    clicks: Optional[Path] = typer.Option(None, "--clicks", help="Manual picks, CSV frame,label,u,v[,trial][,subject] "
+                                          "(pixels); a click replaces the detection of its label in that frame."),
+    detect: bool = typer.Option(True, "--detect/--no-detect", help="Detect coloured markers (--no-detect: clicks only)."),
+    subject: Optional[str] = typer.Option(None, "--subject", help="Subject id for recordings that do not name one (default S01)."),
+    session: Optional[str] = typer.Option(None, "--session", help="Session id for recordings that do not name one (default 1)."),
+    open_hand: Optional[str] = typer.Option(None, "--open-hand", help="Open-hand calibration frame of each subject without "
+                                            "open_hand flags: N (frame N of its first recording) or TRIAL:N."),
+    hand: str = typer.Option("human24", "--hand", help="Hand model defining the hand frame and finger bases (SPEC 3)."),
+    fit: str = typer.Option("rigid", "--fit", help="Palm fit: rigid (Kabsch) or affine (needs 4 non-coplanar panel points)."),
+    jobs: int = typer.Option(0, "--jobs", "-j", help="Worker processes (0: one per core)."),
+    chunk: int = typer.Option(32, "--chunk", help="Frames per worker task."),
+    export_cloud: Optional[int] = typer.Option(None, "--export-cloud", help="Also write the coloured point cloud (PLY, "
+                                               "camera frame, m) of this sample of each subject to DATASET/clouds/."),
+    force: bool = typer.Option(False, "--force", help="Re-run even if inputs and parameters are unchanged."),
+) -> None:
+    """Detect fingertip and palm-panel markers in RGB-D frames; write fingertips in the hand frame (m) and subject finger lengths (m)."""
+    from handpipe.stages.handmodel import load_hand
+    from handpipe.stages.rgbd import frames as fr
+    from handpipe.stages.rgbd.ingest import ChunkTask, build_tables, concat_results, process_chunk, single_threaded_opencv
+    from handpipe.stages.rgbd.intrinsics import load_intrinsics
+    from handpipe.stages.rgbd.markers import load_markers
+
+    if fit not in FIT_METHODS:
+        raise InputError(f"--fit: expected one of {', '.join(FIT_METHODS)}, found {fit!r}")
+    if depth_scale is not None and not depth_scale > 0:
+        raise InputError(f"--depth-scale: expected a positive number of units per metre, found {depth_scale}")
+    cfg = load_markers(markers)
+    hand_model = load_hand(hand)
+    recs = fr.discover(paths)
+    intr_override = load_intrinsics(intrinsics) if intrinsics else None
+    label_index = {lab: i for i, lab in enumerate(cfg.labels)}
+    click_rows, quarantine = _parse_clicks(clicks, label_index) if clicks else ({}, [])
+    if click_rows and len(recs) > 1 and any(k[1] is None for k in click_rows):
+        raise InputError(f"{clicks}:1: expected a 'trial' column when several recordings are given, found none")
+
+    metas, tasks, input_files = [], [], []
+    used_clicks = set()
+    per_subject_count: dict[str, int] = {}
+    for rec in recs:
+        intr = intr_override or rec.intrinsics
+        if intr is None:
+            raise InputError(f"{rec.root}: expected camera intrinsics (intrinsics.json / intrinsic.json in the folder), "
+                             f"found none; pass --intrinsics FILE")
+        scale = depth_scale or intr.depth_scale or fr.DEFAULT_DEPTH_SCALE[rec.kind]
+        df = rec.frames.copy()
+        if not len(df):
+            raise InputError(f"{rec.root}: expected frames, found an empty recording")
+        missing = [p for p in list(df["color"]) + list(df["depth"]) if not os.path.exists(p)]
+        if missing:
+            raise InputError(f"{missing[0]}: expected an image file, found nothing there "
+                             f"({len(missing)} missing file(s) in {rec.root}); nothing was written")
+        if intr.width is None or intr.height is None:
+            intr = intr.with_size(*fr.image_size(df["color"].iloc[0]))
+        for c, default in (("subject", subject or "S01"), ("session", session or "1"), ("trial", rec.name)):
+            if c not in df.columns:
+                df[c] = default
+            else:
+                df[c] = df[c].fillna(default).astype(str)
+        for c in ("grasp", "object"):
+            if c not in df.columns:
+                df[c] = None
+        if "open_hand" not in df.columns:
+            df["open_hand"] = False
+        df["format"] = rec.kind
+        df["color_path"], df["depth_path"] = df["color"], df["depth"]
+        df["fx"], df["fy"], df["cx"], df["cy"] = intr.fx, intr.fy, intr.cx, intr.cy
+        df["depth_scale"], df["width"], df["height"] = float(scale), int(intr.width), int(intr.height)
+        # per-frame clicks of this recording
+        fclicks = []
+        for sj, tr, f in zip(df["subject"], df["trial"], df["frame"]):
+            picks = []
+            for key in ((sj, tr, int(f)), (None, tr, int(f)), (sj, None, int(f)), (None, None, int(f))):
+                if key in click_rows:
+                    picks += [(i, u, v) for i, u, v, _ in click_rows[key]]
+                    used_clicks.add(key)
+            fclicks.append(picks)
+        n = len(df)
+        for a in range(0, n, max(chunk, 1)):
+            tasks.append(ChunkTask(list(df["color"].iloc[a:a + chunk]), list(df["depth"].iloc[a:a + chunk]),
+                                   fclicks[a:a + chunk], cfg, intr, float(scale), detect))
+        metas.append(df)
+        input_files += rec.index_files + [Path(p) for p in df["color"]] + [Path(p) for p in df["depth"]]
+    for key, picks in click_rows.items():
+        if key not in used_clicks:
+            for _, u, v, line in picks:
+                quarantine.append((str(clicks), line, f"expected a frame of the recordings, found no frame {key[2]}"
+                                   + (f" in trial {key[1]}" if key[1] else ""), f"{key[2]},{u},{v}"))
+    meta = pd.concat(metas, ignore_index=True)
+    meta = meta.sort_values(["subject", "session", "trial", "frame"], kind="stable")
+    order = meta.index.to_numpy()
+    meta = meta.reset_index(drop=True)
+    for s in dict.fromkeys(meta["subject"]):
+        sel = (meta["subject"] == s).to_numpy()
+        per_subject_count[s] = int(sel.sum())
+        meta.loc[sel, "sample"] = np.arange(sel.sum())
+        if not meta.loc[sel, "open_hand"].any() and open_hand is not None:
+            trial, _, num = open_hand.rpartition(":")
+            try:
+                k = int(num)
+            except ValueError:
+                raise InputError(f"--open-hand: expected N or TRIAL:N, found {open_hand!r}") from None
+            trials = list(dict.fromkeys(meta.loc[sel, "trial"]))
+            trial = trial or trials[0]
+            hit = sel & (meta["trial"] == trial).to_numpy() & (meta["frame"] == k).to_numpy()
+            if not hit.any():
+                raise InputError(f"--open-hand: expected frame {k} in trial {trial!r} of subject {s}, found no such frame "
+                                 f"(trials: {', '.join(trials)})")
+            meta.loc[hit, "open_hand"] = True
+    meta["sample"] = meta["sample"].astype(np.int64)
+    meta["open_hand"] = meta["open_hand"].astype(bool)
+    if clicks:
+        input_files.append(clicks)
+    if intrinsics:
+        input_files.append(intrinsics)
+    if Path(markers).suffix == ".json":
+        input_files.append(Path(markers))
+    params = {"markers": cfg.name, "marker_config": cfg.source if Path(markers).suffix == ".json" else markers,
+              "depth_scale": depth_scale, "detect": detect, "subject": subject, "session": session,
+              "open_hand": open_hand, "hand": hand, "fit": fit, "export_cloud": export_cloud,
+              "paths": [str(p) for p in paths]}
+    n_jobs = jobs if jobs > 0 else (os.cpu_count() or 1)
+
+    def compute():
+        with ui.progress("rgbd frames", len(tasks)) as bar, single_threaded_opencv():
+            parts = runner.map_partitions(process_chunk, tasks, jobs=n_jobs, progress=bar.advance)
+        res = concat_results(parts)
+        # frames were processed in recording order; reorder to the sorted meta
+        res_sorted = type(res)(*[getattr(res, f)[order] for f in ("uv", "depth", "xyz", "conf", "status", "area", "source", "size")])
+        out_ = build_tables(meta, res_sorted, cfg, hand_model, method=fit, hand_name=hand)
+        for w in out_.warnings:
+            ui.warn(w)
+        q = pd.DataFrame(quarantine, columns=["source", "line", "reason", "content"])
+        tables = dict(out_.tables)
+        tables["rgbd_quarantine"] = q
+        files = {}
+        if export_cloud is not None:
+            files = _clouds(meta, export_cloud)
+        summary = dict(out_.summary, quarantined=len(q))
+        return runner.StageOutput(tables=tables, summary=summary, files=files)
+
+    r = runner.run_stage("ingest.rgbd", out, params, input_files, compute, force=force, log=ui.info)
+    if not r.skipped:
+        s = r.summary
+        ui.out.print(f"{out}: {s.get('frames', 0)} frames, {s.get('subjects', 0)} subject(s) "
+                     f"({s.get('subjects_calibrated', 0)} calibrated), palm pose in {s.get('palm_pose_ok', 0)} frames, "
+                     f"fingertips {s.get('fingertips_valid', 0)}/{s.get('fingertips_total', 0)}, "
+                     f"markers ok {s.get('markers_ok', 0)}, low confidence {s.get('markers_low_confidence', 0)}, "
+                     f"missing {s.get('markers_missing', 0)}; {r.seconds:.1f} s")
+
+
+def _clouds(meta: pd.DataFrame, sample: int) -> dict[str, bytes]:
+    import open3d as o3d
+
+    from handpipe.stages.rgbd import frames as fr
+    from handpipe.stages.rgbd.intrinsics import Intrinsics
+
+    files = {}
+    for _, row in meta[meta["sample"] == sample].iterrows():
+        bgr, raw = fr.read_pair(row["color_path"], row["depth_path"])
+        intr = Intrinsics(row["fx"], row["fy"], row["cx"], row["cy"], int(row["width"]), int(row["height"]))
+        pc = fr.point_cloud(bgr, raw, intr, float(row["depth_scale"]))
+        with tempfile.TemporaryDirectory() as td:
+            p = os.path.join(td, "c.ply")
+            o3d.io.write_point_cloud(p, pc)
+            files[f"clouds/{row['subject']}_{row['trial']}_{int(row['frame']):06d}.ply"] = Path(p).read_bytes()
+    return files
+
+
+def register(groups: dict) -> None:
+    groups["ingest"].command("rgbd")(ingest_rgbd_cmd)
