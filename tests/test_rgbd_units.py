@@ -1,0 +1,136 @@
+"""Round trips of the palm-frame maths, the open-hand calibration, intrinsics loaders and marker-config validation."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from handpipe.pipeline.errors import InputError
+from handpipe.stages.rgbd import palm
+from handpipe.stages.rgbd.intrinsics import load_intrinsics
+from handpipe.stages.rgbd.markers import load_markers, markers_from_dict
+
+
+def test_kabsch_batched_weighted_and_umeyama_round_trip():
+    rng = np.random.default_rng(0)
+    P = rng.normal(size=(50, 6, 3))
+    R = Rotation.random(50, random_state=1).as_matrix()
+    t = rng.normal(size=(50, 3))
+    Q = np.einsum("nij,nkj->nki", R, P) + t[:, None]
+    # a point with weight 0 may be anything, even NaN
+    Q[:, 5] = np.nan
+    w = np.ones((50, 6))
+    w[:, 5] = 0
+    Re, te, rms = palm.kabsch(P, Q, w)
+    assert np.abs(Re - R).max() < 1e-10 and np.abs(te - t).max() < 1e-10 and rms.max() < 1e-10
+    Rs, ts, rms, s = palm.kabsch(P[:, :5], 1.7 * np.einsum("nij,nkj->nki", R, P[:, :5]) + t[:, None], scale=True)
+    assert np.allclose(s, 1.7) and np.abs(Rs - R).max() < 1e-9
+    # reflections are never returned
+    assert np.allclose(np.linalg.det(palm.kabsch(P, -P)[0]), 1.0)
+
+
+def test_affine_fit_round_trip_and_coplanar_fallback():
+    rng = np.random.default_rng(2)
+    A = np.eye(3) + 0.1 * rng.normal(size=(3, 3))
+    t = rng.normal(size=3)
+    P = rng.normal(size=(1, 5, 3))
+    Ae, te, rms = palm.affine_fit(P, P @ A.T + t)
+    assert np.abs(Ae[0] - A).max() < 1e-9 and np.abs(te[0] - t).max() < 1e-9
+    flat = P.copy()
+    flat[..., 2] = 0
+    Ae, te, rms = palm.affine_fit(flat, flat @ A.T + t)
+    assert np.isnan(rms[0])  # coplanar points cannot fix an affine map
+    fit = palm.fit_palm(flat, flat[0] @ A.T + t, np.ones((1, 5)), "affine")
+    assert np.isfinite(fit.residual[0])  # falls back to rigid
+
+
+def test_quaternions_round_trip():
+    R = Rotation.random(20, random_state=3).as_matrix()
+    q = palm.rotation_to_quaternion(R)
+    assert (q[:, 0] >= 0).all() and np.allclose(palm.quaternion_to_rotation(q), R)
+    assert np.isnan(palm.rotation_to_quaternion(np.full((3, 3), np.nan))).all()
+    assert palm.rotation_angle(R, R).max() < 1e-6
+
+
+def test_open_hand_calibration_recovers_mount_and_lengths():
+    from handpipe.stages.handmodel import load_hand
+
+    hand = load_hand("human24")
+    names, bases, dirs = palm.finger_rays(hand)
+    L = {"thumb": 0.12, "index": 0.17, "middle": 0.175, "ring": 0.165, "little": 0.14}
+    scaled = hand.scaled(L)
+    tips_h = scaled.fingertips(np.zeros((1, 24)))[0]
+    # finger_rays' straight-line model is exactly the scaled model at q = 0
+    assert np.abs(bases + dirs * np.array([L[f] for f in names])[:, None] - tips_h).max() < 1e-12
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_euler("xyz", [4, -3, 6], degrees=True).as_matrix()
+    T[:3, 3] = [0.004, 0.045, 0.016]
+    tips_panel = (tips_h - T[:3, 3]) @ T[:3, :3]  # hand → panel
+    init = np.eye(4)
+    init[:3, 3] = [0, 0.042, 0.015]
+    cal = palm.calibrate_open_hand(tips_panel, bases, dirs, names, init)
+    assert np.abs(cal.T_hand_panel - T).max() < 1e-6 and cal.residual < 1e-7
+    assert all(abs(cal.lengths[f] - L[f]) < 1e-6 for f in names)
+    # one finger unseen: still solvable, that finger gets NaN
+    tp = tips_panel.copy()
+    tp[4] = np.nan
+    cal = palm.calibrate_open_hand(tp, bases, dirs, names, init)
+    assert np.isnan(cal.lengths["little"]) and abs(cal.lengths["index"] - 0.17) < 1e-4
+    with pytest.raises(ValueError, match="at least 3"):
+        palm.calibrate_open_hand(np.full((5, 3), np.nan), bases, dirs, names, init)
+
+
+def test_intrinsics_formats(tmp_path):
+    (tmp_path / "o3d.json").write_text(json.dumps({"width": 640, "height": 480,
+                                                   "intrinsic_matrix": [600, 0, 0, 0, 610, 0, 320, 240, 1]}))
+    i = load_intrinsics(tmp_path / "o3d.json")
+    assert (i.fx, i.fy, i.cx, i.cy, i.width, i.height) == (600, 610, 320, 240, 640, 480)
+    (tmp_path / "ros.yaml").write_text("image_width: 640\nimage_height: 480\ncamera_matrix:\n  rows: 3\n  cols: 3\n"
+                                       "  data: [500, 0, 311, 0, 501, 244, 0, 0, 1]\n")
+    i = load_intrinsics(tmp_path / "ros.yaml")
+    assert (i.fx, i.fy, i.cx, i.cy) == (500, 501, 311, 244)
+    (tmp_path / "rs.json").write_text(json.dumps({"color": {"fx": 1, "fy": 2, "ppx": 3, "ppy": 4}, "depth_scale": 1000}))
+    i = load_intrinsics(tmp_path / "rs.json")
+    assert (i.fx, i.fy, i.cx, i.cy, i.depth_scale) == (1, 2, 3, 4, 1000)
+    (tmp_path / "bad.yaml").write_text("fx: 1\nfy: 2\ncx: 3\n")
+    with pytest.raises(InputError, match="cy/ppy"):
+        load_intrinsics(tmp_path / "bad.yaml")
+    (tmp_path / "bad.json").write_text("{\n  \"fx\": 1,\n")
+    with pytest.raises(InputError, match=r"bad.json:\d+: expected JSON"):
+        load_intrinsics(tmp_path / "bad.json")
+    with pytest.raises(InputError, match="nothing there"):
+        load_intrinsics(tmp_path / "none.yaml")
+
+
+def test_marker_config_default_and_validation(tmp_path):
+    cfg = load_markers()
+    assert cfg.tip_labels == tuple(f"{f}_tip" for f in ("thumb", "index", "middle", "ring", "little"))
+    assert cfg.panel_labels == tuple(f"panel_{i}" for i in range(1, 6))
+    assert cfg.marker("index_tip").radius == pytest.approx(0.009)
+    assert np.allclose(cfg.panel_mount[:3, 3], [0, 0.042, 0.015])
+    raw = json.loads((cfg.source and open(cfg.source).read()) or "{}")
+    # every marker colour falls inside its own HSV ranges (what the renderer draws, the detector finds)
+    import cv2
+    for name, c in cfg.colors.items():
+        hsv = cv2.cvtColor(np.array([[c["rgb"][::-1]]], np.uint8), cv2.COLOR_BGR2HSV)[0, 0]
+        assert any(all(lo[k] <= hsv[k] <= hi[k] for k in range(3)) for lo, hi in c["hsv_ranges"]), name
+    bad = json.loads(json.dumps(raw))
+    bad["markers"][1]["color"] = "red"  # two tips with one colour
+    with pytest.raises(InputError, match="distinct colour"):
+        markers_from_dict(bad, "x.json")
+    bad = json.loads(json.dumps(raw))
+    bad["colors"]["red"]["hsv_ranges"][0][0] = [10, 0, 0]
+    bad["colors"]["red"]["hsv_ranges"][0][1] = [5, 255, 255]
+    with pytest.raises(InputError, match=r"colors.red.hsv_ranges\[0\]"):
+        markers_from_dict(bad, "x.json")
+    bad = json.loads(json.dumps(raw))
+    del bad["panel"]["layout_mm"]["panel_3"]
+    with pytest.raises(InputError, match="layout_mm"):
+        markers_from_dict(bad, "x.json")
+    p = tmp_path / "m.json"
+    p.write_text(json.dumps(raw))
+    assert load_markers(p).name == "default"
+    with pytest.raises(InputError, match="one of"):
+        load_markers("nonexistent")
