@@ -164,7 +164,8 @@ def _simulate_subject(job: tuple) -> dict[str, Any]:
         else:
             stem = f"su{snum:02d}_{gi + 1:02d}_{o}-{task}"
             rel = f"serial/su{snum:02d}/{stem}.raw"
-        tr = sim.simulate_trial(model, s, g, rate, rng, session="1", trial=stem, t0=t_clock)
+        tr = sim.simulate_trial(model, s, g, rate, rng, session="1", trial=stem, t0=t_clock,
+                                jitter=sim.TIMESTAMP_JITTER if fmt == "graspdb" else 0.0)
         t_clock = float(tr.t[-1]) + TRIAL_GAP
         raw, angles = sim.glove_readings(tr, sm, rng)
         if fmt == "graspdb":

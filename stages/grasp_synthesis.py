@@ -733,8 +733,9 @@ def min_jerk(s: np.ndarray) -> np.ndarray:
 
 
 def reach_to_grasp(q_rest: np.ndarray, q_open: np.ndarray, q_grasp: np.ndarray, rate: float,
-                   durations: dict[str, float] | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Rest -> open -> close -> hold -> release trajectory sampled at ``rate`` Hz.
+                   durations: dict[str, float] | None = None,
+                   t: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Rest -> open -> close -> hold -> release trajectory sampled at ``rate`` Hz (or at the times ``t``, s).
 
     Returns t (n,) s from 0, q (n, 24) rad and the phase label per sample.
     Opening and closing follow a minimum-jerk profile (default 3 s each, as the
@@ -742,9 +743,9 @@ def reach_to_grasp(q_rest: np.ndarray, q_open: np.ndarray, q_grasp: np.ndarray, 
     """
     d = {**DEFAULT_DURATIONS, **(durations or {})}
     keys = [(q_rest, q_rest), (q_rest, q_open), (q_open, q_grasp), (q_grasp, q_grasp), (q_grasp, q_rest)]
-    total = sum(d[p] for p in PHASES)
-    n = int(round(total * rate))
-    t = np.arange(n) / rate
+    if t is None:
+        t = np.arange(int(round(sum(d[p] for p in PHASES) * rate))) / rate
+    t = np.asarray(t, dtype=float)
     bounds = np.cumsum([0.0] + [d[p] for p in PHASES])
     ph = np.clip(np.searchsorted(bounds, t, side="right") - 1, 0, len(PHASES) - 1)
     s = min_jerk((t - bounds[ph]) / np.array([d[p] for p in PHASES])[ph])

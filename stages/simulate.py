@@ -49,6 +49,7 @@ NOISE_COUNTS = 0.35           # σ of the electrical noise, raw counts (CyberGlo
 CROSSTALK_ABD = 0.06          # abduction sensor gain on the neighbouring MCP flexions
 CROSSTALK_FLEX = 0.02         # flexion sensor gain on the neighbouring finger's same joint
 TREMOR_RAD = np.deg2rad(0.25)  # physiological tremor amplitude (8–12 Hz), rad
+TIMESTAMP_JITTER = 0.0005     # s: host timestamp jitter of GraspDB14-style text logs (USB/serial latency)
 
 # The default sample session: ≥ 12 grasps spanning the five Cobos families (object, task).
 DEFAULT_GRASPS: tuple[tuple[str, str], ...] = (
@@ -120,8 +121,12 @@ def _tremor(n: int, rate: float, rng: np.random.Generator, dims: int) -> np.ndar
 
 
 def simulate_trial(model, subject: Subject, grasp: gs.Grasp, rate: float, rng: np.random.Generator,
-                   session: str = "1", trial: str = "t01", t0: float = 0.0) -> Trial:
-    """One reach-to-grasp recording of ``grasp`` by ``subject`` at ``rate`` Hz."""
+                   session: str = "1", trial: str = "t01", t0: float = 0.0, jitter: float = 0.0) -> Trial:
+    """One reach-to-grasp recording of ``grasp`` by ``subject`` at ``rate`` Hz.
+
+    ``jitter`` (s): s.d. of the sample-time jitter of a host-timestamped log (GraspDB14 text: the PC
+    stamps each record as it arrives); times are rounded to the log's 10 µs and the posture is the
+    one at the stamped time.  0 for the glove's own regular clock (serial captures)."""
     off = subject.posture_offset
     # trial-to-trial variability: ±10 % phase durations, small posture scatter around the subject's habit
     dur = {p: float(d * np.clip(rng.normal(1.0, 0.1), 0.75, 1.25) / subject.speed) for p, d in gs.DEFAULT_DURATIONS.items()}
@@ -129,7 +134,12 @@ def simulate_trial(model, subject: Subject, grasp: gs.Grasp, rate: float, rng: n
     q_rest = _clip(model, gs.rest_posture() + 0.5 * off + scatter)
     q_open = _clip(model, gs.open_posture() + 0.3 * off + 0.5 * scatter)
     q_grasp = _clip(model, grasp.q + off + scatter)
-    t, q, phase = gs.reach_to_grasp(q_rest, q_open, q_grasp, rate, dur)
+    t = np.arange(int(round(sum(dur.values()) * rate))) / rate
+    if jitter > 0 and len(t) > 1:
+        j = np.clip(rng.normal(0.0, jitter, len(t)), -0.3 / rate, 0.3 / rate)  # stays monotone
+        j[0] = 0.0
+        t = np.round(t + j, 5)
+    t, q, phase = gs.reach_to_grasp(q_rest, q_open, q_grasp, rate, dur, t=t)
     q = q + TREMOR_RAD * _tremor(len(t), rate, rng, q.shape[1])
     q = _clip(model, q)
     # wrist: extends ~12° while the hand opens, back to neutral flexion when holding
