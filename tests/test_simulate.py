@@ -119,6 +119,12 @@ def test_layout_labels_and_truth_tables(sim22):
     truth = io.read_table(sim22 / "truth" / "joints.parquet")
     t = truth[truth.trial == g["trial"]]
     assert ann[-1][1] == len(t) and (t.phase == "open").sum() == ann[1][1] - ann[1][0] + 1
+    # host-stamped text logs jitter (never assume a rate); the serial glove clock is regular
+    dt = np.diff(t.sort_values("frame").t.to_numpy())
+    assert 0 < dt.std() < 1e-3 and abs(dt.mean() - 1 / 40) < 1e-4
+    s_trial = next(r for r in rows if r["format"] == "serial")["trial"]
+    ds = np.diff(truth[truth.trial == s_trial].sort_values("frame").t.to_numpy())
+    assert np.allclose(ds, 1 / 40, atol=1e-12)
     grasps = io.read_table(sim22 / "truth" / "grasps.parquet")
     assert set(grasps.family) == {"prismatic_power", "circular_precision", "prismatic_precision"}
     assert set(grasps.site[grasps.object == "hot_mug"]) == {"handle"}
