@@ -355,22 +355,26 @@ class MarkerDetector:
                 r = int(np.ceil(1.3 * np.sqrt(max(area[i], 1.0) / np.pi))) + 1
                 cv2.circle(roi, (int(round(uv[i, 0] - x0)), int(round(uv[i, 1] - y0))), r, 0, -1)
         d = depth_raw[y0:y1, x0:x1]
-        sel = (roi > 0) & (d > 0)
-        sel[1::2, :] = False  # every other row is plenty and halves the cost
+        # every other row and column: ~1/4 of the plate's pixels is still hundreds of readings
+        sel = (roi[::2, ::2] > 0) & (d[::2, ::2] > 0)
         vv, uu = np.nonzero(sel)
         if uu.size < 30:
             return
-        z = d[vv, uu] * (1.0 / self.scale)
-        X = np.stack([(uu + x0 - self.intr.cx) * z / self.intr.fx, (vv + y0 - self.intr.cy) * z / self.intr.fy, z], 1)
+        z = d[::2, ::2][vv, uu] * (1.0 / self.scale)
+        uu, vv = uu * 2 + x0, vv * 2 + y0
+        X = np.stack([(uu - self.intr.cx) * z / self.intr.fx, (vv - self.intr.cy) * z / self.intr.fy, z], 1)
         keep = np.ones(len(X), bool)
         n = c = None
         for _ in range(3):
-            c = X[keep].mean(0)
-            _, _, Vt = np.linalg.svd(X[keep] - c, full_matrices=False)
-            n = Vt[2]
-            r = (X - c) @ n
-            mad = 1.4826 * np.median(np.abs(r[keep]))
-            new_keep = np.abs(r) < max(3.0 * mad, 0.0015)
+            Xk = X[keep]
+            c = Xk.mean(0)
+            Xc = Xk - c
+            _, V = np.linalg.eigh(Xc.T @ Xc)  # smallest eigenvector of the scatter = plane normal
+            n = V[:, 0]
+            r = np.abs((X - c) @ n)
+            rk = r[keep]
+            mad = 1.4826 * float(np.partition(rk, rk.size // 2)[rk.size // 2])
+            new_keep = r < max(3.0 * mad, 0.0015)
             if new_keep.sum() < 30 or np.array_equal(new_keep, keep):
                 break
             keep = new_keep

@@ -1,0 +1,171 @@
+"""Benchmark: RGB-D ingest on 640 × 480 rendered frames (hand with fingertip + panel markers, Kinect-like noise).
+
+Two figures (issue 5), each with the peak RSS of the processes that did the work:
+
+  decode-only   OpenCV decoding of the same colour + 16-bit depth PNGs, on all cores (one process per core,
+                single-threaded OpenCV) — the physical limit of ingest from files;
+  ingest        ``handpipe ingest rgbd`` of the same files on all cores (``--jobs`` = cores), decode included:
+                stage time from the manifest (input hashing + decode + detection + palm fits + tables +
+                Parquet writes) and the wall time of the whole command (Python start-up and imports too);
+  detect        detection + deprojection + panel identification (one process, one core) on frames already
+                decoded in memory, then the batched camera → hand palm fits of all of them.
+
+Targets: ingest ≥ 80 % of the decode-only rate; detect ≥ 300 frames/s per core.
+
+    .venv/bin/python bench/bench_rgbd.py                # 32 distinct frames, 384 files
+    .venv/bin/python bench/bench_rgbd.py --frames 768   # more files
+Frames are rendered once into --dir (default $TMPDIR/handpipe-bench-rgbd); --clean removes them.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "tests"))
+
+
+def _render(folder: Path, distinct: int, total: int) -> None:
+    """``distinct`` rendered frames (open hand first), copied round-robin up to ``total`` files."""
+    import pandas as pd
+
+    import rgbd_synth as rs
+
+    if (folder / "rec" / "frames.csv").exists() and len(pd.read_csv(folder / "rec" / "frames.csv")) == total:
+        return
+    shutil.rmtree(folder, ignore_errors=True)
+    src = folder / "src"
+    rs.make_session(src, distinct - 1, seed=11)
+    rec = folder / "rec"
+    (rec / "color").mkdir(parents=True)
+    (rec / "depth").mkdir(parents=True)
+    rows = ["frame,t,color,depth,subject,trial,open_hand"]
+    for i in range(total):
+        j = i % distinct
+        for kind in ("color", "depth"):
+            shutil.copyfile(src / kind / f"{j:06d}.png", rec / kind / f"{i:06d}.png")
+        rows.append(f"{i},{i / 30:.6f},color/{i:06d}.png,depth/{i:06d}.png,S2,bench,{int(i == 0)}")
+    (rec / "frames.csv").write_text("\n".join(rows) + "\n")
+    shutil.copyfile(src / "intrinsics.json", rec / "intrinsics.json")
+
+
+def _decode_part(paths: list[tuple[str, str]]) -> tuple[float, int]:
+    import cv2
+    cv2.setNumThreads(1)
+    t0 = time.perf_counter()
+    for c, d in paths:
+        a = cv2.imread(c, cv2.IMREAD_UNCHANGED)
+        b = cv2.imread(d, cv2.IMREAD_UNCHANGED)
+        assert a is not None and b is not None
+    return time.perf_counter() - t0, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+
+
+def decode_only(rec: Path, cores: int) -> dict:
+    import pandas as pd
+    df = pd.read_csv(rec / "frames.csv")
+    pairs = [(str(rec / c), str(rec / d)) for c, d in zip(df["color"], df["depth"])]
+    _decode_part(pairs[: min(16, len(pairs))])  # warm the page cache like the ingest run will find it
+    parts = [pairs[k::cores] for k in range(cores)]
+    t0 = time.perf_counter()
+    with ProcessPoolExecutor(cores) as ex:
+        res = list(ex.map(_decode_part, parts))
+    wall = time.perf_counter() - t0
+    busy = max(r[0] for r in res)
+    return {"pairs": len(pairs), "rate": len(pairs) / busy, "rate_wall": len(pairs) / wall,
+            "per_core": len(pairs) / sum(r[0] for r in res), "rss_mb": max(r[1] for r in res) / 1024}
+
+
+def ingest(rec: Path, out: Path, cores: int) -> dict:
+    shutil.rmtree(out, ignore_errors=True)
+    exe = Path(sys.executable).with_name("handpipe")
+    cmd = [str(exe), "-q", "ingest", "rgbd", str(rec), "--out", str(out), "--jobs", str(cores)]
+    t0 = time.perf_counter()
+    p = subprocess.run(cmd, capture_output=True, text=True)
+    wall = time.perf_counter() - t0
+    if p.returncode != 0:
+        raise SystemExit(f"ingest failed: {p.stderr}")
+    ru = resource.getrusage(resource.RUSAGE_CHILDREN)
+    run = json.loads((out / "manifest.json").read_text())["runs"][-1]
+    n = run["summary"]["frames"]
+    return {"frames": n, "stage_s": run["timings_s"]["compute"], "wall_s": wall,
+            "rate": n / run["timings_s"]["compute"], "rate_wall": n / wall, "rss_mb": ru.ru_maxrss / 1024,
+            "summary": run["summary"]}
+
+
+def detect_only(rec: Path, n_frames: int, repeat: int) -> dict:
+    import cv2
+    cv2.setNumThreads(1)
+    import pandas as pd
+
+    from handpipe.stages.handmodel import load_hand
+    from handpipe.stages.rgbd.detect import OK, MarkerDetector
+    from handpipe.stages.rgbd.frames import read_pair
+    from handpipe.stages.rgbd.intrinsics import load_intrinsics
+    from handpipe.stages.rgbd.ingest import ChunkResult, build_tables
+    from handpipe.stages.rgbd.markers import load_markers
+    from handpipe.stages.rgbd.palm import fit_palm
+
+    cfg = load_markers()
+    intr = load_intrinsics(rec / "intrinsics.json")
+    df = pd.read_csv(rec / "frames.csv").head(n_frames)
+    frames = [read_pair(rec / c, rec / d) for c, d in zip(df["color"], df["depth"])]
+    det = MarkerDetector(cfg, intr, 1000.0)
+    best = np.inf
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        results = [det.detect(b, d) for b, d in frames]
+        # the batched camera → hand fit of every frame (what build_tables does per dataset)
+        pidx = [cfg.labels.index(p) for p in cfg.panel_labels]
+        pan = np.stack([np.where((r.status[pidx] == OK)[:, None], r.xyz[pidx], np.nan) for r in results])
+        w = np.stack([r.conf[pidx] for r in results])
+        fit_palm(pan, cfg.panel_points(), w, "rigid")
+        best = min(best, time.perf_counter() - t0)
+    return {"frames": len(frames), "rate": len(frames) / best, "ms": best / len(frames) * 1e3,
+            "rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--frames", type=int, default=384, help="frame files for the decode/ingest figures")
+    ap.add_argument("--distinct", type=int, default=32, help="distinct rendered frames")
+    ap.add_argument("--repeat", type=int, default=5, help="detect: best of N passes")
+    ap.add_argument("--dir", type=Path, default=Path(tempfile.gettempdir()) / "handpipe-bench-rgbd")
+    ap.add_argument("--clean", action="store_true")
+    a = ap.parse_args()
+    if a.clean:
+        shutil.rmtree(a.dir, ignore_errors=True)
+        return
+    cores = os.cpu_count() or 1
+    t0 = time.perf_counter()
+    _render(a.dir, a.distinct, a.frames)
+    print(f"frames: {a.frames} files of 640x480 ({a.distinct} distinct renders) in {a.dir} "
+          f"(prepared in {time.perf_counter() - t0:.1f} s); cores: {cores}")
+    rec = a.dir / "rec"
+    dec = decode_only(rec, cores)
+    ing = ingest(rec, a.dir / "ds", cores)
+    det = detect_only(rec, a.distinct, a.repeat)
+    print(f"{'case':<34}{'frames/s':>10}{'per core':>10}{'peak RSS MB':>13}")
+    print(f"{'decode-only (OpenCV, all cores)':<34}{dec['rate']:>10.1f}{dec['rate'] / cores:>10.1f}{dec['rss_mb']:>13.0f}")
+    print(f"{'ingest rgbd, stage time':<34}{ing['rate']:>10.1f}{ing['rate'] / cores:>10.1f}{ing['rss_mb']:>13.0f}")
+    print(f"{'ingest rgbd, whole command':<34}{ing['rate_wall']:>10.1f}{ing['rate_wall'] / cores:>10.1f}{ing['rss_mb']:>13.0f}")
+    print(f"{'detect+deproject+palm (decoded)':<34}{det['rate']:>10.1f}{det['rate']:>10.1f}{det['rss_mb']:>13.0f}")
+    ratio = ing["rate"] / dec["rate"]
+    print(f"ingest / decode-only = {ratio:.0%} (target >= 80%); whole command incl. start-up {ing['rate_wall'] / dec['rate']:.0%}")
+    print(f"detect = {det['ms']:.2f} ms/frame = {det['rate']:.0f} frames/s per core (target >= 300)")
+    s = ing["summary"]
+    print(f"ingest summary: fingertips {s['fingertips_valid']}/{s['fingertips_total']}, palm pose {s['palm_pose_ok']}/{s['frames']}")
+
+
+if __name__ == "__main__":
+    main()
