@@ -640,6 +640,15 @@ def precision_prismatic(model, radius: float, fingers: tuple[str, ...] = ("index
     active = ("thumb",) + tuple(fingers)
     fixed = ("middle_mcp_aa",) + tuple(f"{f}_cmc" for f in FINGERS[1:])
     q, info = _solve_with_restarts(model, targets, q_ref, active, fixed)
+    if len(fingers) <= 2:
+        # a pinch (pen, mug handle): the free fingers curl out of the way into the palm, as when writing
+        names = list(model.joint_names)
+        for k, f in enumerate(FINGERS[1:]):
+            if f not in fingers:
+                for j, v in (("mcp_fe", 45 + 8 * k), ("pip", 65 + 5 * k)):
+                    q[names.index(f"{f}_{j}")] = np.deg2rad(v)
+                q[names.index(f"{f}_dip")] = 2.0 / 3.0 * q[names.index(f"{f}_pip")]
+        q = np.clip(q, model.lower, model.upper)
     info.update(centre=centre + info["shift"] + mid_off * axis, touching=active, radius=radius, axis=axis)
     return q, info
 
