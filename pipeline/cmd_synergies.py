@@ -129,8 +129,8 @@ def choose_joints(src: Source, joints: Optional[str]) -> list[str]:
         if src.table == "glove" or set(HUMAN24_JOINTS) <= set(src.columns):
             want = list(HUMAN24_JOINTS)
         elif src.table == "retarget" and src.robot:
-            hand = _load_hand(src.robot)
-            want = list(hand.joint_names) if hand is not None else None
+            hand = _robot_hand(src)
+            want = list(hand.joint_names) if hand is not None else (_extra(src).get("joints") or None)
         elif src.table == "glove_sensors":
             fixed = set(load_table_schema("glove_sensors").column_names)
             want = [c for c in src.columns if c not in fixed]
@@ -241,17 +241,41 @@ def _load_hand(name: Optional[str]):
     return load_hand(name)
 
 
+def _extra(src: Source) -> dict:
+    try:
+        return io.table_metadata(src.path).get("extra", {}) or {}
+    except Exception:  # noqa: BLE001 — metadata is optional
+        return {}
+
+
+def _robot_hand(src: Source):
+    """The robot of retarget/NAME: a shipped model by name, else the URDF/model file the retargeting recorded."""
+    try:
+        return _load_hand(src.robot)
+    except HandpipeError as e:
+        meta = _extra(src)
+        source = meta.get("robot_source")
+        if source and Path(str(source)).exists():
+            try:
+                return _load_hand_from(source, meta.get("tips"))
+            except HandpipeError as e2:
+                e = e2
+        ui.warn(f"{e}; no joint limits or fingertip errors for {src.robot}")
+        return None
+
+
+def _load_hand_from(source: str, tips):
+    from handpipe.stages.handmodel import load_hand
+    return load_hand(source, tips=tips) if tips else load_hand(source)
+
+
 def hand_for(src: Source, joints: list[str], hand: Optional[str], by_names: bool = False):
     """The table's hand model: --hand, the robot of retarget/NAME, human24 for glove (and, with ``by_names``,
     for any table whose joints are all human24 names)."""
     if hand:
         return _load_hand(hand)
     if src.table == "retarget" and src.robot:
-        try:
-            return _load_hand(src.robot)
-        except HandpipeError as e:
-            ui.warn(f"{e}; no joint limits or fingertip errors for {src.robot}")
-            return None
+        return _robot_hand(src)
     if src.table == "glove" or (by_names and src.table is None and set(joints) <= set(HUMAN24_JOINTS)):
         return _load_hand("human24")
     return None

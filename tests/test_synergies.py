@@ -403,3 +403,26 @@ def test_cli_retarget_and_glove_sensors_tables(tmp_path):
     s2 = io.read_table(ds / "synergies" / "glove_sensors" / "synergies.parquet")
     assert set(s2["joint"]) == {f"s{i}" for i in range(5)}
     assert io.read_table(ds / "synergies" / "glove_sensors" / "synergy_ranges.parquet")["alpha_min_limits"].isna().all()
+
+
+def test_retarget_table_of_an_unshipped_robot_uses_its_recorded_model(tmp_path):
+    import json
+
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+    from handpipe.schemas import resource_dir
+    from handpipe.stages.handmodel import load_hand
+
+    robot = load_hand("dexmart")
+    q = robot.random_q(300, rng=3, margin=0.1)
+    t = pa.Table.from_pandas(pd.DataFrame(q, columns=list(robot.joint_names)).assign(subject="S01"), preserve_index=False)
+    meta = {"robot": "myhand", "robot_source": str(resource_dir("hands") / "dexmart.json"), "joints": list(robot.joint_names)}
+    t = t.replace_schema_metadata({b"handpipe.extra": json.dumps(meta).encode()})
+    ds = tmp_path / "ds"
+    (ds / "retarget").mkdir(parents=True)
+    (ds / "manifest.json").write_text('{"handpipe_manifest": 1, "runs": []}')
+    pq.write_table(t, ds / "retarget" / "myhand.parquet")
+    code, _, err = run_cli("fit", "synergies", "--in", str(ds), "--table", "retarget/myhand", "--no-weights")
+    assert code == 0, err
+    r = io.read_table(ds / "synergies" / "retarget-myhand" / "synergy_ranges.parquet")
+    assert r["alpha_min_limits"].notna().all()  # limits came from the recorded model file
