@@ -286,3 +286,38 @@ def test_ingest_glove_of_sample_data_recovers_truth(repo, tmp_path):
     for subject, g in m.groupby("subject"):
         for j, b in summary["recovery"]["subjects"][subject]["bound_rad"].items():
             assert np.abs(g[j] - g[f"{j}_true"]).max() <= b + 1e-12, (subject, j)
+
+
+def test_simulate_then_ingest_rgbd_matches_truth(tmp_path):
+    """Integration with the RGB-D stage: what ingest rgbd measures on simulated frames agrees with the truth
+    (generous bounds: the RGB-D stage's own tests own its accuracy targets)."""
+    from conftest import run_cli
+
+    from handpipe.stages.rgbd.palm import quaternion_to_rotation, rotation_angle
+
+    sim = tmp_path / "sim"
+    run_simulation(sim, n_subjects=2, grasps="cylinder_d60:hold,sphere_d55:handle,pen:write,box_medium:hold",
+                   seed=4, rgbd=True, glove=22, rate=30.0)
+    code, out, err = run_cli("--quiet", "ingest", "rgbd", str(sim / "rgbd"), "--out", str(tmp_path / "ds"))
+    assert code == 0, out + err
+    subj = io.read_table(tmp_path / "ds" / "subjects" / "subjects.parquet").merge(
+        io.read_table(sim / "truth" / "subjects.parquet"), on="subject")
+    for f in ("thumb", "index", "middle", "ring", "little"):
+        assert np.abs(subj[f"{f}_length_m"] - subj[f"{f}_length"]).max() < 0.005, f
+    pose = io.read_table(tmp_path / "ds" / "palm_pose").merge(io.read_table(sim / "truth" / "palm_pose.parquet"),
+                                                              on=["subject", "frame"], suffixes=("", "_t"))
+    pose = pose[np.isfinite(pose.qw)]
+    assert len(pose) >= 8
+    # ingest reports camera -> hand; the truth is hand -> camera
+    R = quaternion_to_rotation(pose[["qw", "qx", "qy", "qz"]].to_numpy())
+    Rt = quaternion_to_rotation(pose[["qw_t", "qx_t", "qy_t", "qz_t"]].to_numpy())
+    assert np.median(np.rad2deg(rotation_angle(R, np.transpose(Rt, (0, 2, 1))))) < 5.0
+    tips = io.read_table(tmp_path / "ds" / "fingertips")
+    truth = io.read_table(sim / "truth" / "markers.parquet")
+    errs = []
+    for f in ("thumb", "index", "middle", "ring", "little"):
+        m = tips.merge(truth[truth.label == f"{f}_tip"], on=["subject", "frame"])
+        e = np.linalg.norm(m[[f"{f}_tip_x", f"{f}_tip_y", f"{f}_tip_z"]].to_numpy() - m[["x_hand", "y_hand", "z_hand"]].to_numpy(), axis=1)
+        errs.append(e[np.isfinite(e)])
+    e = np.concatenate(errs)
+    assert len(e) >= 10 and np.median(e) < 0.005
