@@ -105,23 +105,25 @@ class MarkerDetector:
         small = cv2.resize(bgr, (w // s, h // s), interpolation=cv2.INTER_NEAREST) if s > 1 else bgr
         hsv_s = cv2.cvtColor(small, cv2.COLOR_BGR2HSV)
         m = cv2.inRange(hsv_s, (0, self.s_min, self.v_min), (180, 255, 255))
-        n, labels, stats, _ = cv2.connectedComponentsWithStats(m, connectivity=8)
+        # outer contours of a sparse mask are far cheaper than labelling it (~20 µs vs ~0.5 ms)
+        contours, _ = cv2.findContours(m, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
         out = []
-        if n <= 1:
+        if not contours:
             return out
-        # colours present in each coarse blob, from one bincount over (blob, hue colour)
-        nc_ = len(self.ranges) + 1
-        on = labels > 0
-        pair = labels[on].astype(np.intp) * nc_ + (self._hue_lut[hsv_s[:, :, 0][on]] + 1)
-        present = np.bincount(pair, minlength=n * nc_).reshape(n, nc_)[:, 1:]
+        hue = hsv_s[:, :, 0]
         seen = set()
         min_coarse = max(1.0, self.min_area / (s * s) * 0.5)
         pad = s + 1
-        for k in range(1, n):
-            x, y, bw, bh, area = stats[k]
+        nc_ = len(self.ranges) + 1
+        for cnt in contours:
+            x, y, bw, bh = cv2.boundingRect(cnt)
+            sub = m[y:y + bh, x:x + bw] > 0
+            area = int(np.count_nonzero(sub))
             if area < min_coarse:
                 continue
-            cols = np.flatnonzero(present[k] * (s * s) >= self.min_area * 0.5)
+            # colours present in the blob (hue LUT at coarse resolution) — only those are thresholded finely
+            present = np.bincount(self._hue_lut[hue[y:y + bh, x:x + bw][sub]] + 1, minlength=nc_)[1:]
+            cols = np.flatnonzero(present * (s * s) >= self.min_area * 0.5)
             if cols.size == 0:
                 continue
             x0, y0 = max(x * s - pad, 0), max(y * s - pad, 0)
@@ -134,7 +136,7 @@ class MarkerDetector:
                     mk |= cv2.inRange(hsv, lo, hi)
                 if cv2.countNonZero(mk) < self.min_area:
                     continue
-                nc, lab, st, cen = cv2.connectedComponentsWithStats(mk, connectivity=8)
+                nc, lab, st, cen = cv2.connectedComponentsWithStatsWithAlgorithm(mk, 8, cv2.CV_16U, cv2.CCL_GRANA)
                 for j in range(1, nc):
                     a = float(st[j, cv2.CC_STAT_AREA])
                     if a < self.min_area:
