@@ -368,25 +368,34 @@ def write_dir(out: Path, result: runner.StageOutput, stage: str) -> dict[str, Pa
             tmp = out / f".{final.stem}.tmp-{uuid.uuid4().hex[:8]}{final.suffix}"  # keep the suffix: .parquet = one file
             io.write_table(tmp, df, load_table_schema(spec.outputs[tname].schema), result.metadata.get(tname), atomic=False)
             staged.append((tmp, final))
+        for rel, data in result.files.items():
+            final = out / Path(rel).name
+            tmp = out / f".{final.stem}.tmp-{uuid.uuid4().hex[:8]}{final.suffix}"
+            tmp.write_bytes(data)
+            staged.append((tmp, final))
     except BaseException:
         for tmp, _ in staged:
             shutil.rmtree(tmp, ignore_errors=True) if tmp.is_dir() else tmp.unlink(missing_ok=True)
         raise
     for tmp, final in staged:
         io.replace_path(tmp, final)
-    for tname, (tmp, final) in zip(result.tables, staged):
-        ui.info(f"wrote {final} ({len(result.tables[tname])} rows)")
-    return {t: f for t, (_, f) in zip(result.tables, staged)}
+    names = list(result.tables) + [Path(r).stem for r in result.files]
+    for tname, (tmp, final) in zip(names, staged):
+        rows = len(result.tables[tname]) if tname in result.tables else pq.ParquetFile(final).metadata.num_rows
+        ui.info(f"wrote {final} ({rows} rows)")
+    return {t: f for t, (_, f) in zip(names, staged)}
 
 
 # =========================================================================== fit synergies
 def synergy_tables(src: Source, joints: list[str], group_by: Optional[list[str]], phases: Optional[list[str]],
                    n_components: int, standardize: bool, lower, upper, open_posture: str,
-                   t_open: float, t_close: float, rate: float, weights: bool) -> runner.StageOutput:
+                   t_open: float, t_close: float, rate: float, weights: bool,
+                   weights_rel: str = "synergy_weights.parquet") -> runner.StageOutput:
     from handpipe.stages.synergies import Moments, Synergies, reach_to_grasp, weight_ranges
 
     counter: dict[str, int] = {}
     J = len(joints)
+    weights_file: Optional[bytes] = None
     id_cols = [c for c in ID_COLUMNS if c in src.columns]
     if group_by:
         bad = [g for g in group_by if g not in src.columns]
@@ -440,7 +449,10 @@ def synergy_tables(src: Source, joints: list[str], group_by: Optional[list[str]]
         w["reconstruction_rms"], w["reconstruction_max"] = rms, mx
         amin, amax = alpha.min(axis=0), alpha.max(axis=0)
     else:
-        parts, amin, amax = [], np.full(K, np.inf), np.full(K, -np.inf)
+        # frame rows: weights are written batch by batch into a compressed in-memory Parquet file, so memory stays
+        # at the compressed size (~40 MB per million frames) instead of a DataFrame of every frame
+        amin, amax = np.full(K, np.inf), np.full(K, -np.inf)
+        wschema, sink, writer, n_w = load_table_schema("synergy_weights"), pa.BufferOutputStream(), None, 0
         with ui.progress("synergies: weights", src.n_rows) as bar:
             for b in iter_rows(src, joints, id_cols if weights else [], phases, {}):
                 if not len(b.X):
@@ -454,10 +466,17 @@ def synergy_tables(src: Source, joints: list[str], group_by: Optional[list[str]]
                     for i, c in enumerate(acols):
                         d[c] = alpha[:, i]
                     d["reconstruction_rms"], d["reconstruction_max"] = rms, mx
-                    parts.append(d)
+                    tbl = io.to_arrow(_conform_ids(d, "synergy_weights", acols + ["reconstruction_rms", "reconstruction_max"]),
+                                      wschema, {"n_components": K})
+                    if writer is None:
+                        writer = pq.ParquetWriter(sink, tbl.schema, compression="zstd")
+                    writer.write_table(tbl)
+                    n_w += tbl.num_rows
                 bar.advance(b.n_read)
-        w = pd.concat(parts, ignore_index=True) if parts else pd.DataFrame({"row": pd.Series([], dtype="int64")})
-        w["n_frames"], w["n_subjects"] = 1, 1
+        if writer is not None:
+            writer.close()
+            weights_file = sink.getvalue().to_pybytes()
+        w = pd.DataFrame({"row": pd.Series([], dtype="int64")})
     weights_df = _conform_ids(w, "synergy_weights", acols + ["reconstruction_rms", "reconstruction_max"]) if (weights or group_by) else \
         _conform_ids(pd.DataFrame({"row": pd.Series([], dtype="int64")}), "synergy_weights", acols + ["reconstruction_rms", "reconstruction_max"])
     ranges = weight_ranges(syn, lower, upper, np.vstack([amin, amax]) if np.isfinite(amin).all() else None)
@@ -500,10 +519,15 @@ def synergy_tables(src: Source, joints: list[str], group_by: Optional[list[str]]
     summary = {"rows_of_C": meta["n_rows_of_C"], "frames_used": counter.get("rows", 0),
                "nonfinite_rows_skipped": counter.get("nonfinite", 0), "rows_outside_phase": counter.get("phase_excluded", 0),
                "explained_variance_ratio": [round(float(x), 6) for x in syn.explained_variance_ratio_[:K]]}
+    tables = {"synergies": syn.to_frame(), "synergy_weights": weights_df, "synergy_ranges": ranges, "synergy_trajectories": traj}
+    files = {}
+    if weights_file is not None:  # already a Parquet file with the synergy_weights schema
+        del tables["synergy_weights"]
+        files[weights_rel] = weights_file
+        summary["synergy_weights_rows"] = n_w
     return runner.StageOutput(
-        tables={"synergies": syn.to_frame(), "synergy_weights": weights_df, "synergy_ranges": ranges, "synergy_trajectories": traj},
+        tables=tables, files=files, summary=summary,
         metadata={"synergies": meta, "synergy_weights": {"n_components": K}, "synergy_trajectories": {"t_open": t_open, "t_close": t_close, "rate_hz": rate}},
-        summary=summary,
     )
 
 
@@ -558,8 +582,7 @@ def _conform_ids(df: pd.DataFrame, schema: str, value_cols: list[str]) -> pd.Dat
     res = pd.DataFrame(out)
     for c in ("subject", "session", "trial", "grasp", "object", "phase", "group"):
         if c in res.columns:
-            res[c] = res[c].astype(object).where(res[c].notna(), None)
-            res[c] = res[c].map(lambda v: v if v is None else str(v))
+            res[c] = res[c].astype(object).where(res[c].notna(), None).astype("string")  # vectorised; None -> <NA>
     return res
 
 
@@ -668,7 +691,8 @@ def synergies_cmd(
         params["input_rows"] = src.n_rows
     outputs, summary = emit("fit.synergies", src, out, fit, params,
                             lambda: synergy_tables(src, js, gb, ph, components, standardize, lo, hi, open_posture,
-                                                   t_open, t_close, rate, weights), force)
+                                                   t_open, t_close, rate, weights,
+                                                   catalog.TABLES["synergy_weights"].resolve(fit=fit)), force)
     evr = summary.get("explained_variance_ratio", [])
     ui.out.print(f"synergies {fit}: {len(js)} joints, {summary.get('rows_of_C', '?')} rows of C; variance explained by the first "
                  f"{len(evr)}: " + ", ".join(f"{100 * v:.1f}%" for v in evr) + f" (cumulative {100 * sum(evr):.1f}%)")
