@@ -160,3 +160,9 @@ def test_mapping_file_errors(tmp_path):
     p.write_text(json.dumps(d))
     with pytest.raises(SchemaError, match="thumb_bogus"):
         load_mapping(p, L22)
+
+
+def test_mapping_apply_with_columns_equals_selected():
+    m = load_mapping("default", L22)
+    x = np.random.default_rng(4).normal(size=(3000, 23))
+    np.testing.assert_allclose(m.apply(x, columns=L22.active_slots), m.apply(x[:, L22.active_slots]), atol=1e-12)

@@ -47,11 +47,13 @@ class SensorMapping:
         # 1024-row blocks: cache-resident, and small enough that OpenBLAS stays on one thread
         # (its threads were 8x slower here on a busy 2-core machine); one output allocation
         out = np.empty((len(s), len(self.outputs)))
-        mt = np.ascontiguousarray(self.matrix.T)
-        cols = None if columns is None else np.asarray(columns)
+        if columns is None:
+            mt = np.ascontiguousarray(self.matrix.T)
+        else:  # zero rows for the columns not used: no per-block gather
+            mt = np.zeros((s.shape[1], len(self.outputs)))
+            mt[np.asarray(columns)] = self.matrix.T
         for r in range(0, len(s), 1024):
-            blk = s[r:r + 1024] if cols is None else s[r:r + 1024][:, cols]
-            np.matmul(blk, mt, out=out[r:r + 1024])
+            np.matmul(s[r:r + 1024], mt, out=out[r:r + 1024])
         return out
 
     def to_sensors(self, joints: np.ndarray) -> np.ndarray:
