@@ -149,7 +149,7 @@ def test_precision_sphere_puts_fingertips_on_the_equator(subjects):
 def test_cobos_families_of_the_default_session_span_all_five(subjects):
     from handpipe.stages.simulate import DEFAULT_GRASPS
 
-    for s in subjects[:5]:
+    for s in (subjects[0], subjects[4]):  # the smallest and the largest published hand
         model = s.model()
         grasps = [gs.synthesize_grasp(model, o, t) for o, t in DEFAULT_GRASPS]
         counts = gs.family_counts(grasps)

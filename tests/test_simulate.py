@@ -94,13 +94,11 @@ def test_glove_truth_recovered_within_bound_18(tmp_path):
 
 
 def test_same_seed_same_files_other_seed_other_files(sim22, tmp_path):
-    again = tmp_path / "again"
-    run_simulation(again, n_subjects=2, grasps=GRASPS, seed=11, rgbd=True, glove=22, rate=40.0, image_size="160x120")
-    a, b = _tree_hashes(sim22), _tree_hashes(again)
-    assert a == b and len(a) > 30
-    pooled = tmp_path / "pooled"  # subjects in two worker processes: the same bytes
+    # again, with the subjects in two fresh worker processes: the same bytes
+    pooled = tmp_path / "pooled"
     run_simulation(pooled, n_subjects=2, grasps=GRASPS, seed=11, rgbd=True, glove=22, rate=40.0, image_size="160x120", jobs=2)
-    assert _tree_hashes(pooled) == a
+    a = _tree_hashes(sim22)
+    assert _tree_hashes(pooled) == a and len(a) > 30
     other = tmp_path / "other"
     run_simulation(other, n_subjects=2, grasps=GRASPS, seed=12, rgbd=True, glove=22, rate=40.0, image_size="160x120")
     c = _tree_hashes(other)
