@@ -109,6 +109,9 @@ def load_report_tables(dataset: Path, subjects: list[str] | None, trials: list[s
             p = dataset / catalog.TABLES[name].resolve(robot=r)
             if io.table_exists(p) and (d := read(p)) is not None:
                 rob[r][name] = d
+                if name == "retarget":
+                    # robot model source, tips and the finger lengths it was scaled to
+                    rob[r]["meta"] = io.table_metadata(p).get("extra", {})
     fits: dict[str, dict[str, pd.DataFrame]] = {}
     for f in _fit_names(dataset):
         fits[f] = {}

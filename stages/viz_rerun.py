@@ -407,6 +407,18 @@ def rgbd_sequence(df: pd.DataFrame, order: pd.DataFrame | None = None) -> pd.Dat
     return out
 
 
+def from_rgbd(ret: pd.DataFrame | None, fingertips: pd.DataFrame | None) -> bool:
+    """Whether retarget rows come from the RGB-D fingertips table (their ids match its rows) rather than
+    from glove frames (where ``sample`` is the glove frame)."""
+    if ret is None or fingertips is None or not len(ret) or not len(fingertips) or "sample" not in ret:
+        return False
+    keys = [k for k in ("subject", "session", "trial", "frame", "sample") if k in ret.columns and k in fingertips.columns]
+    a = ret[keys].astype(str)
+    b = fingertips[keys].astype(str).drop_duplicates()
+    hit = a.merge(b, on=keys, how="left", indicator=True)["_merge"] == "both"
+    return bool(hit.mean() >= 0.5)
+
+
 def log_shots(rec: rr.RecordingStream, frames: pd.DataFrame, index: TrialIndex, res: LogResult) -> None:
     """Which trial / grasp each RGB-D frame shows (a state track), open-hand calibration frames marked."""
     if "rgbd_trial" not in frames.columns:
@@ -865,8 +877,10 @@ def log_dataset(
     rec.log("synergies", rr.ViewCoordinates.RUB, static=True)
     rec.log("workspace", rr.ViewCoordinates.RUB, static=True)
     order = rgbd_order(tables)
+    # a retarget table follows its input: RGB-D fingertips (re-keyed like them) or glove frames (kept)
+    robots = {r: {n: (rgbd_sequence(d, order) if n == "retarget" and from_rgbd(d, tables.get("fingertips")) else d)
+                  for n, d in t.items()} for r, t in robots.items()}
     tables = {n: (rgbd_sequence(d, order) if n in RGBD_TABLES and d is not None else d) for n, d in tables.items()}
-    robots = {r: {n: (rgbd_sequence(d, order) if n == "retarget" else d) for n, d in t.items()} for r, t in robots.items()}
     index = build_trial_index({**tables, **{"retarget": r["retarget"] for r in robots.values() if "retarget" in r}})
     res.n_frames = index.n_frames
     log_trials(rec, index, res)
@@ -901,15 +915,26 @@ def log_dataset(
     robot_hands = []
     for slot, (name, tabs) in enumerate(sorted(robots.items())):
         h = None
+        meta = tabs.get("meta") or {}
         if load_hand is not None:
-            try:
-                h = load_hand(name)
-            except Exception as e:
-                res.notes.append(f"robot {name}: no hand model ({e}); not drawn")
+            # the model the retargeting used: a shipped name, or the URDF/model file it came from
+            src = meta.get("robot_source")
+            cands = [name] + ([src] if src and str(src).lower().endswith((".urdf", ".json")) else [])
+            for c in cands:
+                try:
+                    h = load_hand(c, tips=meta["tips"]) if meta.get("tips") else load_hand(c)
+                    break
+                except Exception as e:  # unknown name, missing file: say so, draw the rest
+                    err = e
+            if h is None:
+                res.notes.append(f"robot {name}: no hand model ({err}); not drawn")
         robot_hands.append(h)
         ret = tabs.get("retarget")
         if h is not None and ret is not None and len(ret):
-            log_robot(rec, name, slot, ret, index, h, lengths, tables.get("fingertips"), res)
+            # the finger lengths the retargeting scaled the robot to (table metadata), else the subjects table
+            L = meta.get("scaled_lengths_m") if "scaled_lengths_m" in meta else lengths
+            log_robot(rec, name, slot, ret, index, h, {str(k): v for k, v in (L or {}).items()},
+                      tables.get("fingertips"), res)
         ws = tabs.get("workspace")
         if ws is not None and len(ws):
             log_workspace(rec, name, ws, res)

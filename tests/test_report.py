@@ -592,3 +592,60 @@ def test_rgbd_sequence_follows_the_recording_clock():
     idx = viz_rerun.build_trial_index({"frames": seq})
     gf, gt, ok = idx.locate(seq)
     assert ok.all() and np.all(np.diff(gt[np.argsort(gf)]) > 0), "time increases along the sequence"
+
+
+@pytest.mark.skipif("retarget" not in list_table_schemas(), reason="retarget table schema not installed")
+def test_cli_report_glove_retarget_stays_on_the_glove_frames(tmp_path):
+    """A retarget table made from glove frames (sample = frame) keeps the glove trials' frames; the robot is
+    scaled to the lengths stored in the table metadata; targets come from the table's target columns."""
+    from handpipe.schemas import load_table_schema
+
+    g = glove_df()
+    ds = write_glove_dataset(tmp_path / "ds", g)
+    write_tables(ds, {k: v for k, v in rgbd_tables(ds).items() if k != "subjects"})  # RGB-D present too
+    dex = load_hand("dexmart")
+    rng = np.random.default_rng(2)
+    q = dex.random_q(len(g), rng)
+    ret = g[["subject", "session", "trial", "frame", "grasp", "object"]].copy()
+    ret["sample"] = g["frame"]
+    ret["residual_m"] = 0.002
+    ret["reached"] = False
+    ret["iterations"] = 3
+    L = {"S01": {"thumb": 0.12, "index": 0.17, "middle": 0.18, "ring": 0.17, "little": 0.15}}
+    sc = dex.scaled(L["S01"])
+    tips = sc.fingertips(q)
+    for k, f in enumerate(dex.fingers):
+        ret[f"{f}_err_m"] = 0.002
+        ret[f"{f}_sigma1"] = 0.5
+        ret[f"{f}_sigma2"] = 1e-4
+        for a, ax in enumerate("xyz"):
+            ret[f"{f}_target_{ax}"] = tips[:, k, a] + 0.002 * (a == 0)
+    for i, j in enumerate(dex.joint_names):
+        ret[j] = q[:, i]
+    ret = ret[[c for c in load_table_schema("retarget").column_names] + list(dex.joint_names)]
+    io.write_table(ds / "retarget" / "dexmart.parquet", ret, "retarget",
+                   extra_metadata={"robot": "dexmart", "scaled_lengths_m": L, "joints": list(dex.joint_names)})
+    code, out, err = run_cli("-v", "report", "--in", str(ds), "--no-html")
+    assert code == 0, err
+    ch = read_rrd(ds / "report" / "handpipe.rrd")
+    robot = frames_of(ch["/world/hand/robot/dexmart/index"])
+    human = frames_of(ch["/world/hand/human/index"])
+    assert np.array_equal(robot, human), "glove-made retarget rows sit on the glove frames"
+    # S01 rows: the residual segment ends at the tip of the robot scaled to the metadata lengths, 2 mm from the target
+    seg = batch(ch["/world/hand/robot/dexmart/residuals"], "LineStrips3D:strips")
+    s0 = np.asarray(seg.column("LineStrips3D:strips")[0].as_py()[0])
+    assert np.allclose(s0[1], tips[0, 0], atol=1e-6) and np.linalg.norm(s0[0] - s0[1]) == pytest.approx(0.002, abs=1e-6)
+    # the residual series comes from the err columns, in mm
+    rb = batch(ch["/plots/retarget/dexmart/residual"], "Scalars:scalars")
+    assert np.allclose(rb.column("Scalars:scalars")[0].as_py(), 2.0)
+
+
+def test_from_rgbd_tells_fingertip_rows_from_glove_rows(tmp_path):
+    ft = rgbd_tables(tmp_path)["fingertips"] if "subjects" in list_table_schemas() else pd.DataFrame(
+        {"subject": ["S01"] * 4, "session": "1", "trial": "rgbd1", "frame": range(4), "sample": range(4)})
+    ret_rgbd = ft[["subject", "session", "trial", "frame", "sample"]].copy()
+    assert viz_rerun.from_rgbd(ret_rgbd, ft)
+    g = glove_df()
+    ret_glove = g[["subject", "session", "trial", "frame"]].assign(sample=g["frame"])
+    assert not viz_rerun.from_rgbd(ret_glove, ft)
+    assert not viz_rerun.from_rgbd(ret_rgbd, None)
