@@ -166,3 +166,5 @@ def test_mapping_apply_with_columns_equals_selected():
     m = load_mapping("default", L22)
     x = np.random.default_rng(4).normal(size=(3000, 23))
     np.testing.assert_allclose(m.apply(x, columns=L22.active_slots), m.apply(x[:, L22.active_slots]), atol=1e-12)
+    x[5, 7] = np.nan   # the unused slot (index abduction) must not leak
+    assert np.isfinite(m.apply(x, columns=L22.active_slots)).all()

@@ -47,6 +47,10 @@ class SensorMapping:
         # 1024-row blocks: cache-resident, and small enough that OpenBLAS stays on one thread
         # (its threads were 8x slower here on a busy 2-core machine); one output allocation
         out = np.empty((len(s), len(self.outputs)))
+        if columns is not None:
+            unused = np.setdiff1d(np.arange(s.shape[1]), columns)
+            if len(unused) and not np.isfinite(s[:, unused]).all():   # 0 * nan would leak into joints
+                s, columns = s[:, np.asarray(columns)], None
         if columns is None:
             mt = np.ascontiguousarray(self.matrix.T)
         else:  # zero rows for the columns not used: no per-block gather
