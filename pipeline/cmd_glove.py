@@ -68,7 +68,7 @@ def _read(path: Path, f: str, o: dict[str, Any], side: dict[str, Any]) -> list[f
     rate = o["rate"] or side.get("rate_hz")
     prog = _PROGRESS[0] if _PROGRESS else None
     if f == "graspdb":
-        recs = [fmt.read_graspdb(path, progress=prog)]
+        recs = [fmt.read_graspdb(path, progress=prog, threads=o.get("threads"))]
     elif f == "csv":
         recs = [fmt.read_delimited(path, rate=rate, time_column=o["time_column"], units="rad")]
     elif f == "serial":
@@ -231,6 +231,8 @@ def ingest_glove_cmd(
     params = {**opts, "paths": [str(p.resolve()) for p in files], "formats": [f for _, f, _ in found], "max_bad_fraction": max_bad_fraction}
     tasks = [{"path": str(p), "format": f, "root": str(r), "options": opts, "auto_format": format == "auto"} for p, f, r in found]
     njobs = (os.cpu_count() or 1) if jobs == 0 else max(1, jobs)
+    if njobs > 1:
+        opts["threads"] = 1   # processes already use the cores: no decoder threads on top
 
     def compute() -> runner.StageOutput:
         if njobs == 1 or len(tasks) == 1:
