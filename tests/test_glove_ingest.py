@@ -233,3 +233,38 @@ def test_annotations_flag_interval_and_trials_files(tmp_path):
     assert set(g.grasp) == {"circular_precision"} and set(g.object) == {"egg"} and set(g.session) == {"2"}
     code, out, err = run_cli("ingest", "glove", str(p), "--out", str(tmp_path / "c"), "--annotations", str(tmp_path / "nope.txt"))
     assert code == 1 and "--annotations" in err
+
+
+def test_serial_capture_with_shadow_calibration(shared_data, tmp_path):
+    from handpipe.stages.glove.calibration import load_calibration
+
+    yaml_cal = shared_data / "shadow-cyberglove-config" / "right_cyberglove.yaml"
+    cal = load_calibration(yaml_cal, L22)
+    raw = np.random.default_rng(12).integers(20, 230, (300, 22)).astype(np.uint8)
+    F.write_serial_capture(tmp_path / "cap.raw", raw)
+    ds = tmp_path / "ds"
+    code, out, err = run_cli("ingest", "glove", str(tmp_path / "cap.raw"), "--out", str(ds), "--calibration", str(yaml_cal),
+                             "--rate", "90", "--subject", "A")
+    assert code == 0, err
+    s = io.read_table(ds / "glove_sensors").sort_values("frame")
+    np.testing.assert_allclose(s[list(L22.sensors)].to_numpy(), cal.apply(raw))
+    assert s.t.iloc[-1] == pytest.approx(299 / 90)
+
+
+def test_ninapro_mat_via_cli(tmp_path):
+    import scipy.io as sio
+
+    rng = np.random.default_rng(13)
+    g = rng.integers(30, 220, (400, 22)).astype(float)
+    stim = np.repeat([0, 4, 0, 4], 100)[:, None]
+    rep = np.repeat([0, 1, 0, 2], 100)[:, None]
+    sio.savemat(tmp_path / "S3_E1_A1.mat", {"glove": g, "restimulus": stim, "rerepetition": rep})
+    GainOffsetCalibration(L22.sensors, np.full(22, 0.01), np.full(22, 100.0)).save(tmp_path / "cal.json")
+    ds = tmp_path / "ds"
+    code, out, err = run_cli("ingest", "glove", str(tmp_path / "S3_E1_A1.mat"), "--out", str(ds),
+                             "--calibration", str(tmp_path / "cal.json"), "--rate", "100", "--subject", "S3")
+    assert code == 0, err
+    gl = io.read_table(ds / "glove").sort_values("frame")
+    assert gl.grasp.iloc[150] == "ninapro_4" and pd.isna(gl.grasp.iloc[0]) and gl.phase.iloc[350] == "movement_rep2"
+    s = io.read_table(ds / "glove_sensors").sort_values("frame")
+    np.testing.assert_allclose(s[list(L22.sensors)].to_numpy(), 0.01 * (g - 100.0))
