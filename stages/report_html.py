@@ -333,11 +333,40 @@ def fig_retarget_residuals(robot: str, ret: pd.DataFrame) -> Figure | None:
                   + reached + " From retarget/" + robot + ".parquet (fit retarget).", _png(fig))
 
 
+def fig_workspace(robot: str, ws: pd.DataFrame) -> Figure | None:
+    """Fingertip workspace, two orthogonal projections (mm), coloured by σ1 = 1/cond(J)."""
+    if not {"x", "y", "z"} <= set(ws.columns) or not len(ws):
+        return None
+    measure = "sigma1" if "sigma1" in ws else None
+    d = ws.sample(n=min(len(ws), 20000), random_state=0) if len(ws) > 20000 else ws  # a readable cloud
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4.4))
+    c = d[measure].to_numpy(dtype=float) if measure else None
+    for ax, (a, b) in zip(axes, (("x", "y"), ("x", "z"))):
+        sc = ax.scatter(d[a] * 1000, d[b] * 1000, c=c, s=1, cmap="viridis", vmin=0, vmax=1 if measure else None)
+        ax.set_xlabel(f"{a} (mm, hand frame)")
+        ax.set_ylabel(f"{b} (mm, hand frame)")
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.grid(alpha=0.3)
+    if measure:
+        fig.colorbar(sc, ax=axes, fraction=0.03, label="σ1 = 1/cond(J) (isotropy, 0..1)")
+    med = {str(f): float(g["sigma1"].median()) for f, g in ws.groupby("finger")} if measure and "finger" in ws else {}
+    return Figure(f"workspace_{robot}", f"Fingertip workspace, {robot}",
+                  f"{len(ws)} fingertip positions of uniformly sampled joint configurations (mm, hand frame), "
+                  "coloured by the manipulability index σ1 = s_min/s_max of each finger's translational Jacobian"
+                  + ("; median σ1 " + ", ".join(f"{f} {v:.2f}" for f, v in med.items()) if med else "")
+                  + ". From workspace/" + robot + ".parquet (fit workspace).", _png(fig))
+
+
 def retarget_section(robots: dict[str, dict[str, pd.DataFrame]]) -> Section:
     s = Section("Retargeting onto robot hands")
     rets = {r: t["retarget"] for r, t in robots.items() if t.get("retarget") is not None and len(t["retarget"])}
     if not rets:
         s.missing = "No retarget/<robot>.parquet table: run `handpipe fit retarget --robot NAME`."
+        for r, t in robots.items():
+            ws = t.get("workspace")
+            f = fig_workspace(r, ws) if ws is not None else None
+            if f is not None:
+                s.figures.append(f)
         return s
     rows = []
     for r, d in rets.items():
@@ -348,6 +377,11 @@ def retarget_section(robots: dict[str, dict[str, pd.DataFrame]]) -> Section:
         rc = next((c for c in ("reached", "converged") if c in d), None)
         rows.append((r, len(d), f"{d[rc].astype(bool).mean() * 100:.1f}" if rc else "", it))
     s.html = _table_html(rows, ("robot", "frames", "reached/converged (%)", "mean iterations"), "small")
+    for r, t in robots.items():
+        ws = t.get("workspace")
+        f = fig_workspace(r, ws) if ws is not None else None
+        if f is not None:
+            s.figures.append(f)
     return s
 
 

@@ -649,3 +649,13 @@ def test_from_rgbd_tells_fingertip_rows_from_glove_rows(tmp_path):
     ret_glove = g[["subject", "session", "trial", "frame"]].assign(sample=g["frame"])
     assert not viz_rerun.from_rgbd(ret_glove, ft)
     assert not viz_rerun.from_rgbd(ret_rgbd, None)
+
+
+def test_html_workspace_figure():
+    rng = np.random.default_rng(0)
+    ws = pd.DataFrame({"finger": np.repeat(["thumb", "index"], 100), "sample": np.tile(np.arange(100), 2),
+                       "x": rng.random(200) * 0.1, "y": rng.random(200) * 0.1, "z": rng.random(200) * 0.1,
+                       "sigma1": rng.random(200), "sigma2": rng.random(200)})
+    files, _ = report_html.build_report({"dataset": "x"}, {}, robots={"dexco": {"workspace": ws}})
+    assert files["figures/workspace_dexco.png"][:4] == b"\x89PNG"
+    assert "median σ1 thumb" in files["index.html"].decode()
