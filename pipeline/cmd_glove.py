@@ -49,7 +49,12 @@ def discover(paths: list[Path], forced: str | None) -> list[tuple[Path, str, Pat
                 raise InputError.at(q, None, "a glove recording", "an empty file")
             f = _detect(q)
             if f is None:
-                ui.detail(f"skipped {q} (not a glove recording)")
+                with open(q, "rb") as fh:
+                    binary = b"\0" in fh.read(4096)
+                if binary:   # a damaged capture would otherwise vanish silently
+                    ui.warn(f"skipped {q}: a binary file that does not start with CyberGlove serial records")
+                else:
+                    ui.detail(f"skipped {q} (not a glove recording)")
                 continue
             out.append((q, forced or f, p))
     if not out:
