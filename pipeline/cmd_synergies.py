@@ -116,6 +116,20 @@ def _inspect(src: Source) -> None:
         src.schema_joints = ts.extra.get("joints")
 
 
+def parse_filters(phase: Optional[str], where: Optional[list[str]]) -> Optional[dict[str, list[str]]]:
+    """--phase a,b and --where COL=V1,V2 (repeatable) -> {column: allowed values}."""
+    out: dict[str, list[str]] = {}
+    if phase:
+        out["phase"] = _csv_list(phase) or []
+    for w in where or []:
+        if "=" not in w or not w.split("=", 1)[0].strip():
+            raise HandpipeError(f"--where: expected COLUMN=V1,V2, found {w!r}")
+        col, vals = w.split("=", 1)
+        out.setdefault(col.strip(), [])
+        out[col.strip()] += _csv_list(vals) or []
+    return out or None
+
+
 def _csv_list(s: Optional[str]) -> Optional[list[str]]:
     if s is None:
         return None
@@ -192,19 +206,26 @@ class Batch:
     n_read: int = 0  # rows of the table this batch covers (kept or not)
 
 
-def iter_rows(src: Source, joints: list[str], id_cols: list[str], phases: Optional[list[str]], counter: dict) -> Iterator[Batch]:
-    """Joint matrix + id columns per batch; rows outside --phase or with non-finite joints are left out (counted)."""
-    others = [c for c in dict.fromkeys(id_cols + (["phase"] if phases else [])) if c not in joints]
+def iter_rows(src: Source, joints: list[str], id_cols: list[str], filters: Optional[dict[str, list[str]]], counter: dict) -> Iterator[Batch]:
+    """Joint matrix + id columns per batch; rows failing ``filters`` (column -> allowed values, compared as text,
+    from --phase / --where) or with non-finite joints are left out and counted."""
+    filters = filters or {}
+    missing = [c for c in filters if c not in src.columns]
+    if missing:
+        raise HandpipeError(f"{src.label}: expected column(s) {', '.join(missing)} to filter on (--phase/--where), "
+                            f"found columns {', '.join(src.columns[:30])}")
+    others = [c for c in dict.fromkeys(id_cols + list(filters)) if c not in joints]
     row0 = 0
     for X, df in iter_batches(src, joints, others):
         n = len(X)
         keep = np.isfinite(X).all(axis=1)
         counter["nonfinite"] = counter.get("nonfinite", 0) + int((~keep).sum())
-        if phases:
-            ph = df["phase"].astype(object).to_numpy() if "phase" in df.columns else np.full(n, None)
-            inphase = np.isin(ph, np.array(phases, dtype=object))
-            counter["phase_excluded"] = counter.get("phase_excluded", 0) + int((keep & ~inphase).sum())
-            keep &= inphase
+        if filters:
+            ok = np.ones(n, dtype=bool)
+            for c, vals in filters.items():
+                ok &= df[c].astype("string").isin(vals).fillna(False).to_numpy(dtype=bool)
+            counter["filtered_out"] = counter.get("filtered_out", 0) + int((keep & ~ok).sum())
+            keep &= ok
         ids = df[[c for c in id_cols if c in df.columns]]
         if keep.all():
             counter["rows"] = counter.get("rows", 0) + n
@@ -387,7 +408,7 @@ def write_dir(out: Path, result: runner.StageOutput, stage: str) -> dict[str, Pa
 
 
 # =========================================================================== fit synergies
-def synergy_tables(src: Source, joints: list[str], group_by: Optional[list[str]], phases: Optional[list[str]],
+def synergy_tables(src: Source, joints: list[str], group_by: Optional[list[str]], filters: Optional[dict[str, list[str]]],
                    n_components: int, standardize: bool, lower, upper, open_posture: str,
                    t_open: float, t_close: float, rate: float, weights: bool,
                    weights_rel: str = "synergy_weights.parquet") -> runner.StageOutput:
@@ -407,7 +428,7 @@ def synergy_tables(src: Source, joints: list[str], group_by: Optional[list[str]]
         if group_by:
             keys = list(group_by) + (["subject"] if "subject" in src.columns and "subject" not in group_by else [])
             sums: dict[tuple, list] = {}
-            for b in iter_rows(src, joints, keys, phases, counter):
+            for b in iter_rows(src, joints, keys, filters, counter):
                 if len(b.X):
                     g = pd.DataFrame(b.X, columns=range(J))
                     kdf = b.ids[keys].astype(object).where(b.ids[keys].notna(), None)
@@ -423,7 +444,7 @@ def synergy_tables(src: Source, joints: list[str], group_by: Optional[list[str]]
             syn = Synergies(n_components=n_components, standardize=standardize, solver="svd").fit(C, joints)
         else:
             mom = Moments.zeros(J)
-            for b in iter_rows(src, joints, [c for c in ("grasp",) if c in src.columns], phases, counter):
+            for b in iter_rows(src, joints, [c for c in ("grasp",) if c in src.columns], filters, counter):
                 mom = mom + Moments.of(b.X)
                 if "grasp" in b.ids.columns and len(b.X):
                     codes, labels = pd.factorize(b.ids["grasp"], use_na_sentinel=False)
@@ -435,7 +456,7 @@ def synergy_tables(src: Source, joints: list[str], group_by: Optional[list[str]]
                 bar.advance(b.n_read)
             if mom.n < 2:
                 raise HandpipeError(f"{src.label}: expected at least 2 usable rows, found {mom.n} "
-                                    f"({counter.get('nonfinite', 0)} non-finite, {counter.get('phase_excluded', 0)} outside --phase)")
+                                    f"({counter.get('nonfinite', 0)} non-finite, {counter.get('filtered_out', 0)} left out by --phase/--where)")
             syn = Synergies(n_components=n_components, standardize=standardize, solver="moments").fit_moments(mom, joints)
     K = syn.n_components_
     acols = [f"alpha_{k}" for k in range(1, K + 1)]
@@ -454,7 +475,7 @@ def synergy_tables(src: Source, joints: list[str], group_by: Optional[list[str]]
         amin, amax = np.full(K, np.inf), np.full(K, -np.inf)
         wschema, sink, writer, n_w = load_table_schema("synergy_weights"), pa.BufferOutputStream(), None, 0
         with ui.progress("synergies: weights", src.n_rows) as bar:
-            for b in iter_rows(src, joints, id_cols if weights else [], phases, {}):
+            for b in iter_rows(src, joints, id_cols if weights else [], filters, {}):
                 if not len(b.X):
                     continue
                 alpha = syn.transform(b.X)
@@ -515,9 +536,9 @@ def synergy_tables(src: Source, joints: list[str], group_by: Optional[list[str]]
         traj[j] = tr["joints"][:, i]
     meta = {"joints": joints, "mean": dict(zip(joints, syn.mean_.tolist())), "scale": dict(zip(joints, syn.scale_.tolist())),
             "n_components": K, "standardize": standardize, "n_rows_of_C": int(len(C) if group_by else syn.n_samples_),
-            "group_by": group_by, "phase": phases, "source": src.label, "open_posture": dict(zip(joints, c_open.tolist()))}
+            "group_by": group_by, "filters": filters, "source": src.label, "open_posture": dict(zip(joints, c_open.tolist()))}
     summary = {"rows_of_C": meta["n_rows_of_C"], "frames_used": counter.get("rows", 0),
-               "nonfinite_rows_skipped": counter.get("nonfinite", 0), "rows_outside_phase": counter.get("phase_excluded", 0),
+               "nonfinite_rows_skipped": counter.get("nonfinite", 0), "rows_filtered_out": counter.get("filtered_out", 0),
                "explained_variance_ratio": [round(float(x), 6) for x in syn.explained_variance_ratio_[:K]]}
     tables = {"synergies": syn.to_frame(), "synergy_weights": weights_df, "synergy_ranges": ranges, "synergy_trajectories": traj}
     files = {}
@@ -587,7 +608,7 @@ def _conform_ids(df: pd.DataFrame, schema: str, value_cols: list[str]) -> pd.Dat
 
 
 # =========================================================================== fit shm
-def shm_tables(src: Source, joints: list[str], phases, hand, family_col: Optional[str], rank_components: int,
+def shm_tables(src: Source, joints: list[str], filters, hand, family_col: Optional[str], rank_components: int,
                variance_threshold: Optional[float], rank_method: str, selection: str, cv: str, fingertip_frames: int):
     from handpipe.stages.shm import Chunk, GroupedMoments, SimplifiedHandModels
 
@@ -599,7 +620,7 @@ def shm_tables(src: Source, joints: list[str], phases, hand, family_col: Optiona
     counter: dict[str, int] = {}
 
     def chunks():
-        for b in iter_rows(src, joints, id_cols, phases, counter):
+        for b in iter_rows(src, joints, id_cols, filters, counter):
             if not len(b.X):
                 continue
             sub = b.ids["subject"].to_numpy(dtype=object) if "subject" in b.ids else None
@@ -654,6 +675,8 @@ def _sl(a, r):
 # =========================================================================== commands
 _IN_HELP = "Dataset directory (with --table) or a Parquet/CSV table of joint angles (then --joints names the columns)."
 _TABLE_HELP = "Table of the dataset: glove (human24 joints, rad), glove_sensors (calibrated sensor angles, rad) or retarget/NAME (robot joints). Default: glove."
+_WHERE_HELP = ("Keep only rows where COLUMN is one of the values, as COLUMN=V1,V2 (repeatable; compared as text), "
+               "e.g. --where subject=S01,S02 or --where grasp=circular_power — to fit subject groups or grasp families apart.")
 _JOINTS_HELP = "Comma-separated joint columns (rad). Default: the human24 joints for glove, the sensor columns for glove_sensors, the robot's joints for retarget/NAME."
 
 
@@ -663,6 +686,7 @@ def synergies_cmd(
     joints: Optional[str] = typer.Option(None, "--joints", help=_JOINTS_HELP),
     group_by: Optional[str] = typer.Option(None, "--group-by", help="Comma-separated columns: one row of C per group (the mean over subjects of each subject's mean, DEXMART style). Default: one row per frame."),
     phase: Optional[str] = typer.Option(None, "--phase", help="Use only frames whose phase is one of these (comma-separated, e.g. hold). Default: all frames."),
+    where: Optional[list[str]] = typer.Option(None, "--where", help=_WHERE_HELP),
     components: int = typer.Option(3, "--components", "-k", help="Synergies K kept for weights, ranges and trajectories (synergies.parquet lists all)."),
     standardize: bool = typer.Option(False, "--standardize/--covariance", help="PCA on the correlation matrix (joints scaled by their std) instead of the covariance."),
     limits: Optional[Path] = typer.Option(None, "--limits", help="Joint limits file, rad: JSON mapping each joint to a list (lower, upper), or CSV with columns joint,lower,upper. Default: the table's hand model (human24 for glove, the robot for retarget/NAME); none for glove_sensors and direct tables."),
@@ -671,7 +695,7 @@ def synergies_cmd(
     t_open: float = typer.Option(3.0, "--t-open", help="Seconds from the zero offset to the open hand."),
     t_close: float = typer.Option(3.0, "--t-close", help="Seconds from the open hand to the grasp."),
     rate: float = typer.Option(10.0, "--rate", help="Samples per second of the trajectories (Hz)."),
-    weights: bool = typer.Option(True, "--weights/--no-weights", help="Write the weights of every row of C (for frame-level fits of long recordings, --no-weights keeps memory bounded)."),
+    weights: bool = typer.Option(True, "--weights/--no-weights", help="Write the weights of every row of C (frame-level fits stream them into a compressed file; --no-weights skips them)."),
     name: Optional[str] = typer.Option(None, "--name", help="Fit name: outputs go to DATASET/synergies/NAME/. Default: the table name (glove, glove_sensors, retarget-NAME) or the file stem."),
     out: Optional[Path] = typer.Option(None, "--out", help="Write the tables into this folder instead (no manifest). Default for direct tables: <table folder>/synergies/NAME/."),
     force: bool = typer.Option(False, "--force", help="Re-run even if inputs and parameters are unchanged."),
@@ -680,11 +704,11 @@ def synergies_cmd(
     src = resolve_source(inp, table)
     js = choose_joints(src, joints)
     gb = _csv_list(group_by)
-    ph = _csv_list(phase)
+    ph = parse_filters(phase, where)
     h = hand_for(src, js, hand)
     lo, hi, lim_src = limits_for(js, h, limits)
     fit = name or _default_name(src)
-    params = {"joints": js, "group_by": gb, "phase": ph, "components": components, "standardize": standardize,
+    params = {"joints": js, "group_by": gb, "filters": ph, "components": components, "standardize": standardize,
               "limits": lim_src, "open": open_posture, "t_open": t_open, "t_close": t_close, "rate": rate,
               "weights": weights, "source": str(src.path) if src.dataset is None else src.table}
     if src.dataset is None or out is not None:
@@ -706,6 +730,7 @@ def shm_cmd(
     table: Optional[str] = typer.Option(None, "--table", help=_TABLE_HELP),
     joints: Optional[str] = typer.Option(None, "--joints", help=_JOINTS_HELP),
     phase: Optional[str] = typer.Option(None, "--phase", help="Use only frames whose phase is one of these (comma-separated). Default: all frames."),
+    where: Optional[list[str]] = typer.Option(None, "--where", help=_WHERE_HELP),
     family_column: Optional[str] = typer.Option("grasp", "--family-column", help="Column with the grasp family / label: errors are also reported per value. Default: grasp (ignored if absent)."),
     rank_components: int = typer.Option(5, "--rank-components", help="Principal components m used for the joint ranking (the paper: 5)."),
     variance_threshold: Optional[float] = typer.Option(None, "--variance-threshold", help="Instead of --rank-components: the smallest m whose cumulative explained variance reaches this fraction (e.g. 0.88)."),
@@ -728,12 +753,13 @@ def shm_cmd(
     js = choose_joints(src, joints)
     h = hand_for(src, js, hand, by_names=True)
     fam = family_column if family_column and family_column in src.columns else None
-    params = {"joints": js, "phase": _csv_list(phase), "family_column": fam, "rank_components": rank_components,
+    flt = parse_filters(phase, where)
+    params = {"joints": js, "filters": flt, "family_column": fam, "rank_components": rank_components,
               "variance_threshold": variance_threshold, "rank_method": rank_method, "selection": selection, "cv": cv,
               "fingertip_frames": fingertip_frames, "hand": getattr(h, "name", None),
               "source": str(src.path) if src.dataset is None else src.table}
     outputs, summary = emit("fit.shm", src, out, fit, params,
-                            lambda: shm_tables(src, js, _csv_list(phase), h, fam, rank_components, variance_threshold,
+                            lambda: shm_tables(src, js, flt, h, fam, rank_components, variance_threshold,
                                                rank_method, selection, cv, fingertip_frames), force)
     shm = io.read_table(outputs["shm"])
     top = io.read_table(outputs["joint_ranking"])

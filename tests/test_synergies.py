@@ -285,13 +285,24 @@ def test_cli_direct_table_and_compare(tmp_path):
 
 def test_cli_compare_in_dataset_and_errors(tmp_path):
     ds = write_dataset(tmp_path)
-    for name, sub in (("ga", "S01,S02"), ("gb", "S03,S04")):
-        code, _, err = run_cli("fit", "synergies", "--in", str(ds), "--name", name, "--phase", "hold", "--no-weights")
+    for name, sub in (("ga", "S01,S02"), ("gb", "S03,S04"), ("gc", "S01,S02")):
+        code, _, err = run_cli("fit", "synergies", "--in", str(ds), "--name", name, "--phase", "hold", "--no-weights",
+                               "--where", f"subject={sub}")
         assert code == 0, err
-    code, out, err = run_cli("fit", "compare-synergies", str(ds / "synergies" / "ga"), str(ds / "synergies" / "gb"))
+    w = io.read_table(ds / "synergies" / "ga" / "synergies.parquet")
+    ref = Synergies().fit(io.read_table(ds / "glove").query("phase == 'hold' and subject in ['S01', 'S02']")[J24].to_numpy())
+    np.testing.assert_allclose(w.groupby("component")["explained_variance_ratio"].first(), ref.explained_variance_ratio_, atol=1e-12)
+    code, out, err = run_cli("fit", "compare-synergies", str(ds / "synergies" / "ga"), str(ds / "synergies" / "gc"))
     assert code == 0, err
+    t = io.read_table(ds / "synergies" / "comparisons" / "ga__gc.parquet")
+    np.testing.assert_allclose(t["principal_angle"], 0, atol=1e-6)  # same rows, same fit
+    code, out, err = run_cli("fit", "compare-synergies", str(ds / "synergies" / "ga"), str(ds / "synergies" / "gb"))
     t = io.read_table(ds / "synergies" / "comparisons" / "ga__gb.parquet")
-    np.testing.assert_allclose(t["principal_angle"], 0, atol=1e-6)  # same data, same fit
+    assert 0 < t["principal_angle"].iloc[0] < np.radians(20) and t["principal_angle"].iloc[-1] > 1e-3  # two subject groups
+    code, _, err = run_cli("fit", "synergies", "--in", str(ds), "--where", "colour=red")
+    assert code == 1 and "colour" in err
+    code, _, err = run_cli("fit", "synergies", "--in", str(ds), "--where", "subject")
+    assert code == 1 and "COLUMN=V1,V2" in err
     code, _, err = run_cli("fit", "synergies", "--in", str(ds), "--joints", "index_pip,nope")
     assert code == 1 and "nope" in err and len(err.strip().splitlines()) == 1
     code, _, err = run_cli("fit", "synergies", "--in", str(ds), "--group-by", "colour")
