@@ -97,16 +97,19 @@ def main() -> None:
             setup = time.perf_counter() - t0
             syn = measure([hp, "-q", "fit", "synergies", "--in", str(path), "--no-weights", "--out", str(work / f"syn_{n}")])
             shm = measure([hp, "-q", "fit", "shm", "--in", str(path), "--out", str(work / f"syn_{n}")])
-            rows.append((n, setup, path.stat().st_size / 2**20, syn, shm))
+            wts = measure([hp, "-q", "fit", "synergies", "--in", str(path), "--out", str(work / f"synw_{n}")])
+            rows.append((n, setup, path.stat().st_size / 2**20, syn, shm, wts))
             print(f"{n:>10,d} frames  setup {setup:6.1f} s  parquet {path.stat().st_size / 2**20:7.0f} MiB  "
                   f"synergies {syn['s']:6.1f} s (cpu {syn['cpu']:6.1f} s) / {syn['rss_kb'] / 1024:6.0f} MiB  "
-                  f"ranking+SHM {shm['s']:6.1f} s (cpu {shm['cpu']:6.1f} s) / {shm['rss_kb'] / 1024:6.0f} MiB", flush=True)
+                  f"ranking+SHM {shm['s']:6.1f} s (cpu {shm['cpu']:6.1f} s) / {shm['rss_kb'] / 1024:6.0f} MiB  "
+                  f"synergies+weights {wts['s']:6.1f} s (cpu {wts['cpu']:6.1f} s) / {wts['rss_kb'] / 1024:6.0f} MiB", flush=True)
         print()
-        print("| frames × 24 joints | Parquet | fit synergies: wall | CPU | peak RSS | fit shm (ranking + 32 SHMs, LOSO CV): wall | CPU | peak RSS |")
-        print("|---:|---:|---:|---:|---:|---:|---:|---:|")
-        for n, setup, mib, syn, shm in rows:
-            print(f"| {n:,d} | {mib:.0f} MiB | {syn['s']:.1f} s | {syn['cpu']:.1f} s | {syn['rss_kb'] / 1024:.0f} MiB "
-                  f"| {shm['s']:.1f} s | {shm['cpu']:.1f} s | {shm['rss_kb'] / 1024:.0f} MiB |")
+        print("| frames × 24 joints | Parquet | fit synergies --no-weights: wall / CPU / peak RSS "
+              "| fit shm (ranking + 32 SHMs, LOSO CV): wall / CPU / peak RSS | fit synergies with per-frame weights: wall / CPU / peak RSS |")
+        print("|---:|---:|---:|---:|---:|")
+        for n, setup, mib, syn, shm, wts in rows:
+            cell = lambda r: f"{r['s']:.1f} s / {r['cpu']:.1f} s / {r['rss_kb'] / 1024:.0f} MiB"
+            print(f"| {n:,d} | {mib:.0f} MiB | {cell(syn)} | {cell(shm)} | {cell(wts)} |")
         print(f"\nmachine: {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f} at the end; each command in a fresh "
               "process (times include Python start-up and imports; CPU = user + system of that process)")
     finally:

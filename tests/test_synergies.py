@@ -259,6 +259,11 @@ def test_cli_frame_level_streams_and_matches_in_memory(tmp_path, monkeypatch):
     np.testing.assert_allclose(w[[f"alpha_{k}" for k in range(1, 5)]].to_numpy(), ref.transform(good[J24].to_numpy()), atol=1e-8)
     tr = io.read_table(base / "synergy_trajectories.parquet")
     assert sorted(set(tr["grasp"])) == sorted(FAMILIES)
+    # each trajectory ends at the grasp's mean posture projected on the K synergies
+    for g in FAMILIES:
+        end = tr[tr["grasp"] == g].sort_values("t").iloc[-1]
+        target = ref.inverse_transform(ref.transform(good[good["grasp"] == g][J24].to_numpy().mean(axis=0)[None]))[0]
+        np.testing.assert_allclose(end[J24].to_numpy(dtype=float), target, atol=1e-9)
 
 
 def test_cli_direct_table_and_compare(tmp_path):
