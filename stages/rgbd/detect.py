@@ -317,7 +317,7 @@ class MarkerDetector:
                     area[i] = panel_c[j_cand][3]
                     source[i] = 1
                 if self.plane_fit:
-                    self._refine_on_plate(depth_raw, uv, depth, area)
+                    self._refine_on_plate(depth_raw, uv, depth, [(c[4], c[5], c[6]) for c in panel_c])
         if clicks:
             for i, u, v in clicks:
                 z, frac = self._window_depth(depth_raw, u, v)
@@ -333,7 +333,8 @@ class MarkerDetector:
         status[found & np.isfinite(depth) & (conf >= self.min_conf)] = OK
         return FrameResult(uv, depth, xyz, conf, status, area, source, panel_res)
 
-    def _refine_on_plate(self, depth_raw: np.ndarray, uv: np.ndarray, depth: np.ndarray, area: np.ndarray) -> None:
+    def _refine_on_plate(self, depth_raw: np.ndarray, uv: np.ndarray, depth: np.ndarray,
+                         blobs: list[tuple[np.ndarray, int, int]]) -> None:
         """Depth of the coplanar panel discs from a plane fitted to the rigid plate between them.
 
         A few dozen noisy depth pixels per disc give ~0.3 mm; the plate offers thousands, so the
@@ -352,10 +353,15 @@ class MarkerDetector:
         roi = np.zeros((y1 - y0, x1 - x0), np.uint8)
         hull = cv2.convexHull((pts - (x0, y0)).round().astype(np.int32))
         cv2.fillConvexPoly(roi, hull, 1)
-        for i in self.panel_idx:  # not the discs themselves (a disc's thickness above the plate), nor posts
-            if np.isfinite(uv[i, 0]):
-                r = int(np.ceil(1.3 * np.sqrt(max(area[i], 1.0) / np.pi))) + 1
-                cv2.circle(roi, (int(round(uv[i, 0] - x0)), int(round(uv[i, 1] - y0))), r, 0, -1)
+        # not the discs themselves (a disc's thickness above the plate; elongated when the panel is
+        # tilted, so their own masks, grown by 2 px, not circles)
+        for mask, bx, by in blobs:
+            grown = cv2.dilate(mask.view(np.uint8), _K5)
+            ya, xa = by - y0, bx - x0
+            ys, xs = max(ya, 0), max(xa, 0)
+            ye, xe = min(ya + grown.shape[0], roi.shape[0]), min(xa + grown.shape[1], roi.shape[1])
+            if ys < ye and xs < xe:
+                roi[ys:ye, xs:xe] &= 1 - grown[ys - ya:ye - ya, xs - xa:xe - xa]
         d = depth_raw[y0:y1, x0:x1]
         # every other row and column: ~1/4 of the plate's pixels is still hundreds of readings
         sel = (roi[::2, ::2] > 0) & (d[::2, ::2] > 0)
@@ -421,10 +427,15 @@ class MarkerDetector:
             top = np.argpartition(score, 2)[:3] if len(score) > 3 else np.arange(len(score))
             P = L[perms[top]]
             Q = np.broadcast_to(q, P.shape)
-            _, _, rms = kabsch(P, Q)
+            Rk, _, rms = kabsch(P, Q)
+            # the discs are seen from above: the panel's +z must face the camera (-z in the camera frame);
+            # this rejects the mirror-like assignments a plane of points allows
+            rms = np.where(Rk[:, 2, 2] < 0.2, rms, np.inf)
             j = int(np.argmin(rms))
             if rms[j] < best[1]:
                 best = ((sub, perms[top[j]]), float(rms[j]))
+        if best[0] is None:
+            return None, np.nan
         (sub, perm), rms = best
         if rms > self.max_res:
             # one outlier (a stray blue blob, a bad depth): drop the worst point if enough remain

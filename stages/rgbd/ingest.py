@@ -105,7 +105,10 @@ def _panel_arrays(cfg: MarkerConfig, res: ChunkResult):
     tidx = [labels.index(f"{f}_tip") if f"{f}_tip" in labels else -1 for f in FINGERS]
     ok = res.status == OK
     pan = np.where(ok[:, pidx, None], res.xyz[:, pidx], np.nan)
-    w = np.where(ok[:, pidx], res.conf[:, pidx], 0.0)
+    # a raised point (on a post) is seen at its side wall and between depth holes: less reliable than
+    # the plate-fitted coplanar discs, so it counts less in the rigid fit
+    raised = np.array([cfg.panel_layout[p][2] > 1e-4 for p in cfg.panel_labels])
+    w = np.where(ok[:, pidx], res.conf[:, pidx], 0.0) * np.where(raised, float(cfg.detection["raised_point_weight"]), 1.0)
     tips = np.full((len(res.xyz), len(FINGERS), 3), np.nan)
     tconf = np.zeros((len(res.xyz), len(FINGERS)))
     for j, i in enumerate(tidx):

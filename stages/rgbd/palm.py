@@ -103,7 +103,12 @@ def quaternion_to_rotation(q: np.ndarray) -> np.ndarray:
     from scipy.spatial.transform import Rotation
 
     q = np.asarray(q, float)
-    return Rotation.from_quat(np.concatenate([q[..., 1:], q[..., :1]], axis=-1).reshape(-1, 4)).as_matrix().reshape(q.shape[:-1] + (3, 3))
+    flat = q.reshape(-1, 4)
+    ok = np.isfinite(flat).all(1) & (np.linalg.norm(np.nan_to_num(flat), axis=1) > 0)
+    R = np.full((len(flat), 3, 3), np.nan)
+    if ok.any():
+        R[ok] = Rotation.from_quat(np.concatenate([flat[ok, 1:], flat[ok, :1]], axis=1)).as_matrix()
+    return R.reshape(q.shape[:-1] + (3, 3))
 
 
 def rotation_angle(Ra: np.ndarray, Rb: np.ndarray) -> np.ndarray:
