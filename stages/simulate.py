@@ -395,7 +395,7 @@ def view_pose(rng: np.random.Generator, target_hand: np.ndarray, T_world_hand: n
 
 
 def presented_view(model, q: np.ndarray, extra: list, T_world_hand: np.ndarray, markers, rng: np.random.Generator,
-                   target_hand: np.ndarray, intr: dict, open_hand: bool, candidates: int = 10) -> np.ndarray:
+                   target_hand: np.ndarray, intr: dict, open_hand: bool, candidates: int = 20) -> np.ndarray:
     """The view a subject would present to the camera: of ``candidates`` random views, the one showing the
     panel and the most fingertip marker pixels (scored on a quick 1/4-size render).  Tips hidden behind the
     object or the hand in every candidate stay hidden: those occlusions are real."""
