@@ -658,4 +658,4 @@ def test_html_workspace_figure():
                        "sigma1": rng.random(200), "sigma2": rng.random(200)})
     files, _ = report_html.build_report({"dataset": "x"}, {}, robots={"dexco": {"workspace": ws}})
     assert files["figures/workspace_dexco.png"][:4] == b"\x89PNG"
-    assert "median σ1 thumb" in files["index.html"].decode()
+    assert "median σ1 index" in files["index.html"].decode()
