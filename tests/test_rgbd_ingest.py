@@ -60,8 +60,11 @@ def test_palm_rotation_and_subject_calibration(session):
     ang = np.degrees(rotation_angle(R, R_true))
     assert (pp["status"] == "ok").all()
     assert np.median(ang) <= 1.0 and np.percentile(ang, 90) <= 1.2, ang
-    t_true = np.stack([np.linalg.inv(t.T_cam_hand)[:3, 3] for t in truth])
-    assert np.median(np.linalg.norm(pp[["tx", "ty", "tz"]].to_numpy() - t_true, axis=1)) < 0.004
+    # the hand origin (wrist) in the camera frame: -Rᵀ·t (t itself is the camera seen from the hand,
+    # 0.5 m away, so it carries the rotation error times 0.5 m)
+    origin = -np.einsum("nji,nj->ni", R, pp[["tx", "ty", "tz"]].to_numpy())
+    o_true = np.stack([t.T_cam_hand[:3, 3] for t in truth])
+    assert np.median(np.linalg.norm(origin - o_true, axis=1)) < 0.003
     assert (pp["residual_m"] < 0.002).all()
     subj = io.read_table(ds / "subjects" / "subjects.parquet")
     assert len(subj) == 1 and bool(subj["calibrated"].iloc[0])
