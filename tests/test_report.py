@@ -388,7 +388,6 @@ def test_cli_report_on_an_empty_dataset(tmp_path):
 def test_html_report_renders_in_headless_chromium(tmp_path):
     g = glove_df()
     ds = write_glove_dataset(tmp_path / "ds", g)
-    code, out, err = run_cli("report", "--in", str(ds), "--no-html")
     code, out, err = run_cli("report", "--in", str(ds), "--html", str(tmp_path / "html"))
     assert code == 0, err
     shot = tmp_path / "shot.png"
