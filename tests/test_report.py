@@ -658,3 +658,15 @@ def test_html_workspace_figure():
     files, _ = report_html.build_report({"dataset": "x"}, {}, robots={"dexco": {"workspace": ws}})
     assert files["figures/workspace_dexco.png"][:4] == b"\x89PNG"
     assert "median σ1 index" in files["index.html"].decode()
+
+
+def test_cli_report_spawn_opens_the_viewer_on_the_saved_file(tmp_path, monkeypatch):
+    from handpipe.pipeline import cmd_report
+
+    calls = []
+    monkeypatch.setattr(cmd_report.subprocess, "Popen", lambda args, **kw: calls.append(args))
+    ds = write_glove_dataset(tmp_path / "ds", glove_df())
+    rrd = tmp_path / "out" / "x.rrd"
+    code, out, err = run_cli("report", "--in", str(ds), "--save", str(rrd), "--no-html", "--spawn")
+    assert code == 0, err
+    assert rrd.is_file() and len(calls) == 1 and calls[0][-1] == str(rrd) and calls[0][1:3] == ["-m", "rerun"]
