@@ -39,20 +39,22 @@ def hand_pose(rng, distance=0.5, tilt_deg=20.0):
 
 
 def make_session(folder: Path, n_grasps: int, seed: int, *, lengths=LENGTHS, T_hand_panel=None, noise=KinectNoise(),
-                 distance=0.5, subject="S2", amount=0.45, extra_fn=None):
-    """Write one recording (open hand first, then ``n_grasps`` random postures); returns the truth per frame."""
+                 distance=0.5, subject="S2", amount=0.45, extra_fn=None, n_open=1):
+    """Write one recording (``n_open`` open-hand frames first — the subject holding the open hand while
+    moving it a little — then ``n_grasps`` random postures); returns the truth per frame."""
     rng = np.random.default_rng(seed)
     hand = hand_model(lengths)
     cfg = load_markers()
     cam = Camera(INTR.fx, INTR.fy, INTR.cx, INTR.cy, INTR.width, INTR.height)
     truth = []
     with RecordingWriter(folder, INTR, depth_scale=1000.0) as w:
-        for i in range(n_grasps + 1):
-            q = np.zeros(len(hand.joint_names)) if i == 0 else random_posture(hand, rng, amount)
-            T = hand_pose(rng, distance, 8.0 if i == 0 else 20.0)
+        for i in range(n_grasps + n_open):
+            is_open = i < n_open
+            q = np.zeros(len(hand.joint_names)) if is_open else random_posture(hand, rng, amount)
+            T = hand_pose(rng, distance, 8.0 if is_open else 20.0)
             extra = extra_fn(T, hand, q) if extra_fn else ()
             f = render_hand_frame(hand, q, cam, T, cfg, rng, noise=noise, T_hand_panel=T_hand_panel, extra=extra)
-            w.write(f.color, f.depth, t=i / 30.0, subject=subject, trial=folder.name, open_hand=(i == 0),
-                    grasp="open" if i == 0 else "random")
+            w.write(f.color, f.depth, t=i / 30.0, subject=subject, trial=folder.name, open_hand=is_open,
+                    grasp="open" if is_open else "random")
             truth.append(f)
     return truth

@@ -27,7 +27,8 @@ def _tips(ft: pd.DataFrame) -> np.ndarray:
 @pytest.fixture(scope="module")
 def session(tmp_path_factory):
     root = tmp_path_factory.mktemp("rgbd")
-    truth = rs.make_session(root / "rec" / "S2_t1", 24, seed=1)
+    # the subject holds the open hand for 3 frames (averaged by the calibration), then 24 grasps
+    truth = rs.make_session(root / "rec" / "S2_t1", 24, seed=1, n_open=3)
     ds = root / "ds"
     code, out, err = run_cli("-q", "ingest", "rgbd", str(root / "rec"), "--out", str(ds), "--jobs", "2", "--chunk", "8")
     assert code == 0, err
@@ -43,8 +44,8 @@ def test_fingertip_accuracy_in_the_hand_frame(session):
     ok = np.isfinite(err)
     assert ok.mean() >= 0.6, f"only {ok.mean():.0%} of fingertips reported"
     assert np.median(err[ok]) <= 2.0 and np.percentile(err[ok], 95) <= 5.0, (np.median(err[ok]), np.percentile(err[ok], 95))
-    # the open-hand frame sees every tip
-    assert ok[0].all() and ft["open_hand"].iloc[0] and not ft["open_hand"].iloc[1:].any()
+    # the open-hand frames see every tip
+    assert ok[:3].all() and ft["open_hand"].iloc[:3].all() and not ft["open_hand"].iloc[3:].any()
     # a tip is NaN exactly when its marker is not trusted, and then its truth was mostly hidden
     vis = np.array([[t.visible[f"{f}_tip"] for f in FINGERS] for t in truth])
     assert (vis[~ok] < 0.45).mean() > 0.8
@@ -67,9 +68,9 @@ def test_palm_rotation_and_subject_calibration(session):
     assert np.median(np.linalg.norm(origin - o_true, axis=1)) < 0.003
     assert (pp["residual_m"] < 0.002).all()
     subj = io.read_table(ds / "subjects" / "subjects.parquet")
-    assert len(subj) == 1 and bool(subj["calibrated"].iloc[0])
+    assert len(subj) == 1 and bool(subj["calibrated"].iloc[0]) and subj["open_hand_frames"].iloc[0] == 3
     for f in FINGERS:
-        assert subj[f"{f}_length_m"].iloc[0] == pytest.approx(rs.LENGTHS[f], abs=0.003)
+        assert subj[f"{f}_length_m"].iloc[0] == pytest.approx(rs.LENGTHS[f], abs=0.0015)
     mount = np.array([subj[f"mount_t{a}"].iloc[0] for a in "xyz"])
     assert np.linalg.norm(mount - np.array([0.0, 0.042, 0.015])) < 0.003
 
@@ -157,7 +158,7 @@ def test_rerun_is_skipped_and_dataset_tables_have_units(session):
     assert {"fx", "fy", "cx", "cy", "depth_scale", "width", "height"} <= set(fr.columns)
     assert (fr["fx"] == 525.0).all() and (fr["depth_scale"] == 1000.0).all() and (fr["width"] == 640).all()
     man = json.loads((ds / "manifest.json").read_text())
-    assert man["runs"][-1]["stage"] == "ingest.rgbd" and man["runs"][-1]["summary"]["frames"] == 25
+    assert man["runs"][-1]["stage"] == "ingest.rgbd" and man["runs"][-1]["summary"]["frames"] == 27
 
 
 def _copy_images(src: Path, n: int, dst_color: Path, dst_depth: Path, depth_mult: int = 1, ext="png"):
@@ -247,7 +248,7 @@ def test_export_cloud(session, tmp_path):
     assert len(plys) == 1
     pc = o3d.io.read_point_cloud(str(plys[0]))
     pts = np.asarray(pc.points)
-    # the open-hand frame's cloud holds the thumb marker's surface
+    # the first open-hand frame's cloud holds the thumb marker's surface
     d = np.linalg.norm(pts - truth[0].tips_cam[0], axis=1)
     assert len(pts) > 2000 and d.min() < 0.011
 

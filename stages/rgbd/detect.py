@@ -237,7 +237,13 @@ class MarkerDetector:
         r_exp = self.f * radius / np.sqrt(max(z * z - radius * radius, 1e-9))
         c_rad = min(max(1.0 - (abs(r_fit / r_exp - 1.0) - 0.12) / 0.15, 0.0), 1.0)
         c_cov = min(max((coverage - 0.2) / 0.3, 0.0), 1.0)
-        return float(uc), float(vc), z, c_rad * c_cov * min(frac / 0.4, 1.0)
+        # a sliver (less than ~30 % of the disc visible) or a blob spilling out of its own circle
+        # (two things of one colour, or an occluder the depth test missed) is not trusted
+        c_vis = min(max((area / (np.pi * r_fit * r_fit) - 0.25) / 0.15, 0.0), 1.0)
+        my_, mx_ = np.nonzero(mask)
+        outside = np.count_nonzero((mx_ + x0 - uc) ** 2 + (my_ + y0 - vc) ** 2 > (r_fit + 1.0) ** 2)
+        c_fit = 1.0 if outside <= 0.05 * area else 0.0
+        return float(uc), float(vc), z, c_rad * c_cov * c_vis * c_fit * min(frac / 0.4, 1.0)
 
     def _confidence(self, area: float, z: float, frac: float, shape: str, radius: float) -> float:
         if not np.isfinite(z):
