@@ -195,11 +195,12 @@ def write_rrd(path: Path, tables: dict, robots: dict, fits: dict, *, image_strid
     return res
 
 
-def write_html(out_dir: Path, summary: dict, tables: dict, robots: dict, fits: dict, comparisons: dict, progress) -> list:
+def write_html(out_dir: Path, summary: dict, tables: dict, robots: dict, fits: dict, comparisons: dict, progress=None) -> list:
+    """Build the static report and write it atomically (module-level so a worker process can run it)."""
     from handpipe.stages import report_html
 
     files, sections = report_html.build_report(summary, tables, robots=robots, fits=fits, comparisons=comparisons,
-                                               progress=progress)
+                                               progress=progress or (lambda n: None))
     tmp = out_dir.with_name(f".{out_dir.name}.tmp-{uuid.uuid4().hex[:8]}")
     try:
         for rel, data in files.items():
@@ -222,6 +223,7 @@ def report_cmd(
     robot: Optional[list[str]] = typer.Option(None, "--robot", help="Robot hand(s) to show (retarget/<NAME>.parquet); repeat for several. Default: every robot in the dataset."),
     subject: Optional[list[str]] = typer.Option(None, "--subject", help="Only these subject ids (repeatable). Default: all."),
     trial: Optional[list[str]] = typer.Option(None, "--trial", help="Only these trial ids (repeatable). Default: all."),
+    jobs: int = typer.Option(1, "--jobs", "-j", min=1, help="Processes: 2 renders the HTML figures in a second process while the recording is logged (faster on an idle multi-core machine); 1 does both in this process."),
     image_stride: int = typer.Option(1, "--image-stride", min=1, help="Log every N-th RGB-D image (colour + depth) to keep big recordings small; markers and poses are logged for every frame."),
 ) -> None:
     """Rerun recording + static HTML report of a dataset (whatever tables it has; missing ones are listed).
@@ -248,13 +250,29 @@ def report_cmd(
     rrd = save or dataset / DEFAULT_RRD
     if rrd.suffix != ".rrd":
         raise HandpipeError(f"--save {rrd}: expected a file name ending in .rrd, found {rrd.suffix or 'no suffix'}")
+    out_dir = html_dir or dataset / DEFAULT_HTML
     with ui.progress("report", total=3 + (0 if no_html else 2)) as bar:
-        res = write_rrd(rrd, tables, robots, fits, image_stride=image_stride, image_root=dataset,
-                        app_id=f"handpipe-{dataset.resolve().name}", progress=bar.advance)
         sections = None
-        if not no_html:
-            out_dir = html_dir or dataset / DEFAULT_HTML
-            sections = write_html(out_dir, summary, tables, robots, fits, comparisons, bar.advance)
+        pool = fut = None
+        if not no_html and jobs > 1:
+            # the figures render in a second process while this one logs the recording (both CPU-bound);
+            # 'spawn' because forking a process that holds Arrow/Rerun threads is not safe
+            import multiprocessing as mp
+            from concurrent.futures import ProcessPoolExecutor
+
+            pool = ProcessPoolExecutor(max_workers=1, mp_context=mp.get_context("spawn"))
+            fut = pool.submit(write_html, out_dir, summary, tables, robots, fits, comparisons, None)
+        try:
+            res = write_rrd(rrd, tables, robots, fits, image_stride=image_stride, image_root=dataset,
+                            app_id=f"handpipe-{dataset.resolve().name}", progress=bar.advance)
+            if fut is not None:
+                sections = fut.result()
+                bar.advance(2)
+            elif not no_html:
+                sections = write_html(out_dir, summary, tables, robots, fits, comparisons, bar.advance)
+        finally:
+            if pool is not None:
+                pool.shutdown(wait=True, cancel_futures=True)
     for n in res.notes:
         ui.detail(n)
     if summary["missing"]:

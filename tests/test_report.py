@@ -670,3 +670,14 @@ def test_cli_report_spawn_opens_the_viewer_on_the_saved_file(tmp_path, monkeypat
     code, out, err = run_cli("report", "--in", str(ds), "--save", str(rrd), "--no-html", "--spawn")
     assert code == 0, err
     assert rrd.is_file() and len(calls) == 1 and calls[0][-1] == str(rrd) and calls[0][1:3] == ["-m", "rerun"]
+
+
+def test_cli_report_jobs_2_renders_html_in_a_worker(tmp_path):
+    g = glove_df()
+    ds = write_glove_dataset(tmp_path / "ds", g)
+    write_fit(ds, "glove", synergy_tables(g))
+    code, out, err = run_cli("report", "--in", str(ds), "--jobs", "2")
+    assert code == 0, err
+    html = (ds / "report" / "html" / "index.html").read_text()
+    assert "figures/scree_glove.png" in html and (ds / "report" / "html" / "figures" / "scree_glove.png").is_file()
+    assert len(frames_of(read_rrd(ds / "report" / "handpipe.rrd")["/plots/glove/index"])) == len(g)
