@@ -328,8 +328,8 @@ def test_html_report_has_figures(tmp_path):
     assert {(k, n) for _, n, k, _ in card["quarantine"]} == {("expected # angles, found #", 2), ("expected a number, found '…'", 1)}
     # a missing table is said to be missing, with the command that makes it
     assert "handpipe fit synergies" not in html  # the fit is present
-    files2, _ = report_html.build_report(summary, {"glove": g})
-    assert "handpipe fit synergies" in files2["index.html"].decode()
+    (no_fit,) = report_html.synergy_sections({})
+    assert "handpipe fit synergies" in no_fit.missing and not no_fit.figures
 
 
 def test_cli_report_writes_rrd_and_html(tmp_path):
