@@ -73,6 +73,19 @@ def axis_to_z(axis: np.ndarray) -> np.ndarray:
     return np.column_stack([x, y, z])
 
 
+_EYE3 = np.eye(3)
+
+
+def _to_T(K: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """Column layout (3, 3, N) + (3, N) → homogeneous (N, 4, 4)."""
+    N = p.shape[1]
+    T = np.zeros((N, 4, 4))
+    T[:, :3, :3] = K.transpose(2, 1, 0)
+    T[:, :3, 3] = p.T
+    T[:, 3, 3] = 1.0
+    return T
+
+
 # --------------------------------------------------------------------------- compiled chains
 @dataclass(frozen=True)
 class Step:
@@ -158,63 +171,73 @@ class HandModel:
 
     # -- kinematics --------------------------------------------------------------
     def _chain_fk(self, ch: Chain, q: np.ndarray, want_frames: bool = False, want_axes: bool = False):
-        """Batched FK of one chain. Returns tip position (N,3) and optionally link frames and joint axes."""
+        """Batched FK of one chain. Returns tip position (N,3) and optionally link frames and joint axes.
+
+        Layout: the rotation is kept as its three columns over frames, K (3 columns, 3 rows, N), so a fixed
+        transform is one BLAS product (3×3)·(3×3N) and a joint rotation updates two columns in place."""
         N = q.shape[0]
         qc = q @ ch.C.T + ch.c0  # (N, n_chain)
-        R = np.broadcast_to(np.eye(3), (N, 3, 3)).copy()
-        p = np.zeros((N, 3))
+        K = np.zeros((3, 3, N))
+        K[0, 0] = K[1, 1] = K[2, 2] = 1.0
+        p = np.zeros((3, N))
         frames = []
-        axes = np.empty((N, len(ch.joint_names), 3)) if want_axes else None
-        origins = np.empty((N, len(ch.joint_names), 3)) if want_axes else None
-        kinds = ["R"] * len(ch.joint_names)
+        m = len(ch.joint_names)
+        axes = np.empty((m, 3, N)) if want_axes else None
+        origins = np.empty((m, 3, N)) if want_axes else None
+        kinds = ["R"] * m
         first = True
         for s in ch.steps:
             if s.kind == "M":
-                if first:  # start from the constant base without a batched product
-                    R = np.broadcast_to(s.M[:3, :3], (N, 3, 3)).copy()
-                    p = np.broadcast_to(s.M[:3, 3], (N, 3)).copy()
+                Rm, t = s.M[:3, :3], s.M[:3, 3]
+                if first:  # the constant base: no batched product
+                    K[:] = Rm.T[:, :, None]
+                    p[:] = t[:, None]
                 else:
-                    p = p + R @ s.M[:3, 3]
-                    R = R @ s.M[:3, :3]
+                    if t.any():
+                        p += (t @ K.reshape(3, 3 * N)).reshape(3, N)
+                    if not (Rm == _EYE3).all():
+                        K = (Rm.T @ K.reshape(3, 3 * N)).reshape(3, 3, N)
                 first = False
             elif s.kind == "R":
                 first = False
                 if want_axes:
-                    axes[:, s.joint] = R[:, :, 2]
-                    origins[:, s.joint] = p
+                    axes[s.joint] = K[2]
+                    origins[s.joint] = p
                 th = qc[:, s.joint]
-                c, sn = np.cos(th)[:, None], np.sin(th)[:, None]
-                x, y = R[:, :, 0].copy(), R[:, :, 1]
-                R[:, :, 0] = c * x + sn * y
-                R[:, :, 1] = c * y - sn * x
+                c, sn = np.cos(th), np.sin(th)
+                x = K[0].copy()
+                K[0] *= c
+                K[0] += sn * K[1]
+                K[1] *= c
+                K[1] -= sn * x
             elif s.kind == "P":
                 first = False
                 kinds[s.joint] = "P"
                 if want_axes:
-                    axes[:, s.joint] = R[:, :, 2]
-                    origins[:, s.joint] = p
-                p = p + qc[:, s.joint][:, None] * R[:, :, 2]
+                    axes[s.joint] = K[2]
+                    origins[s.joint] = p
+                p = p + qc[:, s.joint] * K[2]
             elif s.kind == "F" and want_frames:
-                T = np.zeros((N, 4, 4))
-                T[:, :3, :3], T[:, :3, 3], T[:, 3, 3] = R, p, 1.0
-                frames.append(T)
+                frames.append(_to_T(K, p))
         if want_frames:
-            T = np.zeros((N, 4, 4))
-            T[:, :3, :3], T[:, :3, 3], T[:, 3, 3] = R, p, 1.0
-            frames.append(T)
-        return p, frames, axes, origins, kinds
+            frames.append(_to_T(K, p))
+        return p.T, frames, axes, origins, kinds
 
     def _chain_fk_jac(self, ch: Chain, q: np.ndarray, cols: np.ndarray | None = None):
         """Tip position (N,3) and translational Jacobian (N,3,len(cols)) w.r.t. independent joints ``cols``."""
-        p, _, axes, origins, kinds = self._chain_fk(ch, q, want_axes=True)
-        Jc = np.empty((q.shape[0], 3, len(kinds)))
+        p, _, ax, org, kinds = self._chain_fk(ch, q, want_axes=True)
+        d = p.T[None] - org  # (m, 3, N): joint origin → tip
+        Jc = np.empty((3, len(kinds), q.shape[0]))
+        # z × d for every joint at once (revolute); prismatic columns are the axes themselves
+        Jc[0] = ax[:, 1] * d[:, 2] - ax[:, 2] * d[:, 1]
+        Jc[1] = ax[:, 2] * d[:, 0] - ax[:, 0] * d[:, 2]
+        Jc[2] = ax[:, 0] * d[:, 1] - ax[:, 1] * d[:, 0]
         for k, kind in enumerate(kinds):
-            if kind == "R":
-                Jc[:, :, k] = np.cross(axes[:, k], p - origins[:, k])
-            else:
-                Jc[:, :, k] = axes[:, k]
+            if kind == "P":
+                Jc[:, k] = ax[k]
         C = ch.C if cols is None else ch.C[:, cols]
-        return p, Jc @ C  # chain rule through the couplings
+        J = np.ascontiguousarray(Jc.transpose(2, 0, 1))  # (N, 3, m)
+        return p, J @ C  # chain rule through the couplings
 
     def fingertips(self, q) -> np.ndarray:
         """q (n_frames, n_joints) rad → fingertip positions (n_frames, n_fingers, 3) m in the hand frame."""
@@ -584,7 +607,12 @@ def hand_from_dict(d: Mapping[str, Any], source: str = "<dict>") -> HandModel:
 
 
 def list_hands() -> list[str]:
-    return sorted(p.stem for p in resource_dir("hands").glob("*.json"))
+    return sorted(p.stem for p in resource_dir("hands").glob("*.json") if not p.name.endswith(".map.json"))
+
+
+def list_joint_maps() -> list[str]:
+    """Shipped joint-to-joint mapping files (``schemas/hands/<source>_to_<robot>.map.json``)."""
+    return sorted(p.name[: -len(".map.json")] for p in resource_dir("hands").glob("*.map.json"))
 
 
 _CACHE: dict[str, HandModel] = {}

@@ -174,6 +174,7 @@ def _solve_group(hand: HandModel, g: _Group, targets: np.ndarray, q0: np.ndarray
         else:
             ok = En <= E[active]
             acc = active[ok]
+            slow = En > E[active] * (1 - 1e-8)  # linear convergence has stalled
         q[acc], J[acc], e[acc], E[acc] = qn[ok], Jn[ok], en[ok], En[ok]
         ferr[acc] = np.linalg.norm(en[ok].reshape(-1, k, 3), axis=2)
         step = np.max(np.abs(qn - qa), axis=1)
@@ -181,7 +182,7 @@ def _solve_group(hand: HandModel, g: _Group, targets: np.ndarray, q0: np.ndarray
             # done: converged, or damping so large that no step helps any more (a local minimum / unreachable target)
             stalled = (mu[active] > 1e6 * scale[active]) | (ok & (step < 1e-13))
         else:
-            stalled = step < 1e-13
+            stalled = (step < 1e-13) | slow
         done = (ferr[active].max(axis=1) <= stop_tol) | stalled
         active = active[~done]
     return q, ferr, iters
@@ -200,7 +201,9 @@ def solve_ik(hand: HandModel, targets: np.ndarray, fingers: Sequence[str], q0: n
     N = targets.shape[0]
     if targets.shape[1:] != (len(fingers), 3):
         raise ValueError(f"targets: expected shape (N, {len(fingers)}, 3), found {targets.shape}")
-    max_iter = max_iter or (200 if method == "dls" else 3000)
+    max_iter = max_iter or (200 if method == "dls" else 2000)
+    if method == "clik":
+        restarts = min(restarts, 2)  # each CLIK solve costs ~100x a DLS solve
     cold = q0 is None
     if cold:
         q = np.broadcast_to(hand.mid(), (N, hand.n_joints)).copy()
@@ -214,11 +217,17 @@ def solve_ik(hand: HandModel, targets: np.ndarray, fingers: Sequence[str], q0: n
     for g in _groups(hand, fingers):
         lo, hi = hand.lower[g.vars], hand.upper[g.vars]
         tg = targets[:, list(g.fingers)]
-        near = None
-        if cold or restarts:
-            Q, tree = _seed_table(hand, g)
-            near = tree.query(tg.reshape(N, -1), k=min(n_near, len(Q)))[1].reshape(N, -1)
-        start = Q[near[:, 0]] if cold else q[:, g.vars]
+        Q, tree = _seed_table(hand, g)
+        dist, near = tree.query(tg.reshape(N, -1), k=min(n_near, len(Q)))
+        near, dist = near.reshape(N, -1), dist.reshape(N, -1)
+        if cold:
+            start = Q[near[:, 0]]
+        else:
+            # a warm start that is farther from the target than the nearest workspace sample (a jump in the
+            # sequence) is replaced by that sample
+            warm = q[:, g.vars]
+            dw = np.linalg.norm((_fk(hand, g, warm) - tg).reshape(N, -1), axis=1)
+            start = np.where((dw <= dist[:, 0])[:, None], warm, Q[near[:, 0]])
         qg, fe, it = _solve_group(hand, g, tg, start, lo, hi, method, max_iter, stop_tol, gain)
         iters += it
         # frames that stopped above the convergence threshold sit in a local minimum (often on a joint limit) or
@@ -276,6 +285,7 @@ def solve_sequence(hand: HandModel, targets: np.ndarray, fingers: Sequence[str],
     q = np.zeros((N, hand.n_joints))
     ferr = np.zeros((N, len(fingers)))
     iters = np.zeros(N, dtype=np.int64)
+    res_all = np.zeros(N)
     tol = kw.get("tol", 1e-3)
     # coarse frames (every COARSE_STRIDE-th of a trial) one after another, each warm-started from the coarse
     # frame before it (batched across trials); then the levels in between, each one batched solve
@@ -296,7 +306,11 @@ def solve_sequence(hand: HandModel, targets: np.ndarray, fingers: Sequence[str],
             q0 = q[rows - stride]  # solved earlier, same trial (pos >= stride)
         r = solve_ik(hand, targets[rows], fingers, q0, **(kw if stride == 0 else {**kw, "restarts": 0}))
         # a warm start can sit in the wrong basin after a jump: retry those from the cold start (+ random restarts)
-        bad = np.flatnonzero(r.residual > max(10 * kw.get("stop_tol", 1e-6), 1e-5))
+        # retry only frames whose error jumped against the frame they started from: a smoothly varying error
+        # along the trial is an unreachable stretch of targets, and restarts would not help there
+        thr = max(10 * kw.get("stop_tol", 1e-6), 1e-5)
+        prev = res_all[rows - stride] if stride else np.zeros(rows.size)
+        bad = np.flatnonzero((r.residual > thr) & (r.residual > 2 * prev + 1e-4))
         if bad.size and stride:
             q0b = None if q_cold is None else np.broadcast_to(q_cold, (N, hand.n_joints))[rows[bad]]
             rb = solve_ik(hand, targets[rows[bad]], fingers, q0b, **kw)
@@ -305,6 +319,7 @@ def solve_sequence(hand: HandModel, targets: np.ndarray, fingers: Sequence[str],
             r.q[sel], r.finger_err[sel], r.residual[sel] = rb.q[better], rb.finger_err[better], rb.residual[better]
             r.iterations[bad] += rb.iterations
         q[rows], ferr[rows], iters[rows] = r.q, r.finger_err, r.iterations
+        res_all[rows] = r.residual
         if progress:
             progress(rows.size)
     res = ferr.max(axis=1) if len(fingers) else np.zeros(N)
@@ -312,11 +327,19 @@ def solve_sequence(hand: HandModel, targets: np.ndarray, fingers: Sequence[str],
 
 
 def finger_manipulability(hand: HandModel, q: np.ndarray, fingers: Sequence[str]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    """finger → (σ1, σ2) of its translational Jacobian w.r.t. the independent joints that move it (SPEC §10)."""
+    """finger → (σ1, σ2) of its translational Jacobian w.r.t. the independent joints that move it (SPEC §10).
+
+    Joints shared with other fingers (a palm slide, a wrist) are left out when the finger has at least three
+    joints of its own, as the DexCo paper does for its palm joint q1; otherwise all of its joints count."""
     out = {}
+    shared = {}
+    for ch in hand.chains:
+        for v in ch.vars.tolist():
+            shared[v] = shared.get(v, 0) + 1
     for f in fingers:
         ch = hand.chain(f)
-        v = ch.vars
+        own = np.array([v for v in ch.vars.tolist() if shared[v] == 1], dtype=int)
+        v = own if len(own) >= 3 else ch.vars
         _, J = hand._chain_fk_jac(ch, q, v)
         out[f] = manipulability(J)
     return out
@@ -340,3 +363,173 @@ def joint_map(q_src: np.ndarray, src_names: Sequence[str], mapping: Mapping[str,
         b[i] = float(spec.get("offset", 0.0))
     q = np.asarray(q_src, float) @ A.T + b
     return np.clip(q, hand.lower, hand.upper)
+
+
+# --------------------------------------------------------------------------- table level (DataFrames in, DataFrames out)
+ID_COLUMNS = ("subject", "sample", "session", "trial", "frame", "grasp", "object")
+
+
+def tip_columns(df, fingers: Sequence[str] = ("thumb", "index", "middle", "ring", "little")) -> list[str]:
+    """Fingers with all three ``{finger}_tip_x/_y/_z`` columns in ``df``."""
+    return [f for f in fingers if all(f"{f}_tip_{a}" in df.columns for a in "xyz")]
+
+
+def tips_array(df, fingers: Sequence[str]) -> np.ndarray:
+    return np.stack([df[[f"{f}_tip_{a}" for a in "xyz"]].to_numpy(dtype=float) for f in fingers], axis=1)
+
+
+def fingertips_from_joints(hand: HandModel, q: np.ndarray, subjects: np.ndarray,
+                           lengths: Mapping[str, Mapping[str, float]] | None) -> np.ndarray:
+    """FK of the (per-subject scaled) model: glove joint angles → fingertips (N, F, 3) in the hand frame."""
+    out = np.empty((len(q), len(hand.fingers), 3))
+    for s in np.unique(subjects):
+        rows = np.flatnonzero(subjects == s)
+        L = (lengths or {}).get(s)
+        h = hand.scaled({f: v for f, v in L.items() if f in hand.fingers and np.isfinite(v)}) if L else hand
+        out[rows] = h.fingertips(q[rows])
+    return out
+
+
+def lengths_from_open_hand(hand: HandModel, tips_open: np.ndarray, fingers: Sequence[str]) -> dict[str, float]:
+    """Per-finger lengths that make the scaled ``hand`` at zero best match measured open-hand fingertips
+    (F, 3): the scale factor along the base→tip direction, k = (t − b)·(t0 − b)/|t0 − b|² (least squares)."""
+    base = hand.finger_bases()
+    tip0 = hand.fingertips(np.zeros((1, hand.n_joints)))[0]
+    own = hand.finger_lengths()
+    out = {}
+    for i, f in enumerate(fingers):
+        fi = hand.fingers.index(f)
+        d0 = tip0[fi] - base[f]
+        t = tips_open[i]
+        if not np.all(np.isfinite(t)) or not np.any(d0):
+            continue
+        k = float(np.dot(t - base[f], d0) / np.dot(d0, d0))
+        if k > 0:
+            out[f] = k * own[f]
+    return out
+
+
+def sequence_keys(df) -> np.ndarray | None:
+    """Trial label per row for warm starts (rows must be sorted by it then frame); None without a frame column."""
+    if "frame" not in df.columns:
+        return None
+    keys = [c for c in ("subject", "session", "trial") if c in df.columns]
+    return df[keys].astype(str).agg("\x1f".join, axis=1).to_numpy() if keys else np.zeros(len(df))
+
+
+def subject_robot(robot: HandModel, reference: HandModel | None, L: Mapping[str, float] | None,
+                  fingers: Sequence[str]) -> tuple[HandModel, np.ndarray, np.ndarray, float]:
+    """The robot scaled to a subject's finger lengths and the transform reference frame → robot frame."""
+    L = {f: v for f, v in (L or {}).items() if np.isfinite(v)}
+    h = robot.scaled({f: v for f, v in L.items() if f in robot.fingers}) if L else robot
+    if reference is None:
+        return h, np.eye(3), np.zeros(3), 0.0
+    ref = reference.scaled({f: v for f, v in L.items() if f in reference.fingers}) if L else reference
+    R, t, rms = open_hand_alignment(ref, h, fingers)
+    return h, R, t, rms
+
+
+def retarget_frame(robot: HandModel, df, fingers: Sequence[str], targets: np.ndarray, *,
+                   lengths: Mapping[str, Mapping[str, float]] | None = None, method: str = "dls", tol: float = 1e-3,
+                   reference: HandModel | None = None, progress: Callable[[int], None] | None = None, **kw):
+    """Retarget rows of ``df`` (sorted by trial, frame) with fingertip ``targets`` (N, F, 3) onto ``robot``,
+    per subject on the robot scaled to that subject's finger ``lengths`` (SPEC §5).  With a ``reference`` model
+    (the hand whose frame the targets are in, e.g. human24) targets are first moved into the robot frame by the
+    open-hand alignment.  Returns the output table (retarget schema columns + one column per robot joint)."""
+    import pandas as pd
+
+    N = len(df)
+    targets = np.array(targets, float)
+    self_align = {}
+    q = np.zeros((N, robot.n_joints))
+    ferr = np.full((N, len(fingers)), np.nan)
+    iters = np.zeros(N, dtype=np.int64)
+    man = {f: (np.full(N, np.nan), np.full(N, np.nan)) for f in fingers}
+    subj = df["subject"].astype(str).to_numpy()
+    seq = sequence_keys(df)
+    for s in pd.unique(subj):
+        rows = np.flatnonzero(subj == s)
+        h, R, t, rms = subject_robot(robot, reference, (lengths or {}).get(s), fingers)
+        targets[rows] = targets[rows] @ R.T + t
+        self_align[str(s)] = rms
+        T = targets[rows]
+        ok = np.isfinite(T).all(axis=(1, 2))  # rows with a missing target are left NaN
+        sub = rows[ok]
+        if sub.size:
+            r = solve_sequence(h, targets[sub], fingers, None if seq is None else seq[sub], method=method, tol=tol,
+                               progress=progress, **kw)
+            q[sub], ferr[sub], iters[sub] = r.q, r.finger_err, r.iterations
+            for f, (s1, s2) in finger_manipulability(h, r.q, fingers).items():
+                man[f][0][sub], man[f][1][sub] = s1, s2
+        if (~ok).any():
+            q[rows[~ok]] = np.nan
+            if progress:
+                progress(int((~ok).sum()))
+    out = build_output(df, robot, q, fingers, targets, ferr, iters, man, tol)
+    out.attrs["alignment_rms_m"] = self_align
+    return out
+
+
+def build_output(df, robot: HandModel, q: np.ndarray, fingers: Sequence[str], targets: np.ndarray | None,
+                 ferr: np.ndarray, iters: np.ndarray, man: Mapping[str, tuple[np.ndarray, np.ndarray]], tol: float):
+    import pandas as pd
+
+    N = len(df)
+    out: dict[str, object] = {}
+    for c in ID_COLUMNS:
+        if c in df.columns:
+            out[c] = df[c].to_numpy()
+        else:
+            out[c] = np.full(N, None, dtype=object) if c not in ("frame",) else np.full(N, np.nan)
+    res = np.full(N, np.nan)
+    valid = np.isfinite(ferr).any(axis=1) if ferr.size else np.zeros(N, bool)
+    if valid.any():
+        res[valid] = np.nanmax(ferr[valid], axis=1)
+    out["residual_m"] = res
+    out["reached"] = np.nan_to_num(res, nan=np.inf) < tol
+    out["iterations"] = iters.astype(np.int64)
+    for f in HUMAN_FINGERS_ORDER:
+        i = list(fingers).index(f) if f in fingers else None
+        out[f"{f}_err_m"] = ferr[:, i] if i is not None else np.full(N, np.nan)
+        out[f"{f}_sigma1"] = man[f][0] if f in man else np.full(N, np.nan)
+        out[f"{f}_sigma2"] = man[f][1] if f in man else np.full(N, np.nan)
+        for a, k in zip("xyz", range(3)):
+            out[f"{f}_target_{a}"] = targets[:, i, k] if (i is not None and targets is not None) else np.full(N, np.nan)
+    for j, n in enumerate(robot.joint_names):
+        out[n] = q[:, j]
+    return pd.DataFrame(out)
+
+
+HUMAN_FINGERS_ORDER = ("thumb", "index", "middle", "ring", "little")
+
+
+def kabsch(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """Rigid (R, t) minimising |R·src + t − dst| over corresponding points (n, 3); returns R, t, rms residual (m)."""
+    cs, cd = src.mean(0), dst.mean(0)
+    H = (src - cs).T @ (dst - cd)
+    U, _, Vt = np.linalg.svd(H)
+    d = np.sign(np.linalg.det(Vt.T @ U.T)) or 1.0
+    R = Vt.T @ np.diag([1.0, 1.0, d]) @ U.T
+    t = cd - R @ cs
+    rms = float(np.sqrt(np.mean(np.sum((src @ R.T + t - dst) ** 2, axis=1))))
+    return R, t, rms
+
+
+def open_hand_alignment(reference: HandModel, robot: HandModel, fingers: Sequence[str]) -> tuple[np.ndarray, np.ndarray, float]:
+    """Transform from the reference hand frame (the frame the fingertips are in, e.g. human24) to the robot hand
+    frame: the reference open hand (all joints zero) is matched to the robot at zero (SPEC §5 open-hand
+    calibration).  Fingertips of the shared fingers; finger bases too when fewer than three fingers are shared."""
+    fs = [f for f in fingers if f in reference.fingers and f in robot.fingers]
+    if reference.name == robot.name and not reference.meta.get("scale_factors") and not robot.meta.get("scale_factors"):
+        return np.eye(3), np.zeros(3), 0.0
+    tr = reference.fingertips(np.zeros((1, reference.n_joints)))[0]
+    tb = robot.fingertips(np.zeros((1, robot.n_joints)))[0]
+    src = [tr[reference.fingers.index(f)] for f in fs]
+    dst = [tb[robot.fingers.index(f)] for f in fs]
+    if len(fs) < 3:
+        br, bb = reference.finger_bases(), robot.finger_bases()
+        src += [br[f] for f in fs]
+        dst += [bb[f] for f in fs]
+    if len(src) < 3:
+        return np.eye(3), np.zeros(3), float("nan")
+    return kabsch(np.array(src), np.array(dst))

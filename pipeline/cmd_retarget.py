@@ -1,0 +1,361 @@
+"""``handpipe fit retarget`` (fingertips → robot joints) and ``handpipe fit workspace`` (sampled fingertip clouds).
+
+Reading inputs and writing tables happens here, through the runner; the maths is in
+``stages/retarget.py`` and ``stages/workspace.py``.
+"""
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+import pandas as pd
+import typer
+
+from handpipe.schemas import HUMAN24_JOINTS
+from handpipe.stages import retarget as rt
+from handpipe.stages.handmodel import HandModel, HandModelError, load_hand
+from handpipe.stages.urdf_hand import parse_tips
+
+from . import catalog, io, runner, ui
+from .errors import HandpipeError, InputError
+
+FINGERS = rt.HUMAN_FINGERS_ORDER
+
+
+# --------------------------------------------------------------------------- inputs
+def read_any_table(path: Path) -> pd.DataFrame:
+    """A Parquet file/dataset (handpipe table or plain) or a CSV file."""
+    path = Path(path)
+    if not path.exists():
+        raise InputError(f"{path}: file not found")
+    if path.suffix.lower() == ".csv":
+        try:
+            return pd.read_csv(path)
+        except Exception as e:  # pandas raises many parser errors
+            raise InputError(f"{path}: expected a CSV table, found a parse error: {e}") from e
+    try:
+        meta = io.table_metadata(path)
+    except Exception:
+        meta = {}
+    if meta.get("schema"):
+        return io.read_table(path)
+    try:
+        return pd.read_parquet(path)
+    except Exception as e:
+        raise InputError(f"{path}: expected a Parquet or CSV table, found an unreadable file ({e})") from e
+
+
+def check_fingertips(df: pd.DataFrame, src: str) -> list[str]:
+    """Required id columns, numeric tip columns; returns the fingers present."""
+    for c in ("subject", "sample"):
+        if c not in df.columns:
+            raise InputError(f"{src}: expected id column {c!r} in the fingertips table, found columns {list(df.columns)[:12]}",)
+    fingers = rt.tip_columns(df)
+    if not fingers:
+        raise InputError(f"{src}: expected fingertip columns {{finger}}_tip_x/_y/_z (m, hand frame) for at least one of "
+                         f"{', '.join(FINGERS)}, found none")
+    for f in fingers:
+        for a in "xyz":
+            c = f"{f}_tip_{a}"
+            if not pd.api.types.is_numeric_dtype(df[c]):
+                bad = df.index[pd.to_numeric(df[c], errors="coerce").isna() & df[c].notna()]
+                line = int(bad[0]) + 2 if len(bad) else None
+                raise InputError.at(src, line, f"numbers (metres) in column {c!r}", f"{df[c].iloc[bad[0]]!r}" if len(bad) else str(df[c].dtype))
+    s = pd.to_numeric(df["sample"], errors="coerce")
+    if s.isna().any() or not np.all(s == np.round(s)):
+        i = int(np.flatnonzero(s.isna() | (s != np.round(s)))[0])
+        raise InputError.at(src, i + 2, "integer sample ids in column 'sample'", repr(df["sample"].iloc[i]))
+    if df["subject"].isna().any():
+        i = int(np.flatnonzero(df["subject"].isna())[0])
+        raise InputError.at(src, i + 2, "a subject id in column 'subject'", "an empty value")
+    big = np.nanmax(np.abs(rt.tips_array(df, fingers))) if len(df) else 0.0
+    if big > 2.0:
+        raise InputError(f"{src}: expected fingertip coordinates in metres (|x| < 2 m), found {big:.4g} "
+                         "(millimetres? divide by 1000)")
+    return [f for f in fingers if df[[f"{f}_tip_{a}" for a in "xyz"]].notna().any().all()]
+
+
+def subject_lengths(df: pd.DataFrame | None) -> dict[str, dict[str, float]]:
+    """subjects table → {subject: {finger: metres}} (null lengths dropped)."""
+    if df is None:
+        return {}
+    out = {}
+    for _, row in df.iterrows():
+        L = {f: float(row[f"{f}_length_m"]) for f in FINGERS
+             if f"{f}_length_m" in df.columns and pd.notna(row[f"{f}_length_m"])}
+        if L:
+            out[str(row["subject"])] = L
+    return out
+
+
+def _sort(df: pd.DataFrame) -> pd.DataFrame:
+    keys = [c for c in ("subject", "session", "trial", "frame", "sample") if c in df.columns]
+    return df.sort_values(keys, kind="stable").reset_index(drop=True) if keys else df.reset_index(drop=True)
+
+
+def _resolve_robot(robot: str, tips: Optional[str]) -> HandModel:
+    try:
+        return load_hand(robot, tips=parse_tips(tips)) if tips else load_hand(robot)
+    except HandModelError:
+        raise
+    except Exception as e:
+        raise HandpipeError(f"--robot {robot}: could not load the hand model ({e})") from e
+
+
+def load_joint_map(path: Optional[Path], robot: HandModel) -> tuple[dict, str]:
+    """A mapping file (given, or the shipped human24_to_<robot>.map.json): robot joint → {terms, offset} (rad)."""
+    from handpipe.schemas import resource_dir
+
+    if path is None:
+        p = resource_dir("hands") / f"human24_to_{robot.name}.map.json"
+        if not p.exists():
+            raise HandpipeError(f"--method joint-map: expected --map FILE (no shipped human24 → {robot.name} mapping; "
+                                "see schemas/hands/human24_to_dexmart.map.json for the format)")
+    else:
+        p = Path(path)
+        if not p.exists():
+            raise InputError(f"{p}: mapping file not found")
+    try:
+        d = json.loads(p.read_text())
+    except json.JSONDecodeError as e:
+        raise InputError(f"{p}:{e.lineno}: expected a JSON joint map, found invalid JSON ({e.msg})") from e
+    A = np.pi / 180 if d.get("units", {}).get("angle", "rad") == "deg" else 1.0
+    m = d.get("map")
+    if not isinstance(m, dict) or not m:
+        raise InputError(f"{p}: field map: expected an object robot_joint -> {{terms: {{human_joint: coefficient}}, offset}}, found {m!r}")
+    out = {}
+    for rj, spec in m.items():
+        if rj not in robot.joint_names:
+            raise InputError(f"{p}: field map.{rj}: expected a joint of {robot.name} ({', '.join(robot.joint_names)}), found {rj!r}")
+        terms = spec.get("terms", {}) if isinstance(spec, dict) else None
+        if not isinstance(terms, dict):
+            raise InputError(f"{p}: field map.{rj}.terms: expected an object human_joint -> coefficient, found {terms!r}")
+        for hj, c in terms.items():
+            if hj not in HUMAN24_JOINTS:
+                raise InputError(f"{p}: field map.{rj}.terms.{hj}: expected a human24 joint name, found {hj!r}")
+            if isinstance(c, bool) or not isinstance(c, (int, float)):
+                raise InputError(f"{p}: field map.{rj}.terms.{hj}: expected a number, found {c!r}")
+        out[rj] = {"terms": terms, "offset": float(spec.get("offset", 0.0)) * A}
+    return out, str(p)
+
+
+# --------------------------------------------------------------------------- fit retarget
+def retarget_cmd(
+    dataset: Optional[Path] = typer.Option(None, "--in", help="Dataset directory: reads fingertips/ (RGB-D), else glove/ (FK of the subject-scaled human24), and subjects/. May be left out when --fingertips is given."),
+    robot: str = typer.Option(..., "--robot", help="Robot hand: a shipped model (dexmart, modular3, modular3_parallel, modular6, dexco, human24), a model .json, or a .urdf file."),
+    fingertips: Optional[Path] = typer.Option(None, "--fingertips", help="Fingertips table (Parquet or CSV): subject, sample [, session, trial, frame, grasp, object] and {finger}_tip_x/_y/_z in metres, hand frame."),
+    method: str = typer.Option("dls", "--method", help="dls (damped least squares, default), clik (Jacobian-transpose CLIK of Ficuciello et al.) or joint-map (human24 joints → robot joints by a linear map; needs glove/)."),
+    scale: bool = typer.Option(True, "--scale/--no-scale", help="Scale each robot finger's linear DH parameters to the subject's finger length (SPEC §5): from subjects/ (or --subjects), else from open-hand frames of the fingertips table."),
+    out: Optional[Path] = typer.Option(None, "--out", help="Dataset to write retarget/<robot>.parquet into (default: --in)."),
+    tips: Optional[str] = typer.Option(None, "--tips", help="URDF only: fingertip link per human finger, e.g. thumb=link_15.0_tip,index=link_3.0_tip. Default: leaf links are proposed (the command says which)."),
+    subjects: Optional[Path] = typer.Option(None, "--subjects", help="Subjects table (subject, thumb_length_m … little_length_m, metres), instead of the dataset's subjects/."),
+    mapping: Optional[Path] = typer.Option(None, "--map", help="--method joint-map: mapping file (JSON robot_joint → {terms: {human24_joint: coefficient}, offset}); default: the shipped human24_to_<robot>.map.json."),
+    tol: float = typer.Option(1e-3, "--tol", help="Fingertip tolerance in metres: residual_m below it is reached = true. Default 0.001 m (1 mm)."),
+    max_iter: Optional[int] = typer.Option(None, "--max-iter", help="Solver iterations per solve (default 200 for dls, 3000 for clik)."),
+    restarts: int = typer.Option(12, "--restarts", help="Restarts (nearest workspace samples, then random in-limit starts) for frames that stop above 10 µm."),
+    align: str = typer.Option("auto", "--align", help="Frame of the fingertips: auto (glove: human24; fingertips: the subjects table's hand_model, else human24) is moved onto the robot frame by matching the open hands at zero (SPEC §5); none: fingertips are already in the robot's hand frame; or a hand model name."),
+    force: bool = typer.Option(False, "--force", help="Re-run even if inputs and parameters are unchanged."),
+) -> None:
+    """Retarget human fingertips onto a robot hand by closed-loop IK; writes retarget/<robot>.parquet (radians, residual_m in m)."""
+    t0 = time.perf_counter()
+    if method not in ("dls", "clik", "joint-map"):
+        raise HandpipeError(f"--method: expected dls, clik or joint-map, found {method!r}")
+    if dataset is None and fingertips is None:
+        raise HandpipeError("expected --in DATASET or --fingertips FILE, found neither")
+    target_ds = out or dataset
+    if target_ds is None:
+        raise HandpipeError("--fingertips without --in: expected --out DATASET for retarget/<robot>.parquet")
+    if dataset is not None and not dataset.is_dir():
+        raise HandpipeError(f"{dataset}: expected a dataset directory, found nothing there")
+    if not (tol > 0):
+        raise HandpipeError(f"--tol: expected a positive tolerance in metres, found {tol}")
+    hand = _resolve_robot(robot, tips)
+    name = hand.name
+    if hand.meta.get("proposal"):
+        ui.info(f"{name}: {hand.meta['proposal']}")
+
+    input_files: list[Path] = []
+    input_tables: list[str] = []
+    if Path(robot).exists():
+        input_files.append(Path(robot))
+    subj_df = None
+    if subjects is not None:
+        subj_df = read_any_table(subjects)
+        input_files.append(subjects)
+    elif dataset is not None and io.table_exists(dataset / catalog.TABLES["subjects"].path):
+        subj_df = io.read_table(dataset / catalog.TABLES["subjects"].path)
+        input_tables.append("subjects")
+    lengths = subject_lengths(subj_df)
+
+    source = ""
+    tips_df = None
+    glove_df = None
+    if method != "joint-map":
+        if fingertips is not None:
+            tips_df = read_any_table(fingertips)
+            input_files.append(fingertips)
+            source = str(fingertips)
+        elif io.table_exists(dataset / catalog.TABLES["fingertips"].path):
+            tips_df = io.read_table(dataset / catalog.TABLES["fingertips"].path)
+            input_tables.append("fingertips")
+            source = str(dataset / "fingertips")
+    if tips_df is None:
+        if dataset is None or not io.table_exists(dataset / catalog.TABLES["glove"].path):
+            where = dataset or fingertips
+            raise HandpipeError(f"{where}: expected a fingertips/ or glove/ table to retarget, found neither "
+                                "(run `handpipe ingest rgbd` or `handpipe ingest glove` first, or pass --fingertips)")
+        glove_df = io.read_table(dataset / catalog.TABLES["glove"].path)
+        input_tables.append("glove")
+        source = str(dataset / "glove")
+
+    if method == "joint-map" and fingertips is not None:
+        raise HandpipeError("--method joint-map maps glove joint angles: expected --in DATASET with glove/, not --fingertips")
+    ref_name = None
+    if align == "auto":
+        ref_name = "human24"
+        if tips_df is not None and subj_df is not None and "hand_model" in subj_df.columns:
+            models = set(subj_df["hand_model"].dropna().astype(str))
+            if len(models) == 1:
+                ref_name = models.pop()
+    elif align != "none":
+        ref_name = align
+    reference = load_hand(ref_name) if ref_name else None
+    params = {"robot": name, "robot_source": hand.source, "tips": hand.meta.get("tips"), "method": method, "scale": scale,
+              "tol": tol, "max_iter": max_iter, "restarts": restarts, "source": source, "align": ref_name}
+    notes: list[str] = []
+    solve_s = [0.0]
+
+    def compute() -> runner.StageOutput:
+        human = load_hand("human24")
+        if glove_df is not None:
+            df = _sort(glove_df.copy())
+            if "sample" not in df.columns:
+                df["sample"] = df["frame"].astype("int64")
+            qh = df[list(HUMAN24_JOINTS)].to_numpy(dtype=float)
+            subj = df["subject"].astype(str).to_numpy()
+            tips_h = rt.fingertips_from_joints(human, qh, subj, lengths)
+            fingers = [f for f in FINGERS if f in hand.fingers]
+            targets = tips_h[:, [human.fingers.index(f) for f in fingers]]
+            # the subject's hand is the scaled human24: scale the robot to those finger lengths
+            hl = {s: {**human.finger_lengths(), **lengths.get(s, {})} for s in np.unique(subj)}
+            if not lengths:
+                notes.append("no subjects table: glove fingertips from the unscaled human24 model")
+        else:
+            df = _sort(tips_df.copy())
+            fingers = [f for f in check_fingertips(df, source) if f in hand.fingers]
+            if not fingers:
+                raise HandpipeError(f"{source}: none of its fingers ({', '.join(rt.tip_columns(df))}) is a finger of {name} "
+                                    f"({', '.join(hand.fingers)}); for a URDF name them with --tips")
+            targets = rt.tips_array(df, fingers)
+            hl = dict(lengths)
+            if scale and not hl and "open_hand" in df.columns:
+                for s, d in df[df["open_hand"].fillna(False).astype(bool)].groupby("subject"):
+                    T = np.nanmean(rt.tips_array(d, fingers), axis=0)
+                    hl[str(s)] = rt.lengths_from_open_hand(hand, T, fingers)
+                if hl:
+                    notes.append(f"finger lengths measured from open-hand frames of {len(hl)} subject(s)")
+            if scale and not hl:
+                notes.append("no subjects table and no open-hand frames: robot not scaled")
+        use_lengths = hl if scale else None
+        N = len(df)
+        if method == "joint-map":
+            jm, _ = load_joint_map(mapping, hand)
+            q = rt.joint_map(df[list(HUMAN24_JOINTS)].to_numpy(dtype=float), HUMAN24_JOINTS, jm, hand)
+            ferr = np.full((N, len(fingers)), np.nan)
+            man = {f: (np.full(N, np.nan), np.full(N, np.nan)) for f in fingers}
+            subj = df["subject"].astype(str).to_numpy()
+            targets = targets.copy()
+            for s in np.unique(subj):
+                rows = np.flatnonzero(subj == s)
+                h, R, t, _ = rt.subject_robot(hand, reference, (use_lengths or {}).get(s), fingers)
+                targets[rows] = targets[rows] @ R.T + t
+                reached = h.fingertips(np.nan_to_num(q[rows]))[:, [hand.fingers.index(f) for f in fingers]]
+                ferr[rows] = np.linalg.norm(reached - targets[rows], axis=2)
+                for f, (s1, s2) in rt.finger_manipulability(h, np.nan_to_num(q[rows]), fingers).items():
+                    man[f][0][rows], man[f][1][rows] = s1, s2
+            table = rt.build_output(df, hand, q, fingers, targets, ferr, np.zeros(N, np.int64), man, tol)
+        else:
+            kw = {"restarts": restarts}
+            if max_iter:
+                kw["max_iter"] = max_iter
+            with ui.progress(f"retarget → {name}", total=N) as bar:
+                t_solve = time.perf_counter()
+                table = rt.retarget_frame(hand, df, fingers, targets, lengths=use_lengths, method=method, tol=tol,
+                                          reference=reference, progress=bar.advance, **kw)
+                solve_s[0] = time.perf_counter() - t_solve
+            rms = table.attrs.get("alignment_rms_m", {})
+            if reference is not None and rms:
+                notes.append(f"fingertips moved from the {reference.name} frame to the {name} frame (open-hand match, rms "
+                             + ", ".join(f"{k} {v * 1e3:.1f} mm" for k, v in list(rms.items())[:4]) + ")")
+        res = table["residual_m"].to_numpy(dtype=float)
+        ok = np.isfinite(res)
+        summary = {"frames": int(N), "fingers": list(fingers), "reached": int(table["reached"].sum()),
+                   "solve_s": round(solve_s[0], 4), "frames_per_s": round(N / solve_s[0], 1) if solve_s[0] > 0 else None,
+                   "median_residual_mm": float(np.median(res[ok]) * 1e3) if ok.any() else None,
+                   "p95_residual_mm": float(np.percentile(res[ok], 95) * 1e3) if ok.any() else None,
+                   "notes": notes}
+        joint_units = {n: ("m" if (hand.joint_types and hand.joint_types[i] == "prismatic") else "rad")
+                       for i, n in enumerate(hand.joint_names)}
+        meta = {"robot": name, "aligned_from": ref_name, "robot_source": hand.source, "tips": hand.meta.get("tips"), "base_link": hand.meta.get("base_link"),
+                "joints": list(hand.joint_names), "joint_units": joint_units, "method": method, "tol_m": tol,
+                "scaled_lengths_m": use_lengths or {}, "fingers": list(fingers)}
+        return runner.StageOutput(tables={"retarget": table}, metadata={"retarget": meta}, summary=summary)
+
+    r = runner.run_stage("fit.retarget", target_ds, params, input_files, compute, force=force,
+                         input_tables=input_tables if dataset is not None and target_ds == dataset else (),
+                         path_vars={"robot": name}, key=name, log=ui.info)
+    s = r.summary
+    for n in s.get("notes", []):
+        ui.warn(n)
+    if not r.skipped:
+        dt = time.perf_counter() - t0
+        ui.out.print(f"retarget/{name}.parquet: {s['frames']} frames, fingers {', '.join(s['fingers'])}; reached {s['reached']}/{s['frames']}"
+                     + (f"; fingertip residual median {s['median_residual_mm']:.4f} mm, p95 {s['p95_residual_mm']:.4f} mm" if s.get("median_residual_mm") is not None else "")
+                     + (f"; solver {s['frames_per_s']:.0f} frames/s" if s.get("frames_per_s") else "")
+                     + f"; {dt:.1f} s in all")
+    ui.out.print(str(r.outputs["retarget"]))
+
+
+# --------------------------------------------------------------------------- fit workspace
+def workspace_cmd(
+    robot: str = typer.Option(..., "--robot", help="Robot hand: shipped model name, model .json or .urdf."),
+    dataset: Optional[Path] = typer.Option(None, "--in", help="Dataset to write workspace/<robot>.parquet into."),
+    out: Optional[Path] = typer.Option(None, "--out", help="Same as --in (dataset to write into)."),
+    samples: int = typer.Option(20000, "--samples", help="Joint-space samples (uniform in the limits); one row per sample and finger."),
+    grid: bool = typer.Option(False, "--grid", help="A regular grid of about --samples points instead of uniform random samples."),
+    seed: int = typer.Option(0, "--seed", help="Random seed of the samples."),
+    tips: Optional[str] = typer.Option(None, "--tips", help="URDF only: fingertip links, e.g. thumb=LINK,index=LINK."),
+    force: bool = typer.Option(False, "--force", help="Re-run even if unchanged."),
+) -> None:
+    """Sample the joint space and write fingertip workspace points (m) with manipulability σ1 = 1/cond(J), σ2 = sqrt(det(J·Jᵀ))."""
+    from handpipe.stages.workspace import sample_workspace
+
+    target = out or dataset
+    if target is None:
+        raise HandpipeError("expected --in DATASET or --out DATASET to write workspace/<robot>.parquet")
+    if samples < 1:
+        raise HandpipeError(f"--samples: expected a positive count, found {samples}")
+    hand = _resolve_robot(robot, tips)
+    files = [Path(robot)] if Path(robot).exists() else []
+    params = {"robot": hand.name, "samples": samples, "grid": grid, "seed": seed, "tips": hand.meta.get("tips")}
+
+    def compute():
+        with ui.progress(f"workspace {hand.name}", total=1) as bar:
+            df = sample_workspace(hand, samples, seed, "grid" if grid else "uniform")
+            bar.advance()
+        summ = {"rows": len(df), "fingers": list(hand.fingers),
+                "sigma1_median": {f: float(d["sigma1"].median()) for f, d in df.groupby("finger")}}
+        return runner.StageOutput(tables={"workspace": df}, metadata={"workspace": {"robot": hand.name, "robot_source": hand.source}},
+                                  summary=summ)
+
+    r = runner.run_stage("fit.workspace", target, params, files, compute, force=force, path_vars={"robot": hand.name},
+                         key=hand.name, log=ui.info)
+    ui.out.print(str(r.outputs["workspace"]))
+
+
+def register(groups: dict) -> None:
+    groups["fit"].command("retarget")(retarget_cmd)
+    groups["fit"].command("workspace")(workspace_cmd)
