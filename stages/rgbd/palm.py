@@ -84,30 +84,49 @@ def nearest_rotation(A: np.ndarray) -> np.ndarray:
 
 
 def rotation_to_quaternion(R: np.ndarray) -> np.ndarray:
-    """(..., 3, 3) → (..., 4) quaternions (w, x, y, z), w ≥ 0; NaN in, NaN out."""
-    from scipy.spatial.transform import Rotation
+    """(..., 3, 3) → (..., 4) unit quaternions (w, x, y, z), w ≥ 0; NaN in, NaN out.
 
+    Shepperd's method in numpy (importing scipy.spatial costs seconds per command).
+    """
     R = np.asarray(R, float)
     flat = R.reshape(-1, 3, 3)
     bad = ~np.isfinite(flat).all(axis=(1, 2))
-    q = np.full((len(flat), 4), np.nan)
-    if (~bad).any():
-        xyzw = Rotation.from_matrix(flat[~bad]).as_quat()
-        wxyz = np.concatenate([xyzw[:, 3:], xyzw[:, :3]], axis=1)
-        wxyz *= np.where(wxyz[:, :1] < 0, -1.0, 1.0)
-        q[~bad] = wxyz
+    m = np.where(bad[:, None, None], np.eye(3), flat)
+    tr = m[:, 0, 0] + m[:, 1, 1] + m[:, 2, 2]
+    # the largest of 4w², 4x², 4y², 4z² gives the best-conditioned formula
+    cand = np.stack([tr, m[:, 0, 0], m[:, 1, 1], m[:, 2, 2]], axis=1)
+    k = cand.argmax(axis=1)
+    q = np.empty((len(m), 4))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        s0 = np.sqrt(np.maximum(1.0 + tr, 1e-300)) * 2
+        s1 = np.sqrt(np.maximum(1.0 + m[:, 0, 0] - m[:, 1, 1] - m[:, 2, 2], 1e-300)) * 2
+        s2 = np.sqrt(np.maximum(1.0 - m[:, 0, 0] + m[:, 1, 1] - m[:, 2, 2], 1e-300)) * 2
+        s3 = np.sqrt(np.maximum(1.0 - m[:, 0, 0] - m[:, 1, 1] + m[:, 2, 2], 1e-300)) * 2
+        opts = [
+            np.stack([s0 / 4, (m[:, 2, 1] - m[:, 1, 2]) / s0, (m[:, 0, 2] - m[:, 2, 0]) / s0, (m[:, 1, 0] - m[:, 0, 1]) / s0], 1),
+            np.stack([(m[:, 2, 1] - m[:, 1, 2]) / s1, s1 / 4, (m[:, 0, 1] + m[:, 1, 0]) / s1, (m[:, 0, 2] + m[:, 2, 0]) / s1], 1),
+            np.stack([(m[:, 0, 2] - m[:, 2, 0]) / s2, (m[:, 0, 1] + m[:, 1, 0]) / s2, s2 / 4, (m[:, 1, 2] + m[:, 2, 1]) / s2], 1),
+            np.stack([(m[:, 1, 0] - m[:, 0, 1]) / s3, (m[:, 0, 2] + m[:, 2, 0]) / s3, (m[:, 1, 2] + m[:, 2, 1]) / s3, s3 / 4], 1),
+        ]
+    for j in range(4):
+        q[k == j] = opts[j][k == j]
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    q *= np.where(q[:, :1] < 0, -1.0, 1.0)
+    q[bad] = np.nan
     return q.reshape(R.shape[:-2] + (4,))
 
 
 def quaternion_to_rotation(q: np.ndarray) -> np.ndarray:
-    from scipy.spatial.transform import Rotation
-
+    """(..., 4) quaternions (w, x, y, z) → (..., 3, 3); NaN or zero quaternions give NaN."""
     q = np.asarray(q, float)
     flat = q.reshape(-1, 4)
-    ok = np.isfinite(flat).all(1) & (np.linalg.norm(np.nan_to_num(flat), axis=1) > 0)
-    R = np.full((len(flat), 3, 3), np.nan)
-    if ok.any():
-        R[ok] = Rotation.from_quat(np.concatenate([flat[ok, 1:], flat[ok, :1]], axis=1)).as_matrix()
+    n = np.linalg.norm(np.nan_to_num(flat), axis=1)
+    ok = np.isfinite(flat).all(1) & (n > 0)
+    w, x, y, z = (np.where(ok, flat[:, i], 0.0) / np.where(ok, n, 1.0) for i in range(4))
+    R = np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
+                  2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
+                  2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], axis=1).reshape(-1, 3, 3)
+    R[~ok] = np.nan
     return R.reshape(q.shape[:-1] + (3, 3))
 
 
