@@ -288,4 +288,4 @@ def report_cmd(
 
 
 def register(groups: dict) -> None:
-    groups["report"].callback(invoke_without_command=True)(report_cmd)
+    groups["report"].callback(invoke_without_command=True, help=report_cmd.__doc__)(report_cmd)
