@@ -19,6 +19,8 @@ except ImportError:  # pragma: no cover - older typer uses click itself
 
 from . import config as config_mod
 from . import ui
+from handpipe.schemas import SchemaError
+
 from .errors import HandpipeError
 
 app = typer.Typer(
@@ -82,13 +84,23 @@ def _main(
 _register_features()
 
 
+def _print_error(e: Exception) -> None:
+    # one line, no markup interpretation of paths/brackets in the message
+    msg = " ".join(str(e).split())
+    ui.console.print("[red]error:[/red] ", end="")
+    ui.console.print(msg, markup=False, highlight=False, soft_wrap=True)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Console-script entry point."""
     try:
         app(args=argv, standalone_mode=False)
     except HandpipeError as e:
-        ui.console.print(f"[red]error:[/red] {e}", soft_wrap=True)
+        _print_error(e)
         return e.exit_code
+    except SchemaError as e:  # a table that does not match its schema is a user-facing error too
+        _print_error(e)
+        return 1
     except typer.Abort:
         ui.console.print("aborted")
         return 130
