@@ -294,3 +294,17 @@ def test_dexycb_frame_intrinsics_and_deprojection(shared_data):
         c = np.median(X, axis=0)
         hits += np.linalg.norm(centres - c, axis=1).min() < 0.06
     assert hits >= 3
+
+
+def test_affine_palm_fit_option(session, tmp_path):
+    root, _, truth = session
+    code, _, err = run_cli("-q", "ingest", "rgbd", str(root / "rec"), "--out", str(tmp_path / "ds"), "--fit", "affine")
+    assert code == 0, err
+    pp = io.read_table(tmp_path / "ds" / "palm_pose")
+    assert (pp["method"] == "affine").all() and (pp["n_points"] >= 4).mean() > 0.8
+    ft = io.read_table(tmp_path / "ds" / "fingertips").sort_values("frame")
+    err = np.linalg.norm(_tips(ft) - np.stack([t.tips_hand for t in truth]), axis=-1) * 1000
+    ok = np.isfinite(err)
+    assert np.median(err[ok]) <= 3.0
+    code, _, err = run_cli("ingest", "rgbd", str(root / "rec"), "--out", str(tmp_path / "ds2"), "--fit", "similarity")
+    assert code == 1 and "--fit" in err
