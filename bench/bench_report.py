@@ -44,10 +44,34 @@ def make_glove(n: int, n_trials: int = 20, seed: int = 0) -> pd.DataFrame:
     return d
 
 
+def bench_dataset(ds: Path) -> None:
+    """Wall time of each step of `handpipe report` on a real dataset (one process, --jobs 1)."""
+    from handpipe.pipeline import cmd_report
+
+    t0 = time.perf_counter()
+    summary = cmd_report.robust_summary(ds)
+    tables, robots, fits, comparisons = cmd_report.load_report_tables(ds, None, None, None)
+    t1 = time.perf_counter()
+    with tempfile.TemporaryDirectory() as tmp:
+        res = cmd_report.write_rrd(Path(tmp) / "r.rrd", tables, robots, fits, image_stride=1, image_root=ds,
+                                   app_id="bench", progress=lambda n: None)
+        t2 = time.perf_counter()
+        size = (Path(tmp) / "r.rrd").stat().st_size / 1e6
+        cmd_report.write_html(Path(tmp) / "html", summary, tables, robots, fits, comparisons)
+        t3 = time.perf_counter()
+    print(f"dataset {ds}: {res.n_frames} frames, {len(res.entities)} entities")
+    print(f"{'read tables s':>14} {'rrd s':>7} {'rrd MB':>7} {'html s':>7} {'total s':>8}")
+    print(f"{t1 - t0:>14.2f} {t2 - t1:>7.2f} {size:>7.1f} {t3 - t2:>7.2f} {t3 - t0:>8.2f}")
+    print()
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--frames", default="10000,100000")
+    ap.add_argument("--dataset", help="also time `handpipe report` stages on this dataset (e.g. a `make demo` output)")
     args = ap.parse_args()
+    if args.dataset:
+        bench_dataset(Path(args.dataset))
     from test_report import synergy_tables  # synthetic fit tables of the tests
 
     print(f"{'frames':>8} {'log s':>7} {'rrd MB':>7} {'frames/s':>10} {'html s':>7}")
