@@ -120,3 +120,135 @@ def test_joint_map_linear_and_clipped():
     i, m = h.joint_names.index("index_prox"), h.joint_names.index("index_med")
     assert q[0, i] == pytest.approx(0.1) and q[0, m] == pytest.approx(0.05 + 0.2 + 0.1)
     assert q[1, i] == pytest.approx(h.upper[i]) and q[1, m] == pytest.approx(0.6)
+
+
+# --------------------------------------------------------------------------- CLI
+import pandas as pd  # noqa: E402
+
+from conftest import run_cli  # noqa: E402
+from handpipe.pipeline import io  # noqa: E402
+from handpipe.schemas import HUMAN24_JOINTS  # noqa: E402
+
+
+def _tips_csv(path, hand, q, subjects=("S1",)):
+    t = hand.fingertips(q)
+    n = len(q)
+    d = {"subject": np.repeat(subjects, int(np.ceil(n / len(subjects))))[:n], "sample": np.arange(n),
+         "trial": ["t1"] * n, "frame": np.arange(n)}
+    for i, f in enumerate(hand.fingers):
+        for k, a in enumerate("xyz"):
+            d[f"{f}_tip_{a}"] = t[:, i, k]
+    pd.DataFrame(d).to_csv(path, index=False)
+    return t
+
+
+def test_cli_fit_retarget_fingertips_csv(tmp_path):
+    h = load_hand("dexmart")
+    q = _smooth(h, 120, 5)
+    csv = tmp_path / "tips.csv"
+    _tips_csv(csv, h, q)
+    ds = tmp_path / "ds"
+    code, out, err = run_cli("fit", "retarget", "--fingertips", str(csv), "--robot", "dexmart", "--out", str(ds),
+                             "--align", "none", "--no-scale")
+    assert code == 0, err
+    df = io.read_table(ds / "retarget" / "dexmart.parquet")
+    assert len(df) == 120 and list(h.joint_names) == [c for c in df.columns if c in h.joint_names]
+    assert df["reached"].all() and df["residual_m"].median() < 1e-4
+    jerr = np.abs(df[list(h.joint_names)].to_numpy() - q)
+    assert np.median(jerr) < 1e-5 and jerr.max() < 0.02  # non-redundant: the joints come back
+    assert df["index_sigma1"].between(0, 1).all() and (df["index_sigma2"] > 0).all()
+    meta = io.table_metadata(ds / "retarget" / "dexmart.parquet")
+    assert meta["extra"]["robot"] == "dexmart" and meta["schema"]["units"]["residual_m"] == "m"
+    # unchanged inputs: skipped
+    code, out, err = run_cli("fit", "retarget", "--fingertips", str(csv), "--robot", "dexmart", "--out", str(ds),
+                             "--align", "none", "--no-scale")
+    assert code == 0 and "skipped" in err
+
+
+def test_cli_bad_fingertips_one_line_error_no_output(tmp_path):
+    csv = tmp_path / "tips.csv"
+    pd.DataFrame({"subject": ["S1"], "sample": [0], "index_tip_x": ["abc"], "index_tip_y": [0.1], "index_tip_z": [0.0]}).to_csv(csv, index=False)
+    ds = tmp_path / "ds"
+    code, out, err = run_cli("fit", "retarget", "--fingertips", str(csv), "--robot", "dexmart", "--out", str(ds))
+    assert code == 1 and "index_tip_x" in err and "tips.csv:2" in err
+    assert not (ds / "retarget").exists()
+    pd.DataFrame({"subject": ["S1"], "index_tip_x": [0.1]}).to_csv(csv, index=False)
+    code, out, err = run_cli("fit", "retarget", "--fingertips", str(csv), "--robot", "dexmart", "--out", str(ds))
+    assert code == 1 and "'sample'" in err
+
+
+def _glove_dataset(ds, q, subject_lengths=None):
+    n = len(q)
+    d = {"subject": ["S1"] * n, "session": ["1"] * n, "trial": ["t1"] * n, "frame": np.arange(n), "t": np.arange(n) / 60.0,
+         "grasp": [None] * n, "object": [None] * n, "phase": [None] * n}
+    for j, name in enumerate(HUMAN24_JOINTS):
+        d[name] = q[:, j]
+    d["wrist_fe"] = np.zeros(n)
+    d["wrist_aa"] = np.zeros(n)
+    d["estimated"] = [""] * n
+    io.write_table(ds / "glove", pd.DataFrame(d), "glove")
+
+
+def test_cli_glove_path_human24_onto_itself_and_joint_map(tmp_path):
+    h = load_hand("human24")
+    q = _smooth(h, 150, 6)
+    ds = tmp_path / "ds"
+    _glove_dataset(ds, q)
+    code, out, err = run_cli("fit", "retarget", "--in", str(ds), "--robot", "human24")
+    assert code == 0, err
+    df = io.read_table(ds / "retarget" / "human24.parquet")
+    assert df["reached"].all() and df["residual_m"].max() < 1e-3
+    # fingertips of the solution equal the glove fingertips (redundant fingers: joints may differ)
+    np.testing.assert_allclose(h.fingertips(df[list(h.joint_names)].to_numpy()), h.fingertips(q), atol=1e-3)
+    assert df["sample"].tolist() == list(range(150))
+    # the DEXMART paper's joint-to-joint baseline, with its (larger) fingertip error reported
+    code, out, err = run_cli("fit", "retarget", "--in", str(ds), "--robot", "dexmart", "--method", "joint-map")
+    assert code == 0, err
+    jm = io.read_table(ds / "retarget" / "dexmart.parquet")
+    i = HUMAN24_JOINTS.index("index_pip")
+    d = load_hand("dexmart")
+    np.testing.assert_allclose(jm["index_med"], np.clip(q[:, i], d.lower[d.joint_names.index("index_med")], d.upper[d.joint_names.index("index_med")]))
+    assert (jm["iterations"] == 0).all() and jm["residual_m"].notna().all()
+    # DLS on the same glove data beats the joint map on fingertip error
+    code, out, err = run_cli("fit", "retarget", "--in", str(ds), "--robot", "dexmart", "--force")
+    assert code == 0, err
+    dl = io.read_table(ds / "retarget" / "dexmart.parquet")
+    assert dl["residual_m"].median() < jm["residual_m"].median()
+
+
+def test_cli_workspace_and_hands(tmp_path):
+    ds = tmp_path / "ds"
+    code, out, err = run_cli("fit", "workspace", "--robot", "dexco", "--out", str(ds), "--samples", "500")
+    assert code == 0, err
+    ws = io.read_table(ds / "workspace" / "dexco.parquet")
+    assert len(ws) == 1000 and set(ws["finger"]) == {"thumb", "index"}
+    assert ws["sigma1"].between(0, 1).all() and (ws["sigma2"] >= 0).all()
+    code, out, err = run_cli("hands", "list")
+    assert code == 0 and "dexmart" in out and "modular3" in out
+    code, out, err = run_cli("hands", "show", "dexmart")
+    assert code == 0 and "index_med" in out and "check: ok" in out
+    code, out, err = run_cli("hands", "show", "no_such")
+    assert code == 1 and "unknown hand" in err
+
+
+def test_compliance_congruence_round_trip():
+    from handpipe.stages import compliance as cp
+
+    h = load_hand("dexco")
+    J_a, joints, acts = cp.hand_actuation(h)
+    rng = np.random.default_rng(0)
+    A = rng.normal(size=(7, 7))
+    K_a = A @ A.T + 7 * np.eye(7)
+    C_a = np.linalg.inv(K_a)
+    C_q = cp.joint_compliance_from_actuators(C_a, J_a)
+    K_q = cp.joint_stiffness_from_actuators(K_a, J_a)
+    np.testing.assert_allclose(C_q @ K_q, np.eye(7), atol=1e-9)          # C_q = K_q⁻¹
+    np.testing.assert_allclose(cp.actuator_stiffness_from_joints(K_q, J_a), K_a, atol=1e-9)
+    q = h.random_q(3, 1)
+    Cf = cp.fingertip_compliance(h, q, C_a)
+    J = h.jacobians(q)[:, 0][..., [h.joint_names.index(j) for j in joints]]
+    np.testing.assert_allclose(Cf["thumb"], J @ C_q @ np.swapaxes(J, 1, 2), atol=1e-12)
+    Kf = cp.cartesian_stiffness(K_q, J)
+    np.testing.assert_allclose(Kf @ Cf["thumb"], np.broadcast_to(np.eye(3), (3, 3, 3)), atol=1e-6)
+    s1, s2 = cp.ellipsoid_indices(Cf["thumb"])
+    assert np.all((s1 > 0) & (s1 <= 1)) and np.all(s2 > 0)
