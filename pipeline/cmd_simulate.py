@@ -92,10 +92,12 @@ def _open3d_intrinsic(intr: dict[str, float]) -> dict[str, Any]:
 
 
 def run_simulation(out: Path, n_subjects: int = 5, grasps: str = "default", seed: int = 0, rgbd: bool = True,
-                   glove: int = 22, rate: float = 50.0, image_size: str = "320x240", jobs: int = 1) -> dict[str, Any]:
+                   glove: int = 22, rate: float = 50.0, image_size: str = "320x240", jobs: int = 1,
+                   faults: float = 0.0) -> dict[str, Any]:
     """Simulate a session into ``out``; returns the summary written to ``simulation.json``.
 
-    ``jobs`` > 1 simulates subjects in that many worker processes (same files as ``jobs=1``)."""
+    ``jobs`` > 1 simulates subjects in that many worker processes (same files as ``jobs=1``);
+    ``faults``: fraction of glove rows corrupted as real links do (truth ``joints.fault`` names them)."""
     from handpipe.stages.glove.layouts import load_layout
 
     if glove not in (18, 22):
@@ -104,6 +106,8 @@ def run_simulation(out: Path, n_subjects: int = 5, grasps: str = "default", seed
         raise InputError(f"--subjects: expected 1 to 99 subjects, found {n_subjects}")
     if not (5.0 <= rate <= 500.0):
         raise InputError(f"--rate: expected a glove sampling rate of 5 to 500 Hz, found {rate}")
+    if not (0.0 <= faults <= 0.2):
+        raise InputError(f"--faults: expected a fraction of corrupted glove rows in [0, 0.2], found {faults}")
     width, height = _parse_size(image_size)
     pairs = parse_grasps(grasps)
     layout = load_layout(f"cyberglove{glove}")
@@ -114,7 +118,7 @@ def run_simulation(out: Path, n_subjects: int = 5, grasps: str = "default", seed
     tmp = out / f".simulate-tmp-{uuid.uuid4().hex[:8]}"
     tmp.mkdir()
     try:
-        summary = _simulate_into(tmp, n_subjects, pairs, seed, rgbd, layout, rate, width, height, jobs)
+        summary = _simulate_into(tmp, n_subjects, pairs, seed, rgbd, layout, rate, width, height, jobs, faults)
         summary["parameters"]["grasps"] = grasps
         io.write_json_atomic(tmp / "simulation.json", summary)
         (tmp / "README.md").write_text(_readme(summary))
@@ -136,7 +140,7 @@ def _simulate_subject(job: tuple) -> dict[str, Any]:
     from handpipe.stages.glove import formats
     from handpipe.stages.glove.layouts import load_layout
 
-    root, si, s, pairs, seed, rgbd, layout_name, rate, width, height = job
+    root, si, s, pairs, seed, rgbd, layout_name, rate, width, height, faults = job
     layout = load_layout(layout_name)
     model = s.model()
     rng = np.random.default_rng([seed, 7, si])
@@ -146,7 +150,7 @@ def _simulate_subject(job: tuple) -> dict[str, Any]:
     sm = sim.make_sensor_model(model, layout, rng)
     bounds = {"format": fmt, "bound_rad": sim.recovery_bound(sm, layout), "rms_rad": sim.recovery_rms(sm, layout)}
     b_max, r_max = max(bounds["bound_rad"].values()), max(bounds["rms_rad"].values())
-    out: dict[str, Any] = {"subject": s.id, "bounds": bounds, "trials_rows": [], "trials": [], "fmt_of": {},
+    out: dict[str, Any] = {"subject": s.id, "bounds": bounds, "trials_rows": [], "trials": [], "fmt_of": {}, "faults": {},
                            "grasp_extra": {}, "frames_rows": [], "pose_rows": [], "marker_rows": []}
     t_clock = 5.0  # s: the open-hand calibration shot comes first
     gdir = Path(root) / "glove"
@@ -168,12 +172,21 @@ def _simulate_subject(job: tuple) -> dict[str, Any]:
                                 jitter=sim.TIMESTAMP_JITTER if fmt == "graspdb" else 0.0)
         t_clock = float(tr.t[-1]) + TRIAL_GAP
         raw, angles = sim.glove_readings(tr, sm, rng)
+        bad = sim.fault_frames(len(tr.t), faults, rng)
         if fmt == "graspdb":
             # the GraspDB clock: session start (START + one hour per subject) + the trial's session time
             start = START + timedelta(hours=si) + timedelta(seconds=float(tr.t[0]))
             formats.write_graspdb(gdir / rel, sim.to_slots(angles, layout), tr.t - tr.t[0], start, switch=1)
+            if len(bad):
+                data, kinds = sim.corrupt_text_lines((gdir / rel).read_bytes(), bad, rng)
+                (gdir / rel).write_bytes(data)
         else:
             formats.write_serial_capture(gdir / rel, raw)
+            if len(bad):
+                data, kinds = sim.corrupt_serial_records((gdir / rel).read_bytes(), raw.shape[1], bad, rng)
+                (gdir / rel).write_bytes(data)
+        if len(bad):
+            out["faults"][stem] = dict(zip(bad.tolist(), kinds))
         formats.write_graspdb_annotations(gdir / (rel.rsplit(".", 1)[0] + "_annot-.txt"), _intervals(tr.phase))
         out["trials_rows"].append({"file": rel, "trial": stem, "subject": s.id, "session": "1", "grasp": g.family or g.grasp_type,
                                    "object": g.object, "task": g.task, "format": fmt, "rate_hz": rate,
@@ -188,13 +201,14 @@ def _simulate_subject(job: tuple) -> dict[str, Any]:
     return out
 
 
-def _simulate_into(root: Path, n_subjects, pairs, seed, rgbd, layout, rate, width, height, jobs: int) -> dict[str, Any]:
+def _simulate_into(root: Path, n_subjects, pairs, seed, rgbd, layout, rate, width, height, jobs: int,
+                   faults: float = 0.0) -> dict[str, Any]:
     from handpipe.stages import simulate as sim
     from handpipe.stages.subjects import make_subjects, subjects_frame
 
     subjects = make_subjects(n_subjects, seed)
     (root / "glove").mkdir()
-    tasks = [(root, si, s, pairs, seed, rgbd, layout.name, rate, width, height) for si, s in enumerate(subjects)]
+    tasks = [(root, si, s, pairs, seed, rgbd, layout.name, rate, width, height, faults) for si, s in enumerate(subjects)]
     results = []
     with ui.progress("simulating subjects", total=len(subjects)) as bar:
         if jobs <= 1 or len(tasks) == 1:
@@ -215,6 +229,7 @@ def _simulate_into(root: Path, n_subjects, pairs, seed, rgbd, layout, rate, widt
     all_trials = [t for r in results for t in r["trials"]]
     fmt_of = {k: v for r in results for k, v in r["fmt_of"].items()}
     grasp_extra = {k: v for r in results for k, v in r["grasp_extra"].items()}
+    fault_of = {k: v for r in results for k, v in r["faults"].items()}
     frames_rows = [row for r in results for row in r["frames_rows"]]
     bounds = {r["subject"]: r["bounds"] for r in results}
     with open(root / "glove" / "trials.csv", "w", newline="") as f:
@@ -222,7 +237,7 @@ def _simulate_into(root: Path, n_subjects, pairs, seed, rgbd, layout, rate, widt
         w.writeheader()
         w.writerows(trials_rows)
     truth = {
-        "joints": sim.truth_joints_frame(all_trials, fmt_of),
+        "joints": sim.truth_joints_frame(all_trials, fmt_of, fault_of),
         "grasps": sim.truth_grasps_frame(all_trials, grasp_extra),
         "subjects": subjects_frame(subjects),
     }
@@ -238,10 +253,11 @@ def _simulate_into(root: Path, n_subjects, pairs, seed, rgbd, layout, rate, widt
         "handpipe_version": handpipe_version(),
         "parameters": {"subjects": n_subjects, "seed": seed, "rgbd": rgbd, "glove": layout.name, "rate_hz": rate,
                        "image_size": [width, height], "noise_counts": sim.NOISE_COUNTS,
-                       "crosstalk_abduction": sim.CROSSTALK_ABD, "crosstalk_flexion": sim.CROSSTALK_FLEX},
+                       "crosstalk_abduction": sim.CROSSTALK_ABD, "crosstalk_flexion": sim.CROSSTALK_FLEX,
+                       "faults": faults},
         "grasps": [{"object": o, "task": t} for o, t in pairs],
         "counts": {"subjects": len(subjects), "trials": len(all_trials), "glove_frames": int(sum(len(t.t) for t in all_trials)),
-                   "rgbd_frames": len(frames_rows)},
+                   "rgbd_frames": len(frames_rows), "corrupted_glove_rows": int(sum(len(v) for v in fault_of.values()))},
         "families": {k: int(v) for k, v in pd.Series([r["grasp"] for r in trials_rows]).value_counts().sort_index().items()},
         "recovery": {
             "doc": "ingest glove must recover each measured joint within bound_rad (quantisation 0.5 count + 6 sigma noise, "
@@ -314,15 +330,20 @@ def _readme(summary: dict[str, Any]) -> str:
     p, c = summary["parameters"], summary["counts"]
     fam = ", ".join(f"{k} {v}" for k, v in summary["families"].items())
     worst = max(max(b["bound_rad"].values()) for b in summary["recovery"]["subjects"].values())
+    faults_flag = f" --faults {p['faults']:g}" if p["faults"] else ""
     return (
         "# Simulated recording session (handpipe simulate)\n\n"
         f"Generated by `handpipe simulate --subjects {p['subjects']} --seed {p['seed']} --glove {p['glove'][-2:]} "
         f"--rate {p['rate_hz']:g} --image-size {p['image_size'][0]}x{p['image_size'][1]}"
-        f"{'' if p['rgbd'] else ' --no-rgbd'}` (handpipe {summary['handpipe_version']}); "
+        f"{'' if p['rgbd'] else ' --no-rgbd'}{faults_flag}` "
+        f"(handpipe {summary['handpipe_version']}); "
         "the same command with the same seed rewrites these files byte for byte.\n\n"
         f"- {c['subjects']} subjects (S1–S5: the published hand sizes of Ficuciello et al.; more are random), "
         f"{c['trials']} reach-to-grasp trials ({c['glove_frames']} glove frames), {c['rgbd_frames']} RGB-D frames.\n"
         f"- Trials per grasp label: {fam}.\n"
+        + (f"- {c['corrupted_glove_rows']} glove rows are corrupted as real links do (truncated or garbled text lines, "
+           "dropped bytes or bad terminators in serial records): `ingest glove` must quarantine exactly those "
+           "(`fault` in `truth/joints.parquet`).\n" if c["corrupted_glove_rows"] else "") +
         "- `glove/`: GraspDB14-style text with `_annot-.txt` phase intervals (odd subjects) and raw CyberGlove serial "
         "captures with each subject's `calibration.json` (even subjects); `glove/trials.csv` lists every recording with "
         "its subject, grasp label, object, format, rate and calibration.\n"
@@ -347,12 +368,14 @@ def simulate_cmd(
     rate: float = typer.Option(50.0, "--rate", help="Glove sampling rate, Hz."),
     image_size: str = typer.Option("320x240", "--image-size", help="RGB-D image size WIDTHxHEIGHT, pixels (≤ 640x480; fx = fy = 525·width/640 px)."),
     jobs: int = typer.Option(0, "--jobs", help="Worker processes (one subject each); 0: one per CPU. The files do not depend on it."),
+    faults: float = typer.Option(0.0, "--faults", help="Fraction of glove rows corrupted like real links do (truncated/garbled text lines, "
+                                 "dropped bytes/bad terminators in serial records); truth/joints.parquet 'fault' names them."),
 ) -> None:
     """Simulate a recording session with known truth: CyberGlove logs (GraspDB14 text and raw serial captures with
     calibrations), Kinect-like RGB-D frames with markers, and ground-truth tables (joint angles in rad, positions in m)."""
     import os
 
-    s = run_simulation(out, subjects, grasps, seed, rgbd, glove, rate, image_size, jobs or os.cpu_count() or 1)
+    s = run_simulation(out, subjects, grasps, seed, rgbd, glove, rate, image_size, jobs or os.cpu_count() or 1, faults)
     c = s["counts"]
     size = sum(p.stat().st_size for p in Path(out).rglob("*") if p.is_file())
     ui.out.print(f"{out}: {c['subjects']} subjects, {c['trials']} trials ({c['glove_frames']} glove frames), "

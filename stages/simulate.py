@@ -288,11 +288,16 @@ def to_slots(values: np.ndarray, layout) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------- truth tables
-def truth_joints_frame(trials: list[Trial], fmt: dict[str, str]) -> pd.DataFrame:
-    """One row per glove frame: ids, t, phase, labels, the 24 joints and the wrist (rad)."""
+def truth_joints_frame(trials: list[Trial], fmt: dict[str, str], faults: dict[str, dict[int, str]] | None = None) -> pd.DataFrame:
+    """One row per glove frame: ids, t, phase, labels, the 24 joints and the wrist (rad), and the fault
+    (if any) the log carries at that frame."""
     parts = []
+    faults = faults or {}
     for tr in trials:
         n = len(tr.t)
+        fault = np.full(n, None, dtype=object)
+        for k, kind in faults.get(tr.trial, {}).items():
+            fault[k] = kind
         d = {"subject": [tr.subject] * n, "session": [tr.session] * n, "trial": [tr.trial] * n,
              "frame": np.arange(n, dtype=np.int64), "t": tr.t - tr.t[0], "phase": tr.phase.astype(str),
              "grasp": [tr.grasp.family or tr.grasp.grasp_type] * n, "object": [tr.grasp.object] * n,
@@ -301,6 +306,7 @@ def truth_joints_frame(trials: list[Trial], fmt: dict[str, str]) -> pd.DataFrame
             d[name] = tr.q[:, j]
         for j, name in enumerate(WRIST_JOINTS):
             d[name] = tr.wrist[:, j]
+        d["fault"] = fault
         parts.append(pd.DataFrame(d))
     return pd.concat(parts, ignore_index=True)
 
@@ -471,3 +477,57 @@ def render_subject_frames(model, subject: Subject, trials: list[Trial], rng: np.
         fr = R.render_hand_frame(model, q, cam, T_wh, markers, rng, extra=extra)
         out.append(RGBDFrame(subject.id, kind, tr.trial if tr is not None else None, t, np.asarray(q, float), fr, pose))
     return out
+
+
+# --------------------------------------------------------------------------- recording faults
+FAULT_KINDS_TEXT = ("truncated_line", "garbled_value")
+FAULT_KINDS_SERIAL = ("dropped_byte", "bad_terminator")
+
+
+def fault_frames(n: int, rate: float, rng: np.random.Generator) -> np.ndarray:
+    """Indices (sorted, never the first or last frame, never two neighbours) of the frames a log corrupts
+    at ``rate``.  Neighbours are avoided because two damaged serial records in a row are one run of junk
+    whose record count a reader can only guess; isolated glitches have an unambiguous truth."""
+    k = int(rng.binomial(max(n - 2, 0), rate)) if rate > 0 and n > 2 else 0
+    if not k:
+        return np.zeros(0, dtype=np.int64)
+    f = np.sort(rng.choice(np.arange(1, n - 1), size=k, replace=False))
+    keep = np.concatenate([[True], np.diff(f) > 1])
+    return f[keep].astype(np.int64)
+
+
+def corrupt_text_lines(data: bytes, frames: np.ndarray, rng: np.random.Generator) -> tuple[bytes, list[str]]:
+    """Corrupt the given 0-based lines of a fixed-width text log as real serial/USB glitches do:
+    a line cut short (the rest lost) or a value whose digits turned into garbage.  Returns the bytes and
+    the kind of fault per frame."""
+    lines = data.split(b"\n")
+    kinds = []
+    for f in frames:
+        ln = bytearray(lines[f])
+        kind = FAULT_KINDS_TEXT[int(rng.integers(len(FAULT_KINDS_TEXT)))]
+        if kind == "truncated_line":
+            ln = ln[: int(rng.integers(30, max(31, len(ln) - 20)))]
+        else:
+            pos = 27 + 9 * int(rng.integers(23)) + 4  # first fraction digit of one of the 23 angles
+            ln[pos:pos + 3] = b"#?*"
+        lines[f] = bytes(ln)
+        kinds.append(kind)
+    return b"\n".join(lines), kinds
+
+
+def corrupt_serial_records(data: bytes, n_sensors: int, frames: np.ndarray, rng: np.random.Generator) -> tuple[bytes, list[str]]:
+    """Corrupt the given 0-based records of a serial capture: a byte lost in transmission (the record is
+    one byte short) or a damaged terminator (NUL became 0xFF)."""
+    R = n_sensors + 2
+    buf = bytearray(data)
+    kinds, drop = [], []
+    for f in frames:
+        kind = FAULT_KINDS_SERIAL[int(rng.integers(len(FAULT_KINDS_SERIAL)))]
+        if kind == "dropped_byte":
+            drop.append(f * R + 1 + int(rng.integers(n_sensors)))
+        else:
+            buf[f * R + R - 1] = 0xFF
+        kinds.append(kind)
+    for p in sorted(drop, reverse=True):
+        del buf[p]
+    return bytes(buf), kinds

@@ -253,7 +253,8 @@ def test_committed_sample_data_meets_the_issue(repo):
         sys.path.remove(str(sd))
     args = dict(zip(msd.ARGS[::2], msd.ARGS[1::2]))
     p = summary["parameters"]
-    assert (p["subjects"], p["seed"], p["rate_hz"]) == (int(args["--subjects"]), int(args["--seed"]), float(args["--rate"]))
+    assert (p["subjects"], p["seed"], p["rate_hz"], p["faults"]) == (
+        int(args["--subjects"]), int(args["--seed"]), float(args["--rate"]), float(args["--faults"]))
     size = sum((sd / k).stat().st_size for k in msd.tree(sd))
     assert size <= msd.BUDGET_BYTES
     grasps = io.read_table(sd / "truth" / "grasps.parquet")
@@ -279,7 +280,9 @@ def test_ingest_glove_of_sample_data_recovers_truth(repo, tmp_path):
     got = io.read_table(tmp_path / "glove")
     truth = io.read_table(sd / "truth" / "joints.parquet")
     m = got.merge(truth, on=["subject", "trial", "frame"], suffixes=("", "_true"))
-    assert len(m) == len(truth)
+    n_bad = int(truth.fault.notna().sum())
+    assert len(m) == len(truth) - n_bad and m.fault.isna().all()
+    assert len(io.read_table(tmp_path / "quarantine" / "glove.parquet")) == n_bad
     summary = json.loads((sd / "simulation.json").read_text())
     for subject, g in m.groupby("subject"):
         for j, b in summary["recovery"]["subjects"][subject]["bound_rad"].items():
@@ -319,3 +322,30 @@ def test_simulate_then_ingest_rgbd_matches_truth(tmp_path):
         errs.append(e[np.isfinite(e)])
     e = np.concatenate(errs)
     assert len(e) >= 10 and np.median(e) < 0.005
+
+
+def test_faults_are_exactly_what_ingest_quarantines(tmp_path):
+    """--faults corrupts glove rows as real links do; ingest must quarantine exactly those and recover the rest."""
+    from conftest import run_cli
+
+    sim = tmp_path / "sim"
+    run_simulation(sim, n_subjects=2, grasps="cylinder_d40,pen,sphere_d55", seed=8, rgbd=False, rate=40.0, faults=0.01)
+    truth = io.read_table(sim / "truth" / "joints.parquet")
+    faulty = truth[truth.fault.notna()]
+    assert set(faulty.fault) == {"truncated_line", "garbled_value", "dropped_byte", "bad_terminator"}
+    code, out, err = run_cli("--quiet", "ingest", "glove", str(sim / "glove"), "--out", str(tmp_path / "ds"),
+                             "--max-bad-fraction", "0.05")
+    assert code == 0, out + err
+    q = io.read_table(tmp_path / "ds" / "quarantine" / "glove.parquet")
+    q["trial"] = [Path(s).name.rsplit(".", 1)[0] for s in q.source]
+    # text lines and serial records are both numbered from 1 = frame 0 (no header lines)
+    got = sorted(zip(q.trial, q.line - 1))
+    want = sorted(zip(faulty.trial, faulty.frame))
+    assert got == want
+    rows = io.read_table(tmp_path / "ds" / "glove").merge(truth, on=["subject", "trial", "frame"], suffixes=("", "_true"))
+    assert len(rows) == len(truth) - len(faulty) and rows.fault.isna().all()
+    summary = json.loads((sim / "simulation.json").read_text())
+    assert summary["counts"]["corrupted_glove_rows"] == len(faulty)
+    for subject, g in rows.groupby("subject"):
+        for j, b in summary["recovery"]["subjects"][subject]["bound_rad"].items():
+            assert np.abs(g[j] - g[f"{j}_true"]).max() <= b + 1e-12, (subject, j)
