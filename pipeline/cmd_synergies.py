@@ -416,7 +416,7 @@ def synergy_tables(src: Source, joints: list[str], group_by: Optional[list[str]]
 
     counter: dict[str, int] = {}
     J = len(joints)
-    weights_file: Optional[bytes] = None
+    weights_file = None  # pyarrow Buffer holding the synergy_weights Parquet file (frame-level fits)
     id_cols = [c for c in ID_COLUMNS if c in src.columns]
     if group_by:
         bad = [g for g in group_by if g not in src.columns]
@@ -496,7 +496,7 @@ def synergy_tables(src: Source, joints: list[str], group_by: Optional[list[str]]
                 bar.advance(b.n_read)
         if writer is not None:
             writer.close()
-            weights_file = sink.getvalue().to_pybytes()
+            weights_file = sink.getvalue()  # a pyarrow Buffer: written out through the buffer protocol, no bytes copy
         w = pd.DataFrame({"row": pd.Series([], dtype="int64")})
     weights_df = _conform_ids(w, "synergy_weights", acols + ["reconstruction_rms", "reconstruction_max"]) if (weights or group_by) else \
         _conform_ids(pd.DataFrame({"row": pd.Series([], dtype="int64")}), "synergy_weights", acols + ["reconstruction_rms", "reconstruction_max"])
