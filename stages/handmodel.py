@@ -96,6 +96,14 @@ class Step:
     joint: int = -1               # index into the chain's joints for 'R'/'P'
     scalable: bool = True         # translations of 'M' scale with the finger (False for the palm/base part)
 
+    def __post_init__(self) -> None:
+        # precomputed for the FK loop: transposed rotation, translation, and which of the two is trivial
+        if self.M is not None:
+            object.__setattr__(self, "Rt", np.ascontiguousarray(self.M[:3, :3].T))
+            object.__setattr__(self, "t", np.ascontiguousarray(self.M[:3, 3]))
+            object.__setattr__(self, "rot_eye", bool(np.all(self.M[:3, :3] == np.eye(3))))
+            object.__setattr__(self, "t_zero", bool(not np.any(self.M[:3, 3])))
+
 
 @dataclass(frozen=True)
 class Chain:
@@ -188,15 +196,14 @@ class HandModel:
         first = True
         for s in ch.steps:
             if s.kind == "M":
-                Rm, t = s.M[:3, :3], s.M[:3, 3]
                 if first:  # the constant base: no batched product
-                    K[:] = Rm.T[:, :, None]
-                    p[:] = t[:, None]
+                    K[:] = s.Rt[:, :, None]
+                    p[:] = s.t[:, None]
                 else:
-                    if t.any():
-                        p += (t @ K.reshape(3, 3 * N)).reshape(3, N)
-                    if not (Rm == _EYE3).all():
-                        K = (Rm.T @ K.reshape(3, 3 * N)).reshape(3, 3, N)
+                    if not s.t_zero:
+                        p += (s.t @ K.reshape(3, 3 * N)).reshape(3, N)
+                    if not s.rot_eye:
+                        K = (s.Rt @ K.reshape(3, 3 * N)).reshape(3, 3, N)
                 first = False
             elif s.kind == "R":
                 first = False

@@ -54,7 +54,14 @@ class _Group:
 
 
 def _groups(hand: HandModel, fingers: Sequence[str]) -> list[_Group]:
-    """Targeted fingers grouped by shared independent joints (union–find over joint sets)."""
+    """Targeted fingers grouped by shared independent joints (union–find over joint sets); cached per model."""
+    key = f"groups:{tuple(fingers)}"
+    if key not in hand._cache:
+        hand._cache[key] = _make_groups(hand, fingers)
+    return hand._cache[key]
+
+
+def _make_groups(hand: HandModel, fingers: Sequence[str]) -> list[_Group]:
     chains = [hand.chain(f) for f in fingers]
     sets = [set(c.vars.tolist()) for c in chains]
     parent = list(range(len(chains)))
