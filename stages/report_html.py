@@ -47,7 +47,13 @@ class Section:
 
 def _png(fig) -> bytes:
     buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=DPI, bbox_inches="tight")
+    # tight_layout, then one render (bbox_inches="tight" would render every figure twice)
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        fig.tight_layout(pad=0.6)
+    fig.savefig(buf, format="png", dpi=DPI)
     plt.close(fig)
     return buf.getvalue()
 
@@ -338,7 +344,7 @@ def fig_workspace(robot: str, ws: pd.DataFrame) -> Figure | None:
     if not {"x", "y", "z"} <= set(ws.columns) or not len(ws):
         return None
     measure = "sigma1" if "sigma1" in ws else None
-    d = ws.sample(n=min(len(ws), 20000), random_state=0) if len(ws) > 20000 else ws  # a readable cloud
+    d = ws.sample(n=8000, random_state=0) if len(ws) > 8000 else ws  # enough points to read the cloud
     fig, axes = plt.subplots(1, 2, figsize=(10, 4.4))
     c = d[measure].to_numpy(dtype=float) if measure else None
     for ax, (a, b) in zip(axes, (("x", "y"), ("x", "z"))):
