@@ -89,14 +89,16 @@ def main() -> int:
 
     with tempfile.TemporaryDirectory() as d:
         d = Path(d)
-        dt, summary = _t(lambda: run_simulation(d / "sim", n_subjects=5, seed=0, rate=40.0))
+        dt, summary = _t(lambda: run_simulation(d / "sim", n_subjects=5, seed=0, rate=40.0, faults=0.001))  # = sample_data
         size = sum(p.stat().st_size for p in (d / "sim").rglob("*") if p.is_file())
         c = summary["counts"]
         rows.append(("simulate sample session (5 subj x 14 grasps, RGB-D)", f"{dt:.1f} s",
                      f"{c['trials']} trials, {c['glove_frames']} glove frames, {c['rgbd_frames']} RGB-D, {size / 1e6:.1f} MB"))
         t0 = time.perf_counter()
         code, out, err = run_cli("--quiet", "ingest", "glove", str(d / "sim" / "glove"), "--out", str(d / "ds"))
-        rows.append(("ingest glove of it", f"{time.perf_counter() - t0:.1f} s", f"exit {code}"))
+        n_q = len(io.read_table(d / "ds" / "quarantine" / "glove.parquet")) if code == 0 else -1
+        rows.append(("ingest glove of it", f"{time.perf_counter() - t0:.1f} s",
+                     f"exit {code}; quarantined {n_q} rows, {c['corrupted_glove_rows']} corrupted by the simulator"))
         got = io.read_table(d / "ds" / "glove")
         truth = io.read_table(d / "sim" / "truth" / "joints.parquet")
         m = got.merge(truth, on=["subject", "trial", "frame"], suffixes=("", "_true"))
