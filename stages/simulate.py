@@ -31,6 +31,14 @@ Gaussian exceeds 6σ with probability 2·10⁻⁹) and the expected RMS error is
 sqrt(Σ_i (A·M)_ji²·(1/12 + σ²)) (``recovery_rms``).  Joints the layout does
 not measure (estimated by the mapping, e.g. DIP on an 18-sensor glove) are
 outside this bound.
+
+Also here: trials (``simulate_trial``: durations ±10 %, subject posture habits,
+8–12 Hz tremor, wrist extension during the reach, host timestamp jitter for
+text logs), RGB-D shots (``render_subject_frames``: open hand + mid-hold of
+every trial, the view a subject presents to the camera, objects placed where
+the synthesis put them; rendering and Kinect noise by ``stages/rgbd/render.py``),
+recording faults (``fault_frames``, ``corrupt_text_lines``,
+``corrupt_serial_records``) and the truth DataFrames.
 """
 from __future__ import annotations
 
