@@ -833,6 +833,10 @@ def _log_sweeps(rec, base: str, S: SynergyFit, ranges: pd.DataFrame | None, hand
         return
     n_sweep = min(S.kept, 6)
     steps = np.arange(SWEEP_STEPS)
+    try:  # hands side by side, a hand and a half apart
+        spacing = 1.5 * max(hand.finger_lengths().values())
+    except Exception:
+        spacing = ROBOT_OFFSET_M
     for k in range(1, n_sweep + 1):
         lo = hi = np.nan
         if ranges is not None and len(ranges):
@@ -850,7 +854,7 @@ def _log_sweeps(rec, base: str, S: SynergyFit, ranges: pd.DataFrame | None, hand
         alpha = lo + (hi - lo) * steps / (SWEEP_STEPS - 1)
         q = _q_for(hand, S.joints, S.posture(alpha, k))
         ep = f"{base}/sweep/synergy{k}"
-        rec.log(ep, rr.Transform3D(translation=[ROBOT_OFFSET_M * 0.8 * (k - 1), 0.0, 0.0]), static=True)
+        rec.log(ep, rr.Transform3D(translation=[spacing * (k - 1), 0.0, 0.0]), static=True)
         log_hand_skeleton(rec, ep, hand, q, [rr.TimeColumn("sweep", sequence=steps)], res)
         rec.send_columns(f"{ep}/alpha", indexes=[rr.TimeColumn("sweep", sequence=steps)],
                          columns=rr.Scalars.columns(scalars=alpha))
