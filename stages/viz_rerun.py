@@ -31,6 +31,7 @@ scree, loadings, ranking, workspace) are logged once.  Long series go through
 """
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
@@ -52,12 +53,6 @@ FINGER_COLORS = {
 }
 _PALETTE = [(230, 80, 60), (240, 170, 40), (80, 180, 80), (60, 140, 230), (170, 90, 210),
             (40, 190, 190), (200, 120, 80), (120, 120, 120)]
-
-
-def finger_of(joint: str) -> str:
-    """Finger a joint name belongs to (``index_pip`` → ``index``; robot names like ``ff_j2`` → first token)."""
-    head = joint.split("_")[0]
-    return head
 
 
 def _color(i: int) -> tuple[int, int, int]:
@@ -595,10 +590,8 @@ def log_measured_tips(rec: rr.RecordingStream, tips: pd.DataFrame, index: TrialI
 
 
 # --- robot hands ---------------------------------------------------------------------------------
-import re as _re
-
-_ERR_RE = _re.compile(r"^(?P<f>[a-z0-9]+?)_(?:tip_)?(?:err|error|residual)(?:_m)?$")
-_TGT_RES = (_re.compile(r"^(?P<f>[a-z0-9]+?)_(?:tip_)?target_(?P<a>[xyz])$"), _re.compile(r"^target_(?P<f>[a-z0-9]+?)_(?P<a>[xyz])$"))
+_ERR_RE = re.compile(r"^(?P<f>[a-z0-9]+?)_(?:tip_)?(?:err|error|residual)(?:_m)?$")
+_TGT_RES = (re.compile(r"^(?P<f>[a-z0-9]+?)_(?:tip_)?target_(?P<a>[xyz])$"), re.compile(r"^target_(?P<f>[a-z0-9]+?)_(?P<a>[xyz])$"))
 
 
 def finger_error_columns(df: pd.DataFrame, fingers) -> dict[str, str]:
