@@ -4,7 +4,8 @@ The sequence is FK of a piecewise-linear interpolation between random in-limit k
 every target is reachable.  Rows: handpipe DLS (warm-started sequence solve) for the Allegro URDF (4 fingertips)
 and for DEXMART; when ``dex_retargeting`` is installed (``pip install '.[bench]'``), its position retargeting
 (PositionOptimizer + SeqRetargeting, NLopt SLSQP) on the same Allegro URDF and the same targets, side by side.
-Numbers: frames/s (wall clock of the solve only, after one warm-up), fingertip residual median / p95 / max (mm).
+Numbers: frames/s (wall clock of the solve only, after one warm-up; handpipe best of 3 runs, dex-retargeting best
+of 2), fingertip residual median / p95 / max (mm), fraction of frames within 1 mm.
 """
 from __future__ import annotations
 
@@ -30,21 +31,23 @@ def smooth_sequence(hand, n: int, keys: int = 40, seed: int = 0) -> np.ndarray:
     return K[i0] * (1 - w) + K[i0 + 1] * w
 
 
-def bench_handpipe(hand, q, label: str, method: str = "dls") -> dict:
+def bench_handpipe(hand, q, label: str, method: str = "dls", repeats: int = 3) -> dict:
     from handpipe.stages.retarget import solve_sequence
 
     targets = hand.fingertips(q)
     seq = np.zeros(len(q))
     solve_sequence(hand, targets[:300], hand.fingers, seq[:300], method=method)  # warm-up: seed tables, imports
-    t0 = time.perf_counter()
-    r = solve_sequence(hand, targets, hand.fingers, seq, method=method)
-    dt = time.perf_counter() - t0
+    dt = np.inf
+    for _ in range(repeats):  # best of a few runs: the host is shared, the minimum is the least disturbed
+        t0 = time.perf_counter()
+        r = solve_sequence(hand, targets, hand.fingers, seq, method=method)
+        dt = min(dt, time.perf_counter() - t0)
     return {"solver": f"handpipe {method}", "hand": label, "frames": len(q), "frames_per_s": len(q) / dt,
             "median_mm": float(np.median(r.residual) * 1e3), "p95_mm": float(np.percentile(r.residual, 95) * 1e3),
             "max_mm": float(r.residual.max() * 1e3), "reached": float(r.reached.mean())}
 
 
-def bench_dex_retargeting(hand, q, label: str) -> dict | None:
+def bench_dex_retargeting(hand, q, label: str, repeats: int = 2) -> dict | None:
     """dex-retargeting's position retargeting of the same fingertip targets on the same URDF."""
     try:
         from dex_retargeting.optimizer import PositionOptimizer
@@ -62,10 +65,12 @@ def bench_dex_retargeting(hand, q, label: str) -> dict | None:
                             huber_delta=0.02, norm_delta=4e-3)
     seq = SeqRetargeting(opt, has_joint_limits=True)
     seq.retarget(targets[0])  # warm-up
-    seq.reset()
-    t0 = time.perf_counter()
-    qd = np.array([seq.retarget(t) for t in targets])
-    dt = time.perf_counter() - t0
+    dt = np.inf
+    for _ in range(repeats):  # best of runs, as for handpipe; each run starts from a fresh warm-start state
+        seq.reset()
+        t0 = time.perf_counter()
+        qd = np.array([seq.retarget(t) for t in targets])
+        dt = min(dt, time.perf_counter() - t0)
     # their joint order → ours, then FK with our model (verified equal to yourdfpy in tests/test_urdf.py)
     order = [names.index(n) for n in hand.joint_names]
     reached = hand.fingertips(qd[:, order])
@@ -94,7 +99,7 @@ def main(argv=None) -> int:
         q = smooth_sequence(hand, a.frames)
         rows.append(bench_handpipe(hand, q, label))
         if a.clik:
-            rows.append(bench_handpipe(hand, q[: max(100, a.frames // 20)], label, "clik"))
+            rows.append(bench_handpipe(hand, q[: max(100, a.frames // 20)], label, "clik", repeats=1))
         if not a.no_dex and hand.source.endswith(".urdf"):
             r = bench_dex_retargeting(hand, q, label)
             if r:

@@ -16,7 +16,7 @@ Couplings are honoured exactly: the solvers work on the independent variables an
 the Jacobian columns of coupled chain joints are summed by the chain rule.
 
 Warm start: within one trial frames are solved coarse-to-fine — the first frame
-cold, every 128th frame from the 128th frame before it, then frames at stride 64,
+cold, every 256th frame from the 256th frame before it, then frames at stride 128, 64,
 32, …, 1, each started from the solution of the frame ``stride`` rows before it in
 the same trial — so every frame starts from an earlier, nearby solution on the same
 branch (the last level is the previous frame) while each level is one batched
@@ -33,7 +33,7 @@ import numpy as np
 
 from .handmodel import Chain, HandModel, manipulability
 
-COARSE_STRIDE = 128
+COARSE_STRIDE = 256
 
 
 @dataclass
