@@ -129,7 +129,7 @@ def card_section(card: dict[str, Any]) -> Section:
     rows = [("subjects", card.get("subjects", "—")), ("sessions", card.get("sessions", "—")),
             (f"trials ({card['trials_from']})" if "trials_from" in card else "trials", card.get("trials", "—")),
             ("grasps", f"{len(card['grasps'])}: " + ", ".join(card["grasps"]) if card["grasps"] else "—")]
-    rows += [(f"frames ({n})", v) for n, v in card["frames"].items()]
+    rows += [({"glove": "glove frames", "frames": "RGB-D frames"}.get(n, f"frames ({n})"), v) for n, v in card["frames"].items()]
     rows += [(f"rows quarantined ({n})", v) for n, v in card["quarantined_rows"].items()]
     parts = [_table_html(rows, ("", ""), "card")]
     if card["quarantine"]:
