@@ -275,6 +275,8 @@ def report_cmd(
                 pool.shutdown(wait=True, cancel_futures=True)
     for n in res.notes:
         ui.detail(n)
+    for w in res.warnings:
+        ui.warn(w)
     if summary["missing"]:
         ui.info("missing tables (not in the report): " + ", ".join(summary["missing"]))
     ui.info(f"recording: {len(res.entities)} entities, {res.n_frames} frames ({time.perf_counter() - t0:.1f} s)")

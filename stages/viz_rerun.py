@@ -176,6 +176,7 @@ def build_trial_index(tables: dict[str, pd.DataFrame]) -> TrialIndex:
 class LogResult:
     entities: list[str] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)  # what was skipped and why
+    warnings: list[str] = field(default_factory=list)  # data that should have been shown and could not be
     n_frames: int = 0
     views: dict[str, list] = field(default_factory=dict)  # blueprint tab → views
 
@@ -487,7 +488,9 @@ def log_camera(rec: rr.RecordingStream, frames: pd.DataFrame, index: TrialIndex,
     if len(pick):
         res.entities += [f"{ep}/rgb", f"{ep}/depth"]
     if n_bad:
-        res.notes.append(f"{n_bad} colour/depth files of the frames table were missing or unreadable")
+        res.warnings.append(f"{n_bad} colour/depth image files of the frames table were not found or not readable "
+                            "(relative paths are resolved against the working directory and the dataset's folders: "
+                            "run the report from where `ingest rgbd` ran)")
 
 
 def log_markers(rec: rr.RecordingStream, markers: pd.DataFrame, index: TrialIndex, res: LogResult) -> None:
