@@ -88,8 +88,9 @@ class TrialIndex:
         if n == 0 or not len(self.trials) or not all(k in df.columns for k in (*KEYS, "frame")):
             return gframe, None, ok
         code = pd.Index(self.trials["_key"]).get_indexer(trial_keys(df))  # -1: a trial we do not lay out
-        fr = df["frame"].to_numpy(dtype=np.int64)
-        ok = code >= 0
+        has_frame = df["frame"].notna().to_numpy()  # rows averaged over frames (grouped fits) have none
+        fr = df["frame"].fillna(0).to_numpy(dtype=np.int64)
+        ok = (code >= 0) & has_frame
         offsets = self.trials["frame_offset"].to_numpy()
         gframe[ok] = offsets[code[ok]] + fr[ok]
         if self.frame_time:

@@ -681,3 +681,18 @@ def test_cli_report_jobs_2_renders_html_in_a_worker(tmp_path):
     html = (ds / "report" / "html" / "index.html").read_text()
     assert "figures/scree_glove.png" in html and (ds / "report" / "html" / "figures" / "scree_glove.png").is_file()
     assert len(frames_of(read_rrd(ds / "report" / "handpipe.rrd")["/plots/glove/index"])) == len(g)
+
+
+def test_grouped_synergy_weights_rows_are_skipped(tmp_path):
+    """Rows of C averaged over subjects (null subject/trial/frame) are not frames: only frame rows are plotted."""
+    g = glove_df()
+    tabs = synergy_tables(g)
+    w = tabs["synergy_weights"]
+    grouped = w.iloc[:5].copy()
+    for c in ("subject", "session", "trial", "frame", "t"):
+        grouped[c] = None
+    grouped["frame"] = pd.array([None] * 5, dtype="Int64")
+    tabs["synergy_weights"] = pd.concat([w, grouped], ignore_index=True)
+    log_to_file(tmp_path / "r.rrd", {"glove": g}, fits={"glove": tabs})
+    ch = read_rrd(tmp_path / "r.rrd")
+    assert len(frames_of(ch["/plots/synergies/glove/weights"])) == len(g)
