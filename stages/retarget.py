@@ -223,7 +223,14 @@ def solve_ik(hand: HandModel, targets: np.ndarray, fingers: Sequence[str], q0: n
     n_near = max(1, restarts // 2 + 1)
     for g in _groups(hand, fingers):
         lo, hi = hand.lower[g.vars], hand.upper[g.vars]
-        tg = targets[:, list(g.fingers)]
+        fcols = list(g.fingers)
+        # frames with a missing target (NaN) for a finger of this group leave it unsolved (error NaN)
+        valid = np.flatnonzero(np.isfinite(targets[:, fcols]).all(axis=(1, 2)))
+        ferr[:, fcols] = np.nan
+        if not valid.size:
+            continue
+        tg = targets[valid][:, fcols]
+        N_all, N = N, valid.size
         Q, tree = _seed_table(hand, g)
         dist, near = tree.query(tg.reshape(N, -1), k=min(n_near, len(Q)))
         near, dist = near.reshape(N, -1), dist.reshape(N, -1)
@@ -232,15 +239,15 @@ def solve_ik(hand: HandModel, targets: np.ndarray, fingers: Sequence[str], q0: n
         else:
             # a warm start that is farther from the target than the nearest workspace sample (a jump in the
             # sequence) is replaced by that sample
-            warm = q[:, g.vars]
+            warm = q[np.ix_(valid, g.vars)]
             dw = np.linalg.norm((_fk(hand, g, warm) - tg).reshape(N, -1), axis=1)
             start = np.where((dw <= dist[:, 0])[:, None], warm, Q[near[:, 0]])
         qg, fe, it = _solve_group(hand, g, tg, start, lo, hi, method, max_iter, stop_tol, gain)
-        iters += it
+        iters[valid] += it
         # frames that stopped above the convergence threshold sit in a local minimum (often on a joint limit) or
         # have an unreachable target: retry them from random in-limit starts and keep the best pose.  A frame
-        # leaves the retry set when it converges or after 5 restarts in a row that did not improve it (an
-        # unreachable target lands in the same closest pose again and again).
+        # leaves the retry set when it converges or after 5 (error under tol) or 2 (error above) restarts in a row
+        # that did not improve it (an unreachable target lands in the same closest pose again and again).
         retry = max(10 * stop_tol, 1e-5)
         bad = np.flatnonzero(fe.max(axis=1) > retry)
         stale = np.zeros(bad.size, dtype=np.int64)
@@ -252,19 +259,31 @@ def solve_ik(hand: HandModel, targets: np.ndarray, fingers: Sequence[str], q0: n
             else:
                 starts = lo + rng.random((bad.size, len(g.vars))) * (hi - lo)
             qr, fr, itr = _solve_group(hand, g, tg[bad], starts, lo, hi, method, max_iter, stop_tol, gain)
-            iters[bad] += itr
+            iters[valid[bad]] += itr
             old = fe[bad].max(axis=1)
             better = fr.max(axis=1) < old * (1 - 1e-3) - 1e-9
             qg[bad[better]], fe[bad[better]] = qr[better], fr[better]
             stale = np.where(better, 0, stale + 1)
-            keep = (fe[bad].max(axis=1) > retry) & (stale < 5)
+            best = fe[bad].max(axis=1)
+            # near-converged frames (stuck on a limit) get 5 tries without progress, far ones (likely out of reach) 2
+            keep = (best > retry) & (stale < np.where(best < tol, 5, 2))
             bad, stale = bad[keep], stale[keep]
             if not bad.size:
                 break
-        q[:, g.vars] = qg
-        ferr[:, list(g.fingers)] = fe
-    res = ferr.max(axis=1) if len(fingers) else np.zeros(N)
-    return IKResult(q, ferr, res, iters, res < tol, tuple(fingers))
+        q[np.ix_(valid, g.vars)] = qg
+        ferr[np.ix_(valid, fcols)] = fe
+        N = N_all
+    res = _max_err(ferr)
+    return IKResult(q, ferr, res, iters, np.nan_to_num(res, nan=np.inf) < tol, tuple(fingers))
+
+
+def _max_err(ferr: np.ndarray) -> np.ndarray:
+    """Largest finger error per frame, NaN where no finger had a target."""
+    res = np.full(ferr.shape[0], np.nan)
+    ok = np.isfinite(ferr).any(axis=1) if ferr.shape[1] else np.zeros(ferr.shape[0], bool)
+    if ok.any():
+        res[ok] = np.nanmax(ferr[ok], axis=1)
+    return res
 
 
 def sequence_positions(keys: np.ndarray) -> np.ndarray:
@@ -316,12 +335,12 @@ def solve_sequence(hand: HandModel, targets: np.ndarray, fingers: Sequence[str],
         # retry only frames whose error jumped against the frame they started from: a smoothly varying error
         # along the trial is an unreachable stretch of targets, and restarts would not help there
         thr = max(10 * kw.get("stop_tol", 1e-6), 1e-5)
-        prev = res_all[rows - stride] if stride else np.zeros(rows.size)
+        prev = np.nan_to_num(res_all[rows - stride]) if stride else np.zeros(rows.size)
         bad = np.flatnonzero((r.residual > thr) & (r.residual > 2 * prev + 1e-4))
         if bad.size and stride:
             q0b = None if q_cold is None else np.broadcast_to(q_cold, (N, hand.n_joints))[rows[bad]]
             rb = solve_ik(hand, targets[rows[bad]], fingers, q0b, **kw)
-            better = rb.residual < r.residual[bad]
+            better = np.nan_to_num(rb.residual, nan=np.inf) < np.nan_to_num(r.residual[bad], nan=np.inf)
             sel = bad[better]
             r.q[sel], r.finger_err[sel], r.residual[sel] = rb.q[better], rb.finger_err[better], rb.residual[better]
             r.iterations[bad] += rb.iterations
@@ -329,8 +348,8 @@ def solve_sequence(hand: HandModel, targets: np.ndarray, fingers: Sequence[str],
         res_all[rows] = r.residual
         if progress:
             progress(rows.size)
-    res = ferr.max(axis=1) if len(fingers) else np.zeros(N)
-    return IKResult(q, ferr, res, iters, res < tol, tuple(fingers))
+    res = _max_err(ferr)
+    return IKResult(q, ferr, res, iters, np.nan_to_num(res, nan=np.inf) < tol, tuple(fingers))
 
 
 def finger_manipulability(hand: HandModel, q: np.ndarray, fingers: Sequence[str]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
@@ -460,7 +479,7 @@ def retarget_frame(robot: HandModel, df, fingers: Sequence[str], targets: np.nda
         targets[rows] = targets[rows] @ R.T + t
         self_align[str(s)] = rms
         T = targets[rows]
-        ok = np.isfinite(T).all(axis=(1, 2))  # rows with a missing target are left NaN
+        ok = np.isfinite(T).all(axis=2).any(axis=1)  # rows without any target are left NaN; missing fingers are skipped
         sub = rows[ok]
         if sub.size:
             r = solve_sequence(h, targets[sub], fingers, None if seq is None else seq[sub], method=method, tol=tol,

@@ -252,3 +252,14 @@ def test_compliance_congruence_round_trip():
     np.testing.assert_allclose(Kf @ Cf["thumb"], np.broadcast_to(np.eye(3), (3, 3, 3)), atol=1e-6)
     s1, s2 = cp.ellipsoid_indices(Cf["thumb"])
     assert np.all((s1 > 0) & (s1 <= 1)) and np.all(s2 > 0)
+
+
+def test_missing_fingertips_are_skipped_not_fatal():
+    h = load_hand("human24")
+    q = h.random_q(30, 9)
+    t = h.fingertips(q)
+    t[:10, 1] = np.nan        # index marker lost in 10 frames
+    t[20:, :] = np.nan        # nothing seen in the last 10 frames
+    r = solve_ik(h, t, h.fingers)
+    assert np.isnan(r.finger_err[:10, 1]).all() and (r.finger_err[:10, [0, 2, 3, 4]] < 1e-4).all()
+    assert (r.residual[:20] < 1e-4).all() and np.isnan(r.residual[20:]).all() and not r.reached[20:].any()
