@@ -585,7 +585,7 @@ def synergy_sections(fits: dict[str, dict[str, pd.DataFrame]]) -> list[Section]:
                 t = shm[shm["scope"] == "all"].drop_duplicates("model").sort_values("k")
                 rows = [(r["model"], int(r["k"]), r.get("selection", ""), f"{np.degrees(r['rms_joint_error']):.2f}",
                          "" if pd.isna(r.get("rms_fingertip_error")) else f"{r['rms_fingertip_error'] * 1000:.1f}",
-                         r["independent"]) for _, r in t.iterrows()]
+                         ", ".join(str(r["independent"]).split(","))) for _, r in t.iterrows()]
                 m.html = _table_html(rows, ("model", "k", "selection", "RMS joint err (deg)", "RMS tip err (mm)",
                                             "independent joints"), "small")
         else:
@@ -598,7 +598,7 @@ def synergy_sections(fits: dict[str, dict[str, pd.DataFrame]]) -> list[Section]:
 _CSS = """
 body{font-family:-apple-system,Segoe UI,Helvetica,Arial,sans-serif;margin:2em auto;max-width:1100px;color:#222;line-height:1.4}
 h1{font-size:1.6em;margin-bottom:.2em} h2{border-bottom:1px solid #ccc;padding-bottom:.2em;margin-top:1.6em}
-table{border-collapse:collapse;margin:.5em 0} td,th{border:1px solid #ddd;padding:.2em .6em;text-align:left;font-size:.92em}
+table{border-collapse:collapse;margin:.5em 0} td,th{border:1px solid #ddd;padding:.2em .6em;text-align:left;font-size:.92em;overflow-wrap:break-word}
 th{background:#f3f3f3} table.small td{font-size:.82em} table.card td:first-child{font-weight:600}
 figure{margin:1em 0} figure img{max-width:100%;border:1px solid #eee} figcaption{font-size:.9em;color:#444;margin-top:.3em}
 .missing{color:#8a5a00;background:#fff6e0;border-left:4px solid #e0a000;padding:.4em .8em}
@@ -615,12 +615,12 @@ def render_html(title: str, sections: list[Section], meta: str = "") -> str:
         body.append(f'<h2 id="s{i}">{_esc(s.title)}</h2>')
         if s.missing:
             body.append(f'<p class="missing">{_md_code(_esc(s.missing))}</p>')
-        if s.html:
-            body.append(s.html)
-        for f in s.figures:
+        for f in s.figures:  # figures first, their tables of numbers after
             n += 1
             body.append(f'<figure id="{_esc(f.name)}"><img src="figures/{_esc(f.name)}.png" alt="{_esc(f.title)}">'
                         f"<figcaption><b>Figure {n}. {_esc(f.title)}.</b> {_md_code(_esc(f.caption))}</figcaption></figure>")
+        if s.html:
+            body.append(s.html)
     return ("<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">"
             f"<title>{_esc(title)}</title><style>{_CSS}</style></head><body>\n" + "\n".join(body) + "\n</body></html>\n")
 
