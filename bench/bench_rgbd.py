@@ -10,7 +10,8 @@ Two figures (issue 5), each with the peak RSS of the processes that did the work
   detect        detection + deprojection + panel identification (one process, one core) on frames already
                 decoded in memory, then the batched camera → hand palm fits of all of them.
 
-Targets: ingest ≥ 80 % of the decode-only rate; detect ≥ 300 frames/s per core.
+Targets: ingest ≥ 80 % of the decode-only rate; detect ≥ 300 frames/s per core.  Decode-only and
+ingest alternate for --rounds rounds and the best of each is reported (the machine may be shared).
 
     .venv/bin/python bench/bench_rgbd.py                # 32 distinct frames, 384 files
     .venv/bin/python bench/bench_rgbd.py --frames 768   # more files
@@ -63,12 +64,12 @@ def _render(folder: Path, distinct: int, total: int) -> None:
 def _decode_part(paths: list[tuple[str, str]]) -> tuple[float, int]:
     import cv2
     cv2.setNumThreads(1)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     for c, d in paths:
         a = cv2.imread(c, cv2.IMREAD_UNCHANGED)
         b = cv2.imread(d, cv2.IMREAD_UNCHANGED)
         assert a is not None and b is not None
-    return time.perf_counter() - t0, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return time.perf_counter() - t0, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, time.process_time() - c0
 
 
 def decode_only(rec: Path, cores: int) -> dict:
@@ -83,6 +84,7 @@ def decode_only(rec: Path, cores: int) -> dict:
     wall = time.perf_counter() - t0
     busy = max(r[0] for r in res)
     return {"pairs": len(pairs), "rate": len(pairs) / busy, "rate_wall": len(pairs) / wall,
+            "cpu_ms": sum(r[2] for r in res) / len(pairs) * 1e3,
             "per_core": len(pairs) / sum(r[0] for r in res), "rss_mb": max(r[1] for r in res) / 1024}
 
 
@@ -90,15 +92,24 @@ def ingest(rec: Path, out: Path, cores: int) -> dict:
     shutil.rmtree(out, ignore_errors=True)
     exe = Path(sys.executable).with_name("handpipe")
     cmd = [str(exe), "-q", "ingest", "rgbd", str(rec), "--out", str(out), "--jobs", str(cores)]
+    def cpu():
+        ru = resource.getrusage(resource.RUSAGE_CHILDREN)
+        return ru.ru_utime + ru.ru_stime
+    # CPU of the command's fixed part (start-up, imports, help) to subtract from the ingest run
+    c0 = cpu()
+    subprocess.run([str(exe), "ingest", "rgbd", "--help"], capture_output=True, text=True)
+    fixed = cpu() - c0
+    c0 = cpu()
     t0 = time.perf_counter()
     p = subprocess.run(cmd, capture_output=True, text=True)
     wall = time.perf_counter() - t0
+    used = cpu() - c0
     if p.returncode != 0:
         raise SystemExit(f"ingest failed: {p.stderr}")
     ru = resource.getrusage(resource.RUSAGE_CHILDREN)
     run = json.loads((out / "manifest.json").read_text())["runs"][-1]
     n = run["summary"]["frames"]
-    return {"frames": n, "stage_s": run["timings_s"]["compute"], "wall_s": wall,
+    return {"frames": n, "stage_s": run["timings_s"]["compute"], "wall_s": wall, "cpu_ms": (used - fixed) / n * 1e3,
             "rate": n / run["timings_s"]["compute"], "rate_wall": n / wall, "rss_mb": ru.ru_maxrss / 1024,
             "summary": run["summary"]}
 
@@ -140,6 +151,7 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=384, help="frame files for the decode/ingest figures")
     ap.add_argument("--distinct", type=int, default=32, help="distinct rendered frames")
     ap.add_argument("--repeat", type=int, default=5, help="detect: best of N passes")
+    ap.add_argument("--rounds", type=int, default=3, help="decode-only / ingest: best of N alternating rounds")
     ap.add_argument("--dir", type=Path, default=Path(tempfile.gettempdir()) / "handpipe-bench-rgbd")
     ap.add_argument("--clean", action="store_true")
     a = ap.parse_args()
@@ -152,8 +164,16 @@ def main() -> None:
     print(f"frames: {a.frames} files of 640x480 ({a.distinct} distinct renders) in {a.dir} "
           f"(prepared in {time.perf_counter() - t0:.1f} s); cores: {cores}")
     rec = a.dir / "rec"
-    dec = decode_only(rec, cores)
-    ing = ingest(rec, a.dir / "ds", cores)
+    # decode-only and ingest alternate, best of --rounds each: on a shared machine the load of
+    # other processes changes from second to second, and the best run is the closest to the capacity
+    dec = ing = None
+    for _ in range(a.rounds):
+        d = decode_only(rec, cores)
+        g = ingest(rec, a.dir / "ds", cores)
+        dec = d if dec is None or d["rate"] > dec["rate"] else dict(dec, cpu_ms=min(dec["cpu_ms"], d["cpu_ms"]))
+        ing = g if ing is None or g["rate"] > ing["rate"] else dict(ing, cpu_ms=min(ing["cpu_ms"], g["cpu_ms"]))
+        print(f"  round: decode-only {d['rate']:.1f} pairs/s ({d['cpu_ms']:.1f} CPU ms/pair), ingest {g['rate']:.1f} frames/s "
+              f"(stage; {g['cpu_ms']:.1f} CPU ms/frame), load {os.getloadavg()[0]:.1f}")
     det = detect_only(rec, a.distinct, a.repeat)
     print(f"{'case':<34}{'frames/s':>10}{'per core':>10}{'peak RSS MB':>13}")
     print(f"{'decode-only (OpenCV, all cores)':<34}{dec['rate']:>10.1f}{dec['rate'] / cores:>10.1f}{dec['rss_mb']:>13.0f}")
@@ -162,6 +182,8 @@ def main() -> None:
     print(f"{'detect+deproject+palm (decoded)':<34}{det['rate']:>10.1f}{det['rate']:>10.1f}{det['rss_mb']:>13.0f}")
     ratio = ing["rate"] / dec["rate"]
     print(f"ingest / decode-only = {ratio:.0%} (target >= 80%); whole command incl. start-up {ing['rate_wall'] / dec['rate']:.0%}")
+    print(f"CPU per frame (all processes, start-up excluded): decode-only {dec['cpu_ms']:.1f} ms, ingest {ing['cpu_ms']:.1f} ms "
+          f"-> ingest can reach {dec['cpu_ms'] / ing['cpu_ms']:.0%} of the decode-only rate on the same cores")
     print(f"detect = {det['ms']:.2f} ms/frame = {det['rate']:.0f} frames/s per core (target >= 300)")
     s = ing["summary"]
     print(f"ingest summary: fingertips {s['fingertips_valid']}/{s['fingertips_total']}, palm pose {s['palm_pose_ok']}/{s['frames']}")
