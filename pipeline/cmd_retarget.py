@@ -154,7 +154,7 @@ def retarget_cmd(
     subjects: Optional[Path] = typer.Option(None, "--subjects", help="Subjects table (subject, thumb_length_m … little_length_m, metres), instead of the dataset's subjects/."),
     mapping: Optional[Path] = typer.Option(None, "--map", help="--method joint-map: mapping file (JSON robot_joint → {terms: {human24_joint: coefficient}, offset}); default: the shipped human24_to_<robot>.map.json."),
     tol: float = typer.Option(1e-3, "--tol", help="Fingertip tolerance in metres: residual_m below it is reached = true. Default 0.001 m (1 mm)."),
-    max_iter: Optional[int] = typer.Option(None, "--max-iter", help="Solver iterations per solve (default 200 for dls, 3000 for clik)."),
+    max_iter: Optional[int] = typer.Option(None, "--max-iter", help="Solver iterations per solve (default 200 for dls, 2000 for clik; clik retries at most 2 restarts)."),
     restarts: int = typer.Option(12, "--restarts", help="Restarts (nearest workspace samples, then random in-limit starts) for frames that stop above 10 µm."),
     align: str = typer.Option("auto", "--align", help="Frame of the fingertips: auto (glove: human24; fingertips: the subjects table's hand_model, else human24) is moved onto the robot frame by matching the open hands at zero (SPEC §5); none: fingertips are already in the robot's hand frame; or a hand model name."),
     force: bool = typer.Option(False, "--force", help="Re-run even if inputs and parameters are unchanged."),
