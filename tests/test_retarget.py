@@ -263,3 +263,25 @@ def test_missing_fingertips_are_skipped_not_fatal():
     r = solve_ik(h, t, h.fingers)
     assert np.isnan(r.finger_err[:10, 1]).all() and (r.finger_err[:10, [0, 2, 3, 4]] < 1e-4).all()
     assert (r.residual[:20] < 1e-4).all() and np.isnan(r.residual[20:]).all() and not r.reached[20:].any()
+
+
+def test_cli_finger_lengths_from_open_hand_frames(tmp_path):
+    base = load_hand("human24")
+    want = {"thumb": 0.09, "index": 0.16, "middle": 0.17, "ring": 0.155, "little": 0.13}
+    subj = base.scaled(want)
+    q = np.vstack([np.zeros((3, 24)), _smooth(base, 60, 4)])
+    t = subj.fingertips(q)
+    d = {"subject": ["S9"] * len(q), "sample": np.arange(len(q)), "trial": ["t"] * len(q), "frame": np.arange(len(q)),
+         "open_hand": [True] * 3 + [False] * 60}
+    for i, f in enumerate(base.fingers):
+        for k, a in enumerate("xyz"):
+            d[f"{f}_tip_{a}"] = t[:, i, k]
+    csv = tmp_path / "tips.csv"
+    pd.DataFrame(d).to_csv(csv, index=False)
+    code, out, err = run_cli("fit", "retarget", "--fingertips", str(csv), "--robot", "human24", "--out", str(tmp_path / "ds"))
+    assert code == 0, err
+    meta = io.table_metadata(tmp_path / "ds" / "retarget" / "human24.parquet")["extra"]
+    for f, L in want.items():
+        assert meta["scaled_lengths_m"]["S9"][f] == pytest.approx(L, rel=1e-9)
+    df = io.read_table(tmp_path / "ds" / "retarget" / "human24.parquet")
+    assert df["reached"].all() and df["residual_m"].median() < 1e-4
