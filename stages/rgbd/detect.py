@@ -369,13 +369,14 @@ class MarkerDetector:
             if ys < ye and xs < xe:
                 roi[ys:ye, xs:xe] &= 1 - grown[ys - ya:ye - ya, xs - xa:xe - xa]
         d = depth_raw[y0:y1, x0:x1]
-        # every other row and column: ~1/4 of the plate's pixels is still hundreds of readings
-        sel = (roi[::2, ::2] > 0) & (d[::2, ::2] > 0)
+        # on a large plate every other row and column (~1/4 of the pixels) is still a thousand readings
+        k = 2 if roi.size > 4000 else 1
+        sel = (roi[::k, ::k] > 0) & (d[::k, ::k] > 0)
         vv, uu = np.nonzero(sel)
         if uu.size < 30:
             return
-        z = d[::2, ::2][vv, uu] * (1.0 / self.scale)
-        uu, vv = uu * 2 + x0, vv * 2 + y0
+        z = d[::k, ::k][vv, uu] * (1.0 / self.scale)
+        uu, vv = uu * k + x0, vv * k + y0
         X = np.stack([(uu - self.intr.cx) * z / self.intr.fx, (vv - self.intr.cy) * z / self.intr.fy, z], 1)
         keep = np.ones(len(X), bool)
         n = c = None
