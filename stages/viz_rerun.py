@@ -253,20 +253,45 @@ def skeleton(hand: Any, q: np.ndarray) -> tuple[dict[str, np.ndarray], np.ndarra
 
 
 def emit_skeleton(rec: rr.RecordingStream, path: str, fingers: tuple[str, ...], pts: dict[str, np.ndarray],
-                  tips: np.ndarray, idx: list, res: LogResult, radius: float = 0.002) -> None:
-    """One line-strip entity per finger and a fingertip entity, one row per frame (``send_columns``)."""
+                  tips: np.ndarray, idx: list, res: LogResult, radius: float = 0.002, first: bool = True) -> None:
+    """One line-strip entity per finger and a fingertip entity, one row per frame (``send_columns``).
+    ``first``: also log the static styling (later chunks of the same entities skip it)."""
     for i, f in enumerate(fingers):
         ep = f"{path}/{f}"
-        rec.log(ep, rr.LineStrips3D.from_fields(radii=[radius], colors=[FINGER_COLORS.get(f, _color(i))]), static=True)
+        if first:
+            rec.log(ep, rr.LineStrips3D.from_fields(radii=[radius], colors=[FINGER_COLORS.get(f, _color(i))]), static=True)
+            res.entities.append(ep)
         rec.send_columns(ep, indexes=idx, columns=rr.LineStrips3D.columns(strips=pts[f].astype(np.float32)))
-        res.entities.append(ep)
     tp = f"{path}/fingertips"
-    rec.log(tp, rr.Points3D.from_fields(radii=[radius * 2], labels=list(fingers),
-                                        colors=[FINGER_COLORS.get(f, _color(i)) for i, f in enumerate(fingers)]),
-            static=True)
+    if first:
+        rec.log(tp, rr.Points3D.from_fields(radii=[radius * 2], labels=list(fingers),
+                                            colors=[FINGER_COLORS.get(f, _color(i)) for i, f in enumerate(fingers)]),
+                static=True)
+        res.entities.append(tp)
     rec.send_columns(tp, indexes=idx, columns=rr.Points3D.columns(
         positions=tips.reshape(-1, 3).astype(np.float32)).partition([len(fingers)] * len(tips)))
-    res.entities.append(tp)
+
+
+FK_CHUNK = 50_000  # frames per FK batch: link frames of 1M frames would need GBs at once
+
+
+def chunked_skeleton(rec: rr.RecordingStream, path: str, hand: Any, df: pd.DataFrame, q: np.ndarray,
+                     index: TrialIndex, lengths: dict[str, dict[str, float]], res: LogResult, what: str,
+                     radius: float = 0.002) -> np.ndarray:
+    """FK (scaled per subject) and skeleton logging of frame-sorted rows ``df`` in chunks; returns the tips."""
+    tips_all = np.zeros((len(df), len(hand.fingers), 3))
+    scaled: set = set()
+    for a in range(0, len(df), FK_CHUNK):
+        b = min(a + FK_CHUNK, len(df))
+        part = df.iloc[a:b]
+        gf, gt, _ = index.locate(part)
+        idx = [rr.TimeColumn("frame", sequence=gf)] + ([rr.TimeColumn("time", duration=gt)] if gt is not None else [])
+        pts, tips = per_subject_skeleton(hand, part, q[a:b], lengths, res, what, scaled)
+        emit_skeleton(rec, path, tuple(hand.fingers), pts, tips, idx, res, radius, first=a == 0)
+        tips_all[a:b] = tips
+    if scaled:
+        res.notes.append(f"{what}: {hand.name} scaled to the finger lengths of subject(s) {', '.join(sorted(scaled))}")
+    return tips_all
 
 
 def log_hand_skeleton(rec: rr.RecordingStream, path: str, hand: Any, q: np.ndarray, idx: list,
@@ -290,37 +315,34 @@ def subject_lengths(subjects: pd.DataFrame | None) -> dict[str, dict[str, float]
 
 
 def per_subject_skeleton(hand: Any, df: pd.DataFrame, q: np.ndarray, lengths: dict[str, dict[str, float]],
-                         res: LogResult, what: str) -> tuple[dict[str, np.ndarray], np.ndarray]:
+                         res: LogResult, what: str, scaled: set | None = None) -> tuple[dict[str, np.ndarray], np.ndarray]:
     """FK with the hand scaled to each subject's finger lengths (SPEC §5) where the subjects table has them."""
     subj = df["subject"].astype(str).to_numpy() if "subject" in df else np.full(len(df), "")
     pts = {f: np.zeros((len(df), hand.link_frames(q[:1])[f].shape[1] + 1, 3)) for f in hand.fingers}
     tips = np.zeros((len(df), len(hand.fingers), 3))
-    scaled = []
+    scaled = set() if scaled is None else scaled  # subjects drawn scaled (the caller says so once)
     for s in np.unique(subj):
         m = subj == s
         h = hand
         if s in lengths:
             try:
                 h = hand.scaled({f: v for f, v in lengths[s].items() if f in hand.fingers})
-                scaled.append(s)
+                scaled.add(s)
             except Exception as e:  # a model without per-finger scaling: draw it unscaled, say so
                 res.notes.append(f"{what}: could not scale {hand.name} to subject {s} ({e}); drawn unscaled")
         p, t = skeleton(h, q[m])
         for f in hand.fingers:
             pts[f][m] = p[f]
         tips[m] = t
-    if scaled:
-        res.notes.append(f"{what}: {hand.name} scaled to the finger lengths of subject(s) {', '.join(scaled)}")
     return pts, tips
 
 
 def log_human_hand(rec: rr.RecordingStream, glove: pd.DataFrame, index: TrialIndex, hand: Any, res: LogResult,
                    lengths: dict[str, dict[str, float]] | None = None) -> None:
-    idx, rows = index.indexes(glove)
+    _, rows = index.indexes(glove)
     g = glove.iloc[rows]
     q = np.nan_to_num(g[list(hand.joint_names)].to_numpy(dtype=float))  # a missing joint is drawn straight
-    pts, tips = per_subject_skeleton(hand, g, q, lengths or {}, res, "human skeleton")
-    emit_skeleton(rec, "world/hand/human", tuple(hand.fingers), pts, tips, idx, res)
+    chunked_skeleton(rec, "world/hand/human", hand, g, q, index, lengths or {}, res, "human skeleton")
 
 
 # --- RGB-D: camera, images, markers, palm frame, fingertips -------------------------------------
@@ -634,8 +656,7 @@ def log_robot(rec: rr.RecordingStream, name: str, slot: int, ret: pd.DataFrame, 
         return
     rec.log(base, rr.Transform3D(translation=[ROBOT_OFFSET_M * (slot + 1), 0.0, 0.0]), static=True)
     q = np.nan_to_num(r[list(hand.joint_names)].to_numpy(dtype=float))
-    pts, tips = per_subject_skeleton(hand, r, q, lengths, res, f"robot {name}")
-    emit_skeleton(rec, base, tuple(hand.fingers), pts, tips, idx, res, radius=0.0025)
+    tips = chunked_skeleton(rec, base, hand, r, q, index, lengths, res, f"robot {name}", radius=0.0025)
     # targets: stored with the retarget rows, else the RGB-D fingertips of the same frames
     tcols = target_columns(r, hand.fingers)
     T = np.full(tips.shape, np.nan)

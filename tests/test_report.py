@@ -696,3 +696,18 @@ def test_grouped_synergy_weights_rows_are_skipped(tmp_path):
     log_to_file(tmp_path / "r.rrd", {"glove": g}, fits={"glove": tabs})
     ch = read_rrd(tmp_path / "r.rrd")
     assert len(frames_of(ch["/plots/synergies/glove/weights"])) == len(g)
+
+
+def test_skeleton_in_chunks_equals_one_batch(tmp_path, monkeypatch):
+    g = glove_df()
+    log_to_file(tmp_path / "one.rrd", {"glove": g})
+    monkeypatch.setattr(viz_rerun, "FK_CHUNK", 37)
+    res = log_to_file(tmp_path / "many.rrd", {"glove": g})
+    a, b = read_rrd(tmp_path / "one.rrd"), read_rrd(tmp_path / "many.rrd")
+    for ep in ("/world/hand/human/index", "/world/hand/human/fingertips"):
+        assert np.array_equal(frames_of(a[ep]), frames_of(b[ep]))
+        col = "LineStrips3D:strips" if ep.endswith("index") else "Points3D:positions"
+        va = [x for s, rb in a[ep] if not s for x in rb.column(col).to_pylist()]
+        vb = [x for s, rb in b[ep] if not s for x in rb.column(col).to_pylist()]
+        assert va == vb
+    assert res.entities.count("/world/hand/human/index".lstrip("/")) == 1
