@@ -83,6 +83,9 @@ def show_cmd(
     if h.actuation is not None:
         ui.out.print(f"actuation matrix J_a ({len(h.actuation['joints'])} joints × {len(h.actuation['actuators'])} actuators): "
                      + ", ".join(h.actuation["actuators"]))
+    if s["idle_joints"]:
+        ui.out.print("[yellow]note:[/yellow] joints that move no fingertip (retargeting leaves them at mid-range; "
+                     "name a link beyond them with --tips): " + ", ".join(s["idle_joints"]))
     if problems:
         raise HandpipeError(f"{name}: model check failed: " + "; ".join(problems))
     ui.out.print("check: ok (limits ordered, analytic Jacobian = finite differences, finite FK)")

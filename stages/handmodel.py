@@ -370,6 +370,12 @@ class HandModel:
             problems.append("forward kinematics gives non-finite fingertips")
         return problems
 
+    def idle_joints(self) -> list[str]:
+        """Joints that move no fingertip (e.g. a URDF distal joint whose child link is the fingertip link itself):
+        retargeting cannot determine them and leaves them at their start value."""
+        J = self.jacobians(self.random_q(8, 3, margin=0.05))
+        return [n for j, n in enumerate(self.joint_names) if np.abs(J[..., j]).max() < 1e-9]
+
     def summary(self) -> dict[str, Any]:
         tips0 = self.fingertips(np.zeros((1, self.n_joints)))[0]
         return {
@@ -380,6 +386,7 @@ class HandModel:
                                     "tip_link": ch.tip_link, "tip_at_zero_m": tips0[k].tolist()}
                         for k, ch in enumerate(self.chains)},
             "finger_lengths_m": self.finger_lengths(),
+            "idle_joints": self.idle_joints(),
             "actuation": None if self.actuation is None else {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in self.actuation.items()},
         }
 

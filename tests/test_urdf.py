@@ -23,6 +23,14 @@ def test_every_dex_urdf_loads_and_round_trips(shared_data, path):
     assert np.median(r.residual) < 1e-4, np.median(r.residual)
     assert np.percentile(r.residual, 99) < 1e-3, np.percentile(r.residual, 99)
     assert np.all(r.q >= h.lower - 1e-12) and np.all(r.q <= h.upper + 1e-12)
+    # fingers with at most 3 joints of their own that move the tip, none shared, are non-redundant: their joints
+    # come back (a joint at the tip link's own origin, e.g. Barrett's distal joint without a tip link, cannot move it)
+    shared = np.bincount(np.concatenate([h.chain(f).vars for f in h.fingers]), minlength=h.n_joints)
+    moves = np.abs(h.jacobians(q[:20])).max(axis=(0, 2)) > 1e-9  # (fingers, joints)
+    for i, f in enumerate(h.fingers):
+        v = np.array([j for j in h.chain(f).vars if moves[i, j]], dtype=int)
+        if 0 < len(v) <= 3 and np.all(shared[v] == 1):
+            assert np.median(np.abs(r.q[:, v] - q[:, v])) < 1e-4, f
 
 
 def test_fk_matches_yourdfpy(shared_data):
