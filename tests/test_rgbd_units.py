@@ -134,3 +134,21 @@ def test_marker_config_default_and_validation(tmp_path):
     assert load_markers(p).name == "default"
     with pytest.raises(InputError, match="one of"):
         load_markers("nonexistent")
+
+
+def test_detection_is_the_same_for_bgr_and_rgb_decoders(tmp_path):
+    """Workers decode colour with libspng (RGB) when installed, OpenCV (BGR) otherwise: same markers either way."""
+    import rgbd_synth as rs
+    from handpipe.stages.rgbd import frames as fr
+    from handpipe.stages.rgbd.detect import MarkerDetector
+
+    rs.make_session(tmp_path / "rec", 1, seed=2)
+    c, d = tmp_path / "rec" / "color" / "000001.png", tmp_path / "rec" / "depth" / "000001.png"
+    bgr, raw = fr.read_pair(c, d)
+    rgb, raw2 = fr.read_pair(c, d, channel_order="rgb")
+    assert np.array_equal(bgr[:, :, ::-1], rgb) and np.array_equal(raw, raw2)
+    cfg = load_markers()
+    a = MarkerDetector(cfg, rs.INTR, 1000.0).detect(bgr, raw)
+    b = MarkerDetector(cfg, rs.INTR, 1000.0, channel_order="rgb").detect(rgb, raw)
+    assert np.array_equal(a.status, b.status) and np.allclose(np.nan_to_num(a.xyz), np.nan_to_num(b.xyz))
+    assert (a.status == 0).sum() >= 6

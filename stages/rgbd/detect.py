@@ -54,8 +54,12 @@ class FrameResult:
 class MarkerDetector:
     """Detect the markers of ``config`` in frames of a camera with ``intr``; depth in PNG units / ``depth_scale``."""
 
-    def __init__(self, config: MarkerConfig, intr: Intrinsics, depth_scale: float):
+    def __init__(self, config: MarkerConfig, intr: Intrinsics, depth_scale: float, channel_order: str = "bgr"):
+        """``channel_order``: "bgr" (OpenCV's decoders) or "rgb" (libspng's) — the colour images' layout."""
         self.cfg = config
+        if channel_order not in ("bgr", "rgb"):
+            raise ValueError(f"channel_order must be 'bgr' or 'rgb', not {channel_order!r}")
+        self._to_hsv = cv2.COLOR_BGR2HSV if channel_order == "bgr" else cv2.COLOR_RGB2HSV
         self.intr = intr
         self.scale = float(depth_scale)
         self.labels = config.labels
@@ -103,7 +107,7 @@ class MarkerDetector:
         h, w = bgr.shape[:2]
         s = self.coarse
         small = cv2.resize(bgr, (w // s, h // s), interpolation=cv2.INTER_NEAREST) if s > 1 else bgr
-        hsv_s = cv2.cvtColor(small, cv2.COLOR_BGR2HSV)
+        hsv_s = cv2.cvtColor(small, self._to_hsv)
         m = cv2.inRange(hsv_s, (0, self.s_min, self.v_min), (180, 255, 255))
         # outer contours of a sparse mask are far cheaper than labelling it (~20 µs vs ~0.5 ms)
         contours, _ = cv2.findContours(m, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
@@ -128,7 +132,7 @@ class MarkerDetector:
                 continue
             x0, y0 = max(x * s - pad, 0), max(y * s - pad, 0)
             x1, y1 = min((x + bw) * s + pad, w), min((y + bh) * s + pad, h)
-            hsv = cv2.cvtColor(bgr[y0:y1, x0:x1], cv2.COLOR_BGR2HSV)
+            hsv = cv2.cvtColor(bgr[y0:y1, x0:x1], self._to_hsv)
             for ci in cols:
                 rngs = self.ranges[ci]
                 mk = cv2.inRange(hsv, rngs[0][0], rngs[0][1])

@@ -286,9 +286,37 @@ def discover(paths: Iterable[str | Path]) -> list[Recording]:
 
 
 # --------------------------------------------------------------------------- images
-def read_pair(color_path: str | Path, depth_path: str | Path) -> tuple[np.ndarray, np.ndarray]:
-    """Decode one pair: (h, w, 3) uint8 BGR colour and (h, w) uint16 depth; InputError on anything else."""
+try:  # libspng decodes 8-bit colour PNGs ~20 % faster than OpenCV's libpng; optional
+    import pyspng as _spng
+except ImportError:  # pragma: no cover - depends on the environment
+    _spng = None
+
+
+def _read_color_rgb(path: str | Path) -> np.ndarray | None:
+    """(h, w, 3|4) uint8 RGB(A) from a PNG via libspng, or None when it cannot (then OpenCV decides)."""
+    if _spng is None or not str(path).lower().endswith(".png"):
+        return None
+    try:
+        with open(path, "rb") as f:
+            im = _spng.load(f.read())
+    except Exception:  # corrupt or unusual files: OpenCV's decoder gives the error message
+        return None
+    if im.dtype != np.uint8 or im.ndim != 3 or im.shape[2] not in (3, 4):
+        return None
+    return im
+
+
+def read_pair(color_path: str | Path, depth_path: str | Path, channel_order: str = "bgr") -> tuple[np.ndarray, np.ndarray]:
+    """Decode one pair: (h, w, 3) uint8 colour (``channel_order`` "bgr" as OpenCV gives, or "rgb") and
+    (h, w) uint16 depth; InputError on anything else."""
+    if channel_order == "rgb":
+        c = _read_color_rgb(color_path)
+        if c is not None:
+            c = c[:, :, :3] if c.shape[2] == 4 else c
+            return c, _read_depth(depth_path, c.shape)
     c = cv2.imread(str(color_path), cv2.IMREAD_UNCHANGED)
+    if c is not None and channel_order == "rgb" and c.ndim == 3 and c.shape[2] >= 3:
+        c = cv2.cvtColor(c[:, :, :3], cv2.COLOR_BGR2RGB)
     if c is None:
         what = "nothing there" if not Path(color_path).exists() else "an unreadable image"
         raise InputError(f"{color_path}: expected a colour image, found {what}")
@@ -298,6 +326,10 @@ def read_pair(color_path: str | Path, depth_path: str | Path) -> tuple[np.ndarra
         c = c[:, :, :3]
     if c.dtype != np.uint8:
         raise InputError(f"{color_path}: expected 8-bit colour, found {c.dtype}")
+    return c, _read_depth(depth_path, c.shape)
+
+
+def _read_depth(depth_path: str | Path, color_shape: tuple[int, ...]) -> np.ndarray:
     d = cv2.imread(str(depth_path), cv2.IMREAD_UNCHANGED)
     if d is None:
         what = "nothing there" if not Path(depth_path).exists() else "an unreadable image"
@@ -307,10 +339,10 @@ def read_pair(color_path: str | Path, depth_path: str | Path) -> tuple[np.ndarra
                          f"({'8-bit depth loses the range: export 16-bit PNGs' if d.dtype == np.uint8 else 'convert to 16-bit PNG'})")
     if d.ndim != 2:
         raise InputError(f"{depth_path}: expected a single-channel depth image, found {d.shape[2]} channels")
-    if d.shape != c.shape[:2]:
-        raise InputError(f"{depth_path}: expected depth of the colour image's size {c.shape[1]}x{c.shape[0]}, "
+    if d.shape != tuple(color_shape[:2]):
+        raise InputError(f"{depth_path}: expected depth of the colour image's size {color_shape[1]}x{color_shape[0]}, "
                          f"found {d.shape[1]}x{d.shape[0]} (register depth to colour first)")
-    return c, d
+    return d
 
 
 def image_size(path: str | Path) -> tuple[int, int]:

@@ -55,19 +55,19 @@ def process_chunk(task: ChunkTask) -> ChunkResult:
     # whose parent had used it deadlocks, so only a spawned child sets it here.
     if cv2.getNumThreads() != 1:
         cv2.setNumThreads(1)
-    det = MarkerDetector(task.config, task.intr, task.depth_scale)
+    det = MarkerDetector(task.config, task.intr, task.depth_scale, channel_order="rgb")
     n, L = len(task.color), det.n
     out = ChunkResult(np.full((n, L, 2), np.nan), np.full((n, L), np.nan), np.full((n, L, 3), np.nan),
                       np.zeros((n, L)), np.full((n, L), MISSING, np.int8), np.zeros((n, L)), np.zeros((n, L), np.int8),
                       np.zeros((n, 2), np.int64))
     for i in range(n):
-        bgr, raw = fr.read_pair(task.color[i], task.depth[i])
+        rgb, raw = fr.read_pair(task.color[i], task.depth[i], channel_order="rgb")
         out.size[i] = raw.shape[1], raw.shape[0]
         if task.intr.width and (raw.shape[1], raw.shape[0]) != (task.intr.width, task.intr.height):
             from handpipe.pipeline.errors import InputError
             raise InputError(f"{task.depth[i]}: expected {task.intr.width}x{task.intr.height} images (the intrinsics' size), "
                              f"found {raw.shape[1]}x{raw.shape[0]} (wrong --intrinsics?)")
-        r = det.detect(bgr if task.detect else None, raw, task.clicks[i] if task.clicks else None)
+        r = det.detect(rgb if task.detect else None, raw, task.clicks[i] if task.clicks else None)
         out.uv[i], out.depth[i], out.xyz[i], out.conf[i] = r.uv, r.depth, r.xyz, r.conf
         out.status[i], out.area[i], out.source[i] = r.status, r.area, r.source
     return out
