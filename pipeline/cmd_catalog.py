@@ -60,10 +60,14 @@ def dataset_summary(dataset: Path) -> dict:
     return {"dataset": str(dataset), "tables": present, "missing": missing, "runs": manifest["runs"]}
 
 
-def _rows(path: Path) -> int:
+def _rows(path: Path) -> int | str:
+    """Row count from the Parquet footers, or 'unreadable: …' for a damaged table."""
     import pyarrow.parquet as pq
     files = [path] if path.is_file() else sorted(path.rglob("*.parquet"))
-    return sum(pq.ParquetFile(f).metadata.num_rows for f in files)
+    try:
+        return sum(pq.ParquetFile(f).metadata.num_rows for f in files)
+    except Exception as e:  # a damaged file must not hide the rest of the dataset
+        return f"unreadable: {type(e).__name__}: {' '.join(str(e).split())[:120]}"
 
 
 def card_cmd(

@@ -158,6 +158,7 @@ class TableSchema:
     def conform(self, df: pd.DataFrame) -> pd.DataFrame:
         """Columns in schema order (extras after), cast to the declared dtypes."""
         self.validate(df)
+        df = df.reset_index(drop=True)  # columns are rebuilt on a fresh 0..n-1 index
         out = {}
         for c in self.columns:
             out[c.name] = _cast(df[c.name], c.dtype)

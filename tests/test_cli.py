@@ -97,3 +97,12 @@ def test_catalog_json_lists_every_stage():
     assert code == 0
     d = json.loads(out)
     assert d["stages"]["ingest.glove"]["outputs"]["glove"] == "glove"
+
+
+def test_card_reports_a_damaged_table_and_goes_on(tmp_path):
+    ds = _dataset(tmp_path)
+    (ds / "glove").mkdir()
+    (ds / "glove" / "part-0.parquet").write_bytes(b"PAR1 not really")
+    code, out, err = run_cli("report", "card", "--in", str(ds))
+    assert code == 0, err
+    assert "unreadable" in out and "quarantine/glove.parquet" in out

@@ -99,3 +99,10 @@ def test_tables_readable_by_duckdb_and_polars(tmp_path):
     assert n == (12, 2)
     p = pl.read_parquet(str(tmp_path / "glove" / "**" / "*.parquet"), hive_partitioning=True)
     assert p.height == 12 and set(p["subject"].unique().to_list()) == {"S01", "S02"}
+
+
+def test_conform_ignores_the_frame_index(tmp_path):
+    q = pd.DataFrame({"source": ["a", "b", "c"], "line": [1, 2, 3], "reason": ["r"] * 3, "content": ["x"] * 3}, index=[5, 6, 7])
+    io.write_table(tmp_path / "q.parquet", q, "quarantine")
+    back = io.read_table(tmp_path / "q.parquet")
+    assert back["source"].tolist() == ["a", "b", "c"] and back["line"].tolist() == [1, 2, 3]
