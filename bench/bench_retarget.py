@@ -5,7 +5,8 @@ every target is reachable.  Rows: handpipe DLS (warm-started sequence solve) for
 and for DEXMART; when ``dex_retargeting`` is installed (``pip install '.[bench]'``), its position retargeting
 (PositionOptimizer + SeqRetargeting, NLopt SLSQP) on the same Allegro URDF and the same targets, side by side.
 Numbers: frames/s (wall clock of the solve only, after one warm-up; handpipe best of 3 runs, dex-retargeting best
-of 2), fingertip residual median / p95 / max (mm), fraction of frames within 1 mm.
+of 2), fingertip residual median / p95 / max (mm), fraction of frames within 1 mm, and "jumps": frame-to-frame joint steps > 0.1 rad (the true motion stays under ~0.01
+rad per frame; redundant fingers can switch between equivalent poses).
 """
 from __future__ import annotations
 
@@ -31,6 +32,11 @@ def smooth_sequence(hand, n: int, keys: int = 40, seed: int = 0) -> np.ndarray:
     return K[i0] * (1 - w) + K[i0 + 1] * w
 
 
+def _jumps(q: np.ndarray) -> int:
+    """Frame-to-frame joint steps above 0.1 rad (the true sequence moves at most ~0.01 rad per frame)."""
+    return int((np.abs(np.diff(q, axis=0)).max(axis=1) > 0.1).sum())
+
+
 def bench_handpipe(hand, q, label: str, method: str = "dls", repeats: int = 3) -> dict:
     from handpipe.stages.retarget import solve_sequence
 
@@ -44,7 +50,7 @@ def bench_handpipe(hand, q, label: str, method: str = "dls", repeats: int = 3) -
         dt = min(dt, time.perf_counter() - t0)
     return {"solver": f"handpipe {method}", "hand": label, "frames": len(q), "frames_per_s": len(q) / dt,
             "median_mm": float(np.median(r.residual) * 1e3), "p95_mm": float(np.percentile(r.residual, 95) * 1e3),
-            "max_mm": float(r.residual.max() * 1e3), "reached": float(r.reached.mean())}
+            "max_mm": float(r.residual.max() * 1e3), "reached": float(r.reached.mean()), "jumps": _jumps(r.q)}
 
 
 def bench_dex_retargeting(hand, q, label: str, repeats: int = 2) -> dict | None:
@@ -77,7 +83,8 @@ def bench_dex_retargeting(hand, q, label: str, repeats: int = 2) -> dict | None:
     err = np.linalg.norm(reached - targets, axis=2).max(axis=1)
     return {"solver": "dex-retargeting", "hand": label, "frames": len(q), "frames_per_s": len(q) / dt,
             "median_mm": float(np.median(err) * 1e3), "p95_mm": float(np.percentile(err, 95) * 1e3),
-            "max_mm": float(err.max() * 1e3), "reached": float((err < 1e-3).mean()), "base": base}
+            "max_mm": float(err.max() * 1e3), "reached": float((err < 1e-3).mean()), "base": base,
+            "jumps": _jumps(qd[:, order])}
 
 
 def main(argv=None) -> int:
@@ -104,13 +111,13 @@ def main(argv=None) -> int:
             r = bench_dex_retargeting(hand, q, label)
             if r:
                 rows.append(r)
-    print(f"{'solver':<18} {'hand':<24} {'frames':>7} {'frames/s':>10} {'median mm':>10} {'p95 mm':>9} {'max mm':>9} {'reached':>8}")
+    print(f"{'solver':<18} {'hand':<24} {'frames':>7} {'frames/s':>10} {'median mm':>10} {'p95 mm':>9} {'max mm':>9} {'reached':>8} {'jumps':>6}")
     for r in rows:
         if "error" in r:
             print(f"{r['solver']:<18} {r['hand']:<24} not run: {r['error']}")
             continue
         print(f"{r['solver']:<18} {r['hand']:<24} {r['frames']:>7} {r['frames_per_s']:>10.0f} {r['median_mm']:>10.5f} "
-              f"{r['p95_mm']:>9.5f} {r['max_mm']:>9.4f} {r['reached']:>8.4f}")
+              f"{r['p95_mm']:>9.5f} {r['max_mm']:>9.4f} {r['reached']:>8.4f} {r['jumps']:>6}")
     print(f"(host: {os.cpu_count()} cpus, load average {os.getloadavg()[0]:.1f})")
     return 0
 

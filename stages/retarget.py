@@ -34,6 +34,7 @@ import numpy as np
 from .handmodel import Chain, HandModel, manipulability
 
 COARSE_STRIDE = 256
+CHUNK = 32
 
 
 @dataclass
@@ -241,7 +242,9 @@ def solve_ik(hand: HandModel, targets: np.ndarray, fingers: Sequence[str], q0: n
             # sequence) is replaced by that sample
             warm = q[np.ix_(valid, g.vars)]
             dw = np.linalg.norm((_fk(hand, g, warm) - tg).reshape(N, -1), axis=1)
-            start = np.where((dw <= dist[:, 0])[:, None], warm, Q[near[:, 0]])
+            # (only for a clear jump: a nearby warm start keeps the solver on the branch of the previous frame)
+            jump = (dw > 4 * dist[:, 0]) & (dw > 0.01)
+            start = np.where(jump[:, None], Q[near[:, 0]], warm)
         qg, fe, it = _solve_group(hand, g, tg, start, lo, hi, method, max_iter, stop_tol, gain)
         iters[valid] += it
         # frames that stopped above the convergence threshold sit in a local minimum (often on a joint limit) or
@@ -319,9 +322,13 @@ def solve_sequence(hand: HandModel, targets: np.ndarray, fingers: Sequence[str],
     for c in range(1, int(pos.max()) // COARSE_STRIDE + 1 if N else 1):
         levels.append((pos == c * COARSE_STRIDE, COARSE_STRIDE))
     s = COARSE_STRIDE // 2
-    while s >= 1:
+    while s >= CHUNK:
         levels.append(((pos % (2 * s)) == s, s))
         s //= 2
+    # inside each chunk of CHUNK frames, frame after frame from the previous frame (batched across chunks and
+    # trials): on redundant fingers the solver then stays on one branch, only chunk starts can switch
+    for j in range(1, CHUNK):
+        levels.append((pos % CHUNK == j, 1))
     for mask, stride in levels:
         rows = np.flatnonzero(mask)
         if not rows.size:
