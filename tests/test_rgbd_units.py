@@ -152,3 +152,20 @@ def test_detection_is_the_same_for_bgr_and_rgb_decoders(tmp_path):
     b = MarkerDetector(cfg, rs.INTR, 1000.0, channel_order="rgb").detect(rgb, raw)
     assert np.array_equal(a.status, b.status) and np.allclose(np.nan_to_num(a.xyz), np.nan_to_num(b.xyz))
     assert (a.status == 0).sum() >= 6
+
+
+def test_read_pair_without_libspng_falls_back_to_opencv(tmp_path, monkeypatch):
+    import cv2
+
+    from handpipe.stages.rgbd import frames as fr
+
+    img = np.random.default_rng(0).integers(0, 255, (12, 16, 3), dtype=np.uint8)
+    cv2.imwrite(str(tmp_path / "c.png"), img)
+    cv2.imwrite(str(tmp_path / "d.png"), np.full((12, 16), 500, np.uint16))
+    with_spng, _ = fr.read_pair(tmp_path / "c.png", tmp_path / "d.png", channel_order="rgb")
+    monkeypatch.setattr(fr, "_spng", None)
+    rgb, d = fr.read_pair(tmp_path / "c.png", tmp_path / "d.png", channel_order="rgb")
+    assert np.array_equal(rgb, img[:, :, ::-1]) and np.array_equal(with_spng, rgb) and d[0, 0] == 500
+    (tmp_path / "bad.png").write_bytes(b"\x89PNG\r\n\x1a\nbroken")
+    with pytest.raises(InputError, match="unreadable"):
+        fr.read_pair(tmp_path / "bad.png", tmp_path / "d.png", channel_order="rgb")
