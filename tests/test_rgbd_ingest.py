@@ -308,3 +308,28 @@ def test_affine_palm_fit_option(session, tmp_path):
     assert np.median(err[ok]) <= 3.0
     code, _, err = run_cli("ingest", "rgbd", str(root / "rec"), "--out", str(tmp_path / "ds2"), "--fit", "similarity")
     assert code == 1 and "--fit" in err
+
+
+def test_simulator_sample_session_recovers_truth(repo, tmp_path):
+    """The committed simulated session (sample_data/, written by handpipe simulate with this renderer) against its truth."""
+    rgbd, truth = repo / "sample_data" / "rgbd", repo / "sample_data" / "truth"
+    if not (rgbd.is_dir() and (truth / "markers.parquet").exists() and (truth / "subjects.parquet").exists()):
+        pytest.skip("sample_data/rgbd or its truth is absent (make sample-data)")
+    code, _, err = run_cli("-q", "ingest", "rgbd", str(rgbd), "--out", str(tmp_path / "ds"))
+    assert code == 0, err
+    ft = io.read_table(tmp_path / "ds" / "fingertips")
+    tm = pd.read_parquet(truth / "markers.parquet")
+    tm = tm[tm["label"].str.endswith("_tip")].set_index(["subject", "frame", "label"])
+    errs = []
+    for f in FINGERS:
+        t = tm.xs(f"{f}_tip", level="label")[["x_hand", "y_hand", "z_hand"]]
+        m = ft.set_index(["subject", "frame"])[[f"{f}_tip_{a}" for a in "xyz"]].join(t, how="inner")
+        errs.append(np.linalg.norm(m.iloc[:, :3].to_numpy(float) - m.iloc[:, 3:].to_numpy(float), axis=1))
+    e = np.concatenate(errs) * 1000
+    ok = np.isfinite(e)
+    assert ok.sum() >= 50 and np.median(e[ok]) <= 3.5 and np.percentile(e[ok], 95) <= 8.0, (np.median(e[ok]), np.percentile(e[ok], 95))
+    subj = io.read_table(tmp_path / "ds" / "subjects" / "subjects.parquet").set_index("subject")
+    ts = pd.read_parquet(truth / "subjects.parquet").set_index("subject")
+    for f in FINGERS:
+        d = (subj[f"{f}_length_m"] - ts.loc[subj.index, f"{f}_length"]).abs()
+        assert d.max() < 0.003, (f, d.max())
