@@ -15,6 +15,7 @@ ingest alternate for --rounds rounds and the best of each is reported (the machi
 
     .venv/bin/python bench/bench_rgbd.py                # 32 distinct frames, 384 files
     .venv/bin/python bench/bench_rgbd.py --frames 768   # more files
+    .venv/bin/python bench/bench_rgbd.py --accuracy 60 4   # accuracy on 4 open-hand + 60 grasp frames
 Frames are rendered once into --dir (default $TMPDIR/handpipe-bench-rgbd); --clean removes them.
 """
 from __future__ import annotations
@@ -146,6 +147,37 @@ def detect_only(rec: Path, n_frames: int, repeat: int) -> dict:
             "rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
 
 
+def accuracy(folder: Path, n_grasps: int, n_open: int) -> None:
+    """Fingertip / palm / finger-length errors of ingest on a rendered session with known truth (as the tests)."""
+    import pandas as pd
+
+    import rgbd_synth as rs
+    from conftest import run_cli
+    from handpipe.schemas import FINGERS
+    from handpipe.stages.rgbd.palm import quaternion_to_rotation, rotation_angle
+
+    shutil.rmtree(folder, ignore_errors=True)
+    truth = rs.make_session(folder / "rec" / "S2_t1", n_grasps, seed=1, n_open=n_open)
+    tru = np.stack([t.tips_hand for t in truth])
+    R_true = np.stack([np.linalg.inv(t.T_cam_hand)[:3, :3] for t in truth])
+    print(f"accuracy: 640x480, hand at 0.5 m, Kinect-like noise, {n_open} open-hand + {n_grasps} random grasps")
+    for fit in ("rigid", "affine"):
+        ds = folder / f"ds_{fit}"
+        code, _, err = run_cli("-q", "ingest", "rgbd", str(folder / "rec"), "--out", str(ds), "--fit", fit)
+        assert code == 0, err
+        ft = pd.read_parquet(ds / "fingertips").sort_values("frame")
+        est = np.stack([ft[[f"{f}_tip_{a}" for a in "xyz"]].to_numpy() for f in FINGERS], 1)
+        e = np.linalg.norm(est - tru, axis=-1) * 1000
+        ok = np.isfinite(e)
+        pp = pd.read_parquet(ds / "palm_pose").sort_values("frame")
+        ang = np.degrees(rotation_angle(quaternion_to_rotation(pp[["qw", "qx", "qy", "qz"]].to_numpy()), R_true))
+        sj = pd.read_parquet(ds / "subjects" / "subjects.parquet")
+        le = max(abs(sj[f"{f}_length_m"].iloc[0] - rs.LENGTHS[f]) for f in FINGERS) * 1000
+        print(f"  {fit:<6} fingertips (hand frame): reported {ok.mean():.0%}, error median {np.median(e[ok]):.2f} mm, "
+              f"p95 {np.percentile(e[ok], 95):.2f} mm, max {e[ok].max():.2f} mm; palm rotation median {np.median(ang):.2f}°, "
+              f"p90 {np.percentile(ang, 90):.2f}°, max {ang.max():.2f}°; finger lengths max error {le:.2f} mm")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--frames", type=int, default=384, help="frame files for the decode/ingest figures")
@@ -154,7 +186,12 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=3, help="decode-only / ingest: best of N alternating rounds")
     ap.add_argument("--dir", type=Path, default=Path(tempfile.gettempdir()) / "handpipe-bench-rgbd")
     ap.add_argument("--clean", action="store_true")
+    ap.add_argument("--accuracy", type=int, nargs=2, metavar=("GRASPS", "OPEN"),
+                    help="instead: accuracy on a rendered session of GRASPS grasps after OPEN open-hand frames")
     a = ap.parse_args()
+    if a.accuracy:
+        accuracy(a.dir / "accuracy", *a.accuracy)
+        return
     if a.clean:
         shutil.rmtree(a.dir, ignore_errors=True)
         return
