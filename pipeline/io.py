@@ -50,13 +50,23 @@ def write_json_atomic(path: Path, obj: Any) -> None:
 
 
 def to_arrow(df: pd.DataFrame, schema: TableSchema, extra_metadata: dict[str, Any] | None = None) -> pa.Table:
-    df = schema.conform(df)
-    aschema = schema.arrow_schema(list(df.columns))
+    """Validate and convert column by column (no intermediate DataFrame copy)."""
+    schema.validate(df)
+    names = schema.column_names + [c for c in df.columns if c not in schema.column_names]
+    aschema = schema.arrow_schema(names)
     if extra_metadata:
         meta = dict(aschema.metadata)
         meta[b"handpipe.extra"] = json.dumps(extra_metadata, default=str).encode()
         aschema = aschema.with_metadata(meta)
-    return pa.Table.from_pandas(df, schema=aschema, preserve_index=False)
+    arrays = []
+    for field in aschema:
+        col = df[field.name]
+        if isinstance(col.dtype, pd.CategoricalDtype):
+            col = col.astype(object)
+        if pa.types.is_integer(field.type) and pd.api.types.is_float_dtype(col):
+            col = col.astype("Int64")  # integral floats (validated) with NaN → nullable ints
+        arrays.append(pa.Array.from_pandas(col.to_numpy() if col.dtype.kind in "fiub" else col, type=field.type))
+    return pa.Table.from_arrays(arrays, schema=aschema)
 
 
 def write_table(path: Path | str, df: pd.DataFrame, schema: TableSchema | str,
@@ -69,25 +79,53 @@ def write_table(path: Path | str, df: pd.DataFrame, schema: TableSchema | str,
     target = _tmp_sibling(path) if atomic else path
     target.parent.mkdir(parents=True, exist_ok=True)
     if path.suffix == ".parquet":
-        pq.write_table(table, target, compression="zstd")
+        _write_parquet(table, target)
     else:
         target.mkdir(parents=True, exist_ok=True)
         part = [c for c in schema.partition_by if c in table.column_names]
         if part and table.num_rows:
-            # partition values must be non-null strings for hive paths
-            for c in part:
-                if table.column(c).null_count:
-                    raise SchemaError(f"table {schema.name!r}: partition column {c!r} has nulls")
-            pads.write_dataset(
-                table, target, format="parquet", partitioning=part, partitioning_flavor="hive",
-                basename_template="part-{i}.parquet", existing_data_behavior="overwrite_or_ignore",
-                file_options=pads.ParquetFileFormat().make_write_options(compression="zstd"),
-            )
+            _write_partitioned(table, target, part, schema.name)
         else:
-            pq.write_table(table, target / "part-0.parquet", compression="zstd")
+            _write_parquet(table, target / "part-0.parquet")
     if atomic:
         replace_path(target, path)
     return table.num_rows
+
+
+def _write_parquet(table: pa.Table, path: Path) -> None:
+    # dictionary-encode only the string columns: trying it on float joint angles costs
+    # several times the whole write and never pays off
+    dict_cols = [f.name for f in table.schema if pa.types.is_string(f.type)]
+    pq.write_table(table, path, compression="zstd", use_dictionary=dict_cols or False)
+
+
+def _write_partitioned(table: pa.Table, root: Path, part: list[str], name: str) -> None:
+    """Hive layout ``root/k1=v1/k2=v2/part-0.parquet``, partition columns kept in the paths only.
+
+    One ``pq.write_table`` per partition (contiguous slices are zero-copy);
+    several times faster than ``pyarrow.dataset.write_dataset`` on frame tables.
+    """
+    from concurrent.futures import ThreadPoolExecutor
+    from urllib.parse import quote
+
+    for c in part:
+        if table.column(c).null_count:
+            raise SchemaError(f"table {name!r}: partition column {c!r} has nulls")
+    keys = pd.DataFrame({c: table.column(c).to_numpy(zero_copy_only=False) for c in part})
+    groups = keys.groupby(part, sort=True).indices
+    body = table.drop_columns(part)
+
+    def write(item) -> None:
+        key, idx = item
+        key = key if isinstance(key, tuple) else (key,)
+        sub = root.joinpath(*(f"{c}={quote(str(v), safe='')}" for c, v in zip(part, key)))
+        sub.mkdir(parents=True, exist_ok=True)
+        contiguous = idx[-1] - idx[0] + 1 == len(idx)
+        piece = body.slice(int(idx[0]), len(idx)) if contiguous else body.take(pa.array(idx))
+        _write_parquet(piece, sub / "part-0.parquet")
+
+    with ThreadPoolExecutor(max_workers=min(4, os.cpu_count() or 1)) as ex:
+        list(ex.map(write, groups.items()))
 
 
 def _stored_schema(path: Path) -> pa.Schema:
