@@ -128,6 +128,32 @@ def test_serial_roundtrip_truncated_and_corrupt(tmp_path):
     assert rec.n_rows == 1001
 
 
+@pytest.mark.parametrize("chunk", [1 << 16, 7])
+def test_serial_adjacent_corrupt_records_keep_later_indices(tmp_path, chunk):
+    """Two adjacent corrupt records are two quarantined records: later frames keep their glove-clock index."""
+    raw = np.random.default_rng(8).integers(1, 256, (500, 22)).astype(np.uint8)
+    p = tmp_path / "cap2.raw"
+    F.write_serial_capture(p, raw)
+    b = bytearray(p.read_bytes())
+    R = 24
+    for r in (20, 21):            # records 21 and 22 (1-based): echo bytes and NULs destroyed
+        b[r * R] = 0x7F
+        b[r * R + R - 1] = 0x55
+    b[300 * R + 7] = 0            # record 301 loses its end: NUL moved, one byte dropped ...
+    del b[300 * R + R - 1]
+    b[301 * R - 1 + 0] = 0x7F     # ... and the next record (302, now one byte earlier) is corrupt too
+    p.write_bytes(bytes(b))
+    rec = list(F.iter_serial(p, 22, chunk_records=chunk))
+    bad = [x for c in rec for x in c[2]]
+    assert [x.line for x in bad] == [21, 22, 301, 302], [(x.line, x.reason) for x in bad]
+    assert "byte offset 480," in bad[0].reason and "byte offset 504," in bad[1].reason
+    r = F.read_serial_capture(p, rate=100.0)
+    assert r.n_rows == 500 and len(r.bad) == 4
+    keep = np.setdiff1d(np.arange(500), [20, 21, 300, 301])
+    assert np.array_equal(r.frame, keep) and np.array_equal(r.line, keep + 1)
+    assert np.array_equal(r.values, raw[keep])
+
+
 def test_serial_18_sensors_streaming(tmp_path):
     raw = np.random.default_rng(5).integers(1, 256, (5000, 18)).astype(np.uint8)
     p = tmp_path / "c18.bin"

@@ -944,6 +944,7 @@ def iter_serial(path: Path | str, n_sensors: int, chunk_records: int = 1 << 16) 
     R = n_sensors + 2
     rec_no = 1
     carry = b""
+    base = 0   # file offset of buf[0]
     with open(path, "rb", buffering=0) as f:
         while True:
             more = f.read(chunk_records * R)
@@ -960,6 +961,7 @@ def iter_serial(path: Path | str, n_sensors: int, chunk_records: int = 1 << 16) 
                 yield out, np.arange(rec_no, rec_no + m, dtype=np.int64), [], m
                 rec_no += m
                 carry = buf[pos:]
+                base += pos
                 if eof:
                     if carry:
                         yield (np.zeros((0, n_sensors), np.uint8), np.zeros(0, np.int64),
@@ -996,13 +998,21 @@ def iter_serial(path: Path | str, n_sensors: int, chunk_records: int = 1 << 16) 
                 q = nxt if nxt is not None else len(arr)
                 if nxt is None and not eof:
                     break
+                # the glove sends one record per clock tick (frame = record index): junk that spans
+                # several record lengths stands for several lost records; round() so that a record
+                # that lost or gained a few bytes still counts once (at least one per junk run)
                 junk = bytes(arr[p:q])
-                bad.append(BadRow(rec_no, f"expected a {R}-byte record '{chr(_ECHO[0])}' + {n_sensors} sensor bytes + NUL at byte offset "
-                                          f"{p}, found {len(junk)} bytes that are not one (truncated or corrupt record)", junk.hex()[:_CONTENT_CHARS]))
-                rec_no += 1
-                seen += 1
+                k = max(1, int(math.floor(len(junk) / R + 0.5)))
+                for i in range(k):
+                    piece = junk[i * R:(i + 1) * R] if i < k - 1 else junk[i * R:]
+                    bad.append(BadRow(rec_no, f"expected a {R}-byte record '{chr(_ECHO[0])}' + {n_sensors} sensor bytes + NUL at byte offset "
+                                              f"{base + p + i * R}, found {len(piece)} bytes that are not one (truncated or corrupt record"
+                                              f"{f', {i + 1} of {k} in a {len(junk)}-byte run' if k > 1 else ''})", piece.hex()[:_CONTENT_CHARS]))
+                    rec_no += 1
+                    seen += 1
                 p = q
             carry = bytes(arr[p:])
+            base += p
             out = np.concatenate(pieces) if pieces else np.zeros((0, n_sensors), np.uint8)
             yield out, (np.concatenate(nums) if nums else np.zeros(0, np.int64)), bad, seen
             if eof:
