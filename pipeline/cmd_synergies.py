@@ -434,11 +434,14 @@ def synergy_tables(src: Source, joints: list[str], group_by: Optional[list[str]]
                     kdf = b.ids[keys].astype(object).where(b.ids[keys].notna(), None)
                     grp = g.groupby([kdf[k] for k in keys], dropna=False, sort=False)
                     s, c = grp.sum(), grp.size()
-                    for key, row in zip(s.index, s.to_numpy()):
+                    assert s.index.equals(c.index)
+                    # sum() and size() of one groupby share their index order; zip by position
+                    # (a label lookup cannot find keys holding NaN, e.g. the open hand's object)
+                    for key, row, cnt in zip(s.index, s.to_numpy(), c.to_numpy()):
                         key = key if isinstance(key, tuple) else (key,)
                         acc = sums.setdefault(key, [np.zeros(J), 0])
                         acc[0] += row
-                        acc[1] += int(c.loc[key] if len(keys) > 1 else c.loc[key[0]])
+                        acc[1] += int(cnt)
                 bar.advance(b.n_read)
             C, rows = _group_matrix(sums, group_by, keys)
             syn = Synergies(n_components=n_components, standardize=standardize, solver="svd").fit(C, joints)

@@ -442,3 +442,16 @@ def test_retarget_table_of_an_unshipped_robot_uses_its_recorded_model(tmp_path):
     assert code == 0, err
     r = io.read_table(ds / "synergies" / "retarget-myhand" / "synergy_ranges.parquet")
     assert r["alpha_min_limits"].notna().all()  # limits came from the recorded model file
+
+
+def test_cli_group_by_a_column_with_nulls(tmp_path):
+    # rows whose group key is null (e.g. the open-hand frames have no object) form their own group
+    df = make_glove()
+    df.loc[df.index[:40], "grasp"] = None
+    csv = tmp_path / "angles.csv"
+    df.to_csv(csv, index=False)
+    code, out, err = run_cli("fit", "synergies", "--in", str(csv), "--joints", ",".join(J24), "--group-by", "grasp",
+                             "--components", "2", "--out", str(tmp_path / "fit"))
+    assert code == 0, err
+    w = io.read_table(tmp_path / "fit" / "synergy_weights.parquet")
+    assert len(w) == len(FAMILIES) + 1 and w["grasp"].isna().sum() == 1
