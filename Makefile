@@ -46,12 +46,27 @@ bench: install
 sample-data: install
 	$(PY) sample_data/make_sample_data.py
 
+# The whole pipeline on the simulated session in sample_data/ (5 subjects x 14 grasps).
 demo: install
 	@rm -rf $(DEMO)
 	$(HP) ingest glove sample_data/glove --out $(DEMO)
+	$(HP) ingest rgbd sample_data/rgbd --out $(DEMO)
+	$(HP) hands list
+	$(HP) fit retarget --in $(DEMO) --robot dexmart
+	$(HP) fit retarget --in $(DEMO) --robot dexco
+	$(HP) fit synergies --in $(DEMO) --group-by object --phase hold --name grasps
+	$(HP) fit shm --in $(DEMO) --phase hold --name grasps
+	$(HP) fit synergies --in $(DEMO) --name frames
+	$(HP) fit compare-synergies $(DEMO)/synergies/grasps $(DEMO)/synergies/frames
+	$(HP) fit synergies --in $(DEMO) --table retarget/dexmart --group-by object --name retarget-dexmart
+	$(HP) fit compare-synergies $(DEMO)/synergies/grasps $(DEMO)/synergies/retarget-dexmart --retarget-onto dexmart
+	$(HP) fit workspace --out $(DEMO) --robot dexmart
 	$(HP) report card --in $(DEMO)
+	$(HP) report --in $(DEMO) --robot dexmart --html $(DEMO)/report/html
 	@echo
-	@echo "dataset: $(DEMO)/ (manifest: $(DEMO)/manifest.json)"
+	@echo "dataset:  $(DEMO)/   (every stage run is recorded in $(DEMO)/manifest.json)"
+	@echo "Rerun:    rerun $(DEMO)/report/handpipe.rrd"
+	@echo "report:   $(DEMO)/report/html/index.html"
 
 clean:
 	rm -rf $(DEMO) build dist *.egg-info
