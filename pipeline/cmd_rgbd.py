@@ -124,7 +124,9 @@ def ingest_rgbd_cmd(
         if "open_hand" not in df.columns:
             df["open_hand"] = False
         df["format"] = rec.kind
-        df["color_path"], df["depth_path"] = df["color"], df["depth"]
+        # absolute (symlinks resolved): the report and other commands may run from any directory
+        df["color_path"] = [str(Path(p).resolve()) for p in df["color"]]
+        df["depth_path"] = [str(Path(p).resolve()) for p in df["depth"]]
         df["fx"], df["fy"], df["cx"], df["cy"] = intr.fx, intr.fy, intr.cx, intr.cy
         df["depth_scale"], df["width"], df["height"] = float(scale), int(intr.width), int(intr.height)
         # per-frame clicks of this recording

@@ -453,6 +453,32 @@ def log_shots(rec: rr.RecordingStream, frames: pd.DataFrame, index: TrialIndex, 
     res.entities.append("plots/rgbd_shot")
 
 
+def image_bases(dataset: Any = None) -> list[Path]:
+    """Folders a relative image path of the frames table is looked up in, in order: the dataset, the
+    working directory, then the dataset's parent folders (tables written before `ingest rgbd` stored
+    absolute paths hold paths relative to the directory the ingest ran in, often one of those)."""
+    from pathlib import Path
+
+    if dataset is None:
+        return [Path.cwd()]
+    d = Path(dataset)
+    return [d, Path.cwd(), *d.resolve().parents]
+
+
+def resolve_image_path(p: str, bases: list[Path]) -> Path:
+    """An image path of the frames table as a file to read: absolute paths as they are (what `ingest rgbd`
+    writes), relative ones in the first of ``bases`` holding them (else the path unchanged)."""
+    from pathlib import Path
+
+    q = Path(p)
+    if q.is_absolute():
+        return q
+    for b in bases:
+        if (b / q).is_file():
+            return b / q
+    return q
+
+
 def log_camera(rec: rr.RecordingStream, frames: pd.DataFrame, index: TrialIndex, res: LogResult,
                image_stride: int = 1, image_root: Any = None) -> None:
     """Pinhole (static when every frame shares the intrinsics), colour and depth images (every N-th frame)."""
@@ -474,17 +500,10 @@ def log_camera(rec: rr.RecordingStream, frames: pd.DataFrame, index: TrialIndex,
         rec.send_columns(ep, indexes=idx, columns=rr.Pinhole.columns(image_from_camera=K, resolution=wh))
     res.entities.append(ep)
     pick = np.arange(0, len(f), max(int(image_stride), 1))
-    # relative image paths: as the ingest wrote them (its working directory), or relative to the dataset
-    bases = [Path.cwd()] + ([Path(image_root), *Path(image_root).resolve().parents] if image_root is not None else [])
+    bases = image_bases(image_root)
 
     def resolve(p: str) -> Path:
-        q = Path(p)
-        if q.is_absolute():
-            return q
-        for b in bases:
-            if (b / q).is_file():
-                return b / q
-        return q
+        return resolve_image_path(p, bases)
 
     gf, gt, _ = index.locate(f)
     n_bad = 0
@@ -512,8 +531,9 @@ def log_camera(rec: rr.RecordingStream, frames: pd.DataFrame, index: TrialIndex,
         res.entities += [f"{ep}/rgb", f"{ep}/depth"]
     if n_bad:
         res.warnings.append(f"{n_bad} colour/depth image files of the frames table were not found or not readable "
-                            "(relative paths are resolved against the working directory and the dataset's folders: "
-                            "run the report from where `ingest rgbd` ran)")
+                            "(`ingest rgbd` stores absolute paths: were the images moved or deleted? Relative paths "
+                            "of older tables are looked up in the dataset, the working directory and the dataset's "
+                            "parent folders; `ingest rgbd --force` stores them as absolute paths)")
 
 
 def log_markers(rec: rr.RecordingStream, markers: pd.DataFrame, index: TrialIndex, res: LogResult) -> None:

@@ -333,3 +333,54 @@ def test_simulator_sample_session_recovers_truth(repo, tmp_path):
     for f in FINGERS:
         d = (subj[f"{f}_length_m"] - ts.loc[subj.index, f"{f}_length"]).abs()
         assert d.max() < 0.003, (f, d.max())
+
+
+def test_image_paths_are_absolute_and_found_from_another_directory(tmp_path, monkeypatch):
+    """frames.color_path/depth_path do not depend on the ingest's working directory: ingest from one
+    directory (relative PATH and --out, the dataset not below it), report from another — the images are found."""
+    from rerun.chunk import RrdReader
+
+    from handpipe.stages import viz_rerun
+
+    work, other = tmp_path / "work", tmp_path / "other"
+    rs.make_session(work / "rec" / "S2_t1", 2, seed=3)
+    other.mkdir()
+    monkeypatch.chdir(work)
+    code, _, err = run_cli("-q", "ingest", "rgbd", "rec", "--out", "../elsewhere/ds", "--jobs", "1")
+    assert code == 0, err
+    monkeypatch.chdir(other)
+    ds = Path("..") / "elsewhere" / "ds"
+    frames = io.read_table(ds / "frames")
+    for c in ("color_path", "depth_path"):
+        paths = [Path(p) for p in frames[c]]
+        assert all(p.is_absolute() and p.is_file() for p in paths), paths
+        assert all(p.is_relative_to((work / "rec").resolve()) for p in paths)
+        assert [viz_rerun.resolve_image_path(str(p), viz_rerun.image_bases(ds)) for p in paths] == paths
+    code, _, err = run_cli("report", "--in", str(ds), "--no-html")
+    assert code == 0, err
+    assert "not found" not in err, err
+    n_img = {}
+    for ch in RrdReader(ds / "report" / "handpipe.rrd").store().stream():
+        if ch.entity_path in ("/world/camera/image/rgb", "/world/camera/image/depth") and not ch.is_static:
+            n_img[ch.entity_path] = n_img.get(ch.entity_path, 0) + ch.to_record_batch().num_rows
+    assert n_img == {"/world/camera/image/rgb": len(frames), "/world/camera/image/depth": len(frames)}
+
+
+def test_older_relative_image_paths_resolve_against_the_dataset_then_the_cwd(tmp_path, monkeypatch):
+    from handpipe.stages import viz_rerun
+
+    ds, cwd = tmp_path / "ds", tmp_path / "cwd"
+    (ds / "img").mkdir(parents=True)
+    (cwd / "img").mkdir(parents=True)
+    (ds / "img" / "a.png").write_bytes(b"x")
+    (cwd / "img" / "a.png").write_bytes(b"x")
+    (cwd / "img" / "b.png").write_bytes(b"x")
+    monkeypatch.chdir(cwd)
+    bases = viz_rerun.image_bases(ds)
+    assert viz_rerun.resolve_image_path("img/a.png", bases) == ds / "img" / "a.png"  # the dataset first
+    assert viz_rerun.resolve_image_path("img/b.png", bases).resolve() == (cwd / "img" / "b.png").resolve()
+    assert viz_rerun.resolve_image_path(str(cwd / "img" / "b.png"), bases) == cwd / "img" / "b.png"
+    # the ingest ran in a parent folder of the dataset (the common old case)
+    (tmp_path / "rec").mkdir()
+    (tmp_path / "rec" / "c.png").write_bytes(b"x")
+    assert viz_rerun.resolve_image_path("rec/c.png", bases).resolve() == (tmp_path / "rec" / "c.png").resolve()
