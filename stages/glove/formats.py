@@ -221,53 +221,113 @@ def _swar_values(buf, n: int, off: int, L: int, out: np.ndarray) -> np.ndarray |
 
 
 def _decode_fixed_block(buf, n: int, L: int, values: np.ndarray, pool=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Decode ``n`` fixed-width lines of length ``L`` from ``buf``; fills ``values``; returns ticks, switch, ok."""
-    a = np.frombuffer(buf, dtype=np.uint8, count=n * L).reshape(n, L)
+    """Decode ``n`` fixed-width lines of length ``L`` from ``buf``; fills ``values``; returns ticks, switch, ok.
+
+    With a ``pool`` (2 threads) the lines are split into two halves, each decoded in
+    cache-sized sub-blocks by one thread (numpy releases the GIL inside its loops)."""
+    ticks = np.empty(n, dtype=np.int64)
+    sw = np.empty(n, dtype=np.int8)
     ok = np.ones(n, dtype=bool)
 
-    def run(s: int) -> None:
-        m = min(_SUB, n - s)
-        r = _swar_values(buf, m, s * L, L, values[s:s + m])
-        if r is not None:
-            ok[s:s + m] &= r
+    def run(lo: int, hi: int) -> None:
+        for s in range(lo, hi, _SUB):
+            m = min(_SUB, hi - s)
+            r = _swar_values(buf, m, s * L, L, values[s:s + m])
+            if r is not None:
+                ok[s:s + m] &= r
+        _decode_head(buf, lo, hi, L, ticks, sw, ok)
 
-    starts = range(0, n, _SUB)
-    if pool is not None and n > 4 * _SUB:
-        list(pool.map(run, starts, chunksize=8))
+    if pool is not None and n > 8 * _SUB:
+        half = (n // 2 // _SUB) * _SUB
+        list(pool.map(lambda ab: run(*ab), ((0, half), (half, n))))
     else:
-        for s in starts:
-            run(s)
-    # date, time, switch: once per line, on a compact copy of the first 32 bytes of each line
-    hc = a[:, :32].copy()
-    w = hc.view("<u8")                      # (n, 4) words: SWAR check of digits and fixed characters
-    z = w & _HEAD_KEEP
-    z |= _HEAD_ZERO                         # non-digit bytes -> '0' ...
-    e = z + _C46
-    z -= _C30
-    e |= z
-    e &= _C80                               # ... digits checked like the angle fields
-    np.bitwise_xor(w, _HEAD_TMPL, out=z)
-    z &= _HEAD_FIX                          # spaces and '.' where the layout has them
-    e |= z
-    if np.bitwise_or.reduce(e, axis=None) != 0:
-        ok &= (e == 0).all(axis=1)
-    ok &= a[:, L - 1] == 10
-    hd = hc
-    hd -= np.uint8(48)
-
-    def num(s0: int, wd: int) -> np.ndarray:
-        v = hd[:, s0].astype(np.int64)
-        for p in range(s0 + 1, s0 + wd):
-            v *= 10
-            v += hd[:, p]
-        return v
-
-    y, mo, dd, hh, mi, ss = (num(s0, wd) for s0, wd in _DATE_FIELDS)
-    frac = num(*_FRAC)
-    sw = hd[:, _SWITCH].astype(np.int8)
-    ok &= (mo >= 1) & (mo <= 12) & (dd >= 1) & (dd <= 31) & (hh < 24) & (mi < 60) & (ss < 61)
-    ticks = (((_days_from_civil(y, mo, dd) * 24 + hh) * 60 + mi) * 60 + ss) * 100000 + frac
+        run(0, n)
     return ticks, sw, ok
+
+
+_HEAD_SUB = 16384                       # lines per head step (the (m, 4) words stay in L2)
+_NOT_DOT2 = ~_U(0xFF0000)               # "ss.fffff": everything but the '.' (byte 2)
+_Z_DOT2 = _U(0x300000)
+
+
+def _decode_head(buf, lo: int, hi: int, L: int, ticks: np.ndarray, sw: np.ndarray, ok: np.ndarray) -> None:
+    """Date, time and switch of lines ``lo:hi`` (first 32 bytes of each line) into ``ticks``, ``sw``, ``ok``.
+
+    Digits and fixed characters are checked with the SWAR test of the angle fields;
+    "ss.fffff" (bytes 17..24) is one uint64 decoded like an angle field; the
+    "YYYY MM DD hh mm" prefix (bytes 0..15) only changes once a minute, so it is
+    decoded (and range-checked) once per run of identical prefixes."""
+    n = hi - lo
+    if n <= 0:
+        return
+    for s in range(lo, hi, _HEAD_SUB):
+        m = min(_HEAD_SUB, hi - s)
+        off = s * L
+        w = np.ndarray((m, 4), dtype="<u8", buffer=buf, offset=off, strides=(L, 8))
+        z = w & _HEAD_KEEP
+        z |= _HEAD_ZERO                     # non-digit bytes -> '0' ...
+        e = z + _C46
+        z -= _C30
+        e |= z
+        e &= _C80                           # ... digits checked like the angle fields
+        np.bitwise_xor(w, _HEAD_TMPL, out=z)
+        z &= _HEAD_FIX                      # spaces and '.' where the layout has them
+        e |= z
+        okb = ok[s:s + m]
+        if np.bitwise_or.reduce(e, axis=None) != 0:
+            okb &= (e == 0).all(axis=1)
+        okb &= np.ndarray((m,), dtype=np.uint8, buffer=buf, offset=off + L - 1, strides=(L,)) == 10
+        # seconds and fraction: ticks within the minute
+        x = np.ndarray((m,), dtype="<u8", buffer=buf, offset=off + 17, strides=(L,))
+        z = x & _NOT_DOT2
+        z |= _Z_DOT2
+        z -= _C30
+        t = z * _U(10)
+        z >>= _U(8)
+        z += t
+        z &= _M8
+        np.right_shift(z, _U(16), out=t)
+        t &= _M32
+        t *= _K2
+        z &= _M32
+        z *= _K1
+        z += t
+        z >>= _U(32)
+        tk = ticks[s:s + m]
+        tk[:] = z.view(np.int64)
+        okb &= tk < 6_100_000               # ss < 61
+        # switch digit
+        np.subtract(np.ndarray((m,), dtype=np.uint8, buffer=buf, offset=off + _SWITCH, strides=(L,)), np.uint8(48),
+                    out=sw[s:s + m].view(np.uint8))
+        # date, hour and minute: once per run of identical 16-byte prefixes
+        w0, w1 = w[:, 0], w[:, 1]
+        ch = w0[1:] != w0[:-1]
+        ch |= w1[1:] != w1[:-1]
+        st = np.flatnonzero(ch)
+        st += 1
+        st = np.concatenate([[0], st])
+        hd = np.ndarray((m, 16), dtype=np.uint8, buffer=buf, offset=off, strides=(L, 1))[st].astype(np.int64)
+        hd -= 48
+
+        def num(s0: int, wd: int) -> np.ndarray:
+            v = hd[:, s0].copy()
+            for p in range(s0 + 1, s0 + wd):
+                v *= 10
+                v += hd[:, p]
+            return v
+
+        y, mo, dd, hh, mi = (num(s0, wd) for s0, wd in _DATE_FIELDS[:5])
+        rok = (mo >= 1) & (mo <= 12) & (dd >= 1) & (dd <= 31) & (hh < 24) & (mi < 60)
+        minute = ((_days_from_civil(y, mo, dd) * 24 + hh) * 60 + mi) * 6_000_000
+        if len(st) == 1:
+            tk += minute[0]
+            if not rok[0]:
+                okb[:] = False
+        else:
+            cnt = np.diff(np.append(st, m))
+            tk += np.repeat(minute, cnt)
+            if not rok.all():
+                okb &= np.repeat(rok, cnt)
 
 
 def _head_tables() -> tuple[np.ndarray, ...]:
