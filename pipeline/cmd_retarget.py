@@ -97,6 +97,10 @@ def _sort(df: pd.DataFrame) -> pd.DataFrame:
 
 
 def _resolve_robot(robot: str, tips: Optional[str]) -> HandModel:
+    if robot.lower().endswith((".urdf", ".xml", ".json")) and Path(robot).is_file():
+        # the model file by its absolute path: the tables record it (robot_source) for the report and
+        # `fit synergies`, which may run from another directory
+        robot = str(Path(robot).resolve())
     try:
         return load_hand(robot, tips=parse_tips(tips)) if tips else load_hand(robot)
     except HandModelError:

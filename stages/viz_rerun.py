@@ -899,6 +899,57 @@ def _log_sweeps(rec, base: str, S: SynergyFit, ranges: pd.DataFrame | None, hand
         res.entities.append(f"{ep}/alpha")
 
 
+def robot_source_file(src: Any, dataset: Any = None) -> Any:
+    """The model file a retarget table's ``robot_source`` names (a URDF / model JSON the retargeting loaded),
+    as a path to read — absolute as recorded, relative ones against the working directory, then the
+    dataset — or None when it names a shipped model (``schemas/hands/NAME.json``) or nothing."""
+    from pathlib import Path
+
+    if not src or not str(src).lower().endswith((".urdf", ".xml", ".json")):
+        return None
+    s = str(src).replace("\\", "/")
+    if s.startswith("schemas/hands/"):
+        return None
+    p = Path(s)
+    if p.is_absolute():
+        return p
+    for b in [Path.cwd()] + ([Path(dataset)] if dataset is not None else []):
+        if (b / p).is_file():
+            return b / p
+    return p
+
+
+def robot_model(name: str, meta: dict, load_hand: Callable[..., Any], dataset: Any, res: LogResult) -> Any | None:
+    """The hand model a retarget table was made with: the URDF/model file its metadata records (with the
+    recorded fingertip links), else the shipped model of that name.  A recorded file that is gone, or a model
+    that cannot be loaded, is a warning and None (that robot is not drawn), never an error."""
+    src = meta.get("robot_source")
+    path = robot_source_file(src, dataset)
+    tips = meta.get("tips") or None
+    if path is not None:
+        if not path.is_file():
+            res.warnings.append(f"robot {name}: its model file {src} (recorded by `fit retarget`) is not there any more; "
+                                "robot hand not drawn")
+            return None
+        try:
+            return load_hand(str(path), tips=tips) if tips else load_hand(str(path))
+        except Exception as e:  # a broken URDF, tips that no longer exist: say so, draw the rest
+            res.warnings.append(f"robot {name}: cannot load its model file {path} ({str(e).splitlines()[0] if str(e) else e!r}); "
+                                "robot hand not drawn")
+            return None
+    names = [name]
+    if src and str(src).replace("\\", "/").startswith("schemas/hands/"):
+        names.append(str(src).replace("\\", "/").rsplit("/", 1)[-1].rsplit(".", 1)[0])  # the shipped model it was
+    err: Exception | None = None
+    for n in dict.fromkeys(names):
+        try:
+            return load_hand(n)
+        except Exception as e:  # unknown name: say so, draw the rest
+            err = e
+    res.notes.append(f"robot {name}: no hand model ({err}); not drawn")
+    return None
+
+
 def log_dataset(
     rec: rr.RecordingStream,
     tables: dict[str, pd.DataFrame],
@@ -959,17 +1010,7 @@ def log_dataset(
         h = None
         meta = tabs.get("meta") or {}
         if load_hand is not None:
-            # the model the retargeting used: a shipped name, or the URDF/model file it came from
-            src = meta.get("robot_source")
-            cands = [name] + ([src] if src and str(src).lower().endswith((".urdf", ".json")) else [])
-            for c in cands:
-                try:
-                    h = load_hand(c, tips=meta["tips"]) if meta.get("tips") else load_hand(c)
-                    break
-                except Exception as e:  # unknown name, missing file: say so, draw the rest
-                    err = e
-            if h is None:
-                res.notes.append(f"robot {name}: no hand model ({err}); not drawn")
+            h = robot_model(name, meta, load_hand, image_root, res)
         robot_hands.append(h)
         ret = tabs.get("retarget")
         if h is not None and ret is not None and len(ret):

@@ -711,3 +711,57 @@ def test_skeleton_in_chunks_equals_one_batch(tmp_path, monkeypatch):
         vb = [x for s, rb in b[ep] if not s for x in rb.column(col).to_pylist()]
         assert va == vb
     assert res.entities.count("/world/hand/human/index".lstrip("/")) == 1
+
+
+def test_cli_report_draws_a_urdf_robot_and_warns_when_its_file_is_gone(shared_data, tmp_path, monkeypatch):
+    """A retarget table made from a URDF robot is drawn with the model file and tips its metadata records
+    (from any working directory); when that file is gone the report warns and leaves that robot out."""
+    src = shared_data / "dex-urdf" / "allegro_hand" / "allegro_hand_right.urdf"
+    (tmp_path / "robots").mkdir()
+    urdf = tmp_path / "robots" / src.name
+    shutil.copy(src, urdf)
+    ds = write_glove_dataset(tmp_path / "ds", glove_df())
+    monkeypatch.chdir(tmp_path / "robots")
+    # a relative --robot path and two of the four fingers: the report must use the recorded file and tips
+    code, _, err = run_cli("-q", "fit", "retarget", "--in", str(ds), "--robot", src.name,
+                           "--tips", "thumb=link_15.0_tip,index=link_3.0_tip")
+    assert code == 0, err
+    meta = io.table_metadata(ds / "retarget" / "allegro_hand_right.parquet")["extra"]
+    assert meta["robot_source"] == str(urdf.resolve())
+    (tmp_path / "elsewhere").mkdir()
+    monkeypatch.chdir(tmp_path / "elsewhere")
+    code, out, err = run_cli("report", "--in", str(ds), "--no-html")
+    assert code == 0, err
+    ch = read_rrd(ds / "report" / "handpipe.rrd")
+    base = "/world/hand/robot/allegro_hand_right"
+    assert len(frames_of(ch[f"{base}/thumb"])) and len(frames_of(ch[f"{base}/index"]))
+    assert f"{base}/middle" not in ch, "the recorded tips (thumb, index), not the URDF's proposal"
+    assert len(frames_of(ch[f"{base}/index"])) == len(frames_of(ch["/world/hand/human/index"]))
+    # the model file is gone: a warning naming it, the rest of the report as before
+    urdf.unlink()
+    code, out, err = run_cli("report", "--in", str(ds), "--no-html")
+    assert code == 0, err
+    words = " ".join(err.split())  # the console wraps long lines
+    assert "warning: robot allegro_hand_right: its model file" in words and "not drawn" in words, err
+    assert str(urdf.resolve()) in err.replace("\n", ""), err
+    ch = read_rrd(ds / "report" / "handpipe.rrd")
+    assert not any(e.startswith(base) for e in ch) and "/world/hand/human/index" in ch
+
+
+def test_robot_model_from_the_retarget_metadata(tmp_path):
+    """Which model a retarget table is drawn with: the recorded model file, else the shipped model (by the
+    table's name or its recorded shipped source); a recorded file that is gone is a warning and None."""
+    res = viz_rerun.LogResult()
+    h = viz_rerun.robot_model("mydex", {"robot_source": "schemas/hands/dexmart.json"}, load_hand, tmp_path, res)
+    assert h is not None and h.name == load_hand("dexmart").name and not res.warnings
+    h = viz_rerun.robot_model("dexmart", {}, load_hand, tmp_path, res)
+    assert h is not None and not res.warnings
+    gone = tmp_path / "gone" / "dexmart.json"
+    assert viz_rerun.robot_model("dexmart", {"robot_source": str(gone)}, load_hand, tmp_path, res) is None
+    assert len(res.warnings) == 1 and str(gone) in res.warnings[0]
+    # a relative recorded path (older tables) is looked up in the working directory, then the dataset
+    from handpipe.schemas import resource_dir
+
+    shutil.copy(resource_dir("hands") / "dexmart.json", tmp_path / "m.json")
+    assert viz_rerun.robot_source_file("m.json", tmp_path) == tmp_path / "m.json"
+    assert viz_rerun.robot_model("m", {"robot_source": "m.json"}, load_hand, tmp_path, res) is not None
