@@ -11,6 +11,7 @@ one matrix ``A`` (outputs × sensors), so ``apply`` is a single matmul and
 from __future__ import annotations
 
 import json
+import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
@@ -56,8 +57,25 @@ class SensorMapping:
         else:  # zero rows for the columns not used: no per-block gather
             mt = np.zeros((s.shape[1], len(self.outputs)))
             mt[np.asarray(columns)] = self.matrix.T
-        for r in range(0, len(s), 1024):
-            np.matmul(s[r:r + 1024], mt, out=out[r:r + 1024])
+        def run(lo: int, hi: int) -> None:
+            for r in range(lo, hi, 1024):
+                e = min(r + 1024, hi)
+                np.matmul(s[r:e], mt, out=out[r:e])
+
+        n = len(s)
+        threads = min(2, os.cpu_count() or 1)
+        if threads > 1 and n >= 1 << 17:   # two halves on two threads (matmul releases the GIL)
+            import threading
+
+            half = (n // 2 // 1024) * 1024
+            th = threading.Thread(target=run, args=(half, n))
+            th.start()
+            try:
+                run(0, half)
+            finally:
+                th.join()
+        else:
+            run(0, n)
         return out
 
     def to_sensors(self, joints: np.ndarray) -> np.ndarray:
