@@ -160,25 +160,28 @@ class _GraspdbChunk:
 
 
 _U = np.uint64
-_NOT_SD = ~_U(0xFF00FF)                 # everything but the sign (byte 0) and '.' (byte 2) of a field
 _Z_SD = _U(0x300030)                    # ... replaced by '0' for the digit check
 _C30 = _U(0x3030303030303030)
 _C46, _C80 = _U(0x4646464646464646), _U(0x8080808080808080)
 _M8, _M32 = _U(0x00FF00FF00FF00FF), _U(0x000000FF000000FF)
 _K1, _K2 = _U(100 + (100000 << 32)), _U(1 + (10000 << 32))
 _SCALE = np.array([1e5, -1e5])   # divide: int / 1e5 is the correctly rounded decimal
-_SUB = 1024                              # lines per SWAR step: temporaries stay in L2 cache
+_SUB = 512                               # lines per SWAR step: temporaries stay in L2 cache
+_SD = _U(0xFF00FF)                       # sign (byte 0) and '.' (byte 2) of a field
+_POS_W, _NEG_W = _U(0x2E0020), _U(0x2E002D)   # ... as " d." and "-d."
 
 
 _scratch = __import__("threading").local()
 
 
-def _scratch_words(m: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Per-thread reusable uint64 work arrays (fresh temporaries would page-fault on every call)."""
+def _scratch_arrays(m: int) -> tuple[np.ndarray, ...]:
+    """Per-thread reusable work arrays (fresh temporaries would page-fault on every call)."""
     ws = getattr(_scratch, "w", None)
     if ws is None:
-        ws = _scratch.w = tuple(np.empty((_SUB, N_SLOTS), dtype=np.uint64) for _ in range(3))
-    return ws[0][:m], ws[1][:m], ws[2][:m]
+        ws = _scratch.w = (tuple(np.empty((_SUB, N_SLOTS), dtype=np.uint64) for _ in range(4))
+                           + tuple(np.empty((_SUB, N_SLOTS), dtype=bool) for _ in range(3))
+                           + (np.empty((_SUB, N_SLOTS)),))
+    return tuple(a[:m] for a in ws)
 
 
 def _swar_values(buf, n: int, off: int, L: int, out: np.ndarray) -> np.ndarray | None:
@@ -189,20 +192,19 @@ def _swar_values(buf, n: int, off: int, L: int, out: np.ndarray) -> np.ndarray |
     every field is well formed, else a per-line ok mask.
     """
     x = np.ndarray((n, N_SLOTS), dtype="<u8", buffer=buf, offset=off + _VAL0 + 1, strides=(L, _VAL_W))
-    z, e, t = _scratch_words(n)
-    np.bitwise_and(x, _NOT_SD, out=z)
+    z, e, t, w, neg, fix, sep_ok, sc = _scratch_arrays(n)
+    np.bitwise_and(x, _SD, out=w)          # sign and '.' ...
+    np.bitwise_xor(x, w, out=z)            # ... and the digits
+    np.equal(w, _NEG_W, out=neg)
+    np.equal(w, _POS_W, out=fix)
+    fix |= neg                             # sign is ' ' or '-', and the '.' is there
+    sep = np.ndarray((n, N_SLOTS), dtype=np.uint8, buffer=buf, offset=off + _VAL0, strides=(L, _VAL_W))
+    np.equal(sep, 32, out=sep_ok)
+    fix &= sep_ok
     z |= _Z_SD                             # sign and '.' -> '0'
     np.add(z, _C46, out=e)                 # a byte > '9' sets its top bit here ...
     z -= _C30                              # ... a byte < '0' sets it here (digit values otherwise)
     e |= z
-    e &= _C80
-    sg = np.ndarray((n, N_SLOTS), dtype=np.uint8, buffer=buf, offset=off + _VAL0 + 1, strides=(L, _VAL_W))
-    sep = np.ndarray((n, N_SLOTS), dtype=np.uint8, buffer=buf, offset=off + _VAL0, strides=(L, _VAL_W))
-    dot = np.ndarray((n, N_SLOTS), dtype=np.uint8, buffer=buf, offset=off + _VAL0 + 3, strides=(L, _VAL_W))
-    neg = sg == 45
-    sign_ok = neg | (sg == 32)
-    sep_ok = sep == 32
-    sep_ok &= dot == 46
     np.multiply(z, _U(10), out=t)          # pairs of bytes -> 16-bit lanes
     z >>= _U(8)
     z += t
@@ -214,10 +216,12 @@ def _swar_values(buf, n: int, off: int, L: int, out: np.ndarray) -> np.ndarray |
     z *= _K1
     z += t
     z >>= _U(32)
-    np.divide(z, _SCALE[neg.view(np.uint8)], out=out)
-    if np.bitwise_or.reduce(e, axis=None) == 0 and sign_ok.all() and sep_ok.all():
+    np.take(_SCALE, neg.view(np.uint8), out=sc)
+    np.divide(z, sc, out=out)
+    if (int(np.bitwise_or.reduce(e, axis=None)) & int(_C80)) == 0 and fix.all():
         return None
-    return (e == 0).all(axis=1) & sign_ok.all(axis=1) & sep_ok.all(axis=1)
+    e &= _C80
+    return (e == 0).all(axis=1) & fix.all(axis=1)
 
 
 def _decode_fixed_block(buf, n: int, L: int, values: np.ndarray, pool=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
