@@ -166,7 +166,8 @@ _C46, _C80 = _U(0x4646464646464646), _U(0x8080808080808080)
 _M8, _M32 = _U(0x00FF00FF00FF00FF), _U(0x000000FF000000FF)
 _K1, _K2 = _U(100 + (100000 << 32)), _U(1 + (10000 << 32))
 _SCALE = np.array([1e5, -1e5])   # divide: int / 1e5 is the correctly rounded decimal
-_SUB = 512                               # lines per SWAR step: temporaries stay in L2 cache
+_SUB = 1024                              # lines per SWAR step: temporaries stay in L2 cache
+_SUB_MT = 4096                           # ... on 2 threads: longer numpy calls, less GIL hand-over
 _SD = _U(0xFF00FF)                       # sign (byte 0) and '.' (byte 2) of a field
 _POS_W, _NEG_W = _U(0x2E0020), _U(0x2E002D)   # ... as " d." and "-d."
 
@@ -178,14 +179,15 @@ def _scratch_arrays(m: int) -> tuple[np.ndarray, ...]:
     """Per-thread reusable work arrays (fresh temporaries would page-fault on every call)."""
     ws = getattr(_scratch, "w", None)
     if ws is None:
-        ws = _scratch.w = (tuple(np.empty((_SUB, N_SLOTS), dtype=np.uint64) for _ in range(4))
-                           + tuple(np.empty((_SUB, N_SLOTS), dtype=bool) for _ in range(3))
-                           + (np.empty((_SUB, N_SLOTS)),))
+        k = max(_SUB, _SUB_MT)
+        ws = _scratch.w = (tuple(np.empty((k, N_SLOTS), dtype=np.uint64) for _ in range(4))
+                           + tuple(np.empty((k, N_SLOTS), dtype=bool) for _ in range(3))
+                           + (np.empty((k, N_SLOTS)),))
     return tuple(a[:m] for a in ws)
 
 
 def _swar_values(buf, n: int, off: int, L: int, out: np.ndarray) -> np.ndarray | None:
-    """Decode the 23 angle fields of ``n`` (<= _SUB) lines at byte ``off`` into ``out`` (n, 23).
+    """Decode the 23 angle fields of ``n`` (<= max(_SUB, _SUB_MT)) lines at byte ``off`` into ``out`` (n, 23).
 
     Each field " ±d.ddddd" is read as one little-endian uint64 (sign, d, '.', 5
     digits) and parsed with SIMD-within-a-register arithmetic; returns None when
@@ -228,24 +230,25 @@ def _decode_fixed_block(buf, n: int, L: int, values: np.ndarray, pool=None) -> t
     """Decode ``n`` fixed-width lines of length ``L`` from ``buf``; fills ``values``; returns ticks, switch, ok.
 
     With a ``pool`` (2 threads) the lines are split into two halves, each decoded in
-    cache-sized sub-blocks by one thread (numpy releases the GIL inside its loops)."""
+    sub-blocks by one thread (numpy releases the GIL inside its loops; the sub-blocks
+    are longer there: with short calls the two threads mostly wait for the GIL)."""
     ticks = np.empty(n, dtype=np.int64)
     sw = np.empty(n, dtype=np.int8)
     ok = np.ones(n, dtype=bool)
 
-    def run(lo: int, hi: int) -> None:
-        for s in range(lo, hi, _SUB):
-            m = min(_SUB, hi - s)
+    def run(lo: int, hi: int, step: int) -> None:
+        for s in range(lo, hi, step):
+            m = min(step, hi - s)
             r = _swar_values(buf, m, s * L, L, values[s:s + m])
             if r is not None:
                 ok[s:s + m] &= r
         _decode_head(buf, lo, hi, L, ticks, sw, ok)
 
-    if pool is not None and n > 8 * _SUB:
-        half = (n // 2 // _SUB) * _SUB
-        list(pool.map(lambda ab: run(*ab), ((0, half), (half, n))))
+    if pool is not None and n > 2 * _SUB_MT:
+        half = (n // 2 // _SUB_MT) * _SUB_MT
+        list(pool.map(lambda ab: run(*ab, _SUB_MT), ((0, half), (half, n))))
     else:
-        run(0, n)
+        run(0, n, _SUB)
     return ticks, sw, ok
 
 
