@@ -163,6 +163,7 @@ _U = np.uint64
 _Z_SD = _U(0x300030)                    # ... replaced by '0' for the digit check
 _C30 = _U(0x3030303030303030)
 _C46, _C80 = _U(0x4646464646464646), _U(0x8080808080808080)
+_C30_D, _C46_D = _U(0x3030303030003000), _U(0x4646464646004600)   # ... without the sign and '.' bytes
 _M8, _M32 = _U(0x00FF00FF00FF00FF), _U(0x000000FF000000FF)
 _K1, _K2 = _U(100 + (100000 << 32)), _U(1 + (10000 << 32))
 _SCALE = np.array([1e5, -1e5])   # divide: int / 1e5 is the correctly rounded decimal
@@ -203,10 +204,9 @@ def _swar_values(buf, n: int, off: int, L: int, out: np.ndarray) -> np.ndarray |
     sep = np.ndarray((n, N_SLOTS), dtype=np.uint8, buffer=buf, offset=off + _VAL0, strides=(L, _VAL_W))
     np.equal(sep, 32, out=sep_ok)
     fix &= sep_ok
-    z |= _Z_SD                             # sign and '.' -> '0'
-    np.add(z, _C46, out=e)                 # a byte > '9' sets its top bit here ...
-    z -= _C30                              # ... a byte < '0' sets it here (digit values otherwise)
-    e |= z
+    np.add(z, _C46_D, out=e)               # a digit byte > '9' sets its top bit here ...
+    z -= _C30_D                            # ... one < '0' sets it here (digit values otherwise)
+    e |= z                                 # (sign and '.' bytes are 0 in z and in the constants)
     np.multiply(z, _U(10), out=t)          # pairs of bytes -> 16-bit lanes
     z >>= _U(8)
     z += t
@@ -219,7 +219,7 @@ def _swar_values(buf, n: int, off: int, L: int, out: np.ndarray) -> np.ndarray |
     z += t
     z >>= _U(32)
     np.take(_SCALE, neg.view(np.uint8), out=sc)
-    np.divide(z, sc, out=out)
+    np.divide(z.view(np.int64), sc, out=out)   # < 2**63: the signed conversion is the faster one
     if (int(np.bitwise_or.reduce(e, axis=None)) & int(_C80)) == 0 and fix.all():
         return None
     e &= _C80
