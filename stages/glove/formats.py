@@ -526,12 +526,28 @@ def _detect_line_length(head: bytes) -> tuple[int, bytes] | None:
     return (nl + 1, line[_CONTENT_LEN:]) if ok[0] else None
 
 
+def _fill(f, buf: bytearray, filled: int, src: bytearray | None = None, lo: int = 0, hi: int = 0) -> tuple[int, bool]:
+    """Copy ``src[lo:hi]`` (the partial last line of the previous block) to the front of ``buf``, then
+    read from ``f`` until ``buf`` is full; returns (bytes in buf, end of file reached)."""
+    if src is not None:
+        buf[:hi - lo] = memoryview(src)[lo:hi]
+        filled = hi - lo
+    with memoryview(buf) as mv:
+        while filled < len(buf):
+            k = f.readinto(mv[filled:])
+            if not k:
+                return filled, True
+            filled += k
+    return filled, False
+
+
 def iter_graspdb(path: Path | str, chunk_bytes: int = 1 << 22, threads: int | None = None,
                  reuse: bool = False, into: np.ndarray | None = None) -> Iterator[_GraspdbChunk]:
-    """Stream a GraspDB14 file in blocks of whole lines (bounded memory: one block at a time).
+    """Stream a GraspDB14 file in blocks of whole lines (bounded memory: two blocks at a time).
 
-    The file is read into one reused buffer (no per-block copies).  ``threads``
-    (default: CPU count, at most 2) decode sub-blocks in parallel: numpy
+    The file is read into two reused buffers (no per-block copies): with more than
+    one thread, the next block is read in the background while one is decoded.
+    ``threads`` (default: CPU count, at most 2) decode sub-blocks in parallel: numpy
     releases the GIL inside its loops.  ``reuse=True`` decodes every block into
     the same values array (no fresh memory per block): a block's ``values`` are
     then only valid until the next block is requested.  ``into`` (rows >= lines
@@ -542,7 +558,9 @@ def iter_graspdb(path: Path | str, chunk_bytes: int = 1 << 22, threads: int | No
     path = Path(path)
     threads = min(2, os.cpu_count() or 1) if threads is None else threads
     pool = ThreadPoolExecutor(threads) if threads > 1 else None
+    reader = ThreadPoolExecutor(1) if threads > 1 else None
     line0, data0, pos = 1, 0, 0
+    pending = None
     try:
         with open(path, "rb", buffering=0) as f:
             head = f.read(min(1 << 16, max(chunk_bytes, 4096)))
@@ -551,63 +569,69 @@ def iter_graspdb(path: Path | str, chunk_bytes: int = 1 << 22, threads: int | No
             if L is not None:
                 chunk_bytes = max(L, (chunk_bytes // L) * L)   # keep fast-path blocks line-aligned
             buf = bytearray(max(chunk_bytes, len(head)))
-            mv = memoryview(buf)
+            nxt = bytearray(len(buf)) if reader is not None else None
             vbuf = np.empty((len(buf) // L + 1, N_SLOTS)) if reuse and L else None
-            filled = len(head)
-            buf[:filled] = head
-            eof = False
-            while True:
-                while not eof and filled < len(buf):
-                    k = f.readinto(mv[filled:])
-                    if not k:
-                        eof = True
+            buf[:len(head)] = head
+            filled, eof = _fill(f, buf, len(head))
+            try:
+                while True:
+                    if filled == 0:
                         break
-                    filled += k
-                if filled == 0:
-                    break
-                if eof:
-                    cut = filled
-                    if buf[filled - 1] != 10:   # last line without a line end
-                        if filled == len(buf):
-                            buf.append(10)
-                            mv.release()
-                            mv = memoryview(buf)
-                        else:
-                            buf[filled] = 10
-                        filled += 1
+                    if eof:
+                        if buf[filled - 1] != 10:   # last line without a line end
+                            if filled == len(buf):
+                                buf.append(10)
+                            else:
+                                buf[filled] = 10
+                            filled += 1
                         cut = filled
-                else:
-                    cut = buf.rfind(b"\n", 0, filled) + 1
-                    if cut == 0:  # a line longer than the buffer: grow it
-                        if len(buf) > (1 << 28):
-                            raise InputError.at(path, line0, "lines ending in LF, CRLF or CR", "no line end in 256 MB")
-                        mv.release()
-                        buf.extend(bytes(len(buf)))
-                        mv = memoryview(buf)
-                        continue
-                block = mv[:cut]
-                target = into[pos:] if into is not None else vbuf
-                ch = _graspdb_block(block, line0, data0, L, tail, pool, target)
-                ch.n_bytes = cut
-                if into is not None:
-                    m = len(ch.values)
-                    if not np.shares_memory(ch.values, into):   # general-path block
-                        if pos + m > len(into):
-                            raise _IntoFull()
-                        into[pos:pos + m] = ch.values
-                        ch.values = into[pos:pos + m]
-                    pos += m
-                line0 += ch.n_lines
-                data0 += ch.n_rows
-                yield ch
-                rest = filled - cut
-                if rest:
-                    buf[:rest] = mv[cut:filled]
-                filled = rest
-                if eof and not filled:
-                    break
-            mv.release()
+                    else:
+                        cut = buf.rfind(b"\n", 0, filled) + 1
+                        if cut == 0:  # a line longer than the buffer: grow it
+                            if len(buf) > (1 << 28):
+                                raise InputError.at(path, line0, "lines ending in LF, CRLF or CR", "no line end in 256 MB")
+                            buf.extend(bytes(len(buf)))
+                            filled, eof = _fill(f, buf, filled)
+                            continue
+                    rest = filled - cut
+                    if not eof and reader is not None:   # read the next block while this one is decoded
+                        if len(nxt) < len(buf):
+                            nxt.extend(bytes(len(buf) - len(nxt)))
+                        pending = reader.submit(_fill, f, nxt, 0, buf, cut, filled)
+                    target = into[pos:] if into is not None else vbuf
+                    ch = _graspdb_block(memoryview(buf)[:cut], line0, data0, L, tail, pool, target)
+                    ch.n_bytes = cut
+                    if into is not None:
+                        m = len(ch.values)
+                        if not np.shares_memory(ch.values, into):   # general-path block
+                            if pos + m > len(into):
+                                raise _IntoFull()
+                            into[pos:pos + m] = ch.values
+                            ch.values = into[pos:pos + m]
+                        pos += m
+                    line0 += ch.n_lines
+                    data0 += ch.n_rows
+                    yield ch
+                    if pending is not None:
+                        filled, eof = pending.result()
+                        pending = None
+                        buf, nxt = nxt, buf
+                    elif eof:
+                        filled = 0
+                    else:
+                        if rest:
+                            buf[:rest] = buf[cut:filled]
+                        filled, eof = _fill(f, buf, rest)
+            finally:
+                if pending is not None:   # the file closes after the background read
+                    pending.cancel()
+                    try:
+                        pending.result()
+                    except BaseException:
+                        pass
     finally:
+        if reader is not None:
+            reader.shutdown()
         if pool is not None:
             pool.shutdown()
 
