@@ -350,3 +350,18 @@ def test_graspdb_other_writer_number_format_bulk_path(tmp_path):
     p.write_text("\n".join(lines) + "\n")
     rec = F.read_graspdb(p)
     assert [b.line for b in rec.bad] == [1235] and rec.n == 2999
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+def test_graspdb_line_longer_than_block_grows_buffer(tmp_path, threads):
+    """A line longer than the read block (here a 300 kB comment) grows the buffer; the lines around it still decode."""
+    v = _angles(400, 12)
+    p = tmp_path / "long.txt"
+    F.write_graspdb(p, v, np.arange(400) * 0.01, START)
+    raw = p.read_bytes()
+    p.write_bytes(raw[:50 * 236] + b"# " + b"x" * 300_000 + b"\n" + raw[50 * 236:])
+    ref = F.read_graspdb(p, threads=1)
+    rec = F.read_graspdb(p, chunk_bytes=1000, threads=threads)
+    assert rec.n == ref.n == 400 and not rec.bad
+    np.testing.assert_array_equal(rec.values, ref.values)
+    np.testing.assert_array_equal(rec.line, np.r_[1:51, 52:402])
