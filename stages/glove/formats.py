@@ -270,7 +270,7 @@ def _decode_head(buf, lo: int, hi: int, L: int, ticks: np.ndarray, sw: np.ndarra
     for s in range(lo, hi, _HEAD_SUB):
         m = min(_HEAD_SUB, hi - s)
         off = s * L
-        w = np.ndarray((m, 4), dtype="<u8", buffer=buf, offset=off, strides=(L, 8))
+        w = np.ndarray((m, 4), dtype="<u8", buffer=buf, offset=off, strides=(L, 8)).copy()   # aligned: faster ops
         z = w & _HEAD_KEEP
         z |= _HEAD_ZERO                     # non-digit bytes -> '0' ...
         e = z + _C46
