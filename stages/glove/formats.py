@@ -226,8 +226,11 @@ def _swar_values(buf, n: int, off: int, L: int, out: np.ndarray) -> np.ndarray |
     return (e == 0).all(axis=1) & fix.all(axis=1)
 
 
-def _decode_fixed_block(buf, n: int, L: int, values: np.ndarray, pool=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _decode_fixed_block(buf, n: int, L: int, values: np.ndarray, pool=None,
+                        tail: bytes = b"") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Decode ``n`` fixed-width lines of length ``L`` from ``buf``; fills ``values``; returns ticks, switch, ok.
+
+    ``tail``: the bytes every line has between its last angle and the LF (checked per line).
 
     With a ``pool`` (2 threads) the lines are split into two halves, each decoded in
     sub-blocks by one thread (numpy releases the GIL inside its loops; the sub-blocks
@@ -242,7 +245,7 @@ def _decode_fixed_block(buf, n: int, L: int, values: np.ndarray, pool=None) -> t
             r = _swar_values(buf, m, s * L, L, values[s:s + m])
             if r is not None:
                 ok[s:s + m] &= r
-        _decode_head(buf, lo, hi, L, ticks, sw, ok)
+        _decode_head(buf, lo, hi, L, ticks, sw, ok, tail)
 
     if pool is not None and n > 2 * _SUB_MT:
         half = (n // 2 // _SUB_MT) * _SUB_MT
@@ -257,7 +260,8 @@ _NOT_DOT2 = ~_U(0xFF0000)               # "ss.fffff": everything but the '.' (by
 _Z_DOT2 = _U(0x300000)
 
 
-def _decode_head(buf, lo: int, hi: int, L: int, ticks: np.ndarray, sw: np.ndarray, ok: np.ndarray) -> None:
+def _decode_head(buf, lo: int, hi: int, L: int, ticks: np.ndarray, sw: np.ndarray, ok: np.ndarray,
+                 tail: bytes = b"") -> None:
     """Date, time and switch of lines ``lo:hi`` (first 32 bytes of each line) into ``ticks``, ``sw``, ``ok``.
 
     Digits and fixed characters are checked with the SWAR test of the angle fields;
@@ -284,6 +288,11 @@ def _decode_head(buf, lo: int, hi: int, L: int, ticks: np.ndarray, sw: np.ndarra
         if np.bitwise_or.reduce(e, axis=None) != 0:
             okb &= (e == 0).all(axis=1)
         okb &= np.ndarray((m,), dtype=np.uint8, buffer=buf, offset=off + L - 1, strides=(L,)) == 10
+        if len(tail) == 1:
+            okb &= np.ndarray((m,), dtype=np.uint8, buffer=buf, offset=off + _CONTENT_LEN, strides=(L,)) == tail[0]
+        elif tail:
+            okb &= (np.ndarray((m, len(tail)), dtype=np.uint8, buffer=buf, offset=off + _CONTENT_LEN, strides=(L, 1))
+                    == np.frombuffer(tail, np.uint8)).all(axis=1)
         # seconds and fraction: ticks within the minute
         x = np.ndarray((m,), dtype="<u8", buffer=buf, offset=off + 17, strides=(L,))
         z = x & _NOT_DOT2
@@ -426,9 +435,7 @@ def _graspdb_block(buf, line0: int, data0: int, L: int | None, tail: bytes = b""
     if L is not None and nb % L == 0 and nb and np.all(arr[L - 1::L] == 10):
         n = nb // L
         vals = out[:n] if out is not None and len(out) >= n else np.empty((n, N_SLOTS))
-        ticks, sw, ok = _decode_fixed_block(buf, n, L, vals, pool)
-        if tail:
-            ok &= (arr.reshape(n, L)[:, _CONTENT_LEN:L - 1] == np.frombuffer(tail, np.uint8)).all(axis=1)
+        ticks, sw, ok = _decode_fixed_block(buf, n, L, vals, pool, tail)
         if ok.all():
             return _GraspdbChunk(vals, ticks, sw, np.arange(line0, line0 + n, dtype=np.int64), [], n,
                                  np.arange(data0, data0 + n, dtype=np.int64), n)
@@ -454,9 +461,7 @@ def _graspdb_block(buf, line0: int, data0: int, L: int | None, tail: bytes = b""
     if len(fast):
         gathered = arr[starts[fast][:, None] + np.arange(L)].tobytes()
         fv = np.empty((len(fast), N_SLOTS))
-        ft, fs, fok = _decode_fixed_block(gathered, len(fast), L, fv, pool)
-        if tail:
-            fok &= (np.frombuffer(gathered, np.uint8).reshape(-1, L)[:, _CONTENT_LEN:L - 1] == np.frombuffer(tail, np.uint8)).all(axis=1)
+        ft, fs, fok = _decode_fixed_block(gathered, len(fast), L, fv, pool, tail)
     else:
         fv, ft, fs, fok = np.zeros((0, N_SLOTS)), np.zeros(0, np.int64), np.zeros(0, np.int8), np.zeros(0, bool)
     is_fast = np.zeros(len(nl), dtype=bool)
