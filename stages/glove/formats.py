@@ -432,13 +432,18 @@ def _graspdb_block(buf, line0: int, data0: int, L: int | None, tail: bytes = b""
     """Parse a block of whole lines (bytes or memoryview, ending in LF) starting at 1-based line ``line0``."""
     arr = np.frombuffer(buf, dtype=np.uint8)
     nb = len(arr)
-    if L is not None and nb % L == 0 and nb and np.all(arr[L - 1::L] == 10):
+    fixed = None
+    if L is not None and nb % L == 0 and nb:
+        # optimistic: the per-line check includes the LF at L - 1, so a clean block needs no
+        # separate (serial) pass; only a block with rejects checks that its lines are fixed-width
         n = nb // L
         vals = out[:n] if out is not None and len(out) >= n else np.empty((n, N_SLOTS))
         ticks, sw, ok = _decode_fixed_block(buf, n, L, vals, pool, tail)
         if ok.all():
             return _GraspdbChunk(vals, ticks, sw, np.arange(line0, line0 + n, dtype=np.int64), [], n,
                                  np.arange(data0, data0 + n, dtype=np.int64), n)
+        fixed = bool(np.all(arr[L - 1::L] == 10))
+    if fixed:
         fast_idx = np.flatnonzero(ok)
         other = np.flatnonzero(~ok)
         other_lines = [bytes(arr[i * L:(i + 1) * L]) for i in other]
