@@ -105,6 +105,15 @@ def fingerprint(stage: str, params: dict[str, Any], inputs: Sequence[dict[str, A
     return h.hexdigest()
 
 
+def _hash_inputs(paths: list[Path]) -> list[dict[str, Any]]:
+    """Input records (path, size, sha256); many files are hashed on all cores (hashlib releases the GIL)."""
+    if len(paths) < 8:
+        return [io.file_record(p) for p in paths]
+    from concurrent.futures import ThreadPoolExecutor
+    with ThreadPoolExecutor(max_workers=os.cpu_count() or 1) as ex:
+        return list(ex.map(io.file_record, paths))
+
+
 def run_stage(
     stage: str,
     dataset: Path | str,
@@ -129,7 +138,7 @@ def run_stage(
     dataset = Path(dataset)
     path_vars = path_vars or {}
     t0 = time.perf_counter()
-    files = [io.file_record(Path(p)) for p in input_files]
+    files = _hash_inputs([Path(p) for p in input_files])
     table_hashes = {}
     for name in input_tables:
         p = dataset / catalog.TABLES[name].resolve(**path_vars)
