@@ -368,11 +368,7 @@ def retarget_section(robots: dict[str, dict[str, pd.DataFrame]]) -> Section:
     rets = {r: t["retarget"] for r, t in robots.items() if t.get("retarget") is not None and len(t["retarget"])}
     if not rets:
         s.missing = "No retarget/<robot>.parquet table: run `handpipe fit retarget --robot NAME`."
-        for r, t in robots.items():
-            ws = t.get("workspace")
-            f = fig_workspace(r, ws) if ws is not None else None
-            if f is not None:
-                s.figures.append(f)
+        s.figures.extend(_workspace_figures(robots))
         return s
     rows = []
     for r, d in rets.items():
@@ -383,12 +379,18 @@ def retarget_section(robots: dict[str, dict[str, pd.DataFrame]]) -> Section:
         rc = next((c for c in ("reached", "converged") if c in d), None)
         rows.append((r, len(d), f"{d[rc].astype(bool).mean() * 100:.1f}" if rc else "", it))
     s.html = _table_html(rows, ("robot", "frames", "reached/converged (%)", "mean iterations"), "small")
+    s.figures.extend(_workspace_figures(robots))
+    return s
+
+
+def _workspace_figures(robots: dict[str, dict[str, pd.DataFrame]]) -> list:
+    figs = []
     for r, t in robots.items():
         ws = t.get("workspace")
         f = fig_workspace(r, ws) if ws is not None else None
         if f is not None:
-            s.figures.append(f)
-    return s
+            figs.append(f)
+    return figs
 
 
 # --- synergies, ranking ------------------------------------------------------------------------
