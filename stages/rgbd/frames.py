@@ -33,6 +33,7 @@ import pandas as pd
 
 from handpipe.pipeline.errors import InputError
 
+from . import png
 from .intrinsics import Intrinsics, intrinsics_from_dict, load_intrinsics
 
 LAYOUT_FORMAT = "handpipe-rgbd"
@@ -292,16 +293,36 @@ except ImportError:  # pragma: no cover - depends on the environment
     _spng = None
 
 
-def _read_color_rgb(path: str | Path) -> np.ndarray | None:
-    """(h, w, 3|4) uint8 RGB(A) from a PNG via libspng, or None when it cannot (then OpenCV decides)."""
-    if _spng is None or not str(path).lower().endswith(".png"):
+def _read_png_bytes(path: str | Path) -> bytes | None:
+    if not str(path).lower().endswith(".png"):
         return None
     try:
         with open(path, "rb") as f:
-            im = _spng.load(f.read())
-    except Exception:  # corrupt or unusual files: OpenCV's decoder gives the error message
+            return f.read()
+    except OSError:  # missing / unreadable: OpenCV's path words the error
         return None
-    if im.dtype != np.uint8 or im.ndim != 3 or im.shape[2] not in (3, 4):
+
+
+def _damaged(path: str | Path, what: str, e: png.PNGError) -> InputError:
+    return InputError(f"{path}: expected {what}, found an unreadable image (damaged PNG: {e})")
+
+
+def _read_color_rgb(path: str | Path) -> np.ndarray | None:
+    """(h, w, 3|4) uint8 RGB(A) from a PNG via handpipe's decoder (``png.decode``) or libspng, or
+    None when neither can (then OpenCV decides); InputError for a damaged PNG."""
+    data = _read_png_bytes(path)
+    if data is None:
+        return None
+    try:
+        im = png.decode(data)
+        if im is None and _spng is not None and data[:8] == png.SIGNATURE:
+            png.verify(data)  # libspng would decode a corrupt file silently
+            im = _spng.load(data)
+    except png.PNGError as e:
+        raise _damaged(path, "a colour image", e) from None
+    except Exception:  # unusual files libspng refuses: OpenCV's decoder decides
+        return None
+    if im is None or im.dtype != np.uint8 or im.ndim != 3 or im.shape[2] not in (3, 4):
         return None
     return im
 
@@ -309,11 +330,12 @@ def _read_color_rgb(path: str | Path) -> np.ndarray | None:
 def read_pair(color_path: str | Path, depth_path: str | Path, channel_order: str = "bgr") -> tuple[np.ndarray, np.ndarray]:
     """Decode one pair: (h, w, 3) uint8 colour (``channel_order`` "bgr" as OpenCV gives, or "rgb") and
     (h, w) uint16 depth; InputError on anything else."""
-    if channel_order == "rgb":
-        c = _read_color_rgb(color_path)
-        if c is not None:
-            c = c[:, :, :3] if c.shape[2] == 4 else c
-            return c, _read_depth(depth_path, c.shape)
+    c = _read_color_rgb(color_path)
+    if c is not None:
+        c = c[:, :, :3] if c.shape[2] == 4 else c
+        if channel_order != "rgb":
+            c = cv2.cvtColor(c, cv2.COLOR_RGB2BGR)
+        return c, _read_depth(depth_path, c.shape)
     c = cv2.imread(str(color_path), cv2.IMREAD_UNCHANGED)
     if c is not None and channel_order == "rgb" and c.ndim == 3 and c.shape[2] >= 3:
         c = cv2.cvtColor(c[:, :, :3], cv2.COLOR_BGR2RGB)
@@ -330,7 +352,13 @@ def read_pair(color_path: str | Path, depth_path: str | Path, channel_order: str
 
 
 def _read_depth(depth_path: str | Path, color_shape: tuple[int, ...]) -> np.ndarray:
-    d = cv2.imread(str(depth_path), cv2.IMREAD_UNCHANGED)
+    data = _read_png_bytes(depth_path)
+    try:
+        d = png.decode(data) if data is not None else None
+    except png.PNGError as e:
+        raise _damaged(depth_path, "a 16-bit depth PNG", e) from None
+    if d is None:
+        d = cv2.imread(str(depth_path), cv2.IMREAD_UNCHANGED)
     if d is None:
         what = "nothing there" if not Path(depth_path).exists() else "an unreadable image"
         raise InputError(f"{depth_path}: expected a 16-bit depth PNG, found {what}")
