@@ -60,7 +60,8 @@ def test_palm_rotation_and_subject_calibration(session):
     R_true = np.stack([np.linalg.inv(t.T_cam_hand)[:3, :3] for t in truth])
     ang = np.degrees(rotation_angle(R, R_true))
     assert (pp["status"] == "ok").all()
-    assert np.median(ang) <= 1.0 and np.percentile(ang, 90) <= 1.2, ang
+    # issue 5: palm rotation within 1° — on every frame, open-hand calibration error included
+    assert np.max(ang) <= 1.0 and np.median(ang) <= 0.5, ang
     # the hand origin (wrist) in the camera frame: -Rᵀ·t (t itself is the camera seen from the hand,
     # 0.5 m away, so it carries the rotation error times 0.5 m)
     origin = -np.einsum("nji,nj->ni", R, pp[["tx", "ty", "tz"]].to_numpy())

@@ -169,3 +169,34 @@ def test_read_pair_without_libspng_falls_back_to_opencv(tmp_path, monkeypatch):
     (tmp_path / "bad.png").write_bytes(b"\x89PNG\r\n\x1a\nbroken")
     with pytest.raises(InputError, match="unreadable"):
         fr.read_pair(tmp_path / "bad.png", tmp_path / "d.png", channel_order="rgb")
+
+
+def test_plate_plane_fit_in_inverse_depth_recovers_a_tilted_plate_exactly():
+    """1/z is linear in (u, v) for a plane: the disc depths on a noiseless tilted plate come back to
+    the PNG's quantisation, and a finger in front of part of the plate is rejected as an outlier."""
+    import rgbd_synth as rs
+    from handpipe.stages.rgbd.detect import MarkerDetector
+
+    cfg = load_markers()
+    det = MarkerDetector(cfg, rs.INTR, 10000.0)
+    h, w = rs.INTR.height, rs.INTR.width
+    n = np.array([0.3, -0.2, -1.0])
+    n /= np.linalg.norm(n)  # towards the camera
+    delta = -0.5 * -n[2]     # plane n·X = δ through (0, 0, 0.5)
+    uu, vv = np.meshgrid(np.arange(w), np.arange(h))
+    ray = np.stack([(uu - rs.INTR.cx) / rs.INTR.fx, (vv - rs.INTR.cy) / rs.INTR.fy, np.ones_like(uu, float)], -1)
+    z = delta / (ray @ n)
+    raw = np.round(z * 10000.0).astype(np.uint16)
+    raw[200:215, 300:330] = np.round((z[200:215, 300:330] - 0.03) * 10000.0).astype(np.uint16)  # a finger
+    uv = np.full((det.n, 2), np.nan)
+    depth = np.full(det.n, np.nan)
+    pts = np.array([[290.0, 190.0], [350.0, 195.0], [345.0, 240.0], [295.0, 235.0]])
+    for i, (u, v) in zip(det.coplanar, pts):
+        uv[i] = u, v
+        depth[i] = 0.4  # wrong on purpose: the plate fit replaces it
+    outline = np.array([[280.0, 180.0], [360.0, 180.0], [360.0, 250.0], [280.0, 250.0]])
+    det._refine_on_plate(raw, uv, depth, [], outline)
+    for i, (u, v) in zip(det.coplanar, pts):
+        r = np.array([(u - rs.INTR.cx) / rs.INTR.fx, (v - rs.INTR.cy) / rs.INTR.fy, 1.0])
+        expect = (delta + cfg.marker(cfg.labels[i]).thickness) / (r @ n)  # top face: one thickness nearer
+        assert depth[i] == pytest.approx(expect, abs=2e-5)

@@ -327,7 +327,9 @@ class MarkerDetector:
                     area[i] = panel_c[j_cand][3]
                     source[i] = 1
                 if self.plane_fit:
-                    self._refine_on_plate(depth_raw, uv, depth, [(c[4], c[5], c[6]) for c in panel_c])
+                    sel_c, sel_l = use[assign[0]], assign[1]
+                    self._refine_on_plate(depth_raw, uv, depth, [(c[4], c[5], c[6]) for c in panel_c],
+                                          self._plate_outline(xyz_c[sel_c], self.layout[sel_l]))
         if clicks:
             for i, u, v in clicks:
                 z, frac = self._window_depth(depth_raw, u, v)
@@ -343,18 +345,39 @@ class MarkerDetector:
         status[found & np.isfinite(depth) & (conf >= self.min_conf)] = OK
         return FrameResult(uv, depth, xyz, conf, status, area, source, panel_res)
 
+    def _plate_outline(self, xyz: np.ndarray, layout: np.ndarray) -> np.ndarray | None:
+        """Image polygon (4, 2) of the plate's top face shrunk by ``plate_margin_mm`` (its edges have
+        depth holes and mixed pixels), from the panel pose of the identified points; None if unknown."""
+        if len(xyz) < 3:
+            return None
+        R, t, _ = kabsch(layout[None], xyz[None])  # panel → camera
+        pl = self.cfg.plate
+        margin = float(self.cfg.detection["plate_margin_mm"]) / 1000.0
+        hx, hy = pl["half_size"] - margin
+        if hx <= 0 or hy <= 0:
+            return None
+        cx, cy = pl["center"]
+        z = -self.marker_of[self.panel_idx[0]].thickness
+        corners = np.array([[cx - hx, cy - hy, z], [cx + hx, cy - hy, z], [cx + hx, cy + hy, z], [cx - hx, cy + hy, z]])
+        c = corners @ R[0].T + t[0]
+        if not (c[:, 2] > 0).all():
+            return None
+        return np.stack([self.intr.fx * c[:, 0] / c[:, 2] + self.intr.cx, self.intr.fy * c[:, 1] / c[:, 2] + self.intr.cy], 1)
+
     def _refine_on_plate(self, depth_raw: np.ndarray, uv: np.ndarray, depth: np.ndarray,
-                         blobs: list[tuple[np.ndarray, int, int]]) -> None:
-        """Depth of the coplanar panel discs from a plane fitted to the rigid plate between them.
+                         blobs: list[tuple[np.ndarray, int, int]], outline: np.ndarray | None = None) -> None:
+        """Depth of the coplanar panel discs from a plane fitted to the rigid plate they sit on.
 
         A few dozen noisy depth pixels per disc give ~0.3 mm; the plate offers thousands, so the
         plane (robust fit, occluding fingers and the raised post rejected) fixes the panel's tilt far
-        better — and the tilt is what turns into fingertip error 15 cm away.
+        better — and the tilt is what turns into fingertip error 15 cm away.  ``outline``: the
+        plate's image polygon (the whole plate: ~2x the pixels and a wider spread than the hull of
+        the discs, which is the fallback).
         """
         ids = [i for i in self.coplanar if np.isfinite(depth[i])]
         if len(ids) < 3:
             return
-        pts = uv[ids].astype(np.float32)
+        pts = (uv[ids] if outline is None else outline).astype(np.float32)
         h, w = depth_raw.shape
         x0, y0 = int(max(np.floor(pts[:, 0].min()), 0)), int(max(np.floor(pts[:, 1].min()), 0))
         x1, y1 = int(min(np.ceil(pts[:, 0].max()) + 1, w)), int(min(np.ceil(pts[:, 1].max()) + 1, h))
@@ -373,39 +396,44 @@ class MarkerDetector:
             if ys < ye and xs < xe:
                 roi[ys:ye, xs:xe] &= 1 - grown[ys - ya:ye - ya, xs - xa:xe - xa]
         d = depth_raw[y0:y1, x0:x1]
-        # on a large plate every other row and column (~1/4 of the pixels) is still a thousand readings
-        k = 2 if roi.size > 4000 else 1
-        sel = (roi[::k, ::k] > 0) & (d[::k, ::k] > 0)
-        vv, uu = np.nonzero(sel)
+        k = int(self.cfg.detection["plate_step_px"]) if roi.size > 4000 else 1
+        if k > 1:
+            roi, d = roi[::k, ::k], d[::k, ::k]
+        roi &= d > 0
+        vv, uu = np.nonzero(roi)
         if uu.size < 30:
             return
-        z = d[::k, ::k][vv, uu] * (1.0 / self.scale)
-        uu, vv = uu * k + x0, vv * k + y0
-        X = np.stack([(uu - self.intr.cx) * z / self.intr.fx, (vv - self.intr.cy) * z / self.intr.fy, z], 1)
-        keep = np.ones(len(X), bool)
-        n = c = None
+        iz = self.scale / d[vv, uu].astype(np.float64)  # 1/z, m⁻¹
+        # a plane n·X = δ seen through the pinhole is linear in inverse depth:
+        # 1/z = (n·r)/δ with r = ((u − cx)/fx, (v − cy)/fy, 1) — so a 3-parameter linear least squares
+        # in (u, v, 1), which also puts the residual along the ray, where Kinect's noise lies
+        A = np.empty((uu.size, 3))
+        A[:, 0] = uu * k + (x0 - self.intr.cx)
+        A[:, 1] = vv * k + (y0 - self.intr.cy)
+        A[:, 2] = 1.0
+        keep = None
+        p = None
         for _ in range(3):
-            Xk = X[keep]
-            c = Xk.mean(0)
-            Xc = Xk - c
-            _, V = np.linalg.eigh(Xc.T @ Xc)  # smallest eigenvector of the scatter = plane normal
-            n = V[:, 0]
-            r = np.abs((X - c) @ n)
-            rk = r[keep]
+            Ak, bk = (A, iz) if keep is None else (A[keep], iz[keep])
+            p = np.linalg.solve(Ak.T @ Ak, Ak.T @ bk)
+            r = np.abs(1.0 / (A @ p) - 1.0 / iz)  # residual in depth (m)
+            rk = r if keep is None else r[keep]
             mad = 1.4826 * float(np.partition(rk, rk.size // 2)[rk.size // 2])
             new_keep = r < max(3.0 * mad, 0.0015)
-            if new_keep.sum() < 30 or np.array_equal(new_keep, keep):
+            if new_keep.sum() < 30 or (keep is not None and np.array_equal(new_keep, keep)):
                 break
             keep = new_keep
-        if n[2] > 0:  # normal towards the camera
-            n = -n
-        dpl = float(n @ c)
+        m = np.array([p[0] * self.intr.fx, p[1] * self.intr.fy, p[2]])  # = n/δ
+        if not np.isfinite(m).all() or m @ m <= 0:
+            return
+        norm = float(np.sqrt(m @ m))
+        n, dpl = m / norm, 1.0 / norm  # unit normal (away from the camera) and the plane's distance
         for i in ids:
             ray = np.array([(uv[i, 0] - self.intr.cx) / self.intr.fx, (uv[i, 1] - self.intr.cy) / self.intr.fy, 1.0])
             den = float(n @ ray)
             if abs(den) < 0.2:  # plate seen nearly edge-on: keep the disc's own depth
                 continue
-            depth[i] = (dpl + self.marker_of[i].thickness) / den
+            depth[i] = (dpl - self.marker_of[i].thickness) / den  # the disc's top face, one thickness nearer
 
     def _window_depth(self, depth_raw: np.ndarray, u: float, v: float) -> tuple[float, float]:
         h, w = depth_raw.shape
