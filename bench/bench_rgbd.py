@@ -3,7 +3,10 @@
 Two figures (issue 5), each with the peak RSS of the processes that did the work:
 
   decode-only   OpenCV decoding of the same colour + 16-bit depth PNGs, on all cores (one process per core,
-                single-threaded OpenCV) — the physical limit of ingest from files;
+                single-threaded OpenCV) — the issue's reference for the physical limit of ingest from files;
+                and, for comparison, the same with handpipe's own decoder (``stages/rgbd/png.py``: ISA-L
+                inflate + numpy unfiltering), which ingest uses — what is left above it is detection,
+                palm fits, tables and writes;
   ingest        ``handpipe ingest rgbd`` of the same files on all cores (``--jobs`` = cores), decode included:
                 stage time from the manifest (input hashing + decode + detection + palm fits + tables +
                 Parquet writes) and the wall time of the whole command (Python start-up and imports too);
@@ -13,8 +16,8 @@ Two figures (issue 5), each with the peak RSS of the processes that did the work
 Targets: ingest ≥ 80 % of the decode-only rate; detect ≥ 300 frames/s per core.  Decode-only and
 ingest alternate for --rounds rounds and the best of each is reported (the machine may be shared).
 
-    .venv/bin/python bench/bench_rgbd.py                # 32 distinct frames, 384 files
-    .venv/bin/python bench/bench_rgbd.py --frames 768   # more files
+    .venv/bin/python bench/bench_rgbd.py                # 32 distinct frames, 1536 files (51 s at 30 Hz)
+    .venv/bin/python bench/bench_rgbd.py --frames 384   # fewer files (start-up weighs more in the whole command)
     .venv/bin/python bench/bench_rgbd.py --accuracy 60 4   # accuracy on 4 open-hand + 60 grasp frames
 Frames are rendered once into --dir (default $TMPDIR/handpipe-bench-rgbd); --clean removes them.
 """
@@ -22,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing
 import os
 import resource
 import shutil
@@ -62,26 +66,52 @@ def _render(folder: Path, distinct: int, total: int) -> None:
     shutil.copyfile(src / "intrinsics.json", rec / "intrinsics.json")
 
 
-def _decode_part(paths: list[tuple[str, str]]) -> tuple[float, int]:
+def _decode_part(paths: list[tuple[str, str]], decoder: str = "opencv") -> tuple[float, int]:
     import cv2
     cv2.setNumThreads(1)
+    from handpipe.stages.rgbd.frames import read_pair
     t0, c0 = time.perf_counter(), time.process_time()
     for c, d in paths:
-        a = cv2.imread(c, cv2.IMREAD_UNCHANGED)
-        b = cv2.imread(d, cv2.IMREAD_UNCHANGED)
+        if decoder == "opencv":
+            a = cv2.imread(c, cv2.IMREAD_UNCHANGED)
+            b = cv2.imread(d, cv2.IMREAD_UNCHANGED)
+        else:  # what ingest's workers call
+            a, b = read_pair(c, d, channel_order="rgb")
         assert a is not None and b is not None
-    return time.perf_counter() - t0, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, time.process_time() - c0
+    return time.perf_counter() - t0, _peak_rss_kb(), time.process_time() - c0
 
 
-def decode_only(rec: Path, cores: int) -> dict:
+def _peak_rss_kb() -> int:
+    """This process's own peak RSS: VmHWM belongs to the address space, so it starts afresh at exec
+    (ru_maxrss does not: a child started by vfork + exec inherits the parent's peak)."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1])
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+
+
+# runs the command and prints the rusage of it and the workers it reaped; started from this small
+# process, the command's ru_maxrss cannot inherit the benchmark's own peak (vfork shares its memory)
+_WRAP = ("import json, os, subprocess, sys, time; t = time.perf_counter(); "
+         "p = subprocess.Popen(sys.argv[1:], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE); "
+         "err = p.stderr.read(); _, st, ru = os.wait4(p.pid, 0); "
+         "print(json.dumps({'rc': os.waitstatus_to_exitcode(st), 'wall': time.perf_counter() - t, 'maxrss_kb': ru.ru_maxrss, "
+         "'cpu': ru.ru_utime + ru.ru_stime, 'stderr': err.decode(errors='replace')}))")
+
+
+def decode_only(rec: Path, cores: int, decoder: str = "opencv") -> dict:
     import pandas as pd
     df = pd.read_csv(rec / "frames.csv")
     pairs = [(str(rec / c), str(rec / d)) for c, d in zip(df["color"], df["depth"])]
-    _decode_part(pairs[: min(16, len(pairs))])  # warm the page cache like the ingest run will find it
+    _decode_part(pairs[: min(16, len(pairs))], decoder)  # warm the page cache like the ingest run will find it
     parts = [pairs[k::cores] for k in range(cores)]
     t0 = time.perf_counter()
-    with ProcessPoolExecutor(cores) as ex:
-        res = list(ex.map(_decode_part, parts))
+    # spawned, not forked: a forked child's RSS would include this process's pages (rendered frames)
+    with ProcessPoolExecutor(cores, mp_context=multiprocessing.get_context("spawn")) as ex:
+        res = list(ex.map(_decode_part, parts, [decoder] * cores))
     wall = time.perf_counter() - t0
     busy = max(r[0] for r in res)
     return {"pairs": len(pairs), "rate": len(pairs) / busy, "rate_wall": len(pairs) / wall,
@@ -93,26 +123,19 @@ def ingest(rec: Path, out: Path, cores: int) -> dict:
     shutil.rmtree(out, ignore_errors=True)
     exe = Path(sys.executable).with_name("handpipe")
     cmd = [str(exe), "-q", "ingest", "rgbd", str(rec), "--out", str(out), "--jobs", str(cores)]
-    def cpu():
-        ru = resource.getrusage(resource.RUSAGE_CHILDREN)
-        return ru.ru_utime + ru.ru_stime
-    # CPU of the command's fixed part (start-up, imports, help) to subtract from the ingest run
-    c0 = cpu()
-    subprocess.run([str(exe), "ingest", "rgbd", "--help"], capture_output=True, text=True)
-    fixed = cpu() - c0
-    c0 = cpu()
-    t0 = time.perf_counter()
-    p = subprocess.run(cmd, capture_output=True, text=True)
-    wall = time.perf_counter() - t0
-    used = cpu() - c0
-    if p.returncode != 0:
-        raise SystemExit(f"ingest failed: {p.stderr}")
-    ru = resource.getrusage(resource.RUSAGE_CHILDREN)
-    run = json.loads((out / "manifest.json").read_text())["runs"][-1]
-    n = run["summary"]["frames"]
-    return {"frames": n, "stage_s": run["timings_s"]["compute"], "wall_s": wall, "cpu_ms": (used - fixed) / n * 1e3,
-            "rate": n / run["timings_s"]["compute"], "rate_wall": n / wall, "rss_mb": ru.ru_maxrss / 1024,
-            "summary": run["summary"]}
+
+    def run(argv):
+        r = json.loads(subprocess.run([sys.executable, "-c", _WRAP, *argv], capture_output=True, text=True, check=True).stdout)
+        if r["rc"] != 0:
+            raise SystemExit(f"{' '.join(argv)} failed: {r['stderr']}")
+        return r
+    fixed = run([str(exe), "ingest", "rgbd", "--help"])["cpu"]  # CPU of the fixed part (start-up, imports)
+    r = run(cmd)
+    run_ = json.loads((out / "manifest.json").read_text())["runs"][-1]
+    n = run_["summary"]["frames"]
+    return {"frames": n, "stage_s": run_["timings_s"]["compute"], "wall_s": r["wall"], "cpu_ms": (r["cpu"] - fixed) / n * 1e3,
+            "rate": n / run_["timings_s"]["compute"], "rate_wall": n / r["wall"], "rss_mb": r["maxrss_kb"] / 1024,
+            "summary": run_["summary"]}
 
 
 def detect_only(rec: Path, n_frames: int, repeat: int) -> dict:
@@ -144,7 +167,7 @@ def detect_only(rec: Path, n_frames: int, repeat: int) -> dict:
         fit_palm(pan, cfg.panel_points(), w, "rigid")
         best = min(best, time.perf_counter() - t0)
     return {"frames": len(frames), "rate": len(frames) / best, "ms": best / len(frames) * 1e3,
-            "rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+            "rss_mb": _peak_rss_kb() / 1024}
 
 
 def accuracy(folder: Path, n_grasps: int, n_open: int) -> None:
@@ -180,7 +203,7 @@ def accuracy(folder: Path, n_grasps: int, n_open: int) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--frames", type=int, default=384, help="frame files for the decode/ingest figures")
+    ap.add_argument("--frames", type=int, default=1536, help="frame files for the decode/ingest figures")
     ap.add_argument("--distinct", type=int, default=32, help="distinct rendered frames")
     ap.add_argument("--repeat", type=int, default=5, help="detect: best of N passes")
     ap.add_argument("--rounds", type=int, default=3, help="decode-only / ingest: best of N alternating rounds")
@@ -203,24 +226,29 @@ def main() -> None:
     rec = a.dir / "rec"
     # decode-only and ingest alternate, best of --rounds each: on a shared machine the load of
     # other processes changes from second to second, and the best run is the closest to the capacity
-    dec = ing = None
+    dec = own = ing = None
+    best = lambda old, new: new if old is None or new["rate"] > old["rate"] else dict(old, cpu_ms=min(old["cpu_ms"], new["cpu_ms"]))
     for _ in range(a.rounds):
         d = decode_only(rec, cores)
+        o = decode_only(rec, cores, "handpipe")
         g = ingest(rec, a.dir / "ds", cores)
-        dec = d if dec is None or d["rate"] > dec["rate"] else dict(dec, cpu_ms=min(dec["cpu_ms"], d["cpu_ms"]))
-        ing = g if ing is None or g["rate"] > ing["rate"] else dict(ing, cpu_ms=min(ing["cpu_ms"], g["cpu_ms"]))
-        print(f"  round: decode-only {d['rate']:.1f} pairs/s ({d['cpu_ms']:.1f} CPU ms/pair), ingest {g['rate']:.1f} frames/s "
-              f"(stage; {g['cpu_ms']:.1f} CPU ms/frame), load {os.getloadavg()[0]:.1f}")
+        dec, own, ing = best(dec, d), best(own, o), best(ing, g)
+        print(f"  round: decode-only OpenCV {d['rate']:.1f} pairs/s ({d['cpu_ms']:.1f} CPU ms/pair), handpipe's decoder "
+              f"{o['rate']:.1f} ({o['cpu_ms']:.1f}), ingest {g['rate']:.1f} frames/s (stage; {g['cpu_ms']:.1f} CPU ms/frame), "
+              f"whole command {g['rate_wall']:.1f}, load {os.getloadavg()[0]:.1f}")
     det = detect_only(rec, a.distinct, a.repeat)
     print(f"{'case':<34}{'frames/s':>10}{'per core':>10}{'peak RSS MB':>13}")
     print(f"{'decode-only (OpenCV, all cores)':<34}{dec['rate']:>10.1f}{dec['rate'] / cores:>10.1f}{dec['rss_mb']:>13.0f}")
+    print(f"{'decode-only (handpipe decoder)':<34}{own['rate']:>10.1f}{own['rate'] / cores:>10.1f}{own['rss_mb']:>13.0f}")
     print(f"{'ingest rgbd, stage time':<34}{ing['rate']:>10.1f}{ing['rate'] / cores:>10.1f}{ing['rss_mb']:>13.0f}")
     print(f"{'ingest rgbd, whole command':<34}{ing['rate_wall']:>10.1f}{ing['rate_wall'] / cores:>10.1f}{ing['rss_mb']:>13.0f}")
     print(f"{'detect+deproject+palm (decoded)':<34}{det['rate']:>10.1f}{det['rate']:>10.1f}{det['rss_mb']:>13.0f}")
     ratio = ing["rate"] / dec["rate"]
-    print(f"ingest / decode-only = {ratio:.0%} (target >= 80%); whole command incl. start-up {ing['rate_wall'] / dec['rate']:.0%}")
-    print(f"CPU per frame (all processes, start-up excluded): decode-only {dec['cpu_ms']:.1f} ms, ingest {ing['cpu_ms']:.1f} ms "
-          f"-> ingest can reach {dec['cpu_ms'] / ing['cpu_ms']:.0%} of the decode-only rate on the same cores")
+    print(f"ingest / decode-only (OpenCV) = {ratio:.0%} (target >= 80%); whole command incl. start-up "
+          f"{ing['rate_wall'] / dec['rate']:.0%}; against handpipe's own decoder {ing['rate'] / own['rate']:.0%}")
+    print(f"CPU per frame (all processes, start-up excluded): decode-only OpenCV {dec['cpu_ms']:.1f} ms, handpipe's decoder "
+          f"{own['cpu_ms']:.1f} ms, ingest {ing['cpu_ms']:.1f} ms -> ingest can reach {dec['cpu_ms'] / ing['cpu_ms']:.0%} "
+          f"of the OpenCV decode-only rate on the same cores")
     print(f"detect = {det['ms']:.2f} ms/frame = {det['rate']:.0f} frames/s per core (target >= 300)")
     s = ing["summary"]
     print(f"ingest summary: fingertips {s['fingertips_valid']}/{s['fingertips_total']}, palm pose {s['palm_pose_ok']}/{s['frames']}")
