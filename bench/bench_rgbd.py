@@ -236,7 +236,9 @@ def main() -> None:
         print(f"  round: decode-only OpenCV {d['rate']:.1f} pairs/s ({d['cpu_ms']:.1f} CPU ms/pair), handpipe's decoder "
               f"{o['rate']:.1f} ({o['cpu_ms']:.1f}), ingest {g['rate']:.1f} frames/s (stage; {g['cpu_ms']:.1f} CPU ms/frame), "
               f"whole command {g['rate_wall']:.1f}, load {os.getloadavg()[0]:.1f}")
-    det = detect_only(rec, a.distinct, a.repeat)
+    # in a fresh process: its peak RSS is then the detection's, not this process's rendering
+    with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as ex:
+        det = ex.submit(detect_only, rec, a.distinct, a.repeat).result()
     print(f"{'case':<34}{'frames/s':>10}{'per core':>10}{'peak RSS MB':>13}")
     print(f"{'decode-only (OpenCV, all cores)':<34}{dec['rate']:>10.1f}{dec['rate'] / cores:>10.1f}{dec['rss_mb']:>13.0f}")
     print(f"{'decode-only (handpipe decoder)':<34}{own['rate']:>10.1f}{own['rate'] / cores:>10.1f}{own['rss_mb']:>13.0f}")
