@@ -52,14 +52,14 @@ demo: install
 	$(HP) ingest glove sample_data/glove --out $(DEMO)
 	$(HP) ingest rgbd sample_data/rgbd --out $(DEMO)
 	$(HP) hands list
-	$(HP) fit retarget --in $(DEMO) --robot dexmart
+	$(HP) fit retarget --in $(DEMO) --robot dexmart --align-fingers
 	$(HP) fit retarget --in $(DEMO) --robot dexco
 	$(HP) fit synergies --in $(DEMO) --group-by object --phase hold --name grasps
 	$(HP) fit shm --in $(DEMO) --phase hold --name grasps
 	$(HP) fit synergies --in $(DEMO) --name frames
 	$(HP) fit compare-synergies $(DEMO)/synergies/grasps $(DEMO)/synergies/frames
 	$(HP) fit synergies --in $(DEMO) --table retarget/dexmart --group-by object --name retarget-dexmart
-	$(HP) fit compare-synergies $(DEMO)/synergies/grasps $(DEMO)/synergies/retarget-dexmart --retarget-onto dexmart
+	$(HP) fit compare-synergies $(DEMO)/synergies/grasps $(DEMO)/synergies/retarget-dexmart --retarget-onto dexmart --align-fingers
 	$(HP) fit workspace --out $(DEMO) --robot dexmart
 	$(HP) report card --in $(DEMO)
 	$(HP) report --in $(DEMO) --robot dexmart --html $(DEMO)/report/html

@@ -161,6 +161,7 @@ def retarget_cmd(
     max_iter: Optional[int] = typer.Option(None, "--max-iter", help="Solver iterations per solve (default 200 for dls, 2000 for clik; clik retries at most 2 restarts)."),
     restarts: int = typer.Option(12, "--restarts", help="Restarts (nearest workspace samples, then random in-limit starts) for frames that stop above 10 µm."),
     align: str = typer.Option("auto", "--align", help="Frame of the fingertips: auto (glove: human24; fingertips: the subjects table's hand_model, else human24) is moved onto the robot frame by matching the open hands at zero (SPEC §5); none: fingertips are already in the robot's hand frame; or a hand model name."),
+    align_fingers: bool = typer.Option(False, "--align-fingers/--align-hand", help="--align-fingers: match the open hands finger by finger (each reference finger's base, open line and curl onto the robot finger's, lengths scaled) instead of one rigid transform for the hand (SPEC 5, default). For hands whose finger bases are laid out differently from the subject's (DEXMART vs human24: median residual 31.7 -> 15.4 mm on the sample data)."),
     force: bool = typer.Option(False, "--force", help="Re-run even if inputs and parameters are unchanged."),
 ) -> None:
     """Retarget human fingertips onto a robot hand by closed-loop IK; writes retarget/<robot>.parquet (radians, residual_m in m)."""
@@ -228,7 +229,8 @@ def retarget_cmd(
         ref_name = align
     reference = load_hand(ref_name) if ref_name else None
     params = {"robot": name, "robot_source": hand.source, "tips": hand.meta.get("tips"), "method": method, "scale": scale,
-              "tol": tol, "max_iter": max_iter, "restarts": restarts, "source": source, "align": ref_name}
+              "tol": tol, "max_iter": max_iter, "restarts": restarts, "source": source, "align": ref_name,
+              "align_fingers": bool(align_fingers and ref_name)}
     notes: list[str] = []
     solve_s = [0.0]
 
@@ -274,8 +276,8 @@ def retarget_cmd(
             targets = targets.copy()
             for s in np.unique(subj):
                 rows = np.flatnonzero(subj == s)
-                h, R, t, _ = rt.subject_robot(hand, reference, (use_lengths or {}).get(s), fingers)
-                targets[rows] = targets[rows] @ R.T + t
+                h, fmap = rt.subject_robot(hand, reference, (use_lengths or {}).get(s), fingers, align_fingers)
+                targets[rows] = fmap.apply(targets[rows], fingers)
                 reached = h.fingertips(np.nan_to_num(q[rows]))[:, [hand.fingers.index(f) for f in fingers]]
                 ferr[rows] = np.linalg.norm(reached - targets[rows], axis=2)
                 for f, (s1, s2) in rt.finger_manipulability(h, np.nan_to_num(q[rows]), fingers).items():
@@ -288,10 +290,14 @@ def retarget_cmd(
             with ui.progress(f"retarget → {name}", total=N) as bar:
                 t_solve = time.perf_counter()
                 table = rt.retarget_frame(hand, df, fingers, targets, lengths=use_lengths, method=method, tol=tol,
-                                          reference=reference, progress=bar.advance, **kw)
+                                          reference=reference, per_finger=align_fingers, progress=bar.advance, **kw)
                 solve_s[0] = time.perf_counter() - t_solve
             rms = table.attrs.get("alignment_rms_m", {})
-            if reference is not None and rms:
+            if reference is not None and rms and align_fingers:
+                notes.append(f"fingertips moved from the {reference.name} frame to the {name} frame finger by finger "
+                             f"(open hands matched per finger; the whole-hand match would leave rms "
+                             + ", ".join(f"{k} {v * 1e3:.1f} mm" for k, v in list(rms.items())[:4]) + ")")
+            elif reference is not None and rms:
                 notes.append(f"fingertips moved from the {reference.name} frame to the {name} frame (open-hand match, rms "
                              + ", ".join(f"{k} {v * 1e3:.1f} mm" for k, v in list(rms.items())[:4]) + ")")
         res = table["residual_m"].to_numpy(dtype=float)
@@ -303,7 +309,7 @@ def retarget_cmd(
                    "notes": notes}
         joint_units = {n: ("m" if (hand.joint_types and hand.joint_types[i] == "prismatic") else "rad")
                        for i, n in enumerate(hand.joint_names)}
-        meta = {"robot": name, "aligned_from": ref_name, "robot_source": hand.source, "tips": hand.meta.get("tips"), "base_link": hand.meta.get("base_link"),
+        meta = {"robot": name, "aligned_from": ref_name, "aligned_per_finger": bool(align_fingers and ref_name), "robot_source": hand.source, "tips": hand.meta.get("tips"), "base_link": hand.meta.get("base_link"),
                 "joints": list(hand.joint_names), "joint_units": joint_units, "method": method, "tol_m": tol,
                 "scaled_lengths_m": use_lengths or {}, "fingers": list(fingers)}
         return runner.StageOutput(tables={"retarget": table}, metadata={"retarget": meta}, summary=summary)

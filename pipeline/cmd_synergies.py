@@ -819,6 +819,7 @@ def compare_cmd(
     out: Optional[Path] = typer.Option(None, "--out", help="Output .parquet. Default: DATASET/synergies/comparisons/A__B.parquet when both fits are in one dataset."),
     retarget_onto: Optional[str] = typer.Option(None, "--retarget-onto", help="A is a human24 fit and B a fit of this robot's joints (hand name or path): A's synergy postures are retargeted onto the robot (scaled to human24 finger lengths, open hands matched, fingertip IK) and their synergies compared with B's."),
     steps: int = typer.Option(9, "--steps", help="With --retarget-onto: postures per synergy, evenly spaced over its range (alpha_min/max_limits, else ±2 sd)."),
+    align_fingers: bool = typer.Option(False, "--align-fingers/--align-hand", help="With --retarget-onto: match the open hands finger by finger instead of one rigid transform for the hand (see fit retarget --align-fingers)."),
     force: bool = typer.Option(False, "--force", help="Re-run even if inputs and parameters are unchanged."),
 ) -> None:
     """Principal angles between the first K synergies of two fits over the same joints (synergy_comparison table, rad)."""
@@ -844,10 +845,11 @@ def compare_cmd(
         lo, hi, _ = limits_for(A.joint_names_, human, None)
         A.n_components_ = min(max(K, A.n_components_), len(A.joint_names_))
         P = synergy_postures(A, steps, ranges, lo, hi)
-        Q, resid, fingers = map_postures(P, A.joint_names_, human, robot)
+        Q, resid, fingers = map_postures(P, A.joint_names_, human, robot, per_finger=align_fingers)
         A = Synergies(n_components=K).fit(Q, list(robot.joint_names))
         la = f"{la}@{robot.name}"
-        extra = {"postures": len(P), "fingers": fingers, "median_fingertip_residual_m": float(np.median(resid)),
+        extra = {"postures": len(P), "fingers": fingers, "aligned_per_finger": bool(align_fingers),
+                 "median_fingertip_residual_m": float(np.median(resid)),
                  "max_fingertip_residual_m": float(np.max(resid))}
         ui.info(f"retargeted {len(P)} synergy postures of {pa_.parent.name} onto {robot.name} ({', '.join(fingers)}): "
                 f"fingertip residual median {1000 * np.median(resid):.1f} mm, max {1000 * np.max(resid):.1f} mm")
@@ -861,7 +863,8 @@ def compare_cmd(
     ds_a = pa_.parent.parent.parent
     same_ds = pa_.parent.parent.name == "synergies" and pb_.parent.parent.resolve() == pa_.parent.parent.resolve()
     if out is None and same_ds:
-        res = runner.run_stage("fit.compare_synergies", ds_a, {"a": la, "b": lb, "components": K, "retarget_onto": retarget_onto, "steps": steps},
+        res = runner.run_stage("fit.compare_synergies", ds_a, {"a": la, "b": lb, "components": K, "retarget_onto": retarget_onto, "steps": steps,
+                                                                 "align_fingers": bool(align_fingers and retarget_onto)},
                                [pa_, pb_], compute, force=force, path_vars={"pair": f"{la}__{lb}"}, key=f"{la}__{lb}", log=ui.info)
         path = res.outputs["synergy_comparison"]
     else:

@@ -78,24 +78,17 @@ def synergy_postures(syn, n_steps: int = 9, ranges: pd.DataFrame | None = None,
     return P
 
 
-def kabsch(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Rotation R and translation t minimising Σ‖R·src_i + t − dst_i‖² (no reflection)."""
-    cs, cd = src.mean(axis=0), dst.mean(axis=0)
-    U, _, Vt = np.linalg.svd((src - cs).T @ (dst - cd))
-    d = np.sign(np.linalg.det(Vt.T @ U.T))
-    R = Vt.T @ np.diag([1.0, 1.0, d]) @ U.T
-    return R, cd - R @ cs
-
-
-def map_postures(P: np.ndarray, joints: Sequence[str], human, robot, method: str = "dls") -> tuple[np.ndarray, np.ndarray, list[str]]:
+def map_postures(P: np.ndarray, joints: Sequence[str], human, robot, method: str = "dls",
+                 per_finger: bool = False) -> tuple[np.ndarray, np.ndarray, list[str]]:
     """Human postures (rows of P over ``joints``) retargeted onto ``robot`` by fingertip IK (SPEC §5, §7).
 
     The robot is scaled finger by finger to the human finger lengths; the human open hand (all joints 0)
-    is matched to the scaled robot at zero by a rigid (Kabsch) fit of the fingertips of the fingers both
-    hands have — the open-hand calibration of the paper — and every human fingertip is then a target.
+    is matched to the scaled robot at zero — one rigid fit for the hand (the open-hand calibration of the
+    paper) or, with ``per_finger``, finger by finger (``retarget.finger_alignment``) — and every human
+    fingertip is then a target.
     Returns (robot postures (n, n_robot_joints), fingertip residual per posture (m), fingers used).
     """
-    from .retarget import solve_ik
+    from .retarget import solve_ik, subject_robot
 
     names = list(human.joint_names)
     missing = [j for j in names if j not in joints]
@@ -107,12 +100,8 @@ def map_postures(P: np.ndarray, joints: Sequence[str], human, robot, method: str
         raise HandpipeError(f"--retarget-onto: expected a robot with at least 2 of the fingers {', '.join(human.fingers)}, "
                             f"found {', '.join(robot.fingers)}")
     hl = human.finger_lengths()
-    rs = robot.scaled({f: hl[f] for f in fingers})
+    rs, fmap = subject_robot(robot, human, {f: hl[f] for f in fingers}, fingers, per_finger)
     fi_h = [list(human.fingers).index(f) for f in fingers]
-    fi_r = [list(rs.fingers).index(f) for f in fingers]
-    h0 = human.fingertips(human.zero()[None])[0][fi_h]
-    r0 = rs.fingertips(rs.zero()[None])[0][fi_r]
-    R, t = kabsch(h0, r0)
-    targets = human.fingertips(q_h)[:, fi_h] @ R.T + t
+    targets = fmap.apply(human.fingertips(q_h)[:, fi_h], fingers)
     res = solve_ik(rs, targets, fingers, q0=rs.zero(), method=method)
     return res.q, res.residual, fingers

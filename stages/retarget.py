@@ -26,7 +26,7 @@ closest pose found and is flagged ``reached = False``.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from typing import Callable, Mapping, Sequence
 
 import numpy as np
@@ -450,25 +450,84 @@ def sequence_keys(df) -> np.ndarray | None:
     return df[keys].astype(str).agg("\x1f".join, axis=1).to_numpy() if keys else np.zeros(len(df))
 
 
+@dataclass
+class FrameMap:
+    """Reference-hand frame → robot-hand frame for fingertip targets: one rigid transform for the hand
+    (SPEC §5's open-hand match) and, with per-finger alignment, a similarity per finger instead."""
+
+    R: np.ndarray                     # (3, 3) whole-hand rotation
+    t: np.ndarray                     # (3,)
+    rms: float                        # open-hand match residual of the whole-hand transform (m)
+    fingers: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = field(default_factory=dict)  # f → (M, b_ref, b_rob)
+
+    def apply(self, targets: np.ndarray, finger_names: Sequence[str]) -> np.ndarray:
+        out = targets @ self.R.T + self.t
+        for j, f in enumerate(finger_names):
+            if f in self.fingers:
+                M, b_ref, b_rob = self.fingers[f]
+                out[..., j, :] = (targets[..., j, :] - b_ref) @ M.T + b_rob
+        return out
+
+
+def finger_frame(hand: HandModel, finger: str) -> tuple[np.ndarray, np.ndarray, float] | None:
+    """(base, frame, length) of one finger: frame columns x = base → tip with all joints at zero (the
+    open finger), y = the way the tip curls (towards its position at mid-range of the joint limits,
+    made orthogonal to x), z = x × y; None when the finger does not curl away from its open line."""
+    i = hand.fingers.index(finger)
+    b = hand.finger_bases()[finger]
+    x = hand.fingertips(hand.zero()[None])[0, i] - b
+    length = float(np.linalg.norm(x))
+    if length <= 0:
+        return None
+    x = x / length
+    y = hand.fingertips(hand.mid()[None])[0, i] - b
+    y = y - (y @ x) * x
+    ny = float(np.linalg.norm(y))
+    if ny < 0.05 * length:
+        return None
+    y = y / ny
+    return b, np.stack([x, y, np.cross(x, y)], axis=1), length
+
+
+def finger_alignment(reference: HandModel, robot: HandModel, fingers: Sequence[str]) -> dict[str, tuple]:
+    """Per finger, the similarity p_robot = M·(p_ref − b_ref) + b_rob that puts the reference finger's
+    base on the robot finger's, its open line on the robot's open line (lengths scaled) and its curl
+    on the robot's curl: M = s·F_rob·F_refᵀ.  The open hands then coincide finger by finger, where
+    one rigid transform for the hand leaves every difference in finger-base layout as target error."""
+    out = {}
+    for f in fingers:
+        if f not in reference.fingers or f not in robot.fingers:
+            continue
+        a, b = finger_frame(reference, f), finger_frame(robot, f)
+        if a is None or b is None:
+            continue
+        (b_ref, F_ref, l_ref), (b_rob, F_rob, l_rob) = a, b
+        out[f] = ((l_rob / l_ref) * F_rob @ F_ref.T, b_ref, b_rob)
+    return out
+
+
 def subject_robot(robot: HandModel, reference: HandModel | None, L: Mapping[str, float] | None,
-                  fingers: Sequence[str]) -> tuple[HandModel, np.ndarray, np.ndarray, float]:
-    """The robot scaled to a subject's finger lengths and the transform reference frame → robot frame."""
+                  fingers: Sequence[str], per_finger: bool = False) -> tuple[HandModel, FrameMap]:
+    """The robot scaled to a subject's finger lengths and the map reference frame → robot frame."""
     L = {f: v for f, v in (L or {}).items() if np.isfinite(v)}
     h = robot.scaled({f: v for f, v in L.items() if f in robot.fingers}) if L else robot
     if reference is None:
-        return h, np.eye(3), np.zeros(3), 0.0
+        return h, FrameMap(np.eye(3), np.zeros(3), 0.0)
     ref = reference.scaled({f: v for f, v in L.items() if f in reference.fingers}) if L else reference
     R, t, rms = open_hand_alignment(ref, h, fingers)
-    return h, R, t, rms
+    same = reference.name == robot.name and not reference.meta.get("scale_factors") and not robot.meta.get("scale_factors")
+    return h, FrameMap(R, t, rms, finger_alignment(ref, h, fingers) if per_finger and not same else {})
 
 
 def retarget_frame(robot: HandModel, df, fingers: Sequence[str], targets: np.ndarray, *,
                    lengths: Mapping[str, Mapping[str, float]] | None = None, method: str = "dls", tol: float = 1e-3,
-                   reference: HandModel | None = None, progress: Callable[[int], None] | None = None, **kw):
+                   reference: HandModel | None = None, per_finger: bool = False,
+                   progress: Callable[[int], None] | None = None, **kw):
     """Retarget rows of ``df`` (sorted by trial, frame) with fingertip ``targets`` (N, F, 3) onto ``robot``,
     per subject on the robot scaled to that subject's finger ``lengths`` (SPEC §5).  With a ``reference`` model
     (the hand whose frame the targets are in, e.g. human24) targets are first moved into the robot frame by the
-    open-hand alignment.  Returns the output table (retarget schema columns + one column per robot joint)."""
+    open-hand alignment — of the whole hand, or of each finger with ``per_finger`` (``finger_alignment``).
+    Returns the output table (retarget schema columns + one column per robot joint)."""
     import pandas as pd
 
     N = len(df)
@@ -482,9 +541,9 @@ def retarget_frame(robot: HandModel, df, fingers: Sequence[str], targets: np.nda
     seq = sequence_keys(df)
     for s in pd.unique(subj):
         rows = np.flatnonzero(subj == s)
-        h, R, t, rms = subject_robot(robot, reference, (lengths or {}).get(s), fingers)
-        targets[rows] = targets[rows] @ R.T + t
-        self_align[str(s)] = rms
+        h, fmap = subject_robot(robot, reference, (lengths or {}).get(s), fingers, per_finger)
+        targets[rows] = fmap.apply(targets[rows], fingers)
+        self_align[str(s)] = fmap.rms
         T = targets[rows]
         ok = np.isfinite(T).all(axis=2).any(axis=1)  # rows without any target are left NaN; missing fingers are skipped
         sub = rows[ok]

@@ -285,3 +285,46 @@ def test_cli_finger_lengths_from_open_hand_frames(tmp_path):
         assert meta["scaled_lengths_m"]["S9"][f] == pytest.approx(L, rel=1e-9)
     df = io.read_table(tmp_path / "ds" / "retarget" / "human24.parquet")
     assert df["reached"].all() and df["residual_m"].median() < 1e-4
+
+
+def test_per_finger_alignment_maps_open_hands_finger_by_finger():
+    """--align-fingers: the reference's open fingers land exactly on the scaled robot's open fingers
+    (bases, tips, and the curl direction), where the whole-hand rigid match leaves centimetres."""
+    from handpipe.stages.retarget import finger_frame, subject_robot
+
+    human, robot = load_hand("human24"), load_hand("dexmart")
+    L = {"thumb": 0.12, "index": 0.17, "middle": 0.175, "ring": 0.165, "little": 0.14}
+    fingers = list(robot.fingers)
+    ref = human.scaled(L)
+    open_ref = ref.fingertips(ref.zero()[None])[:, [ref.fingers.index(f) for f in fingers]]
+    h, whole = subject_robot(robot, human, L, fingers)
+    h2, per = subject_robot(robot, human, L, fingers, per_finger=True)
+    open_rob = h.fingertips(h.zero()[None])
+    err_whole = np.linalg.norm(whole.apply(open_ref, fingers) - open_rob, axis=-1)
+    err_per = np.linalg.norm(per.apply(open_ref, fingers) - open_rob, axis=-1)
+    assert err_per.max() < 1e-9 and err_whole.max() > 0.02, (err_per, err_whole)
+    assert set(per.fingers) == set(fingers)
+    for f in fingers:  # the reference finger's base and curl direction go to the robot's
+        M, b_ref, b_rob = per.fingers[f]
+        _, F_ref, l_ref = finger_frame(ref, f)
+        _, F_rob, l_rob = finger_frame(h, f)
+        assert np.allclose(M @ F_ref[:, 1] * l_ref / l_rob, F_rob[:, 1]) and np.allclose(b_rob, h.finger_bases()[f])
+    # a hand onto itself: nothing to align, per finger or not
+    _, same = subject_robot(human, human, None, list(human.fingers), per_finger=True)
+    assert same.fingers == {} and np.allclose(same.R, np.eye(3))
+
+
+def test_cli_align_fingers_retargets_the_human_open_hand_onto_dexmart_zero(tmp_path):
+    human = load_hand("human24")
+    csv = tmp_path / "tips.csv"
+    _tips_csv(csv, human, np.zeros((3, human.n_joints)))
+    for flag, reached in (("--align-fingers", True), ("--align-hand", False)):
+        ds = tmp_path / flag.strip("-")
+        code, out, err = run_cli("fit", "retarget", "--fingertips", str(csv), "--robot", "dexmart", "--out", str(ds),
+                                 "--no-scale", flag)
+        assert code == 0, err
+        df = io.read_table(ds / "retarget" / "dexmart.parquet")
+        assert bool(df["reached"].all()) is reached, (flag, df["residual_m"].to_numpy())
+        if reached:  # the open hand is the robot's zero pose
+            assert np.abs(df[list(load_hand("dexmart").joint_names)].to_numpy()).max() < 1e-3
+        assert io.table_metadata(ds / "retarget" / "dexmart.parquet")["extra"]["aligned_per_finger"] is reached
