@@ -99,6 +99,18 @@ def _depth(tmp_path, shape):
     return p
 
 
+def test_extra_image_data_is_ignored_as_libpng_does():
+    img = np.random.default_rng(4).integers(0, 256, (6, 5, 3), dtype=np.uint8)
+    raw = b"".join(b"\x00" + img[y].tobytes() for y in range(6)) + bytes(40)  # 40 bytes too many
+    data = png.SIGNATURE + _chunk(b"IHDR", struct.pack(">IIBBBBB", 5, 6, 8, 2, 0, 0, 0))
+    data += _chunk(b"IDAT", zlib.compress(raw)) + _chunk(b"IEND", b"")
+    assert np.array_equal(png.decode(data), img)
+    short = png.SIGNATURE + _chunk(b"IHDR", struct.pack(">IIBBBBB", 5, 6, 8, 2, 0, 0, 0))
+    short += _chunk(b"IDAT", zlib.compress(raw[:50])) + _chunk(b"IEND", b"")
+    with pytest.raises(png.PNGError, match="expected 96"):
+        png.decode(short)
+
+
 def test_truncated_and_corrupt_files_are_refused_with_the_file_named(tmp_path):
     img = np.random.default_rng(1).integers(0, 256, (20, 20, 3), dtype=np.uint8)
     good = _encode(img, [1] * 20, idat_size=300)

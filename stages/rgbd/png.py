@@ -77,9 +77,10 @@ def decode(data: bytes) -> np.ndarray | None:
         raw = _inflate(idat[0] if len(idat) == 1 else b"".join(idat), bufsize=stride * h)
     except Exception as e:  # isal.IsalError / zlib.error: a cut or corrupt stream
         raise PNGError(f"image data does not inflate ({e})") from None
-    if len(raw) != stride * h:
+    if len(raw) < stride * h:
         raise PNGError(f"image data holds {len(raw)} bytes, expected {stride * h} for {w}x{h}")
-    rows = np.frombuffer(raw, np.uint8).reshape(h, stride)
+    # bytes beyond the image are ignored, as libpng does ("extra compressed data" is only a warning)
+    rows = np.frombuffer(raw, np.uint8, count=stride * h).reshape(h, stride)
     filters = rows[:, 0]
     px = rows[:, 1:].reshape(h, w, bpp)
     if (filters == 1).all():  # OpenCV's choice: one vectorised pass
