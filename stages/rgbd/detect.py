@@ -415,7 +415,10 @@ class MarkerDetector:
         p = None
         for _ in range(3):
             Ak, bk = (A, iz) if keep is None else (A[keep], iz[keep])
-            p = np.linalg.solve(Ak.T @ Ak, Ak.T @ bk)
+            try:
+                p = np.linalg.solve(Ak.T @ Ak, Ak.T @ bk)
+            except np.linalg.LinAlgError:  # readings on one line (a sliver of plate): keep the discs' own depths
+                return
             r = np.abs(1.0 / (A @ p) - 1.0 / iz)  # residual in depth (m)
             rk = r if keep is None else r[keep]
             mad = 1.4826 * float(np.partition(rk, rk.size // 2)[rk.size // 2])
