@@ -577,6 +577,24 @@ def _solve_with_restarts(model, targets: np.ndarray, q_ref: np.ndarray, active: 
     return res.q[pick], info
 
 
+def _opposition(model, radius: float, fingers: tuple[str, ...]):
+    """The frame a precision grasp is built in: the reference posture whose thumb–finger span fits the
+    object (``reach`` = radius + pad), the unit direction ``u`` from the reference finger's tip to the
+    thumb's, the object centre ``reach`` along it, and ``v``, the hand's across direction made
+    orthogonal to ``u``.  Returns (finger names, reach, reference finger, q_ref, tips_ref, u, centre, v)."""
+    across, _, _ = _hand_axes(model)
+    fi = list(model.fingers)
+    reach = radius + PAD
+    ref_f = "middle" if "middle" in fingers else fingers[0]
+    q_ref, t_ref = _reference_for_span(model, 2 * reach, ref_f)
+    u = t_ref[fi.index("thumb")] - t_ref[fi.index(ref_f)]
+    u /= np.linalg.norm(u)
+    centre = t_ref[fi.index(ref_f)] + reach * u
+    v = across - u * (across @ u)
+    v /= np.linalg.norm(v)
+    return fi, reach, ref_f, q_ref, t_ref, u, centre, v
+
+
 def precision_sphere(model, radius: float, alpha: float = np.deg2rad(60.0), beta: float = 0.0,
                      fingers: tuple[str, ...] | None = None, couple_dip: bool = True) -> tuple[np.ndarray, dict]:
     """Precision grasp of a sphere: fingertips on its equator, joint angles by Newton–Raphson IK.
@@ -592,16 +610,7 @@ def precision_sphere(model, radius: float, alpha: float = np.deg2rad(60.0), beta
     residual per finger and which fingers touch.
     """
     fingers = tuple(fingers or precision_fingers(radius, hand_length(model)))
-    across, _, _ = _hand_axes(model)
-    fi = list(model.fingers)
-    reach = radius + PAD
-    ref_f = "middle" if "middle" in fingers else fingers[0]
-    q_ref, t_ref = _reference_for_span(model, 2 * reach, ref_f)
-    u = t_ref[fi.index("thumb")] - t_ref[fi.index(ref_f)]
-    u /= np.linalg.norm(u)
-    centre = t_ref[fi.index(ref_f)] + reach * u
-    v = across - u * (across @ u)
-    v /= np.linalg.norm(v)
+    fi, reach, ref_f, q_ref, t_ref, u, centre, v = _opposition(model, radius, fingers)
     eq = lambda ang: -np.cos(ang) * u + np.sin(ang) * v  # noqa: E731  equator direction, angle from the middle
     offs = {"index": -alpha, "middle": 0.0, "ring": alpha, "little": 2 * alpha}
     if ref_f != "middle":  # PH1: thumb against the index
@@ -619,16 +628,7 @@ def precision_sphere(model, radius: float, alpha: float = np.deg2rad(60.0), beta
 
 def precision_prismatic(model, radius: float, fingers: tuple[str, ...] = ("index", "middle", "ring", "little")) -> tuple[np.ndarray, dict]:
     """Prismatic precision / pinch: the thumb opposes 1–4 fingertips placed along a cylinder or box side, by IK."""
-    across, _, _ = _hand_axes(model)
-    fi = list(model.fingers)
-    reach = radius + PAD
-    ref_f = "middle" if "middle" in fingers else fingers[0]
-    q_ref, t_ref = _reference_for_span(model, 2 * reach, ref_f)
-    u = t_ref[fi.index("thumb")] - t_ref[fi.index(ref_f)]
-    u /= np.linalg.norm(u)
-    centre = t_ref[fi.index(ref_f)] + reach * u
-    axis = across - u * (across @ u)
-    axis /= np.linalg.norm(axis)
+    fi, reach, ref_f, q_ref, t_ref, u, centre, axis = _opposition(model, radius, fingers)
     targets = t_ref.copy()
     for f in fingers:
         # fingers on the far side along the object axis, at their natural spacing
