@@ -135,12 +135,17 @@ class Synergies(TransformerMixin, BaseEstimator):
         self.solver = solver
 
     # -- fitting ------------------------------------------------------------
-    def fit(self, X, joint_names: Sequence[str] | None = None) -> "Synergies":
+    def _as_array(self, X, joint_names: Sequence[str] | None) -> tuple[np.ndarray, Sequence[str] | None]:
+        """Rows as a float64 array (a DataFrame's columns name the joints unless ``joint_names`` does), checked."""
         if isinstance(X, pd.DataFrame):
             joint_names = list(X.columns) if joint_names is None else joint_names
             X = X.to_numpy(dtype=np.float64)
         X = np.asarray(X, dtype=np.float64)
         self._check_input(X)
+        return X, joint_names
+
+    def fit(self, X, joint_names: Sequence[str] | None = None) -> "Synergies":
+        X, joint_names = self._as_array(X, joint_names)
         if self.solver == "moments":
             return self.fit_moments(Moments.of(X), joint_names)
         if self.solver not in ("auto", "svd"):
@@ -161,11 +166,7 @@ class Synergies(TransformerMixin, BaseEstimator):
 
     def partial_fit(self, X, joint_names: Sequence[str] | None = None) -> "Synergies":
         """Merge a chunk of rows into the exact running moments and refresh the eigenpostures."""
-        if isinstance(X, pd.DataFrame):
-            joint_names = list(X.columns) if joint_names is None else joint_names
-            X = X.to_numpy(dtype=np.float64)
-        X = np.asarray(X, dtype=np.float64)
-        self._check_input(X)
+        X, joint_names = self._as_array(X, joint_names)
         m = getattr(self, "moments_", None)
         self.moments_ = (m if m is not None else Moments.zeros(X.shape[1])) + Moments.of(X)
         if self.moments_.n >= 2:
