@@ -154,3 +154,14 @@ def test_depth_pngs_go_through_the_fast_path_with_the_same_checks(tmp_path):
     d8.write_bytes(_encode(np.zeros((6, 8), np.uint8), [0] * 6))
     with pytest.raises(InputError, match="8-bit depth"):
         fr.read_pair(c, d8)
+
+
+def test_rgba_colour_comes_back_as_contiguous_rgb_or_bgr(tmp_path):
+    img = np.random.default_rng(5).integers(0, 256, (12, 16, 4), dtype=np.uint8)
+    cv2.imwrite(str(tmp_path / "c.png"), img)  # OpenCV writes BGRA
+    d = _depth(tmp_path, img.shape)
+    bgr, _ = fr.read_pair(tmp_path / "c.png", d)
+    rgb, _ = fr.read_pair(tmp_path / "c.png", d, channel_order="rgb")
+    assert np.array_equal(bgr, img[:, :, :3]) and np.array_equal(rgb, img[:, :, 2::-1])
+    assert bgr.flags["C_CONTIGUOUS"] and rgb.flags["C_CONTIGUOUS"]
+

@@ -332,7 +332,7 @@ def read_pair(color_path: str | Path, depth_path: str | Path, channel_order: str
     (h, w) uint16 depth; InputError on anything else."""
     c = _read_color_rgb(color_path)
     if c is not None:
-        c = c[:, :, :3] if c.shape[2] == 4 else c
+        c = np.ascontiguousarray(c[:, :, :3]) if c.shape[2] == 4 else c  # OpenCV wants contiguous pixels
         if channel_order != "rgb":
             c = cv2.cvtColor(c, cv2.COLOR_RGB2BGR)
         return c, _read_depth(depth_path, c.shape)
