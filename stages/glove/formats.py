@@ -187,6 +187,24 @@ def _scratch_arrays(m: int) -> tuple[np.ndarray, ...]:
     return tuple(a[:m] for a in ws)
 
 
+def _swar_combine(z: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """In place: uint64 words of 8 digit-value bytes, byte 2 (the '.') zero — an angle field "±d.ddddd"
+    (sign byte zero too) or the seconds "ss.fffff" — → the integer of bytes 0-1 · 1e5 + bytes 3-7 in
+    ``z``; ``t`` is scratch of the same shape.  Shared by the angle and the time decoders."""
+    np.multiply(z, _U(10), out=t)          # pairs of bytes -> 16-bit lanes
+    z >>= _U(8)
+    z += t
+    z &= _M8
+    np.right_shift(z, _U(16), out=t)       # lanes -> d0*1e5 + d1*1e4 + d2d3*100 + d4d5
+    t &= _M32
+    t *= _K2
+    z &= _M32
+    z *= _K1
+    z += t
+    z >>= _U(32)
+    return z
+
+
 def _swar_values(buf, n: int, off: int, L: int, out: np.ndarray) -> np.ndarray | None:
     """Decode the 23 angle fields of ``n`` (<= max(_SUB, _SUB_MT)) lines at byte ``off`` into ``out`` (n, 23).
 
@@ -207,17 +225,7 @@ def _swar_values(buf, n: int, off: int, L: int, out: np.ndarray) -> np.ndarray |
     np.add(z, _C46_D, out=e)               # a digit byte > '9' sets its top bit here ...
     z -= _C30_D                            # ... one < '0' sets it here (digit values otherwise)
     e |= z                                 # (sign and '.' bytes are 0 in z and in the constants)
-    np.multiply(z, _U(10), out=t)          # pairs of bytes -> 16-bit lanes
-    z >>= _U(8)
-    z += t
-    z &= _M8
-    np.right_shift(z, _U(16), out=t)       # lanes -> d0*1e5 + d1*1e4 + d2d3*100 + d4d5
-    t &= _M32
-    t *= _K2
-    z &= _M32
-    z *= _K1
-    z += t
-    z >>= _U(32)
+    _swar_combine(z, t)
     np.take(_SCALE, neg.view(np.uint8), out=sc)
     np.divide(z.view(np.int64), sc, out=out)   # < 2**63: the signed conversion is the faster one
     if (int(np.bitwise_or.reduce(e, axis=None)) & int(_C80)) == 0 and fix.all():
@@ -298,17 +306,7 @@ def _decode_head(buf, lo: int, hi: int, L: int, ticks: np.ndarray, sw: np.ndarra
         z = x & _NOT_DOT2
         z |= _Z_DOT2
         z -= _C30
-        t = z * _U(10)
-        z >>= _U(8)
-        z += t
-        z &= _M8
-        np.right_shift(z, _U(16), out=t)
-        t &= _M32
-        t *= _K2
-        z &= _M32
-        z *= _K1
-        z += t
-        z >>= _U(32)
+        _swar_combine(z, np.empty_like(z))
         tk = ticks[s:s + m]
         tk[:] = z.view(np.int64)
         okb &= tk < 6_100_000               # ss < 61
