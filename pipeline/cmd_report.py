@@ -177,13 +177,16 @@ def write_rrd(path: Path, tables: dict, robots: dict, fits: dict, *, image_strid
 
     from handpipe.stages import viz_rerun
 
+    from .paths import image_resolver, model_file_resolver
+
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp-{uuid.uuid4().hex[:8]}")
     rec = rr.RecordingStream("handpipe", recording_id=app_id)
     try:
         rec.save(tmp)
         res = viz_rerun.log_dataset(rec, tables, robots=robots, fits=fits, load_hand=_hand_loader(),
-                                    image_stride=image_stride, image_root=image_root, progress=progress)
+                                    image_stride=image_stride, image_path=image_resolver(image_root),
+                                    model_file=model_file_resolver(image_root), progress=progress)
         rec.send_blueprint(viz_rerun.make_blueprint(res), make_active=True, make_default=True)
         rec.flush()
         rec.disconnect()  # closes the file sink: writes the footer the readers index by

@@ -283,7 +283,7 @@ def _write_truth(path: Path, df: pd.DataFrame, schema_name: str) -> None:
 
 
 def _rgbd_subject(root, s, snum, model, trials, rng, width, height, sim, frames_rows, pose_rows, marker_rows) -> None:
-    from handpipe.stages.rgbd.frames import RecordingWriter
+    from handpipe.pipeline.recordings import RecordingWriter
     from handpipe.stages.rgbd.intrinsics import Intrinsics
     from handpipe.stages.rgbd.markers import load_markers
     from handpipe.stages.rgbd.palm import rotation_to_quaternion

@@ -16,6 +16,8 @@ import numpy as np
 import pandas as pd
 import pyarrow as pa
 
+from .errors import SchemaError
+
 SCHEMA_METADATA_KEY = b"handpipe.schema"
 
 DTYPES: dict[str, pa.DataType] = {
@@ -34,10 +36,6 @@ _PANDAS_DTYPES = {
     "float32": "float32",
     "bool": "boolean",
 }
-
-
-class SchemaError(ValueError):
-    """A table or data file does not match its schema (message names the column/field)."""
 
 
 def resource_dir(kind: str) -> Path:

@@ -16,7 +16,7 @@ import numpy as np
 import pandas as pd
 from scipy.linalg import subspace_angles
 
-from handpipe.pipeline.errors import HandpipeError
+from handpipe.schemas.errors import HandpipeError
 
 
 def principal_angles(EA: np.ndarray, EB: np.ndarray) -> np.ndarray:

@@ -23,7 +23,7 @@ from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
-from handpipe.pipeline.errors import HandpipeError
+from handpipe.schemas.errors import HandpipeError
 from handpipe.schemas import resource_dir
 
 HUMAN_FINGERS = ("thumb", "index", "middle", "ring", "little")

@@ -25,7 +25,7 @@ from typing import Sequence
 import numpy as np
 import pandas as pd
 
-from handpipe.pipeline.errors import HandpipeError
+from handpipe.schemas.errors import HandpipeError
 
 METHODS = ("cobos", "communality", "loading")
 

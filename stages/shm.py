@@ -37,7 +37,7 @@ from typing import Any, Callable, Iterable, Sequence
 import numpy as np
 import pandas as pd
 
-from handpipe.pipeline.errors import HandpipeError
+from handpipe.schemas.errors import HandpipeError
 from handpipe.schemas import HUMAN24_JOINTS
 
 from .ranking import rank_joints, ranked_order

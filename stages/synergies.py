@@ -26,7 +26,7 @@ import numpy as np
 import pandas as pd
 from sklearn.base import BaseEstimator, TransformerMixin
 
-from handpipe.pipeline.errors import HandpipeError
+from handpipe.schemas.errors import HandpipeError
 
 __all__ = ["Moments", "Synergies", "sign_convention", "weight_ranges", "reach_to_grasp"]
 

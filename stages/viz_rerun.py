@@ -453,35 +453,10 @@ def log_shots(rec: rr.RecordingStream, frames: pd.DataFrame, index: TrialIndex, 
     res.entities.append("plots/rgbd_shot")
 
 
-def image_bases(dataset: Any = None) -> list[Path]:
-    """Folders a relative image path of the frames table is looked up in, in order: the dataset, the
-    working directory, then the dataset's parent folders (tables written before `ingest rgbd` stored
-    absolute paths hold paths relative to the directory the ingest ran in, often one of those)."""
-    from pathlib import Path
-
-    if dataset is None:
-        return [Path.cwd()]
-    d = Path(dataset)
-    return [d, Path.cwd(), *d.resolve().parents]
-
-
-def resolve_image_path(p: str, bases: list[Path]) -> Path:
-    """An image path of the frames table as a file to read: absolute paths as they are (what `ingest rgbd`
-    writes), relative ones in the first of ``bases`` holding them (else the path unchanged)."""
-    from pathlib import Path
-
-    q = Path(p)
-    if q.is_absolute():
-        return q
-    for b in bases:
-        if (b / q).is_file():
-            return b / q
-    return q
-
-
 def log_camera(rec: rr.RecordingStream, frames: pd.DataFrame, index: TrialIndex, res: LogResult,
-               image_stride: int = 1, image_root: Any = None) -> None:
-    """Pinhole (static when every frame shares the intrinsics), colour and depth images (every N-th frame)."""
+               image_stride: int = 1, image_path: Callable[[str], Any] | None = None) -> None:
+    """Pinhole (static when every frame shares the intrinsics), colour and depth images (every N-th frame).
+    ``image_path`` turns a path of the frames table into the file to read (the caller knows where to look)."""
     import cv2
     from pathlib import Path
 
@@ -500,10 +475,7 @@ def log_camera(rec: rr.RecordingStream, frames: pd.DataFrame, index: TrialIndex,
         rec.send_columns(ep, indexes=idx, columns=rr.Pinhole.columns(image_from_camera=K, resolution=wh))
     res.entities.append(ep)
     pick = np.arange(0, len(f), max(int(image_stride), 1))
-    bases = image_bases(image_root)
-
-    def resolve(p: str) -> Path:
-        return resolve_image_path(p, bases)
+    resolve = image_path or Path
 
     gf, gt, _ = index.locate(f)
     n_bad = 0
@@ -899,32 +871,25 @@ def _log_sweeps(rec, base: str, S: SynergyFit, ranges: pd.DataFrame | None, hand
         res.entities.append(f"{ep}/alpha")
 
 
-def robot_source_file(src: Any, dataset: Any = None) -> Any:
-    """The model file a retarget table's ``robot_source`` names (a URDF / model JSON the retargeting loaded),
-    as a path to read — absolute as recorded, relative ones against the working directory, then the
-    dataset — or None when it names a shipped model (``schemas/hands/NAME.json``) or nothing."""
+def recorded_model_file(src: Any) -> Any:
+    """The model file a retarget table's ``robot_source`` names, as recorded (no search), or None when it
+    names a shipped model (``schemas/hands/NAME.json``) or nothing."""
     from pathlib import Path
 
     if not src or not str(src).lower().endswith((".urdf", ".xml", ".json")):
         return None
     s = str(src).replace("\\", "/")
-    if s.startswith("schemas/hands/"):
-        return None
-    p = Path(s)
-    if p.is_absolute():
-        return p
-    for b in [Path.cwd()] + ([Path(dataset)] if dataset is not None else []):
-        if (b / p).is_file():
-            return b / p
-    return p
+    return None if s.startswith("schemas/hands/") else Path(s)
 
 
-def robot_model(name: str, meta: dict, load_hand: Callable[..., Any], dataset: Any, res: LogResult) -> Any | None:
+def robot_model(name: str, meta: dict, load_hand: Callable[..., Any], model_file: Callable[[Any], Any] | None,
+                res: LogResult) -> Any | None:
     """The hand model a retarget table was made with: the URDF/model file its metadata records (with the
-    recorded fingertip links), else the shipped model of that name.  A recorded file that is gone, or a model
-    that cannot be loaded, is a warning and None (that robot is not drawn), never an error."""
+    recorded fingertip links; ``model_file`` turns the recorded ``robot_source`` into the file to read), else
+    the shipped model of that name.  A recorded file that is gone, or a model that cannot be loaded, is a
+    warning and None (that robot is not drawn), never an error."""
     src = meta.get("robot_source")
-    path = robot_source_file(src, dataset)
+    path = (model_file or recorded_model_file)(src)
     tips = meta.get("tips") or None
     if path is not None:
         if not path.is_file():
@@ -958,10 +923,13 @@ def log_dataset(
     fits: dict[str, dict[str, pd.DataFrame]] | None = None,
     load_hand: Callable[[str], Any] | None = None,
     image_stride: int = 1,
-    image_root: Any = None,
+    image_path: Callable[[str], Any] | None = None,
+    model_file: Callable[[Any], Any] | None = None,
     progress: Callable[[int], None] = lambda n: None,
 ) -> LogResult:
-    """Log everything the dataset has; returns the entities logged and notes on what was left out."""
+    """Log everything the dataset has; returns the entities logged and notes on what was left out.
+    ``image_path`` / ``model_file`` find the images and robot model files the tables name (see
+    ``log_camera`` / ``robot_model``; by default the paths as recorded)."""
     res = LogResult()
     robots = robots or {}
     fits = fits or {}
@@ -994,7 +962,7 @@ def log_dataset(
     progress(1)
     frames = tables.get("frames")
     if frames is not None and len(frames):
-        log_camera(rec, frames, index, res, image_stride, image_root)
+        log_camera(rec, frames, index, res, image_stride, image_path)
         log_shots(rec, frames, index, res)
     else:
         res.notes.append("frames table missing: no camera, colour or depth")
@@ -1010,7 +978,7 @@ def log_dataset(
         h = None
         meta = tabs.get("meta") or {}
         if load_hand is not None:
-            h = robot_model(name, meta, load_hand, image_root, res)
+            h = robot_model(name, meta, load_hand, model_file, res)
         robot_hands.append(h)
         ret = tabs.get("retarget")
         if h is not None and ret is not None and len(ret):

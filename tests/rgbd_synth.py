@@ -5,7 +5,7 @@ from pathlib import Path
 
 import numpy as np
 
-from handpipe.stages.rgbd.frames import RecordingWriter
+from handpipe.pipeline.recordings import RecordingWriter
 from handpipe.stages.rgbd.intrinsics import Intrinsics
 from handpipe.stages.rgbd.markers import load_markers, rpy_matrix
 from handpipe.stages.rgbd.render import Camera, KinectNoise, render_hand_frame

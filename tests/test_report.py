@@ -751,17 +751,20 @@ def test_cli_report_draws_a_urdf_robot_and_warns_when_its_file_is_gone(shared_da
 def test_robot_model_from_the_retarget_metadata(tmp_path):
     """Which model a retarget table is drawn with: the recorded model file, else the shipped model (by the
     table's name or its recorded shipped source); a recorded file that is gone is a warning and None."""
+    from handpipe.pipeline import paths
+
+    model_file = paths.model_file_resolver(tmp_path)
     res = viz_rerun.LogResult()
-    h = viz_rerun.robot_model("mydex", {"robot_source": "schemas/hands/dexmart.json"}, load_hand, tmp_path, res)
+    h = viz_rerun.robot_model("mydex", {"robot_source": "schemas/hands/dexmart.json"}, load_hand, model_file, res)
     assert h is not None and h.name == load_hand("dexmart").name and not res.warnings
-    h = viz_rerun.robot_model("dexmart", {}, load_hand, tmp_path, res)
+    h = viz_rerun.robot_model("dexmart", {}, load_hand, model_file, res)
     assert h is not None and not res.warnings
     gone = tmp_path / "gone" / "dexmart.json"
-    assert viz_rerun.robot_model("dexmart", {"robot_source": str(gone)}, load_hand, tmp_path, res) is None
+    assert viz_rerun.robot_model("dexmart", {"robot_source": str(gone)}, load_hand, model_file, res) is None
     assert len(res.warnings) == 1 and str(gone) in res.warnings[0]
     # a relative recorded path (older tables) is looked up in the working directory, then the dataset
     from handpipe.schemas import resource_dir
 
     shutil.copy(resource_dir("hands") / "dexmart.json", tmp_path / "m.json")
-    assert viz_rerun.robot_source_file("m.json", tmp_path) == tmp_path / "m.json"
-    assert viz_rerun.robot_model("m", {"robot_source": "m.json"}, load_hand, tmp_path, res) is not None
+    assert paths.robot_source_file("m.json", tmp_path) == tmp_path / "m.json"
+    assert viz_rerun.robot_model("m", {"robot_source": "m.json"}, load_hand, model_file, res) is not None

@@ -341,7 +341,7 @@ def test_image_paths_are_absolute_and_found_from_another_directory(tmp_path, mon
     directory (relative PATH and --out, the dataset not below it), report from another — the images are found."""
     from rerun.chunk import RrdReader
 
-    from handpipe.stages import viz_rerun
+    from handpipe.pipeline import paths as hp_paths
 
     work, other = tmp_path / "work", tmp_path / "other"
     rs.make_session(work / "rec" / "S2_t1", 2, seed=3)
@@ -356,7 +356,7 @@ def test_image_paths_are_absolute_and_found_from_another_directory(tmp_path, mon
         paths = [Path(p) for p in frames[c]]
         assert all(p.is_absolute() and p.is_file() for p in paths), paths
         assert all(p.is_relative_to((work / "rec").resolve()) for p in paths)
-        assert [viz_rerun.resolve_image_path(str(p), viz_rerun.image_bases(ds)) for p in paths] == paths
+        assert [hp_paths.resolve_image_path(str(p), hp_paths.image_bases(ds)) for p in paths] == paths
     code, _, err = run_cli("report", "--in", str(ds), "--no-html")
     assert code == 0, err
     assert "not found" not in err, err
@@ -368,7 +368,7 @@ def test_image_paths_are_absolute_and_found_from_another_directory(tmp_path, mon
 
 
 def test_older_relative_image_paths_resolve_against_the_dataset_then_the_cwd(tmp_path, monkeypatch):
-    from handpipe.stages import viz_rerun
+    from handpipe.pipeline import paths as hp_paths
 
     ds, cwd = tmp_path / "ds", tmp_path / "cwd"
     (ds / "img").mkdir(parents=True)
@@ -377,11 +377,11 @@ def test_older_relative_image_paths_resolve_against_the_dataset_then_the_cwd(tmp
     (cwd / "img" / "a.png").write_bytes(b"x")
     (cwd / "img" / "b.png").write_bytes(b"x")
     monkeypatch.chdir(cwd)
-    bases = viz_rerun.image_bases(ds)
-    assert viz_rerun.resolve_image_path("img/a.png", bases) == ds / "img" / "a.png"  # the dataset first
-    assert viz_rerun.resolve_image_path("img/b.png", bases).resolve() == (cwd / "img" / "b.png").resolve()
-    assert viz_rerun.resolve_image_path(str(cwd / "img" / "b.png"), bases) == cwd / "img" / "b.png"
+    bases = hp_paths.image_bases(ds)
+    assert hp_paths.resolve_image_path("img/a.png", bases) == ds / "img" / "a.png"  # the dataset first
+    assert hp_paths.resolve_image_path("img/b.png", bases).resolve() == (cwd / "img" / "b.png").resolve()
+    assert hp_paths.resolve_image_path(str(cwd / "img" / "b.png"), bases) == cwd / "img" / "b.png"
     # the ingest ran in a parent folder of the dataset (the common old case)
     (tmp_path / "rec").mkdir()
     (tmp_path / "rec" / "c.png").write_bytes(b"x")
-    assert viz_rerun.resolve_image_path("rec/c.png", bases).resolve() == (tmp_path / "rec" / "c.png").resolve()
+    assert hp_paths.resolve_image_path("rec/c.png", bases).resolve() == (tmp_path / "rec" / "c.png").resolve()

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from handpipe.pipeline.errors import InputError
+from handpipe.pipeline.recordings import RecordingWriter
 from handpipe.stages.rgbd import frames as fr
 from handpipe.stages.rgbd.intrinsics import Intrinsics
 from handpipe.stages.rgbd.render import (Box, Camera, Capsule, Cylinder, Ellipsoid, KinectNoise, Sphere, color_noise,
@@ -106,7 +107,7 @@ def test_layout_writer_reader_roundtrip(tmp_path):
     intr = Intrinsics(525.0, 525.0, 319.5, 239.5, 64, 48)
     rng = np.random.default_rng(0)
     colors, depths = [], []
-    with fr.RecordingWriter(tmp_path / "rec", intr, depth_scale=1000) as w:
+    with RecordingWriter(tmp_path / "rec", intr, depth_scale=1000) as w:
         for i in range(3):
             c = rng.integers(0, 255, (48, 64, 3), dtype=np.uint8)
             d = rng.uniform(0.4, 0.9, (48, 64)).astype(np.float32)

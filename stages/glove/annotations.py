@@ -21,7 +21,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from handpipe.pipeline.errors import InputError
+from handpipe.schemas.errors import InputError
 
 from .formats import read_graspdb_annotations
 

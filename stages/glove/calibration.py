@@ -24,7 +24,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from handpipe.pipeline.errors import InputError
+from handpipe.schemas.errors import InputError
 
 from .layouts import Layout
 

@@ -13,7 +13,7 @@ from typing import Sequence
 import numpy as np
 import pandas as pd
 
-from handpipe.pipeline.errors import InputError
+from handpipe.schemas.errors import InputError
 
 from .annotations import phase_from_intervals
 from .calibration import Calibration, IdentityCalibration

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
 
-from handpipe.pipeline.errors import InputError
+from handpipe.schemas.errors import InputError
 from handpipe.schemas import SchemaError, resource_dir
 
 N_SLOTS = 23

@@ -18,7 +18,7 @@ from typing import Sequence
 
 import numpy as np
 
-from handpipe.pipeline.errors import InputError
+from handpipe.schemas.errors import InputError
 from handpipe.schemas import HUMAN24_JOINTS, WRIST_JOINTS, SchemaError, resource_dir
 
 from .layouts import Layout

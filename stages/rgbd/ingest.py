@@ -64,7 +64,7 @@ def process_chunk(task: ChunkTask) -> ChunkResult:
         rgb, raw = fr.read_pair(task.color[i], task.depth[i], channel_order="rgb")
         out.size[i] = raw.shape[1], raw.shape[0]
         if task.intr.width and (raw.shape[1], raw.shape[0]) != (task.intr.width, task.intr.height):
-            from handpipe.pipeline.errors import InputError
+            from handpipe.schemas.errors import InputError
             raise InputError(f"{task.depth[i]}: expected {task.intr.width}x{task.intr.height} images (the intrinsics' size), "
                              f"found {raw.shape[1]}x{raw.shape[0]} (wrong --intrinsics?)")
         r = det.detect(rgb if task.detect else None, raw, task.clicks[i] if task.clicks else None)

@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from handpipe.pipeline.errors import InputError
+from handpipe.schemas.errors import InputError
 
 
 @dataclass(frozen=True)

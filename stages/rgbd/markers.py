@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from handpipe.pipeline.errors import InputError
+from handpipe.schemas.errors import InputError
 from handpipe.schemas import FINGERS, resource_dir
 
 TIP_LABELS = tuple(f"{f}_tip" for f in FINGERS)

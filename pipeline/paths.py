@@ -1,0 +1,55 @@
+"""Where files named in a dataset's tables are found on disk (the stages only get the resolved paths)."""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Callable
+
+
+def image_bases(dataset: Any = None) -> list[Path]:
+    """Folders a relative image path of the frames table is looked up in, in order: the dataset, the
+    working directory, then the dataset's parent folders (tables written before `ingest rgbd` stored
+    absolute paths hold paths relative to the directory the ingest ran in, often one of those)."""
+    if dataset is None:
+        return [Path.cwd()]
+    d = Path(dataset)
+    return [d, Path.cwd(), *d.resolve().parents]
+
+
+def resolve_image_path(p: str, bases: list[Path]) -> Path:
+    """An image path of the frames table as a file to read: absolute paths as they are (what `ingest rgbd`
+    writes), relative ones in the first of ``bases`` holding them (else the path unchanged)."""
+    q = Path(p)
+    if q.is_absolute():
+        return q
+    for b in bases:
+        if (b / q).is_file():
+            return b / q
+    return q
+
+
+def image_resolver(dataset: Any = None) -> Callable[[str], Path]:
+    """``resolve_image_path`` over the bases of ``dataset`` (computed once)."""
+    bases = image_bases(dataset)
+    return lambda p: resolve_image_path(p, bases)
+
+
+def robot_source_file(src: Any, dataset: Any = None) -> Path | None:
+    """The model file a retarget table's ``robot_source`` names (a URDF / model JSON the retargeting loaded),
+    as a path to read — absolute as recorded, relative ones against the working directory, then the
+    dataset — or None when it names a shipped model (``schemas/hands/NAME.json``) or nothing."""
+    if not src or not str(src).lower().endswith((".urdf", ".xml", ".json")):
+        return None
+    s = str(src).replace("\\", "/")
+    if s.startswith("schemas/hands/"):
+        return None
+    p = Path(s)
+    if p.is_absolute():
+        return p
+    for b in [Path.cwd()] + ([Path(dataset)] if dataset is not None else []):
+        if (b / p).is_file():
+            return b / p
+    return p
+
+
+def model_file_resolver(dataset: Any = None) -> Callable[[Any], Path | None]:
+    return lambda src: robot_source_file(src, dataset)
