@@ -16,7 +16,7 @@ import numpy as np
 import pandas as pd
 import pyarrow as pa
 
-from .errors import SchemaError
+from .errors import InputError, SchemaError
 
 SCHEMA_METADATA_KEY = b"handpipe.schema"
 
@@ -41,6 +41,65 @@ _PANDAS_DTYPES = {
 def resource_dir(kind: str) -> Path:
     """Folder of shipped data files of one kind (``tables``, ``hands``, ``gloves``, ``markers``)."""
     return Path(str(resources.files("handpipe.schemas").joinpath(kind)))
+
+
+DATA_FILE_SUFFIXES = (".json", ".yaml", ".yml")
+
+
+def shipped_names(kind: str) -> list[str]:
+    """Names of the shipped data files of one kind (``schemas/<kind>/<name>.json``; not ``x.map.json``)."""
+    return sorted(p.stem for p in resource_dir(kind).glob("*.json") if "." not in p.stem)
+
+
+def read_data_file(path: str | Path, what: str, error: type[Exception] = InputError) -> Any:
+    """The parsed content of a JSON or YAML file (YAML by suffix); errors name the file, the line and ``what``."""
+    p = Path(path)
+    if not p.is_file():
+        raise error(f"{p}: expected a {what} file, found nothing there")
+    text = p.read_text()
+    if p.suffix.lower() in (".yaml", ".yml"):
+        import yaml
+
+        try:
+            return yaml.safe_load(text)
+        except yaml.YAMLError as e:
+            mark = getattr(e, "problem_mark", None)
+            loc = f"{p}:{mark.line + 1}" if mark is not None else f"{p}"
+            raise error(f"{loc}: expected a YAML {what}, found invalid YAML ({getattr(e, 'problem', e)})") from None
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as e:
+        raise error(f"{p}:{e.lineno}: expected a JSON {what}, found invalid JSON ({e.msg})") from None
+
+
+@dataclass(frozen=True)
+class DataFile:
+    """A data file loaded by ``load_data_file``: its content, where it was, and its shipped name (None for a user file)."""
+
+    data: dict[str, Any]
+    path: Path
+    shipped: str | None = None
+
+
+def load_data_file(kind: str, name_or_path: str | Path, what: str, error: type[Exception] = InputError) -> DataFile:
+    """The one loader of shipped data: a shipped name (``schemas/<kind>/<name>.json``) or a JSON/YAML path.
+
+    A value with a data-file suffix, or naming an existing file, is a path; anything else a shipped name.
+    Errors (of type ``error``) list the shipped names.
+    """
+    s = str(name_or_path)
+    p = Path(s)
+    if p.suffix.lower() in DATA_FILE_SUFFIXES or p.is_file():
+        shipped = None
+    else:
+        shipped, p = s, resource_dir(kind) / f"{s}.json"
+        if not p.is_file():
+            known = ", ".join(shipped_names(kind)) or "none"
+            raise error(f"unknown {what} {s!r}: expected one of {known} or a path to a .json/.yaml file")
+    d = read_data_file(p, what, error)
+    if not isinstance(d, dict):
+        raise error(f"{p}: expected a {what} (a JSON/YAML object), found {type(d).__name__}")
+    return DataFile(d, p, shipped)
 
 
 def load_json_resource(kind: str, name: str) -> dict[str, Any]:

@@ -15,16 +15,15 @@ batched (n_frames, 3, 3) products, with no Python loop over frames.
 """
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any, Iterable, Mapping, Sequence
+from typing import Any, Mapping
 
 import numpy as np
 
 from handpipe.schemas.errors import HandpipeError
-from handpipe.schemas import resource_dir
+from handpipe.schemas import load_data_file, resource_dir
 
 HUMAN_FINGERS = ("thumb", "index", "middle", "ring", "little")
 _LENGTH = {"m": 1.0, "mm": 1e-3, "cm": 1e-2}
@@ -638,20 +637,12 @@ def load_hand(name_or_path: str | Path, tips: Mapping[str, str] | None = None, *
     if s.lower().endswith(".urdf") or s.lower().endswith(".xml"):
         from .urdf_hand import load_urdf_hand
         return load_urdf_hand(s, tips=tips, **urdf_kw)
-    p = Path(s)
-    if p.suffix == ".json" or p.exists():
-        if not p.exists():
-            raise HandModelError(f"{p}: hand model file not found")
-        try:
-            d = json.loads(p.read_text())
-        except json.JSONDecodeError as e:
-            raise HandModelError(f"{p}:{e.lineno}: expected a JSON hand model, found invalid JSON ({e.msg})") from e
-        return hand_from_dict(d, source=str(p))
-    if s not in _CACHE:
-        path = resource_dir("hands") / f"{s}.json"
-        if not path.exists():
-            raise HandModelError(f"unknown hand {s!r}: expected one of {', '.join(list_hands())} or a path to a .json model / .urdf file")
-        _CACHE[s] = hand_from_dict(json.loads(path.read_text()), source=f"schemas/hands/{s}.json")
+    if s in _CACHE:
+        return _CACHE[s]
+    f = load_data_file("hands", s, "hand", HandModelError)
+    if f.shipped is None:
+        return hand_from_dict(f.data, source=str(f.path))
+    _CACHE[s] = hand_from_dict(f.data, source=f"schemas/hands/{s}.json")
     return _CACHE[s]
 
 

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from handpipe.pipeline.errors import InputError
-from handpipe.schemas import HUMAN24_JOINTS, SchemaError
+from handpipe.schemas import HUMAN24_JOINTS, SchemaError, resource_dir
 from handpipe.stages.glove.calibration import (GainOffsetCalibration, MatrixCalibration, PointMapCalibration,
                                                load_calibration)
 from handpipe.stages.glove.layouts import load_layout
@@ -26,7 +26,7 @@ def test_layouts_are_data():
 
 
 def test_bad_layout_file_names_field(tmp_path):
-    d = json.loads((load_layout.__globals__["resource_dir"]("gloves") / "cyberglove22.json").read_text())
+    d = json.loads((resource_dir("gloves") / "cyberglove22.json").read_text())
     d["slots"] = d["slots"][:20]
     p = tmp_path / "l.json"
     p.write_text(json.dumps(d))
@@ -149,7 +149,7 @@ def test_mapping_default_22_and_18():
 
 
 def test_mapping_file_errors(tmp_path):
-    d = json.loads((load_layout.__globals__["resource_dir"]("gloves") / "mapping_human24_default.json").read_text())
+    d = json.loads((resource_dir("gloves") / "mapping_human24_default.json").read_text())
     del d["joints"]["index_dip"]["estimate"]
     p = tmp_path / "m.json"
     p.write_text(json.dumps(d))

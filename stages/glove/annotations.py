@@ -14,16 +14,15 @@
 from __future__ import annotations
 
 import csv
-import json
 import re
 from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
 
+from handpipe.schemas import read_data_file
 from handpipe.schemas.errors import InputError
 
-from .formats import read_graspdb_annotations
 
 ANNOTATION_SUFFIXES = ("_annot-.txt", "_annot.txt", ".annot.txt", "_annot-.csv")
 TRIALS_SIDECAR = "trials.csv"
@@ -123,10 +122,7 @@ def read_recording_sidecar(recording: Path) -> dict[str, Any]:
     p = recording.with_suffix(".json") if recording.suffix else recording.with_name(recording.name + ".json")
     if p == recording or not p.exists():
         return {}
-    try:
-        d = json.loads(p.read_text())
-    except json.JSONDecodeError as e:
-        raise InputError.at(p, e.lineno, "a JSON recording sidecar", f"invalid JSON ({e.msg})") from e
+    d = read_data_file(p, "recording sidecar")
     if not isinstance(d, dict) or d.get("kind") == "glove_calibration":
         return {}
     allowed = {"kind", "rate_hz", "layout", "calibration", "units", "subject", "session", "trial", "grasp", "object", "format", "description"}

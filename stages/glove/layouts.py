@@ -6,13 +6,12 @@ slot order, named by the layout.
 """
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
 
 from handpipe.schemas.errors import InputError
-from handpipe.schemas import SchemaError, resource_dir
+from handpipe.schemas import SchemaError, load_data_file
 
 N_SLOTS = 23
 BUILTIN_LAYOUTS = ("cyberglove18", "cyberglove22")
@@ -80,8 +79,8 @@ def _from_dict(d: dict, source: str) -> Layout:
 
 @lru_cache(maxsize=None)
 def _builtin(name: str) -> Layout:
-    path = resource_dir("gloves") / f"{name}.json"
-    return _from_dict(json.loads(path.read_text()), str(path))
+    f = load_data_file("gloves", name, "glove layout")
+    return _from_dict(f.data, str(f.path))
 
 
 def load_layout(spec: str | Path) -> Layout:
@@ -89,14 +88,10 @@ def load_layout(spec: str | Path) -> Layout:
     s = str(spec)
     if s in BUILTIN_LAYOUTS:
         return _builtin(s)
-    p = Path(s)
-    if not p.exists():
-        raise InputError(f"{s}: expected a glove layout ({', '.join(BUILTIN_LAYOUTS)}) or a layout JSON file, found neither")
-    try:
-        d = json.loads(p.read_text())
-    except json.JSONDecodeError as e:
-        raise InputError.at(p, e.lineno, "a JSON glove layout", f"invalid JSON ({e.msg})") from e
-    return _from_dict(d, str(p))
+    if not Path(s).is_file():
+        raise InputError(f"{s}: expected a glove layout ({', '.join(BUILTIN_LAYOUTS)}) or a layout JSON/YAML file, found neither")
+    f = load_data_file("gloves", s, "glove layout")
+    return _from_dict(f.data, str(f.path))
 
 
 def layout_for_sensor_count(n: int) -> Layout:

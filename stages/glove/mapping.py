@@ -10,7 +10,6 @@ one matrix ``A`` (outputs × sensors), so ``apply`` is a single matmul and
 """
 from __future__ import annotations
 
-import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -19,7 +18,7 @@ from typing import Sequence
 import numpy as np
 
 from handpipe.schemas.errors import InputError
-from handpipe.schemas import HUMAN24_JOINTS, WRIST_JOINTS, SchemaError, resource_dir
+from handpipe.schemas import HUMAN24_JOINTS, WRIST_JOINTS, SchemaError, load_data_file
 
 from .layouts import Layout
 
@@ -92,17 +91,10 @@ class SensorMapping:
 
 def _read(spec: str | Path) -> tuple[dict, str]:
     s = str(spec)
-    if s in (DEFAULT_MAPPING, "default"):
-        p = resource_dir("gloves") / f"{DEFAULT_MAPPING}.json"
-    else:
-        p = Path(s)
-        if not p.exists():
-            raise InputError(f"{s}: expected a glove mapping JSON file (or 'default'), found nothing there")
-    text = p.read_text()
-    try:
-        return json.loads(text), str(p)
-    except json.JSONDecodeError as e:
-        raise InputError.at(p, e.lineno, "a JSON glove mapping", f"invalid JSON ({e.msg})") from e
+    if s not in (DEFAULT_MAPPING, "default") and not Path(s).is_file():
+        raise InputError(f"{s}: expected a glove mapping JSON/YAML file (or 'default'), found nothing there")
+    f = load_data_file("gloves", DEFAULT_MAPPING if s == "default" else s, "glove mapping")
+    return f.data, str(f.path)
 
 
 def load_mapping(spec: str | Path, layout: Layout, sensors: Sequence[str] | None = None) -> SensorMapping:

@@ -6,7 +6,6 @@ file are mm, everything on the object is metres.
 """
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -14,7 +13,7 @@ from typing import Any
 import numpy as np
 
 from handpipe.schemas.errors import InputError
-from handpipe.schemas import FINGERS, resource_dir
+from handpipe.schemas import FINGERS, load_data_file
 
 TIP_LABELS = tuple(f"{f}_tip" for f in FINGERS)
 PANEL_LABELS = tuple(f"panel_{i}" for i in range(1, 6))
@@ -181,17 +180,5 @@ def markers_from_dict(d: dict[str, Any], source: str = "<dict>") -> MarkerConfig
 
 def load_markers(name_or_path: str | Path = "default") -> MarkerConfig:
     """A shipped marker config by name (``schemas/markers/<name>.json``) or a JSON file path."""
-    p = Path(name_or_path)
-    if not (p.suffix == ".json" and p.exists()):
-        cand = resource_dir("markers") / f"{name_or_path}.json"
-        if not cand.exists():
-            if p.exists():
-                raise InputError(f"{p}: expected a marker config .json file, found {p.suffix or 'no suffix'}")
-            known = sorted(x.stem for x in resource_dir("markers").glob("*.json"))
-            raise InputError(f"{name_or_path}: expected a marker config file or one of {known}, found neither")
-        p = cand
-    try:
-        d = json.loads(p.read_text())
-    except json.JSONDecodeError as e:
-        raise InputError(f"{p}:{e.lineno}: expected JSON, found a syntax error ({e.msg})") from e
-    return markers_from_dict(d, str(p))
+    f = load_data_file("markers", name_or_path, "marker config")
+    return markers_from_dict(f.data, str(f.path))
