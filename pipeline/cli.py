@@ -21,7 +21,7 @@ from . import config as config_mod
 from . import ui
 from handpipe.schemas import SchemaError
 
-from .errors import HandpipeError
+from .errors import HandpipeError, cli_message
 
 app = typer.Typer(
     name="handpipe",
@@ -86,7 +86,7 @@ _register_features()
 
 def _print_error(e: Exception) -> None:
     # one line, no markup interpretation of paths/brackets in the message
-    msg = " ".join(str(e).split())
+    msg = cli_message(e)  # one line; the parameters it names shown as this command's flags
     ui.console.print("[red]error:[/red] ", end="")
     ui.console.print(msg, markup=False, highlight=False, soft_wrap=True)
 

@@ -18,6 +18,7 @@ from handpipe.schemas import HUMAN24_JOINTS
 from handpipe.stages import retarget as rt
 from handpipe.stages.handmodel import HandModel, HandModelError, load_hand
 from handpipe.stages.urdf_hand import parse_tips
+from handpipe.stages.subjects import subject_lengths
 
 from . import catalog, io, runner, ui
 from .errors import HandpipeError, InputError
@@ -76,19 +77,6 @@ def check_fingertips(df: pd.DataFrame, src: str) -> list[str]:
         raise InputError(f"{src}: expected fingertip coordinates in metres (|x| < 2 m), found {big:.4g} "
                          "(millimetres? divide by 1000)")
     return [f for f in fingers if df[[f"{f}_tip_{a}" for a in "xyz"]].notna().any().all()]
-
-
-def subject_lengths(df: pd.DataFrame | None) -> dict[str, dict[str, float]]:
-    """subjects table → {subject: {finger: metres}} (null lengths dropped)."""
-    if df is None:
-        return {}
-    out = {}
-    for _, row in df.iterrows():
-        L = {f: float(row[f"{f}_length_m"]) for f in FINGERS
-             if f"{f}_length_m" in df.columns and pd.notna(row[f"{f}_length_m"])}
-        if L:
-            out[str(row["subject"])] = L
-    return out
 
 
 def _sort(df: pd.DataFrame) -> pd.DataFrame:

@@ -1,7 +1,7 @@
 """The error types (defined in ``handpipe.schemas.errors``) and how the CLI names parameters.
 
-Stages raise errors naming their parameters (``max_bad_fraction=0.3``); ``cli_message`` rewrites a
-parameter named by ``error.param`` (as ``name=value``) into the command-line flag that sets it.
+Stages raise errors naming their parameters, as ``name=value`` or `` `name` `` (``max_bad_fraction=0.3``),
+and list them in ``error.param``; ``cli_message`` shows each as the command-line flag that sets it.
 """
 from __future__ import annotations
 
@@ -14,12 +14,6 @@ __all__ = ["HandpipeError", "InputError", "SchemaError", "TooManyBadRows", "PARA
 # stage parameter -> CLI flag, where the flag is not the parameter with dashes
 PARAM_FLAGS: dict[str, str] = {
     "n_components": "--components",
-    "rank_n_components": "--rank-components",
-    "rank_method": "--rank-method",
-    "tips": "--tips",
-    "layout": "--layout",
-    "rate_hz": "--rate",
-    "var": "--var",
 }
 
 
@@ -29,9 +23,11 @@ def flag_for(param: str) -> str:
 
 
 def cli_message(e: BaseException) -> str:
-    """The error's message as one line, its parameter shown as the flag (``n_components=30`` → ``--components=30``)."""
+    """The error's message as one line, the parameters it names (``error.param``: one name or a tuple)
+    shown as flags: ``n_components=30`` → ``--components=30``, `` `joints` `` → ``--joints``."""
     msg = " ".join(str(e).split())
-    param = getattr(e, "param", None)
-    if param:
-        msg = re.sub(rf"(?<![\w-]){re.escape(param)}(?==)", flag_for(param), msg)
+    params = getattr(e, "param", None) or ()
+    for p in (params,) if isinstance(params, str) else params:
+        flag = flag_for(p)
+        msg = re.sub(rf"(?<![\w`-]){re.escape(p)}(?==)", flag, msg).replace(f"`{p}`", flag)
     return msg

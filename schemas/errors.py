@@ -1,8 +1,8 @@
 """Error types of every layer (they live at the bottom so stages and schemas can raise them).
 
 Messages are one line saying where, what was expected and what was found.  Stages name their
-*parameters* (``components=30``), never command-line flags: ``param`` records the parameter, and the
-CLI (``handpipe.pipeline.errors.PARAM_FLAGS``) shows it as the flag of the command that was run.
+*parameters* (``n_components=30`` or `` `layout` ``), never command-line flags: ``param`` lists the
+parameters named, and the CLI (``handpipe.pipeline.errors.cli_message``) shows them as its flags.
 """
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ class HandpipeError(Exception):
 
     exit_code = 1
 
-    def __init__(self, message: str = "", *, param: str | None = None):
+    def __init__(self, message: str = "", *, param: str | tuple[str, ...] | None = None):
         super().__init__(message)
         self.param = param
 
@@ -22,7 +22,7 @@ class InputError(HandpipeError):
 
     @classmethod
     def at(cls, path, line: int | None, expected: str, found: str, hint: str = "", *,
-           param: str | None = None) -> "InputError":
+           param: str | tuple[str, ...] | None = None) -> "InputError":
         loc = f"{path}:{line}" if line is not None else f"{path}"
         msg = f"{loc}: expected {expected}, found {found}"
         if hint:

@@ -32,10 +32,10 @@ def compare_loadings(EA: np.ndarray, joints_a: Sequence[str], EB: np.ndarray, jo
         only_a = sorted(set(ja) - set(jb))
         only_b = sorted(set(jb) - set(ja))
         raise HandpipeError(f"compare-synergies: expected both fits over the same joints, found {only_a or 'none'} only in {a} "
-                            f"and {only_b or 'none'} only in {b} (refit with the same --joints)")
+                            f"and {only_b or 'none'} only in {b} (refit with the same `joints`)", param="joints")
     K = int(n_components)
     if not 1 <= K <= min(EA.shape[1], EB.shape[1]):
-        raise HandpipeError(f"--components: expected 1..{min(EA.shape[1], EB.shape[1])}, found {K}")
+        raise HandpipeError(f"n_components={K}: expected 1..{min(EA.shape[1], EB.shape[1])}", param="n_components")
     perm = [jb.index(j) for j in ja]
     A = EA[:, :K]
     B = EB[perm, :K]
@@ -93,12 +93,13 @@ def map_postures(P: np.ndarray, joints: Sequence[str], human, robot, method: str
     names = list(human.joint_names)
     missing = [j for j in names if j not in joints]
     if missing:
-        raise HandpipeError(f"--retarget-onto: expected fit A over the {human.name} joints, found no {', '.join(missing[:5])}")
+        raise HandpipeError(f"retarget_onto={robot.name}: expected fit A over the {human.name} joints, found no {', '.join(missing[:5])}",
+                            param="retarget_onto")
     q_h = P[:, [list(joints).index(j) for j in names]]
     fingers = [f for f in robot.fingers if f in human.fingers]
     if len(fingers) < 2:
-        raise HandpipeError(f"--retarget-onto: expected a robot with at least 2 of the fingers {', '.join(human.fingers)}, "
-                            f"found {', '.join(robot.fingers)}")
+        raise HandpipeError(f"retarget_onto={robot.name}: expected a robot with at least 2 of the fingers {', '.join(human.fingers)}, "
+                            f"found {', '.join(robot.fingers)}", param="retarget_onto")
     hl = human.finger_lengths()
     rs, fmap = subject_robot(robot, human, {f: hl[f] for f in fingers}, fingers, per_finger)
     fi_h = [list(human.fingers).index(f) for f in fingers]

@@ -36,11 +36,11 @@ def n_components_for(eigenvalues: np.ndarray, n_components: int | None = 5,
     ev = np.clip(np.asarray(eigenvalues, dtype=np.float64), 0, None)
     if variance_threshold is not None:
         if not 0 < variance_threshold <= 1:
-            raise HandpipeError(f"--variance-threshold: expected a fraction in (0, 1], found {variance_threshold}")
+            raise HandpipeError(f"variance_threshold={variance_threshold}: expected a fraction in (0, 1]", param="variance_threshold")
         cum = np.cumsum(ev) / ev.sum()
         return int(np.searchsorted(cum, variance_threshold - 1e-12) + 1)
     if n_components is None or n_components < 1:
-        raise HandpipeError(f"--rank-components: expected a positive integer, found {n_components}")
+        raise HandpipeError(f"rank_components={n_components}: expected a positive integer", param="rank_components")
     return int(min(n_components, len(ev)))
 
 
@@ -48,7 +48,7 @@ def joint_importance(cov: np.ndarray, n_components: int | None = 5, variance_thr
                      method: str = "cobos") -> tuple[np.ndarray, int]:
     """Importance of each joint (see module doc) and the number of components used."""
     if method not in METHODS:
-        raise HandpipeError(f"--rank-method: expected one of {', '.join(METHODS)}, found {method!r}")
+        raise HandpipeError(f"rank_method={method!r}: expected one of {', '.join(METHODS)}", param="rank_method")
     cov = (np.asarray(cov, dtype=np.float64) + np.asarray(cov, dtype=np.float64).T) / 2
     w, V = np.linalg.eigh(cov)
     order = np.argsort(w)[::-1]

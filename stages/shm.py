@@ -272,7 +272,7 @@ class SimplifiedHandModels:
                     A, b = self._rule_map(model, I, D)
                 else:
                     if train.n < 2:
-                        raise HandpipeError(f"cross-validation fold {f} leaves {train.n} training rows; use --cv none or more data")
+                        raise HandpipeError(f"cross-validation fold {f} leaves {train.n} training rows; use cv=none or more data", param="cv")
                     A, b = linear_map(train, I, D)
                 maps.append((A, b))
                 for (f2, fam), m in ff.items():
@@ -298,7 +298,7 @@ class SimplifiedHandModels:
         elif self.selection == "greedy":
             seq = [self.joint_names[i] for i in _greedy(total, [idx[j] for j in mandatory], J)]
         else:
-            raise HandpipeError(f"--selection: expected 'ranking' or 'greedy', found {self.selection!r}")
+            raise HandpipeError(f"selection={self.selection!r}: expected 'ranking' or 'greedy'", param="selection")
         self.order_ = seq
         models = [ShmModel(f"k{k}", k, seq[:k], self.selection) for k in range(1, J + 1)]
         if self.presets and all(j in idx for p in TABLE_III.values() for j in p):
@@ -328,13 +328,13 @@ class SimplifiedHandModels:
             mode = "subject" if len(subjects) >= 2 else ("trial" if len(trials) >= 2 else "block")
         if mode == "subject":
             if len(subjects) < 2:
-                raise HandpipeError(f"--cv subject: expected at least 2 subjects, found {len(subjects)}; use --cv trial or block")
+                raise HandpipeError(f"cv=subject: expected at least 2 subjects, found {len(subjects)}; use cv=trial or cv=block", param="cv")
             units = subjects
             self._unit = lambda k: k[0]
             desc = f"leave-one-subject-out ({len(units)} folds)"
         elif mode == "trial":
             if len(trials) < 2:
-                raise HandpipeError(f"--cv trial: expected at least 2 trials, found {len(trials)}; use --cv block")
+                raise HandpipeError(f"cv=trial: expected at least 2 trials, found {len(trials)}; use cv=block", param="cv")
             if len(trials) <= MAX_TRIAL_FOLDS:
                 units = trials
                 self._unit = lambda k: (k[0], k[1])
@@ -354,7 +354,7 @@ class SimplifiedHandModels:
             self._unit = lambda k: 0
             desc = "none: errors are in-sample (fit and measured on the same rows)"
         else:
-            raise HandpipeError(f"--cv: expected auto, subject, trial, block or none, found {self.cv!r}")
+            raise HandpipeError(f"cv={self.cv!r}: expected auto, subject, trial, block or none", param="cv")
         self.cv_mode_ = mode
         self._fold_index = {u: i for i, u in enumerate(units)}
         self.n_folds_ = len(units)

@@ -101,3 +101,15 @@ def subjects_frame(subjects: list[Subject], models: dict | None = None) -> pd.Da
             row[f"{f}_scale"] = s.finger_lengths[f] / base[f]
         rows.append(row)
     return pd.DataFrame(rows)
+
+
+def subject_lengths(subjects: pd.DataFrame | None) -> dict[str, dict[str, float]]:
+    """Finger lengths (m) per calibrated subject, from the ``subjects`` table (null lengths dropped)."""
+    out: dict[str, dict[str, float]] = {}
+    if subjects is None or not len(subjects):
+        return out
+    for _, r in subjects.iterrows():  # one row per subject, not per frame
+        L = {f: float(r[f"{f}_length_m"]) for f in FINGERS if f"{f}_length_m" in r and pd.notna(r[f"{f}_length_m"])}
+        if L:
+            out[str(r["subject"])] = L
+    return out

@@ -201,8 +201,8 @@ class Synergies(TransformerMixin, BaseEstimator):
         zero = std <= 1e-12
         if zero.any():
             names = [joint_names[i] if joint_names is not None else f"#{i}" for i in np.flatnonzero(zero)]
-            raise HandpipeError(f"--standardize: expected every joint to vary, found constant joint(s) {names} "
-                                "(drop them with --joints or fit on the covariance)")
+            raise HandpipeError(f"standardize=True: expected every joint to vary, found constant joint(s) {names} "
+                                "(drop them with `joints` or fit on the covariance)", param=("standardize", "joints"))
         return std
 
     def _set(self, mean, scale, comps, ev, n, dmin, dmax, joint_names) -> None:
@@ -219,7 +219,7 @@ class Synergies(TransformerMixin, BaseEstimator):
         self.joint_names_ = list(joint_names) if joint_names is not None else [f"x{i}" for i in range(J)]
         k = self.n_components if self.n_components is not None else J
         if not 1 <= k <= J:
-            raise HandpipeError(f"--components: expected 1..{J} (the number of joints), found {k}")
+            raise HandpipeError(f"n_components={k}: expected 1..{J} (the number of joints)", param="n_components")
         self.n_components_ = int(k)
 
     # -- using ----------------------------------------------------------------

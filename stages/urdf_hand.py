@@ -54,10 +54,10 @@ def parse_tips(spec: str | None) -> dict[str, str] | None:
     out = {}
     for part in spec.split(","):
         if "=" not in part:
-            raise HandModelError(f"--tips: expected FINGER=LINK pairs separated by commas, found {part!r}")
+            raise HandModelError(f"tips={spec}: expected FINGER=LINK pairs separated by commas, found {part!r}", param="tips")
         f, link = (s.strip() for s in part.split("=", 1))
         if f not in HUMAN_FINGERS:
-            raise HandModelError(f"--tips: expected a finger name ({', '.join(HUMAN_FINGERS)}), found {f!r}")
+            raise HandModelError(f"tips={spec}: expected a finger name ({', '.join(HUMAN_FINGERS)}), found {f!r}", param="tips")
         out[f] = link
     return out
 
@@ -91,13 +91,14 @@ def load_urdf_hand(path: str | Path, tips: Mapping[str, str] | None = None, base
     if tips is None:
         leaves = [l for l in links if not children[l] and len(movable(path_to(l))) >= 2]
         if not leaves:
-            raise HandModelError(f"{src}: found no leaf link below two or more movable joints; name the fingertips with --tips thumb=LINK,index=LINK,...")
+            raise HandModelError(f"{src}: found no leaf link below two or more movable joints; name the fingertips with tips=thumb=LINK,index=LINK,...",
+                                 param="tips")
         tips, proposal = _propose(leaves, path_to, src)
     for f, link in tips.items():
         if link not in links:
             close = [l for l in links if "tip" in l.lower()][:8]
-            raise HandModelError(f"{src}: --tips {f}={link}: expected a link of the URDF, found no link {link!r}"
-                                 + (f" (links with 'tip': {', '.join(close)})" if close else ""))
+            raise HandModelError(f"{src}: tips={f}={link}: expected a link of the URDF, found no link {link!r}"
+                                 + (f" (links with 'tip': {', '.join(close)})" if close else ""), param="tips")
     fingers = [f for f in HUMAN_FINGERS if f in tips] + [f for f in tips if f not in HUMAN_FINGERS]
     paths = {f: path_to(tips[f]) for f in fingers}
 

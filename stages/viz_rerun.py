@@ -42,6 +42,9 @@ import rerun.blueprint as rrb
 
 from handpipe.schemas import FINGERS, HUMAN24_JOINTS, WRIST_JOINTS
 
+from .rgbd.palm import quaternion_to_rotation
+from .subjects import subject_lengths
+
 KEYS = ("subject", "session", "trial")
 TRIAL_GAP_S = 1.0  # gap between trials on the ``time`` timeline
 SWEEP_STEPS = 60
@@ -302,18 +305,6 @@ def log_hand_skeleton(rec: rr.RecordingStream, path: str, hand: Any, q: np.ndarr
     return tips
 
 
-def subject_lengths(subjects: pd.DataFrame | None) -> dict[str, dict[str, float]]:
-    """Finger lengths (m) per calibrated subject, from the ``subjects`` table."""
-    out: dict[str, dict[str, float]] = {}
-    if subjects is None or not len(subjects):
-        return out
-    for _, r in subjects.iterrows():  # one row per subject, not per frame
-        L = {f: float(r[f"{f}_length_m"]) for f in FINGERS if f"{f}_length_m" in r and pd.notna(r[f"{f}_length_m"])}
-        if L:
-            out[str(r["subject"])] = L
-    return out
-
-
 def per_subject_skeleton(hand: Any, df: pd.DataFrame, q: np.ndarray, lengths: dict[str, dict[str, float]],
                          res: LogResult, what: str, scaled: set | None = None) -> tuple[dict[str, np.ndarray], np.ndarray]:
     """FK with the hand scaled to each subject's finger lengths (SPEC §5) where the subjects table has them."""
@@ -536,18 +527,6 @@ def log_markers(rec: rr.RecordingStream, markers: pd.DataFrame, index: TrialInde
         res.entities.append("world/markers")
 
 
-def quat_to_matrix(q_wxyz: np.ndarray) -> np.ndarray:
-    """(n, 4) unit quaternions (w, x, y, z) → (n, 3, 3) rotation matrices."""
-    q = np.asarray(q_wxyz, dtype=float)
-    q = q / np.linalg.norm(q, axis=1, keepdims=True)
-    w, x, y, z = q.T
-    return np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
-        np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
-        np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
-    ], axis=1)
-
-
 def log_palm(rec: rr.RecordingStream, palm: pd.DataFrame, index: TrialIndex, res: LogResult) -> None:
     """The hand frame in the camera: palm_pose stores camera → hand (p_hand = R p_cam + t); Rerun wants the
     child's pose in the parent, so log the inverse (Rᵀ, −Rᵀt).  Frames without a pose keep none."""
@@ -563,7 +542,7 @@ def log_palm(rec: rr.RecordingStream, palm: pd.DataFrame, index: TrialIndex, res
         res.notes.append("palm_pose has no valid pose: the hand frame stays at the camera")
         return
     sel = np.flatnonzero(ok)
-    R = quat_to_matrix(qv[sel])
+    R = quaternion_to_rotation(qv[sel])
     Rt = np.transpose(R, (0, 2, 1))
     trans = -np.einsum("nij,nj->ni", Rt, t[sel])
     idx, _ = _frame_indexes(index, p, sel)

@@ -262,7 +262,7 @@ def _resolve_names(names: Sequence[str], layout: Layout, path: Path, text: str) 
         r = layout.resolve(str(n))
         if r is None:
             raise InputError.at(path, _line_of(text, str(n)), f"a sensor name of layout {layout.name} (e.g. {layout.sensors[0]!r}, GraspDB 'T-TMCJ' or Shadow 'G_ThumbRotate')",
-                                f"unknown sensor {n!r}", "fix the name or give the right --layout")
+                                f"unknown sensor {n!r}", "fix the name or give the right `layout`", param="layout")
         out.append(r)
     dup = {n for n in out if out.count(n) > 1}
     if dup:
@@ -280,7 +280,7 @@ def _for_layout(cal: Calibration, layout: Layout, path: Path, text: str) -> Cali
     missing = [s for s in layout.sensors if s not in cal.sensors]
     if missing:
         raise InputError.at(path, None, f"a calibration for every sensor of layout {layout.name}",
-                            f"no entry for {', '.join(missing)}", "add them or choose a smaller --layout")
+                            f"no entry for {', '.join(missing)}", "add them or choose a smaller `layout`", param="layout")
     return cal.reorder(layout.sensors)
 
 

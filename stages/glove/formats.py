@@ -1134,7 +1134,7 @@ def read_serial_capture(path: Path | str, n_sensors: int | None = None, *, rate:
             with open(path, "rb") as f:
                 head = f.read(8)
             raise InputError.at(path, 1, "CyberGlove serial records ('G'/'S', 18 or 22 sensor bytes, NUL)", f"bytes {head.hex()}",
-                                "give --layout for another sensor count")
+                                "give a `layout` for another sensor count", param="layout")
     cap = size // (n_sensors + 2) + 1
     raw = np.empty((cap, n_sensors), dtype=np.uint8)
     nums = np.empty(cap, dtype=np.int64)
@@ -1215,8 +1215,8 @@ def read_mat(path: Path | str, var: str | None = None, *, rate: float | None = N
     d = _loadmat(path)
     if var is None:
         if "glove" not in d:
-            raise InputError.at(path, None, "a NinaPro 'glove' variable (or give --var NAME)",
-                                f"variables {sorted(d)}")
+            raise InputError.at(path, None, "a NinaPro 'glove' variable (or give `var`, the variable's name)",
+                                f"variables {sorted(d)}", param="var")
         g = np.asarray(d["glove"], dtype=np.float64)
         if g.ndim != 2:
             raise InputError.at(path, None, "'glove' as samples x channels", f"shape {g.shape}")

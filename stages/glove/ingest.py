@@ -65,7 +65,7 @@ def auto_layout(rec: RawRecording) -> Layout:
     if k == N_SLOTS:
         finite = rec.values[np.isfinite(rec.values).all(axis=1)]
         return load_layout("cyberglove18" if dips_are_estimates(finite) else "cyberglove22")
-    raise InputError.at(rec.source, None, "18, 22 or 23 glove channels (or --layout FILE)", f"{k} channels")
+    raise InputError.at(rec.source, None, "18, 22 or 23 glove channels (or a `layout` file)", f"{k} channels", param="layout")
 
 
 def select_channels(rec: RawRecording, layout: Layout) -> np.ndarray:
@@ -85,7 +85,7 @@ def select_channels(rec: RawRecording, layout: Layout) -> np.ndarray:
     if k == layout.n_sensors:
         return v
     raise InputError.at(rec.source, None, f"{layout.n_sensors} sensor channels ({layout.name}) or {N_SLOTS} CyberGlove slots",
-                        f"{k} channels", "give the matching --layout")
+                        f"{k} channels", "give the matching `layout`", param="layout")
 
 
 def _const_str(value: str | None, m: int) -> pd.api.extensions.ExtensionArray:
@@ -118,13 +118,13 @@ def ingest_recording(rec: RawRecording, *, layout: Layout, calibration: Calibrat
     ch = select_channels(rec, layout)
     if rec.units == "raw":
         if calibration is None:
-            raise InputError.at(src, None, "--calibration FILE for raw (uncalibrated) sensor readings",
-                                "no calibration", "Shadow .yaml/.cal, GraspIt! .txt or handpipe .json")
+            raise InputError.at(src, None, "a `calibration` file for raw (uncalibrated) sensor readings",
+                                "no calibration", "Shadow .yaml/.cal, GraspIt! .txt or handpipe .json", param="calibration")
         cal = calibration
     else:
         if calibration is not None and not isinstance(calibration, IdentityCalibration):
-            raise InputError.at(src, None, "raw readings for --calibration", f"angles in {rec.units}",
-                                "drop --calibration, or say --units raw")
+            raise InputError.at(src, None, "raw readings for `calibration`", f"angles in {rec.units}",
+                                "drop `calibration`, or say units=raw", param=("calibration", "units"))
         cal = IdentityCalibration(layout.sensors, "deg" if rec.units == "deg" else "rad")
     n = len(ch)
     quarantine = [pd.DataFrame({"source": [src] * len(rec.bad), "line": [b.line for b in rec.bad],
@@ -170,7 +170,8 @@ def ingest_recording(rec: RawRecording, *, layout: Layout, calibration: Calibrat
     else:
         r = rate or rec.meta.get("rate_hz")
         if not r or r <= 0:
-            raise InputError.at(src, None, "timestamps in the file or --rate HZ", "neither", "add --rate (samples per second)")
+            raise InputError.at(src, None, "timestamps in the file or a `rate` (Hz)", "neither", "add `rate` (samples per second)",
+                                param="rate")
         t = rec.frame.astype(np.float64) / float(r)
         rate_hz = float(r)
     qdf = pd.concat([q for q in quarantine if len(q)], ignore_index=True) if any(len(q) for q in quarantine) else \

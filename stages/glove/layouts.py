@@ -100,4 +100,4 @@ def layout_for_sensor_count(n: int) -> Layout:
         return load_layout("cyberglove18")
     if n in (22, N_SLOTS):
         return load_layout("cyberglove22")
-    raise InputError(f"expected 18, 22 or 23 glove channels, found {n} (give --layout FILE for another glove)")
+    raise InputError(f"expected 18, 22 or 23 glove channels, found {n} (give a `layout` file for another glove)", param="layout")

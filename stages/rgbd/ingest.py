@@ -66,7 +66,7 @@ def process_chunk(task: ChunkTask) -> ChunkResult:
         if task.intr.width and (raw.shape[1], raw.shape[0]) != (task.intr.width, task.intr.height):
             from handpipe.schemas.errors import InputError
             raise InputError(f"{task.depth[i]}: expected {task.intr.width}x{task.intr.height} images (the intrinsics' size), "
-                             f"found {raw.shape[1]}x{raw.shape[0]} (wrong --intrinsics?)")
+                             f"found {raw.shape[1]}x{raw.shape[0]} (wrong `intrinsics`?)", param="intrinsics")
         r = det.detect(rgb if task.detect else None, raw, task.clicks[i] if task.clicks else None)
         out.uv[i], out.depth[i], out.xyz[i], out.conf[i] = r.uv, r.depth, r.xyz, r.conf
         out.status[i], out.area[i], out.source[i] = r.status, r.area, r.source

@@ -86,7 +86,9 @@ def nearest_rotation(A: np.ndarray) -> np.ndarray:
 def rotation_to_quaternion(R: np.ndarray) -> np.ndarray:
     """(..., 3, 3) → (..., 4) unit quaternions (w, x, y, z), w ≥ 0; NaN in, NaN out.
 
-    Shepperd's method in numpy (importing scipy.spatial costs seconds per command).
+    Shepperd's method in numpy, kept rather than ``scipy.spatial.transform.Rotation.as_quat``: the
+    palm_pose tables (and the committed sample data) hold exactly these bits, and scipy's rounding differs
+    in the last place.
     """
     R = np.asarray(R, float)
     flat = R.reshape(-1, 3, 3)
@@ -118,15 +120,14 @@ def rotation_to_quaternion(R: np.ndarray) -> np.ndarray:
 
 def quaternion_to_rotation(q: np.ndarray) -> np.ndarray:
     """(..., 4) quaternions (w, x, y, z) → (..., 3, 3); NaN or zero quaternions give NaN."""
+    from scipy.spatial.transform import Rotation
+
     q = np.asarray(q, float)
     flat = q.reshape(-1, 4)
-    n = np.linalg.norm(np.nan_to_num(flat), axis=1)
-    ok = np.isfinite(flat).all(1) & (n > 0)
-    w, x, y, z = (np.where(ok, flat[:, i], 0.0) / np.where(ok, n, 1.0) for i in range(4))
-    R = np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
-                  2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
-                  2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], axis=1).reshape(-1, 3, 3)
-    R[~ok] = np.nan
+    ok = np.isfinite(flat).all(1) & (np.linalg.norm(np.nan_to_num(flat), axis=1) > 0)
+    R = np.full((len(flat), 3, 3), np.nan)
+    if ok.any():
+        R[ok] = Rotation.from_quat(flat[ok][:, [1, 2, 3, 0]]).as_matrix()  # scipy wants (x, y, z, w)
     return R.reshape(q.shape[:-1] + (3, 3))
 
 
