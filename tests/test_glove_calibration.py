@@ -168,3 +168,40 @@ def test_mapping_apply_with_columns_equals_selected():
     np.testing.assert_allclose(m.apply(x, columns=L22.active_slots), m.apply(x[:, L22.active_slots]), atol=1e-12)
     x[5, 7] = np.nan   # the unused slot (index abduction) must not leak
     assert np.isfinite(m.apply(x, columns=L22.active_slots)).all()
+
+
+def test_a_14_sensor_glove_is_one_data_file(tmp_path, monkeypatch):
+    """A new glove needs a layout file and nothing else: the channel count picks it, the ingest uses it."""
+    import shutil
+
+    import handpipe.schemas as schemas
+    from handpipe.stages.glove import layouts
+    from handpipe.stages.glove.formats import RawRecording
+    from handpipe.stages.glove.ingest import auto_layout, select_channels
+
+    gloves = tmp_path / "gloves"
+    shutil.copytree(resource_dir("gloves"), gloves)
+    d = json.loads((gloves / "cyberglove18.json").read_text())
+    # a 14-sensor glove: no DIPs, no abductions between the fingers (slots 7, 8, 11, 12, 15, 16, 19, 20, 21 off)
+    off = {7, 8, 11, 12, 15, 16, 19, 20, 21}
+    d["name"], d["n_sensors"] = "glove14", 14
+    del d["detect"]  # default: chosen for its 14 active sensors
+    for s in d["slots"]:
+        s["active"] = s["slot"] not in off
+    assert sum(s["active"] for s in d["slots"]) == 14
+    (gloves / "glove14.json").write_text(json.dumps(d))
+    real = schemas.resource_dir
+    monkeypatch.setattr(schemas, "resource_dir", lambda kind: gloves if kind == "gloves" else real(kind))
+    layouts._builtin.cache_clear()
+    monkeypatch.setattr(layouts, "BUILTIN_LAYOUTS", layouts.builtin_layouts())
+    try:
+        assert "glove14" in layouts.BUILTIN_LAYOUTS and layouts.detectable_channel_counts() == [14, 18, 22, 23]
+        v = np.random.default_rng(0).normal(size=(30, 14))
+        rec = RawRecording("g14.csv", "csv", v, np.arange(2, 32), np.arange(30))
+        lay = auto_layout(rec)
+        assert lay.name == "glove14" and lay.n_sensors == 14
+        np.testing.assert_array_equal(select_channels(rec, lay), v)
+        with pytest.raises(InputError, match=r"14, 18, 22 or 23 glove channels"):
+            auto_layout(RawRecording("g5.csv", "csv", np.zeros((3, 5)), np.arange(3), np.arange(3)))
+    finally:
+        layouts._builtin.cache_clear()

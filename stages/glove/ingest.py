@@ -18,7 +18,7 @@ from handpipe.schemas.errors import InputError
 from .annotations import phase_from_intervals
 from .calibration import Calibration, IdentityCalibration
 from .formats import N_SLOTS, RawRecording
-from .layouts import Layout, load_layout
+from .layouts import Layout, channel_count_hint, layout_for_sensor_count
 from .mapping import SensorMapping
 
 QUARANTINE_COLUMNS = ("source", "line", "reason", "content")
@@ -58,14 +58,14 @@ def dips_are_estimates(slots23: np.ndarray) -> bool:
 def auto_layout(rec: RawRecording) -> Layout:
     """Layout from the channel count; 23-slot data is 18-sensor when its DIPs are functions of PIPs."""
     k = rec.values.shape[1]
-    if k == 18:
-        return load_layout("cyberglove18")
-    if k == 22:
-        return load_layout("cyberglove22")
+    estimated = False
     if k == N_SLOTS:
-        finite = rec.values[np.isfinite(rec.values).all(axis=1)]
-        return load_layout("cyberglove18" if dips_are_estimates(finite) else "cyberglove22")
-    raise InputError.at(rec.source, None, "18, 22 or 23 glove channels (or a `layout` file)", f"{k} channels", param="layout")
+        estimated = dips_are_estimates(rec.values[np.isfinite(rec.values).all(axis=1)])
+    layout = layout_for_sensor_count(k, estimated)
+    if layout is None:
+        raise InputError.at(rec.source, None, f"{channel_count_hint()} glove channels (or a `layout` file)", f"{k} channels",
+                            param="layout")
+    return layout
 
 
 def select_channels(rec: RawRecording, layout: Layout) -> np.ndarray:
