@@ -2,21 +2,20 @@
 
 Input: a dataset (``--in DATASET --table glove|glove_sensors|retarget/NAME``) or a Parquet/CSV
 table given directly (``--in FILE --joints a,b,…``).  Tables are streamed file by file and
-batch by batch (``pyarrow.parquet.ParquetFile.iter_batches``), in a fixed order, so frame-level
-fits of any length run in bounded memory and reruns give identical files.
+batch by batch (``io.scan_batches``), in a fixed order, so frame-level fits of any length run in
+bounded memory and reruns give identical files.  The fits themselves are stages
+(``stages.synergy_tables``, ``stages.shm.fit_shm_tables``) fed with those batches.
 
 Output: into a dataset, through the stage runner (``DATASET/synergies/<fit>/…``, manifest,
 skip-if-unchanged).  With ``--out DIR`` (or a direct table as input, default
-``<table folder>/synergies/<fit>/``) the tables are written straight into DIR: all are
-computed first, each is written to a temporary file and renamed, so nothing half-written is
-ever visible; there is no manifest there.
+``<table folder>/synergies/<fit>/``) the runner writes the tables straight into DIR
+(``runner.write_outputs``: all staged first, then renamed into place); there is no manifest there.
 """
 from __future__ import annotations
 
 import json
 import os
 import re
-import shutil
 import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -30,10 +29,11 @@ import typer
 
 from handpipe.schemas import HUMAN24_JOINTS, load_table_schema, schema_from_arrow
 
+from handpipe.stages.batches import Batch, select_rows
+
 from . import catalog, io, runner, ui
 from .errors import HandpipeError, InputError
 
-ID_COLUMNS = ("subject", "session", "trial", "frame", "t", "grasp", "object", "phase")
 BATCH_ROWS = 1 << 17  # rows per batch: bounds memory (~30 MB of float64 per batch for 24 joints)
 
 
@@ -46,7 +46,7 @@ class Source:
     robot: Optional[str] = None
     columns: list[str] = field(default_factory=list)
     n_rows: int = 0
-    files: list[tuple[Path, dict[str, str]]] = field(default_factory=list)  # parquet files + hive partition values
+    files: list[Path] = field(default_factory=list)  # the table's Parquet files, in reading order
     schema_joints: Optional[list[str]] = None
     schema_name: Optional[str] = None
 
@@ -92,24 +92,16 @@ def _inspect(src: Source) -> None:
         with open(p, "rb") as f:
             src.n_rows = max(sum(1 for _ in f) - 1, 0)
         return
-    files = [p] if p.is_file() else sorted(f for f in p.rglob("*.parquet") if not any(part.startswith(".") for part in f.relative_to(p).parts))
+    files = io.table_files(p)
     if not files:
         raise HandpipeError(f"{p}: expected Parquet files (or a .csv), found none")
-    for f in files:
-        parts = {}
-        if f != p:
-            for part in f.relative_to(p).parts[:-1]:
-                if "=" in part:
-                    k, v = part.split("=", 1)
-                    parts[k] = v
-        src.files.append((f, parts))
+    src.files = files
     try:
         sch = pq.read_schema(files[0])
     except Exception as e:  # noqa: BLE001 — pyarrow raises several types for corrupt files
         raise HandpipeError(f"{files[0]}: expected a Parquet file, found unreadable data ({e})") from e
-    cols = list(sch.names) + [k for k in src.files[0][1] if k not in sch.names]
-    src.columns = cols
-    src.n_rows = sum(pq.ParquetFile(f).metadata.num_rows for f, _ in src.files)
+    src.columns = list(sch.names) + [k for k in io.partition_keys(p, files) if k not in sch.names]
+    src.n_rows = sum(pq.ParquetFile(f).metadata.num_rows for f in files)
     ts = schema_from_arrow(sch)
     if ts is not None:
         src.schema_name = ts.name
@@ -172,23 +164,18 @@ def iter_batches(src: Source, joints: list[str], others: list[str]) -> Iterator[
         for df in pd.read_csv(src.path, usecols=[c for c in joints + others if c in src.columns], chunksize=BATCH_ROWS):
             yield _numeric(df[joints], src, joints), df[[c for c in others if c in df.columns]]
         return
-    for f, parts in src.files:
-        # no pre-buffering: read column chunks in 1 MiB pieces, so memory stays at one batch, not one row group
-        pf = pq.ParquetFile(f, pre_buffer=False, buffer_size=1 << 20)
-        names = pf.schema_arrow.names
-        have = [c for c in others if c in names]
-        for b in pf.iter_batches(batch_size=BATCH_ROWS, columns=list(dict.fromkeys(joints + have))):
-            X = np.empty((b.num_rows, len(joints)))
-            for i, j in enumerate(joints):
-                col = b.column(j)
-                if not (pa.types.is_floating(col.type) or pa.types.is_integer(col.type) or pa.types.is_decimal(col.type)):
-                    raise HandpipeError(f"{f}: expected a numeric joint column {j!r} (rad), found type {col.type}")
-                X[:, i] = col.to_numpy(zero_copy_only=False)
-            ids = b.select(have).to_pandas() if have else pd.DataFrame(index=pd.RangeIndex(b.num_rows))
-            for k, v in parts.items():
-                if k in others and k not in ids.columns:
-                    ids[k] = v
-            yield X, ids
+    for b in io.scan_batches(src.path, list(dict.fromkeys(joints + others)), BATCH_ROWS, src.files):
+        X = np.empty((b.num_rows, len(joints)))
+        for i, j in enumerate(joints):
+            if j not in b.schema.names:
+                raise HandpipeError(f"{src.label}: expected joint column {j!r} in every file of the table, found a file without it")
+            col = b.column(j)
+            if not (pa.types.is_floating(col.type) or pa.types.is_integer(col.type) or pa.types.is_decimal(col.type)):
+                raise HandpipeError(f"{src.label}: expected a numeric joint column {j!r} (rad), found type {col.type}")
+            X[:, i] = col.to_numpy(zero_copy_only=False)
+        have = [c for c in others if c in b.schema.names]
+        ids = b.select(have).to_pandas() if have else pd.DataFrame(index=pd.RangeIndex(b.num_rows))
+        yield X, ids
 
 
 def _numeric(df: pd.DataFrame, src: Source, joints: list[str]) -> np.ndarray:
@@ -198,56 +185,15 @@ def _numeric(df: pd.DataFrame, src: Source, joints: list[str]) -> np.ndarray:
         raise HandpipeError(f"{src.label}: expected numeric joint columns {joints}, found non-numeric values ({e})") from e
 
 
-@dataclass
-class Batch:
-    X: np.ndarray
-    ids: pd.DataFrame
-    row0: int
-    n_read: int = 0  # rows of the table this batch covers (kept or not)
-
-
 def iter_rows(src: Source, joints: list[str], id_cols: list[str], filters: Optional[dict[str, list[str]]], counter: dict) -> Iterator[Batch]:
-    """Joint matrix + id columns per batch; rows failing ``filters`` (column -> allowed values, compared as text,
-    from --phase / --where) or with non-finite joints are left out and counted."""
-    filters = filters or {}
-    missing = [c for c in filters if c not in src.columns]
+    """Joint matrix + id columns per batch (``stages.batches.select_rows``: rows failing ``filters``, from
+    --phase / --where, or with non-finite joints are left out and counted)."""
+    missing = [c for c in (filters or {}) if c not in src.columns]
     if missing:
         raise HandpipeError(f"{src.label}: expected column(s) {', '.join(missing)} to filter on (--phase/--where), "
                             f"found columns {', '.join(src.columns[:30])}")
-    others = [c for c in dict.fromkeys(id_cols + list(filters)) if c not in joints]
-    row0 = 0
-    for X, df in iter_batches(src, joints, others):
-        n = len(X)
-        keep = np.isfinite(X).all(axis=1)
-        counter["nonfinite"] = counter.get("nonfinite", 0) + int((~keep).sum())
-        if filters:
-            ok = np.ones(n, dtype=bool)
-            for c, vals in filters.items():
-                ok &= df[c].astype("string").isin(vals).fillna(False).to_numpy(dtype=bool)
-            counter["filtered_out"] = counter.get("filtered_out", 0) + int((keep & ~ok).sum())
-            keep &= ok
-        ids = df[[c for c in id_cols if c in df.columns]]
-        if keep.all():
-            counter["rows"] = counter.get("rows", 0) + n
-            yield Batch(X, ids.reset_index(drop=True), row0, n)
-        else:
-            # global row positions of the kept rows (row0 of a batch = position of its first row in the whole table)
-            idx = np.flatnonzero(keep)
-            counter["rows"] = counter.get("rows", 0) + len(idx)
-            yield _Positional(X[idx], ids.iloc[idx].reset_index(drop=True), row0, n, idx)
-        row0 += n
-
-
-class _Positional(Batch):
-    """A batch with some rows left out: ``pos`` are the original positions within the batch."""
-
-    def __init__(self, X, ids, row0, n_read, pos):
-        super().__init__(X, ids, row0, n_read)
-        self.pos = pos
-
-
-def _positions(b: Batch) -> np.ndarray:
-    return b.row0 + (b.pos if isinstance(b, _Positional) else np.arange(len(b.X)))
+    others = [c for c in dict.fromkeys(id_cols + list(filters or {})) if c not in joints]
+    return select_rows(iter_batches(src, joints, others), id_cols, filters, counter)
 
 
 # =========================================================================== hands, limits
@@ -375,304 +321,57 @@ def emit(stage: str, src: Source, out: Optional[Path], name: str, params: dict, 
         base = src.path.parent if src.path.is_file() else src.path.parent
         out = base / "synergies" / name
     result = compute()
-    written = write_dir(Path(out), result, stage)
+    written = runner.write_outputs(Path(out), result, stage, log=ui.info)
     return written, result.summary
 
 
-def write_dir(out: Path, result: runner.StageOutput, stage: str) -> dict[str, Path]:
-    spec = catalog.STAGES[stage]
-    out.mkdir(parents=True, exist_ok=True)
-    staged = []
-    try:
-        for tname, df in result.tables.items():
-            final = out / Path(spec.outputs[tname].path).name
-            tmp = out / f".{final.stem}.tmp-{uuid.uuid4().hex[:8]}{final.suffix}"  # keep the suffix: .parquet = one file
-            io.write_table(tmp, df, load_table_schema(spec.outputs[tname].schema), result.metadata.get(tname), atomic=False)
-            staged.append((tmp, final))
-        for rel, data in result.files.items():
-            final = out / Path(rel).name
-            tmp = out / f".{final.stem}.tmp-{uuid.uuid4().hex[:8]}{final.suffix}"
-            tmp.write_bytes(data)
-            staged.append((tmp, final))
-    except BaseException:
-        for tmp, _ in staged:
-            shutil.rmtree(tmp, ignore_errors=True) if tmp.is_dir() else tmp.unlink(missing_ok=True)
-        raise
-    for tmp, final in staged:
-        io.replace_path(tmp, final)
-    names = list(result.tables) + [Path(r).stem for r in result.files]
-    for tname, (tmp, final) in zip(names, staged):
-        rows = len(result.tables[tname]) if tname in result.tables else pq.ParquetFile(final).metadata.num_rows
-        ui.info(f"wrote {final} ({rows} rows)")
-    return {t: f for t, (_, f) in zip(names, staged)}
+# =========================================================================== the fits
+def _rows(src: Source, joints: list[str], filters: Optional[dict[str, list[str]]]):
+    """``rows(id_cols, counter)`` for the stages: fresh selected batches of the table at each call."""
+    def rows(id_cols: list[str], counter: dict):
+        return iter_rows(src, joints, id_cols, filters, counter)
+    return rows
 
 
-# =========================================================================== fit synergies
 def synergy_tables(src: Source, joints: list[str], group_by: Optional[list[str]], filters: Optional[dict[str, list[str]]],
                    n_components: int, standardize: bool, lower, upper, open_posture: str,
                    t_open: float, t_close: float, rate: float, weights: bool,
                    weights_rel: str = "synergy_weights.parquet") -> runner.StageOutput:
-    from handpipe.stages.synergies import Moments, Synergies, reach_to_grasp, weight_ranges
+    """The synergy fit (``stages.synergy_tables``); frame-level weights stream into a compressed in-memory
+    Parquet file, so memory stays at the compressed size (~40 MB per million frames), not a DataFrame of every frame."""
+    from handpipe.stages.synergy_tables import fit_synergy_tables
 
-    counter: dict[str, int] = {}
-    J = len(joints)
-    weights_file = None  # pyarrow Buffer holding the synergy_weights Parquet file (frame-level fits)
-    id_cols = [c for c in ID_COLUMNS if c in src.columns]
-    if group_by:
-        bad = [g for g in group_by if g not in src.columns]
-        if bad:
-            raise HandpipeError(f"--group-by: expected column(s) of {src.label}, found no {', '.join(bad)} (columns: {', '.join(src.columns[:30])})")
-        id_cols = list(dict.fromkeys(id_cols + group_by))
-    grasp_sums: dict[Any, list] = {}
-    with ui.progress("synergies: reading", src.n_rows) as bar:
-        if group_by:
-            keys = list(group_by) + (["subject"] if "subject" in src.columns and "subject" not in group_by else [])
-            sums: dict[tuple, list] = {}
-            for b in iter_rows(src, joints, keys, filters, counter):
-                if len(b.X):
-                    g = pd.DataFrame(b.X, columns=range(J))
-                    kdf = b.ids[keys].astype(object).where(b.ids[keys].notna(), None)
-                    grp = g.groupby([kdf[k] for k in keys], dropna=False, sort=False)
-                    s, c = grp.sum(), grp.size()
-                    assert s.index.equals(c.index)
-                    # sum() and size() of one groupby share their index order; zip by position
-                    # (a label lookup cannot find keys holding NaN, e.g. the open hand's object)
-                    for key, row, cnt in zip(s.index, s.to_numpy(), c.to_numpy()):
-                        key = key if isinstance(key, tuple) else (key,)
-                        acc = sums.setdefault(key, [np.zeros(J), 0])
-                        acc[0] += row
-                        acc[1] += int(cnt)
-                bar.advance(b.n_read)
-            C, rows = _group_matrix(sums, group_by, keys)
-            syn = Synergies(n_components=n_components, standardize=standardize, solver="svd").fit(C, joints)
-        else:
-            mom = Moments.zeros(J)
-            for b in iter_rows(src, joints, [c for c in ("grasp",) if c in src.columns], filters, counter):
-                mom = mom + Moments.of(b.X)
-                if "grasp" in b.ids.columns and len(b.X):
-                    codes, labels = pd.factorize(b.ids["grasp"], use_na_sentinel=False)
-                    sums_g, cnts = _group_sums(b.X, codes, len(labels))
-                    for key, row, cnt in zip([None if pd.isna(v) else v for v in labels], sums_g, cnts):
-                        acc = grasp_sums.setdefault(key, [np.zeros(J), 0])
-                        acc[0] += row
-                        acc[1] += int(cnt)
-                bar.advance(b.n_read)
-            if mom.n < 2:
-                raise HandpipeError(f"{src.label}: expected at least 2 usable rows, found {mom.n} "
-                                    f"({counter.get('nonfinite', 0)} non-finite, {counter.get('filtered_out', 0)} left out by --phase/--where)")
-            syn = Synergies(n_components=n_components, standardize=standardize, solver="moments").fit_moments(mom, joints)
-    K = syn.n_components_
-    acols = [f"alpha_{k}" for k in range(1, K + 1)]
-    # weights of the rows of C
-    if group_by:
-        alpha = syn.transform(C)
-        rms, mx = syn.reconstruction_error(C)
-        w = rows.copy()
-        for i, c in enumerate(acols):
-            w[c] = alpha[:, i]
-        w["reconstruction_rms"], w["reconstruction_max"] = rms, mx
-        amin, amax = alpha.min(axis=0), alpha.max(axis=0)
-    else:
-        # frame rows: weights are written batch by batch into a compressed in-memory Parquet file, so memory stays
-        # at the compressed size (~40 MB per million frames) instead of a DataFrame of every frame
-        amin, amax = np.full(K, np.inf), np.full(K, -np.inf)
-        wschema, sink, writer, n_w = load_table_schema("synergy_weights"), pa.BufferOutputStream(), None, 0
-        with ui.progress("synergies: weights", src.n_rows) as bar:
-            for b in iter_rows(src, joints, id_cols if weights else [], filters, {}):
-                if not len(b.X):
-                    continue
-                alpha = syn.transform(b.X)
-                amin, amax = np.minimum(amin, alpha.min(axis=0)), np.maximum(amax, alpha.max(axis=0))
-                if weights:
-                    rms, mx = syn.reconstruction_error(b.X)
-                    d = b.ids.copy()
-                    d.insert(0, "row", _positions(b))
-                    for i, c in enumerate(acols):
-                        d[c] = alpha[:, i]
-                    d["reconstruction_rms"], d["reconstruction_max"] = rms, mx
-                    tbl = io.to_arrow(_conform_ids(d, "synergy_weights", acols + ["reconstruction_rms", "reconstruction_max"]),
-                                      wschema, {"n_components": K})
-                    if writer is None:
-                        writer = pq.ParquetWriter(sink, tbl.schema, compression="zstd")
-                    writer.write_table(tbl)
-                    n_w += tbl.num_rows
-                bar.advance(b.n_read)
-        if writer is not None:
-            writer.close()
-            weights_file = sink.getvalue()  # a pyarrow Buffer: written out through the buffer protocol, no bytes copy
-        w = pd.DataFrame({"row": pd.Series([], dtype="int64")})
-    weights_df = _conform_ids(w, "synergy_weights", acols + ["reconstruction_rms", "reconstruction_max"]) if (weights or group_by) else \
-        _conform_ids(pd.DataFrame({"row": pd.Series([], dtype="int64")}), "synergy_weights", acols + ["reconstruction_rms", "reconstruction_max"])
-    ranges = weight_ranges(syn, lower, upper, np.vstack([amin, amax]) if np.isfinite(amin).all() else None)
-    # reach-to-grasp trajectories
-    if open_posture == "zeros":
-        c_open = np.zeros(J)
-        if lower is not None:
-            c_open = np.clip(c_open, lower, upper)
-    else:
-        if group_by:
-            hit = [i for i, g in enumerate(rows["group"]) if open_posture in (g, *(str(rows.iloc[i].get(k)) for k in group_by))]
-            if not hit:
-                raise HandpipeError(f"--open: expected 'zeros' or a value of --group-by {','.join(group_by)}, found {open_posture!r}")
-            c_open = C[hit[0]]
-        else:
-            if open_posture not in grasp_sums:
-                raise HandpipeError(f"--open: expected 'zeros' or a grasp label of the table, found {open_posture!r}")
-            s, n = grasp_sums[open_posture]
-            c_open = s / n
-    a_open = syn.transform(c_open[None])[0]
-    if group_by:
-        tgt_alpha, tgt_grasp, tgt_group = alpha, rows.get("grasp", pd.Series([None] * len(rows))), rows["group"]
-    else:
-        labels = [k for k in grasp_sums if k is not None and k != open_posture]
-        labels.sort(key=str)
-        Cg = np.array([grasp_sums[k][0] / grasp_sums[k][1] for k in labels]).reshape(len(labels), J)
-        tgt_alpha = syn.transform(Cg) if len(labels) else np.zeros((0, K))
-        tgt_grasp, tgt_group = pd.Series(labels, dtype=object), pd.Series([None] * len(labels), dtype=object)
-    tr = reach_to_grasp(syn, tgt_alpha, a_open, t_open, t_close, rate)
-    traj = pd.DataFrame({"row": tr["row"], "grasp": np.asarray(tgt_grasp, dtype=object)[tr["row"]] if len(tgt_alpha) else [],
-                         "group": np.asarray(tgt_group, dtype=object)[tr["row"]] if len(tgt_alpha) else [],
-                         "t": tr["t"], "phase": tr["phase"]})
-    for i, c in enumerate(acols):
-        traj[c] = tr["alpha"][:, i]
-    for i, j in enumerate(joints):
-        traj[j] = tr["joints"][:, i]
-    meta = {"joints": joints, "mean": dict(zip(joints, syn.mean_.tolist())), "scale": dict(zip(joints, syn.scale_.tolist())),
-            "n_components": K, "standardize": standardize, "n_rows_of_C": int(len(C) if group_by else syn.n_samples_),
-            "group_by": group_by, "filters": filters, "source": src.label, "open_posture": dict(zip(joints, c_open.tolist()))}
-    summary = {"rows_of_C": meta["n_rows_of_C"], "frames_used": counter.get("rows", 0),
-               "nonfinite_rows_skipped": counter.get("nonfinite", 0), "rows_filtered_out": counter.get("filtered_out", 0),
-               "explained_variance_ratio": [round(float(x), 6) for x in syn.explained_variance_ratio_[:K]]}
-    tables = {"synergies": syn.to_frame(), "synergy_weights": weights_df, "synergy_ranges": ranges, "synergy_trajectories": traj}
+    wschema = load_table_schema("synergy_weights")
+    sink, state = pa.BufferOutputStream(), {"writer": None, "rows": 0}
+
+    def weights_sink(df: pd.DataFrame) -> None:
+        tbl = io.to_arrow(df, wschema, {"n_components": int(sum(c.startswith("alpha_") for c in df.columns))})
+        if state["writer"] is None:
+            state["writer"] = pq.ParquetWriter(sink, tbl.schema, compression="zstd")
+        state["writer"].write_table(tbl)
+        state["rows"] += tbl.num_rows
+
+    fit = fit_synergy_tables(_rows(src, joints, filters), joints, columns=src.columns, n_rows=src.n_rows, label=src.label,
+                             group_by=group_by, filters=filters, n_components=n_components, standardize=standardize,
+                             lower=lower, upper=upper, open_posture=open_posture, t_open=t_open, t_close=t_close,
+                             rate=rate, weights=weights, weights_sink=weights_sink, progress=ui.progress)
     files = {}
-    if weights_file is not None:  # already a Parquet file with the synergy_weights schema
-        del tables["synergy_weights"]
-        files[weights_rel] = weights_file
-        summary["synergy_weights_rows"] = n_w
-    return runner.StageOutput(
-        tables=tables, files=files, summary=summary,
-        metadata={"synergies": meta, "synergy_weights": {"n_components": K}, "synergy_trajectories": {"t_open": t_open, "t_close": t_close, "rate_hz": rate}},
-    )
+    if state["writer"] is not None:  # already a Parquet file with the synergy_weights schema
+        state["writer"].close()
+        files[weights_rel] = sink.getvalue()  # a pyarrow Buffer: written out through the buffer protocol, no bytes copy
+        fit.summary["synergy_weights_rows"] = state["rows"]
+    return runner.StageOutput(tables=fit.tables, files=files, summary=fit.summary, metadata=fit.metadata)
 
 
-def _group_sums(X: np.ndarray, codes: np.ndarray, n_groups: int) -> tuple[np.ndarray, np.ndarray]:
-    """Row sums and counts per group code (one sort + reduceat, no Python loop over rows)."""
-    if n_groups == 1:
-        return X.sum(axis=0, keepdims=True), np.array([len(X)])
-    order = np.argsort(codes, kind="stable")
-    cnts = np.bincount(codes, minlength=n_groups)
-    starts = np.concatenate([[0], np.cumsum(cnts)[:-1]])
-    sums = np.add.reduceat(X[order], starts, axis=0)
-    sums[cnts == 0] = 0  # reduceat of an empty slice repeats the next row
-    return sums, cnts
-
-
-def _group_matrix(sums: dict[tuple, list], group_by: list[str], keys: list[str]) -> tuple[np.ndarray, pd.DataFrame]:
-    """C: one row per --group-by value; with a subject column, the mean over subjects of each subject's mean."""
-    ng = len(group_by)
-    per: dict[tuple, list] = {}
-    for key, (s, n) in sums.items():
-        g = key[:ng]
-        acc = per.setdefault(g, [[], 0])
-        acc[0].append(s / n)
-        acc[1] += n
-    groups = sorted(per, key=lambda g: tuple("" if v is None else str(v) for v in g))
-    if len(groups) < 2:
-        raise HandpipeError(f"--group-by {','.join(group_by)}: expected at least 2 groups to fit synergies, found {len(groups)}")
-    C = np.array([np.mean(per[g][0], axis=0) for g in groups])
-    rows = pd.DataFrame({"row": np.arange(len(groups))})
-    for i, col in enumerate(group_by):
-        rows[col] = [g[i] for g in groups]
-    rows["group"] = [",".join(f"{c}={v}" for c, v in zip(group_by, g)) for g in groups]
-    rows["n_frames"] = [per[g][1] for g in groups]
-    rows["n_subjects"] = [len(per[g][0]) for g in groups]
-    return C, rows
-
-
-def _conform_ids(df: pd.DataFrame, schema: str, value_cols: list[str]) -> pd.DataFrame:
-    """Put every declared column in place (null where the row has no such id) and order them."""
-    sch = load_table_schema(schema)
-    out = {}
-    n = len(df)
-    for c in sch.columns:
-        if c.name in df.columns:
-            out[c.name] = df[c.name]
-        elif c.name in ("n_frames", "n_subjects"):
-            out[c.name] = np.ones(n, dtype=np.int64)
-        else:
-            out[c.name] = pd.Series([None] * n, dtype=object)
-    for c in value_cols:
-        out[c] = df[c] if c in df.columns else np.zeros(n)
-    res = pd.DataFrame(out)
-    for c in ("subject", "session", "trial", "grasp", "object", "phase", "group"):
-        if c in res.columns:
-            res[c] = res[c].astype(object).where(res[c].notna(), None).astype("string")  # vectorised; None -> <NA>
-    return res
-
-
-# =========================================================================== fit shm
 def shm_tables(src: Source, joints: list[str], filters, hand, family_col: Optional[str], rank_components: int,
                variance_threshold: Optional[float], rank_method: str, selection: str, cv: str, fingertip_frames: int):
-    from handpipe.stages.shm import Chunk, GroupedMoments, SimplifiedHandModels
+    from handpipe.stages.shm import fit_shm_tables
 
-    id_cols = [c for c in ("subject", "trial") if c in src.columns]
-    if family_col:
-        if family_col not in src.columns:
-            raise HandpipeError(f"--family-column: expected a column of {src.label}, found no {family_col!r}")
-        id_cols.append(family_col)
-    counter: dict[str, int] = {}
-
-    def chunks():
-        for b in iter_rows(src, joints, id_cols, filters, counter):
-            if not len(b.X):
-                continue
-            sub = b.ids["subject"].to_numpy(dtype=object) if "subject" in b.ids else None
-            tri = b.ids["trial"].to_numpy(dtype=object) if "trial" in b.ids else None
-            fam = b.ids[family_col].to_numpy(dtype=object) if family_col else None
-            # positions must be contiguous for block folds: kept rows take their original positions
-            if isinstance(b, _Positional):
-                for lo in _runs(b.pos):
-                    yield Chunk(b.X[lo[0]:lo[1]], _sl(sub, lo), _sl(tri, lo), _sl(fam, lo), b.row0 + int(b.pos[lo[0]]))
-            else:
-                yield Chunk(b.X, sub, tri, fam, b.row0)
-
-    model = SimplifiedHandModels(joints, hand=hand, rank_method=rank_method, rank_components=rank_components,
-                                 variance_threshold=variance_threshold, selection=selection, cv=cv,
-                                 max_fingertip_frames=fingertip_frames)
-    gm = GroupedMoments(len(joints), src.n_rows, model.n_blocks)
-    with ui.progress("shm: moments", src.n_rows) as bar:
-        for ch in chunks():
-            gm.update(ch)
-            bar.advance(len(ch.X))
-    n_used, n_bad = counter.get("rows", 0), counter.get("nonfinite", 0)
-    model.fit_grouped(gm)
-    with ui.progress("shm: held-out errors", src.n_rows) as bar:
-        def counted():
-            for ch in chunks():
-                yield ch
-                bar.advance(len(ch.X))
-        model.evaluate(counted)
-    summary = {"frames_used": n_used, "nonfinite_rows_skipped": n_bad,
-               "cv": model.cv_, "ranking_components": int(model.ranking_["n_components"].iloc[0]),
-               "fingertip_errors": "FK of hand model " + hand.name if model._tip[3] else "none (no hand model with these joints)"}
-    meta = {"joints": joints, "source": src.label, "cv": model.cv_, "selection": selection, "rank_method": rank_method,
-            "order": model.order_, "hand": getattr(hand, "name", None)}
-    return runner.StageOutput(tables={"joint_ranking": model.ranking_, "shm": model.table_, "shm_constraints": model.constraints_},
-                              metadata={"shm": meta, "shm_constraints": meta, "joint_ranking": meta}, summary=summary)
-
-
-def _runs(pos: np.ndarray) -> list[tuple[int, int]]:
-    """Index ranges [a, b) of ``pos`` where positions are consecutive."""
-    if not len(pos):
-        return []
-    cut = np.flatnonzero(np.diff(pos) != 1) + 1
-    starts = np.concatenate([[0], cut])
-    ends = np.concatenate([cut, [len(pos)]])
-    return list(zip(starts.tolist(), ends.tolist()))
-
-
-def _sl(a, r):
-    return None if a is None else a[r[0]:r[1]]
+    fit = fit_shm_tables(_rows(src, joints, filters), joints, columns=src.columns, n_rows=src.n_rows, label=src.label,
+                         hand=hand, family_column=family_col, rank_components=rank_components,
+                         variance_threshold=variance_threshold, rank_method=rank_method, selection=selection, cv=cv,
+                         fingertip_frames=fingertip_frames, progress=ui.progress)
+    return runner.StageOutput(tables=fit.tables, metadata=fit.metadata, summary=fit.summary)
 
 
 # =========================================================================== commands
@@ -793,7 +492,7 @@ def _apply(src: Source, model: str, constraints: Optional[Path], fit: str, out: 
         schema = None
     else:
         df = io.read_table(src.path)
-        sch = schema_from_arrow(pq.read_schema(src.files[0][0]))
+        sch = schema_from_arrow(pq.read_schema(src.files[0]))
         schema = sch
     rec, dep = apply_model(cons, model, df, source=src.label)
     if "estimated" in rec.columns:
@@ -843,8 +542,7 @@ def compare_cmd(
         rng_path = pa_.parent / "synergy_ranges.parquet"
         ranges = io.read_table(rng_path) if rng_path.exists() else None
         lo, hi, _ = limits_for(A.joint_names_, human, None)
-        A.n_components_ = min(max(K, A.n_components_), len(A.joint_names_))
-        P = synergy_postures(A, steps, ranges, lo, hi)
+        P = synergy_postures(A, steps, ranges, lo, hi, n_components=min(max(K, A.n_components_), len(A.joint_names_)))
         Q, resid, fingers = map_postures(P, A.joint_names_, human, robot, per_finger=align_fingers)
         A = Synergies(n_components=K).fit(Q, list(robot.joint_names))
         la = f"{la}@{robot.name}"

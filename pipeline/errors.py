@@ -14,6 +14,8 @@ __all__ = ["HandpipeError", "InputError", "SchemaError", "TooManyBadRows", "PARA
 # stage parameter -> CLI flag, where the flag is not the parameter with dashes
 PARAM_FLAGS: dict[str, str] = {
     "n_components": "--components",
+    "open_posture": "--open",
+    "filters": "--phase/--where",
 }
 
 

@@ -13,7 +13,7 @@ import os
 import shutil
 import uuid
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator
 
 import pandas as pd
 import pyarrow as pa
@@ -177,6 +177,43 @@ def read_table(path: Path | str, schema: TableSchema | str | None = None, column
             schema.validate(df, source=str(path))
             df = schema.conform(df)
     return df
+
+
+def table_files(path: Path | str) -> list[Path]:
+    """The Parquet files of a table (the file itself, or the directory's files in path order, hidden ones left out)."""
+    p = Path(path)
+    if p.is_file():
+        return [p]
+    return sorted(f for f in p.rglob("*.parquet") if not any(part.startswith((".", "_")) for part in f.relative_to(p).parts))
+
+
+def partition_keys(path: Path | str, files: list[Path] | None = None) -> list[str]:
+    """Hive partition columns of a table directory (``k=v`` folders of its first file), in folder order."""
+    p = Path(path)
+    files = table_files(p) if files is None else files
+    if p.is_file() or not files:
+        return []
+    return [part.split("=", 1)[0] for part in files[0].relative_to(p).parts[:-1] if "=" in part]
+
+
+def scan_batches(path: Path | str, columns: list[str], batch_rows: int,
+                 files: list[Path] | None = None) -> Iterator[pa.RecordBatch]:
+    """A table's rows in a fixed order (file by file, in path order), in batches of at most ``batch_rows``.
+
+    ``pyarrow.dataset`` reads the files (hive partition columns come back as strings) without
+    pre-buffering, in 1 MiB pieces, so memory stays at one batch rather than one row group.
+    Columns a file does not have are left out of its batches.
+    """
+    p = Path(path)
+    files = table_files(p) if files is None else files
+    keys = partition_keys(p, files)
+    part = pads.partitioning(pa.schema([(k, pa.string()) for k in keys]), flavor="hive") if keys else None
+    opts = pads.ParquetFragmentScanOptions(pre_buffer=False, buffer_size=1 << 20)
+    for f in files:
+        ds = pads.dataset([str(f)], format="parquet", partitioning=part,
+                          partition_base_dir=str(p) if keys else None)
+        have = [c for c in columns if c in ds.schema.names]
+        yield from ds.to_batches(columns=have, batch_size=batch_rows, fragment_scan_options=opts, use_threads=False)
 
 
 def table_metadata(path: Path | str) -> dict[str, Any]:

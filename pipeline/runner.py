@@ -239,3 +239,36 @@ def map_partitions(fn: Callable[[Any], Any], items: Sequence[Any], jobs: int = 1
             if progress:
                 progress(1)
     return results
+
+
+def write_outputs(out: Path, result: StageOutput, stage: str, log: Callable[[str], None] = lambda s: None) -> dict[str, Path]:
+    """Write a stage's tables and files flat into folder ``out`` (no manifest): all are staged in
+    ``out/.handpipe-tmp/`` first and then renamed into place, so nothing half-written is ever visible."""
+    spec = catalog.STAGES[stage]
+    out = Path(out)
+    tmp_root = out / TMP_DIR / uuid.uuid4().hex[:12]
+    tmp_root.mkdir(parents=True)
+    staged: list[tuple[str, Path, Path]] = []
+    try:
+        for name, df in result.tables.items():
+            base = Path(spec.outputs[name].path).name
+            io.write_table(tmp_root / base, df, load_table_schema(spec.outputs[name].schema), result.metadata.get(name), atomic=False)
+            staged.append((name, tmp_root / base, out / base))
+        for rel, data in result.files.items():
+            base = Path(rel).name
+            (tmp_root / base).write_bytes(data)
+            staged.append((Path(rel).stem, tmp_root / base, out / base))
+        for _, tmp, final in staged:
+            io.replace_path(tmp, final)
+    finally:
+        shutil.rmtree(tmp_root, ignore_errors=True)
+        try:
+            (out / TMP_DIR).rmdir()
+        except OSError:
+            pass
+    import pyarrow.parquet as pq
+
+    for name, _, final in staged:
+        rows = len(result.tables[name]) if name in result.tables else pq.ParquetFile(final).metadata.num_rows
+        log(f"wrote {final} ({rows} rows)")
+    return {name: final for name, _, final in staged}

@@ -54,13 +54,15 @@ def compare_loadings(EA: np.ndarray, joints_a: Sequence[str], EB: np.ndarray, jo
 
 # --------------------------------------------------------------------------- human synergies on a robot hand
 def synergy_postures(syn, n_steps: int = 9, ranges: pd.DataFrame | None = None,
-                     lower: np.ndarray | None = None, upper: np.ndarray | None = None) -> np.ndarray:
-    """Postures along each kept synergy: c̄ + s⊙e_k·α for α evenly spaced over the synergy's range.
+                     lower: np.ndarray | None = None, upper: np.ndarray | None = None,
+                     n_components: int | None = None) -> np.ndarray:
+    """Postures along each of the first ``n_components`` synergies (default: the fit's kept ones):
+    c̄ + s⊙e_k·α for α evenly spaced over the synergy's range.
 
     The range is ``alpha_min/max_limits`` of a ``synergy_ranges`` table when known, else ±2 standard
     deviations (±2√λ_k); postures are clipped into the limits when given.  Returns (K·n_steps, J).
     """
-    K = syn.n_components_
+    K = syn.n_components_ if n_components is None else int(n_components)
     out = []
     for k in range(K):
         lo = hi = np.nan

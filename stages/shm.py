@@ -31,17 +31,19 @@ all rows (what ``--apply`` uses).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Callable, Iterable, Sequence
 
 import numpy as np
 import pandas as pd
 
-from handpipe.schemas.errors import HandpipeError
 from handpipe.schemas import HUMAN24_JOINTS
+from handpipe.schemas.errors import HandpipeError
 
+from .batches import Progress, Rows, no_progress, runs
 from .ranking import rank_joints, ranked_order
 from .synergies import Moments
+from .synergy_tables import FitTables
 
 MAX_TRIAL_FOLDS = 20  # leave-one-trial-out up to this many trials, grouped k-fold beyond
 PIECE = 1024  # rows per product in evaluate: keeps the rows × Σ|D| temporaries in cache
@@ -208,7 +210,8 @@ class SimplifiedHandModels:
 
     Use ``fit(X, subject=…, trial=…, family=…)`` for arrays in memory, or ``fit_grouped(GroupedMoments)``
     then ``evaluate(chunks)`` for streamed data.  Learned: ``ranking_`` (joint_ranking table),
-    ``models_`` (list of ShmModel), ``cv_`` (split description), ``table_`` (shm), ``constraints_``.
+    ``models_`` (list of ShmModel), ``cv_`` (split description), ``table_`` (shm), ``constraints_``,
+    ``fingertip_errors_`` (whether ``table_`` has fingertip errors: a hand model with these joints).
     """
 
     def __init__(self, joint_names: Sequence[str], hand=None, rank_method: str = "cobos",
@@ -450,6 +453,7 @@ class SimplifiedHandModels:
                 tip_sq[mi] = np.bincount(fam, weights=(d ** 2).sum(axis=1), minlength=nf)
                 np.maximum.at(tip_max[mi], fam, d.max(axis=1))
         self._tip = (tip_sq, tip_max, tip_n, fk is not None)
+        self.fingertip_errors_ = fk is not None  # whether table_ holds FK fingertip errors
         self.table_ = self._shm_table()
         return self
 
@@ -550,3 +554,60 @@ def apply_model(constraints: pd.DataFrame, model: str, df: pd.DataFrame, source:
     for i, j in enumerate(dep):
         out[j] = Y[:, i]
     return out, dep
+
+
+# --------------------------------------------------------------------------- streamed fit of the tables
+def fit_shm_tables(rows: Rows, joints: list[str], *, columns: list[str], n_rows: int, label: str, hand=None,
+                   family_column: str | None = None, rank_components: int = 5, variance_threshold: float | None = None,
+                   rank_method: str = "cobos", selection: str = "greedy", cv: str = "auto", fingertip_frames: int = 5_000,
+                   progress: Progress = no_progress):
+    """The joint_ranking, shm and shm_constraints tables of the joint-angle rows ``rows`` (two streamed passes:
+    grouped moments, then held-out errors)."""
+    id_cols = [c for c in ("subject", "trial") if c in columns]
+    if family_column:
+        if family_column not in columns:
+            raise HandpipeError(f"family_column={family_column}: expected a column of {label}", param="family_column")
+        id_cols.append(family_column)
+    counter: dict[str, int] = {}
+
+    def chunks():
+        for b in rows(id_cols, counter):
+            if not len(b.X):
+                continue
+            sub = b.ids["subject"].to_numpy(dtype=object) if "subject" in b.ids else None
+            tri = b.ids["trial"].to_numpy(dtype=object) if "trial" in b.ids else None
+            fam = b.ids[family_column].to_numpy(dtype=object) if family_column else None
+            # positions must be contiguous for block folds: kept rows take their original positions
+            if b.pos is not None:
+                for lo in runs(b.pos):
+                    yield Chunk(b.X[lo[0]:lo[1]], _sl(sub, lo), _sl(tri, lo), _sl(fam, lo), b.row0 + int(b.pos[lo[0]]))
+            else:
+                yield Chunk(b.X, sub, tri, fam, b.row0)
+
+    model = SimplifiedHandModels(joints, hand=hand, rank_method=rank_method, rank_components=rank_components,
+                                 variance_threshold=variance_threshold, selection=selection, cv=cv,
+                                 max_fingertip_frames=fingertip_frames)
+    gm = GroupedMoments(len(joints), n_rows, model.n_blocks)
+    with progress("shm: moments", n_rows) as bar:
+        for ch in chunks():
+            gm.update(ch)
+            bar.advance(len(ch.X))
+    n_used, n_bad = counter.get("rows", 0), counter.get("nonfinite", 0)
+    model.fit_grouped(gm)
+    with progress("shm: held-out errors", n_rows) as bar:
+        def counted():
+            for ch in chunks():
+                yield ch
+                bar.advance(len(ch.X))
+        model.evaluate(counted)
+    summary = {"frames_used": n_used, "nonfinite_rows_skipped": n_bad,
+               "cv": model.cv_, "ranking_components": int(model.ranking_["n_components"].iloc[0]),
+               "fingertip_errors": "FK of hand model " + hand.name if model.fingertip_errors_ else "none (no hand model with these joints)"}
+    meta = {"joints": joints, "source": label, "cv": model.cv_, "selection": selection, "rank_method": rank_method,
+            "order": model.order_, "hand": getattr(hand, "name", None)}
+    return FitTables(tables={"joint_ranking": model.ranking_, "shm": model.table_, "shm_constraints": model.constraints_},
+                     metadata={"shm": meta, "shm_constraints": meta, "joint_ranking": meta}, summary=summary)
+
+
+def _sl(a, r):
+    return None if a is None else a[r[0]:r[1]]
