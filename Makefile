@@ -7,11 +7,12 @@ HP := $(VENV)/bin/handpipe
 DEMO := demo
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test bench sample-data install sysdeps clean help
+.PHONY: demo test lint bench sample-data install sysdeps clean help
 
 help:
 	@echo "make demo         create .venv if needed, install, run every stage on sample_data/ into $(DEMO)/"
 	@echo "make test         run the test suite"
+	@echo "make lint         ruff (config in pyproject.toml)"
 	@echo "make bench        run the benchmarks in bench/"
 	@echo "make sample-data  regenerate sample_data/ (deterministic)"
 
@@ -39,6 +40,9 @@ install: sysdeps $(STAMP)
 
 test: install
 	$(PY) -m pytest -q
+
+lint: install
+	$(VENV)/bin/ruff check pipeline stages schemas tests bench sample_data
 
 bench: install
 	@set -e; for b in bench/bench_*.py; do echo "== $$b"; $(PY) $$b; done

@@ -88,6 +88,6 @@ STAGES: dict[str, StageSpec] = {
     ),
     "fit.compare_synergies": StageSpec(
         "fit.compare_synergies", "handpipe fit compare-synergies", "principal angles between the synergies of two fits",
-        inputs=_pick("synergies"), outputs=_pick("synergy_comparison"),
+        inputs=_pick("synergies", "synergy_ranges"), outputs=_pick("synergy_comparison"),
     ),
 }

@@ -135,6 +135,9 @@ def run_stage(
     one stage in the manifest (e.g. one per robot).
     """
     spec = catalog.STAGES[stage]
+    undeclared = sorted(set(input_tables) - set(spec.inputs))
+    if undeclared:  # a programming error: the catalog is the one declaration of what a stage reads
+        raise RuntimeError(f"stage {stage} reads undeclared tables {undeclared}; declare them in pipeline/catalog.py")
     dataset = Path(dataset)
     path_vars = path_vars or {}
     t0 = time.perf_counter()

@@ -10,8 +10,6 @@ from pathlib import Path
 import pandas as pd
 import pytest
 import typer.main
-
-from conftest import run_cli
 from handpipe.pipeline import cli, runner
 
 
@@ -22,7 +20,7 @@ def _walk(cmd, path: tuple[str, ...] = ()):
             yield from _walk(sub, path + (name,))
 
 
-def test_help_on_every_command():
+def test_help_on_every_command(run_cli):
     root = typer.main.get_command(cli.app)
     paths = [p for p, _ in _walk(root)]
     assert ("ingest",) in paths and ("fit",) in paths and ("report",) in paths
@@ -43,14 +41,14 @@ def test_console_script_installed():
     assert r.returncode == 0 and "ingest" in r.stdout
 
 
-def test_errors_are_one_line_and_exit_1(tmp_path):
+def test_errors_are_one_line_and_exit_1(run_cli, tmp_path):
     code, out, err = run_cli("report", "card", "--in", str(tmp_path / "nope"))
     assert code == 1
     lines = [l for l in err.strip().splitlines() if l.strip()]
     assert len(lines) == 1 and str(tmp_path / "nope") in lines[0] and "expected" in lines[0]
 
 
-def test_usage_error_is_nonzero():
+def test_usage_error_is_nonzero(run_cli):
     code, _, _ = run_cli("no-such-command")
     assert code != 0
 
@@ -64,7 +62,7 @@ def _dataset(tmp_path: Path) -> Path:
     return ds
 
 
-def test_study_config_gives_defaults_and_flags_override(tmp_path, monkeypatch):
+def test_study_config_gives_defaults_and_flags_override(run_cli, tmp_path, monkeypatch):
     ds = _dataset(tmp_path)
     monkeypatch.chdir(tmp_path)
     (tmp_path / "handpipe.toml").write_text(f'[report.card]\nin = "{tmp_path / "missing"}"\n')
@@ -78,7 +76,7 @@ def test_study_config_gives_defaults_and_flags_override(tmp_path, monkeypatch):
     assert code == 0 and '"tables"' in out
 
 
-def test_study_config_typos_are_errors(tmp_path, monkeypatch):
+def test_study_config_typos_are_errors(run_cli, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     (tmp_path / "handpipe.toml").write_text('[report.card]\nnot-an-option = 1\n')
     code, _, err = run_cli("report", "card", "--in", str(tmp_path))
@@ -91,7 +89,7 @@ def test_study_config_typos_are_errors(tmp_path, monkeypatch):
     assert code == 1 and "TOML" in err
 
 
-def test_catalog_json_lists_every_stage():
+def test_catalog_json_lists_every_stage(run_cli):
     import json
     code, out, _ = run_cli("catalog", "--json")
     assert code == 0
@@ -99,7 +97,7 @@ def test_catalog_json_lists_every_stage():
     assert d["stages"]["ingest.glove"]["outputs"]["glove"] == "glove"
 
 
-def test_card_reports_a_damaged_table_and_goes_on(tmp_path):
+def test_card_reports_a_damaged_table_and_goes_on(run_cli, tmp_path):
     ds = _dataset(tmp_path)
     (ds / "glove").mkdir()
     (ds / "glove" / "part-0.parquet").write_bytes(b"PAR1 not really")

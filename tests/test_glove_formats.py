@@ -261,7 +261,17 @@ def test_real_west_hogan_matrices(shared_data):
     recs = F.read_mat(d / "X_Manipulation_bySubject.mat", "X_Manipulation_bySubject")
     assert len(recs) == 7 and recs[0].n == 5000
     recs = F.read_mat(d / "X_R2G_SUBJECTbyOBJECT_raw.mat", "X_R2G_SUBJECTbyOBJECT")
-    assert len(recs) == 35 * 4 and sum(r.n for r in recs[:4]) == 1506 and recs[0].meta["subject"] == "1"
+    # the expected split, from the files themselves: each subject x object cell holds repetitions back to
+    # back, and the sibling time cell restarts its clock at each new repetition
+    import scipy.io as sio
+
+    cells = sio.loadmat(d / "X_R2G_SUBJECTbyOBJECT_raw.mat")["X_R2G_SUBJECTbyOBJECT"]
+    clocks = sio.loadmat(d / "t_R2G_SUBJECTbyOBJECT_raw.mat")["t_R2G_SUBJECTbyOBJECT"]
+    reps = [1 + int((np.diff(t.ravel()) < 0).sum()) for t in clocks.ravel()]
+    assert cells.shape == (7, 5) and len(recs) == sum(reps) == 35 * 4  # 7 subjects x 5 objects x 4 repetitions
+    first = [r for r in recs if r.meta["subject"] == "1" and r.meta["trial_suffix"].startswith("_c1_")]
+    assert len(first) == reps[0] and sum(r.n for r in first) == len(cells[0, 0]) == 1506
+    np.testing.assert_array_equal(np.vstack([r.values for r in first]), cells[0, 0])
     # timestamps come from the sibling t_R2G_SUBJECTbyOBJECT_raw.mat (~31 Hz)
     assert recs[0].t is not None and 25 < 1 / np.median(np.diff(recs[0].t)) < 45 and np.all(np.diff(recs[0].t) >= 0)
 

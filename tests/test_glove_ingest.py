@@ -7,8 +7,6 @@ from datetime import datetime
 import numpy as np
 import pandas as pd
 import pytest
-
-from conftest import run_cli
 from handpipe.pipeline import io
 from handpipe.schemas import HUMAN24_JOINTS
 from handpipe.stages.glove import formats as F
@@ -40,7 +38,7 @@ def _session(root, n=400):
     return joints, cal.apply(raw)
 
 
-def test_ingest_session_tables_and_labels(tmp_path):
+def test_ingest_session_tables_and_labels(run_cli, tmp_path):
     joints, ser_sensors = _session(tmp_path / "in")
     ds = tmp_path / "ds"
     code, out, err = run_cli("ingest", "glove", str(tmp_path / "in"), "--out", str(ds))
@@ -97,7 +95,7 @@ def _bad_file(path, n=300, bad_lines=(21, 31), backwards=()):
     path.write_bytes(b"\n".join(lines))
 
 
-def test_quarantine_and_max_bad_fraction(tmp_path):
+def test_quarantine_and_max_bad_fraction(run_cli, tmp_path):
     p = tmp_path / "in" / "rec.txt"
     p.parent.mkdir()
     _bad_file(p, backwards=(101,))
@@ -117,7 +115,7 @@ def test_quarantine_and_max_bad_fraction(tmp_path):
     assert (np.diff(g.sort_values("frame").t.to_numpy()) >= 0).all()
 
 
-def test_empty_and_unknown_inputs_fail_cleanly(tmp_path):
+def test_empty_and_unknown_inputs_fail_cleanly(run_cli, tmp_path):
     (tmp_path / "empty.txt").write_bytes(b"")
     code, out, err = run_cli("ingest", "glove", str(tmp_path / "empty.txt"), "--out", str(tmp_path / "ds"))
     assert code == 1 and "empty" in err and not (tmp_path / "ds").exists()
@@ -131,14 +129,14 @@ def test_empty_and_unknown_inputs_fail_cleanly(tmp_path):
     assert code == 1
 
 
-def test_help_lists_units_and_defaults():
+def test_help_lists_units_and_defaults(run_cli):
     code, out, err = run_cli("ingest", "glove", "--help")
     assert code == 0
     for s in ("--max-bad-fraction", "Hz", "rad", "--layout", "--calibration", "--var", "0.01"):
         assert s in out, s
 
 
-def test_real_graspdb14_ingest(shared_data, tmp_path):
+def test_real_graspdb14_ingest(run_cli, shared_data, tmp_path):
     ds = tmp_path / "ds"
     code, out, err = run_cli("ingest", "glove", str(shared_data / "graspdb14"), "--out", str(ds))
     assert code == 0, err
@@ -154,7 +152,7 @@ def test_real_graspdb14_ingest(shared_data, tmp_path):
     assert {i["layout"] for i in info} == {"cyberglove18"} and all(i["rate_hz"] == pytest.approx(62.5) for i in info)
 
 
-def test_real_west_hogan_via_cli(shared_data, tmp_path):
+def test_real_west_hogan_via_cli(run_cli, shared_data, tmp_path):
     d = shared_data / "west-hogan-synergies"
     ds = tmp_path / "ds"
     code, out, err = run_cli("ingest", "glove", str(d / "X_R2G_SUBJECTbyOBJECT_raw.mat"), "--out", str(ds),
@@ -170,7 +168,7 @@ def test_real_west_hogan_via_cli(shared_data, tmp_path):
     assert len(io.read_table(tmp_path / "ds2" / "glove")) == 7 * 4000
 
 
-def test_unreadable_file_fails_with_one_line(tmp_path):
+def test_unreadable_file_fails_with_one_line(run_cli, tmp_path):
     import os
 
     p = tmp_path / "locked.txt"
@@ -185,7 +183,7 @@ def test_unreadable_file_fails_with_one_line(tmp_path):
         os.chmod(p, 0o644)
 
 
-def test_config_file_sets_options(tmp_path, monkeypatch):
+def test_config_file_sets_options(run_cli, tmp_path, monkeypatch):
     p = tmp_path / "in" / "rec.txt"
     p.parent.mkdir()
     _bad_file(p, bad_lines=(5, 6, 7, 8))          # 4 of 300 bad: above the default 1 %
@@ -215,7 +213,7 @@ def test_nan_and_inf_rows_quarantined(tmp_path):
     assert "nan in thumb_abduction" in q[12] and "inf in thumb_rotation" in q[22]   # header = line 1
 
 
-def test_annotations_flag_interval_and_trials_files(tmp_path):
+def test_annotations_flag_interval_and_trials_files(run_cli, tmp_path):
     p = tmp_path / "in" / "take1.txt"
     p.parent.mkdir()
     F.write_graspdb(p, np.zeros((50, 23)), np.arange(50) * 0.02, START)
@@ -235,7 +233,7 @@ def test_annotations_flag_interval_and_trials_files(tmp_path):
     assert code == 1 and "--annotations" in err
 
 
-def test_serial_capture_with_shadow_calibration(shared_data, tmp_path):
+def test_serial_capture_with_shadow_calibration(run_cli, shared_data, tmp_path):
     from handpipe.stages.glove.calibration import load_calibration
 
     yaml_cal = shared_data / "shadow-cyberglove-config" / "right_cyberglove.yaml"
@@ -251,7 +249,7 @@ def test_serial_capture_with_shadow_calibration(shared_data, tmp_path):
     assert s.t.iloc[-1] == pytest.approx(299 / 90)
 
 
-def test_ninapro_mat_via_cli(tmp_path):
+def test_ninapro_mat_via_cli(run_cli, tmp_path):
     import scipy.io as sio
 
     rng = np.random.default_rng(13)

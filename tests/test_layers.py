@@ -67,3 +67,21 @@ def test_the_walk_sees_relative_and_nested_imports(tmp_path, monkeypatch):
     monkeypatch.setitem(FOLDERS, "handpipe.stages", fake)
     names = [n for _, n in imports_of("handpipe.stages", fake / "rgbd" / "x.py")]
     assert "handpipe.pipeline.io" in names and "handpipe.pipeline" in names
+
+
+def test_a_stage_reading_an_undeclared_table_fails(tmp_path, declared_inputs_only):
+    """The catalog's inputs are enforced: by the runner (input_tables) and, in tests, on every table read."""
+    import pytest
+
+    from handpipe.pipeline import io, runner
+
+    ds = tmp_path / "ds"
+    subjects = ds / "subjects" / "subjects.parquet"
+    with pytest.raises(RuntimeError, match=r"fit.workspace reads undeclared tables \['subjects'\]"):
+        runner.run_stage("fit.workspace", ds, {}, [], dict, input_tables=["subjects"])
+    io.scan_batches(subjects, ["subject"], 10)  # recorded on the call; fit.workspace declares no inputs
+    with pytest.raises(pytest.fail.Exception, match="fit.workspace read table subjects"):
+        runner.run_stage("fit.workspace", ds, {}, [], dict)
+    declared_inputs_only.clear()
+    io.scan_batches(subjects, ["subject"], 10)  # fit.retarget declares subjects: fine
+    assert runner.run_stage("fit.retarget", ds, {}, [], dict, path_vars={"robot": "x"}).rows == {}

@@ -12,8 +12,6 @@ import pandas as pd
 import pytest
 import rerun as rr
 from rerun.chunk import RrdReader
-
-from conftest import run_cli
 from handpipe.pipeline import io
 from handpipe.schemas import HUMAN24_JOINTS, WRIST_JOINTS, list_table_schemas
 from handpipe.stages import report_html, viz_rerun
@@ -26,30 +24,24 @@ CHROMIUM = shutil.which("chromium") or ("/usr/bin/chromium" if Path("/usr/bin/ch
 
 
 # --- synthetic data conforming to the table schemas ----------------------------------------------
-def glove_df(seed: int = 0) -> pd.DataFrame:
-    """Two subjects, three trials of different lengths and rates, reach/grasp/release phases."""
-    hand = load_hand("human24")
-    rng = np.random.default_rng(seed)
-    parts = []
-    for subject, trial, n, rate, grasp in (("S01", "t1", 90, 60.0, "circular_power"),
-                                           ("S01", "t2", 60, 60.0, "prismatic_precision"),
-                                           ("S02", "t1", 75, 33.0, "circular_power")):
-        q = hand.random_q(n, rng)
-        d = pd.DataFrame(q, columns=list(hand.joint_names))
-        for j in WRIST_JOINTS:
-            d[j] = rng.normal(scale=0.1, size=n)
-        d.insert(0, "subject", subject)
-        d.insert(1, "session", "1")
-        d.insert(2, "trial", trial)
-        d.insert(3, "frame", np.arange(n))
-        d.insert(4, "t", 2.0 + np.arange(n) / rate)  # a recording clock that does not start at 0
-        d.insert(5, "grasp", grasp)
-        d.insert(6, "object", "mug")
-        d.insert(7, "phase", np.where(np.arange(n) < n // 3, "reach", np.where(np.arange(n) < 2 * n // 3, "grasp", "release")))
-        d["estimated"] = ""
-        parts.append(d)
-    return pd.concat(parts, ignore_index=True)
-
+@pytest.fixture
+def glove_df(glove_rows):
+    """``glove_df(seed=0)``: two subjects, three trials of different lengths and rates, reach/grasp/release phases."""
+    def make(seed: int = 0) -> pd.DataFrame:
+        hand = load_hand("human24")
+        rng = np.random.default_rng(seed)
+        parts = []
+        for subject, trial, n, rate, grasp in (("S01", "t1", 90, 60.0, "circular_power"),
+                                               ("S01", "t2", 60, 60.0, "prismatic_precision"),
+                                               ("S02", "t1", 75, 33.0, "circular_power")):
+            q = hand.random_q(n, rng)
+            wrist = rng.normal(scale=0.1, size=(len(WRIST_JOINTS), n)).T
+            i = np.arange(n)
+            parts.append(glove_rows(q, subject=subject, trial=trial, t=2.0 + i / rate,  # a clock that does not start at 0
+                                    grasp=grasp, object="mug", wrist=wrist,
+                                    phase=np.where(i < n // 3, "reach", np.where(i < 2 * n // 3, "grasp", "release"))))
+        return pd.concat(parts, ignore_index=True)
+    return make
 
 def quarantine_df() -> pd.DataFrame:
     return pd.DataFrame({"source": ["a.txt", "a.txt", "b.txt"], "line": [3, 9, 2],
@@ -231,7 +223,7 @@ def log_to_file(path: Path, tables, **kw) -> viz_rerun.LogResult:
 
 
 # --- tests --------------------------------------------------------------------------------------
-def test_trial_index_lays_trials_end_to_end():
+def test_trial_index_lays_trials_end_to_end(glove_df):
     g = glove_df()
     idx = viz_rerun.build_trial_index({"glove": g})
     assert idx.n_frames == len(g) == 225
@@ -248,7 +240,7 @@ def test_trial_index_lays_trials_end_to_end():
     assert s01t2.min() == pytest.approx(s01t1.max() + viz_rerun.TRIAL_GAP_S)
 
 
-def test_rrd_has_entities_and_frame_counts(tmp_path):
+def test_rrd_has_entities_and_frame_counts(glove_df, tmp_path):
     g = glove_df()
     fits = {"glove": synergy_tables(g)}
     res = log_to_file(tmp_path / "r.rrd", {"glove": g}, fits=fits)
@@ -281,7 +273,7 @@ def test_rrd_has_entities_and_frame_counts(tmp_path):
     assert ("BarChart", "synergies/glove/shm/ranking") in views
 
 
-def test_rrd_values_are_degrees_and_fk(tmp_path):
+def test_rrd_values_are_degrees_and_fk(glove_df, tmp_path):
     g = glove_df()
     log_to_file(tmp_path / "r.rrd", {"glove": g})
     ch = read_rrd(tmp_path / "r.rrd")
@@ -298,7 +290,7 @@ def test_rrd_values_are_degrees_and_fk(tmp_path):
     assert np.allclose(logged, tips, atol=1e-6)
 
 
-def test_synergy_sweep_spans_the_range(tmp_path):
+def test_synergy_sweep_spans_the_range(glove_df, tmp_path):
     g = glove_df()
     tabs = synergy_tables(g)
     log_to_file(tmp_path / "r.rrd", {"glove": g}, fits={"glove": tabs})
@@ -308,7 +300,7 @@ def test_synergy_sweep_spans_the_range(tmp_path):
     assert a[0] == pytest.approx(-1.0) and a[-1] == pytest.approx(1.0) and np.all(np.diff(a) > 0)
 
 
-def test_html_report_has_figures(tmp_path):
+def test_html_report_has_figures(glove_df, tmp_path):
     g = glove_df()
     summary = {"dataset": "x", "tables": {"glove": len(g)}, "missing": ["frames"], "runs": []}
     files, sections = report_html.build_report(summary, {"glove": g, "glove_quarantine": quarantine_df()},
@@ -332,7 +324,7 @@ def test_html_report_has_figures(tmp_path):
     assert "handpipe fit synergies" in no_fit.missing and not no_fit.figures
 
 
-def test_cli_report_writes_rrd_and_html(tmp_path):
+def test_cli_report_writes_rrd_and_html(glove_df, run_cli, tmp_path):
     g = glove_df()
     ds = write_glove_dataset(tmp_path / "ds", g)
     code, out, err = run_cli("report", "--in", str(ds))
@@ -351,7 +343,7 @@ def test_cli_report_writes_rrd_and_html(tmp_path):
     assert code == 0 and "glove" in out
 
 
-def test_cli_report_selects_subject_and_trial(tmp_path):
+def test_cli_report_selects_subject_and_trial(glove_df, run_cli, tmp_path):
     g = glove_df()
     ds = write_glove_dataset(tmp_path / "ds", g)
     rrd = tmp_path / "sel.rrd"
@@ -364,7 +356,7 @@ def test_cli_report_selects_subject_and_trial(tmp_path):
     assert code == 1 and "S09" in out + err
 
 
-def test_cli_report_errors_are_one_line(tmp_path):
+def test_cli_report_errors_are_one_line(glove_df, run_cli, tmp_path):
     code, out, err = run_cli("report", "--in", str(tmp_path / "nope"))
     assert code == 1 and "expected a handpipe dataset directory" in out + err
     ds = write_glove_dataset(tmp_path / "ds", glove_df())
@@ -374,7 +366,7 @@ def test_cli_report_errors_are_one_line(tmp_path):
     assert code == 1 and "dexmart" in out + err
 
 
-def test_cli_report_on_an_empty_dataset(tmp_path):
+def test_cli_report_on_an_empty_dataset(run_cli, tmp_path):
     ds = tmp_path / "empty"
     ds.mkdir()
     code, out, err = run_cli("report", "--in", str(ds))
@@ -385,7 +377,7 @@ def test_cli_report_on_an_empty_dataset(tmp_path):
 
 
 @pytest.mark.skipif(CHROMIUM is None, reason="no headless Chromium to render the report")
-def test_html_report_renders_in_headless_chromium(tmp_path):
+def test_html_report_renders_in_headless_chromium(glove_df, run_cli, tmp_path):
     g = glove_df()
     ds = write_glove_dataset(tmp_path / "ds", g)
     code, out, err = run_cli("report", "--in", str(ds), "--html", str(tmp_path / "html"))
@@ -404,7 +396,7 @@ def test_html_report_renders_in_headless_chromium(tmp_path):
     assert len(np.unique((img[..., :3] * 255).astype(np.uint8).reshape(-1, 3), axis=0)) > 50
 
 
-def test_cli_report_with_a_synergy_fit(tmp_path):
+def test_cli_report_with_a_synergy_fit(glove_df, run_cli, tmp_path):
     g = glove_df()
     ds = write_glove_dataset(tmp_path / "ds", g)
     write_fit(ds, "glove", synergy_tables(g))
@@ -430,7 +422,7 @@ def test_cli_report_with_a_synergy_fit(tmp_path):
 
 
 @needs_rgbd
-def test_rgbd_camera_markers_palm_fingertips(tmp_path):
+def test_rgbd_camera_markers_palm_fingertips(glove_df, run_cli, tmp_path):
     g = glove_df()
     ds = write_glove_dataset(tmp_path / "ds", g)
     rgbd = rgbd_tables(ds)
@@ -472,7 +464,10 @@ def test_quat_to_matrix_round_trip():
     R = Rotation.random(50, random_state=rng)
     xyzw = R.as_quat()
     wxyz = np.c_[xyzw[:, 3], xyzw[:, :3]]
-    assert np.allclose(viz_rerun.quat_to_matrix(wxyz), R.as_matrix(), atol=1e-12)
+    from handpipe.stages.rgbd.palm import quaternion_to_rotation  # what log_palm draws the palm poses with
+
+    assert np.allclose(quaternion_to_rotation(wxyz), R.as_matrix(), atol=1e-12)
+    assert np.allclose(quaternion_to_rotation(2.5 * wxyz), R.as_matrix(), atol=1e-12)  # scale-free
 
 
 @needs_rgbd
@@ -535,7 +530,7 @@ def test_workspace_cloud_coloured_by_manipulability(tmp_path):
 
 
 @needs_rgbd
-def test_html_rgbd_section(tmp_path):
+def test_html_rgbd_section(glove_df, tmp_path):
     """Detection rates and palm residual figures from the markers/palm_pose tables, fingertip availability."""
     files, _ = report_html.build_report({"dataset": "x"}, {"glove": glove_df(), **rgbd_tables(tmp_path)})
     for f in ("detection_rates", "palm_residual"):
@@ -545,7 +540,7 @@ def test_html_rgbd_section(tmp_path):
     assert "<td>S01</td><td>115.0</td><td>165.0</td>" in html  # subject finger lengths in mm
 
 
-def test_report_on_real_graspdb14_recordings(shared_data, tmp_path):
+def test_report_on_real_graspdb14_recordings(run_cli, shared_data, tmp_path):
     """Real CyberGlove files (H-BRS GraspDB14) through `ingest glove`, then the report."""
     ds = tmp_path / "ds"
     code, out, err = run_cli("-q", "ingest", "glove", str(shared_data / "graspdb14"), "--out", str(ds))
@@ -565,7 +560,7 @@ def test_report_on_real_graspdb14_recordings(shared_data, tmp_path):
     assert "figures/glove_ranges.png" in html
 
 
-def test_cli_report_leaves_out_an_unreadable_table(tmp_path):
+def test_cli_report_leaves_out_an_unreadable_table(glove_df, run_cli, tmp_path):
     g = glove_df()
     ds = write_glove_dataset(tmp_path / "ds", g)
     write_fit(ds, "glove", synergy_tables(g))
@@ -594,7 +589,7 @@ def test_rgbd_sequence_follows_the_recording_clock():
 
 
 @pytest.mark.skipif("retarget" not in list_table_schemas(), reason="retarget table schema not installed")
-def test_cli_report_glove_retarget_stays_on_the_glove_frames(tmp_path):
+def test_cli_report_glove_retarget_stays_on_the_glove_frames(glove_df, run_cli, tmp_path):
     """A retarget table made from glove frames (sample = frame) keeps the glove trials' frames; the robot is
     scaled to the lengths stored in the table metadata; targets come from the table's target columns."""
     from handpipe.schemas import load_table_schema
@@ -639,7 +634,7 @@ def test_cli_report_glove_retarget_stays_on_the_glove_frames(tmp_path):
     assert np.allclose(rb.column("Scalars:scalars")[0].as_py(), 2.0)
 
 
-def test_from_rgbd_tells_fingertip_rows_from_glove_rows(tmp_path):
+def test_from_rgbd_tells_fingertip_rows_from_glove_rows(glove_df, tmp_path):
     ft = rgbd_tables(tmp_path)["fingertips"] if "subjects" in list_table_schemas() else pd.DataFrame(
         {"subject": ["S01"] * 4, "session": "1", "trial": "rgbd1", "frame": range(4), "sample": range(4)})
     ret_rgbd = ft[["subject", "session", "trial", "frame", "sample"]].copy()
@@ -660,7 +655,7 @@ def test_html_workspace_figure():
     assert "median σ1 index" in files["index.html"].decode()
 
 
-def test_cli_report_spawn_opens_the_viewer_on_the_saved_file(tmp_path, monkeypatch):
+def test_cli_report_spawn_opens_the_viewer_on_the_saved_file(glove_df, run_cli, tmp_path, monkeypatch):
     from handpipe.pipeline import cmd_report
 
     calls = []
@@ -672,7 +667,7 @@ def test_cli_report_spawn_opens_the_viewer_on_the_saved_file(tmp_path, monkeypat
     assert rrd.is_file() and len(calls) == 1 and calls[0][-1] == str(rrd) and calls[0][1:3] == ["-m", "rerun"]
 
 
-def test_cli_report_jobs_2_renders_html_in_a_worker(tmp_path):
+def test_cli_report_jobs_2_renders_html_in_a_worker(glove_df, run_cli, tmp_path):
     g = glove_df()
     ds = write_glove_dataset(tmp_path / "ds", g)
     write_fit(ds, "glove", synergy_tables(g))
@@ -683,7 +678,7 @@ def test_cli_report_jobs_2_renders_html_in_a_worker(tmp_path):
     assert len(frames_of(read_rrd(ds / "report" / "handpipe.rrd")["/plots/glove/index"])) == len(g)
 
 
-def test_grouped_synergy_weights_rows_are_skipped(tmp_path):
+def test_grouped_synergy_weights_rows_are_skipped(glove_df, tmp_path):
     """Rows of C averaged over subjects (null subject/trial/frame) are not frames: only frame rows are plotted."""
     g = glove_df()
     tabs = synergy_tables(g)
@@ -698,7 +693,7 @@ def test_grouped_synergy_weights_rows_are_skipped(tmp_path):
     assert len(frames_of(ch["/plots/synergies/glove/weights"])) == len(g)
 
 
-def test_skeleton_in_chunks_equals_one_batch(tmp_path, monkeypatch):
+def test_skeleton_in_chunks_equals_one_batch(glove_df, tmp_path, monkeypatch):
     g = glove_df()
     log_to_file(tmp_path / "one.rrd", {"glove": g})
     monkeypatch.setattr(viz_rerun, "FK_CHUNK", 37)
@@ -713,7 +708,7 @@ def test_skeleton_in_chunks_equals_one_batch(tmp_path, monkeypatch):
     assert res.entities.count("/world/hand/human/index".lstrip("/")) == 1
 
 
-def test_cli_report_draws_a_urdf_robot_and_warns_when_its_file_is_gone(shared_data, tmp_path, monkeypatch):
+def test_cli_report_draws_a_urdf_robot_and_warns_when_its_file_is_gone(glove_df, run_cli, shared_data, tmp_path, monkeypatch):
     """A retarget table made from a URDF robot is drawn with the model file and tips its metadata records
     (from any working directory); when that file is gone the report warns and leaves that robot out."""
     src = shared_data / "dex-urdf" / "allegro_hand" / "allegro_hand_right.urdf"

@@ -124,8 +124,6 @@ def test_joint_map_linear_and_clipped():
 
 # --------------------------------------------------------------------------- CLI
 import pandas as pd  # noqa: E402
-
-from conftest import run_cli  # noqa: E402
 from handpipe.pipeline import io  # noqa: E402
 from handpipe.schemas import HUMAN24_JOINTS  # noqa: E402
 
@@ -142,7 +140,7 @@ def _tips_csv(path, hand, q, subjects=("S1",)):
     return t
 
 
-def test_cli_fit_retarget_fingertips_csv(tmp_path):
+def test_cli_fit_retarget_fingertips_csv(run_cli, tmp_path):
     h = load_hand("dexmart")
     q = _smooth(h, 120, 5)
     csv = tmp_path / "tips.csv"
@@ -165,7 +163,7 @@ def test_cli_fit_retarget_fingertips_csv(tmp_path):
     assert code == 0 and "skipped" in err
 
 
-def test_cli_bad_fingertips_one_line_error_no_output(tmp_path):
+def test_cli_bad_fingertips_one_line_error_no_output(run_cli, tmp_path):
     csv = tmp_path / "tips.csv"
     pd.DataFrame({"subject": ["S1"], "sample": [0], "index_tip_x": ["abc"], "index_tip_y": [0.1], "index_tip_z": [0.0]}).to_csv(csv, index=False)
     ds = tmp_path / "ds"
@@ -177,23 +175,11 @@ def test_cli_bad_fingertips_one_line_error_no_output(tmp_path):
     assert code == 1 and "'sample'" in err
 
 
-def _glove_dataset(ds, q, subject_lengths=None):
-    n = len(q)
-    d = {"subject": ["S1"] * n, "session": ["1"] * n, "trial": ["t1"] * n, "frame": np.arange(n), "t": np.arange(n) / 60.0,
-         "grasp": [None] * n, "object": [None] * n, "phase": [None] * n}
-    for j, name in enumerate(HUMAN24_JOINTS):
-        d[name] = q[:, j]
-    d["wrist_fe"] = np.zeros(n)
-    d["wrist_aa"] = np.zeros(n)
-    d["estimated"] = [""] * n
-    io.write_table(ds / "glove", pd.DataFrame(d), "glove")
-
-
-def test_cli_glove_path_human24_onto_itself_and_joint_map(tmp_path):
+def test_cli_glove_path_human24_onto_itself_and_joint_map(glove_rows, run_cli, tmp_path):
     h = load_hand("human24")
     q = _smooth(h, 150, 6)
     ds = tmp_path / "ds"
-    _glove_dataset(ds, q)
+    io.write_table(ds / "glove", glove_rows(q), "glove")
     code, out, err = run_cli("fit", "retarget", "--in", str(ds), "--robot", "human24")
     assert code == 0, err
     df = io.read_table(ds / "retarget" / "human24.parquet")
@@ -216,7 +202,7 @@ def test_cli_glove_path_human24_onto_itself_and_joint_map(tmp_path):
     assert dl["residual_m"].median() < jm["residual_m"].median()
 
 
-def test_cli_workspace_and_hands(tmp_path):
+def test_cli_workspace_and_hands(run_cli, tmp_path):
     ds = tmp_path / "ds"
     code, out, err = run_cli("fit", "workspace", "--robot", "dexco", "--out", str(ds), "--samples", "500")
     assert code == 0, err
@@ -265,7 +251,7 @@ def test_missing_fingertips_are_skipped_not_fatal():
     assert (r.residual[:20] < 1e-4).all() and np.isnan(r.residual[20:]).all() and not r.reached[20:].any()
 
 
-def test_cli_finger_lengths_from_open_hand_frames(tmp_path):
+def test_cli_finger_lengths_from_open_hand_frames(run_cli, tmp_path):
     base = load_hand("human24")
     want = {"thumb": 0.09, "index": 0.16, "middle": 0.17, "ring": 0.155, "little": 0.13}
     subj = base.scaled(want)
@@ -314,7 +300,7 @@ def test_per_finger_alignment_maps_open_hands_finger_by_finger():
     assert same.fingers == {} and np.allclose(same.R, np.eye(3))
 
 
-def test_cli_align_fingers_retargets_the_human_open_hand_onto_dexmart_zero(tmp_path):
+def test_cli_align_fingers_retargets_the_human_open_hand_onto_dexmart_zero(run_cli, tmp_path):
     human = load_hand("human24")
     csv = tmp_path / "tips.csv"
     _tips_csv(csv, human, np.zeros((3, human.n_joints)))

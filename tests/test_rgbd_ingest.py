@@ -10,8 +10,6 @@ import cv2
 import numpy as np
 import pandas as pd
 import pytest
-
-from conftest import run_cli
 from handpipe.pipeline import io
 from handpipe.schemas import FINGERS
 from handpipe.stages.rgbd.palm import quaternion_to_rotation, rotation_angle
@@ -25,7 +23,7 @@ def _tips(ft: pd.DataFrame) -> np.ndarray:
 
 
 @pytest.fixture(scope="module")
-def session(tmp_path_factory):
+def session(run_cli, tmp_path_factory):
     root = tmp_path_factory.mktemp("rgbd")
     # the subject holds the open hand for 3 frames (averaged by the calibration), then 24 grasps
     truth = rs.make_session(root / "rec" / "S2_t1", 24, seed=1, n_open=3)
@@ -76,7 +74,7 @@ def test_palm_rotation_and_subject_calibration(session):
     assert np.linalg.norm(mount - np.array([0.0, 0.042, 0.015])) < 0.003
 
 
-def test_palm_rotation_with_known_panel_mount(tmp_path):
+def test_palm_rotation_with_known_panel_mount(run_cli, tmp_path):
     """Per-frame palm fit alone (no calibration error): a subject without an open-hand frame uses the nominal mount."""
     truth = rs.make_session(tmp_path / "rec" / "t1", 10, seed=7)
     csv = (tmp_path / "rec" / "t1" / "frames.csv")
@@ -93,7 +91,7 @@ def test_palm_rotation_with_known_panel_mount(tmp_path):
     assert not subj["calibrated"].iloc[0] and np.isnan(subj["index_length_m"].iloc[0])
 
 
-def test_markers_table_reports_every_label_and_occlusion(tmp_path):
+def test_markers_table_reports_every_label_and_occlusion(run_cli, tmp_path):
     # a box in front of the index fingertip hides it completely; the ring marker is absent altogether
     def occluder(T, hand, q):
         tip = T[:3, :3] @ hand.fingertips(q[None])[0, 1] + T[:3, 3]
@@ -112,7 +110,7 @@ def test_markers_table_reports_every_label_and_occlusion(tmp_path):
     assert ft["middle_tip_x"].notna().any()
 
 
-def test_clicks_replace_detection_and_bad_rows_are_quarantined(tmp_path):
+def test_clicks_replace_detection_and_bad_rows_are_quarantined(run_cli, tmp_path):
     truth = rs.make_session(tmp_path / "rec" / "t1", 2, seed=5)
     # click the true pixel of each panel point and of the thumb marker centre in frame 1
     I = rs.INTR
@@ -149,7 +147,7 @@ def test_clicks_replace_detection_and_bad_rows_are_quarantined(tmp_path):
     assert any("wrist" in r for r in q["reason"])
 
 
-def test_rerun_is_skipped_and_dataset_tables_have_units(session):
+def test_rerun_is_skipped_and_dataset_tables_have_units(run_cli, session):
     root, ds, _ = session
     code, _, err = run_cli("ingest", "rgbd", str(root / "rec"), "--out", str(ds), "--jobs", "2", "--chunk", "8")
     assert code == 0 and "skipped" in err
@@ -175,7 +173,7 @@ def _copy_images(src: Path, n: int, dst_color: Path, dst_depth: Path, depth_mult
     return names
 
 
-def test_open3d_and_tum_layouts(session, tmp_path):
+def test_open3d_and_tum_layouts(run_cli, session, tmp_path):
     root, ds, truth = session
     src = root / "rec" / "S2_t1"
     # Open3D: color/ depth/ intrinsic.json (PinholeCameraIntrinsic JSON, column-major matrix)
@@ -214,7 +212,7 @@ def test_open3d_and_tum_layouts(session, tmp_path):
 @pytest.mark.parametrize("breakage, message", [
     ("depth8", "16-bit"), ("size", "size"), ("missing", "nothing there"), ("garbage", "unreadable"),
 ])
-def test_bad_inputs_fail_cleanly_and_write_nothing(session, tmp_path, breakage, message):
+def test_bad_inputs_fail_cleanly_and_write_nothing(run_cli, session, tmp_path, breakage, message):
     root, _, _ = session
     rec = tmp_path / "rec" / "t"
     shutil.copytree(root / "rec" / "S2_t1", rec)
@@ -234,12 +232,12 @@ def test_bad_inputs_fail_cleanly_and_write_nothing(session, tmp_path, breakage, 
     assert not ds.exists() or not any(p.suffix == ".parquet" for p in ds.rglob("*"))
 
 
-def test_help_lists_the_options():
+def test_help_lists_the_options(run_cli):
     code, out, _ = run_cli("ingest", "rgbd", "--help")
     assert code == 0 and "--depth-scale" in out and "--open-hand" in out and "--clicks" in out
 
 
-def test_export_cloud(session, tmp_path):
+def test_export_cloud(run_cli, session, tmp_path):
     root, _, truth = session
     ds = tmp_path / "ds"
     code, _, err = run_cli("ingest", "rgbd", str(root / "rec"), "--out", str(ds), "--export-cloud", "0", "--jobs", "2")
@@ -297,7 +295,7 @@ def test_dexycb_frame_intrinsics_and_deprojection(shared_data):
     assert hits >= 3
 
 
-def test_affine_palm_fit_option(session, tmp_path):
+def test_affine_palm_fit_option(run_cli, session, tmp_path):
     root, _, truth = session
     code, _, err = run_cli("-q", "ingest", "rgbd", str(root / "rec"), "--out", str(tmp_path / "ds"), "--fit", "affine")
     assert code == 0, err
@@ -311,7 +309,7 @@ def test_affine_palm_fit_option(session, tmp_path):
     assert code == 1 and "--fit" in err
 
 
-def test_simulator_sample_session_recovers_truth(repo, tmp_path):
+def test_simulator_sample_session_recovers_truth(run_cli, repo, tmp_path):
     """The committed simulated session (sample_data/, written by handpipe simulate with this renderer) against its truth."""
     rgbd, truth = repo / "sample_data" / "rgbd", repo / "sample_data" / "truth"
     if not (rgbd.is_dir() and (truth / "markers.parquet").exists() and (truth / "subjects.parquet").exists()):
@@ -336,7 +334,7 @@ def test_simulator_sample_session_recovers_truth(repo, tmp_path):
         assert d.max() < 0.003, (f, d.max())
 
 
-def test_image_paths_are_absolute_and_found_from_another_directory(tmp_path, monkeypatch):
+def test_image_paths_are_absolute_and_found_from_another_directory(run_cli, tmp_path, monkeypatch):
     """frames.color_path/depth_path do not depend on the ingest's working directory: ingest from one
     directory (relative PATH and --out, the dataset not below it), report from another — the images are found."""
     from rerun.chunk import RrdReader

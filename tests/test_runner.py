@@ -11,17 +11,15 @@ from handpipe.pipeline import io, runner
 from handpipe.schemas import HUMAN24_JOINTS, SchemaError, load_table_schema
 
 
-def _glove_df(n=10, subject="S01"):
-    rng = np.random.default_rng(0)
-    d = {"subject": [subject] * n, "session": ["1"] * n, "trial": ["t1"] * n, "frame": np.arange(n),
-         "t": np.arange(n) / 100.0, "grasp": [None] * n, "object": [None] * n, "phase": ["rest"] * n}
-    for j in HUMAN24_JOINTS + ("wrist_fe", "wrist_aa"):
-        d[j] = rng.normal(size=n)
-    d["estimated"] = [""] * n
-    return pd.DataFrame(d)
+@pytest.fixture
+def _glove_df(glove_rows):
+    """``_glove_df(n=10, subject="S01")``: random joint angles in a glove table."""
+    def make(n=10, subject="S01"):
+        v = np.random.default_rng(0).normal(size=(26, n))  # the 24 joints, then the wrist
+        return glove_rows(v[:24].T, subject=subject, rate=100.0, phase="rest", wrist=v[24:].T)
+    return make
 
-
-def test_write_read_partitioned_roundtrip(tmp_path):
+def test_write_read_partitioned_roundtrip(_glove_df, tmp_path):
     df = pd.concat([_glove_df(5, "S01"), _glove_df(7, "S02")], ignore_index=True)
     io.write_table(tmp_path / "glove", df, "glove")
     assert (tmp_path / "glove" / "subject=S01" / "session=1").is_dir()
@@ -34,7 +32,7 @@ def test_write_read_partitioned_roundtrip(tmp_path):
     assert meta["schema"]["units"]["t"] == "s" and meta["schema"]["units"]["index_pip"] == "rad"
 
 
-def test_schema_errors_name_the_column(tmp_path):
+def test_schema_errors_name_the_column(_glove_df, tmp_path):
     df = _glove_df().drop(columns=["index_pip"])
     with pytest.raises(SchemaError, match="index_pip"):
         io.write_table(tmp_path / "glove", df, "glove")
@@ -45,7 +43,7 @@ def test_schema_errors_name_the_column(tmp_path):
     assert not any(tmp_path.iterdir()), "nothing half-written"
 
 
-def test_runner_skips_unchanged_and_force_reruns(tmp_path):
+def test_runner_skips_unchanged_and_force_reruns(_glove_df, tmp_path):
     src = tmp_path / "in.txt"
     src.write_text("x")
     calls = []
@@ -71,7 +69,7 @@ def test_runner_skips_unchanged_and_force_reruns(tmp_path):
     assert rec["outputs"]["glove"]["rows"] == 10 and "numpy" in rec["dependencies"]
 
 
-def test_crash_leaves_previous_outputs_and_manifest(tmp_path):
+def test_crash_leaves_previous_outputs_and_manifest(_glove_df, tmp_path):
     src = tmp_path / "in.txt"
     src.write_text("x")
     ds = tmp_path / "ds"
@@ -90,7 +88,7 @@ def test_crash_leaves_previous_outputs_and_manifest(tmp_path):
     assert not (ds / runner.TMP_DIR).exists()
 
 
-def test_tables_readable_by_duckdb_and_polars(tmp_path):
+def test_tables_readable_by_duckdb_and_polars(_glove_df, tmp_path):
     duckdb = pytest.importorskip("duckdb")
     pl = pytest.importorskip("polars")
     df = pd.concat([_glove_df(5, "S01"), _glove_df(7, "S02")], ignore_index=True)

@@ -5,15 +5,15 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from conftest import run_cli
 from handpipe.pipeline import io
 from handpipe.schemas import HUMAN24_JOINTS
-from handpipe.stages.ranking import joint_importance, n_components_for, rank_joints
+from handpipe.stages.ranking import joint_importance, n_components_for, rank_joints, ranked_order
 from handpipe.stages.shm import (MANDATORY, TABLE_III, Chunk, GroupedMoments, SimplifiedHandModels, apply_model,
                                  linear_map, sse_from_moments)
 from handpipe.stages.synergies import Moments
-from test_synergies import FAMILIES, J24, make_glove, write_dataset
 
+J24 = list(HUMAN24_JOINTS)
+FAMILIES = ("circular_power", "prismatic_precision", "prismatic_power")  # the grasps of the make_glove fixture
 
 def _human24():
     from handpipe.stages.handmodel import load_hand
@@ -57,7 +57,7 @@ def test_ranking_methods():
     assert n_components_for(ev, n_components=5) == 5
 
 
-def test_shm_paper_rules_exact_full_model_and_cv_growth():
+def test_shm_paper_rules_exact_full_model_and_cv_growth(make_glove):
     df = make_glove(n_subjects=4, noise=0.02)
     m = _fit(df)
     t = m.table_
@@ -84,7 +84,7 @@ def test_shm_paper_rules_exact_full_model_and_cv_growth():
     assert fam["n_frames"].sum() == len(df)
 
 
-def test_cv_errors_are_held_out():
+def test_cv_errors_are_held_out(make_glove):
     """Fold errors are measured on the held-out subject with maps fit on the others: recompute one by hand."""
     df = make_glove(n_subjects=3, noise=0.02, seed=3)
     m = _fit(df, presets=False, rules=False, max_fingertip_frames=0)
@@ -103,7 +103,7 @@ def test_cv_errors_are_held_out():
     assert ins[(ins["model"] == "k4") & (ins["scope"] == "all")]["rms_joint_error"].iloc[0] < row["rms_joint_error"]
 
 
-def test_streamed_fit_equals_in_memory_and_single_subject_split():
+def test_streamed_fit_equals_in_memory_and_single_subject_split(make_glove):
     df = make_glove(n_subjects=3, seed=4)
     X = df[J24].to_numpy()
     ref = _fit(df, max_fingertip_frames=0)
@@ -121,7 +121,7 @@ def test_streamed_fit_equals_in_memory_and_single_subject_split():
     assert blk.cv_.startswith("5 contiguous blocks")
 
 
-def test_rules_and_apply_roundtrip():
+def test_rules_and_apply_roundtrip(make_glove):
     df = make_glove(n_subjects=2, seed=5)
     m = _fit(df, max_fingertip_frames=0)
     cons = m.constraints_
@@ -148,16 +148,25 @@ def test_rules_and_apply_roundtrip():
         apply_model(cons, "SHM99", df)
 
 
-def test_greedy_selection_not_worse_in_sample():
+def test_greedy_selection_not_worse_in_sample_than_ranking_selection(make_glove):
     df = make_glove(n_subjects=2, seed=6)
-    a = _fit(df, cv="none", max_fingertip_frames=0, presets=False, rules=False).table_
-    b = _fit(df, cv="none", max_fingertip_frames=0, presets=False, rules=False, selection="greedy").table_
-    ea = a[a["scope"] == "all"].set_index("k")["rms_joint_error"]
-    eb = b[b["scope"] == "all"].set_index("k")["rms_joint_error"]
+    kw = dict(cv="none", max_fingertip_frames=0, presets=False, rules=False)
+    rank = _fit(df, selection="ranking", **kw)
+    greedy = _fit(df, selection="greedy", **kw)
+    # ranking selection: the mandatory joints, then the joints in the order of the joint ranking
+    order = [j for j in ranked_order(rank.ranking_, rank.rank_method) if j not in MANDATORY]
+    assert rank.order_ == list(MANDATORY) + order
+    assert greedy.order_[:3] == list(MANDATORY) and greedy.order_ != rank.order_  # two different selections
+    ea = rank.table_[rank.table_["scope"] == "all"].set_index("k")["rms_joint_error"]
+    eb = greedy.table_[greedy.table_["scope"] == "all"].set_index("k")["rms_joint_error"]
+    # greedy forward selection picks the least in-sample error at each k given the joints before it, so
+    # past the shared mandatory joints it is never worse, and here strictly better for some k
     assert (eb.loc[4:] <= ea.loc[4:] + 1e-12).all()
+    assert (eb.loc[4:23] < ea.loc[4:23] - 1e-6).any()
+    assert np.allclose(eb.loc[:3], ea.loc[:3]) and eb.loc[24] == pytest.approx(ea.loc[24], abs=1e-12)
 
 
-def test_cli_fit_shm_and_apply(tmp_path):
+def test_cli_fit_shm_and_apply(run_cli, write_dataset, tmp_path):
     ds = write_dataset(tmp_path)
     code, out, err = run_cli("fit", "shm", "--in", str(ds), "--fingertip-frames", "500")
     assert code == 0, err
@@ -186,7 +195,7 @@ WH_DOF = ("T_Rot T_MCP T_IP T_ABD I_MCP I_PIP I_DIP I_ABD M_MCP M_PIP M_DIP M_AB
           "L_MCP L_PIP L_DIP L_ABD PA W_Pitch W_Yaw").split()
 
 
-def test_west_hogan_through_the_cli(shared_data, tmp_path):
+def test_west_hogan_through_the_cli(run_cli, shared_data, tmp_path):
     """Real glove data, 7 subjects: the CLI reproduces the published VAF and gives held-out SHM errors."""
     import scipy.io as sio
 
@@ -218,7 +227,7 @@ def test_west_hogan_through_the_cli(shared_data, tmp_path):
     assert np.degrees(e[8]) < 8  # 9 of the 23 DoF reconstruct the hand within 8° RMS on unseen subjects (measured 6.1°)
 
 
-def test_many_trials_use_grouped_folds():
+def test_many_trials_use_grouped_folds(make_glove):
     df = make_glove(n_subjects=1, trials_per_grasp=8, frames=40, seed=9)  # 24 trials, one subject
     m = _fit(df, max_fingertip_frames=0, presets=False, rules=False)
     assert m.cv_.startswith("20-fold by trial") and m.n_folds_ == 20
@@ -226,7 +235,7 @@ def test_many_trials_use_grouped_folds():
     assert t[(t["model"] == "k24")]["rms_joint_error"].eq(0).all()
 
 
-def test_intended_for_only_for_human24():
+def test_intended_for_only_for_human24(make_glove):
     df = make_glove(n_subjects=2, seed=10)
     t = _fit(df, max_fingertip_frames=0).table_
     assert t.loc[t["k"] == 2, "intended_for"].eq("circular_power").all()

@@ -200,8 +200,7 @@ def test_failure_midway_keeps_the_previous_session(sim22, tmp_path, monkeypatch)
     assert not [p for p in out.iterdir() if p.name.startswith(".")]
 
 
-def test_cli_simulate(tmp_path):
-    from conftest import run_cli
+def test_cli_simulate(run_cli, tmp_path):
 
     code, out, err = run_cli("simulate", "--out", str(tmp_path), "--subjects", "1", "--grasps", "pen", "--no-rgbd", "--rate", "30")
     assert code == 0, err
@@ -211,9 +210,8 @@ def test_cli_simulate(tmp_path):
 
 
 @pytest.mark.parametrize("glove", [22, 18])
-def test_simulate_then_ingest_glove_recovers_truth(tmp_path, glove):
+def test_simulate_then_ingest_glove_recovers_truth(run_cli, tmp_path, glove):
     """The contract of the issue: simulate -> handpipe ingest glove gives back the true joint angles within the bound."""
-    from conftest import run_cli
 
     sim = tmp_path / "sim"
     run_simulation(sim, n_subjects=2, grasps="cylinder_d60:hold,sphere_d30:handle", seed=21, rgbd=False, glove=glove, rate=40.0)
@@ -271,8 +269,7 @@ def test_committed_sample_data_meets_the_issue(repo):
     assert w <= 640 and h <= 480
 
 
-def test_ingest_glove_of_sample_data_recovers_truth(repo, tmp_path):
-    from conftest import run_cli
+def test_ingest_glove_of_sample_data_recovers_truth(run_cli, repo, tmp_path):
 
     sd = repo / "sample_data"
     code, out, err = run_cli("--quiet", "ingest", "glove", str(sd / "glove"), "--out", str(tmp_path))
@@ -289,10 +286,9 @@ def test_ingest_glove_of_sample_data_recovers_truth(repo, tmp_path):
             assert np.abs(g[j] - g[f"{j}_true"]).max() <= b + 1e-12, (subject, j)
 
 
-def test_simulate_then_ingest_rgbd_matches_truth(tmp_path):
+def test_simulate_then_ingest_rgbd_matches_truth(run_cli, tmp_path):
     """Integration with the RGB-D stage: what ingest rgbd measures on simulated frames agrees with the truth
     (generous bounds: the RGB-D stage's own tests own its accuracy targets)."""
-    from conftest import run_cli
 
     from handpipe.stages.rgbd.palm import quaternion_to_rotation, rotation_angle
 
@@ -324,9 +320,8 @@ def test_simulate_then_ingest_rgbd_matches_truth(tmp_path):
     assert len(e) >= 10 and np.median(e) < 0.005
 
 
-def test_faults_are_exactly_what_ingest_quarantines(tmp_path):
+def test_faults_are_exactly_what_ingest_quarantines(run_cli, tmp_path):
     """--faults corrupts glove rows as real links do; ingest must quarantine exactly those and recover the rest."""
-    from conftest import run_cli
 
     sim = tmp_path / "sim"
     run_simulation(sim, n_subjects=2, grasps="cylinder_d40,pen,sphere_d55", seed=8, rgbd=False, rate=40.0, faults=0.01)

@@ -6,59 +6,19 @@ import numpy as np
 import pandas as pd
 import pytest
 import scipy.io as sio
-
-from conftest import run_cli
 from handpipe.pipeline import io
 from handpipe.schemas import HUMAN24_JOINTS
 from handpipe.stages.compare import compare_loadings, principal_angles
 from handpipe.stages.synergies import Moments, Synergies, reach_to_grasp, sign_convention, weight_ranges
 
 J24 = list(HUMAN24_JOINTS)
-FAMILIES = ("circular_power", "prismatic_precision", "prismatic_power")
+FAMILIES = ("circular_power", "prismatic_precision", "prismatic_power")  # the grasps of the make_glove fixture
 
 
 def human24_limits():
     from handpipe.stages.handmodel import load_hand
     h = load_hand("human24")
     return np.asarray(h.lower, float), np.asarray(h.upper, float)
-
-
-def make_glove(n_subjects=4, trials_per_grasp=2, frames=120, seed=0, noise=0.01, rank=4) -> pd.DataFrame:
-    """A glove table with known low-rank structure: q = mid + W z + noise, z per grasp (reach → hold), subject offsets."""
-    rng = np.random.default_rng(seed)
-    lo, hi = human24_limits()
-    mid, span = (lo + hi) / 2, (hi - lo)
-    W = rng.normal(size=(24, rank)) * (0.18 * span[:, None])
-    g_mean = {g: rng.normal(size=rank) for g in FAMILIES}
-    rows = []
-    for s in range(n_subjects):
-        off = rng.normal(size=24) * 0.02 * span
-        for g in FAMILIES:
-            for tr in range(trials_per_grasp):
-                ramp = np.clip(np.linspace(-0.2, 1.6, frames), 0, 1)[:, None]
-                z = ramp * (g_mean[g] + 0.25 * rng.normal(size=rank)) + 0.1 * rng.normal(size=(frames, rank))
-                q = mid + off + z @ W.T + noise * rng.normal(size=(frames, 24))
-                d = pd.DataFrame(q, columns=J24)
-                d.insert(0, "subject", f"S{s + 1:02d}")
-                d.insert(1, "session", "1")
-                d.insert(2, "trial", f"{g}-{tr}")
-                d.insert(3, "frame", np.arange(frames))
-                d.insert(4, "t", np.arange(frames) / 50.0)
-                d.insert(5, "grasp", g)
-                d.insert(6, "object", "obj")
-                d.insert(7, "phase", np.where(np.arange(frames) < frames // 2, "reach", "hold"))
-                rows.append(d)
-    df = pd.concat(rows, ignore_index=True)
-    df["wrist_fe"] = 0.0
-    df["wrist_aa"] = 0.0
-    df["estimated"] = ""
-    return df
-
-
-def write_dataset(tmp_path, df=None):
-    ds = tmp_path / "ds"
-    io.write_table(ds / "glove", make_glove() if df is None else df, "glove")
-    return ds
 
 
 # --------------------------------------------------------------------------- maths
@@ -198,15 +158,24 @@ def test_west_hogan_r2g_vs_manipulation_angles(shared_data):
     R = _wh(shared_data, "X_R2G_bySubject")
     M = _wh(shared_data, "X_Manipulation_bySubject")
     names = [f"dof{i}" for i in range(23)]
-    same = compare_loadings(Synergies().fit(R[:2000, :, 0]).components_.T, names,
-                            Synergies().fit(R[2000:, :, 0]).components_.T, names, 3)
-    diff = compare_loadings(Synergies().fit(R[:, :, 0]).components_.T, names,
-                            Synergies().fit(M[:, :, 0]).components_.T, names, 3)
-    assert 0 < diff["subspace_similarity"].iloc[0] <= 1 and same["subspace_similarity"].iloc[0] <= 1
+    same, diff = [], []
+    for k in range(R.shape[2]):  # per subject
+        half = compare_loadings(Synergies().fit(R[:2000, :, k]).components_.T, names,
+                                Synergies().fit(R[2000:, :, k]).components_.T, names, 3)
+        task = compare_loadings(Synergies().fit(R[:, :, k]).components_.T, names,
+                                Synergies().fit(M[:, :, k]).components_.T, names, 3)
+        same.append(half["subspace_similarity"].iloc[0])
+        diff.append(task["subspace_similarity"].iloc[0])
+    same, diff = np.array(same), np.array(diff)
+    assert ((0 < diff) & (diff <= 1) & (0 < same) & (same <= 1)).all()
+    # two halves of one reach-to-grasp recording share their synergies more than reaching shares them with
+    # manipulation (West & Hogan: the two tasks use different subspaces) — for all subjects but one
+    # (subject 5's halves differ more), and clearly on the median
+    assert (same > diff).sum() >= R.shape[2] - 1
+    assert np.median(same) > np.median(diff) + 0.1
 
 
-# --------------------------------------------------------------------------- CLI
-def test_cli_fit_synergies_grouped(tmp_path):
+def test_cli_fit_synergies_grouped(run_cli, make_glove, write_dataset, tmp_path):
     ds = write_dataset(tmp_path)
     code, out, err = run_cli("fit", "synergies", "--in", str(ds), "--group-by", "grasp", "--components", "2", "--phase", "hold")
     assert code == 0, err
@@ -237,7 +206,7 @@ def test_cli_fit_synergies_grouped(tmp_path):
     assert pd.read_parquet(base / "synergies.parquet").equals(pd.read_parquet(pd.io.common.BytesIO(before)))
 
 
-def test_cli_frame_level_streams_and_matches_in_memory(tmp_path, monkeypatch):
+def test_cli_frame_level_streams_and_matches_in_memory(run_cli, make_glove, write_dataset, tmp_path, monkeypatch):
     from handpipe.pipeline import cmd_synergies
 
     monkeypatch.setattr(cmd_synergies, "BATCH_ROWS", 257)  # many small batches
@@ -266,7 +235,7 @@ def test_cli_frame_level_streams_and_matches_in_memory(tmp_path, monkeypatch):
         np.testing.assert_allclose(end[J24].to_numpy(dtype=float), target, atol=1e-9)
 
 
-def test_cli_direct_table_and_compare(tmp_path):
+def test_cli_direct_table_and_compare(run_cli, make_glove, tmp_path):
     df = make_glove()
     a = tmp_path / "a.parquet"
     df[df["subject"].isin(["S01", "S02"])][["subject", "grasp"] + J24[:10]].to_parquet(a)
@@ -288,7 +257,7 @@ def test_cli_direct_table_and_compare(tmp_path):
     assert code == 1 and "same joints" in err and len(err.strip().splitlines()) == 1
 
 
-def test_cli_compare_in_dataset_and_errors(tmp_path):
+def test_cli_compare_in_dataset_and_errors(run_cli, write_dataset, tmp_path):
     ds = write_dataset(tmp_path)
     for name, sub in (("ga", "S01,S02"), ("gb", "S03,S04"), ("gc", "S01,S02")):
         code, _, err = run_cli("fit", "synergies", "--in", str(ds), "--name", name, "--phase", "hold", "--no-weights",
@@ -315,7 +284,7 @@ def test_cli_compare_in_dataset_and_errors(tmp_path):
     assert not (ds / "synergies" / "glove").exists()
 
 
-def test_synergy_postures_retargeted_onto_a_hand():
+def test_synergy_postures_retargeted_onto_a_hand(make_glove):
     from handpipe.stages.compare import map_postures, synergy_postures
     from handpipe.stages.handmodel import load_hand
 
@@ -331,7 +300,7 @@ def test_synergy_postures_retargeted_onto_a_hand():
     np.testing.assert_allclose(human.fingertips(Q), human.fingertips(P), atol=1e-3)
 
 
-def test_cli_compare_retarget_onto_robot(tmp_path):
+def test_cli_compare_retarget_onto_robot(run_cli, make_glove, write_dataset, tmp_path):
     from handpipe.stages.handmodel import load_hand
 
     ds = write_dataset(tmp_path, make_glove(n_subjects=2))
@@ -364,7 +333,7 @@ def test_ranges_ignore_joints_that_never_move():
     assert (r["alpha_max_polytope"] - r["alpha_min_polytope"] > 0.5).all()
 
 
-def test_sklearn_compatible_and_limits_files(tmp_path):
+def test_sklearn_compatible_and_limits_files(run_cli, make_glove, tmp_path):
     from sklearn.base import clone
 
     rng = np.random.default_rng(9)
@@ -388,7 +357,7 @@ def test_sklearn_compatible_and_limits_files(tmp_path):
     assert code == 1 and "lower <= upper" in err and not (tmp_path / "bad").exists()
 
 
-def test_cli_retarget_and_glove_sensors_tables(tmp_path):
+def test_cli_retarget_and_glove_sensors_tables(run_cli, make_glove, write_dataset, tmp_path):
     """--table retarget/NAME takes the robot's joints and limits; glove_sensors its sensor columns, no limits."""
     from handpipe.stages.handmodel import load_hand
 
@@ -421,7 +390,7 @@ def test_cli_retarget_and_glove_sensors_tables(tmp_path):
     assert io.read_table(ds / "synergies" / "glove_sensors" / "synergy_ranges.parquet")["alpha_min_limits"].isna().all()
 
 
-def test_retarget_table_of_an_unshipped_robot_uses_its_recorded_model(tmp_path):
+def test_retarget_table_of_an_unshipped_robot_uses_its_recorded_model(run_cli, tmp_path):
     import json
 
     import pyarrow as pa
@@ -444,7 +413,7 @@ def test_retarget_table_of_an_unshipped_robot_uses_its_recorded_model(tmp_path):
     assert r["alpha_min_limits"].notna().all()  # limits came from the recorded model file
 
 
-def test_cli_group_by_a_column_with_nulls(tmp_path):
+def test_cli_group_by_a_column_with_nulls(run_cli, make_glove, tmp_path):
     # rows whose group key is null (e.g. the open-hand frames have no object) form their own group
     df = make_glove()
     df.loc[df.index[:40], "grasp"] = None

@@ -7,13 +7,10 @@ import pytest
 from handpipe.stages.handmodel import HandModelError, load_hand
 from handpipe.stages.retarget import solve_ik
 from handpipe.stages.urdf_hand import parse_tips
-from conftest import SHARED_DATA
-
-URDFS = sorted((SHARED_DATA / "dex-urdf").glob("*/*.urdf")) if (SHARED_DATA / "dex-urdf").is_dir() else []
 
 
-@pytest.mark.parametrize("path", URDFS, ids=[p.name for p in URDFS])
-def test_every_dex_urdf_loads_and_round_trips(shared_data, path):
+def test_every_dex_urdf_loads_and_round_trips(shared_data, dex_urdf):  # dex_urdf: one per URDF (conftest)
+    path = dex_urdf
     h = load_hand(path)
     assert h.check() == []
     assert len(h.fingers) >= 3 and h.meta["proposal"].startswith("proposed fingertips")
