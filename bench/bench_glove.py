@@ -190,7 +190,8 @@ def main() -> None:
     # targets
     by = {(r["case"], r["n"]): r for r in rows}
     n1 = min(sizes)
-    fps = lambda c, n: by[(c, n)]["frames"] / by[(c, n)]["s"]
+    def fps(c, n):
+        return by[(c, n)]["frames"] / by[(c, n)]["s"]
     checks = []
     if ("text", n1) in by and ("baseline", n1) in by:
         checks.append((f"text >= 1,000,000 frames/s ({fps('text', n1):,.0f})", fps("text", n1) >= 1e6))

@@ -143,11 +143,9 @@ def detect_only(rec: Path, n_frames: int, repeat: int) -> dict:
     cv2.setNumThreads(1)
     import pandas as pd
 
-    from handpipe.stages.handmodel import load_hand
     from handpipe.stages.rgbd.detect import OK, MarkerDetector
     from handpipe.stages.rgbd.frames import read_pair
     from handpipe.stages.rgbd.intrinsics import load_intrinsics
-    from handpipe.stages.rgbd.ingest import ChunkResult, build_tables
     from handpipe.stages.rgbd.markers import load_markers
     from handpipe.stages.rgbd.palm import fit_palm
 
@@ -227,7 +225,8 @@ def main() -> None:
     # decode-only and ingest alternate, best of --rounds each: on a shared machine the load of
     # other processes changes from second to second, and the best run is the closest to the capacity
     dec = own = ing = None
-    best = lambda old, new: new if old is None or new["rate"] > old["rate"] else dict(old, cpu_ms=min(old["cpu_ms"], new["cpu_ms"]))
+    def best(old, new):
+        return new if old is None or new["rate"] > old["rate"] else dict(old, cpu_ms=min(old["cpu_ms"], new["cpu_ms"]))
     for _ in range(a.rounds):
         d = decode_only(rec, cores)
         o = decode_only(rec, cores, "handpipe")

@@ -66,7 +66,7 @@ def main() -> int:
                           ("precision sphere (NR IK)", ("sphere_d55", "handle")),
                           ("prismatic precision (NR IK)", ("cylinder_d40", "handle")),
                           ("pinch (NR IK)", ("pen", "write"))):
-        dt, g = _t(lambda: gs.synthesize_grasp(model, o, t), 3)
+        dt, g = _t(lambda o=o, t=t: gs.synthesize_grasp(model, o, t), 3)
         rows.append((f"synthesize {label}", f"{dt * 1e3:.1f} ms", f"IK residual {g.ik_residual * 1e3:.3f} mm"))
 
     rng = np.random.default_rng(0)

@@ -107,8 +107,10 @@ def main() -> None:
         print("| frames × 24 joints | Parquet | fit synergies --no-weights: wall / CPU / peak RSS "
               "| fit shm (ranking + 32 SHMs, LOSO CV): wall / CPU / peak RSS | fit synergies with per-frame weights: wall / CPU / peak RSS |")
         print("|---:|---:|---:|---:|---:|")
-        for n, setup, mib, syn, shm, wts in rows:
-            cell = lambda r: f"{r['s']:.1f} s / {r['cpu']:.1f} s / {r['rss_kb'] / 1024:.0f} MiB"
+        def cell(r):
+            return f"{r['s']:.1f} s / {r['cpu']:.1f} s / {r['rss_kb'] / 1024:.0f} MiB"
+
+        for n, _setup, mib, syn, shm, wts in rows:
             print(f"| {n:,d} | {mib:.0f} MiB | {cell(syn)} | {cell(shm)} | {cell(wts)} |")
         print(f"\nmachine: {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f} at the end; each command in a fresh "
               "process (times include Python start-up and imports; CPU = user + system of that process)")

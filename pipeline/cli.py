@@ -17,10 +17,10 @@ try:  # typer >= 0.29 ships its own copy of click
 except ImportError:  # pragma: no cover - older typer uses click itself
     from click.exceptions import ClickException
 
-from . import config as config_mod
-from . import ui
 from handpipe.schemas import SchemaError
 
+from . import config as config_mod
+from . import ui
 from .errors import HandpipeError, cli_message
 
 app = typer.Typer(

@@ -38,7 +38,7 @@ def dataset_summary(dataset: Path) -> dict:
         raise HandpipeError(f"{dataset}: expected a handpipe dataset directory, found nothing there")
     manifest = runner.load_manifest(dataset)
     present, missing = {}, []
-    for name, ref in catalog.TABLES.items():
+    for ref in catalog.TABLES.values():
         if "{" in ref.path:
             head = ref.path.split("{")[0]
             base = dataset / head

@@ -17,8 +17,8 @@ import typer
 from handpipe.schemas import HUMAN24_JOINTS
 from handpipe.stages import retarget as rt
 from handpipe.stages.handmodel import HandModel, HandModelError, load_hand
-from handpipe.stages.urdf_hand import parse_tips
 from handpipe.stages.subjects import subject_lengths
+from handpipe.stages.urdf_hand import parse_tips
 
 from . import catalog, io, runner, ui
 from .errors import HandpipeError, InputError

@@ -28,7 +28,6 @@ import pyarrow.parquet as pq
 import typer
 
 from handpipe.schemas import HUMAN24_JOINTS, load_table_schema, schema_from_arrow
-
 from handpipe.stages.batches import Batch, select_rows
 
 from . import catalog, io, runner, ui
@@ -219,7 +218,7 @@ def _robot_hand(src: Source):
     """The robot of retarget/NAME: a shipped model by name, else the URDF/model file the retargeting recorded."""
     try:
         return _load_hand(src.robot)
-    except HandpipeError as e:
+    except HandpipeError:
         meta = _extra(src)
         source = meta.get("robot_source")
         if source and Path(str(source)).exists():
@@ -290,7 +289,7 @@ def read_limits(path: Path) -> dict[str, tuple[float, float]]:
         for c in ("joint", "lower", "upper"):
             if c not in df.columns:
                 raise InputError.at(path, 1, "CSV columns joint, lower, upper (rad)", f"columns {list(df.columns)}")
-        for i, r in df.iterrows():
+        for _, r in df.iterrows():
             out[str(r["joint"])] = (float(r["lower"]), float(r["upper"]))
     for j, (a, b) in out.items():
         if a > b:

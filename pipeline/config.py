@@ -16,9 +16,10 @@ Click's ``default_map``, so ``--help`` shows the study's values as defaults.
 """
 from __future__ import annotations
 
-import tomllib
 from pathlib import Path
 from typing import Any
+
+import tomllib
 
 from .errors import HandpipeError
 

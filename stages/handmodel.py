@@ -22,8 +22,8 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from handpipe.schemas.errors import HandpipeError
 from handpipe.schemas import load_data_file, resource_dir
+from handpipe.schemas.errors import HandpipeError
 
 HUMAN_FINGERS = ("thumb", "index", "middle", "ring", "little")
 _LENGTH = {"m": 1.0, "mm": 1e-3, "cm": 1e-2}
@@ -535,7 +535,7 @@ def hand_from_dict(d: Mapping[str, Any], source: str = "<dict>") -> HandModel:
     # chain joint types (for offset units of couplings)
     ctypes: dict[str, str] = {}
     for fi, f in enumerate(fingers):
-        for li, link in enumerate(v.get(f, "links", f"fingers[{fi}]", "list")):
+        for link in v.get(f, "links", f"fingers[{fi}]", "list"):
             if isinstance(link, Mapping) and link.get("joint"):
                 ctypes[link["joint"]] = link.get("type", "revolute")
     couplings = _coupling_map(v, d, names, L, A, ctypes)

@@ -172,7 +172,7 @@ def group_rows(chunk: Chunk, n_rows: int, n_blocks: int):
     uniq, inv = np.unique(combo, return_inverse=True)
     order = np.argsort(inv, kind="stable")
     bounds = np.searchsorted(inv[order], np.arange(len(uniq) + 1))
-    for g, code in enumerate(uniq):
+    for g in range(len(uniq)):
         idx = order[bounds[g]:bounds[g + 1]]
         i = idx[0]
         yield (_label(us[cs[i]]), _label(ut[ct[i]]), int(block[i]), _label(uf[cf[i]])), idx

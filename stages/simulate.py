@@ -375,7 +375,7 @@ def object_primitives(grasp: gs.Grasp, palm_centre: np.ndarray, T_world_hand: np
         return Tw[:3, :3] @ p + Tw[:3, 3]
 
     prims = []
-    for name, p in obj.parts.items():
+    for p in obj.parts.values():
         c = origin + Ro @ np.asarray(p.center, float)
         if p.shape == "sphere":
             prims.append(R.Sphere(W(c), p.radius, obj.colour))

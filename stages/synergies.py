@@ -313,7 +313,6 @@ def weight_ranges(syn: Synergies, lower: np.ndarray | None, upper: np.ndarray | 
     NaN when no limits are known or the zero offset itself violates them.
     """
     K = syn.n_components_
-    J = len(syn.mean_)
     E = syn.components_[:K].T * syn.scale_[:, None]  # J × K: joint change per unit weight
     # joints that never move (e.g. unmeasured CMC joints at 0) get loadings of ~1e-18 from the eigensolver:
     # they are zero, not a constraint that pins the weight to 0 when the joint sits on its limit

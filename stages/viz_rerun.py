@@ -142,7 +142,7 @@ def build_trial_index(tables: dict[str, pd.DataFrame]) -> TrialIndex:
     # per-trial clock: the first table that has timestamps (glove, then frames)
     frame_time: dict[str, tuple[np.ndarray, np.ndarray]] = {}
     labels: dict[str, tuple[Any, Any]] = {}
-    for name, p in parts:
+    for _, p in parts:
         if "t" not in p.columns:
             continue
         q = p.copy()
@@ -448,8 +448,9 @@ def log_camera(rec: rr.RecordingStream, frames: pd.DataFrame, index: TrialIndex,
                image_stride: int = 1, image_path: Callable[[str], Any] | None = None) -> None:
     """Pinhole (static when every frame shares the intrinsics), colour and depth images (every N-th frame).
     ``image_path`` turns a path of the frames table into the file to read (the caller knows where to look)."""
-    import cv2
     from pathlib import Path
+
+    import cv2
 
     idx, rows = index.indexes(frames)
     f = frames.iloc[rows]
@@ -921,7 +922,8 @@ def log_dataset(
     robots = {r: {n: (rgbd_sequence(d, order) if n == "retarget" and from_rgbd(d, tables.get("fingertips")) else d)
                   for n, d in t.items()} for r, t in robots.items()}
     tables = {n: (rgbd_sequence(d, order) if n in RGBD_TABLES and d is not None else d) for n, d in tables.items()}
-    index = build_trial_index({**tables, **{"retarget": r["retarget"] for r in robots.values() if "retarget" in r}})
+    # one robot's retarget table keys the trial index (they all follow the same input frames)
+    index = build_trial_index({**tables, **{"retarget": r["retarget"] for r in robots.values() if "retarget" in r}})  # noqa: B035
     res.n_frames = index.n_frames
     log_trials(rec, index, res)
     log_trial_clears(rec, index, res)  # before any per-frame data: see the function

@@ -1,15 +1,13 @@
 """CLI contract: help everywhere, one-line errors with exit 1, study config with flag override."""
 from __future__ import annotations
 
-import os
-import shutil
 import subprocess
 import sys
 from pathlib import Path
 
 import pandas as pd
-import pytest
 import typer.main
+
 from handpipe.pipeline import cli, runner
 
 

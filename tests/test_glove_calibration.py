@@ -8,8 +8,7 @@ import pytest
 
 from handpipe.pipeline.errors import InputError
 from handpipe.schemas import HUMAN24_JOINTS, SchemaError, resource_dir
-from handpipe.stages.glove.calibration import (GainOffsetCalibration, MatrixCalibration, PointMapCalibration,
-                                               load_calibration)
+from handpipe.stages.glove.calibration import GainOffsetCalibration, MatrixCalibration, PointMapCalibration, load_calibration
 from handpipe.stages.glove.layouts import load_layout
 from handpipe.stages.glove.mapping import load_mapping
 

@@ -7,6 +7,7 @@ from datetime import datetime
 import numpy as np
 import pandas as pd
 import pytest
+
 from handpipe.pipeline import io
 from handpipe.schemas import HUMAN24_JOINTS
 from handpipe.stages.glove import formats as F

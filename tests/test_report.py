@@ -12,6 +12,7 @@ import pandas as pd
 import pytest
 import rerun as rr
 from rerun.chunk import RrdReader
+
 from handpipe.pipeline import io
 from handpipe.schemas import HUMAN24_JOINTS, WRIST_JOINTS, list_table_schemas
 from handpipe.stages import report_html, viz_rerun

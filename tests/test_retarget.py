@@ -124,6 +124,7 @@ def test_joint_map_linear_and_clipped():
 
 # --------------------------------------------------------------------------- CLI
 import pandas as pd  # noqa: E402
+
 from handpipe.pipeline import io  # noqa: E402
 from handpipe.schemas import HUMAN24_JOINTS  # noqa: E402
 

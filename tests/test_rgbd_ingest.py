@@ -10,12 +10,12 @@ import cv2
 import numpy as np
 import pandas as pd
 import pytest
+
+import rgbd_synth as rs
 from handpipe.pipeline import io
 from handpipe.schemas import FINGERS
 from handpipe.stages.rgbd.palm import quaternion_to_rotation, rotation_angle
 from handpipe.stages.rgbd.render import Box
-
-import rgbd_synth as rs
 
 
 def _tips(ft: pd.DataFrame) -> np.ndarray:

@@ -10,8 +10,7 @@ from handpipe.pipeline.errors import InputError
 from handpipe.pipeline.recordings import RecordingWriter
 from handpipe.stages.rgbd import frames as fr
 from handpipe.stages.rgbd.intrinsics import Intrinsics
-from handpipe.stages.rgbd.render import (Box, Camera, Capsule, Cylinder, Ellipsoid, KinectNoise, Sphere, color_noise,
-                                         kinect_noise, look_at, render)
+from handpipe.stages.rgbd.render import Box, Camera, Capsule, Cylinder, Ellipsoid, KinectNoise, Sphere, color_noise, kinect_noise, look_at, render
 
 CAM = Camera(525.0, 525.0, 319.5, 239.5, 640, 480)
 

@@ -8,7 +8,7 @@ import pandas as pd
 import pytest
 
 from handpipe.pipeline import io, runner
-from handpipe.schemas import HUMAN24_JOINTS, SchemaError, load_table_schema
+from handpipe.schemas import SchemaError, load_table_schema
 
 
 @pytest.fixture
@@ -81,7 +81,7 @@ def test_crash_leaves_previous_outputs_and_manifest(_glove_df, tmp_path):
         df["t"] = "not a number"  # fails schema validation while writing
         return {"glove": _glove_df(4), "glove_sensors": df}
 
-    with pytest.raises(Exception):
+    with pytest.raises(SchemaError):
         runner.run_stage("ingest.glove", ds, {"b": 1}, [src], bad)
     assert (ds / "manifest.json").read_text() == before
     assert len(io.read_table(ds / "glove")) == 3

@@ -8,8 +8,7 @@ import pytest
 from handpipe.pipeline import io
 from handpipe.schemas import HUMAN24_JOINTS
 from handpipe.stages.ranking import joint_importance, n_components_for, rank_joints, ranked_order
-from handpipe.stages.shm import (MANDATORY, TABLE_III, Chunk, GroupedMoments, SimplifiedHandModels, apply_model,
-                                 linear_map, sse_from_moments)
+from handpipe.stages.shm import MANDATORY, TABLE_III, Chunk, GroupedMoments, SimplifiedHandModels, apply_model, linear_map, sse_from_moments
 from handpipe.stages.synergies import Moments
 
 J24 = list(HUMAN24_JOINTS)

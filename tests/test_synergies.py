@@ -6,6 +6,7 @@ import numpy as np
 import pandas as pd
 import pytest
 import scipy.io as sio
+
 from handpipe.pipeline import io
 from handpipe.schemas import HUMAN24_JOINTS
 from handpipe.stages.compare import compare_loadings, principal_angles
@@ -395,6 +396,7 @@ def test_retarget_table_of_an_unshipped_robot_uses_its_recorded_model(run_cli, t
 
     import pyarrow as pa
     import pyarrow.parquet as pq
+
     from handpipe.schemas import resource_dir
     from handpipe.stages.handmodel import load_hand
 

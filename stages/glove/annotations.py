@@ -23,7 +23,6 @@ import numpy as np
 from handpipe.schemas import read_data_file
 from handpipe.schemas.errors import InputError
 
-
 ANNOTATION_SUFFIXES = ("_annot-.txt", "_annot.txt", ".annot.txt", "_annot-.csv")
 TRIALS_SIDECAR = "trials.csv"
 TRIAL_FIELDS = ("subject", "session", "grasp", "object")

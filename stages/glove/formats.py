@@ -323,7 +323,7 @@ def _decode_head(buf, lo: int, hi: int, L: int, ticks: np.ndarray, sw: np.ndarra
         hd = np.ndarray((m, 16), dtype=np.uint8, buffer=buf, offset=off, strides=(L, 1))[st].astype(np.int64)
         hd -= 48
 
-        def num(s0: int, wd: int) -> np.ndarray:
+        def num(s0: int, wd: int, hd: np.ndarray = hd) -> np.ndarray:
             v = hd[:, s0].copy()
             for p in range(s0 + 1, s0 + wd):
                 v *= 10
@@ -356,7 +356,9 @@ def _head_tables() -> tuple[np.ndarray, ...]:
         fix[p] = 0xFF
         tmpl[p] = v
     zero = np.where(keep == 0, 0x30, 0).astype(np.uint8)
-    as64 = lambda b: np.frombuffer(b.tobytes(), dtype="<u8")
+    def as64(b):
+        return np.frombuffer(b.tobytes(), dtype="<u8")
+
     return as64(keep), as64(zero), as64(fix), as64(tmpl)
 
 
@@ -1158,9 +1160,8 @@ def read_serial_capture(path: Path | str, n_sensors: int | None = None, *, rate:
 # ===================================================================================
 
 def _loadmat(path: Path) -> dict[str, Any]:
-    import scipy.io as sio
-
     import h5py
+    import scipy.io as sio
 
     try:
         return {k: v for k, v in sio.loadmat(path).items() if not k.startswith("__")}

@@ -17,8 +17,8 @@ from typing import Sequence
 
 import numpy as np
 
-from handpipe.schemas.errors import InputError
 from handpipe.schemas import HUMAN24_JOINTS, WRIST_JOINTS, SchemaError, load_data_file
+from handpipe.schemas.errors import InputError
 
 from .layouts import Layout
 

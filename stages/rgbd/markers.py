@@ -12,8 +12,8 @@ from typing import Any
 
 import numpy as np
 
-from handpipe.schemas.errors import InputError
 from handpipe.schemas import FINGERS, load_data_file
+from handpipe.schemas.errors import InputError
 
 TIP_LABELS = tuple(f"{f}_tip" for f in FINGERS)
 PANEL_LABELS = tuple(f"panel_{i}" for i in range(1, 6))
