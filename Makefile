@@ -6,14 +6,27 @@ PY := $(VENV)/bin/python
 HP := $(VENV)/bin/handpipe
 DEMO := demo
 STAMP := $(VENV)/.installed
+# Every install comes from uv.lock (exact versions and hashes), made and read by this pinned uv, which is
+# bootstrapped with pip into .uv/. `make lock` re-resolves after a pyproject change, `make lock-upgrade`
+# moves every pin to the newest release the ranges allow, `make test-latest` tries those without locking.
+UV_VERSION := 0.13.15
+UVDIR := .uv
+UV := $(UVDIR)/bin/uv
+LATEST := .venv-latest
+export UV_PROJECT_ENVIRONMENT := $(VENV)
+# use the machine's Python, never one that uv would download
+export UV_PYTHON_DOWNLOADS := never
 
-.PHONY: demo test bench sample-data install sysdeps clean help
+.PHONY: demo test test-latest bench sample-data install sysdeps lock lock-upgrade clean help
 
 help:
-	@echo "make demo         create .venv if needed, install, run every stage on sample_data/ into $(DEMO)/"
-	@echo "make test         run the test suite"
-	@echo "make bench        run the benchmarks in bench/"
-	@echo "make sample-data  regenerate sample_data/ (deterministic)"
+	@echo "make demo          create .venv from uv.lock if needed, run every stage on sample_data/ into $(DEMO)/"
+	@echo "make test          run the test suite (in .venv, installed from uv.lock)"
+	@echo "make test-latest   the suite in $(LATEST) with the newest versions pyproject.toml allows (early warning)"
+	@echo "make bench         run the benchmarks in bench/"
+	@echo "make lock          update uv.lock after a change to pyproject.toml (keeps the other pins)"
+	@echo "make lock-upgrade  re-pin every dependency to the newest allowed release"
+	@echo "make sample-data   regenerate sample_data/ (deterministic)"
 
 # Open3D's wheel links libusb-1.0 (Debian: libusb-1.0-0). Install it when we can, else say how.
 sysdeps:
@@ -27,15 +40,32 @@ sysdeps:
 	  fi; \
 	fi
 
-$(PY):
-	$(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install -q --upgrade pip setuptools wheel
+$(UV):
+	@$(PYTHON) -c 'import sys; sys.exit(sys.version_info < (3, 11))' 2>/dev/null || \
+	  { echo "error: handpipe needs Python >= 3.11, found: $$($(PYTHON) --version 2>&1); run e.g. make PYTHON=python3.12" >&2; exit 1; }
+	$(PYTHON) -m venv $(UVDIR)
+	$(UVDIR)/bin/python -m pip install -q --disable-pip-version-check "uv==$(UV_VERSION)"
 
-$(STAMP): pyproject.toml | $(PY)
-	$(PY) -m pip install -q -e '.[test]'
+# --locked: refuse to install when uv.lock no longer matches pyproject.toml (run `make lock`)
+$(STAMP): pyproject.toml uv.lock | $(UV)
+	$(UV) sync --locked --extra test --python $(PYTHON)
 	@touch $(STAMP)
 
 install: sysdeps $(STAMP)
+
+lock: | $(UV)
+	$(UV) lock --python $(PYTHON)
+
+lock-upgrade: | $(UV)
+	$(UV) lock --upgrade --python $(PYTHON)
+
+# A throw-away venv with the newest releases the version ranges allow, then the suite; .ci/test_latest.py
+# prints which packages are newer than uv.lock and which tests fail with them. Not part of .ci/run.
+test-latest: sysdeps | $(UV)
+	rm -rf $(LATEST)
+	$(UV) venv -q --python $(PYTHON) $(LATEST)
+	$(UV) pip install -q --python $(LATEST)/bin/python --resolution highest -e '.[test]'
+	$(LATEST)/bin/python .ci/test_latest.py
 
 test: install
 	$(PY) -m pytest -q
@@ -69,4 +99,4 @@ demo: install
 	@echo "report:   $(DEMO)/report/html/index.html"
 
 clean:
-	rm -rf $(DEMO) build dist *.egg-info
+	rm -rf $(DEMO) $(LATEST) build dist *.egg-info

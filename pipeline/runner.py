@@ -33,9 +33,6 @@ from .errors import HandpipeError
 
 MANIFEST = "manifest.json"
 TMP_DIR = ".handpipe-tmp"
-_DEPENDENCIES = ("numpy", "pandas", "pyarrow", "scikit-learn", "scipy", "opencv-python-headless", "open3d", "rerun-sdk", "yourdfpy")
-
-
 def handpipe_version() -> str:
     try:
         return metadata.version("handpipe")
@@ -43,14 +40,56 @@ def handpipe_version() -> str:
         return "0+unknown"
 
 
+def _runtime_requirements() -> list[str]:
+    """Names of handpipe's declared runtime dependencies (pyproject ``dependencies``, no extras)."""
+    import re
+
+    try:
+        reqs = metadata.requires("handpipe") or []
+    except metadata.PackageNotFoundError:
+        return []
+    return sorted({re.split(r"[\s;<>=!~\[(]", r, maxsplit=1)[0] for r in reqs if "extra ==" not in r})
+
+
 def dependency_versions() -> dict[str, str]:
+    """Python and every declared runtime dependency (all of them touch data or how it is read/written)."""
     out = {"python": platform.python_version()}
-    for d in _DEPENDENCIES:
+    for d in _runtime_requirements():
         try:
             out[d] = metadata.version(d)
         except metadata.PackageNotFoundError:
             pass
     return out
+
+
+_SOURCE_HASH: str | None = None
+
+
+def source_hash() -> str:
+    """sha256 over handpipe's own code and shipped data (path + bytes of every file of the three packages).
+
+    Enters every stage fingerprint, so an edited stage (or schema, hand model, layout) re-runs instead of
+    being skipped with tables computed by the old code; the version string alone does not change on edits.
+    """
+    global _SOURCE_HASH
+    if _SOURCE_HASH is None:
+        import handpipe.pipeline as _p
+        import handpipe.schemas as _sc
+        import handpipe.stages as _st
+
+        _SOURCE_HASH = tree_hash({m.__name__: Path(m.__file__).resolve().parent for m in (_p, _st, _sc)})
+    return _SOURCE_HASH
+
+
+def tree_hash(roots: dict[str, Path]) -> str:
+    """sha256 over (label/relative path, bytes) of every file under each root, in a stable order."""
+    h = hashlib.sha256()
+    for label, root in sorted(roots.items()):
+        for f in sorted(root.rglob("*")):
+            if f.is_file() and "__pycache__" not in f.parts and f.suffix not in (".pyc", ".pyo"):
+                h.update(f"{label}/{f.relative_to(root).as_posix()}".encode() + b"\0")
+                h.update(f.read_bytes())
+    return h.hexdigest()
 
 
 @dataclass
@@ -102,6 +141,7 @@ def fingerprint(stage: str, params: dict[str, Any], inputs: Sequence[dict[str, A
     h.update(_canonical([(i["path"], i["sha256"]) for i in inputs]).encode())
     h.update(_canonical(input_tables).encode())
     h.update(handpipe_version().encode())
+    h.update(source_hash().encode())
     return h.hexdigest()
 
 
@@ -206,6 +246,7 @@ def run_stage(
         "summary": result.summary,
         "timings_s": {"compute": round(t_compute, 4), "total": round(time.perf_counter() - t0, 4)},
         "handpipe_version": handpipe_version(),
+        "handpipe_source_sha256": source_hash(),
         "dependencies": dependency_versions(),
         "host": {"platform": platform.platform(), "cpus": os.cpu_count()},
     }

@@ -10,22 +10,26 @@ import json
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import numpy as np
-import pandas as pd
-import pyarrow as pa
+# numpy/pandas/pyarrow are imported inside the functions that use them: the CLI imports this module to
+# build its --help, and must start without them (see bench/bench_startup.py).
+if TYPE_CHECKING:
+    import pandas as pd
+    import pyarrow as pa
 
 SCHEMA_METADATA_KEY = b"handpipe.schema"
 
-DTYPES: dict[str, pa.DataType] = {
-    "string": pa.string(),
-    "int64": pa.int64(),
-    "int32": pa.int32(),
-    "float64": pa.float64(),
-    "float32": pa.float32(),
-    "bool": pa.bool_(),
-}
+DTYPES: tuple[str, ...] = ("string", "int64", "int32", "float64", "float32", "bool")
+
+
+def arrow_type(dtype: str) -> "pa.DataType":
+    """The Arrow type of a schema dtype name."""
+    import pyarrow as pa
+
+    return {"string": pa.string(), "int64": pa.int64(), "int32": pa.int32(), "float64": pa.float64(),
+            "float32": pa.float32(), "bool": pa.bool_()}[dtype]
+
 _PANDAS_DTYPES = {
     "string": "string",
     "int64": "Int64",
@@ -133,7 +137,7 @@ class TableSchema:
         return {n: self.column(n).unit for n in names}
 
     # -- validation -------------------------------------------------------
-    def validate(self, df: pd.DataFrame, source: str | None = None) -> None:
+    def validate(self, df: "pd.DataFrame", source: str | None = None) -> None:
         """Raise SchemaError naming the first missing/mistyped/null column."""
         where = f"{source}: " if source else ""
         cols = list(df.columns)
@@ -155,7 +159,7 @@ class TableSchema:
                 if not _dtype_compatible(df[c], want):
                     raise SchemaError(f"{where}table {self.name!r} column {c!r}: expected {want}, found {df[c].dtype}")
 
-    def conform(self, df: pd.DataFrame) -> pd.DataFrame:
+    def conform(self, df: "pd.DataFrame") -> "pd.DataFrame":
         """Columns in schema order (extras after), cast to the declared dtypes."""
         self.validate(df)
         df = df.reset_index(drop=True)  # columns are rebuilt on a fresh 0..n-1 index
@@ -165,10 +169,14 @@ class TableSchema:
         for c in df.columns:
             if c not in out:
                 out[c] = _cast(df[c], self.extra_columns.get("dtype", "float64"))  # type: ignore[union-attr]
+        import pandas as pd
+
         return pd.DataFrame(out, index=pd.RangeIndex(len(df)))
 
-    def arrow_schema(self, df_columns: list[str]) -> pa.Schema:
-        fields = [pa.field(n, DTYPES[self.column(n).dtype], nullable=True) for n in df_columns]
+    def arrow_schema(self, df_columns: list[str]) -> "pa.Schema":
+        import pyarrow as pa
+
+        fields = [pa.field(n, arrow_type(self.column(n).dtype), nullable=True) for n in df_columns]
         meta = {SCHEMA_METADATA_KEY: json.dumps(self.metadata_for(df_columns)).encode()}
         return pa.schema(fields, metadata=meta)
 
@@ -178,7 +186,10 @@ class TableSchema:
         return d
 
 
-def _dtype_compatible(s: pd.Series, dtype: str) -> bool:
+def _dtype_compatible(s: "pd.Series", dtype: str) -> bool:
+    import numpy as np
+    import pandas as pd
+
     if s.isna().all():
         return True  # an all-null column fits any declared type
     if dtype == "string":
@@ -197,7 +208,9 @@ def _dtype_compatible(s: pd.Series, dtype: str) -> bool:
     return False
 
 
-def _cast(s: pd.Series, dtype: str) -> pd.Series:
+def _cast(s: "pd.Series", dtype: str) -> "pd.Series":
+    import pandas as pd
+
     if dtype == "string":
         if isinstance(s.dtype, pd.CategoricalDtype):
             s = s.astype(object)
@@ -225,7 +238,7 @@ def list_table_schemas() -> list[str]:
     return sorted(p.stem for p in resource_dir("tables").glob("*.json"))
 
 
-def schema_from_arrow(schema: pa.Schema) -> TableSchema | None:
+def schema_from_arrow(schema: "pa.Schema") -> TableSchema | None:
     meta = schema.metadata or {}
     raw = meta.get(SCHEMA_METADATA_KEY)
     if raw is None:

@@ -1106,7 +1106,8 @@ def make_blueprint(res: LogResult) -> rrb.Blueprint:
     if not tabs:
         return rrb.Blueprint(rrb.TextDocumentView(origin="/", name="empty dataset"))
     # open on the trial timeline (the viewer would otherwise pick one itself, e.g. 'sweep', where the
-    # trial views are empty); the sweep tab is read by switching the time panel to 'sweep'
+    # trial views are empty); the sweep tab is read by switching the time panel to 'sweep'. Rerun 0.46
+    # dropped the blueprint's play state (playback is a viewer-client call now), so none is set here.
     timeline = "frame" if "trial" in res.views or not any(k.startswith("synergies") for k in res.views) else "sweep"
     return rrb.Blueprint(rrb.Tabs(*tabs) if len(tabs) > 1 else tabs[0],
-                         rrb.TimePanel(timeline=timeline, play_state="paused"), collapse_panels=False)
+                         rrb.TimePanel(timeline=timeline), collapse_panels=False)

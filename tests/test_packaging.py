@@ -1,6 +1,7 @@
 """A non-editable wheel holds all three packages (and every sub-package) plus the schema data."""
 from __future__ import annotations
 
+import shutil
 import subprocess
 import sys
 import zipfile
@@ -14,10 +15,15 @@ TOP = {"pipeline": "handpipe/pipeline", "stages": "handpipe/stages", "schemas": 
 
 @pytest.fixture(scope="module")
 def wheel(tmp_path_factory) -> zipfile.ZipFile:
+    # Build with the project's own PEP 517 backend (the venv is made by uv and has no pip), from a copy of
+    # the sources so the build leaves no build/ or *.egg-info in the work tree.
+    src = tmp_path_factory.mktemp("src")
+    for name in ("pyproject.toml", "README.md", *TOP):
+        (shutil.copytree if (REPO / name).is_dir() else shutil.copy2)(REPO / name, src / name)
     out = tmp_path_factory.mktemp("wheel")
-    r = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w", str(out), str(REPO)],
-                       capture_output=True, text=True)
-    assert r.returncode == 0, r.stderr
+    r = subprocess.run([sys.executable, "-c", "import sys, setuptools.build_meta as b; print(b.build_wheel(sys.argv[1]))", str(out)],
+                       cwd=src, capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr[-3000:]
     whl = next(out.glob("handpipe-*.whl"))
     return zipfile.ZipFile(whl)
 
