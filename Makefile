@@ -17,12 +17,13 @@ export UV_PROJECT_ENVIRONMENT := $(VENV)
 # use the machine's Python, never one that uv would download
 export UV_PYTHON_DOWNLOADS := never
 
-.PHONY: demo test test-latest bench sample-data install sysdeps lock lock-upgrade clean help
+.PHONY: demo test test-latest test-lowest bench sample-data install sysdeps lock lock-upgrade clean help
 
 help:
 	@echo "make demo          create .venv from uv.lock if needed, run every stage on sample_data/ into $(DEMO)/"
 	@echo "make test          run the test suite (in .venv, installed from uv.lock)"
 	@echo "make test-latest   the suite in $(LATEST) with the newest versions pyproject.toml allows (early warning)"
+	@echo "make test-lowest   the same with the oldest versions the lower bounds allow"
 	@echo "make bench         run the benchmarks in bench/"
 	@echo "make lock          update uv.lock after a change to pyproject.toml (keeps the other pins)"
 	@echo "make lock-upgrade  re-pin every dependency to the newest allowed release"
@@ -67,6 +68,13 @@ test-latest: sysdeps | $(UV)
 	$(UV) pip install -q --python $(LATEST)/bin/python --resolution highest -e '.[test]'
 	$(LATEST)/bin/python .ci/test_latest.py
 
+# The same with the OLDEST versions the lower bounds allow: checks that pyproject's lower bounds are true.
+test-lowest: sysdeps | $(UV)
+	rm -rf .venv-lowest
+	$(UV) venv -q --python $(PYTHON) .venv-lowest
+	$(UV) pip install -q --python .venv-lowest/bin/python --resolution lowest-direct -e '.[test]'
+	.venv-lowest/bin/python .ci/test_latest.py
+
 test: install
 	$(PY) -m pytest -q
 
@@ -99,4 +107,4 @@ demo: install
 	@echo "report:   $(DEMO)/report/html/index.html"
 
 clean:
-	rm -rf $(DEMO) $(LATEST) build dist *.egg-info
+	rm -rf $(DEMO) $(LATEST) .venv-lowest build dist *.egg-info

@@ -1,4 +1,4 @@
-"""`make test-latest`: run the suite against the newest releases the version ranges allow.
+"""`make test-latest` / `make test-lowest`: the suite against the newest (or oldest) releases the ranges allow.
 
 Run by the interpreter of the throw-away venv that `make test-latest` builds. Prints the packages whose
 installed version differs from uv.lock, then runs pytest and lists the tests that fail, so a break in a
@@ -51,7 +51,7 @@ def drift() -> list[tuple[str, str, str]]:
 
 def main() -> int:
     rows = drift()
-    print(f"packages newer than uv.lock ({len(rows)}):")
+    print(f"packages not at their uv.lock version ({len(rows)}):")
     for name, old, new in rows:
         print(f"  {name:32s} {old:>16s} -> {new}")
     with tempfile.TemporaryDirectory() as tmp:
