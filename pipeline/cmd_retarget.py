@@ -140,7 +140,7 @@ def retarget_cmd(
     robot: str = typer.Option(..., "--robot", help="Robot hand: a shipped model (dexmart, modular3, modular3_parallel, modular6, dexco, human24), a model .json, or a .urdf file."),
     fingertips: Optional[Path] = typer.Option(None, "--fingertips", help="Fingertips table (Parquet or CSV): subject, sample [, session, trial, frame, grasp, object] and {finger}_tip_x/_y/_z in metres, hand frame."),
     method: str = typer.Option("dls", "--method", help="dls (damped least squares, default), clik (Jacobian-transpose CLIK of Ficuciello et al.) or joint-map (human24 joints → robot joints by a linear map; needs glove/)."),
-    scale: bool = typer.Option(True, "--scale/--no-scale", help="Scale each robot finger's linear DH parameters to the subject's finger length (SPEC §5): from subjects/ (or --subjects), else from open-hand frames of the fingertips table."),
+    scale: bool = typer.Option(True, "--scale/--no-scale", help="Scale each robot finger's linear DH parameters to the subject's finger length (Ficuciello et al.): from subjects/ (or --subjects), else from open-hand frames of the fingertips table."),
     out: Optional[Path] = typer.Option(None, "--out", help="Dataset to write retarget/<robot>.parquet into (default: --in)."),
     tips: Optional[str] = typer.Option(None, "--tips", help="URDF only: fingertip link per human finger, e.g. thumb=link_15.0_tip,index=link_3.0_tip. Default: leaf links are proposed (the command says which)."),
     subjects: Optional[Path] = typer.Option(None, "--subjects", help="Subjects table (subject, thumb_length_m … little_length_m, metres), instead of the dataset's subjects/."),
@@ -148,8 +148,8 @@ def retarget_cmd(
     tol: float = typer.Option(1e-3, "--tol", help="Fingertip tolerance in metres: residual_m below it is reached = true. Default 0.001 m (1 mm)."),
     max_iter: Optional[int] = typer.Option(None, "--max-iter", help="Solver iterations per solve (default 200 for dls, 2000 for clik; clik retries at most 2 restarts)."),
     restarts: int = typer.Option(12, "--restarts", help="Restarts (nearest workspace samples, then random in-limit starts) for frames that stop above 10 µm."),
-    align: str = typer.Option("auto", "--align", help="Frame of the fingertips: auto (glove: human24; fingertips: the subjects table's hand_model, else human24) is moved onto the robot frame by matching the open hands at zero (SPEC §5); none: fingertips are already in the robot's hand frame; or a hand model name."),
-    align_fingers: bool = typer.Option(False, "--align-fingers/--align-hand", help="--align-fingers: match the open hands finger by finger (each reference finger's base, open line and curl onto the robot finger's, lengths scaled) instead of one rigid transform for the hand (SPEC 5, default). For hands whose finger bases are laid out differently from the subject's (DEXMART vs human24: median residual 29.2 -> 13.3 mm on the sample data)."),
+    align: str = typer.Option("auto", "--align", help="Frame of the fingertips: auto (glove: human24; fingertips: the subjects table's hand_model, else human24) is moved onto the robot frame by matching the open hands at zero (Ficuciello et al.'s open-hand calibration); none: fingertips are already in the robot's hand frame; or a hand model name."),
+    align_fingers: bool = typer.Option(False, "--align-fingers/--align-hand", help="--align-fingers: match the open hands finger by finger (each reference finger's base, open line and curl onto the robot finger's, lengths scaled) instead of one rigid transform for the hand (the default). For hands whose finger bases are laid out differently from the subject's, e.g. DEXMART vs human24 (docs/retarget.md)."),
     force: bool = typer.Option(False, "--force", help="Re-run even if inputs and parameters are unchanged."),
 ) -> None:
     """Retarget human fingertips onto a robot hand by closed-loop IK; writes retarget/<robot>.parquet (radians, residual_m in m)."""

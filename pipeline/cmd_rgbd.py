@@ -67,7 +67,7 @@ def ingest_rgbd_cmd(
     session: Optional[str] = typer.Option(None, "--session", help="Session id for recordings that do not name one (default 1)."),
     open_hand: Optional[str] = typer.Option(None, "--open-hand", help="Open-hand calibration frame of each subject without "
                                             "open_hand flags: N (frame N of its first recording) or TRIAL:N."),
-    hand: str = typer.Option("human24", "--hand", help="Hand model defining the hand frame and finger bases (SPEC 3)."),
+    hand: str = typer.Option("human24", "--hand", help="Hand model defining the hand frame and finger bases (human24: Cobos et al.'s 24-DoF model)."),
     fit: str = typer.Option("rigid", "--fit", help="Palm fit: rigid (Kabsch) or affine (needs 4 non-coplanar panel points)."),
     jobs: int = typer.Option(0, "--jobs", "-j", help="Worker processes (0: one per core)."),
     chunk: int = typer.Option(32, "--chunk", help="Frames per worker task."),

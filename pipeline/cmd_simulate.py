@@ -360,7 +360,7 @@ def _readme(summary: dict[str, Any]) -> str:
 
 def simulate_cmd(
     out: Path = typer.Option(..., "--out", help="Folder to write the session into (created; glove/, rgbd/, truth/ inside are replaced)."),
-    subjects: int = typer.Option(5, "--subjects", help="Number of subjects: S1–S5 have the published hand sizes (SPEC §5), more are random."),
+    subjects: int = typer.Option(5, "--subjects", help="Number of subjects: S1–S5 have the hand sizes published by Ficuciello et al., more are random."),
     grasps: str = typer.Option("default", "--grasps", help="'default' (14 grasps spanning the five Cobos families), 'all', or comma-separated object[:task] names."),
     seed: int = typer.Option(0, "--seed", help="Random seed: the same seed writes identical files."),
     rgbd: bool = typer.Option(True, "--rgbd/--no-rgbd", help="Also render RGB-D frames (open hand + one per grasp)."),

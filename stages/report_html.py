@@ -299,7 +299,7 @@ def rgbd_section(tables: dict[str, pd.DataFrame]) -> Section:
         rows = [tuple([r["subject"]] + [("" if pd.isna(r[c]) else f"{r[c] * 1000:.1f}") for c in cols]
                       + [("" if pd.isna(r.get("calib_residual_m")) else f"{r['calib_residual_m'] * 1000:.2f}")])
                 for _, r in sub.iterrows()]
-        s.html += "<p>Subject finger lengths from the open-hand frame (mm; SPEC §5 scaling):</p>" + _table_html(
+        s.html += "<p>Subject finger lengths from the open-hand frame (mm; the robot is scaled to them finger by finger, after Ficuciello et al.):</p>" + _table_html(
             rows, ("subject", *[c.removesuffix("_length_m") for c in cols], "calib. residual"), "small")
     return s
 
