@@ -7,12 +7,9 @@ temporary sibling and renamed into place.
 """
 from __future__ import annotations
 
-import os
-import shutil
 import subprocess
 import sys
 import time
-import uuid
 from pathlib import Path
 from typing import Any, Optional
 
@@ -179,10 +176,8 @@ def write_rrd(path: Path, tables: dict, robots: dict, fits: dict, *, image_strid
 
     from .paths import image_resolver, model_file_resolver
 
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{uuid.uuid4().hex[:8]}")
     rec = rr.RecordingStream("handpipe", recording_id=app_id)
-    try:
+    with io.staged_path(path) as tmp:
         rec.save(tmp)
         res = viz_rerun.log_dataset(rec, tables, robots=robots, fits=fits, load_hand=_hand_loader(),
                                     image_stride=image_stride, image_path=image_resolver(image_root),
@@ -191,10 +186,6 @@ def write_rrd(path: Path, tables: dict, robots: dict, fits: dict, *, image_strid
         rec.flush()
         rec.disconnect()  # closes the file sink: writes the footer the readers index by
         del rec
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
     return res
 
 
@@ -204,15 +195,11 @@ def write_html(out_dir: Path, summary: dict, tables: dict, robots: dict, fits: d
 
     files, sections = report_html.build_report(summary, tables, robots=robots, fits=fits, comparisons=comparisons,
                                                progress=progress or (lambda n: None))
-    tmp = out_dir.with_name(f".{out_dir.name}.tmp-{uuid.uuid4().hex[:8]}")
-    try:
+    with io.staged_path(out_dir) as tmp:
         for rel, data in files.items():
             p = tmp / rel
             p.parent.mkdir(parents=True, exist_ok=True)
             p.write_bytes(data)
-        io.replace_path(tmp, out_dir)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
     return sections
 
 

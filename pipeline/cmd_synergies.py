@@ -14,9 +14,7 @@ skip-if-unchanged).  With ``--out DIR`` (or a direct table as input, default
 from __future__ import annotations
 
 import json
-import os
 import re
-import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterator, Optional
@@ -501,10 +499,8 @@ def _apply(src: Source, model: str, constraints: Optional[Path], fit: str, out: 
         n = io.write_table(out, rec, schema, {"shm_model": model, "constraints": str(constraints), "dependent": dep})
     else:
         out = Path(out)
-        tmp = out.with_name(f".{out.name}.tmp-{uuid.uuid4().hex[:8]}")
-        out.parent.mkdir(parents=True, exist_ok=True)
-        (rec.to_csv(tmp, index=False) if out.suffix.lower() == ".csv" else rec.to_parquet(tmp, index=False))
-        os.replace(tmp, out)
+        with io.staged_path(out) as tmp:
+            (rec.to_csv(tmp, index=False) if out.suffix.lower() == ".csv" else rec.to_parquet(tmp, index=False))
         n = len(rec)
     ui.out.print(f"applied {model}: {len(dep)} dependent joints recomputed from {len(cons[(cons['model'] == model) & (cons['kind'] == 'independent')])} "
                  f"independent ones; wrote {out} ({n} rows)")

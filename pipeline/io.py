@@ -12,6 +12,7 @@ import json
 import os
 import shutil
 import uuid
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Iterator
 
@@ -41,12 +42,26 @@ def replace_path(tmp: Path, final: Path) -> None:
         os.replace(tmp, final)
 
 
+@contextmanager
+def staged_path(final: Path | str) -> Iterator[Path]:
+    """The one temp-then-rename helper: a hidden sibling of ``final`` to write (a file or a directory),
+    moved onto ``final`` when the block ends, removed when it raises — nothing half-written is ever visible."""
+    final = Path(final)
+    final.parent.mkdir(parents=True, exist_ok=True)
+    tmp = _tmp_sibling(final)
+    try:
+        yield tmp
+        replace_path(tmp, final)
+    finally:
+        if tmp.is_dir() and not tmp.is_symlink():
+            shutil.rmtree(tmp, ignore_errors=True)
+        elif tmp.exists() or tmp.is_symlink():
+            tmp.unlink()
+
+
 def write_json_atomic(path: Path, obj: Any) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = _tmp_sibling(path)
-    tmp.write_text(json.dumps(obj, indent=2, sort_keys=False, default=str) + "\n")
-    os.replace(tmp, path)
+    with staged_path(path) as tmp:
+        tmp.write_text(json.dumps(obj, indent=2, sort_keys=False, default=str) + "\n")
 
 
 def to_arrow(df: pd.DataFrame, schema: TableSchema, extra_metadata: dict[str, Any] | None = None) -> pa.Table:
@@ -76,19 +91,24 @@ def write_table(path: Path | str, df: pd.DataFrame, schema: TableSchema | str,
     if isinstance(schema, str):
         schema = load_table_schema(schema)
     table = to_arrow(df, schema, extra_metadata)
-    target = _tmp_sibling(path) if atomic else path
-    target.parent.mkdir(parents=True, exist_ok=True)
-    if path.suffix == ".parquet":
-        _write_parquet(table, target)
-    else:
-        target.mkdir(parents=True, exist_ok=True)
-        part = [c for c in schema.partition_by if c in table.column_names]
-        if part and table.num_rows:
-            _write_partitioned(table, target, part, schema.name)
+
+    def write(target: Path) -> None:
+        target.parent.mkdir(parents=True, exist_ok=True)
+        if path.suffix == ".parquet":
+            _write_parquet(table, target)
         else:
-            _write_parquet(table, target / "part-0.parquet")
+            target.mkdir(parents=True, exist_ok=True)
+            part = [c for c in schema.partition_by if c in table.column_names]
+            if part and table.num_rows:
+                _write_partitioned(table, target, part, schema.name)
+            else:
+                _write_parquet(table, target / "part-0.parquet")
+
     if atomic:
-        replace_path(target, path)
+        with staged_path(path) as tmp:
+            write(tmp)
+    else:
+        write(path)
     return table.num_rows
 
 
