@@ -6,6 +6,7 @@ Commands only parse options, call stages through the runner and print; every
 from __future__ import annotations
 
 import importlib
+import signal
 import sys
 from pathlib import Path
 from typing import Optional
@@ -50,6 +51,7 @@ FEATURE_MODULES = (
     "cmd_synergies",
     "cmd_simulate",
     "cmd_report",
+    "cmd_dataset",
 )
 
 
@@ -71,8 +73,15 @@ def _main(
     quiet: bool = typer.Option(False, "--quiet", "-q", help="Only print errors and final results."),
     verbose: bool = typer.Option(False, "--verbose", "-v", help="Print details of every step."),
     config: Optional[Path] = typer.Option(None, "--config", help="Study config (TOML); default: ./handpipe.toml if present. Flags override it."),
+    wait: float = typer.Option(10.0, "--wait", help="Seconds a writing command waits for another writer of the same dataset "
+                               "before stopping (writing nothing)."),
 ) -> None:
     ui.set_level(quiet, verbose)
+    if not (0 <= wait < float("inf")):
+        raise HandpipeError(f"--wait: expected a finite number of seconds >= 0, found {wait}")
+    from . import runner
+
+    runner.LOCK_WAIT = wait
     cfg_path = config_mod.find_config(config)
     cfg = config_mod.load_config(cfg_path)
     if cfg:
@@ -84,35 +93,67 @@ def _main(
 _register_features()
 
 
-def _print_error(e: Exception) -> None:
-    # one line, no markup interpretation of paths/brackets in the message
+def _print_error(e: Exception | str) -> None:
+    # one line; the console interprets no markup or emoji codes in paths/file contents
     msg = " ".join(str(e).split())
-    ui.console.print("[red]error:[/red] ", end="")
-    ui.console.print(msg, markup=False, highlight=False, soft_wrap=True)
+    ui.console.print("error:", style="red", end=" ")
+    ui.console.print(msg, highlight=False, soft_wrap=True)
+
+
+def _interrupted() -> int:
+    from . import runner, snapshot
+
+    ds = runner.ACTIVE.get("dataset")
+    if ds is None:
+        ui.console.print("interrupted; nothing was written")
+    else:
+        now = snapshot.current_id(ds)
+        if now == (runner.ACTIVE.get("before") or None):
+            ui.console.print(f"interrupted; {ds} unchanged")
+        else:
+            ui.console.print(f"interrupted after the commit; {ds} holds the new snapshot {now}")
+    return 130
+
+
+def _on_sigterm(signum, frame):  # noqa: ARG001 — signal handler signature
+    raise KeyboardInterrupt
 
 
 def main(argv: list[str] | None = None) -> int:
     """Console-script entry point."""
+    from . import runner, snapshot
+
+    runner.ACTIVE.clear()
     try:
-        app(args=argv, standalone_mode=False)
+        prev_term = signal.signal(signal.SIGTERM, _on_sigterm)
+    except ValueError:  # not the main thread (embedded use): leave signals alone
+        prev_term = None
+    try:
+        rv = app(args=argv, standalone_mode=False)
+        if rv == 130:   # Typer turns Ctrl-C into exit code 130 and returns it
+            return _interrupted()
+        return rv if isinstance(rv, int) else 0
     except HandpipeError as e:
         _print_error(e)
         return e.exit_code
     except SchemaError as e:  # a table that does not match its schema is a user-facing error too
         _print_error(e)
         return 1
-    except typer.Abort:
-        ui.console.print("aborted")
-        return 130
-    except KeyboardInterrupt:
-        ui.console.print("interrupted: no partial outputs were kept")
-        return 130
+    except (typer.Abort, KeyboardInterrupt):
+        return _interrupted()
     except typer.Exit as e:
         return e.exit_code
     except ClickException as e:
         e.show()
         return e.exit_code
-    return 0
+    except OSError as e:   # disk full, permission, a vanished file: one line naming the path
+        where = e.filename or "handpipe"
+        _print_error(f"{where}: {e.strerror or e}" + (f" ({e.filename2})" if getattr(e, "filename2", None) else ""))
+        return 1
+    finally:
+        snapshot.release_all_pins()
+        if prev_term is not None:
+            signal.signal(signal.SIGTERM, prev_term)
 
 
 if __name__ == "__main__":

@@ -74,7 +74,7 @@ def resolve_source(inp: Path, table: Optional[str]) -> Source:
             rel = catalog.TABLES["retarget"].resolve(robot=robot)
         else:
             raise HandpipeError(f"--table: expected glove, glove_sensors or retarget/NAME, found {table!r}")
-        path = inp / rel
+        path = io.pinned_path(inp / rel)   # the version of the snapshot this command reads (docs/datasets.md)
         if not io.table_exists(path):
             raise HandpipeError(f"{path}: table {table!r} not found in dataset {inp} (run the stage that writes it first)")
         src = Source(path, inp, table.split("/")[0], robot)

@@ -92,6 +92,156 @@ def write_table(path: Path | str, df: pd.DataFrame, schema: TableSchema | str,
     return table.num_rows
 
 
+def write_part(path: Path | str, df: pd.DataFrame, schema: TableSchema | str,
+               extra_metadata: dict[str, Any] | None = None) -> int:
+    """One part file of a staged table (``ctx.part_path``): schema and version in the footer as ``write_table``
+    writes them, partition columns (in the path) dropped; temp file + rename, so a retried task is idempotent."""
+    path = Path(path)
+    if isinstance(schema, str):
+        schema = load_table_schema(schema)
+    table = to_arrow(df, schema, extra_metadata)
+    in_path = {part.split("=", 1)[0] for part in path.parent.parts if "=" in part}
+    drop = [c for c in schema.partition_by if c in in_path and c in table.column_names]
+    if drop:
+        table = table.drop_columns(drop)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp-{uuid.uuid4().hex[:8]}")
+    try:
+        _write_parquet(table, tmp)
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    return table.num_rows
+
+
+# empty columns of a table with no rows (dtype per schema dtype)
+PANDAS_EMPTY = {"string": object, "int64": "int64", "int32": "int32", "float64": "float64", "float32": "float32", "bool": bool}
+
+
+def data_files(root: Path) -> list[Path]:
+    """The Parquet files of a table (a file, or a directory's files outside dot/underscore entries)."""
+    root = Path(root)
+    if root.is_file():
+        return [root]
+    out = []
+    for dirpath, dirnames, filenames in os.walk(root):
+        dirnames[:] = sorted(d for d in dirnames if not d.startswith((".", "_")))
+        out += [Path(dirpath) / f for f in sorted(filenames) if f.endswith(".parquet") and not f.startswith((".", "_"))]
+    return out
+
+
+def count_rows(root: Path) -> int:
+    """Rows of a table from its Parquet footers (no data read)."""
+    return sum(pq.ParquetFile(f).metadata.num_rows for f in data_files(root))
+
+
+def _path_partitions(f: Path, root: Path) -> dict[str, str]:
+    from urllib.parse import unquote
+
+    out = {}
+    if f != root:
+        for part in f.relative_to(root).parts[:-1]:
+            if "=" in part:
+                k, v = part.split("=", 1)
+                out[k] = unquote(v)
+    return out
+
+
+def check_staged(root: Path, schema: TableSchema) -> None:
+    """A staged table's footers say it is ``schema`` (name and columns): checked without reading data."""
+    files = data_files(root)
+    if not files:
+        raise SchemaError(f"{root}: staged table {schema.name!r} has no Parquet files")
+    for f in files:
+        try:
+            stored = pq.read_schema(f)
+        except Exception as e:  # noqa: BLE001 — pyarrow raises several types for corrupt files
+            raise SchemaError(f"{f}: staged part of table {schema.name!r} is not a readable Parquet file ({e})") from e
+        found = schema_from_arrow(stored)
+        if found is None or found.name != schema.name:
+            raise SchemaError(f"{f}: expected a part of table {schema.name!r} written by io.write_part, found "
+                              + (f"table {found.name!r}" if found else "no handpipe schema in the footer"))
+        have = set(stored.names) | set(_path_partitions(f, root))
+        missing = [c for c in schema.column_names if c not in have]
+        if missing:
+            raise SchemaError(f"{f}: staged part of table {schema.name!r} is missing column(s) {missing}")
+
+
+def _keys_of(f: Path, root: Path, columns: tuple[str, ...]) -> list[tuple[str, ...]] | None:
+    """Key tuple of every row of part ``f`` (None: the file has no such column, all rows count as unkeyed)."""
+    parts = _path_partitions(f, root)
+    inner = [c for c in columns if c not in parts]
+    pf = pq.ParquetFile(f)
+    n = pf.metadata.num_rows
+    cols: dict[str, list] = {}
+    if inner:
+        names = set(pf.schema_arrow.names)
+        if any(c not in names for c in inner):
+            return None
+        t = pf.read(columns=inner)
+        for c in inner:
+            cols[c] = [None if v is None else str(v) for v in t.column(c).to_pylist()]
+    return [tuple(parts[c] if c in parts else cols[c][i] for c in columns) for i in range(n)]
+
+
+def merge_into(staged_root: Path, old_root: Path, schema: TableSchema, columns: tuple[str, ...],
+               keys: set[tuple[str, ...]], run_id: str, entry: Any, old_hashes: dict[str, str]) -> dict[str, int]:
+    """Incremental write: add to the staged table the rows of the old one whose key is not in ``keys``.
+
+    Old part files with no replaced row are hard-linked (their recorded hashes reused), files with some
+    replaced rows are rewritten without them.  Returns counts of keys added / replaced / kept.
+    """
+    import numpy as np
+
+    keys = {tuple(str(x) for x in k) for k in keys}
+    new_keys: set[tuple[str, ...]] = set()
+    for f in data_files(staged_root):
+        new_keys |= set(_keys_of(f, staged_root, columns) or [])
+    old_keys: set[tuple[str, ...]] = set()
+    if staged_root.suffix == ".parquet" or Path(old_root).is_file():
+        old = pq.read_table(old_root)
+        ks = _keys_of(old_root, old_root, columns) or [()] * old.num_rows
+        old_keys = set(ks)
+        keep = np.array([k not in keys for k in ks], dtype=bool)
+        if keep.any():
+            new = pq.read_table(staged_root)
+            kept = old.filter(pa.array(keep))
+            both = pa.concat_tables([kept.replace_schema_metadata(new.schema.metadata), new], promote_options="permissive")
+            tmp = staged_root.with_name(f".{staged_root.name}.merge-{uuid.uuid4().hex[:6]}")
+            _write_parquet(both.replace_schema_metadata(new.schema.metadata), tmp)
+            os.replace(tmp, staged_root)
+    else:
+        staged_root.mkdir(parents=True, exist_ok=True)
+        taken = {f.relative_to(staged_root).as_posix() for f in data_files(staged_root)}
+        # new part names that an old kept file also uses get the run id (old names stay: their hashes are reused)
+        for f in data_files(old_root):
+            rel = f.relative_to(old_root).as_posix()
+            ks = _keys_of(f, old_root, columns)
+            ks = ks if ks is not None else []
+            old_keys |= set(ks)
+            drop = np.array([k in keys for k in ks], dtype=bool) if ks else np.zeros(0, dtype=bool)
+            if ks and drop.all():
+                continue
+            dst = staged_root / rel
+            if rel in taken:
+                new_name = dst.with_name(f"{dst.stem}-{run_id}{dst.suffix}")
+                os.replace(dst, new_name)
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            if ks and drop.any():
+                t = pq.read_table(f, partitioning=None)
+                _write_parquet(t.filter(pa.array(~drop)), dst)
+            else:
+                try:
+                    os.link(f, dst)
+                except OSError:
+                    shutil.copy2(f, dst)
+                if rel in old_hashes:
+                    entry.files[rel] = old_hashes[rel]
+    old_keys.discard(())
+    return {"added": len(new_keys - old_keys), "replaced": len(old_keys & keys), "kept": len(old_keys - keys)}
+
+
 def _write_parquet(table: pa.Table, path: Path) -> None:
     # dictionary-encode only the string columns: trying it on float joint angles costs
     # several times the whole write and never pays off
@@ -131,21 +281,24 @@ def _write_partitioned(table: pa.Table, root: Path, part: list[str], name: str) 
 def _stored_schema(path: Path) -> pa.Schema:
     if path.is_file():
         return pq.read_schema(path)
-    files = sorted(path.rglob("*.parquet"))
+    files = data_files(path)
     if not files:
         raise HandpipeError(f"{path}: expected Parquet files in the table directory, found none")
     return pq.read_schema(files[0])
 
 
 def table_exists(path: Path | str) -> bool:
-    path = Path(path)
-    return path.is_file() or (path.is_dir() and any(path.rglob("*.parquet")))
+    path = pinned_path(path)
+    return path.is_file() or (path.is_dir() and bool(data_files(path)))
 
 
 def read_table(path: Path | str, schema: TableSchema | str | None = None, columns: list[str] | None = None,
                filters: list | None = None) -> pd.DataFrame:
-    """Read a handpipe table; validates it against its stored (or the given) schema."""
-    path = Path(path)
+    """Read a handpipe table; validates it against its stored (or the given) schema.
+
+    A table of a dataset is read from the snapshot this process pinned (never half of a newer commit).
+    """
+    path = pinned_path(path)
     if not table_exists(path):
         raise HandpipeError(f"{path}: table not found (expected a .parquet file or a directory of Parquet files)")
     stored = _stored_schema(path)
@@ -181,7 +334,7 @@ def read_table(path: Path | str, schema: TableSchema | str | None = None, column
 
 def table_metadata(path: Path | str) -> dict[str, Any]:
     """The handpipe schema dict and extra metadata stored with a table."""
-    stored = _stored_schema(Path(path))
+    stored = _stored_schema(pinned_path(path))
     meta = stored.metadata or {}
     out: dict[str, Any] = {}
     if SCHEMA_METADATA_KEY in meta:
@@ -208,11 +361,17 @@ def file_record(path: Path) -> dict[str, Any]:
 
 
 def table_fingerprint(path: Path) -> str:
-    """A content hash of a table (all its Parquet files)."""
-    path = Path(path)
-    h = hashlib.sha256()
-    files = [path] if path.is_file() else sorted(path.rglob("*.parquet"))
-    for f in files:
-        h.update(str(f.relative_to(path) if f != path else f.name).encode())
-        h.update(sha256_file(f).encode())
-    return h.hexdigest()
+    """A content hash of a table (all its data files; the same hash the snapshot manifest records)."""
+    from .snapshot import entry_hash, list_files
+
+    path = pinned_path(Path(path))
+    if path.is_file():
+        return entry_hash({path.name: sha256_file(path)})
+    return entry_hash({rel: sha256_file(path / rel) for rel in list_files(path)})
+
+
+def pinned_path(path: Path | str) -> Path:
+    """``path`` inside a dataset, resolved through the one snapshot this process reads (see pipeline/snapshot.py)."""
+    from .snapshot import pinned_path as _pp
+
+    return _pp(path)

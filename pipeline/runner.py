@@ -1,18 +1,21 @@
-"""The stage runner: fingerprints, skip-if-unchanged, atomic outputs, manifest.
+"""The stage runner: fingerprints, skip-if-unchanged, one-snapshot commits, manifest.
 
 A stage run is
     run_stage("ingest.glove", dataset, params, input_files, compute)
-where ``compute()`` returns ``StageOutput`` (or a plain ``{table: DataFrame}``).
-All outputs are first written under ``DATASET/.handpipe-tmp/<run id>/`` and
-then renamed into place; the manifest is rewritten (atomically) only after
-every output is in place, so it never describes tables that are not there.
+where ``compute()`` (or ``compute(ctx)``, with a ``StageContext`` whose staging directory partition tasks
+write their parts into) returns ``StageOutput`` (or a plain ``{table: DataFrame}``).  The run holds the
+dataset's writer lock; its outputs are written into the staging area and committed as one new snapshot
+(``pipeline/snapshot.py``, docs/datasets.md): after a crash or kill at any moment the dataset is exactly
+the old or the new snapshot.
 """
 from __future__ import annotations
 
 import hashlib
+import inspect
 import json
 import os
 import platform
+import re
 import shutil
 import sys
 import time
@@ -23,16 +26,17 @@ from datetime import datetime, timezone
 from importlib import metadata
 from pathlib import Path
 from typing import Any, Callable, Iterable, Sequence
+from urllib.parse import quote
 
 import pandas as pd
 
 from handpipe.schemas import load_table_schema
 
-from . import catalog, io
+from . import catalog, io, snapshot
 from .errors import HandpipeError
 
 MANIFEST = "manifest.json"
-TMP_DIR = ".handpipe-tmp"
+TMP_DIR = ".handpipe/staging"
 _DEPENDENCIES = ("numpy", "pandas", "pyarrow", "scikit-learn", "scipy", "opencv-python-headless", "open3d", "rerun-sdk", "yourdfpy")
 
 
@@ -54,14 +58,46 @@ def dependency_versions() -> dict[str, str]:
 
 
 @dataclass
+class Replace:
+    """Incremental write: replace the rows of the table whose ``columns`` take one of ``keys``, keep all others.
+
+    ``keys`` are tuples of strings (ids as stored), e.g. the (subject, session, trial) of the recordings a
+    command read.  Tables not named in ``StageOutput.replace`` are replaced whole.
+    """
+    columns: tuple[str, ...]
+    keys: set[tuple[str, ...]]
+    unit: str = "partition"   # what a key is called in the printed summary ("recording", "subject")
+
+
+@dataclass
 class StageOutput:
-    tables: dict[str, pd.DataFrame]
+    tables: dict[str, pd.DataFrame] = field(default_factory=dict)
     # table name -> extra metadata stored in its Parquet footer (e.g. the PCA mean posture)
     metadata: dict[str, dict[str, Any]] = field(default_factory=dict)
     # summary printed by the CLI and kept in the manifest (e.g. {"quarantined": 3})
     summary: dict[str, Any] = field(default_factory=dict)
     # extra files to place in the dataset: relative path -> bytes
     files: dict[str, bytes] = field(default_factory=dict)
+    # table name -> complete table root (directory of parts written with io.write_part) inside ctx.staging
+    staged: dict[str, Path] = field(default_factory=dict)
+    # table name -> which rows of the existing table this output replaces (the others are kept)
+    replace: dict[str, Replace] = field(default_factory=dict)
+
+
+@dataclass
+class StageContext:
+    """What a ``compute(ctx)`` gets: a fresh staging directory inside the dataset (same filesystem)."""
+    staging: Path
+    rels: dict[str, str]   # output table name -> path relative to the dataset
+
+    def part_path(self, table: str, index: int, partition: dict[str, str] | None = None) -> Path:
+        """Path of part file ``index`` of ``table`` in the staging area (hive sub-directories from ``partition``)."""
+        if table not in self.rels:
+            raise RuntimeError(f"table {table!r} is not an output of this stage; declare it in pipeline/catalog.py")
+        d = self.staging / self.rels[table]
+        for k, v in (partition or {}).items():
+            d = d / f"{k}={quote(str(v), safe='')}"
+        return d / f"part-{index:05d}.parquet"
 
 
 @dataclass
@@ -72,20 +108,28 @@ class RunResult:
     rows: dict[str, int]
     summary: dict[str, Any]
     seconds: float
+    # table name -> {"added": n, "replaced": n, "kept": n, "unit": ...} for incremental writes
+    merged: dict[str, dict[str, Any]] = field(default_factory=dict)
+    snapshot: int | None = None
+
+
+# the dataset a command is writing and the snapshot it started from (the CLI's interrupt message uses it)
+ACTIVE: dict[str, Any] = {}
+# default seconds a writer waits for the dataset lock (the CLI's --wait sets it)
+LOCK_WAIT = 10.0
 
 
 def load_manifest(dataset: Path) -> dict[str, Any]:
-    p = Path(dataset) / MANIFEST
-    if not p.exists():
-        return {"handpipe_manifest": 1, "runs": []}
-    try:
-        return json.loads(p.read_text())
-    except json.JSONDecodeError as e:
-        raise HandpipeError(f"{p}:{e.lineno}: expected a JSON manifest, found invalid JSON ({e.msg}); move it away to start a fresh one") from e
+    """The manifest of the snapshot this process reads (``DS/manifest.json``)."""
+    dataset = Path(dataset)
+    if snapshot.is_snapshot_dataset(dataset):
+        p = snapshot.pin(dataset)
+        return snapshot.read_manifest(dataset, p.snapshot if p else None)
+    return snapshot.read_manifest(dataset)
 
 
-def last_run(dataset: Path, stage: str, key: str | None = None) -> dict[str, Any] | None:
-    for run in reversed(load_manifest(dataset)["runs"]):
+def last_run(dataset: Path, stage: str, key: str | None = None, manifest: dict[str, Any] | None = None) -> dict[str, Any] | None:
+    for run in reversed((manifest or load_manifest(dataset))["runs"]):
         if run["stage"] == stage and (key is None or run.get("key") == key):
             return run
     return None
@@ -114,106 +158,208 @@ def _hash_inputs(paths: list[Path]) -> list[dict[str, Any]]:
         return list(ex.map(io.file_record, paths))
 
 
+def _legacy_rels(dataset: Path) -> list[str]:
+    out = []
+    for ref in catalog.TABLES.values():
+        if "{" in ref.path:
+            pattern = re.sub(r"\{[^}]*\}", "*", ref.path)
+            out += [p.relative_to(dataset).as_posix() for p in dataset.glob(pattern)]
+        else:
+            out.append(ref.path)
+    return out
+
+
+def prepare_dataset(dataset: Path, log: Callable[[str], None] = lambda s: None) -> list[tuple[Path, str]]:
+    """Holding the writer lock: remove what interrupted runs left, import a dataset of an older handpipe."""
+    done = snapshot.recover(dataset)
+    if snapshot.migrate_legacy(dataset, _legacy_rels(dataset)) is not None:
+        log(f"{dataset}: imported the tables of an older handpipe as snapshot 1")
+        snapshot.recover(dataset)
+    if done:
+        log(f"{dataset}: removed {len(done)} leftover(s) of interrupted runs")
+    return done
+
+
+def _compute_takes_ctx(compute: Callable) -> bool:
+    try:
+        params = [p for p in inspect.signature(compute).parameters.values()
+                  if p.kind in (p.POSITIONAL_ONLY, p.POSITIONAL_OR_KEYWORD) and p.default is p.empty]
+    except (TypeError, ValueError):
+        return False
+    return len(params) == 1
+
+
 def run_stage(
     stage: str,
     dataset: Path | str,
     params: dict[str, Any],
     input_files: Iterable[Path],
-    compute: Callable[[], StageOutput | dict[str, pd.DataFrame]],
+    compute: Callable[..., StageOutput | dict[str, pd.DataFrame]],
     *,
     force: bool = False,
     input_tables: Sequence[str] = (),
     path_vars: dict[str, str] | None = None,
     key: str | None = None,
     log: Callable[[str], None] = lambda s: None,
+    wait: float | None = None,
 ) -> RunResult:
-    """Run ``compute`` as stage ``stage`` of ``dataset`` unless nothing changed.
+    """Run ``compute`` as stage ``stage`` of ``dataset`` unless nothing changed, and commit its outputs as one snapshot.
 
-    ``input_tables`` names catalog tables of the dataset that the stage reads
-    (their content hashes enter the fingerprint). ``path_vars`` fill the
-    ``{placeholders}`` of output paths; ``key`` distinguishes several runs of
-    one stage in the manifest (e.g. one per robot).
+    ``compute()`` or ``compute(ctx: StageContext)`` returns a ``StageOutput`` (or ``{table: DataFrame}``).
+    ``input_tables`` names catalog tables of the dataset that the stage reads (the hashes of the versions
+    this process reads enter the fingerprint). ``path_vars`` fill the ``{placeholders}`` of output paths;
+    ``key`` distinguishes several runs of one stage in the manifest (e.g. one per robot). The dataset's
+    writer lock is held from the skip check to the commit (``wait``: seconds to wait for another writer).
     """
     spec = catalog.STAGES[stage]
     dataset = Path(dataset)
     path_vars = path_vars or {}
     t0 = time.perf_counter()
     files = _hash_inputs([Path(p) for p in input_files])
-    table_hashes = {}
-    for name in input_tables:
-        p = dataset / catalog.TABLES[name].resolve(**path_vars)
-        if io.table_exists(p):
-            table_hashes[name] = io.table_fingerprint(p)
-    fp = fingerprint(stage, params, files, table_hashes)
-    out_paths = {n: dataset / ref.resolve(**path_vars) for n, ref in spec.outputs.items()}
-
-    prev = last_run(dataset, stage, key) if dataset.exists() else None
-    if prev and not force and prev.get("fingerprint") == fp and all(
-        io.table_exists(dataset / o["path"]) for o in prev["outputs"].values()
-    ):
-        log(f"{stage}: inputs and parameters unchanged since {prev['finished']}; skipped (use --force to re-run)")
-        return RunResult(stage, True, {n: dataset / o["path"] for n, o in prev["outputs"].items()},
-                         {n: o["rows"] for n, o in prev["outputs"].items()}, prev.get("summary", {}), 0.0)
-
-    started = datetime.now(timezone.utc)
-    result = compute()
-    if not isinstance(result, StageOutput):
-        result = StageOutput(tables=dict(result))
-    unknown = set(result.tables) - set(spec.outputs)
-    if unknown:
-        raise RuntimeError(f"stage {stage} produced undeclared tables {sorted(unknown)}; declare them in pipeline/catalog.py")
-    t_compute = time.perf_counter() - t0
-
-    dataset.mkdir(parents=True, exist_ok=True)
-    tmp_root = dataset / TMP_DIR / uuid.uuid4().hex[:12]
-    tmp_root.mkdir(parents=True)
-    rows: dict[str, int] = {}
+    created = not dataset.exists()
+    rels = {n: ref.resolve(**path_vars) for n, ref in spec.outputs.items()}
+    out_paths = {n: dataset / r for n, r in rels.items()}
+    ACTIVE.clear()
+    ACTIVE.update(dataset=dataset, before=None, writing=False)
     try:
-        staged: list[tuple[Path, Path]] = []
-        for name, df in result.tables.items():
-            ref = spec.outputs[name]
-            rel = ref.resolve(**path_vars)
-            tmp = tmp_root / rel
-            rows[name] = io.write_table(tmp, df, load_table_schema(ref.schema), result.metadata.get(name), atomic=False)
-            staged.append((tmp, dataset / rel))
-        for rel, data in result.files.items():
-            tmp = tmp_root / rel
-            tmp.parent.mkdir(parents=True, exist_ok=True)
-            tmp.write_bytes(data)
-            staged.append((tmp, dataset / rel))
-        for tmp, final in staged:
-            io.replace_path(tmp, final)
-    finally:
-        shutil.rmtree(tmp_root, ignore_errors=True)
-        try:
-            (dataset / TMP_DIR).rmdir()
-        except OSError:
-            pass
+        with snapshot.writer_lock(dataset, LOCK_WAIT if wait is None else wait, log=log):
+            prepare_dataset(dataset, log)
+            pin = snapshot.pin(dataset)
+            ACTIVE["before"] = pin.snapshot if pin else 0
+            manifest = snapshot.read_manifest(dataset, pin.snapshot) if pin else {"runs": [], "entries": {}}
+            entries_now = manifest.get("entries", {})
+            table_hashes = {}
+            for name in input_tables:
+                rel = catalog.TABLES[name].resolve(**path_vars)
+                if rel in entries_now:
+                    table_hashes[name] = entries_now[rel]["sha256"]
+                elif io.table_exists(dataset / rel):
+                    table_hashes[name] = io.table_fingerprint(dataset / rel)
+            fp = fingerprint(stage, params, files, table_hashes)
+            prev = last_run(dataset, stage, key, manifest)
+            if prev and not force and prev.get("fingerprint") == fp and all(
+                o["path"] in entries_now or io.table_exists(dataset / o["path"]) for o in prev["outputs"].values()
+            ):
+                log(f"{stage}: inputs and parameters unchanged since {prev['finished']}; skipped (use --force to re-run)")
+                return RunResult(stage, True, {n: dataset / o["path"] for n, o in prev["outputs"].items()},
+                                 {n: o["rows"] for n, o in prev["outputs"].items()}, prev.get("summary", {}), 0.0,
+                                 snapshot=pin.snapshot if pin else None)
+            started = datetime.now(timezone.utc)
+            run_id = snapshot.new_run_id()
+            staging = snapshot.staging_dir(dataset, run_id)
+            staging.mkdir(parents=True)
+            try:
+                ctx = StageContext(staging, rels)
+                result = compute(ctx) if _compute_takes_ctx(compute) else compute()
+                if not isinstance(result, StageOutput):
+                    result = StageOutput(tables=dict(result))
+                unknown = (set(result.tables) | set(result.staged)) - set(spec.outputs)
+                if unknown:
+                    raise RuntimeError(f"stage {stage} produced undeclared tables {sorted(unknown)}; declare them in pipeline/catalog.py")
+                t_compute = time.perf_counter() - t0
+                ACTIVE["writing"] = True
+                entries, rows, merged = _stage_outputs(dataset, staging, spec, rels, result, entries_now, run_id)
+                snapshot.fault_point(1)
 
-    record = {
-        "stage": stage,
-        "key": key,
-        "command": spec.command,
-        "argv": sys.argv[1:],
-        "started": started.isoformat(timespec="seconds"),
-        "finished": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-        "fingerprint": fp,
-        "parameters": params,
-        "inputs": files,
-        "input_tables": table_hashes,
-        "outputs": {n: {"path": spec.outputs[n].resolve(**path_vars), "rows": rows[n]} for n in rows},
-        "extra_files": sorted(result.files),
-        "summary": result.summary,
-        "timings_s": {"compute": round(t_compute, 4), "total": round(time.perf_counter() - t0, 4)},
-        "handpipe_version": handpipe_version(),
-        "dependencies": dependency_versions(),
-        "host": {"platform": platform.platform(), "cpus": os.cpu_count()},
-    }
-    manifest = load_manifest(dataset)
-    manifest["runs"].append(record)
-    io.write_json_atomic(dataset / MANIFEST, manifest)
-    log(f"{stage}: wrote " + ", ".join(f"{n} ({rows[n]} rows)" for n in rows))
-    return RunResult(stage, False, {n: out_paths[n] for n in rows}, rows, result.summary, time.perf_counter() - t0)
+                def make_manifest(prev_m: dict[str, Any], records: dict[str, dict[str, Any]]) -> dict[str, Any]:
+                    record = {
+                        "stage": stage,
+                        "key": key,
+                        "command": spec.command,
+                        "argv": sys.argv[1:],
+                        "started": started.isoformat(timespec="seconds"),
+                        "finished": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+                        "fingerprint": fp,
+                        "parameters": params,
+                        "inputs": files,
+                        "input_tables": table_hashes,
+                        "input_snapshot": pin.snapshot if pin else None,
+                        "outputs": {n: {"path": rels[n], "rows": rows[n], "sha256": records[rels[n]]["sha256"]} for n in rows},
+                        "merged": merged,
+                        "extra_files": sorted(result.files),
+                        "summary": result.summary,
+                        "timings_s": {"compute": round(t_compute, 4), "total": round(time.perf_counter() - t0, 4)},
+                        "handpipe_version": handpipe_version(),
+                        "dependencies": dependency_versions(),
+                        "host": {"platform": platform.platform(), "cpus": os.cpu_count()},
+                    }
+                    return {**prev_m, "handpipe_manifest": 1, "runs": list(prev_m.get("runs", [])) + [record]}
+
+                n = snapshot.commit(dataset, run_id, entries, make_manifest)
+            finally:
+                shutil.rmtree(staging, ignore_errors=True)
+                for d in (staging.parent,):
+                    try:
+                        d.rmdir()
+                    except OSError:
+                        pass
+            snapshot.release_pin(dataset)
+            snapshot.pin(dataset)
+            snapshot.recover(dataset)   # old snapshots and objects nobody reads any more
+            snapshot.fault_point(7)
+    except BaseException as e:
+        now = snapshot.current_id(dataset)
+        if created and now is None:
+            shutil.rmtree(dataset, ignore_errors=True)   # nothing was committed into the new dataset: leave nothing
+        if isinstance(e, OSError) and ACTIVE.get("writing"):
+            where = e.filename or dataset
+            state = (f"{dataset} unchanged" + (f" (snapshot {now})" if now else "")) if now == (ACTIVE.get("before") or None) \
+                else f"{dataset} committed as snapshot {now}"
+            raise HandpipeError(f"{where}: {e.strerror or e} while writing; {state}") from e
+        raise
+    log(f"{stage}: wrote " + ", ".join(f"{t} ({rows[t]} rows)" for t in sorted(rows)) + f" (snapshot {n})")
+    return RunResult(stage, False, {k: out_paths[k] for k in rows}, rows, result.summary, time.perf_counter() - t0,
+                     merged=merged, snapshot=n)
+
+
+def _stage_outputs(dataset: Path, staging: Path, spec: catalog.StageSpec, rels: dict[str, str], result: StageOutput,
+                   entries_now: dict[str, Any], run_id: str) -> tuple[list[snapshot.Entry], dict[str, int], dict[str, Any]]:
+    """Write DataFrame outputs into the staging area, check staged ones from their footers, merge incremental ones."""
+    entries: list[snapshot.Entry] = []
+    rows: dict[str, int] = {}
+    merged: dict[str, Any] = {}
+    for name in list(result.tables) + [n for n in result.staged if n not in result.tables]:
+        ref = spec.outputs[name]
+        rel = rels[name]
+        target = staging / rel
+        schema = load_table_schema(ref.schema)
+        if name in result.tables:
+            if name in result.staged:
+                raise RuntimeError(f"stage {spec.name}: table {name!r} given both as a DataFrame and as staged parts")
+            io.write_table(target, result.tables[name], schema, result.metadata.get(name), atomic=False)
+        else:
+            src = Path(result.staged[name])
+            if not src.resolve().is_relative_to(staging.resolve()):
+                raise RuntimeError(f"stage {spec.name}: staged table {name!r} at {src} is outside ctx.staging {staging}")
+            if src.resolve() != target.resolve():
+                if os.path.lexists(target):
+                    raise RuntimeError(f"stage {spec.name}: staged table {name!r}: {target} is already taken")
+                target.parent.mkdir(parents=True, exist_ok=True)
+                os.replace(src, target)
+            if not os.path.exists(target):
+                # a partitioned task that produced no rows at all: an empty table
+                io.write_table(target, schema_empty_frame(schema), schema, atomic=False)
+        e = snapshot.Entry(rel, "table", schema.name)
+        io.check_staged(target, schema)
+        rep = result.replace.get(name)
+        old = entries_now.get(rel)
+        if rep is not None and old is not None:
+            old_root = snapshot.meta_dir(dataset) / "objects" / old["object"] / rel
+            merged[name] = io.merge_into(target, old_root, schema, rep.columns, rep.keys, run_id, e, old.get("files", {}))
+            merged[name]["unit"] = rep.unit
+        e.rows = io.count_rows(target)
+        rows[name] = e.rows
+        entries.append(e)
+    for rel, data in result.files.items():
+        p = staging / rel
+        p.parent.mkdir(parents=True, exist_ok=True)
+        p.write_bytes(data)
+        entries.append(snapshot.Entry(rel, "file"))
+    return entries, rows, merged
+
+
+def schema_empty_frame(schema) -> pd.DataFrame:
+    return pd.DataFrame({c.name: pd.Series(dtype=io.PANDAS_EMPTY.get(c.dtype, object)) for c in schema.columns})
 
 
 def map_partitions(fn: Callable[[Any], Any], items: Sequence[Any], jobs: int = 1,
@@ -231,11 +377,27 @@ def map_partitions(fn: Callable[[Any], Any], items: Sequence[Any], jobs: int = 1
                 progress(1)
         return out
     results: list[Any] = [None] * len(items)
-    with ProcessPoolExecutor(max_workers=min(jobs, len(items))) as ex:
+    ex = ProcessPoolExecutor(max_workers=min(jobs, len(items)), initializer=_worker_init)
+    try:
         futs = {ex.submit(fn, it): i for i, it in enumerate(items)}
         from concurrent.futures import as_completed
         for f in as_completed(futs):
             results[futs[f]] = f.result()
             if progress:
                 progress(1)
+    except BaseException:
+        # Ctrl-C / SIGTERM / a failed task: stop the workers now instead of waiting for their tasks
+        ex.shutdown(wait=False, cancel_futures=True)
+        for p in list(getattr(ex, "_processes", {}).values()):
+            p.terminate()
+        raise
+    ex.shutdown(wait=True)
     return results
+
+
+def _worker_init() -> None:
+    # Ctrl-C reaches the whole process group: only the parent handles it (one message, no worker tracebacks)
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)

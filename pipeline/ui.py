@@ -7,8 +7,9 @@ from typing import Iterator
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-console = Console(stderr=True, highlight=False)
-out = Console(highlight=False)  # results (tables, paths) go to stdout
+# no markup and no emoji codes: paths and file contents in messages are printed as they are ("[x]", ":x:")
+console = Console(stderr=True, highlight=False, markup=False, emoji=False)
+out = Console(highlight=False, markup=False, emoji=False)  # results (tables, paths) go to stdout
 _level = 1  # 0 quiet, 1 normal, 2 verbose
 
 
@@ -28,11 +29,12 @@ def info(msg: str) -> None:
 
 def detail(msg: str) -> None:
     if _level >= 2:
-        console.print(f"[dim]{msg}[/dim]")
+        console.print(msg, style="dim")
 
 
 def warn(msg: str) -> None:
-    console.print(f"[yellow]warning:[/yellow] {msg}")
+    console.print("warning:", style="yellow", end=" ")
+    console.print(msg)
 
 
 class _NullProgress:

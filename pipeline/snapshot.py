@@ -1,0 +1,591 @@
+"""Dataset snapshots: a command's tables become visible all at once (one atomic rename) or not at all.
+
+Layout of a dataset ``DS`` (docs/datasets.md)::
+
+    DS/glove            -> .handpipe/current/glove          (stable links, created once per table)
+    DS/manifest.json    -> .handpipe/current/manifest.json
+    DS/.handpipe/current -> snapshots/00000007              (THE commit point: replaced by one rename)
+    DS/.handpipe/snapshots/00000007/manifest.json           (this snapshot's manifest: runs + entries)
+    DS/.handpipe/snapshots/00000007/glove -> ../../objects/<oid>/glove
+    DS/.handpipe/objects/<oid>/glove/subject=S01/...        (immutable table versions)
+    DS/.handpipe/staging/<run id>/                          (a running command's work area)
+    DS/.handpipe/lock                                       (the writer lock: flock + holder as JSON)
+
+Readers (``pin``) resolve ``current`` once and hold a shared ``flock`` on that snapshot's manifest, so a
+later commit's clean-up keeps what they read.  Every writer holds the dataset lock (``writer_lock``),
+first removes the leftovers of killed runs (``recover``), and commits through ``commit``, which passes
+numbered commit points (``HANDPIPE_FAULT=kill:N`` / ``oserror:N`` makes tests die or fail there).
+"""
+from __future__ import annotations
+
+import errno
+import fcntl
+import hashlib
+import json
+import os
+import shutil
+import signal
+import socket
+import sys
+import time
+import uuid
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterator
+
+from .errors import HandpipeError
+
+META = ".handpipe"
+MANIFEST = "manifest.json"
+CURRENT = "current"
+LEGACY_TMP = ".handpipe-tmp"
+FAULT_ENV = "HANDPIPE_FAULT"
+# commit points, in order (tests kill at each; docs/datasets.md lists them)
+POINTS = {
+    1: "outputs written to the staging area",
+    2: "staged tables checked and merged (object complete)",
+    3: "object moved into .handpipe/objects",
+    4: "new snapshot directory written",
+    5: "dataset links created",
+    6: "current switched to the new snapshot (committed)",
+    7: "old snapshots and objects removed",
+}
+
+
+class LockedError(HandpipeError):
+    """Another writer holds the dataset lock."""
+
+
+# ---------------------------------------------------------------------------------------------- faults
+def fault_point(n: int) -> None:
+    """Test hook: ``HANDPIPE_FAULT=kill:N`` SIGKILLs this process at commit point N, ``oserror:N`` raises ENOSPC."""
+    spec = os.environ.get(FAULT_ENV)
+    if not spec:
+        return
+    kind, _, at = spec.partition(":")
+    if at != str(n):
+        return
+    if kind == "kill":
+        os.kill(os.getpid(), signal.SIGKILL)
+    elif kind == "oserror":
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), f"<fault injected at commit point {n}>")
+    elif kind == "sleep":
+        time.sleep(float(os.environ.get("HANDPIPE_FAULT_SLEEP", "5")))
+
+
+# ---------------------------------------------------------------------------------------------- paths
+def meta_dir(dataset: Path) -> Path:
+    return Path(dataset) / META
+
+
+def is_snapshot_dataset(dataset: Path) -> bool:
+    return os.path.islink(meta_dir(dataset) / CURRENT)
+
+
+def current_id(dataset: Path) -> int | None:
+    try:
+        target = os.readlink(meta_dir(dataset) / CURRENT)
+    except OSError:
+        return None
+    return int(Path(target).name)
+
+
+def snapshot_dir(dataset: Path, n: int) -> Path:
+    return meta_dir(dataset) / "snapshots" / f"{n:08d}"
+
+
+def find_dataset(path: Path) -> tuple[Path, str] | None:
+    """(dataset root, path relative to it) when ``path`` lies in a snapshot dataset, else None."""
+    path = Path(os.path.abspath(path))
+    for root in path.parents:
+        if os.path.islink(root / META / CURRENT):
+            rel = path.relative_to(root).as_posix()
+            if rel.split("/")[0] == META:
+                return None
+            return root, rel
+    return None
+
+
+def _rel_link(link: Path, target: Path) -> str:
+    return os.path.relpath(target, link.parent)
+
+
+def _fsync_dir(d: Path) -> None:
+    try:
+        fd = os.open(d, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def _rm(p: Path) -> None:
+    if os.path.islink(p) or p.is_file():
+        p.unlink(missing_ok=True)
+    elif p.is_dir():
+        shutil.rmtree(p, ignore_errors=True)
+
+
+# ---------------------------------------------------------------------------------------------- manifest
+def read_manifest(dataset: Path, n: int | None = None) -> dict[str, Any]:
+    dataset = Path(dataset)
+    if n is None:
+        n = current_id(dataset)
+    p = snapshot_dir(dataset, n) / MANIFEST if n is not None else dataset / MANIFEST
+    if not p.exists():
+        return {"handpipe_manifest": 1, "runs": [], "entries": {}}
+    try:
+        m = json.loads(p.read_text())
+    except json.JSONDecodeError as e:
+        raise HandpipeError(f"{p}:{e.lineno}: expected a JSON manifest, found invalid JSON ({e.msg}); "
+                            f"run 'handpipe dataset check {dataset} --repair'") from e
+    m.setdefault("runs", [])
+    m.setdefault("entries", {})
+    return m
+
+
+# ---------------------------------------------------------------------------------------------- pins
+@dataclass
+class Pin:
+    dataset: Path
+    snapshot: int
+    fd: int
+
+    @property
+    def dir(self) -> Path:
+        return snapshot_dir(self.dataset, self.snapshot)
+
+
+_PINS: dict[str, Pin] = {}
+
+
+def _key(dataset: Path) -> str:
+    return os.path.realpath(dataset)
+
+
+def pin(dataset: Path) -> Pin | None:
+    """The snapshot this process reads ``dataset`` at (chosen at the first read, kept until released)."""
+    dataset = Path(dataset)
+    k = _key(dataset)
+    if k in _PINS:
+        return _PINS[k]
+    for _ in range(100):
+        n = current_id(dataset)
+        if n is None:
+            return None
+        m = snapshot_dir(dataset, n) / MANIFEST
+        try:
+            fd = os.open(m, os.O_RDONLY | os.O_CLOEXEC)
+        except FileNotFoundError:
+            continue  # switched and cleaned between readlink and open: read the new current
+        fcntl.flock(fd, fcntl.LOCK_SH)
+        if os.path.exists(m):
+            _PINS[k] = Pin(Path(k), n, fd)
+            return _PINS[k]
+        os.close(fd)
+    raise HandpipeError(f"{dataset}: could not pin a snapshot (the dataset changed 100 times while opening it)")
+
+
+def release_pin(dataset: Path) -> None:
+    p = _PINS.pop(_key(dataset), None)
+    if p is not None:
+        os.close(p.fd)
+
+
+def release_all_pins() -> None:
+    for k in list(_PINS):
+        os.close(_PINS.pop(k).fd)
+
+
+def pinned_path(path: Path | str) -> Path:
+    """``path`` resolved through the snapshot this process reads (an immutable object path), else unchanged."""
+    path = Path(path)
+    hit = find_dataset(path)
+    if hit is None:
+        return path
+    root, rel = hit
+    p = pin(root)
+    if p is None:
+        return path
+    target = p.dir / rel
+    if not os.path.lexists(target):
+        # not an entry itself: maybe inside one (DS/glove/subject=S01) or not in the snapshot at all
+        parts = rel.split("/")
+        for i in range(len(parts) - 1, 0, -1):
+            base = p.dir.joinpath(*parts[:i])
+            if os.path.islink(base):
+                return Path(os.path.realpath(base)).joinpath(*parts[i:])
+        return path
+    return Path(os.path.realpath(target))
+
+
+def _is_pinned_elsewhere(manifest: Path) -> bool:
+    try:
+        fd = os.open(manifest, os.O_RDONLY | os.O_CLOEXEC)
+    except FileNotFoundError:
+        return False
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        os.close(fd)
+        return True
+    os.close(fd)
+    return False
+
+
+# ---------------------------------------------------------------------------------------------- lock
+_LOCKS: dict[str, list] = {}   # realpath -> [fd, depth]
+
+
+def _holder_text(lock: Path) -> str:
+    try:
+        h = json.loads(lock.read_text() or "{}")
+    except (OSError, ValueError):
+        h = {}
+    if not h:
+        return "another process"
+    return f"pid {h.get('pid')} on {h.get('host')} ({h.get('command')}, since {h.get('since')})"
+
+
+@contextmanager
+def writer_lock(dataset: Path, wait: float = 10.0, log: Callable[[str], None] = lambda s: None) -> Iterator[None]:
+    """The dataset's one-writer lock (``flock``: a dead holder's lock is released by the kernel)."""
+    dataset = Path(dataset)
+    k = _key(dataset) if dataset.exists() else os.path.abspath(dataset)
+    if k in _LOCKS:   # re-entrant within one process
+        _LOCKS[k][1] += 1
+        try:
+            yield
+        finally:
+            _LOCKS[k][1] -= 1
+        return
+    md = meta_dir(dataset)
+    md.mkdir(parents=True, exist_ok=True)
+    lock = md / "lock"
+    fd = os.open(lock, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+    deadline = time.monotonic() + max(0.0, wait)
+    said = False
+    while True:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            break
+        except BlockingIOError:
+            if time.monotonic() >= deadline:
+                os.close(fd)
+                raise LockedError(f"{dataset}: expected no other writer, found the dataset locked by {_holder_text(lock)}; "
+                                  f"nothing was written (wait for it, or pass --wait SECONDS)") from None
+            if not said:
+                log(f"{dataset}: waiting up to {wait:g} s for the writer lock held by {_holder_text(lock)}")
+                said = True
+            time.sleep(0.05)
+    info = {"pid": os.getpid(), "host": socket.gethostname(), "command": " ".join(["handpipe", *sys.argv[1:]])[:300],
+            "since": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+    os.ftruncate(fd, 0)
+    os.pwrite(fd, json.dumps(info).encode(), 0)
+    k = _key(dataset)
+    _LOCKS[k] = [fd, 1]
+    try:
+        yield
+    finally:
+        _LOCKS.pop(k, None)
+        try:
+            os.ftruncate(fd, 0)
+        except OSError:
+            pass
+        os.close(fd)
+
+
+def holds_lock(dataset: Path) -> bool:
+    return _key(dataset) in _LOCKS
+
+
+# ---------------------------------------------------------------------------------------------- hashing
+def sha256_file(path: Path, chunk: int = 1 << 22) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while True:
+            b = f.read(chunk)
+            if not b:
+                break
+            h.update(b)
+    return h.hexdigest()
+
+
+def entry_hash(files: dict[str, str]) -> str:
+    """The content hash of a table from its files' hashes (same as ``io.table_fingerprint``)."""
+    h = hashlib.sha256()
+    for rel in sorted(files):
+        h.update(rel.encode())
+        h.update(files[rel].encode())
+    return h.hexdigest()
+
+
+def list_files(root: Path) -> list[str]:
+    """Data files of an entry (relative posix paths; dot/underscore-prefixed ones are not data)."""
+    if root.is_file():
+        return [root.name]
+    out = []
+    for dirpath, dirnames, filenames in os.walk(root):
+        dirnames[:] = sorted(d for d in dirnames if not d.startswith((".", "_")))
+        for f in sorted(filenames):
+            if not f.startswith((".", "_")):
+                out.append(os.path.relpath(os.path.join(dirpath, f), root).replace(os.sep, "/"))
+    return out
+
+
+# ---------------------------------------------------------------------------------------------- commit
+@dataclass
+class Entry:
+    """One path the commit places: a table (directory or .parquet) or a plain file, already in the staging area."""
+    rel: str
+    kind: str = "table"        # "table" | "file"
+    schema: str | None = None
+    rows: int | None = None
+    files: dict[str, str] = field(default_factory=dict)   # relative file -> sha256
+    hardlinked: list[str] = field(default_factory=list)   # files linked from an older object (hash reused)
+
+    def record(self, oid: str) -> dict[str, Any]:
+        return {"object": oid, "kind": self.kind, "schema": self.schema, "rows": self.rows,
+                "sha256": entry_hash(self.files), "files": self.files}
+
+
+def new_run_id() -> str:
+    return time.strftime("%Y%m%dT%H%M%S", time.gmtime()) + "-" + uuid.uuid4().hex[:8]
+
+
+def staging_dir(dataset: Path, run_id: str) -> Path:
+    return meta_dir(dataset) / "staging" / run_id
+
+
+def commit(dataset: Path, run_id: str, entries: list[Entry],
+           make_manifest: Callable[[dict[str, Any], dict[str, dict[str, Any]]], dict[str, Any]]) -> int:
+    """Make the staged ``entries`` (in ``staging_dir(run_id)``) and a new manifest one new snapshot.
+
+    Must be called holding ``writer_lock``.  ``make_manifest(previous manifest, new entry records)``
+    returns the new manifest (runs list etc.); ``entries`` are merged over the previous snapshot's.
+    Returns the new snapshot number.
+    """
+    dataset = Path(dataset)
+    md = meta_dir(dataset)
+    staging = staging_dir(dataset, run_id)
+    for e in entries:
+        root = staging / e.rel
+        todo = [f for f in list_files(root) if f not in e.files]
+        for f in todo:
+            e.files[f] = sha256_file(root / f if root.is_dir() else root)
+    fault_point(2)
+    obj = md / "objects" / run_id
+    obj.parent.mkdir(parents=True, exist_ok=True)
+    _fsync_dir(staging)
+    os.replace(staging, obj)
+    _fsync_dir(obj.parent)
+    fault_point(3)
+
+    prev_n = current_id(dataset)
+    prev = read_manifest(dataset, prev_n) if prev_n is not None else {"handpipe_manifest": 1, "runs": [], "entries": {}}
+    records = {e.rel: e.record(run_id) for e in entries}
+    manifest = make_manifest(prev, records)
+    all_entries = dict(prev.get("entries", {}))
+    all_entries.update(records)
+    manifest["entries"] = all_entries
+    n = (prev_n or 0) + 1
+    manifest["snapshot"] = n
+    snap = snapshot_dir(dataset, n)
+    tmp = snap.with_name(f".{snap.name}.tmp-{uuid.uuid4().hex[:6]}")
+    tmp.mkdir(parents=True)
+    for rel, rec in all_entries.items():
+        link = tmp / rel
+        link.parent.mkdir(parents=True, exist_ok=True)
+        os.symlink(_rel_link(snap / rel, md / "objects" / rec["object"] / rel), link)
+    mf = tmp / MANIFEST
+    with open(mf, "w") as f:
+        f.write(json.dumps(manifest, indent=1, default=str) + "\n")
+        f.flush()
+        os.fsync(f.fileno())
+    _fsync_dir(tmp)
+    os.replace(tmp, snap)
+    fault_point(4)
+    ensure_links(dataset, list(all_entries) + [MANIFEST], create_only=True)
+    fault_point(5)
+    cur_tmp = md / f".current.tmp-{uuid.uuid4().hex[:6]}"
+    os.symlink(os.path.join("snapshots", snap.name), cur_tmp)
+    os.replace(cur_tmp, md / CURRENT)   # the commit
+    _fsync_dir(md)
+    fault_point(6)
+    ensure_links(dataset, list(all_entries) + [MANIFEST])
+    return n
+
+
+def ensure_links(dataset: Path, rels: list[str], create_only: bool = False) -> list[str]:
+    """Stable links ``DS/<rel> -> .handpipe/current/<rel>``; returns what it changed."""
+    dataset = Path(dataset)
+    changed = []
+    for rel in rels:
+        link = dataset / rel
+        want = _rel_link(link, meta_dir(dataset) / CURRENT / rel)
+        if os.path.islink(link):
+            if os.readlink(link) == want:
+                continue
+            if create_only and META not in Path(os.readlink(link)).parts:
+                continue   # somebody else's link: replaced only after the commit
+        elif os.path.lexists(link):
+            if create_only:
+                continue   # a real file/directory (legacy table): replaced only after the commit, so it is never missing
+
+            # a real file/directory in its place (a legacy table or one written outside handpipe): move it aside
+            trash = meta_dir(dataset) / "trash" / uuid.uuid4().hex[:8]
+            trash.parent.mkdir(parents=True, exist_ok=True)
+            os.replace(link, trash)
+        link.parent.mkdir(parents=True, exist_ok=True)
+        tmp = link.with_name(f".{link.name}.link-{uuid.uuid4().hex[:6]}")
+        os.symlink(want, tmp)
+        os.replace(tmp, link)
+        changed.append(rel)
+    return changed
+
+
+# ---------------------------------------------------------------------------------------------- recovery
+def _dataset_links(dataset: Path) -> list[Path]:
+    """Symlinks in the dataset tree (outside .handpipe) that point into .handpipe/current."""
+    out = []
+    for dirpath, dirnames, filenames in os.walk(dataset):
+        d = Path(dirpath)
+        if d == Path(dataset):
+            dirnames[:] = [x for x in dirnames if x != META]
+        for name in list(dirnames) + filenames:
+            p = d / name
+            if os.path.islink(p):
+                if "current" in Path(os.readlink(p)).parts and META in Path(os.readlink(p)).parts:
+                    out.append(p)
+        dirnames[:] = [x for x in dirnames if not os.path.islink(d / x)]
+    return out
+
+
+def leftovers(dataset: Path) -> list[tuple[Path, str]]:
+    """What ``recover`` would remove or fix: (path, why)."""
+    dataset = Path(dataset)
+    md = meta_dir(dataset)
+    out: list[tuple[Path, str]] = []
+    for p in sorted((md / "staging").glob("*")) if (md / "staging").is_dir() else []:
+        out.append((p, "staging area of an interrupted run"))
+    for p in sorted(md.glob(".current.tmp-*")):
+        out.append((p, "temporary link of an interrupted commit"))
+    if (md / "trash").exists():
+        out.append((md / "trash", "replaced files"))
+    cur = current_id(dataset)
+    keep: set[int] = set()
+    snaps = sorted((md / "snapshots").iterdir()) if (md / "snapshots").is_dir() else []
+    older = []
+    for s in snaps:
+        if s.name.startswith(".") or not s.name.isdigit():
+            out.append((s, "unfinished snapshot of an interrupted run"))
+        elif cur is None or int(s.name) > cur:
+            out.append((s, "snapshot never committed (interrupted run)"))
+        elif int(s.name) == cur:
+            keep.add(cur)
+        else:
+            older.append(s)
+    # the snapshot just before current stays for readers that opened it a moment ago; pinned ones stay too
+    for s in older:
+        if int(s.name) == max(int(x.name) for x in older) or _is_pinned_elsewhere(s / MANIFEST):
+            keep.add(int(s.name))
+        else:
+            out.append((s, "old snapshot no reader uses"))
+    used = set()
+    for n in keep:
+        try:
+            used |= {r["object"] for r in read_manifest(dataset, n).get("entries", {}).values()}
+        except HandpipeError:
+            pass
+    for o in sorted((md / "objects").iterdir()) if (md / "objects").is_dir() else []:
+        if o.name not in used:
+            out.append((o, "table version no snapshot uses"))
+    if cur is not None:
+        entries = set(read_manifest(dataset, cur).get("entries", {})) | {MANIFEST}
+        for link in _dataset_links(dataset):
+            rel = link.relative_to(dataset).as_posix()
+            if rel not in entries:
+                out.append((link, "link to a table the current snapshot does not have"))
+        for rel in sorted(entries):
+            p = dataset / rel
+            if not os.path.islink(p) or os.readlink(p) != _rel_link(p, md / CURRENT / rel):
+                out.append((p, "missing dataset link (created again)"))
+    # leftovers of the earlier (non-snapshot) writer
+    if (dataset / LEGACY_TMP).exists():
+        out.append((dataset / LEGACY_TMP, "temporary directory of an older handpipe"))
+    for pat in (".*.old-*", ".*.tmp-*", ".*.link-*"):
+        for p in dataset.rglob(pat) if dataset.is_dir() else []:
+            if META not in p.relative_to(dataset).parts:
+                out.append((p, "temporary file of an interrupted write"))
+    return out
+
+
+def recover(dataset: Path) -> list[tuple[Path, str]]:
+    """Remove the leftovers of interrupted runs and restore missing links (holding the writer lock)."""
+    dataset = Path(dataset)
+    done = leftovers(dataset)
+    cur = current_id(dataset)
+    relink = []
+    for p, why in done:
+        if why.startswith("missing dataset link"):
+            relink.append(p.relative_to(dataset).as_posix())
+        elif why == "old snapshot no reader uses":
+            # take the snapshot's pin exclusively while deleting it, so no reader can open it half-deleted
+            try:
+                fd = os.open(p / MANIFEST, os.O_RDONLY | os.O_CLOEXEC)
+            except FileNotFoundError:
+                _rm(p)
+                continue
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                _rm(p)
+            except BlockingIOError:
+                pass
+            finally:
+                os.close(fd)
+        else:
+            _rm(p)
+    if cur is not None and relink:
+        ensure_links(dataset, relink)
+    return done
+
+
+# ---------------------------------------------------------------------------------------------- legacy
+def migrate_legacy(dataset: Path, table_rels: list[str]) -> int | None:
+    """Turn a dataset written by an older handpipe (real directories + manifest.json) into snapshot 1."""
+    dataset = Path(dataset)
+    if is_snapshot_dataset(dataset) or not (dataset / MANIFEST).is_file() or os.path.islink(dataset / MANIFEST):
+        return None
+    old = json.loads((dataset / MANIFEST).read_text() or "{}")
+    rels = set()
+    for run in old.get("runs", []):
+        for o in run.get("outputs", {}).values():
+            rels.add(o["path"])
+        rels.update(run.get("extra_files", []))
+    rels |= {r for r in table_rels if os.path.lexists(dataset / r)}
+    rels = sorted(r for r in rels if os.path.exists(dataset / r) and not os.path.islink(dataset / r))
+    run_id = "import-" + new_run_id()
+    staging = staging_dir(dataset, run_id)
+    entries = []
+    for rel in rels:
+        src, dst = dataset / rel, staging / rel
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        if src.is_dir():
+            shutil.copytree(src, dst, copy_function=_link_or_copy,
+                            ignore=lambda d, names: [n for n in names if n.startswith(".")])
+        else:
+            _link_or_copy(src, dst)
+        entries.append(Entry(rel, "table" if rel.endswith(".parquet") or src.is_dir() else "file"))
+    return commit(dataset, run_id, entries, lambda prev, recs: {**old, "entries": {}})
+
+
+def _link_or_copy(src: str | Path, dst: str | Path) -> None:
+    try:
+        os.link(src, dst)
+    except OSError:
+        shutil.copy2(src, dst)

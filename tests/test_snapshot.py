@@ -1,0 +1,221 @@
+"""Snapshot commits: one atomic switch per run, staged part files (INTERFACES B), pins, leftovers, legacy import."""
+from __future__ import annotations
+
+import json
+import os
+
+import numpy as np
+import pandas as pd
+import pyarrow.parquet as pq
+import pytest
+
+from handpipe.pipeline import io, runner, snapshot
+from handpipe.schemas import HUMAN24_JOINTS, SchemaError
+
+
+def glove_df(n=6, subject="S01", session="1", trial="t1", seed=0):
+    rng = np.random.default_rng(seed)
+    d = {"subject": [subject] * n, "session": [session] * n, "trial": [trial] * n, "frame": np.arange(n),
+         "t": np.arange(n) / 100.0, "grasp": [None] * n, "object": [None] * n, "phase": ["rest"] * n}
+    for j in HUMAN24_JOINTS + ("wrist_fe", "wrist_aa"):
+        d[j] = rng.normal(size=n)
+    d["estimated"] = [""] * n
+    return pd.DataFrame(d)
+
+
+def quarantine_df(sources=()):
+    return pd.DataFrame({"source": list(sources), "line": list(range(1, len(sources) + 1)),
+                         "reason": ["bad"] * len(sources), "content": ["x"] * len(sources)})
+
+
+@pytest.fixture()
+def src(tmp_path):
+    p = tmp_path / "in.txt"
+    p.write_text("x")
+    return p
+
+
+def test_run_is_one_snapshot_with_stable_links(tmp_path, src):
+    ds = tmp_path / "ds"
+    r = runner.run_stage("ingest.glove", ds, {}, [src], lambda: {"glove": glove_df(), "glove_quarantine": quarantine_df(["a"])})
+    assert r.snapshot == 1 and snapshot.current_id(ds) == 1
+    for rel in ("glove", "quarantine/glove.parquet", "manifest.json"):
+        assert os.path.islink(ds / rel) and os.readlink(ds / rel).startswith(("../.handpipe/current", ".handpipe/current"))
+    assert len(pd.read_parquet(ds / "glove")) == 6   # plain pandas through the link
+    m = json.loads((ds / "manifest.json").read_text())
+    assert m["snapshot"] == 1 and m["entries"]["glove"]["rows"] == 6
+    assert m["entries"]["glove"]["sha256"] == io.table_fingerprint(ds / "glove")
+    runner.run_stage("ingest.glove", ds, {"a": 2}, [src], lambda: {"glove": glove_df(3)})
+    assert snapshot.current_id(ds) == 2
+    m = json.loads((ds / "manifest.json").read_text())
+    # the quarantine table of run 1 is kept (this run did not write it); glove is the new version
+    assert m["entries"]["quarantine/glove.parquet"]["object"] != m["entries"]["glove"]["object"]
+    assert len(io.read_table(ds / "glove")) == 3 and len(io.read_table(ds / "quarantine" / "glove.parquet")) == 1
+    assert [r["stage"] for r in m["runs"]] == ["ingest.glove", "ingest.glove"]
+    assert snapshot.leftovers(ds) == []
+
+
+def _fake_partition_stage(ctx: runner.StageContext) -> runner.StageOutput:
+    """A stage whose partition tasks write their own part files (INTERFACES B)."""
+    for i, (subject, session) in enumerate([("S01", "1"), ("S01", "2"), ("S02", "1")]):
+        df = glove_df(4 + i, subject, session, trial=f"t{i}", seed=i)
+        path = ctx.part_path("glove", i, {"subject": subject, "session": session})
+        assert path.is_relative_to(ctx.staging) and path.name == f"part-{i:05d}.parquet"
+        io.write_part(path, df, "glove")
+        io.write_part(path, df, "glove")   # a retried task overwrites its part: idempotent
+    return runner.StageOutput(staged={"glove": ctx.staging / "glove"}, tables={"glove_quarantine": quarantine_df()})
+
+
+def test_staged_parts_are_committed_like_tables(tmp_path, src):
+    ds = tmp_path / "ds"
+    seen = []
+
+    def compute(ctx):
+        seen.append(ctx.staging)
+        assert ctx.staging.is_dir() and ctx.staging.is_relative_to(ds)
+        return _fake_partition_stage(ctx)
+
+    r = runner.run_stage("ingest.glove", ds, {}, [src], compute)
+    assert r.rows["glove"] == 4 + 5 + 6 and not seen[0].exists()
+    back = io.read_table(ds / "glove")
+    assert len(back) == 15 and sorted(back["session"].unique()) == ["1", "2"]
+    assert (ds / "glove" / "subject=S01" / "session=2" / "part-00001.parquet").is_file()
+    # the footer carries the schema exactly as write_table writes it
+    assert io.table_metadata(ds / "glove")["schema"]["name"] == "glove"
+    m = json.loads((ds / "manifest.json").read_text())
+    assert m["runs"][-1]["outputs"]["glove"]["rows"] == 15
+
+
+def test_staged_parts_with_a_foreign_schema_are_refused(tmp_path, src):
+    ds = tmp_path / "ds"
+    runner.run_stage("ingest.glove", ds, {}, [src], lambda: {"glove": glove_df(2)})
+
+    def compute(ctx):
+        p = ctx.part_path("glove", 0, {"subject": "S01", "session": "1"})
+        io.write_part(p, quarantine_df(["a"]), "quarantine")
+        return runner.StageOutput(staged={"glove": ctx.staging / "glove"})
+
+    with pytest.raises(SchemaError, match="expected a part of table 'glove'"):
+        runner.run_stage("ingest.glove", ds, {"x": 1}, [src], compute)
+    assert snapshot.current_id(ds) == 1 and len(io.read_table(ds / "glove")) == 2
+    assert snapshot.leftovers(ds) == []
+
+
+def test_failed_first_run_leaves_no_dataset(tmp_path, src):
+    ds = tmp_path / "new"
+
+    def boom():
+        raise RuntimeError("stage failed")
+
+    with pytest.raises(RuntimeError):
+        runner.run_stage("ingest.glove", ds, {}, [src], boom)
+    assert not ds.exists()
+
+
+def test_incremental_replace_keeps_other_partitions(tmp_path, src):
+    ds = tmp_path / "ds"
+    rep = lambda keys: runner.Replace(("subject", "session", "trial"), set(keys), "recording")  # noqa: E731
+
+    def run(dfs, keys, sources):
+        def compute():
+            return runner.StageOutput(tables={"glove": pd.concat(dfs, ignore_index=True), "glove_quarantine": quarantine_df(sources)},
+                                      replace={"glove": rep(keys), "glove_quarantine": runner.Replace(("source",), {(s,) for s in sources})})
+        return runner.run_stage("ingest.glove", ds, {"k": sorted(keys)}, [src], compute)
+
+    a = glove_df(5, "S01", "1", "a")
+    b = glove_df(7, "S01", "1", "b", seed=1)
+    r1 = run([a], [("S01", "1", "a")], ["a.txt"])
+    assert r1.merged == {}   # nothing to merge into
+    r2 = run([b], [("S01", "1", "b")], ["b.txt"])
+    assert r2.merged["glove"] == {"added": 1, "replaced": 0, "kept": 1, "unit": "recording"}
+    g = io.read_table(ds / "glove")
+    assert sorted(g["trial"].unique()) == ["a", "b"] and len(g) == 12
+    assert sorted(io.read_table(ds / "quarantine" / "glove.parquet")["source"]) == ["a.txt", "b.txt"]
+    # the same recording again replaces only its own rows; an untouched part file is hard-linked, not copied
+    a2 = glove_df(3, "S01", "1", "a", seed=5)
+    c = glove_df(2, "S02", "1", "c", seed=6)
+    r3 = run([a2, c], [("S01", "1", "a"), ("S02", "1", "c")], ["a.txt"])
+    assert r3.merged["glove"] == {"added": 1, "replaced": 1, "kept": 1, "unit": "recording"}
+    g = io.read_table(ds / "glove")
+    assert g.groupby("trial").size().to_dict() == {"a": 3, "b": 7, "c": 2}
+    assert np.allclose(g[g.trial == "a"]["index_pip"].to_numpy(), a2["index_pip"].to_numpy())
+    assert r3.rows["glove"] == 12 and snapshot.leftovers(ds) == []
+    m = json.loads((ds / "manifest.json").read_text())
+    assert m["entries"]["glove"]["sha256"] == io.table_fingerprint(ds / "glove")
+
+
+def test_incremental_keeps_untouched_files_as_hard_links(tmp_path, src):
+    ds = tmp_path / "ds"
+
+    def run(df, keys):
+        return runner.run_stage("ingest.glove", ds, {"k": sorted(keys)}, [src], lambda: runner.StageOutput(
+            tables={"glove": df}, replace={"glove": runner.Replace(("subject", "session", "trial"), set(keys))}))
+
+    run(glove_df(4, "S01", "1", "a"), [("S01", "1", "a")])
+    f1 = next((ds / "glove" / "subject=S01").rglob("*.parquet")).resolve()
+    run(glove_df(4, "S02", "1", "b"), [("S02", "1", "b")])
+    f2 = next((ds / "glove" / "subject=S01").rglob("*.parquet")).resolve()
+    assert f1 != f2 and os.stat(f2).st_ino == os.stat(f1).st_ino or not f1.exists()
+
+
+def test_reader_keeps_its_snapshot_while_a_writer_commits(tmp_path, src):
+    ds = tmp_path / "ds"
+    runner.run_stage("ingest.glove", ds, {}, [src], lambda: {"glove": glove_df(4)})
+    snapshot.release_all_pins()
+    p = snapshot.pin(ds)
+    assert p.snapshot == 1
+    pinned = io.pinned_path(ds / "glove")
+    h1 = io.table_fingerprint(ds / "glove")
+    # other "processes" commit twice (the pin of this process is taken out of the way and put back)
+    mine = snapshot._PINS.pop(snapshot._key(ds))
+    for k in range(2):
+        runner.run_stage("ingest.glove", ds, {"k": k}, [src], lambda: {"glove": glove_df(9)})
+        snapshot.release_all_pins()
+    snapshot._PINS[snapshot._key(ds)] = mine
+    assert snapshot.current_id(ds) == 3
+    assert pinned.exists(), "the pinned snapshot's table survives later commits' clean-up"
+    assert len(io.read_table(ds / "glove")) == 4 and io.table_fingerprint(ds / "glove") == h1
+    snapshot.release_all_pins()
+    assert len(io.read_table(ds / "glove")) == 9
+    # once nobody reads it, the next writer removes it
+    runner.run_stage("ingest.glove", ds, {"k": 9}, [src], lambda: {"glove": glove_df(2)})
+    assert not pinned.exists()
+
+
+def test_leftovers_are_listed_and_repaired(tmp_path, src):
+    ds = tmp_path / "ds"
+    runner.run_stage("ingest.glove", ds, {}, [src], lambda: {"glove": glove_df(4)})
+    md = snapshot.meta_dir(ds)
+    (md / "staging" / "dead-run" / "glove").mkdir(parents=True)
+    (md / "objects" / "orphan" / "glove").mkdir(parents=True)
+    (md / "snapshots" / "00000009").mkdir()
+    os.symlink(".handpipe/current/glove_sensors", ds / "glove_sensors")   # link of a never-committed table
+    (ds / "glove").unlink()                                                # a link lost in a kill
+    (ds / ".manifest.json.tmp-abc").write_text("{")                       # older handpipe's temp file
+    why = {p.relative_to(ds).as_posix(): w for p, w in snapshot.leftovers(ds)}
+    assert set(why) == {".handpipe/staging/dead-run", ".handpipe/objects/orphan", ".handpipe/snapshots/00000009",
+                        "glove_sensors", "glove", ".manifest.json.tmp-abc"}
+    snapshot.recover(ds)
+    assert snapshot.leftovers(ds) == [] and len(io.read_table(ds / "glove")) == 4
+    assert not os.path.lexists(ds / "glove_sensors")
+
+
+def test_legacy_dataset_is_imported_as_snapshot_1(tmp_path, src):
+    ds = tmp_path / "ds"
+    io.write_table(ds / "glove", glove_df(5), "glove")
+    (ds / "manifest.json").write_text(json.dumps({"handpipe_manifest": 1, "runs": [
+        {"stage": "ingest.glove", "key": None, "fingerprint": "x", "finished": "then",
+         "outputs": {"glove": {"path": "glove", "rows": 5}}}]}))
+    (ds / ".handpipe-tmp" / "abc").mkdir(parents=True)
+    runner.run_stage("ingest.glove", ds, {}, [src], lambda: {"glove_quarantine": quarantine_df(["z"])})
+    assert snapshot.current_id(ds) == 2 and os.path.islink(ds / "glove")
+    assert len(io.read_table(ds / "glove")) == 5
+    m = json.loads((ds / "manifest.json").read_text())
+    assert [r["stage"] for r in m["runs"]] == ["ingest.glove", "ingest.glove"]
+    assert not (ds / ".handpipe-tmp").exists() and snapshot.leftovers(ds) == []
+
+
+def test_row_counts_come_from_footers(tmp_path):
+    io.write_table(tmp_path / "glove", pd.concat([glove_df(3), glove_df(4, "S02")]), "glove")
+    assert io.count_rows(tmp_path / "glove") == 7
+    assert sum(pq.ParquetFile(f).metadata.num_rows for f in io.data_files(tmp_path / "glove")) == 7
