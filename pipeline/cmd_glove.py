@@ -209,6 +209,8 @@ def ingest_glove_cmd(
     max_bad_fraction: float = typer.Option(0.01, "--max-bad-fraction", help="Fail (writing nothing) when more than this fraction of rows is quarantined."),
     jobs: int = typer.Option(1, "--jobs", "-j", help="Worker processes, one input file each (0: one per CPU)."),
     force: bool = typer.Option(False, "--force", help="Re-run even if inputs and parameters are unchanged."),
+    replace: bool = typer.Option(False, "--replace", help="Replace the whole tables. Default: replace only the recordings "
+                                 "(subject/session/trial) read now and keep the dataset's other recordings."),
 ) -> None:
     """Ingest CyberGlove recordings into a dataset: calibrated sensor angles (glove_sensors/, rad), the 24-DoF human
     model joints + wrist (glove/, rad, t in s), and rejected rows with reasons (quarantine/glove.parquet)."""
@@ -233,7 +235,8 @@ def ingest_glove_cmd(
             "subject": subject, "session": session, "rate": rate, "var": var, "units": units, "time_column": time_column}
     files = [p for p, _, _ in found]
     inputs = files + _sidecar_inputs(found) + [Path(v) for v in (opts["calibration"], opts["mapping"], opts["annotations"]) if v]
-    params = {**opts, "paths": [str(p.resolve()) for p in files], "formats": [f for _, f, _ in found], "max_bad_fraction": max_bad_fraction}
+    params = {**opts, "paths": [str(p.resolve()) for p in files], "formats": [f for _, f, _ in found], "max_bad_fraction": max_bad_fraction,
+              "replace": replace}
     tasks = [{"path": str(p), "format": f, "root": str(r), "options": opts, "auto_format": format == "auto"} for p, f, r in found]
     njobs = (os.cpu_count() or 1) if jobs == 0 else max(1, jobs)
     if njobs > 1:
@@ -286,8 +289,13 @@ def ingest_glove_cmd(
                   "estimated": {i["trial"]: i["estimated"] for i in per_rec}}
         summary = {"files": len(tasks), "recordings": len(results), "frames": int(len(glove)), "rows": int(rows), "quarantined": int(bad),
                    "recording_info": per_rec}
+        merge = {}
+        if not replace:   # incremental: the recordings read now replace their own rows, all others are kept
+            recs = runner.Replace(("subject", "session", "trial"), {(i["subject"], i["session"], i["trial"]) for i in per_rec}, "recording")
+            sources = {(str(t["path"]),) for t in tasks} | {(str(x),) for x in quarantine["source"].unique()}
+            merge = {"glove_sensors": recs, "glove": recs, "glove_quarantine": runner.Replace(("source",), sources, "source file")}
         return runner.StageOutput(tables={"glove_sensors": sensors, "glove": glove, "glove_quarantine": quarantine},
-                                  metadata={"glove_sensors": meta_s, "glove": meta_g}, summary=summary)
+                                  metadata={"glove_sensors": meta_s, "glove": meta_g}, summary=summary, replace=merge)
 
     res = runner.run_stage(STAGE, out, params, inputs, compute, force=force, log=ui.info)
     s = res.summary
@@ -306,6 +314,10 @@ def ingest_glove_cmd(
         ui.out.print(f"glove: {s.get('frames')} frames from {s.get('recordings')} recording(s); "
                      f"quarantined {q} row(s) ({(q / s['rows'] if s.get('rows') else 0):.2%})"
                      + (f" -> {out / 'quarantine' / 'glove.parquet'}" if q else ""))
+    m = res.merged.get("glove")
+    if m:
+        ui.out.print(f"glove: added {m['added']}, replaced {m['replaced']}, kept {m['kept']} recording(s) of the dataset "
+                     f"({res.rows.get('glove')} frames in all; --replace replaces the whole table)")
     ui.out.print(f"dataset: {out}  (glove/, glove_sensors/, quarantine/glove.parquet, manifest.json)")
 
 

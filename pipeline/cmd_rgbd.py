@@ -74,6 +74,8 @@ def ingest_rgbd_cmd(
     export_cloud: Optional[int] = typer.Option(None, "--export-cloud", help="Also write the coloured point cloud (PLY, "
                                                "camera frame, m) of this sample of each subject to DATASET/clouds/."),
     force: bool = typer.Option(False, "--force", help="Re-run even if inputs and parameters are unchanged."),
+    replace: bool = typer.Option(False, "--replace", help="Replace the whole tables. Default: replace only the recordings "
+                                 "(subject/session/trial) and subjects read now and keep the dataset's others."),
 ) -> None:
     """Detect fingertip and palm-panel markers in RGB-D frames; write fingertips in the hand frame (m) and subject finger lengths (m)."""
     from handpipe.stages.handmodel import load_hand
@@ -181,7 +183,7 @@ def ingest_rgbd_cmd(
     params = {"markers": cfg.name, "marker_config": cfg.source if Path(markers).suffix == ".json" else markers,
               "depth_scale": depth_scale, "detect": detect, "subject": subject, "session": session,
               "open_hand": open_hand, "hand": hand, "fit": fit, "export_cloud": export_cloud,
-              "paths": [str(p) for p in paths]}
+              "paths": [str(p) for p in paths], "replace": replace}
     n_jobs = jobs if jobs > 0 else (os.cpu_count() or 1)
 
     def compute():
@@ -200,7 +202,14 @@ def ingest_rgbd_cmd(
         if export_cloud is not None:
             files = _clouds(meta, export_cloud)
         summary = dict(out_.summary, quarantined=len(q))
-        return runner.StageOutput(tables=tables, summary=summary, files=files)
+        merge = {}
+        if not replace:   # incremental: the recordings and subjects read now replace their own rows, all others are kept
+            recs = runner.Replace(("subject", "session", "trial"),
+                                  set(zip(meta["subject"].astype(str), meta["session"].astype(str), meta["trial"].astype(str))), "recording")
+            merge = {t: recs for t in tables if t not in ("subjects", "rgbd_quarantine")}
+            merge["subjects"] = runner.Replace(("subject",), {(s,) for s in meta["subject"].astype(str)}, "subject")
+            merge["rgbd_quarantine"] = runner.Replace(("source",), {(str(clicks),)} if clicks else set(), "source file")
+        return runner.StageOutput(tables=tables, summary=summary, files=files, replace=merge)
 
     r = runner.run_stage("ingest.rgbd", out, params, input_files, compute, force=force, log=ui.info)
     if not r.skipped:
@@ -210,6 +219,10 @@ def ingest_rgbd_cmd(
                      f"fingertips {s.get('fingertips_valid', 0)}/{s.get('fingertips_total', 0)}, "
                      f"markers ok {s.get('markers_ok', 0)}, low confidence {s.get('markers_low_confidence', 0)}, "
                      f"missing {s.get('markers_missing', 0)}; {r.seconds:.1f} s")
+        m = r.merged.get("frames")
+        if m:
+            ui.out.print(f"frames: added {m['added']}, replaced {m['replaced']}, kept {m['kept']} recording(s) of the dataset "
+                         f"({r.rows.get('frames')} frames in all; --replace replaces the whole tables)")
 
 
 def _clouds(meta: pd.DataFrame, sample: int) -> dict[str, bytes]:
