@@ -247,7 +247,9 @@ def run_stage(
             started = datetime.now(timezone.utc)
             run_id = snapshot.new_run_id()
             staging = snapshot.staging_dir(dataset, run_id)
+            ACTIVE["writing"] = True
             staging.mkdir(parents=True)
+            ACTIVE["writing"] = False   # an OSError while computing is about an input, not the dataset
             try:
                 ctx = StageContext(staging, rels)
                 result = compute(ctx) if _compute_takes_ctx(compute) else compute()

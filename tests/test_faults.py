@@ -1,0 +1,293 @@
+"""Fault injection with real processes: SIGKILL at every commit point, Ctrl-C / SIGTERM, disk errors, concurrent writers.
+
+Every writing command commits through pipeline/snapshot.py, which passes numbered commit points; the
+environment variable HANDPIPE_FAULT=kill:N makes the process SIGKILL itself at point N (oserror:N raises
+ENOSPC there, sleep:N sleeps). After each kill the dataset must read as exactly the old or the new snapshot,
+the next command must clean up and give the same result as an uninterrupted run.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+from handpipe.pipeline import io, snapshot
+
+from conftest import REPO, run_cli
+
+GLOVE_SRC = REPO / "sample_data" / "glove" / "graspdb"
+RGBD_SRC = REPO / "sample_data" / "rgbd"
+KILL_POINTS = sorted(snapshot.POINTS)
+TABLES = {"ingest glove": ["glove", "glove_sensors", "quarantine/glove.parquet"],
+          "ingest rgbd": ["frames", "markers", "palm_pose", "fingertips", "subjects/subjects.parquet", "quarantine/rgbd.parquet"]}
+STATS = {"kills": 0, "whole": 0}
+
+
+def hp(*args: str, env: dict | None = None, **kw) -> subprocess.Popen:
+    e = dict(os.environ, COLUMNS="200")
+    e.pop(snapshot.FAULT_ENV, None)
+    e.update(env or {})
+    return subprocess.Popen([sys.executable, "-m", "handpipe.pipeline", "-q", *args], env=e,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw)
+
+
+def hp_run(*args: str, env: dict | None = None, timeout: float = 120) -> tuple[int, str, str]:
+    p = hp(*args, env=env)
+    out, err = p.communicate(timeout=timeout)
+    return p.returncode, out, err
+
+
+def _glove_inputs(root: Path) -> tuple[Path, Path]:
+    a, b = root / "A", root / "B"
+    for d, su in ((a, "su01"), (b, "su03")):
+        d.mkdir(parents=True)
+        for f in GLOVE_SRC.glob(f"01_ex01-rad-001-grasp-{su}*"):
+            shutil.copy(f, d / f.name)
+    return a, b
+
+
+def _rgbd_inputs(root: Path) -> tuple[Path, Path]:
+    a, b = root / "A" / "su01", root / "B" / "su02"
+    shutil.copytree(RGBD_SRC / "su01", a)
+    shutil.copytree(RGBD_SRC / "su02", b)
+    return a, b
+
+
+def state(ds: Path, rels: list[str]) -> dict:
+    """What a reader sees: per table the sorted recordings; checked against the manifest of the same snapshot."""
+    snapshot.release_all_pins()
+    m = json.loads((ds / "manifest.json").read_text())
+    seen = {}
+    for rel in rels:
+        rec = m["entries"].get(rel)
+        if rec is None:
+            assert not io.table_exists(ds / rel), f"{rel} readable but not in the manifest"
+            seen[rel] = None
+            continue
+        df = io.read_table(ds / rel)
+        assert len(df) == rec["rows"], f"{rel}: {len(df)} rows read, manifest says {rec['rows']}"
+        assert io.table_fingerprint(ds / rel) == rec["sha256"], f"{rel}: content differs from the manifest's hash"
+        key = "trial" if "trial" in df.columns else ("subject" if "subject" in df.columns else "source")
+        seen[rel] = sorted(map(str, df[key].unique()))
+    # plain pandas agrees for a partitioned table
+    first = rels[0]
+    if seen[first] is not None:
+        assert len(pd.read_parquet(ds / first)) == m["entries"][first]["rows"]
+    snapshot.release_all_pins()
+    return {"snapshot": m["snapshot"], "runs": len(m["runs"]), "tables": seen,
+            "hashes": {rel: (m["entries"].get(rel) or {}).get("sha256") for rel in rels}}
+
+
+@pytest.fixture(scope="module")
+def glove_case(tmp_path_factory):
+    root = tmp_path_factory.mktemp("glove")
+    a, b = _glove_inputs(root)
+    base = root / "base"
+    assert run_cli("-q", "ingest", "glove", str(a), "--out", str(base))[0] == 0
+    ref = root / "ref"
+    shutil.copytree(base, ref, symlinks=True)
+    assert run_cli("-q", "ingest", "glove", str(b), "--out", str(ref))[0] == 0
+    rels = TABLES["ingest glove"]
+    return {"root": root, "base": base, "args": ["ingest", "glove", str(b)], "rels": rels,
+            "old": state(base, rels), "new": state(ref, rels)}
+
+
+@pytest.fixture(scope="module")
+def rgbd_case(tmp_path_factory):
+    root = tmp_path_factory.mktemp("rgbd")
+    a, b = _rgbd_inputs(root)
+    base = root / "base"
+    assert run_cli("-q", "ingest", "rgbd", str(a), "--out", str(base), "--jobs", "1")[0] == 0
+    ref = root / "ref"
+    shutil.copytree(base, ref, symlinks=True)
+    assert run_cli("-q", "ingest", "rgbd", str(b), "--out", str(ref), "--jobs", "1")[0] == 0
+    rels = TABLES["ingest rgbd"]
+    return {"root": root, "base": base, "args": ["ingest", "rgbd", str(b), "--jobs", "1"], "rels": rels,
+            "old": state(base, rels), "new": state(ref, rels)}
+
+
+def _kill_and_check(case: dict, point: int, tmp_path: Path, extra: list[str] = ()) -> None:
+    ds = tmp_path / "ds"
+    shutil.copytree(case["base"], ds, symlinks=True)
+    args = [*case["args"], "--out", str(ds), *extra]
+    code, out, err = hp_run(*args, env={snapshot.FAULT_ENV: f"kill:{point}"})
+    STATS["kills"] += 1
+    assert code == -signal.SIGKILL, (code, err)
+    seen = state(ds, case["rels"])
+    want = case["old"] if point < 6 else case["new"]
+    assert seen["tables"] == want["tables"], f"kill at point {point} ({snapshot.POINTS[point]}): not one whole snapshot"
+    assert seen["runs"] == want["runs"]
+    STATS["whole"] += 1
+    # the next command cleans up and ends where an uninterrupted run ends
+    code, out, err = run_cli("-q", *args)
+    assert code == 0, err
+    assert state(ds, case["rels"])["tables"] == case["new"]["tables"]
+    assert snapshot.leftovers(ds) == [], snapshot.leftovers(ds)
+
+
+@pytest.mark.parametrize("point", KILL_POINTS)
+def test_kill_ingest_glove_at_every_commit_point(glove_case, point, tmp_path):
+    _kill_and_check(glove_case, point, tmp_path)
+
+
+@pytest.mark.parametrize("point", KILL_POINTS)
+def test_kill_ingest_rgbd_at_every_commit_point(rgbd_case, point, tmp_path):
+    _kill_and_check(rgbd_case, point, tmp_path)
+
+
+@pytest.mark.parametrize("point", [2, 4, 6])
+def test_kill_fit_synergies_at_commit_points(glove_case, point, tmp_path):
+    ds = tmp_path / "ds"
+    shutil.copytree(glove_case["base"], ds, symlinks=True)
+    args = ["fit", "synergies", "--in", str(ds), "--no-weights"]
+    code, _, err = hp_run(*args, env={snapshot.FAULT_ENV: f"kill:{point}"})
+    STATS["kills"] += 1
+    assert code == -signal.SIGKILL, err
+    snapshot.release_all_pins()
+    m = json.loads((ds / "manifest.json").read_text())
+    fitted = any(r.startswith("synergies/") for r in m["entries"])
+    assert fitted == (point >= 6) and all(os.path.exists(ds / r) for r in m["entries"])
+    STATS["whole"] += 1
+    assert run_cli("-q", *args)[0] == 0
+    assert snapshot.leftovers(ds) == [] and io.table_exists(ds / "synergies" / "glove" / "synergies.parquet")
+
+
+def test_repair_after_a_kill(glove_case, tmp_path):
+    ds = tmp_path / "ds"
+    shutil.copytree(glove_case["base"], ds, symlinks=True)
+    code, _, _ = hp_run(*glove_case["args"], "--out", str(ds), env={snapshot.FAULT_ENV: "kill:4"})
+    assert code == -signal.SIGKILL
+    code, out, err = run_cli("dataset", "check", str(ds))
+    assert code == 1 and "leftover" in out and "--repair" in err
+    code, out, err = run_cli("dataset", "check", str(ds), "--repair")
+    assert code == 0, err
+    assert out.strip().endswith("ok") and snapshot.leftovers(ds) == []
+    assert state(ds, glove_case["rels"])["tables"] == glove_case["old"]["tables"]
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_interrupt_exits_130_and_leaves_the_dataset_unchanged(glove_case, sig, tmp_path):
+    ds = tmp_path / "ds"
+    shutil.copytree(glove_case["base"], ds, symlinks=True)
+    p = hp(*glove_case["args"], "--out", str(ds), env={snapshot.FAULT_ENV: "sleep:1", "HANDPIPE_FAULT_SLEEP": "60"})
+    staging = snapshot.meta_dir(ds) / "staging"
+    deadline = time.monotonic() + 60
+    while not (staging.is_dir() and any(staging.iterdir())) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    time.sleep(0.3)   # inside the staged-but-not-committed window
+    p.send_signal(sig)
+    out, err = p.communicate(timeout=60)
+    assert p.returncode == 130, err
+    assert err.strip().splitlines()[-1] == f"interrupted; {ds} unchanged"
+    assert "Traceback" not in err
+    assert state(ds, glove_case["rels"])["tables"] == glove_case["old"]["tables"]
+    assert snapshot.leftovers(ds) == []
+
+
+@pytest.mark.parametrize("point", [1, 2, 3, 4, 5])
+def test_disk_error_while_writing_is_one_line_and_keeps_the_old_snapshot(glove_case, point, tmp_path, monkeypatch):
+    ds = tmp_path / "ds"
+    shutil.copytree(glove_case["base"], ds, symlinks=True)
+    monkeypatch.setenv(snapshot.FAULT_ENV, f"oserror:{point}")
+    code, out, err = run_cli("-q", *glove_case["args"], "--out", str(ds))
+    monkeypatch.delenv(snapshot.FAULT_ENV)
+    assert code == 1
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "No space left on device" in lines[0] and f"{ds} unchanged (snapshot 1)" in lines[0]
+    assert state(ds, glove_case["rels"])["tables"] == glove_case["old"]["tables"]
+    assert run_cli("-q", *glove_case["args"], "--out", str(ds))[0] == 0
+    assert snapshot.leftovers(ds) == []
+
+
+def test_real_write_error_names_the_path(glove_case, tmp_path, monkeypatch):
+    """A real OSError from the filesystem layer (EROFS on the staging directory) is one line naming the path."""
+    ds = tmp_path / "ds"
+    shutil.copytree(glove_case["base"], ds, symlinks=True)
+    real_mkdir = Path.mkdir
+
+    def mkdir(self, *a, **k):
+        if "staging" in self.parts:
+            raise OSError(30, "Read-only file system", str(self))
+        return real_mkdir(self, *a, **k)
+
+    monkeypatch.setattr(Path, "mkdir", mkdir)
+    code, out, err = run_cli("-q", *glove_case["args"], "--out", str(ds), "--force")
+    monkeypatch.undo()
+    assert code == 1 and len(err.strip().splitlines()) == 1
+    assert "Read-only file system" in err and "staging" in err and "unchanged" in err
+    assert state(ds, glove_case["rels"])["tables"] == glove_case["old"]["tables"]
+
+
+# ---------------------------------------------------------------------------------------------- concurrency
+CONC = {"pairs": 0, "complete": 0}
+
+
+@pytest.mark.parametrize("rep", range(3))
+def test_two_ingests_at_once_lose_nothing(glove_case, rep, tmp_path):
+    a, b = glove_case["root"] / "A", glove_case["root"] / "B"
+    ds = tmp_path / "ds"
+    procs = [hp("ingest", "glove", str(x), "--out", str(ds)) for x in ((a, b) if rep % 2 == 0 else (b, a))]
+    res = [(p.wait(timeout=120), p.communicate()) for p in procs]
+    CONC["pairs"] += 1
+    assert [r[0] for r in res] == [0, 0], [r[1][1] for r in res]
+    seen = state(ds, glove_case["rels"])
+    assert seen["tables"] == glove_case["new"]["tables"] or seen["tables"]["glove"] == glove_case["new"]["tables"]["glove"]
+    assert seen["snapshot"] == 2 and snapshot.leftovers(ds) == []
+    CONC["complete"] += 1
+
+
+def test_second_writer_stops_naming_the_holder(glove_case, tmp_path):
+    ds = tmp_path / "ds"
+    shutil.copytree(glove_case["base"], ds, symlinks=True)
+    holder = hp(*glove_case["args"], "--out", str(ds), env={snapshot.FAULT_ENV: "sleep:1", "HANDPIPE_FAULT_SLEEP": "60"})
+    staging = snapshot.meta_dir(ds) / "staging"
+    deadline = time.monotonic() + 60
+    while not (staging.is_dir() and any(staging.iterdir())) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    try:
+        code, out, err = run_cli("--wait", "0.3", "-q", "ingest", "glove", str(glove_case["root"] / "A"), "--out", str(ds), "--force")
+        assert code == 1 and len(err.strip().splitlines()) == 1
+        assert f"pid {holder.pid}" in err and "ingest glove" in err and "nothing was written" in err
+    finally:
+        holder.kill()   # a dead holder's lock is released by the kernel
+        holder.communicate()
+    CONC["pairs"] += 1
+    assert state(ds, glove_case["rels"])["tables"] == glove_case["old"]["tables"]
+    # the stale lock of the killed holder does not block the next writer
+    assert run_cli("--wait", "0", "-q", *glove_case["args"], "--out", str(ds))[0] == 0
+    assert state(ds, glove_case["rels"])["tables"] == glove_case["new"]["tables"]
+    CONC["complete"] += 1
+
+
+def test_fit_while_ingesting_records_what_it_read(glove_case, tmp_path):
+    ds = tmp_path / "ds"
+    shutil.copytree(glove_case["base"], ds, symlinks=True)
+    ing = hp(*glove_case["args"], "--out", str(ds))
+    fit = hp("fit", "synergies", "--in", str(ds), "--no-weights")
+    assert ing.wait(timeout=120) == 0, ing.communicate()[1]
+    code = fit.wait(timeout=120)
+    err = fit.communicate()[1]
+    assert code == 0, err
+    CONC["pairs"] += 1
+    snapshot.release_all_pins()
+    m = json.loads((ds / "manifest.json").read_text())
+    fit_run = next(r for r in m["runs"] if r["stage"] == "fit.synergies")
+    # the recorded hash is the hash of the glove version of the snapshot it read (old or new, never a mix)
+    want = {glove_case["old"]["snapshot"]: glove_case["old"]["hashes"]["glove"], 2: m["entries"]["glove"]["sha256"]}
+    assert fit_run["input_tables"]["glove"] == want[fit_run["input_snapshot"]]
+    CONC["complete"] += 1
+
+
+def test_zz_report_counts(capsys):
+    """Prints the totals quoted in the issue's closing note (runs last in this file)."""
+    with capsys.disabled():
+        print(f"\nfault injection: {STATS['kills']} kills tried / {STATS['whole']} whole snapshots; "
+              f"{CONC['pairs']} concurrent pairs / {CONC['complete']} with nothing lost")
