@@ -129,6 +129,9 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError:  # not the main thread (embedded use): leave signals alone
         prev_term = None
     try:
+        from .options import reject_nonfinite
+
+        reject_nonfinite(list(sys.argv[1:] if argv is None else argv))
         rv = app(args=argv, standalone_mode=False)
         if rv == 130:   # Typer turns Ctrl-C into exit code 130 and returns it
             return _interrupted()

@@ -16,7 +16,7 @@ from handpipe.stages.glove.ingest import IngestResult, auto_layout, ingest_recor
 from handpipe.stages.glove.layouts import load_layout
 from handpipe.stages.glove.mapping import DEFAULT_MAPPING, load_mapping
 
-from . import runner, ui
+from . import options, runner, ui
 from .errors import HandpipeError, InputError, TooManyBadRows
 
 STAGE = "ingest.glove"
@@ -222,6 +222,8 @@ def ingest_glove_cmd(
         raise HandpipeError(f"--max-bad-fraction: expected a fraction in [0, 1], found {max_bad_fraction}")
     if rate is not None and rate <= 0:
         raise HandpipeError(f"--rate: expected a positive sample rate in Hz, found {rate}")
+    options.positive("--rate", rate, upper=1e7)
+    options.int_range("--jobs", jobs, 0, 4096)
     if layout != "auto":
         load_layout(layout)  # fail early on a bad layout
     for flag, v in (("--calibration", calibration), ("--mapping", mapping), ("--annotations", annotations)):

@@ -11,7 +11,7 @@ import numpy as np
 import pandas as pd
 import typer
 
-from . import runner, ui
+from . import options, runner, ui
 from .errors import InputError
 
 FIT_METHODS = ("rigid", "affine")
@@ -76,6 +76,10 @@ def ingest_rgbd_cmd(
     force: bool = typer.Option(False, "--force", help="Re-run even if inputs and parameters are unchanged."),
     replace: bool = typer.Option(False, "--replace", help="Replace the whole tables. Default: replace only the recordings "
                                  "(subject/session/trial) and subjects read now and keep the dataset's others."),
+    allow_outside_paths: bool = typer.Option(False, "--allow-outside-paths", help="Accept image paths in frames.csv / rgb.txt "
+                                             "that lead outside the recording folder."),
+    max_pixels: int = typer.Option(100_000_000, "--max-pixels", help="Refuse images whose header declares more pixels "
+                                   "(width x height; checked before decoding)."),
 ) -> None:
     """Detect fingertip and palm-panel markers in RGB-D frames; write fingertips in the hand frame (m) and subject finger lengths (m)."""
     from handpipe.stages.handmodel import load_hand
@@ -88,9 +92,14 @@ def ingest_rgbd_cmd(
         raise InputError(f"--fit: expected one of {', '.join(FIT_METHODS)}, found {fit!r}")
     if depth_scale is not None and not depth_scale > 0:
         raise InputError(f"--depth-scale: expected a positive number of units per metre, found {depth_scale}")
+    options.positive("--depth-scale", depth_scale, upper=1e7)
+    options.int_range("--chunk", chunk, 1, 1_000_000)
+    options.int_range("--jobs", jobs, 0, 4096)
+    options.int_range("--export-cloud", export_cloud, 0)
+    options.int_range("--max-pixels", max_pixels, 1)
     cfg = load_markers(markers)
     hand_model = load_hand(hand)
-    recs = fr.discover(paths)
+    recs = fr.discover(paths, allow_outside=allow_outside_paths)
     intr_override = load_intrinsics(intrinsics) if intrinsics else None
     label_index = {lab: i for i, lab in enumerate(cfg.labels)}
     click_rows, quarantine = _parse_clicks(clicks, label_index) if clicks else ({}, [])
@@ -143,7 +152,7 @@ def ingest_rgbd_cmd(
         n = len(df)
         for a in range(0, n, max(chunk, 1)):
             tasks.append(ChunkTask(list(df["color"].iloc[a:a + chunk]), list(df["depth"].iloc[a:a + chunk]),
-                                   fclicks[a:a + chunk], cfg, intr, float(scale), detect))
+                                   fclicks[a:a + chunk], cfg, intr, float(scale), detect, max_pixels))
         metas.append(df)
         input_files += rec.index_files + [Path(p) for p in df["color"]] + [Path(p) for p in df["depth"]]
     for key, picks in click_rows.items():

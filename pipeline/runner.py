@@ -389,8 +389,9 @@ def map_partitions(fn: Callable[[Any], Any], items: Sequence[Any], jobs: int = 1
                 progress(1)
     except BaseException:
         # Ctrl-C / SIGTERM / a failed task: stop the workers now instead of waiting for their tasks
+        procs = list((getattr(ex, "_processes", None) or {}).values())
         ex.shutdown(wait=False, cancel_futures=True)
-        for p in list(getattr(ex, "_processes", {}).values()):
+        for p in procs:
             p.terminate()
         raise
     ex.shutdown(wait=True)

@@ -34,12 +34,73 @@ _NAME_RULES = (
 )
 
 
+def check_urdf_xml(p: Path) -> None:
+    """Strict XML (no recover mode, no entities) and a joint tree: refuse truncation, loops, two parents, dangling links.
+
+    yourdfpy parses leniently (a truncated file loses joints silently) and a joint loop makes every walk up
+    the tree endless, so the structure is checked here first, naming the line.
+    """
+    from lxml import etree
+
+    try:
+        parser = etree.XMLParser(recover=False, resolve_entities=False, no_network=True, huge_tree=False)
+        root = etree.parse(str(p), parser).getroot()
+    except etree.XMLSyntaxError as e:
+        line = e.position[0] if getattr(e, "position", None) else e.lineno
+        raise HandModelError(f"{p}:{line}: expected well-formed URDF XML, found {e.msg or 'a syntax error'} "
+                             f"(a truncated or damaged file?)") from None
+    except OSError as e:
+        raise HandModelError(f"{p}: expected a readable URDF file, found {type(e).__name__}: {e}") from None
+    def local(el) -> str:
+        return etree.QName(el).localname if isinstance(el.tag, str) else ""
+
+    if local(root) != "robot":
+        raise HandModelError(f"{p}:{root.sourceline}: expected a <robot> root element, found <{local(root) or root.tag}>")
+    links = {}
+    for el in (c for c in root if local(c) == "link"):
+        name = el.get("name")
+        if not name:
+            raise HandModelError(f"{p}:{el.sourceline}: expected a name on <link>, found none")
+        if name in links:
+            raise HandModelError(f"{p}:{el.sourceline}: expected unique link names, found link {name!r} twice")
+        links[name] = el.sourceline
+    parent_of: dict[str, tuple[str, str, int]] = {}
+    for el in (c for c in root if local(c) == "joint"):
+        jname = el.get("name") or "?"
+        pe = next((c for c in el if local(c) == "parent"), None)
+        ce = next((c for c in el if local(c) == "child"), None)
+        if pe is None or ce is None or not pe.get("link") or not ce.get("link"):
+            raise HandModelError(f"{p}:{el.sourceline}: joint {jname!r}: expected <parent link=...> and <child link=...>, found "
+                                 f"{'no parent' if pe is None or not pe.get('link') else 'no child'}")
+        parent, child = pe.get("link"), ce.get("link")
+        for role, ln in (("parent", parent), ("child", child)):
+            if ln not in links:
+                raise HandModelError(f"{p}:{el.sourceline}: joint {jname!r}: expected its {role} link {ln!r} to be a <link> of the file, found none")
+        if child in parent_of:
+            other = parent_of[child]
+            raise HandModelError(f"{p}:{el.sourceline}: joint {jname!r}: expected link {child!r} to have one parent joint, "
+                                 f"found a second one (joint {other[1]!r}, line {other[2]}): a kinematic loop or duplicate")
+        parent_of[child] = (parent, jname, el.sourceline)
+    for start in parent_of:
+        seen = []
+        link = start
+        while link in parent_of:
+            if link in seen:
+                loop = seen[seen.index(link):]
+                j = parent_of[loop[0]]
+                raise HandModelError(f"{p}:{j[2]}: expected a tree of joints, found a loop through links {' -> '.join(loop)} "
+                                     f"(joint {j[1]!r})")
+            seen.append(link)
+            link = parent_of[link][0]
+
+
 def _load(path: str):
     import yourdfpy
 
     p = Path(path)
     if not p.exists():
         raise HandModelError(f"{p}: URDF file not found")
+    check_urdf_xml(p)
     try:
         return yourdfpy.URDF.load(str(p), build_scene_graph=False, load_meshes=False,
                                   build_collision_scene_graph=False, load_collision_meshes=False)

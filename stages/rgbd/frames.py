@@ -122,21 +122,48 @@ class RecordingWriter:
 
 
 # --------------------------------------------------------------------------- readers
-def _read_handpipe(root: Path) -> Recording:
+def inside(path: Path, root: Path) -> bool:
+    """Whether ``path`` (symlinks resolved) lies in the directory ``root``."""
+    try:
+        Path(path).resolve().relative_to(Path(root).resolve())
+        return True
+    except ValueError:
+        return False
+
+
+def _read_handpipe(root: Path, allow_outside: bool = False) -> Recording:
     src = root / "frames.csv"
     try:
-        df = pd.read_csv(src, dtype={c: "string" for c in META_COLUMNS}, keep_default_na=True)
+        df = pd.read_csv(src, dtype={c: "string" for c in (*META_COLUMNS, "frame", "color", "depth")}, keep_default_na=True)
     except (pd.errors.ParserError, UnicodeDecodeError, ValueError) as e:
-        raise InputError(f"{src}: expected a CSV with columns frame,t,color,depth, found unreadable content ({e})") from None
+        raise InputError(f"{src}: expected a CSV with columns frame,t,color,depth, found unreadable content ({type(e).__name__})") from None
     missing = [c for c in ("frame", "t", "color", "depth") if c not in df.columns]
     if missing:
         raise InputError(f"{src}:1: expected columns frame,t,color,depth, found {list(df.columns)} (missing {missing})")
-    for c in ("frame", "t"):
-        bad = pd.to_numeric(df[c], errors="coerce").isna()
-        if bad.any():
-            i = int(np.argmax(bad.to_numpy()))
-            raise InputError.at(src, i + 2, f"a number in column {c}", repr(df[c].iloc[i]))
-    out = pd.DataFrame({"frame": df["frame"].astype(np.int64), "t": df["t"].astype(float),
+    # frame ids: non-negative integers that fit int64, unique in the recording; t finite seconds
+    fr = df["frame"].astype("string").str.strip()
+    bad = ~fr.fillna("").str.fullmatch(r"\d{1,18}")
+    if bad.any():
+        i = int(np.argmax(bad.to_numpy()))
+        raise InputError.at(src, i + 2, "a non-negative integer frame id (at most 18 digits)", repr(str(df["frame"].iloc[i])))
+    frame = fr.astype(np.int64)
+    dup = frame.duplicated()
+    if dup.any():
+        i = int(np.argmax(dup.to_numpy()))
+        raise InputError.at(src, i + 2, "unique frame ids", f"frame {int(frame.iloc[i])} a second time")
+    t = pd.to_numeric(df["t"], errors="coerce")
+    bad = ~np.isfinite(t.to_numpy(dtype=float))
+    if bad.any():
+        i = int(np.argmax(bad))
+        raise InputError.at(src, i + 2, "a finite time t in seconds", repr(str(df["t"].iloc[i])))
+    for c in ("color", "depth"):
+        for i, v in enumerate(df[c]):
+            if pd.isna(v) or not str(v).strip():
+                raise InputError.at(src, i + 2, f"an image path in column {c}", "an empty cell")
+            if not allow_outside and not inside(root / str(v), root):
+                raise InputError.at(src, i + 2, f"a {c} image inside the recording folder {root}",
+                                    f"a path leading outside it ({v})", "pass --allow-outside-paths if that is intended")
+    out = pd.DataFrame({"frame": frame.to_numpy(), "t": t.to_numpy(dtype=float),
                         "color": [str(root / p) for p in df["color"]], "depth": [str(root / p) for p in df["depth"]]})
     for c in META_COLUMNS:
         if c in df.columns:
@@ -192,7 +219,7 @@ def _tum_list(path: Path) -> tuple[np.ndarray, list[str]]:
     return np.asarray(ts), files
 
 
-def _read_tum(root: Path, max_dt: float = 0.02) -> Recording:
+def _read_tum(root: Path, max_dt: float = 0.02, allow_outside: bool = False) -> Recording:
     assoc = root / "associations.txt"
     if assoc.exists():
         rows = []
@@ -233,6 +260,13 @@ def _read_tum(root: Path, max_dt: float = 0.02) -> Recording:
         cf = [fr[i] for i in keep]
         dfl = [fd[order[j[i]]] for i in keep]
         files = [root / "rgb.txt", root / "depth.txt"]
+    if len(t) and not np.isfinite(t).all():
+        raise InputError(f"{files[0]}: expected finite timestamps, found {t[~np.isfinite(t)][0]}")
+    if not allow_outside:
+        for f in (*cf, *dfl):
+            if not inside(root / f, root):
+                raise InputError(f"{files[0]}: expected images inside the recording folder {root}, found a path leading "
+                                 f"outside it ({f}); pass --allow-outside-paths if that is intended")
     df = pd.DataFrame({"frame": np.arange(len(t), dtype=np.int64), "t": t - t[0] if len(t) else t,
                        "color": [str(root / c) for c in cf], "depth": [str(root / d) for d in dfl]})
     df.attrs["t0"] = float(t[0]) if len(t) else 0.0
@@ -249,20 +283,23 @@ def recording_kind(root: Path) -> str | None:
     return None
 
 
-def read_recording(root: str | Path) -> Recording:
+def read_recording(root: str | Path, allow_outside: bool = False) -> Recording:
     root = Path(root)
     kind = recording_kind(root)
     if kind == "handpipe":
-        return _read_handpipe(root)
+        return _read_handpipe(root, allow_outside)
     if kind == "tum":
-        return _read_tum(root)
+        return _read_tum(root, allow_outside=allow_outside)
     if kind == "open3d":
         return _read_open3d(root)
     raise InputError(f"{root}: expected an RGB-D recording (frames.csv, color/ + depth/, or rgb.txt + depth.txt), found none")
 
 
-def discover(paths: Iterable[str | Path]) -> list[Recording]:
-    """Recordings at or below each path (a path that is itself a recording is not searched further)."""
+def discover(paths: Iterable[str | Path], allow_outside: bool = False) -> list[Recording]:
+    """Recordings at or below each path (a path that is itself a recording is not searched further).
+
+    Image paths named in a recording's index files are relative to that folder and must stay inside it
+    unless ``allow_outside``."""
     out: list[Recording] = []
     for p in paths:
         p = Path(p)
@@ -271,7 +308,7 @@ def discover(paths: Iterable[str | Path]) -> list[Recording]:
         if not p.is_dir():
             raise InputError(f"{p}: expected a folder of RGB-D frames, found a file")
         if recording_kind(p):
-            out.append(read_recording(p))
+            out.append(read_recording(p, allow_outside))
             continue
         found = []
         for dirpath, dirnames, _ in os.walk(p):
@@ -282,7 +319,7 @@ def discover(paths: Iterable[str | Path]) -> list[Recording]:
                 dirnames[:] = []
         if not found:
             raise InputError(f"{p}: expected an RGB-D recording (frames.csv, color/ + depth/, or rgb.txt + depth.txt) in it or below, found none")
-        out.extend(read_recording(d) for d in found)
+        out.extend(read_recording(d, allow_outside) for d in found)
     return out
 
 
@@ -304,17 +341,22 @@ def _read_png_bytes(path: str | Path) -> bytes | None:
 
 
 def _damaged(path: str | Path, what: str, e: png.PNGError) -> InputError:
+    if "declares" in str(e):   # a size refused from the header, not damage
+        return InputError(f"{path}: expected {what}, found a PNG that {e}")
     return InputError(f"{path}: expected {what}, found an unreadable image (damaged PNG: {e})")
 
 
-def _read_color_rgb(path: str | Path) -> np.ndarray | None:
+def _read_color_rgb(path: str | Path, max_pixels: int | None = None, expect: tuple[int, int] | None = None) -> np.ndarray | None:
     """(h, w, 3|4) uint8 RGB(A) from a PNG via handpipe's decoder (``png.decode``) or libspng, or
-    None when neither can (then OpenCV decides); InputError for a damaged PNG."""
+    None when neither can (then OpenCV decides); InputError for a damaged PNG, or one whose header
+    declares more than ``max_pixels`` or not the ``expect``-ed (width, height) (checked before inflating)."""
     data = _read_png_bytes(path)
     if data is None:
         return None
     try:
-        im = png.decode(data)
+        if data[:8] == png.SIGNATURE:
+            png.check_size(data, max_pixels, expect)
+        im = png.decode(data, max_pixels, expect)
         if im is None and _spng is not None and data[:8] == png.SIGNATURE:
             png.verify(data)  # libspng would decode a corrupt file silently
             im = _spng.load(data)
@@ -327,15 +369,17 @@ def _read_color_rgb(path: str | Path) -> np.ndarray | None:
     return im
 
 
-def read_pair(color_path: str | Path, depth_path: str | Path, channel_order: str = "bgr") -> tuple[np.ndarray, np.ndarray]:
+def read_pair(color_path: str | Path, depth_path: str | Path, channel_order: str = "bgr", max_pixels: int | None = None,
+              expect: tuple[int, int] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Decode one pair: (h, w, 3) uint8 colour (``channel_order`` "bgr" as OpenCV gives, or "rgb") and
-    (h, w) uint16 depth; InputError on anything else."""
-    c = _read_color_rgb(color_path)
+    (h, w) uint16 depth; InputError on anything else.  PNG headers are checked against ``max_pixels``
+    (default ``png.MAX_PIXELS``) and ``expect`` = (width, height) before any pixel is inflated."""
+    c = _read_color_rgb(color_path, max_pixels, expect)
     if c is not None:
         c = np.ascontiguousarray(c[:, :, :3]) if c.shape[2] == 4 else c  # OpenCV wants contiguous pixels
         if channel_order != "rgb":
             c = cv2.cvtColor(c, cv2.COLOR_RGB2BGR)
-        return c, _read_depth(depth_path, c.shape)
+        return c, _read_depth(depth_path, c.shape, max_pixels)
     c = cv2.imread(str(color_path), cv2.IMREAD_UNCHANGED)
     if c is not None and channel_order == "rgb" and c.ndim == 3 and c.shape[2] >= 3:
         c = cv2.cvtColor(c[:, :, :3], cv2.COLOR_BGR2RGB)
@@ -348,13 +392,21 @@ def read_pair(color_path: str | Path, depth_path: str | Path, channel_order: str
         c = c[:, :, :3]
     if c.dtype != np.uint8:
         raise InputError(f"{color_path}: expected 8-bit colour, found {c.dtype}")
-    return c, _read_depth(depth_path, c.shape)
+    if expect is not None and (c.shape[1], c.shape[0]) != tuple(expect):
+        raise InputError(f"{color_path}: expected a {expect[0]}x{expect[1]} image as the camera intrinsics say, found {c.shape[1]}x{c.shape[0]}")
+    return c, _read_depth(depth_path, c.shape, max_pixels)
 
 
-def _read_depth(depth_path: str | Path, color_shape: tuple[int, ...]) -> np.ndarray:
+def _read_depth(depth_path: str | Path, color_shape: tuple[int, ...], max_pixels: int | None = None) -> np.ndarray:
     data = _read_png_bytes(depth_path)
     try:
-        d = png.decode(data) if data is not None else None
+        expect = (color_shape[1], color_shape[0])
+        if data is not None and data[:8] == png.SIGNATURE:
+            png.check_size(data, max_pixels, None)
+            if png.header(data)[:2] != expect:
+                raise InputError(f"{depth_path}: expected depth of the colour image's size {expect[0]}x{expect[1]}, found "
+                                 f"{png.header(data)[0]}x{png.header(data)[1]} (register depth to colour first)")
+        d = png.decode(data, max_pixels) if data is not None else None
     except png.PNGError as e:
         raise _damaged(depth_path, "a 16-bit depth PNG", e) from None
     if d is None:
@@ -374,7 +426,16 @@ def _read_depth(depth_path: str | Path, color_shape: tuple[int, ...]) -> np.ndar
 
 
 def image_size(path: str | Path) -> tuple[int, int]:
-    """(width, height) of an image without keeping it."""
+    """(width, height) of an image without keeping it (a PNG's from its header, nothing inflated)."""
+    if str(path).lower().endswith(".png"):
+        try:
+            with open(path, "rb") as f:
+                head = f.read(33)
+            return png.header(head)[:2]
+        except png.PNGError as e:
+            raise _damaged(path, "an image", e) from None
+        except OSError:
+            pass
     im = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if im is None:
         raise InputError(f"{path}: expected an image, found an unreadable file")

@@ -33,6 +33,7 @@ class ChunkTask:
     intr: Intrinsics
     depth_scale: float
     detect: bool = True
+    max_pixels: int | None = None   # refuse PNGs declaring more (checked from the header, before inflating)
 
 
 @dataclass
@@ -61,7 +62,8 @@ def process_chunk(task: ChunkTask) -> ChunkResult:
                       np.zeros((n, L)), np.full((n, L), MISSING, np.int8), np.zeros((n, L)), np.zeros((n, L), np.int8),
                       np.zeros((n, 2), np.int64))
     for i in range(n):
-        rgb, raw = fr.read_pair(task.color[i], task.depth[i], channel_order="rgb")
+        rgb, raw = fr.read_pair(task.color[i], task.depth[i], channel_order="rgb", max_pixels=task.max_pixels,
+                                expect=(task.intr.width, task.intr.height) if task.intr.width else None)
         out.size[i] = raw.shape[1], raw.shape[0]
         if task.intr.width and (raw.shape[1], raw.shape[0]) != (task.intr.width, task.intr.height):
             from handpipe.pipeline.errors import InputError

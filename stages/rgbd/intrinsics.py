@@ -75,6 +75,8 @@ def _yaml_load(text: str, src: str) -> Any:
 def _num(d: dict, keys: tuple[str, ...], src: str, where: str) -> float | None:
     for k in keys:
         if k in d and d[k] is not None:
+            if isinstance(d[k], bool):
+                raise InputError(f"{src}: expected {where}{k} to be a number, found {d[k]!r}")
             try:
                 v = float(d[k])
             except (TypeError, ValueError):
@@ -85,19 +87,35 @@ def _num(d: dict, keys: tuple[str, ...], src: str, where: str) -> float | None:
     return None
 
 
+F_RANGE = (1.0, 1e6)   # focal length, px
+SIZE_MAX = 100_000     # image side, px
+
+
+def _matrix(v: Any, src: str, what: str) -> np.ndarray:
+    """A 3 x 3 matrix of finite numbers from a list of 9 (or 3 rows of 3)."""
+    try:
+        if isinstance(v, bool) or (isinstance(v, (list, tuple)) and any(isinstance(x, bool) for x in np.ravel(np.asarray(v, dtype=object)))):
+            raise ValueError("booleans")
+        m = np.asarray(v, dtype=float).ravel()
+    except (TypeError, ValueError):
+        raise InputError(f"{src}: expected {what} to be 9 numbers, found {str(v)[:60]!r}") from None
+    if m.size != 9:
+        raise InputError(f"{src}: expected {what} with 9 numbers (3 x 3), found {m.size}")
+    if not np.isfinite(m).all():
+        raise InputError(f"{src}: expected {what} to be finite numbers, found {m.tolist()}")
+    return m.reshape(3, 3)
+
+
 def intrinsics_from_dict(d: Any, src: str = "<dict>") -> Intrinsics:
     if not isinstance(d, dict):
         raise InputError(f"{src}: expected a mapping with fx, fy, cx, cy (or Open3D's intrinsic_matrix), found {type(d).__name__}")
     scale = _num(d, ("depth_scale",), src, "")
     w, h = _num(d, ("width", "image_width"), src, ""), _num(d, ("height", "image_height"), src, "")
     if "intrinsic_matrix" in d:  # Open3D: column-major 3 × 3
-        m = np.asarray(d["intrinsic_matrix"], dtype=float).ravel()
-        if m.size != 9:
-            raise InputError(f"{src}: expected intrinsic_matrix with 9 numbers, found {m.size}")
-        K = m.reshape(3, 3).T
+        K = _matrix(d["intrinsic_matrix"], src, "intrinsic_matrix").T
         fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
     elif isinstance(d.get("camera_matrix"), dict) and "data" in d["camera_matrix"]:  # ROS camera_info
-        K = np.asarray(d["camera_matrix"]["data"], dtype=float).reshape(3, 3)
+        K = _matrix(d["camera_matrix"]["data"], src, "camera_matrix.data")
         fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
     else:
         for sub in ("color", "intrinsics", "rgb"):
@@ -113,8 +131,16 @@ def intrinsics_from_dict(d: Any, src: str = "<dict>") -> Intrinsics:
             raise InputError(f"{src}: expected intrinsics fields fx, fy, cx/ppx, cy/ppy, found {', '.join(missing)} missing")
     if not (fx > 0 and fy > 0):
         raise InputError(f"{src}: expected positive focal lengths, found fx={fx}, fy={fy}")
-    if scale is not None and not scale > 0:
-        raise InputError(f"{src}: expected depth_scale > 0 (units per metre), found {scale}")
+    # plausible camera models only: a focal length of 1e-300 or 1e308 px makes every point NaN or 0
+    if not (F_RANGE[0] <= fx <= F_RANGE[1] and F_RANGE[0] <= fy <= F_RANGE[1]):
+        raise InputError(f"{src}: expected focal lengths of {F_RANGE[0]:g} to {F_RANGE[1]:g} px, found fx={fx:g}, fy={fy:g}")
+    if not (np.isfinite(cx) and np.isfinite(cy) and abs(cx) <= SIZE_MAX and abs(cy) <= SIZE_MAX):
+        raise InputError(f"{src}: expected a principal point inside the image, found cx={cx:g}, cy={cy:g}")
+    for name, v in (("width", w), ("height", h)):
+        if v is not None and not (v == int(v) and 1 <= v <= SIZE_MAX):
+            raise InputError(f"{src}: expected {name} to be an integer of 1 to {SIZE_MAX} px, found {v:g}")
+    if scale is not None and not 0 < scale <= 1e7:
+        raise InputError(f"{src}: expected depth_scale of (0, 1e7] units per metre, found {scale}")
     return Intrinsics(float(fx), float(fy), float(cx), float(cy), int(w) if w else None, int(h) if h else None, scale, src)
 
 

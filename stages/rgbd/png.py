@@ -9,10 +9,11 @@ RGB-D tools save frames with OpenCV).  Average and Paeth rows need a serial pass
 images, and interlaced, palette or sub-byte ones, return None and the caller falls back to
 libspng / OpenCV.
 
-Integrity: a damaged file (truncated, or data that fails the zlib stream's Adler-32, which inflate
-checks) raises ``PNGError``; chunk CRCs are not recomputed on the fast path.  libspng as pyspng
-builds it decodes corrupt data without complaint, so ``verify`` checks every chunk's CRC before a
-file goes to it.
+Integrity: a damaged file (truncated, a critical chunk whose CRC does not match, or data that fails
+the zlib stream's Adler-32, which inflate checks) raises ``PNGError``.  The size declared in the header
+is checked against ``max_pixels`` (and the caller's expected size) before anything is inflated, so a
+small file declaring a huge image costs nothing.  libspng as pyspng builds it decodes corrupt data
+without complaint, so ``verify`` checks every chunk's CRC before a file goes to it.
 """
 from __future__ import annotations
 
@@ -36,18 +37,49 @@ _unpack_ihdr = struct.Struct(">IIBBBBB").unpack_from
 _unpack_u32 = struct.Struct(">I").unpack_from
 
 
+# default limit on width x height (a 100-megapixel frame is ~10x the largest RGB-D camera's)
+MAX_PIXELS = 100_000_000
+
+
 class PNGError(ValueError):
     """A damaged PNG file: truncated, or its data fails a checksum."""
 
 
-def decode(data: bytes) -> np.ndarray | None:
-    """Pixels of a PNG as stored: (h, w) or (h, w, c) uint8 / uint16 (native byte order), channels
-    in PNG order (RGB[A]); None when the file is not a PNG this fast path handles (see module doc);
-    PNGError when it is a damaged one."""
+def header(data: bytes) -> tuple[int, int, int, int]:
+    """(width, height, bit depth, colour type) from the IHDR chunk, which must come first and pass its CRC."""
     if data[:8] != SIGNATURE:
-        return None
+        raise PNGError("not a PNG (no PNG signature)")
     if len(data) < 33:
         raise PNGError(f"truncated: {len(data)} bytes, shorter than a PNG header")
+    length, kind = _unpack_chunk(data, 8)
+    if kind != b"IHDR" or length != 13:
+        raise PNGError(f"expected the 13-byte IHDR chunk first, found {kind!r} of {length} bytes")
+    if _crc32(data[12:29]) & 0xFFFFFFFF != _unpack_u32(data, 29)[0]:
+        raise PNGError("CRC mismatch in the 'IHDR' chunk at byte 8: the file is corrupt")
+    w, h, depth, ctype = _unpack_ihdr(data, 16)[:4]
+    if not w or not h or w > 2**31 - 1 or h > 2**31 - 1:
+        raise PNGError(f"expected a width and height of 1 to 2^31-1 pixels, found {w}x{h}")
+    return w, h, depth, ctype
+
+
+def check_size(data: bytes, max_pixels: int | None = None, expect: tuple[int, int] | None = None) -> tuple[int, int]:
+    """The declared (width, height), refused before any inflate when over ``max_pixels`` or not ``expect``."""
+    w, h, _, _ = header(data)
+    limit = MAX_PIXELS if max_pixels is None else max_pixels
+    if w * h > limit:
+        raise PNGError(f"declares {w}x{h} = {w * h} pixels, more than the limit of {limit} (--max-pixels)")
+    if expect is not None and (w, h) != tuple(expect):
+        raise PNGError(f"declares {w}x{h} pixels, expected {expect[0]}x{expect[1]} as the camera intrinsics say")
+    return w, h
+
+
+def decode(data: bytes, max_pixels: int | None = None, expect: tuple[int, int] | None = None) -> np.ndarray | None:
+    """Pixels of a PNG as stored: (h, w) or (h, w, c) uint8 / uint16 (native byte order), channels
+    in PNG order (RGB[A]); None when the file is not a PNG this fast path handles (see module doc);
+    PNGError when it is a damaged one, or declares more than ``max_pixels`` / not the ``expect``-ed size."""
+    if data[:8] != SIGNATURE:
+        return None
+    check_size(data, max_pixels, expect)
     mv = memoryview(data)
     pos, n_data = 8, len(data)
     ihdr = None
@@ -60,6 +92,8 @@ def decode(data: bytes) -> np.ndarray | None:
         if kind == b"IHDR":
             ihdr = _unpack_ihdr(data, body)
         elif kind == b"IDAT":
+            if _crc32(mv[pos + 4:body + length]) & 0xFFFFFFFF != _unpack_u32(data, body + length)[0]:
+                raise PNGError(f"CRC mismatch in the 'IDAT' chunk at byte {pos}: the file is corrupt")
             idat.append(mv[body:body + length])
         elif kind == b"IEND":
             break
