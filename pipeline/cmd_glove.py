@@ -108,6 +108,22 @@ def _sidecars(path: Path, root: Path, o: dict[str, Any]) -> dict[str, Any]:
         row["_trials"] = str(trials_file)
     side = ann.read_recording_sidecar(path)
     row.update({k: v for k, v in side.items() if v is not None})
+    named_by = side.get("_path") if side.get("calibration") else row.get("_trials")
+    if row.get("calibration") and not o.get("allow_outside"):
+        # a path written inside a data file is relative to that file and must stay in the input tree
+        trees = [Path(root), path.parent] + ([Path(named_by).parent] if named_by else [])
+        if not any(_inside(Path(row["calibration"]), t) for t in trees):
+            raise InputError(f"{named_by or path}: expected a calibration file inside the input folder {root}, found a path "
+                             f"leading outside it ({row['calibration']}); pass --allow-outside-paths if that is intended")
+    if "rate_hz" in row:
+        try:
+            ok = not isinstance(row["rate_hz"], bool) and 0 < float(row["rate_hz"]) < float("inf")
+        except (TypeError, ValueError):
+            ok = False
+        if not ok:
+            raise InputError(f"{named_by or side.get('_path') or path}: expected rate_hz to be a positive finite number (Hz), "
+                             f"found {row['rate_hz']!r}")
+        row["rate_hz"] = float(row["rate_hz"])
     if "calibration" not in row:
         for d in (path.parent, *path.parent.parents):
             c = d / "calibration.json"
@@ -117,6 +133,14 @@ def _sidecars(path: Path, root: Path, o: dict[str, Any]) -> dict[str, Any]:
             if d.resolve() == root.resolve():
                 break
     return row
+
+
+def _inside(p: Path, root: Path) -> bool:
+    try:
+        p.resolve().relative_to(root.resolve())
+        return True
+    except ValueError:
+        return False
 
 
 def process_file(task: dict[str, Any]) -> list[IngestResult]:
@@ -171,13 +195,13 @@ def _is_interval_file(p: Path) -> bool:
     return not ("trial" in head or "file" in head)
 
 
-def _sidecar_inputs(found: list[tuple[Path, str, Path]]) -> list[Path]:
+def _sidecar_inputs(found: list[tuple[Path, str, Path]], allow_outside: bool = False) -> list[Path]:
     extra = set()
     for f, _, root in found:
         for c in (ann.find_interval_annotations(f), f.with_suffix(".json") if f.suffix else None, f.parent / ann.TRIALS_SIDECAR):
             if c is not None and c.exists() and c != f:
                 extra.add(c)
-        side = _sidecars(f, root, {"annotations": None})
+        side = _sidecars(f, root, {"annotations": None, "allow_outside": allow_outside})
         for k in ("calibration", "_trials", "_path"):
             if side.get(k) and Path(side[k]).exists():
                 extra.add(Path(side[k]))
@@ -211,6 +235,8 @@ def ingest_glove_cmd(
     force: bool = typer.Option(False, "--force", help="Re-run even if inputs and parameters are unchanged."),
     replace: bool = typer.Option(False, "--replace", help="Replace the whole tables. Default: replace only the recordings "
                                  "(subject/session/trial) read now and keep the dataset's other recordings."),
+    allow_outside_paths: bool = typer.Option(False, "--allow-outside-paths", help="Accept calibration paths in trials CSVs and "
+                                             "recording sidecars that lead outside the input folder."),
 ) -> None:
     """Ingest CyberGlove recordings into a dataset: calibrated sensor angles (glove_sensors/, rad), the 24-DoF human
     model joints + wrist (glove/, rad, t in s), and rejected rows with reasons (quarantine/glove.parquet)."""
@@ -234,9 +260,10 @@ def ingest_glove_cmd(
     found = discover(list(paths), None if format == "auto" else format)
     opts = {"layout": None if layout == "auto" else layout, "calibration": str(calibration.resolve()) if calibration else None,
             "mapping": str(mapping.resolve()) if mapping else None, "annotations": str(annotations.resolve()) if annotations else None,
-            "subject": subject, "session": session, "rate": rate, "var": var, "units": units, "time_column": time_column}
+            "subject": subject, "session": session, "rate": rate, "var": var, "units": units, "time_column": time_column,
+            "allow_outside": allow_outside_paths}
     files = [p for p, _, _ in found]
-    inputs = files + _sidecar_inputs(found) + [Path(v) for v in (opts["calibration"], opts["mapping"], opts["annotations"]) if v]
+    inputs = files + _sidecar_inputs(found, allow_outside_paths) + [Path(v) for v in (opts["calibration"], opts["mapping"], opts["annotations"]) if v]
     params = {**opts, "paths": [str(p.resolve()) for p in files], "formats": [f for _, f, _ in found], "max_bad_fraction": max_bad_fraction,
               "replace": replace}
     tasks = [{"path": str(p), "format": f, "root": str(r), "options": opts, "auto_format": format == "auto"} for p, f, r in found]

@@ -53,6 +53,15 @@ def check_fingertips(df: pd.DataFrame, src: str) -> list[str]:
     for c in ("subject", "sample"):
         if c not in df.columns:
             raise InputError(f"{src}: expected id column {c!r} in the fingertips table, found columns {list(df.columns)[:12]}",)
+    partial = {f: [f"{f}_tip_{a}" for a in "xyz" if f"{f}_tip_{a}" not in df.columns] for f in FINGERS
+               if any(f"{f}_tip_{a}" in df.columns for a in "xyz")}
+    partial = {f: m for f, m in partial.items() if m}
+    if partial:
+        missing = [c for m in partial.values() for c in m]
+        raise InputError(f"{src}: expected x, y and z columns for every fingertip given, found {', '.join(missing)} missing")
+    for c in ("subject", "session", "trial"):   # ids are strings (schema type), whatever the file stored
+        if c in df.columns and not (pd.api.types.is_string_dtype(df[c]) or pd.api.types.is_object_dtype(df[c])):
+            df[c] = df[c].map(lambda v: v if pd.isna(v) else (str(int(v)) if isinstance(v, float) and float(v).is_integer() else str(v)))
     fingers = rt.tip_columns(df)
     if not fingers:
         raise InputError(f"{src}: expected fingertip columns {{finger}}_tip_x/_y/_z (m, hand frame) for at least one of "

@@ -192,7 +192,7 @@ def ingest_rgbd_cmd(
     params = {"markers": cfg.name, "marker_config": cfg.source if Path(markers).suffix == ".json" else markers,
               "depth_scale": depth_scale, "detect": detect, "subject": subject, "session": session,
               "open_hand": open_hand, "hand": hand, "fit": fit, "export_cloud": export_cloud,
-              "paths": [str(p) for p in paths], "replace": replace}
+              "paths": [str(Path(p).resolve()) for p in paths], "replace": replace}
     n_jobs = jobs if jobs > 0 else (os.cpu_count() or 1)
 
     def compute():

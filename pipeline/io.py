@@ -356,7 +356,8 @@ def sha256_file(path: Path, chunk: int = 1 << 22) -> str:
 
 
 def file_record(path: Path) -> dict[str, Any]:
-    path = Path(path)
+    # resolved: the fingerprint must not change with how the path was typed (relative, absolute, via a link)
+    path = Path(path).resolve()
     return {"path": str(path), "size": path.stat().st_size, "sha256": sha256_file(path)}
 
 

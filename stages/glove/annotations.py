@@ -89,7 +89,7 @@ def read_trials_sidecar(path: Path) -> dict[str, dict[str, str]]:
         d = {h: v.strip() for h, v in zip(header, r) if h in TRIALS_COLUMNS and v.strip()}
         if "rate_hz" in d:
             try:
-                if float(d["rate_hz"]) <= 0:
+                if not 0 < float(d["rate_hz"]) < float("inf"):
                     raise ValueError
             except ValueError as e:
                 raise InputError.at(path, no, "a positive rate_hz", repr(d["rate_hz"])) from e

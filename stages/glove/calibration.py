@@ -403,5 +403,6 @@ def load_calibration(path: Path | str, layout: Layout) -> Calibration:
     elif re.match(r"^\s*\d+\s+\d+\s*$", text.lstrip().splitlines()[0]):
         cal = _load_graspit(path, text, layout)
     else:
-        raise InputError.at(path, 1, "a calibration file (.json native, Shadow .yaml/.cal, GraspIt! .txt)", repr(head[:40]))
+        # the content of a file of unknown kind is not quoted (it may be any file on the machine)
+        raise InputError.at(path, 1, "a calibration file (.json native, Shadow .yaml/.cal, GraspIt! .txt)", "a file of unknown kind")
     return _for_layout(cal, layout, path, text)

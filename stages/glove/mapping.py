@@ -105,13 +105,22 @@ def _read(spec: str | Path) -> tuple[dict, str]:
         raise InputError.at(p, e.lineno, "a JSON glove mapping", f"invalid JSON ({e.msg})") from e
 
 
+def _coef(w, source: str, joint: str, term: str) -> float:
+    """A mapping coefficient: a finite number (not a string, bool or null)."""
+    if isinstance(w, bool) or not isinstance(w, (int, float)) or not np.isfinite(w):
+        raise SchemaError(f"{source}: joint {joint!r}: expected a finite number as the coefficient of {term!r}, found {w!r}")
+    return float(w)
+
+
 def load_mapping(spec: str | Path, layout: Layout, sensors: Sequence[str] | None = None) -> SensorMapping:
     """Compose the mapping for ``layout`` (inputs: ``sensors``, default the layout's active sensors)."""
     d, source = _read(spec)
     for key in ("outputs", "joints"):
         if key not in d:
             raise SchemaError(f"{source}: glove mapping is missing field {key!r}")
-    outputs = tuple(d["outputs"])
+    if not isinstance(d, dict) or not isinstance(d.get("outputs"), list) or not isinstance(d.get("joints"), dict):
+        raise SchemaError(f"{source}: expected a glove mapping with an 'outputs' list and a 'joints' object")
+    outputs = tuple(str(o) for o in d["outputs"])
     inputs = tuple(sensors) if sensors is not None else layout.sensors
     col = {s: i for i, s in enumerate(inputs)}
     rows: dict[str, np.ndarray] = {}
@@ -127,6 +136,9 @@ def load_mapping(spec: str | Path, layout: Layout, sensors: Sequence[str] | None
         if j in stack:
             raise SchemaError(f"{source}: estimate rules form a cycle through {j!r}")
         spec_j = joints.get(j)
+        if spec_j is not None and (not isinstance(spec_j, dict) or not isinstance(spec_j.get("terms", {}), dict)
+                                   or not isinstance(spec_j.get("estimate", {}), dict)):
+            raise SchemaError(f"{source}: joint {j!r}: expected an object with 'terms' (and 'estimate') mappings, found {type(spec_j).__name__}")
         if spec_j is None:
             raise SchemaError(f"{source}: output joint {j!r} has no entry in 'joints'")
         r = np.zeros(len(inputs))
@@ -137,14 +149,14 @@ def load_mapping(spec: str | Path, layout: Layout, sensors: Sequence[str] | None
             raise SchemaError(f"{source}: joint {j!r}: unknown sensor(s) {bad} (layout {layout.name} names them {list(layout.sensors)[:4]}...)")
         if all(n in col for n in names.values()):
             for t, w in terms.items():
-                r[col[names[t]]] += float(w)
+                r[col[names[t]]] += _coef(w, source, j, t)
             if spec_j.get("estimated"):
                 est.add(j)
         elif "estimate" in spec_j:
             for other, w in spec_j["estimate"].items():
                 if other not in outputs:
                     raise SchemaError(f"{source}: joint {j!r}: estimate uses {other!r}, which is not an output")
-                r += float(w) * row(other, stack + (j,))
+                r += _coef(w, source, j, other) * row(other, stack + (j,))
             est.add(j)
         else:
             missing = [n for n in names.values() if n not in col]
