@@ -1209,6 +1209,14 @@ def _sibling_time(path: Path, var: str, n_shape: tuple) -> Any | None:
 
 def read_mat(path: Path | str, var: str | None = None, *, rate: float | None = None) -> list[RawRecording]:
     """Recordings in a .mat file: NinaPro (``glove``) or the matrix/cells in ``var``."""
+    try:
+        return _read_mat(path, var, rate=rate)
+    except (ValueError, TypeError, IndexError) as e:   # strings, structs or objects where numbers belong
+        raise InputError.at(path, None, "numeric matrices (samples x channels) in the .mat file",
+                            f"data of another kind ({type(e).__name__})") from None
+
+
+def _read_mat(path: Path | str, var: str | None = None, *, rate: float | None = None) -> list[RawRecording]:
     path = Path(path)
     if path.stat().st_size == 0:
         raise InputError.at(path, None, "a MATLAB .mat file", "an empty file")
