@@ -518,11 +518,22 @@ def leftovers(dataset: Path) -> list[tuple[Path, str]]:
     # leftovers of the earlier (non-snapshot) writer
     if (dataset / LEGACY_TMP).exists():
         out.append((dataset / LEGACY_TMP, "temporary directory of an older handpipe"))
-    for pat in (".*.old-*", ".*.tmp-*", ".*.link-*"):
-        for p in dataset.rglob(pat) if dataset.is_dir() else []:
-            if META not in p.relative_to(dataset).parts:
-                out.append((p, "temporary file of an interrupted write"))
+    # only names handpipe's writers use (a report writing its own .report_html.tmp-* meanwhile is not touched)
+    names = _table_names()
+    for p in dataset.rglob(".*") if dataset.is_dir() else []:
+        if META in p.relative_to(dataset).parts:
+            continue
+        kind = p.name[1:].split(".")[-1].split("-")[0]
+        stem = p.name[1:].rsplit(f".{kind}-", 1)[0] if f".{kind}-" in p.name else None
+        if stem is not None and ((kind in ("old", "link")) or (kind == "tmp" and stem in names)):
+            out.append((p, "temporary file of an interrupted write"))
     return out
+
+
+def _table_names() -> set[str]:
+    from . import catalog
+
+    return {Path(ref.path).name for ref in catalog.TABLES.values() if "{" not in Path(ref.path).name} | {MANIFEST}
 
 
 def recover(dataset: Path) -> list[tuple[Path, str]]:
