@@ -182,6 +182,8 @@ def ingest_rgbd_cmd(
                                  f"(trials: {', '.join(trials)})")
             meta.loc[hit, "open_hand"] = True
     meta["sample"] = meta["sample"].astype(np.int64)
+    if not replace:
+        _continue_sample_numbers(meta, out)
     meta["open_hand"] = meta["open_hand"].astype(bool)
     if clicks:
         input_files.append(clicks)
@@ -232,6 +234,25 @@ def ingest_rgbd_cmd(
         if m:
             ui.out.print(f"frames: added {m['added']}, replaced {m['replaced']}, kept {m['kept']} recording(s) of the dataset "
                          f"({r.rows.get('frames')} frames in all; --replace replaces the whole tables)")
+
+
+def _continue_sample_numbers(meta: pd.DataFrame, out: Path) -> None:
+    """Incremental ingest: a subject's new samples are numbered after the ones the dataset keeps for it,
+    so (subject, sample) stays unique across runs."""
+    from . import catalog, io
+
+    frames = out / catalog.TABLES["frames"].path
+    if not io.table_exists(frames):
+        return
+    old = io.read_table(frames, columns=["subject", "session", "trial", "sample"])
+    if not len(old):
+        return
+    read = set(zip(meta["subject"].astype(str), meta["session"].astype(str), meta["trial"].astype(str)))
+    kept = old[[k not in read for k in zip(old["subject"].astype(str), old["session"].astype(str), old["trial"].astype(str))]]
+    top = kept.groupby(kept["subject"].astype(str))["sample"].max()
+    for s, last in top.items():
+        sel = (meta["subject"].astype(str) == s).to_numpy()
+        meta.loc[sel, "sample"] += int(last) + 1
 
 
 def _clouds(meta: pd.DataFrame, sample: int) -> dict[str, bytes]:
