@@ -219,3 +219,30 @@ def test_row_counts_come_from_footers(tmp_path):
     io.write_table(tmp_path / "glove", pd.concat([glove_df(3), glove_df(4, "S02")]), "glove")
     assert io.count_rows(tmp_path / "glove") == 7
     assert sum(pq.ParquetFile(f).metadata.num_rows for f in io.data_files(tmp_path / "glove")) == 7
+
+
+def test_ingest_glove_adds_recordings_and_replace_replaces(tmp_path):
+    import shutil
+
+    from conftest import REPO, run_cli
+    src = REPO / "sample_data" / "glove" / "graspdb"
+    dirs = {}
+    for su in ("su01", "su03"):
+        d = tmp_path / su
+        d.mkdir()
+        for f in src.glob(f"01_ex01-rad-001-grasp-{su}*"):
+            shutil.copy(f, d / f.name)
+        dirs[su] = d
+    ds = tmp_path / "ds"
+    assert run_cli("ingest", "glove", str(dirs["su01"]), "--out", str(ds))[0] == 0
+    code, out, err = run_cli("ingest", "glove", str(dirs["su03"]), "--out", str(ds))
+    assert code == 0 and "glove: added 1, replaced 0, kept 1 recording(s)" in " ".join(out.split())
+    assert sorted(io.read_table(ds / "glove")["subject"].unique()) == ["su01", "su03"]
+    n_glove, n_quarantine = len(io.read_table(ds / "glove")), len(io.read_table(ds / "quarantine" / "glove.parquet"))
+    code, out, err = run_cli("ingest", "glove", str(dirs["su01"]), "--out", str(ds), "--force")
+    assert "added 0, replaced 1, kept 1" in " ".join(out.split())
+    # the same recording again: nothing doubled, in the tables or in the quarantine
+    assert len(io.read_table(ds / "glove")) == n_glove
+    assert len(io.read_table(ds / "quarantine" / "glove.parquet")) == n_quarantine
+    assert run_cli("ingest", "glove", str(dirs["su03"]), "--out", str(ds), "--replace")[0] == 0
+    assert sorted(io.read_table(ds / "glove")["subject"].unique()) == ["su03"]
