@@ -313,9 +313,20 @@ def read_table(path: Path | str, schema: TableSchema | str | None = None, column
         df = pq.read_table(path, columns=columns, filters=filters).to_pandas()
     else:
         part = [c for c in (schema.partition_by if schema else ()) ]
-        ds = pads.dataset(path, format="parquet",
-                          partitioning=pads.partitioning(pa.schema([(c, pa.string()) for c in part]), flavor="hive") if part else None,
-                          exclude_invalid_files=True)
+        partitioning = pads.partitioning(pa.schema([(c, pa.string()) for c in part]), flavor="hive") if part else None
+        ds = pads.dataset(path, format="parquet", partitioning=partitioning, exclude_invalid_files=True)
+        # parts written by different runs (incremental ingest) may have different extra columns (an 18- and a
+        # 22-sensor glove): read them with the union of the columns, not the first file's
+        files = ds.files
+        if 1 < len(files) <= 5000:
+            schemas = {pq.read_schema(f).remove_metadata() for f in files}
+            if len(schemas) > 1:
+                unified = pa.unify_schemas(list(schemas), promote_options="permissive")
+                for c in part:
+                    if c not in unified.names:
+                        unified = unified.append(pa.field(c, pa.string()))
+                ds = pads.dataset(files, format="parquet", partitioning=partitioning, partition_base_dir=str(path),
+                                  schema=unified.with_metadata(ds.schema.metadata))
         flt = pq.filters_to_expression(filters) if filters else None
         df = ds.to_table(columns=columns, filter=flt).to_pandas()
         # restore the schema's column order (partition columns come last from the dataset)

@@ -246,3 +246,18 @@ def test_ingest_glove_adds_recordings_and_replace_replaces(tmp_path):
     assert len(io.read_table(ds / "quarantine" / "glove.parquet")) == n_quarantine
     assert run_cli("ingest", "glove", str(dirs["su03"]), "--out", str(ds), "--replace")[0] == 0
     assert sorted(io.read_table(ds / "glove")["subject"].unique()) == ["su03"]
+
+
+def test_parts_of_runs_with_different_columns_read_as_their_union(tmp_path, src):
+    """An 18-sensor recording added to a 22-sensor dataset: no column of either is dropped on read."""
+    ds = tmp_path / "ds"
+    ids = ["subject", "session", "trial", "frame", "t", "grasp", "object", "phase"]
+
+    def run(df, keys):
+        return runner.run_stage("ingest.glove", ds, {"k": sorted(keys)}, [src], lambda: runner.StageOutput(
+            tables={"glove_sensors": df}, replace={"glove_sensors": runner.Replace(("subject", "session", "trial"), set(keys))}))
+
+    run(glove_df(3, "S01", "1", "a")[ids].assign(s1=1.0), [("S01", "1", "a")])
+    run(glove_df(4, "S02", "1", "b")[ids].assign(s1=2.0, s2=3.0), [("S02", "1", "b")])
+    t = io.read_table(ds / "glove_sensors")
+    assert len(t) == 7 and t["s2"].isna().sum() == 3 and (t.loc[t.subject == "S02", "s2"] == 3.0).all()
