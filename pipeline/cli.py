@@ -132,7 +132,8 @@ def main(argv: list[str] | None = None) -> int:
         from .options import reject_nonfinite
 
         reject_nonfinite(list(sys.argv[1:] if argv is None else argv))
-        rv = app(args=argv, standalone_mode=False)
+        with snapshot.session():   # every read of a dataset in this command comes from one snapshot
+            rv = app(args=argv, standalone_mode=False)
         if rv == 130:   # Typer turns Ctrl-C into exit code 130 and returns it
             return _interrupted()
         return rv if isinstance(rv, int) else 0

@@ -164,7 +164,7 @@ def load_manifest(dataset: Path) -> dict[str, Any]:
     """The manifest of the snapshot this process reads (``DS/manifest.json``)."""
     dataset = Path(dataset)
     if snapshot.is_snapshot_dataset(dataset):
-        p = snapshot.pin(dataset)
+        p = snapshot.reading_pin(dataset)
         return snapshot.read_manifest(dataset, p.snapshot if p else None)
     return snapshot.read_manifest(dataset)
 
@@ -264,7 +264,7 @@ def run_stage(
     ACTIVE.clear()
     ACTIVE.update(dataset=dataset, before=None, writing=False)
     try:
-        with snapshot.writer_lock(dataset, LOCK_WAIT if wait is None else wait, log=log):
+        with snapshot.session(), snapshot.writer_lock(dataset, LOCK_WAIT if wait is None else wait, log=log):
             prepare_dataset(dataset, log)
             pin = snapshot.pin(dataset)
             ACTIVE["before"] = pin.snapshot if pin else 0

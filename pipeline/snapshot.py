@@ -162,6 +162,20 @@ class Pin:
 
 
 _PINS: dict[str, Pin] = {}
+_SESSION = [0]   # depth of reading sessions (a CLI command, a stage run): pins live as long as the outermost one
+
+
+@contextmanager
+def session() -> Iterator[None]:
+    """Within a session every read of a dataset comes from the snapshot pinned at its first read; at the end
+    of the outermost session the pins are released (library use outside a session reads ``current``)."""
+    _SESSION[0] += 1
+    try:
+        yield
+    finally:
+        _SESSION[0] -= 1
+        if _SESSION[0] == 0:
+            release_all_pins()
 
 
 def _key(dataset: Path) -> str:
@@ -191,6 +205,11 @@ def pin(dataset: Path) -> Pin | None:
     raise HandpipeError(f"{dataset}: could not pin a snapshot (the dataset changed 100 times while opening it)")
 
 
+def reading_pin(dataset: Path) -> Pin | None:
+    """The pin reads go through: the one held, or (inside a session) a new one; None outside a session."""
+    return _PINS.get(_key(dataset)) or (pin(dataset) if _SESSION[0] else None)
+
+
 def release_pin(dataset: Path) -> None:
     p = _PINS.pop(_key(dataset), None)
     if p is not None:
@@ -209,9 +228,9 @@ def pinned_path(path: Path | str) -> Path:
     if hit is None:
         return path
     root, rel = hit
-    p = pin(root)
+    p = reading_pin(root)
     if p is None:
-        return path
+        return Path(os.path.realpath(path)) if os.path.lexists(path) else path
     target = p.dir / rel
     if not os.path.lexists(target):
         # not an entry itself: maybe inside one (DS/glove/subject=S01) or not in the snapshot at all

@@ -261,3 +261,16 @@ def test_parts_of_runs_with_different_columns_read_as_their_union(tmp_path, src)
     run(glove_df(4, "S02", "1", "b")[ids].assign(s1=2.0, s2=3.0), [("S02", "1", "b")])
     t = io.read_table(ds / "glove_sensors")
     assert len(t) == 7 and t["s2"].isna().sum() == 3 and (t.loc[t.subject == "S02", "s2"] == 3.0).all()
+
+
+def test_library_reads_follow_current_outside_a_session(tmp_path, src):
+    """Pins live for a command (a session); a notebook reading with io.read_table sees each new commit."""
+    ds = tmp_path / "ds"
+    snapshot.release_all_pins()
+    runner.run_stage("ingest.glove", ds, {}, [src], lambda: {"glove": glove_df(4)})
+    assert len(io.read_table(ds / "glove")) == 4 and not snapshot._PINS
+    runner.run_stage("ingest.glove", ds, {"a": 1}, [src], lambda: {"glove": glove_df(9)})
+    assert len(io.read_table(ds / "glove")) == 9 and not snapshot._PINS
+    with snapshot.session():
+        assert len(io.read_table(ds / "glove")) == 9 and snapshot._PINS
+    assert not snapshot._PINS
