@@ -143,21 +143,28 @@ def test_kill_ingest_rgbd_at_every_commit_point(rgbd_case, point, tmp_path):
     _kill_and_check(rgbd_case, point, tmp_path)
 
 
-@pytest.mark.parametrize("point", [2, 4, 6])
-def test_kill_fit_synergies_at_commit_points(glove_case, point, tmp_path):
+FITS = {"synergies": (["fit", "synergies", "--no-weights"], "synergies/glove/synergies.parquet"),
+        "shm": (["fit", "shm"], "synergies/glove/shm.parquet")}
+
+
+@pytest.mark.parametrize("fit,point", [("synergies", 2), ("synergies", 4), ("synergies", 6), ("shm", 3), ("shm", 6)])
+def test_kill_fit_at_commit_points(glove_case, fit, point, tmp_path):
     ds = tmp_path / "ds"
     shutil.copytree(glove_case["base"], ds, symlinks=True)
-    args = ["fit", "synergies", "--in", str(ds), "--no-weights"]
+    cmd, table = FITS[fit]
+    args = [*cmd, "--in", str(ds)]
     code, _, err = hp_run(*args, env={snapshot.FAULT_ENV: f"kill:{point}"})
     STATS["kills"] += 1
     assert code == -signal.SIGKILL, err
     snapshot.release_all_pins()
     m = json.loads((ds / "manifest.json").read_text())
-    fitted = any(r.startswith("synergies/") for r in m["entries"])
+    fitted = table in m["entries"]
     assert fitted == (point >= 6) and all(os.path.exists(ds / r) for r in m["entries"])
+    assert os.path.exists(ds / table) == fitted   # the link shows the table exactly when the snapshot has it
+    assert state(ds, glove_case["rels"])["tables"] == glove_case["old"]["tables"]
     STATS["whole"] += 1
     assert run_cli("-q", *args)[0] == 0
-    assert snapshot.leftovers(ds) == [] and io.table_exists(ds / "synergies" / "glove" / "synergies.parquet")
+    assert snapshot.leftovers(ds) == [] and io.table_exists(ds / table)
 
 
 def test_repair_after_a_kill(glove_case, tmp_path):
@@ -165,12 +172,14 @@ def test_repair_after_a_kill(glove_case, tmp_path):
     shutil.copytree(glove_case["base"], ds, symlinks=True)
     code, _, _ = hp_run(*glove_case["args"], "--out", str(ds), env={snapshot.FAULT_ENV: "kill:4"})
     assert code == -signal.SIGKILL
+    STATS["kills"] += 1
     code, out, err = run_cli("dataset", "check", str(ds))
     assert code == 1 and "leftover" in out and "--repair" in err
     code, out, err = run_cli("dataset", "check", str(ds), "--repair")
     assert code == 0, err
     assert out.strip().endswith("ok") and snapshot.leftovers(ds) == []
     assert state(ds, glove_case["rels"])["tables"] == glove_case["old"]["tables"]
+    STATS["whole"] += 1
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
