@@ -168,21 +168,43 @@ def check_staged(root: Path, schema: TableSchema) -> None:
             raise SchemaError(f"{f}: staged part of table {schema.name!r} is missing column(s) {missing}")
 
 
-def _keys_of(f: Path, root: Path, columns: tuple[str, ...]) -> list[tuple[str, ...]] | None:
-    """Key tuple of every row of part ``f`` (None: the file has no such column, all rows count as unkeyed)."""
+def _key_groups(f: Path, root: Path, columns: tuple[str, ...]):
+    """(distinct key tuples, label of each row into them) of part ``f``; None when it lacks a key column.
+
+    Vectorised (factorize per column, codes re-densified after each): millions of rows in a fraction of a second.
+    """
+    import numpy as np
+
     parts = _path_partitions(f, root)
     inner = [c for c in columns if c not in parts]
-    pf = pq.ParquetFile(f)
+    pf = pq.ParquetFile(f, read_dictionary=inner)   # ids are dictionary-encoded: read codes, not strings
     n = pf.metadata.num_rows
-    cols: dict[str, list] = {}
+    codes = np.zeros(n, np.int64)
+    t = None
     if inner:
-        names = set(pf.schema_arrow.names)
-        if any(c not in names for c in inner):
+        if any(c not in set(pf.schema_arrow.names) for c in inner):
             return None
-        t = pf.read(columns=inner)
+        t = pf.read(columns=inner).unify_dictionaries()   # one dictionary per column across row groups
         for c in inner:
-            cols[c] = [None if v is None else str(v) for v in t.column(c).to_pylist()]
-    return [tuple(parts[c] if c in parts else cols[c][i] for c in columns) for i in range(n)]
+            col = t.column(c)
+            if pa.types.is_dictionary(col.type):
+                col = col.combine_chunks()
+                k = np.asarray(col.indices.fill_null(-1), dtype=np.int64)
+                u = col.dictionary
+                k = np.where(k < 0, len(u), k)
+            else:
+                k, u = pd.factorize(col.to_pandas(), use_na_sentinel=False)
+            codes, _ = pd.factorize(codes * (len(u) + 1) + k)
+            codes = codes.astype(np.int64)
+    labels, uniq_codes = pd.factorize(codes)
+    first = np.empty(len(uniq_codes), np.int64)
+    first[labels[::-1]] = np.arange(n)[::-1]
+    firsts = {c: t.column(c).take(pa.array(first)).cast(pa.string()).to_pylist()
+              if pa.types.is_dictionary(t.column(c).type) else t.column(c).take(pa.array(first)).to_pylist()
+              for c in inner} if t is not None else {}
+    uniq = [tuple(parts[c] if c in parts else (None if firsts[c][i] is None else str(firsts[c][i])) for c in columns)
+            for i in range(len(first))]
+    return uniq, labels
 
 
 def merge_into(staged_root: Path, old_root: Path, schema: TableSchema, columns: tuple[str, ...],
@@ -197,13 +219,21 @@ def merge_into(staged_root: Path, old_root: Path, schema: TableSchema, columns: 
     keys = {tuple(str(x) for x in k) for k in keys}
     new_keys: set[tuple[str, ...]] = set()
     for f in data_files(staged_root):
-        new_keys |= set(_keys_of(f, staged_root, columns) or [])
+        g = _key_groups(f, staged_root, columns)
+        if g is not None:
+            new_keys |= set(g[0])
     old_keys: set[tuple[str, ...]] = set()
+
+    def dropped(g) -> np.ndarray:
+        uniq, labels = g
+        return np.array([k in keys for k in uniq], dtype=bool)[labels] if len(labels) else np.zeros(0, dtype=bool)
+
     if staged_root.suffix == ".parquet" or Path(old_root).is_file():
         old = pq.read_table(old_root)
-        ks = _keys_of(old_root, old_root, columns) or [()] * old.num_rows
-        old_keys = set(ks)
-        keep = np.array([k not in keys for k in ks], dtype=bool)
+        g = _key_groups(old_root, old_root, columns)
+        if g is not None:
+            old_keys = set(g[0])
+        keep = ~dropped(g) if g is not None else np.ones(old.num_rows, dtype=bool)
         if keep.any():
             new = pq.read_table(staged_root)
             kept = old.filter(pa.array(keep))
@@ -217,18 +247,18 @@ def merge_into(staged_root: Path, old_root: Path, schema: TableSchema, columns: 
         # new part names that an old kept file also uses get the run id (old names stay: their hashes are reused)
         for f in data_files(old_root):
             rel = f.relative_to(old_root).as_posix()
-            ks = _keys_of(f, old_root, columns)
-            ks = ks if ks is not None else []
-            old_keys |= set(ks)
-            drop = np.array([k in keys for k in ks], dtype=bool) if ks else np.zeros(0, dtype=bool)
-            if ks and drop.all():
+            g = _key_groups(f, old_root, columns)
+            drop = dropped(g) if g is not None else np.zeros(0, dtype=bool)
+            if g is not None:
+                old_keys |= set(g[0])
+            if len(drop) and drop.all():
                 continue
             dst = staged_root / rel
             if rel in taken:
                 new_name = dst.with_name(f"{dst.stem}-{run_id}{dst.suffix}")
                 os.replace(dst, new_name)
             dst.parent.mkdir(parents=True, exist_ok=True)
-            if ks and drop.any():
+            if len(drop) and drop.any():
                 t = pq.read_table(f, partitioning=None)
                 _write_parquet(t.filter(pa.array(~drop)), dst)
             else:
