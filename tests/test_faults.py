@@ -19,9 +19,8 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
-from handpipe.pipeline import io, snapshot
-
 from conftest import REPO, run_cli
+from handpipe.pipeline import io, snapshot
 
 GLOVE_SRC = REPO / "sample_data" / "glove" / "graspdb"
 RGBD_SRC = REPO / "sample_data" / "rgbd"
