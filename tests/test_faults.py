@@ -19,8 +19,9 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
-from conftest import REPO, run_cli
 from handpipe.pipeline import io, snapshot
+
+REPO = Path(__file__).resolve().parents[1]
 
 GLOVE_SRC = REPO / "sample_data" / "glove" / "graspdb"
 RGBD_SRC = REPO / "sample_data" / "rgbd"
@@ -86,7 +87,7 @@ def state(ds: Path, rels: list[str]) -> dict:
 
 
 @pytest.fixture(scope="module")
-def glove_case(tmp_path_factory):
+def glove_case(run_cli, tmp_path_factory):
     root = tmp_path_factory.mktemp("glove")
     a, b = _glove_inputs(root)
     base = root / "base"
@@ -100,7 +101,7 @@ def glove_case(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def rgbd_case(tmp_path_factory):
+def rgbd_case(run_cli, tmp_path_factory):
     root = tmp_path_factory.mktemp("rgbd")
     a, b = _rgbd_inputs(root)
     base = root / "base"
@@ -113,7 +114,7 @@ def rgbd_case(tmp_path_factory):
             "old": state(base, rels), "new": state(ref, rels)}
 
 
-def _kill_and_check(case: dict, point: int, tmp_path: Path, extra: list[str] = ()) -> None:
+def _kill_and_check(run_cli, case: dict, point: int, tmp_path: Path, extra: list[str] = ()) -> None:
     ds = tmp_path / "ds"
     shutil.copytree(case["base"], ds, symlinks=True)
     args = [*case["args"], "--out", str(ds), *extra]
@@ -133,13 +134,13 @@ def _kill_and_check(case: dict, point: int, tmp_path: Path, extra: list[str] = (
 
 
 @pytest.mark.parametrize("point", KILL_POINTS)
-def test_kill_ingest_glove_at_every_commit_point(glove_case, point, tmp_path):
-    _kill_and_check(glove_case, point, tmp_path)
+def test_kill_ingest_glove_at_every_commit_point(run_cli, glove_case, point, tmp_path):
+    _kill_and_check(run_cli, glove_case, point, tmp_path)
 
 
 @pytest.mark.parametrize("point", KILL_POINTS)
-def test_kill_ingest_rgbd_at_every_commit_point(rgbd_case, point, tmp_path):
-    _kill_and_check(rgbd_case, point, tmp_path)
+def test_kill_ingest_rgbd_at_every_commit_point(run_cli, rgbd_case, point, tmp_path):
+    _kill_and_check(run_cli, rgbd_case, point, tmp_path)
 
 
 FITS = {"synergies": (["fit", "synergies", "--no-weights"], "synergies/glove/synergies.parquet"),
@@ -147,7 +148,7 @@ FITS = {"synergies": (["fit", "synergies", "--no-weights"], "synergies/glove/syn
 
 
 @pytest.mark.parametrize("fit,point", [("synergies", 2), ("synergies", 4), ("synergies", 6), ("shm", 3), ("shm", 6)])
-def test_kill_fit_at_commit_points(glove_case, fit, point, tmp_path):
+def test_kill_fit_at_commit_points(run_cli, glove_case, fit, point, tmp_path):
     ds = tmp_path / "ds"
     shutil.copytree(glove_case["base"], ds, symlinks=True)
     cmd, table = FITS[fit]
@@ -166,7 +167,7 @@ def test_kill_fit_at_commit_points(glove_case, fit, point, tmp_path):
     assert snapshot.leftovers(ds) == [] and io.table_exists(ds / table)
 
 
-def test_repair_after_a_kill(glove_case, tmp_path):
+def test_repair_after_a_kill(run_cli, glove_case, tmp_path):
     ds = tmp_path / "ds"
     shutil.copytree(glove_case["base"], ds, symlinks=True)
     code, _, _ = hp_run(*glove_case["args"], "--out", str(ds), env={snapshot.FAULT_ENV: "kill:4"})
@@ -201,7 +202,7 @@ def test_interrupt_exits_130_and_leaves_the_dataset_unchanged(glove_case, sig, t
 
 
 @pytest.mark.parametrize("point", [1, 2, 3, 4, 5])
-def test_disk_error_while_writing_is_one_line_and_keeps_the_old_snapshot(glove_case, point, tmp_path, monkeypatch):
+def test_disk_error_while_writing_is_one_line_and_keeps_the_old_snapshot(run_cli, glove_case, point, tmp_path, monkeypatch):
     ds = tmp_path / "ds"
     shutil.copytree(glove_case["base"], ds, symlinks=True)
     monkeypatch.setenv(snapshot.FAULT_ENV, f"oserror:{point}")
@@ -215,7 +216,7 @@ def test_disk_error_while_writing_is_one_line_and_keeps_the_old_snapshot(glove_c
     assert snapshot.leftovers(ds) == []
 
 
-def test_real_write_error_names_the_path(glove_case, tmp_path, monkeypatch):
+def test_real_write_error_names_the_path(run_cli, glove_case, tmp_path, monkeypatch):
     """A real OSError from the filesystem layer (EROFS on the staging directory) is one line naming the path."""
     ds = tmp_path / "ds"
     shutil.copytree(glove_case["base"], ds, symlinks=True)
@@ -252,7 +253,7 @@ def test_two_ingests_at_once_lose_nothing(glove_case, rep, tmp_path):
     CONC["complete"] += 1
 
 
-def test_second_writer_stops_naming_the_holder(glove_case, tmp_path):
+def test_second_writer_stops_naming_the_holder(run_cli, glove_case, tmp_path):
     ds = tmp_path / "ds"
     shutil.copytree(glove_case["base"], ds, symlinks=True)
     holder = hp(*glove_case["args"], "--out", str(ds), env={snapshot.FAULT_ENV: "sleep:1", "HANDPIPE_FAULT_SLEEP": "60"})

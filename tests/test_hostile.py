@@ -18,9 +18,10 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from conftest import REPO, run_cli
 from handpipe.pipeline.errors import HandpipeError
 from handpipe.schemas import SchemaError
+
+REPO = Path(__file__).resolve().parents[1]
 
 ONE_LINE = (HandpipeError, SchemaError)
 COUNTS = {"tried": 0, "one_line": 0}
@@ -214,7 +215,7 @@ def test_calibration_parses_or_one_line(data, suffix):
 
 
 # ---------------------------------------------------------------------------------------------- named cases
-def cli_one_line(*args):
+def cli_one_line(run_cli, *args):
     """A CLI run that must fail with exactly one line on stderr."""
     COUNTS["tried"] += 1
     code, out, err = run_cli(*args)
@@ -242,21 +243,21 @@ def _rgbd_dir(tmp_path, edit=None):
     return d
 
 
-def test_urdf_loop_and_truncation_name_the_joint_or_line(tmp_path):
+def test_urdf_loop_and_truncation_name_the_joint_or_line(run_cli, tmp_path):
     loop = URDF.replace(b'<parent link="palm"/><child link="a"/>', b'<parent link="b"/><child link="a"/>')
     p = tmp_path / "loop.urdf"
     p.write_bytes(loop)
-    msg = cli_one_line("hands", "show", str(p))
+    msg = cli_one_line(run_cli, "hands", "show", str(p))
     assert "loop" in msg and "j1" in msg or "j2" in msg
     p.write_bytes(URDF[:300])
-    assert "hands" and ":" in cli_one_line("hands", "show", str(p))
+    assert "hands" and ":" in cli_one_line(run_cli, "hands", "show", str(p))
     two = URDF.replace(b"</robot>", b'<joint name="j4" type="revolute"><parent link="palm"/><child link="b"/><axis xyz="1 0 0"/>'
                                     b'<limit lower="0" upper="1"/></joint></robot>')
     p.write_bytes(two)
-    assert "j4" in cli_one_line("hands", "show", str(p))
+    assert "j4" in cli_one_line(run_cli, "hands", "show", str(p))
 
 
-def test_png_declaring_a_huge_image_is_refused_from_the_header(tmp_path):
+def test_png_declaring_a_huge_image_is_refused_from_the_header(run_cli, tmp_path):
     from handpipe.stages.rgbd import png
     huge = _png(4, 3)
     huge = huge[:16] + struct.pack(">II", 30000, 30000) + huge[24:]
@@ -272,7 +273,7 @@ def test_png_declaring_a_huge_image_is_refused_from_the_header(tmp_path):
             b = b[:16] + struct.pack(">II", 20000, 20000) + b[24:]
             f.write_bytes(b[:29] + struct.pack(">I", zlib.crc32(b[12:29])) + b[33:])
     d = _rgbd_dir(tmp_path, edit)
-    msg = cli_one_line("ingest", "rgbd", str(d), "--out", str(tmp_path / "ds"), "--jobs", "1", "--max-pixels", "1000000")
+    msg = cli_one_line(run_cli, "ingest", "rgbd", str(d), "--out", str(tmp_path / "ds"), "--jobs", "1", "--max-pixels", "1000000")
     assert "20000x20000" in msg and not (tmp_path / "ds").exists()
 
 
@@ -287,23 +288,23 @@ def test_bad_idat_crc_is_refused(tmp_path):
 
 @pytest.mark.parametrize("args", [["--chunk", "-3"], ["--chunk", "0"], ["--depth-scale", "inf"], ["--depth-scale", "nan"],
                                   ["--jobs", "-2"], ["--max-pixels", "0"], ["--export-cloud", "-1"]])
-def test_rgbd_options_are_validated(tmp_path, args):
+def test_rgbd_options_are_validated(run_cli, tmp_path, args):
     d = _rgbd_dir(tmp_path)
-    msg = cli_one_line("ingest", "rgbd", str(d), "--out", str(tmp_path / "ds"), *args)
+    msg = cli_one_line(run_cli, "ingest", "rgbd", str(d), "--out", str(tmp_path / "ds"), *args)
     assert args[0] in msg and not (tmp_path / "ds").exists()
 
 
 @pytest.mark.parametrize("args", [["--rate", "inf"], ["--rate", "-1"], ["--rate=nan"], ["--jobs", "-1"], ["--max-bad-fraction", "2"]])
-def test_glove_options_are_validated(tmp_path, args):
+def test_glove_options_are_validated(run_cli, tmp_path, args):
     d = _glove_dir(tmp_path)
-    msg = cli_one_line("ingest", "glove", str(d), "--out", str(tmp_path / "ds"), *args)
+    msg = cli_one_line(run_cli, "ingest", "glove", str(d), "--out", str(tmp_path / "ds"), *args)
     assert args[0].split("=")[0] in msg and not (tmp_path / "ds").exists()
 
 
 @pytest.mark.parametrize("row,expect", [("99999999999999999999,0.0", "non-negative integer frame id"),
                                         ("-1,0.0", "non-negative integer"), ("1.5,0.0", "non-negative integer"),
                                         ("0,0.5", "unique frame ids"), ("777,inf", "finite time"), ("777,nan", "finite time")])
-def test_frames_csv_ids_and_times(tmp_path, row, expect):
+def test_frames_csv_ids_and_times(run_cli, tmp_path, row, expect):
     def edit(d):
         lines = (d / "frames.csv").read_text().splitlines()
         parts = lines[2].split(",")
@@ -311,70 +312,70 @@ def test_frames_csv_ids_and_times(tmp_path, row, expect):
         lines[2] = ",".join([f, t] + parts[2:])
         (d / "frames.csv").write_text("\n".join(lines) + "\n")
     d = _rgbd_dir(tmp_path, edit)
-    msg = cli_one_line("ingest", "rgbd", str(d), "--out", str(tmp_path / "ds"), "--jobs", "1")
+    msg = cli_one_line(run_cli, "ingest", "rgbd", str(d), "--out", str(tmp_path / "ds"), "--jobs", "1")
     assert expect in msg and "frames.csv:3" in msg
 
 
-def test_image_paths_outside_the_recording_are_refused(tmp_path):
+def test_image_paths_outside_the_recording_are_refused(run_cli, tmp_path):
     def edit(d):
         text = (d / "frames.csv").read_text().replace("color/000001.png", "../../../../etc/passwd", 1)
         (d / "frames.csv").write_text(text)
     d = _rgbd_dir(tmp_path, edit)
-    msg = cli_one_line("ingest", "rgbd", str(d), "--out", str(tmp_path / "ds"), "--jobs", "1")
+    msg = cli_one_line(run_cli, "ingest", "rgbd", str(d), "--out", str(tmp_path / "ds"), "--jobs", "1")
     assert "outside" in msg and "--allow-outside-paths" in msg and "root:" not in msg
 
 
 @pytest.mark.parametrize("intr,expect", [({"fx": True}, "fx"), ({"fx": 1e308}, "focal"), ({"fx": 1e-300}, "focal"),
                                          ({"camera_matrix": {"data": [1, 2, 3]}}, "9 numbers"),
                                          ({"intrinsic_matrix": ["x"] * 9}, "9 numbers"), ({"width": 1.5}, "width")])
-def test_implausible_intrinsics(tmp_path, intr, expect):
+def test_implausible_intrinsics(run_cli, tmp_path, intr, expect):
     base = {"fx": 525.0, "fy": 525.0, "cx": 160.0, "cy": 120.0}
     if "camera_matrix" in intr or "intrinsic_matrix" in intr:
         base = {}
     p = tmp_path / "intr.json"
     p.write_text(json.dumps({**base, **intr}))
     d = _rgbd_dir(tmp_path)
-    msg = cli_one_line("ingest", "rgbd", str(d), "--out", str(tmp_path / "ds"), "--intrinsics", str(p), "--jobs", "1")
+    msg = cli_one_line(run_cli, "ingest", "rgbd", str(d), "--out", str(tmp_path / "ds"), "--intrinsics", str(p), "--jobs", "1")
     assert expect in msg and str(p) in msg
 
 
-def test_mapping_coefficient_must_be_a_number(tmp_path):
+def test_mapping_coefficient_must_be_a_number(run_cli, tmp_path):
     base = json.loads((REPO / "schemas" / "gloves" / "mapping_human24_default.json").read_text())
     j = next(k for k, v in base["joints"].items() if v.get("terms"))
     t = next(iter(base["joints"][j]["terms"]))
     base["joints"][j]["terms"][t] = "x"
     p = tmp_path / "m.json"
     p.write_text(json.dumps(base))
-    msg = cli_one_line("ingest", "glove", str(_glove_dir(tmp_path)), "--out", str(tmp_path / "ds"), "--mapping", str(p))
+    msg = cli_one_line(run_cli, "ingest", "glove", str(_glove_dir(tmp_path)), "--out", str(tmp_path / "ds"), "--mapping", str(p))
     assert "'x'" in msg and j in msg
 
 
-def test_mat_of_strings(tmp_path):
+def test_mat_of_strings(run_cli, tmp_path):
     import scipy.io as sio
     p = tmp_path / "rec" / "s.mat"
     p.parent.mkdir()
     sio.savemat(p, {"glove": np.array(["abc", "def"])})
-    msg = cli_one_line("ingest", "glove", str(p), "--out", str(tmp_path / "ds"), "--rate", "100")
+    msg = cli_one_line(run_cli, "ingest", "glove", str(p), "--out", str(tmp_path / "ds"), "--rate", "100")
     assert str(p) in msg and "numeric" in msg
 
 
-def test_calibration_path_outside_the_input_is_refused_and_not_quoted(tmp_path):
+def test_calibration_path_outside_the_input_is_refused_and_not_quoted(run_cli, tmp_path):
     d = _glove_dir(tmp_path)
     secret = tmp_path / "secret.txt"
     secret.write_text("TOPSECRET :x: [red]x[/red]\n")
     (d / "trials.csv").write_text("file,calibration\n01_ex01-rad-001-grasp-su01.txt,../secret.txt\n")
-    msg = cli_one_line("ingest", "glove", str(d), "--out", str(tmp_path / "ds"), "--units", "raw")
+    msg = cli_one_line(run_cli, "ingest", "glove", str(d), "--out", str(tmp_path / "ds"), "--units", "raw")
     assert "outside" in msg and "TOPSECRET" not in msg
     # allowed: the file is read, and its unknown content is still not quoted
-    msg = cli_one_line("ingest", "glove", str(d), "--out", str(tmp_path / "ds"), "--units", "raw", "--allow-outside-paths")
+    msg = cli_one_line(run_cli, "ingest", "glove", str(d), "--out", str(tmp_path / "ds"), "--units", "raw", "--allow-outside-paths")
     assert "unknown kind" in msg and "TOPSECRET" not in msg
 
 
-def test_error_text_is_printed_without_markup_or_emoji(tmp_path):
+def test_error_text_is_printed_without_markup_or_emoji(run_cli, tmp_path):
     d = tmp_path / "a [bold]b[red] :x:"
     d.mkdir()
     (d / "junk.txt").write_text("not a glove file at all\n")
-    msg = cli_one_line("ingest", "glove", str(d), "--out", str(tmp_path / "ds"))
+    msg = cli_one_line(run_cli, "ingest", "glove", str(d), "--out", str(tmp_path / "ds"))
     assert "a [bold]b[red] :x:" in msg and "❌" not in msg
 
 
@@ -390,7 +391,7 @@ def test_fingertips_missing_a_coordinate_and_numeric_ids(tmp_path):
     assert df["session"].tolist() == ["1"]   # coerced to the schema's string ids before any IK
 
 
-def test_fingerprint_does_not_depend_on_how_paths_are_typed(tmp_path, monkeypatch):
+def test_fingerprint_does_not_depend_on_how_paths_are_typed(run_cli, tmp_path, monkeypatch):
     d = _glove_dir(tmp_path)
     monkeypatch.chdir(tmp_path)
     assert run_cli("-q", "ingest", "glove", "rec", "--out", "ds")[0] == 0

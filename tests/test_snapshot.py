@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 import os
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -11,6 +12,8 @@ import pytest
 
 from handpipe.pipeline import io, runner, snapshot
 from handpipe.schemas import HUMAN24_JOINTS, SchemaError
+
+REPO = Path(__file__).resolve().parents[1]
 
 
 def glove_df(n=6, subject="S01", session="1", trial="t1", seed=0):
@@ -221,10 +224,8 @@ def test_row_counts_come_from_footers(tmp_path):
     assert sum(pq.ParquetFile(f).metadata.num_rows for f in io.data_files(tmp_path / "glove")) == 7
 
 
-def test_ingest_glove_adds_recordings_and_replace_replaces(tmp_path):
+def test_ingest_glove_adds_recordings_and_replace_replaces(run_cli, tmp_path):
     import shutil
-
-    from conftest import REPO, run_cli
     src = REPO / "sample_data" / "glove" / "graspdb"
     dirs = {}
     for su in ("su01", "su03"):
