@@ -22,7 +22,7 @@ from hypothesis import strategies as st
 from handpipe.pipeline.errors import HandpipeError
 from handpipe.schemas import SchemaError
 
-from conftest import REPO, run_cli
+REPO = Path(__file__).resolve().parents[1]
 
 ONE_LINE = (HandpipeError, SchemaError)
 COUNTS = {"tried": 0, "one_line": 0}
@@ -215,15 +215,19 @@ def test_calibration_parses_or_one_line(data, suffix):
 
 
 # ---------------------------------------------------------------------------------------------- named cases
-def cli_one_line(*args):
-    """A CLI run that must fail with exactly one line on stderr."""
-    COUNTS["tried"] += 1
-    code, out, err = run_cli(*args)
-    lines = [ln for ln in err.strip().splitlines() if ln.strip()]
-    assert code == 1 and len(lines) == 1 and lines[0].startswith("error: "), (code, err)
-    assert "Traceback" not in err
-    COUNTS["one_line"] += 1
-    return lines[0]
+@pytest.fixture
+def cli_one_line(run_cli):
+    def cli_one_line(*args):
+        """A CLI run that must fail with exactly one line on stderr."""
+        COUNTS["tried"] += 1
+        code, out, err = run_cli(*args)
+        lines = [ln for ln in err.strip().splitlines() if ln.strip()]
+        assert code == 1 and len(lines) == 1 and lines[0].startswith("error: "), (code, err)
+        assert "Traceback" not in err
+        COUNTS["one_line"] += 1
+        return lines[0]
+
+    return cli_one_line
 
 
 def _glove_dir(tmp_path, name="rec"):
@@ -243,7 +247,7 @@ def _rgbd_dir(tmp_path, edit=None):
     return d
 
 
-def test_urdf_loop_and_truncation_name_the_joint_or_line(tmp_path):
+def test_urdf_loop_and_truncation_name_the_joint_or_line(cli_one_line, tmp_path):
     loop = URDF.replace(b'<parent link="palm"/><child link="a"/>', b'<parent link="b"/><child link="a"/>')
     p = tmp_path / "loop.urdf"
     p.write_bytes(loop)
@@ -257,7 +261,7 @@ def test_urdf_loop_and_truncation_name_the_joint_or_line(tmp_path):
     assert "j4" in cli_one_line("hands", "show", str(p))
 
 
-def test_png_declaring_a_huge_image_is_refused_from_the_header(tmp_path):
+def test_png_declaring_a_huge_image_is_refused_from_the_header(cli_one_line, tmp_path):
     from handpipe.stages.rgbd import png
     huge = _png(4, 3)
     huge = huge[:16] + struct.pack(">II", 30000, 30000) + huge[24:]
@@ -288,14 +292,14 @@ def test_bad_idat_crc_is_refused(tmp_path):
 
 @pytest.mark.parametrize("args", [["--chunk", "-3"], ["--chunk", "0"], ["--depth-scale", "inf"], ["--depth-scale", "nan"],
                                   ["--jobs", "-2"], ["--max-pixels", "0"], ["--export-cloud", "-1"]])
-def test_rgbd_options_are_validated(tmp_path, args):
+def test_rgbd_options_are_validated(cli_one_line, tmp_path, args):
     d = _rgbd_dir(tmp_path)
     msg = cli_one_line("ingest", "rgbd", str(d), "--out", str(tmp_path / "ds"), *args)
     assert args[0] in msg and not (tmp_path / "ds").exists()
 
 
 @pytest.mark.parametrize("args", [["--rate", "inf"], ["--rate", "-1"], ["--rate=nan"], ["--jobs", "-1"], ["--max-bad-fraction", "2"]])
-def test_glove_options_are_validated(tmp_path, args):
+def test_glove_options_are_validated(cli_one_line, tmp_path, args):
     d = _glove_dir(tmp_path)
     msg = cli_one_line("ingest", "glove", str(d), "--out", str(tmp_path / "ds"), *args)
     assert args[0].split("=")[0] in msg and not (tmp_path / "ds").exists()
@@ -304,7 +308,7 @@ def test_glove_options_are_validated(tmp_path, args):
 @pytest.mark.parametrize("row,expect", [("99999999999999999999,0.0", "non-negative integer frame id"),
                                         ("-1,0.0", "non-negative integer"), ("1.5,0.0", "non-negative integer"),
                                         ("0,0.5", "unique frame ids"), ("777,inf", "finite time"), ("777,nan", "finite time")])
-def test_frames_csv_ids_and_times(tmp_path, row, expect):
+def test_frames_csv_ids_and_times(cli_one_line, tmp_path, row, expect):
     def edit(d):
         lines = (d / "frames.csv").read_text().splitlines()
         parts = lines[2].split(",")
@@ -316,7 +320,7 @@ def test_frames_csv_ids_and_times(tmp_path, row, expect):
     assert expect in msg and "frames.csv:3" in msg
 
 
-def test_image_paths_outside_the_recording_are_refused(tmp_path):
+def test_image_paths_outside_the_recording_are_refused(cli_one_line, tmp_path):
     def edit(d):
         text = (d / "frames.csv").read_text().replace("color/000001.png", "../../../../etc/passwd", 1)
         (d / "frames.csv").write_text(text)
@@ -328,7 +332,7 @@ def test_image_paths_outside_the_recording_are_refused(tmp_path):
 @pytest.mark.parametrize("intr,expect", [({"fx": True}, "fx"), ({"fx": 1e308}, "focal"), ({"fx": 1e-300}, "focal"),
                                          ({"camera_matrix": {"data": [1, 2, 3]}}, "9 numbers"),
                                          ({"intrinsic_matrix": ["x"] * 9}, "9 numbers"), ({"width": 1.5}, "width")])
-def test_implausible_intrinsics(tmp_path, intr, expect):
+def test_implausible_intrinsics(cli_one_line, tmp_path, intr, expect):
     base = {"fx": 525.0, "fy": 525.0, "cx": 160.0, "cy": 120.0}
     if "camera_matrix" in intr or "intrinsic_matrix" in intr:
         base = {}
@@ -339,7 +343,7 @@ def test_implausible_intrinsics(tmp_path, intr, expect):
     assert expect in msg and str(p) in msg
 
 
-def test_mapping_coefficient_must_be_a_number(tmp_path):
+def test_mapping_coefficient_must_be_a_number(cli_one_line, tmp_path):
     base = json.loads((REPO / "schemas" / "gloves" / "mapping_human24_default.json").read_text())
     j = next(k for k, v in base["joints"].items() if v.get("terms"))
     t = next(iter(base["joints"][j]["terms"]))
@@ -350,7 +354,7 @@ def test_mapping_coefficient_must_be_a_number(tmp_path):
     assert "'x'" in msg and j in msg
 
 
-def test_mat_of_strings(tmp_path):
+def test_mat_of_strings(cli_one_line, tmp_path):
     import scipy.io as sio
     p = tmp_path / "rec" / "s.mat"
     p.parent.mkdir()
@@ -359,7 +363,7 @@ def test_mat_of_strings(tmp_path):
     assert str(p) in msg and "numeric" in msg
 
 
-def test_calibration_path_outside_the_input_is_refused_and_not_quoted(tmp_path):
+def test_calibration_path_outside_the_input_is_refused_and_not_quoted(cli_one_line, tmp_path):
     d = _glove_dir(tmp_path)
     secret = tmp_path / "secret.txt"
     secret.write_text("TOPSECRET :x: [red]x[/red]\n")
@@ -371,7 +375,7 @@ def test_calibration_path_outside_the_input_is_refused_and_not_quoted(tmp_path):
     assert "unknown kind" in msg and "TOPSECRET" not in msg
 
 
-def test_error_text_is_printed_without_markup_or_emoji(tmp_path):
+def test_error_text_is_printed_without_markup_or_emoji(cli_one_line, tmp_path):
     d = tmp_path / "a [bold]b[red] :x:"
     d.mkdir()
     (d / "junk.txt").write_text("not a glove file at all\n")
@@ -391,7 +395,7 @@ def test_fingertips_missing_a_coordinate_and_numeric_ids(tmp_path):
     assert df["session"].tolist() == ["1"]   # coerced to the schema's string ids before any IK
 
 
-def test_fingerprint_does_not_depend_on_how_paths_are_typed(tmp_path, monkeypatch):
+def test_fingerprint_does_not_depend_on_how_paths_are_typed(run_cli, tmp_path, monkeypatch):
     d = _glove_dir(tmp_path)
     monkeypatch.chdir(tmp_path)
     assert run_cli("-q", "ingest", "glove", "rec", "--out", "ds")[0] == 0

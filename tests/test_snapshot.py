@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 import os
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -221,10 +222,10 @@ def test_row_counts_come_from_footers(tmp_path):
     assert sum(pq.ParquetFile(f).metadata.num_rows for f in io.data_files(tmp_path / "glove")) == 7
 
 
-def test_ingest_glove_adds_recordings_and_replace_replaces(tmp_path):
+def test_ingest_glove_adds_recordings_and_replace_replaces(run_cli, tmp_path):
     import shutil
 
-    from conftest import REPO, run_cli
+    REPO = Path(__file__).resolve().parents[1]
     src = REPO / "sample_data" / "glove" / "graspdb"
     dirs = {}
     for su in ("su01", "su03"):
