@@ -114,33 +114,37 @@ def rgbd_case(run_cli, tmp_path_factory):
             "old": state(base, rels), "new": state(ref, rels)}
 
 
-def _kill_and_check(run_cli, case: dict, point: int, tmp_path: Path, extra: list[str] = ()) -> None:
-    ds = tmp_path / "ds"
-    shutil.copytree(case["base"], ds, symlinks=True)
-    args = [*case["args"], "--out", str(ds), *extra]
-    code, out, err = hp_run(*args, env={snapshot.FAULT_ENV: f"kill:{point}"})
-    STATS["kills"] += 1
-    assert code == -signal.SIGKILL, (code, err)
-    seen = state(ds, case["rels"])
-    want = case["old"] if point < 6 else case["new"]
-    assert seen["tables"] == want["tables"], f"kill at point {point} ({snapshot.POINTS[point]}): not one whole snapshot"
-    assert seen["runs"] == want["runs"]
-    STATS["whole"] += 1
-    # the next command cleans up and ends where an uninterrupted run ends
-    code, out, err = run_cli("-q", *args)
-    assert code == 0, err
-    assert state(ds, case["rels"])["tables"] == case["new"]["tables"]
-    assert snapshot.leftovers(ds) == [], snapshot.leftovers(ds)
+@pytest.fixture
+def kill_and_check(run_cli):
+    def kill_and_check(case: dict, point: int, tmp_path: Path, extra: list[str] = ()) -> None:
+        ds = tmp_path / "ds"
+        shutil.copytree(case["base"], ds, symlinks=True)
+        args = [*case["args"], "--out", str(ds), *extra]
+        code, out, err = hp_run(*args, env={snapshot.FAULT_ENV: f"kill:{point}"})
+        STATS["kills"] += 1
+        assert code == -signal.SIGKILL, (code, err)
+        seen = state(ds, case["rels"])
+        want = case["old"] if point < 6 else case["new"]
+        assert seen["tables"] == want["tables"], f"kill at point {point} ({snapshot.POINTS[point]}): not one whole snapshot"
+        assert seen["runs"] == want["runs"]
+        STATS["whole"] += 1
+        # the next command cleans up and ends where an uninterrupted run ends
+        code, out, err = run_cli("-q", *args)
+        assert code == 0, err
+        assert state(ds, case["rels"])["tables"] == case["new"]["tables"]
+        assert snapshot.leftovers(ds) == [], snapshot.leftovers(ds)
+
+    return kill_and_check
 
 
 @pytest.mark.parametrize("point", KILL_POINTS)
-def test_kill_ingest_glove_at_every_commit_point(run_cli, glove_case, point, tmp_path):
-    _kill_and_check(run_cli, glove_case, point, tmp_path)
+def test_kill_ingest_glove_at_every_commit_point(kill_and_check, glove_case, point, tmp_path):
+    kill_and_check(glove_case, point, tmp_path)
 
 
 @pytest.mark.parametrize("point", KILL_POINTS)
-def test_kill_ingest_rgbd_at_every_commit_point(run_cli, rgbd_case, point, tmp_path):
-    _kill_and_check(run_cli, rgbd_case, point, tmp_path)
+def test_kill_ingest_rgbd_at_every_commit_point(kill_and_check, rgbd_case, point, tmp_path):
+    kill_and_check(rgbd_case, point, tmp_path)
 
 
 FITS = {"synergies": (["fit", "synergies", "--no-weights"], "synergies/glove/synergies.parquet"),

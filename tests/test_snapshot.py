@@ -13,8 +13,6 @@ import pytest
 from handpipe.pipeline import io, runner, snapshot
 from handpipe.schemas import HUMAN24_JOINTS, SchemaError
 
-REPO = Path(__file__).resolve().parents[1]
-
 
 def glove_df(n=6, subject="S01", session="1", trial="t1", seed=0):
     rng = np.random.default_rng(seed)
@@ -226,6 +224,8 @@ def test_row_counts_come_from_footers(tmp_path):
 
 def test_ingest_glove_adds_recordings_and_replace_replaces(run_cli, tmp_path):
     import shutil
+
+    REPO = Path(__file__).resolve().parents[1]
     src = REPO / "sample_data" / "glove" / "graspdb"
     dirs = {}
     for su in ("su01", "su03"):
