@@ -445,11 +445,11 @@ def map_partitions(fn: Callable[[Any], Any], items: Sequence[Any], jobs: int = 1
 
 
 def write_outputs(out: Path, result: StageOutput, stage: str, log: Callable[[str], None] = lambda s: None) -> dict[str, Path]:
-    """Write a stage's tables and files flat into folder ``out`` (no manifest): all are staged in
-    ``out/.handpipe-tmp/`` first and then renamed into place, so nothing half-written is ever visible."""
+    """Write a stage's tables and files flat into folder ``out`` (no manifest): all are staged in a hidden
+    ``out/.handpipe-tmp-<id>/`` first and then renamed into place, so nothing half-written is ever visible."""
     spec = catalog.STAGES[stage]
     out = Path(out)
-    tmp_root = out / TMP_DIR / uuid.uuid4().hex[:12]
+    tmp_root = out / f".handpipe-tmp-{uuid.uuid4().hex[:12]}"
     tmp_root.mkdir(parents=True)
     staged: list[tuple[str, Path, Path]] = []
     try:
@@ -465,10 +465,6 @@ def write_outputs(out: Path, result: StageOutput, stage: str, log: Callable[[str
             io.replace_path(tmp, final)
     finally:
         shutil.rmtree(tmp_root, ignore_errors=True)
-        try:
-            (out / TMP_DIR).rmdir()
-        except OSError:
-            pass
     import pyarrow.parquet as pq
 
     for name, _, final in staged:
