@@ -52,6 +52,10 @@ TABLES: dict[str, TableRef] = {
     "joint_ranking": _t("synergies/{fit}/joint_ranking.parquet", "joint_ranking", "joint importance ranking"),
     "shm": _t("synergies/{fit}/shm.parquet", "shm", "simplified hand models and their errors"),
     "shm_constraints": _t("synergies/{fit}/shm_constraints.parquet", "shm_constraints", "SHM dependent-joint coefficients"),
+    "keypoints": _t("keypoints", "keypoints", "3D hand keypoints (canonical 21) in the source and hand frames (m)"),
+    "subject_bones": _t("subjects/bones.parquet", "subject_bones", "subject median bone lengths (m) and finger scale factors"),
+    "keypoints_quarantine": _t("quarantine/keypoints.parquet", "quarantine", "keypoint rows/frames rejected, with the reason"),
+    "hand_model": _t("hand_model", "hand_model", "24-DoF human model joints fitted to keypoints (rad) + fit residual"),
     "synergy_comparison": _t("synergies/comparisons/{pair}.parquet", "synergy_comparison", "principal angles between two synergy fits"),
 }
 
@@ -77,14 +81,22 @@ STAGES: dict[str, StageSpec] = {
         "fit.workspace", "handpipe fit workspace", "sampled fingertip workspace with manipulability",
         inputs={}, outputs=_pick("workspace"),
     ),
+    "ingest.keypoints": StageSpec(
+        "ingest.keypoints", "handpipe ingest keypoints", "3D hand keypoints → keypoints, palm pose, fingertips, subjects",
+        inputs={}, outputs=_pick("keypoints", "palm_pose", "fingertips", "subjects", "subject_bones", "keypoints_quarantine"),
+    ),
+    "fit.hand_model": StageSpec(
+        "fit.hand_model", "handpipe fit hand-model", "keypoints → 24-DoF human model joints by batched IK",
+        inputs=_pick("keypoints", "subjects"), outputs=_pick("hand_model"),
+    ),
     "fit.synergies": StageSpec(
         "fit.synergies", "handpipe fit synergies", "PCA synergies of a joint-angle table",
-        inputs=_pick("glove", "glove_sensors", "retarget"),
+        inputs=_pick("glove", "glove_sensors", "retarget", "hand_model"),
         outputs=_pick("synergies", "synergy_weights", "synergy_ranges", "synergy_trajectories"),
     ),
     "fit.shm": StageSpec(
         "fit.shm", "handpipe fit shm", "joint ranking and simplified hand models",
-        inputs=_pick("glove", "glove_sensors", "retarget"), outputs=_pick("joint_ranking", "shm", "shm_constraints"),
+        inputs=_pick("glove", "glove_sensors", "retarget", "hand_model"), outputs=_pick("joint_ranking", "shm", "shm_constraints"),
     ),
     "fit.compare_synergies": StageSpec(
         "fit.compare_synergies", "handpipe fit compare-synergies", "principal angles between the synergies of two fits",

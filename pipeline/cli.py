@@ -45,6 +45,7 @@ FEATURE_MODULES = (
     "cmd_catalog",
     "cmd_glove",
     "cmd_rgbd",
+    "cmd_keypoints",
     "cmd_hands",
     "cmd_retarget",
     "cmd_synergies",

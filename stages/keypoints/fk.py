@@ -77,3 +77,48 @@ def keypoints21(model: HandModel, q, layout: KeypointLayout | None = None) -> np
     idx = [layout.index(ch.finger) for ch in kp.chains]
     out[:, idx] = tips
     return out
+
+
+FLOATING_JOINTS = ("palm_tx", "palm_ty", "palm_tz", "palm_rz", "palm_ry", "palm_rx")
+FLOATING_LIMITS = (0.05, 0.05, 0.05, 0.6, 0.6, 0.6)  # m, m, m, rad, rad, rad: a correction of the hand frame, not a pose
+
+
+def floating_keypoint_model(model: HandModel, layout: KeypointLayout | None = None) -> HandModel:
+    """The keypoint model (every keypoint, the root too) on a floating palm: six extra independent joints
+    ``palm_tx … palm_rx`` (translations, then z-y-x rotations) move the whole hand in its frame, so one IK
+    fits the hand frame and the joint angles together (the model's own joints keep their indices)."""
+    from ..handmodel import Step, rot
+
+    layout = layout or load_keypoint_layout()
+    key = f"floating_keypoint_model:{layout.name}"
+    if key in model._cache:
+        return model._cache[key]
+    kp = keypoint_model(model, layout)
+    n, nb = model.n_joints, len(FLOATING_JOINTS)
+
+    def M(T):
+        return Step("M", T, scalable=False)
+    # translations along x, y, z and rotations about z, y, x, each as a joint along / about a local z axis
+    base = [M(rot("y", np.pi / 2)), Step("P", joint=0), M(rot("y", -np.pi / 2)),
+            M(rot("x", -np.pi / 2)), Step("P", joint=1), M(rot("x", np.pi / 2)),
+            Step("P", joint=2), Step("R", joint=3),
+            M(rot("x", -np.pi / 2)), Step("R", joint=4), M(rot("x", np.pi / 2)),
+            M(rot("y", np.pi / 2)), Step("R", joint=5), M(rot("y", -np.pi / 2))]
+    Cb = np.zeros((nb, n + nb))
+    Cb[:, n:] = np.eye(nb)
+
+    def lift(ch: Chain, name: str) -> Chain:
+        steps = [Step(s.kind, s.M, s.joint + nb if s.kind in ("R", "P") else s.joint, s.scalable) for s in ch.steps]
+        C = np.vstack([Cb, np.hstack([ch.C, np.zeros((len(ch.C), nb))])])
+        return replace(ch, finger=name, steps=tuple(base + steps), joint_names=FLOATING_JOINTS + ch.joint_names,
+                       C=C, c0=np.r_[np.zeros(nb), ch.c0], tip_link=name)
+    root = layout.names[[i for i, p in enumerate(layout.parents) if p < 0][0]]
+    empty = Chain(root, (M(np.eye(4)),), (), np.zeros((0, n)), np.zeros(0), root)
+    chains = [lift(empty, root)] + [lift(ch, ch.finger) for ch in kp.chains]
+    chains.sort(key=lambda c: layout.index(c.finger))
+    lim = np.array(FLOATING_LIMITS)
+    fl = replace(model, joint_names=model.joint_names + FLOATING_JOINTS, lower=np.r_[model.lower, -lim],
+                 upper=np.r_[model.upper, lim], chains=tuple(chains),
+                 joint_types=(model.joint_types or ("revolute",) * n) + ("prismatic",) * 3 + ("revolute",) * 3)
+    model._cache[key] = fl
+    return fl

@@ -1,0 +1,150 @@
+"""``handpipe ingest keypoints`` (3D hand keypoints → keypoints, palm_pose, fingertips, subjects tables) and
+``handpipe fit hand-model`` (keypoints → 24-DoF human model joint angles).
+
+The readers and maths are in ``stages/keypoints/``; this module parses options and hands the tables to
+the runner.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from . import catalog, io, runner, ui
+from .errors import InputError
+
+FORMATS = ("auto", "csv", "npy", "mediapipe", "dexycb", "interhand", "rhd", "coco")
+
+
+def ingest_keypoints_cmd(
+    paths: list[Path] = typer.Argument(..., help="Keypoint files or folders (DexYCB labels_*.npz, an InterHand2.6M "
+                                                 "annotation triple, RHD/COCO JSON, MediaPipe JSON/CSV, CSV, .npy)."),
+    out: Path = typer.Option(..., "--out", help="Dataset directory to write the tables into."),
+    fmt: str = typer.Option("auto", "--format", help="auto, csv, npy, mediapipe, dexycb, interhand, rhd, coco, or a "
+                            "format .json file (joint order, names, units: see docs/keypoints.md)."),
+    units: Optional[str] = typer.Option(None, "--units", help="Coordinate units in the files: m or mm (default: the format's)."),
+    frame: Optional[str] = typer.Option(None, "--frame", help="camera or world: the frame of the coordinates (CSV/npy), "
+                                        "or the frame to express InterHand2.6M joints in (default: the format's)."),
+    camera: Optional[Path] = typer.Option(None, "--camera", help="Camera file, JSON/YAML: intrinsics (fx, fy, cx, cy; e.g. "
+                                          "DexYCB's <serial>_640x480.yml), kept in the keypoints table's metadata, and/or "
+                                          "extrinsics R, t (m, world -> camera) that --frame camera applies to world-frame keypoints."),
+    subject: Optional[str] = typer.Option(None, "--subject", help="Subject id for sources that do not name one (default S01)."),
+    session: Optional[str] = typer.Option(None, "--session", help="Session id (default 1)."),
+    rate: Optional[float] = typer.Option(None, "--rate", help="Frame rate, Hz, for sources without time stamps (t = frame / rate)."),
+    hand: Optional[str] = typer.Option(None, "--hand", help="right or left: the side of every hand in the input "
+                                       "(default: as the source says, right when it does not)."),
+    hand_model: str = typer.Option("human24", "--model", help="Hand model the finger lengths are scaled from."),
+    force: bool = typer.Option(False, "--force", help="Re-run even if inputs and parameters are unchanged."),
+) -> None:
+    """3D hand keypoints (trackers, public datasets) → keypoints, palm_pose, fingertips (hand frame, m), subjects and
+    subjects/bones tables; rows without a usable hand go to quarantine/keypoints.parquet."""
+    from handpipe.schemas import load_keypoint_layout
+    from handpipe.stages.handmodel import load_hand
+    from handpipe.stages.keypoints.formats import expand_paths, load_camera, read_keypoints
+    from handpipe.stages.keypoints.ingest import build_tables
+
+    if fmt not in FORMATS and not fmt.endswith(".json"):
+        raise InputError(f"--format: expected one of {', '.join(FORMATS)} or a format .json file, found {fmt!r}")
+    if units is not None and units not in ("m", "mm", "cm"):
+        raise InputError(f"--units: expected m or mm, found {units!r}")
+    if frame is not None and frame not in ("camera", "world"):
+        raise InputError(f"--frame: expected camera or world, found {frame!r}")
+    if hand is not None and hand not in ("right", "left"):
+        raise InputError(f"--hand: expected right or left, found {hand!r}")
+    if rate is not None and not rate > 0:
+        raise InputError(f"--rate: expected a positive frame rate in Hz, found {rate}")
+    if camera is not None and not camera.exists():
+        raise InputError(f"{camera}: expected a camera file (--camera), found nothing there")
+    layout = load_keypoint_layout()
+    model = load_hand(hand_model)
+    cam = load_camera(camera) if camera else None
+    files = expand_paths(paths, "auto" if fmt.endswith(".json") else fmt)
+    inputs = list(files)
+    if fmt == "interhand" or any(str(f).endswith("_joint_3d.json") for f in files):
+        from handpipe.stages.keypoints.formats import interhand_files
+        inputs = [p for f in files for p in (interhand_files(f) if str(f).endswith("_joint_3d.json") else (f,))]
+    if camera:
+        inputs.append(camera)
+    if fmt.endswith(".json"):
+        inputs.append(Path(fmt))
+    params = {"format": fmt, "units": units, "frame": frame, "subject": subject, "session": session, "rate": rate,
+              "hand": hand, "model": hand_model, "camera": str(camera) if camera else None,
+              "paths": [str(p) for p in paths]}
+
+    def compute():
+        rec, used = read_keypoints(files, fmt, layout, units=units, frame=frame, camera=cam)
+        if rec.n == 0 and not rec.quarantine:
+            raise InputError(f"{files[0]}: expected keypoint rows, found none")
+        res = build_tables(rec, layout, model, subject=subject, session=session, hand=hand, rate=rate,
+                           hand_model_name=hand_model)
+        for w in res.warnings:
+            ui.warn(w)
+        summary = dict(res.summary, formats=sorted(set(used.values())))
+        meta = {"keypoints": {"camera": {**cam.intrinsics, "file": cam.source}}} if cam and cam.intrinsics else {}
+        return runner.StageOutput(tables=res.tables, summary=summary, metadata=meta)
+
+    r = runner.run_stage("ingest.keypoints", out, params, inputs, compute, force=force, log=ui.info)
+    if not r.skipped:
+        s = r.summary
+        ui.out.print(f"{out}: {s['frames']} frames of {s['subjects']} subject(s) from {len(files)} file(s) "
+                     f"({', '.join(s['formats'])}); {s['mirrored']} left hands mirrored; quarantined {s['quarantined']}; "
+                     f"palm residual median {s['palm_residual_median_m'] * 1e3:.2f} mm; {r.seconds:.1f} s", soft_wrap=True)
+
+
+def fit_hand_model_cmd(
+    inp: Path = typer.Option(..., "--in", help="Dataset with a keypoints table (handpipe ingest keypoints)."),
+    model: str = typer.Option("human24", "--model", help="Hand model to fit (human24: the glove table's joints)."),
+    smooth_hz: float = typer.Option(3.0, "--smooth-hz", help="Low-pass cut-off (Hz) of the keypoints along each trial "
+                                    "with a regular clock before the fit (0: off; single frames are never smoothed)."),
+    rounds: int = typer.Option(2, "--rounds", help="IK solves: 1 = fingers in the keypoint hand frame only; 2+ = then "
+                               "all 21 keypoints on a floating palm (fits the hand frame too)."),
+    max_iter: int = typer.Option(15, "--max-iter", help="Solver iterations per finger and solve."),
+    force: bool = typer.Option(False, "--force", help="Re-run even if inputs and parameters are unchanged."),
+) -> None:
+    """Joint angles of the subject-scaled 24-DoF hand model fitted to every frame's keypoints (batched IK, warm-started
+    along each trial, limits kept): the hand_model table, glove-compatible (source = keypoints) with the fit residual."""
+    from handpipe.schemas import load_keypoint_layout
+    from handpipe.stages.handmodel import load_hand
+    from handpipe.stages.keypoints.fit import FitSettings, fit_hand_model
+
+    kp_path = inp / catalog.TABLES["keypoints"].path
+    if not io.table_exists(kp_path):
+        raise InputError(f"{kp_path}: expected the keypoints table, found nothing (run handpipe ingest keypoints --out {inp} first)")
+    if smooth_hz < 0:
+        raise InputError(f"--smooth-hz: expected 0 (off) or a positive cut-off in Hz, found {smooth_hz}")
+    if rounds < 1 or max_iter < 1:
+        raise InputError(f"--rounds and --max-iter: expected at least 1, found {rounds} and {max_iter}")
+    hand = load_hand(model)
+    layout = load_keypoint_layout()
+    params = {"model": model, "smooth_hz": smooth_hz, "rounds": rounds, "max_iter": max_iter}
+
+    def compute():
+        kp = io.read_table(kp_path)
+        sp = inp / catalog.TABLES["subjects"].path
+        lengths = {}
+        if io.table_exists(sp):
+            sj = io.read_table(sp)
+            lengths = {str(r["subject"]): {f: float(r[f"{f}_length_m"]) for f in hand.fingers if f"{f}_length_m" in sj.columns}
+                       for _, r in sj.iterrows()}
+        with ui.progress("hand-model frames", len(kp)) as bar:
+            out, summary = fit_hand_model(kp, lengths, hand, FitSettings(smooth_hz=smooth_hz, rounds=rounds, max_iter=max_iter),
+                                          layout, progress=bar.advance)
+        for s in summary["unscaled_subjects"]:
+            ui.warn(f"subject {s}: no finger lengths in the subjects table; fitted with the unscaled {model} model")
+        return runner.StageOutput(tables={"hand_model": out}, summary=summary)
+
+    r = runner.run_stage("fit.hand_model", inp, params, [], compute, force=force, input_tables=["keypoints", "subjects"],
+                         log=ui.info)
+    if not r.skipped:
+        s = r.summary
+        ui.out.print(f"{inp}: hand_model for {s['frames']} frames of {s['subjects']} subject(s) "
+                     f"({s['trials_smoothed']} trials smoothed at {smooth_hz:g} Hz); keypoint residual median "
+                     f"{s['residual_median_m'] * 1e3:.2f} mm, fingertip residual median {s['tip_residual_median_m'] * 1e3:.2f} mm "
+                     f"(p95 {s['tip_residual_p95_m'] * 1e3:.2f} mm); {r.seconds:.1f} s", soft_wrap=True)
+
+
+def register(groups: dict) -> None:
+    groups["ingest"].command("keypoints")(ingest_keypoints_cmd)
+    groups["fit"].command("hand-model")(fit_hand_model_cmd)
+
