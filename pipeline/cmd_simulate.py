@@ -93,11 +93,13 @@ def _open3d_intrinsic(intr: dict[str, float]) -> dict[str, Any]:
 
 def run_simulation(out: Path, n_subjects: int = 5, grasps: str = "default", seed: int = 0, rgbd: bool = True,
                    glove: int = 22, rate: float = 50.0, image_size: str = "320x240", jobs: int = 1,
-                   faults: float = 0.0) -> dict[str, Any]:
+                   faults: float = 0.0, keypoints: float | None = None) -> dict[str, Any]:
     """Simulate a session into ``out``; returns the summary written to ``simulation.json``.
 
     ``jobs`` > 1 simulates subjects in that many worker processes (same files as ``jobs=1``);
-    ``faults``: fraction of glove rows corrupted as real links do (truth ``joints.fault`` names them)."""
+    ``faults``: fraction of glove rows corrupted as real links do (truth ``joints.fault`` names them);
+    ``keypoints``: also write 3D keypoints of the true hand at every glove frame with this noise (m, s.d. per
+    coordinate) to ``keypoints/suNN.csv`` (None: not written; the other files do not depend on it)."""
     from handpipe.stages.glove.layouts import load_layout
 
     if glove not in (18, 22):
@@ -106,6 +108,8 @@ def run_simulation(out: Path, n_subjects: int = 5, grasps: str = "default", seed
         raise InputError(f"--subjects: expected 1 to 99 subjects, found {n_subjects}")
     if not (5.0 <= rate <= 500.0):
         raise InputError(f"--rate: expected a glove sampling rate of 5 to 500 Hz, found {rate}")
+    if keypoints is not None and not (0.0 <= keypoints <= 0.05):
+        raise InputError(f"--keypoint-noise-mm: expected 0 to 50 mm, found {keypoints * 1e3:g}")
     if not (0.0 <= faults <= 0.2):
         raise InputError(f"--faults: expected a fraction of corrupted glove rows in [0, 0.2], found {faults}")
     width, height = _parse_size(image_size)
@@ -118,12 +122,12 @@ def run_simulation(out: Path, n_subjects: int = 5, grasps: str = "default", seed
     tmp = out / f".simulate-tmp-{uuid.uuid4().hex[:8]}"
     tmp.mkdir()
     try:
-        summary = _simulate_into(tmp, n_subjects, pairs, seed, rgbd, layout, rate, width, height, jobs, faults)
+        summary = _simulate_into(tmp, n_subjects, pairs, seed, rgbd, layout, rate, width, height, jobs, faults, keypoints)
         summary["parameters"]["grasps"] = grasps
         io.write_json_atomic(tmp / "simulation.json", summary)
         (tmp / "README.md").write_text(_readme(summary))
         # move into place: stale results of an earlier run are replaced as a whole
-        for name in ("glove", "rgbd", "truth"):
+        for name in ("glove", "rgbd", "truth", "keypoints"):
             if not (tmp / name).exists() and (out / name).exists():
                 shutil.rmtree(out / name)
         for p in sorted(tmp.iterdir()):
@@ -140,7 +144,7 @@ def _simulate_subject(job: tuple) -> dict[str, Any]:
     from handpipe.stages.glove import formats
     from handpipe.stages.glove.layouts import load_layout
 
-    root, si, s, pairs, seed, rgbd, layout_name, rate, width, height, faults = job
+    root, si, s, pairs, seed, rgbd, layout_name, rate, width, height, faults, keypoints = job
     layout = load_layout(layout_name)
     model = s.model()
     rng = np.random.default_rng([seed, 7, si])
@@ -198,17 +202,31 @@ def _simulate_subject(job: tuple) -> dict[str, Any]:
     if rgbd:
         _rgbd_subject(Path(root), s, snum, model, out["trials"], rng, width, height, sim,
                       out["frames_rows"], out["pose_rows"], out["marker_rows"])
+    if keypoints is not None:
+        _keypoints_subject(Path(root), s, snum, model, out["trials"], seed, si, keypoints)
     return out
 
 
+def _keypoints_subject(root: Path, s, snum: int, model, trials, seed: int, si: int, noise_m: float) -> None:
+    """keypoints/suNN.csv: the true hand's 21 keypoints at every glove frame, camera frame, with noise (own RNG
+    stream, so the glove and RGB-D files are the same with and without it)."""
+    from handpipe.stages import simulate as sim
+    from handpipe.stages.keypoints.synth import keypoints_from_joints
+
+    joints = sim.truth_joints_frame(trials, {})
+    df = keypoints_from_joints(joints, {s.id: model}, noise_m, np.random.default_rng([seed, 11, si]))
+    (root / "keypoints").mkdir(exist_ok=True)
+    df.to_csv(root / "keypoints" / f"su{snum:02d}.csv", index=False, float_format="%.6f")
+
+
 def _simulate_into(root: Path, n_subjects, pairs, seed, rgbd, layout, rate, width, height, jobs: int,
-                   faults: float = 0.0) -> dict[str, Any]:
+                   faults: float = 0.0, keypoints: float | None = None) -> dict[str, Any]:
     from handpipe.stages import simulate as sim
     from handpipe.stages.subjects import make_subjects, subjects_frame
 
     subjects = make_subjects(n_subjects, seed)
     (root / "glove").mkdir()
-    tasks = [(root, si, s, pairs, seed, rgbd, layout.name, rate, width, height, faults) for si, s in enumerate(subjects)]
+    tasks = [(root, si, s, pairs, seed, rgbd, layout.name, rate, width, height, faults, keypoints) for si, s in enumerate(subjects)]
     results = []
     with ui.progress("simulating subjects", total=len(subjects)) as bar:
         if jobs <= 1 or len(tasks) == 1:
@@ -248,7 +266,7 @@ def _simulate_into(root: Path, n_subjects, pairs, seed, rgbd, layout, rate, widt
     (root / "truth").mkdir()
     for name, df in truth.items():
         _write_truth(root / "truth" / f"{name}.parquet", df, f"truth_{name}")
-    return {
+    out = {
         "handpipe_simulation": 1,
         "handpipe_version": handpipe_version(),
         "parameters": {"subjects": n_subjects, "seed": seed, "rgbd": rgbd, "glove": layout.name, "rate_hz": rate,
@@ -265,6 +283,9 @@ def _simulate_into(root: Path, n_subjects, pairs, seed, rgbd, layout, rate, widt
             "subjects": bounds,
         },
     }
+    if keypoints is not None:  # only then: the summary of the other options stays as it was
+        out["parameters"]["keypoint_noise_m"] = keypoints
+    return out
 
 
 def _write_truth(path: Path, df: pd.DataFrame, schema_name: str) -> None:
@@ -331,6 +352,8 @@ def _readme(summary: dict[str, Any]) -> str:
     fam = ", ".join(f"{k} {v}" for k, v in summary["families"].items())
     worst = max(max(b["bound_rad"].values()) for b in summary["recovery"]["subjects"].values())
     faults_flag = f" --faults {p['faults']:g}" if p["faults"] else ""
+    if "keypoint_noise_m" in p:
+        faults_flag += f" --keypoints --keypoint-noise-mm {p['keypoint_noise_m'] * 1e3:g}"
     return (
         "# Simulated recording session (handpipe simulate)\n\n"
         f"Generated by `handpipe simulate --subjects {p['subjects']} --seed {p['seed']} --glove {p['glove'][-2:]} "
@@ -351,7 +374,10 @@ def _readme(summary: dict[str, Any]) -> str:
         "grasp; colour PNG + 16-bit depth PNG (depth_scale in `intrinsics.json`; Open3D `camera_intrinsic.json` too).\n"
         "- `truth/`: the true joint angles of every glove frame (`joints`), the grasp decisions (`grasps`), subject hand "
         "sizes (`subjects`), and per RGB-D frame the joints, the hand pose in the camera (`palm_pose`) and every "
-        "marker in camera and hand frames with its visibility (`markers`). SI units: m, rad, s.\n\n"
+        "marker in camera and hand frames with its visibility (`markers`). SI units: m, rad, s.\n"
+        + ("- `keypoints/suNN.csv`: the true hand's 21 keypoints (canonical order) at every glove frame in a camera frame (m), "
+           f"with {p['keypoint_noise_m'] * 1e3:g} mm Gaussian noise per coordinate: `handpipe ingest keypoints` reads them.\n"
+           if "keypoint_noise_m" in p else "") + "\n"
         f"Glove truth recovery: `ingest glove` should recover every measured joint within its bound in "
         f"`simulation.json` (largest: {np.rad2deg(worst):.2f} deg = 8-bit quantisation + 6 sigma of "
         f"{p['noise_counts']} count noise through calibration and mapping).\n"
@@ -370,12 +396,16 @@ def simulate_cmd(
     jobs: int = typer.Option(0, "--jobs", help="Worker processes (one subject each); 0: one per CPU. The files do not depend on it."),
     faults: float = typer.Option(0.0, "--faults", help="Fraction of glove rows corrupted like real links do (truncated/garbled text lines, "
                                  "dropped bytes/bad terminators in serial records); truth/joints.parquet 'fault' names them."),
+    keypoints: bool = typer.Option(False, "--keypoints", help="Also write keypoints/suNN.csv: the true hand's 21 3D keypoints at "
+                                   "every glove frame (camera frame, m, with --keypoint-noise-mm noise), as a hand tracker would."),
+    keypoint_noise_mm: float = typer.Option(2.0, "--keypoint-noise-mm", help="Gaussian noise of the --keypoints coordinates, mm (s.d.)."),
 ) -> None:
     """Simulate a recording session with known truth: CyberGlove logs (GraspDB14 text and raw serial captures with
     calibrations), Kinect-like RGB-D frames with markers, and ground-truth tables (joint angles in rad, positions in m)."""
     import os
 
-    s = run_simulation(out, subjects, grasps, seed, rgbd, glove, rate, image_size, jobs or os.cpu_count() or 1, faults)
+    s = run_simulation(out, subjects, grasps, seed, rgbd, glove, rate, image_size, jobs or os.cpu_count() or 1, faults,
+                       keypoint_noise_mm / 1000.0 if keypoints else None)
     c = s["counts"]
     size = sum(p.stat().st_size for p in Path(out).rglob("*") if p.is_file())
     ui.out.print(f"{out}: {c['subjects']} subjects, {c['trials']} trials ({c['glove_frames']} glove frames), "

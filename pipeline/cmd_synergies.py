@@ -67,13 +67,13 @@ def resolve_source(inp: Path, table: Optional[str]) -> Source:
     if table is not None or _is_dataset(inp):
         table = table or "glove"
         robot = None
-        if table in ("glove", "glove_sensors"):
+        if table in ("glove", "glove_sensors", "hand_model"):
             rel = catalog.TABLES[table].path
         elif table.startswith("retarget/"):
             robot = table.split("/", 1)[1].removesuffix(".parquet")
             rel = catalog.TABLES["retarget"].resolve(robot=robot)
         else:
-            raise HandpipeError(f"--table: expected glove, glove_sensors or retarget/NAME, found {table!r}")
+            raise HandpipeError(f"--table: expected glove, glove_sensors, hand_model or retarget/NAME, found {table!r}")
         path = inp / rel
         if not io.table_exists(path):
             raise HandpipeError(f"{path}: table {table!r} not found in dataset {inp} (run the stage that writes it first)")
@@ -297,7 +297,7 @@ def hand_for(src: Source, joints: list[str], hand: Optional[str], by_names: bool
         return _load_hand(hand)
     if src.table == "retarget" and src.robot:
         return _robot_hand(src)
-    if src.table == "glove" or (by_names and src.table is None and set(joints) <= set(HUMAN24_JOINTS)):
+    if src.table in ("glove", "hand_model") or (by_names and src.table is None and set(joints) <= set(HUMAN24_JOINTS)):
         return _load_hand("human24")
     return None
 
@@ -677,7 +677,7 @@ def _sl(a, r):
 
 # =========================================================================== commands
 _IN_HELP = "Dataset directory (with --table) or a Parquet/CSV table of joint angles (then --joints names the columns)."
-_TABLE_HELP = "Table of the dataset: glove (human24 joints, rad), glove_sensors (calibrated sensor angles, rad) or retarget/NAME (robot joints). Default: glove."
+_TABLE_HELP = "Table of the dataset: glove (human24 joints, rad), glove_sensors (calibrated sensor angles, rad), hand_model (human24 joints fitted to keypoints, rad) or retarget/NAME (robot joints). Default: glove."
 _WHERE_HELP = ("Keep only rows where COLUMN is one of the values, as COLUMN=V1,V2 (repeatable; compared as text), "
                "e.g. --where subject=S01,S02 or --where grasp=circular_power — to fit subject groups or grasp families apart.")
 _JOINTS_HELP = "Comma-separated joint columns (rad). Default: the human24 joints for glove, the sensor columns for glove_sensors, the robot's joints for retarget/NAME."

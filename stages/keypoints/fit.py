@@ -45,7 +45,7 @@ def keypoint_array(df: pd.DataFrame, layout: KeypointLayout) -> np.ndarray:
 def smooth_trials(P: np.ndarray, seq: np.ndarray, t: np.ndarray, cutoff_hz: float) -> tuple[np.ndarray, int]:
     """Zero-phase low-pass of (N, J, 3) along each trial (rows of a trial consecutive, in frame order).
 
-    Only trials with ≥ MIN_SMOOTH_FRAMES frames, finite and regular time stamps (steps within 10 % of their
+    Only trials with ≥ MIN_SMOOTH_FRAMES frames, finite and regular time stamps (steps within 50 % of their
     median) and a sampling rate above 2.5 × the cut-off are filtered; a coordinate with a gap (NaN) in the
     trial is left as it is.  Returns the array and the number of trials filtered."""
     from scipy.signal import butter, filtfilt
@@ -59,7 +59,7 @@ def smooth_trials(P: np.ndarray, seq: np.ndarray, t: np.ndarray, cutoff_hz: floa
             continue
         dt = np.diff(t[a:b])
         step = float(np.median(dt))
-        if step <= 0 or np.any(np.abs(dt - step) > 0.1 * step):
+        if step <= 0 or np.any(np.abs(dt - step) > 0.5 * step):
             continue
         fs = 1.0 / step
         if fs <= 2.5 * cutoff_hz:
