@@ -15,6 +15,7 @@ hand frame hangs below it through the palm pose):
     world/hand/human/<finger>               human24 skeleton (FK of the glove angles), hand frame
     world/hand/human/fingertips             its fingertips
     world/hand/measured/fingertips          RGB-D fingertips in the hand frame
+    world/hand/keypoints/<finger>           3D keypoint skeleton (keypoints table, hand frame), beside the human hand
     world/hand/robot/<name>/...             scaled robot hand from the retargeted joints, set beside
                                             the human hand; ``targets`` and ``residuals`` (target → tip)
     plots/glove/<finger>                    joint angles (deg) per finger, ``plots/phase`` annotated phases
@@ -119,7 +120,7 @@ class TrialIndex:
 def build_trial_index(tables: dict[str, pd.DataFrame]) -> TrialIndex:
     """Trials of all per-frame tables, in (subject, session, trial) order, laid end to end."""
     parts = []
-    for name in ("glove", "frames", "markers", "palm_pose", "fingertips", "retarget", "synergy_weights"):
+    for name in ("glove", "keypoints", "frames", "markers", "palm_pose", "fingertips", "retarget", "synergy_weights"):
         df = tables.get(name)
         if df is not None and len(df) and all(k in df.columns for k in (*KEYS, "frame")):
             cols = [*KEYS, "frame"] + [c for c in ("t", "grasp", "object") if c in df.columns]
@@ -635,6 +636,25 @@ def log_measured_tips(rec: rr.RecordingStream, tips: pd.DataFrame, index: TrialI
     res.entities.append("world/hand/measured/fingertips")
 
 
+KEYPOINT_OFFSET_M = -ROBOT_OFFSET_M  # the keypoint skeleton is drawn beside the human hand, along its −x
+
+
+def log_keypoints(rec: rr.RecordingStream, kp: pd.DataFrame, index: TrialIndex, res: LogResult) -> None:
+    """The 3D keypoint skeleton (wrist → each finger's joints, hand frame) of the keypoints table, beside the
+    glove's human skeleton."""
+    from handpipe.schemas import load_keypoint_layout
+
+    L = load_keypoint_layout()
+    idx, rows = index.indexes(kp)
+    d = kp.iloc[rows]
+    if not len(d):
+        return
+    P = np.stack([d[[f"{n}_{a}" for a in "xyz"]].to_numpy(dtype=float) for n in L.names], axis=1)
+    P = np.nan_to_num(P + np.array([KEYPOINT_OFFSET_M, 0.0, 0.0]))  # a missing joint collapses onto the origin
+    pts = {f: P[:, [0] + [i for i, g in enumerate(L.fingers) if g == f]] for f in FINGERS}
+    emit_skeleton(rec, "world/hand/keypoints", FINGERS, pts, P[:, [L.tips[f] for f in FINGERS]], idx, res, 0.0015)
+
+
 # --- robot hands ---------------------------------------------------------------------------------
 _ERR_RE = re.compile(r"^(?P<f>[a-z0-9]+?)_(?:tip_)?(?:err|error|residual)(?:_m)?$")
 _TGT_RES = (re.compile(r"^(?P<f>[a-z0-9]+?)_(?:tip_)?target_(?P<a>[xyz])$"), re.compile(r"^target_(?P<f>[a-z0-9]+?)_(?P<a>[xyz])$"))
@@ -973,7 +993,11 @@ def log_dataset(
     # a retarget table follows its input: RGB-D fingertips (re-keyed like them) or glove frames (kept)
     robots = {r: {n: (rgbd_sequence(d, order) if n == "retarget" and from_rgbd(d, tables.get("fingertips")) else d)
                   for n, d in t.items()} for r, t in robots.items()}
-    tables = {n: (rgbd_sequence(d, order) if n in RGBD_TABLES and d is not None else d) for n, d in tables.items()}
+    # palm pose and fingertips from keypoints (ingest keypoints) share the keypoint/glove frames: not RGB-D shots
+    pp = tables.get("palm_pose")
+    from_kp = pp is not None and len(pp) > 0 and "method" in pp and bool((pp["method"] == "keypoints").all())
+    rgbd = [n for n in RGBD_TABLES if not (from_kp and n in ("palm_pose", "fingertips"))]
+    tables = {n: (rgbd_sequence(d, order) if n in rgbd and d is not None else d) for n, d in tables.items()}
     index = build_trial_index({**tables, **{"retarget": r["retarget"] for r in robots.values() if "retarget" in r}})
     res.n_frames = index.n_frames
     log_trials(rec, index, res)
@@ -991,6 +1015,8 @@ def log_dataset(
             log_human_hand(rec, glove, index, human, res, subject_lengths(tables.get("subjects")))
     else:
         res.notes.append("glove table missing: no joint-angle plots and no human skeleton")
+    if tables.get("keypoints") is not None and len(tables["keypoints"]):
+        log_keypoints(rec, tables["keypoints"], index, res)
     progress(1)
     frames = tables.get("frames")
     if frames is not None and len(frames):
