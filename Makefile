@@ -5,6 +5,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 HP := $(VENV)/bin/handpipe
 DEMO := demo
+KPDEMO := $(DEMO)-keypoints
 STAMP := $(VENV)/.installed
 # Every install comes from uv.lock (exact versions and hashes), made and read by this pinned uv, which is
 # bootstrapped with pip into .uv/. `make lock` re-resolves after a pyproject change, `make lock-upgrade`
@@ -78,7 +79,7 @@ sample-data: install
 
 # The whole pipeline on the simulated session in sample_data/ (5 subjects x 14 grasps).
 demo: install
-	@rm -rf $(DEMO)
+	@rm -rf $(DEMO) $(KPDEMO)
 	$(HP) ingest glove sample_data/glove --out $(DEMO)
 	$(HP) ingest rgbd sample_data/rgbd --out $(DEMO)
 	$(HP) hands list
@@ -93,10 +94,20 @@ demo: install
 	$(HP) fit workspace --out $(DEMO) --robot dexmart
 	$(HP) report card --in $(DEMO)
 	$(HP) report --in $(DEMO) --robot dexmart --html $(DEMO)/report/html
+	@# keypoint path: a tracker's 3D keypoints of the simulator's true hand (2 mm noise) -> joint angles -> synergies
+	$(HP) simulate --out $(KPDEMO)/session --subjects 2 --grasps cylinder_d40:hold,sphere_d55:handle,pen:write --no-rgbd --keypoints
+	$(HP) ingest glove $(KPDEMO)/session/glove --out $(KPDEMO)
+	$(HP) ingest keypoints $(KPDEMO)/session/keypoints --out $(KPDEMO)
+	$(HP) fit hand-model --in $(KPDEMO)
+	$(HP) fit synergies --in $(KPDEMO) --table hand_model --name keypoints
+	$(HP) fit synergies --in $(KPDEMO) --name glove
+	$(HP) fit compare-synergies $(KPDEMO)/synergies/glove $(KPDEMO)/synergies/keypoints
+	$(HP) report --in $(KPDEMO)
 	@echo
 	@echo "dataset:  $(DEMO)/   (every stage run is recorded in $(DEMO)/manifest.json)"
 	@echo "Rerun:    rerun $(DEMO)/report/handpipe.rrd"
 	@echo "report:   $(DEMO)/report/html/index.html"
+	@echo "keypoints: $(KPDEMO)/ (rerun $(KPDEMO)/report/handpipe.rrd: keypoint skeleton beside the glove's)"
 
 clean:
-	rm -rf $(DEMO) $(LATEST) build dist *.egg-info
+	rm -rf $(DEMO) $(KPDEMO) $(LATEST) build dist *.egg-info

@@ -99,7 +99,7 @@ def fit_hand_model_cmd(
                                     "with a regular clock before the fit (0: off; single frames are never smoothed)."),
     rounds: int = typer.Option(2, "--rounds", help="IK solves: 1 = fingers in the keypoint hand frame only; 2+ = then "
                                "all 21 keypoints on a floating palm (fits the hand frame too)."),
-    max_iter: int = typer.Option(15, "--max-iter", help="Solver iterations per finger and solve."),
+    max_iter: int = typer.Option(8, "--max-iter", help="Solver iterations per finger group and solve (warm starts converge in 3-5)."),
     force: bool = typer.Option(False, "--force", help="Re-run even if inputs and parameters are unchanged."),
 ) -> None:
     """Joint angles of the subject-scaled 24-DoF hand model fitted to every frame's keypoints (batched IK, warm-started

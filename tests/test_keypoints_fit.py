@@ -79,3 +79,20 @@ def test_joint_table_is_glove_compatible(fitted):
 def test_fit_needs_the_keypoints_table(tmp_path):
     code, out, err = run_cli("fit", "hand-model", "--in", str(tmp_path))
     assert code == 1 and "ingest keypoints" in err
+
+
+def test_report_shows_the_keypoint_skeleton(fitted):
+    """The Rerun recording has the keypoint skeleton with one posture per keypoints row."""
+    from rerun.chunk import RrdReader
+
+    J, models, hm, ds, out = fitted
+    code, out, err = run_cli("report", "--in", str(ds))
+    assert code == 0, err
+    frames = {}
+    for ch in RrdReader(ds / "report" / "handpipe.rrd").store().stream():
+        rb = ch.to_record_batch()
+        if not ch.is_static and "frame" in rb.schema.names:
+            frames.setdefault(ch.entity_path, []).append(rb.column("frame").to_numpy())
+    n = len(io.read_table(ds / "keypoints"))
+    for f in FINGERS:
+        assert len(np.concatenate(frames[f"/world/hand/keypoints/{f}"])) == n

@@ -72,3 +72,26 @@ def test_keypoint_model_jacobians_and_movable_set():
     assert movable_keypoints(h) == tuple(n for n in ORDER[1:] if n != "thumb_cmc")
     # analytic Jacobians of every keypoint against finite differences; only the fixed thumb CMC is reported
     assert kp.check() == ["finger thumb_cmc: no independent joint moves it"]
+
+
+def test_floating_palm_fit_is_exact_without_noise():
+    """Keypoints through the keypoint hand frame (which tilts with the CMC joints) → fit → the same angles."""
+    import pandas as pd
+
+    from handpipe.stages.keypoints.fit import FitSettings, fit_hand_model
+    from handpipe.stages.keypoints.handframe import hand_frames
+
+    L = load_keypoint_layout()
+    h = load_hand("human24").scaled(factors={"thumb": 1.6, "index": 1.3, "middle": 1.2, "ring": 1.25, "little": 1.35})
+    q = h.random_q(120, rng=5, margin=0.1)
+    P = keypoints21(h, q)
+    H = hand_frames(P, np.zeros(len(P), bool), L).hand_xyz
+    df = pd.DataFrame({"subject": "S1", "session": "1", "trial": [f"t{i:03d}" for i in range(len(q))], "frame": 0,
+                       "sample": np.arange(len(q)), "t": np.nan, "grasp": None, "object": None, "phase": None})
+    for j, n in enumerate(L.names):
+        for k, a in enumerate("xyz"):
+            df[f"{n}_{a}"] = H[:, j, k]
+    out, summary = fit_hand_model(df, {"S1": h.finger_lengths()}, load_hand("human24"), FitSettings(smooth_hz=0, max_iter=30))
+    err = np.abs(np.rad2deg(out[list(h.joint_names)].to_numpy() - q))
+    assert np.median(err) < 1e-3 and np.percentile(err.max(axis=1), 90) < 0.05
+    assert summary["residual_median_m"] < 1e-5

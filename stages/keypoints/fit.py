@@ -33,7 +33,7 @@ MIN_SMOOTH_FRAMES = 12
 class FitSettings:
     smooth_hz: float = 4.0     # low-pass cut-off of the keypoints along a trial (0: off)
     rounds: int = 2            # IK solves (the 2nd and later after a palm alignment)
-    max_iter: int = 15         # solver iterations per finger and solve (warm starts converge in a few)
+    max_iter: int = 8          # solver iterations per finger group and solve (warm starts converge in 3-5)
     tol: float = 5e-3          # m: IK "reached" threshold (restarts below it stop early)
 
 
