@@ -28,7 +28,7 @@ def ingest_keypoints_cmd(
                                         "or the frame to express InterHand2.6M joints in (default: the format's)."),
     camera: Optional[Path] = typer.Option(None, "--camera", help="Camera file, JSON/YAML: intrinsics (fx, fy, cx, cy; e.g. "
                                           "DexYCB's <serial>_640x480.yml), kept in the keypoints table's metadata, and/or "
-                                          "extrinsics R, t (m, world -> camera) that --frame camera applies to world-frame keypoints."),
+                                          "extrinsics R, t (m, world -> camera) that move world-frame keypoints into the camera frame."),
     subject: Optional[str] = typer.Option(None, "--subject", help="Subject id for sources that do not name one (default S01)."),
     session: Optional[str] = typer.Option(None, "--session", help="Session id (default 1)."),
     rate: Optional[float] = typer.Option(None, "--rate", help="Frame rate, Hz, for sources without time stamps (t = frame / rate)."),

@@ -256,3 +256,48 @@ def test_format_files_are_permutations_and_errors_name_the_field(tmp_path):
         load_keypoint_format(str(bad))
     code, out, err = run_cli("ingest", "keypoints", str(tmp_path / "nothing.csv"), "--out", str(tmp_path / "ds"))
     assert code == 1 and "nothing.csv" in err
+
+
+def test_simulate_keypoints_is_opt_in_and_leaves_the_other_files_alone(tmp_path):
+    from handpipe.pipeline.cmd_simulate import run_simulation
+
+    run_simulation(tmp_path / "a", n_subjects=1, grasps="pen:write", seed=3, rgbd=False, rate=40.0)
+    run_simulation(tmp_path / "b", n_subjects=1, grasps="pen:write", seed=3, rgbd=False, rate=40.0, keypoints=0.002)
+    assert not (tmp_path / "a" / "keypoints").exists()
+    for p in sorted((tmp_path / "a").rglob("*")):
+        if p.is_file() and p.name not in ("simulation.json", "README.md"):
+            assert p.read_bytes() == (tmp_path / "b" / p.relative_to(tmp_path / "a")).read_bytes(), p
+    assert "--keypoints" in (tmp_path / "b" / "README.md").read_text()
+    code, out, err = run_cli("ingest", "keypoints", str(tmp_path / "b" / "keypoints"), "--out", str(tmp_path / "ds"))
+    assert code == 0, err
+    kp = io.read_table(tmp_path / "ds" / "keypoints").sort_values(["trial", "frame"]).reset_index(drop=True)
+    truth = pd.read_parquet(tmp_path / "b" / "truth" / "joints.parquet").sort_values(["trial", "frame"]).reset_index(drop=True)
+    assert len(kp) == len(truth) and (kp["trial"] == truth["trial"]).all() and np.allclose(kp["t"], truth["t"])
+    # bone lengths of the noisy keypoints scatter around the true hand's by the noise (2 mm per coordinate)
+    from handpipe.stages.subjects import make_subjects
+    h = make_subjects(1, 3)[0].model()
+    P = keypoints21(h, truth[list(HUMAN24_JOINTS)].to_numpy())
+    S = _src(kp)
+    d_true = np.linalg.norm(P[:, 8] - P[:, 0], axis=1)
+    d_meas = np.linalg.norm(S[:, 8] - S[:, 0], axis=1)
+    assert abs(np.std(d_meas - d_true) - 0.002 * np.sqrt(2)) < 0.0005
+
+
+def test_camera_file_extrinsics_move_world_keypoints_into_the_camera(tmp_path):
+    h, q, df = _joints(12)
+    tab = keypoints_from_joints(df, {"S1": h}, 0.0, np.random.default_rng(1))
+    tab.to_csv(tmp_path / "w.csv", index=False)
+    c, s = np.cos(0.4), np.sin(0.4)
+    R, t = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]]), np.array([0.1, -0.2, 0.3])
+    (tmp_path / "cam.json").write_text(json.dumps({"fx": 600, "fy": 600, "cx": 320, "cy": 240, "R": R.tolist(), "t": t.tolist()}))
+    code, out, err = run_cli("ingest", "keypoints", str(tmp_path / "w.csv"), "--frame", "world", "--camera",
+                             str(tmp_path / "cam.json"), "--out", str(tmp_path / "ds"))
+    assert code == 0, err
+    kp = io.read_table(tmp_path / "ds" / "keypoints").sort_values("frame")
+    P = np.stack([tab[[f"{n}_{a}" for a in "xyz"]].to_numpy() for n in L.names], axis=1)
+    np.testing.assert_allclose(_src(kp), P @ R.T + t, atol=1e-12)
+    assert set(kp["src_frame"]) == {"camera"}
+    (tmp_path / "bad.json").write_text(json.dumps({"R": [[2, 0, 0], [0, 1, 0], [0, 0, 1]], "t": [0, 0, 0]}))
+    code, out, err = run_cli("ingest", "keypoints", str(tmp_path / "w.csv"), "--camera", str(tmp_path / "bad.json"),
+                             "--out", str(tmp_path / "ds2"))
+    assert code == 1 and "rotation" in err

@@ -493,25 +493,26 @@ def expand_paths(paths: Sequence[Path], fmt_name: str) -> list[Path]:
 def read_keypoints(paths: Sequence[Path], fmt_name: str, layout: KeypointLayout, units: str | None = None,
                    frame: str | None = None, camera: "Camera | None" = None) -> tuple[Records, dict[str, str]]:
     """Read every file; returns the records and the format used per file.  ``frame``: the frame of CSV/npy
-    coordinates, or the frame to express InterHand2.6M joints in; with a ``camera`` that has extrinsics,
-    ``frame="camera"`` moves world-frame rows of any format into it."""
+    coordinates, or the frame to express InterHand2.6M joints in (its own cameras); a ``camera`` with
+    extrinsics moves every world-frame row into that camera."""
     parts, used = [], {}
     for p in expand_paths(paths, fmt_name):
         name = detect_format(p) if fmt_name == "auto" else fmt_name
         fmt = load_keypoint_format(name)
-        fr = frame or fmt.frame
-        convert = fr == "camera" and fmt.frame == "world" and fmt.reader not in ("interhand", "csv", "npy")
-        if convert and (camera is None or camera.R is None):
+        declared = fmt.reader in ("csv", "npy")  # files that do not say their frame: --frame declares it
+        fr = (frame or fmt.frame) if declared or fmt.reader == "interhand" else fmt.frame
+        extr = camera is not None and camera.R is not None
+        if frame == "camera" and fr == "world" and not extr:
             raise InputError(f"--frame camera: format {fmt.name!r} gives world-frame keypoints; pass --camera FILE with "
                              f"extrinsics R, t (world -> camera) to move them into the camera frame")
-        r = READERS[fmt.reader](p, fmt, layout, fmt.frame if convert else fr)
+        r = READERS[fmt.reader](p, fmt, layout, fr)
         scale = UNITS[units or fmt.units]
         if fmt.reader in _SELF_SCALED:
             if units and units != fmt.units:
                 r.xyz *= UNITS[units] / UNITS[fmt.units]
         else:
             r.xyz *= scale
-        if convert or (fr == "camera" and camera is not None and camera.R is not None):
+        if extr:  # a camera with extrinsics: every world-frame row into that camera
             r = to_camera(r, camera)
         parts.append(r)
         used[str(p)] = fmt.name
