@@ -165,6 +165,11 @@ def test_csv_round_trip_hand_frame_is_the_model_frame(tmp_path):
         assert abs(sj[f"{f}_length_m"].iloc[0] - v) < 1e-9
     pp = io.read_table(tmp_path / "ds" / "palm_pose")
     assert (pp["method"] == "keypoints").all() and pp["residual_m"].max() < 1e-9
+    # the fingertips table is the RGB-D stage's: fit retarget reads it unchanged
+    code, out, err = run_cli("fit", "retarget", "--in", str(tmp_path / "ds"), "--robot", "human24")
+    assert code == 0, err
+    rt = io.read_table(tmp_path / "ds" / "retarget" / "human24.parquet")
+    assert len(rt) == len(kp) and np.nanmedian(rt["residual_m"]) < 1e-3
 
 
 def test_left_hand_is_mirrored_and_flagged(tmp_path):
