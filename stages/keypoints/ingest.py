@@ -78,17 +78,20 @@ def build_tables(rec: Records, layout: KeypointLayout, model: HandModel, *, subj
     bad = np.zeros(n, bool)
     reasons: list[str | None] = list(rec.absent)
     palm_idx = [layout.index(layout.palm[k]) for k in ("origin", "y_towards", "x_from", "x_to")]
-    for i in range(n):  # reasons per row (cheap, vectorised tests below do the work)
-        if reasons[i] is None:
-            if missing[i].all():
-                reasons[i] = "no hand: every joint is missing (NaN)"
-            elif np.all(xyz[i] == 0):
-                reasons[i] = "no hand: every joint is 0"
-            elif np.all(xyz[i] == -1):
-                reasons[i] = "no hand: every joint is -1"
-            elif missing[i, palm_idx].any():
-                lost = [layout.names[k] for k in palm_idx if missing[i, k]]
-                reasons[i] = f"palm point(s) {', '.join(lost)} missing: the hand frame needs wrist, index, middle and little MCP"
+    with np.errstate(invalid="ignore"):
+        all_zero, all_m1 = (xyz == 0).all(axis=(1, 2)), (xyz == -1).all(axis=(1, 2))
+    no_palm = missing[:, palm_idx].any(axis=1)
+    marked = np.array([r is not None for r in reasons], bool)
+    for i in np.flatnonzero(~marked & (missing.all(axis=1) | all_zero | all_m1 | no_palm)):  # only the rejected rows
+        if missing[i].all():
+            reasons[i] = "no hand: every joint is missing (NaN)"
+        elif all_zero[i]:
+            reasons[i] = "no hand: every joint is 0"
+        elif all_m1[i]:
+            reasons[i] = "no hand: every joint is -1"
+        else:
+            lost = [layout.names[k] for k in palm_idx if missing[i, k]]
+            reasons[i] = f"palm point(s) {', '.join(lost)} missing: the hand frame needs wrist, index, middle and little MCP"
     for i, r in enumerate(reasons):
         if r is not None:
             bad[i] = True
