@@ -47,7 +47,7 @@ def test_fit_recovers_the_joint_angles(fitted):
     assert len(m) == len(J) == len(hm)
     err = np.rad2deg(m[list(HUMAN24_JOINTS)].to_numpy() - m[[f"{j}_true" for j in HUMAN24_JOINTS]].to_numpy())
     rms = float(np.sqrt(np.mean(err ** 2)))
-    assert rms < 3.0, rms  # the target (measured: 2.6 deg)
+    assert rms < 3.0, rms  # the target (measured: 2.40 deg)
     for s in ("S1", "S2"):  # the mirrored left hand as well as the right
         e = err[(m["subject"] == s).to_numpy()]
         assert np.sqrt(np.mean(e ** 2)) < 3.0
