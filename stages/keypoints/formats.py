@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
+import pandas as pd
 
 from handpipe.pipeline.errors import InputError
 from handpipe.schemas import KeypointFormat, KeypointLayout, load_keypoint_format
@@ -123,44 +124,63 @@ def read_csv(path: Path, fmt: KeypointFormat, layout: KeypointLayout, frame: str
     if "hand" not in id_cols and "handedness" in low:
         id_cols["hand"] = low["handedness"]
     order = [c for n in layout.names for c in xyz_cols[n]]
-    xyz, conf, rec, quarantine = [], [], [], []
-    ids: dict[str, list] = {c: [] for c in ID_COLUMNS}
     width = len(header)
+    quarantine = []
+    good, lines = [], []
     for line, r in enumerate(rows[1:], start=2):
         if not r or all(not v.strip() for v in r):
             continue  # blank line
-        raw = ",".join(r)[:200]
         if len(r) != width:
-            quarantine.append((str(path), line, f"expected {width} fields (as the header), found {len(r)}", raw))
+            quarantine.append((str(path), line, f"expected {width} fields (as the header), found {len(r)}", ",".join(r)[:200]))
             continue
-        try:
-            vals = [float(r[c]) if r[c].strip() not in ("", "nan", "NaN") else np.nan for c in order]
-            cv = [float(r[conf_cols[n]]) if n in conf_cols and r[conf_cols[n]].strip() else np.nan for n in layout.names]
-            frame_v = int(float(r[id_cols["frame"]])) if "frame" in id_cols and r[id_cols["frame"]].strip() else None
-            if "t" in id_cols:
-                t_v = float(r[id_cols["t"]]) if r[id_cols["t"]].strip() else None
-            elif "timestamp_ms" in id_cols:
-                t_v = float(r[id_cols["timestamp_ms"]]) / 1000.0 if r[id_cols["timestamp_ms"]].strip() else None
-            else:
-                t_v = None
-            side = _side(r[id_cols["hand"]], f"{path}:{line}") if "hand" in id_cols else None
-        except (ValueError, InputError) as e:
-            quarantine.append((str(path), line, f"expected numbers for the coordinates, frame and t and right/left for "
-                               f"the hand, found a value that is not ({e})", raw))
-            continue
-        xyz.append(vals)
-        conf.append(cv)
-        rec.append(line)
-        for c in ID_COLUMNS:
-            if c == "frame":
-                ids[c].append(frame_v)
-            elif c == "t":
-                ids[c].append(t_v)
-            elif c == "hand":
-                ids[c].append(side)
-            else:
-                ids[c].append(r[id_cols[c]].strip() or None if c in id_cols else None)
-    n = len(xyz)
+        good.append(r)
+        lines.append(line)
+    # numbers column by column (vectorised): an empty cell or "nan" is a missing value, anything else
+    # that is not a number quarantines its line
+    A = np.array(good, dtype=object).reshape(len(good), width)
+
+    def numeric(cols: list[int]) -> tuple[np.ndarray, np.ndarray]:
+        if not cols:
+            return np.zeros((len(good), 0)), np.zeros(len(good), bool)
+        txt = pd.DataFrame(A[:, cols]).apply(lambda c: c.str.strip())
+        val = txt.apply(pd.to_numeric, errors="coerce").to_numpy(float)
+        bad = np.isnan(val) & ~txt.isin(["", "nan", "NaN", "NAN"]).to_numpy()
+        return val, bad.any(axis=1)
+    xyz, bad_xyz = numeric(order)
+    cidx = [conf_cols.get(n) for n in layout.names]
+    cv, bad_c = numeric([c for c in cidx if c is not None])
+    conf = np.full((len(good), layout.n), np.nan)
+    conf[:, [k for k, c in enumerate(cidx) if c is not None]] = cv
+    num_ids = {c: numeric([id_cols[c]]) for c in ("frame", "t", "timestamp_ms") if c in id_cols}
+    bad = bad_xyz | bad_c
+    for c, (v, b) in num_ids.items():
+        bad |= b
+        if c == "frame":
+            bad |= np.isfinite(v[:, 0]) & (v[:, 0] != np.round(v[:, 0]))
+    sides = [None] * len(good)
+    if "hand" in id_cols:
+        for k, r in enumerate(good):
+            try:
+                sides[k] = _side(r[id_cols["hand"]], f"{path}:{lines[k]}")
+            except InputError:
+                bad[k] = True
+    for k in np.flatnonzero(bad):
+        quarantine.append((str(path), lines[k], "expected numbers for the coordinates, confidences, frame and t (empty or "
+                           "nan = missing) and right/left for the hand, found a value that is not", ",".join(good[k])[:200]))
+    keep = np.flatnonzero(~bad)
+    xyz, conf = xyz[keep], conf[keep]
+    rec = [lines[k] for k in keep]
+    ids: dict[str, list] = {c: [None] * len(keep) for c in ID_COLUMNS}
+    for c in ("subject", "session", "trial", "grasp", "object", "phase"):
+        if c in id_cols:
+            ids[c] = [good[k][id_cols[c]].strip() or None for k in keep]
+    if "frame" in id_cols:
+        ids["frame"] = [None if not np.isfinite(v) else int(v) for v in num_ids["frame"][0][keep, 0]]
+    if "t" in id_cols or "timestamp_ms" in id_cols:
+        tv = num_ids["t"][0][keep, 0] if "t" in id_cols else num_ids["timestamp_ms"][0][keep, 0] / 1000.0
+        ids["t"] = [None if not np.isfinite(v) else float(v) for v in tv]
+    ids["hand"] = [sides[k] for k in keep]
+    n = len(keep)
     if "trial" not in id_cols:
         ids["trial"] = [path.stem] * n
     if "frame" not in id_cols:
@@ -168,9 +188,7 @@ def read_csv(path: Path, fmt: KeypointFormat, layout: KeypointLayout, frame: str
     else:
         # rows without a frame number take their position (never two rows guessed onto one frame)
         ids["frame"] = [f if f is not None else i for i, f in enumerate(ids["frame"])]
-    arr = np.array(xyz, float).reshape(n, layout.n, 3) if n else np.zeros((0, layout.n, 3))
-    return _records(layout, arr, np.array(conf, float).reshape(n, layout.n) if n else np.zeros((0, layout.n)),
-                    ids, path, rec, frame, quarantine=quarantine)
+    return _records(layout, xyz.reshape(n, layout.n, 3), conf, ids, path, rec, frame, quarantine=quarantine)
 
 
 # --------------------------------------------------------------------------- npy
