@@ -13,7 +13,6 @@ import statistics
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 HEAVY = ("pandas", "pyarrow", "open3d", "rerun", "matplotlib", "scipy", "sklearn", "cv2", "numpy")
 TARGET_S = 0.35
@@ -65,7 +64,7 @@ def main(argv: list[str] | None = None) -> int:
     for name, med, lo, heavy in rows:
         print(f"{name:36s} {med:9.3f} {lo:7.3f}  {', '.join(heavy) or '-'}")
     ok = True
-    for name, med, _, heavy in rows:
+    for name, med, _, _heavy in rows:
         if name in ("handpipe --help", "handpipe fit retarget --help"):
             good = med < TARGET_S
             ok &= good

@@ -43,6 +43,9 @@ import rerun.blueprint as rrb
 
 from handpipe.schemas import FINGERS, HUMAN24_JOINTS, WRIST_JOINTS
 
+from .rgbd.palm import quaternion_to_rotation
+from .subjects import subject_lengths
+
 KEYS = ("subject", "session", "trial")
 TRIAL_GAP_S = 1.0  # gap between trials on the ``time`` timeline
 SWEEP_STEPS = 60
@@ -140,7 +143,7 @@ def build_trial_index(tables: dict[str, pd.DataFrame]) -> TrialIndex:
     # per-trial clock: the first table that has timestamps (glove, then frames)
     frame_time: dict[str, tuple[np.ndarray, np.ndarray]] = {}
     labels: dict[str, tuple[Any, Any]] = {}
-    for name, p in parts:
+    for _, p in parts:
         if "t" not in p.columns:
             continue
         q = p.copy()
@@ -303,18 +306,6 @@ def log_hand_skeleton(rec: rr.RecordingStream, path: str, hand: Any, q: np.ndarr
     return tips
 
 
-def subject_lengths(subjects: pd.DataFrame | None) -> dict[str, dict[str, float]]:
-    """Finger lengths (m) per calibrated subject, from the ``subjects`` table."""
-    out: dict[str, dict[str, float]] = {}
-    if subjects is None or not len(subjects):
-        return out
-    for _, r in subjects.iterrows():  # one row per subject, not per frame
-        L = {f: float(r[f"{f}_length_m"]) for f in FINGERS if f"{f}_length_m" in r and pd.notna(r[f"{f}_length_m"])}
-        if L:
-            out[str(r["subject"])] = L
-    return out
-
-
 def per_subject_skeleton(hand: Any, df: pd.DataFrame, q: np.ndarray, lengths: dict[str, dict[str, float]],
                          res: LogResult, what: str, scaled: set | None = None) -> tuple[dict[str, np.ndarray], np.ndarray]:
     """FK with the hand scaled to each subject's finger lengths (SPEC §5) where the subjects table has them."""
@@ -454,37 +445,13 @@ def log_shots(rec: rr.RecordingStream, frames: pd.DataFrame, index: TrialIndex, 
     res.entities.append("plots/rgbd_shot")
 
 
-def image_bases(dataset: Any = None) -> list[Path]:
-    """Folders a relative image path of the frames table is looked up in, in order: the dataset, the
-    working directory, then the dataset's parent folders (tables written before `ingest rgbd` stored
-    absolute paths hold paths relative to the directory the ingest ran in, often one of those)."""
-    from pathlib import Path
-
-    if dataset is None:
-        return [Path.cwd()]
-    d = Path(dataset)
-    return [d, Path.cwd(), *d.resolve().parents]
-
-
-def resolve_image_path(p: str, bases: list[Path]) -> Path:
-    """An image path of the frames table as a file to read: absolute paths as they are (what `ingest rgbd`
-    writes), relative ones in the first of ``bases`` holding them (else the path unchanged)."""
-    from pathlib import Path
-
-    q = Path(p)
-    if q.is_absolute():
-        return q
-    for b in bases:
-        if (b / q).is_file():
-            return b / q
-    return q
-
-
 def log_camera(rec: rr.RecordingStream, frames: pd.DataFrame, index: TrialIndex, res: LogResult,
-               image_stride: int = 1, image_root: Any = None) -> None:
-    """Pinhole (static when every frame shares the intrinsics), colour and depth images (every N-th frame)."""
-    import cv2
+               image_stride: int = 1, image_path: Callable[[str], Any] | None = None) -> None:
+    """Pinhole (static when every frame shares the intrinsics), colour and depth images (every N-th frame).
+    ``image_path`` turns a path of the frames table into the file to read (the caller knows where to look)."""
     from pathlib import Path
+
+    import cv2
 
     idx, rows = index.indexes(frames)
     f = frames.iloc[rows]
@@ -501,10 +468,7 @@ def log_camera(rec: rr.RecordingStream, frames: pd.DataFrame, index: TrialIndex,
         rec.send_columns(ep, indexes=idx, columns=rr.Pinhole.columns(image_from_camera=K, resolution=wh))
     res.entities.append(ep)
     pick = np.arange(0, len(f), max(int(image_stride), 1))
-    bases = image_bases(image_root)
-
-    def resolve(p: str) -> Path:
-        return resolve_image_path(p, bases)
+    resolve = image_path or Path
 
     gf, gt, _ = index.locate(f)
     n_bad = 0
@@ -565,18 +529,6 @@ def log_markers(rec: rr.RecordingStream, markers: pd.DataFrame, index: TrialInde
         res.entities.append("world/markers")
 
 
-def quat_to_matrix(q_wxyz: np.ndarray) -> np.ndarray:
-    """(n, 4) unit quaternions (w, x, y, z) → (n, 3, 3) rotation matrices."""
-    q = np.asarray(q_wxyz, dtype=float)
-    q = q / np.linalg.norm(q, axis=1, keepdims=True)
-    w, x, y, z = q.T
-    return np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
-        np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
-        np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
-    ], axis=1)
-
-
 def log_palm(rec: rr.RecordingStream, palm: pd.DataFrame, index: TrialIndex, res: LogResult) -> None:
     """The hand frame in the camera: palm_pose stores camera → hand (p_hand = R p_cam + t); Rerun wants the
     child's pose in the parent, so log the inverse (Rᵀ, −Rᵀt).  Frames without a pose keep none."""
@@ -592,7 +544,7 @@ def log_palm(rec: rr.RecordingStream, palm: pd.DataFrame, index: TrialIndex, res
         res.notes.append("palm_pose has no valid pose: the hand frame stays at the camera")
         return
     sel = np.flatnonzero(ok)
-    R = quat_to_matrix(qv[sel])
+    R = quaternion_to_rotation(qv[sel])
     Rt = np.transpose(R, (0, 2, 1))
     trans = -np.einsum("nij,nj->ni", Rt, t[sel])
     idx, _ = _frame_indexes(index, p, sel)
@@ -919,32 +871,25 @@ def _log_sweeps(rec, base: str, S: SynergyFit, ranges: pd.DataFrame | None, hand
         res.entities.append(f"{ep}/alpha")
 
 
-def robot_source_file(src: Any, dataset: Any = None) -> Any:
-    """The model file a retarget table's ``robot_source`` names (a URDF / model JSON the retargeting loaded),
-    as a path to read — absolute as recorded, relative ones against the working directory, then the
-    dataset — or None when it names a shipped model (``schemas/hands/NAME.json``) or nothing."""
+def recorded_model_file(src: Any) -> Any:
+    """The model file a retarget table's ``robot_source`` names, as recorded (no search), or None when it
+    names a shipped model (``schemas/hands/NAME.json``) or nothing."""
     from pathlib import Path
 
     if not src or not str(src).lower().endswith((".urdf", ".xml", ".json")):
         return None
     s = str(src).replace("\\", "/")
-    if s.startswith("schemas/hands/"):
-        return None
-    p = Path(s)
-    if p.is_absolute():
-        return p
-    for b in [Path.cwd()] + ([Path(dataset)] if dataset is not None else []):
-        if (b / p).is_file():
-            return b / p
-    return p
+    return None if s.startswith("schemas/hands/") else Path(s)
 
 
-def robot_model(name: str, meta: dict, load_hand: Callable[..., Any], dataset: Any, res: LogResult) -> Any | None:
+def robot_model(name: str, meta: dict, load_hand: Callable[..., Any], model_file: Callable[[Any], Any] | None,
+                res: LogResult) -> Any | None:
     """The hand model a retarget table was made with: the URDF/model file its metadata records (with the
-    recorded fingertip links), else the shipped model of that name.  A recorded file that is gone, or a model
-    that cannot be loaded, is a warning and None (that robot is not drawn), never an error."""
+    recorded fingertip links; ``model_file`` turns the recorded ``robot_source`` into the file to read), else
+    the shipped model of that name.  A recorded file that is gone, or a model that cannot be loaded, is a
+    warning and None (that robot is not drawn), never an error."""
     src = meta.get("robot_source")
-    path = robot_source_file(src, dataset)
+    path = (model_file or recorded_model_file)(src)
     tips = meta.get("tips") or None
     if path is not None:
         if not path.is_file():
@@ -978,10 +923,13 @@ def log_dataset(
     fits: dict[str, dict[str, pd.DataFrame]] | None = None,
     load_hand: Callable[[str], Any] | None = None,
     image_stride: int = 1,
-    image_root: Any = None,
+    image_path: Callable[[str], Any] | None = None,
+    model_file: Callable[[Any], Any] | None = None,
     progress: Callable[[int], None] = lambda n: None,
 ) -> LogResult:
-    """Log everything the dataset has; returns the entities logged and notes on what was left out."""
+    """Log everything the dataset has; returns the entities logged and notes on what was left out.
+    ``image_path`` / ``model_file`` find the images and robot model files the tables name (see
+    ``log_camera`` / ``robot_model``; by default the paths as recorded)."""
     res = LogResult()
     robots = robots or {}
     fits = fits or {}
@@ -998,7 +946,8 @@ def log_dataset(
     from_kp = pp is not None and len(pp) > 0 and "method" in pp and bool((pp["method"] == "keypoints").all())
     rgbd = [n for n in RGBD_TABLES if not (from_kp and n in ("palm_pose", "fingertips"))]
     tables = {n: (rgbd_sequence(d, order) if n in rgbd and d is not None else d) for n, d in tables.items()}
-    index = build_trial_index({**tables, **{"retarget": r["retarget"] for r in robots.values() if "retarget" in r}})
+    # one robot's retarget table keys the trial index (they all follow the same input frames)
+    index = build_trial_index({**tables, **{"retarget": r["retarget"] for r in robots.values() if "retarget" in r}})  # noqa: B035
     res.n_frames = index.n_frames
     log_trials(rec, index, res)
     log_trial_clears(rec, index, res)  # before any per-frame data: see the function
@@ -1020,7 +969,7 @@ def log_dataset(
     progress(1)
     frames = tables.get("frames")
     if frames is not None and len(frames):
-        log_camera(rec, frames, index, res, image_stride, image_root)
+        log_camera(rec, frames, index, res, image_stride, image_path)
         log_shots(rec, frames, index, res)
     else:
         res.notes.append("frames table missing: no camera, colour or depth")
@@ -1036,7 +985,7 @@ def log_dataset(
         h = None
         meta = tabs.get("meta") or {}
         if load_hand is not None:
-            h = robot_model(name, meta, load_hand, image_root, res)
+            h = robot_model(name, meta, load_hand, model_file, res)
         robot_hands.append(h)
         ret = tabs.get("retarget")
         if h is not None and ret is not None and len(ret):

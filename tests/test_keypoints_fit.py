@@ -5,7 +5,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from conftest import REPO, run_cli
+from conftest import REPO
+from conftest import _run_cli as run_cli
 from handpipe.pipeline import io
 from handpipe.schemas import FINGERS, HUMAN24_JOINTS, load_table_schema
 from handpipe.stages.handmodel import load_hand

@@ -9,7 +9,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from conftest import run_cli
+from conftest import _run_cli as run_cli
 from handpipe.pipeline import io
 from handpipe.schemas import HUMAN24_JOINTS, SchemaError, load_keypoint_format, load_keypoint_layout
 from handpipe.stages.handmodel import load_hand
@@ -217,7 +217,7 @@ def test_units_mistake_is_one_clear_error(tmp_path):
     tab[xyz_cols] *= 1000.0
     tab.to_csv(tmp_path / "mm.csv", index=False)
     code, out, err = run_cli("ingest", "keypoints", str(tmp_path / "mm.csv"), "--out", str(tmp_path / "ds"))
-    assert code == 1 and "--units mm" in err and len(err.strip().splitlines()) == 1
+    assert code == 1 and "--units=mm" in err and len(err.strip().splitlines()) == 1
     assert not (tmp_path / "ds" / "keypoints").exists()
     code, out, err = run_cli("ingest", "keypoints", str(tmp_path / "mm.csv"), "--units", "mm", "--out", str(tmp_path / "ds"))
     assert code == 0, err

@@ -18,8 +18,8 @@ from typing import Any, Sequence
 import numpy as np
 import pandas as pd
 
-from handpipe.pipeline.errors import InputError
 from handpipe.schemas import KeypointFormat, KeypointLayout, load_keypoint_format
+from handpipe.schemas.errors import InputError
 from handpipe.schemas.keypoint_files import UNITS
 
 ID_COLUMNS = ("subject", "session", "trial", "frame", "t", "hand", "grasp", "object", "phase")
@@ -484,8 +484,8 @@ def detect_format(path: Path) -> str:
             return "mediapipe"
         if "joint_cam" in text:
             return "rhd" if "forefinger" in text or "rhd" in name else "coco"
-    raise InputError(f"{path}: cannot tell the keypoint format from the file; pass --format "
-                     f"(csv, npy, mediapipe, dexycb, interhand, rhd, coco or a format .json)")
+    raise InputError(f"{path}: cannot tell the keypoint format from the file; pass `format` "
+                     f"(csv, npy, mediapipe, dexycb, interhand, rhd, coco or a format .json)", param="format")
 
 
 def expand_paths(paths: Sequence[Path], fmt_name: str) -> list[Path]:
@@ -521,8 +521,8 @@ def read_keypoints(paths: Sequence[Path], fmt_name: str, layout: KeypointLayout,
         fr = (frame or fmt.frame) if declared or fmt.reader == "interhand" else fmt.frame
         extr = camera is not None and camera.R is not None
         if frame == "camera" and fr == "world" and not extr:
-            raise InputError(f"--frame camera: format {fmt.name!r} gives world-frame keypoints; pass --camera FILE with "
-                             f"extrinsics R, t (world -> camera) to move them into the camera frame")
+            raise InputError(f"frame=camera: format {fmt.name!r} gives world-frame keypoints; pass a `camera` file with "
+                             f"extrinsics R, t (world -> camera) to move them into the camera frame", param=("frame", "camera"))
         r = READERS[fmt.reader](p, fmt, layout, fr)
         scale = UNITS[units or fmt.units]
         if fmt.reader in _SELF_SCALED:
@@ -588,7 +588,7 @@ def to_camera(rec: Records, cam: Camera) -> Records:
         return rec
     if cam.R is None:
         raise InputError(f"{cam.source}: expected extrinsics R, t to express world-frame keypoints in the camera frame "
-                         f"(--frame camera), found intrinsics only")
+                         f"(frame=camera), found intrinsics only", param="frame")
     rec.xyz[world] = rec.xyz[world] @ cam.R.T + cam.t
     rec.src_frame = ["camera" if w else f for w, f in zip(world, rec.src_frame)]
     return rec

@@ -20,8 +20,8 @@ from typing import Any, Sequence
 import numpy as np
 import pandas as pd
 
-from handpipe.pipeline.errors import InputError
 from handpipe.schemas import FINGERS, KeypointLayout
+from handpipe.schemas.errors import InputError
 
 from ..handmodel import HandModel
 from ..rgbd.palm import rotation_to_quaternion
@@ -69,7 +69,6 @@ def build_tables(rec: Records, layout: KeypointLayout, model: HandModel, *, subj
                  session: str | None = None, hand: str | None = None, rate: float | None = None,
                  hand_model_name: str = "human24") -> KeypointTables:
     n = rec.n
-    J = layout.n
     xyz = np.array(rec.xyz, float)
     conf = np.array(rec.conf, float)
     missing = ~np.isfinite(xyz).all(axis=2)
@@ -114,7 +113,6 @@ def build_tables(rec: Records, layout: KeypointLayout, model: HandModel, *, subj
     # duplicates of (subject, session, trial, frame): the first row is kept
     key = pd.DataFrame({"s": subj, "e": sess, "t": trial, "f": frame})
     dup = key.duplicated(keep="first").to_numpy() & ~bad
-    first = key.drop_duplicates(keep="first")
     for i in np.flatnonzero(dup):
         quarantine.append(_quarantine_row(rec, i, f"duplicate of an earlier row for frame {frame[i]} of trial {trial[i]}"))
     bad |= dup
@@ -129,9 +127,9 @@ def build_tables(rec: Records, layout: KeypointLayout, model: HandModel, *, subj
         m = np.nanmedian(bones[rows], axis=0) if rows.size else np.full(bones.shape[1], np.nan)
         mm = float(np.nanmedian(m)) if np.isfinite(m).any() else float("nan")
         if np.isfinite(mm) and not (BONE_RANGE_M[0] <= mm <= BONE_RANGE_M[1]):
-            hint = "--units mm" if mm > BONE_RANGE_M[1] else "--units m"
+            hint = "units=mm" if mm > BONE_RANGE_M[1] else "units=m"
             raise InputError(f"{rec.source[rows[0]]}: expected hand bones of {BONE_RANGE_M[0] * 1e3:g}–{BONE_RANGE_M[1] * 1e3:g} mm "
-                             f"(subject {s}), found a median bone of {mm * 1e3:.4g} mm; are the units right? (pass {hint})")
+                             f"(subject {s}), found a median bone of {mm * 1e3:.4g} mm; are the units right? (pass {hint})", param="units")
         med[s] = m
     for s, m in med.items():
         rows = np.flatnonzero((subj == s) & ~bad)
@@ -222,7 +220,7 @@ def build_tables(rec: Records, layout: KeypointLayout, model: HandModel, *, subj
         b = {"subject": s, "hand_model": hand_model_name, "frames": np.int64(n_frames[s])}
         for f in FINGERS:
             b[f"{f}_scale"] = k.get(f, np.nan)
-        for bi, (p, c) in enumerate(layout.bones):
+        for bi, (_, c) in enumerate(layout.bones):
             b[f"{layout.names[c]}_bone_m"] = m[bi]
         bone_rows.append(b)
 
