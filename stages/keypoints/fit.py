@@ -1,12 +1,13 @@
 """Joint angles of a hand model from 3D keypoints: batched IK of the subject-scaled model on all keypoints.
 
-Per subject the model is scaled to the subject's finger lengths (``subjects`` table, Ficuciello et al.),
-its *keypoint model* (``fk.keypoint_model``: one chain per keypoint) is solved by the batched damped
-least-squares solver of ``stages.retarget`` (``solve_sequence``: warm starts along each trial, limits
-and couplings of the model kept; every finger is one group, so its MCP/PIP/DIP/tip keypoints are fitted
-together).  Then ``rounds − 1`` times: the palm points (wrist, thumb CMC, the four MCPs) of each frame
-are aligned (Kabsch) onto the fitted model's, which takes the noise of the keypoint hand frame out of
-the targets, and the IK is re-solved from the previous solution.
+Per subject the model is scaled to the subject's finger lengths (``subjects`` table, Ficuciello et al.).
+Stage 1: its *keypoint model* (``fk.keypoint_model``: one chain per keypoint) is solved by the batched
+damped least-squares solver of ``stages.retarget`` (``solve_sequence``: warm starts along each trial, the
+model's limits and couplings kept; every finger is one group, so its MCP/PIP/DIP/tip keypoints are fitted
+together) in the keypoint hand frame.  Stage 2 (``rounds`` − 1 solves): all 21 keypoints on the
+*floating-palm* model (``fk.floating_keypoint_model``: six more joints move the whole hand), started from
+stage 1 — the hand frame built from four keypoints differs from the model's wherever the CMC joints bend
+and carries those four points' noise; the floating palm fits it from every keypoint.
 
 Sequences: with ``smooth_hz`` > 0 the hand-frame keypoints of every trial with a regular clock are
 low-passed first (2nd-order Butterworth, zero phase) — per-frame keypoints of trackers jitter by a few
@@ -32,7 +33,7 @@ MIN_SMOOTH_FRAMES = 12
 @dataclass
 class FitSettings:
     smooth_hz: float = 4.0     # low-pass cut-off of the keypoints along a trial (0: off)
-    rounds: int = 2            # IK solves (the 2nd and later after a palm alignment)
+    rounds: int = 2            # IK solves: 1 = fingers in the keypoint hand frame; 2+ = then on the floating palm
     max_iter: int = 8          # solver iterations per finger group and solve (warm starts converge in 3-5)
     tol: float = 5e-3          # m: IK "reached" threshold (restarts below it stop early)
 
