@@ -1,18 +1,18 @@
 """handpipe fit hand-model: FK keypoints of the sample glove data + 2 mm noise → the joint angles back."""
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pandas as pd
 import pytest
 
-from conftest import REPO
-from conftest import _run_cli as run_cli
 from handpipe.pipeline import io
 from handpipe.schemas import FINGERS, HUMAN24_JOINTS, load_table_schema
 from handpipe.stages.handmodel import load_hand
 from handpipe.stages.keypoints.synth import keypoints_from_joints
 
-TRUTH = REPO / "sample_data" / "truth"
+TRUTH = Path(__file__).resolve().parents[1] / "sample_data" / "truth"
 
 
 def _sample(subjects=("S1", "S2"), trials=1):
@@ -27,7 +27,7 @@ def _sample(subjects=("S1", "S2"), trials=1):
 
 
 @pytest.fixture(scope="module")
-def fitted(tmp_path_factory):
+def fitted(run_cli, tmp_path_factory):
     """S1 right-handed, S2 left-handed (mirrored), one trial each, 2 mm noise, seed 0, through the CLI."""
     d = tmp_path_factory.mktemp("kpfit")
     J, models = _sample()
@@ -57,7 +57,7 @@ def test_fit_recovers_the_joint_angles(fitted):
     assert "fingertip residual median" in out
 
 
-def test_joint_table_is_glove_compatible(fitted):
+def test_joint_table_is_glove_compatible(run_cli, fitted):
     J, models, hm, ds, out = fitted
     glove = load_table_schema("glove")
     for c in glove.columns:
@@ -77,12 +77,12 @@ def test_joint_table_is_glove_compatible(fitted):
     assert code == 0, err
 
 
-def test_fit_needs_the_keypoints_table(tmp_path):
+def test_fit_needs_the_keypoints_table(run_cli, tmp_path):
     code, out, err = run_cli("fit", "hand-model", "--in", str(tmp_path))
     assert code == 1 and "ingest keypoints" in err
 
 
-def test_report_shows_the_keypoint_skeleton(fitted):
+def test_report_shows_the_keypoint_skeleton(run_cli, fitted):
     """The Rerun recording has the keypoint skeleton with one posture per keypoints row."""
     from rerun.chunk import RrdReader
 

@@ -9,7 +9,6 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from conftest import _run_cli as run_cli
 from handpipe.pipeline import io
 from handpipe.schemas import HUMAN24_JOINTS, SchemaError, load_keypoint_format, load_keypoint_layout
 from handpipe.stages.handmodel import load_hand
@@ -47,7 +46,7 @@ def _check_hand_frame(df: pd.DataFrame) -> None:
 
 
 # --------------------------------------------------------------------------- real data
-def test_rhd_real_file(shared_data, tmp_path):
+def test_rhd_real_file(run_cli, shared_data, tmp_path):
     f = shared_data / "hand-keypoints" / "rhd" / "test_rhd.json"
     code, out, err = run_cli("ingest", "keypoints", str(f), "--out", str(tmp_path / "ds"))
     assert code == 0, err
@@ -76,7 +75,7 @@ def test_rhd_real_file(shared_data, tmp_path):
         np.testing.assert_allclose(ft[[f"{fng}_tip_{a}" for a in "xyz"]].to_numpy(), H[:, TIPS[k]])
 
 
-def test_dexycb_real_frame(shared_data, tmp_path):
+def test_dexycb_real_frame(run_cli, shared_data, tmp_path):
     d = shared_data / "dexycb-frame"
     code, out, err = run_cli("ingest", "keypoints", str(d / "labels.npz"), "--out", str(tmp_path / "ds"),
                              "--camera", str(d / "836212060125_640x480.yml"), "--hand", "right")
@@ -97,7 +96,7 @@ def test_dexycb_real_frame(shared_data, tmp_path):
     _check_hand_frame(kp)
 
 
-def test_interhand_real_triple_world_and_camera(shared_data, tmp_path):
+def test_interhand_real_triple_world_and_camera(run_cli, shared_data, tmp_path):
     d = shared_data / "hand-keypoints" / "interhand2.6m"
     code, out, err = run_cli("ingest", "keypoints", str(d), "--out", str(tmp_path / "w"))
     assert code == 0, err
@@ -151,7 +150,7 @@ def _joints(n=60, seed=0, cmc_zero=True):
     return h, q, df
 
 
-def test_csv_round_trip_hand_frame_is_the_model_frame(tmp_path):
+def test_csv_round_trip_hand_frame_is_the_model_frame(run_cli, tmp_path):
     """With the CMC joints at zero the keypoint hand frame is the model's: hand-frame keypoints = FK."""
     h, q, df = _joints()
     kp_csv = keypoints_from_joints(df, {"S1": h}, 0.0, np.random.default_rng(1))
@@ -172,7 +171,7 @@ def test_csv_round_trip_hand_frame_is_the_model_frame(tmp_path):
     assert len(rt) == len(kp) and np.nanmedian(rt["residual_m"]) < 1e-3
 
 
-def test_left_hand_is_mirrored_and_flagged(tmp_path):
+def test_left_hand_is_mirrored_and_flagged(run_cli, tmp_path):
     h, q, df = _joints(20)
     right = keypoints_from_joints(df, {"S1": h}, 0.0, np.random.default_rng(1))
     left = keypoints_from_joints(df, {"S1": h}, 0.0, np.random.default_rng(1), left_subjects=["S1"])
@@ -186,7 +185,7 @@ def test_left_hand_is_mirrored_and_flagged(tmp_path):
     np.testing.assert_allclose(_src(kl)[..., 0], -_src(kr)[..., 0], atol=1e-12)  # source coordinates as given
 
 
-def test_quarantine_reasons_and_nothing_dropped(tmp_path):
+def test_quarantine_reasons_and_nothing_dropped(run_cli, tmp_path):
     h, q, df = _joints(40)
     tab = keypoints_from_joints(df, {"S1": h}, 0.0, np.random.default_rng(1))
     xyz_cols = [c for c in tab.columns if c.endswith(("_x", "_y", "_z"))]
@@ -210,7 +209,7 @@ def test_quarantine_reasons_and_nothing_dropped(tmp_path):
     assert "quarantined 4" in out
 
 
-def test_units_mistake_is_one_clear_error(tmp_path):
+def test_units_mistake_is_one_clear_error(run_cli, tmp_path):
     h, q, df = _joints(10)
     tab = keypoints_from_joints(df, {"S1": h}, 0.0, np.random.default_rng(1))
     xyz_cols = [c for c in tab.columns if c.endswith(("_x", "_y", "_z"))]
@@ -223,7 +222,7 @@ def test_units_mistake_is_one_clear_error(tmp_path):
     assert code == 0, err
 
 
-def test_npy_and_mediapipe_readers(tmp_path):
+def test_npy_and_mediapipe_readers(run_cli, tmp_path):
     h, q, df = _joints(8)
     P = keypoints21(h, q) + np.array([0.0, 0.0, 0.5])
     np.save(tmp_path / "seq.npy", P)
@@ -251,7 +250,7 @@ def test_npy_and_mediapipe_readers(tmp_path):
     np.testing.assert_allclose(kt["t"], np.arange(8) * 0.1)
 
 
-def test_format_files_are_permutations_and_errors_name_the_field(tmp_path):
+def test_format_files_are_permutations_and_errors_name_the_field(run_cli, tmp_path):
     for name in ("csv", "npy", "mediapipe", "dexycb", "interhand", "rhd", "coco"):
         f = load_keypoint_format(name)
         assert sorted(f.permutation(L)) == list(range(21))
@@ -263,7 +262,7 @@ def test_format_files_are_permutations_and_errors_name_the_field(tmp_path):
     assert code == 1 and "nothing.csv" in err
 
 
-def test_simulate_keypoints_is_opt_in_and_leaves_the_other_files_alone(tmp_path):
+def test_simulate_keypoints_is_opt_in_and_leaves_the_other_files_alone(run_cli, tmp_path):
     from handpipe.pipeline.cmd_simulate import run_simulation
 
     run_simulation(tmp_path / "a", n_subjects=1, grasps="pen:write", seed=3, rgbd=False, rate=40.0)
@@ -288,7 +287,7 @@ def test_simulate_keypoints_is_opt_in_and_leaves_the_other_files_alone(tmp_path)
     assert abs(np.std(d_meas - d_true) - 0.002 * np.sqrt(2)) < 0.0005
 
 
-def test_camera_file_extrinsics_move_world_keypoints_into_the_camera(tmp_path):
+def test_camera_file_extrinsics_move_world_keypoints_into_the_camera(run_cli, tmp_path):
     h, q, df = _joints(12)
     tab = keypoints_from_joints(df, {"S1": h}, 0.0, np.random.default_rng(1))
     tab.to_csv(tmp_path / "w.csv", index=False)
