@@ -1,0 +1,648 @@
+"""The IK solver of retargeting: closed-loop inverse kinematics, batched over frames (SPEC §7).
+
+Solvers (per group of fingers that share joint variables, so e.g. every human24 or
+DEXMART finger is solved on its own, the two DexCo fingers together):
+
+* ``dls`` (default): damped least squares / Levenberg–Marquardt,
+  Δq = Jᵀ(JJᵀ + μI)⁻¹e with a per-frame damping μ that shrinks after a successful
+  step and grows after a failed one; joint limits by projection plus an active
+  set (a joint sitting on a limit and pushed outwards drops out of the step).
+* ``clik``: Jacobian-transpose CLIK as in Ficuciello et al., q ← q + Δt·Jᵀ·K·e,
+  with K = I and Δt chosen per frame and iteration as the step that minimises the
+  error along Jᵀe (Buss & Kim) times ``gain`` — the fixed-gain version needs a
+  hand-tuned Δt per robot size; this one does not.
+
+Couplings are honoured exactly: the solvers work on the independent variables and
+the Jacobian columns of coupled chain joints are summed by the chain rule.
+
+Warm start: within one trial frames are solved coarse-to-fine — the first frame
+cold, every 256th frame from the 256th frame before it, then frames at stride 128, 64,
+32, …, 1, each started from the solution of the frame ``stride`` rows before it in
+the same trial — so every frame starts from an earlier, nearby solution on the same
+branch (the last level is the previous frame) while each level is one batched
+solve across all trials.  Frames that end above the tolerance are retried from
+random in-limit starts and keep the best pose; an unreachable target ends at the
+closest pose found and is flagged ``reached = False``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from typing import Callable, Mapping, Sequence
+
+import numpy as np
+
+from .handmodel import Chain, HandModel
+
+COARSE_STRIDE = 256
+CHUNK = 32
+
+
+@dataclass
+class IKResult:
+    q: np.ndarray            # (N, n_joints) rad (prismatic: m)
+    finger_err: np.ndarray   # (N, F) m, per targeted finger
+    residual: np.ndarray     # (N,) m, largest fingertip error
+    iterations: np.ndarray   # (N,) solver iterations (summed over finger groups and restarts)
+    reached: np.ndarray      # (N,) residual < tolerance
+    fingers: tuple[str, ...]
+
+
+@dataclass(frozen=True)
+class _Group:
+    fingers: tuple[int, ...]      # indices into the targeted fingers
+    chains: tuple[Chain, ...]     # chains with C restricted to ``vars``
+    vars: np.ndarray              # independent joint indices moved by these fingers
+
+
+def _groups(hand: HandModel, fingers: Sequence[str]) -> list[_Group]:
+    """Targeted fingers grouped by shared independent joints (union–find over joint sets); cached per model."""
+    key = f"groups:{tuple(fingers)}"
+    if key not in hand._cache:
+        hand._cache[key] = _make_groups(hand, fingers)
+    return hand._cache[key]
+
+
+def _make_groups(hand: HandModel, fingers: Sequence[str]) -> list[_Group]:
+    chains = [hand.chain(f) for f in fingers]
+    sets = [set(c.vars.tolist()) for c in chains]
+    parent = list(range(len(chains)))
+
+    def find(i):
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+    for i in range(len(chains)):
+        for j in range(i + 1, len(chains)):
+            if sets[i] & sets[j]:
+                parent[find(i)] = find(j)
+    comps: dict[int, list[int]] = {}
+    for i in range(len(chains)):
+        comps.setdefault(find(i), []).append(i)
+    out = []
+    for members in comps.values():
+        v = np.array(sorted(set().union(*(sets[i] for i in members))), dtype=int)
+        sub = tuple(replace(chains[i], C=chains[i].C[:, v]) for i in members)
+        out.append(_Group(tuple(members), sub, v))
+    return out
+
+
+def _fk_jac(hand: HandModel, g: _Group, q: np.ndarray):
+    """Stacked tip positions (N, k, 3) and Jacobian (N, 3k, nv) of a group at its variables q (N, nv)."""
+    ps, Js = [], []
+    for ch in g.chains:
+        p, J = hand._chain_fk_jac(ch, q)
+        ps.append(p)
+        Js.append(J)
+    return np.stack(ps, axis=1), np.concatenate(Js, axis=1)
+
+
+def _fk(hand: HandModel, g: _Group, q: np.ndarray) -> np.ndarray:
+    return np.stack([hand._chain_fk(ch, q)[0] for ch in g.chains], axis=1)
+
+
+SEED_SAMPLES = 8192
+
+
+def _seed_table(hand: HandModel, g: _Group, seed: int = 12345):
+    """Random in-limit configurations of a finger group and a KD-tree of their fingertips: the nearest
+    samples to a target are cold starts that sit in the right basin far more often than a fixed start."""
+    from scipy.spatial import cKDTree
+
+    key = f"seed:{tuple(g.vars.tolist())}:{tuple(c.finger for c in g.chains)}"
+    if key not in hand._cache:
+        lo, hi = hand.lower[g.vars], hand.upper[g.vars]
+        rng = np.random.default_rng(seed)
+        n = SEED_SAMPLES if len(g.vars) > 1 else 512
+        Q = lo + rng.random((n, len(g.vars))) * (hi - lo)
+        Q = np.vstack([0.5 * (lo + hi), np.clip(0.0, lo, hi), Q])
+        P = _fk(hand, g, Q).reshape(len(Q), -1)
+        hand._cache[key] = (Q, cKDTree(P))
+    return hand._cache[key]
+
+
+def _dls_step(J: np.ndarray, e: np.ndarray, mu: np.ndarray) -> np.ndarray:
+    """Δq = Jᵀ(JJᵀ+μI)⁻¹e, solved in the smaller of the task/joint dimensions."""
+    m, n = J.shape[1], J.shape[2]
+    Jt = np.swapaxes(J, 1, 2)
+    if n <= m:
+        A = Jt @ J
+        A[:, np.arange(n), np.arange(n)] += mu[:, None]
+        return np.linalg.solve(A, (Jt @ e[:, :, None]))[:, :, 0]
+    A = J @ Jt
+    A[:, np.arange(m), np.arange(m)] += mu[:, None]
+    return (Jt @ np.linalg.solve(A, e[:, :, None]))[:, :, 0]
+
+
+def _solve_group(hand: HandModel, g: _Group, targets: np.ndarray, q0: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+                 method: str, max_iter: int, stop_tol: float, gain: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Solve one finger group for all frames. targets (N,k,3), q0 (N,nv). Returns q, per-finger error (N,k), iterations."""
+    N, k = targets.shape[:2]
+    q = np.clip(q0, lo, hi)
+    p, J = _fk_jac(hand, g, q)
+    e = (targets - p).reshape(N, 3 * k)
+    E = np.einsum("ij,ij->i", e, e)
+    ferr = np.linalg.norm((targets - p), axis=2)
+    iters = np.zeros(N, dtype=np.int64)
+    # initial damping relative to the Jacobian scale (m²/rad²): scale-free across hand sizes
+    scale = np.einsum("ijk,ijk->i", J, J) / max(1, J.shape[2]) + 1e-12
+    mu = 1e-3 * scale
+    active = np.flatnonzero(ferr.max(axis=1) > stop_tol)
+    eps_lim = 1e-12
+    for _ in range(max_iter):
+        if active.size == 0:
+            break
+        Ja, ea, qa = J[active], e[active], q[active]
+        if method == "dls":
+            dq = _dls_step(Ja, ea, mu[active])
+            # active set: joints on a limit and pushed outwards leave the step
+            out = ((qa <= lo + eps_lim) & (dq < 0)) | ((qa >= hi - eps_lim) & (dq > 0))
+            rows = np.flatnonzero(out.any(axis=1))
+            if rows.size:
+                Jm = Ja[rows] * (~out[rows])[:, None, :]
+                dq2 = _dls_step(Jm, ea[rows], mu[active][rows])
+                dq2[out[rows]] = 0.0
+                dq[rows] = dq2
+        else:  # Jacobian transpose with the error-minimising step length along Jᵀe
+            g_ = np.einsum("ijk,ij->ik", Ja, ea)
+            Jg = np.einsum("ijk,ik->ij", Ja, g_)
+            alpha = np.einsum("ij,ij->i", ea, Jg) / (np.einsum("ij,ij->i", Jg, Jg) + 1e-300)
+            dq = gain * alpha[:, None] * g_
+        qn = np.clip(qa + dq, lo, hi)
+        pn, Jn = _fk_jac(hand, g, qn)
+        en = (targets[active] - pn).reshape(active.size, 3 * k)
+        En = np.einsum("ij,ij->i", en, en)
+        iters[active] += 1
+        if method == "dls":
+            ok = En < E[active]
+            acc = active[ok]
+            mu[acc] = np.maximum(mu[acc] * 0.2, 1e-12 * scale[acc])
+            rej = active[~ok]
+            mu[rej] *= 8.0
+        else:
+            ok = En <= E[active]
+            acc = active[ok]
+            slow = En > E[active] * (1 - 1e-8)  # linear convergence has stalled
+        q[acc], J[acc], e[acc], E[acc] = qn[ok], Jn[ok], en[ok], En[ok]
+        ferr[acc] = np.linalg.norm(en[ok].reshape(-1, k, 3), axis=2)
+        step = np.max(np.abs(qn - qa), axis=1)
+        if method == "dls":
+            # done: converged, or damping so large that no step helps any more (a local minimum / unreachable target)
+            stalled = (mu[active] > 1e6 * scale[active]) | (ok & (step < 1e-13))
+        else:
+            stalled = (step < 1e-13) | slow
+        done = (ferr[active].max(axis=1) <= stop_tol) | stalled
+        active = active[~done]
+    return q, ferr, iters
+
+
+def solve_ik(hand: HandModel, targets: np.ndarray, fingers: Sequence[str], q0: np.ndarray | None = None, *,
+             method: str = "dls", tol: float = 1e-3, stop_tol: float = 1e-6, max_iter: int | None = None,
+             gain: float = 1.0, restarts: int = 12, seed: int = 0) -> IKResult:
+    """Joint angles whose fingertips reach ``targets`` (N, F, 3) m for ``fingers`` (robot finger names).
+
+    ``q0`` (N, n) or (n,) is the start (default: the middle of the joint ranges); joints that move no
+    targeted finger keep their start value (clipped into the limits)."""
+    if method not in ("dls", "clik"):
+        raise ValueError(f"method must be 'dls' or 'clik', found {method!r}")
+    targets = np.asarray(targets, float)
+    N = targets.shape[0]
+    if targets.shape[1:] != (len(fingers), 3):
+        raise ValueError(f"targets: expected shape (N, {len(fingers)}, 3), found {targets.shape}")
+    max_iter = max_iter or (200 if method == "dls" else 2000)
+    if method == "clik":
+        restarts = min(restarts, 2)  # each CLIK solve costs ~100x a DLS solve
+    cold = q0 is None
+    if cold:
+        q = np.broadcast_to(hand.mid(), (N, hand.n_joints)).copy()
+    else:
+        q = np.array(np.broadcast_to(q0, (N, hand.n_joints)), float)
+    q = np.clip(q, hand.lower, hand.upper)
+    ferr = np.zeros((N, len(fingers)))
+    iters = np.zeros(N, dtype=np.int64)
+    rng = np.random.default_rng(seed)
+    n_near = max(1, restarts // 2 + 1)
+    for g in _groups(hand, fingers):
+        lo, hi = hand.lower[g.vars], hand.upper[g.vars]
+        fcols = list(g.fingers)
+        # frames with a missing target (NaN) for a finger of this group leave it unsolved (error NaN)
+        valid = np.flatnonzero(np.isfinite(targets[:, fcols]).all(axis=(1, 2)))
+        ferr[:, fcols] = np.nan
+        if not valid.size:
+            continue
+        tg = targets[valid][:, fcols]
+        N_all, N = N, valid.size
+        Q, tree = _seed_table(hand, g)
+        dist, near = tree.query(tg.reshape(N, -1), k=min(n_near, len(Q)))
+        near, dist = near.reshape(N, -1), dist.reshape(N, -1)
+        if cold:
+            start = Q[near[:, 0]]
+        else:
+            # a warm start that is farther from the target than the nearest workspace sample (a jump in the
+            # sequence) is replaced by that sample
+            warm = q[np.ix_(valid, g.vars)]
+            dw = np.linalg.norm((_fk(hand, g, warm) - tg).reshape(N, -1), axis=1)
+            # (only for a clear jump: a nearby warm start keeps the solver on the branch of the previous frame)
+            jump = (dw > 4 * dist[:, 0]) & (dw > 0.01)
+            start = np.where(jump[:, None], Q[near[:, 0]], warm)
+        qg, fe, it = _solve_group(hand, g, tg, start, lo, hi, method, max_iter, stop_tol, gain)
+        iters[valid] += it
+        # frames that stopped above the convergence threshold sit in a local minimum (often on a joint limit) or
+        # have an unreachable target: retry them from random in-limit starts and keep the best pose.  A frame
+        # leaves the retry set when it converges or after 5 (error under tol) or 2 (error above) restarts in a row
+        # that did not improve it (an unreachable target lands in the same closest pose again and again).
+        retry = max(10 * stop_tol, 1e-5)
+        bad = np.flatnonzero(fe.max(axis=1) > retry)
+        stale = np.zeros(bad.size, dtype=np.int64)
+        for r in range(restarts if bad.size else 0):
+            # first the next-nearest seed samples, then uniform random starts
+            col = r + (1 if cold else 0)
+            if col < near.shape[1]:
+                starts = Q[near[bad, col]]
+            else:
+                starts = lo + rng.random((bad.size, len(g.vars))) * (hi - lo)
+            qr, fr, itr = _solve_group(hand, g, tg[bad], starts, lo, hi, method, max_iter, stop_tol, gain)
+            iters[valid[bad]] += itr
+            old = fe[bad].max(axis=1)
+            better = fr.max(axis=1) < old * (1 - 1e-3) - 1e-9
+            qg[bad[better]], fe[bad[better]] = qr[better], fr[better]
+            stale = np.where(better, 0, stale + 1)
+            best = fe[bad].max(axis=1)
+            # near-converged frames (stuck on a limit) get 5 tries without progress, far ones (likely out of reach) 2
+            keep = (best > retry) & (stale < np.where(best < tol, 5, 2))
+            bad, stale = bad[keep], stale[keep]
+            if not bad.size:
+                break
+        q[np.ix_(valid, g.vars)] = qg
+        ferr[np.ix_(valid, fcols)] = fe
+        N = N_all
+    res = _max_err(ferr)
+    return IKResult(q, ferr, res, iters, np.nan_to_num(res, nan=np.inf) < tol, tuple(fingers))
+
+
+def _max_err(ferr: np.ndarray) -> np.ndarray:
+    """Largest finger error per frame, NaN where no finger had a target."""
+    res = np.full(ferr.shape[0], np.nan)
+    ok = np.isfinite(ferr).any(axis=1) if ferr.shape[1] else np.zeros(ferr.shape[0], bool)
+    if ok.any():
+        res[ok] = np.nanmax(ferr[ok], axis=1)
+    return res
+
+
+def sequence_positions(keys: np.ndarray) -> np.ndarray:
+    """Position of each row within its run of equal ``keys`` (rows already sorted by key, then frame)."""
+    N = len(keys)
+    if N == 0:
+        return np.zeros(0, dtype=np.int64)
+    start = np.r_[True, keys[1:] != keys[:-1]]
+    idx = np.arange(N)
+    first = np.maximum.accumulate(np.where(start, idx, 0))
+    return idx - first
+
+
+def solve_sequence(hand: HandModel, targets: np.ndarray, fingers: Sequence[str], seq: np.ndarray | None = None, *,
+                   q_cold: np.ndarray | None = None, progress: Callable[[int], None] | None = None, **kw) -> IKResult:
+    """``solve_ik`` with warm starts inside sequences: ``seq`` (N,) labels the trial of each row, rows of a trial
+    consecutive and in frame order.  ``seq=None`` treats every row as independent (all cold starts)."""
+    N = targets.shape[0]
+    if seq is None:
+        r = solve_ik(hand, targets, fingers, q_cold, **kw)
+        if progress:
+            progress(N)
+        return r
+    pos = sequence_positions(np.asarray(seq))
+    q = np.zeros((N, hand.n_joints))
+    ferr = np.zeros((N, len(fingers)))
+    iters = np.zeros(N, dtype=np.int64)
+    res_all = np.zeros(N)
+    tol = kw.get("tol", 1e-3)
+    # coarse frames (every COARSE_STRIDE-th of a trial) one after another, each warm-started from the coarse
+    # frame before it (batched across trials); then the levels in between, each one batched solve
+    levels = [(pos == 0, 0)]
+    for c in range(1, int(pos.max()) // COARSE_STRIDE + 1 if N else 1):
+        levels.append((pos == c * COARSE_STRIDE, COARSE_STRIDE))
+    s = COARSE_STRIDE // 2
+    while s >= CHUNK:
+        levels.append(((pos % (2 * s)) == s, s))
+        s //= 2
+    # inside each chunk of CHUNK frames, frame after frame from the previous frame (batched across chunks and
+    # trials): on redundant fingers the solver then stays on one branch, only chunk starts can switch
+    for j in range(1, CHUNK):
+        levels.append((pos % CHUNK == j, 1))
+    for mask, stride in levels:
+        rows = np.flatnonzero(mask)
+        if not rows.size:
+            continue
+        if stride == 0:
+            q0 = None if q_cold is None else np.broadcast_to(q_cold, (N, hand.n_joints))[rows]
+        else:
+            q0 = q[rows - stride]  # solved earlier, same trial (pos >= stride)
+        r = solve_ik(hand, targets[rows], fingers, q0, **(kw if stride == 0 else {**kw, "restarts": 0}))
+        # a warm start can sit in the wrong basin after a jump: retry those from the cold start (+ random restarts)
+        # retry only frames whose error jumped against the frame they started from: a smoothly varying error
+        # along the trial is an unreachable stretch of targets, and restarts would not help there
+        thr = max(10 * kw.get("stop_tol", 1e-6), 1e-5)
+        prev = np.nan_to_num(res_all[rows - stride]) if stride else np.zeros(rows.size)
+        bad = np.flatnonzero((r.residual > thr) & (r.residual > 2 * prev + 1e-4))
+        if bad.size and stride:
+            q0b = None if q_cold is None else np.broadcast_to(q_cold, (N, hand.n_joints))[rows[bad]]
+            rb = solve_ik(hand, targets[rows[bad]], fingers, q0b, **kw)
+            better = np.nan_to_num(rb.residual, nan=np.inf) < np.nan_to_num(r.residual[bad], nan=np.inf)
+            sel = bad[better]
+            r.q[sel], r.finger_err[sel], r.residual[sel] = rb.q[better], rb.finger_err[better], rb.residual[better]
+            r.iterations[bad] += rb.iterations
+        q[rows], ferr[rows], iters[rows] = r.q, r.finger_err, r.iterations
+        res_all[rows] = r.residual
+        if progress:
+            progress(rows.size)
+    res = _max_err(ferr)
+    return IKResult(q, ferr, res, iters, np.nan_to_num(res, nan=np.inf) < tol, tuple(fingers))
+
+
+# --------------------------------------------------------------------------- vector tasks: the solver of every objective
+@dataclass(frozen=True)
+class Point:
+    """A point of the robot hand, in the hand frame: the palm origin (``palm``), a finger's base (``base``: where
+    its own, scalable part starts — fixed in the palm), the origin of the finger's chain joint ``index``
+    (``joint``: a knuckle; for a URDF, the origin of that joint's child link) or its fingertip (``tip``)."""
+    kind: str
+    finger: str = ""
+    index: int = 0
+
+    def __str__(self) -> str:
+        if self.kind == "palm":
+            return "palm"
+        return f"{self.finger}_joint{self.index}" if self.kind == "joint" else f"{self.finger}_{self.kind}"
+
+
+@dataclass(frozen=True)
+class VectorTask:
+    """Robot vector ``task − origin`` that should equal a target vector (m, hand frame)."""
+    origin: Point
+    task: Point
+
+
+@dataclass
+class TaskResult:
+    q: np.ndarray            # (N, n_joints)
+    err: np.ndarray          # (N, K) m, |target − robot vector| per task
+    iterations: np.ndarray   # (N,) solver iterations of the frame's chunk
+
+
+def _finger_points(hand: HandModel, ch: Chain, q: np.ndarray, joints: Sequence[int]):
+    """Fingertip and chain-joint origins of one finger chain with their Jacobians w.r.t. the variables of
+    ``ch.C``: {("tip", 0) | ("joint", k): (pos (B, 3), J (B, 3, nv))} from one FK pass."""
+    p, _, ax, org, kinds = hand._chain_fk(ch, q, want_axes=True)
+    out = {}
+    for key, pt in [(("tip", 0), p.T)] + [(("joint", k), org[k]) for k in joints]:
+        d = pt[None] - org                      # (m, 3, B): joint origin → point
+        Jc = np.empty((3, len(kinds), q.shape[0]))
+        Jc[0] = ax[:, 1] * d[:, 2] - ax[:, 2] * d[:, 1]
+        Jc[1] = ax[:, 2] * d[:, 0] - ax[:, 0] * d[:, 2]
+        Jc[2] = ax[:, 0] * d[:, 1] - ax[:, 1] * d[:, 0]
+        for j, kind in enumerate(kinds):
+            if kind == "P":
+                Jc[:, j] = ax[j]
+        if key[0] == "joint":
+            Jc[:, key[1]:] = 0.0                # joints from the point's own one on do not move it
+        out[key] = (np.ascontiguousarray(pt.T), np.ascontiguousarray(Jc.transpose(2, 0, 1)) @ ch.C)
+    return out
+
+
+def _points_fk(hand: HandModel, tasks: Sequence[VectorTask], q: np.ndarray, chains: Mapping[str, Chain] | None = None):
+    """Robot vectors (B, K, 3) and their Jacobians (B, K, 3, nv) at q (B, nv); ``chains``: the fingers' chains
+    restricted to the variables of q (default: the hand's own, q all independent joints)."""
+    B, n = q.shape
+    chains = chains or {c.finger: c for c in hand.chains}
+    need: dict[str, set] = {}
+    for t in tasks:
+        for p in (t.origin, t.task):
+            if p.kind in ("tip", "joint"):
+                need.setdefault(p.finger, set()).add(p.index if p.kind == "joint" else -1)
+    fk = {f: _finger_points(hand, chains[f], q, sorted(k for k in ks if k >= 0)) for f, ks in need.items()}
+    bases = hand.finger_bases() if any(p.kind == "base" for t in tasks for p in (t.origin, t.task)) else {}
+
+    def get(p: Point):
+        if p.kind == "tip":
+            return fk[p.finger][("tip", 0)]
+        if p.kind == "joint":
+            return fk[p.finger][("joint", p.index)]
+        if p.kind == "base":
+            return np.broadcast_to(bases[p.finger], (B, 3)), None
+        return np.zeros((B, 3)), None
+
+    V = np.empty((B, len(tasks), 3))
+    JV = np.zeros((B, len(tasks), 3, n))
+    for k, t in enumerate(tasks):
+        (pa, Ja), (pb, Jb) = get(t.origin), get(t.task)
+        V[:, k] = pb - pa
+        if Jb is not None:
+            JV[:, k] += Jb
+        if Ja is not None:
+            JV[:, k] -= Ja
+    return V, JV
+
+
+def robot_vectors(hand: HandModel, tasks: Sequence[VectorTask], q: np.ndarray) -> np.ndarray:
+    """The robot vectors (N, K, 3) of ``tasks`` at joint angles q (N, n)."""
+    return _points_fk(hand, tasks, np.atleast_2d(np.asarray(q, float)))[0]
+
+
+def _huber(r: np.ndarray, delta: float) -> tuple[np.ndarray, np.ndarray]:
+    """Huber loss of residual norms r and its IRLS weight ρ'(r)/r."""
+    if not np.isfinite(delta):
+        return 0.5 * r * r, np.ones_like(r)
+    quad = r <= delta
+    loss = np.where(quad, 0.5 * r * r, delta * (r - 0.5 * delta))
+    return loss, np.where(quad, 1.0, delta / np.maximum(r, 1e-300))
+
+
+def _banded_solve(A: np.ndarray, off: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+    """Solve the block-tridiagonal system of chunks of frames: diagonal blocks A (B, n, n) (symmetric positive
+    definite), off-diagonal blocks −diag(off[t]) (B, n) between frame t and t+1; rhs (B, n).  One banded
+    Cholesky (LAPACK pbsv) over all B·n unknowns: every frame of every chunk in one solve."""
+    B, n = rhs.shape
+    if not off.any():
+        return np.linalg.solve(A, rhs[:, :, None])[:, :, 0]
+    from scipy.linalg import solveh_banded
+
+    ab = np.empty((n + 1, B, n))
+    iu, ju = np.triu_indices(n)
+    lower = np.tril_indices(n, -1)
+    # LAPACK upper band storage ab[n + i − j, j] = A[i, j]: row n − d of the band holds the d-th superdiagonal,
+    # i.e. A[:, j − d, j]; the band rows above a block's own entries hold the coupling to the frame before
+    Ab = A.copy()
+    Ab[:, lower[0], lower[1]] = 0.0
+    for d in range(n + 1):
+        if d < n:
+            ab[n - d, :, d:] = Ab[:, np.arange(n - d), np.arange(d, n)]
+            ab[n - d, :, :d] = 0.0
+        else:
+            ab[0] = 0.0
+    ab[0, 1:, :] = -off[:-1]
+    return solveh_banded(ab.reshape(n + 1, B * n), rhs.reshape(-1), lower=False, check_finite=False).reshape(B, n)
+
+
+def solve_tasks(hand: HandModel, tasks: Sequence[VectorTask], targets: np.ndarray, weights: np.ndarray,
+                q_init: np.ndarray, seq: np.ndarray | None = None, *, huber_delta: float = np.inf,
+                step_weight: float = 0.0, chunk: int = 512, max_iter: int = 10, stop_tol: float = 1e-9,
+                progress: Callable[[int], None] | None = None) -> TaskResult:
+    """Joint angles whose robot vectors match ``targets`` (N, K, 3) m: minimises, per trial,
+
+        Σ_t Σ_k w_tk·huber(|target_tk − v_k(q_t)|) + ½·λ·Σ_t |q_t − q_{t−1}|²,   λ = step_weight·L²
+
+    (L the mean finger length, so the weight is scale free) by Levenberg–Marquardt with Huber weights (IRLS),
+    joint limits by projection plus an active set, couplings through the independent variables.
+
+    Rows are frames, sorted by trial (``seq`` labels; ``None``: every row independent) then frame.  A trial is
+    cut into chunks of ``chunk`` frames solved one after another; the frames of a chunk — of every trial at once —
+    are one vectorised solve whose normal equations couple neighbouring frames through the step term (a
+    block-tridiagonal system, one banded Cholesky per iteration), so a redundant finger that sits on different
+    but equivalent postures in neighbouring frames is pulled onto one smooth path.  The first frame of a chunk
+    takes its step from the last solution of the chunk before it, so the trajectory stays continuous across
+    chunk boundaries.  ``q_init`` (N, n) is the start of every frame (e.g. the per-frame position solve);
+    ``weights`` (N, K) (0 switches a task off for a frame; NaN targets must have 0)."""
+    targets = np.asarray(targets, float)
+    N, K = targets.shape[:2]
+    n = hand.n_joints
+    lo, hi = hand.lower, hand.upper
+    W = np.where(np.isfinite(targets).all(axis=2), np.asarray(weights, float), 0.0)
+    T = np.nan_to_num(targets)
+    if seq is None:
+        pos = np.zeros(N, dtype=np.int64)
+    else:
+        pos = sequence_positions(np.asarray(seq))
+    lengths = hand.finger_lengths()
+    L = float(np.mean(list(lengths.values()))) if lengths else 0.1
+    lam = float(step_weight) * L * L if seq is not None else 0.0
+    q = np.clip(np.array(q_init, float), hand.lower, hand.upper)
+    err = np.full((N, K), np.nan)
+    iters = np.zeros(N, dtype=np.int64)
+    # tasks that share no joint variable are independent problems (a palm → tip vector per finger): each group is
+    # solved on its own variables, so the systems stay small (block-diagonal structure left out)
+    for ks, v in _task_groups(hand, tasks):
+        chains = {c.finger: replace(c, C=c.C[:, v]) for c in hand.chains}
+        qg, eg, ig = _solve_task_group(hand, [tasks[k] for k in ks], chains, T[:, ks], W[:, ks], q[:, v],
+                                       hand.lower[v], hand.upper[v], pos, lam, L * L, huber_delta, chunk, max_iter,
+                                       stop_tol)
+        q[:, v], err[:, ks] = qg, eg
+        iters += ig
+    if progress:
+        progress(N)
+    return TaskResult(q, err, iters)
+
+
+def _task_groups(hand: HandModel, tasks: Sequence[VectorTask]) -> list[tuple[list[int], np.ndarray]]:
+    """Tasks grouped by shared independent joints (union–find), with each group's variables."""
+    def vars_of(t):
+        s = set()
+        for p in (t.origin, t.task):
+            if p.kind in ("tip", "joint"):
+                s |= set(hand.chain(p.finger).vars.tolist())
+        return s
+    sets = [vars_of(t) for t in tasks]
+    parent = list(range(len(tasks)))
+
+    def find(i):
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+    for i in range(len(tasks)):
+        for j in range(i + 1, len(tasks)):
+            if sets[i] & sets[j]:
+                parent[find(i)] = find(j)
+    comps: dict[int, list[int]] = {}
+    for i in range(len(tasks)):
+        if sets[i]:
+            comps.setdefault(find(i), []).append(i)
+    return [(ks, np.array(sorted(set().union(*(sets[k] for k in ks))), dtype=int)) for ks in comps.values()]
+
+
+def _solve_task_group(hand, tasks, chains, T, W, q_init, lo, hi, pos, lam, scale, huber_delta, chunk, max_iter, stop_tol):
+    N, K = T.shape[:2]
+    n = q_init.shape[1]
+    ck = pos // max(1, int(chunk))
+    q = q_init.copy()
+    err = np.full((N, K), np.nan)
+    iters = np.zeros(N, dtype=np.int64)
+    for k in range(int(ck.max()) + 1 if N else 0):
+        R = np.flatnonzero(ck == k)
+        B = R.size
+        p = pos[R]
+        prev_in = p % chunk != 0                    # the frame before is in this solve (same chunk)
+        prev_fixed = (p == k * chunk) & (p > 0)     # the frame before ends the previous chunk (solved)
+        next_in = np.r_[prev_in[1:], False]
+        qc = np.clip(q_init[R], lo, hi)
+        qprev_fixed = q[np.maximum(R - 1, 0)]
+        cm = (prev_in | prev_fixed).astype(float)
+        cp = next_in.astype(float)
+        tg, wt = T[R], W[R]
+
+        def evaluate(qv):
+            V, JV = _points_fk(hand, tasks, qv, chains)
+            r = tg - V
+            rn = np.sqrt(np.einsum("bki,bki->bk", r, r))
+            loss, irls = _huber(rn, huber_delta)
+            return r, rn, np.einsum("bk,bk->b", wt, loss), JV, wt * irls
+
+        def prev_of(qv):
+            out = np.where(prev_fixed[:, None], qprev_fixed, qv)
+            out[1:] = np.where(prev_in[1:, None], qv[:-1], out[1:])
+            return out
+
+        def step_cost(qv):
+            d = qv - prev_of(qv)
+            return 0.5 * lam * cm * np.einsum("bi,bi->b", d, d)
+
+        # frames coupled by the step term form segments (a trial's part of the chunk): a step is accepted or
+        # rejected per segment, on the segment's whole cost, as Levenberg–Marquardt on the coupled problem
+        seg = np.cumsum(~prev_in) - 1
+        nseg = int(seg[-1]) + 1 if B else 0
+        r, rn, f, JV, om = evaluate(qc)
+        F = np.bincount(seg, f + step_cost(qc), nseg)
+        mu = np.full(nseg, 1e-3 * scale)
+        diag = np.arange(n)
+        it = 0
+        for it in range(1, max_iter + 1):
+            # Gauss–Newton blocks Σ ω JᵀJ and gradients Σ ω Jᵀr, plus the step terms to both neighbours
+            Jw = (JV * np.sqrt(om)[:, :, None, None]).reshape(B, 3 * len(tasks), n)
+            A = np.swapaxes(Jw, 1, 2) @ Jw
+            g = np.einsum("bkin,bki->bn", JV * om[:, :, None, None], r)
+            if lam:
+                qnext = np.r_[qc[1:], qc[-1:]]
+                g -= lam * (cm[:, None] * (qc - prev_of(qc)) + cp[:, None] * (qc - qnext))
+            A[:, diag, diag] += (mu[seg] + lam * (cm + cp))[:, None]
+            off = np.broadcast_to((lam * cp)[:, None], (B, n))
+            dq = _banded_solve(A, off, g)
+            out = ((qc <= lo + 1e-12) & (dq < 0)) | ((qc >= hi - 1e-12) & (dq > 0))
+            if out.any():
+                # joints on a limit pushed outwards leave the step: their rows and columns become identity
+                keep = ~out
+                A = A * keep[:, :, None] * keep[:, None, :]
+                bi, ji = np.nonzero(out)
+                A[bi, ji, ji] = 1.0
+                off = off * np.r_[keep[:-1] & keep[1:], np.ones((1, n), bool)]
+                dq = _banded_solve(A, off, np.where(keep, g, 0.0))
+            qn = np.clip(qc + dq, lo, hi)
+            r2, rn2, f2, JV2, om2 = evaluate(qn)
+            F2 = np.bincount(seg, f2 + step_cost(qn), nseg)
+            oks = F2 <= F
+            ok = oks[seg]
+            gain = np.where(oks, F - F2, 0.0)
+            qc = np.where(ok[:, None], qn, qc)
+            r = np.where(ok[:, None, None], r2, r)
+            rn = np.where(ok[:, None], rn2, rn)
+            JV = np.where(ok[:, None, None, None], JV2, JV)
+            om = np.where(ok[:, None], om2, om)
+            F = np.where(oks, F2, F)
+            mu = np.where(oks, np.maximum(mu * 0.2, 1e-12 * scale), mu * 8.0)
+            step = np.zeros(nseg)
+            np.maximum.at(step, seg, np.abs(dq).max(axis=1))
+            # done: no step moves any more, or the damping is so large that no step helps (a local minimum)
+            if np.all((oks & ((step < stop_tol) | (gain <= 1e-15 * scale * np.maximum(F, 1e-30)))) | (mu > 1e8 * scale)):
+                break
+        q[R] = qc
+        err[R] = np.where(W[R] > 0, rn, np.nan)
+        iters[R] = it
+    return q, err, iters
