@@ -16,6 +16,7 @@ import typer
 
 from handpipe.schemas import HUMAN24_JOINTS
 from handpipe.stages import retarget as rt
+from handpipe.stages import retarget_config as rt_config
 from handpipe.stages.handmodel import HandModel, HandModelError, load_hand
 from handpipe.stages.urdf_hand import parse_tips
 
@@ -162,9 +163,14 @@ def retarget_cmd(
     restarts: int = typer.Option(12, "--restarts", help="Restarts (nearest workspace samples, then random in-limit starts) for frames that stop above 10 µm."),
     align: str = typer.Option("auto", "--align", help="Frame of the fingertips: auto (glove: human24; fingertips: the subjects table's hand_model, else human24) is moved onto the robot frame by matching the open hands at zero (SPEC §5); none: fingertips are already in the robot's hand frame; or a hand model name."),
     align_fingers: bool = typer.Option(False, "--align-fingers/--align-hand", help="--align-fingers: match the open hands finger by finger (each reference finger's base, open line and curl onto the robot finger's, lengths scaled) instead of one rigid transform for the hand (SPEC 5, default). For hands whose finger bases are laid out differently from the subject's (DEXMART vs human24: median residual 29.2 -> 13.3 mm on the sample data)."),
+    objective: str = typer.Option("position", "--objective", help="position (fingertips onto the robot's; offline data, default), vector (scaled wrist -> fingertip and other vectors of the retargeting config, Huber loss; hands of another size, teleoperation) or dexpilot (thumb-finger and wrist-tip vectors; close pinches are projected so they close). See docs/retargeting.md."),
+    config: Optional[Path] = typer.Option(None, "--config", help="Retargeting config (YAML/JSON) whose fields override the robot's own (schemas/retarget/<robot>.json, or <urdf>.retarget.json from `hands add`): vectors, scaling, Huber delta, DexPilot distances and weights, smoothing step_weight and chunk."),
+    keypoints: Optional[Path] = typer.Option(None, "--keypoints", help="21-keypoint table (Parquet/CSV: subject, [session, trial,] frame, J_x/J_y/J_z in metres, hand frame, canonical names wrist, thumb_cmc ... little_tip) as the input instead of fingertips: its tips are the targets, its other keypoints feed vector objectives."),
+    smooth: bool = typer.Option(True, "--smooth/--no-smooth", help="Sequences (a frame column): couple neighbouring frames by the config's step regulariser (smoothing.step_weight) so redundant fingers do not jump between equivalent postures. --no-smooth: each frame on its own (position: the fastest, exact)."),
+    lowpass_alpha: Optional[float] = typer.Option(None, "--lowpass", help="Exponential low-pass filter of the joint trajectories, y = ALPHA*q + (1-ALPHA)*y_prev per trial (0 < ALPHA <= 1; 1 = off). Default off."),
     force: bool = typer.Option(False, "--force", help="Re-run even if inputs and parameters are unchanged."),
 ) -> None:
-    """Retarget human fingertips onto a robot hand by closed-loop IK; writes retarget/<robot>.parquet (radians, residual_m in m)."""
+    """Retarget human fingertips (or 21 keypoints) onto a robot hand by closed-loop IK; writes retarget/<robot>.parquet (radians, distances in m) and prints the fidelity summary."""
     t0 = time.perf_counter()
     if method not in ("dls", "clik", "joint-map"):
         raise HandpipeError(f"--method: expected dls, clik or joint-map, found {method!r}")
@@ -177,7 +183,17 @@ def retarget_cmd(
         raise HandpipeError(f"{dataset}: expected a dataset directory, found nothing there")
     if not (tol > 0):
         raise HandpipeError(f"--tol: expected a positive tolerance in metres, found {tol}")
+    if objective not in rt_config.OBJECTIVES:
+        raise HandpipeError(f"--objective: expected one of {', '.join(rt_config.OBJECTIVES)}, found {objective!r}")
+    if lowpass_alpha is not None and not (0 < lowpass_alpha <= 1):
+        raise HandpipeError(f"--lowpass: expected ALPHA with 0 < ALPHA <= 1, found {lowpass_alpha}")
+    if method == "joint-map" and objective != "position":
+        raise HandpipeError(f"--method joint-map maps joints directly: expected --objective position, found {objective!r}")
+    if keypoints is not None and fingertips is not None:
+        raise HandpipeError("expected --fingertips FILE or --keypoints FILE, found both")
+    fingertips = fingertips if keypoints is None else keypoints
     hand = _resolve_robot(robot, tips)
+    cfg = rt_config.load_config(hand, config)
     name = hand.name
     if hand.meta.get("proposal"):
         ui.info(f"{name}: {hand.meta['proposal']}")
@@ -186,6 +202,7 @@ def retarget_cmd(
     input_tables: list[str] = []
     if Path(robot).exists():
         input_files.append(Path(robot))
+    input_files += [Path(p) for p in cfg["sources"][1:]]
     subj_df = None
     if subjects is not None:
         subj_df = read_any_table(subjects)
@@ -207,6 +224,10 @@ def retarget_cmd(
             tips_df = io.read_table(dataset / catalog.TABLES["fingertips"].path)
             input_tables.append("fingertips")
             source = str(dataset / "fingertips")
+        elif io.table_exists(dataset / "keypoints"):
+            tips_df = io.read_table(dataset / "keypoints")
+            input_tables.append("keypoints")
+            source = str(dataset / "keypoints")
     if tips_df is None:
         if dataset is None or not io.table_exists(dataset / catalog.TABLES["glove"].path):
             where = dataset or fingertips
@@ -230,37 +251,33 @@ def retarget_cmd(
     reference = load_hand(ref_name) if ref_name else None
     params = {"robot": name, "robot_source": hand.source, "tips": hand.meta.get("tips"), "method": method, "scale": scale,
               "tol": tol, "max_iter": max_iter, "restarts": restarts, "source": source, "align": ref_name,
-              "align_fingers": bool(align_fingers and ref_name)}
+              "align_fingers": bool(align_fingers and ref_name), "objective": objective, "smooth": smooth,
+              "lowpass": lowpass_alpha, "config": {k: v for k, v in cfg.items() if k != "sources"}}
     notes: list[str] = []
     solve_s = [0.0]
 
     def compute() -> runner.StageOutput:
         human = load_hand("human24")
+        kps = None
         if glove_df is not None:
             df = _sort(glove_df.copy())
             if "sample" not in df.columns:
                 df["sample"] = df["frame"].astype("int64")
-            qh = df[list(HUMAN24_JOINTS)].to_numpy(dtype=float)
-            subj = df["subject"].astype(str).to_numpy()
-            tips_h = rt.fingertips_from_joints(human, qh, subj, lengths)
-            fingers = [f for f in FINGERS if f in hand.fingers]
-            targets = tips_h[:, [human.fingers.index(f) for f in fingers]]
-            # the subject's hand is the scaled human24: scale the robot to those finger lengths
-            hl = {s: {**human.finger_lengths(), **lengths.get(s, {})} for s in np.unique(subj)}
-            if not lengths:
-                notes.append("no subjects table: glove fingertips from the unscaled human24 model")
+            fingers, targets, hl, more = rt.glove_targets(df, human, hand, lengths)
+            notes.extend(more)
         else:
             df = _sort(tips_df.copy())
+            if "sample" not in df.columns and "frame" in df.columns:
+                df["sample"] = df["frame"]  # a keypoints table has frames, not samples
             fingers = [f for f in check_fingertips(df, source) if f in hand.fingers]
             if not fingers:
                 raise HandpipeError(f"{source}: none of its fingers ({', '.join(rt.tip_columns(df))}) is a finger of {name} "
                                     f"({', '.join(hand.fingers)}); for a URDF name them with --tips")
             targets = rt.tips_array(df, fingers)
+            kps = rt.human_points_from_table(df)
             hl = dict(lengths)
-            if scale and not hl and "open_hand" in df.columns:
-                for s, d in df[df["open_hand"].fillna(False).astype(bool)].groupby("subject"):
-                    T = np.nanmean(rt.tips_array(d, fingers), axis=0)
-                    hl[str(s)] = rt.lengths_from_open_hand(hand, T, fingers)
+            if scale and not hl:
+                hl = rt.open_hand_lengths(df, hand, fingers)
                 if hl:
                     notes.append(f"finger lengths measured from open-hand frames of {len(hl)} subject(s)")
             if scale and not hl:
@@ -269,29 +286,19 @@ def retarget_cmd(
         N = len(df)
         if method == "joint-map":
             jm, _ = load_joint_map(mapping, hand)
-            q = rt.joint_map(df[list(HUMAN24_JOINTS)].to_numpy(dtype=float), HUMAN24_JOINTS, jm, hand)
-            ferr = np.full((N, len(fingers)), np.nan)
-            man = {f: (np.full(N, np.nan), np.full(N, np.nan)) for f in fingers}
-            subj = df["subject"].astype(str).to_numpy()
-            targets = targets.copy()
-            for s in np.unique(subj):
-                rows = np.flatnonzero(subj == s)
-                h, fmap = rt.subject_robot(hand, reference, (use_lengths or {}).get(s), fingers, align_fingers)
-                targets[rows] = fmap.apply(targets[rows], fingers)
-                reached = h.fingertips(np.nan_to_num(q[rows]))[:, [hand.fingers.index(f) for f in fingers]]
-                ferr[rows] = np.linalg.norm(reached - targets[rows], axis=2)
-                for f, (s1, s2) in rt.finger_manipulability(h, np.nan_to_num(q[rows]), fingers).items():
-                    man[f][0][rows], man[f][1][rows] = s1, s2
-            table = rt.build_output(df, hand, q, fingers, targets, ferr, np.zeros(N, np.int64), man, tol)
+            table = rt.joint_map_retarget(df, hand, jm, fingers, targets, reference, use_lengths, align_fingers, tol)
         else:
             kw = {"restarts": restarts}
             if max_iter:
                 kw["max_iter"] = max_iter
-            with ui.progress(f"retarget → {name}", total=N) as bar:
+            with ui.progress(f"retarget → {name} ({objective})", total=N) as bar:
                 t_solve = time.perf_counter()
                 table = rt.retarget_frame(hand, df, fingers, targets, lengths=use_lengths, method=method, tol=tol,
-                                          reference=reference, per_finger=align_fingers, progress=bar.advance, **kw)
+                                          reference=reference, per_finger=align_fingers, progress=bar.advance,
+                                          objective=objective, config=cfg, keypoints=kps, smooth=smooth,
+                                          lowpass_alpha=lowpass_alpha or 1.0, **kw)
                 solve_s[0] = time.perf_counter() - t_solve
+            notes.extend(table.attrs.get("notes", []))
             rms = table.attrs.get("alignment_rms_m", {})
             if reference is not None and rms and align_fingers:
                 notes.append(f"fingertips moved from the {reference.name} frame to the {name} frame finger by finger "
@@ -300,18 +307,14 @@ def retarget_cmd(
             elif reference is not None and rms:
                 notes.append(f"fingertips moved from the {reference.name} frame to the {name} frame (open-hand match, rms "
                              + ", ".join(f"{k} {v * 1e3:.1f} mm" for k, v in list(rms.items())[:4]) + ")")
-        res = table["residual_m"].to_numpy(dtype=float)
-        ok = np.isfinite(res)
-        summary = {"frames": int(N), "fingers": list(fingers), "reached": int(table["reached"].sum()),
-                   "solve_s": round(solve_s[0], 4), "frames_per_s": round(N / solve_s[0], 1) if solve_s[0] > 0 else None,
-                   "median_residual_mm": float(np.median(res[ok]) * 1e3) if ok.any() else None,
-                   "p95_residual_mm": float(np.percentile(res[ok], 95) * 1e3) if ok.any() else None,
-                   "notes": notes}
+        summary = rt.retarget_summary(table, fingers, tol, solve_s[0], notes)
         joint_units = {n: ("m" if (hand.joint_types and hand.joint_types[i] == "prismatic") else "rad")
                        for i, n in enumerate(hand.joint_names)}
         meta = {"robot": name, "aligned_from": ref_name, "aligned_per_finger": bool(align_fingers and ref_name), "robot_source": hand.source, "tips": hand.meta.get("tips"), "base_link": hand.meta.get("base_link"),
                 "joints": list(hand.joint_names), "joint_units": joint_units, "method": method, "tol_m": tol,
-                "scaled_lengths_m": use_lengths or {}, "fingers": list(fingers)}
+                "scaled_lengths_m": use_lengths or {}, "fingers": list(fingers), "objective": objective,
+                "scaling": table.attrs.get("scaling", {}), "smooth": smooth, "lowpass": lowpass_alpha,
+                "config_sources": cfg["sources"]}
         return runner.StageOutput(tables={"retarget": table}, metadata={"retarget": meta}, summary=summary)
 
     r = runner.run_stage("fit.retarget", target_ds, params, input_files, compute, force=force,
@@ -326,6 +329,12 @@ def retarget_cmd(
                      + (f"; fingertip residual median {s['median_residual_mm']:.4f} mm, p95 {s['p95_residual_mm']:.4f} mm" if s.get("median_residual_mm") is not None else "")
                      + (f"; solver {s['frames_per_s']:.0f} frames/s" if s.get("frames_per_s") else "")
                      + f"; {dt:.1f} s in all")
+        fd = s.get("fidelity") or {}
+        if fd:
+            ui.out.print(f"fidelity ({objective}): {fd['within_tol'] * 100:.1f} % of frames with every fingertip within {tol * 1e3:g} mm"
+                         + (f"; objective error median {fd['objective_err_median_mm']:.2f} mm" if fd.get("objective_err_median_mm") is not None else "")
+                         + ("; pinch distance error (robot - human) median " + ", ".join(f"{f} {v:.1f}" for f, v in fd["pinch_err_median_mm"].items()) + " mm" if fd.get("pinch_err_median_mm") else "")
+                         + ("; direction cosine median " + ", ".join(f"{f} {v:.3f}" for f, v in fd["cos_median"].items()) if fd.get("cos_median") else ""))
     ui.out.print(str(r.outputs["retarget"]))
 
 

@@ -11,7 +11,7 @@ from typing import Callable, Mapping, Sequence
 import numpy as np
 
 from .handmodel import HandModel, manipulability
-from .ik import IKResult, sequence_positions, solve_ik, solve_sequence  # noqa: F401  (public solver API)
+from .ik import IKResult, _max_err, sequence_positions, solve_ik, solve_sequence  # noqa: F401  (public solver API)
 from .rigid import kabsch
 
 def finger_manipulability(hand: HandModel, q: np.ndarray, fingers: Sequence[str]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
@@ -174,24 +174,176 @@ def subject_robot(robot: HandModel, reference: HandModel | None, L: Mapping[str,
     return h, FrameMap(R, t, rms, finger_alignment(ref, h, fingers) if per_finger and not same else {})
 
 
+@dataclass
+class Objective:
+    """One objective's tasks for a block of frames: robot vectors, their targets (robot frame) and weights."""
+    name: str
+    tasks: list
+    targets: np.ndarray      # (N, K, 3) m
+    weights: np.ndarray      # (N, K)
+    huber_delta: float
+    scaling: float
+    notes: list = field(default_factory=list)
+
+
+def _hysteresis(d: np.ndarray, on: float, off: float, pos: np.ndarray) -> np.ndarray:
+    """Per column of d (N, P): True from a frame with d < on until a frame with d > off (a Schmitt trigger),
+    restarting False at the first frame of each trial (pos == 0)."""
+    code = np.where(d < on, 1, np.where(d > off, 0, -1))
+    code[(pos == 0)[:, None] & (code < 0)] = 0
+    idx = np.where(code >= 0, np.arange(len(d))[:, None], 0)
+    idx = np.maximum.accumulate(idx, axis=0)
+    return np.take_along_axis(code, idx, axis=0) == 1
+
+
+def auto_scaling(robot: HandModel, human: HandModel | None, fingers: Sequence[str]) -> float:
+    """Robot / human hand size: ratio of the mean base → tip lengths of the shared fingers (1 without a human model)."""
+    if human is None:
+        return 1.0
+    lr, lh = robot.finger_lengths(), human.finger_lengths()
+    fs = [f for f in fingers if f in lr and f in lh and lh[f] > 0]
+    return float(np.mean([lr[f] for f in fs]) / np.mean([lh[f] for f in fs])) if fs else 1.0
+
+
+def build_objective(name: str, cfg: Mapping, robot: HandModel, human_pts: Mapping[str, np.ndarray], R: np.ndarray,
+                    position_targets: np.ndarray, fingers: Sequence[str], pos: np.ndarray,
+                    human_model: HandModel | None = None) -> Objective:
+    """Tasks and targets of objective ``name`` for N frames.  ``human_pts``: human point name → (N, 3) in the
+    human hand frame (wrist at the origin); ``R`` rotates the human hand frame onto the robot's; position targets
+    (N, F, 3) are the fingertips already moved into the robot frame; ``pos``: frame position within its trial."""
+    from .ik import Point, VectorTask
+    from .retarget_config import vector_tasks
+
+    N = len(position_targets)
+    if name == "position":
+        tasks = [VectorTask(Point("palm"), Point("tip", f)) for f in fingers]
+        return Objective(name, tasks, position_targets, np.ones((N, len(tasks))), np.inf, 1.0)
+    oc = cfg[name]
+    s = oc["scaling"]
+    s = auto_scaling(robot, human_model, fingers) if s == "auto" else float(s)
+    nan = np.full((N, 3), np.nan)
+
+    def hv(a, b):
+        return (human_pts.get(b, nan) - human_pts.get(a, nan)) @ R.T
+    notes = []
+    if name == "vector":
+        tasks, pairs, w = vector_tasks(cfg, robot)
+        keep = [k for k, (a, b) in enumerate(pairs) if a in human_pts and b in human_pts]
+        missing = sorted({p for k, ab in enumerate(pairs) if k not in keep for p in ab if p not in human_pts})
+        if missing:
+            notes.append(f"vector objective: {len(pairs) - len(keep)} vector(s) left out, the input has no "
+                         f"{', '.join(missing)} (a 21-keypoint table has them)")
+        tasks = [tasks[k] for k in keep]
+        T = np.stack([s * hv(*pairs[k]) for k in keep], axis=1) if keep else np.zeros((N, 0, 3))
+        W = np.broadcast_to(np.array([w[k] for k in keep]), (N, len(keep))).copy()
+        return Objective(name, tasks, T, W, float(oc["huber_delta"]), s, notes)
+    # DexPilot: vectors between fingertips (thumb–finger pairs first) and wrist → fingertip
+    fs = [f for f in oc["fingers"] if f in fingers and f"{f}_tip" in human_pts]
+    if len(fs) < 2:
+        raise ValueError(f"dexpilot objective: expected at least two fingers with targets among {oc['fingers']}, found {fs}")
+    m = len(fs)
+    pairs = [(j, i) for i in range(m - 1) for j in range(i + 1, m)]  # (origin, task) finger indices
+    primary = np.array([i == 0 for _, i in pairs])
+    tasks = [VectorTask(Point("tip", fs[j]), Point("tip", fs[i])) for j, i in pairs]
+    tasks += [VectorTask(Point("palm"), Point("tip", f)) for f in fs]
+    H = np.stack([hv(f"{fs[j]}_tip", f"{fs[i]}_tip") for j, i in pairs] + [hv("wrist", f"{f}_tip") for f in fs], axis=1)
+    P = len(pairs)
+    d = np.linalg.norm(H[:, :P], axis=2)
+    dn = np.nan_to_num(d, nan=np.inf)
+    proj = np.zeros((N, P), bool)
+    proj[:, primary] = _hysteresis(dn[:, primary], oc["project_dist"], oc["escape_dist"], pos)
+    # a finger–finger pair closes only when both its fingers pinch the thumb (DexPilot's secondary projection)
+    thumb_pair = {j: k for k, (j, i) in enumerate(pairs) if i == 0}
+    for k, (j, i) in enumerate(pairs):
+        if i > 0:
+            proj[:, k] = proj[:, thumb_pair[i]] & proj[:, thumb_pair[j]] & (dn[:, k] <= oc["project_dist"])
+    eta = np.where(primary, oc["eta1"], oc["eta2"])
+    unit = H[:, :P] / (d[:, :, None] + 1e-6)
+    T = s * H
+    T[:, :P] = np.where(proj[:, :, None], unit * eta[None, :, None], T[:, :P])
+    high = np.where(primary, oc["pinch_weight"], oc["pair_weight"])
+    W = np.empty((N, P + m))
+    W[:, :P] = np.where(proj, high[None], 1.0)
+    W[:, P:] = (P + m) if oc["wrist_weight"] == "auto" else float(oc["wrist_weight"])
+    return Objective(name, tasks, T, W, float(oc["huber_delta"]), s, notes)
+
+
+def lowpass(q: np.ndarray, pos: np.ndarray, alpha: float) -> np.ndarray:
+    """Exponential low-pass along each trial: y_t = α·q_t + (1 − α)·y_{t−1}, y = q at a trial's first frame."""
+    from scipy.signal import lfilter
+
+    if alpha >= 1.0 or not len(q):
+        return q
+    out = np.empty_like(q)
+    starts = np.flatnonzero(pos == 0).tolist() + [len(q)]
+    for a, b in zip(starts[:-1], starts[1:]):  # one filter call per trial (vectorised over frames and joints)
+        zi = (1 - alpha) * q[a]
+        out[a:b] = lfilter([alpha], [1.0, -(1.0 - alpha)], q[a:b], axis=0, zi=zi[None, :])[0]
+    return out
+
+
+def fidelity(robot: HandModel, q: np.ndarray, human_pts: Mapping[str, np.ndarray], R: np.ndarray,
+             fingers: Sequence[str]) -> dict[str, np.ndarray]:
+    """How well the robot copies the human, per frame: thumb–finger distances of human (its own hand) and robot
+    (m), and the cosine between the human wrist → tip direction (rotated into the robot frame) and the robot's
+    palm → tip direction, per finger."""
+    N = len(q)
+    tips = robot.fingertips(np.nan_to_num(q))
+    tips[~np.isfinite(q).all(axis=1)] = np.nan
+    rob = {f: tips[:, robot.fingers.index(f)] for f in fingers}
+    out = {}
+    nan = np.full(N, np.nan)
+    for f in HUMAN_FINGERS_ORDER[1:]:
+        ok = f in rob and "thumb" in rob and f"{f}_tip" in human_pts and "thumb_tip" in human_pts
+        out[f"pinch_{f}_human_m"] = np.linalg.norm(human_pts[f"{f}_tip"] - human_pts["thumb_tip"], axis=1) if ok else nan
+        out[f"pinch_{f}_robot_m"] = np.linalg.norm(rob[f] - rob["thumb"], axis=1) if ok else nan
+    for f in HUMAN_FINGERS_ORDER:
+        if f in rob and f"{f}_tip" in human_pts:
+            hvec = (human_pts[f"{f}_tip"] - human_pts.get("wrist", np.zeros((N, 3)))) @ R.T
+            num = np.einsum("ij,ij->i", hvec, rob[f])
+            den = np.linalg.norm(hvec, axis=1) * np.linalg.norm(rob[f], axis=1)
+            out[f"{f}_cos"] = np.where(den > 0, num / np.where(den > 0, den, 1.0), np.nan)
+        else:
+            out[f"{f}_cos"] = nan
+    return out
+
+
 def retarget_frame(robot: HandModel, df, fingers: Sequence[str], targets: np.ndarray, *,
                    lengths: Mapping[str, Mapping[str, float]] | None = None, method: str = "dls", tol: float = 1e-3,
                    reference: HandModel | None = None, per_finger: bool = False,
-                   progress: Callable[[int], None] | None = None, **kw):
+                   progress: Callable[[int], None] | None = None, objective: str = "position",
+                   config: Mapping | None = None, keypoints: Mapping[str, np.ndarray] | None = None,
+                   smooth: bool = True, lowpass_alpha: float = 1.0, **kw):
     """Retarget rows of ``df`` (sorted by trial, frame) with fingertip ``targets`` (N, F, 3) onto ``robot``,
     per subject on the robot scaled to that subject's finger ``lengths`` (SPEC §5).  With a ``reference`` model
     (the hand whose frame the targets are in, e.g. human24) targets are first moved into the robot frame by the
     open-hand alignment — of the whole hand, or of each finger with ``per_finger`` (``finger_alignment``).
-    Returns the output table (retarget schema columns + one column per robot joint)."""
+
+    ``objective``: ``position`` (fingertips onto the robot's), ``vector`` or ``dexpilot`` (``config``, see
+    ``retarget_config``), all solved by ``ik.solve_tasks`` from the per-frame position solve; in sequences
+    (a ``frame`` column) with ``smooth`` the config's step regulariser couples neighbouring frames.
+    ``keypoints``: human point name → (N, 3) in the hand frame (a 21-keypoint table), besides the fingertips.
+    ``lowpass_alpha`` < 1: exponential filter of the joint trajectories.  Returns the output table (retarget
+    schema columns + one column per robot joint)."""
     import pandas as pd
 
+    from .ik import solve_tasks
+    from .retarget_config import default_config
+
+    cfg = dict(config) if config is not None else default_config(robot)
+    sm = {**{"step_weight": 0.0, "chunk": 512, "max_iter": 10}, **cfg.get("smoothing", {})}
     N = len(df)
-    targets = np.array(targets, float)
+    human_tips = np.array(targets, float)
+    targets = human_tips.copy()
     self_align = {}
     q = np.zeros((N, robot.n_joints))
     ferr = np.full((N, len(fingers)), np.nan)
     iters = np.zeros(N, dtype=np.int64)
     man = {f: (np.full(N, np.nan), np.full(N, np.nan)) for f in fingers}
+    fid: dict[str, np.ndarray] = {}
+    obj_err = np.full(N, np.nan)
+    notes: list[str] = []
+    scalings = {}
     subj = df["subject"].astype(str).to_numpy()
     seq = sequence_keys(df)
     for s in pd.unique(subj):
@@ -203,22 +355,67 @@ def retarget_frame(robot: HandModel, df, fingers: Sequence[str], targets: np.nda
         ok = np.isfinite(T).all(axis=2).any(axis=1)  # rows without any target are left NaN; missing fingers are skipped
         sub = rows[ok]
         if sub.size:
-            r = solve_sequence(h, targets[sub], fingers, None if seq is None else seq[sub], method=method, tol=tol,
-                               progress=progress, **kw)
-            q[sub], ferr[sub], iters[sub] = r.q, r.finger_err, r.iterations
-            for f, (s1, s2) in finger_manipulability(h, r.q, fingers).items():
+            sq = None if seq is None else seq[sub]
+            r = solve_sequence(h, targets[sub], fingers, sq, method=method, tol=tol, progress=progress, **kw)
+            qs = r.q
+            pts = {"wrist": np.zeros((sub.size, 3))}
+            pts.update({f"{f}_tip": human_tips[sub, j] for j, f in enumerate(fingers)})
+            if keypoints:
+                pts.update({k: np.asarray(v, float)[sub] for k, v in keypoints.items()})
+            pos = np.zeros(sub.size, np.int64) if sq is None else sequence_positions(sq)
+            lam = float(sm["step_weight"]) if (smooth and sq is not None) else 0.0
+            ref_s = None
+            if reference is not None:
+                L = {f: v for f, v in ((lengths or {}).get(s) or {}).items() if np.isfinite(v) and f in reference.fingers}
+                ref_s = reference.scaled(L) if L else reference
+            if objective != "position" or lam > 0:
+                ob = build_objective(objective, cfg, h, pts, fmap.R, targets[sub], fingers, pos, ref_s)
+                notes += [n for n in ob.notes if n not in notes]
+                scalings[str(s)] = ob.scaling
+                rt_ = solve_tasks(h, ob.tasks, ob.targets, ob.weights, qs, sq, huber_delta=ob.huber_delta,
+                                  step_weight=lam, chunk=int(sm["chunk"]), max_iter=int(sm["max_iter"]))
+                qs = rt_.q
+                iters[sub] = r.iterations + rt_.iterations
+                if objective == "position":
+                    # polish each frame back onto its targets by minimum-norm steps: exact again, and on a redundant
+                    # finger the steps leave the smooth null-space choice where the coupled solve put it
+                    rp = solve_tasks(h, ob.tasks, ob.targets, ob.weights, qs, None, max_iter=int(sm["max_iter"]))
+                    qs = rp.q
+                    iters[sub] += rp.iterations
+            else:
+                ob = None
+                iters[sub] = r.iterations
+            if lowpass_alpha < 1.0 and sq is not None:
+                qs = np.clip(lowpass(qs, pos, lowpass_alpha), h.lower, h.upper)
+            q[sub] = qs
+            tips = h.fingertips(qs)[:, [h.fingers.index(f) for f in fingers]]
+            ferr[sub] = np.linalg.norm(tips - targets[sub], axis=2)
+            if ob is not None and ob.tasks:
+                from .ik import robot_vectors
+
+                e = np.linalg.norm(robot_vectors(h, ob.tasks, qs) - ob.targets, axis=2)
+                e[ob.weights <= 0] = np.nan
+                obj_err[sub] = _max_err(e)
+            else:
+                obj_err[sub] = _max_err(ferr[sub])
+            for f, (s1, s2) in finger_manipulability(h, qs, fingers).items():
                 man[f][0][sub], man[f][1][sub] = s1, s2
+            for k, v in fidelity(h, qs, pts, fmap.R, fingers).items():
+                fid.setdefault(k, np.full(N, np.nan))[sub] = v
         if (~ok).any():
             q[rows[~ok]] = np.nan
             if progress:
                 progress(int((~ok).sum()))
-    out = build_output(df, robot, q, fingers, targets, ferr, iters, man, tol)
+    out = build_output(df, robot, q, fingers, targets, ferr, iters, man, tol, fid, obj_err)
     out.attrs["alignment_rms_m"] = self_align
+    out.attrs["notes"] = notes
+    out.attrs["scaling"] = scalings
     return out
 
 
 def build_output(df, robot: HandModel, q: np.ndarray, fingers: Sequence[str], targets: np.ndarray | None,
-                 ferr: np.ndarray, iters: np.ndarray, man: Mapping[str, tuple[np.ndarray, np.ndarray]], tol: float):
+                 ferr: np.ndarray, iters: np.ndarray, man: Mapping[str, tuple[np.ndarray, np.ndarray]], tol: float,
+                 fid: Mapping[str, np.ndarray] | None = None, obj_err: np.ndarray | None = None):
     import pandas as pd
 
     N = len(df)
@@ -235,6 +432,7 @@ def build_output(df, robot: HandModel, q: np.ndarray, fingers: Sequence[str], ta
     out["residual_m"] = res
     out["reached"] = np.nan_to_num(res, nan=np.inf) < tol
     out["iterations"] = iters.astype(np.int64)
+    out["objective_err_m"] = res.copy() if obj_err is None else obj_err
     for f in HUMAN_FINGERS_ORDER:
         i = list(fingers).index(f) if f in fingers else None
         out[f"{f}_err_m"] = ferr[:, i] if i is not None else np.full(N, np.nan)
@@ -242,9 +440,133 @@ def build_output(df, robot: HandModel, q: np.ndarray, fingers: Sequence[str], ta
         out[f"{f}_sigma2"] = man[f][1] if f in man else np.full(N, np.nan)
         for a, k in zip("xyz", range(3)):
             out[f"{f}_target_{a}"] = targets[:, i, k] if (i is not None and targets is not None) else np.full(N, np.nan)
+    fid = fid or {}
+    for f in HUMAN_FINGERS_ORDER[1:]:
+        for who in ("human", "robot"):
+            out[f"pinch_{f}_{who}_m"] = fid.get(f"pinch_{f}_{who}_m", np.full(N, np.nan))
+    for f in HUMAN_FINGERS_ORDER:
+        out[f"{f}_cos"] = fid.get(f"{f}_cos", np.full(N, np.nan))
     for j, n in enumerate(robot.joint_names):
         out[n] = q[:, j]
     return pd.DataFrame(out)
+
+
+def fidelity_summary(table, tol: float) -> dict[str, object]:
+    """Medians of the fidelity columns: pinch distance error |robot − human| (mm) per finger, cosine per finger,
+    and the fraction of frames with every fingertip within ``tol``."""
+    out: dict[str, object] = {}
+    res = table["residual_m"].to_numpy(dtype=float)
+    ok = np.isfinite(res)
+    out["within_tol"] = float((res[ok] < tol).mean()) if ok.any() else None
+    pin, cos = {}, {}
+    for f in HUMAN_FINGERS_ORDER[1:]:
+        d = (table[f"pinch_{f}_robot_m"] - table[f"pinch_{f}_human_m"]).abs().to_numpy(dtype=float)
+        if np.isfinite(d).any():
+            pin[f] = float(np.nanmedian(d) * 1e3)
+    for f in HUMAN_FINGERS_ORDER:
+        c = table[f"{f}_cos"].to_numpy(dtype=float)
+        if np.isfinite(c).any():
+            cos[f] = float(np.nanmedian(c))
+    e = table["objective_err_m"].to_numpy(dtype=float)
+    out["objective_err_median_mm"] = float(np.nanmedian(e) * 1e3) if np.isfinite(e).any() else None
+    out["pinch_err_median_mm"] = pin
+    out["cos_median"] = cos
+    return out
+
+
+# --------------------------------------------------------------------------- inputs → targets (the command's computations)
+def keypoint_names() -> tuple[str, ...]:
+    """The canonical 21 keypoint names (MediaPipe/MANO order) from the shipped data file."""
+    from handpipe.schemas import resource_dir
+
+    p = resource_dir("keypoints") / "canonical21.json"
+    if p.exists():
+        import json
+
+        d = json.loads(p.read_text())
+        names = d.get("names") or [j["name"] if isinstance(j, dict) else j for j in d.get("joints", [])]
+        return tuple(names)
+    return ("wrist", "thumb_cmc", "thumb_mcp", "thumb_ip", "thumb_tip") + tuple(
+        f"{f}_{j}" for f in ("index", "middle", "ring", "little") for j in ("mcp", "pip", "dip", "tip"))
+
+
+def human_points_from_table(df) -> dict[str, np.ndarray]:
+    """Every keypoint with all three ``{name}_x/_y/_z`` columns in ``df`` (m, hand frame) → (N, 3)."""
+    out = {}
+    for k in keypoint_names():
+        cols = [f"{k}_{a}" for a in "xyz"]
+        if all(c in df.columns for c in cols):
+            out[k] = df[cols].to_numpy(dtype=float)
+    return out
+
+
+def glove_targets(df, human: HandModel, robot: HandModel, lengths: Mapping[str, Mapping[str, float]]):
+    """Glove rows → (fingers, fingertip targets (N, F, 3) of the subject-scaled human24, per-subject lengths the
+    robot is scaled to, notes)."""
+    from handpipe.schemas import HUMAN24_JOINTS
+
+    qh = df[list(HUMAN24_JOINTS)].to_numpy(dtype=float)
+    subj = df["subject"].astype(str).to_numpy()
+    tips_h = fingertips_from_joints(human, qh, subj, lengths)
+    fingers = [f for f in HUMAN_FINGERS_ORDER if f in robot.fingers]
+    targets = tips_h[:, [human.fingers.index(f) for f in fingers]]
+    # the subject's hand is the scaled human24: scale the robot to those finger lengths
+    hl = {s: {**human.finger_lengths(), **lengths.get(s, {})} for s in np.unique(subj)}
+    notes = [] if lengths else ["no subjects table: glove fingertips from the unscaled human24 model"]
+    return fingers, targets, hl, notes
+
+
+def open_hand_lengths(df, robot: HandModel, fingers: Sequence[str]) -> dict[str, dict[str, float]]:
+    """Per-subject finger lengths measured from the rows flagged ``open_hand`` (mean fingertips)."""
+    out = {}
+    if "open_hand" not in df.columns:
+        return out
+    for s, d in df[df["open_hand"].fillna(False).astype(bool)].groupby("subject"):
+        T = np.nanmean(tips_array(d, fingers), axis=0)
+        out[str(s)] = lengths_from_open_hand(robot, T, fingers)
+    return out
+
+
+def joint_map_retarget(df, robot: HandModel, mapping: Mapping[str, Mapping], fingers: Sequence[str], targets: np.ndarray,
+                       reference: HandModel | None, lengths: Mapping[str, Mapping[str, float]] | None,
+                       per_finger: bool, tol: float):
+    """``--method joint-map``: robot joints by the linear map of the glove's human24 joints, with the fingertip
+    errors against the (aligned) human fingertips, manipulability and fidelity columns as for IK."""
+    from handpipe.schemas import HUMAN24_JOINTS
+
+    N = len(df)
+    q = joint_map(df[list(HUMAN24_JOINTS)].to_numpy(dtype=float), HUMAN24_JOINTS, mapping, robot)
+    ferr = np.full((N, len(fingers)), np.nan)
+    man = {f: (np.full(N, np.nan), np.full(N, np.nan)) for f in fingers}
+    fid: dict[str, np.ndarray] = {}
+    subj = df["subject"].astype(str).to_numpy()
+    human_tips = np.array(targets, float)
+    targets = human_tips.copy()
+    for s in np.unique(subj):
+        rows = np.flatnonzero(subj == s)
+        h, fmap = subject_robot(robot, reference, (lengths or {}).get(s), fingers, per_finger)
+        targets[rows] = fmap.apply(targets[rows], fingers)
+        qs = np.nan_to_num(q[rows])
+        reached = h.fingertips(qs)[:, [robot.fingers.index(f) for f in fingers]]
+        ferr[rows] = np.linalg.norm(reached - targets[rows], axis=2)
+        for f, (s1, s2) in finger_manipulability(h, qs, fingers).items():
+            man[f][0][rows], man[f][1][rows] = s1, s2
+        pts = {"wrist": np.zeros((rows.size, 3)), **{f"{f}_tip": human_tips[rows, j] for j, f in enumerate(fingers)}}
+        for k, v in fidelity(h, qs, pts, fmap.R, fingers).items():
+            fid.setdefault(k, np.full(N, np.nan))[rows] = v
+    return build_output(df, robot, q, fingers, targets, ferr, np.zeros(N, np.int64), man, tol, fid)
+
+
+def retarget_summary(table, fingers: Sequence[str], tol: float, solve_s: float, notes: Sequence[str]) -> dict:
+    """The numbers the command prints and the run manifest keeps."""
+    N = len(table)
+    res = table["residual_m"].to_numpy(dtype=float)
+    ok = np.isfinite(res)
+    return {"frames": int(N), "fingers": list(fingers), "reached": int(table["reached"].sum()),
+            "solve_s": round(solve_s, 4), "frames_per_s": round(N / solve_s, 1) if solve_s > 0 else None,
+            "median_residual_mm": float(np.median(res[ok]) * 1e3) if ok.any() else None,
+            "p95_residual_mm": float(np.percentile(res[ok], 95) * 1e3) if ok.any() else None,
+            "fidelity": fidelity_summary(table, tol), "notes": list(notes)}
 
 
 HUMAN_FINGERS_ORDER = ("thumb", "index", "middle", "ring", "little")

@@ -1,0 +1,213 @@
+"""Retargeting configs: the per-robot parameters of the position, vector and DexPilot objectives.
+
+Data, not code: shipped as ``schemas/retarget/<robot>.json`` for every shipped hand model, written beside a
+URDF (``<urdf stem>.retarget.json``) by ``handpipe hands add``, generated from the fingers of any other hand
+(``default_config``), and overridden by a user's YAML/JSON file (``--config``; its fields replace the defaults,
+objects merged key by key).  Every file is validated on load; errors name the file and the field.
+
+Points.  Robot points: ``palm`` (the hand-frame origin), ``<finger>_tip``, ``<finger>_base`` (where the finger's
+own part starts, fixed in the palm) and ``<finger>_joint<k>`` (the origin of the finger's k-th chain joint, 0 =
+the first).  Human points: ``wrist`` and the canonical 21-keypoint names (``thumb_cmc``, ``index_mcp``,
+``…_pip``, ``…_dip``, ``thumb_ip``, ``<finger>_tip``); fingertip tables give ``wrist`` (their origin) and the
+tips, a 21-keypoint table all of them.
+"""
+from __future__ import annotations
+
+import copy
+import json
+import re
+from pathlib import Path
+from typing import Any, Mapping
+
+from handpipe.pipeline.errors import InputError
+
+from .handmodel import HandModel
+from .ik import Point, VectorTask
+
+OBJECTIVES = ("position", "vector", "dexpilot")
+FINGERS = ("thumb", "index", "middle", "ring", "little")
+_HUMAN = re.compile(r"^(wrist|thumb_(cmc|mcp|ip|tip)|(index|middle|ring|little)_(mcp|pip|dip|tip))$")
+_ROBOT = re.compile(r"^(palm|(?P<f>[A-Za-z0-9]+)_(?P<k>tip|base|joint(?P<i>\d+)))$")
+
+# DexPilot defaults as published (Handa et al. 2020) and as dex-retargeting ships them
+DEXPILOT_DEFAULTS = {"scaling": "auto", "huber_delta": 0.03, "project_dist": 0.03, "escape_dist": 0.05,
+                     "eta1": 1e-4, "eta2": 0.03, "pinch_weight": 200.0, "pair_weight": 400.0, "wrist_weight": "auto"}
+VECTOR_DEFAULTS = {"scaling": "auto", "huber_delta": 0.02}
+SMOOTHING_DEFAULTS = {"step_weight": 0.01, "chunk": 512, "max_iter": 10}
+_TOP = {"robot", "description", "tips", "smoothing", "vector", "dexpilot", "$schema"}
+
+
+def default_config(hand: HandModel) -> dict[str, Any]:
+    """The config a hand gets without a file: palm → fingertip vectors following wrist → fingertip (scaled),
+    DexPilot over its fingers (thumb first), the default smoothing."""
+    fingers = [f for f in FINGERS if f in hand.fingers]
+    cfg: dict[str, Any] = {
+        "robot": hand.name,
+        "description": f"generated from the fingers of {hand.name} ({', '.join(fingers)})",
+        "smoothing": dict(SMOOTHING_DEFAULTS),
+        "vector": {**VECTOR_DEFAULTS,
+                   "vectors": [{"origin": "palm", "task": f"{f}_tip", "human": ["wrist", f"{f}_tip"], "weight": 1.0}
+                               for f in fingers]},
+        "dexpilot": {**DEXPILOT_DEFAULTS, "fingers": fingers},
+    }
+    if hand.meta.get("tips"):
+        cfg["tips"] = dict(hand.meta["tips"])
+    return cfg
+
+
+def config_path_for(hand: HandModel) -> Path | None:
+    """Where the hand's own config lives: shipped (schemas/retarget/<name>.json) or beside its model file."""
+    from handpipe.schemas import resource_dir
+
+    src = hand.meta.get("file") or hand.source
+    if src and not str(src).startswith("schemas/"):
+        p = Path(src)
+        return p.with_name(p.stem + ".retarget.json")
+    return resource_dir("retarget") / f"{hand.name}.json"
+
+
+def _merge(base: dict, over: Mapping) -> dict:
+    out = copy.deepcopy(base)
+    for k, v in over.items():
+        out[k] = _merge(out[k], v) if isinstance(v, Mapping) and isinstance(out.get(k), dict) else copy.deepcopy(v)
+    return out
+
+
+def _read(path: Path) -> dict:
+    if not path.exists():
+        raise InputError(f"{path}: retargeting config not found")
+    text = path.read_text()
+    try:
+        if path.suffix.lower() in (".yaml", ".yml"):
+            import yaml
+
+            d = yaml.safe_load(text)
+        else:
+            d = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise InputError(f"{path}:{e.lineno}: expected a JSON retargeting config, found invalid JSON ({e.msg})") from e
+    except Exception as e:  # yaml.YAMLError carries its own line
+        raise InputError(f"{path}: expected a YAML retargeting config, found a parse error ({e})") from e
+    if not isinstance(d, dict):
+        raise InputError(f"{path}: expected a mapping of config fields, found {type(d).__name__}")
+    return d
+
+
+def load_config(hand: HandModel, user: str | Path | None = None) -> dict[str, Any]:
+    """The validated config of ``hand``: default ← the hand's own file (if any) ← the user's file (if given)."""
+    cfg = default_config(hand)
+    srcs = ["(defaults)"]
+    own = config_path_for(hand)
+    if own is not None and own.exists():
+        cfg = _merge(cfg, validate(_read(own), hand, str(own), partial=True))
+        srcs.append(str(own))
+    if user is not None:
+        p = Path(user)
+        cfg = _merge(cfg, validate(_read(p), hand, str(p), partial=True))
+        srcs.append(str(p))
+    cfg = validate(cfg, hand, " ← ".join(srcs))
+    cfg["sources"] = srcs
+    return cfg
+
+
+def _num(src, path, v, lo=0.0, strict=True, allow_auto=False):
+    if allow_auto and v == "auto":
+        return v
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not (v > lo if strict else v >= lo):
+        want = f"a number {'>' if strict else '>='} {lo:g}" + (" or \"auto\"" if allow_auto else "")
+        raise InputError(f"{src}: field {path}: expected {want}, found {v!r}")
+    return float(v)
+
+
+def robot_point(spec: str, hand: HandModel, src: str = "", path: str = "") -> Point:
+    m = _ROBOT.match(spec) if isinstance(spec, str) else None
+    if not m:
+        raise InputError(f"{src}: field {path}: expected a robot point (palm, FINGER_tip, FINGER_base, FINGER_jointK), "
+                         f"found {spec!r}")
+    if spec == "palm":
+        return Point("palm")
+    f = m.group("f")
+    if f not in hand.fingers:
+        raise InputError(f"{src}: field {path}: expected a finger of {hand.name} ({', '.join(hand.fingers)}), found {f!r}")
+    if m.group("i") is not None:
+        k, n = int(m.group("i")), len(hand.chain(f).joint_names)
+        if k >= n:
+            raise InputError(f"{src}: field {path}: {f} has chain joints 0..{n - 1}, found {spec!r}")
+        return Point("joint", f, k)
+    return Point(m.group("k"), f)
+
+
+def validate(d: Mapping, hand: HandModel, src: str, partial: bool = False) -> dict:
+    """Check every field (types, ranges, point names against ``hand``); ``partial``: an override file, whose
+    missing fields come from the defaults."""
+    for k in d:
+        if k not in _TOP and k != "sources":
+            raise InputError(f"{src}: field {k}: expected one of {', '.join(sorted(_TOP - {'$schema'}))}, found {k!r}")
+    out = dict(d)
+    sm = d.get("smoothing", {})
+    if not isinstance(sm, Mapping):
+        raise InputError(f"{src}: field smoothing: expected an object {{step_weight, chunk}}, found {sm!r}")
+    for k, v in sm.items():
+        if k == "step_weight":
+            _num(src, "smoothing.step_weight", v, strict=False)
+        elif k in ("chunk", "max_iter"):
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise InputError(f"{src}: field smoothing.{k}: expected a positive whole number, found {v!r}")
+        else:
+            raise InputError(f"{src}: field smoothing.{k}: expected step_weight, chunk or max_iter, found {k!r}")
+    tips = d.get("tips")
+    if tips is not None and (not isinstance(tips, Mapping) or not all(isinstance(v, str) for v in tips.values())):
+        raise InputError(f"{src}: field tips: expected an object finger -> link name, found {tips!r}")
+    vec = d.get("vector", {})
+    if not isinstance(vec, Mapping):
+        raise InputError(f"{src}: field vector: expected an object, found {vec!r}")
+    for k, v in vec.items():
+        if k == "scaling":
+            _num(src, "vector.scaling", v, allow_auto=True)
+        elif k == "huber_delta":
+            _num(src, "vector.huber_delta", v)
+        elif k == "vectors":
+            if not isinstance(v, list) or not v:
+                raise InputError(f"{src}: field vector.vectors: expected a non-empty list of vectors, found {v!r}")
+            for i, e in enumerate(v):
+                p = f"vector.vectors[{i}]"
+                if not isinstance(e, Mapping) or not {"origin", "task", "human"} <= set(e):
+                    raise InputError(f"{src}: field {p}: expected {{origin, task, human: [from, to], weight}}, found {e!r}")
+                robot_point(e["origin"], hand, src, p + ".origin")
+                robot_point(e["task"], hand, src, p + ".task")
+                hp = e["human"]
+                if not (isinstance(hp, list) and len(hp) == 2 and all(isinstance(x, str) and _HUMAN.match(x) for x in hp)):
+                    raise InputError(f"{src}: field {p}.human: expected [from, to] human points (wrist, thumb_tip, index_mcp, ...), found {hp!r}")
+                if "weight" in e:
+                    _num(src, p + ".weight", e["weight"], strict=False)
+        else:
+            raise InputError(f"{src}: field vector.{k}: expected scaling, huber_delta or vectors, found {k!r}")
+    dp = d.get("dexpilot", {})
+    if not isinstance(dp, Mapping):
+        raise InputError(f"{src}: field dexpilot: expected an object, found {dp!r}")
+    for k, v in dp.items():
+        if k == "fingers":
+            if not (isinstance(v, list) and len(v) >= 2 and all(f in hand.fingers for f in v) and len(set(v)) == len(v)):
+                raise InputError(f"{src}: field dexpilot.fingers: expected 2 to 5 distinct fingers of {hand.name} "
+                                 f"({', '.join(hand.fingers)}), thumb first, found {v!r}")
+        elif k in ("scaling", "wrist_weight"):
+            _num(src, f"dexpilot.{k}", v, allow_auto=True)
+        elif k in ("huber_delta", "project_dist", "escape_dist", "eta1", "eta2", "pinch_weight", "pair_weight"):
+            _num(src, f"dexpilot.{k}", v)
+        else:
+            raise InputError(f"{src}: field dexpilot.{k}: expected one of fingers, {', '.join(DEXPILOT_DEFAULTS)}, found {k!r}")
+    if not partial:
+        if dp.get("escape_dist", 1) < dp.get("project_dist", 0):
+            raise InputError(f"{src}: field dexpilot.escape_dist: expected >= project_dist ({dp['project_dist']}), "
+                             f"found {dp['escape_dist']}")
+    return out
+
+
+def vector_tasks(cfg: Mapping, hand: HandModel) -> tuple[list[VectorTask], list[tuple[str, str]], list[float]]:
+    """The vector objective's robot tasks, the human point pairs they follow and their weights."""
+    tasks, human, w = [], [], []
+    for i, e in enumerate(cfg["vector"]["vectors"]):
+        tasks.append(VectorTask(robot_point(e["origin"], hand), robot_point(e["task"], hand)))
+        human.append((e["human"][0], e["human"][1]))
+        w.append(float(e.get("weight", 1.0)))
+    return tasks, human, w
