@@ -8,8 +8,11 @@ import numpy as np
 import typer
 from rich.table import Table
 
+from pathlib import Path
+
+from handpipe.stages import retarget_config as rt_config
 from handpipe.stages.handmodel import list_hands, list_joint_maps, load_hand
-from handpipe.stages.urdf_hand import parse_tips
+from handpipe.stages.urdf_hand import parse_tips, tip_link_problems
 
 from . import ui
 from .errors import HandpipeError
@@ -50,10 +53,12 @@ def show_cmd(
 ) -> None:
     """Joints with limits (deg; prismatic mm), fingers with their joints, fingertips and lengths at zero (mm), and a model check
     (limits, analytic Jacobian against finite differences)."""
-    h = load_hand(name, tips=parse_tips(tips)) if tips else load_hand(name)
+    h = load_hand(name, tips=parse_tips(tips)) if tips else rt_config.with_config_tips(load_hand(name))
     problems = h.check()
     s = h.summary()
     s["check"] = problems
+    cfg = rt_config.load_config(h)
+    s["retarget_config"] = cfg
     if as_json:
         ui.out.print_json(json.dumps(s, default=float))
         if problems:
@@ -86,9 +91,60 @@ def show_cmd(
     if s["idle_joints"]:
         ui.out.print("[yellow]note:[/yellow] joints that move no fingertip (retargeting leaves them at mid-range; "
                      "name a link beyond them with --tips): " + ", ".join(s["idle_joints"]))
+    _print_config(cfg)
     if problems:
         raise HandpipeError(f"{name}: model check failed: " + "; ".join(problems))
     ui.out.print("check: ok (limits ordered, analytic Jacobian = finite differences, finite FK)")
+
+
+def _print_config(cfg: dict) -> None:
+    ui.out.print(f"retargeting config: {' <- '.join(cfg['sources'])}")
+    sm, vec, dp = cfg["smoothing"], cfg["vector"], cfg["dexpilot"]
+    ui.out.print(f"  smoothing: step_weight {sm['step_weight']:g}, chunk {sm['chunk']} frames, max_iter {sm['max_iter']}")
+    ui.out.print(f"  vector: scaling {vec['scaling']}, huber_delta {vec['huber_delta'] * 1e3:g} mm; "
+                 + "; ".join(f"{v['origin']}->{v['task']} follows {v['human'][0]}->{v['human'][1]}"
+                             + (f" (w {v.get('weight', 1.0):g})" if v.get("weight", 1.0) != 1.0 else "") for v in vec["vectors"]))
+    ui.out.print(f"  dexpilot: fingers {', '.join(dp['fingers'])}; scaling {dp['scaling']}, huber_delta {dp['huber_delta'] * 1e3:g} mm, "
+                 f"project below {dp['project_dist'] * 1e3:g} mm, release above {dp['escape_dist'] * 1e3:g} mm, "
+                 f"eta1 {dp['eta1'] * 1e3:g} mm, eta2 {dp['eta2'] * 1e3:g} mm, weights pinch {dp['pinch_weight']:g} / pair {dp['pair_weight']:g} / wrist {dp['wrist_weight']}")
+
+
+@hands_app.command("add")
+def add_cmd(
+    urdf: Path = typer.Argument(..., help="URDF file of the robot hand."),
+    tips: Optional[str] = typer.Option(None, "--tips", help="Fingertip link per human finger, e.g. thumb=link_15.0_tip,index=link_3.0_tip. Default: proposed (leaf links, named from link names or by geometry)."),
+    out: Optional[Path] = typer.Option(None, "--out", help="Where to write the retargeting config (default: beside the URDF, <stem>.retarget.json)."),
+    force: bool = typer.Option(False, "--force", help="Overwrite an existing config."),
+) -> None:
+    """Add a URDF hand in one step: propose fingertip links, check FK and the Jacobian, write the retargeting
+    config beside the model (fit retarget --robot ROBOT.urdf then uses it) and print what was found."""
+    if not urdf.is_file():
+        raise HandpipeError(f"{urdf}: URDF file not found")
+    h = load_hand(str(urdf.resolve()), tips=parse_tips(tips)) if tips else load_hand(str(urdf.resolve()))
+    bad = tip_link_problems(h)
+    if bad:
+        raise HandpipeError(bad[0] + (f" (and {len(bad) - 1} more finger(s) alike)" if len(bad) > 1 else ""))
+    problems = h.check()
+    if problems:
+        raise HandpipeError(f"{urdf}: model check failed: " + "; ".join(problems))
+    cfg = rt_config.default_config(h)
+    cfg["description"] = f"written by `handpipe hands add {urdf.name}`: " + cfg["description"]
+    dest = out or urdf.with_name(urdf.stem + ".retarget.json")
+    if dest.exists() and not force:
+        raise HandpipeError(f"{dest}: a retargeting config exists already; expected --force to overwrite it (or --out FILE)")
+    rt_config.validate(cfg, h, str(dest))
+    tmp = dest.with_name(dest.name + ".tmp")
+    tmp.write_text(json.dumps(cfg, indent=1) + "\n")
+    tmp.replace(dest)
+    ui.out.print(f"[bold]{h.name}[/bold]: {h.n_joints} independent joints, palm link {h.meta.get('base_link')}")
+    if h.meta.get("proposal"):
+        ui.out.print(h.meta["proposal"])
+    lengths = h.finger_lengths()
+    for f in h.fingers:
+        ch = h.chain(f)
+        ui.out.print(f"  {f}: tip {ch.tip_link}, joints {' '.join(h.joint_names[i] for i in ch.vars)}, length {lengths[f] * 1e3:.1f} mm")
+    ui.out.print("check: ok (limits ordered, analytic Jacobian = finite differences, finite FK)")
+    ui.out.print(f"wrote {dest}  (handpipe fit retarget --robot {urdf} --objective position|vector|dexpilot)")
 
 
 def register(groups: dict) -> None:

@@ -193,6 +193,8 @@ def retarget_cmd(
         raise HandpipeError("expected --fingertips FILE or --keypoints FILE, found both")
     fingertips = fingertips if keypoints is None else keypoints
     hand = _resolve_robot(robot, tips)
+    if not tips:
+        hand = rt_config.with_config_tips(hand)
     cfg = rt_config.load_config(hand, config)
     name = hand.name
     if hand.meta.get("proposal"):

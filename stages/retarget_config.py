@@ -211,3 +211,18 @@ def vector_tasks(cfg: Mapping, hand: HandModel) -> tuple[list[VectorTask], list[
         human.append((e["human"][0], e["human"][1]))
         w.append(float(e.get("weight", 1.0)))
     return tasks, human, w
+
+
+def with_config_tips(hand: HandModel) -> HandModel:
+    """A URDF hand whose config (written by ``hands add``) names fingertips other than the proposed ones, reloaded
+    with those tips."""
+    p = config_path_for(hand)
+    src = str(hand.meta.get("file") or "")
+    if not src.lower().endswith((".urdf", ".xml")) or p is None or not p.exists():
+        return hand
+    tips = _read(p).get("tips")
+    if isinstance(tips, Mapping) and tips and dict(tips) != hand.meta.get("tips"):
+        from .handmodel import load_hand
+
+        return load_hand(src, tips=dict(tips))
+    return hand

@@ -290,3 +290,22 @@ def _propose(leaves: list[str], path_to, src: str) -> tuple[dict[str, str], str]
     if notes:
         text += "; " + "; ".join(notes)
     return tips, text
+
+
+def tip_link_problems(hand: HandModel) -> list[str]:
+    """Fingers whose tip link is the last joint's own link (Barrett-style URDFs have no fingertip link beyond the
+    distal joint): that joint then moves no fingertip and retargeting cannot set it.  One message per finger,
+    with the fix."""
+    idle = set(hand.idle_joints())
+    out = []
+    for ch in hand.chains:
+        last = ch.joint_names[-1] if ch.joint_names else None
+        masters = [hand.joint_names[i] for i in np.flatnonzero(ch.C[-1])] if len(ch.C) else []
+        if last is not None and masters and all(m in idle for m in masters):
+            out.append(f"{hand.source}: finger {ch.finger}: tip link {ch.tip_link!r} is the link of its last joint "
+                       f"{last!r} (the URDF has no fingertip link beyond it), so {last} moves no fingertip; fix: add a "
+                       f"fixed joint from {ch.tip_link} to a new link at the fingertip, e.g. <joint name=\"{ch.tip_link}_tip_joint\" "
+                       f"type=\"fixed\"><parent link=\"{ch.tip_link}\"/><child link=\"{ch.tip_link}_tip\"/><origin xyz=\"X Y Z\"/>"
+                       f"</joint><link name=\"{ch.tip_link}_tip\"/> (X Y Z: the fingertip in the {ch.tip_link} frame, m), then "
+                       f"--tips {ch.finger}={ch.tip_link}_tip")
+    return out
