@@ -339,6 +339,42 @@ def fig_retarget_residuals(robot: str, ret: pd.DataFrame) -> Figure | None:
                   + reached + " From retarget/" + robot + ".parquet (fit retarget).", _png(fig))
 
 
+def fig_retarget_fidelity(robot: str, ret: pd.DataFrame) -> Figure | None:
+    """How well the robot copies the human: thumb–finger distances robot vs human, direction cosines per finger."""
+    pins = [f for f in FINGERS[1:] if f"pinch_{f}_robot_m" in ret and ret[f"pinch_{f}_robot_m"].notna().any()]
+    coss = [f for f in FINGERS if f"{f}_cos" in ret and ret[f"{f}_cos"].notna().any()]
+    if not pins and not coss:
+        return None
+    fig, (a, b) = plt.subplots(1, 2, figsize=(10, 4))
+    top = 1.0
+    for f in pins:
+        h, r = ret[f"pinch_{f}_human_m"].to_numpy(dtype=float) * 1000, ret[f"pinch_{f}_robot_m"].to_numpy(dtype=float) * 1000
+        a.scatter(h, r, s=3, alpha=0.5, label=f"thumb–{f}")
+        top = max(top, np.nanmax(np.r_[h, r]))
+    a.plot([0, top], [0, top], "k--", lw=0.8)
+    a.set_xlabel("human thumb–finger distance (mm)")
+    a.set_ylabel("robot thumb–finger distance (mm)")
+    a.grid(alpha=0.3)
+    if pins:
+        a.legend(fontsize=7, markerscale=3)
+    bins = np.linspace(-1, 1, 41)
+    for f in coss:
+        b.hist(_finite(ret[f"{f}_cos"].to_numpy(dtype=float)), bins=bins, histtype="step", lw=1.5, label=f)
+    b.set_xlabel("cos(human wrist→tip, robot palm→tip)")
+    b.set_ylabel("frames")
+    b.grid(alpha=0.3)
+    if coss:
+        b.legend(fontsize=7)
+    err = [np.nanmedian(np.abs(ret[f"pinch_{f}_robot_m"] - ret[f"pinch_{f}_human_m"])) * 1000 for f in pins]
+    cmed = [float(np.nanmedian(ret[f"{f}_cos"])) for f in coss]
+    return Figure(f"retarget_fidelity_{robot}", f"Retargeting fidelity, {robot}",
+                  "Left: thumb–finger distances of the robot against the human's (pinch preservation; on the dashed line "
+                  "they are equal)" + (f", median |robot − human| {', '.join(f'{f} {e:.1f}' for f, e in zip(pins, err))} mm" if pins else "")
+                  + ". Right: cosine between the human's wrist→fingertip direction and the robot's palm→fingertip "
+                  "direction per finger (1 = same direction)" + (", median " + ", ".join(f"{f} {c:.3f}" for f, c in zip(coss, cmed)) if coss else "")
+                  + ". From retarget/" + robot + ".parquet (fit retarget).", _png(fig))
+
+
 def fig_workspace(robot: str, ws: pd.DataFrame) -> Figure | None:
     """Fingertip workspace, two orthogonal projections (mm), coloured by σ1 = 1/cond(J)."""
     if not {"x", "y", "z"} <= set(ws.columns) or not len(ws):
@@ -372,9 +408,9 @@ def retarget_section(robots: dict[str, dict[str, pd.DataFrame]]) -> Section:
         return s
     rows = []
     for r, d in rets.items():
-        f = fig_retarget_residuals(r, d)
-        if f is not None:
-            s.figures.append(f)
+        for f in (fig_retarget_residuals(r, d), fig_retarget_fidelity(r, d)):
+            if f is not None:
+                s.figures.append(f)
         it = f"{d['iterations'].mean():.1f}" if "iterations" in d else ""
         rc = next((c for c in ("reached", "converged") if c in d), None)
         rows.append((r, len(d), f"{d[rc].astype(bool).mean() * 100:.1f}" if rc else "", it))
