@@ -1,18 +1,31 @@
-"""Retargeting throughput and accuracy on a smooth 10,000-frame fingertip sequence (run alone: python bench/bench_retarget.py).
+"""Retargeting against dex-retargeting on every mode (run alone: python bench/bench_retarget.py).
 
-The sequence is FK of a piecewise-linear interpolation between random in-limit key postures (fixed seed), so
-every target is reachable.  Rows: handpipe DLS (warm-started sequence solve) for the Allegro URDF (4 fingertips)
-and for DEXMART; when ``dex_retargeting`` is installed (``pip install '.[bench]'``), its position retargeting
-(PositionOptimizer + SeqRetargeting, NLopt SLSQP) on the same Allegro URDF and the same targets, side by side.
-Numbers: frames/s (wall clock of the solve only, after one warm-up; handpipe best of 3 runs, dex-retargeting best
-of 2), fingertip residual median / p95 / max (mm), fraction of frames within 1 mm, and "jumps": frame-to-frame joint steps > 0.1 rad (the true motion stays under ~0.01
-rad per frame; redundant fingers can switch between equivalent poses).
+For the Allegro and Shadow URDFs (../shared/data/dex-urdf) both tools get the same targets:
+
+* position: a smooth 10,000-frame fingertip sequence — FK of a piecewise-linear interpolation between random
+  in-limit key postures (fixed seed), so every target is reachable; jumps in the output are the solver's;
+* vector and dexpilot: a human hand sequence — human24 FK of the sample glove data (the first 10,000 frames,
+  ``handpipe ingest glove sample_data/glove``) as keypoints in metres, wrist at the origin, rotated into the
+  robot's hand frame by the open-hand match (the wrist and the five tips: what both tools' vector and DexPilot
+  configs use), scaled by dex-retargeting's own scaling factor (Allegro 1.6, Shadow 1.2) in both tools.
+
+Columns: frames/s of the whole command in a fresh process (start-up, reading the targets, writing the joints
+included: ``handpipe fit retarget`` vs a script that builds dex-retargeting's SeqRetargeting and runs it), frames/s
+in-process (the retargeting call only), the objective's own error (median over frames of the largest vector
+error, mm: position = fingertip residual; vector = |s·human − robot| of the wrist → tip vectors; dexpilot = the
+same over its pinch-projected vectors), jumps (frame-to-frame joint steps > 0.1 rad) and the pinch distance error
+(median |robot − s·human| thumb–finger distance, mm).  Every error is measured with handpipe's FK of each tool's
+joints (equal to yourdfpy's, tests/test_urdf.py).  dex-retargeting is the ``bench`` extra
+(``pip install '.[bench]'``); without it its rows say why they are missing.
 """
 from __future__ import annotations
 
 import argparse
+import json
 import os
+import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -20,7 +33,10 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("HANDPIPE_SHARED_DATA", REPO.parent / "shared" / "data"))
-ALLEGRO = SHARED / "dex-urdf" / "allegro_hand" / "allegro_hand_right.urdf"
+URDFS = {"allegro": SHARED / "dex-urdf" / "allegro_hand" / "allegro_hand_right.urdf",
+         "shadow": SHARED / "dex-urdf" / "shadow_hand" / "shadow_hand_right.urdf"}
+DEX_SCALING = {"allegro": 1.6, "shadow": 1.2}  # dex-retargeting's teleop configs
+KP_INDEX = {"wrist": 0, "thumb": 4, "index": 8, "middle": 12, "ring": 16, "little": 20}
 
 
 def smooth_sequence(hand, n: int, keys: int = 40, seed: int = 0) -> np.ndarray:
@@ -33,92 +49,222 @@ def smooth_sequence(hand, n: int, keys: int = 40, seed: int = 0) -> np.ndarray:
 
 
 def _jumps(q: np.ndarray) -> int:
-    """Frame-to-frame joint steps above 0.1 rad (the true sequence moves at most ~0.01 rad per frame)."""
+    """Frame-to-frame joint steps above 0.1 rad."""
     return int((np.abs(np.diff(q, axis=0)).max(axis=1) > 0.1).sum())
 
 
-def bench_handpipe(hand, q, label: str, method: str = "dls", repeats: int = 3) -> dict:
-    from handpipe.stages.retarget import solve_sequence
+def human_sequence(n: int, work: Path) -> np.ndarray:
+    """(n, 5, 3) human24 fingertips (m, human hand frame) of the sample glove data, as one stream."""
+    from handpipe.pipeline import io
+    from handpipe.schemas import HUMAN24_JOINTS
+    from handpipe.stages.handmodel import load_hand
 
-    targets = hand.fingertips(q)
-    seq = np.zeros(len(q))
-    solve_sequence(hand, targets[:300], hand.fingers, seq[:300], method=method)  # warm-up: seed tables, imports
-    dt = np.inf
-    for _ in range(repeats):  # best of a few runs: the host is shared, the minimum is the least disturbed
-        t0 = time.perf_counter()
-        r = solve_sequence(hand, targets, hand.fingers, seq, method=method)
-        dt = min(dt, time.perf_counter() - t0)
-    return {"solver": f"handpipe {method}", "hand": label, "frames": len(q), "frames_per_s": len(q) / dt,
-            "median_mm": float(np.median(r.residual) * 1e3), "p95_mm": float(np.percentile(r.residual, 95) * 1e3),
-            "max_mm": float(r.residual.max() * 1e3), "reached": float(r.reached.mean()), "jumps": _jumps(r.q)}
+    ds = work / "glove_ds"
+    if not (ds / "glove").exists():
+        subprocess.run([sys.executable, "-m", "handpipe.pipeline", "ingest", "glove", str(REPO / "sample_data" / "glove"),
+                        "--out", str(ds)], check=True, capture_output=True)
+    g = io.read_table(ds / "glove").sort_values(["subject", "session", "trial", "frame"], kind="stable")
+    q = g[list(HUMAN24_JOINTS)].to_numpy(dtype=float)
+    q = np.concatenate([q] * int(np.ceil(n / len(q))))[:n]
+    return load_hand("human24").fingertips(q)
 
 
-def bench_dex_retargeting(hand, q, label: str, repeats: int = 2) -> dict | None:
-    """dex-retargeting's position retargeting of the same fingertip targets on the same URDF."""
-    try:
-        from dex_retargeting.optimizer import PositionOptimizer
-        from dex_retargeting.robot_wrapper import RobotWrapper
-        from dex_retargeting.seq_retarget import SeqRetargeting
-    except Exception as e:  # not installed (optional bench extra) or a broken install
-        return {"solver": "dex-retargeting", "hand": label, "error": f"{type(e).__name__}: {e}"}
-    targets = hand.fingertips(q)
-    tips = [hand.meta["tips"][f] for f in hand.fingers]
-    robot = RobotWrapper(str(hand.source))
+# --------------------------------------------------------------------------- dex-retargeting worker (fresh process)
+def dex_worker(a) -> int:
+    """Build dex-retargeting's retargeter for one mode and run it over the targets; prints the in-process time."""
+    from dex_retargeting.optimizer import DexPilotOptimizer, PositionOptimizer, VectorOptimizer
+    from dex_retargeting.robot_wrapper import RobotWrapper
+    from dex_retargeting.seq_retarget import SeqRetargeting
+
+    spec = json.loads(Path(a.spec).read_text())
+    X = np.load(a.targets)
+    robot = RobotWrapper(spec["urdf"])
     names = list(robot.dof_joint_names)
-    # targets in the URDF root frame (handpipe expresses them in the palm link; Allegro: the same link)
-    base = hand.meta["base_link"]
-    opt = PositionOptimizer(robot, names, target_link_names=tips, target_link_human_indices=np.arange(len(tips)),
-                            huber_delta=0.02, norm_delta=4e-3)
+    target_joints = spec["joints"]
+    fixed_names = [n for n in names if n not in target_joints]
+    fixed = np.array([spec["fixed"].get(n, 0.0) for n in fixed_names])
+    if a.mode == "position":
+        opt = PositionOptimizer(robot, target_joints, target_link_names=spec["tips"],
+                                target_link_human_indices=np.arange(len(spec["tips"])), huber_delta=0.02, norm_delta=4e-3)
+    elif a.mode == "vector":
+        opt = VectorOptimizer(robot, target_joints, target_origin_link_names=[spec["root"]] * len(spec["tips"]),
+                              target_task_link_names=spec["tips"],
+                              target_link_human_indices=np.array([[0] * len(spec["tips"]), spec["kp"]]),
+                              huber_delta=0.02, norm_delta=4e-3, scaling=spec["scaling"])
+    else:
+        opt = DexPilotOptimizer(robot, target_joints, spec["tips"], spec["root"],
+                                target_link_human_indices=None, huber_delta=0.03, norm_delta=4e-3,
+                                scaling=spec["scaling"])
+        # its default human indices are 0, 4, 8, 12, 16 (wrist, thumb … ring tips); the keypoint arrays of this
+        # benchmark put each robot finger's human tip at those slots in finger order
     seq = SeqRetargeting(opt, has_joint_limits=True)
-    seq.retarget(targets[0])  # warm-up
-    dt = np.inf
-    for _ in range(repeats):  # best of runs, as for handpipe; each run starts from a fresh warm-start state
-        seq.reset()
+    idx = opt.target_link_human_indices
+    t0 = time.perf_counter()
+    out = np.empty((len(X), len(names)))
+    for i, x in enumerate(X):
+        ref = x[idx] if a.mode == "position" else x[idx[1]] - x[idx[0]]
+        out[i] = seq.retarget(ref, fixed_qpos=fixed)
+    dt = time.perf_counter() - t0
+    order = [names.index(n) for n in spec["joints"]]
+    np.save(a.out, out[:, order])
+    print(json.dumps({"solve_s": dt}))
+    return 0
+
+
+# --------------------------------------------------------------------------- measurements
+def palm_in_root(hand) -> np.ndarray:
+    """4 × 4 pose of handpipe's hand frame (the palm link) in the URDF root frame, joints above it as handpipe
+    holds them (zero, clipped into the limits)."""
+    import yourdfpy
+
+    u = yourdfpy.URDF.load(hand.source, build_scene_graph=True, load_meshes=False)
+    cfg = {}
+    for j in u.robot.joints:
+        if j.type != "fixed" and j.mimic is None:
+            lo = j.limit.lower if j.limit is not None and j.limit.lower is not None else -np.inf
+            hi = j.limit.upper if j.limit is not None and j.limit.upper is not None else np.inf
+            cfg[j.name] = float(np.clip(0.0, lo, hi))
+    u.update_cfg(cfg)
+    return u.get_transform(frame_to=hand.meta["base_link"], frame_from=u.base_link), cfg, u.base_link
+
+
+def metrics(hand, q, mode, tips_target, human, s, fingers):
+    """Objective error, jumps and pinch error of joint trajectory q (N, n)."""
+    from handpipe.stages import retarget as rt
+
+    tips = hand.fingertips(q)[:, [hand.fingers.index(f) for f in fingers]]
+    if mode == "position":
+        err = np.linalg.norm(tips - tips_target, axis=2).max(axis=1)
+        hum = tips_target
+    else:
+        pts = {"wrist": np.zeros((len(q), 3)), **{f"{f}_tip": human[:, j] for j, f in enumerate(fingers)}}
+        ob = rt.build_objective(mode, _cfg(hand, s), hand, pts, np.eye(3), tips, fingers, np.r_[0, np.ones(len(q) - 1, int)])
+        from handpipe.stages.ik import robot_vectors
+        e = np.linalg.norm(robot_vectors(hand, ob.tasks, q) - ob.targets, axis=2)
+        err = e.max(axis=1)
+        hum = s * human
+    th = fingers.index("thumb")
+    pe = [np.abs(np.linalg.norm(tips[:, j] - tips[:, th], axis=1) - np.linalg.norm(hum[:, j] - hum[:, th], axis=1))
+          for j in range(len(fingers)) if j != th]
+    return {"err_mm": float(np.median(err) * 1e3), "jumps": _jumps(q), "pinch_mm": float(np.median(pe) * 1e3)}
+
+
+def _cfg(hand, s):
+    from handpipe.stages.retarget_config import load_config
+
+    cfg = load_config(hand)
+    cfg["vector"]["scaling"] = s
+    cfg["dexpilot"]["scaling"] = s
+    return cfg
+
+
+def run_hand(key: str, n: int, work: Path, no_dex: bool, human_tips: np.ndarray) -> list[dict]:
+    import pandas as pd
+
+    from handpipe.stages import retarget as rt
+    from handpipe.stages.handmodel import load_hand
+
+    hand = load_hand(URDFS[key])
+    fingers = list(hand.fingers)
+    s = DEX_SCALING[key]
+    T_root, wrist_cfg, root = palm_in_root(hand)
+    human24 = load_hand("human24")
+    R, _, _ = rt.open_hand_alignment(human24, hand, fingers)
+    human = human_tips[:, [human24.fingers.index(f) for f in fingers]] @ R.T  # (n, F, 3) robot frame
+    q_true = smooth_sequence(hand, n)
+    tips_pos = hand.fingertips(q_true)
+    rows = []
+    ids = {"subject": ["S1"] * n, "sample": np.arange(n), "trial": ["t1"] * n, "frame": np.arange(n)}
+    cfg_path = work / f"{key}.config.json"
+    cfg_path.write_text(json.dumps({"vector": {"scaling": s}, "dexpilot": {"scaling": s}}))
+    for mode in ("position", "vector", "dexpilot"):
+        src = tips_pos if mode == "position" else human
+        d = dict(ids)
+        for j, f in enumerate(fingers):
+            for k, a in enumerate("xyz"):
+                d[f"{f}_tip_{a}"] = src[:, j, k]
+        df = pd.DataFrame(d)
+        tfile = work / f"{key}_{mode}.parquet"
+        df.to_parquet(tfile)
+        # handpipe in-process: the stage call the command makes (solve + table), best of two
+        dt = np.inf
+        for _ in range(2):
+            t0 = time.perf_counter()
+            tab = rt.retarget_frame(hand, df, fingers, src, objective=mode, config=_cfg(hand, s))
+            dt = min(dt, time.perf_counter() - t0)
+        q = tab[list(hand.joint_names)].to_numpy()
+        # handpipe whole command, fresh process
+        out_ds = work / f"ds_{key}_{mode}"
         t0 = time.perf_counter()
-        qd = np.array([seq.retarget(t) for t in targets])
-        dt = min(dt, time.perf_counter() - t0)
-    # their joint order → ours, then FK with our model (verified equal to yourdfpy in tests/test_urdf.py)
-    order = [names.index(n) for n in hand.joint_names]
-    reached = hand.fingertips(qd[:, order])
-    err = np.linalg.norm(reached - targets, axis=2).max(axis=1)
-    return {"solver": "dex-retargeting", "hand": label, "frames": len(q), "frames_per_s": len(q) / dt,
-            "median_mm": float(np.median(err) * 1e3), "p95_mm": float(np.percentile(err, 95) * 1e3),
-            "max_mm": float(err.max() * 1e3), "reached": float((err < 1e-3).mean()), "base": base,
-            "jumps": _jumps(qd[:, order])}
+        p = subprocess.run([sys.executable, "-m", "handpipe.pipeline", "fit", "retarget", "--fingertips", str(tfile),
+                            "--robot", str(hand.source), "--objective", mode, "--align", "none", "--no-scale",
+                            "--config", str(cfg_path), "--out", str(out_ds), "--force"], capture_output=True, text=True)
+        wall = time.perf_counter() - t0
+        if p.returncode:
+            raise RuntimeError(p.stderr[-2000:])
+        rows.append({"tool": "handpipe", "hand": key, "mode": mode, "frames": n, "cmd_fps": n / wall, "inproc_fps": n / dt,
+                     **metrics(hand, q, mode, tips_pos, human, s, fingers)})
+        if no_dex:
+            continue
+        # dex-retargeting: targets in the URDF root frame as (n, 21, 3) keypoint arrays
+        X = np.full((n, 21, 3), 0.0)
+        P = src @ T_root[:3, :3].T + (T_root[:3, 3] if mode == "position" else 0.0)
+        if mode == "position":
+            X = P
+        else:
+            for j, f in enumerate(fingers):
+                X[:, (4 * (j + 1)) if mode == "dexpilot" else KP_INDEX[f]] = P[:, j]
+        np.save(work / "X.npy", X)
+        spec = {"urdf": str(hand.source), "joints": list(hand.joint_names), "tips": [hand.meta["tips"][f] for f in fingers],
+                "root": hand.meta["base_link"] if mode != "position" else root, "scaling": s,
+                "kp": [KP_INDEX[f] for f in fingers], "fixed": wrist_cfg}
+        (work / "spec.json").write_text(json.dumps(spec))
+        t0 = time.perf_counter()
+        p = subprocess.run([sys.executable, __file__, "--dex-worker", mode, "--spec", str(work / "spec.json"),
+                            "--targets", str(work / "X.npy"), "--out", str(work / "qd.npy")], capture_output=True, text=True)
+        wall = time.perf_counter() - t0
+        if p.returncode:
+            rows.append({"tool": "dex-retargeting", "hand": key, "mode": mode, "error": p.stderr.strip().splitlines()[-1][:160]})
+            continue
+        solve = json.loads(p.stdout.strip().splitlines()[-1])["solve_s"]
+        qd = np.load(work / "qd.npy")
+        rows.append({"tool": "dex-retargeting", "hand": key, "mode": mode, "frames": n, "cmd_fps": n / wall,
+                     "inproc_fps": n / solve, **metrics(hand, qd, mode, tips_pos, human, s, fingers)})
+    return rows
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=10000)
     ap.add_argument("--no-dex", action="store_true", help="skip the dex-retargeting rows")
-    ap.add_argument("--clik", action="store_true", help="also time Jacobian-transpose CLIK (slow: ~100x the iterations)")
+    ap.add_argument("--hands", default="allegro,shadow")
+    ap.add_argument("--dex-worker", choices=("position", "vector", "dexpilot"), help=argparse.SUPPRESS)
+    ap.add_argument("--spec", help=argparse.SUPPRESS)
+    ap.add_argument("--targets", help=argparse.SUPPRESS)
+    ap.add_argument("--out", help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
-    from handpipe.stages.handmodel import load_hand
-
+    if a.dex_worker:
+        a.mode = a.dex_worker
+        return dex_worker(a)
+    load0 = os.getloadavg()[0]
     rows = []
-    hands = []
-    if ALLEGRO.exists():
-        hands.append((load_hand(ALLEGRO), "allegro (URDF, 4 tips)"))
-    else:
-        print(f"(Allegro URDF not found at {ALLEGRO}: set HANDPIPE_SHARED_DATA)")
-    hands.append((load_hand("dexmart"), "dexmart (15 joints)"))
-    for hand, label in hands:
-        q = smooth_sequence(hand, a.frames)
-        rows.append(bench_handpipe(hand, q, label))
-        if a.clik:
-            rows.append(bench_handpipe(hand, q[: max(100, a.frames // 20)], label, "clik", repeats=1))
-        if not a.no_dex and hand.source.endswith(".urdf"):
-            r = bench_dex_retargeting(hand, q, label)
-            if r:
-                rows.append(r)
-    print(f"{'solver':<18} {'hand':<24} {'frames':>7} {'frames/s':>10} {'median mm':>10} {'p95 mm':>9} {'max mm':>9} {'reached':>8} {'jumps':>6}")
+    with tempfile.TemporaryDirectory() as tmp:
+        work = Path(tmp)
+        human = human_sequence(a.frames, work)
+        for key in a.hands.split(","):
+            if not URDFS[key].exists():
+                print(f"({URDFS[key]} not found: set HANDPIPE_SHARED_DATA)")
+                continue
+            rows += run_hand(key, a.frames, work, a.no_dex, human)
+    print(f"{'hand':<8} {'mode':<9} {'tool':<16} {'frames':>6} {'cmd f/s':>8} {'in-proc f/s':>11} {'obj err mm':>10} "
+          f"{'jumps':>6} {'pinch err mm':>12}")
     for r in rows:
         if "error" in r:
-            print(f"{r['solver']:<18} {r['hand']:<24} not run: {r['error']}")
+            print(f"{r['hand']:<8} {r['mode']:<9} {r['tool']:<16} not run: {r['error']}")
             continue
-        print(f"{r['solver']:<18} {r['hand']:<24} {r['frames']:>7} {r['frames_per_s']:>10.0f} {r['median_mm']:>10.5f} "
-              f"{r['p95_mm']:>9.5f} {r['max_mm']:>9.4f} {r['reached']:>8.4f} {r['jumps']:>6}")
-    print(f"(host: {os.cpu_count()} cpus, load average {os.getloadavg()[0]:.1f})")
+        print(f"{r['hand']:<8} {r['mode']:<9} {r['tool']:<16} {r['frames']:>6} {r['cmd_fps']:>8.0f} {r['inproc_fps']:>11.0f} "
+              f"{r['err_mm']:>10.4f} {r['jumps']:>6} {r['pinch_mm']:>12.3f}")
+    print(f"(host: {os.cpu_count()} cpus, load average {load0:.1f} at start, {os.getloadavg()[0]:.1f} at end)")
     return 0
 
 
