@@ -101,12 +101,12 @@ def _print_config(cfg: dict) -> None:
     ui.out.print(f"retargeting config: {' <- '.join(cfg['sources'])}")
     sm, vec, dp = cfg["smoothing"], cfg["vector"], cfg["dexpilot"]
     ui.out.print(f"  smoothing: step_weight {sm['step_weight']:g}, chunk {sm['chunk']} frames, max_iter {sm['max_iter']}")
-    ui.out.print(f"  vector: scaling {vec['scaling']}, huber_delta {vec['huber_delta'] * 1e3:g} mm; "
+    ui.out.print(f"  vector: scaling {vec['scaling']}, huber_delta {vec['huber_delta'] * 1e3:g} mm, step_weight {vec['step_weight']:g}; "
                  + "; ".join(f"{v['origin']}->{v['task']} follows {v['human'][0]}->{v['human'][1]}"
                              + (f" (w {v.get('weight', 1.0):g})" if v.get("weight", 1.0) != 1.0 else "") for v in vec["vectors"]))
     ui.out.print(f"  dexpilot: fingers {', '.join(dp['fingers'])}; scaling {dp['scaling']}, huber_delta {dp['huber_delta'] * 1e3:g} mm, "
                  f"project below {dp['project_dist'] * 1e3:g} mm, release above {dp['escape_dist'] * 1e3:g} mm, "
-                 f"eta1 {dp['eta1'] * 1e3:g} mm, eta2 {dp['eta2'] * 1e3:g} mm, weights pinch {dp['pinch_weight']:g} / pair {dp['pair_weight']:g} / wrist {dp['wrist_weight']}")
+                 f"eta1 {dp['eta1'] * 1e3:g} mm, eta2 {dp['eta2'] * 1e3:g} mm, step_weight {dp['step_weight']:g}, weights pinch {dp['pinch_weight']:g} / pair {dp['pair_weight']:g} / wrist {dp['wrist_weight']}")
 
 
 @hands_app.command("add")

@@ -102,7 +102,8 @@ def sequence_keys(df) -> np.ndarray | None:
     if "frame" not in df.columns:
         return None
     keys = [c for c in ("subject", "session", "trial") if c in df.columns]
-    return df[keys].astype(str).agg("\x1f".join, axis=1).to_numpy() if keys else np.zeros(len(df))
+    # one integer label per trial (groupby.ngroup: vectorised, where joining strings row by row took seconds)
+    return df.groupby(keys, sort=False, dropna=False).ngroup().to_numpy() if keys else np.zeros(len(df))
 
 
 @dataclass
@@ -328,10 +329,10 @@ def retarget_frame(robot: HandModel, df, fingers: Sequence[str], targets: np.nda
     import pandas as pd
 
     from .ik import solve_tasks
-    from .retarget_config import default_config
+    from .retarget_config import default_config, smoothing_for
 
     cfg = dict(config) if config is not None else default_config(robot)
-    sm = {**{"step_weight": 0.0, "chunk": 512, "max_iter": 10}, **cfg.get("smoothing", {})}
+    sm = smoothing_for(cfg, objective)
     N = len(df)
     human_tips = np.array(targets, float)
     targets = human_tips.copy()
@@ -356,8 +357,6 @@ def retarget_frame(robot: HandModel, df, fingers: Sequence[str], targets: np.nda
         sub = rows[ok]
         if sub.size:
             sq = None if seq is None else seq[sub]
-            r = solve_sequence(h, targets[sub], fingers, sq, method=method, tol=tol, progress=progress, **kw)
-            qs = r.q
             pts = {"wrist": np.zeros((sub.size, 3))}
             pts.update({f"{f}_tip": human_tips[sub, j] for j, f in enumerate(fingers)})
             if keypoints:
@@ -368,10 +367,30 @@ def retarget_frame(robot: HandModel, df, fingers: Sequence[str], targets: np.nda
             if reference is not None:
                 L = {f: v for f, v in ((lengths or {}).get(s) or {}).items() if np.isfinite(v) and f in reference.fingers}
                 ref_s = reference.scaled(L) if L else reference
+            ob = None
+            init = targets[sub]
             if objective != "position" or lam > 0:
                 ob = build_objective(objective, cfg, h, pts, fmap.R, targets[sub], fingers, pos, ref_s)
                 notes += [n for n in ob.notes if n not in notes]
                 scalings[str(s)] = ob.scaling
+                if objective != "position":
+                    # start from the fingertips the objective's palm → tip vectors ask for (its scaled targets)
+                    init = init.copy()
+                    for k, t in enumerate(ob.tasks):
+                        if t.origin.kind == "palm" and t.task.kind == "tip" and t.task.finger in fingers:
+                            init[:, list(fingers).index(t.task.finger)] = np.where(
+                                ob.weights[:, k:k + 1] > 0, ob.targets[:, k], np.nan)
+                    # only a start for the objective's own solve: a short position solve, no hunt for unreachable tips
+                    kw = {**kw, "restarts": 0, "max_iter": min(kw.get("max_iter") or 30, 30)}
+            if objective == "position":
+                r = solve_sequence(h, init, fingers, sq, method=method, tol=tol, progress=progress, **kw)
+            else:
+                # every frame at once from its nearest workspace sample: the coupled solve below joins them up
+                r = solve_ik(h, init, fingers, None, method=method, tol=tol, **kw)
+                if progress:
+                    progress(sub.size)
+            qs = r.q
+            if ob is not None:
                 rt_ = solve_tasks(h, ob.tasks, ob.targets, ob.weights, qs, sq, huber_delta=ob.huber_delta,
                                   step_weight=lam, chunk=int(sm["chunk"]), max_iter=int(sm["max_iter"]))
                 qs = rt_.q

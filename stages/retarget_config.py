@@ -31,8 +31,11 @@ _ROBOT = re.compile(r"^(palm|(?P<f>[A-Za-z0-9]+)_(?P<k>tip|base|joint(?P<i>\d+))
 
 # DexPilot defaults as published (Handa et al. 2020) and as dex-retargeting ships them
 DEXPILOT_DEFAULTS = {"scaling": "auto", "huber_delta": 0.03, "project_dist": 0.03, "escape_dist": 0.05,
-                     "eta1": 1e-4, "eta2": 0.03, "pinch_weight": 200.0, "pair_weight": 400.0, "wrist_weight": "auto"}
-VECTOR_DEFAULTS = {"scaling": "auto", "huber_delta": 0.02}
+                     "eta1": 1e-4, "eta2": 0.03, "pinch_weight": 200.0, "pair_weight": 400.0, "wrist_weight": "auto",
+                     "step_weight": 3.0, "max_iter": 20}
+# the vector objectives' residuals stay large where the hands differ (Huber's linear part), so their step terms are
+# weighted higher than position's; measured on the Allegro/Shadow benchmark (bench/bench_retarget.py)
+VECTOR_DEFAULTS = {"scaling": "auto", "huber_delta": 0.02, "step_weight": 0.1, "max_iter": 10}
 SMOOTHING_DEFAULTS = {"step_weight": 0.01, "chunk": 512, "max_iter": 10}
 _TOP = {"robot", "description", "tips", "smoothing", "vector", "dexpilot", "$schema"}
 
@@ -119,6 +122,22 @@ def _num(src, path, v, lo=0.0, strict=True, allow_auto=False):
     return float(v)
 
 
+def _smooth_field(src, path, k, v):
+    if k == "step_weight":
+        _num(src, path, v, strict=False)
+    elif isinstance(v, bool) or not isinstance(v, int) or v < 1:
+        raise InputError(f"{src}: field {path}: expected a positive whole number, found {v!r}")
+
+
+def smoothing_for(cfg: Mapping, objective: str) -> dict:
+    """step_weight, chunk, max_iter of one objective: its own section's values over the smoothing section's."""
+    sm = dict(cfg.get("smoothing", SMOOTHING_DEFAULTS))
+    for k in ("step_weight", "max_iter"):
+        if objective in cfg and k in cfg[objective]:
+            sm[k] = cfg[objective][k]
+    return {**SMOOTHING_DEFAULTS, **sm}
+
+
 def robot_point(spec: str, hand: HandModel, src: str = "", path: str = "") -> Point:
     m = _ROBOT.match(spec) if isinstance(spec, str) else None
     if not m:
@@ -148,11 +167,8 @@ def validate(d: Mapping, hand: HandModel, src: str, partial: bool = False) -> di
     if not isinstance(sm, Mapping):
         raise InputError(f"{src}: field smoothing: expected an object {{step_weight, chunk}}, found {sm!r}")
     for k, v in sm.items():
-        if k == "step_weight":
-            _num(src, "smoothing.step_weight", v, strict=False)
-        elif k in ("chunk", "max_iter"):
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise InputError(f"{src}: field smoothing.{k}: expected a positive whole number, found {v!r}")
+        if k in ("step_weight", "chunk", "max_iter"):
+            _smooth_field(src, f"smoothing.{k}", k, v)
         else:
             raise InputError(f"{src}: field smoothing.{k}: expected step_weight, chunk or max_iter, found {k!r}")
     tips = d.get("tips")
@@ -166,6 +182,8 @@ def validate(d: Mapping, hand: HandModel, src: str, partial: bool = False) -> di
             _num(src, "vector.scaling", v, allow_auto=True)
         elif k == "huber_delta":
             _num(src, "vector.huber_delta", v)
+        elif k in ("step_weight", "max_iter"):
+            _smooth_field(src, f"vector.{k}", k, v)
         elif k == "vectors":
             if not isinstance(v, list) or not v:
                 raise InputError(f"{src}: field vector.vectors: expected a non-empty list of vectors, found {v!r}")
@@ -181,7 +199,7 @@ def validate(d: Mapping, hand: HandModel, src: str, partial: bool = False) -> di
                 if "weight" in e:
                     _num(src, p + ".weight", e["weight"], strict=False)
         else:
-            raise InputError(f"{src}: field vector.{k}: expected scaling, huber_delta or vectors, found {k!r}")
+            raise InputError(f"{src}: field vector.{k}: expected scaling, huber_delta, step_weight, max_iter or vectors, found {k!r}")
     dp = d.get("dexpilot", {})
     if not isinstance(dp, Mapping):
         raise InputError(f"{src}: field dexpilot: expected an object, found {dp!r}")
@@ -192,6 +210,8 @@ def validate(d: Mapping, hand: HandModel, src: str, partial: bool = False) -> di
                                  f"({', '.join(hand.fingers)}), thumb first, found {v!r}")
         elif k in ("scaling", "wrist_weight"):
             _num(src, f"dexpilot.{k}", v, allow_auto=True)
+        elif k in ("step_weight", "max_iter"):
+            _smooth_field(src, f"dexpilot.{k}", k, v)
         elif k in ("huber_delta", "project_dist", "escape_dist", "eta1", "eta2", "pinch_weight", "pair_weight"):
             _num(src, f"dexpilot.{k}", v)
         else:
