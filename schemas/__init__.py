@@ -260,3 +260,6 @@ WRIST_JOINTS = ("wrist_fe", "wrist_aa")
 GRASP_FAMILIES = (
     "prismatic_precision", "prismatic_power", "circular_power", "circular_precision", "heavy_power",
 )
+
+# Keypoint layouts and source formats (schemas/keypoints/*.json); imported last because it uses the loaders above.
+from .keypoint_files import KeypointFormat, KeypointLayout, list_keypoint_formats, load_keypoint_format, load_keypoint_layout  # noqa: E402,F401
