@@ -265,7 +265,7 @@ def retarget_cmd(
             df = _sort(glove_df.copy())
             if "sample" not in df.columns:
                 df["sample"] = df["frame"].astype("int64")
-            fingers, targets, hl, more = rt.glove_targets(df, human, hand, lengths)
+            fingers, targets, hl, more, kps = rt.glove_targets(df, human, hand, lengths)
             notes.extend(more)
         else:
             df = _sort(tips_df.copy())

@@ -495,18 +495,10 @@ def fidelity_summary(table, tol: float) -> dict[str, object]:
 
 # --------------------------------------------------------------------------- inputs → targets (the command's computations)
 def keypoint_names() -> tuple[str, ...]:
-    """The canonical 21 keypoint names (MediaPipe/MANO order) from the shipped data file."""
-    from handpipe.schemas import resource_dir
+    """The canonical 21 keypoint names (MediaPipe/MANO order, schemas/keypoints/canonical21.json)."""
+    from handpipe.schemas import load_keypoint_layout
 
-    p = resource_dir("keypoints") / "canonical21.json"
-    if p.exists():
-        import json
-
-        d = json.loads(p.read_text())
-        names = d.get("names") or [j["name"] if isinstance(j, dict) else j for j in d.get("joints", [])]
-        return tuple(names)
-    return ("wrist", "thumb_cmc", "thumb_mcp", "thumb_ip", "thumb_tip") + tuple(
-        f"{f}_{j}" for f in ("index", "middle", "ring", "little") for j in ("mcp", "pip", "dip", "tip"))
+    return tuple(load_keypoint_layout().names)
 
 
 def human_points_from_table(df) -> dict[str, np.ndarray]:
@@ -532,7 +524,21 @@ def glove_targets(df, human: HandModel, robot: HandModel, lengths: Mapping[str, 
     # the subject's hand is the scaled human24: scale the robot to those finger lengths
     hl = {s: {**human.finger_lengths(), **lengths.get(s, {})} for s in np.unique(subj)}
     notes = [] if lengths else ["no subjects table: glove fingertips from the unscaled human24 model"]
-    return fingers, targets, hl, notes
+    return fingers, targets, hl, notes, glove_keypoints(human, qh, subj, lengths)
+
+
+def glove_keypoints(human: HandModel, q: np.ndarray, subjects: np.ndarray,
+                    lengths: Mapping[str, Mapping[str, float]] | None) -> dict[str, np.ndarray]:
+    """The 21 keypoints (name → (N, 3), hand frame) of the per-subject scaled human24 at the glove angles."""
+    from .keypoints.fk import keypoints21
+
+    out = np.empty((len(q), 21, 3))
+    for s in np.unique(subjects):
+        rows = np.flatnonzero(subjects == s)
+        L = (lengths or {}).get(s)
+        h = human.scaled({f: v for f, v in L.items() if f in human.fingers and np.isfinite(v)}) if L else human
+        out[rows] = keypoints21(h, q[rows])
+    return {n: out[:, k] for k, n in enumerate(keypoint_names())}
 
 
 def open_hand_lengths(df, robot: HandModel, fingers: Sequence[str]) -> dict[str, dict[str, float]]:

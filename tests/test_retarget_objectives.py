@@ -1,0 +1,210 @@
+"""Retargeting objectives (position / vector / DexPilot), smoothing, fidelity columns, configs and `hands add`
+(fixed seeds; round trips FK → retarget → FK)."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from conftest import run_cli
+from handpipe.pipeline import io
+from handpipe.pipeline.errors import InputError
+from handpipe.stages import ik
+from handpipe.stages import retarget as rt
+from handpipe.stages import retarget_config as rc
+from handpipe.stages.handmodel import load_hand
+
+
+def _smooth(hand, n, keys, seed):
+    rng = np.random.default_rng(seed)
+    K = hand.lower + rng.random((keys, hand.n_joints)) * (hand.upper - hand.lower)
+    s = np.linspace(0, keys - 1, n)
+    i0 = np.minimum(np.floor(s).astype(int), keys - 2)
+    w = (s - i0)[:, None]
+    return K[i0] * (1 - w) + K[i0 + 1] * w
+
+
+def _jumps(q):
+    return int((np.abs(np.diff(q, axis=0)).max(axis=1) > 0.1).sum())
+
+
+def _frame(n, trials=1):
+    per = n // trials
+    return pd.DataFrame({"subject": ["S1"] * n, "sample": np.arange(n), "trial": np.repeat([f"t{i}" for i in range(trials)], per),
+                         "frame": np.tile(np.arange(per), trials)})
+
+
+def test_banded_solve_equals_the_dense_block_tridiagonal_solve():
+    rng = np.random.default_rng(0)
+    B, n = 7, 4
+    M = rng.normal(size=(B, n, n))
+    A = M @ np.swapaxes(M, 1, 2) + 3 * np.eye(n)
+    off, rhs = rng.random((B, n)), rng.normal(size=(B, n))
+    D = np.zeros((B * n, B * n))
+    for t in range(B):
+        D[t * n:(t + 1) * n, t * n:(t + 1) * n] = A[t]
+        if t < B - 1:
+            D[t * n + np.arange(n), (t + 1) * n + np.arange(n)] = -off[t]
+            D[(t + 1) * n + np.arange(n), t * n + np.arange(n)] = -off[t]
+    assert np.allclose(ik._banded_solve(A, off, rhs).ravel(), np.linalg.solve(D, rhs.ravel()), atol=1e-12)
+
+
+def test_smoothing_removes_jumps_on_a_redundant_hand_and_stays_exact():
+    # human24 fingers have four joints for a 3-D fingertip: equivalent postures exist, the per-frame solve
+    # switches between them; the coupled solve must not (the smoothness target of the issue, short sequence)
+    h = load_hand("human24")
+    q = _smooth(h, 900, 8, 1)
+    assert np.abs(np.diff(q, axis=0)).max() < 0.02
+    tips = h.fingertips(q)
+    df = _frame(900)
+    raw = rt.retarget_frame(h, df, list(h.fingers), tips, smooth=False)
+    sm = rt.retarget_frame(h, df, list(h.fingers), tips, smooth=True)
+    assert _jumps(raw[list(h.joint_names)].to_numpy()) > 0  # the sequence does provoke switches
+    assert _jumps(sm[list(h.joint_names)].to_numpy()) == 0
+    assert sm["residual_m"].median() < 1e-7 and sm["residual_m"].max() < 1e-4  # position still exact
+
+
+def test_chunk_boundaries_continue_from_the_previous_solution():
+    h = load_hand("human24")
+    q = _smooth(h, 600, 6, 3)
+    tips = h.fingertips(q)
+    tasks = [ik.VectorTask(ik.Point("palm"), ik.Point("tip", f)) for f in h.fingers]
+    start = rt.solve_ik(h, tips, h.fingers).q
+    r = ik.solve_tasks(h, tasks, tips, np.ones((600, 5)), start, np.zeros(600), step_weight=0.01, chunk=64)
+    steps = np.abs(np.diff(r.q, axis=0)).max(axis=1)
+    at = np.arange(64, 600, 64) - 1  # steps into each chunk's first frame
+    assert steps[at].max() < 0.05 and _jumps(r.q) == 0
+
+
+def test_vector_objective_scaled_round_trip():
+    # human vectors = robot palm → tip vectors / s: the vector objective with scaling s recovers the robot posture
+    h = load_hand("dexmart")
+    q = _smooth(h, 200, 4, 2)
+    tips = h.fingertips(q)
+    s = 1.7
+    pts = {"wrist": np.zeros((200, 3)), **{f"{f}_tip": tips[:, i] / s for i, f in enumerate(h.fingers)}}
+    cfg = rc.load_config(h)
+    cfg["vector"]["scaling"] = s
+    cfg["vector"]["huber_delta"] = 0.02
+    ob = rt.build_objective("vector", cfg, h, pts, np.eye(3), tips, list(h.fingers), rt.sequence_positions(np.zeros(200)))
+    assert len(ob.tasks) == 5 and ob.notes  # the MCP vectors are left out: fingertips only
+    assert np.allclose(ob.targets, tips)
+    r = ik.solve_tasks(h, ob.tasks, ob.targets, ob.weights, np.broadcast_to(h.mid(), q.shape), None,
+                       huber_delta=ob.huber_delta, max_iter=60)
+    assert np.median(r.err) < 1e-6 and np.abs(r.q - q).max() < 1e-3
+
+
+def test_dexpilot_projects_close_pinches_with_hysteresis():
+    d = np.array([[0.06], [0.04], [0.02], [0.04], [0.06], [0.04]])
+    pos = np.arange(6)
+    assert rt._hysteresis(d, 0.03, 0.05, pos)[:, 0].tolist() == [False, False, True, True, False, False]
+    # a human thumb–index pinch closing to 20 mm: the robot (the same hand) closes further than the human
+    h = load_hand("human24")
+    q = _smooth(h, 120, 3, 5)
+    tips = h.fingertips(q)
+    pts = {"wrist": np.zeros((120, 3)), **{f"{f}_tip": tips[:, i] for i, f in enumerate(h.fingers)}}
+    dist = np.linalg.norm(tips[:, 1] - tips[:, 0], axis=1)
+    cfg = rc.load_config(h)
+    cfg["dexpilot"]["scaling"] = 1.0
+    cfg["dexpilot"]["project_dist"] = float(np.percentile(dist, 30))
+    cfg["dexpilot"]["escape_dist"] = float(np.percentile(dist, 60))
+    ob = rt.build_objective("dexpilot", cfg, h, pts, np.eye(3), tips, list(h.fingers), np.arange(120))
+    k = [i for i, t in enumerate(ob.tasks) if str(t.origin) == "index_tip" and str(t.task) == "thumb_tip"][0]
+    proj = ob.weights[:, k] > 1
+    assert proj.any() and (~proj).any()
+    assert np.allclose(np.linalg.norm(ob.targets[proj, k], axis=1), cfg["dexpilot"]["eta1"], rtol=1e-3)
+    r = ik.solve_tasks(h, ob.tasks, ob.targets, ob.weights, q, np.zeros(120), huber_delta=ob.huber_delta,
+                       step_weight=1.0, max_iter=20)
+    got = np.linalg.norm(h.fingertips(r.q)[:, 1] - h.fingertips(r.q)[:, 0], axis=1)
+    assert np.median(got[proj]) < 0.5 * np.median(dist[proj])
+
+
+def test_lowpass_filter():
+    q = np.r_[np.zeros((5, 2)), np.ones((5, 2))]
+    pos = np.r_[np.arange(5), np.arange(5)]  # two trials: the second starts fresh
+    assert np.allclose(rt.lowpass(q, pos, 0.5), q)
+    pos = np.arange(10)
+    y = rt.lowpass(q, pos, 0.5)
+    assert np.allclose(y[5:, 0], 1 - 0.5 ** np.arange(1, 6))
+
+
+def test_config_validation_and_yaml_override(tmp_path):
+    h = load_hand("dexmart")
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"dexpilot": {"project_dist": -1}}))
+    with pytest.raises(InputError, match=r"bad.json: field dexpilot.project_dist: expected a number > 0"):
+        rc.load_config(h, bad)
+    bad.write_text(json.dumps({"vector": {"vectors": [{"origin": "palm", "task": "pinky_tip", "human": ["wrist", "index_tip"]}]}}))
+    with pytest.raises(InputError, match=r"field vector.vectors\[0\].task: expected a finger of dexmart"):
+        rc.load_config(h, bad)
+    y = tmp_path / "over.yaml"
+    y.write_text("smoothing:\n  step_weight: 0.5\ndexpilot:\n  escape_dist: 0.08\n")
+    cfg = rc.load_config(h, y)
+    assert cfg["smoothing"]["step_weight"] == 0.5 and cfg["dexpilot"]["escape_dist"] == 0.08
+    assert cfg["dexpilot"]["project_dist"] == 0.03 and len(cfg["vector"]["vectors"]) == 10  # the rest: shipped
+    # every shipped hand model has a shipped, valid config
+    from handpipe.stages.handmodel import list_hands
+
+    for name in list_hands():
+        assert rc.load_config(load_hand(name))["sources"][-1].endswith(f"{name}.json")
+
+
+def test_cli_objectives_write_fidelity_columns(tmp_path):
+    h = load_hand("dexmart")
+    q = _smooth(h, 150, 4, 7)
+    t = h.fingertips(q)
+    d = {"subject": ["S1"] * 150, "sample": np.arange(150), "trial": ["t1"] * 150, "frame": np.arange(150)}
+    for i, f in enumerate(h.fingers):
+        for k, a in enumerate("xyz"):
+            d[f"{f}_tip_{a}"] = t[:, i, k]
+    csv = tmp_path / "tips.csv"
+    pd.DataFrame(d).to_csv(csv, index=False)
+    for obj in ("position", "vector", "dexpilot"):
+        ds = tmp_path / f"ds_{obj}"
+        code, out, err = run_cli("fit", "retarget", "--fingertips", str(csv), "--robot", "dexmart", "--out", str(ds),
+                                 "--align", "none", "--no-scale", "--objective", obj, "--lowpass", "0.9")
+        assert code == 0, err
+        assert "fidelity" in out
+        df = io.read_table(ds / "retarget" / "dexmart.parquet")
+        assert {"objective_err_m", "pinch_index_human_m", "pinch_index_robot_m", "index_cos"} <= set(df.columns)
+        hum = np.linalg.norm(t[:, 1] - t[:, 0], axis=1)
+        assert np.allclose(df["pinch_index_human_m"], hum)
+        if obj == "position":  # same hand, reachable: the robot copies the human
+            assert np.abs(df["pinch_index_robot_m"] - hum).max() < 2e-3 and (df["index_cos"] > 0.999).all()
+        meta = io.table_metadata(ds / "retarget" / "dexmart.parquet")
+        assert meta["extra"]["objective"] == obj
+    code, out, err = run_cli("fit", "retarget", "--fingertips", str(csv), "--robot", "dexmart", "--out", str(tmp_path / "x"),
+                             "--objective", "nope")
+    assert code != 0 and "--objective: expected one of position, vector, dexpilot" in err
+
+
+def test_hands_add_urdf_writes_config_and_barrett_gets_the_fix(tmp_path, shared_data):
+    import shutil
+
+    src = shared_data / "dex-urdf" / "allegro_hand" / "allegro_hand_right.urdf"
+    urdf = tmp_path / "allegro.urdf"
+    shutil.copy(src, urdf)
+    code, out, err = run_cli("hands", "add", str(urdf))
+    assert code == 0, err
+    cfg_path = tmp_path / "allegro.retarget.json"
+    cfg = json.loads(cfg_path.read_text())
+    assert cfg["tips"]["thumb"] == "link_15.0_tip" and cfg["dexpilot"]["fingers"][0] == "thumb"
+    code, out, err = run_cli("hands", "show", str(urdf))
+    flat = out.replace("\n", "")
+    assert code == 0 and "retargeting config" in flat and "allegro.retarget.json" in flat
+    code, out, err = run_cli("hands", "add", str(urdf))
+    assert code != 0 and "--force" in err
+    b = tmp_path / "bhand.urdf"
+    shutil.copy(shared_data / "dex-urdf" / "barrett_hand" / "bhand_model.urdf", b)
+    code, out, err = run_cli("hands", "add", str(b))
+    assert code != 0 and "no fingertip link beyond it" in err and "fix:" in err
+    assert not (tmp_path / "bhand.retarget.json").exists()
+
+
+def test_one_rigid_fit():
+    from handpipe.stages import rigid
+    from handpipe.stages.rgbd import palm
+
+    assert palm.kabsch is rigid.kabsch and rt.kabsch is rigid.kabsch
