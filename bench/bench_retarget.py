@@ -15,8 +15,10 @@ in-process (the retargeting call only), the objective's own error (median over f
 error, mm: position = fingertip residual; vector = |s·human − robot| of the wrist → tip vectors; dexpilot = the
 same over its pinch-projected vectors), jumps (frame-to-frame joint steps > 0.1 rad) and the pinch distance error
 (median |robot − s·human| thumb–finger distance, mm).  Every error is measured with handpipe's FK of each tool's
-joints (equal to yourdfpy's, tests/test_urdf.py).  dex-retargeting is the ``bench`` extra
-(``pip install '.[bench]'``); without it its rows say why they are missing.
+joints (equal to yourdfpy's, tests/test_urdf.py).  dex-retargeting is no dependency of handpipe (not in
+pyproject.toml / uv.lock): install it into the venv for this benchmark with
+``.venv/bin/pip install torch==2.13.0 dex_retargeting`` (a CPU torch first, so pip does not pull a CUDA one);
+without it its rows say why they are missing.
 """
 from __future__ import annotations
 
