@@ -226,8 +226,9 @@ def retarget_cmd(
             tips_df = io.read_table(dataset / catalog.TABLES["fingertips"].path)
             input_tables.append("fingertips")
             source = str(dataset / "fingertips")
-        elif io.table_exists(dataset / "keypoints"):
-            tips_df = io.read_table(dataset / "keypoints")
+        elif "keypoints" in catalog.TABLES and io.table_exists(dataset / catalog.TABLES["keypoints"].path):
+            # a 21-keypoint table (ingest keypoints): its tips are the targets, its MCPs feed vector objectives
+            tips_df = io.read_table(dataset / catalog.TABLES["keypoints"].path)
             input_tables.append("keypoints")
             source = str(dataset / "keypoints")
     if tips_df is None:
