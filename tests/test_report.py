@@ -621,6 +621,9 @@ def test_cli_report_glove_retarget_stays_on_the_glove_frames(tmp_path):
             ret[f"{f}_target_{ax}"] = tips[:, k, a] + 0.002 * (a == 0)
     for i, j in enumerate(dex.joint_names):
         ret[j] = q[:, i]
+    for c in load_table_schema("retarget").column_names:  # fidelity columns: not what this test is about
+        if c not in ret:
+            ret[c] = np.nan
     ret = ret[[c for c in load_table_schema("retarget").column_names] + list(dex.joint_names)]
     io.write_table(ds / "retarget" / "dexmart.parquet", ret, "retarget",
                    extra_metadata={"robot": "dexmart", "scaled_lengths_m": L, "joints": list(dex.joint_names)})
