@@ -1,5 +1,11 @@
 """The IK solver of retargeting: closed-loop inverse kinematics, batched over frames (SPEC §7).
 
+``solve_tasks`` is the solver of every objective (position, vector, DexPilot: robot vectors that should equal
+target vectors, Huber-weighted), with the step regulariser that couples neighbouring frames of a sequence
+(block-tridiagonal Levenberg–Marquardt, one banded Cholesky per chunk and iteration).  ``solve_ik`` /
+``solve_sequence`` below are the per-frame fingertip-position solves that start it (and the whole solve for
+rows without a sequence).
+
 Solvers (per group of fingers that share joint variables, so e.g. every human24 or
 DEXMART finger is solved on its own, the two DexCo fingers together):
 
