@@ -204,8 +204,8 @@ def run_hand(key: str, n: int, work: Path, no_dex: bool, human_tips: np.ndarray)
         wall = time.perf_counter() - t0
         if p.returncode:
             raise RuntimeError(p.stderr[-2000:])
-        rows.append({"tool": "handpipe", "hand": key, "mode": mode, "frames": n, "cmd_fps": n / wall, "inproc_fps": n / dt,
-                     **metrics(hand, q, mode, tips_pos, human, s, fingers)})
+        rows.append(_done({"tool": "handpipe", "hand": key, "mode": mode, "frames": n, "cmd_fps": n / wall,
+                           "inproc_fps": n / dt, **metrics(hand, q, mode, tips_pos, human, s, fingers)}))
         if no_dex:
             continue
         # dex-retargeting: targets in the URDF root frame as (n, 21, 3) keypoint arrays
@@ -226,13 +226,30 @@ def run_hand(key: str, n: int, work: Path, no_dex: bool, human_tips: np.ndarray)
                             "--targets", str(work / "X.npy"), "--out", str(work / "qd.npy")], capture_output=True, text=True)
         wall = time.perf_counter() - t0
         if p.returncode:
-            rows.append({"tool": "dex-retargeting", "hand": key, "mode": mode, "error": p.stderr.strip().splitlines()[-1][:160]})
+            rows.append(_done({"tool": "dex-retargeting", "hand": key, "mode": mode,
+                               "error": p.stderr.strip().splitlines()[-1][:160]}))
             continue
         solve = json.loads(p.stdout.strip().splitlines()[-1])["solve_s"]
         qd = np.load(work / "qd.npy")
-        rows.append({"tool": "dex-retargeting", "hand": key, "mode": mode, "frames": n, "cmd_fps": n / wall,
-                     "inproc_fps": n / solve, **metrics(hand, qd, mode, tips_pos, human, s, fingers)})
+        rows.append(_done({"tool": "dex-retargeting", "hand": key, "mode": mode, "frames": n, "cmd_fps": n / wall,
+                           "inproc_fps": n / solve, **metrics(hand, qd, mode, tips_pos, human, s, fingers)}))
     return rows
+
+
+HEADER = (f"{'hand':<8} {'mode':<9} {'tool':<16} {'frames':>6} {'cmd f/s':>8} {'in-proc f/s':>11} {'obj err mm':>10} "
+          f"{'jumps':>6} {'pinch err mm':>12}")
+
+
+def _row(r: dict) -> str:
+    if "error" in r:
+        return f"{r['hand']:<8} {r['mode']:<9} {r['tool']:<16} not run: {r['error']}"
+    return (f"{r['hand']:<8} {r['mode']:<9} {r['tool']:<16} {r['frames']:>6} {r['cmd_fps']:>8.0f} {r['inproc_fps']:>11.0f} "
+            f"{r['err_mm']:>10.4f} {r['jumps']:>6} {r['pinch_mm']:>12.3f}")
+
+
+def _done(r: dict) -> dict:
+    print("  " + _row(r), file=sys.stderr, flush=True)  # each row as it is measured (a long run on a shared host)
+    return r
 
 
 def main(argv=None) -> int:
@@ -258,14 +275,9 @@ def main(argv=None) -> int:
                 print(f"({URDFS[key]} not found: set HANDPIPE_SHARED_DATA)")
                 continue
             rows += run_hand(key, a.frames, work, a.no_dex, human)
-    print(f"{'hand':<8} {'mode':<9} {'tool':<16} {'frames':>6} {'cmd f/s':>8} {'in-proc f/s':>11} {'obj err mm':>10} "
-          f"{'jumps':>6} {'pinch err mm':>12}")
+    print(HEADER)
     for r in rows:
-        if "error" in r:
-            print(f"{r['hand']:<8} {r['mode']:<9} {r['tool']:<16} not run: {r['error']}")
-            continue
-        print(f"{r['hand']:<8} {r['mode']:<9} {r['tool']:<16} {r['frames']:>6} {r['cmd_fps']:>8.0f} {r['inproc_fps']:>11.0f} "
-              f"{r['err_mm']:>10.4f} {r['jumps']:>6} {r['pinch_mm']:>12.3f}")
+        print(_row(r))
     print(f"(host: {os.cpu_count()} cpus, load average {load0:.1f} at start, {os.getloadavg()[0]:.1f} at end)")
     return 0
 
