@@ -17,11 +17,12 @@ export UV_PROJECT_ENVIRONMENT := $(VENV)
 # use the machine's Python, never one that uv would download
 export UV_PYTHON_DOWNLOADS := never
 
-.PHONY: demo test test-latest test-lowest bench sample-data install sysdeps lock lock-upgrade clean help
+.PHONY: demo test lint test-latest test-lowest bench sample-data install sysdeps lock lock-upgrade clean help
 
 help:
 	@echo "make demo          create .venv from uv.lock if needed, run every stage on sample_data/ into $(DEMO)/"
 	@echo "make test          run the test suite (in .venv, installed from uv.lock)"
+	@echo "make lint          ruff over the code, tests and benchmarks (config in pyproject.toml)"
 	@echo "make test-latest   the suite in $(LATEST) with the newest versions pyproject.toml allows (early warning)"
 	@echo "make test-lowest   the same with the oldest versions the lower bounds allow"
 	@echo "make bench         run the benchmarks in bench/"
@@ -77,6 +78,9 @@ test-lowest: sysdeps | $(UV)
 
 test: install
 	$(PY) -m pytest -q
+
+lint: install
+	$(VENV)/bin/ruff check pipeline stages schemas tests bench sample_data
 
 bench: install
 	@set -e; for b in bench/bench_*.py; do echo "== $$b"; $(PY) $$b; done

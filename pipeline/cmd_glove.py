@@ -16,7 +16,7 @@ from handpipe.stages.glove.ingest import IngestResult, auto_layout, ingest_recor
 from handpipe.stages.glove.layouts import load_layout
 from handpipe.stages.glove.mapping import DEFAULT_MAPPING, load_mapping
 
-from . import runner, ui
+from . import options, runner, ui
 from .errors import HandpipeError, InputError, TooManyBadRows
 
 STAGE = "ingest.glove"
@@ -108,6 +108,22 @@ def _sidecars(path: Path, root: Path, o: dict[str, Any]) -> dict[str, Any]:
         row["_trials"] = str(trials_file)
     side = ann.read_recording_sidecar(path)
     row.update({k: v for k, v in side.items() if v is not None})
+    named_by = side.get("_path") if side.get("calibration") else row.get("_trials")
+    if row.get("calibration") and not o.get("allow_outside"):
+        # a path written inside a data file is relative to that file and must stay in the input tree
+        trees = [Path(root), path.parent] + ([Path(named_by).parent] if named_by else [])
+        if not any(_inside(Path(row["calibration"]), t) for t in trees):
+            raise InputError(f"{named_by or path}: expected a calibration file inside the input folder {root}, found a path "
+                             f"leading outside it ({row['calibration']}); pass --allow-outside-paths if that is intended")
+    if "rate_hz" in row:
+        try:
+            ok = not isinstance(row["rate_hz"], bool) and 0 < float(row["rate_hz"]) < float("inf")
+        except (TypeError, ValueError):
+            ok = False
+        if not ok:
+            raise InputError(f"{named_by or side.get('_path') or path}: expected rate_hz to be a positive finite number (Hz), "
+                             f"found {row['rate_hz']!r}")
+        row["rate_hz"] = float(row["rate_hz"])
     if "calibration" not in row:
         for d in (path.parent, *path.parent.parents):
             c = d / "calibration.json"
@@ -117,6 +133,14 @@ def _sidecars(path: Path, root: Path, o: dict[str, Any]) -> dict[str, Any]:
             if d.resolve() == root.resolve():
                 break
     return row
+
+
+def _inside(p: Path, root: Path) -> bool:
+    try:
+        p.resolve().relative_to(root.resolve())
+        return True
+    except ValueError:
+        return False
 
 
 def process_file(task: dict[str, Any]) -> list[IngestResult]:
@@ -171,13 +195,13 @@ def _is_interval_file(p: Path) -> bool:
     return not ("trial" in head or "file" in head)
 
 
-def _sidecar_inputs(found: list[tuple[Path, str, Path]]) -> list[Path]:
+def _sidecar_inputs(found: list[tuple[Path, str, Path]], allow_outside: bool = False) -> list[Path]:
     extra = set()
     for f, _, root in found:
         for c in (ann.find_interval_annotations(f), f.with_suffix(".json") if f.suffix else None, f.parent / ann.TRIALS_SIDECAR):
             if c is not None and c.exists() and c != f:
                 extra.add(c)
-        side = _sidecars(f, root, {"annotations": None})
+        side = _sidecars(f, root, {"annotations": None, "allow_outside": allow_outside})
         for k in ("calibration", "_trials", "_path"):
             if side.get(k) and Path(side[k]).exists():
                 extra.add(Path(side[k]))
@@ -209,6 +233,10 @@ def ingest_glove_cmd(
     max_bad_fraction: float = typer.Option(0.01, "--max-bad-fraction", help="Fail (writing nothing) when more than this fraction of rows is quarantined."),
     jobs: int = typer.Option(1, "--jobs", "-j", help="Worker processes, one input file each (0: one per CPU)."),
     force: bool = typer.Option(False, "--force", help="Re-run even if inputs and parameters are unchanged."),
+    replace: bool = typer.Option(False, "--replace", help="Replace the whole tables. Default: replace only the recordings "
+                                 "(subject/session/trial) read now and keep the dataset's other recordings."),
+    allow_outside_paths: bool = typer.Option(False, "--allow-outside-paths", help="Accept calibration paths in trials CSVs and "
+                                             "recording sidecars that lead outside the input folder."),
 ) -> None:
     """Ingest CyberGlove recordings into a dataset: calibrated sensor angles (glove_sensors/, rad), the 24-DoF human
     model joints + wrist (glove/, rad, t in s), and rejected rows with reasons (quarantine/glove.parquet)."""
@@ -220,6 +248,8 @@ def ingest_glove_cmd(
         raise HandpipeError(f"--max-bad-fraction: expected a fraction in [0, 1], found {max_bad_fraction}")
     if rate is not None and rate <= 0:
         raise HandpipeError(f"--rate: expected a positive sample rate in Hz, found {rate}")
+    options.positive("--rate", rate, upper=1e7)
+    options.int_range("--jobs", jobs, 0, 4096)
     if layout != "auto":
         load_layout(layout)  # fail early on a bad layout
     for flag, v in (("--calibration", calibration), ("--mapping", mapping), ("--annotations", annotations)):
@@ -230,10 +260,12 @@ def ingest_glove_cmd(
     found = discover(list(paths), None if format == "auto" else format)
     opts = {"layout": None if layout == "auto" else layout, "calibration": str(calibration.resolve()) if calibration else None,
             "mapping": str(mapping.resolve()) if mapping else None, "annotations": str(annotations.resolve()) if annotations else None,
-            "subject": subject, "session": session, "rate": rate, "var": var, "units": units, "time_column": time_column}
+            "subject": subject, "session": session, "rate": rate, "var": var, "units": units, "time_column": time_column,
+            "allow_outside": allow_outside_paths}
     files = [p for p, _, _ in found]
-    inputs = files + _sidecar_inputs(found) + [Path(v) for v in (opts["calibration"], opts["mapping"], opts["annotations"]) if v]
-    params = {**opts, "paths": [str(p.resolve()) for p in files], "formats": [f for _, f, _ in found], "max_bad_fraction": max_bad_fraction}
+    inputs = files + _sidecar_inputs(found, allow_outside_paths) + [Path(v) for v in (opts["calibration"], opts["mapping"], opts["annotations"]) if v]
+    params = {**opts, "paths": [str(p.resolve()) for p in files], "formats": [f for _, f, _ in found], "max_bad_fraction": max_bad_fraction,
+              "replace": replace}
     tasks = [{"path": str(p), "format": f, "root": str(r), "options": opts, "auto_format": format == "auto"} for p, f, r in found]
     njobs = (os.cpu_count() or 1) if jobs == 0 else max(1, jobs)
     if njobs > 1:
@@ -286,8 +318,13 @@ def ingest_glove_cmd(
                   "estimated": {i["trial"]: i["estimated"] for i in per_rec}}
         summary = {"files": len(tasks), "recordings": len(results), "frames": int(len(glove)), "rows": int(rows), "quarantined": int(bad),
                    "recording_info": per_rec}
+        merge = {}
+        if not replace:   # incremental: the recordings read now replace their own rows, all others are kept
+            recs = runner.Replace(("subject", "session", "trial"), {(i["subject"], i["session"], i["trial"]) for i in per_rec}, "recording")
+            sources = {(str(t["path"]),) for t in tasks} | {(str(x),) for x in quarantine["source"].unique()}
+            merge = {"glove_sensors": recs, "glove": recs, "glove_quarantine": runner.Replace(("source",), sources, "source file")}
         return runner.StageOutput(tables={"glove_sensors": sensors, "glove": glove, "glove_quarantine": quarantine},
-                                  metadata={"glove_sensors": meta_s, "glove": meta_g}, summary=summary)
+                                  metadata={"glove_sensors": meta_s, "glove": meta_g}, summary=summary, replace=merge)
 
     res = runner.run_stage(STAGE, out, params, inputs, compute, force=force, log=ui.info)
     s = res.summary
@@ -306,6 +343,10 @@ def ingest_glove_cmd(
         ui.out.print(f"glove: {s.get('frames')} frames from {s.get('recordings')} recording(s); "
                      f"quarantined {q} row(s) ({(q / s['rows'] if s.get('rows') else 0):.2%})"
                      + (f" -> {out / 'quarantine' / 'glove.parquet'}" if q else ""))
+    m = res.merged.get("glove")
+    if m:
+        ui.out.print(f"glove: added {m['added']}, replaced {m['replaced']}, kept {m['kept']} recording(s) of the dataset "
+                     f"({res.rows.get('glove')} frames in all; --replace replaces the whole table)")
     ui.out.print(f"dataset: {out}  (glove/, glove_sensors/, quarantine/glove.parquet, manifest.json)")
 
 

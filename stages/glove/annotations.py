@@ -14,16 +14,14 @@
 from __future__ import annotations
 
 import csv
-import json
 import re
 from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
 
-from handpipe.pipeline.errors import InputError
-
-from .formats import read_graspdb_annotations
+from handpipe.schemas import read_data_file
+from handpipe.schemas.errors import InputError
 
 ANNOTATION_SUFFIXES = ("_annot-.txt", "_annot.txt", ".annot.txt", "_annot-.csv")
 TRIALS_SIDECAR = "trials.csv"
@@ -89,7 +87,7 @@ def read_trials_sidecar(path: Path) -> dict[str, dict[str, str]]:
         d = {h: v.strip() for h, v in zip(header, r) if h in TRIALS_COLUMNS and v.strip()}
         if "rate_hz" in d:
             try:
-                if float(d["rate_hz"]) <= 0:
+                if not 0 < float(d["rate_hz"]) < float("inf"):
                     raise ValueError
             except ValueError as e:
                 raise InputError.at(path, no, "a positive rate_hz", repr(d["rate_hz"])) from e
@@ -123,10 +121,7 @@ def read_recording_sidecar(recording: Path) -> dict[str, Any]:
     p = recording.with_suffix(".json") if recording.suffix else recording.with_name(recording.name + ".json")
     if p == recording or not p.exists():
         return {}
-    try:
-        d = json.loads(p.read_text())
-    except json.JSONDecodeError as e:
-        raise InputError.at(p, e.lineno, "a JSON recording sidecar", f"invalid JSON ({e.msg})") from e
+    d = read_data_file(p, "recording sidecar")
     if not isinstance(d, dict) or d.get("kind") == "glove_calibration":
         return {}
     allowed = {"kind", "rate_hz", "layout", "calibration", "units", "subject", "session", "trial", "grasp", "object", "format", "description"}

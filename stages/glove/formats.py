@@ -33,7 +33,7 @@ from typing import Any, Callable, Iterator, Sequence
 
 import numpy as np
 
-from handpipe.pipeline.errors import InputError
+from handpipe.schemas.errors import InputError
 
 FORMATS = ("graspdb", "csv", "serial", "mat")
 N_SLOTS = 23
@@ -323,7 +323,7 @@ def _decode_head(buf, lo: int, hi: int, L: int, ticks: np.ndarray, sw: np.ndarra
         hd = np.ndarray((m, 16), dtype=np.uint8, buffer=buf, offset=off, strides=(L, 1))[st].astype(np.int64)
         hd -= 48
 
-        def num(s0: int, wd: int) -> np.ndarray:
+        def num(s0: int, wd: int, hd: np.ndarray = hd) -> np.ndarray:
             v = hd[:, s0].copy()
             for p in range(s0 + 1, s0 + wd):
                 v *= 10
@@ -356,7 +356,9 @@ def _head_tables() -> tuple[np.ndarray, ...]:
         fix[p] = 0xFF
         tmpl[p] = v
     zero = np.where(keep == 0, 0x30, 0).astype(np.uint8)
-    as64 = lambda b: np.frombuffer(b.tobytes(), dtype="<u8")
+    def as64(b):
+        return np.frombuffer(b.tobytes(), dtype="<u8")
+
     return as64(keep), as64(zero), as64(fix), as64(tmpl)
 
 
@@ -1134,7 +1136,7 @@ def read_serial_capture(path: Path | str, n_sensors: int | None = None, *, rate:
             with open(path, "rb") as f:
                 head = f.read(8)
             raise InputError.at(path, 1, "CyberGlove serial records ('G'/'S', 18 or 22 sensor bytes, NUL)", f"bytes {head.hex()}",
-                                "give --layout for another sensor count")
+                                "give a `layout` for another sensor count", param="layout")
     cap = size // (n_sensors + 2) + 1
     raw = np.empty((cap, n_sensors), dtype=np.uint8)
     nums = np.empty(cap, dtype=np.int64)
@@ -1158,9 +1160,8 @@ def read_serial_capture(path: Path | str, n_sensors: int | None = None, *, rate:
 # ===================================================================================
 
 def _loadmat(path: Path) -> dict[str, Any]:
-    import scipy.io as sio
-
     import h5py
+    import scipy.io as sio
 
     try:
         return {k: v for k, v in sio.loadmat(path).items() if not k.startswith("__")}
@@ -1209,14 +1210,22 @@ def _sibling_time(path: Path, var: str, n_shape: tuple) -> Any | None:
 
 def read_mat(path: Path | str, var: str | None = None, *, rate: float | None = None) -> list[RawRecording]:
     """Recordings in a .mat file: NinaPro (``glove``) or the matrix/cells in ``var``."""
+    try:
+        return _read_mat(path, var, rate=rate)
+    except (ValueError, TypeError, IndexError) as e:   # strings, structs or objects where numbers belong
+        raise InputError.at(path, None, "numeric matrices (samples x channels) in the .mat file",
+                            f"data of another kind ({type(e).__name__})") from None
+
+
+def _read_mat(path: Path | str, var: str | None = None, *, rate: float | None = None) -> list[RawRecording]:
     path = Path(path)
     if path.stat().st_size == 0:
         raise InputError.at(path, None, "a MATLAB .mat file", "an empty file")
     d = _loadmat(path)
     if var is None:
         if "glove" not in d:
-            raise InputError.at(path, None, "a NinaPro 'glove' variable (or give --var NAME)",
-                                f"variables {sorted(d)}")
+            raise InputError.at(path, None, "a NinaPro 'glove' variable (or give `var`, the variable's name)",
+                                f"variables {sorted(d)}", param="var")
         g = np.asarray(d["glove"], dtype=np.float64)
         if g.ndim != 2:
             raise InputError.at(path, None, "'glove' as samples x channels", f"shape {g.shape}")

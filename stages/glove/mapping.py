@@ -10,7 +10,6 @@ one matrix ``A`` (outputs × sensors), so ``apply`` is a single matmul and
 """
 from __future__ import annotations
 
-import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -18,8 +17,8 @@ from typing import Sequence
 
 import numpy as np
 
-from handpipe.pipeline.errors import InputError
-from handpipe.schemas import HUMAN24_JOINTS, WRIST_JOINTS, SchemaError, resource_dir
+from handpipe.schemas import HUMAN24_JOINTS, WRIST_JOINTS, SchemaError, load_data_file
+from handpipe.schemas.errors import InputError
 
 from .layouts import Layout
 
@@ -92,17 +91,17 @@ class SensorMapping:
 
 def _read(spec: str | Path) -> tuple[dict, str]:
     s = str(spec)
-    if s in (DEFAULT_MAPPING, "default"):
-        p = resource_dir("gloves") / f"{DEFAULT_MAPPING}.json"
-    else:
-        p = Path(s)
-        if not p.exists():
-            raise InputError(f"{s}: expected a glove mapping JSON file (or 'default'), found nothing there")
-    text = p.read_text()
-    try:
-        return json.loads(text), str(p)
-    except json.JSONDecodeError as e:
-        raise InputError.at(p, e.lineno, "a JSON glove mapping", f"invalid JSON ({e.msg})") from e
+    if s not in (DEFAULT_MAPPING, "default") and not Path(s).is_file():
+        raise InputError(f"{s}: expected a glove mapping JSON/YAML file (or 'default'), found nothing there")
+    f = load_data_file("gloves", DEFAULT_MAPPING if s == "default" else s, "glove mapping")
+    return f.data, str(f.path)
+
+
+def _coef(w, source: str, joint: str, term: str) -> float:
+    """A mapping coefficient: a finite number (not a string, bool or null)."""
+    if isinstance(w, bool) or not isinstance(w, (int, float)) or not np.isfinite(w):
+        raise SchemaError(f"{source}: joint {joint!r}: expected a finite number as the coefficient of {term!r}, found {w!r}")
+    return float(w)
 
 
 def load_mapping(spec: str | Path, layout: Layout, sensors: Sequence[str] | None = None) -> SensorMapping:
@@ -111,7 +110,9 @@ def load_mapping(spec: str | Path, layout: Layout, sensors: Sequence[str] | None
     for key in ("outputs", "joints"):
         if key not in d:
             raise SchemaError(f"{source}: glove mapping is missing field {key!r}")
-    outputs = tuple(d["outputs"])
+    if not isinstance(d, dict) or not isinstance(d.get("outputs"), list) or not isinstance(d.get("joints"), dict):
+        raise SchemaError(f"{source}: expected a glove mapping with an 'outputs' list and a 'joints' object")
+    outputs = tuple(str(o) for o in d["outputs"])
     inputs = tuple(sensors) if sensors is not None else layout.sensors
     col = {s: i for i, s in enumerate(inputs)}
     rows: dict[str, np.ndarray] = {}
@@ -127,6 +128,9 @@ def load_mapping(spec: str | Path, layout: Layout, sensors: Sequence[str] | None
         if j in stack:
             raise SchemaError(f"{source}: estimate rules form a cycle through {j!r}")
         spec_j = joints.get(j)
+        if spec_j is not None and (not isinstance(spec_j, dict) or not isinstance(spec_j.get("terms", {}), dict)
+                                   or not isinstance(spec_j.get("estimate", {}), dict)):
+            raise SchemaError(f"{source}: joint {j!r}: expected an object with 'terms' (and 'estimate') mappings, found {type(spec_j).__name__}")
         if spec_j is None:
             raise SchemaError(f"{source}: output joint {j!r} has no entry in 'joints'")
         r = np.zeros(len(inputs))
@@ -137,14 +141,14 @@ def load_mapping(spec: str | Path, layout: Layout, sensors: Sequence[str] | None
             raise SchemaError(f"{source}: joint {j!r}: unknown sensor(s) {bad} (layout {layout.name} names them {list(layout.sensors)[:4]}...)")
         if all(n in col for n in names.values()):
             for t, w in terms.items():
-                r[col[names[t]]] += float(w)
+                r[col[names[t]]] += _coef(w, source, j, t)
             if spec_j.get("estimated"):
                 est.add(j)
         elif "estimate" in spec_j:
             for other, w in spec_j["estimate"].items():
                 if other not in outputs:
                     raise SchemaError(f"{source}: joint {j!r}: estimate uses {other!r}, which is not an output")
-                r += float(w) * row(other, stack + (j,))
+                r += _coef(w, source, j, other) * row(other, stack + (j,))
             est.add(j)
         else:
             missing = [n for n in names.values() if n not in col]
