@@ -8,7 +8,6 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from conftest import run_cli
 from handpipe.pipeline import io
 from handpipe.pipeline.errors import InputError
 from handpipe.stages import ik
@@ -151,7 +150,7 @@ def test_config_validation_and_yaml_override(tmp_path):
         assert rc.load_config(load_hand(name))["sources"][-1].endswith(f"{name}.json")
 
 
-def test_cli_objectives_write_fidelity_columns(tmp_path):
+def test_cli_objectives_write_fidelity_columns(run_cli, tmp_path):
     h = load_hand("dexmart")
     q = _smooth(h, 150, 4, 7)
     t = h.fingertips(q)
@@ -180,7 +179,7 @@ def test_cli_objectives_write_fidelity_columns(tmp_path):
     assert code != 0 and "--objective: expected one of position, vector, dexpilot" in err
 
 
-def test_hands_add_urdf_writes_config_and_barrett_gets_the_fix(tmp_path, shared_data):
+def test_hands_add_urdf_writes_config_and_barrett_gets_the_fix(run_cli, tmp_path, shared_data):
     import shutil
 
     src = shared_data / "dex-urdf" / "allegro_hand" / "allegro_hand_right.urdf"
