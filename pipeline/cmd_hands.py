@@ -2,13 +2,12 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 from typing import Optional
 
 import numpy as np
 import typer
 from rich.table import Table
-
-from pathlib import Path
 
 from handpipe.stages import retarget_config as rt_config
 from handpipe.stages.handmodel import list_hands, list_joint_maps, load_hand

@@ -510,8 +510,6 @@ def solve_tasks(hand: HandModel, tasks: Sequence[VectorTask], targets: np.ndarra
     ``weights`` (N, K) (0 switches a task off for a frame; NaN targets must have 0)."""
     targets = np.asarray(targets, float)
     N, K = targets.shape[:2]
-    n = hand.n_joints
-    lo, hi = hand.lower, hand.upper
     W = np.where(np.isfinite(targets).all(axis=2), np.asarray(weights, float), 0.0)
     T = np.nan_to_num(targets)
     if seq is None:
@@ -585,19 +583,19 @@ def _solve_task_group(hand, tasks, chains, T, W, q_init, lo, hi, pos, lam, scale
         cp = next_in.astype(float)
         tg, wt = T[R], W[R]
 
-        def evaluate(qv):
+        def evaluate(qv, tg=tg, wt=wt):
             V, JV = _points_fk(hand, tasks, qv, chains)
             r = tg - V
             rn = np.sqrt(np.einsum("bki,bki->bk", r, r))
             loss, irls = _huber(rn, huber_delta)
             return r, rn, np.einsum("bk,bk->b", wt, loss), JV, wt * irls
 
-        def prev_of(qv):
+        def prev_of(qv, prev_fixed=prev_fixed, qprev_fixed=qprev_fixed, prev_in=prev_in):
             out = np.where(prev_fixed[:, None], qprev_fixed, qv)
             out[1:] = np.where(prev_in[1:, None], qv[:-1], out[1:])
             return out
 
-        def step_cost(qv):
+        def step_cost(qv, cm=cm, prev_of=prev_of):
             d = qv - prev_of(qv)
             return 0.5 * lam * cm * np.einsum("bi,bi->b", d, d)
 
@@ -610,7 +608,8 @@ def _solve_task_group(hand, tasks, chains, T, W, q_init, lo, hi, pos, lam, scale
         mu = np.full(nseg, 1e-3 * scale)
         diag = np.arange(n)
         it = 0
-        for it in range(1, max_iter + 1):
+        for _ in range(max_iter):
+            it += 1
             # Gauss–Newton blocks Σ ω JᵀJ and gradients Σ ω Jᵀr, plus the step terms to both neighbours
             Jw = (JV * np.sqrt(om)[:, :, None, None]).reshape(B, 3 * len(tasks), n)
             A = np.swapaxes(Jw, 1, 2) @ Jw

@@ -14,6 +14,7 @@ from .handmodel import HandModel, manipulability
 from .ik import IKResult, _max_err, sequence_positions, solve_ik, solve_sequence  # noqa: F401  (public solver API)
 from .rigid import kabsch
 
+
 def finger_manipulability(hand: HandModel, q: np.ndarray, fingers: Sequence[str]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """finger → (σ1, σ2) of its translational Jacobian w.r.t. the independent joints that move it (SPEC §10).
 

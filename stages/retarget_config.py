@@ -226,7 +226,7 @@ def validate(d: Mapping, hand: HandModel, src: str, partial: bool = False) -> di
 def vector_tasks(cfg: Mapping, hand: HandModel) -> tuple[list[VectorTask], list[tuple[str, str]], list[float]]:
     """The vector objective's robot tasks, the human point pairs they follow and their weights."""
     tasks, human, w = [], [], []
-    for i, e in enumerate(cfg["vector"]["vectors"]):
+    for e in cfg["vector"]["vectors"]:
         tasks.append(VectorTask(robot_point(e["origin"], hand), robot_point(e["task"], hand)))
         human.append((e["human"][0], e["human"][1]))
         w.append(float(e.get("weight", 1.0)))
