@@ -75,7 +75,7 @@ STAGES: dict[str, StageSpec] = {
     ),
     "fit.retarget": StageSpec(
         "fit.retarget", "handpipe fit retarget", "fingertips → robot joints by closed-loop IK",
-        inputs=_pick("fingertips", "glove", "subjects"), outputs=_pick("retarget"),
+        inputs=_pick("fingertips", "keypoints", "glove", "subjects"), outputs=_pick("retarget"),
     ),
     "fit.workspace": StageSpec(
         "fit.workspace", "handpipe fit workspace", "sampled fingertip workspace with manipulability",
