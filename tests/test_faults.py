@@ -300,3 +300,23 @@ def test_zz_report_counts(capsys):
     with capsys.disabled():
         print(f"\nfault injection: {STATS['kills']} kills tried / {STATS['whole']} whole snapshots; "
               f"{CONC['pairs']} concurrent pairs / {CONC['complete']} with nothing lost")
+
+
+def test_ctrl_c_with_worker_processes_is_one_line(rgbd_case, tmp_path):
+    """Ctrl-C reaches the whole process group: workers stay quiet, the parent stops them and says one line."""
+    ds = tmp_path / "new"
+    p = hp("ingest", "rgbd", str(rgbd_case["root"] / "A"), "--out", str(ds), "--jobs", "2", "--chunk", "1",
+           start_new_session=True)
+    deadline = time.monotonic() + 60
+    kids = []
+    while not kids and time.monotonic() < deadline and p.poll() is None:
+        kids = subprocess.run(["pgrep", "-P", str(p.pid)], capture_output=True, text=True).stdout.split()
+        time.sleep(0.05)
+    if p.poll() is not None:
+        pytest.skip("the ingest finished before its workers could be interrupted")
+    os.killpg(p.pid, signal.SIGINT)
+    out, err = p.communicate(timeout=60)
+    assert p.returncode == 130 and err.strip() == f"interrupted; {ds} unchanged", err
+    assert not ds.exists()   # a new dataset with nothing committed is not left behind
+    time.sleep(0.5)
+    assert all(not os.path.exists(f"/proc/{k}") or "zombie" in open(f"/proc/{k}/status").read().lower() for k in kids)
