@@ -18,11 +18,11 @@ try:  # typer >= 0.29 ships its own copy of click
 except ImportError:  # pragma: no cover - older typer uses click itself
     from click.exceptions import ClickException
 
-from . import config as config_mod
-from . import ui
 from handpipe.schemas import SchemaError
 
-from .errors import HandpipeError
+from . import config as config_mod
+from . import ui
+from .errors import HandpipeError, cli_message
 
 app = typer.Typer(
     name="handpipe",
@@ -95,7 +95,7 @@ _register_features()
 
 def _print_error(e: Exception | str) -> None:
     # one line; the console interprets no markup or emoji codes in paths/file contents
-    msg = " ".join(str(e).split())
+    msg = cli_message(e) if isinstance(e, Exception) else " ".join(e.split())  # the parameters it names shown as flags
     ui.console.print("error:", style="red", end=" ")
     ui.console.print(msg, highlight=False, soft_wrap=True)
 

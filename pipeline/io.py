@@ -12,8 +12,9 @@ import json
 import os
 import shutil
 import uuid
+from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator
 
 import pandas as pd
 import pyarrow as pa
@@ -41,12 +42,26 @@ def replace_path(tmp: Path, final: Path) -> None:
         os.replace(tmp, final)
 
 
+@contextmanager
+def staged_path(final: Path | str) -> Iterator[Path]:
+    """The one temp-then-rename helper: a hidden sibling of ``final`` to write (a file or a directory),
+    moved onto ``final`` when the block ends, removed when it raises — nothing half-written is ever visible."""
+    final = Path(final)
+    final.parent.mkdir(parents=True, exist_ok=True)
+    tmp = _tmp_sibling(final)
+    try:
+        yield tmp
+        replace_path(tmp, final)
+    finally:
+        if tmp.is_dir() and not tmp.is_symlink():
+            shutil.rmtree(tmp, ignore_errors=True)
+        elif tmp.exists() or tmp.is_symlink():
+            tmp.unlink()
+
+
 def write_json_atomic(path: Path, obj: Any) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = _tmp_sibling(path)
-    tmp.write_text(json.dumps(obj, indent=2, sort_keys=False, default=str) + "\n")
-    os.replace(tmp, path)
+    with staged_path(path) as tmp:
+        tmp.write_text(json.dumps(obj, indent=2, sort_keys=False, default=str) + "\n")
 
 
 def to_arrow(df: pd.DataFrame, schema: TableSchema, extra_metadata: dict[str, Any] | None = None) -> pa.Table:
@@ -76,19 +91,24 @@ def write_table(path: Path | str, df: pd.DataFrame, schema: TableSchema | str,
     if isinstance(schema, str):
         schema = load_table_schema(schema)
     table = to_arrow(df, schema, extra_metadata)
-    target = _tmp_sibling(path) if atomic else path
-    target.parent.mkdir(parents=True, exist_ok=True)
-    if path.suffix == ".parquet":
-        _write_parquet(table, target)
-    else:
-        target.mkdir(parents=True, exist_ok=True)
-        part = [c for c in schema.partition_by if c in table.column_names]
-        if part and table.num_rows:
-            _write_partitioned(table, target, part, schema.name)
+
+    def write(target: Path) -> None:
+        target.parent.mkdir(parents=True, exist_ok=True)
+        if path.suffix == ".parquet":
+            _write_parquet(table, target)
         else:
-            _write_parquet(table, target / "part-0.parquet")
+            target.mkdir(parents=True, exist_ok=True)
+            part = [c for c in schema.partition_by if c in table.column_names]
+            if part and table.num_rows:
+                _write_partitioned(table, target, part, schema.name)
+            else:
+                _write_parquet(table, target / "part-0.parquet")
+
     if atomic:
-        replace_path(target, path)
+        with staged_path(path) as tmp:
+            write(tmp)
+    else:
+        write(path)
     return table.num_rows
 
 
@@ -371,6 +391,43 @@ def read_table(path: Path | str, schema: TableSchema | str | None = None, column
             schema.validate(df, source=str(path))
             df = schema.conform(df)
     return df
+
+
+def table_files(path: Path | str) -> list[Path]:
+    """The Parquet files of a table (the file itself, or the directory's files in path order, hidden ones left out)."""
+    p = Path(path)
+    if p.is_file():
+        return [p]
+    return sorted(f for f in p.rglob("*.parquet") if not any(part.startswith((".", "_")) for part in f.relative_to(p).parts))
+
+
+def partition_keys(path: Path | str, files: list[Path] | None = None) -> list[str]:
+    """Hive partition columns of a table directory (``k=v`` folders of its first file), in folder order."""
+    p = Path(path)
+    files = table_files(p) if files is None else files
+    if p.is_file() or not files:
+        return []
+    return [part.split("=", 1)[0] for part in files[0].relative_to(p).parts[:-1] if "=" in part]
+
+
+def scan_batches(path: Path | str, columns: list[str], batch_rows: int,
+                 files: list[Path] | None = None) -> Iterator[pa.RecordBatch]:
+    """A table's rows in a fixed order (file by file, in path order), in batches of at most ``batch_rows``.
+
+    ``pyarrow.dataset`` reads the files (hive partition columns come back as strings) without
+    pre-buffering, in 1 MiB pieces, so memory stays at one batch rather than one row group.
+    Columns a file does not have are left out of its batches.
+    """
+    p = Path(path)
+    files = table_files(p) if files is None else files
+    keys = partition_keys(p, files)
+    part = pads.partitioning(pa.schema([(k, pa.string()) for k in keys]), flavor="hive") if keys else None
+    opts = pads.ParquetFragmentScanOptions(pre_buffer=False, buffer_size=1 << 20)
+    for f in files:
+        ds = pads.dataset([str(f)], format="parquet", partitioning=part,
+                          partition_base_dir=str(p) if keys else None)
+        have = [c for c in columns if c in ds.schema.names]
+        yield from ds.to_batches(columns=have, batch_size=batch_rows, fragment_scan_options=opts, use_threads=False)
 
 
 def table_metadata(path: Path | str) -> dict[str, Any]:
