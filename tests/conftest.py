@@ -64,6 +64,8 @@ def declared_inputs_only(monkeypatch):
                 rel = p.resolve().relative_to(root).as_posix()
             except ValueError:
                 continue  # not in this dataset
+            # a table read through its snapshot resolves to .handpipe/objects/<run>/<table path>
+            rel = re.sub(r"^\.handpipe/(objects|snapshots)/[^/]+/", "", rel)
             names = _table_of(rel)
             if names and not allowed & set(names):
                 pytest.fail(f"stage {stage} read table {names[0]} ({rel}) without declaring it in "

@@ -21,8 +21,7 @@ import pytest
 
 from handpipe.pipeline import io, snapshot
 
-from conftest import REPO, run_cli
-
+REPO = Path(__file__).resolve().parents[1]
 GLOVE_SRC = REPO / "sample_data" / "glove" / "graspdb"
 RGBD_SRC = REPO / "sample_data" / "rgbd"
 KILL_POINTS = sorted(snapshot.POINTS)
@@ -87,7 +86,7 @@ def state(ds: Path, rels: list[str]) -> dict:
 
 
 @pytest.fixture(scope="module")
-def glove_case(tmp_path_factory):
+def glove_case(tmp_path_factory, run_cli):
     root = tmp_path_factory.mktemp("glove")
     a, b = _glove_inputs(root)
     base = root / "base"
@@ -96,12 +95,12 @@ def glove_case(tmp_path_factory):
     shutil.copytree(base, ref, symlinks=True)
     assert run_cli("-q", "ingest", "glove", str(b), "--out", str(ref))[0] == 0
     rels = TABLES["ingest glove"]
-    return {"root": root, "base": base, "args": ["ingest", "glove", str(b)], "rels": rels,
+    return {"root": root, "base": base, "args": ["ingest", "glove", str(b)], "rels": rels, "cli": run_cli,
             "old": state(base, rels), "new": state(ref, rels)}
 
 
 @pytest.fixture(scope="module")
-def rgbd_case(tmp_path_factory):
+def rgbd_case(tmp_path_factory, run_cli):
     root = tmp_path_factory.mktemp("rgbd")
     a, b = _rgbd_inputs(root)
     base = root / "base"
@@ -110,7 +109,7 @@ def rgbd_case(tmp_path_factory):
     shutil.copytree(base, ref, symlinks=True)
     assert run_cli("-q", "ingest", "rgbd", str(b), "--out", str(ref), "--jobs", "1")[0] == 0
     rels = TABLES["ingest rgbd"]
-    return {"root": root, "base": base, "args": ["ingest", "rgbd", str(b), "--jobs", "1"], "rels": rels,
+    return {"root": root, "base": base, "args": ["ingest", "rgbd", str(b), "--jobs", "1"], "rels": rels, "cli": run_cli,
             "old": state(base, rels), "new": state(ref, rels)}
 
 
@@ -127,7 +126,7 @@ def _kill_and_check(case: dict, point: int, tmp_path: Path, extra: list[str] = (
     assert seen["runs"] == want["runs"]
     STATS["whole"] += 1
     # the next command cleans up and ends where an uninterrupted run ends
-    code, out, err = run_cli("-q", *args)
+    code, out, err = case["cli"]("-q", *args)
     assert code == 0, err
     assert state(ds, case["rels"])["tables"] == case["new"]["tables"]
     assert snapshot.leftovers(ds) == [], snapshot.leftovers(ds)
@@ -148,7 +147,7 @@ FITS = {"synergies": (["fit", "synergies", "--no-weights"], "synergies/glove/syn
 
 
 @pytest.mark.parametrize("fit,point", [("synergies", 2), ("synergies", 4), ("synergies", 6), ("shm", 3), ("shm", 6)])
-def test_kill_fit_at_commit_points(glove_case, fit, point, tmp_path):
+def test_kill_fit_at_commit_points(glove_case, fit, point, tmp_path, run_cli):
     ds = tmp_path / "ds"
     shutil.copytree(glove_case["base"], ds, symlinks=True)
     cmd, table = FITS[fit]
@@ -167,7 +166,7 @@ def test_kill_fit_at_commit_points(glove_case, fit, point, tmp_path):
     assert snapshot.leftovers(ds) == [] and io.table_exists(ds / table)
 
 
-def test_repair_after_a_kill(glove_case, tmp_path):
+def test_repair_after_a_kill(glove_case, tmp_path, run_cli):
     ds = tmp_path / "ds"
     shutil.copytree(glove_case["base"], ds, symlinks=True)
     code, _, _ = hp_run(*glove_case["args"], "--out", str(ds), env={snapshot.FAULT_ENV: "kill:4"})
@@ -202,7 +201,7 @@ def test_interrupt_exits_130_and_leaves_the_dataset_unchanged(glove_case, sig, t
 
 
 @pytest.mark.parametrize("point", [1, 2, 3, 4, 5])
-def test_disk_error_while_writing_is_one_line_and_keeps_the_old_snapshot(glove_case, point, tmp_path, monkeypatch):
+def test_disk_error_while_writing_is_one_line_and_keeps_the_old_snapshot(glove_case, point, tmp_path, monkeypatch, run_cli):
     ds = tmp_path / "ds"
     shutil.copytree(glove_case["base"], ds, symlinks=True)
     monkeypatch.setenv(snapshot.FAULT_ENV, f"oserror:{point}")
@@ -216,7 +215,7 @@ def test_disk_error_while_writing_is_one_line_and_keeps_the_old_snapshot(glove_c
     assert snapshot.leftovers(ds) == []
 
 
-def test_real_write_error_names_the_path(glove_case, tmp_path, monkeypatch):
+def test_real_write_error_names_the_path(glove_case, tmp_path, monkeypatch, run_cli):
     """A real OSError from the filesystem layer (EROFS on the staging directory) is one line naming the path."""
     ds = tmp_path / "ds"
     shutil.copytree(glove_case["base"], ds, symlinks=True)
@@ -253,7 +252,7 @@ def test_two_ingests_at_once_lose_nothing(glove_case, rep, tmp_path):
     CONC["complete"] += 1
 
 
-def test_second_writer_stops_naming_the_holder(glove_case, tmp_path):
+def test_second_writer_stops_naming_the_holder(glove_case, tmp_path, run_cli):
     ds = tmp_path / "ds"
     shutil.copytree(glove_case["base"], ds, symlinks=True)
     holder = hp(*glove_case["args"], "--out", str(ds), env={snapshot.FAULT_ENV: "sleep:1", "HANDPIPE_FAULT_SLEEP": "60"})

@@ -7,7 +7,6 @@ or SchemaError (the CLI prints those as one line), say something, and write noth
 from __future__ import annotations
 
 import json
-import os
 import struct
 import tempfile
 import zlib
@@ -22,8 +21,7 @@ from hypothesis import strategies as st
 from handpipe.pipeline.errors import HandpipeError
 from handpipe.schemas import SchemaError
 
-from conftest import REPO, run_cli
-
+REPO = Path(__file__).resolve().parents[1]
 ONE_LINE = (HandpipeError, SchemaError)
 COUNTS = {"tried": 0, "one_line": 0}
 SETTINGS = settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow], database=None)
@@ -124,6 +122,7 @@ def test_serial_parses_or_one_line(data, n):
 @given(st.sampled_from(["text", "cells", "struct", "bool", "empty", "3d", "nan"]), st.integers(0, 3))
 def test_mat_parses_or_one_line(kind, n):
     import scipy.io as sio
+
     from handpipe.stages.glove import formats as fmt
     v = {"text": np.array(["a" * (n + 1), "b" * (n + 1)]), "cells": np.array([["x", 1]], dtype=object),
          "struct": {"a": np.ones((2, 2))}, "bool": np.ones((3, 2), bool), "empty": np.zeros((0, n)),
@@ -215,8 +214,13 @@ def test_calibration_parses_or_one_line(data, suffix):
 
 
 # ---------------------------------------------------------------------------------------------- named cases
-def cli_one_line(*args):
-    """A CLI run that must fail with exactly one line on stderr."""
+@pytest.fixture()
+def cli_one_line(run_cli):
+    """``cli_one_line(*args)``: a CLI run that must fail with exactly one line on stderr; returns the line."""
+    return lambda *args: _cli_one_line(run_cli, *args)
+
+
+def _cli_one_line(run_cli, *args):
     COUNTS["tried"] += 1
     code, out, err = run_cli(*args)
     lines = [ln for ln in err.strip().splitlines() if ln.strip()]
@@ -243,7 +247,7 @@ def _rgbd_dir(tmp_path, edit=None):
     return d
 
 
-def test_urdf_loop_and_truncation_name_the_joint_or_line(tmp_path):
+def test_urdf_loop_and_truncation_name_the_joint_or_line(tmp_path, cli_one_line):
     loop = URDF.replace(b'<parent link="palm"/><child link="a"/>', b'<parent link="b"/><child link="a"/>')
     p = tmp_path / "loop.urdf"
     p.write_bytes(loop)
@@ -257,7 +261,7 @@ def test_urdf_loop_and_truncation_name_the_joint_or_line(tmp_path):
     assert "j4" in cli_one_line("hands", "show", str(p))
 
 
-def test_png_declaring_a_huge_image_is_refused_from_the_header(tmp_path):
+def test_png_declaring_a_huge_image_is_refused_from_the_header(tmp_path, cli_one_line):
     from handpipe.stages.rgbd import png
     huge = _png(4, 3)
     huge = huge[:16] + struct.pack(">II", 30000, 30000) + huge[24:]
@@ -288,14 +292,14 @@ def test_bad_idat_crc_is_refused(tmp_path):
 
 @pytest.mark.parametrize("args", [["--chunk", "-3"], ["--chunk", "0"], ["--depth-scale", "inf"], ["--depth-scale", "nan"],
                                   ["--jobs", "-2"], ["--max-pixels", "0"], ["--export-cloud", "-1"]])
-def test_rgbd_options_are_validated(tmp_path, args):
+def test_rgbd_options_are_validated(tmp_path, args, cli_one_line):
     d = _rgbd_dir(tmp_path)
     msg = cli_one_line("ingest", "rgbd", str(d), "--out", str(tmp_path / "ds"), *args)
     assert args[0] in msg and not (tmp_path / "ds").exists()
 
 
 @pytest.mark.parametrize("args", [["--rate", "inf"], ["--rate", "-1"], ["--rate=nan"], ["--jobs", "-1"], ["--max-bad-fraction", "2"]])
-def test_glove_options_are_validated(tmp_path, args):
+def test_glove_options_are_validated(tmp_path, args, cli_one_line):
     d = _glove_dir(tmp_path)
     msg = cli_one_line("ingest", "glove", str(d), "--out", str(tmp_path / "ds"), *args)
     assert args[0].split("=")[0] in msg and not (tmp_path / "ds").exists()
@@ -304,7 +308,7 @@ def test_glove_options_are_validated(tmp_path, args):
 @pytest.mark.parametrize("row,expect", [("99999999999999999999,0.0", "non-negative integer frame id"),
                                         ("-1,0.0", "non-negative integer"), ("1.5,0.0", "non-negative integer"),
                                         ("0,0.5", "unique frame ids"), ("777,inf", "finite time"), ("777,nan", "finite time")])
-def test_frames_csv_ids_and_times(tmp_path, row, expect):
+def test_frames_csv_ids_and_times(tmp_path, row, expect, cli_one_line):
     def edit(d):
         lines = (d / "frames.csv").read_text().splitlines()
         parts = lines[2].split(",")
@@ -316,7 +320,7 @@ def test_frames_csv_ids_and_times(tmp_path, row, expect):
     assert expect in msg and "frames.csv:3" in msg
 
 
-def test_image_paths_outside_the_recording_are_refused(tmp_path):
+def test_image_paths_outside_the_recording_are_refused(tmp_path, cli_one_line):
     def edit(d):
         text = (d / "frames.csv").read_text().replace("color/000001.png", "../../../../etc/passwd", 1)
         (d / "frames.csv").write_text(text)
@@ -328,7 +332,7 @@ def test_image_paths_outside_the_recording_are_refused(tmp_path):
 @pytest.mark.parametrize("intr,expect", [({"fx": True}, "fx"), ({"fx": 1e308}, "focal"), ({"fx": 1e-300}, "focal"),
                                          ({"camera_matrix": {"data": [1, 2, 3]}}, "9 numbers"),
                                          ({"intrinsic_matrix": ["x"] * 9}, "9 numbers"), ({"width": 1.5}, "width")])
-def test_implausible_intrinsics(tmp_path, intr, expect):
+def test_implausible_intrinsics(tmp_path, intr, expect, cli_one_line):
     base = {"fx": 525.0, "fy": 525.0, "cx": 160.0, "cy": 120.0}
     if "camera_matrix" in intr or "intrinsic_matrix" in intr:
         base = {}
@@ -339,7 +343,7 @@ def test_implausible_intrinsics(tmp_path, intr, expect):
     assert expect in msg and str(p) in msg
 
 
-def test_mapping_coefficient_must_be_a_number(tmp_path):
+def test_mapping_coefficient_must_be_a_number(tmp_path, cli_one_line):
     base = json.loads((REPO / "schemas" / "gloves" / "mapping_human24_default.json").read_text())
     j = next(k for k, v in base["joints"].items() if v.get("terms"))
     t = next(iter(base["joints"][j]["terms"]))
@@ -350,7 +354,7 @@ def test_mapping_coefficient_must_be_a_number(tmp_path):
     assert "'x'" in msg and j in msg
 
 
-def test_mat_of_strings(tmp_path):
+def test_mat_of_strings(tmp_path, cli_one_line):
     import scipy.io as sio
     p = tmp_path / "rec" / "s.mat"
     p.parent.mkdir()
@@ -359,11 +363,11 @@ def test_mat_of_strings(tmp_path):
     assert str(p) in msg and "numeric" in msg
 
 
-def test_calibration_path_outside_the_input_is_refused_and_not_quoted(tmp_path):
+def test_calibration_path_outside_the_input_is_refused_and_not_quoted(tmp_path, cli_one_line):
     d = _glove_dir(tmp_path)
     secret = tmp_path / "secret.txt"
     secret.write_text("TOPSECRET :x: [red]x[/red]\n")
-    (d / "trials.csv").write_text(f"file,calibration\n01_ex01-rad-001-grasp-su01.txt,../secret.txt\n")
+    (d / "trials.csv").write_text("file,calibration\n01_ex01-rad-001-grasp-su01.txt,../secret.txt\n")
     msg = cli_one_line("ingest", "glove", str(d), "--out", str(tmp_path / "ds"), "--units", "raw")
     assert "outside" in msg and "TOPSECRET" not in msg
     # allowed: the file is read, and its unknown content is still not quoted
@@ -371,7 +375,7 @@ def test_calibration_path_outside_the_input_is_refused_and_not_quoted(tmp_path):
     assert "unknown kind" in msg and "TOPSECRET" not in msg
 
 
-def test_error_text_is_printed_without_markup_or_emoji(tmp_path):
+def test_error_text_is_printed_without_markup_or_emoji(tmp_path, cli_one_line):
     d = tmp_path / "a [bold]b[red] :x:"
     d.mkdir()
     (d / "junk.txt").write_text("not a glove file at all\n")
@@ -391,7 +395,7 @@ def test_fingertips_missing_a_coordinate_and_numeric_ids(tmp_path):
     assert df["session"].tolist() == ["1"]   # coerced to the schema's string ids before any IK
 
 
-def test_fingerprint_does_not_depend_on_how_paths_are_typed(tmp_path, monkeypatch):
+def test_fingerprint_does_not_depend_on_how_paths_are_typed(tmp_path, monkeypatch, run_cli):
     d = _glove_dir(tmp_path)
     monkeypatch.chdir(tmp_path)
     assert run_cli("-q", "ingest", "glove", "rec", "--out", "ds")[0] == 0

@@ -221,11 +221,10 @@ def test_row_counts_come_from_footers(tmp_path):
     assert sum(pq.ParquetFile(f).metadata.num_rows for f in io.data_files(tmp_path / "glove")) == 7
 
 
-def test_ingest_glove_adds_recordings_and_replace_replaces(tmp_path):
+def test_ingest_glove_adds_recordings_and_replace_replaces(tmp_path, repo, run_cli):
     import shutil
 
-    from conftest import REPO, run_cli
-    src = REPO / "sample_data" / "glove" / "graspdb"
+    src = repo / "sample_data" / "glove" / "graspdb"
     dirs = {}
     for su in ("su01", "su03"):
         d = tmp_path / su
