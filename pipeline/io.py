@@ -124,14 +124,8 @@ def write_part(path: Path | str, df: pd.DataFrame, schema: TableSchema | str,
     drop = [c for c in schema.partition_by if c in in_path and c in table.column_names]
     if drop:
         table = table.drop_columns(drop)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{uuid.uuid4().hex[:8]}")
-    try:
+    with staged_path(path) as tmp:
         _write_parquet(table, tmp)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
     return table.num_rows
 
 
