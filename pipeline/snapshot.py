@@ -582,6 +582,7 @@ def recover(dataset: Path) -> list[tuple[Path, str]]:
             _rm(p)
     if cur is not None and relink:
         ensure_links(dataset, relink)
+        _rm(meta_dir(dataset) / "trash")   # what the links replaced (a legacy table already in the snapshot)
     return done
 
 

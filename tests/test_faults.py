@@ -319,3 +319,24 @@ def test_ctrl_c_with_worker_processes_is_one_line(rgbd_case, tmp_path):
     assert not ds.exists()   # a new dataset with nothing committed is not left behind
     time.sleep(0.5)
     assert all(not os.path.exists(f"/proc/{k}") or "zombie" in open(f"/proc/{k}/status").read().lower() for k in kids)
+
+
+@pytest.mark.parametrize("point", [3, 5, 6])
+def test_kill_while_importing_an_older_dataset_loses_nothing(glove_case, point, tmp_path, run_cli):
+    """A dataset of an older handpipe (real directories + manifest.json) is imported as snapshot 1 by the next
+    writer; a kill during that import leaves its tables readable and the repair ends with nothing left over."""
+    legacy = tmp_path / "legacy"
+    df = io.read_table(glove_case["base"] / "glove")
+    io.write_table(legacy / "glove", df, "glove")
+    (legacy / "manifest.json").write_text(json.dumps({"handpipe_manifest": 1, "runs": [
+        {"stage": "ingest.glove", "key": None, "fingerprint": "x", "finished": "then",
+         "outputs": {"glove": {"path": "glove", "rows": len(df)}}}]}))
+    code, _, err = hp_run(*glove_case["args"], "--out", str(legacy), env={snapshot.FAULT_ENV: f"kill:{point}"})
+    STATS["kills"] += 1
+    assert code == -signal.SIGKILL, err
+    snapshot.release_all_pins()
+    assert len(io.read_table(legacy / "glove")) == len(df) and len(pd.read_parquet(legacy / "glove")) == len(df)
+    STATS["whole"] += 1
+    code, out, err = run_cli("dataset", "check", str(legacy), "--repair")
+    assert code == 0, out + err
+    assert len(io.read_table(legacy / "glove")) == len(df) and snapshot.leftovers(legacy) == []
