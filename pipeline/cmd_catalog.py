@@ -6,6 +6,7 @@ from pathlib import Path
 
 import typer
 from rich.table import Table
+from rich.text import Text
 
 from . import catalog, io, runner, ui
 from .errors import HandpipeError
@@ -85,7 +86,7 @@ def card_cmd(
     for k, v in s["tables"].items():
         t.add_row(k, str(v))
     for k in s["missing"]:
-        t.add_row(f"[dim]{k}[/dim]", "[dim]missing[/dim]")
+        t.add_row(Text(k, style="dim"), Text("missing", style="dim"))
     ui.out.print(t)
     for r in s["runs"]:
         ui.out.print(f"{r['finished']}  {r['stage']:<14} {r.get('key') or '':<10} {r['timings_s']['total']:8.2f} s  "

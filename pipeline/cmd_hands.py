@@ -7,6 +7,7 @@ from typing import Optional
 import numpy as np
 import typer
 from rich.table import Table
+from rich.text import Text
 
 from handpipe.stages.handmodel import list_hands, list_joint_maps, load_hand
 from handpipe.stages.urdf_hand import parse_tips
@@ -59,7 +60,7 @@ def show_cmd(
         if problems:
             raise HandpipeError(f"{name}: model check failed: " + "; ".join(problems))
         return
-    ui.out.print(f"[bold]{h.name}[/bold] — {h.description}")
+    ui.out.print(Text.assemble((h.name, "bold"), f" — {h.description}"))
     if h.source:
         ui.out.print(f"source: {h.source}")
     if h.meta.get("proposal"):
@@ -84,7 +85,7 @@ def show_cmd(
         ui.out.print(f"actuation matrix J_a ({len(h.actuation['joints'])} joints × {len(h.actuation['actuators'])} actuators): "
                      + ", ".join(h.actuation["actuators"]))
     if s["idle_joints"]:
-        ui.out.print("[yellow]note:[/yellow] joints that move no fingertip (retargeting leaves them at mid-range; "
+        ui.out.print(Text("note:", style="yellow"), "joints that move no fingertip (retargeting leaves them at mid-range; "
                      "name a link beyond them with --tips): " + ", ".join(s["idle_joints"]))
     if problems:
         raise HandpipeError(f"{name}: model check failed: " + "; ".join(problems))
