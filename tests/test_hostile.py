@@ -7,6 +7,7 @@ or SchemaError (the CLI prints those as one line), say something, and write noth
 from __future__ import annotations
 
 import json
+import os
 import struct
 import tempfile
 import zlib
@@ -24,7 +25,7 @@ from handpipe.schemas import SchemaError
 REPO = Path(__file__).resolve().parents[1]
 ONE_LINE = (HandpipeError, SchemaError)
 COUNTS = {"tried": 0, "one_line": 0}
-SETTINGS = settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow], database=None)
+SETTINGS = settings(max_examples=int(os.environ.get("HANDPIPE_HYPOTHESIS_EXAMPLES", "40")), deadline=None, derandomize="HANDPIPE_HYPOTHESIS_EXAMPLES" not in os.environ, suppress_health_check=[HealthCheck.too_slow], database=None)
 
 
 def parses_or_one_line(fn, *args, **kw):

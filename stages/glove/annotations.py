@@ -91,6 +91,9 @@ def read_trials_sidecar(path: Path) -> dict[str, dict[str, str]]:
                     raise ValueError
             except ValueError as e:
                 raise InputError.at(path, no, "a positive rate_hz", repr(d["rate_hz"])) from e
+        for c in ("calibration", "file"):
+            if "\0" in d.get(c, ""):
+                raise InputError.at(path, no, f"a file path in column {c!r}", "a value with a NUL byte")
         if "calibration" in d:
             d["calibration"] = str((path.parent / d["calibration"]).resolve())
         keys = []
@@ -129,6 +132,8 @@ def read_recording_sidecar(recording: Path) -> dict[str, Any]:
     if unknown:
         raise InputError.at(p, None, f"recording sidecar keys {sorted(allowed)}", f"unknown key(s) {unknown}")
     if "calibration" in d:
+        if not isinstance(d["calibration"], str) or "\0" in d["calibration"]:
+            raise InputError.at(p, None, "'calibration' to be a file path", repr(d["calibration"])[:60])
         d["calibration"] = str((p.parent / d["calibration"]).resolve())
     d["_path"] = str(p)
     return d
