@@ -449,7 +449,8 @@ def write_outputs(out: Path, result: StageOutput, stage: str, log: Callable[[str
     ``out/.handpipe-tmp/`` first and then renamed into place, so nothing half-written is ever visible."""
     spec = catalog.STAGES[stage]
     out = Path(out)
-    tmp_root = out / TMP_DIR / uuid.uuid4().hex[:12]
+    tmp_dir = snapshot.LEGACY_TMP   # a plain folder, not a snapshot dataset
+    tmp_root = out / tmp_dir / uuid.uuid4().hex[:12]
     tmp_root.mkdir(parents=True)
     staged: list[tuple[str, Path, Path]] = []
     try:
@@ -466,7 +467,7 @@ def write_outputs(out: Path, result: StageOutput, stage: str, log: Callable[[str
     finally:
         shutil.rmtree(tmp_root, ignore_errors=True)
         try:
-            (out / TMP_DIR).rmdir()
+            (out / tmp_dir).rmdir()
         except OSError:
             pass
     import pyarrow.parquet as pq
