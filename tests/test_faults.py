@@ -294,13 +294,6 @@ def test_fit_while_ingesting_records_what_it_read(glove_case, tmp_path):
     CONC["complete"] += 1
 
 
-def test_zz_report_counts(capsys):
-    """Prints the totals quoted in the issue's closing note (runs last in this file)."""
-    with capsys.disabled():
-        print(f"\nfault injection: {STATS['kills']} kills tried / {STATS['whole']} whole snapshots; "
-              f"{CONC['pairs']} concurrent pairs / {CONC['complete']} with nothing lost")
-
-
 def test_ctrl_c_with_worker_processes_is_one_line(rgbd_case, tmp_path):
     """Ctrl-C reaches the whole process group: workers stay quiet, the parent stops them and says one line."""
     ds = tmp_path / "new"
@@ -340,3 +333,10 @@ def test_kill_while_importing_an_older_dataset_loses_nothing(glove_case, point, 
     code, out, err = run_cli("dataset", "check", str(legacy), "--repair")
     assert code == 0, out + err
     assert len(io.read_table(legacy / "glove")) == len(df) and snapshot.leftovers(legacy) == []
+
+
+def test_zz_report_counts(capsys):
+    """Prints the totals quoted in the issue's closing note (runs last in this file)."""
+    with capsys.disabled():
+        print(f"\nfault injection: {STATS['kills']} kills tried / {STATS['whole']} whole snapshots; "
+              f"{CONC['pairs']} concurrent pairs / {CONC['complete']} with nothing lost")
