@@ -8,6 +8,7 @@ from typing import Optional
 import numpy as np
 import typer
 from rich.table import Table
+from rich.text import Text
 
 from handpipe.stages import retarget_config as rt_config
 from handpipe.stages.handmodel import list_hands, list_joint_maps, load_hand
@@ -63,7 +64,7 @@ def show_cmd(
         if problems:
             raise HandpipeError(f"{name}: model check failed: " + "; ".join(problems))
         return
-    ui.out.print(f"[bold]{h.name}[/bold] — {h.description}")
+    ui.out.print(Text.assemble((h.name, "bold"), f" — {h.description}"))
     if h.source:
         ui.out.print(f"source: {h.source}")
     if h.meta.get("proposal"):
@@ -88,7 +89,7 @@ def show_cmd(
         ui.out.print(f"actuation matrix J_a ({len(h.actuation['joints'])} joints × {len(h.actuation['actuators'])} actuators): "
                      + ", ".join(h.actuation["actuators"]))
     if s["idle_joints"]:
-        ui.out.print("[yellow]note:[/yellow] joints that move no fingertip (retargeting leaves them at mid-range; "
+        ui.out.print(Text("note:", style="yellow"), "joints that move no fingertip (retargeting leaves them at mid-range; "
                      "name a link beyond them with --tips): " + ", ".join(s["idle_joints"]))
     _print_config(cfg)
     if problems:
