@@ -52,7 +52,7 @@ def _rgbd_accuracy(d: Path, run_cli, io) -> list[tuple[str, str, str]]:
 
 def main() -> int:
     from handpipe.pipeline import io
-    from handpipe.pipeline.cmd_simulate import run_simulation
+    from handpipe.stages.simulate import run_simulation
     from handpipe.stages import grasp_synthesis as gs
     from handpipe.stages import simulate as sim
     from handpipe.stages.glove.layouts import load_layout

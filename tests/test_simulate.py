@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from handpipe.pipeline import io
-from handpipe.pipeline.cmd_simulate import run_simulation
+from handpipe.stages.simulate import run_simulation
 from handpipe.pipeline.errors import InputError
 from handpipe.schemas import HUMAN24_JOINTS, WRIST_JOINTS
 
