@@ -52,6 +52,9 @@ TABLES: dict[str, TableRef] = {
     "joint_ranking": _t("synergies/{fit}/joint_ranking.parquet", "joint_ranking", "joint importance ranking"),
     "shm": _t("synergies/{fit}/shm.parquet", "shm", "simplified hand models and their errors"),
     "shm_constraints": _t("synergies/{fit}/shm_constraints.parquet", "shm_constraints", "SHM dependent-joint coefficients"),
+    "sync": _t("sync/sync.parquet", "sync", "glove-camera clock offset and drift per session"),
+    "glove_calibration": _t("glove_calibration/glove_calibration.parquet", "glove_calibration",
+                            "per-subject glove sensor gain/offset fitted from camera fingertips"),
     "synergy_comparison": _t("synergies/comparisons/{pair}.parquet", "synergy_comparison", "principal angles between two synergy fits"),
 }
 
@@ -89,5 +92,13 @@ STAGES: dict[str, StageSpec] = {
     "fit.compare_synergies": StageSpec(
         "fit.compare_synergies", "handpipe fit compare-synergies", "principal angles between the synergies of two fits",
         inputs=_pick("synergies"), outputs=_pick("synergy_comparison"),
+    ),
+    "fit.sync": StageSpec(
+        "fit.sync", "handpipe fit sync", "glove-camera clock alignment from flexion seen by both",
+        inputs=_pick("glove", "fingertips", "subjects"), outputs=_pick("sync"),
+    ),
+    "fit.glove_calibration": StageSpec(
+        "fit.glove_calibration", "handpipe fit glove-calibration", "per-subject glove calibration from camera fingertips",
+        inputs=_pick("glove_sensors", "fingertips", "subjects", "sync"), outputs=_pick("glove_calibration"),
     ),
 }

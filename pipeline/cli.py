@@ -49,6 +49,7 @@ FEATURE_MODULES = (
     "cmd_retarget",
     "cmd_synergies",
     "cmd_simulate",
+    "cmd_calibrate",
     "cmd_report",
 )
 

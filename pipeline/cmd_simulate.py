@@ -6,6 +6,7 @@ The simulator itself (layout of the session folder, subjects, glove and camera m
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Optional
 
 import typer
 
@@ -26,6 +27,15 @@ def simulate_cmd(
     jobs: int = typer.Option(0, "--jobs", help="Worker processes (one subject each); 0: one per CPU. The files do not depend on it."),
     faults: float = typer.Option(0.0, "--faults", help="Fraction of glove rows corrupted like real links do (truncated/garbled text lines, "
                                  "dropped bytes/bad terminators in serial records); truth/joints.parquet 'fault' names them."),
+    camera_rate: Optional[float] = typer.Option(None, "--camera-rate", help="Synchronised session: per subject one continuous raw glove stream "
+                                                "and an RGB-D video of the same motion at this frame rate (Hz), each on its own clock "
+                                                "(truth/sync.parquet). Default: one RGB-D frame per grasp."),
+    clock_offset: float = typer.Option(0.0, "--clock-offset", help="With --camera-rate: the glove clock's reading at camera time 0, seconds."),
+    clock_drift: float = typer.Option(0.0, "--clock-drift", help="With --camera-rate: glove clock rate minus camera clock rate, ppm "
+                                      "(t_glove = offset + (1 + drift·1e-6)·t_camera)."),
+    glove_miscalibration: Optional[str] = typer.Option(None, "--glove-miscalibration", help="Record the glove through a wrong per-subject "
+                                                       "calibration, e.g. gain=0.1,offset_deg=5: each sensor's gain within ±10 %, offset within "
+                                                       "±5° (seeded; truth/glove_calibration.parquet undoes it)."),
 ) -> None:
     """Simulate a recording session with known truth: CyberGlove logs (GraspDB14 text and raw serial captures with
     calibrations), Kinect-like RGB-D frames with markers, and ground-truth tables (joint angles in rad, positions in m)."""
@@ -33,7 +43,8 @@ def simulate_cmd(
 
     with ui.progress("simulating subjects", total=subjects) as bar:
         s = run_simulation(out, subjects, grasps, seed, rgbd, glove, rate, image_size, jobs or os.cpu_count() or 1, faults,
-                           progress=bar.advance)
+                           progress=bar.advance, camera_rate=camera_rate, clock_offset=clock_offset, clock_drift=clock_drift,
+                           miscalibration=glove_miscalibration)
     c = s["counts"]
     size = sum(p.stat().st_size for p in Path(out).rglob("*") if p.is_file())
     ui.out.print(f"{out}: {c['subjects']} subjects, {c['trials']} trials ({c['glove_frames']} glove frames), "

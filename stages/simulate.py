@@ -551,6 +551,198 @@ def corrupt_serial_records(data: bytes, n_sensors: int, frames: np.ndarray, rng:
     return bytes(buf), kinds
 
 
+# --------------------------------------------------------------------------- synchronised sessions
+OPEN_HAND_HOLD = 1.5   # s: the open hand held at the start of a synchronised stream (the camera's calibration shot)
+VIDEO_JPEG_QUALITY = 90  # colour of synchronised videos: JPEG as RGB-D cameras stream it (9 kB vs 110 kB PNG at 320 × 240)
+OPEN_HAND_MARGIN = 0.25  # s: camera frames this close to the ends of that hold are not flagged open_hand
+
+
+@dataclass(frozen=True)
+class SyncClock:
+    """The two clocks of a synchronised session: ``t_glove = offset_s + (1 + drift_ppm·1e-6)·t_camera``."""
+
+    camera_rate: float     # Hz
+    offset_s: float = 0.0
+    drift_ppm: float = 0.0
+
+    def check(self) -> None:
+        if not (1.0 <= self.camera_rate <= 120.0):
+            raise InputError(f"--camera-rate: expected a camera frame rate of 1 to 120 Hz, found {self.camera_rate:g}")
+        if not abs(self.offset_s) <= 30.0:
+            raise InputError(f"--clock-offset: expected a clock offset of at most 30 s either way, found {self.offset_s:g}")
+        if not abs(self.drift_ppm) <= 1000.0:
+            raise InputError(f"--clock-drift: expected a drift of at most 1000 ppm either way, found {self.drift_ppm:g}")
+
+    def glove_time(self, t_camera: np.ndarray) -> np.ndarray:
+        return self.offset_s + (1.0 + 1e-6 * self.drift_ppm) * np.asarray(t_camera, float)
+
+    def camera_time(self, t_glove: np.ndarray) -> np.ndarray:
+        return (np.asarray(t_glove, float) - self.offset_s) / (1.0 + 1e-6 * self.drift_ppm)
+
+
+def parse_miscalibration(spec: str) -> tuple[float, float]:
+    """``gain=0.1,offset_deg=5`` -> (relative gain spread, offset spread in rad)."""
+    vals = {"gain": 0.0, "offset_deg": 0.0}
+    for item in str(spec).split(","):
+        k, _, v = item.strip().partition("=")
+        if k not in vals:
+            raise InputError(f"--glove-miscalibration: expected gain=FRACTION,offset_deg=DEGREES (e.g. gain=0.1,offset_deg=5), found {spec!r}")
+        try:
+            vals[k] = float(v)
+        except ValueError:
+            raise InputError(f"--glove-miscalibration: expected a number for {k}, found {v!r}") from None
+    if not (0.0 <= vals["gain"] <= 0.5 and 0.0 <= vals["offset_deg"] <= 30.0):
+        raise InputError(f"--glove-miscalibration: expected gain in [0, 0.5] and offset_deg in [0, 30], found {spec!r}")
+    return vals["gain"], float(np.deg2rad(vals["offset_deg"]))
+
+
+def miscalibrate(sm: GloveSensorModel, subject: str, rng: np.random.Generator, gain: float, offset: float):
+    """The wrong calibration a subject's glove is recorded through, and the truth that undoes it.
+
+    Each sensor's true angle is ``s = g_i·ŝ_i + o_i`` with ``ŝ`` what the prior (wrong) calibration gives,
+    ``g_i ~ U(1 − gain, 1 + gain)``, ``o_i ~ U(−offset, offset)`` rad: the prior is ``M' = diag(1/g)·M``,
+    ``b' = (b − o)/g`` of the exact ``s = M·raw + b``.  Returns (prior calibration, truth rows)."""
+    from handpipe.stages.glove.calibration import MatrixCalibration
+
+    S = len(sm.sensors)
+    g = 1.0 + rng.uniform(-gain, gain, S)
+    o = rng.uniform(-offset, offset, S)
+    prior = MatrixCalibration(tuple(sm.sensors), sm.matrix / g[:, None], (sm.intercept - o) / g, tuple(sm.sensors), "rad")
+    rows = [{"subject": subject, "sensor": n, "gain": float(g[i]), "offset": float(o[i])} for i, n in enumerate(sm.sensors)]
+    return prior, rows
+
+
+def _interp_rows(t_new: np.ndarray, t: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Linear interpolation of every column of ``y`` (n, k) sampled at ``t`` at the times ``t_new``."""
+    i = np.clip(np.searchsorted(t, t_new, side="right") - 1, 0, len(t) - 2)
+    w = np.clip((t_new - t[i]) / (t[i + 1] - t[i]), 0.0, 1.0)[:, None]
+    return y[i] * (1.0 - w) + y[i + 1] * w
+
+
+def simulate_sync_subject(job: tuple) -> dict[str, Any]:
+    """One subject of a synchronised session: a continuous raw glove stream and an RGB-D video.
+
+    The glove samples regularly on its own clock (``t_glove = k / rate``): first ``OPEN_HAND_HOLD`` s of the
+    open hand, then the trials back to back; the stream is one serial capture with its phase intervals.
+    The motion between glove samples is their linear interpolant, which the camera samples at
+    ``t_camera = j / camera_rate`` (``SyncClock.glove_time``) for as long as the glove records.  The camera
+    is still during each segment (open hand, each trial), placed where it sees the mid-hold grasp.  Frames
+    of the open-hand hold are flagged ``open_hand``; every frame carries the trial it was taken in."""
+    from handpipe.stages.glove import formats
+    from handpipe.stages.glove.layouts import load_layout
+    from handpipe.stages.rgbd import render as R
+    from handpipe.stages.rgbd.markers import load_markers
+
+    root, si, s, pairs, seed, rgbd, layout_name, rate, width, height, faults, sync, miscal = job
+    layout = load_layout(layout_name)
+    model = s.model()
+    rng = np.random.default_rng([seed, 7, si])
+    grasps = [gs.synthesize_grasp(model, o, t) for o, t in pairs]
+    snum = int(s.id[1:]) if s.id[1:].isdigit() else si + 1
+    sm = make_sensor_model(model, layout, rng)
+    prior, cal_truth = sm.calibration(), []
+    if miscal is not None:
+        prior, cal_truth = miscalibrate(sm, s.id, np.random.default_rng([seed, 17, si]), *miscal)
+    bounds = {"format": "serial", "bound_rad": recovery_bound(sm, layout), "rms_rad": recovery_rms(sm, layout)}
+    # --- the glove stream: open hand, then every trial, on one regular sample grid
+    n_open = int(round(OPEN_HAND_HOLD * rate))
+    q_open = anatomical(model.zero())
+    segs_q = [_clip(model, q_open + TREMOR_RAD * _tremor(n_open, rate, rng, model.n_joints))]
+    segs_w = [TREMOR_RAD * _tremor(n_open, rate, rng, 2)]
+    segs_phase = [np.full(n_open, "open_hand", dtype=object)]
+    seg_of = [np.zeros(n_open, dtype=np.int64)]   # 0: open hand, k: trial k
+    trials = []
+    for gi, (g, (o, task)) in enumerate(zip(grasps, pairs)):
+        stem = f"su{snum:02d}_{gi + 1:02d}_{o}-{task}"
+        tr = simulate_trial(model, s, g, rate, rng, session="1", trial=stem, t0=0.0)
+        trials.append(tr)
+        segs_q.append(tr.q)
+        segs_w.append(tr.wrist)
+        segs_phase.append(tr.phase.astype(object))
+        seg_of.append(np.full(len(tr.t), gi + 1, dtype=np.int64))
+    q_all, w_all = np.vstack(segs_q), np.vstack(segs_w)
+    phase_all, seg_all = np.concatenate(segs_phase), np.concatenate(seg_of)
+    n = len(q_all)
+    t_glove = np.arange(n) / rate
+    starts = np.concatenate([[0], np.cumsum([len(x) for x in seg_of])[:-1]])
+    for tr, k0 in zip(trials, starts[1:]):   # trials on the glove clock (truth, camera labels)
+        tr.t = t_glove[k0:k0 + len(tr.t)].copy()
+    s22, names22 = physical_sensor_angles(np.hstack([q_all, w_all]))
+    raw = sm.raw(s22[:, [names22.index(x) for x in sm.sensors]], rng)
+    gdir = Path(root) / "glove" / "serial" / f"su{snum:02d}"
+    gdir.mkdir(parents=True, exist_ok=True)
+    prior.save(gdir / "calibration.json")
+    stem = f"su{snum:02d}_stream"
+    rel = f"serial/su{snum:02d}/{stem}.raw"
+    formats.write_serial_capture(gdir / f"{stem}.raw", raw)
+    bad = fault_frames(n, faults, rng)
+    fault = np.full(n, None, dtype=object)
+    if len(bad):
+        data, kinds = corrupt_serial_records((gdir / f"{stem}.raw").read_bytes(), raw.shape[1], bad, rng)
+        (gdir / f"{stem}.raw").write_bytes(data)
+        fault[bad] = kinds
+    formats.write_graspdb_annotations(gdir / f"{stem}_annot-.txt", _intervals(phase_all.astype(str)))
+    lab_grasp = np.array([None] + [g.family or g.grasp_type for g in grasps], dtype=object)[seg_all]
+    lab_obj = np.array([None] + [g.object for g in grasps], dtype=object)[seg_all]
+    joints = pd.DataFrame({"subject": [s.id] * n, "session": ["1"] * n, "trial": [stem] * n,
+                           "frame": np.arange(n, dtype=np.int64), "t": t_glove, "phase": phase_all.astype(str),
+                           "grasp": lab_grasp, "object": lab_obj, "format": ["serial"] * n,
+                           **{j: q_all[:, i] for i, j in enumerate(HUMAN24_JOINTS)},
+                           **{j: w_all[:, i] for i, j in enumerate(WRIST_JOINTS)}, "fault": fault})
+    # --- the camera: its own clock, for as long as the glove records
+    t_cam0 = max(0.0, float(sync.camera_time(0.0)))
+    j0 = int(np.ceil(t_cam0 * sync.camera_rate - 1e-9))
+    j1 = int(np.floor(float(sync.camera_time(t_glove[-1])) * sync.camera_rate + 1e-9))
+    t_cam = np.arange(j0, j1 + 1) / sync.camera_rate
+    tg = sync.glove_time(t_cam)
+    q_cam = _clip(model, _interp_rows(tg, t_glove, q_all))
+    seg_cam = seg_all[np.clip(np.searchsorted(t_glove, tg, side="right") - 1, 0, n - 1)]
+    markers = load_markers("default")
+    intr = camera_intrinsics(width, height)
+    fi = list(model.fingers)
+    lf0 = model.link_frames(np.zeros((1, model.n_joints)))
+    palm_centre = np.array([lf0[f][0, 2, :3, 3] for f in fi if f != "thumb"]).mean(axis=0) * np.array([1.0, 0.6, 1.0])
+    def shots():   # rendered one at a time and written straight away: a video does not fit in memory
+        for k in range(len(trials) + 1):
+            sel = np.flatnonzero(seg_cam == k)
+            if not len(sel):
+                continue
+            tr = trials[k - 1] if k else None
+            if tr is None:
+                q_view = q_open
+            else:
+                b = tr.durations["rest"] + tr.durations["open"] + tr.durations["close"] + 0.5 * tr.durations["hold"]
+                q_view = tr.q[int(np.clip(np.searchsorted(tr.t - tr.t[0], b), 0, len(tr.t) - 1))]
+            T_wh = random_hand_pose(rng)
+            extra = object_primitives(tr.grasp, palm_centre, T_wh) if tr is not None else []
+            pose = presented_view(model, q_view, extra, T_wh, markers, rng, palm_centre + np.array([0, 0.03, 0.0]), intr,
+                                  tr is None)
+            cam = R.Camera(intr["fx"], intr["fy"], intr["cx"], intr["cy"], width, height, pose)
+            for j in sel:
+                fr = R.render_hand_frame(model, q_cam[j], cam, T_wh, markers, rng, extra=extra)
+                held = tr is None and OPEN_HAND_MARGIN <= tg[j] <= OPEN_HAND_HOLD - OPEN_HAND_MARGIN
+                yield RGBDFrame(s.id, "open_hand" if held else "motion", None if tr is None else tr.trial,
+                                float(t_cam[j]), q_cam[j], fr, pose)
+    out: dict[str, Any] = {"subject": s.id, "bounds": bounds, "trials": trials, "fmt_of": {}, "faults": {},
+                           "grasp_extra": {}, "frames_rows": [], "pose_rows": [], "marker_rows": [],
+                           "calibration_rows": cal_truth, "truth_joints": joints}
+    out["trials_rows"] = [{"file": rel, "trial": stem, "subject": s.id, "session": "1", "grasp": "", "object": "", "task": "",
+                           "format": "serial", "rate_hz": rate, "calibration": f"serial/su{snum:02d}/calibration.json",
+                           "layout": layout.name}]
+    for tr in trials:
+        out["fmt_of"][tr.trial] = "serial"
+        out["grasp_extra"][tr.trial] = {"format": "serial", "file": f"glove/{rel}", "glove": layout.name, "rate": rate,
+                                        "bound_max": max(bounds["bound_rad"].values()), "rms_max": max(bounds["rms_rad"].values())}
+    if len(bad):
+        out["faults"][stem] = dict(zip(bad.tolist(), fault[bad].tolist()))
+    out["sync_row"] = {"subject": s.id, "session": "1", "glove_trial": stem, "offset_s": sync.offset_s,
+                       "drift_ppm": sync.drift_ppm, "camera_rate_hz": sync.camera_rate, "glove_rate_hz": float(rate),
+                       "camera_frames": len(t_cam)}
+    _rgbd_subject(Path(root), s, snum, model, trials, rng, width, height, out["frames_rows"], out["pose_rows"],
+                  out["marker_rows"], shots=shots(), video=True)
+    return out
+
+
 # --------------------------------------------------------------------------- the session on disk
 def _handpipe_version() -> str:
     from importlib import metadata
@@ -622,8 +814,15 @@ def _open3d_intrinsic(intr: dict[str, float]) -> dict[str, Any]:
 
 def run_simulation(out: Path, n_subjects: int = 5, grasps: str = "default", seed: int = 0, rgbd: bool = True,
                    glove: int = 22, rate: float = 50.0, image_size: str = "320x240", jobs: int = 1,
-                   faults: float = 0.0, progress: Callable[[], Any] | None = None) -> dict[str, Any]:
+                   faults: float = 0.0, progress: Callable[[], Any] | None = None, *, camera_rate: float | None = None,
+                   clock_offset: float = 0.0, clock_drift: float = 0.0, miscalibration: str | None = None) -> dict[str, Any]:
     """Simulate a session into ``out``; returns the summary written to ``simulation.json``.
+
+    ``camera_rate`` (Hz) makes a *synchronised* session (see ``simulate_sync_subject``): per subject one
+    continuous raw glove stream on the glove's clock and an RGB-D video of the same motion on the camera's
+    clock, ``t_glove = clock_offset + (1 + clock_drift·1e-6)·t_camera``.  ``miscalibration``
+    (``"gain=0.1,offset_deg=5"``) records the glove through a wrong per-subject calibration (see
+    ``miscalibrate``); ``truth/sync.parquet`` and ``truth/glove_calibration.parquet`` hold the truth.
 
     Layout of ``out`` (everything deterministic for a given ``seed``)::
 
@@ -660,6 +859,15 @@ def run_simulation(out: Path, n_subjects: int = 5, grasps: str = "default", seed
     width, height = _parse_size(image_size)
     pairs = parse_grasps(grasps)
     layout = load_layout(f"cyberglove{glove}")
+    sync = None
+    if camera_rate is not None:
+        if not rgbd:
+            raise InputError("--camera-rate: expected RGB-D frames for a synchronised session, found --no-rgbd")
+        sync = SyncClock(float(camera_rate), float(clock_offset), float(clock_drift))
+        sync.check()
+    elif clock_offset or clock_drift:
+        raise InputError("--clock-offset/--clock-drift: expected --camera-rate HZ too (they describe the camera's clock)")
+    miscal = parse_miscalibration(miscalibration) if miscalibration else None
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise InputError(f"{out}: expected a folder to write the session into (--out), found a file")
@@ -667,7 +875,8 @@ def run_simulation(out: Path, n_subjects: int = 5, grasps: str = "default", seed
     tmp = out / f".simulate-tmp-{uuid.uuid4().hex[:8]}"
     tmp.mkdir()
     try:
-        summary = _simulate_into(tmp, n_subjects, pairs, seed, rgbd, layout, rate, width, height, jobs, faults, progress)
+        summary = _simulate_into(tmp, n_subjects, pairs, seed, rgbd, layout, rate, width, height, jobs, faults, progress,
+                                 sync, miscal)
         summary["parameters"]["grasps"] = grasps
         (tmp / "simulation.json").write_text(json.dumps(summary, indent=2, default=str) + "\n")
         (tmp / "README.md").write_text(_readme(summary))
@@ -687,7 +896,9 @@ def _simulate_subject(job: tuple) -> dict[str, Any]:
     from handpipe.stages.glove import formats
     from handpipe.stages.glove.layouts import load_layout
 
-    root, si, s, pairs, seed, rgbd, layout_name, rate, width, height, faults = job
+    root, si, s, pairs, seed, rgbd, layout_name, rate, width, height, faults, sync, miscal = job
+    if sync is not None:
+        return simulate_sync_subject(job)
     layout = load_layout(layout_name)
     model = s.model()
     rng = np.random.default_rng([seed, 7, si])
@@ -695,15 +906,19 @@ def _simulate_subject(job: tuple) -> dict[str, Any]:
     fmt = "graspdb" if si % 2 == 0 else "serial"
     snum = int(s.id[1:]) if s.id[1:].isdigit() else si + 1
     sm = make_sensor_model(model, layout, rng)
+    prior = sm.calibration()
+    cal_truth: list[dict] = []
+    if miscal is not None:
+        prior, cal_truth = miscalibrate(sm, s.id, np.random.default_rng([seed, 17, si]), *miscal)
     bounds = {"format": fmt, "bound_rad": recovery_bound(sm, layout), "rms_rad": recovery_rms(sm, layout)}
     b_max, r_max = max(bounds["bound_rad"].values()), max(bounds["rms_rad"].values())
     out: dict[str, Any] = {"subject": s.id, "bounds": bounds, "trials_rows": [], "trials": [], "fmt_of": {}, "faults": {},
-                           "grasp_extra": {}, "frames_rows": [], "pose_rows": [], "marker_rows": []}
+                           "grasp_extra": {}, "frames_rows": [], "pose_rows": [], "marker_rows": [], "calibration_rows": cal_truth}
     t_clock = 5.0  # s: the open-hand calibration shot comes first
     gdir = Path(root) / "glove"
     if fmt == "serial":
         (gdir / "serial" / f"su{snum:02d}").mkdir(parents=True, exist_ok=True)
-        sm.calibration().save(gdir / "serial" / f"su{snum:02d}" / "calibration.json")
+        prior.save(gdir / "serial" / f"su{snum:02d}" / "calibration.json")
         cal_rel = f"serial/su{snum:02d}/calibration.json"
     else:
         (gdir / "graspdb").mkdir(parents=True, exist_ok=True)
@@ -719,6 +934,8 @@ def _simulate_subject(job: tuple) -> dict[str, Any]:
                                 jitter=TIMESTAMP_JITTER if fmt == "graspdb" else 0.0)
         t_clock = float(tr.t[-1]) + TRIAL_GAP
         raw, angles = glove_readings(tr, sm, rng)
+        if miscal is not None:  # what the acquisition software writes is what its (wrong) calibration says
+            angles = prior.apply(raw)
         bad = fault_frames(len(tr.t), faults, rng)
         if fmt == "graspdb":
             # the GraspDB clock: session start (START + one hour per subject) + the trial's session time
@@ -749,12 +966,14 @@ def _simulate_subject(job: tuple) -> dict[str, Any]:
 
 
 def _simulate_into(root: Path, n_subjects, pairs, seed, rgbd, layout, rate, width, height, jobs: int,
-                   faults: float = 0.0, progress: Callable[[], Any] | None = None) -> dict[str, Any]:
+                   faults: float = 0.0, progress: Callable[[], Any] | None = None, sync: "SyncClock | None" = None,
+                   miscal: tuple[float, float] | None = None) -> dict[str, Any]:
     from handpipe.stages.subjects import make_subjects, subjects_frame
 
     subjects = make_subjects(n_subjects, seed)
     (root / "glove").mkdir()
-    tasks = [(root, si, s, pairs, seed, rgbd, layout.name, rate, width, height, faults) for si, s in enumerate(subjects)]
+    tasks = [(root, si, s, pairs, seed, rgbd, layout.name, rate, width, height, faults, sync, miscal)
+             for si, s in enumerate(subjects)]
     results = []
     tick = progress or (lambda: None)   # one tick per finished subject
     if jobs <= 1 or len(tasks) == 1:
@@ -783,7 +1002,8 @@ def _simulate_into(root: Path, n_subjects, pairs, seed, rgbd, layout, rate, widt
         w.writeheader()
         w.writerows(trials_rows)
     truth = {
-        "joints": truth_joints_frame(all_trials, fmt_of, fault_of),
+        "joints": (pd.concat([r["truth_joints"] for r in results], ignore_index=True) if sync is not None
+                   else truth_joints_frame(all_trials, fmt_of, fault_of)),
         "grasps": truth_grasps_frame(all_trials, grasp_extra),
         "subjects": subjects_frame(subjects),
     }
@@ -791,10 +1011,14 @@ def _simulate_into(root: Path, n_subjects, pairs, seed, rgbd, layout, rate, widt
         truth["rgbd_frames"] = pd.DataFrame(frames_rows)
         truth["palm_pose"] = pd.DataFrame([row for r in results for row in r["pose_rows"]])
         truth["markers"] = pd.DataFrame([row for r in results for row in r["marker_rows"]])
+    if sync is not None:
+        truth["sync"] = pd.DataFrame([r["sync_row"] for r in results])
+    if miscal is not None:
+        truth["glove_calibration"] = pd.DataFrame([row for r in results for row in r["calibration_rows"]])
     (root / "truth").mkdir()
     for name, df in truth.items():
         _write_truth(root / "truth" / f"{name}.parquet", df, f"truth_{name}")
-    return {
+    summary = {
         "handpipe_simulation": 1,
         "handpipe_version": _handpipe_version(),
         "parameters": {"subjects": n_subjects, "seed": seed, "rgbd": rgbd, "glove": layout.name, "rate_hz": rate,
@@ -802,7 +1026,7 @@ def _simulate_into(root: Path, n_subjects, pairs, seed, rgbd, layout, rate, widt
                        "crosstalk_abduction": CROSSTALK_ABD, "crosstalk_flexion": CROSSTALK_FLEX,
                        "faults": faults},
         "grasps": [{"object": o, "task": t} for o, t in pairs],
-        "counts": {"subjects": len(subjects), "trials": len(all_trials), "glove_frames": int(sum(len(t.t) for t in all_trials)),
+        "counts": {"subjects": len(subjects), "trials": len(all_trials), "glove_frames": int(len(truth["joints"])),
                    "rgbd_frames": len(frames_rows), "corrupted_glove_rows": int(sum(len(v) for v in fault_of.values()))},
         "families": {k: int(v) for k, v in pd.Series([r["grasp"] for r in trials_rows]).value_counts().sort_index().items()},
         "recovery": {
@@ -811,6 +1035,13 @@ def _simulate_into(root: Path, n_subjects, pairs, seed, rgbd, layout, rate, widt
             "subjects": bounds,
         },
     }
+    if sync is not None:
+        summary["parameters"].update({"camera_rate_hz": sync.camera_rate, "clock_offset_s": sync.offset_s,
+                                      "clock_drift_ppm": sync.drift_ppm})
+        summary["counts"]["glove_streams"] = len(results)
+    if miscal is not None:
+        summary["parameters"]["glove_miscalibration"] = {"gain": miscal[0], "offset_deg": float(np.rad2deg(miscal[1]))}
+    return summary
 
 
 def _write_truth(path: Path, df: pd.DataFrame, schema_name: str) -> None:
@@ -832,7 +1063,8 @@ def _write_truth(path: Path, df: pd.DataFrame, schema_name: str) -> None:
                    use_byte_stream_split=floats or False)
 
 
-def _rgbd_subject(root, s, snum, model, trials, rng, width, height, frames_rows, pose_rows, marker_rows) -> None:
+def _rgbd_subject(root, s, snum, model, trials, rng, width, height, frames_rows, pose_rows, marker_rows, shots=None,
+                  video: bool = False) -> None:
     from handpipe.stages.rgbd.frames import RecordingWriter
     from handpipe.stages.rgbd.intrinsics import Intrinsics
     from handpipe.stages.rgbd.markers import load_markers
@@ -842,9 +1074,13 @@ def _rgbd_subject(root, s, snum, model, trials, rng, width, height, frames_rows,
     intr = camera_intrinsics(width, height)
     rec_rel = f"rgbd/su{snum:02d}"
     rec = root / rec_rel
-    shots = render_subject_frames(model, s, trials, rng, width, height, markers)
+    if shots is None:
+        shots = render_subject_frames(model, s, trials, rng, width, height, markers)
     by_trial = {t.trial: t for t in trials}
-    with RecordingWriter(rec, Intrinsics(intr["fx"], intr["fy"], intr["cx"], intr["cy"], width, height, 1000.0), 1000.0) as w:
+    # a video (synchronised session) stores colour as JPEG, like the camera's stream; single shots as PNG
+    jpeg = VIDEO_JPEG_QUALITY if video else None
+    with RecordingWriter(rec, Intrinsics(intr["fx"], intr["fy"], intr["cx"], intr["cy"], width, height, 1000.0), 1000.0,
+                         color_jpeg_quality=jpeg) as w:
         for sh in shots:
             tr = by_trial.get(sh.trial)
             g = tr.grasp if tr is not None else None
@@ -853,7 +1089,7 @@ def _rgbd_subject(root, s, snum, model, trials, rng, width, height, frames_rows,
                         grasp=label, object=None if g is None else g.object, open_hand=sh.kind == "open_hand")
             row = {"subject": s.id, "session": "1", "recording": rec_rel, "frame": i, "t": sh.t, "kind": sh.kind,
                    "trial": sh.trial, "object": None if g is None else g.object, "grasp": label,
-                   "color": f"color/{i:06d}.png", "depth": f"depth/{i:06d}.png"}
+                   "color": f"color/{i:06d}.{'jpg' if jpeg else 'png'}", "depth": f"depth/{i:06d}.png"}
             row.update({j: float(v) for j, v in zip(HUMAN24_JOINTS, sh.q)})
             frames_rows.append(row)
             T = sh.frame.T_cam_hand
@@ -881,11 +1117,18 @@ def _readme(summary: dict[str, Any]) -> str:
     fam = ", ".join(f"{k} {v}" for k, v in summary["families"].items())
     worst = max(max(b["bound_rad"].values()) for b in summary["recovery"]["subjects"].values())
     faults_flag = f" --faults {p['faults']:g}" if p["faults"] else ""
+    if "camera_rate_hz" in p:
+        faults_flag += (f" --camera-rate {p['camera_rate_hz']:g} --clock-offset {p['clock_offset_s']:g} "
+                        f"--clock-drift {p['clock_drift_ppm']:g}")
+    if "glove_miscalibration" in p:
+        m = p["glove_miscalibration"]
+        faults_flag += f" --glove-miscalibration gain={m['gain']:g},offset_deg={m['offset_deg']:g}"
+    grasps_flag = "" if p.get("grasps", "default") == "default" else f" --grasps {p['grasps']}"
     return (
         "# Simulated recording session (handpipe simulate)\n\n"
         f"Generated by `handpipe simulate --subjects {p['subjects']} --seed {p['seed']} --glove {p['glove'][-2:]} "
         f"--rate {p['rate_hz']:g} --image-size {p['image_size'][0]}x{p['image_size'][1]}"
-        f"{'' if p['rgbd'] else ' --no-rgbd'}{faults_flag}` "
+        f"{'' if p['rgbd'] else ' --no-rgbd'}{grasps_flag}{faults_flag}` "
         f"(handpipe {summary['handpipe_version']}); "
         "the same command with the same seed rewrites these files byte for byte.\n\n"
         f"- {c['subjects']} subjects (S1–S5: the published hand sizes of Ficuciello et al.; more are random), "
@@ -899,6 +1142,14 @@ def _readme(summary: dict[str, Any]) -> str:
         "its subject, grasp label, object, format, rate and calibration.\n"
         "- `rgbd/suNN/`: per subject an open-hand calibration frame (`open_hand = 1` in `frames.csv`) and one frame per "
         "grasp; colour PNG + 16-bit depth PNG (depth_scale in `intrinsics.json`; Open3D `camera_intrinsic.json` too).\n"
+        + (f"- Synchronised session: per subject ONE continuous raw glove stream (`glove/serial/suNN/suNN_stream.raw`, "
+           f"{p['rate_hz']:g} Hz on the glove's clock, starting with {OPEN_HAND_HOLD:g} s of open hand) and an RGB-D video of the "
+           f"same motion at {p['camera_rate_hz']:g} Hz on the camera's clock (colour JPEG, depth PNG): t_glove = "
+           f"{p['clock_offset_s']:g} s + (1 + {p['clock_drift_ppm']:g}e-6)·t_camera (`truth/sync.parquet`; "
+           "`handpipe fit sync` recovers it).\n" if "camera_rate_hz" in p else "")
+        + ("- The glove was recorded through a wrong calibration (each sensor's gain and offset perturbed): "
+           "`truth/glove_calibration.parquet` has per subject and sensor the gain and offset (rad) that undo it "
+           "(`handpipe fit glove-calibration` fits them from the camera fingertips).\n" if "glove_miscalibration" in p else "") +
         "- `truth/`: the true joint angles of every glove frame (`joints`), the grasp decisions (`grasps`), subject hand "
         "sizes (`subjects`), and per RGB-D frame the joints, the hand pose in the camera (`palm_pose`) and every "
         "marker in camera and hand frames with its visibility (`markers`). SI units: m, rad, s.\n\n"

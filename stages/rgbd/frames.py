@@ -69,10 +69,12 @@ class RecordingWriter:
     ``intrinsics.json`` are written on ``close()`` (temp file + rename).
     """
 
-    def __init__(self, folder: str | Path, intrinsics: Intrinsics, depth_scale: float = 1000.0):
+    def __init__(self, folder: str | Path, intrinsics: Intrinsics, depth_scale: float = 1000.0, color_jpeg_quality: int | None = None):
         self.root = Path(folder)
         self.intr = intrinsics
         self.depth_scale = float(depth_scale)
+        # colour as JPEG (as video cameras stream it, ~10x smaller than noisy PNG); depth always lossless PNG
+        self.jpeg_quality = color_jpeg_quality
         (self.root / "color").mkdir(parents=True, exist_ok=True)
         (self.root / "depth").mkdir(parents=True, exist_ok=True)
         self.rows: list[dict[str, Any]] = []
@@ -85,8 +87,11 @@ class RecordingWriter:
         if (self.intr.width, self.intr.height) not in ((w, h), (None, None)):
             raise ValueError(f"frame is {w}x{h}, intrinsics say {self.intr.width}x{self.intr.height}")
         raw = np.clip(np.round(np.nan_to_num(depth_m, nan=0.0) * self.depth_scale), 0, 65535).astype(np.uint16)
-        cpath, dpath = f"color/{i:06d}.png", f"depth/{i:06d}.png"
-        if not cv2.imwrite(str(self.root / cpath), cv2.cvtColor(color_rgb, cv2.COLOR_RGB2BGR)):
+        cpath, dpath = f"color/{i:06d}.{'jpg' if self.jpeg_quality else 'png'}", f"depth/{i:06d}.png"
+        # 4:4:4: no chroma subsampling, which would bleed the hue of few-pixel markers into their surround
+        opts = [cv2.IMWRITE_JPEG_QUALITY, int(self.jpeg_quality), cv2.IMWRITE_JPEG_SAMPLING_FACTOR,
+                cv2.IMWRITE_JPEG_SAMPLING_FACTOR_444] if self.jpeg_quality else []
+        if not cv2.imwrite(str(self.root / cpath), cv2.cvtColor(color_rgb, cv2.COLOR_RGB2BGR), opts):
             raise OSError(f"could not write {self.root / cpath}")
         if not cv2.imwrite(str(self.root / dpath), raw):
             raise OSError(f"could not write {self.root / dpath}")

@@ -1,0 +1,265 @@
+"""Per-subject glove calibration fitted from camera fingertips (after Ficuciello et al.'s vision-based
+measurement of the hand: the camera is a second, independent sensor of the same fingers).
+
+Model, per subject and glove sensor i (``ŝ_i``: the angle the prior calibration gives)::
+
+    s_i = gain_i · ŝ_i + offset_i          q = A · s          tips = FK_subject(q)
+
+with ``A`` the sensor -> human24 mapping and ``FK_subject`` the human24 model scaled to the
+subject's finger lengths.  ``GloveCalibrationFit.fit`` minimises, over the gains and offsets of
+the sensors that move a fingertip, the robust (soft-L1, scale ``f_scale`` m) distance between
+FK fingertips and camera fingertips in the hand frame, plus a Gaussian prior toward the prior
+calibration (gain 1 ± ``prior_gain_sd``, offset 0 ± ``prior_offset_sd``) expressed in units of
+the camera's noise ``f_scale``.  The Jacobian is analytic: ``∂tips/∂gain_i = J_FK·A[:, i]·ŝ_i``,
+``∂tips/∂offset_i = J_FK·A[:, i]``.
+
+Observability.  Sensors that never move a fingertip in the hand frame (wrist pitch and yaw) keep the
+prior exactly (gain 1, offset 0).  All others are fitted together (the MAP estimate); a sensor is
+*observed* when the data determine it to the precision a glove calibration needs: posterior standard
+errors at most ``max_gain_se`` (1 %) and ``max_offset_se`` (0.35°), three of which fit inside 3 % and
+1°.  The rest (moved too little, or always together with another sensor, like PIP and DIP in most
+grasps) are listed with their standard errors; their estimates stay regularised toward the prior.
+
+``compose(prior, gain, offset)`` writes the fitted correction into the prior calibration's own
+model, so ``handpipe ingest glove --calibration`` reads the result like any calibration.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from handpipe.pipeline.errors import InputError
+
+from .calibration import Calibration, GainOffsetCalibration, MatrixCalibration, PointMapCalibration, _UNITS
+
+
+
+@dataclass
+class GloveCalibrationFit:
+    """sklearn-style: settings here, ``fit`` returns self, learned state ends in ``_``."""
+
+    prior_gain_sd: float = 0.2
+    prior_offset_sd: float = float(np.deg2rad(10.0))
+    f_scale: float = 0.004          # m: camera fingertip noise scale of the robust loss
+    max_nfev: int = 100
+    frame_rotation_sd: float = float(np.deg2rad(5.0))  # prior s.d. of the camera hand frame's rotation error ...
+    frame_translation_sd: float = 0.01                 # ... and translation (m): the panel mount is fitted once
+    length_sd: float = 0.03                            # prior s.d. of the measured finger lengths (relative)
+    max_gain_se: float = 0.01                       # observed: gain known to ±1 % (1 s.e.) ...
+    max_offset_se: float = float(np.deg2rad(0.35))  # ... and offset to ±0.35°: 3 s.e. inside 3 % and 1°
+
+    gain_: np.ndarray = field(default=None, repr=False)
+    offset_: np.ndarray = field(default=None, repr=False)
+    gain_se_: np.ndarray = field(default=None, repr=False)
+    offset_se_: np.ndarray = field(default=None, repr=False)
+    observed_: np.ndarray = field(default=None, repr=False)
+    reasons_: list = field(default=None, repr=False)
+    frame_correction_: np.ndarray = field(default=None, repr=False)   # rotation vector (rad), translation (m)
+    length_factors_: dict = field(default=None, repr=False)           # finger -> refined length / measured length
+    error_before_: float = float("nan")
+    error_after_: float = float("nan")
+    n_frames_: int = 0
+
+    def fit(self, sensors_prior: np.ndarray, tips_camera: np.ndarray, model, mapping: np.ndarray,
+            sensors: tuple[str, ...], fit_mask: np.ndarray | None = None) -> "GloveCalibrationFit":
+        """``sensors_prior`` (n, S) rad at the camera frames; ``tips_camera`` (n, F, 3) m, hand frame, NaN when
+        missing (F = the model's fingers); ``mapping`` (≥ 24, S): its first 24 rows give the human24 joints.
+        ``fit_mask`` (S,) bool: sensors allowed to change (default all); the others keep the prior."""
+        from scipy.optimize import least_squares
+
+        s_hat = np.asarray(sensors_prior, float)
+        tips = np.asarray(tips_camera, float)
+        A = np.asarray(mapping, float)[:24]
+        S = s_hat.shape[1]
+        if len(s_hat) != len(tips):
+            raise InputError(f"glove calibration: expected one glove sample per camera frame, found {len(s_hat)} and {len(tips)}")
+        rows = np.isfinite(s_hat).all(axis=1) & np.isfinite(tips).any(axis=(1, 2))
+        s_hat, tips = s_hat[rows], tips[rows]
+        self.n_frames_ = int(len(s_hat))
+        valid = np.isfinite(tips).all(axis=2)                       # (n, F)
+        self.gain_, self.offset_ = np.ones(S), np.zeros(S)
+        self.gain_se_, self.offset_se_ = np.full(S, np.nan), np.full(S, np.nan)
+        self.observed_ = np.zeros(S, dtype=bool)
+        self.reasons_ = [""] * S
+        moves_tips = np.abs(A).sum(axis=0) > 0
+        for i in np.flatnonzero(~moves_tips):
+            self.reasons_[i] = "does not move a fingertip in the hand frame (the hand frame follows the wrist)"
+        if self.n_frames_ == 0:
+            self.reasons_ = [r or "no camera frame with fingertips paired with the glove" for r in self.reasons_]
+            return self
+        self.error_before_ = _median_tip_error(model, s_hat @ A.T, tips, valid)
+        spread = np.std(s_hat, axis=0)
+        cand = np.flatnonzero(moves_tips & (np.ones(S, bool) if fit_mask is None else np.asarray(fit_mask, bool)))
+        if len(cand):
+            # one MAP fit of every sensor that moves a fingertip: weakly determined directions stay near the prior
+            # instead of being forced onto it (which would bias the sensors they are coupled with)
+            g, o, gse, ose = self._solve(s_hat, tips, valid, model, A, cand, least_squares)
+            self.gain_[cand], self.offset_[cand] = g, o
+            self.gain_se_[cand], self.offset_se_[cand] = gse, ose
+            ok = (gse <= self.max_gain_se) & (ose <= self.max_offset_se)
+            self.observed_[cand[ok]] = True
+            for j, i in enumerate(cand):
+                if not ok[j]:
+                    why = "too little motion" if spread[i] < np.deg2rad(2.0) else "weakly observed (moves with other sensors)"
+                    self.reasons_[i] = (f"{why}: posterior s.e. gain {gse[j]:.3f}, offset {np.rad2deg(ose[j]):.2f}°; "
+                                        "regularised toward the prior")
+        self.error_after_ = _median_tip_error(model, self.apply(s_hat) @ A.T, tips, valid)
+        return self
+
+    def apply(self, sensors_prior: np.ndarray) -> np.ndarray:
+        return np.asarray(sensors_prior, float) * self.gain_ + self.offset_
+
+    def _solve(self, s_hat, tips, valid, model, A, cand, least_squares):
+        n, F = valid.shape
+        k = len(cand)
+        sig = self.f_scale   # the prior's rows are in the data's units: prior s.d. <-> camera noise scale
+        Ac = A[:, cand]
+
+        from scipy.spatial.transform import Rotation
+
+        def params(x):
+            g = np.ones(s_hat.shape[1])
+            o = np.zeros(s_hat.shape[1])
+            g[cand], o[cand] = x[:k], x[k:2 * k]
+            return g, o, Rotation.from_rotvec(x[2 * k:2 * k + 3]).as_matrix(), x[2 * k + 3:2 * k + 6], x[2 * k + 6:]
+
+        fingers = model.fingers
+        prior_sd = np.concatenate([np.full(k, self.prior_gain_sd), np.full(k, self.prior_offset_sd),
+                                   np.full(3, self.frame_rotation_sd), np.full(3, self.frame_translation_sd),
+                                   np.full(F, self.length_sd)])
+        x_prior = np.concatenate([np.ones(k), np.zeros(k + 6), np.ones(F)])
+        cache: dict = {}
+
+        def hand(ks):   # the subject model with its finger lengths refined by the factors ks
+            key = tuple(np.round(ks, 12))
+            if key not in cache:
+                cache.clear()
+                cache[key] = model.scaled(factors=dict(zip(fingers, ks)))
+            return cache[key]
+
+        def fun(x):
+            g, o, R, tr, ks = params(x)
+            q = (s_hat * g + o) @ A.T
+            cam = tips @ R.T + tr                                     # the camera's hand frame, corrected
+            r = (hand(ks).fingertips(q) - cam)[valid].ravel()
+            return np.concatenate([np.nan_to_num(r), (x - x_prior) / prior_sd * sig])
+
+        def jac(x):
+            g, o, R, tr, ks = params(x)
+            q = (s_hat * g + o) @ A.T
+            h = hand(ks)
+            J = h.jacobians(q)                                       # (n, F, 3, 24)
+            base = np.array([h.finger_bases()[f] for f in fingers])
+            Jk = np.zeros((n, F, 3, F))                              # a finger's length moves its tip along base -> tip
+            for f in range(F):
+                Jk[:, f, :, f] = (h.fingertips(q)[:, f] - base[f]) / ks[f]
+            JA = np.einsum("nfcj,ji->nfci", J, Ac)                   # (n, F, 3, k)
+            Jg = JA * s_hat[:, None, None, cand]
+            p = (tips @ R.T)[valid]                                  # (m, 3): d(R p)/dω ≈ −[R p]×, so −d/dω = [R p]×
+            cross = np.zeros((len(p), 3, 3))
+            cross[:, 0, 1], cross[:, 0, 2] = -p[:, 2], p[:, 1]
+            cross[:, 1, 0], cross[:, 1, 2] = p[:, 2], -p[:, 0]
+            cross[:, 2, 0], cross[:, 2, 1] = -p[:, 1], p[:, 0]
+            Jt = np.broadcast_to(-np.eye(3), (len(p), 3, 3))
+            Jd = np.concatenate([Jg[valid], JA[valid], cross, Jt, Jk[valid]], axis=2).reshape(-1, 2 * k + 6 + F)
+            return np.vstack([Jd, np.diag(sig / prior_sd)])
+
+        res = least_squares(fun, x_prior.copy(), jac=jac, loss="soft_l1", f_scale=self.f_scale, method="trf",
+                            max_nfev=self.max_nfev,
+                            x_scale=np.concatenate([np.full(k, 0.05), np.full(k, np.deg2rad(2.0)), np.full(3, 0.02),
+                                                    np.full(3, 0.002), np.full(F, 0.01)]))
+        self.frame_correction_ = res.x[2 * k:2 * k + 6]
+        self.length_factors_ = dict(zip(fingers, res.x[2 * k + 6:].tolist()))
+        r = fun(res.x)[: int(valid.sum()) * 3]
+        s = 1.4826 * np.median(np.abs(r - np.median(r))) if len(r) else sig   # robust noise level of the data rows
+        Jd = jac(res.x)
+        # data rows at the measured noise, prior rows as specified (they are in units of sig)
+        nd = len(r)
+        W = np.ones(len(Jd))
+        W[:nd] = (sig / max(s, 1e-6)) ** 2
+        H = (Jd * W[:, None]).T @ Jd
+        try:
+            cov = np.linalg.inv(H) * sig ** 2
+            se = np.sqrt(np.clip(np.diag(cov), 0, None))
+        except np.linalg.LinAlgError:
+            se = np.full(len(res.x), np.inf)
+        return res.x[:k], res.x[k:2 * k], se[:k], se[k:2 * k]
+
+
+def _median_tip_error(model, q: np.ndarray, tips: np.ndarray, valid: np.ndarray) -> float:
+    d = np.linalg.norm(model.fingertips(q) - tips, axis=2)[valid]
+    return float(np.median(d)) if len(d) else float("nan")
+
+
+def compose(prior: Calibration, gain: np.ndarray, offset: np.ndarray) -> Calibration:
+    """The calibration ``gain · prior(raw) + offset`` (offset in rad) in the prior's own model."""
+    g = np.asarray(gain, float)
+    o = np.asarray(offset, float)
+    if isinstance(prior, MatrixCalibration):
+        f = _UNITS[prior.unit]
+        if len(prior.outputs) != len(g):
+            raise InputError(f"calibration: expected {len(prior.outputs)} gains for the matrix outputs, found {len(g)}")
+        return MatrixCalibration(prior.sensors, prior.matrix * g[:, None], prior.intercept * g + o / f, prior.outputs, prior.unit)
+    if isinstance(prior, GainOffsetCalibration):
+        # g·gain·(raw − offset) + o = (g·gain)·(raw − (offset − o/(g·gain)))
+        ng = prior.gain * g
+        return GainOffsetCalibration(prior.sensors, ng, prior.offset - np.where(ng != 0, o / np.where(ng != 0, ng, 1), 0.0))
+    if isinstance(prior, PointMapCalibration):
+        f = _UNITS[prior.unit]
+        pts = [np.column_stack([p[:, 0], p[:, 1] * gi + oi / f]) for p, gi, oi in zip(prior.points, g, o)]
+        return PointMapCalibration(prior.sensors, pts, prior.unit, prior.raw_scale)
+    raise InputError(f"calibration: a fitted correction can be written into a gain_offset, point_map or matrix calibration "
+                     f"of raw readings, found {prior.model} (recordings already in angles take no --calibration)")
+
+
+def paired_frames(sensors_df, fingertips_df, sync_df, subject: str, sensor_names, fingers):
+    """Camera frames of ``subject`` with the prior-calibrated glove sensors interpolated at their glove times
+    (``stages.sync.glove_at_camera_times`` with the session's fitted clock): (sensors (n, S), tips (n, F, 3))."""
+    from handpipe.stages.sync import camera_tips, glove_at_camera_times
+
+    S_out, T_out = [], []
+    for _, row in sync_df[sync_df["subject"] == subject].iterrows():
+        if not np.isfinite(row["offset_s"]):
+            continue
+        g = sensors_df[(sensors_df["subject"] == subject) & (sensors_df["session"] == row["session"])
+                       & (sensors_df["trial"] == row["glove_trial"])].sort_values("t")
+        cam = fingertips_df[(fingertips_df["subject"] == subject) & (fingertips_df["session"] == row["session"])]
+        if not len(g) or not len(cam):
+            continue
+        S_out.append(glove_at_camera_times(g["t"].to_numpy(float), g[list(sensor_names)].to_numpy(float),
+                                           cam["t"].to_numpy(float), float(row["offset_s"]), float(row["drift_ppm"])))
+        T_out.append(camera_tips(cam, fingers))
+    if not S_out:
+        return np.zeros((0, len(sensor_names))), np.zeros((0, len(fingers), 3))
+    return np.vstack(S_out), np.concatenate(T_out)
+
+
+def fit_subjects(sensors_df, fingertips_df, sync_df, lengths: dict, sensor_names, mapping_matrix, *,
+                 subjects=None, only_sensors=None, **settings):
+    """Fit every subject (or ``subjects``): the ``glove_calibration`` table and subject -> fitted estimator."""
+    import pandas as pd
+
+    from handpipe.stages.handmodel import load_hand
+    from handpipe.stages.sync import subject_model
+
+    human = load_hand("human24")
+    todo = sorted(set(sync_df["subject"].astype(str))) if subjects is None else list(subjects)
+    rows, fits = [], {}
+    A = np.asarray(mapping_matrix, float)
+    for subj in todo:
+        if subj not in set(sync_df["subject"].astype(str)):
+            raise InputError(f"sync/: expected a clock alignment for subject {subj}, found none (run handpipe fit sync first)")
+        S, T = paired_frames(sensors_df, fingertips_df, sync_df, subj, sensor_names, human.fingers)
+        mask = None if only_sensors is None else np.array([n in only_sensors for n in sensor_names])
+        est = GloveCalibrationFit(**settings).fit(S, T, subject_model(human, lengths.get(subj)), A, tuple(sensor_names), mask)
+        if only_sensors is not None:
+            for i, n in enumerate(sensor_names):
+                if n not in only_sensors:
+                    est.reasons_[i] = "not selected (--sensors)"
+        fits[subj] = est
+        for i, n in enumerate(sensor_names):
+            rows.append({"subject": subj, "sensor": n, "gain": float(est.gain_[i]), "offset": float(est.offset_[i]),
+                         "gain_se": float(est.gain_se_[i]), "offset_se": float(est.offset_se_[i]),
+                         "observed": bool(est.observed_[i]), "reason": est.reasons_[i] or None})
+    return pd.DataFrame(rows), fits
