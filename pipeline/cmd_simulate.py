@@ -33,6 +33,9 @@ def simulate_cmd(
     clock_offset: float = typer.Option(0.0, "--clock-offset", help="With --camera-rate: the glove clock's reading at camera time 0, seconds."),
     clock_drift: float = typer.Option(0.0, "--clock-drift", help="With --camera-rate: glove clock rate minus camera clock rate, ppm "
                                       "(t_glove = offset + (1 + drift·1e-6)·t_camera)."),
+    keypoints: bool = typer.Option(False, "--keypoints", help="Also write keypoints/suNN.csv: the true hand's 21 3D keypoints at "
+                                   "every glove frame (camera frame, m, with --keypoint-noise-mm noise), as a hand tracker would."),
+    keypoint_noise_mm: float = typer.Option(2.0, "--keypoint-noise-mm", help="Gaussian noise of the --keypoints coordinates, mm (s.d.)."),
     glove_miscalibration: Optional[str] = typer.Option(None, "--glove-miscalibration", help="Record the glove through a wrong per-subject "
                                                        "calibration, e.g. gain=0.1,offset_deg=5: each sensor's gain within ±10 %, offset within "
                                                        "±5° (seeded; truth/glove_calibration.parquet undoes it)."),
@@ -44,7 +47,7 @@ def simulate_cmd(
     with ui.progress("simulating subjects", total=subjects) as bar:
         s = run_simulation(out, subjects, grasps, seed, rgbd, glove, rate, image_size, jobs or os.cpu_count() or 1, faults,
                            progress=bar.advance, camera_rate=camera_rate, clock_offset=clock_offset, clock_drift=clock_drift,
-                           miscalibration=glove_miscalibration)
+                           miscalibration=glove_miscalibration, keypoints=keypoint_noise_mm / 1000.0 if keypoints else None)
     c = s["counts"]
     size = sum(p.stat().st_size for p in Path(out).rglob("*") if p.is_file())
     ui.out.print(f"{out}: {c['subjects']} subjects, {c['trials']} trials ({c['glove_frames']} glove frames), "

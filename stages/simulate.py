@@ -633,7 +633,7 @@ def simulate_sync_subject(job: tuple) -> dict[str, Any]:
     from handpipe.stages.rgbd import render as R
     from handpipe.stages.rgbd.markers import load_markers
 
-    root, si, s, pairs, seed, rgbd, layout_name, rate, width, height, faults, sync, miscal = job
+    root, si, s, pairs, seed, rgbd, layout_name, rate, width, height, faults, sync, miscal, keypoints = job
     layout = load_layout(layout_name)
     model = s.model()
     rng = np.random.default_rng([seed, 7, si])
@@ -815,7 +815,8 @@ def _open3d_intrinsic(intr: dict[str, float]) -> dict[str, Any]:
 def run_simulation(out: Path, n_subjects: int = 5, grasps: str = "default", seed: int = 0, rgbd: bool = True,
                    glove: int = 22, rate: float = 50.0, image_size: str = "320x240", jobs: int = 1,
                    faults: float = 0.0, progress: Callable[[], Any] | None = None, *, camera_rate: float | None = None,
-                   clock_offset: float = 0.0, clock_drift: float = 0.0, miscalibration: str | None = None) -> dict[str, Any]:
+                   clock_offset: float = 0.0, clock_drift: float = 0.0, miscalibration: str | None = None,
+                   keypoints: float | None = None) -> dict[str, Any]:
     """Simulate a session into ``out``; returns the summary written to ``simulation.json``.
 
     ``camera_rate`` (Hz) makes a *synchronised* session (see ``simulate_sync_subject``): per subject one
@@ -823,6 +824,8 @@ def run_simulation(out: Path, n_subjects: int = 5, grasps: str = "default", seed
     clock, ``t_glove = clock_offset + (1 + clock_drift·1e-6)·t_camera``.  ``miscalibration``
     (``"gain=0.1,offset_deg=5"``) records the glove through a wrong per-subject calibration (see
     ``miscalibrate``); ``truth/sync.parquet`` and ``truth/glove_calibration.parquet`` hold the truth.
+    ``keypoints``: also write 3D keypoints of the true hand at every glove frame with this noise (m, s.d. per
+    coordinate) to ``keypoints/suNN.csv`` (None: not written; the other files do not depend on it).
 
     Layout of ``out`` (everything deterministic for a given ``seed``)::
 
@@ -854,6 +857,8 @@ def run_simulation(out: Path, n_subjects: int = 5, grasps: str = "default", seed
         raise InputError(f"--subjects: expected 1 to 99 subjects, found {n_subjects}")
     if not (5.0 <= rate <= 500.0):
         raise InputError(f"--rate: expected a glove sampling rate of 5 to 500 Hz, found {rate}")
+    if keypoints is not None and not (0.0 <= keypoints <= 0.05):
+        raise InputError(f"--keypoint-noise-mm: expected 0 to 50 mm, found {keypoints * 1e3:g}")
     if not (0.0 <= faults <= 0.2):
         raise InputError(f"--faults: expected a fraction of corrupted glove rows in [0, 0.2], found {faults}")
     width, height = _parse_size(image_size)
@@ -865,6 +870,9 @@ def run_simulation(out: Path, n_subjects: int = 5, grasps: str = "default", seed
             raise InputError("--camera-rate: expected RGB-D frames for a synchronised session, found --no-rgbd")
         sync = SyncClock(float(camera_rate), float(clock_offset), float(clock_drift))
         sync.check()
+        if keypoints is not None:
+            raise InputError("--keypoints: expected a session of separate trials, found --camera-rate (a synchronised session's "
+                             "vision source is its RGB-D video)")
     elif clock_offset or clock_drift:
         raise InputError("--clock-offset/--clock-drift: expected --camera-rate HZ too (they describe the camera's clock)")
     miscal = parse_miscalibration(miscalibration) if miscalibration else None
@@ -876,12 +884,12 @@ def run_simulation(out: Path, n_subjects: int = 5, grasps: str = "default", seed
     tmp.mkdir()
     try:
         summary = _simulate_into(tmp, n_subjects, pairs, seed, rgbd, layout, rate, width, height, jobs, faults, progress,
-                                 sync, miscal)
+                                 sync, miscal, keypoints)
         summary["parameters"]["grasps"] = grasps
         (tmp / "simulation.json").write_text(json.dumps(summary, indent=2, default=str) + "\n")
         (tmp / "README.md").write_text(_readme(summary))
         # move into place: stale results of an earlier run are replaced as a whole
-        for name in ("glove", "rgbd", "truth"):
+        for name in ("glove", "rgbd", "truth", "keypoints"):
             if not (tmp / name).exists() and (out / name).exists():
                 shutil.rmtree(out / name)
         for p in sorted(tmp.iterdir()):
@@ -896,7 +904,7 @@ def _simulate_subject(job: tuple) -> dict[str, Any]:
     from handpipe.stages.glove import formats
     from handpipe.stages.glove.layouts import load_layout
 
-    root, si, s, pairs, seed, rgbd, layout_name, rate, width, height, faults, sync, miscal = job
+    root, si, s, pairs, seed, rgbd, layout_name, rate, width, height, faults, sync, miscal, keypoints = job
     if sync is not None:
         return simulate_sync_subject(job)
     layout = load_layout(layout_name)
@@ -962,17 +970,30 @@ def _simulate_subject(job: tuple) -> dict[str, Any]:
     if rgbd:
         _rgbd_subject(Path(root), s, snum, model, out["trials"], rng, width, height,
                       out["frames_rows"], out["pose_rows"], out["marker_rows"])
+    if keypoints is not None:
+        _keypoints_subject(Path(root), s, snum, model, out["trials"], seed, si, keypoints)
     return out
+
+
+def _keypoints_subject(root: Path, s, snum: int, model, trials, seed: int, si: int, noise_m: float) -> None:
+    """keypoints/suNN.csv: the true hand's 21 keypoints at every glove frame, camera frame, with noise (own RNG
+    stream, so the glove and RGB-D files are the same with and without it)."""
+    from handpipe.stages.keypoints.synth import keypoints_from_joints
+
+    joints = truth_joints_frame(trials, {})
+    df = keypoints_from_joints(joints, {s.id: model}, noise_m, np.random.default_rng([seed, 11, si]))
+    (root / "keypoints").mkdir(exist_ok=True)
+    df.to_csv(root / "keypoints" / f"su{snum:02d}.csv", index=False, float_format="%.6f")
 
 
 def _simulate_into(root: Path, n_subjects, pairs, seed, rgbd, layout, rate, width, height, jobs: int,
                    faults: float = 0.0, progress: Callable[[], Any] | None = None, sync: "SyncClock | None" = None,
-                   miscal: tuple[float, float] | None = None) -> dict[str, Any]:
+                   miscal: tuple[float, float] | None = None, keypoints: float | None = None) -> dict[str, Any]:
     from handpipe.stages.subjects import make_subjects, subjects_frame
 
     subjects = make_subjects(n_subjects, seed)
     (root / "glove").mkdir()
-    tasks = [(root, si, s, pairs, seed, rgbd, layout.name, rate, width, height, faults, sync, miscal)
+    tasks = [(root, si, s, pairs, seed, rgbd, layout.name, rate, width, height, faults, sync, miscal, keypoints)
              for si, s in enumerate(subjects)]
     results = []
     tick = progress or (lambda: None)   # one tick per finished subject
@@ -1039,6 +1060,8 @@ def _simulate_into(root: Path, n_subjects, pairs, seed, rgbd, layout, rate, widt
         summary["parameters"].update({"camera_rate_hz": sync.camera_rate, "clock_offset_s": sync.offset_s,
                                       "clock_drift_ppm": sync.drift_ppm})
         summary["counts"]["glove_streams"] = len(results)
+    if keypoints is not None:  # only then: the summary of the other options stays as it was
+        summary["parameters"]["keypoint_noise_m"] = keypoints
     if miscal is not None:
         summary["parameters"]["glove_miscalibration"] = {"gain": miscal[0], "offset_deg": float(np.rad2deg(miscal[1]))}
     return summary
@@ -1120,6 +1143,8 @@ def _readme(summary: dict[str, Any]) -> str:
     if "camera_rate_hz" in p:
         faults_flag += (f" --camera-rate {p['camera_rate_hz']:g} --clock-offset {p['clock_offset_s']:g} "
                         f"--clock-drift {p['clock_drift_ppm']:g}")
+    if "keypoint_noise_m" in p:
+        faults_flag += f" --keypoints --keypoint-noise-mm {p['keypoint_noise_m'] * 1e3:g}"
     if "glove_miscalibration" in p:
         m = p["glove_miscalibration"]
         faults_flag += f" --glove-miscalibration gain={m['gain']:g},offset_deg={m['offset_deg']:g}"
@@ -1152,7 +1177,10 @@ def _readme(summary: dict[str, Any]) -> str:
            "(`handpipe fit glove-calibration` fits them from the camera fingertips).\n" if "glove_miscalibration" in p else "") +
         "- `truth/`: the true joint angles of every glove frame (`joints`), the grasp decisions (`grasps`), subject hand "
         "sizes (`subjects`), and per RGB-D frame the joints, the hand pose in the camera (`palm_pose`) and every "
-        "marker in camera and hand frames with its visibility (`markers`). SI units: m, rad, s.\n\n"
+        "marker in camera and hand frames with its visibility (`markers`). SI units: m, rad, s.\n"
+        + ("- `keypoints/suNN.csv`: the true hand's 21 keypoints (canonical order) at every glove frame in a camera frame (m), "
+           f"with {p['keypoint_noise_m'] * 1e3:g} mm Gaussian noise per coordinate: `handpipe ingest keypoints` reads them.\n"
+           if "keypoint_noise_m" in p else "") + "\n"
         f"Glove truth recovery: `ingest glove` should recover every measured joint within its bound in "
         f"`simulation.json` (largest: {np.rad2deg(worst):.2f} deg = 8-bit quantisation + 6 sigma of "
         f"{p['noise_counts']} count noise through calibration and mapping).\n"
