@@ -46,6 +46,7 @@ class GloveCalibrationFit:
     frame_rotation_sd: float = float(np.deg2rad(5.0))  # prior s.d. of the camera hand frame's rotation error ...
     frame_translation_sd: float = 0.01                 # ... and translation (m): the panel mount is fitted once
     length_sd: float = 0.03                            # prior s.d. of the measured finger lengths (relative)
+    min_motion: float = float(np.deg2rad(2.0))      # rad: s.d. of a sensor's angle below which it is not fitted
     max_gain_se: float = 0.01                       # observed: gain known to ±1 % (1 s.e.) ...
     max_offset_se: float = float(np.deg2rad(0.35))  # ... and offset to ±0.35°: 3 s.e. inside 3 % and 1°
 
@@ -91,6 +92,9 @@ class GloveCalibrationFit:
         self.error_before_ = _median_tip_error(model, s_hat @ A.T, tips, valid)
         spread = np.std(s_hat, axis=0)
         cand = np.flatnonzero(moves_tips & (np.ones(S, bool) if fit_mask is None else np.asarray(fit_mask, bool)))
+        for i in cand[spread[cand] < self.min_motion]:   # a still sensor: gain and offset cannot be told apart
+            self.reasons_[i] = f"too little motion (s.d. {np.rad2deg(spread[i]):.2f}° < {np.rad2deg(self.min_motion):.1f}°): not fitted"
+        cand = cand[spread[cand] >= self.min_motion]
         if len(cand):
             # one MAP fit of every sensor that moves a fingertip: weakly determined directions stay near the prior
             # instead of being forced onto it (which would bias the sensors they are coupled with)
@@ -101,8 +105,7 @@ class GloveCalibrationFit:
             self.observed_[cand[ok]] = True
             for j, i in enumerate(cand):
                 if not ok[j]:
-                    why = "too little motion" if spread[i] < np.deg2rad(2.0) else "weakly observed (moves with other sensors)"
-                    self.reasons_[i] = (f"{why}: posterior s.e. gain {gse[j]:.3f}, offset {np.rad2deg(ose[j]):.2f}°; "
+                    self.reasons_[i] = (f"weakly observed (moves with other sensors): posterior s.e. gain {gse[j]:.3f}, offset {np.rad2deg(ose[j]):.2f}°; "
                                         "regularised toward the prior")
         self.error_after_ = _median_tip_error(model, self.apply(s_hat) @ A.T, tips, valid)
         return self
@@ -251,12 +254,17 @@ def fit_subjects(sensors_df, fingertips_df, sync_df, lengths: dict, sensor_names
         if subj not in set(sync_df["subject"].astype(str)):
             raise InputError(f"sync/: expected a clock alignment for subject {subj}, found none (run handpipe fit sync first)")
         S, T = paired_frames(sensors_df, fingertips_df, sync_df, subj, sensor_names, human.fingers)
+        rows_sync = sync_df[sync_df["subject"] == subj]
+        why_not = None if np.isfinite(rows_sync["offset_s"].to_numpy(float)).any() else \
+            f"clock alignment unobservable ({'; '.join(rows_sync['method'].astype(str))})"
         mask = None if only_sensors is None else np.array([n in only_sensors for n in sensor_names])
         est = GloveCalibrationFit(**settings).fit(S, T, subject_model(human, lengths.get(subj)), A, tuple(sensor_names), mask)
         if only_sensors is not None:
             for i, n in enumerate(sensor_names):
                 if n not in only_sensors:
                     est.reasons_[i] = "not selected (--sensors)"
+        if why_not:
+            est.reasons_ = [r if r.startswith("does not move") else why_not for r in est.reasons_]
         fits[subj] = est
         for i, n in enumerate(sensor_names):
             rows.append({"subject": subj, "sensor": n, "gain": float(est.gain_[i]), "offset": float(est.offset_[i]),

@@ -1,0 +1,107 @@
+"""Benchmark of glove–camera sync and glove calibration on simulated sessions with known truth
+(standalone: python bench/bench_calibration.py [--quick]).
+
+Per session (seed): simulate a synchronised session (one subject, glove 100 Hz raw stream through a
+miscalibration gain=0.1,offset_deg=5, RGB-D video), ingest glove + RGB-D, fit sync, fit glove-calibration,
+re-ingest the glove with the fitted calibration; prints offset/drift errors, gain/offset errors of the
+observed sensors, median fingertip distance (glove FK vs camera) before/after next to the camera's own
+fingertip error, and the time of each command (fresh processes).
+"""
+from __future__ import annotations
+
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+GRASPS = "cylinder_d40:hold,pen:write,sphere_d70:hold,mug:move,sphere_d30:handle,box_medium:hold"
+FLEXION = ("mcpj", "pipj", "dipj", "ipj")
+
+
+def run(*args: str) -> float:
+    t0 = time.perf_counter()
+    subprocess.run([str(Path(sys.executable).with_name("handpipe")), "--quiet", *args], check=True)
+    return time.perf_counter() - t0
+
+
+def evaluate(sim: Path, ds: Path) -> dict:
+    """Errors of fit sync / fit glove-calibration in ``ds`` against the truth of ``sim``."""
+    from handpipe.pipeline import io
+
+    out: dict = {}
+    sy = io.read_table(ds / "sync" / "sync.parquet").merge(pd.read_parquet(sim / "truth" / "sync.parquet"),
+                                                           on=["subject", "session"], suffixes=("", "_true"))
+    out["offset_err_ms"] = float(np.max(np.abs(sy.offset_s - sy.offset_s_true)) * 1e3)
+    out["drift_err_ppm"] = float(np.max(np.abs(sy.drift_ppm - sy.drift_ppm_true)))
+    out["drift_se_ppm"] = float(np.max(sy.drift_se_ppm))
+    cal = io.read_table(ds / "glove_calibration" / "glove_calibration.parquet").merge(
+        pd.read_parquet(sim / "truth" / "glove_calibration.parquet"), on=["subject", "sensor"], suffixes=("", "_true"))
+    cal["gain_err"] = (cal.gain - cal.gain_true) / cal.gain_true
+    cal["offset_err_deg"] = np.rad2deg(cal.offset - cal.offset_true)
+    obs = cal[cal.observed]
+    flex = obs[obs.sensor.str.endswith(FLEXION)]
+    out["observed"] = ",".join(obs.sensor)
+    out["n_observed"] = int(len(obs))
+    out["flexion_observed"] = ",".join(flex.sensor)
+    out["max_gain_err_pct_flexion"] = float(100 * flex.gain_err.abs().max()) if len(flex) else float("nan")
+    out["max_offset_err_deg_flexion"] = float(flex.offset_err_deg.abs().max()) if len(flex) else float("nan")
+    out["max_gain_err_pct_observed"] = float(100 * obs.gain_err.abs().max()) if len(obs) else float("nan")
+    out["max_offset_err_deg_observed"] = float(obs.offset_err_deg.abs().max()) if len(obs) else float("nan")
+    meta = io.table_metadata(ds / "glove_calibration" / "glove_calibration.parquet")["extra"]["subjects"][0]
+    out["tip_before_mm"] = 1e3 * meta["median_tip_error_before_m"]
+    out["tip_after_mm"] = 1e3 * meta["median_tip_error_after_m"]
+    ft = io.read_table(ds / "fingertips")
+    tm = pd.read_parquet(sim / "truth" / "markers.parquet")
+    errs = []
+    for f in ("thumb", "index", "middle", "ring", "little"):
+        tr = tm[tm.label == f"{f}_tip"][["subject", "frame", "x_hand", "y_hand", "z_hand"]]
+        m = ft.rename(columns={"sample": "frame_s"}).merge(tr, left_on=["subject", "frame_s"], right_on=["subject", "frame"])
+        e = np.linalg.norm(m[[f"{f}_tip_x", f"{f}_tip_y", f"{f}_tip_z"]].to_numpy(float) - m[["x_hand", "y_hand", "z_hand"]].to_numpy(float), axis=1)
+        errs.append(e[np.isfinite(e)])
+    out["camera_tip_mm"] = float(1e3 * np.median(np.concatenate(errs)))
+    return out
+
+
+def session(d: Path, seed: int, camera_rate: float, offset: float, drift: float, grasps: str = GRASPS) -> dict:
+    sim, ds = d / f"sim{seed}", d / f"ds{seed}"
+    t = {"simulate": run("simulate", "--out", str(sim), "--subjects", "1", "--seed", str(seed), "--grasps", grasps,
+                         "--rate", "100", "--camera-rate", str(camera_rate), "--clock-offset", str(offset),
+                         "--clock-drift", str(drift), "--glove-miscalibration", "gain=0.1,offset_deg=5", "--jobs", "1")}
+    t["ingest glove"] = run("ingest", "glove", str(sim / "glove"), "--out", str(ds))
+    t["ingest rgbd"] = run("ingest", "rgbd", str(sim / "rgbd"), "--out", str(ds))
+    t["fit sync"] = run("fit", "sync", "--in", str(ds))
+    t["fit glove-calibration"] = run("fit", "glove-calibration", "--in", str(ds))
+    t["re-ingest glove with it"] = run("ingest", "glove", str(sim / "glove"), "--out", str(d / f"re{seed}"), "--calibration",
+                                       str(ds / "glove_calibration" / "S1.json"))
+    return {"times": t, **evaluate(sim, ds)}
+
+
+def main(argv: list[str]) -> int:
+    import os
+
+    quick = "--quick" in argv
+    cases = [(0, 30.0, 0.37, 40.0), (1, 30.0, -1.25, -80.0)] + ([] if quick else [(2, 15.0, 4.2, 120.0)])
+    load = os.getloadavg()
+    print(f"bench_calibration: load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f} (2 cores shared)")
+    print("| seed | camera Hz | true offset s / drift ppm | offset err ms | drift err ppm (s.e.) | observed sensors "
+          "| flexion: max gain err % / offset err ° | all observed: max gain % / offset ° | tip before → after mm "
+          "| camera's own mm | after / camera | fit sync s | fit glove-cal s |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    with tempfile.TemporaryDirectory() as tmp:
+        for seed, cr, off, dr in cases:
+            r = session(Path(tmp), seed, cr, off, dr)
+            print(f"| {seed} | {cr:g} | {off:+g} / {dr:+g} | {r['offset_err_ms']:.2f} | {r['drift_err_ppm']:.0f} ({r['drift_se_ppm']:.0f}) "
+                  f"| {r['n_observed']} ({r['flexion_observed'] or 'no flexion'}) | {r['max_gain_err_pct_flexion']:.2f} / "
+                  f"{r['max_offset_err_deg_flexion']:.2f} | {r['max_gain_err_pct_observed']:.2f} / {r['max_offset_err_deg_observed']:.2f} "
+                  f"| {r['tip_before_mm']:.1f} → {r['tip_after_mm']:.2f} | {r['camera_tip_mm']:.2f} | "
+                  f"{r['tip_after_mm'] / r['camera_tip_mm']:.2f} | {r['times']['fit sync']:.1f} | {r['times']['fit glove-calibration']:.1f} |",
+                  flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
