@@ -5,6 +5,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 HP := $(VENV)/bin/handpipe
 DEMO := demo
+DEMO_SYNC := $(DEMO)-sync
 STAMP := $(VENV)/.installed
 # Every install comes from uv.lock (exact versions and hashes), made and read by this pinned uv, which is
 # bootstrapped with pip into .uv/. `make lock` re-resolves after a pyproject change, `make lock-upgrade`
@@ -93,10 +94,18 @@ demo: install
 	$(HP) fit workspace --out $(DEMO) --robot dexmart
 	$(HP) report card --in $(DEMO)
 	$(HP) report --in $(DEMO) --robot dexmart --html $(DEMO)/report/html
+	@# glove calibration from the camera (docs/calibration.md): the synchronised session of sample_data/sync/
+	@rm -rf $(DEMO_SYNC)
+	$(HP) ingest glove sample_data/sync/glove --out $(DEMO_SYNC)
+	$(HP) ingest rgbd sample_data/sync/rgbd --out $(DEMO_SYNC)
+	$(HP) fit sync --in $(DEMO_SYNC)
+	$(HP) fit glove-calibration --in $(DEMO_SYNC)
+	$(HP) ingest glove sample_data/sync/glove --out $(DEMO_SYNC)/recalibrated --calibration $(DEMO_SYNC)/glove_calibration/S1.json
 	@echo
 	@echo "dataset:  $(DEMO)/   (every stage run is recorded in $(DEMO)/manifest.json)"
 	@echo "Rerun:    rerun $(DEMO)/report/handpipe.rrd"
 	@echo "report:   $(DEMO)/report/html/index.html"
+	@echo "glove calibrated from the camera: $(DEMO_SYNC)/glove_calibration/ (re-ingested: $(DEMO_SYNC)/recalibrated/)"
 
 clean:
-	rm -rf $(DEMO) $(LATEST) build dist *.egg-info
+	rm -rf $(DEMO) $(DEMO_SYNC) $(LATEST) build dist *.egg-info

@@ -63,6 +63,8 @@ def evaluate(sim: Path, ds: Path) -> dict:
         e = np.linalg.norm(m[[f"{f}_tip_x", f"{f}_tip_y", f"{f}_tip_z"]].to_numpy(float) - m[["x_hand", "y_hand", "z_hand"]].to_numpy(float), axis=1)
         errs.append(e[np.isfinite(e)])
     out["camera_tip_mm"] = float(1e3 * np.median(np.concatenate(errs)))
+    out["frames"] = int(sy.camera_frames.sum())
+    out["glove_s"] = float(io.read_table(ds / "glove")["t"].max())
     return out
 
 
@@ -84,17 +86,18 @@ def main(argv: list[str]) -> int:
     import os
 
     quick = "--quick" in argv
-    cases = [(0, 30.0, 0.37, 40.0), (1, 30.0, -1.25, -80.0)] + ([] if quick else [(2, 15.0, 4.2, 120.0)])
+    short = "cylinder_d40:hold,pen:write,sphere_d70:hold"
+    cases = [(0, 15.0, 0.37, 40.0, GRASPS)] + ([] if quick else [(1, 30.0, -1.25, -80.0, short)])
     load = os.getloadavg()
     print(f"bench_calibration: load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f} (2 cores shared)")
-    print("| seed | camera Hz | true offset s / drift ppm | offset err ms | drift err ppm (s.e.) | observed sensors "
+    print("| seed | camera Hz | camera frames / s of glove | true offset s / drift ppm | offset err ms | drift err ppm (s.e.) | observed sensors "
           "| flexion: max gain err % / offset err ° | all observed: max gain % / offset ° | tip before → after mm "
           "| camera's own mm | after / camera | fit sync s | fit glove-cal s |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     with tempfile.TemporaryDirectory() as tmp:
-        for seed, cr, off, dr in cases:
-            r = session(Path(tmp), seed, cr, off, dr)
-            print(f"| {seed} | {cr:g} | {off:+g} / {dr:+g} | {r['offset_err_ms']:.2f} | {r['drift_err_ppm']:.0f} ({r['drift_se_ppm']:.0f}) "
+        for seed, cr, off, dr, grasps in cases:
+            r = session(Path(tmp), seed, cr, off, dr, grasps)
+            print(f"| {seed} | {cr:g} | {r['frames']} / {r['glove_s']:.0f} | {off:+g} / {dr:+g} | {r['offset_err_ms']:.2f} | {r['drift_err_ppm']:.0f} ({r['drift_se_ppm']:.0f}) "
                   f"| {r['n_observed']} ({r['flexion_observed'] or 'no flexion'}) | {r['max_gain_err_pct_flexion']:.2f} / "
                   f"{r['max_offset_err_deg_flexion']:.2f} | {r['max_gain_err_pct_observed']:.2f} / {r['max_offset_err_deg_observed']:.2f} "
                   f"| {r['tip_before_mm']:.1f} → {r['tip_after_mm']:.2f} | {r['camera_tip_mm']:.2f} | "

@@ -28,7 +28,8 @@ DEFAULT_RRD = "report/handpipe.rrd"
 DEFAULT_HTML = "report/html"
 
 # tables with one value per dataset (not per robot/fit); read whole
-_PLAIN = ("glove", "frames", "markers", "palm_pose", "fingertips", "subjects", "glove_quarantine", "rgbd_quarantine")
+_PLAIN = ("glove", "frames", "markers", "palm_pose", "fingertips", "subjects", "glove_quarantine", "rgbd_quarantine",
+          "sync", "glove_calibration")
 _FIT_TABLES = ("synergies", "synergy_weights", "synergy_ranges", "synergy_trajectories", "joint_ranking", "shm",
                "shm_constraints")
 

@@ -4,7 +4,7 @@
 
 Runs ``handpipe simulate`` with the fixed arguments below into this folder
 (replacing glove/, rgbd/, truth/, README.md, simulation.json; this script is
-kept) and checks the 20 MB budget.  ``--check`` regenerates into a temporary
+kept), then the synchronised session into sync/, and checks the 20 MB budget.  ``--check`` regenerates into a temporary
 folder and compares sha256 of every file with what is here (exit 1 on any
 difference), which is how CI proves the committed files come from this code.
 """
@@ -21,14 +21,20 @@ HERE = Path(__file__).resolve().parent
 # glove rows corrupted like real links do (ingest quarantines them; truth/joints.parquet 'fault').
 ARGS = ["--subjects", "5", "--seed", "0", "--glove", "22", "--rate", "40", "--image-size", "320x240", "--grasps", "default",
         "--faults", "0.001"]
-GENERATED = ("glove", "rgbd", "truth", "README.md", "simulation.json")
+# sync/: a synchronised session for fit sync / fit glove-calibration (docs/calibration.md): one subject, one raw
+# glove stream at 100 Hz through a miscalibration, an RGB-D video on the camera's own clock (colour JPEG)
+SYNC_ARGS = ["--subjects", "1", "--seed", "3", "--glove", "22", "--rate", "100", "--image-size", "320x240",
+             "--grasps", "cylinder_d40:hold,pen:write,sphere_d70:hold", "--camera-rate", "8", "--clock-offset", "0.37",
+             "--clock-drift", "40", "--glove-miscalibration", "gain=0.1,offset_deg=5"]
+GENERATED = ("glove", "rgbd", "truth", "README.md", "simulation.json", "sync")
 BUDGET_BYTES = 20 * 1000 * 1000
 
 
 def generate(out: Path) -> int:
     from handpipe.pipeline import cli
 
-    return cli.main(["--quiet", "simulate", "--out", str(out), *ARGS])
+    return cli.main(["--quiet", "simulate", "--out", str(out), *ARGS]) or \
+        cli.main(["--quiet", "simulate", "--out", str(out / "sync"), *SYNC_ARGS])
 
 
 def tree(root: Path) -> dict[str, str]:

@@ -631,6 +631,39 @@ def _md_code(s: str) -> str:
     return re.sub(r"`([^`]+)`", r"<code>\1</code>", s)
 
 
+def calibration_section(tables: dict[str, pd.DataFrame], runs: list[dict]) -> Section | None:
+    """Glove–camera clock alignment and the glove calibration fitted from the camera (docs/calibration.md)."""
+    sync, cal = tables.get("sync"), tables.get("glove_calibration")
+    if sync is None and cal is None:
+        return None
+    s = Section("Glove calibration from the camera")
+    parts = []
+    if sync is not None and len(sync):
+        rows = [(r.subject, r.session, r.glove_trial, f"{1e3 * r.offset_s:+.1f} ± {1e3 * r.offset_se_s:.1f}",
+                 f"{r.drift_ppm:+.0f} ± {r.drift_se_ppm:.0f}", f"{r.score:.3f}", r.camera_frames, r.method)
+                for r in sync.itertuples()]
+        parts.append("<p>Clock alignment, t_glove = offset + (1 + drift·1e-6)·t_camera (<code>handpipe fit sync</code>):</p>")
+        parts.append(_table_html(rows, ("subject", "session", "glove recording", "offset (ms)", "drift (ppm)", "score",
+                                        "camera frames", "method"), "small"))
+    run = next((r for r in reversed(runs or []) if r.get("stage") == "fit.glove_calibration"), None)
+    per = (run or {}).get("summary", {}).get("subjects", [])
+    if per:
+        rows = [(e["subject"], e["frames"], e["observed"], f"{1e3 * e['median_tip_error_before_m']:.1f}",
+                 f"{1e3 * e['median_tip_error_after_m']:.1f}", e.get("calibration_file", "—")) for e in per]
+        parts.append("<p>Median fingertip distance between glove FK and the camera, before and after the fitted calibration:</p>")
+        parts.append(_table_html(rows, ("subject", "camera frames", "sensors observed", "before (mm)", "after (mm)",
+                                        "calibration file"), "small"))
+    if cal is not None and len(cal):
+        rows = [(r.subject, r.sensor, f"{r.gain:.3f}", "" if pd.isna(r.gain_se) else f"{r.gain_se:.3f}",
+                 f"{np.rad2deg(r.offset):+.2f}", "" if pd.isna(r.offset_se) else f"{np.rad2deg(r.offset_se):.2f}",
+                 "yes" if r.observed else "no", "" if pd.isna(r.reason) else r.reason) for r in cal.itertuples()]
+        parts.append("<p>Per sensor: angle = gain · prior angle + offset (°):</p>")
+        parts.append(_table_html(rows, ("subject", "sensor", "gain", "s.e.", "offset (°)", "s.e. (°)", "observed", "why not"),
+                                 "small"))
+    s.html = "\n".join(parts)
+    return s
+
+
 def build_report(summary: dict, tables: dict[str, pd.DataFrame], *,
                  robots: dict[str, dict[str, pd.DataFrame]] | None = None,
                  fits: dict[str, dict[str, pd.DataFrame]] | None = None,
@@ -644,6 +677,9 @@ def build_report(summary: dict, tables: dict[str, pd.DataFrame], *,
     sections.append(glove_section(tables))
     sections.append(rgbd_section(tables))
     sections.append(retarget_section(robots))
+    cal_section = calibration_section(tables, summary.get("runs", []))
+    if cal_section is not None:
+        sections.append(cal_section)
     progress(1)
     sections += synergy_sections(fits)
     cmp_section = comparison_section(comparisons or {})

@@ -121,8 +121,11 @@ def _coarse_lag(t_glove, zg, t_cam, zc, max_offset: float, step: float, min_over
 
 def fit_clock(t_glove: np.ndarray, sig_glove: np.ndarray, t_camera: np.ndarray, sig_camera: np.ndarray, *,
               max_offset: float = 30.0, drift: bool = True, min_motion: float = MIN_MOTION_M,
-              fingers: tuple[str, ...] = FINGERS) -> ClockFit:
-    """Fit the clock model of the module doc.  ``sig_*``: (n, F) tip-to-base distances (m), NaN when missing."""
+              fingers: tuple[str, ...] = FINGERS, segments: np.ndarray | None = None) -> ClockFit:
+    """Fit the clock model of the module doc.  ``sig_*``: (n, F) tip-to-base distances (m), NaN when missing.
+
+    ``segments`` (n_camera,) labels camera frames (e.g. by trial): each segment gets its own per-finger map,
+    because how a glove calibration error bends the signal depends on the postures of that stretch."""
     from scipy.optimize import least_squares
 
     t_glove = np.asarray(t_glove, float)
@@ -149,19 +152,22 @@ def fit_clock(t_glove: np.ndarray, sig_glove: np.ndarray, t_camera: np.ndarray, 
     tc0 = float(np.mean(t_camera))   # parametrised by the glove time at the middle of the camera recording:
     nd = 2 if drift else 1          # the offset at t_camera = 0 and the drift would be strongly correlated
 
+    seg = np.zeros(len(t_camera), dtype=np.int64) if segments is None else np.unique(np.asarray(segments), return_inverse=True)[1]
+    n_seg = int(seg.max()) + 1 if len(seg) else 1
+
     def model(x):
         d = x[1] if drift else 0.0
         tg = x[0] + (1 + 1e-6 * d) * (t_camera - tc0)
         g = np.stack([np.interp(tg, t_glove, zg[:, f], left=np.nan, right=np.nan) for f in range(F)], axis=1)
-        c = x[nd:].reshape(POLY_DEGREE + 1, F)
-        return sum(c[k] * g ** k for k in range(POLY_DEGREE + 1))
+        c = x[nd:].reshape(n_seg, POLY_DEGREE + 1, F)[seg]          # (n, degree + 1, F)
+        return sum(c[:, k] * g ** k for k in range(POLY_DEGREE + 1))
 
     def resid(x):
         r = zc - model(x)
         return np.where(np.isfinite(r), r, 0.0).ravel()
 
-    coef0 = np.zeros((POLY_DEGREE + 1, F))
-    coef0[1] = 1.0
+    coef0 = np.zeros((n_seg, POLY_DEGREE + 1, F))
+    coef0[:, 1] = 1.0
     x0 = np.concatenate([[tc0 + lag], [0.0] if drift else [], coef0.ravel()])
     res = least_squares(resid, x0, loss="soft_l1", f_scale=0.5, method="trf", max_nfev=200,
                         x_scale=np.concatenate([[dt], [10.0] if drift else [], np.ones(coef0.size)]))
@@ -245,7 +251,9 @@ def sync_sessions(glove, fingertips, lengths: dict, *, max_offset: float = 30.0,
         bases = finger_bases(model)
         sig_g = tip_base_distance(model.fingertips(g[list(HUMAN24_JOINTS)].to_numpy(float)), bases)
         sig_c = tip_base_distance(camera_tips(cam, model.fingers), bases)
-        fit = fit_clock(g["t"].to_numpy(float), sig_g, cam["t"].to_numpy(float), sig_c, max_offset=max_offset, drift=drift)
+        segs = cam["trial"].astype(str).to_numpy() if "trial" in cam.columns else None
+        fit = fit_clock(g["t"].to_numpy(float), sig_g, cam["t"].to_numpy(float), sig_c, max_offset=max_offset, drift=drift,
+                        segments=segs)
         rows.append({"subject": subj, "session": sess, "glove_trial": trial, "offset_s": fit.offset_s, "drift_ppm": fit.drift_ppm,
                      "score": fit.score, "method": fit.method, "offset_se_s": fit.offset_se_s, "drift_se_ppm": fit.drift_se_ppm,
                      "camera_frames": fit.frames, "residual": fit.residual})

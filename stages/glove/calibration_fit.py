@@ -10,8 +10,10 @@ subject's finger lengths.  ``GloveCalibrationFit.fit`` minimises, over the gains
 the sensors that move a fingertip, the robust (soft-L1, scale ``f_scale`` m) distance between
 FK fingertips and camera fingertips in the hand frame, plus a Gaussian prior toward the prior
 calibration (gain 1 ± ``prior_gain_sd``, offset 0 ± ``prior_offset_sd``) expressed in units of
-the camera's noise ``f_scale``.  The Jacobian is analytic: ``∂tips/∂gain_i = J_FK·A[:, i]·ŝ_i``,
-``∂tips/∂offset_i = J_FK·A[:, i]``.
+the camera's noise ``f_scale``.  Fitted with them, as nuisances, because the camera's hand frame and the
+finger lengths both come from one open-hand frame: a small rigid correction of the camera's hand frame
+(± ``frame_rotation_sd``, ± ``frame_translation_sd``) and a factor on each finger length (± ``length_sd``).
+The Jacobian is analytic: ``∂tips/∂gain_i = J_FK·A[:, i]·ŝ_i``, ``∂tips/∂offset_i = J_FK·A[:, i]``.
 
 Observability.  Sensors that never move a fingertip in the hand frame (wrist pitch and yaw) keep the
 prior exactly (gain 1, offset 0).  All others are fitted together (the MAP estimate); a sensor is
