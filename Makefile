@@ -98,7 +98,7 @@ demo: install
 	@rm -rf $(DEMO_SYNC)
 	$(HP) ingest glove sample_data/sync/glove --out $(DEMO_SYNC)
 	$(HP) ingest rgbd sample_data/sync/rgbd --out $(DEMO_SYNC)
-	$(HP) fit sync --in $(DEMO_SYNC)
+	$(HP) fit sync --in $(DEMO_SYNC) --no-drift  # 35 s of motion: too short to see a clock drift
 	$(HP) fit glove-calibration --in $(DEMO_SYNC)
 	$(HP) ingest glove sample_data/sync/glove --out $(DEMO_SYNC)/recalibrated --calibration $(DEMO_SYNC)/glove_calibration/S1.json
 	@echo

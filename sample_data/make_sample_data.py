@@ -22,10 +22,11 @@ HERE = Path(__file__).resolve().parent
 ARGS = ["--subjects", "5", "--seed", "0", "--glove", "22", "--rate", "40", "--image-size", "320x240", "--grasps", "default",
         "--faults", "0.001"]
 # sync/: a synchronised session for fit sync / fit glove-calibration (docs/calibration.md): one subject, one raw
-# glove stream at 100 Hz through a miscalibration, an RGB-D video on the camera's own clock (colour JPEG)
-SYNC_ARGS = ["--subjects", "1", "--seed", "3", "--glove", "22", "--rate", "100", "--image-size", "320x240",
-             "--grasps", "cylinder_d40:hold,pen:write,sphere_d70:hold", "--camera-rate", "8", "--clock-offset", "0.37",
-             "--clock-drift", "40", "--glove-miscalibration", "gain=0.1,offset_deg=5"]
+# glove stream at 100 Hz through a miscalibration, an RGB-D video at 5 Hz on the camera's own clock (240 x 180,
+# colour JPEG: 2.6 MB for 35 s, what the 20 MB budget leaves)
+SYNC_ARGS = ["--subjects", "1", "--seed", "3", "--glove", "22", "--rate", "100", "--image-size", "240x180",
+             "--grasps", "cylinder_d40:hold,pen:write,sphere_d70:hold", "--camera-rate", "5", "--clock-offset", "0.37",
+             "--clock-drift", "20", "--glove-miscalibration", "gain=0.1,offset_deg=5"]
 GENERATED = ("glove", "rgbd", "truth", "README.md", "simulation.json", "sync")
 BUDGET_BYTES = 20 * 1000 * 1000
 

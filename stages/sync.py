@@ -35,6 +35,7 @@ MIN_FRAMES = 20          # camera frames with fingertips needed to fit an alignm
 # per finger, the camera signal is a cubic of the glove's: a glove calibration error bends the relation
 # (FK is non-linear in the angles) but does not shift it in time
 POLY_DEGREE = 3
+MIN_SEGMENT_FRAMES = 100  # camera frames a segment (trial) needs for a map of its own
 MIN_MOTION_M = 0.005     # m: s.d. a finger's tip-to-base distance must reach in both streams to carry timing
 
 
@@ -153,6 +154,11 @@ def fit_clock(t_glove: np.ndarray, sig_glove: np.ndarray, t_camera: np.ndarray, 
     nd = 2 if drift else 1          # the offset at t_camera = 0 and the drift would be strongly correlated
 
     seg = np.zeros(len(t_camera), dtype=np.int64) if segments is None else np.unique(np.asarray(segments), return_inverse=True)[1]
+    counts = np.bincount(seg)
+    small = counts[seg] < MIN_SEGMENT_FRAMES   # segments too short for a map of their own share one
+    if small.any():
+        seg = np.where(small, -1, seg)
+        seg = np.unique(seg, return_inverse=True)[1]
     n_seg = int(seg.max()) + 1 if len(seg) else 1
 
     def model(x):
