@@ -235,6 +235,7 @@ def test_fit_sync_without_camera_frames_is_a_clear_error(synced, tmp_path):
     # fingertips of another subject only: the glove session has no camera frames
     other = tmp_path / "o"
     shutil.copytree(ds, other)
+    shutil.rmtree(other / "sync", ignore_errors=True)   # an earlier test may have aligned ds
     ft = io.read_table(other / "fingertips")
     ft["subject"] = "S9"
     io.write_table(other / "fingertips", ft, "fingertips")
