@@ -52,7 +52,12 @@ def _rgbd_accuracy(d: Path, run_cli, io) -> list[tuple[str, str, str]]:
 
 def main() -> int:
     from handpipe.pipeline import io
-    from handpipe.stages.simulate import run_simulation
+    from functools import partial
+
+    from handpipe.pipeline.recordings import RecordingWriter
+    from handpipe.stages.simulate import run_simulation as _run
+
+    run_simulation = partial(_run, recording_writer=RecordingWriter)
     from handpipe.stages import grasp_synthesis as gs
     from handpipe.stages import simulate as sim
     from handpipe.stages.glove.layouts import load_layout
@@ -66,7 +71,7 @@ def main() -> int:
                           ("precision sphere (NR IK)", ("sphere_d55", "handle")),
                           ("prismatic precision (NR IK)", ("cylinder_d40", "handle")),
                           ("pinch (NR IK)", ("pen", "write"))):
-        dt, g = _t(lambda: gs.synthesize_grasp(model, o, t), 3)
+        dt, g = _t(lambda o=o, t=t: gs.synthesize_grasp(model, o, t), 3)
         rows.append((f"synthesize {label}", f"{dt * 1e3:.1f} ms", f"IK residual {g.ik_residual * 1e3:.3f} mm"))
 
     rng = np.random.default_rng(0)

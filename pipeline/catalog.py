@@ -103,7 +103,7 @@ STAGES: dict[str, StageSpec] = {
     ),
     "fit.compare_synergies": StageSpec(
         "fit.compare_synergies", "handpipe fit compare-synergies", "principal angles between the synergies of two fits",
-        inputs=_pick("synergies"), outputs=_pick("synergy_comparison"),
+        inputs=_pick("synergies", "synergy_ranges"), outputs=_pick("synergy_comparison"),
     ),
     "fit.sync": StageSpec(
         "fit.sync", "handpipe fit sync", "glove-camera clock alignment from flexion seen by both",
@@ -111,6 +111,6 @@ STAGES: dict[str, StageSpec] = {
     ),
     "fit.glove_calibration": StageSpec(
         "fit.glove_calibration", "handpipe fit glove-calibration", "per-subject glove calibration from camera fingertips",
-        inputs=_pick("glove_sensors", "fingertips", "subjects", "sync"), outputs=_pick("glove_calibration"),
+        inputs=_pick("glove_sensors", "glove", "fingertips", "subjects", "sync"), outputs=_pick("glove_calibration"),
     ),
 }

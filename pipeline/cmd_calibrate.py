@@ -142,7 +142,7 @@ def fit_glove_calibration_cmd(
                                   metadata={"glove_calibration": {"subjects": per, "layout": layout.name}})
 
     res = runner.run_stage(CAL_STAGE, dataset, params, [Path(p) for p in priors.values() if Path(p).exists()], compute,
-                           force=force, input_tables=["glove_sensors", "fingertips", "subjects", "sync"], log=ui.info)
+                           force=force, input_tables=["glove_sensors", "glove", "fingertips", "subjects", "sync"], log=ui.info)
     for e in res.summary.get("subjects", []):
         ui.out.print(f"glove calibration {e['subject']}: {e['observed']} sensors fitted from {e['frames']} camera frames; "
                      f"median fingertip error {e['median_tip_error_before_m'] * 1e3:.1f} mm before -> "

@@ -11,7 +11,7 @@ import numpy as np
 import pandas as pd
 import typer
 
-from . import runner, ui
+from . import options, runner, ui
 from .errors import InputError
 
 FIT_METHODS = ("rigid", "affine")
@@ -67,13 +67,19 @@ def ingest_rgbd_cmd(
     session: Optional[str] = typer.Option(None, "--session", help="Session id for recordings that do not name one (default 1)."),
     open_hand: Optional[str] = typer.Option(None, "--open-hand", help="Open-hand calibration frame of each subject without "
                                             "open_hand flags: N (frame N of its first recording) or TRIAL:N."),
-    hand: str = typer.Option("human24", "--hand", help="Hand model defining the hand frame and finger bases (SPEC 3)."),
+    hand: str = typer.Option("human24", "--hand", help="Hand model defining the hand frame and finger bases (human24: Cobos et al.'s 24-DoF model)."),
     fit: str = typer.Option("rigid", "--fit", help="Palm fit: rigid (Kabsch) or affine (needs 4 non-coplanar panel points)."),
     jobs: int = typer.Option(0, "--jobs", "-j", help="Worker processes (0: one per core)."),
     chunk: int = typer.Option(32, "--chunk", help="Frames per worker task."),
     export_cloud: Optional[int] = typer.Option(None, "--export-cloud", help="Also write the coloured point cloud (PLY, "
                                                "camera frame, m) of this sample of each subject to DATASET/clouds/."),
     force: bool = typer.Option(False, "--force", help="Re-run even if inputs and parameters are unchanged."),
+    replace: bool = typer.Option(False, "--replace", help="Replace the whole tables. Default: replace only the recordings "
+                                 "(subject/session/trial) and subjects read now and keep the dataset's others."),
+    allow_outside_paths: bool = typer.Option(False, "--allow-outside-paths", help="Accept image paths in frames.csv / rgb.txt "
+                                             "that lead outside the recording folder."),
+    max_pixels: int = typer.Option(100_000_000, "--max-pixels", help="Refuse images whose header declares more pixels "
+                                   "(width x height; checked before decoding)."),
 ) -> None:
     """Detect fingertip and palm-panel markers in RGB-D frames; write fingertips in the hand frame (m) and subject finger lengths (m)."""
     from handpipe.stages.handmodel import load_hand
@@ -86,9 +92,14 @@ def ingest_rgbd_cmd(
         raise InputError(f"--fit: expected one of {', '.join(FIT_METHODS)}, found {fit!r}")
     if depth_scale is not None and not depth_scale > 0:
         raise InputError(f"--depth-scale: expected a positive number of units per metre, found {depth_scale}")
+    options.positive("--depth-scale", depth_scale, upper=1e7)
+    options.int_range("--chunk", chunk, 1, 1_000_000)
+    options.int_range("--jobs", jobs, 0, 4096)
+    options.int_range("--export-cloud", export_cloud, 0)
+    options.int_range("--max-pixels", max_pixels, 1)
     cfg = load_markers(markers)
     hand_model = load_hand(hand)
-    recs = fr.discover(paths)
+    recs = fr.discover(paths, allow_outside=allow_outside_paths)
     intr_override = load_intrinsics(intrinsics) if intrinsics else None
     label_index = {lab: i for i, lab in enumerate(cfg.labels)}
     click_rows, quarantine = _parse_clicks(clicks, label_index) if clicks else ({}, [])
@@ -141,7 +152,7 @@ def ingest_rgbd_cmd(
         n = len(df)
         for a in range(0, n, max(chunk, 1)):
             tasks.append(ChunkTask(list(df["color"].iloc[a:a + chunk]), list(df["depth"].iloc[a:a + chunk]),
-                                   fclicks[a:a + chunk], cfg, intr, float(scale), detect))
+                                   fclicks[a:a + chunk], cfg, intr, float(scale), detect, max_pixels))
         metas.append(df)
         input_files += rec.index_files + [Path(p) for p in df["color"]] + [Path(p) for p in df["depth"]]
     for key, picks in click_rows.items():
@@ -171,6 +182,8 @@ def ingest_rgbd_cmd(
                                  f"(trials: {', '.join(trials)})")
             meta.loc[hit, "open_hand"] = True
     meta["sample"] = meta["sample"].astype(np.int64)
+    if not replace:
+        _continue_sample_numbers(meta, out)
     meta["open_hand"] = meta["open_hand"].astype(bool)
     if clicks:
         input_files.append(clicks)
@@ -181,7 +194,7 @@ def ingest_rgbd_cmd(
     params = {"markers": cfg.name, "marker_config": cfg.source if Path(markers).suffix == ".json" else markers,
               "depth_scale": depth_scale, "detect": detect, "subject": subject, "session": session,
               "open_hand": open_hand, "hand": hand, "fit": fit, "export_cloud": export_cloud,
-              "paths": [str(p) for p in paths]}
+              "paths": [str(Path(p).resolve()) for p in paths], "replace": replace}
     n_jobs = jobs if jobs > 0 else (os.cpu_count() or 1)
 
     def compute():
@@ -200,7 +213,14 @@ def ingest_rgbd_cmd(
         if export_cloud is not None:
             files = _clouds(meta, export_cloud)
         summary = dict(out_.summary, quarantined=len(q))
-        return runner.StageOutput(tables=tables, summary=summary, files=files)
+        merge = {}
+        if not replace:   # incremental: the recordings and subjects read now replace their own rows, all others are kept
+            recs = runner.Replace(("subject", "session", "trial"),
+                                  set(zip(meta["subject"].astype(str), meta["session"].astype(str), meta["trial"].astype(str))), "recording")
+            merge = {t: recs for t in tables if t not in ("subjects", "rgbd_quarantine")}
+            merge["subjects"] = runner.Replace(("subject",), {(s,) for s in meta["subject"].astype(str)}, "subject")
+            merge["rgbd_quarantine"] = runner.Replace(("source",), {(str(clicks),)} if clicks else set(), "source file")
+        return runner.StageOutput(tables=tables, summary=summary, files=files, replace=merge)
 
     r = runner.run_stage("ingest.rgbd", out, params, input_files, compute, force=force, log=ui.info)
     if not r.skipped:
@@ -210,6 +230,29 @@ def ingest_rgbd_cmd(
                      f"fingertips {s.get('fingertips_valid', 0)}/{s.get('fingertips_total', 0)}, "
                      f"markers ok {s.get('markers_ok', 0)}, low confidence {s.get('markers_low_confidence', 0)}, "
                      f"missing {s.get('markers_missing', 0)}; {r.seconds:.1f} s")
+        m = r.merged.get("frames")
+        if m:
+            ui.out.print(f"frames: added {m['added']}, replaced {m['replaced']}, kept {m['kept']} recording(s) of the dataset "
+                         f"({r.rows.get('frames')} frames in all; --replace replaces the whole tables)")
+
+
+def _continue_sample_numbers(meta: pd.DataFrame, out: Path) -> None:
+    """Incremental ingest: a subject's new samples are numbered after the ones the dataset keeps for it,
+    so (subject, sample) stays unique across runs."""
+    from . import catalog, io
+
+    frames = out / catalog.TABLES["frames"].path
+    if not io.table_exists(frames):
+        return
+    old = io.read_table(frames, columns=["subject", "session", "trial", "sample"])
+    if not len(old):
+        return
+    read = set(zip(meta["subject"].astype(str), meta["session"].astype(str), meta["trial"].astype(str)))
+    kept = old[[k not in read for k in zip(old["subject"].astype(str), old["session"].astype(str), old["trial"].astype(str))]]
+    top = kept.groupby(kept["subject"].astype(str))["sample"].max()
+    for s, last in top.items():
+        sel = (meta["subject"].astype(str) == s).to_numpy()
+        meta.loc[sel, "sample"] += int(last) + 1
 
 
 def _clouds(meta: pd.DataFrame, sample: int) -> dict[str, bytes]:

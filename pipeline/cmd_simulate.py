@@ -13,11 +13,12 @@ import typer
 from handpipe.stages.simulate import run_simulation
 
 from . import ui
+from .recordings import RecordingWriter
 
 
 def simulate_cmd(
     out: Path = typer.Option(..., "--out", help="Folder to write the session into (created; glove/, rgbd/, truth/ inside are replaced)."),
-    subjects: int = typer.Option(5, "--subjects", help="Number of subjects: S1–S5 have the published hand sizes (SPEC §5), more are random."),
+    subjects: int = typer.Option(5, "--subjects", help="Number of subjects: S1–S5 have the hand sizes published by Ficuciello et al., more are random."),
     grasps: str = typer.Option("default", "--grasps", help="'default' (14 grasps spanning the five Cobos families), 'all', or comma-separated object[:task] names."),
     seed: int = typer.Option(0, "--seed", help="Random seed: the same seed writes identical files."),
     rgbd: bool = typer.Option(True, "--rgbd/--no-rgbd", help="Also render RGB-D frames (open hand + one per grasp)."),
@@ -47,7 +48,8 @@ def simulate_cmd(
     with ui.progress("simulating subjects", total=subjects) as bar:
         s = run_simulation(out, subjects, grasps, seed, rgbd, glove, rate, image_size, jobs or os.cpu_count() or 1, faults,
                            progress=bar.advance, camera_rate=camera_rate, clock_offset=clock_offset, clock_drift=clock_drift,
-                           miscalibration=glove_miscalibration, keypoints=keypoint_noise_mm / 1000.0 if keypoints else None)
+                           miscalibration=glove_miscalibration, keypoints=keypoint_noise_mm / 1000.0 if keypoints else None,
+                           recording_writer=RecordingWriter)
     c = s["counts"]
     size = sum(p.stat().st_size for p in Path(out).rglob("*") if p.is_file())
     ui.out.print(f"{out}: {c['subjects']} subjects, {c['trials']} trials ({c['glove_frames']} glove frames), "

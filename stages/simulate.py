@@ -56,7 +56,7 @@ from typing import Any, Callable
 import numpy as np
 import pandas as pd
 
-from handpipe.pipeline.errors import InputError
+from handpipe.schemas.errors import InputError
 from handpipe.schemas import HUMAN24_JOINTS, WRIST_JOINTS
 
 from . import grasp_synthesis as gs
@@ -385,7 +385,7 @@ def object_primitives(grasp: gs.Grasp, palm_centre: np.ndarray, T_world_hand: np
         return Tw[:3, :3] @ p + Tw[:3, 3]
 
     prims = []
-    for name, p in obj.parts.items():
+    for p in obj.parts.values():
         c = origin + Ro @ np.asarray(p.center, float)
         if p.shape == "sphere":
             prims.append(R.Sphere(W(c), p.radius, obj.colour))
@@ -633,7 +633,7 @@ def simulate_sync_subject(job: tuple) -> dict[str, Any]:
     from handpipe.stages.rgbd import render as R
     from handpipe.stages.rgbd.markers import load_markers
 
-    root, si, s, pairs, seed, rgbd, layout_name, rate, width, height, faults, sync, miscal, keypoints = job
+    root, si, s, pairs, seed, rgbd, layout_name, rate, width, height, faults, sync, miscal, keypoints, writer = job
     layout = load_layout(layout_name)
     model = s.model()
     rng = np.random.default_rng([seed, 7, si])
@@ -739,7 +739,7 @@ def simulate_sync_subject(job: tuple) -> dict[str, Any]:
                        "drift_ppm": sync.drift_ppm, "camera_rate_hz": sync.camera_rate, "glove_rate_hz": float(rate),
                        "camera_frames": len(t_cam)}
     _rgbd_subject(Path(root), s, snum, model, trials, rng, width, height, out["frames_rows"], out["pose_rows"],
-                  out["marker_rows"], shots=shots(), video=True)
+                  out["marker_rows"], shots=shots(), video=True, writer=writer)
     return out
 
 
@@ -816,7 +816,7 @@ def run_simulation(out: Path, n_subjects: int = 5, grasps: str = "default", seed
                    glove: int = 22, rate: float = 50.0, image_size: str = "320x240", jobs: int = 1,
                    faults: float = 0.0, progress: Callable[[], Any] | None = None, *, camera_rate: float | None = None,
                    clock_offset: float = 0.0, clock_drift: float = 0.0, miscalibration: str | None = None,
-                   keypoints: float | None = None) -> dict[str, Any]:
+                   keypoints: float | None = None, recording_writer: Callable[..., Any] | None = None) -> dict[str, Any]:
     """Simulate a session into ``out``; returns the summary written to ``simulation.json``.
 
     ``camera_rate`` (Hz) makes a *synchronised* session (see ``simulate_sync_subject``): per subject one
@@ -824,6 +824,8 @@ def run_simulation(out: Path, n_subjects: int = 5, grasps: str = "default", seed
     clock, ``t_glove = clock_offset + (1 + clock_drift·1e-6)·t_camera``.  ``miscalibration``
     (``"gain=0.1,offset_deg=5"``) records the glove through a wrong per-subject calibration (see
     ``miscalibrate``); ``truth/sync.parquet`` and ``truth/glove_calibration.parquet`` hold the truth.
+    ``recording_writer``: the RGB-D recording writer (``handpipe.pipeline.recordings.RecordingWriter``: file
+    writing is the pipeline layer's), needed when ``rgbd``.
     ``keypoints``: also write 3D keypoints of the true hand at every glove frame with this noise (m, s.d. per
     coordinate) to ``keypoints/suNN.csv`` (None: not written; the other files do not depend on it).
 
@@ -876,6 +878,9 @@ def run_simulation(out: Path, n_subjects: int = 5, grasps: str = "default", seed
     elif clock_offset or clock_drift:
         raise InputError("--clock-offset/--clock-drift: expected --camera-rate HZ too (they describe the camera's clock)")
     miscal = parse_miscalibration(miscalibration) if miscalibration else None
+    if rgbd and recording_writer is None:
+        raise InputError("run_simulation: expected recording_writer (handpipe.pipeline.recordings.RecordingWriter) to write "
+                         "RGB-D frames, found None; pass it, or rgbd=False")
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise InputError(f"{out}: expected a folder to write the session into (--out), found a file")
@@ -884,7 +889,7 @@ def run_simulation(out: Path, n_subjects: int = 5, grasps: str = "default", seed
     tmp.mkdir()
     try:
         summary = _simulate_into(tmp, n_subjects, pairs, seed, rgbd, layout, rate, width, height, jobs, faults, progress,
-                                 sync, miscal, keypoints)
+                                 sync, miscal, keypoints, recording_writer)
         summary["parameters"]["grasps"] = grasps
         (tmp / "simulation.json").write_text(json.dumps(summary, indent=2, default=str) + "\n")
         (tmp / "README.md").write_text(_readme(summary))
@@ -904,7 +909,7 @@ def _simulate_subject(job: tuple) -> dict[str, Any]:
     from handpipe.stages.glove import formats
     from handpipe.stages.glove.layouts import load_layout
 
-    root, si, s, pairs, seed, rgbd, layout_name, rate, width, height, faults, sync, miscal, keypoints = job
+    root, si, s, pairs, seed, rgbd, layout_name, rate, width, height, faults, sync, miscal, keypoints, writer = job
     if sync is not None:
         return simulate_sync_subject(job)
     layout = load_layout(layout_name)
@@ -969,7 +974,7 @@ def _simulate_subject(job: tuple) -> dict[str, Any]:
         out["trials"].append(tr)
     if rgbd:
         _rgbd_subject(Path(root), s, snum, model, out["trials"], rng, width, height,
-                      out["frames_rows"], out["pose_rows"], out["marker_rows"])
+                      out["frames_rows"], out["pose_rows"], out["marker_rows"], writer=writer)
     if keypoints is not None:
         _keypoints_subject(Path(root), s, snum, model, out["trials"], seed, si, keypoints)
     return out
@@ -988,12 +993,13 @@ def _keypoints_subject(root: Path, s, snum: int, model, trials, seed: int, si: i
 
 def _simulate_into(root: Path, n_subjects, pairs, seed, rgbd, layout, rate, width, height, jobs: int,
                    faults: float = 0.0, progress: Callable[[], Any] | None = None, sync: "SyncClock | None" = None,
-                   miscal: tuple[float, float] | None = None, keypoints: float | None = None) -> dict[str, Any]:
+                   miscal: tuple[float, float] | None = None, keypoints: float | None = None,
+                   recording_writer: Callable[..., Any] | None = None) -> dict[str, Any]:
     from handpipe.stages.subjects import make_subjects, subjects_frame
 
     subjects = make_subjects(n_subjects, seed)
     (root / "glove").mkdir()
-    tasks = [(root, si, s, pairs, seed, rgbd, layout.name, rate, width, height, faults, sync, miscal, keypoints)
+    tasks = [(root, si, s, pairs, seed, rgbd, layout.name, rate, width, height, faults, sync, miscal, keypoints, recording_writer)
              for si, s in enumerate(subjects)]
     results = []
     tick = progress or (lambda: None)   # one tick per finished subject
@@ -1087,8 +1093,7 @@ def _write_truth(path: Path, df: pd.DataFrame, schema_name: str) -> None:
 
 
 def _rgbd_subject(root, s, snum, model, trials, rng, width, height, frames_rows, pose_rows, marker_rows, shots=None,
-                  video: bool = False) -> None:
-    from handpipe.stages.rgbd.frames import RecordingWriter
+                  video: bool = False, writer: Callable[..., Any] | None = None) -> None:
     from handpipe.stages.rgbd.intrinsics import Intrinsics
     from handpipe.stages.rgbd.markers import load_markers
     from handpipe.stages.rgbd.palm import rotation_to_quaternion
@@ -1102,7 +1107,7 @@ def _rgbd_subject(root, s, snum, model, trials, rng, width, height, frames_rows,
     by_trial = {t.trial: t for t in trials}
     # a video (synchronised session) stores colour as JPEG, like the camera's stream; single shots as PNG
     jpeg = VIDEO_JPEG_QUALITY if video else None
-    with RecordingWriter(rec, Intrinsics(intr["fx"], intr["fy"], intr["cx"], intr["cy"], width, height, 1000.0), 1000.0,
+    with writer(rec, Intrinsics(intr["fx"], intr["fy"], intr["cx"], intr["cy"], width, height, 1000.0), 1000.0,
                          color_jpeg_quality=jpeg) as w:
         for sh in shots:
             tr = by_trial.get(sh.trial)

@@ -28,7 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from handpipe.pipeline.errors import InputError
+from handpipe.schemas.errors import InputError
 
 FINGERS = ("thumb", "index", "middle", "ring", "little")
 MIN_FRAMES = 20          # camera frames with fingertips needed to fit an alignment

@@ -24,7 +24,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from handpipe.pipeline.errors import InputError
+from handpipe.schemas.errors import InputError
 
 from .layouts import Layout
 
@@ -262,7 +262,7 @@ def _resolve_names(names: Sequence[str], layout: Layout, path: Path, text: str) 
         r = layout.resolve(str(n))
         if r is None:
             raise InputError.at(path, _line_of(text, str(n)), f"a sensor name of layout {layout.name} (e.g. {layout.sensors[0]!r}, GraspDB 'T-TMCJ' or Shadow 'G_ThumbRotate')",
-                                f"unknown sensor {n!r}", "fix the name or give the right --layout")
+                                f"unknown sensor {n!r}", "fix the name or give the right `layout`", param="layout")
         out.append(r)
     dup = {n for n in out if out.count(n) > 1}
     if dup:
@@ -280,7 +280,7 @@ def _for_layout(cal: Calibration, layout: Layout, path: Path, text: str) -> Cali
     missing = [s for s in layout.sensors if s not in cal.sensors]
     if missing:
         raise InputError.at(path, None, f"a calibration for every sensor of layout {layout.name}",
-                            f"no entry for {', '.join(missing)}", "add them or choose a smaller --layout")
+                            f"no entry for {', '.join(missing)}", "add them or choose a smaller `layout`", param="layout")
     return cal.reorder(layout.sensors)
 
 
@@ -403,5 +403,6 @@ def load_calibration(path: Path | str, layout: Layout) -> Calibration:
     elif re.match(r"^\s*\d+\s+\d+\s*$", text.lstrip().splitlines()[0]):
         cal = _load_graspit(path, text, layout)
     else:
-        raise InputError.at(path, 1, "a calibration file (.json native, Shadow .yaml/.cal, GraspIt! .txt)", repr(head[:40]))
+        # the content of a file of unknown kind is not quoted (it may be any file on the machine)
+        raise InputError.at(path, 1, "a calibration file (.json native, Shadow .yaml/.cal, GraspIt! .txt)", "a file of unknown kind")
     return _for_layout(cal, layout, path, text)

@@ -31,7 +31,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from handpipe.pipeline.errors import InputError
+from handpipe.schemas.errors import InputError
 
 from .calibration import Calibration, GainOffsetCalibration, MatrixCalibration, PointMapCalibration, _UNITS
 
