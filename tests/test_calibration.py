@@ -140,9 +140,7 @@ def test_glove_calibration_fit_static_glove_is_not_fitted():
 
 # --------------------------------------------------------------------------- end to end on a simulated session
 @pytest.fixture(scope="module")
-def synced(tmp_path_factory):
-    from conftest import run_cli
-
+def synced(tmp_path_factory, run_cli):
     d = tmp_path_factory.mktemp("sync")
     sim, ds = d / "sim", d / "ds"
     code, out, err = run_cli("--quiet", "simulate", "--out", str(sim), "--subjects", "1", "--seed", "5", "--rate", "100",
@@ -173,14 +171,12 @@ def test_simulated_sync_session_layout(synced):
 
 
 @pytest.mark.slow
-def test_fit_sync_and_glove_calibration_recover_truth(synced, tmp_path):
+def test_fit_sync_and_glove_calibration_recover_truth(synced, run_cli, tmp_path):
     """The acceptance of the issue on a simulated session: offset within one glove sample, drift within its 3 s.e. (50 ppm
     needs minutes: test_fit_clock_recovers_offset_and_drift), observed sensors' gains within 3 % and offsets within 1°,
     tip distance after within 1.5x the camera's own error."""
     import sys
     from pathlib import Path
-
-    from conftest import run_cli
 
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
     from bench_calibration import evaluate
@@ -221,10 +217,8 @@ def test_fit_sync_and_glove_calibration_recover_truth(synced, tmp_path):
 
 
 @pytest.mark.slow
-def test_fit_sync_without_camera_frames_is_a_clear_error(synced, tmp_path):
+def test_fit_sync_without_camera_frames_is_a_clear_error(synced, run_cli, tmp_path):
     import shutil
-
-    from conftest import run_cli
 
     sim, ds = synced
     only_glove = tmp_path / "g"
@@ -247,11 +241,9 @@ def test_fit_sync_without_camera_frames_is_a_clear_error(synced, tmp_path):
 
 
 @pytest.mark.slow
-def test_committed_sync_session_calibrates(repo, tmp_path):
+def test_committed_sync_session_calibrates(repo, run_cli, tmp_path):
     """sample_data/sync (what `make demo` calibrates): a synchronised session within the sample budget, aligned to
     within one glove sample and recalibrated to a smaller fingertip error than its prior."""
-    from conftest import run_cli
-
     sd = repo / "sample_data" / "sync"
     if not (sd / "truth" / "sync.parquet").exists():
         pytest.skip("sample_data/sync is absent (make sample-data)")
