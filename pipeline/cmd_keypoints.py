@@ -28,7 +28,7 @@ def ingest_keypoints_cmd(
                                         "or the frame to express InterHand2.6M joints in (default: the format's)."),
     camera: Optional[Path] = typer.Option(None, "--camera", help="Camera file, JSON/YAML: intrinsics (fx, fy, cx, cy; e.g. "
                                           "DexYCB's <serial>_640x480.yml), kept in the keypoints table's metadata, and/or "
-                                          "extrinsics R, t (m, world -> camera) that --frame camera applies to world-frame keypoints."),
+                                          "extrinsics R, t (m, world -> camera) that move world-frame keypoints into the camera frame."),
     subject: Optional[str] = typer.Option(None, "--subject", help="Subject id for sources that do not name one (default S01)."),
     session: Optional[str] = typer.Option(None, "--session", help="Session id (default 1)."),
     rate: Optional[float] = typer.Option(None, "--rate", help="Frame rate, Hz, for sources without time stamps (t = frame / rate)."),
@@ -99,7 +99,7 @@ def fit_hand_model_cmd(
                                     "with a regular clock before the fit (0: off; single frames are never smoothed)."),
     rounds: int = typer.Option(2, "--rounds", help="IK solves: 1 = fingers in the keypoint hand frame only; 2+ = then "
                                "all 21 keypoints on a floating palm (fits the hand frame too)."),
-    max_iter: int = typer.Option(15, "--max-iter", help="Solver iterations per finger and solve."),
+    max_iter: int = typer.Option(8, "--max-iter", help="Solver iterations per finger group and solve (warm starts converge in 3-5)."),
     force: bool = typer.Option(False, "--force", help="Re-run even if inputs and parameters are unchanged."),
 ) -> None:
     """Joint angles of the subject-scaled 24-DoF hand model fitted to every frame's keypoints (batched IK, warm-started

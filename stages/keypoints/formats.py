@@ -16,9 +16,10 @@ from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
+import pandas as pd
 
-from handpipe.pipeline.errors import InputError
 from handpipe.schemas import KeypointFormat, KeypointLayout, load_keypoint_format
+from handpipe.schemas.errors import InputError
 from handpipe.schemas.keypoint_files import UNITS
 
 ID_COLUMNS = ("subject", "session", "trial", "frame", "t", "hand", "grasp", "object", "phase")
@@ -123,44 +124,63 @@ def read_csv(path: Path, fmt: KeypointFormat, layout: KeypointLayout, frame: str
     if "hand" not in id_cols and "handedness" in low:
         id_cols["hand"] = low["handedness"]
     order = [c for n in layout.names for c in xyz_cols[n]]
-    xyz, conf, rec, quarantine = [], [], [], []
-    ids: dict[str, list] = {c: [] for c in ID_COLUMNS}
     width = len(header)
+    quarantine = []
+    good, lines = [], []
     for line, r in enumerate(rows[1:], start=2):
         if not r or all(not v.strip() for v in r):
             continue  # blank line
-        raw = ",".join(r)[:200]
         if len(r) != width:
-            quarantine.append((str(path), line, f"expected {width} fields (as the header), found {len(r)}", raw))
+            quarantine.append((str(path), line, f"expected {width} fields (as the header), found {len(r)}", ",".join(r)[:200]))
             continue
-        try:
-            vals = [float(r[c]) if r[c].strip() not in ("", "nan", "NaN") else np.nan for c in order]
-            cv = [float(r[conf_cols[n]]) if n in conf_cols and r[conf_cols[n]].strip() else np.nan for n in layout.names]
-            frame_v = int(float(r[id_cols["frame"]])) if "frame" in id_cols and r[id_cols["frame"]].strip() else None
-            if "t" in id_cols:
-                t_v = float(r[id_cols["t"]]) if r[id_cols["t"]].strip() else None
-            elif "timestamp_ms" in id_cols:
-                t_v = float(r[id_cols["timestamp_ms"]]) / 1000.0 if r[id_cols["timestamp_ms"]].strip() else None
-            else:
-                t_v = None
-            side = _side(r[id_cols["hand"]], f"{path}:{line}") if "hand" in id_cols else None
-        except (ValueError, InputError) as e:
-            quarantine.append((str(path), line, f"expected numbers for the coordinates, frame and t and right/left for "
-                               f"the hand, found a value that is not ({e})", raw))
-            continue
-        xyz.append(vals)
-        conf.append(cv)
-        rec.append(line)
-        for c in ID_COLUMNS:
-            if c == "frame":
-                ids[c].append(frame_v)
-            elif c == "t":
-                ids[c].append(t_v)
-            elif c == "hand":
-                ids[c].append(side)
-            else:
-                ids[c].append(r[id_cols[c]].strip() or None if c in id_cols else None)
-    n = len(xyz)
+        good.append(r)
+        lines.append(line)
+    # numbers column by column (vectorised): an empty cell or "nan" is a missing value, anything else
+    # that is not a number quarantines its line
+    A = np.array(good, dtype=object).reshape(len(good), width)
+
+    def numeric(cols: list[int]) -> tuple[np.ndarray, np.ndarray]:
+        if not cols:
+            return np.zeros((len(good), 0)), np.zeros(len(good), bool)
+        txt = pd.DataFrame(A[:, cols]).apply(lambda c: c.str.strip())
+        val = txt.apply(pd.to_numeric, errors="coerce").to_numpy(float)
+        bad = np.isnan(val) & ~txt.isin(["", "nan", "NaN", "NAN"]).to_numpy()
+        return val, bad.any(axis=1)
+    xyz, bad_xyz = numeric(order)
+    cidx = [conf_cols.get(n) for n in layout.names]
+    cv, bad_c = numeric([c for c in cidx if c is not None])
+    conf = np.full((len(good), layout.n), np.nan)
+    conf[:, [k for k, c in enumerate(cidx) if c is not None]] = cv
+    num_ids = {c: numeric([id_cols[c]]) for c in ("frame", "t", "timestamp_ms") if c in id_cols}
+    bad = bad_xyz | bad_c
+    for c, (v, b) in num_ids.items():
+        bad |= b
+        if c == "frame":
+            bad |= np.isfinite(v[:, 0]) & (v[:, 0] != np.round(v[:, 0]))
+    sides = [None] * len(good)
+    if "hand" in id_cols:
+        for k, r in enumerate(good):
+            try:
+                sides[k] = _side(r[id_cols["hand"]], f"{path}:{lines[k]}")
+            except InputError:
+                bad[k] = True
+    for k in np.flatnonzero(bad):
+        quarantine.append((str(path), lines[k], "expected numbers for the coordinates, confidences, frame and t (empty or "
+                           "nan = missing) and right/left for the hand, found a value that is not", ",".join(good[k])[:200]))
+    keep = np.flatnonzero(~bad)
+    xyz, conf = xyz[keep], conf[keep]
+    rec = [lines[k] for k in keep]
+    ids: dict[str, list] = {c: [None] * len(keep) for c in ID_COLUMNS}
+    for c in ("subject", "session", "trial", "grasp", "object", "phase"):
+        if c in id_cols:
+            ids[c] = [good[k][id_cols[c]].strip() or None for k in keep]
+    if "frame" in id_cols:
+        ids["frame"] = [None if not np.isfinite(v) else int(v) for v in num_ids["frame"][0][keep, 0]]
+    if "t" in id_cols or "timestamp_ms" in id_cols:
+        tv = num_ids["t"][0][keep, 0] if "t" in id_cols else num_ids["timestamp_ms"][0][keep, 0] / 1000.0
+        ids["t"] = [None if not np.isfinite(v) else float(v) for v in tv]
+    ids["hand"] = [sides[k] for k in keep]
+    n = len(keep)
     if "trial" not in id_cols:
         ids["trial"] = [path.stem] * n
     if "frame" not in id_cols:
@@ -168,9 +188,7 @@ def read_csv(path: Path, fmt: KeypointFormat, layout: KeypointLayout, frame: str
     else:
         # rows without a frame number take their position (never two rows guessed onto one frame)
         ids["frame"] = [f if f is not None else i for i, f in enumerate(ids["frame"])]
-    arr = np.array(xyz, float).reshape(n, layout.n, 3) if n else np.zeros((0, layout.n, 3))
-    return _records(layout, arr, np.array(conf, float).reshape(n, layout.n) if n else np.zeros((0, layout.n)),
-                    ids, path, rec, frame, quarantine=quarantine)
+    return _records(layout, xyz.reshape(n, layout.n, 3), conf, ids, path, rec, frame, quarantine=quarantine)
 
 
 # --------------------------------------------------------------------------- npy
@@ -466,8 +484,8 @@ def detect_format(path: Path) -> str:
             return "mediapipe"
         if "joint_cam" in text:
             return "rhd" if "forefinger" in text or "rhd" in name else "coco"
-    raise InputError(f"{path}: cannot tell the keypoint format from the file; pass --format "
-                     f"(csv, npy, mediapipe, dexycb, interhand, rhd, coco or a format .json)")
+    raise InputError(f"{path}: cannot tell the keypoint format from the file; pass `format` "
+                     f"(csv, npy, mediapipe, dexycb, interhand, rhd, coco or a format .json)", param="format")
 
 
 def expand_paths(paths: Sequence[Path], fmt_name: str) -> list[Path]:
@@ -493,25 +511,26 @@ def expand_paths(paths: Sequence[Path], fmt_name: str) -> list[Path]:
 def read_keypoints(paths: Sequence[Path], fmt_name: str, layout: KeypointLayout, units: str | None = None,
                    frame: str | None = None, camera: "Camera | None" = None) -> tuple[Records, dict[str, str]]:
     """Read every file; returns the records and the format used per file.  ``frame``: the frame of CSV/npy
-    coordinates, or the frame to express InterHand2.6M joints in; with a ``camera`` that has extrinsics,
-    ``frame="camera"`` moves world-frame rows of any format into it."""
+    coordinates, or the frame to express InterHand2.6M joints in (its own cameras); a ``camera`` with
+    extrinsics moves every world-frame row into that camera."""
     parts, used = [], {}
     for p in expand_paths(paths, fmt_name):
         name = detect_format(p) if fmt_name == "auto" else fmt_name
         fmt = load_keypoint_format(name)
-        fr = frame or fmt.frame
-        convert = fr == "camera" and fmt.frame == "world" and fmt.reader not in ("interhand", "csv", "npy")
-        if convert and (camera is None or camera.R is None):
-            raise InputError(f"--frame camera: format {fmt.name!r} gives world-frame keypoints; pass --camera FILE with "
-                             f"extrinsics R, t (world -> camera) to move them into the camera frame")
-        r = READERS[fmt.reader](p, fmt, layout, fmt.frame if convert else fr)
+        declared = fmt.reader in ("csv", "npy")  # files that do not say their frame: --frame declares it
+        fr = (frame or fmt.frame) if declared or fmt.reader == "interhand" else fmt.frame
+        extr = camera is not None and camera.R is not None
+        if frame == "camera" and fr == "world" and not extr:
+            raise InputError(f"frame=camera: format {fmt.name!r} gives world-frame keypoints; pass a `camera` file with "
+                             f"extrinsics R, t (world -> camera) to move them into the camera frame", param=("frame", "camera"))
+        r = READERS[fmt.reader](p, fmt, layout, fr)
         scale = UNITS[units or fmt.units]
         if fmt.reader in _SELF_SCALED:
             if units and units != fmt.units:
                 r.xyz *= UNITS[units] / UNITS[fmt.units]
         else:
             r.xyz *= scale
-        if convert or (fr == "camera" and camera is not None and camera.R is not None):
+        if extr:  # a camera with extrinsics: every world-frame row into that camera
             r = to_camera(r, camera)
         parts.append(r)
         used[str(p)] = fmt.name
@@ -569,7 +588,7 @@ def to_camera(rec: Records, cam: Camera) -> Records:
         return rec
     if cam.R is None:
         raise InputError(f"{cam.source}: expected extrinsics R, t to express world-frame keypoints in the camera frame "
-                         f"(--frame camera), found intrinsics only")
+                         f"(frame=camera), found intrinsics only", param="frame")
     rec.xyz[world] = rec.xyz[world] @ cam.R.T + cam.t
     rec.src_frame = ["camera" if w else f for w, f in zip(world, rec.src_frame)]
     return rec

@@ -20,8 +20,8 @@ from typing import Any, Sequence
 import numpy as np
 import pandas as pd
 
-from handpipe.pipeline.errors import InputError
 from handpipe.schemas import FINGERS, KeypointLayout
+from handpipe.schemas.errors import InputError
 
 from ..handmodel import HandModel
 from ..rgbd.palm import rotation_to_quaternion
@@ -69,7 +69,6 @@ def build_tables(rec: Records, layout: KeypointLayout, model: HandModel, *, subj
                  session: str | None = None, hand: str | None = None, rate: float | None = None,
                  hand_model_name: str = "human24") -> KeypointTables:
     n = rec.n
-    J = layout.n
     xyz = np.array(rec.xyz, float)
     conf = np.array(rec.conf, float)
     missing = ~np.isfinite(xyz).all(axis=2)
@@ -78,17 +77,20 @@ def build_tables(rec: Records, layout: KeypointLayout, model: HandModel, *, subj
     bad = np.zeros(n, bool)
     reasons: list[str | None] = list(rec.absent)
     palm_idx = [layout.index(layout.palm[k]) for k in ("origin", "y_towards", "x_from", "x_to")]
-    for i in range(n):  # reasons per row (cheap, vectorised tests below do the work)
-        if reasons[i] is None:
-            if missing[i].all():
-                reasons[i] = "no hand: every joint is missing (NaN)"
-            elif np.all(xyz[i] == 0):
-                reasons[i] = "no hand: every joint is 0"
-            elif np.all(xyz[i] == -1):
-                reasons[i] = "no hand: every joint is -1"
-            elif missing[i, palm_idx].any():
-                lost = [layout.names[k] for k in palm_idx if missing[i, k]]
-                reasons[i] = f"palm point(s) {', '.join(lost)} missing: the hand frame needs wrist, index, middle and little MCP"
+    with np.errstate(invalid="ignore"):
+        all_zero, all_m1 = (xyz == 0).all(axis=(1, 2)), (xyz == -1).all(axis=(1, 2))
+    no_palm = missing[:, palm_idx].any(axis=1)
+    marked = np.array([r is not None for r in reasons], bool)
+    for i in np.flatnonzero(~marked & (missing.all(axis=1) | all_zero | all_m1 | no_palm)):  # only the rejected rows
+        if missing[i].all():
+            reasons[i] = "no hand: every joint is missing (NaN)"
+        elif all_zero[i]:
+            reasons[i] = "no hand: every joint is 0"
+        elif all_m1[i]:
+            reasons[i] = "no hand: every joint is -1"
+        else:
+            lost = [layout.names[k] for k in palm_idx if missing[i, k]]
+            reasons[i] = f"palm point(s) {', '.join(lost)} missing: the hand frame needs wrist, index, middle and little MCP"
     for i, r in enumerate(reasons):
         if r is not None:
             bad[i] = True
@@ -111,7 +113,6 @@ def build_tables(rec: Records, layout: KeypointLayout, model: HandModel, *, subj
     # duplicates of (subject, session, trial, frame): the first row is kept
     key = pd.DataFrame({"s": subj, "e": sess, "t": trial, "f": frame})
     dup = key.duplicated(keep="first").to_numpy() & ~bad
-    first = key.drop_duplicates(keep="first")
     for i in np.flatnonzero(dup):
         quarantine.append(_quarantine_row(rec, i, f"duplicate of an earlier row for frame {frame[i]} of trial {trial[i]}"))
     bad |= dup
@@ -126,9 +127,9 @@ def build_tables(rec: Records, layout: KeypointLayout, model: HandModel, *, subj
         m = np.nanmedian(bones[rows], axis=0) if rows.size else np.full(bones.shape[1], np.nan)
         mm = float(np.nanmedian(m)) if np.isfinite(m).any() else float("nan")
         if np.isfinite(mm) and not (BONE_RANGE_M[0] <= mm <= BONE_RANGE_M[1]):
-            hint = "--units mm" if mm > BONE_RANGE_M[1] else "--units m"
+            hint = "units=mm" if mm > BONE_RANGE_M[1] else "units=m"
             raise InputError(f"{rec.source[rows[0]]}: expected hand bones of {BONE_RANGE_M[0] * 1e3:g}–{BONE_RANGE_M[1] * 1e3:g} mm "
-                             f"(subject {s}), found a median bone of {mm * 1e3:.4g} mm; are the units right? (pass {hint})")
+                             f"(subject {s}), found a median bone of {mm * 1e3:.4g} mm; are the units right? (pass {hint})", param="units")
         med[s] = m
     for s, m in med.items():
         rows = np.flatnonzero((subj == s) & ~bad)
@@ -219,7 +220,7 @@ def build_tables(rec: Records, layout: KeypointLayout, model: HandModel, *, subj
         b = {"subject": s, "hand_model": hand_model_name, "frames": np.int64(n_frames[s])}
         for f in FINGERS:
             b[f"{f}_scale"] = k.get(f, np.nan)
-        for bi, (p, c) in enumerate(layout.bones):
+        for bi, (_, c) in enumerate(layout.bones):
             b[f"{layout.names[c]}_bone_m"] = m[bi]
         bone_rows.append(b)
 
