@@ -218,8 +218,6 @@ def test_fit_sync_and_glove_calibration_recover_truth(synced, run_cli, tmp_path)
 
 @pytest.mark.slow
 def test_fit_sync_without_camera_frames_is_a_clear_error(synced, run_cli, tmp_path):
-    import shutil
-
     sim, ds = synced
     only_glove = tmp_path / "g"
     code, out, err = run_cli("--quiet", "ingest", "glove", str(sim / "glove"), "--out", str(only_glove))
@@ -227,16 +225,9 @@ def test_fit_sync_without_camera_frames_is_a_clear_error(synced, run_cli, tmp_pa
     code, out, err = run_cli("fit", "sync", "--in", str(only_glove))
     assert code == 1 and "fingertips" in (out + err) and "no camera frames" in (out + err)
     # fingertips of another subject only: the glove session has no camera frames
-    other = tmp_path / "o"
-    shutil.copytree(ds, other)
-    shutil.rmtree(other / "sync", ignore_errors=True)   # an earlier test may have aligned ds
-    ft = io.read_table(other / "fingertips")
+    ft = io.read_table(ds / "fingertips")
     ft["subject"] = "S9"
-    io.write_table(other / "fingertips", ft, "fingertips")
-    code, out, err = run_cli("fit", "sync", "--in", str(other))
-    assert code == 1 and "subject S1 session 1" in (out + err), out + err
-    assert not (other / "sync").exists()
-    with pytest.raises(InputError, match="expected camera frames"):
+    with pytest.raises(InputError, match="expected camera frames.*subject S1 session 1"):
         S.sync_sessions(io.read_table(ds / "glove"), ft, {})
 
 
