@@ -51,9 +51,9 @@ def _rgbd_accuracy(d: Path, run_cli, io) -> list[tuple[str, str, str]]:
 
 
 def main() -> int:
-    from handpipe.pipeline import io
     from functools import partial
 
+    from handpipe.pipeline import io
     from handpipe.pipeline.recordings import RecordingWriter
     from handpipe.stages.simulate import run_simulation as _run
 

@@ -56,8 +56,8 @@ from typing import Any, Callable
 import numpy as np
 import pandas as pd
 
-from handpipe.schemas.errors import InputError
 from handpipe.schemas import HUMAN24_JOINTS, WRIST_JOINTS
+from handpipe.schemas.errors import InputError
 
 from . import grasp_synthesis as gs
 from .subjects import Subject

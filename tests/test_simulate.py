@@ -4,21 +4,20 @@ from __future__ import annotations
 import csv
 import hashlib
 import json
+from functools import partial
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from handpipe.pipeline import io
-from functools import partial
-
+from handpipe.pipeline.errors import InputError
 from handpipe.pipeline.recordings import RecordingWriter
+from handpipe.schemas import HUMAN24_JOINTS, WRIST_JOINTS
 from handpipe.stages.simulate import run_simulation as _run_simulation
 
 # the simulator writes RGB-D frames through the pipeline layer's writer (stages write no files of their own)
 run_simulation = partial(_run_simulation, recording_writer=RecordingWriter)
-from handpipe.pipeline.errors import InputError
-from handpipe.schemas import HUMAN24_JOINTS, WRIST_JOINTS
 
 GRASPS = "cylinder_d40:hold,sphere_d55:handle,hot_mug:drink"
 

@@ -33,8 +33,7 @@ import numpy as np
 
 from handpipe.schemas.errors import InputError
 
-from .calibration import Calibration, GainOffsetCalibration, MatrixCalibration, PointMapCalibration, _UNITS
-
+from .calibration import _UNITS, Calibration, GainOffsetCalibration, MatrixCalibration, PointMapCalibration
 
 
 @dataclass
