@@ -7,6 +7,7 @@ or SchemaError (the CLI prints those as one line), say something, and write noth
 from __future__ import annotations
 
 import json
+import os
 import struct
 import tempfile
 import zlib
@@ -123,7 +124,6 @@ def test_serial_parses_or_one_line(data, n):
 @given(st.sampled_from(["text", "cells", "struct", "bool", "empty", "3d", "nan"]), st.integers(0, 3))
 def test_mat_parses_or_one_line(kind, n):
     import scipy.io as sio
-
     from handpipe.stages.glove import formats as fmt
     v = {"text": np.array(["a" * (n + 1), "b" * (n + 1)]), "cells": np.array([["x", 1]], dtype=object),
          "struct": {"a": np.ones((2, 2))}, "bool": np.ones((3, 2), bool), "empty": np.zeros((0, n)),
@@ -367,7 +367,7 @@ def test_calibration_path_outside_the_input_is_refused_and_not_quoted(cli_one_li
     d = _glove_dir(tmp_path)
     secret = tmp_path / "secret.txt"
     secret.write_text("TOPSECRET :x: [red]x[/red]\n")
-    (d / "trials.csv").write_text("file,calibration\n01_ex01-rad-001-grasp-su01.txt,../secret.txt\n")
+    (d / "trials.csv").write_text(f"file,calibration\n01_ex01-rad-001-grasp-su01.txt,../secret.txt\n")
     msg = cli_one_line("ingest", "glove", str(d), "--out", str(tmp_path / "ds"), "--units", "raw")
     assert "outside" in msg and "TOPSECRET" not in msg
     # allowed: the file is read, and its unknown content is still not quoted
