@@ -126,6 +126,7 @@ def fit_glove_calibration_cmd(
         files, notes, per = {}, [], []
         for subj, est in fits.items():
             entry = {"subject": subj, "frames": est.n_frames_, "observed": int(est.observed_.sum()),
+                     "fitted": int(np.isfinite(est.gain_se_).sum()),
                      "unobserved": [n for n, o in zip(layout.sensors, est.observed_) if not o],
                      "median_tip_error_before_m": est.error_before_, "median_tip_error_after_m": est.error_after_}
             if subj in priors and Path(priors[subj]).exists():
@@ -144,10 +145,11 @@ def fit_glove_calibration_cmd(
     res = runner.run_stage(CAL_STAGE, dataset, params, [Path(p) for p in priors.values() if Path(p).exists()], compute,
                            force=force, input_tables=["glove_sensors", "glove", "fingertips", "subjects", "sync"], log=ui.info)
     for e in res.summary.get("subjects", []):
-        ui.out.print(f"glove calibration {e['subject']}: {e['observed']} sensors fitted from {e['frames']} camera frames; "
+        ui.out.print(f"glove calibration {e['subject']}: {e.get('fitted', e['observed'])} sensors fitted from {e['frames']} camera "
+                     f"frames, {e['observed']} of them observed to ±1 % / ±0.35°; "
                      f"median fingertip error {e['median_tip_error_before_m'] * 1e3:.1f} mm before -> "
                      f"{e['median_tip_error_after_m'] * 1e3:.1f} mm after"
-                     + (f"; kept (unobserved): {', '.join(e['unobserved'])}" if e["unobserved"] else "")
+                     + (f"; not observed (see the table's reason): {', '.join(e['unobserved'])}" if e["unobserved"] else "")
                      + (f"; -> {dataset / e['calibration_file']}" if e.get("calibration_file") else ""), soft_wrap=True)
     for n in res.summary.get("notes", []):
         ui.warn(n)
