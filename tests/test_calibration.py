@@ -251,3 +251,18 @@ def test_committed_sync_session_calibrates(repo, run_cli, tmp_path):
     meta = io.table_metadata(ds / "glove_calibration" / "glove_calibration.parquet")["extra"]["subjects"][0]
     assert meta["median_tip_error_after_m"] < 0.5 * meta["median_tip_error_before_m"]
     assert (ds / "glove_calibration" / "S1.json").is_file()
+
+
+def test_report_section_shows_alignment_and_before_after():
+    from handpipe.stages.report_html import calibration_section
+
+    sync = pd.DataFrame([{"subject": "S1", "session": "1", "glove_trial": "s", "offset_s": 0.37, "drift_ppm": 12.0, "score": 0.99,
+                          "method": "xcorr+refine", "offset_se_s": 0.001, "drift_se_ppm": 30.0, "camera_frames": 500,
+                          "residual": 0.05}])
+    cal = pd.DataFrame([{"subject": "S1", "sensor": "wrist_pitch", "gain": 1.0, "offset": 0.0, "gain_se": np.nan,
+                         "offset_se": np.nan, "observed": False, "reason": "does not move a fingertip"}])
+    runs = [{"stage": "fit.glove_calibration", "summary": {"subjects": [
+        {"subject": "S1", "frames": 500, "observed": 4, "median_tip_error_before_m": 0.0067, "median_tip_error_after_m": 0.002}]}}]
+    s = calibration_section({"sync": sync, "glove_calibration": cal}, runs)
+    assert "+370.0" in s.html and "6.7" in s.html and "2.0" in s.html and "does not move a fingertip" in s.html
+    assert calibration_section({}, []) is None
