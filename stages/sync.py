@@ -150,8 +150,9 @@ def fit_clock(t_glove: np.ndarray, sig_glove: np.ndarray, t_camera: np.ndarray, 
         return ClockFit(np.nan, np.nan, np.nan, "unobservable: the camera frames never overlap the glove recording "
                         f"within ±{max_offset:g} s (raise --max-offset)", frames=int(finite_c.any(axis=1).sum()))
     F = len(moving)
-    tc0 = float(np.mean(t_camera))   # parametrised by the glove time at the middle of the camera recording:
-    nd = 2 if drift else 1          # the offset at t_camera = 0 and the drift would be strongly correlated
+    # parametrised by the glove time at the middle of the camera recording: the offset at t_camera = 0 and the
+    # drift would be strongly correlated
+    tc0 = float(np.mean(t_camera))
 
     seg = np.zeros(len(t_camera), dtype=np.int64) if segments is None else np.unique(np.asarray(segments), return_inverse=True)[1]
     counts = np.bincount(seg)
@@ -161,27 +162,53 @@ def fit_clock(t_glove: np.ndarray, sig_glove: np.ndarray, t_camera: np.ndarray, 
         seg = np.unique(seg, return_inverse=True)[1]
     n_seg = int(seg.max()) + 1 if len(seg) else 1
 
-    def model(x):
+    V = POLY_DEGREE + 1
+
+    def glove_at(x):
         d = x[1] if drift else 0.0
         tg = x[0] + (1 + 1e-6 * d) * (t_camera - tc0)
-        g = np.stack([np.interp(tg, t_glove, zg[:, f], left=np.nan, right=np.nan) for f in range(F)], axis=1)
-        c = x[nd:].reshape(n_seg, POLY_DEGREE + 1, F)[seg]          # (n, degree + 1, F)
-        return sum(c[:, k] * g ** k for k in range(POLY_DEGREE + 1))
+        return np.stack([np.interp(tg, t_glove, zg[:, f], left=np.nan, right=np.nan) for f in range(F)], axis=1)
+
+    def model(x):
+        """The camera signal predicted at clock x: per segment and finger the least-squares polynomial of the glove
+        signal (variable projection: the maps are linear, so only the clock is searched)."""
+        g = glove_at(x)
+        out = np.full_like(zc, np.nan)
+        for k in range(n_seg):
+            rows = seg == k
+            for f in range(F):
+                ok = rows & np.isfinite(g[:, f]) & np.isfinite(zc[:, f])
+                if ok.sum() <= V:
+                    continue
+                B = np.vander(g[ok, f], V, increasing=True)
+                c, *_ = np.linalg.lstsq(B, zc[ok, f], rcond=None)
+                rr = rows & np.isfinite(g[:, f])
+                out[rr, f] = np.vander(g[rr, f], V, increasing=True) @ c
+        return out
 
     def resid(x):
         r = zc - model(x)
         return np.where(np.isfinite(r), r, 0.0).ravel()
 
-    coef0 = np.zeros((n_seg, POLY_DEGREE + 1, F))
-    coef0[:, 1] = 1.0
-    x0 = np.concatenate([[tc0 + lag], [0.0] if drift else [], coef0.ravel()])
-    res = least_squares(resid, x0, loss="soft_l1", f_scale=0.5, method="trf", max_nfev=200,
-                        x_scale=np.concatenate([[dt], [10.0] if drift else [], np.ones(coef0.size)]))
+    steps = np.array([1e-4, 1.0])[: 2 if drift else 1]   # s, ppm: central differences well above float noise
+
+    def jac(x):
+        cols = []
+        for i, h in enumerate(steps):
+            e = np.zeros(len(x))
+            e[i] = h
+            cols.append((resid(x + e) - resid(x - e)) / (2 * h))
+        return np.stack(cols, axis=1)
+
+    x0 = np.array([tc0 + lag, 0.0]) if drift else np.array([tc0 + lag])
+    res = least_squares(resid, x0, jac=jac, loss="soft_l1", f_scale=0.5, method="trf", max_nfev=100,
+                        x_scale=np.array([dt, 10.0]) if drift else np.array([dt]))
     x = res.x
     r = zc - model(x)
     ok = np.isfinite(r)
     n = int(ok.sum())
-    s2 = float(np.sum(r[ok] ** 2) / max(n - len(x), 1))
+    # the maps' parameters count against the degrees of freedom too
+    s2 = float(np.sum(r[ok] ** 2) / max(n - len(x) - n_seg * F * V, 1))
     d = float(x[1]) if drift else 0.0
     offset = float(x[0] - (1 + 1e-6 * d) * tc0)
     try:
@@ -195,7 +222,7 @@ def fit_clock(t_glove: np.ndarray, sig_glove: np.ndarray, t_camera: np.ndarray, 
         drift_se = float(np.sqrt(max(cov[1, 1], 0.0))) if drift else float("nan")
     except np.linalg.LinAlgError:
         offset_se, drift_se = float("nan"), float("nan")
-    g = model(np.concatenate([x[:nd], coef0.ravel()]))
+    g = glove_at(x)
     score = float(np.nanmean([_pearson(zc[:, f], g[:, f]) for f in range(F)]))
     return ClockFit(offset, d, score, "xcorr+refine" if drift else "xcorr+refine (no drift)", offset_se, drift_se,
                     int(np.isfinite(zc).any(axis=1).sum()), float(np.sqrt(np.mean(r[ok] ** 2))) if n else float("nan"),
