@@ -15,8 +15,9 @@ Clock model (one per glove recording)::
    correlation over fingers of the camera signal and the glove signal interpolated at
    ``t_camera + lag``, over ``|lag| ≤ max_offset``;
 2. refined: robust non-linear least squares (``scipy.optimize.least_squares``, soft-L1)
-   of offset, drift and a per-finger cubic map between the standardised signals, the glove
-   interpolated linearly at the modelled glove times; standard errors from the Jacobian.
+   of offset and drift, with per trial and finger a cubic map between the standardised
+   signals solved linearly at every step (variable projection), the glove interpolated
+   linearly at the modelled glove times; standard errors from the Jacobian.
 
 Too little motion (no finger whose signal varies by ``min_motion`` m in both streams)
 is *unobservable*: no alignment is fitted and the result says why.
