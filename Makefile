@@ -5,6 +5,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 HP := $(VENV)/bin/handpipe
 DEMO := demo
+DEMO_SYNC := $(DEMO)-sync
 KPDEMO := $(DEMO)-keypoints
 STAMP := $(VENV)/.installed
 # Every install comes from uv.lock (exact versions and hashes), made and read by this pinned uv, which is
@@ -106,6 +107,13 @@ demo: install
 	$(HP) fit workspace --out $(DEMO) --robot dexmart
 	$(HP) report card --in $(DEMO)
 	$(HP) report --in $(DEMO) --robot dexmart --html $(DEMO)/report/html
+	@# glove calibration from the camera (docs/calibration.md): the synchronised session of sample_data/sync/
+	@rm -rf $(DEMO_SYNC)
+	$(HP) ingest glove sample_data/sync/glove --out $(DEMO_SYNC)
+	$(HP) ingest rgbd sample_data/sync/rgbd --out $(DEMO_SYNC)
+	$(HP) fit sync --in $(DEMO_SYNC) --no-drift  # 35 s of motion: too short to see a clock drift
+	$(HP) fit glove-calibration --in $(DEMO_SYNC)
+	$(HP) ingest glove sample_data/sync/glove --out $(DEMO_SYNC)/recalibrated --calibration $(DEMO_SYNC)/glove_calibration/S1.json
 	@# keypoint path: a tracker's 3D keypoints of the simulator's true hand (2 mm noise) -> joint angles -> synergies
 	$(HP) simulate --out $(KPDEMO)/session --subjects 2 --grasps cylinder_d40:hold,sphere_d55:handle,pen:write --no-rgbd --keypoints
 	$(HP) ingest glove $(KPDEMO)/session/glove --out $(KPDEMO)
@@ -119,7 +127,8 @@ demo: install
 	@echo "dataset:  $(DEMO)/   (every stage run is recorded in $(DEMO)/manifest.json)"
 	@echo "Rerun:    rerun $(DEMO)/report/handpipe.rrd"
 	@echo "report:   $(DEMO)/report/html/index.html"
+	@echo "glove calibrated from the camera: $(DEMO_SYNC)/glove_calibration/ (re-ingested: $(DEMO_SYNC)/recalibrated/)"
 	@echo "keypoints: $(KPDEMO)/ (rerun $(KPDEMO)/report/handpipe.rrd: keypoint skeleton beside the glove's)"
 
 clean:
-	rm -rf $(DEMO) $(KPDEMO) $(LATEST) .venv-lowest build dist *.egg-info
+	rm -rf $(DEMO) $(DEMO_SYNC) $(KPDEMO) $(LATEST) .venv-lowest build dist *.egg-info

@@ -51,8 +51,13 @@ def _rgbd_accuracy(d: Path, run_cli, io) -> list[tuple[str, str, str]]:
 
 
 def main() -> int:
+    from functools import partial
+
     from handpipe.pipeline import io
-    from handpipe.pipeline.cmd_simulate import run_simulation
+    from handpipe.pipeline.recordings import RecordingWriter
+    from handpipe.stages.simulate import run_simulation as _run
+
+    run_simulation = partial(_run, recording_writer=RecordingWriter)
     from handpipe.stages import grasp_synthesis as gs
     from handpipe.stages import simulate as sim
     from handpipe.stages.glove.layouts import load_layout

@@ -51,6 +51,7 @@ FEATURE_MODULES = (
     "cmd_retarget",
     "cmd_synergies",
     "cmd_simulate",
+    "cmd_calibrate",
     "cmd_report",
     "cmd_dataset",
 )
