@@ -3,25 +3,22 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Any, List, Optional
+from typing import List, Optional
 
-import pandas as pd
 import typer
 from rich.table import Table
 
 from handpipe.stages.glove import annotations as ann
 from handpipe.stages.glove import formats as fmt
-from handpipe.stages.glove.calibration import load_calibration
-from handpipe.stages.glove.ingest import IngestResult, auto_layout, ingest_recording
+from handpipe.stages.glove import sources
 from handpipe.stages.glove.layouts import load_layout
-from handpipe.stages.glove.mapping import DEFAULT_MAPPING, load_mapping
+from handpipe.stages.glove.mapping import DEFAULT_MAPPING
 
-from . import runner, ui
+from . import glove_partitions as parts
+from . import io, runner, ui
 from .errors import HandpipeError, InputError, TooManyBadRows
 
 STAGE = "ingest.glove"
-# byte-progress callback of the running command (in-process runs only; worker processes report per file)
-_PROGRESS: list = []
 _SKIP_SUFFIXES = {".json", ".yaml", ".yml", ".cal", ".xml", ".md", ".py", ".toml", ".xmlskel", ".parquet", ".png", ".jpg", ".html"}
 
 
@@ -69,121 +66,6 @@ def _detect(p: Path) -> str | None:
         raise InputError.at(p, None, "a readable file", f"{type(e).__name__}: {e.strerror or e}") from e
 
 
-def _read(path: Path, f: str, o: dict[str, Any], side: dict[str, Any]) -> list[fmt.RawRecording]:
-    rate = o["rate"] or side.get("rate_hz")
-    prog = _PROGRESS[0] if _PROGRESS else None
-    if f == "graspdb":
-        recs = [fmt.read_graspdb(path, progress=prog, threads=o.get("threads"))]
-    elif f == "csv":
-        recs = [fmt.read_delimited(path, rate=rate, time_column=o["time_column"], units="rad")]
-    elif f == "serial":
-        lay = o["layout"] or side.get("layout")
-        n = load_layout(lay).n_sensors if lay and lay != "auto" else None
-        recs = [fmt.read_serial_capture(path, n, rate=rate, progress=prog)]
-    elif f == "mat":
-        recs = fmt.read_mat(path, o["var"], rate=rate)
-    else:
-        raise InputError(f"{path}: expected --format one of auto, {', '.join(fmt.FORMATS)}, found {f!r}")
-    units = o["units"] if o["units"] != "auto" else side.get("units")
-    for r in recs:
-        if units:
-            r.units = units
-        if r.n_rows == 0:
-            raise InputError.at(path, None, "data rows", "none (empty recording)")
-    return recs
-
-
-def _sidecars(path: Path, root: Path, o: dict[str, Any]) -> dict[str, Any]:
-    """Per-recording settings: recording sidecar <stem>.json over the trials CSV row."""
-    trials_file = o["annotations"] if o["annotations"] and not _is_interval_file(Path(o["annotations"])) else None
-    trials_file = Path(trials_file) if trials_file else ann.find_trials_sidecar(path, root)
-    row: dict[str, Any] = {}
-    if trials_file:
-        t = ann.read_trials_sidecar(trials_file)
-        row = dict(t.get(str(path.resolve())) or t.get(path.stem) or {})
-        if not row and path.name in t and list(t).count(path.name) == 1:
-            row = dict(t[path.name])
-        if "rate_hz" in row:
-            row["rate_hz"] = float(row["rate_hz"])
-        row["_trials"] = str(trials_file)
-    side = ann.read_recording_sidecar(path)
-    row.update({k: v for k, v in side.items() if v is not None})
-    if "calibration" not in row:
-        for d in (path.parent, *path.parent.parents):
-            c = d / "calibration.json"
-            if c.exists():
-                row["calibration"] = str(c)
-                break
-            if d.resolve() == root.resolve():
-                break
-    return row
-
-
-def process_file(task: dict[str, Any]) -> list[IngestResult]:
-    """Read and ingest one input file (module level: runs in worker processes with --jobs)."""
-    try:
-        return _process_file(task)
-    except OSError as e:  # unreadable file: one line, nothing written
-        raise InputError.at(e.filename or task["path"], None, "a readable file", f"{type(e).__name__}: {e.strerror or e}") from e
-
-
-def _process_file(task: dict[str, Any]) -> list[IngestResult]:
-    path, f, root, o = Path(task["path"]), task["format"], Path(task["root"]), task["options"]
-    side = _sidecars(path, root, o)
-    if task.get("auto_format") and side.get("format") in fmt.FORMATS:
-        f = side["format"]
-    recs = _read(path, f, o, side)
-    names = ann.parse_graspdb_name(path.stem) if f == "graspdb" else {}
-    intervals_file = Path(o["annotations"]) if o["annotations"] and _is_interval_file(Path(o["annotations"])) else ann.find_interval_annotations(path)
-    intervals = fmt.read_graspdb_annotations(intervals_file) if intervals_file else None
-    out = []
-    for rec in recs:
-        lay_spec = o["layout"] or side.get("layout") or "auto"
-        layout = auto_layout(rec) if lay_spec == "auto" else load_layout(lay_spec)
-        if o["calibration"] and rec.units != "raw":
-            raise InputError.at(path, None, "raw readings for --calibration", f"angles in {rec.units}",
-                                "drop --calibration, or say --units raw")
-        cal_path = o["calibration"] or side.get("calibration")
-        cal = load_calibration(cal_path, layout) if cal_path and rec.units == "raw" else None
-        sensors = cal.outputs if cal is not None else None
-        mapping = load_mapping(o["mapping"] or DEFAULT_MAPPING, layout, sensors)
-        trial = str(side.get("trial") or path.stem) + rec.meta.get("trial_suffix", "")
-        subject = o["subject"] or side.get("subject") or rec.meta.get("subject") or names.get("subject") or "unknown"
-        session = o["session"] or side.get("session") or names.get("session") or "1"
-        labels = {k: side.get(k) or names.get(k) for k in ("grasp", "object")}
-        if side.get("phase"):
-            labels["phase"] = side["phase"]
-        res = ingest_recording(rec, layout=layout, calibration=cal, mapping=mapping, subject=str(subject), session=str(session),
-                               trial=trial, rate=o["rate"] or side.get("rate_hz"), intervals=intervals, labels=labels)
-        res.info.update({"file": str(path), "format": f, "trial": trial, "subject": str(subject), "session": str(session),
-                         "rows": res.n_rows, "quarantined": res.n_bad, "calibration_file": cal_path if cal is not None else None,
-                         "annotations": str(intervals_file) if intervals_file else None})
-        out.append(res)
-    return out
-
-
-def _is_interval_file(p: Path) -> bool:
-    """An interval sidecar ('start end label') rather than a trials CSV (header with 'trial'/'file')."""
-    if not p.exists():
-        return False
-    first = next((ln for ln in p.read_text(errors="replace").splitlines() if ln.strip() and not ln.lstrip().startswith("#")), "")
-    head = [h.strip().lower() for h in first.split(",")]
-    return not ("trial" in head or "file" in head)
-
-
-def _sidecar_inputs(found: list[tuple[Path, str, Path]]) -> list[Path]:
-    extra = set()
-    for f, _, root in found:
-        for c in (ann.find_interval_annotations(f), f.with_suffix(".json") if f.suffix else None, f.parent / ann.TRIALS_SIDECAR):
-            if c is not None and c.exists() and c != f:
-                extra.add(c)
-        side = _sidecars(f, root, {"annotations": None})
-        for k in ("calibration", "_trials", "_path"):
-            if side.get(k) and Path(side[k]).exists():
-                extra.add(Path(side[k]))
-    return sorted(extra)
-
-
 def ingest_glove_cmd(
     paths: List[Path] = typer.Argument(..., help="Recording files or directories (searched recursively, with their sidecars)."),
     out: Path = typer.Option(..., "--out", help="Dataset directory to write (created if missing)."),
@@ -207,7 +89,12 @@ def ingest_glove_cmd(
     time_column: Optional[str] = typer.Option(None, "--time-column", help="CSV: name or 0-based index of the time column in seconds "
                                               "(default: a header named t/time/timestamp)."),
     max_bad_fraction: float = typer.Option(0.01, "--max-bad-fraction", help="Fail (writing nothing) when more than this fraction of rows is quarantined."),
-    jobs: int = typer.Option(1, "--jobs", "-j", help="Worker processes, one input file each (0: one per CPU)."),
+    jobs: int = typer.Option(1, "--jobs", "-j", help="Local worker processes, one file or chunk each (0: one per CPU)."),
+    scheduler: Optional[str] = typer.Option(None, "--scheduler", help="Run the partitions on a Dask cluster: tcp://HOST:8786, "
+                                            "or local:N for N local worker processes (default: $HANDPIPE_SCHEDULER, "
+                                            "[runner] scheduler, else the local pool of --jobs). See docs/cluster.md."),
+    chunk_mb: float = typer.Option(32.0, "--chunk-mb", help="GraspDB files larger than this (MB) are split into chunks of "
+                                   "about this size at line boundaries, ingested in parallel (0: one task per file)."),
     force: bool = typer.Option(False, "--force", help="Re-run even if inputs and parameters are unchanged."),
 ) -> None:
     """Ingest CyberGlove recordings into a dataset: calibrated sensor angles (glove_sensors/, rad), the 24-DoF human
@@ -232,62 +119,43 @@ def ingest_glove_cmd(
             "mapping": str(mapping.resolve()) if mapping else None, "annotations": str(annotations.resolve()) if annotations else None,
             "subject": subject, "session": session, "rate": rate, "var": var, "units": units, "time_column": time_column}
     files = [p for p, _, _ in found]
-    inputs = files + _sidecar_inputs(found) + [Path(v) for v in (opts["calibration"], opts["mapping"], opts["annotations"]) if v]
+    inputs = files + sources.sidecar_inputs(found) + [Path(v) for v in (opts["calibration"], opts["mapping"], opts["annotations"]) if v]
     params = {**opts, "paths": [str(p.resolve()) for p in files], "formats": [f for _, f, _ in found], "max_bad_fraction": max_bad_fraction}
-    tasks = [{"path": str(p), "format": f, "root": str(r), "options": opts, "auto_format": format == "auto"} for p, f, r in found]
     njobs = (os.cpu_count() or 1) if jobs == 0 else max(1, jobs)
-    if njobs > 1:
+    sched = runner.resolve_scheduler(scheduler)
+    if njobs > 1 or sched:
         opts["threads"] = 1   # processes already use the cores: no decoder threads on top
+    tasks = parts.plan(found, opts, format == "auto", int(chunk_mb * 1e6))
 
-    def compute() -> runner.StageOutput:
-        if njobs == 1 or len(tasks) == 1:
-            # one process: a bar in MB, advanced block by block inside each file
-            sizes = [Path(t["path"]).stat().st_size for t in tasks]
-            with ui.progress("ingest glove (MB)", total=max(1, round(sum(sizes) / 1e6))) as bar:
-                done = [0.0]
-
-                def adv(nbytes: int) -> None:
-                    done[0] += nbytes
-                    bar.advance(nbytes / 1e6)
-
-                _PROGRESS[:] = [adv]
-                per_file = []
-                try:
-                    for t, size in zip(tasks, sizes):
-                        before = done[0]
-                        per_file.append(process_file(t))
-                        bar.advance(max(0.0, size - (done[0] - before)) / 1e6)   # formats without block progress
-                finally:
-                    _PROGRESS.clear()
-        else:
-            with ui.progress("ingest glove (files)", total=len(tasks)) as bar:
-                per_file = runner.map_partitions(process_file, tasks, njobs, progress=bar.advance)
-        results = [r for rs in per_file for r in rs]
-        rows = sum(r.n_rows for r in results)
-        bad = sum(r.n_bad for r in results)
+    def compute(ctx: runner.StageContext) -> runner.StageOutput:
+        for t in tasks:
+            t["ctx"] = ctx
+        with ui.progress("ingest glove (parts)", total=len(tasks)) as bar, \
+                runner.partition_executor(njobs, sched, len(tasks)) as ex:
+            results = parts.ingest(tasks, ex, progress=bar.advance, runner_mod=runner)
+        recs = parts.merge_recordings(tasks, results)
+        rows = sum(m["n_rows"] for m in recs)
+        bad = sum(m["n_bad"] for m in recs)
+        quarantine = parts.quarantine_table(recs)
         if rows and bad / rows > max_bad_fraction:
-            worst = next((r for r in results if len(r.quarantine)), None)
-            first = f"; first: {worst.quarantine.iloc[0]['source']}:{worst.quarantine.iloc[0]['line']}: {worst.quarantine.iloc[0]['reason']}" if worst is not None else ""
+            first = f"; first: {quarantine.iloc[0]['source']}:{quarantine.iloc[0]['line']}: {quarantine.iloc[0]['reason']}" if len(quarantine) else ""
             raise TooManyBadRows(f"{bad} of {rows} rows ({bad / rows:.2%}) are bad, more than --max-bad-fraction {max_bad_fraction:g}; "
                                  f"nothing written{first}")
-        kept = [r for r in results if len(r.glove)]
-        if not kept:
+        frames = sum(m["info"]["frames"] for m in recs)
+        if not frames:
             raise InputError(f"{', '.join(map(str, paths))}: expected at least one valid frame, found none")
-        one = len(kept) == 1   # a single recording needs no concatenation copy
-        sensors = kept[0].sensors if one else pd.concat([r.sensors for r in kept], ignore_index=True, sort=False)
-        glove = kept[0].glove if one else pd.concat([r.glove for r in kept], ignore_index=True, sort=False)
-        qs = [r.quarantine for r in results if len(r.quarantine)]
-        quarantine = pd.concat(qs, ignore_index=True) if qs else pd.DataFrame({"source": pd.Series(dtype=str), "line": pd.Series(dtype="int64"),
-                                                                             "reason": pd.Series(dtype=str), "content": pd.Series(dtype=str)})
-        per_rec = [{k: v for k, v in r.info.items()} for r in results]
-        layouts = sorted({r.info["layout"] for r in results})
+        per_rec = [m["info"] for m in recs]
+        layouts = sorted({i["layout"] for i in per_rec})
         meta_s = {"glove_layouts": layouts, "recordings": [{k: i[k] for k in ("trial", "layout", "calibration", "rate_hz")} for i in per_rec]}
         meta_g = {"mapping": str(mapping) if mapping else DEFAULT_MAPPING, "glove_layouts": layouts,
                   "estimated": {i["trial"]: i["estimated"] for i in per_rec}}
-        summary = {"files": len(tasks), "recordings": len(results), "frames": int(len(glove)), "rows": int(rows), "quarantined": int(bad),
+        cols = parts._union_columns(results)
+        for t, meta in (("glove_sensors", meta_s), ("glove", meta_g)):
+            io.write_common_metadata(ctx.table_root(t), t, cols[t], meta)
+        summary = {"files": len(found), "recordings": len(recs), "frames": int(frames), "rows": int(rows), "quarantined": int(bad),
                    "recording_info": per_rec}
-        return runner.StageOutput(tables={"glove_sensors": sensors, "glove": glove, "glove_quarantine": quarantine},
-                                  metadata={"glove_sensors": meta_s, "glove": meta_g}, summary=summary)
+        return runner.StageOutput(tables={"glove_quarantine": quarantine},
+                                  staged={t: ctx.table_root(t) for t in parts.TABLES}, summary=summary)
 
     res = runner.run_stage(STAGE, out, params, inputs, compute, force=force, log=ui.info)
     s = res.summary

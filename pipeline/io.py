@@ -92,6 +92,50 @@ def write_table(path: Path | str, df: pd.DataFrame, schema: TableSchema | str,
     return table.num_rows
 
 
+def write_part(path: Path | str, df: pd.DataFrame, schema: TableSchema | str,
+               extra_metadata: dict[str, Any] | None = None) -> int:
+    """Write one part file of a partitioned table (schema and metadata in the footer as ``write_table``
+    writes them; the schema's partition columns live in the hive directories of ``path``, not in the
+    file).  Temp file + rename: a retried task rewrites the same part.  Returns the row count."""
+    path = Path(path)
+    if isinstance(schema, str):
+        schema = load_table_schema(schema)
+    table = to_arrow(df, schema, extra_metadata)
+    part = [c for c in schema.partition_by if c in table.column_names]
+    if part:
+        table = table.drop_columns(part)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = _tmp_sibling(path)
+    try:
+        _write_parquet(table, tmp)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return table.num_rows
+
+
+COMMON_METADATA = "_common_metadata"
+
+
+def write_common_metadata(root: Path | str, schema: TableSchema | str, columns: list[str],
+                          extra_metadata: dict[str, Any] | None = None) -> None:
+    """``root/_common_metadata``: the table's Arrow schema and metadata (as a part's footer, plus the
+    ``extra_metadata`` of the whole table) for a table whose parts were written one by one.  Parquet
+    readers skip files starting with ``_``; ``table_metadata`` reads it first."""
+    root = Path(root)
+    if isinstance(schema, str):
+        schema = load_table_schema(schema)
+    aschema = schema.arrow_schema(columns)
+    if extra_metadata:
+        aschema = aschema.with_metadata({**aschema.metadata, b"handpipe.extra": json.dumps(extra_metadata, default=str).encode()})
+    part = [c for c in schema.partition_by if c in aschema.names]
+    for c in part:
+        aschema = aschema.remove(aschema.get_field_index(c))
+    tmp = _tmp_sibling(root / COMMON_METADATA)
+    pq.write_metadata(aschema, tmp)
+    os.replace(tmp, root / COMMON_METADATA)
+
+
 def _write_parquet(table: pa.Table, path: Path) -> None:
     # dictionary-encode only the string columns: trying it on float joint angles costs
     # several times the whole write and never pays off
@@ -131,6 +175,8 @@ def _write_partitioned(table: pa.Table, root: Path, part: list[str], name: str) 
 def _stored_schema(path: Path) -> pa.Schema:
     if path.is_file():
         return pq.read_schema(path)
+    if (path / COMMON_METADATA).is_file():
+        return pq.read_schema(path / COMMON_METADATA)
     files = sorted(path.rglob("*.parquet"))
     if not files:
         raise HandpipeError(f"{path}: expected Parquet files in the table directory, found none")

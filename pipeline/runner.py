@@ -18,6 +18,7 @@ import sys
 import time
 import uuid
 from concurrent.futures import ProcessPoolExecutor
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from importlib import metadata
@@ -62,6 +63,28 @@ class StageOutput:
     summary: dict[str, Any] = field(default_factory=dict)
     # extra files to place in the dataset: relative path -> bytes
     files: dict[str, bytes] = field(default_factory=dict)
+    # table name -> a complete table root of Parquet parts already written under ``ctx.staging``
+    # (by partition tasks, through ``StageContext.part_path`` and ``io.write_part``)
+    staged: dict[str, Path] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class StageContext:
+    """What ``compute(ctx)`` gets: a fresh staging directory inside the dataset (same filesystem, so the
+    commit is a rename), created before ``compute`` runs and removed after the run."""
+
+    staging: Path
+
+    def table_root(self, table: str) -> Path:
+        """The staged root of ``table`` (a directory of part files): what ``StageOutput.staged`` names."""
+        return self.staging / "parts" / table
+
+    def part_path(self, table: str, index: int, partition: dict[str, str] | None = None) -> Path:
+        """Path of part file number ``index`` of ``table``, under hive directories ``k=v`` of ``partition``."""
+        from urllib.parse import quote
+
+        sub = [f"{k}={quote(str(v), safe='')}" for k, v in (partition or {}).items()]
+        return self.table_root(table).joinpath(*sub, f"part-{index:05d}.parquet")
 
 
 @dataclass
@@ -156,20 +179,23 @@ def run_stage(
                          {n: o["rows"] for n, o in prev["outputs"].items()}, prev.get("summary", {}), 0.0)
 
     started = datetime.now(timezone.utc)
-    result = compute()
-    if not isinstance(result, StageOutput):
-        result = StageOutput(tables=dict(result))
-    unknown = set(result.tables) - set(spec.outputs)
-    if unknown:
-        raise RuntimeError(f"stage {stage} produced undeclared tables {sorted(unknown)}; declare them in pipeline/catalog.py")
-    t_compute = time.perf_counter() - t0
-
-    dataset.mkdir(parents=True, exist_ok=True)
+    created = not dataset.exists()
     tmp_root = dataset / TMP_DIR / uuid.uuid4().hex[:12]
-    tmp_root.mkdir(parents=True)
     rows: dict[str, int] = {}
     try:
+        result = _call_compute(compute, tmp_root)
+        if not isinstance(result, StageOutput):
+            result = StageOutput(tables=dict(result))
+        unknown = (set(result.tables) | set(result.staged)) - set(spec.outputs)
+        if unknown:
+            raise RuntimeError(f"stage {stage} produced undeclared tables {sorted(unknown)}; declare them in pipeline/catalog.py")
+        t_compute = time.perf_counter() - t0
+        tmp_root.mkdir(parents=True, exist_ok=True)
         staged: list[tuple[Path, Path]] = []
+        for name, root in result.staged.items():
+            ref = spec.outputs[name]
+            rows[name] = _staged_rows(Path(root), load_table_schema(ref.schema))
+            staged.append((Path(root), dataset / ref.resolve(**path_vars)))
         for name, df in result.tables.items():
             ref = spec.outputs[name]
             rel = ref.resolve(**path_vars)
@@ -185,10 +211,11 @@ def run_stage(
             io.replace_path(tmp, final)
     finally:
         shutil.rmtree(tmp_root, ignore_errors=True)
-        try:
-            (dataset / TMP_DIR).rmdir()
-        except OSError:
-            pass
+        for d in (dataset / TMP_DIR, *((dataset,) if created else ())):  # a failed first run leaves no empty dataset
+            try:
+                d.rmdir()
+            except OSError:
+                pass
 
     record = {
         "stage": stage,
@@ -216,26 +243,150 @@ def run_stage(
     return RunResult(stage, False, {n: out_paths[n] for n in rows}, rows, result.summary, time.perf_counter() - t0)
 
 
-def map_partitions(fn: Callable[[Any], Any], items: Sequence[Any], jobs: int = 1,
-                   progress: Callable[[int], None] | None = None) -> list[Any]:
-    """Apply ``fn`` to independent partitions, on ``jobs`` processes (order kept).
+def _call_compute(compute: Callable[..., Any], staging: Path) -> Any:
+    """``compute()`` or, when it takes one parameter, ``compute(StageContext(staging))`` (staging created first)."""
+    import inspect
 
-    ``fn`` must be a module-level function so it pickles; this is the seam where
-    a cluster engine could take over.
-    """
-    if jobs <= 1 or len(items) <= 1:
+    try:
+        n = len(inspect.signature(compute).parameters)
+    except (TypeError, ValueError):
+        n = 0
+    if n == 0:
+        return compute()
+    staging.mkdir(parents=True, exist_ok=True)
+    return compute(StageContext(staging))
+
+
+def _staged_rows(root: Path, schema) -> int:
+    """Rows of a staged table from its Parquet footers (the data is not read); each footer must carry ``schema``."""
+    import pyarrow.parquet as pq
+
+    from handpipe.schemas import schema_from_arrow
+
+    parts = sorted(root.rglob("*.parquet")) if root.is_dir() else []
+    if not parts:
+        raise RuntimeError(f"staged table {root} holds no Parquet parts")
+    n = 0
+    for f in parts:
+        md = pq.read_metadata(f)
+        found = schema_from_arrow(md.schema.to_arrow_schema())
+        if found is None or found.name != schema.name:
+            raise HandpipeError(f"{f}: expected a part of table {schema.name!r}, found {found.name if found else 'no handpipe schema'!r}")
+        n += md.num_rows
+    return n
+
+
+# ---------------------------------------------------------------------------------------------
+# Executors: where partition tasks run.  One code path: a concurrent.futures executor, either the
+# local process pool (--jobs) or a Dask ``distributed`` cluster (Client.get_executor()).
+# ---------------------------------------------------------------------------------------------
+SCHEDULER_ENV = "HANDPIPE_SCHEDULER"
+# ``[runner] scheduler`` of the study config (set by the CLI); the flag and the environment win
+CONFIG_DEFAULTS: dict[str, Any] = {}
+TASK_RETRIES = 2   # tasks are idempotent (each part is temp + rename), so a lost worker's task may re-run
+
+
+def resolve_scheduler(flag: str | None) -> str | None:
+    """The scheduler to use: ``--scheduler`` > ``$HANDPIPE_SCHEDULER`` > ``[runner] scheduler``; None = local pool."""
+    for v in (flag, os.environ.get(SCHEDULER_ENV), CONFIG_DEFAULTS.get("scheduler")):
+        if v is not None and str(v).strip() != "":
+            return _check_scheduler(str(v).strip())
+    return None
+
+
+def _check_scheduler(s: str) -> str:
+    if s.startswith("local:"):
+        n = s.partition(":")[2]
+        if not n.isdigit() or int(n) < 1:
+            raise HandpipeError(f"--scheduler {s}: expected local:N with N >= 1 worker processes, found {n!r}")
+        return s
+    if "://" in s or (":" in s and s.rpartition(":")[2].isdigit()):
+        return s
+    raise HandpipeError(f"--scheduler {s}: expected a Dask scheduler address tcp://HOST:PORT, or local:N "
+                        f"for N local worker processes")
+
+
+class _Inline:
+    """The executor of ``--jobs 1``: tasks run here, in submission order."""
+
+    def submit(self, fn, *args):
+        from concurrent.futures import Future
+        f: Future = Future()
+        try:
+            f.set_result(fn(*args))
+        except BaseException as e:  # noqa: BLE001 - handed to the caller through the future
+            f.set_exception(e)
+        return f
+
+
+@contextmanager
+def partition_executor(jobs: int = 1, scheduler: str | None = None, n_tasks: int | None = None):
+    """Context: an executor for partition tasks.  ``scheduler`` (already resolved): None = ``jobs`` local
+    processes (1: in this process); ``local:N`` = a LocalCluster of N worker processes on 127.0.0.1;
+    otherwise the address of a running Dask scheduler."""
+    if scheduler is None:
+        n = max(1, min(jobs, n_tasks if n_tasks is not None else jobs))
+        if n == 1:
+            yield _Inline()
+            return
+        with ProcessPoolExecutor(max_workers=n) as ex:
+            yield ex
+        return
+    import logging
+    import warnings
+
+    try:
+        from distributed import Client, LocalCluster
+    except ImportError as e:  # pragma: no cover - distributed is a declared dependency
+        raise HandpipeError(f"--scheduler {scheduler}: needs the 'distributed' package (pip install 'handpipe[cluster]')") from e
+    if scheduler.startswith("local:"):
+        n = int(scheduler.partition(":")[2])
+        with warnings.catch_warnings():   # "port 8787 in use": the dashboard moves to a free port, fine here
+            warnings.simplefilter("ignore")
+            cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1", protocol="tcp",
+                                   dashboard_address=":0", silence_logs=logging.ERROR)
+        with cluster, Client(cluster) as client:
+            yield client.get_executor(retries=TASK_RETRIES)
+        return
+    try:
+        client = Client(scheduler, timeout="10s")
+    except (OSError, TimeoutError, ValueError) as e:
+        raise HandpipeError(f"--scheduler {scheduler}: could not reach a Dask scheduler at that address "
+                            f"({type(e).__name__}: {' '.join(str(e).split())[:160]}); start one with 'dask scheduler' "
+                            f"and workers with 'dask worker {scheduler}'") from None
+    with client:
+        yield client.get_executor(retries=TASK_RETRIES)
+
+
+def run_partitions(ex, fn: Callable[[Any], Any], items: Sequence[Any],
+                   progress: Callable[[int], None] | None = None) -> list[Any]:
+    """``[fn(it) for it in items]`` on executor ``ex`` (order kept); the first task error is raised."""
+    from concurrent.futures import as_completed
+
+    if isinstance(ex, _Inline):   # in this process: one task after the other, progress after each
         out = []
         for it in items:
             out.append(fn(it))
             if progress:
                 progress(1)
         return out
+    futs = {ex.submit(fn, it): i for i, it in enumerate(items)}
     results: list[Any] = [None] * len(items)
-    with ProcessPoolExecutor(max_workers=min(jobs, len(items))) as ex:
-        futs = {ex.submit(fn, it): i for i, it in enumerate(items)}
-        from concurrent.futures import as_completed
+    try:
         for f in as_completed(futs):
             results[futs[f]] = f.result()
             if progress:
                 progress(1)
+    except BaseException:
+        for f in futs:
+            f.cancel()
+        raise
     return results
+
+
+def map_partitions(fn: Callable[[Any], Any], items: Sequence[Any], jobs: int = 1,
+                   progress: Callable[[int], None] | None = None, scheduler: str | None = None) -> list[Any]:
+    """Apply ``fn`` to independent partitions (order kept): on ``jobs`` local processes, or on the Dask
+    cluster ``scheduler`` (see ``partition_executor``).  ``fn`` must be a module-level function so it pickles."""
+    with partition_executor(jobs, scheduler, len(items)) as ex:
+        return run_partitions(ex, fn, items, progress)

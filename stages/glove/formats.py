@@ -549,8 +549,33 @@ def _fill(f, buf: bytearray, filled: int, src: bytearray | None = None, lo: int 
     return filled, False
 
 
+class _Bounded:
+    """A raw file read from ``start`` up to ``end`` only (a chunk of a file)."""
+
+    def __init__(self, f, start: int, end: int | None):
+        f.seek(start)
+        self._f, self._left = f, (None if end is None else max(0, end - start))
+
+    def read(self, n: int) -> bytes:
+        if self._left is not None:
+            n = min(n, self._left)
+        b = self._f.read(n)
+        if self._left is not None:
+            self._left -= len(b)
+        return b
+
+    def readinto(self, mv) -> int:
+        if self._left is not None and len(mv) > self._left:
+            mv = mv[:self._left]
+        k = self._f.readinto(mv) or 0
+        if self._left is not None:
+            self._left -= k
+        return k
+
+
 def iter_graspdb(path: Path | str, chunk_bytes: int = 1 << 22, threads: int | None = None,
-                 reuse: bool = False, into: np.ndarray | None = None) -> Iterator[_GraspdbChunk]:
+                 reuse: bool = False, into: np.ndarray | None = None, *, start: int = 0, end: int | None = None,
+                 line0: int = 1, data0: int = 0) -> Iterator[_GraspdbChunk]:
     """Stream a GraspDB14 file in blocks of whole lines (bounded memory: two blocks at a time).
 
     The file is read into two reused buffers (no per-block copies): with more than
@@ -560,6 +585,8 @@ def iter_graspdb(path: Path | str, chunk_bytes: int = 1 << 22, threads: int | No
     the same values array (no fresh memory per block): a block's ``values`` are
     then only valid until the next block is requested.  ``into`` (rows >= lines
     in the file) receives all values consecutively: blocks decode in place.
+    ``start``/``end`` read only that byte range (starting at a line start), whose first line is
+    line ``line0`` and first data row ``data0`` of the file.
     """
     from concurrent.futures import ThreadPoolExecutor
 
@@ -567,10 +594,11 @@ def iter_graspdb(path: Path | str, chunk_bytes: int = 1 << 22, threads: int | No
     threads = min(2, os.cpu_count() or 1) if threads is None else threads
     pool = ThreadPoolExecutor(threads) if threads > 1 else None
     reader = ThreadPoolExecutor(1) if threads > 1 else None
-    line0, data0, pos = 1, 0, 0
+    pos = 0
     pending = None
     try:
-        with open(path, "rb", buffering=0) as f:
+        with open(path, "rb", buffering=0) as raw:
+            f = _Bounded(raw, start, end) if start or end is not None else raw
             head = f.read(min(1 << 16, max(chunk_bytes, 4096)))
             det = _detect_line_length(head)
             L, tail = det if det else (None, b"")
@@ -648,19 +676,23 @@ class _IntoFull(Exception):
     """More lines than the preallocated output holds (short lines on the general path)."""
 
 
-def _read_graspdb_unsized(path: Path, chunk_bytes: int, threads: int | None) -> RawRecording:
-    parts = list(iter_graspdb(path, chunk_bytes, threads))
+def _read_graspdb_unsized(path: Path, chunk_bytes: int, threads: int | None, rng: dict[str, Any], tick0: int | None) -> RawRecording:
+    parts = list(iter_graspdb(path, chunk_bytes, threads, **rng))
     return _graspdb_recording(path, np.concatenate([c.values for c in parts]), np.concatenate([c.ticks for c in parts]),
                               np.concatenate([c.switch for c in parts]), np.concatenate([c.line for c in parts]),
                               np.concatenate([c.data_index for c in parts]), [b for c in parts for b in c.bad],
-                              sum(c.n_rows for c in parts))
+                              sum(c.n_rows for c in parts), tick0, chunked=bool(rng))
 
 
 def read_graspdb(path: Path | str, chunk_bytes: int = 1 << 23, threads: int | None = None,
-                 progress: Callable[[int], None] | None = None) -> RawRecording:
+                 progress: Callable[[int], None] | None = None, *, byte_range: tuple[int, int] | None = None,
+                 line0: int = 1, data0: int = 0, tick0: int | None = None) -> RawRecording:
     """Read a whole GraspDB14 file (angles in rad; units 'raw' when the name says ``-raw-``).
 
-    ``progress(n_bytes)`` is called after every block."""
+    ``progress(n_bytes)`` is called after every block.  A chunk of a file: ``byte_range`` (start at a
+    line start, end after a line end), whose first line is ``line0`` and first data row ``data0`` of
+    the file; ``t`` counts from timestamp ``tick0`` (10 us ticks; default: the chunk's first row) and the
+    ticks are kept in ``meta['ticks']``."""
     path = Path(path)
     try:
         size = path.stat().st_size
@@ -668,14 +700,18 @@ def read_graspdb(path: Path | str, chunk_bytes: int = 1 << 23, threads: int | No
         raise InputError.at(path, None, "a readable file", f"{type(e).__name__}: {e}") from e
     if size == 0:
         raise InputError.at(path, None, "GraspDB14 lines", "an empty file")
+    rng: dict[str, Any] = {}
+    if byte_range is not None:
+        rng = {"start": byte_range[0], "end": byte_range[1], "line0": line0, "data0": data0}
+        size = byte_range[1] - byte_range[0]
     # one output array sized from the file: blocks decode straight into it (fresh memory is costly:
     # no per-block arrays, no final concatenate); lines are at least 234 bytes in the fast layout
     cap = size // _CONTENT_LEN + 1
     vals = np.empty((cap, N_SLOTS))
     tk, sws, lns, frs, bad = [], [], [], [], []
-    n_rows = pos = 0
+    n_rows = pos = n_lines = 0
     try:
-        for c in iter_graspdb(path, chunk_bytes, threads, into=vals):
+        for c in iter_graspdb(path, chunk_bytes, threads, into=vals, **rng):
             tk.append(c.ticks)
             sws.append(c.switch)
             lns.append(c.line)
@@ -683,25 +719,95 @@ def read_graspdb(path: Path | str, chunk_bytes: int = 1 << 23, threads: int | No
             pos += len(c.values)
             bad += c.bad
             n_rows += c.n_rows
+            n_lines += c.n_lines
             if progress:
                 progress(c.n_bytes)
     except _IntoFull:  # short general-path lines can outnumber the size estimate
-        return _read_graspdb_unsized(path, chunk_bytes, threads)
+        return _read_graspdb_unsized(path, chunk_bytes, threads, rng, tick0)
     ticks, sw, line, frame = (np.concatenate(x) if x else np.zeros(0, np.int64) for x in (tk, sws, lns, frs))
-    return _graspdb_recording(path, vals[:pos], ticks, sw, line, frame, bad, n_rows)
+    rec = _graspdb_recording(path, vals[:pos], ticks, sw, line, frame, bad, n_rows, tick0, chunked=bool(rng))
+    rec.meta["n_lines"] = n_lines
+    return rec
 
 
-def _graspdb_recording(path: Path, vals, ticks, sw, line, frame, bad, n_rows) -> RawRecording:
-    if n_rows == 0:
+def _tick_of(line: bytes) -> int | None:
+    r = _parse_graspdb_line(line.strip()) if line.strip() else "blank"
+    return None if isinstance(r, str) else int(r[1])
+
+
+def graspdb_chunks(path: Path | str, chunk_bytes: int) -> list[dict[str, Any]]:
+    """Split a GraspDB14 file into byte ranges of about ``chunk_bytes`` that start at line starts, with
+    guesses of what the rows before each range decide (its first line and data row, the file's first
+    timestamp, the latest timestamp before it), exact for a clean fixed-width file in time order; a
+    chunk's reader reports the true values, so a wrong guess only costs a second read of that chunk."""
+    path = Path(path)
+    size = path.stat().st_size
+    with open(path, "rb") as f:
+        head = f.read(1 << 16)
+        det = _detect_line_length(head)
+        L = det[0] if det else None
+        step = max(L, chunk_bytes // L * L) if L else max(1 << 16, chunk_bytes)
+        bounds = [0]
+        while bounds[-1] + step < size:
+            pos = bounds[-1] + step
+            f.seek(pos - 1)
+            cut = None
+            while cut is None:
+                b = f.read(1 << 16)
+                if not b:
+                    break
+                i = b.find(b"\n")
+                if i >= 0:
+                    cut = f.tell() - len(b) + i + 1
+            if cut is None or cut >= size:
+                break
+            bounds.append(cut)
+        bounds.append(size)
+        first_nl = head.find(b"\n")
+        tick0 = _tick_of(head[:first_nl] if first_nl >= 0 else head)
+        out = []
+        counted = upto = 0   # lines before byte ``upto``, counted only where the file is not fixed-width
+        for k in range(len(bounds) - 1):
+            a, b = bounds[k], bounds[k + 1]
+            prev = None
+            if k:
+                f.seek(max(0, a - (L or 4096) - 1))
+                tail = f.read(a - f.tell()).rstrip(b"\r\n")
+                prev = _tick_of(tail[tail.rfind(b"\n") + 1:])
+            if L and a % L == 0:
+                line0 = a // L + 1
+            else:
+                f.seek(upto)
+                left = a - upto
+                while left > 0:
+                    blk = f.read(min(left, 1 << 22))
+                    if not blk:
+                        break
+                    counted += blk.count(b"\n")
+                    left -= len(blk)
+                upto = a
+                line0 = counted + 1
+            out.append({"start": a, "end": b, "line0": line0, "data0": line0 - 1, "tick0": tick0, "tick_fk": tick0,
+                        "prefmax": prev})
+    return out
+
+
+def _graspdb_recording(path: Path, vals, ticks, sw, line, frame, bad, n_rows, tick0: int | None = None,
+                       chunked: bool = False) -> RawRecording:
+    if n_rows == 0 and not chunked:
         raise InputError.at(path, None, "GraspDB14 data lines", "none (only blank or comment lines)")
     start = None
     t = None
-    if len(ticks):
-        t = (ticks - ticks[0]).astype(np.float64) * 1e-5
-        start = (np.datetime64("1970-01-01T00:00:00", "us") + np.timedelta64(int(ticks[0]) * 10, "us")).item().isoformat()
+    if len(ticks) or chunked:
+        t0 = int(ticks[0]) if tick0 is None and len(ticks) else tick0
+        t = (ticks - (t0 or 0)).astype(np.float64) * 1e-5
+        if t0 is not None:
+            start = (np.datetime64("1970-01-01T00:00:00", "us") + np.timedelta64(int(t0) * 10, "us")).item().isoformat()
     units = "raw" if re.search(r"(^|[-_])raw([-_.]|$)", path.stem.lower()) else "rad"
-    return RawRecording(str(path), "graspdb", vals, line, frame, t, units, bad, n_rows,
-                        meta={"start_datetime": start, "switch": sw})
+    meta = {"start_datetime": start, "switch": sw}
+    if chunked:
+        meta["ticks"] = ticks
+    return RawRecording(str(path), "graspdb", vals, line, frame, t, units, bad, n_rows, meta=meta)
 
 
 def _encode_fixed_field(values: np.ndarray, int_digits: int, frac_digits: int) -> np.ndarray:

@@ -33,6 +33,9 @@ class IngestResult:
     n_rows: int           # data rows seen (kept + quarantined)
     n_bad: int
     info: dict = field(default_factory=dict)
+    # the quarantine in its four groups (format rejects, non-finite, bad time, time going back): a recording
+    # ingested in chunks puts its chunks' groups back in this order
+    quarantine_groups: list = field(default_factory=list)
 
 
 def dips_are_estimates(slots23: np.ndarray) -> bool:
@@ -53,6 +56,45 @@ def dips_are_estimates(slots23: np.ndarray) -> bool:
         if not np.all(ds[1:][same] == ds[:-1][same]):
             return False
     return True
+
+
+def dip_evidence(slots23: np.ndarray) -> dict:
+    """What ``dips_are_estimates`` needs from one chunk of a recording, to decide for the whole:
+    rows, and per DIP/PIP pair (DIP min, DIP max, distinct PIPs, DIP a function of PIP in the chunk)."""
+    v = np.asarray(slots23)
+    pairs = []
+    for d, p in _DIP_PIP_SLOTS:
+        pip, dip = v[:, p], v[:, d]
+        if not len(v):
+            pairs.append((None, None, 0, True))
+            continue
+        o = np.argsort(pip, kind="stable")
+        ps, ds = pip[o], dip[o]
+        same = ps[1:] == ps[:-1]
+        pairs.append((float(dip.min()), float(dip.max()), int((~same).sum() + 1), bool(np.all(ds[1:][same] == ds[:-1][same]))))
+    return {"rows": int(len(v)), "pairs": pairs}
+
+
+def dips_are_estimates_merged(evidence: Sequence[dict]) -> bool:
+    """``dips_are_estimates`` of a recording from its chunks' ``dip_evidence``.  Exact, except that DIPs that
+    are a function of the PIPs in every chunk are taken to be the same function across chunks, and the
+    distinct PIPs of the whole are at least those of its richest chunk."""
+    if sum(e["rows"] for e in evidence) < 10:
+        return False
+    for k in range(len(_DIP_PIP_SLOTS)):
+        ps = [e["pairs"][k] for e in evidence if e["rows"]]
+        lo, hi = min(p[0] for p in ps), max(p[1] for p in ps)
+        if hi - lo == 0:
+            continue
+        if max(p[2] for p in ps) < 5 and sum(p[2] for p in ps) < 5:
+            return False
+        if not all(p[3] for p in ps):
+            return False
+    return True
+
+
+def finite_slots(rec: RawRecording) -> np.ndarray:
+    return rec.values[np.isfinite(rec.values).all(axis=1)]
 
 
 def auto_layout(rec: RawRecording) -> Layout:
@@ -112,8 +154,15 @@ def _bad_frame(source: str, line: np.ndarray, idx: np.ndarray, reasons: Sequence
 def ingest_recording(rec: RawRecording, *, layout: Layout, calibration: Calibration | None, mapping: SensorMapping,
                      subject: str, session: str, trial: str, rate: float | None = None,
                      intervals: Sequence[tuple[int, int, str]] | None = None,
-                     labels: dict[str, str | None] | None = None) -> IngestResult:
-    """One recording -> (glove_sensors, glove, quarantine) DataFrames; see the module docstring."""
+                     labels: dict[str, str | None] | None = None,
+                     t_floor: float = -np.inf, t_origin: float | None = None) -> IngestResult:
+    """One recording -> (glove_sensors, glove, quarantine) DataFrames; see the module docstring.
+
+    A chunk of a recording passes what the rows before it decide: ``t_floor``, the latest timestamp
+    of the earlier valid rows (a row before it goes backwards), and ``t_origin``, the timestamp of the
+    recording's first kept row (t counts from it).  ``info`` then also gives the chunk's first and
+    latest valid rows (``first_valid``, ``latest_valid``: row indices into ``rec``) and the kept t's
+    first, last and step counts (``t_first``, ``t_last``, ``dt_values``, ``dt_counts``)."""
     src = rec.source
     ch = select_channels(rec, layout)
     if rec.units == "raw":
@@ -128,7 +177,7 @@ def ingest_recording(rec: RawRecording, *, layout: Layout, calibration: Calibrat
         cal = IdentityCalibration(layout.sensors, "deg" if rec.units == "deg" else "rad")
     n = len(ch)
     quarantine = [pd.DataFrame({"source": [src] * len(rec.bad), "line": [b.line for b in rec.bad],
-                                "reason": [b.reason for b in rec.bad], "content": [b.content for b in rec.bad]})]
+                                "reason": [b.reason for b in rec.bad], "content": [b.content for b in rec.bad]}), None, None, None]
     keep = np.ones(n, dtype=bool)
     sens = cal.apply(ch) if n else np.zeros((0, len(cal.outputs)))
     # non-finite readings
@@ -144,7 +193,7 @@ def ingest_recording(rec: RawRecording, *, layout: Layout, calibration: Calibrat
             else:
                 j = int(np.flatnonzero(~fin[i])[0])
                 reasons.append(f"expected a finite calibrated angle, found {sens[i, j]} in {cal.outputs[j]}")
-        quarantine.append(_bad_frame(src, rec.line, idx, reasons, [" ".join(f"{x:g}" for x in ch[i])[:200] for i in idx]))
+        quarantine[1] = _bad_frame(src, rec.line, idx, reasons, [" ".join(f"{x:g}" for x in ch[i])[:200] for i in idx])
         keep &= ~bad_nf
     # time
     if rec.t is not None:
@@ -152,19 +201,24 @@ def ingest_recording(rec: RawRecording, *, layout: Layout, calibration: Calibrat
         bad_t = ~np.isfinite(t) & keep
         if bad_t.any():
             idx = np.flatnonzero(bad_t)
-            quarantine.append(_bad_frame(src, rec.line, idx, [f"expected a finite timestamp, found {t[i]}" for i in idx],
-                                         [f"t={t[i]}" for i in idx]))
+            quarantine[2] = _bad_frame(src, rec.line, idx, [f"expected a finite timestamp, found {t[i]}" for i in idx],
+                                       [f"t={t[i]}" for i in idx])
             keep &= ~bad_t
         tk = np.where(keep, t, -np.inf)
-        prev = np.concatenate([[-np.inf], np.maximum.accumulate(tk)[:-1]])
+        prev = np.maximum(t_floor, np.concatenate([[-np.inf], np.maximum.accumulate(tk)[:-1]]))
+        valid = np.flatnonzero(keep)
+        first_valid = int(valid[0]) if len(valid) else None
+        latest_valid = int(valid[np.argmax(t[valid])]) if len(valid) else None
         back = keep & (t < prev)
         if back.any():
             idx = np.flatnonzero(back)
-            quarantine.append(_bad_frame(src, rec.line, idx,
-                                         [f"expected timestamps not going backwards, found t={t[i]:.6f} s after {prev[i]:.6f} s" for i in idx],
-                                         [f"t={t[i]:.6f}" for i in idx]))
+            quarantine[3] = _bad_frame(src, rec.line, idx,
+                                       [f"expected timestamps not going backwards, found t={t[i]:.6f} s after {prev[i]:.6f} s" for i in idx],
+                                       [f"t={t[i]:.6f}" for i in idx])
             keep &= ~back
-        if keep.any():
+        if t_origin is not None:
+            t = t - t_origin
+        elif keep.any():
             t = t - t[np.flatnonzero(keep)[0]]   # seconds since the first kept row of the recording
         rate_hz = float(1.0 / np.median(np.diff(t[keep]))) if keep.sum() > 1 and np.median(np.diff(t[keep])) > 0 else None
     else:
@@ -173,7 +227,8 @@ def ingest_recording(rec: RawRecording, *, layout: Layout, calibration: Calibrat
             raise InputError.at(src, None, "timestamps in the file or --rate HZ", "neither", "add --rate (samples per second)")
         t = rec.frame.astype(np.float64) / float(r)
         rate_hz = float(r)
-    qdf = pd.concat([q for q in quarantine if len(q)], ignore_index=True) if any(len(q) for q in quarantine) else \
+    qs = [q for q in quarantine if q is not None and len(q)]
+    qdf = pd.concat(qs, ignore_index=True) if qs else \
         pd.DataFrame({c: pd.Series(dtype="object" if c != "line" else "int64") for c in QUARANTINE_COLUMNS})
     ki = np.flatnonzero(keep) if not keep.all() else None
     sel = (lambda a: a[ki]) if ki is not None else (lambda a: a)
@@ -203,4 +258,8 @@ def ingest_recording(rec: RawRecording, *, layout: Layout, calibration: Calibrat
                         "estimated": _const_str(mapping.estimated_label, m)}, copy=False)
     info = {"layout": layout.name, "calibration": cal.model, "rate_hz": rate_hz, "frames": m,
             "duration_s": float(t_k[-1] - t_k[0]) if m > 1 else 0.0, "estimated": list(mapping.estimated)}
-    return IngestResult(sdf, gdf, qdf, rec.n_rows, rec.n_rows - m, info)
+    if rec.t is not None and (t_origin is not None or np.isfinite(t_floor)):
+        dv, dc = np.unique(np.diff(t_k), return_counts=True)
+        info.update(first_valid=first_valid, latest_valid=latest_valid, t_first=float(t_k[0]) if m else None,
+                    t_last=float(t_k[-1]) if m else None, dt_values=dv, dt_counts=dc)
+    return IngestResult(sdf, gdf, qdf, rec.n_rows, rec.n_rows - m, info, quarantine)

@@ -1,0 +1,271 @@
+"""The partition tasks of ``ingest glove``: each reads one file (or one byte range of a big GraspDB
+file), ingests it and writes its own Parquet parts into the stage's staging area, returning only small
+metadata.  The coordinator (``ingest``) never holds the glove tables.
+
+What the rows before a chunk decide (its first line and data row, the file's first timestamp and first
+valid row, the latest valid timestamp before it, the auto-detected layout of the whole recording, the
+union of sensor columns of the whole table) is guessed up front (``formats.graspdb_chunks``); every task
+reports the true values of its own rows, and the few tasks whose guess was wrong run again with the
+exact values.  So the tables are the same, row for row and byte for byte, however the work is split or
+scheduled: part ``i`` of a table is written by partition ``i`` only, and a retried task rewrites the
+same file (temp + rename).
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import pandas as pd
+
+from handpipe.schemas import load_table_schema
+from handpipe.stages.glove import formats as fmt
+from handpipe.stages.glove import sources
+from handpipe.stages.glove.ingest import dip_evidence, dips_are_estimates_merged, finite_slots, ingest_recording
+from handpipe.stages.glove.layouts import load_layout
+
+from . import io
+from .errors import InputError
+
+TABLES = ("glove_sensors", "glove")
+_MAX_ROUNDS = 4
+_STATE_KEYS = ("layout", "line0", "data0", "tick0", "tick_fk", "prefmax")
+
+
+def plan(found: list[tuple[Path, str, Path]], opts: dict[str, Any], auto_format: bool, chunk_bytes: int) -> list[dict[str, Any]]:
+    """One task per file; GraspDB files larger than ``chunk_bytes`` get one task per byte range."""
+    tasks: list[dict[str, Any]] = []
+    for fi, (p, f, r) in enumerate(found):
+        base = {"path": str(p), "format": f, "root": str(r), "options": opts, "auto_format": auto_format, "file": fi}
+        chunks = None
+        if f == "graspdb" and chunk_bytes > 0:
+            try:
+                if p.stat().st_size > chunk_bytes:
+                    chunks = fmt.graspdb_chunks(p, chunk_bytes)
+            except OSError as e:
+                raise InputError.at(p, None, "a readable file", f"{type(e).__name__}: {e.strerror or e}") from e
+        if not chunks or len(chunks) < 2:
+            tasks.append({**base, "chunk": None, "state": {}})
+            continue
+        for k, c in enumerate(chunks):
+            st = {key: c[key] for key in ("line0", "data0", "tick0", "tick_fk", "prefmax")}
+            st["layout"] = None
+            tasks.append({**base, "chunk": (k, c["start"], c["end"]), "state": st})
+    for i, t in enumerate(tasks):
+        t["index"] = i
+    return tasks
+
+
+def _t(tick: int | None, tick0: int | None) -> float | None:
+    """A timestamp as the whole-file reader computes it: (ticks - first ticks) as float64 * 1e-5."""
+    if tick is None or tick0 is None:
+        return None
+    return float((np.array([tick - tick0], dtype=np.int64)).astype(np.float64)[0] * 1e-5)
+
+
+def run_task(task: dict[str, Any]) -> dict[str, Any]:
+    """Partition task (module level: pickled to worker processes or Dask workers)."""
+    try:
+        return _run_task(task)
+    except OSError as e:  # unreadable input or unwritable staging area: one line naming the path
+        raise InputError.at(e.filename or task["path"], None, "a readable file (and a writable dataset) on every worker",
+                            f"{type(e).__name__}: {e.strerror or e}") from None
+
+
+def _run_task(task: dict[str, Any]) -> dict[str, Any]:
+    path, f, root, o = Path(task["path"]), task["format"], Path(task["root"]), task["options"]
+    st, chunk, ctx = task["state"], task["chunk"], task["ctx"]
+    side = sources.sidecar_settings(path, root, o)
+    f = sources.resolve_format(f, side, task["auto_format"])
+    chunked = chunk is not None and f == "graspdb"
+    if chunked:
+        recs = sources.read_recordings(path, f, o, side, byte_range=(chunk[1], chunk[2]), line0=st["line0"],
+                                       data0=st["data0"], tick0=st["tick0"])
+    else:
+        recs = sources.read_recordings(path, f, o, side, progress=task.get("progress"))
+    intervals_file, intervals = sources.interval_annotations(path, o)
+    out_recs, frames = [], {t: [] for t in TABLES}
+    for ri, rec in enumerate(recs):
+        lay = st.get("layout") if chunked else None
+        s = sources.recording_settings(rec, path, f, side, o, layout=lay)
+        kw: dict[str, Any] = {}
+        stats: dict[str, Any] = {}
+        if chunked:
+            t_floor = _t(st["prefmax"], st["tick0"])
+            kw = {"t_floor": -np.inf if t_floor is None else t_floor, "t_origin": _t(st["tick_fk"], st["tick0"]) or 0.0}
+            ticks = rec.meta["ticks"]
+            stats = {"n_lines": rec.meta["n_lines"], "n_rows": rec.n_rows, "first_tick": int(ticks[0]) if len(ticks) else None,
+                     "layout": s.layout.name}
+            if (o["layout"] or side.get("layout") or "auto") == "auto" and rec.values.shape[1] == fmt.N_SLOTS:
+                stats["evidence"] = dip_evidence(finite_slots(rec))
+        res = ingest_recording(rec, layout=s.layout, calibration=s.calibration, mapping=s.mapping, subject=s.subject,
+                               session=s.session, trial=s.trial, rate=s.rate, intervals=intervals, labels=s.labels, **kw)
+        if chunked:
+            ticks = rec.meta["ticks"]
+            stats.update({"first_valid_tick": None if res.info["first_valid"] is None else int(ticks[res.info["first_valid"]]),
+                          "latest_valid_tick": None if res.info["latest_valid"] is None else int(ticks[res.info["latest_valid"]]),
+                          "t_first": res.info["t_first"], "t_last": res.info["t_last"],
+                          "dt_values": res.info["dt_values"], "dt_counts": res.info["dt_counts"]})
+        info = {k: v for k, v in res.info.items() if k not in ("first_valid", "latest_valid", "t_first", "t_last", "dt_values", "dt_counts")}
+        info.update({"file": str(path), "format": f, "trial": s.trial, "subject": s.subject, "session": s.session,
+                     "rows": res.n_rows, "quarantined": res.n_bad, "calibration_file": s.calibration_file,
+                     "annotations": str(intervals_file) if intervals_file else None})
+        out_recs.append({"rec": ri, "info": info, "stats": stats, "n_rows": res.n_rows, "n_bad": res.n_bad,
+                         "quarantine": [q if q is not None and len(q) else None for q in res.quarantine_groups]})
+        if len(res.glove):
+            frames["glove_sensors"].append(res.sensors)
+            frames["glove"].append(res.glove)
+    columns = {t: list(dict.fromkeys(c for df in frames[t] for c in df.columns)) for t in TABLES}
+    want = task.get("columns") or {}
+    written: dict[str, int] = {}
+    for t in TABLES:
+        if not frames[t]:
+            continue
+        cols = want.get(t) or columns[t]
+        df = frames[t][0] if len(frames[t]) == 1 else pd.concat(frames[t], ignore_index=True, sort=False)
+        if list(df.columns) != cols:
+            df = df.reindex(columns=cols)   # the whole table's columns (a glove with fewer sensors: NaN)
+        schema = load_table_schema(t)
+        keys = [c for c in schema.partition_by if c in df.columns]
+        groups = df.groupby(keys, sort=True).indices if keys else {(): np.arange(len(df))}
+        for key, idx in groups.items():
+            key = key if isinstance(key, tuple) else (key,)
+            piece = df if len(idx) == len(df) else df.iloc[idx].reset_index(drop=True)
+            written[t] = written.get(t, 0) + io.write_part(ctx.part_path(t, task["index"], dict(zip(keys, map(str, key)))),
+                                                          piece, schema)
+    return {"index": task["index"], "file": task["file"], "chunk": chunk, "state": st, "columns": columns,
+            "columns_used": {t: (want.get(t) or columns[t]) for t in TABLES if frames[t]}, "recordings": out_recs,
+            "rows_written": written}
+
+
+# ------------------------------------------------------------------ coordinator
+
+def _exact_states(tasks: list[dict[str, Any]], results: list[dict[str, Any]]) -> dict[int, dict[str, Any]]:
+    """The true state of every chunk task from the stats its file's chunks reported."""
+    exact: dict[int, dict[str, Any]] = {}
+    by_file: dict[int, list[int]] = {}
+    for i, t in enumerate(tasks):
+        if t["chunk"] is not None and results[i]["recordings"] and results[i]["recordings"][0]["stats"]:
+            by_file.setdefault(t["file"], []).append(i)
+    for fi, idx in by_file.items():
+        stats = [results[i]["recordings"][0]["stats"] for i in idx]
+        layout = stats[0]["layout"]
+        if all("evidence" in s for s in stats):
+            layout = "cyberglove18" if dips_are_estimates_merged([s["evidence"] for s in stats]) else "cyberglove22"
+        elif len({s["layout"] for s in stats}) > 1:
+            layout = stats[0]["layout"]
+        tick0 = next((s["first_tick"] for s in stats if s["first_tick"] is not None), None)
+        tick_fk = next((s["first_valid_tick"] for s in stats if s["first_valid_tick"] is not None), None)
+        line0, data0, prefmax = 1, 0, None
+        for i, s in zip(idx, stats):
+            exact[i] = {"layout": layout, "line0": line0, "data0": data0, "tick0": tick0, "tick_fk": tick_fk, "prefmax": prefmax}
+            line0 += s["n_lines"]
+            data0 += s["n_rows"]
+            if s["latest_valid_tick"] is not None:
+                prefmax = s["latest_valid_tick"] if prefmax is None else max(prefmax, s["latest_valid_tick"])
+    return exact
+
+
+def _union_columns(results: list[dict[str, Any]]) -> dict[str, list[str]]:
+    return {t: list(dict.fromkeys(c for r in results for c in r["columns"].get(t, []))) for t in TABLES}
+
+
+def _assumed_layout_ok(state: dict[str, Any], result: dict[str, Any], exact: dict[str, Any]) -> bool:
+    """A chunk that auto-detected its layout is right when its own verdict is the whole recording's."""
+    used = state.get("layout") or result["recordings"][0]["stats"].get("layout")
+    return used == exact["layout"]
+
+
+def ingest(tasks: list[dict[str, Any]], ex, progress: Callable[[int], None] | None = None, runner_mod=None) -> list[dict[str, Any]]:
+    """Run the tasks on executor ``ex`` until every task ran with the true state; returns their results."""
+    todo = list(range(len(tasks)))
+    results: list[dict[str, Any] | None] = [None] * len(tasks)
+    for _ in range(_MAX_ROUNDS):
+        got = runner_mod.run_partitions(ex, run_task, [tasks[i] for i in todo], progress)
+        for i, r in zip(todo, got):
+            results[i] = r
+        exact = _exact_states(tasks, results)
+        cols = _union_columns(results)
+        todo = []
+        for i, t in enumerate(tasks):
+            r = results[i]
+            st = dict(t["state"])
+            need = False
+            if i in exact:
+                e = exact[i]
+                if any(st.get(k) != e[k] for k in _STATE_KEYS if k != "layout") or not _assumed_layout_ok(st, r, e):
+                    need = True
+                t["state"] = e
+            used = r["columns_used"]
+            if any(used[k] != cols[k] for k in used):
+                t["columns"] = cols
+                need = True
+            if need:
+                todo.append(i)
+        if not todo:
+            return results  # type: ignore[return-value]
+    raise RuntimeError("ingest glove: chunk states did not settle; run with --chunk-mb 0 (one task per file)")
+
+
+def merge_recordings(tasks: list[dict[str, Any]], results: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Per recording (in file order): info, rows, bad rows and quarantine groups, chunks merged."""
+    recs: list[dict[str, Any]] = []
+    by_key: dict[tuple[int, int], dict[str, Any]] = {}
+    for t, r in zip(tasks, results):
+        for rr in r["recordings"]:
+            key = (t["file"], rr["rec"])
+            if key not in by_key:
+                m = {"info": dict(rr["info"]), "n_rows": 0, "n_bad": 0, "quarantine": [[], [], [], []], "chunks": []}
+                by_key[key] = m
+                recs.append(m)
+            m = by_key[key]
+            m["n_rows"] += rr["n_rows"]
+            m["n_bad"] += rr["n_bad"]
+            for g, q in enumerate(rr["quarantine"]):
+                if q is not None:
+                    m["quarantine"][g].append(q)
+            if rr["stats"]:
+                m["chunks"].append(rr)
+    for m in recs:
+        if not m["chunks"]:
+            continue
+        ch = m["chunks"]
+        info = m["info"]
+        if sum(c["n_rows"] for c in ch) == 0:
+            raise InputError.at(info["file"], None, "GraspDB14 data lines", "none (only blank or comment lines)")
+        frames = sum(c["info"]["frames"] for c in ch)
+        info.update(frames=frames, rows=m["n_rows"], quarantined=m["n_bad"], layout=ch[0]["info"]["layout"],
+                    estimated=ch[0]["info"]["estimated"])
+        kept = [c["stats"] for c in ch if c["info"]["frames"]]
+        info["duration_s"] = float(kept[-1]["t_last"] - kept[0]["t_first"]) if frames > 1 else 0.0
+        info["rate_hz"] = _merged_rate(kept) if frames > 1 else None
+    return recs
+
+
+def _merged_rate(kept: list[dict[str, Any]]) -> float | None:
+    """1 / median step of the kept t's of the whole recording, from the chunks' step counts (exact)."""
+    vals = [np.asarray(s["dt_values"], dtype=np.float64) for s in kept]
+    cnts = [np.asarray(s["dt_counts"], dtype=np.int64) for s in kept]
+    for a, b in zip(kept[:-1], kept[1:]):   # the step across each chunk boundary
+        vals.append(np.array([b["t_first"] - a["t_last"]]))
+        cnts.append(np.array([1]))
+    v, inv = np.unique(np.concatenate(vals), return_inverse=True)
+    c = np.bincount(inv, weights=np.concatenate(cnts)).astype(np.int64)
+    n = int(c.sum())
+    cum = np.cumsum(c)
+    at = lambda k: v[int(np.searchsorted(cum, k, side="right"))]   # noqa: E731 - k-th smallest (0-based)
+    med = at(n // 2) if n % 2 else float(np.mean(np.array([at(n // 2 - 1), at(n // 2)])))
+    return float(1.0 / med) if med > 0 else None
+
+
+def quarantine_table(recs: list[dict[str, Any]]) -> pd.DataFrame:
+    qs = [q for m in recs for g in m["quarantine"] for q in g]
+    if not qs:
+        return pd.DataFrame({"source": pd.Series(dtype=str), "line": pd.Series(dtype="int64"),
+                             "reason": pd.Series(dtype=str), "content": pd.Series(dtype=str)})
+    return pd.concat(qs, ignore_index=True)
+
+
+def layouts_check(name: str | None) -> None:
+    if name:
+        load_layout(name)
