@@ -74,7 +74,7 @@ def _main(
 ) -> None:
     ui.set_level(quiet, verbose)
     cfg_path = config_mod.find_config(config)
-    cfg = config_mod.load_config(cfg_path)
+    cfg = config_mod.apply_runner_section(config_mod.load_config(cfg_path), cfg_path)
     if cfg:
         ui.detail(f"config: {cfg_path}")
         ctx.default_map = {**(ctx.default_map or {}), **config_mod.to_default_map(cfg, ctx.command, ctx)}

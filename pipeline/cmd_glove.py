@@ -151,6 +151,7 @@ def ingest_glove_cmd(
                   "estimated": {i["trial"]: i["estimated"] for i in per_rec}}
         cols = parts._union_columns(results)
         for t, meta in (("glove_sensors", meta_s), ("glove", meta_g)):
+            io.remove_stray_temps(ctx.table_root(t))
             io.write_common_metadata(ctx.table_root(t), t, cols[t], meta)
         summary = {"files": len(found), "recordings": len(recs), "frames": int(frames), "rows": int(rows), "quarantined": int(bad),
                    "recording_info": per_rec}

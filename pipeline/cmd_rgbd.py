@@ -71,6 +71,9 @@ def ingest_rgbd_cmd(
     fit: str = typer.Option("rigid", "--fit", help="Palm fit: rigid (Kabsch) or affine (needs 4 non-coplanar panel points)."),
     jobs: int = typer.Option(0, "--jobs", "-j", help="Worker processes (0: one per core)."),
     chunk: int = typer.Option(32, "--chunk", help="Frames per worker task."),
+    scheduler: Optional[str] = typer.Option(None, "--scheduler", help="Run the frame chunks on a Dask cluster: tcp://HOST:8786, "
+                                            "or local:N for N local worker processes (default: $HANDPIPE_SCHEDULER, "
+                                            "[runner] scheduler, else the local pool of --jobs). See docs/cluster.md."),
     export_cloud: Optional[int] = typer.Option(None, "--export-cloud", help="Also write the coloured point cloud (PLY, "
                                                "camera frame, m) of this sample of each subject to DATASET/clouds/."),
     force: bool = typer.Option(False, "--force", help="Re-run even if inputs and parameters are unchanged."),
@@ -183,10 +186,11 @@ def ingest_rgbd_cmd(
               "open_hand": open_hand, "hand": hand, "fit": fit, "export_cloud": export_cloud,
               "paths": [str(p) for p in paths]}
     n_jobs = jobs if jobs > 0 else (os.cpu_count() or 1)
+    sched = runner.resolve_scheduler(scheduler)
 
     def compute():
         with ui.progress("rgbd frames", len(tasks)) as bar, single_threaded_opencv():
-            parts = runner.map_partitions(process_chunk, tasks, jobs=n_jobs, progress=bar.advance)
+            parts = runner.map_partitions(process_chunk, tasks, jobs=n_jobs, progress=bar.advance, scheduler=sched)
         res = concat_results(parts)
         # frames were processed in recording order; reorder to the sorted meta
         res_sorted = type(res)(*[getattr(res, f)[order] for f in ("uv", "depth", "xyz", "conf", "status", "area", "source", "size")])

@@ -23,6 +23,23 @@ from typing import Any
 from .errors import HandpipeError
 
 CONFIG_NAME = "handpipe.toml"
+# ``[runner]``: settings of the stage runner rather than of one command (``scheduler = "tcp://HOST:8786"``)
+RUNNER_SECTION = "runner"
+RUNNER_KEYS = ("scheduler",)
+RUNNER: dict[str, Any] = {}
+
+
+def apply_runner_section(cfg: dict[str, Any], path: Path | None) -> dict[str, Any]:
+    """Take the ``[runner]`` section out of ``cfg`` into ``RUNNER``; returns the command sections."""
+    sec = cfg.get(RUNNER_SECTION)
+    RUNNER.clear()
+    if sec is None:
+        return cfg
+    if not isinstance(sec, dict) or set(sec) - set(RUNNER_KEYS):
+        bad = sorted(set(sec) - set(RUNNER_KEYS)) if isinstance(sec, dict) else sec
+        raise HandpipeError(f"{path}: [runner] expected only the keys {', '.join(RUNNER_KEYS)}, found {bad}")
+    RUNNER.update(sec)
+    return {k: v for k, v in cfg.items() if k != RUNNER_SECTION}
 
 
 def find_config(explicit: Path | None) -> Path | None:

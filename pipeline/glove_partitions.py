@@ -12,6 +12,7 @@ same file (temp + rename).
 """
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import Any, Callable
 
@@ -36,7 +37,9 @@ def plan(found: list[tuple[Path, str, Path]], opts: dict[str, Any], auto_format:
     """One task per file; GraspDB files larger than ``chunk_bytes`` get one task per byte range."""
     tasks: list[dict[str, Any]] = []
     for fi, (p, f, r) in enumerate(found):
-        base = {"path": str(p), "format": f, "root": str(r), "options": opts, "auto_format": auto_format, "file": fi}
+        # sidecars are read here, with the paths as given (what the tables record); workers only load files
+        base = {"path": str(p), "format": f, "root": str(r), "options": opts, "auto_format": auto_format, "file": fi,
+                "cwd": os.getcwd(), "side": sources.sidecar_settings(p, r, opts)}
         chunks = None
         if f == "graspdb" and chunk_bytes > 0:
             try:
@@ -73,9 +76,21 @@ def run_task(task: dict[str, Any]) -> dict[str, Any]:
 
 
 def _run_task(task: dict[str, Any]) -> dict[str, Any]:
-    path, f, root, o = Path(task["path"]), task["format"], Path(task["root"]), task["options"]
+    # a worker's working directory is not the command's: open by absolute path, record the path as given
+    shown, cwd = task["path"], Path(task["cwd"])
+    path, f, o = cwd / shown, task["format"], task["options"]
     st, chunk, ctx = task["state"], task["chunk"], task["ctx"]
-    side = sources.sidecar_settings(path, root, o)
+
+    def as_given(p: Any) -> str | None:
+        if p is None or Path(shown).is_absolute():
+            return None if p is None else str(p)
+        try:
+            return os.path.relpath(p, cwd)
+        except ValueError:
+            return str(p)
+
+    shown_side = task["side"]
+    side = {k: (str(cwd / v) if k in ("calibration", "_trials", "_path") and isinstance(v, str) else v) for k, v in shown_side.items()}
     f = sources.resolve_format(f, side, task["auto_format"])
     chunked = chunk is not None and f == "graspdb"
     if chunked:
@@ -86,6 +101,8 @@ def _run_task(task: dict[str, Any]) -> dict[str, Any]:
     intervals_file, intervals = sources.interval_annotations(path, o)
     out_recs, frames = [], {t: [] for t in TABLES}
     for ri, rec in enumerate(recs):
+        if rec.source == str(path):
+            rec.source = shown
         lay = st.get("layout") if chunked else None
         s = sources.recording_settings(rec, path, f, side, o, layout=lay)
         kw: dict[str, Any] = {}
@@ -107,9 +124,10 @@ def _run_task(task: dict[str, Any]) -> dict[str, Any]:
                           "t_first": res.info["t_first"], "t_last": res.info["t_last"],
                           "dt_values": res.info["dt_values"], "dt_counts": res.info["dt_counts"]})
         info = {k: v for k, v in res.info.items() if k not in ("first_valid", "latest_valid", "t_first", "t_last", "dt_values", "dt_counts")}
-        info.update({"file": str(path), "format": f, "trial": s.trial, "subject": s.subject, "session": s.session,
-                     "rows": res.n_rows, "quarantined": res.n_bad, "calibration_file": s.calibration_file,
-                     "annotations": str(intervals_file) if intervals_file else None})
+        info.update({"file": shown, "format": f, "trial": s.trial, "subject": s.subject, "session": s.session,
+                     "rows": res.n_rows, "quarantined": res.n_bad,
+                     "calibration_file": s.calibration_file if o["calibration"] or s.calibration_file is None else shown_side["calibration"],
+                     "annotations": (str(intervals_file) if o["annotations"] else as_given(intervals_file)) if intervals_file else None})
         out_recs.append({"rec": ri, "info": info, "stats": stats, "n_rows": res.n_rows, "n_bad": res.n_bad,
                          "quarantine": [q if q is not None and len(q) else None for q in res.quarantine_groups]})
         if len(res.glove):

@@ -117,6 +117,15 @@ def write_part(path: Path | str, df: pd.DataFrame, schema: TableSchema | str,
 COMMON_METADATA = "_common_metadata"
 
 
+def remove_stray_temps(root: Path | str) -> int:
+    """Delete the temp files a killed task left under ``root`` (its retry wrote the part itself)."""
+    n = 0
+    for f in Path(root).rglob(".*.tmp-*"):
+        f.unlink(missing_ok=True)
+        n += 1
+    return n
+
+
 def write_common_metadata(root: Path | str, schema: TableSchema | str, columns: list[str],
                           extra_metadata: dict[str, Any] | None = None) -> None:
     """``root/_common_metadata``: the table's Arrow schema and metadata (as a part's footer, plus the

@@ -281,14 +281,15 @@ def _staged_rows(root: Path, schema) -> int:
 # local process pool (--jobs) or a Dask ``distributed`` cluster (Client.get_executor()).
 # ---------------------------------------------------------------------------------------------
 SCHEDULER_ENV = "HANDPIPE_SCHEDULER"
-# ``[runner] scheduler`` of the study config (set by the CLI); the flag and the environment win
-CONFIG_DEFAULTS: dict[str, Any] = {}
+SCHEDULER_TIMEOUT_S = 10   # connecting to a --scheduler address
 TASK_RETRIES = 2   # tasks are idempotent (each part is temp + rename), so a lost worker's task may re-run
 
 
 def resolve_scheduler(flag: str | None) -> str | None:
     """The scheduler to use: ``--scheduler`` > ``$HANDPIPE_SCHEDULER`` > ``[runner] scheduler``; None = local pool."""
-    for v in (flag, os.environ.get(SCHEDULER_ENV), CONFIG_DEFAULTS.get("scheduler")):
+    from .config import RUNNER   # ``[runner] scheduler`` of the study config (handpipe.toml)
+
+    for v in (flag, os.environ.get(SCHEDULER_ENV), RUNNER.get("scheduler")):
         if v is not None and str(v).strip() != "":
             return _check_scheduler(str(v).strip())
     return None
@@ -349,7 +350,7 @@ def partition_executor(jobs: int = 1, scheduler: str | None = None, n_tasks: int
             yield client.get_executor(retries=TASK_RETRIES)
         return
     try:
-        client = Client(scheduler, timeout="10s")
+        client = Client(scheduler, timeout=f"{SCHEDULER_TIMEOUT_S}s")
     except (OSError, TimeoutError, ValueError) as e:
         raise HandpipeError(f"--scheduler {scheduler}: could not reach a Dask scheduler at that address "
                             f"({type(e).__name__}: {' '.join(str(e).split())[:160]}); start one with 'dask scheduler' "
