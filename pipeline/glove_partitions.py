@@ -104,6 +104,10 @@ def _run_task(task: dict[str, Any]) -> dict[str, Any]:
         if rec.source == str(path):
             rec.source = shown
         lay = st.get("layout") if chunked else None
+        evidence = None
+        if chunked and (o["layout"] or side.get("layout") or "auto") == "auto" and rec.values.shape[1] == fmt.N_SLOTS:
+            evidence = dip_evidence(finite_slots(rec))   # for the whole recording's layout; and this chunk's own verdict:
+            lay = lay or ("cyberglove18" if dips_are_estimates_merged([evidence]) else "cyberglove22")
         s = sources.recording_settings(rec, path, f, side, o, layout=lay)
         kw: dict[str, Any] = {}
         stats: dict[str, Any] = {}
@@ -113,8 +117,8 @@ def _run_task(task: dict[str, Any]) -> dict[str, Any]:
             ticks = rec.meta["ticks"]
             stats = {"n_lines": rec.meta["n_lines"], "n_rows": rec.n_rows, "first_tick": int(ticks[0]) if len(ticks) else None,
                      "layout": s.layout.name}
-            if (o["layout"] or side.get("layout") or "auto") == "auto" and rec.values.shape[1] == fmt.N_SLOTS:
-                stats["evidence"] = dip_evidence(finite_slots(rec))
+            if evidence is not None:
+                stats["evidence"] = evidence
         res = ingest_recording(rec, layout=s.layout, calibration=s.calibration, mapping=s.mapping, subject=s.subject,
                                session=s.session, trial=s.trial, rate=s.rate, intervals=intervals, labels=s.labels, **kw)
         if chunked:

@@ -135,15 +135,15 @@ def _const_str(value: str | None, m: int) -> pd.api.extensions.ExtensionArray:
     import pyarrow as pa
 
     if value is None:
-        return pd.array(pa.nulls(m, pa.string()), dtype=pd.StringDtype())
+        return pd.array(pa.nulls(m, pa.string()), dtype=pd.StringDtype("pyarrow"))
     idx = pa.array(np.zeros(m, dtype=np.int32))
-    return pd.array(pa.DictionaryArray.from_arrays(idx, pa.array([str(value)])).cast(pa.string()), dtype=pd.StringDtype())
+    return pd.array(pa.DictionaryArray.from_arrays(idx, pa.array([str(value)])).cast(pa.string()), dtype=pd.StringDtype("pyarrow"))
 
 
 def _str_array(values: np.ndarray) -> pd.api.extensions.ExtensionArray:
     import pyarrow as pa
 
-    return pd.array(pa.array(values, type=pa.string(), from_pandas=True), dtype=pd.StringDtype())
+    return pd.array(pa.array(values, type=pa.string(), from_pandas=True), dtype=pd.StringDtype("pyarrow"))
 
 
 def _bad_frame(source: str, line: np.ndarray, idx: np.ndarray, reasons: Sequence[str], content: Sequence[str]) -> pd.DataFrame:
@@ -237,6 +237,8 @@ def ingest_recording(rec: RawRecording, *, layout: Layout, calibration: Calibrat
     t_k = sel(t)
     m = len(frame_k)
     joints = mapping.apply(sens_k) if m else np.zeros((0, len(mapping.outputs)))
+    # column-major: every DataFrame column is then contiguous, and goes to Arrow/Parquet without a copy
+    sens_k, joints = np.asfortranarray(sens_k), np.asfortranarray(joints)
     labels = dict(labels or {})
     lab_cols: dict[str, object] = {}
     for k in ("grasp", "object", "phase"):

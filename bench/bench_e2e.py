@@ -1,0 +1,209 @@
+"""End-to-end benchmark of partitioned commands: whole commands in fresh processes, peak RSS per process.
+
+  glove-1M     handpipe ingest glove on one generated 1 M-frame GraspDB file (236 MB), local pool of 2,
+               next to the plain script of issue 14 run the same way: pandas read_csv(sep=r"\\s+") + the
+               23 angle columns written to Parquet (the ratio is the target: >= 2x)
+  glove-10M    the same command on one 10 M-frame file (2.4 GB): peak RSS <= 1.5x that of glove-1M, < 1 GB
+  cluster      10 M glove frames in 10 files + 6,000 RGB-D frames (ingest glove + ingest rgbd), the local
+               pool (--jobs 2) against --scheduler local:2 (a Dask LocalCluster of 2 workers) in the same run:
+               cluster overhead <= 10 %
+
+Every command is started from a small monitor that samples the process tree (/proc) every 20 ms and reports
+each process's own peak RSS (VmHWM): the coordinator, and the largest worker.
+
+    .venv/bin/python bench/bench_e2e.py                  # everything (about 10 minutes on 2 idle cores)
+    .venv/bin/python bench/bench_e2e.py --cases glove-1M
+Generated inputs are cached in --dir (default $TMPDIR/handpipe-bench-e2e); --clean removes them.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "bench"))
+CASES = ("glove-1M", "glove-10M", "cluster")
+LINE = 236   # bytes per GraspDB line
+
+
+# ------------------------------------------------------------------ generator
+
+def graspdb_file(path: Path, n: int, seed: int = 0, start: str = "2024-05-06T10:00:00") -> Path:
+    """A fixed-width GraspDB14 file of ``n`` 100 Hz frames of smooth 22-sensor motion (cached by size)."""
+    from handpipe.stages.glove import formats as F
+
+    if path.exists() and path.stat().st_size == n * LINE:
+        return path
+    path.parent.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(seed)
+    amp, freq, phase = rng.uniform(0.2, 1.2, 23), rng.uniform(0.05, 0.5, 23), rng.uniform(0, 6.28, 23)
+    tmp = path.with_name(f".{path.name}.part")
+    step = 1_000_000
+    for a in range(0, n, step):
+        b = min(n, a + step)
+        t = np.arange(a, b) * 0.01
+        v = amp * np.sin(2 * np.pi * freq * t[:, None] + phase) + 0.01 * rng.normal(size=(b - a, 23))
+        F.write_graspdb(tmp, v, t, start, append=a > 0)
+    os.replace(tmp, path)
+    return path
+
+
+def glove_files(d: Path, n_files: int, n: int) -> Path:
+    """``n_files`` recordings of ``n`` frames (subjects su01..): copies of one generated file."""
+    src = graspdb_file(d / "one" / f"{n}.txt", n)
+    out = d / f"{n_files}x{n}"
+    out.mkdir(parents=True, exist_ok=True)
+    for k in range(n_files):
+        p = out / f"{k + 1:02d}_ex01-rad-{k + 1:03d}-grasp-su{k + 1:02d}.txt"
+        if not p.exists() or p.stat().st_size != src.stat().st_size:
+            shutil.copyfile(src, p)
+    return out
+
+
+def rgbd_session(d: Path, frames: int) -> Path:
+    import bench_rgbd
+
+    bench_rgbd._render(d / f"rgbd{frames}", 24, frames)
+    return d / f"rgbd{frames}" / "rec"
+
+
+# ------------------------------------------------------------------ measuring
+
+def _tree(root: int) -> list[int]:
+    kids: dict[int, list[int]] = {}
+    for e in os.listdir("/proc"):
+        if e.isdigit():
+            try:
+                with open(f"/proc/{e}/stat") as f:
+                    ppid = int(f.read().rsplit(")", 1)[1].split()[1])
+            except (OSError, IndexError, ValueError):
+                continue
+            kids.setdefault(ppid, []).append(int(e))
+    out, todo = [], [root]
+    while todo:
+        p = todo.pop()
+        out.append(p)
+        todo += kids.get(p, [])
+    return out
+
+
+def _hwm_kb(pid: int) -> int | None:
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1])
+    except OSError:
+        return None
+    return None
+
+
+def run(argv: list[str], env: dict[str, str] | None = None) -> dict:
+    """Run a command; wall time and the peak RSS of each process of its tree (sampled every 20 ms)."""
+    t0 = time.perf_counter()
+    p = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env)
+    peaks: dict[int, int] = {}
+    while p.poll() is None:
+        for pid in _tree(p.pid):
+            h = _hwm_kb(pid)
+            if h:
+                peaks[pid] = max(peaks.get(pid, 0), h)
+        time.sleep(0.02)
+    wall = time.perf_counter() - t0
+    err = p.stderr.read().decode(errors="replace")
+    if p.returncode:
+        raise SystemExit(f"{' '.join(argv)} failed ({p.returncode}): {err[-2000:]}")
+    main_rss = peaks.get(p.pid, 0)
+    workers = [v for k, v in peaks.items() if k != p.pid]
+    return {"wall_s": wall, "rss_main_mb": main_rss / 1024, "rss_worker_mb": max(workers, default=0) / 1024,
+            "processes": len(peaks)}
+
+
+HP = str(Path(sys.executable).with_name("handpipe"))
+
+PLAIN = """
+import sys, pandas as pd
+df = pd.read_csv(sys.argv[1], sep=r"\\s+", header=None)
+df.iloc[:, 7:30].to_parquet(sys.argv[2])
+"""
+
+
+def _fmt(name: str, r: dict, frames: int | None = None) -> str:
+    rate = f"{frames / r['wall_s'] / 1e6:6.2f} M frames/s" if frames else " " * 17
+    return (f"  {name:<44} {r['wall_s']:7.2f} s  {rate}  peak RSS: main {r['rss_main_mb']:6.0f} MB, "
+            f"largest worker {r['rss_worker_mb']:6.0f} MB ({r['processes']} processes)")
+
+
+def glove_cmd(src: Path, out: Path, *extra: str) -> list[str]:
+    shutil.rmtree(out, ignore_errors=True)
+    return [HP, "-q", "ingest", "glove", str(src), "--out", str(out), *extra]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--cases", nargs="+", default=list(CASES), choices=CASES)
+    ap.add_argument("--dir", type=Path, default=Path(tempfile.gettempdir()) / "handpipe-bench-e2e")
+    ap.add_argument("--frames", type=int, default=1_000_000, help="frames of the small glove file (x10 for the large)")
+    ap.add_argument("--rgbd-frames", type=int, default=6000)
+    ap.add_argument("--clean", action="store_true")
+    a = ap.parse_args()
+    if a.clean:
+        shutil.rmtree(a.dir, ignore_errors=True)
+        return
+    d = a.dir
+    out = d / "out"
+    print(f"load before: {os.getloadavg()[0]:.2f} (uptime 1-min average; 2 cores: > 0.5 means others are running)")
+    res: dict[str, dict] = {}
+    n = a.frames
+    if "glove-1M" in a.cases or "glove-10M" in a.cases:
+        one = graspdb_file(d / "one" / f"{n}.txt", n)
+        plain = run([sys.executable, "-c", PLAIN, str(one), str(d / "plain.parquet")])
+        hp = run(glove_cmd(one, out / "g1", "--jobs", "2"))
+        res["glove-1M"] = {"handpipe": hp, "plain": plain}
+        print(f"ingest glove, {n:,} frames in one file ({one.stat().st_size / 1e6:.0f} MB):")
+        print(_fmt("plain pandas read_csv + to_parquet (23 columns)", plain, n))
+        print(_fmt("handpipe ingest glove --jobs 2", hp, n))
+        print(f"  -> handpipe / plain speed: {plain['wall_s'] / hp['wall_s']:.2f}x (target >= 2x)")
+    if "glove-10M" in a.cases:
+        big = graspdb_file(d / "one" / f"{10 * n}.txt", 10 * n, seed=1)
+        hp10 = run(glove_cmd(big, out / "g10", "--jobs", "2"))
+        res["glove-10M"] = hp10
+        small = res["glove-1M"]["handpipe"]
+        peak = lambda r: max(r["rss_main_mb"], r["rss_worker_mb"])   # noqa: E731
+        print(f"ingest glove, {10 * n:,} frames in one file ({big.stat().st_size / 1e9:.2f} GB):")
+        print(_fmt("handpipe ingest glove --jobs 2", hp10, 10 * n))
+        print(f"  -> largest process peak RSS 10x frames / 1x: {peak(hp10) / peak(small):.2f} (target <= 1.5, and < 1 GB: "
+              f"{peak(hp10):.0f} MB)")
+        shutil.rmtree(out / "g10", ignore_errors=True)
+    if "cluster" in a.cases:
+        gl = glove_files(d, 10, n)
+        rg = rgbd_session(d, a.rgbd_frames)
+        rows = {}
+        for name, extra in (("local pool (--jobs 2)", ("--jobs", "2")), ("--scheduler local:2", ("--scheduler", "local:2"))):
+            g = run(glove_cmd(gl, out / "c", *extra))
+            r = run([HP, "-q", "ingest", "rgbd", str(rg), "--out", str(out / "c"), *extra])
+            rows[name] = (g, r)
+        print(f"10 x {n:,} glove frames + {a.rgbd_frames:,} RGB-D frames:")
+        for name, (g, r) in rows.items():
+            print(_fmt(f"ingest glove, {name}", g, 10 * n))
+            print(_fmt(f"ingest rgbd, {name}", r, a.rgbd_frames))
+        tot = {k: g["wall_s"] + r["wall_s"] for k, (g, r) in rows.items()}
+        base, cl = tot["local pool (--jobs 2)"], tot["--scheduler local:2"]
+        print(f"  -> total {base:.1f} s local pool, {cl:.1f} s LocalCluster: overhead {100 * (cl / base - 1):+.1f} % (target <= 10 %)")
+        res["cluster"] = {k: {"glove": g, "rgbd": r} for k, (g, r) in rows.items()}
+        shutil.rmtree(out / "c", ignore_errors=True)
+    print(f"load after: {os.getloadavg()[0]:.2f}")
+    (d / "last.json").write_text(json.dumps(res, indent=1))
+
+
+if __name__ == "__main__":
+    main()
