@@ -41,12 +41,19 @@ def plan(found: list[tuple[Path, str, Path]], opts: dict[str, Any], auto_format:
         base = {"path": str(p), "format": f, "root": str(r), "options": opts, "auto_format": auto_format, "file": fi,
                 "cwd": os.getcwd(), "side": sources.sidecar_settings(p, r, opts)}
         chunks = None
-        if f == "graspdb" and chunk_bytes > 0:
-            try:
-                if p.stat().st_size > chunk_bytes:
-                    chunks = fmt.graspdb_chunks(p, chunk_bytes)
-            except OSError as e:
-                raise InputError.at(p, None, "a readable file", f"{type(e).__name__}: {e.strerror or e}") from e
+        side = base["side"]
+        fs = sources.resolve_format(f, side, auto_format)
+        try:
+            if fs == "graspdb" and chunk_bytes > 0 and p.stat().st_size > chunk_bytes:
+                chunks = fmt.graspdb_chunks(p, chunk_bytes)
+            elif fs == "serial" and chunk_bytes > 0 and p.stat().st_size > chunk_bytes:
+                sc = fmt.serial_chunks(p, sources.serial_sensors(opts, side), chunk_bytes)
+                if sc:   # records are independent: a chunk needs no state (broken records: see ingest())
+                    for k, (a, b) in enumerate(sc[1]):
+                        tasks.append({**base, "chunk": (k, a, b), "state": {}, "serial": True})
+                    continue
+        except OSError as e:
+            raise InputError.at(p, None, "a readable file", f"{type(e).__name__}: {e.strerror or e}") from e
         if not chunks or len(chunks) < 2:
             tasks.append({**base, "chunk": None, "state": {}})
             continue
@@ -80,6 +87,11 @@ def _run_task(task: dict[str, Any]) -> dict[str, Any]:
     shown, cwd = task["path"], Path(task["cwd"])
     path, f, o = cwd / shown, task["format"], task["options"]
     st, chunk, ctx = task["state"], task["chunk"], task["ctx"]
+    if not os.access(path, os.R_OK):   # the command saw it: this worker does not share its filesystem
+        import socket
+
+        raise InputError.at(path, None, "an input file that every worker can read (inputs and dataset on a shared "
+                            "filesystem, see docs/cluster.md)", f"no readable file there on worker host {socket.gethostname()}")
 
     def as_given(p: Any) -> str | None:
         if p is None or Path(shown).is_absolute():
@@ -93,7 +105,13 @@ def _run_task(task: dict[str, Any]) -> dict[str, Any]:
     side = {k: (str(cwd / v) if k in ("calibration", "_trials", "_path") and isinstance(v, str) else v) for k, v in shown_side.items()}
     f = sources.resolve_format(f, side, task["auto_format"])
     chunked = chunk is not None and f == "graspdb"
-    if chunked:
+    if task.get("skip"):   # a chunk of a serial capture that is read in one piece by its first chunk's task
+        return {"index": task["index"], "file": task["file"], "chunk": chunk, "state": st, "columns": {t: [] for t in TABLES},
+                "columns_used": {}, "recordings": [], "rows_written": {}, "broken": False}
+    serial_chunk = chunk is not None and f == "serial" and task.get("serial")
+    if serial_chunk:
+        recs = sources.read_recordings(path, f, o, side, records=(chunk[1], chunk[2]))
+    elif chunked:
         recs = sources.read_recordings(path, f, o, side, byte_range=(chunk[1], chunk[2]), line0=st["line0"],
                                        data0=st["data0"], tick0=st["tick0"])
     else:
@@ -121,6 +139,9 @@ def _run_task(task: dict[str, Any]) -> dict[str, Any]:
                 stats["evidence"] = evidence
         res = ingest_recording(rec, layout=s.layout, calibration=s.calibration, mapping=s.mapping, subject=s.subject,
                                session=s.session, trial=s.trial, rate=s.rate, intervals=intervals, labels=s.labels, **kw)
+        if serial_chunk:   # no state: t = frame / rate; the merge needs the first and last kept t
+            t = res.glove["t"]
+            stats = {"serial": True, "t_first": float(t.iloc[0]) if len(t) else None, "t_last": float(t.iloc[-1]) if len(t) else None}
         if chunked:
             ticks = rec.meta["ticks"]
             stats.update({"first_valid_tick": None if res.info["first_valid"] is None else int(ticks[res.info["first_valid"]]),
@@ -155,7 +176,8 @@ def _run_task(task: dict[str, Any]) -> dict[str, Any]:
             piece = df if len(idx) == len(df) else df.iloc[idx].reset_index(drop=True)
             written[t] = written.get(t, 0) + io.write_part(ctx.part_path(t, task["index"], dict(zip(keys, map(str, key)))),
                                                           piece, schema)
-    return {"index": task["index"], "file": task["file"], "chunk": chunk, "state": st, "columns": columns,
+    broken = bool(serial_chunk and any(r.bad or r.n_rows != chunk[2] - chunk[1] for r in recs))
+    return {"index": task["index"], "file": task["file"], "chunk": chunk, "state": st, "columns": columns, "broken": broken,
             "columns_used": {t: (want.get(t) or columns[t]) for t in TABLES if frames[t]}, "recordings": out_recs,
             "rows_written": written}
 
@@ -167,7 +189,7 @@ def _exact_states(tasks: list[dict[str, Any]], results: list[dict[str, Any]]) ->
     exact: dict[int, dict[str, Any]] = {}
     by_file: dict[int, list[int]] = {}
     for i, t in enumerate(tasks):
-        if t["chunk"] is not None and results[i]["recordings"] and results[i]["recordings"][0]["stats"]:
+        if t["chunk"] is not None and not t.get("serial") and results[i]["recordings"] and results[i]["recordings"][0]["stats"]:
             by_file.setdefault(t["file"], []).append(i)
     for fi, idx in by_file.items():
         stats = [results[i]["recordings"][0]["stats"] for i in idx]
@@ -206,11 +228,13 @@ def ingest(tasks: list[dict[str, Any]], ex, progress: Callable[[int], None] | No
         got = runner_mod.run_partitions(ex, run_task, [tasks[i] for i in todo], progress)
         for i, r in zip(todo, got):
             results[i] = r
+        todo = _read_broken_serial_whole(tasks, results)
         exact = _exact_states(tasks, results)
         cols = _union_columns(results)
-        todo = []
         for i, t in enumerate(tasks):
             r = results[i]
+            if i in todo:
+                continue
             st = dict(t["state"])
             need = False
             if i in exact:
@@ -227,6 +251,27 @@ def ingest(tasks: list[dict[str, Any]], ex, progress: Callable[[int], None] | No
         if not todo:
             return results  # type: ignore[return-value]
     raise RuntimeError("ingest glove: chunk states did not settle; run with --chunk-mb 0 (one task per file)")
+
+
+def _read_broken_serial_whole(tasks: list[dict[str, Any]], results: list[dict[str, Any]]) -> list[int]:
+    """A serial capture with a broken record is read in one piece (re-synchronising runs across chunk ends):
+    its first chunk's task takes the whole file, the others write nothing; their parts are removed."""
+    rerun = []
+    broken = {t["file"] for t, r in zip(tasks, results) if r.get("broken")}
+    for fi in sorted(broken):
+        idx = [i for i, t in enumerate(tasks) if t["file"] == fi]
+        ctx = tasks[idx[0]]["ctx"]
+        for i in idx:
+            for tb in TABLES:
+                for f in ctx.table_root(tb).rglob(f"part-{i:05d}.parquet"):
+                    f.unlink()
+            tasks[i]["serial"] = False
+            if i == idx[0]:
+                tasks[i]["chunk"] = None
+            else:
+                tasks[i]["skip"] = True
+            rerun.append(i)
+    return rerun
 
 
 def merge_recordings(tasks: list[dict[str, Any]], results: list[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -253,14 +298,15 @@ def merge_recordings(tasks: list[dict[str, Any]], results: list[dict[str, Any]])
             continue
         ch = m["chunks"]
         info = m["info"]
-        if sum(c["n_rows"] for c in ch) == 0:
+        if sum(c["n_rows"] for c in ch) == 0 and not ch[0]["stats"].get("serial"):
             raise InputError.at(info["file"], None, "GraspDB14 data lines", "none (only blank or comment lines)")
         frames = sum(c["info"]["frames"] for c in ch)
         info.update(frames=frames, rows=m["n_rows"], quarantined=m["n_bad"], layout=ch[0]["info"]["layout"],
                     estimated=ch[0]["info"]["estimated"])
         kept = [c["stats"] for c in ch if c["info"]["frames"]]
         info["duration_s"] = float(kept[-1]["t_last"] - kept[0]["t_first"]) if frames > 1 else 0.0
-        info["rate_hz"] = _merged_rate(kept) if frames > 1 else None
+        if not ch[0]["stats"].get("serial"):   # serial: t = frame / rate, the rate is the chunks' own
+            info["rate_hz"] = _merged_rate(kept) if frames > 1 else None
     return recs
 
 

@@ -273,3 +273,31 @@ def test_a_staged_part_of_another_table_is_refused(tmp_path):
 
     with pytest.raises(runner.HandpipeError, match="expected a part of table 'glove_sensors'"):
         runner.run_stage("ingest.glove", tmp_path / "ds", {}, [src], compute)
+
+
+@pytest.mark.parametrize("broken", [False, True])
+def test_serial_captures_split_by_record_count(repo, tmp_path, broken):
+    """A long serial capture is split by record count; one with a broken record is read in one piece
+    (re-synchronising runs across chunk ends) — either way the rows of one task per file."""
+    src = tmp_path / "in" / "su02"
+    src.mkdir(parents=True)
+    (src / "calibration.json").write_bytes((repo / "sample_data/glove/serial/su02/calibration.json").read_bytes())
+    rng = np.random.default_rng(3)
+    raw = np.clip(np.cumsum(rng.integers(-2, 3, (30000, 22)), 0) + 128, 1, 254).astype(np.uint8)
+    cap = src / "su02_09_long-hold.raw"
+    fmt.write_serial_capture(cap, raw)
+    if broken:
+        b = bytearray(cap.read_bytes())
+        del b[24 * 17000 + 5: 24 * 17000 + 9]   # a record lost 4 bytes in the middle of a chunk
+        cap.write_bytes(bytes(b))
+    ref, ds = tmp_path / "ref", tmp_path / "ds"
+    for out, mb in ((ref, "0"), (ds, "0.1")):
+        code, o, err = run_cli("ingest", "glove", str(tmp_path / "in"), "--out", str(out), "--rate", "100", "--chunk-mb", mb, "--jobs", "2")
+        assert code == 0, err
+    n_parts = len(list((ds / "glove").rglob("part-*.parquet")))
+    assert n_parts == (1 if broken else 8)
+    a, b = _tables(ref), _tables(ds)
+    for t in a:
+        pd.testing.assert_frame_equal(a[t], b[t])
+    assert len(a["quarantine/glove.parquet"]) == (1 if broken else 0)
+    assert _manifest(ref)["summary"] == _manifest(ds)["summary"]

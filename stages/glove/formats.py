@@ -1144,13 +1144,16 @@ def detect_serial(path: Path | str, candidates: Sequence[int] = (22, 18, 23)) ->
     return None if r is None else r - 2
 
 
-def iter_serial(path: Path | str, n_sensors: int, chunk_records: int = 1 << 16) -> Iterator[tuple[np.ndarray, np.ndarray, list[BadRow], int]]:
-    """Stream records: yields (raw (m, n_sensors) uint8, record numbers (1-based), bad, records seen)."""
+def iter_serial(path: Path | str, n_sensors: int, chunk_records: int = 1 << 16, *, records: tuple[int, int] | None = None
+                ) -> Iterator[tuple[np.ndarray, np.ndarray, list[BadRow], int]]:
+    """Stream records: yields (raw (m, n_sensors) uint8, record numbers (1-based), bad, records seen).
+    ``records=(a, b)``: only the 0-based records a..b-1 of a capture whose records are all whole (a chunk)."""
     R = n_sensors + 2
-    rec_no = 1
+    rec_no = 1 if records is None else records[0] + 1
     carry = b""
-    base = 0   # file offset of buf[0]
-    with open(path, "rb", buffering=0) as f:
+    base = 0 if records is None else records[0] * R   # file offset of buf[0]
+    with open(path, "rb", buffering=0) as raw_f:
+        f = raw_f if records is None else _Bounded(raw_f, records[0] * R, records[1] * R)
         while True:
             more = f.read(chunk_records * R)
             buf = carry + more
@@ -1229,7 +1232,7 @@ def iter_serial(path: Path | str, n_sensors: int, chunk_records: int = 1 << 16) 
 
 
 def read_serial_capture(path: Path | str, n_sensors: int | None = None, *, rate: float | None = None,
-                        progress: Callable[[int], None] | None = None) -> RawRecording:
+                        progress: Callable[[int], None] | None = None, records: tuple[int, int] | None = None) -> RawRecording:
     path = Path(path)
     size = path.stat().st_size
     if size == 0:
@@ -1246,7 +1249,11 @@ def read_serial_capture(path: Path | str, n_sensors: int | None = None, *, rate:
     nums = np.empty(cap, dtype=np.int64)
     bad: list[BadRow] = []
     n_rows = pos = 0
-    for vals, rn, b, seen in iter_serial(path, n_sensors):
+    if records is not None:
+        cap = records[1] - records[0]
+        raw = np.empty((cap, n_sensors), dtype=np.uint8)
+        nums = np.empty(cap, dtype=np.int64)
+    for vals, rn, b, seen in iter_serial(path, n_sensors, records=records):
         m = len(vals)
         raw[pos:pos + m] = vals
         nums[pos:pos + m] = rn
@@ -1256,7 +1263,25 @@ def read_serial_capture(path: Path | str, n_sensors: int | None = None, *, rate:
         if progress:
             progress(seen * (n_sensors + 2))
     raw, nums = raw[:pos], nums[:pos]
-    return RawRecording(str(path), "serial", raw, nums, nums - 1, None, "raw", bad, n_rows, meta={"rate_hz": rate})
+    return RawRecording(str(path), "serial", raw, nums, nums - 1, None, "raw", bad, n_rows, meta={"rate_hz": rate, "n_sensors": n_sensors})
+
+
+def serial_chunks(path: Path | str, n_sensors: int | None, chunk_bytes: int) -> tuple[int, list[tuple[int, int]]] | None:
+    """(sensors, [(first, end) record ranges of about ``chunk_bytes``]) of a serial capture whose size is a
+    whole number of records, or None (too small, or not a serial capture).  Valid only if every record is
+    whole; a chunk that meets a broken one says so (``bad``) and the capture is then read in one piece,
+    since re-synchronising runs across chunk ends."""
+    path = Path(path)
+    if n_sensors is None:
+        n_sensors = detect_serial(path)
+    if n_sensors is None:
+        return None
+    R = n_sensors + 2
+    size = path.stat().st_size
+    if size % R or size <= chunk_bytes:
+        return None
+    n, step = size // R, max(1, chunk_bytes // R)
+    return n_sensors, [(a, min(n, a + step)) for a in range(0, n, step)]
 
 
 # ===================================================================================

@@ -78,16 +78,15 @@ def resolve_format(f: str, side: dict[str, Any], auto_format: bool) -> str:
 
 def read_recordings(path: Path, f: str, o: dict[str, Any], side: dict[str, Any],
                     progress: Callable[[int], None] | None = None, **graspdb_range: Any) -> list[fmt.RawRecording]:
-    """Read one file (or, for GraspDB, the byte range ``graspdb_range`` of it) in format ``f``."""
+    """Read one file (or a chunk of it: a GraspDB ``byte_range=``, serial ``records=``) in format ``f``."""
     rate = o["rate"] or side.get("rate_hz")
     if f == "graspdb":
         recs = [fmt.read_graspdb(path, progress=progress, threads=o.get("threads"), **graspdb_range)]
     elif f == "csv":
         recs = [fmt.read_delimited(path, rate=rate, time_column=o["time_column"], units="rad")]
     elif f == "serial":
-        lay = o["layout"] or side.get("layout")
-        n = load_layout(lay).n_sensors if lay and lay != "auto" else None
-        recs = [fmt.read_serial_capture(path, n, rate=rate, progress=progress)]
+        recs = [fmt.read_serial_capture(path, serial_sensors(o, side), rate=rate, progress=progress,
+                                        records=graspdb_range.get("records"))]
     elif f == "mat":
         recs = fmt.read_mat(path, o["var"], rate=rate)
     else:
@@ -99,6 +98,12 @@ def read_recordings(path: Path, f: str, o: dict[str, Any], side: dict[str, Any],
         if r.n_rows == 0 and not graspdb_range:   # a chunk of a file may hold only comments
             raise InputError.at(path, None, "data rows", "none (empty recording)")
     return recs
+
+
+def serial_sensors(o: dict[str, Any], side: dict[str, Any]) -> int | None:
+    """Sensors per serial record from the layout option or sidecar (None: detected from the capture)."""
+    lay = o["layout"] or side.get("layout")
+    return load_layout(lay).n_sensors if lay and lay != "auto" else None
 
 
 def interval_annotations(path: Path, o: dict[str, Any]) -> tuple[Path | None, list | None]:
