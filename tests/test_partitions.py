@@ -301,3 +301,17 @@ def test_serial_captures_split_by_record_count(repo, tmp_path, broken):
         pd.testing.assert_frame_equal(a[t], b[t])
     assert len(a["quarantine/glove.parquet"]) == (1 if broken else 0)
     assert _manifest(ref)["summary"] == _manifest(ds)["summary"]
+
+
+def test_rgbd_tables_are_the_same_on_a_local_cluster(cluster, tmp_path):
+    import rgbd_synth as rs
+
+    rs.make_session(tmp_path / "rec" / "S2_t1", 6, seed=1, n_open=1)
+    runs = {}
+    addr = cluster[0].scheduler_address   # the module's LocalCluster (2 workers, TCP on 127.0.0.1)
+    for name, extra in (("j1", ("--jobs", "1")), ("j2", ("--jobs", "2")), ("cluster", ("--scheduler", addr))):
+        ds = tmp_path / name
+        code, out, err = run_cli("ingest", "rgbd", str(tmp_path / "rec"), "--out", str(ds), "--chunk", "2", *extra)
+        assert code == 0, err
+        runs[name] = _parts(ds)
+    assert runs["j2"] == runs["j1"] and runs["cluster"] == runs["j1"]
