@@ -112,20 +112,25 @@ def run(argv: list[str], env: dict[str, str] | None = None) -> dict:
     t0 = time.perf_counter()
     p = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env)
     peaks: dict[int, int] = {}
-    while p.poll() is None:
-        for pid in _tree(p.pid):
-            h = _hwm_kb(pid)
+    while True:
+        pid, status, ru = os.wait4(p.pid, os.WNOHANG)
+        if pid:
+            break
+        for q in _tree(p.pid):
+            h = _hwm_kb(q)
             if h:
-                peaks[pid] = max(peaks.get(pid, 0), h)
+                peaks[q] = max(peaks.get(q, 0), h)
         time.sleep(0.02)
     wall = time.perf_counter() - t0
     err = p.stderr.read().decode(errors="replace")
-    if p.returncode:
-        raise SystemExit(f"{' '.join(argv)} failed ({p.returncode}): {err[-2000:]}")
+    rc = os.waitstatus_to_exitcode(status)
+    if rc:
+        raise SystemExit(f"{' '.join(argv)} failed ({rc}): {err[-2000:]}")
     main_rss = peaks.get(p.pid, 0)
     workers = [v for k, v in peaks.items() if k != p.pid]
-    return {"wall_s": wall, "rss_main_mb": main_rss / 1024, "rss_worker_mb": max(workers, default=0) / 1024,
-            "processes": len(peaks)}
+    # CPU of the command and every worker it reaped (wait4): comparable on a busy machine, where wall time is not
+    return {"wall_s": wall, "cpu_s": ru.ru_utime + ru.ru_stime, "rss_main_mb": main_rss / 1024,
+            "rss_worker_mb": max(workers, default=0) / 1024, "processes": len(peaks)}
 
 
 HP = str(Path(sys.executable).with_name("handpipe"))
@@ -139,7 +144,7 @@ df.iloc[:, 7:30].to_parquet(sys.argv[2])
 
 def _fmt(name: str, r: dict, frames: int | None = None) -> str:
     rate = f"{frames / r['wall_s'] / 1e6:6.2f} M frames/s" if frames else " " * 17
-    return (f"  {name:<44} {r['wall_s']:7.2f} s  {rate}  peak RSS: main {r['rss_main_mb']:6.0f} MB, "
+    return (f"  {name:<44} {r['wall_s']:7.2f} s wall {r['cpu_s']:7.2f} s CPU  {rate}  peak RSS: main {r['rss_main_mb']:6.0f} MB, "
             f"largest worker {r['rss_worker_mb']:6.0f} MB ({r['processes']} processes)")
 
 
@@ -172,7 +177,8 @@ def main() -> None:
         print(f"ingest glove, {n:,} frames in one file ({one.stat().st_size / 1e6:.0f} MB):")
         print(_fmt("plain pandas read_csv + to_parquet (23 columns)", plain, n))
         print(_fmt("handpipe ingest glove --jobs 2", hp, n))
-        print(f"  -> handpipe / plain speed: {plain['wall_s'] / hp['wall_s']:.2f}x (target >= 2x)")
+        print(f"  -> handpipe / plain speed: {plain['wall_s'] / hp['wall_s']:.2f}x wall, {plain['cpu_s'] / hp['cpu_s']:.2f}x CPU "
+              f"(target >= 2x wall on 2 idle cores)")
     if "glove-10M" in a.cases:
         big = graspdb_file(d / "one" / f"{10 * n}.txt", 10 * n, seed=1)
         hp10 = run(glove_cmd(big, out / "g10", "--jobs", "2"))
@@ -198,7 +204,10 @@ def main() -> None:
             print(_fmt(f"ingest rgbd, {name}", r, a.rgbd_frames))
         tot = {k: g["wall_s"] + r["wall_s"] for k, (g, r) in rows.items()}
         base, cl = tot["local pool (--jobs 2)"], tot["--scheduler local:2"]
-        print(f"  -> total {base:.1f} s local pool, {cl:.1f} s LocalCluster: overhead {100 * (cl / base - 1):+.1f} % (target <= 10 %)")
+        cpu = {k: g["cpu_s"] + r["cpu_s"] for k, (g, r) in rows.items()}
+        cb, cc = cpu["local pool (--jobs 2)"], cpu["--scheduler local:2"]
+        print(f"  -> total {base:.1f} s local pool, {cl:.1f} s LocalCluster: overhead {100 * (cl / base - 1):+.1f} % wall, "
+              f"{100 * (cc / cb - 1):+.1f} % CPU (target <= 10 %)")
         res["cluster"] = {k: {"glove": g, "rgbd": r} for k, (g, r) in rows.items()}
         shutil.rmtree(out / "c", ignore_errors=True)
     print(f"load after: {os.getloadavg()[0]:.2f}")

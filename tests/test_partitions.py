@@ -168,7 +168,9 @@ def test_a_worker_that_cannot_open_an_input_names_the_path(recordings, cluster, 
 
 
 def test_unreachable_scheduler_is_one_line_and_writes_nothing(recordings, tmp_path, monkeypatch):
-    monkeypatch.setattr(runner, "SCHEDULER_TIMEOUT_S", 2)
+    from handpipe.pipeline import executors
+
+    monkeypatch.setattr(executors, "SCHEDULER_TIMEOUT_S", 2)
     ds = tmp_path / "ds"
     code, out, err = run_cli("ingest", "glove", str(recordings), "--out", str(ds), "--scheduler", "tcp://127.0.0.1:9")
     assert code == 1

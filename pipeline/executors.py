@@ -1,0 +1,116 @@
+"""Where partition tasks run: one ``concurrent.futures`` executor, either the local process pool
+(``--jobs``) or a Dask ``distributed`` cluster (``--scheduler tcp://HOST:8786 | local:N``, through
+``Client.get_executor()``), so every command has one code path for both.  See docs/cluster.md.
+"""
+from __future__ import annotations
+
+import os
+from concurrent.futures import ProcessPoolExecutor
+from contextlib import contextmanager
+from typing import Any, Callable, Sequence
+
+from .errors import HandpipeError
+
+SCHEDULER_ENV = "HANDPIPE_SCHEDULER"
+SCHEDULER_TIMEOUT_S = 10   # connecting to a --scheduler address
+TASK_RETRIES = 2   # tasks are idempotent (each part is temp + rename), so a lost worker's task may re-run
+
+
+def resolve_scheduler(flag: str | None) -> str | None:
+    """The scheduler to use: ``--scheduler`` > ``$HANDPIPE_SCHEDULER`` > ``[runner] scheduler``; None = local pool."""
+    from .config import RUNNER   # ``[runner] scheduler`` of the study config (handpipe.toml)
+
+    for v in (flag, os.environ.get(SCHEDULER_ENV), RUNNER.get("scheduler")):
+        if v is not None and str(v).strip() != "":
+            return _check_scheduler(str(v).strip())
+    return None
+
+
+def _check_scheduler(s: str) -> str:
+    if s.startswith("local:"):
+        n = s.partition(":")[2]
+        if not n.isdigit() or int(n) < 1:
+            raise HandpipeError(f"--scheduler {s}: expected local:N with N >= 1 worker processes, found {n!r}")
+        return s
+    if "://" in s or (":" in s and s.rpartition(":")[2].isdigit()):
+        return s
+    raise HandpipeError(f"--scheduler {s}: expected a Dask scheduler address tcp://HOST:PORT, or local:N "
+                        f"for N local worker processes")
+
+
+class _Inline:
+    """The executor of ``--jobs 1``: tasks run here, in submission order."""
+
+    def submit(self, fn, *args):
+        from concurrent.futures import Future
+        f: Future = Future()
+        try:
+            f.set_result(fn(*args))
+        except BaseException as e:  # noqa: BLE001 - handed to the caller through the future
+            f.set_exception(e)
+        return f
+
+
+@contextmanager
+def partition_executor(jobs: int = 1, scheduler: str | None = None, n_tasks: int | None = None):
+    """Context: an executor for partition tasks.  ``scheduler`` (already resolved): None = ``jobs`` local
+    processes (1: in this process); ``local:N`` = a LocalCluster of N worker processes on 127.0.0.1;
+    otherwise the address of a running Dask scheduler."""
+    if scheduler is None:
+        n = max(1, min(jobs, n_tasks if n_tasks is not None else jobs))
+        if n == 1:
+            yield _Inline()
+            return
+        with ProcessPoolExecutor(max_workers=n) as ex:
+            yield ex
+        return
+    import logging
+    import warnings
+
+    try:
+        from distributed import Client, LocalCluster
+    except ImportError as e:  # pragma: no cover - distributed is a declared dependency
+        raise HandpipeError(f"--scheduler {scheduler}: needs the 'distributed' package (pip install 'handpipe[cluster]')") from e
+    if scheduler.startswith("local:"):
+        n = int(scheduler.partition(":")[2])
+        with warnings.catch_warnings():   # "port 8787 in use": the dashboard moves to a free port, fine here
+            warnings.simplefilter("ignore")
+            cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1", protocol="tcp",
+                                   dashboard_address=":0", silence_logs=logging.ERROR)
+        with cluster, Client(cluster) as client:
+            yield client.get_executor(retries=TASK_RETRIES)
+        return
+    try:
+        client = Client(scheduler, timeout=f"{SCHEDULER_TIMEOUT_S}s")
+    except (OSError, TimeoutError, ValueError) as e:
+        raise HandpipeError(f"--scheduler {scheduler}: could not reach a Dask scheduler at that address "
+                            f"({type(e).__name__}: {' '.join(str(e).split())[:160]}); start one with 'dask scheduler' "
+                            f"and workers with 'dask worker {scheduler}'") from None
+    with client:
+        yield client.get_executor(retries=TASK_RETRIES)
+
+
+def run_partitions(ex, fn: Callable[[Any], Any], items: Sequence[Any],
+                   progress: Callable[[int], None] | None = None) -> list[Any]:
+    """``[fn(it) for it in items]`` on executor ``ex`` (order kept); the first task error is raised."""
+    from concurrent.futures import as_completed
+
+    if isinstance(ex, _Inline):   # in this process: one task after the other, progress after each
+        out = []
+        for it in items:
+            out.append(fn(it))
+            if progress:
+                progress(1)
+        return out
+    futs = {ex.submit(fn, it): i for i, it in enumerate(items)}
+    results: list[Any] = [None] * len(items)
+    try:
+        for f in as_completed(futs):
+            results[futs[f]] = f.result()
+            if progress:
+                progress(1)
+    except BaseException:
+        for f in futs:
+            f.cancel()
+        raise
+    return results
