@@ -15,7 +15,7 @@ from handpipe.stages.glove.layouts import load_layout
 from handpipe.stages.glove.mapping import DEFAULT_MAPPING
 
 from . import glove_partitions as parts
-from . import io, runner, ui
+from . import io, options, runner, ui
 from .errors import HandpipeError, InputError, TooManyBadRows
 
 STAGE = "ingest.glove"
@@ -93,9 +93,13 @@ def ingest_glove_cmd(
     scheduler: Optional[str] = typer.Option(None, "--scheduler", help="Run the partitions on a Dask cluster: tcp://HOST:8786, "
                                             "or local:N for N local worker processes (default: $HANDPIPE_SCHEDULER, "
                                             "[runner] scheduler, else the local pool of --jobs). See docs/cluster.md."),
-    chunk_mb: float = typer.Option(32.0, "--chunk-mb", help="GraspDB files larger than this (MB) are split into chunks of "
-                                   "about this size at line boundaries, ingested in parallel (0: one task per file)."),
+    chunk_mb: float = typer.Option(32.0, "--chunk-mb", help="GraspDB and serial files larger than this (MB) are split into chunks "
+                                   "of about this size (at line / record boundaries), ingested in parallel (0: one task per file)."),
     force: bool = typer.Option(False, "--force", help="Re-run even if inputs and parameters are unchanged."),
+    replace: bool = typer.Option(False, "--replace", help="Replace the whole tables. Default: replace only the recordings "
+                                 "(subject/session/trial) read now and keep the dataset's other recordings."),
+    allow_outside_paths: bool = typer.Option(False, "--allow-outside-paths", help="Accept calibration paths in trials CSVs and "
+                                             "recording sidecars that lead outside the input folder."),
 ) -> None:
     """Ingest CyberGlove recordings into a dataset: calibrated sensor angles (glove_sensors/, rad), the 24-DoF human
     model joints + wrist (glove/, rad, t in s), and rejected rows with reasons (quarantine/glove.parquet)."""
@@ -107,6 +111,9 @@ def ingest_glove_cmd(
         raise HandpipeError(f"--max-bad-fraction: expected a fraction in [0, 1], found {max_bad_fraction}")
     if rate is not None and rate <= 0:
         raise HandpipeError(f"--rate: expected a positive sample rate in Hz, found {rate}")
+    options.positive("--rate", rate, upper=1e7)
+    options.int_range("--jobs", jobs, 0, 4096)
+    options.positive("--chunk-mb", chunk_mb, allow_zero=True)
     if layout != "auto":
         load_layout(layout)  # fail early on a bad layout
     for flag, v in (("--calibration", calibration), ("--mapping", mapping), ("--annotations", annotations)):
@@ -117,10 +124,12 @@ def ingest_glove_cmd(
     found = discover(list(paths), None if format == "auto" else format)
     opts = {"layout": None if layout == "auto" else layout, "calibration": str(calibration.resolve()) if calibration else None,
             "mapping": str(mapping.resolve()) if mapping else None, "annotations": str(annotations.resolve()) if annotations else None,
-            "subject": subject, "session": session, "rate": rate, "var": var, "units": units, "time_column": time_column}
+            "subject": subject, "session": session, "rate": rate, "var": var, "units": units, "time_column": time_column,
+            "allow_outside": allow_outside_paths}
     files = [p for p, _, _ in found]
-    inputs = files + sources.sidecar_inputs(found) + [Path(v) for v in (opts["calibration"], opts["mapping"], opts["annotations"]) if v]
-    params = {**opts, "paths": [str(p.resolve()) for p in files], "formats": [f for _, f, _ in found], "max_bad_fraction": max_bad_fraction}
+    inputs = files + sources.sidecar_inputs(found, allow_outside_paths) + [Path(v) for v in (opts["calibration"], opts["mapping"], opts["annotations"]) if v]
+    params = {**opts, "paths": [str(p.resolve()) for p in files], "formats": [f for _, f, _ in found], "max_bad_fraction": max_bad_fraction,
+              "replace": replace}
     njobs = (os.cpu_count() or 1) if jobs == 0 else max(1, jobs)
     sched = runner.resolve_scheduler(scheduler)
     if njobs > 1 or sched:
@@ -155,8 +164,13 @@ def ingest_glove_cmd(
             io.write_common_metadata(ctx.table_root(t), t, cols[t], meta)
         summary = {"files": len(found), "recordings": len(recs), "frames": int(frames), "rows": int(rows), "quarantined": int(bad),
                    "recording_info": per_rec}
-        return runner.StageOutput(tables={"glove_quarantine": quarantine},
-                                  staged={t: ctx.table_root(t) for t in parts.TABLES}, summary=summary)
+        merge = {}
+        if not replace:   # incremental: the recordings read now replace their own rows, all others are kept
+            rep = runner.Replace(("subject", "session", "trial"), {(i["subject"], i["session"], i["trial"]) for i in per_rec}, "recording")
+            srcs = {(str(t["path"]),) for t in tasks} | {(str(x),) for x in quarantine["source"].unique()}
+            merge = {"glove_sensors": rep, "glove": rep, "glove_quarantine": runner.Replace(("source",), srcs, "source file")}
+        return runner.StageOutput(tables={"glove_quarantine": quarantine}, staged={t: ctx.table_root(t) for t in parts.TABLES},
+                                  summary=summary, replace=merge)
 
     res = runner.run_stage(STAGE, out, params, inputs, compute, force=force, log=ui.info)
     s = res.summary
@@ -175,6 +189,10 @@ def ingest_glove_cmd(
         ui.out.print(f"glove: {s.get('frames')} frames from {s.get('recordings')} recording(s); "
                      f"quarantined {q} row(s) ({(q / s['rows'] if s.get('rows') else 0):.2%})"
                      + (f" -> {out / 'quarantine' / 'glove.parquet'}" if q else ""))
+    m = res.merged.get("glove")
+    if m:
+        ui.out.print(f"glove: added {m['added']}, replaced {m['replaced']}, kept {m['kept']} recording(s) of the dataset "
+                     f"({res.rows.get('glove')} frames in all; --replace replaces the whole table)")
     ui.out.print(f"dataset: {out}  (glove/, glove_sensors/, quarantine/glove.parquet, manifest.json)")
 
 

@@ -61,8 +61,17 @@ def partition_executor(jobs: int = 1, scheduler: str | None = None, n_tasks: int
         if n == 1:
             yield _Inline()
             return
-        with ProcessPoolExecutor(max_workers=n) as ex:
+        ex = ProcessPoolExecutor(max_workers=n, initializer=_worker_init)
+        try:
             yield ex
+        except BaseException:
+            # Ctrl-C / SIGTERM / a failed task: stop the workers now instead of waiting for their tasks
+            procs = list((getattr(ex, "_processes", None) or {}).values())
+            ex.shutdown(wait=False, cancel_futures=True)
+            for p in procs:
+                p.terminate()
+            raise
+        ex.shutdown(wait=True)
         return
     import logging
     import warnings
@@ -114,3 +123,11 @@ def run_partitions(ex, fn: Callable[[Any], Any], items: Sequence[Any],
             f.cancel()
         raise
     return results
+
+
+def _worker_init() -> None:
+    # Ctrl-C reaches the whole process group: only the parent handles it (one message, no worker tracebacks)
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)

@@ -12,8 +12,9 @@ import json
 import os
 import shutil
 import uuid
+from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator
 
 import pandas as pd
 import pyarrow as pa
@@ -41,12 +42,26 @@ def replace_path(tmp: Path, final: Path) -> None:
         os.replace(tmp, final)
 
 
+@contextmanager
+def staged_path(final: Path | str) -> Iterator[Path]:
+    """The one temp-then-rename helper: a hidden sibling of ``final`` to write (a file or a directory),
+    moved onto ``final`` when the block ends, removed when it raises — nothing half-written is ever visible."""
+    final = Path(final)
+    final.parent.mkdir(parents=True, exist_ok=True)
+    tmp = _tmp_sibling(final)
+    try:
+        yield tmp
+        replace_path(tmp, final)
+    finally:
+        if tmp.is_dir() and not tmp.is_symlink():
+            shutil.rmtree(tmp, ignore_errors=True)
+        elif tmp.exists() or tmp.is_symlink():
+            tmp.unlink()
+
+
 def write_json_atomic(path: Path, obj: Any) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = _tmp_sibling(path)
-    tmp.write_text(json.dumps(obj, indent=2, sort_keys=False, default=str) + "\n")
-    os.replace(tmp, path)
+    with staged_path(path) as tmp:
+        tmp.write_text(json.dumps(obj, indent=2, sort_keys=False, default=str) + "\n")
 
 
 def to_arrow(df: pd.DataFrame, schema: TableSchema, extra_metadata: dict[str, Any] | None = None) -> pa.Table:
@@ -76,42 +91,205 @@ def write_table(path: Path | str, df: pd.DataFrame, schema: TableSchema | str,
     if isinstance(schema, str):
         schema = load_table_schema(schema)
     table = to_arrow(df, schema, extra_metadata)
-    target = _tmp_sibling(path) if atomic else path
-    target.parent.mkdir(parents=True, exist_ok=True)
-    if path.suffix == ".parquet":
-        _write_parquet(table, target)
-    else:
-        target.mkdir(parents=True, exist_ok=True)
-        part = [c for c in schema.partition_by if c in table.column_names]
-        if part and table.num_rows:
-            _write_partitioned(table, target, part, schema.name)
+
+    def write(target: Path) -> None:
+        target.parent.mkdir(parents=True, exist_ok=True)
+        if path.suffix == ".parquet":
+            _write_parquet(table, target)
         else:
-            _write_parquet(table, target / "part-0.parquet")
+            target.mkdir(parents=True, exist_ok=True)
+            part = [c for c in schema.partition_by if c in table.column_names]
+            if part and table.num_rows:
+                _write_partitioned(table, target, part, schema.name)
+            else:
+                _write_parquet(table, target / "part-0.parquet")
+
     if atomic:
-        replace_path(target, path)
+        with staged_path(path) as tmp:
+            write(tmp)
+    else:
+        write(path)
     return table.num_rows
 
 
 def write_part(path: Path | str, df: pd.DataFrame, schema: TableSchema | str,
                extra_metadata: dict[str, Any] | None = None) -> int:
-    """Write one part file of a partitioned table (schema and metadata in the footer as ``write_table``
-    writes them; the schema's partition columns live in the hive directories of ``path``, not in the
-    file).  Temp file + rename: a retried task rewrites the same part.  Returns the row count."""
+    """One part file of a staged table (``ctx.part_path``): schema and version in the footer as ``write_table``
+    writes them, partition columns (in the path) dropped; temp file + rename, so a retried task is idempotent."""
     path = Path(path)
     if isinstance(schema, str):
         schema = load_table_schema(schema)
     table = to_arrow(df, schema, extra_metadata)
-    part = [c for c in schema.partition_by if c in table.column_names]
-    if part:
-        table = table.drop_columns(part)
+    in_path = {part.split("=", 1)[0] for part in path.parent.parts if "=" in part}
+    drop = [c for c in schema.partition_by if c in in_path and c in table.column_names]
+    if drop:
+        table = table.drop_columns(drop)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = _tmp_sibling(path)
+    tmp = path.with_name(f".{path.name}.tmp-{uuid.uuid4().hex[:8]}")
     try:
         _write_parquet(table, tmp, byte_stream_split=True)
         os.replace(tmp, path)
     finally:
-        tmp.unlink(missing_ok=True)
+        if tmp.exists():
+            tmp.unlink()
     return table.num_rows
+
+
+# empty columns of a table with no rows (dtype per schema dtype)
+PANDAS_EMPTY = {"string": object, "int64": "int64", "int32": "int32", "float64": "float64", "float32": "float32", "bool": bool}
+
+
+def data_files(root: Path) -> list[Path]:
+    """The Parquet files of a table (a file, or a directory's files outside dot/underscore entries)."""
+    root = Path(root)
+    if root.is_file():
+        return [root]
+    out = []
+    for dirpath, dirnames, filenames in os.walk(root):
+        dirnames[:] = sorted(d for d in dirnames if not d.startswith((".", "_")))
+        out += [Path(dirpath) / f for f in sorted(filenames) if f.endswith(".parquet") and not f.startswith((".", "_"))]
+    return out
+
+
+def count_rows(root: Path) -> int:
+    """Rows of a table from its Parquet footers (no data read)."""
+    return sum(pq.ParquetFile(f).metadata.num_rows for f in data_files(root))
+
+
+def _path_partitions(f: Path, root: Path) -> dict[str, str]:
+    from urllib.parse import unquote
+
+    out = {}
+    if f != root:
+        for part in f.relative_to(root).parts[:-1]:
+            if "=" in part:
+                k, v = part.split("=", 1)
+                out[k] = unquote(v)
+    return out
+
+
+def check_staged(root: Path, schema: TableSchema) -> None:
+    """A staged table's footers say it is ``schema`` (name and columns): checked without reading data."""
+    files = data_files(root)
+    if not files:
+        raise SchemaError(f"{root}: staged table {schema.name!r} has no Parquet files")
+    for f in files:
+        try:
+            stored = pq.read_schema(f)
+        except Exception as e:  # noqa: BLE001 — pyarrow raises several types for corrupt files
+            raise SchemaError(f"{f}: staged part of table {schema.name!r} is not a readable Parquet file ({e})") from e
+        found = schema_from_arrow(stored)
+        if found is None or found.name != schema.name:
+            raise SchemaError(f"{f}: expected a part of table {schema.name!r} written by io.write_part, found "
+                              + (f"table {found.name!r}" if found else "no handpipe schema in the footer"))
+        have = set(stored.names) | set(_path_partitions(f, root))
+        missing = [c for c in schema.column_names if c not in have]
+        if missing:
+            raise SchemaError(f"{f}: staged part of table {schema.name!r} is missing column(s) {missing}")
+
+
+def _key_groups(f: Path, root: Path, columns: tuple[str, ...]):
+    """(distinct key tuples, label of each row into them) of part ``f``; None when it lacks a key column.
+
+    Vectorised (factorize per column, codes re-densified after each): millions of rows in a fraction of a second.
+    """
+    import numpy as np
+
+    parts = _path_partitions(f, root)
+    inner = [c for c in columns if c not in parts]
+    pf = pq.ParquetFile(f, read_dictionary=inner)   # ids are dictionary-encoded: read codes, not strings
+    n = pf.metadata.num_rows
+    codes = np.zeros(n, np.int64)
+    t = None
+    if inner:
+        if any(c not in set(pf.schema_arrow.names) for c in inner):
+            return None
+        t = pf.read(columns=inner).unify_dictionaries()   # one dictionary per column across row groups
+        for c in inner:
+            col = t.column(c)
+            if pa.types.is_dictionary(col.type):
+                col = col.combine_chunks()
+                k = np.asarray(col.indices.fill_null(-1), dtype=np.int64)
+                u = col.dictionary
+                k = np.where(k < 0, len(u), k)
+            else:
+                k, u = pd.factorize(col.to_pandas(), use_na_sentinel=False)
+            codes, _ = pd.factorize(codes * (len(u) + 1) + k)
+            codes = codes.astype(np.int64)
+    labels, uniq_codes = pd.factorize(codes)
+    first = np.empty(len(uniq_codes), np.int64)
+    first[labels[::-1]] = np.arange(n)[::-1]
+    firsts = {c: t.column(c).take(pa.array(first)).cast(pa.string()).to_pylist()
+              if pa.types.is_dictionary(t.column(c).type) else t.column(c).take(pa.array(first)).to_pylist()
+              for c in inner} if t is not None else {}
+    uniq = [tuple(parts[c] if c in parts else (None if firsts[c][i] is None else str(firsts[c][i])) for c in columns)
+            for i in range(len(first))]
+    return uniq, labels
+
+
+def merge_into(staged_root: Path, old_root: Path, schema: TableSchema, columns: tuple[str, ...],
+               keys: set[tuple[str, ...]], run_id: str, entry: Any, old_hashes: dict[str, str]) -> dict[str, int]:
+    """Incremental write: add to the staged table the rows of the old one whose key is not in ``keys``.
+
+    Old part files with no replaced row are hard-linked (their recorded hashes reused), files with some
+    replaced rows are rewritten without them.  Returns counts of keys added / replaced / kept.
+    """
+    import numpy as np
+
+    keys = {tuple(str(x) for x in k) for k in keys}
+    new_keys: set[tuple[str, ...]] = set()
+    for f in data_files(staged_root):
+        g = _key_groups(f, staged_root, columns)
+        if g is not None:
+            new_keys |= set(g[0])
+    old_keys: set[tuple[str, ...]] = set()
+
+    def dropped(g) -> np.ndarray:
+        uniq, labels = g
+        return np.array([k in keys for k in uniq], dtype=bool)[labels] if len(labels) else np.zeros(0, dtype=bool)
+
+    if staged_root.suffix == ".parquet" or Path(old_root).is_file():
+        old = pq.read_table(old_root)
+        g = _key_groups(old_root, old_root, columns)
+        if g is not None:
+            old_keys = set(g[0])
+        keep = ~dropped(g) if g is not None else np.ones(old.num_rows, dtype=bool)
+        if keep.any():
+            new = pq.read_table(staged_root)
+            kept = old.filter(pa.array(keep))
+            both = pa.concat_tables([kept.replace_schema_metadata(new.schema.metadata), new], promote_options="permissive")
+            tmp = staged_root.with_name(f".{staged_root.name}.merge-{uuid.uuid4().hex[:6]}")
+            _write_parquet(both.replace_schema_metadata(new.schema.metadata), tmp)
+            os.replace(tmp, staged_root)
+    else:
+        staged_root.mkdir(parents=True, exist_ok=True)
+        taken = {f.relative_to(staged_root).as_posix() for f in data_files(staged_root)}
+        # new part names that an old kept file also uses get the run id (old names stay: their hashes are reused)
+        for f in data_files(old_root):
+            rel = f.relative_to(old_root).as_posix()
+            g = _key_groups(f, old_root, columns)
+            drop = dropped(g) if g is not None else np.zeros(0, dtype=bool)
+            if g is not None:
+                old_keys |= set(g[0])
+            if len(drop) and drop.all():
+                continue
+            dst = staged_root / rel
+            if rel in taken:
+                new_name = dst.with_name(f"{dst.stem}-{run_id}{dst.suffix}")
+                os.replace(dst, new_name)
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            if len(drop) and drop.any():
+                t = pq.read_table(f, partitioning=None)
+                _write_parquet(t.filter(pa.array(~drop)), dst)
+            else:
+                try:
+                    os.link(f, dst)
+                except OSError:
+                    shutil.copy2(f, dst)
+                if rel in old_hashes:
+                    entry.files[rel] = old_hashes[rel]
+    old_keys.discard(())
+    return {"added": len(new_keys - old_keys), "replaced": len(old_keys & keys), "kept": len(old_keys - keys)}
 
 
 COMMON_METADATA = "_common_metadata"
@@ -187,23 +365,26 @@ def _write_partitioned(table: pa.Table, root: Path, part: list[str], name: str) 
 def _stored_schema(path: Path) -> pa.Schema:
     if path.is_file():
         return pq.read_schema(path)
-    if (path / COMMON_METADATA).is_file():
+    if (path / COMMON_METADATA).is_file():   # a table written in parts: its schema and whole-table metadata
         return pq.read_schema(path / COMMON_METADATA)
-    files = sorted(path.rglob("*.parquet"))
+    files = data_files(path)
     if not files:
         raise HandpipeError(f"{path}: expected Parquet files in the table directory, found none")
     return pq.read_schema(files[0])
 
 
 def table_exists(path: Path | str) -> bool:
-    path = Path(path)
-    return path.is_file() or (path.is_dir() and any(path.rglob("*.parquet")))
+    path = pinned_path(path)
+    return path.is_file() or (path.is_dir() and bool(data_files(path)))
 
 
 def read_table(path: Path | str, schema: TableSchema | str | None = None, columns: list[str] | None = None,
                filters: list | None = None) -> pd.DataFrame:
-    """Read a handpipe table; validates it against its stored (or the given) schema."""
-    path = Path(path)
+    """Read a handpipe table; validates it against its stored (or the given) schema.
+
+    A table of a dataset is read from the snapshot this process pinned (never half of a newer commit).
+    """
+    path = pinned_path(path)
     if not table_exists(path):
         raise HandpipeError(f"{path}: table not found (expected a .parquet file or a directory of Parquet files)")
     stored = _stored_schema(path)
@@ -218,9 +399,20 @@ def read_table(path: Path | str, schema: TableSchema | str | None = None, column
         df = pq.read_table(path, columns=columns, filters=filters).to_pandas()
     else:
         part = [c for c in (schema.partition_by if schema else ()) ]
-        ds = pads.dataset(path, format="parquet",
-                          partitioning=pads.partitioning(pa.schema([(c, pa.string()) for c in part]), flavor="hive") if part else None,
-                          exclude_invalid_files=True)
+        partitioning = pads.partitioning(pa.schema([(c, pa.string()) for c in part]), flavor="hive") if part else None
+        ds = pads.dataset(path, format="parquet", partitioning=partitioning, exclude_invalid_files=True)
+        # parts written by different runs (incremental ingest) may have different extra columns (an 18- and a
+        # 22-sensor glove): read them with the union of the columns, not the first file's
+        files = ds.files
+        if 1 < len(files) <= 5000:
+            schemas = {pq.read_schema(f).remove_metadata() for f in files}
+            if len(schemas) > 1:
+                unified = pa.unify_schemas(list(schemas), promote_options="permissive")
+                for c in part:
+                    if c not in unified.names:
+                        unified = unified.append(pa.field(c, pa.string()))
+                ds = pads.dataset(files, format="parquet", partitioning=partitioning, partition_base_dir=str(path),
+                                  schema=unified.with_metadata(ds.schema.metadata))
         flt = pq.filters_to_expression(filters) if filters else None
         df = ds.to_table(columns=columns, filter=flt).to_pandas()
         # restore the schema's column order (partition columns come last from the dataset)
@@ -237,9 +429,46 @@ def read_table(path: Path | str, schema: TableSchema | str | None = None, column
     return df
 
 
+def table_files(path: Path | str) -> list[Path]:
+    """The Parquet files of a table (the file itself, or the directory's files in path order, hidden ones left out)."""
+    p = Path(path)
+    if p.is_file():
+        return [p]
+    return sorted(f for f in p.rglob("*.parquet") if not any(part.startswith((".", "_")) for part in f.relative_to(p).parts))
+
+
+def partition_keys(path: Path | str, files: list[Path] | None = None) -> list[str]:
+    """Hive partition columns of a table directory (``k=v`` folders of its first file), in folder order."""
+    p = Path(path)
+    files = table_files(p) if files is None else files
+    if p.is_file() or not files:
+        return []
+    return [part.split("=", 1)[0] for part in files[0].relative_to(p).parts[:-1] if "=" in part]
+
+
+def scan_batches(path: Path | str, columns: list[str], batch_rows: int,
+                 files: list[Path] | None = None) -> Iterator[pa.RecordBatch]:
+    """A table's rows in a fixed order (file by file, in path order), in batches of at most ``batch_rows``.
+
+    ``pyarrow.dataset`` reads the files (hive partition columns come back as strings) without
+    pre-buffering, in 1 MiB pieces, so memory stays at one batch rather than one row group.
+    Columns a file does not have are left out of its batches.
+    """
+    p = Path(path)
+    files = table_files(p) if files is None else files
+    keys = partition_keys(p, files)
+    part = pads.partitioning(pa.schema([(k, pa.string()) for k in keys]), flavor="hive") if keys else None
+    opts = pads.ParquetFragmentScanOptions(pre_buffer=False, buffer_size=1 << 20)
+    for f in files:
+        ds = pads.dataset([str(f)], format="parquet", partitioning=part,
+                          partition_base_dir=str(p) if keys else None)
+        have = [c for c in columns if c in ds.schema.names]
+        yield from ds.to_batches(columns=have, batch_size=batch_rows, fragment_scan_options=opts, use_threads=False)
+
+
 def table_metadata(path: Path | str) -> dict[str, Any]:
     """The handpipe schema dict and extra metadata stored with a table."""
-    stored = _stored_schema(Path(path))
+    stored = _stored_schema(pinned_path(path))
     meta = stored.metadata or {}
     out: dict[str, Any] = {}
     if SCHEMA_METADATA_KEY in meta:
@@ -261,16 +490,23 @@ def sha256_file(path: Path, chunk: int = 1 << 22) -> str:
 
 
 def file_record(path: Path) -> dict[str, Any]:
-    path = Path(path)
+    # resolved: the fingerprint must not change with how the path was typed (relative, absolute, via a link)
+    path = Path(path).resolve()
     return {"path": str(path), "size": path.stat().st_size, "sha256": sha256_file(path)}
 
 
 def table_fingerprint(path: Path) -> str:
-    """A content hash of a table (all its Parquet files)."""
-    path = Path(path)
-    h = hashlib.sha256()
-    files = [path] if path.is_file() else sorted(path.rglob("*.parquet"))
-    for f in files:
-        h.update(str(f.relative_to(path) if f != path else f.name).encode())
-        h.update(sha256_file(f).encode())
-    return h.hexdigest()
+    """A content hash of a table (all its data files; the same hash the snapshot manifest records)."""
+    from .snapshot import entry_hash, list_files
+
+    path = pinned_path(Path(path))
+    if path.is_file():
+        return entry_hash({path.name: sha256_file(path)})
+    return entry_hash({rel: sha256_file(path / rel) for rel in list_files(path)})
+
+
+def pinned_path(path: Path | str) -> Path:
+    """``path`` inside a dataset, resolved through the one snapshot this process reads (see pipeline/snapshot.py)."""
+    from .snapshot import pinned_path as _pp
+
+    return _pp(path)

@@ -13,12 +13,12 @@ from typing import Sequence
 import numpy as np
 import pandas as pd
 
-from handpipe.pipeline.errors import InputError
+from handpipe.schemas.errors import InputError
 
 from .annotations import phase_from_intervals
 from .calibration import Calibration, IdentityCalibration
 from .formats import N_SLOTS, RawRecording
-from .layouts import Layout, load_layout
+from .layouts import Layout, channel_count_hint, layout_for_sensor_count
 from .mapping import SensorMapping
 
 QUARANTINE_COLUMNS = ("source", "line", "reason", "content")
@@ -100,14 +100,14 @@ def finite_slots(rec: RawRecording) -> np.ndarray:
 def auto_layout(rec: RawRecording) -> Layout:
     """Layout from the channel count; 23-slot data is 18-sensor when its DIPs are functions of PIPs."""
     k = rec.values.shape[1]
-    if k == 18:
-        return load_layout("cyberglove18")
-    if k == 22:
-        return load_layout("cyberglove22")
+    estimated = False
     if k == N_SLOTS:
-        finite = rec.values[np.isfinite(rec.values).all(axis=1)]
-        return load_layout("cyberglove18" if dips_are_estimates(finite) else "cyberglove22")
-    raise InputError.at(rec.source, None, "18, 22 or 23 glove channels (or --layout FILE)", f"{k} channels")
+        estimated = dips_are_estimates(rec.values[np.isfinite(rec.values).all(axis=1)])
+    layout = layout_for_sensor_count(k, estimated)
+    if layout is None:
+        raise InputError.at(rec.source, None, f"{channel_count_hint()} glove channels (or a `layout` file)", f"{k} channels",
+                            param="layout")
+    return layout
 
 
 def select_channels(rec: RawRecording, layout: Layout) -> np.ndarray:
@@ -127,7 +127,7 @@ def select_channels(rec: RawRecording, layout: Layout) -> np.ndarray:
     if k == layout.n_sensors:
         return v
     raise InputError.at(rec.source, None, f"{layout.n_sensors} sensor channels ({layout.name}) or {N_SLOTS} CyberGlove slots",
-                        f"{k} channels", "give the matching --layout")
+                        f"{k} channels", "give the matching `layout`", param="layout")
 
 
 def _const_str(value: str | None, m: int) -> pd.api.extensions.ExtensionArray:
@@ -167,13 +167,13 @@ def ingest_recording(rec: RawRecording, *, layout: Layout, calibration: Calibrat
     ch = select_channels(rec, layout)
     if rec.units == "raw":
         if calibration is None:
-            raise InputError.at(src, None, "--calibration FILE for raw (uncalibrated) sensor readings",
-                                "no calibration", "Shadow .yaml/.cal, GraspIt! .txt or handpipe .json")
+            raise InputError.at(src, None, "a `calibration` file for raw (uncalibrated) sensor readings",
+                                "no calibration", "Shadow .yaml/.cal, GraspIt! .txt or handpipe .json", param="calibration")
         cal = calibration
     else:
         if calibration is not None and not isinstance(calibration, IdentityCalibration):
-            raise InputError.at(src, None, "raw readings for --calibration", f"angles in {rec.units}",
-                                "drop --calibration, or say --units raw")
+            raise InputError.at(src, None, "raw readings for `calibration`", f"angles in {rec.units}",
+                                "drop `calibration`, or say units=raw", param=("calibration", "units"))
         cal = IdentityCalibration(layout.sensors, "deg" if rec.units == "deg" else "rad")
     n = len(ch)
     quarantine = [pd.DataFrame({"source": [src] * len(rec.bad), "line": [b.line for b in rec.bad],
@@ -224,7 +224,8 @@ def ingest_recording(rec: RawRecording, *, layout: Layout, calibration: Calibrat
     else:
         r = rate or rec.meta.get("rate_hz")
         if not r or r <= 0:
-            raise InputError.at(src, None, "timestamps in the file or --rate HZ", "neither", "add --rate (samples per second)")
+            raise InputError.at(src, None, "timestamps in the file or a `rate` (Hz)", "neither", "add `rate` (samples per second)",
+                                param="rate")
         t = rec.frame.astype(np.float64) / float(r)
         rate_hz = float(r)
     qs = [q for q in quarantine if q is not None and len(q)]

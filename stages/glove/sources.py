@@ -12,7 +12,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
-from handpipe.pipeline.errors import InputError
+from handpipe.schemas.errors import InputError
 
 from . import annotations as ann
 from . import formats as fmt
@@ -46,6 +46,22 @@ def sidecar_settings(path: Path, root: Path, o: dict[str, Any]) -> dict[str, Any
         row["_trials"] = str(trials_file)
     side = ann.read_recording_sidecar(path)
     row.update({k: v for k, v in side.items() if v is not None})
+    named_by = side.get("_path") if side.get("calibration") else row.get("_trials")
+    if row.get("calibration") and not o.get("allow_outside"):
+        # a path written inside a data file is relative to that file and must stay in the input tree
+        trees = [Path(root), path.parent] + ([Path(named_by).parent] if named_by else [])
+        if not any(_inside(Path(row["calibration"]), t) for t in trees):
+            raise InputError(f"{named_by or path}: expected a calibration file inside the input folder {root}, found a path "
+                             f"leading outside it ({row['calibration']}); pass --allow-outside-paths if that is intended")
+    if "rate_hz" in row:
+        try:
+            ok = not isinstance(row["rate_hz"], bool) and 0 < float(row["rate_hz"]) < float("inf")
+        except (TypeError, ValueError):
+            ok = False
+        if not ok:
+            raise InputError(f"{named_by or side.get('_path') or path}: expected rate_hz to be a positive finite number (Hz), "
+                             f"found {row['rate_hz']!r}")
+        row["rate_hz"] = float(row["rate_hz"])
     if "calibration" not in row:
         for d in (path.parent, *path.parent.parents):
             c = d / "calibration.json"
@@ -57,14 +73,22 @@ def sidecar_settings(path: Path, root: Path, o: dict[str, Any]) -> dict[str, Any
     return row
 
 
-def sidecar_inputs(found: list[tuple[Path, str, Path]]) -> list[Path]:
+def _inside(p: Path, root: Path) -> bool:
+    try:
+        p.resolve().relative_to(root.resolve())
+        return True
+    except ValueError:
+        return False
+
+
+def sidecar_inputs(found: list[tuple[Path, str, Path]], allow_outside: bool = False) -> list[Path]:
     """Every sidecar file the recordings' settings come from (they enter the stage fingerprint)."""
     extra = set()
     for f, _, root in found:
         for c in (ann.find_interval_annotations(f), f.with_suffix(".json") if f.suffix else None, f.parent / ann.TRIALS_SIDECAR):
             if c is not None and c.exists() and c != f:
                 extra.add(c)
-        side = sidecar_settings(f, root, {"annotations": None})
+        side = sidecar_settings(f, root, {"annotations": None, "allow_outside": allow_outside})
         for k in ("calibration", "_trials", "_path"):
             if side.get(k) and Path(side[k]).exists():
                 extra.add(Path(side[k]))
