@@ -18,7 +18,7 @@ TASK_RETRIES = 2   # tasks are idempotent (each part is temp + rename), so a los
 
 def resolve_scheduler(flag: str | None) -> str | None:
     """The scheduler to use: ``--scheduler`` > ``$HANDPIPE_SCHEDULER`` > ``[runner] scheduler``; None = local pool."""
-    from .config import RUNNER   # ``[runner] scheduler`` of the study config (handpipe.toml)
+    from .config import RUNNER  # ``[runner] scheduler`` of the study config (handpipe.toml)
 
     for v in (flag, os.environ.get(SCHEDULER_ENV), RUNNER.get("scheduler")):
         if v is not None and str(v).strip() != "":
@@ -84,8 +84,12 @@ def partition_executor(jobs: int = 1, scheduler: str | None = None, n_tasks: int
         n = int(scheduler.partition(":")[2])
         with warnings.catch_warnings():   # "port 8787 in use": the dashboard moves to a free port, fine here
             warnings.simplefilter("ignore")
-            cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1", protocol="tcp",
-                                   dashboard_address=":0", silence_logs=logging.ERROR)
+            import dask
+
+            # no statistical profiler in the workers: it takes the GIL every 10 ms, for a dashboard nobody opens here
+            with dask.config.set({"distributed.worker.profile.enabled": False}):
+                cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1", protocol="tcp",
+                                       dashboard_address=":0", silence_logs=logging.ERROR)
         with cluster, Client(cluster) as client:
             yield client.get_executor(retries=TASK_RETRIES)
         return

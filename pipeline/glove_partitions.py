@@ -191,7 +191,7 @@ def _exact_states(tasks: list[dict[str, Any]], results: list[dict[str, Any]]) ->
     for i, t in enumerate(tasks):
         if t["chunk"] is not None and not t.get("serial") and results[i]["recordings"] and results[i]["recordings"][0]["stats"]:
             by_file.setdefault(t["file"], []).append(i)
-    for fi, idx in by_file.items():
+    for idx in by_file.values():
         stats = [results[i]["recordings"][0]["stats"] for i in idx]
         layout = stats[0]["layout"]
         if all("evidence" in s for s in stats):

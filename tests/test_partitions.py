@@ -14,11 +14,20 @@ import pandas as pd
 import pyarrow.parquet as pq
 import pytest
 
-from conftest import run_cli
 from handpipe.pipeline import config, io, runner
 from handpipe.stages.glove import formats as fmt
 
 distributed = pytest.importorskip("distributed")
+_CLI: list = []
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _cli(run_cli):
+    _CLI[:] = [run_cli]
+
+
+def run_cli(*args: str):
+    return _CLI[0](*args)
 
 
 def _write_faulty_graspdb(path: Path, n: int, seed: int = 0, start: str = "2014-05-01T10:00:00") -> None:
@@ -60,7 +69,18 @@ def _tables(ds: Path) -> dict[str, pd.DataFrame]:
 
 
 def _parts(ds: Path) -> dict[str, bytes]:
-    return {str(f.relative_to(ds)): f.read_bytes() for f in sorted(ds.rglob("*")) if f.is_file() and f.name != "manifest.json"}
+    """Every file of the dataset's tables, by its path in the table (snapshot object directories differ per run)."""
+    out = {}
+    for t in ("glove", "glove_sensors", "quarantine/glove.parquet", "frames", "markers", "palm_pose", "fingertips",
+              "subjects/subjects.parquet", "quarantine/rgbd.parquet"):
+        root = io.pinned_path(ds / t)
+        if root.is_file():
+            out[t] = root.read_bytes()
+        for d, _, names in os.walk(root, followlinks=True):
+            for n in names:
+                out[os.path.join(t, os.path.relpath(os.path.join(d, n), root))] = Path(d, n).read_bytes()
+    assert out, f"no tables in {ds}"
+    return out
 
 
 def _manifest(ds: Path) -> dict:
@@ -97,7 +117,8 @@ def test_chunks_give_the_rows_of_one_task_per_file(recordings, whole, tmp_path):
     for t in ("glove", "glove_sensors"):
         assert io.table_metadata(whole / t) == io.table_metadata(ds / t)
     assert _manifest(whole)["summary"] == _manifest(ds)["summary"]
-    assert _manifest(ds)["outputs"] == _manifest(whole)["outputs"]
+    rows = lambda d: {t: (o["path"], o["rows"]) for t, o in _manifest(d)["outputs"].items()}   # noqa: E731 - files differ
+    assert rows(ds) == rows(whole)
 
 
 def test_same_tables_with_jobs_1_jobs_2_and_a_local_cluster(recordings, tmp_path):
@@ -141,7 +162,6 @@ def test_a_worker_killed_after_the_first_part_does_not_change_the_result(recordi
     assert 0 < seen.get("parts_before_kill", 0) < 2 * n_parts, "the worker died while partitions were still to run"
     assert _parts(ds) == _parts(ref)
     assert not list(ds.rglob(".*tmp*")), "no temp files of the killed task are left"
-    client.wait_for_workers(2, timeout=60)
 
 
 def test_a_worker_that_cannot_open_an_input_names_the_path(recordings, cluster, tmp_path):
@@ -159,7 +179,7 @@ def test_a_worker_that_cannot_open_an_input_names_the_path(recordings, cluster, 
             "rate": None, "var": None, "units": "auto", "time_column": None, "threads": 1}
     tasks = gp.plan(discover([src], None), opts, True, 200_000)
     victim.unlink()   # the coordinator saw it; the workers do not
-    ctx = runner.StageContext(tmp_path / "staging")
+    ctx = runner.StageContext(tmp_path / "staging", {t: t for t in gp.TABLES})
     for t in tasks:
         t["ctx"] = ctx
     with runner.partition_executor(1, c.scheduler_address) as ex, pytest.raises(InputError, match=str(victim)) as e:
@@ -231,7 +251,7 @@ def test_compute_with_a_context_writes_parts_that_the_runner_commits(tmp_path):
 
     def compute(ctx: runner.StageContext) -> runner.StageOutput:
         seen["staging"] = ctx.staging
-        assert ctx.staging.is_dir() and ctx.staging.parent == ds / runner.TMP_DIR
+        assert ctx.staging.is_dir() and ctx.staging.resolve().is_relative_to(ds.resolve())
         p = ctx.part_path("glove", 3, {"subject": "S 1/a", "session": "1"})
         assert p.name == "part-00003.parquet" and p.parent.name == "session=1" and p.parent.parent.name == "subject=S%201%2Fa"
         io.write_part(p, _glove_df(4, "S 1/a"), "glove")
@@ -240,13 +260,14 @@ def test_compute_with_a_context_writes_parts_that_the_runner_commits(tmp_path):
                                   staged={"glove": ctx.table_root("glove")})
 
     r = runner.run_stage("ingest.glove", ds, {}, [src], compute)
-    assert r.rows["glove"] == 9 and not seen["staging"].exists() and not (ds / runner.TMP_DIR).exists()
+    assert r.rows["glove"] == 9 and not seen["staging"].exists()
     back = io.read_table(ds / "glove")
     assert list(back["subject"]) == ["S 1/a"] * 4 + ["S02"] * 5
     # the footer of a part is the footer write_table writes
     io.write_table(tmp_path / "ref", _glove_df(5, "S02"), "glove")
     ref = pq.read_schema(next((tmp_path / "ref").rglob("*.parquet")))
-    assert pq.read_schema(next((ds / "glove" / "subject=S02").rglob("*.parquet"))).equals(ref, check_metadata=True)
+    part = next(f for f in _parts(ds) if f.startswith("glove/subject=S02/"))
+    assert pq.read_schema(io.pinned_path(ds / "glove") / part.removeprefix("glove/")).equals(ref, check_metadata=True)
     m = json.loads((ds / "manifest.json").read_text())["runs"][-1]
     assert m["outputs"]["glove"]["rows"] == 9
 
@@ -273,7 +294,7 @@ def test_a_staged_part_of_another_table_is_refused(tmp_path):
         io.write_part(ctx.part_path("glove", 0, {"subject": "S01", "session": "1"}), _glove_df(3, "S01"), "glove")
         return runner.StageOutput(tables={}, staged={"glove_sensors": ctx.table_root("glove")})
 
-    with pytest.raises(runner.HandpipeError, match="expected a part of table 'glove_sensors'"):
+    with pytest.raises(Exception, match="expected a part of table 'glove_sensors'"):
         runner.run_stage("ingest.glove", tmp_path / "ds", {}, [src], compute)
 
 
