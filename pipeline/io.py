@@ -125,7 +125,7 @@ def write_part(path: Path | str, df: pd.DataFrame, schema: TableSchema | str,
     if drop:
         table = table.drop_columns(drop)
     with staged_path(path) as tmp:
-        _write_parquet(table, tmp)
+        _write_parquet(table, tmp, byte_stream_split=True)
     return table.num_rows
 
 
@@ -286,11 +286,45 @@ def merge_into(staged_root: Path, old_root: Path, schema: TableSchema, columns: 
     return {"added": len(new_keys - old_keys), "replaced": len(old_keys & keys), "kept": len(old_keys - keys)}
 
 
-def _write_parquet(table: pa.Table, path: Path) -> None:
+COMMON_METADATA = "_common_metadata"
+
+
+def remove_stray_temps(root: Path | str) -> int:
+    """Delete the temp files a killed task left under ``root`` (its retry wrote the part itself)."""
+    n = 0
+    for f in Path(root).rglob(".*.tmp-*"):
+        f.unlink(missing_ok=True)
+        n += 1
+    return n
+
+
+def write_common_metadata(root: Path | str, schema: TableSchema | str, columns: list[str],
+                          extra_metadata: dict[str, Any] | None = None) -> None:
+    """``root/_common_metadata``: the table's Arrow schema and metadata (as a part's footer, plus the
+    ``extra_metadata`` of the whole table) for a table whose parts were written one by one.  Parquet
+    readers skip files starting with ``_``; ``table_metadata`` reads it first."""
+    root = Path(root)
+    if isinstance(schema, str):
+        schema = load_table_schema(schema)
+    aschema = schema.arrow_schema(columns)
+    if extra_metadata:
+        aschema = aschema.with_metadata({**aschema.metadata, b"handpipe.extra": json.dumps(extra_metadata, default=str).encode()})
+    part = [c for c in schema.partition_by if c in aschema.names]
+    for c in part:
+        aschema = aschema.remove(aschema.get_field_index(c))
+    tmp = _tmp_sibling(root / COMMON_METADATA)
+    pq.write_metadata(aschema, tmp)
+    os.replace(tmp, root / COMMON_METADATA)
+
+
+def _write_parquet(table: pa.Table, path: Path, byte_stream_split: bool = False) -> None:
     # dictionary-encode only the string columns: trying it on float joint angles costs
     # several times the whole write and never pays off
     dict_cols = [f.name for f in table.schema if pa.types.is_string(f.type)]
-    pq.write_table(table, path, compression="zstd", use_dictionary=dict_cols or False)
+    # parts of frame tables: float columns byte-stream-split before zstd (2.5x faster to write than zstd
+    # alone on joint angles, files ~15 % larger); every Parquet reader (pyarrow, DuckDB, Polars) decodes it
+    bss = [f.name for f in table.schema if pa.types.is_floating(f.type)] if byte_stream_split else False
+    pq.write_table(table, path, compression="zstd", use_dictionary=dict_cols or False, use_byte_stream_split=bss or False)
 
 
 def _write_partitioned(table: pa.Table, root: Path, part: list[str], name: str) -> None:
@@ -325,6 +359,8 @@ def _write_partitioned(table: pa.Table, root: Path, part: list[str], name: str) 
 def _stored_schema(path: Path) -> pa.Schema:
     if path.is_file():
         return pq.read_schema(path)
+    if (path / COMMON_METADATA).is_file():   # a table written in parts: its schema and whole-table metadata
+        return pq.read_schema(path / COMMON_METADATA)
     files = data_files(path)
     if not files:
         raise HandpipeError(f"{path}: expected Parquet files in the table directory, found none")

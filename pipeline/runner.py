@@ -20,7 +20,6 @@ import shutil
 import sys
 import time
 import uuid
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from importlib import metadata
@@ -130,6 +129,12 @@ class StageContext:
     """What a ``compute(ctx)`` gets: a fresh staging directory inside the dataset (same filesystem)."""
     staging: Path
     rels: dict[str, str]   # output table name -> path relative to the dataset
+
+    def table_root(self, table: str) -> Path:
+        """The staged root of ``table`` (its directory of parts): what ``StageOutput.staged`` names."""
+        if table not in self.rels:
+            raise RuntimeError(f"table {table!r} is not an output of this stage; declare it in pipeline/catalog.py")
+        return self.staging / self.rels[table]
 
     def part_path(self, table: str, index: int, partition: dict[str, str] | None = None) -> Path:
         """Path of part file ``index`` of ``table`` in the staging area (hive sub-directories from ``partition``)."""
@@ -410,38 +415,16 @@ def schema_empty_frame(schema) -> pd.DataFrame:
     return pd.DataFrame({c.name: pd.Series(dtype=io.PANDAS_EMPTY.get(c.dtype, object)) for c in schema.columns})
 
 
-def map_partitions(fn: Callable[[Any], Any], items: Sequence[Any], jobs: int = 1,
-                   progress: Callable[[int], None] | None = None) -> list[Any]:
-    """Apply ``fn`` to independent partitions, on ``jobs`` processes (order kept).
+# where partition tasks run (local pool or Dask): pipeline/executors.py; re-exported for the commands
+from .executors import SCHEDULER_ENV, _worker_init, partition_executor, resolve_scheduler, run_partitions  # noqa: E402,F401
 
-    ``fn`` must be a module-level function so it pickles; this is the seam where
-    a cluster engine could take over.
-    """
-    if jobs <= 1 or len(items) <= 1:
-        out = []
-        for it in items:
-            out.append(fn(it))
-            if progress:
-                progress(1)
-        return out
-    results: list[Any] = [None] * len(items)
-    ex = ProcessPoolExecutor(max_workers=min(jobs, len(items)), initializer=_worker_init)
-    try:
-        futs = {ex.submit(fn, it): i for i, it in enumerate(items)}
-        from concurrent.futures import as_completed
-        for f in as_completed(futs):
-            results[futs[f]] = f.result()
-            if progress:
-                progress(1)
-    except BaseException:
-        # Ctrl-C / SIGTERM / a failed task: stop the workers now instead of waiting for their tasks
-        procs = list((getattr(ex, "_processes", None) or {}).values())
-        ex.shutdown(wait=False, cancel_futures=True)
-        for p in procs:
-            p.terminate()
-        raise
-    ex.shutdown(wait=True)
-    return results
+
+def map_partitions(fn: Callable[[Any], Any], items: Sequence[Any], jobs: int = 1,
+                   progress: Callable[[int], None] | None = None, scheduler: str | None = None) -> list[Any]:
+    """Apply ``fn`` to independent partitions (order kept): on ``jobs`` local processes, or on the Dask
+    cluster ``scheduler`` (see ``partition_executor``).  ``fn`` must be a module-level function so it pickles."""
+    with partition_executor(jobs, scheduler, len(items)) as ex:
+        return run_partitions(ex, fn, items, progress)
 
 
 def write_outputs(out: Path, result: StageOutput, stage: str, log: Callable[[str], None] = lambda s: None) -> dict[str, Path]:
@@ -478,9 +461,3 @@ def write_outputs(out: Path, result: StageOutput, stage: str, log: Callable[[str
     return {name: final for name, _, final in staged}
 
 
-def _worker_init() -> None:
-    # Ctrl-C reaches the whole process group: only the parent handles it (one message, no worker tracebacks)
-    import signal
-
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signal.signal(signal.SIGTERM, signal.SIG_DFL)
