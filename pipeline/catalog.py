@@ -52,6 +52,9 @@ TABLES: dict[str, TableRef] = {
     "joint_ranking": _t("synergies/{fit}/joint_ranking.parquet", "joint_ranking", "joint importance ranking"),
     "shm": _t("synergies/{fit}/shm.parquet", "shm", "simplified hand models and their errors"),
     "shm_constraints": _t("synergies/{fit}/shm_constraints.parquet", "shm_constraints", "SHM dependent-joint coefficients"),
+    "sync": _t("sync/sync.parquet", "sync", "glove-camera clock offset and drift per session"),
+    "glove_calibration": _t("glove_calibration/glove_calibration.parquet", "glove_calibration",
+                            "per-subject glove sensor gain/offset fitted from camera fingertips"),
     "keypoints": _t("keypoints", "keypoints", "3D hand keypoints (canonical 21) in the source and hand frames (m)"),
     "subject_bones": _t("subjects/bones.parquet", "subject_bones", "subject median bone lengths (m) and finger scale factors"),
     "keypoints_quarantine": _t("quarantine/keypoints.parquet", "quarantine", "keypoint rows/frames rejected, with the reason"),
@@ -75,7 +78,7 @@ STAGES: dict[str, StageSpec] = {
     ),
     "fit.retarget": StageSpec(
         "fit.retarget", "handpipe fit retarget", "fingertips → robot joints by closed-loop IK",
-        inputs=_pick("fingertips", "glove", "subjects"), outputs=_pick("retarget"),
+        inputs=_pick("fingertips", "keypoints", "glove", "subjects"), outputs=_pick("retarget"),
     ),
     "fit.workspace": StageSpec(
         "fit.workspace", "handpipe fit workspace", "sampled fingertip workspace with manipulability",
@@ -101,5 +104,13 @@ STAGES: dict[str, StageSpec] = {
     "fit.compare_synergies": StageSpec(
         "fit.compare_synergies", "handpipe fit compare-synergies", "principal angles between the synergies of two fits",
         inputs=_pick("synergies", "synergy_ranges"), outputs=_pick("synergy_comparison"),
+    ),
+    "fit.sync": StageSpec(
+        "fit.sync", "handpipe fit sync", "glove-camera clock alignment from flexion seen by both",
+        inputs=_pick("glove", "fingertips", "subjects"), outputs=_pick("sync"),
+    ),
+    "fit.glove_calibration": StageSpec(
+        "fit.glove_calibration", "handpipe fit glove-calibration", "per-subject glove calibration from camera fingertips",
+        inputs=_pick("glove_sensors", "glove", "fingertips", "subjects", "sync"), outputs=_pick("glove_calibration"),
     ),
 }

@@ -51,6 +51,7 @@ FEATURE_MODULES = (
     "cmd_retarget",
     "cmd_synergies",
     "cmd_simulate",
+    "cmd_calibrate",
     "cmd_report",
     "cmd_dataset",
 )
@@ -84,7 +85,7 @@ def _main(
 
     runner.LOCK_WAIT = wait
     cfg_path = config_mod.find_config(config)
-    cfg = config_mod.load_config(cfg_path)
+    cfg = config_mod.apply_runner_section(config_mod.load_config(cfg_path), cfg_path)
     if cfg:
         ui.detail(f"config: {cfg_path}")
         ctx.default_map = {**(ctx.default_map or {}), **config_mod.to_default_map(cfg, ctx.command, ctx)}

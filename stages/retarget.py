@@ -1,362 +1,18 @@
-"""Fingertip retargeting by closed-loop inverse kinematics, batched over frames (SPEC §7).
+"""Retargeting at table level: human fingertips / keypoints → robot joint tables (SPEC §5, §7).
 
-Solvers (per group of fingers that share joint variables, so e.g. every human24 or
-DEXMART finger is solved on its own, the two DexCo fingers together):
-
-* ``dls`` (default): damped least squares / Levenberg–Marquardt,
-  Δq = Jᵀ(JJᵀ + μI)⁻¹e with a per-frame damping μ that shrinks after a successful
-  step and grows after a failed one; joint limits by projection plus an active
-  set (a joint sitting on a limit and pushed outwards drops out of the step).
-* ``clik``: Jacobian-transpose CLIK as in Ficuciello et al., q ← q + Δt·Jᵀ·K·e,
-  with K = I and Δt chosen per frame and iteration as the step that minimises the
-  error along Jᵀe (Buss & Kim) times ``gain`` — the fixed-gain version needs a
-  hand-tuned Δt per robot size; this one does not.
-
-Couplings are honoured exactly: the solvers work on the independent variables and
-the Jacobian columns of coupled chain joints are summed by the chain rule.
-
-Warm start: within one trial frames are solved coarse-to-fine — the first frame
-cold, every 256th frame from the 256th frame before it, then frames at stride 128, 64,
-32, …, 1, each started from the solution of the frame ``stride`` rows before it in
-the same trial — so every frame starts from an earlier, nearby solution on the same
-branch (the last level is the previous frame) while each level is one batched
-solve across all trials.  Frames that end above the tolerance are retried from
-random in-limit starts and keep the best pose; an unreachable target ends at the
-closest pose found and is flagged ``reached = False``.
+The solver itself is ``stages/ik.py``; this module turns tables into targets (frames, per-subject scaling,
+open-hand alignment), runs the solver and builds the retarget table with its fidelity columns.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Callable, Mapping, Sequence
 
 import numpy as np
 
-from .handmodel import Chain, HandModel, manipulability
-
-COARSE_STRIDE = 256
-CHUNK = 32
-
-
-@dataclass
-class IKResult:
-    q: np.ndarray            # (N, n_joints) rad (prismatic: m)
-    finger_err: np.ndarray   # (N, F) m, per targeted finger
-    residual: np.ndarray     # (N,) m, largest fingertip error
-    iterations: np.ndarray   # (N,) solver iterations (summed over finger groups and restarts)
-    reached: np.ndarray      # (N,) residual < tolerance
-    fingers: tuple[str, ...]
-
-
-@dataclass(frozen=True)
-class _Group:
-    fingers: tuple[int, ...]      # indices into the targeted fingers
-    chains: tuple[Chain, ...]     # chains with C restricted to ``vars``
-    vars: np.ndarray              # independent joint indices moved by these fingers
-
-
-def _groups(hand: HandModel, fingers: Sequence[str]) -> list[_Group]:
-    """Targeted fingers grouped by shared independent joints (union–find over joint sets); cached per model."""
-    key = f"groups:{tuple(fingers)}"
-    if key not in hand._cache:
-        hand._cache[key] = _make_groups(hand, fingers)
-    return hand._cache[key]
-
-
-def _make_groups(hand: HandModel, fingers: Sequence[str]) -> list[_Group]:
-    chains = [hand.chain(f) for f in fingers]
-    sets = [set(c.vars.tolist()) for c in chains]
-    parent = list(range(len(chains)))
-
-    def find(i):
-        while parent[i] != i:
-            parent[i] = parent[parent[i]]
-            i = parent[i]
-        return i
-    for i in range(len(chains)):
-        for j in range(i + 1, len(chains)):
-            if sets[i] & sets[j]:
-                parent[find(i)] = find(j)
-    comps: dict[int, list[int]] = {}
-    for i in range(len(chains)):
-        comps.setdefault(find(i), []).append(i)
-    out = []
-    for members in comps.values():
-        v = np.array(sorted(set().union(*(sets[i] for i in members))), dtype=int)
-        sub = tuple(replace(chains[i], C=chains[i].C[:, v]) for i in members)
-        out.append(_Group(tuple(members), sub, v))
-    return out
-
-
-def _fk_jac(hand: HandModel, g: _Group, q: np.ndarray):
-    """Stacked tip positions (N, k, 3) and Jacobian (N, 3k, nv) of a group at its variables q (N, nv)."""
-    ps, Js = [], []
-    for ch in g.chains:
-        p, J = hand._chain_fk_jac(ch, q)
-        ps.append(p)
-        Js.append(J)
-    return np.stack(ps, axis=1), np.concatenate(Js, axis=1)
-
-
-def _fk(hand: HandModel, g: _Group, q: np.ndarray) -> np.ndarray:
-    return np.stack([hand._chain_fk(ch, q)[0] for ch in g.chains], axis=1)
-
-
-SEED_SAMPLES = 8192
-
-
-def _seed_table(hand: HandModel, g: _Group, seed: int = 12345):
-    """Random in-limit configurations of a finger group and a KD-tree of their fingertips: the nearest
-    samples to a target are cold starts that sit in the right basin far more often than a fixed start."""
-    from scipy.spatial import cKDTree
-
-    key = f"seed:{tuple(g.vars.tolist())}:{tuple(c.finger for c in g.chains)}"
-    if key not in hand._cache:
-        lo, hi = hand.lower[g.vars], hand.upper[g.vars]
-        rng = np.random.default_rng(seed)
-        n = SEED_SAMPLES if len(g.vars) > 1 else 512
-        Q = lo + rng.random((n, len(g.vars))) * (hi - lo)
-        Q = np.vstack([0.5 * (lo + hi), np.clip(0.0, lo, hi), Q])
-        P = _fk(hand, g, Q).reshape(len(Q), -1)
-        hand._cache[key] = (Q, cKDTree(P))
-    return hand._cache[key]
-
-
-def _dls_step(J: np.ndarray, e: np.ndarray, mu: np.ndarray) -> np.ndarray:
-    """Δq = Jᵀ(JJᵀ+μI)⁻¹e, solved in the smaller of the task/joint dimensions."""
-    m, n = J.shape[1], J.shape[2]
-    Jt = np.swapaxes(J, 1, 2)
-    if n <= m:
-        A = Jt @ J
-        A[:, np.arange(n), np.arange(n)] += mu[:, None]
-        return np.linalg.solve(A, (Jt @ e[:, :, None]))[:, :, 0]
-    A = J @ Jt
-    A[:, np.arange(m), np.arange(m)] += mu[:, None]
-    return (Jt @ np.linalg.solve(A, e[:, :, None]))[:, :, 0]
-
-
-def _solve_group(hand: HandModel, g: _Group, targets: np.ndarray, q0: np.ndarray, lo: np.ndarray, hi: np.ndarray,
-                 method: str, max_iter: int, stop_tol: float, gain: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Solve one finger group for all frames. targets (N,k,3), q0 (N,nv). Returns q, per-finger error (N,k), iterations."""
-    N, k = targets.shape[:2]
-    q = np.clip(q0, lo, hi)
-    p, J = _fk_jac(hand, g, q)
-    e = (targets - p).reshape(N, 3 * k)
-    E = np.einsum("ij,ij->i", e, e)
-    ferr = np.linalg.norm((targets - p), axis=2)
-    iters = np.zeros(N, dtype=np.int64)
-    # initial damping relative to the Jacobian scale (m²/rad²): scale-free across hand sizes
-    scale = np.einsum("ijk,ijk->i", J, J) / max(1, J.shape[2]) + 1e-12
-    mu = 1e-3 * scale
-    active = np.flatnonzero(ferr.max(axis=1) > stop_tol)
-    eps_lim = 1e-12
-    for _ in range(max_iter):
-        if active.size == 0:
-            break
-        Ja, ea, qa = J[active], e[active], q[active]
-        if method == "dls":
-            dq = _dls_step(Ja, ea, mu[active])
-            # active set: joints on a limit and pushed outwards leave the step
-            out = ((qa <= lo + eps_lim) & (dq < 0)) | ((qa >= hi - eps_lim) & (dq > 0))
-            rows = np.flatnonzero(out.any(axis=1))
-            if rows.size:
-                Jm = Ja[rows] * (~out[rows])[:, None, :]
-                dq2 = _dls_step(Jm, ea[rows], mu[active][rows])
-                dq2[out[rows]] = 0.0
-                dq[rows] = dq2
-        else:  # Jacobian transpose with the error-minimising step length along Jᵀe
-            g_ = np.einsum("ijk,ij->ik", Ja, ea)
-            Jg = np.einsum("ijk,ik->ij", Ja, g_)
-            alpha = np.einsum("ij,ij->i", ea, Jg) / (np.einsum("ij,ij->i", Jg, Jg) + 1e-300)
-            dq = gain * alpha[:, None] * g_
-        qn = np.clip(qa + dq, lo, hi)
-        pn, Jn = _fk_jac(hand, g, qn)
-        en = (targets[active] - pn).reshape(active.size, 3 * k)
-        En = np.einsum("ij,ij->i", en, en)
-        iters[active] += 1
-        if method == "dls":
-            ok = En < E[active]
-            acc = active[ok]
-            mu[acc] = np.maximum(mu[acc] * 0.2, 1e-12 * scale[acc])
-            rej = active[~ok]
-            mu[rej] *= 8.0
-        else:
-            ok = En <= E[active]
-            acc = active[ok]
-            slow = En > E[active] * (1 - 1e-8)  # linear convergence has stalled
-        q[acc], J[acc], e[acc], E[acc] = qn[ok], Jn[ok], en[ok], En[ok]
-        ferr[acc] = np.linalg.norm(en[ok].reshape(-1, k, 3), axis=2)
-        step = np.max(np.abs(qn - qa), axis=1)
-        if method == "dls":
-            # done: converged, or damping so large that no step helps any more (a local minimum / unreachable target)
-            stalled = (mu[active] > 1e6 * scale[active]) | (ok & (step < 1e-13))
-        else:
-            stalled = (step < 1e-13) | slow
-        done = (ferr[active].max(axis=1) <= stop_tol) | stalled
-        active = active[~done]
-    return q, ferr, iters
-
-
-def solve_ik(hand: HandModel, targets: np.ndarray, fingers: Sequence[str], q0: np.ndarray | None = None, *,
-             method: str = "dls", tol: float = 1e-3, stop_tol: float = 1e-6, max_iter: int | None = None,
-             gain: float = 1.0, restarts: int = 12, seed: int = 0) -> IKResult:
-    """Joint angles whose fingertips reach ``targets`` (N, F, 3) m for ``fingers`` (robot finger names).
-
-    ``q0`` (N, n) or (n,) is the start (default: the middle of the joint ranges); joints that move no
-    targeted finger keep their start value (clipped into the limits)."""
-    if method not in ("dls", "clik"):
-        raise ValueError(f"method must be 'dls' or 'clik', found {method!r}")
-    targets = np.asarray(targets, float)
-    N = targets.shape[0]
-    if targets.shape[1:] != (len(fingers), 3):
-        raise ValueError(f"targets: expected shape (N, {len(fingers)}, 3), found {targets.shape}")
-    max_iter = max_iter or (200 if method == "dls" else 2000)
-    if method == "clik":
-        restarts = min(restarts, 2)  # each CLIK solve costs ~100x a DLS solve
-    cold = q0 is None
-    if cold:
-        q = np.broadcast_to(hand.mid(), (N, hand.n_joints)).copy()
-    else:
-        q = np.array(np.broadcast_to(q0, (N, hand.n_joints)), float)
-    q = np.clip(q, hand.lower, hand.upper)
-    ferr = np.zeros((N, len(fingers)))
-    iters = np.zeros(N, dtype=np.int64)
-    rng = np.random.default_rng(seed)
-    n_near = max(1, restarts // 2 + 1)
-    for g in _groups(hand, fingers):
-        lo, hi = hand.lower[g.vars], hand.upper[g.vars]
-        fcols = list(g.fingers)
-        # frames with a missing target (NaN) for a finger of this group leave it unsolved (error NaN)
-        valid = np.flatnonzero(np.isfinite(targets[:, fcols]).all(axis=(1, 2)))
-        ferr[:, fcols] = np.nan
-        if not valid.size:
-            continue
-        tg = targets[valid][:, fcols]
-        N_all, N = N, valid.size
-        Q, tree = _seed_table(hand, g)
-        dist, near = tree.query(tg.reshape(N, -1), k=min(n_near, len(Q)))
-        near, dist = near.reshape(N, -1), dist.reshape(N, -1)
-        if cold:
-            start = Q[near[:, 0]]
-        else:
-            # a warm start that is farther from the target than the nearest workspace sample (a jump in the
-            # sequence) is replaced by that sample
-            warm = q[np.ix_(valid, g.vars)]
-            dw = np.linalg.norm((_fk(hand, g, warm) - tg).reshape(N, -1), axis=1)
-            # (only for a clear jump: a nearby warm start keeps the solver on the branch of the previous frame)
-            jump = (dw > 4 * dist[:, 0]) & (dw > 0.01)
-            start = np.where(jump[:, None], Q[near[:, 0]], warm)
-        qg, fe, it = _solve_group(hand, g, tg, start, lo, hi, method, max_iter, stop_tol, gain)
-        iters[valid] += it
-        # frames that stopped above the convergence threshold sit in a local minimum (often on a joint limit) or
-        # have an unreachable target: retry them from random in-limit starts and keep the best pose.  A frame
-        # leaves the retry set when it converges or after 5 (error under tol) or 2 (error above) restarts in a row
-        # that did not improve it (an unreachable target lands in the same closest pose again and again).
-        retry = max(10 * stop_tol, 1e-5)
-        bad = np.flatnonzero(fe.max(axis=1) > retry)
-        stale = np.zeros(bad.size, dtype=np.int64)
-        for r in range(restarts if bad.size else 0):
-            # first the next-nearest seed samples, then uniform random starts
-            col = r + (1 if cold else 0)
-            if col < near.shape[1]:
-                starts = Q[near[bad, col]]
-            else:
-                starts = lo + rng.random((bad.size, len(g.vars))) * (hi - lo)
-            qr, fr, itr = _solve_group(hand, g, tg[bad], starts, lo, hi, method, max_iter, stop_tol, gain)
-            iters[valid[bad]] += itr
-            old = fe[bad].max(axis=1)
-            better = fr.max(axis=1) < old * (1 - 1e-3) - 1e-9
-            qg[bad[better]], fe[bad[better]] = qr[better], fr[better]
-            stale = np.where(better, 0, stale + 1)
-            best = fe[bad].max(axis=1)
-            # near-converged frames (stuck on a limit) get 5 tries without progress, far ones (likely out of reach) 2
-            keep = (best > retry) & (stale < np.where(best < tol, 5, 2))
-            bad, stale = bad[keep], stale[keep]
-            if not bad.size:
-                break
-        q[np.ix_(valid, g.vars)] = qg
-        ferr[np.ix_(valid, fcols)] = fe
-        N = N_all
-    res = _max_err(ferr)
-    return IKResult(q, ferr, res, iters, np.nan_to_num(res, nan=np.inf) < tol, tuple(fingers))
-
-
-def _max_err(ferr: np.ndarray) -> np.ndarray:
-    """Largest finger error per frame, NaN where no finger had a target."""
-    res = np.full(ferr.shape[0], np.nan)
-    ok = np.isfinite(ferr).any(axis=1) if ferr.shape[1] else np.zeros(ferr.shape[0], bool)
-    if ok.any():
-        res[ok] = np.nanmax(ferr[ok], axis=1)
-    return res
-
-
-def sequence_positions(keys: np.ndarray) -> np.ndarray:
-    """Position of each row within its run of equal ``keys`` (rows already sorted by key, then frame)."""
-    N = len(keys)
-    if N == 0:
-        return np.zeros(0, dtype=np.int64)
-    start = np.r_[True, keys[1:] != keys[:-1]]
-    idx = np.arange(N)
-    first = np.maximum.accumulate(np.where(start, idx, 0))
-    return idx - first
-
-
-def solve_sequence(hand: HandModel, targets: np.ndarray, fingers: Sequence[str], seq: np.ndarray | None = None, *,
-                   q_cold: np.ndarray | None = None, progress: Callable[[int], None] | None = None, **kw) -> IKResult:
-    """``solve_ik`` with warm starts inside sequences: ``seq`` (N,) labels the trial of each row, rows of a trial
-    consecutive and in frame order.  ``seq=None`` treats every row as independent (all cold starts)."""
-    N = targets.shape[0]
-    if seq is None:
-        r = solve_ik(hand, targets, fingers, q_cold, **kw)
-        if progress:
-            progress(N)
-        return r
-    pos = sequence_positions(np.asarray(seq))
-    q = np.zeros((N, hand.n_joints))
-    ferr = np.zeros((N, len(fingers)))
-    iters = np.zeros(N, dtype=np.int64)
-    res_all = np.zeros(N)
-    tol = kw.get("tol", 1e-3)
-    # coarse frames (every COARSE_STRIDE-th of a trial) one after another, each warm-started from the coarse
-    # frame before it (batched across trials); then the levels in between, each one batched solve
-    levels = [(pos == 0, 0)]
-    for c in range(1, int(pos.max()) // COARSE_STRIDE + 1 if N else 1):
-        levels.append((pos == c * COARSE_STRIDE, COARSE_STRIDE))
-    s = COARSE_STRIDE // 2
-    while s >= CHUNK:
-        levels.append(((pos % (2 * s)) == s, s))
-        s //= 2
-    # inside each chunk of CHUNK frames, frame after frame from the previous frame (batched across chunks and
-    # trials): on redundant fingers the solver then stays on one branch, only chunk starts can switch
-    for j in range(1, CHUNK):
-        levels.append((pos % CHUNK == j, 1))
-    for mask, stride in levels:
-        rows = np.flatnonzero(mask)
-        if not rows.size:
-            continue
-        if stride == 0:
-            q0 = None if q_cold is None else np.broadcast_to(q_cold, (N, hand.n_joints))[rows]
-        else:
-            q0 = q[rows - stride]  # solved earlier, same trial (pos >= stride)
-        r = solve_ik(hand, targets[rows], fingers, q0, **(kw if stride == 0 else {**kw, "restarts": 0}))
-        # a warm start can sit in the wrong basin after a jump: retry those from the cold start (+ random restarts)
-        # retry only frames whose error jumped against the frame they started from: a smoothly varying error
-        # along the trial is an unreachable stretch of targets, and restarts would not help there
-        thr = max(10 * kw.get("stop_tol", 1e-6), 1e-5)
-        prev = np.nan_to_num(res_all[rows - stride]) if stride else np.zeros(rows.size)
-        bad = np.flatnonzero((r.residual > thr) & (r.residual > 2 * prev + 1e-4))
-        if bad.size and stride:
-            q0b = None if q_cold is None else np.broadcast_to(q_cold, (N, hand.n_joints))[rows[bad]]
-            rb = solve_ik(hand, targets[rows[bad]], fingers, q0b, **kw)
-            better = np.nan_to_num(rb.residual, nan=np.inf) < np.nan_to_num(r.residual[bad], nan=np.inf)
-            sel = bad[better]
-            r.q[sel], r.finger_err[sel], r.residual[sel] = rb.q[better], rb.finger_err[better], rb.residual[better]
-            r.iterations[bad] += rb.iterations
-        q[rows], ferr[rows], iters[rows] = r.q, r.finger_err, r.iterations
-        res_all[rows] = r.residual
-        if progress:
-            progress(rows.size)
-    res = _max_err(ferr)
-    return IKResult(q, ferr, res, iters, np.nan_to_num(res, nan=np.inf) < tol, tuple(fingers))
+from .handmodel import HandModel, manipulability
+from .ik import IKResult, _max_err, sequence_positions, solve_ik, solve_sequence  # noqa: F401  (public solver API)
+from .rigid import kabsch
 
 
 def finger_manipulability(hand: HandModel, q: np.ndarray, fingers: Sequence[str]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
@@ -447,7 +103,8 @@ def sequence_keys(df) -> np.ndarray | None:
     if "frame" not in df.columns:
         return None
     keys = [c for c in ("subject", "session", "trial") if c in df.columns]
-    return df[keys].astype(str).agg("\x1f".join, axis=1).to_numpy() if keys else np.zeros(len(df))
+    # one integer label per trial (groupby.ngroup: vectorised, where joining strings row by row took seconds)
+    return df.groupby(keys, sort=False, dropna=False).ngroup().to_numpy() if keys else np.zeros(len(df))
 
 
 @dataclass
@@ -519,24 +176,176 @@ def subject_robot(robot: HandModel, reference: HandModel | None, L: Mapping[str,
     return h, FrameMap(R, t, rms, finger_alignment(ref, h, fingers) if per_finger and not same else {})
 
 
+@dataclass
+class Objective:
+    """One objective's tasks for a block of frames: robot vectors, their targets (robot frame) and weights."""
+    name: str
+    tasks: list
+    targets: np.ndarray      # (N, K, 3) m
+    weights: np.ndarray      # (N, K)
+    huber_delta: float
+    scaling: float
+    notes: list = field(default_factory=list)
+
+
+def _hysteresis(d: np.ndarray, on: float, off: float, pos: np.ndarray) -> np.ndarray:
+    """Per column of d (N, P): True from a frame with d < on until a frame with d > off (a Schmitt trigger),
+    restarting False at the first frame of each trial (pos == 0)."""
+    code = np.where(d < on, 1, np.where(d > off, 0, -1))
+    code[(pos == 0)[:, None] & (code < 0)] = 0
+    idx = np.where(code >= 0, np.arange(len(d))[:, None], 0)
+    idx = np.maximum.accumulate(idx, axis=0)
+    return np.take_along_axis(code, idx, axis=0) == 1
+
+
+def auto_scaling(robot: HandModel, human: HandModel | None, fingers: Sequence[str]) -> float:
+    """Robot / human hand size: ratio of the mean base → tip lengths of the shared fingers (1 without a human model)."""
+    if human is None:
+        return 1.0
+    lr, lh = robot.finger_lengths(), human.finger_lengths()
+    fs = [f for f in fingers if f in lr and f in lh and lh[f] > 0]
+    return float(np.mean([lr[f] for f in fs]) / np.mean([lh[f] for f in fs])) if fs else 1.0
+
+
+def build_objective(name: str, cfg: Mapping, robot: HandModel, human_pts: Mapping[str, np.ndarray], R: np.ndarray,
+                    position_targets: np.ndarray, fingers: Sequence[str], pos: np.ndarray,
+                    human_model: HandModel | None = None) -> Objective:
+    """Tasks and targets of objective ``name`` for N frames.  ``human_pts``: human point name → (N, 3) in the
+    human hand frame (wrist at the origin); ``R`` rotates the human hand frame onto the robot's; position targets
+    (N, F, 3) are the fingertips already moved into the robot frame; ``pos``: frame position within its trial."""
+    from .ik import Point, VectorTask
+    from .retarget_config import vector_tasks
+
+    N = len(position_targets)
+    if name == "position":
+        tasks = [VectorTask(Point("palm"), Point("tip", f)) for f in fingers]
+        return Objective(name, tasks, position_targets, np.ones((N, len(tasks))), np.inf, 1.0)
+    oc = cfg[name]
+    s = oc["scaling"]
+    s = auto_scaling(robot, human_model, fingers) if s == "auto" else float(s)
+    nan = np.full((N, 3), np.nan)
+
+    def hv(a, b):
+        return (human_pts.get(b, nan) - human_pts.get(a, nan)) @ R.T
+    notes = []
+    if name == "vector":
+        tasks, pairs, w = vector_tasks(cfg, robot)
+        keep = [k for k, (a, b) in enumerate(pairs) if a in human_pts and b in human_pts]
+        missing = sorted({p for k, ab in enumerate(pairs) if k not in keep for p in ab if p not in human_pts})
+        if missing:
+            notes.append(f"vector objective: {len(pairs) - len(keep)} vector(s) left out, the input has no "
+                         f"{', '.join(missing)} (a 21-keypoint table has them)")
+        tasks = [tasks[k] for k in keep]
+        T = np.stack([s * hv(*pairs[k]) for k in keep], axis=1) if keep else np.zeros((N, 0, 3))
+        W = np.broadcast_to(np.array([w[k] for k in keep]), (N, len(keep))).copy()
+        return Objective(name, tasks, T, W, float(oc["huber_delta"]), s, notes)
+    # DexPilot: vectors between fingertips (thumb–finger pairs first) and wrist → fingertip
+    fs = [f for f in oc["fingers"] if f in fingers and f"{f}_tip" in human_pts]
+    if len(fs) < 2:
+        raise ValueError(f"dexpilot objective: expected at least two fingers with targets among {oc['fingers']}, found {fs}")
+    m = len(fs)
+    pairs = [(j, i) for i in range(m - 1) for j in range(i + 1, m)]  # (origin, task) finger indices
+    primary = np.array([i == 0 for _, i in pairs])
+    tasks = [VectorTask(Point("tip", fs[j]), Point("tip", fs[i])) for j, i in pairs]
+    tasks += [VectorTask(Point("palm"), Point("tip", f)) for f in fs]
+    H = np.stack([hv(f"{fs[j]}_tip", f"{fs[i]}_tip") for j, i in pairs] + [hv("wrist", f"{f}_tip") for f in fs], axis=1)
+    P = len(pairs)
+    d = np.linalg.norm(H[:, :P], axis=2)
+    dn = np.nan_to_num(d, nan=np.inf)
+    proj = np.zeros((N, P), bool)
+    proj[:, primary] = _hysteresis(dn[:, primary], oc["project_dist"], oc["escape_dist"], pos)
+    # a finger–finger pair closes only when both its fingers pinch the thumb (DexPilot's secondary projection)
+    thumb_pair = {j: k for k, (j, i) in enumerate(pairs) if i == 0}
+    for k, (j, i) in enumerate(pairs):
+        if i > 0:
+            proj[:, k] = proj[:, thumb_pair[i]] & proj[:, thumb_pair[j]] & (dn[:, k] <= oc["project_dist"])
+    eta = np.where(primary, oc["eta1"], oc["eta2"])
+    unit = H[:, :P] / (d[:, :, None] + 1e-6)
+    T = s * H
+    T[:, :P] = np.where(proj[:, :, None], unit * eta[None, :, None], T[:, :P])
+    high = np.where(primary, oc["pinch_weight"], oc["pair_weight"])
+    W = np.empty((N, P + m))
+    W[:, :P] = np.where(proj, high[None], 1.0)
+    W[:, P:] = (P + m) if oc["wrist_weight"] == "auto" else float(oc["wrist_weight"])
+    return Objective(name, tasks, T, W, float(oc["huber_delta"]), s, notes)
+
+
+def lowpass(q: np.ndarray, pos: np.ndarray, alpha: float) -> np.ndarray:
+    """Exponential low-pass along each trial: y_t = α·q_t + (1 − α)·y_{t−1}, y = q at a trial's first frame."""
+    from scipy.signal import lfilter
+
+    if alpha >= 1.0 or not len(q):
+        return q
+    out = np.empty_like(q)
+    starts = np.flatnonzero(pos == 0).tolist() + [len(q)]
+    for a, b in zip(starts[:-1], starts[1:]):  # one filter call per trial (vectorised over frames and joints)
+        zi = (1 - alpha) * q[a]
+        out[a:b] = lfilter([alpha], [1.0, -(1.0 - alpha)], q[a:b], axis=0, zi=zi[None, :])[0]
+    return out
+
+
+def fidelity(robot: HandModel, q: np.ndarray, human_pts: Mapping[str, np.ndarray], R: np.ndarray,
+             fingers: Sequence[str]) -> dict[str, np.ndarray]:
+    """How well the robot copies the human, per frame: thumb–finger distances of human (its own hand) and robot
+    (m), and the cosine between the human wrist → tip direction (rotated into the robot frame) and the robot's
+    palm → tip direction, per finger."""
+    N = len(q)
+    tips = robot.fingertips(np.nan_to_num(q))
+    tips[~np.isfinite(q).all(axis=1)] = np.nan
+    rob = {f: tips[:, robot.fingers.index(f)] for f in fingers}
+    out = {}
+    nan = np.full(N, np.nan)
+    for f in HUMAN_FINGERS_ORDER[1:]:
+        ok = f in rob and "thumb" in rob and f"{f}_tip" in human_pts and "thumb_tip" in human_pts
+        out[f"pinch_{f}_human_m"] = np.linalg.norm(human_pts[f"{f}_tip"] - human_pts["thumb_tip"], axis=1) if ok else nan
+        out[f"pinch_{f}_robot_m"] = np.linalg.norm(rob[f] - rob["thumb"], axis=1) if ok else nan
+    for f in HUMAN_FINGERS_ORDER:
+        if f in rob and f"{f}_tip" in human_pts:
+            hvec = (human_pts[f"{f}_tip"] - human_pts.get("wrist", np.zeros((N, 3)))) @ R.T
+            num = np.einsum("ij,ij->i", hvec, rob[f])
+            den = np.linalg.norm(hvec, axis=1) * np.linalg.norm(rob[f], axis=1)
+            out[f"{f}_cos"] = np.where(den > 0, num / np.where(den > 0, den, 1.0), np.nan)
+        else:
+            out[f"{f}_cos"] = nan
+    return out
+
+
 def retarget_frame(robot: HandModel, df, fingers: Sequence[str], targets: np.ndarray, *,
                    lengths: Mapping[str, Mapping[str, float]] | None = None, method: str = "dls", tol: float = 1e-3,
                    reference: HandModel | None = None, per_finger: bool = False,
-                   progress: Callable[[int], None] | None = None, **kw):
+                   progress: Callable[[int], None] | None = None, objective: str = "position",
+                   config: Mapping | None = None, keypoints: Mapping[str, np.ndarray] | None = None,
+                   smooth: bool = True, lowpass_alpha: float = 1.0, **kw):
     """Retarget rows of ``df`` (sorted by trial, frame) with fingertip ``targets`` (N, F, 3) onto ``robot``,
     per subject on the robot scaled to that subject's finger ``lengths`` (SPEC §5).  With a ``reference`` model
     (the hand whose frame the targets are in, e.g. human24) targets are first moved into the robot frame by the
     open-hand alignment — of the whole hand, or of each finger with ``per_finger`` (``finger_alignment``).
-    Returns the output table (retarget schema columns + one column per robot joint)."""
+
+    ``objective``: ``position`` (fingertips onto the robot's), ``vector`` or ``dexpilot`` (``config``, see
+    ``retarget_config``), all solved by ``ik.solve_tasks`` from the per-frame position solve; in sequences
+    (a ``frame`` column) with ``smooth`` the config's step regulariser couples neighbouring frames.
+    ``keypoints``: human point name → (N, 3) in the hand frame (a 21-keypoint table), besides the fingertips.
+    ``lowpass_alpha`` < 1: exponential filter of the joint trajectories.  Returns the output table (retarget
+    schema columns + one column per robot joint)."""
     import pandas as pd
 
+    from .ik import solve_tasks
+    from .retarget_config import default_config, smoothing_for
+
+    cfg = dict(config) if config is not None else default_config(robot)
+    sm = smoothing_for(cfg, objective)
     N = len(df)
-    targets = np.array(targets, float)
+    human_tips = np.array(targets, float)
+    targets = human_tips.copy()
     self_align = {}
     q = np.zeros((N, robot.n_joints))
     ferr = np.full((N, len(fingers)), np.nan)
     iters = np.zeros(N, dtype=np.int64)
     man = {f: (np.full(N, np.nan), np.full(N, np.nan)) for f in fingers}
+    fid: dict[str, np.ndarray] = {}
+    obj_err = np.full(N, np.nan)
+    notes: list[str] = []
+    scalings = {}
     subj = df["subject"].astype(str).to_numpy()
     seq = sequence_keys(df)
     for s in pd.unique(subj):
@@ -548,22 +357,85 @@ def retarget_frame(robot: HandModel, df, fingers: Sequence[str], targets: np.nda
         ok = np.isfinite(T).all(axis=2).any(axis=1)  # rows without any target are left NaN; missing fingers are skipped
         sub = rows[ok]
         if sub.size:
-            r = solve_sequence(h, targets[sub], fingers, None if seq is None else seq[sub], method=method, tol=tol,
-                               progress=progress, **kw)
-            q[sub], ferr[sub], iters[sub] = r.q, r.finger_err, r.iterations
-            for f, (s1, s2) in finger_manipulability(h, r.q, fingers).items():
+            sq = None if seq is None else seq[sub]
+            pts = {"wrist": np.zeros((sub.size, 3))}
+            pts.update({f"{f}_tip": human_tips[sub, j] for j, f in enumerate(fingers)})
+            if keypoints:
+                pts.update({k: np.asarray(v, float)[sub] for k, v in keypoints.items()})
+            pos = np.zeros(sub.size, np.int64) if sq is None else sequence_positions(sq)
+            lam = float(sm["step_weight"]) if (smooth and sq is not None) else 0.0
+            ref_s = None
+            if reference is not None:
+                L = {f: v for f, v in ((lengths or {}).get(s) or {}).items() if np.isfinite(v) and f in reference.fingers}
+                ref_s = reference.scaled(L) if L else reference
+            ob = None
+            init = targets[sub]
+            if objective != "position" or lam > 0:
+                ob = build_objective(objective, cfg, h, pts, fmap.R, targets[sub], fingers, pos, ref_s)
+                notes += [n for n in ob.notes if n not in notes]
+                scalings[str(s)] = ob.scaling
+                if objective != "position":
+                    # start from the fingertips the objective's palm → tip vectors ask for (its scaled targets)
+                    init = init.copy()
+                    for k, t in enumerate(ob.tasks):
+                        if t.origin.kind == "palm" and t.task.kind == "tip" and t.task.finger in fingers:
+                            init[:, list(fingers).index(t.task.finger)] = np.where(
+                                ob.weights[:, k:k + 1] > 0, ob.targets[:, k], np.nan)
+                    # only a start for the objective's own solve: a short position solve, no hunt for unreachable tips
+                    kw = {**kw, "restarts": 0, "max_iter": min(kw.get("max_iter") or 30, 30)}
+            if objective == "position":
+                r = solve_sequence(h, init, fingers, sq, method=method, tol=tol, progress=progress, **kw)
+            else:
+                # every frame at once from its nearest workspace sample: the coupled solve below joins them up
+                r = solve_ik(h, init, fingers, None, method=method, tol=tol, **kw)
+                if progress:
+                    progress(sub.size)
+            qs = r.q
+            if ob is not None:
+                rt_ = solve_tasks(h, ob.tasks, ob.targets, ob.weights, qs, sq, huber_delta=ob.huber_delta,
+                                  step_weight=lam, chunk=int(sm["chunk"]), max_iter=int(sm["max_iter"]))
+                qs = rt_.q
+                iters[sub] = r.iterations + rt_.iterations
+                if objective == "position":
+                    # polish each frame back onto its targets by minimum-norm steps: exact again, and on a redundant
+                    # finger the steps leave the smooth null-space choice where the coupled solve put it
+                    rp = solve_tasks(h, ob.tasks, ob.targets, ob.weights, qs, None, max_iter=int(sm["max_iter"]))
+                    qs = rp.q
+                    iters[sub] += rp.iterations
+            else:
+                ob = None
+                iters[sub] = r.iterations
+            if lowpass_alpha < 1.0 and sq is not None:
+                qs = np.clip(lowpass(qs, pos, lowpass_alpha), h.lower, h.upper)
+            q[sub] = qs
+            tips = h.fingertips(qs)[:, [h.fingers.index(f) for f in fingers]]
+            ferr[sub] = np.linalg.norm(tips - targets[sub], axis=2)
+            if ob is not None and ob.tasks:
+                from .ik import robot_vectors
+
+                e = np.linalg.norm(robot_vectors(h, ob.tasks, qs) - ob.targets, axis=2)
+                e[ob.weights <= 0] = np.nan
+                obj_err[sub] = _max_err(e)
+            else:
+                obj_err[sub] = _max_err(ferr[sub])
+            for f, (s1, s2) in finger_manipulability(h, qs, fingers).items():
                 man[f][0][sub], man[f][1][sub] = s1, s2
+            for k, v in fidelity(h, qs, pts, fmap.R, fingers).items():
+                fid.setdefault(k, np.full(N, np.nan))[sub] = v
         if (~ok).any():
             q[rows[~ok]] = np.nan
             if progress:
                 progress(int((~ok).sum()))
-    out = build_output(df, robot, q, fingers, targets, ferr, iters, man, tol)
+    out = build_output(df, robot, q, fingers, targets, ferr, iters, man, tol, fid, obj_err)
     out.attrs["alignment_rms_m"] = self_align
+    out.attrs["notes"] = notes
+    out.attrs["scaling"] = scalings
     return out
 
 
 def build_output(df, robot: HandModel, q: np.ndarray, fingers: Sequence[str], targets: np.ndarray | None,
-                 ferr: np.ndarray, iters: np.ndarray, man: Mapping[str, tuple[np.ndarray, np.ndarray]], tol: float):
+                 ferr: np.ndarray, iters: np.ndarray, man: Mapping[str, tuple[np.ndarray, np.ndarray]], tol: float,
+                 fid: Mapping[str, np.ndarray] | None = None, obj_err: np.ndarray | None = None):
     import pandas as pd
 
     N = len(df)
@@ -580,6 +452,7 @@ def build_output(df, robot: HandModel, q: np.ndarray, fingers: Sequence[str], ta
     out["residual_m"] = res
     out["reached"] = np.nan_to_num(res, nan=np.inf) < tol
     out["iterations"] = iters.astype(np.int64)
+    out["objective_err_m"] = res.copy() if obj_err is None else obj_err
     for f in HUMAN_FINGERS_ORDER:
         i = list(fingers).index(f) if f in fingers else None
         out[f"{f}_err_m"] = ferr[:, i] if i is not None else np.full(N, np.nan)
@@ -587,24 +460,142 @@ def build_output(df, robot: HandModel, q: np.ndarray, fingers: Sequence[str], ta
         out[f"{f}_sigma2"] = man[f][1] if f in man else np.full(N, np.nan)
         for a, k in zip("xyz", range(3)):
             out[f"{f}_target_{a}"] = targets[:, i, k] if (i is not None and targets is not None) else np.full(N, np.nan)
+    fid = fid or {}
+    for f in HUMAN_FINGERS_ORDER[1:]:
+        for who in ("human", "robot"):
+            out[f"pinch_{f}_{who}_m"] = fid.get(f"pinch_{f}_{who}_m", np.full(N, np.nan))
+    for f in HUMAN_FINGERS_ORDER:
+        out[f"{f}_cos"] = fid.get(f"{f}_cos", np.full(N, np.nan))
     for j, n in enumerate(robot.joint_names):
         out[n] = q[:, j]
     return pd.DataFrame(out)
 
 
+def fidelity_summary(table, tol: float) -> dict[str, object]:
+    """Medians of the fidelity columns: pinch distance error |robot − human| (mm) per finger, cosine per finger,
+    and the fraction of frames with every fingertip within ``tol``."""
+    out: dict[str, object] = {}
+    res = table["residual_m"].to_numpy(dtype=float)
+    ok = np.isfinite(res)
+    out["within_tol"] = float((res[ok] < tol).mean()) if ok.any() else None
+    pin, cos = {}, {}
+    for f in HUMAN_FINGERS_ORDER[1:]:
+        d = (table[f"pinch_{f}_robot_m"] - table[f"pinch_{f}_human_m"]).abs().to_numpy(dtype=float)
+        if np.isfinite(d).any():
+            pin[f] = float(np.nanmedian(d) * 1e3)
+    for f in HUMAN_FINGERS_ORDER:
+        c = table[f"{f}_cos"].to_numpy(dtype=float)
+        if np.isfinite(c).any():
+            cos[f] = float(np.nanmedian(c))
+    e = table["objective_err_m"].to_numpy(dtype=float)
+    out["objective_err_median_mm"] = float(np.nanmedian(e) * 1e3) if np.isfinite(e).any() else None
+    out["pinch_err_median_mm"] = pin
+    out["cos_median"] = cos
+    return out
+
+
+# --------------------------------------------------------------------------- inputs → targets (the command's computations)
+def keypoint_names() -> tuple[str, ...]:
+    """The canonical 21 keypoint names (MediaPipe/MANO order, schemas/keypoints/canonical21.json)."""
+    from handpipe.schemas import load_keypoint_layout
+
+    return tuple(load_keypoint_layout().names)
+
+
+def human_points_from_table(df) -> dict[str, np.ndarray]:
+    """Every keypoint with all three ``{name}_x/_y/_z`` columns in ``df`` (m, hand frame) → (N, 3)."""
+    out = {}
+    for k in keypoint_names():
+        cols = [f"{k}_{a}" for a in "xyz"]
+        if all(c in df.columns for c in cols):
+            out[k] = df[cols].to_numpy(dtype=float)
+    return out
+
+
+def glove_targets(df, human: HandModel, robot: HandModel, lengths: Mapping[str, Mapping[str, float]]):
+    """Glove rows → (fingers, fingertip targets (N, F, 3) of the subject-scaled human24, per-subject lengths the
+    robot is scaled to, notes)."""
+    from handpipe.schemas import HUMAN24_JOINTS
+
+    qh = df[list(HUMAN24_JOINTS)].to_numpy(dtype=float)
+    subj = df["subject"].astype(str).to_numpy()
+    tips_h = fingertips_from_joints(human, qh, subj, lengths)
+    fingers = [f for f in HUMAN_FINGERS_ORDER if f in robot.fingers]
+    targets = tips_h[:, [human.fingers.index(f) for f in fingers]]
+    # the subject's hand is the scaled human24: scale the robot to those finger lengths
+    hl = {s: {**human.finger_lengths(), **lengths.get(s, {})} for s in np.unique(subj)}
+    notes = [] if lengths else ["no subjects table: glove fingertips from the unscaled human24 model"]
+    return fingers, targets, hl, notes, glove_keypoints(human, qh, subj, lengths)
+
+
+def glove_keypoints(human: HandModel, q: np.ndarray, subjects: np.ndarray,
+                    lengths: Mapping[str, Mapping[str, float]] | None) -> dict[str, np.ndarray]:
+    """The 21 keypoints (name → (N, 3), hand frame) of the per-subject scaled human24 at the glove angles."""
+    from .keypoints.fk import keypoints21
+
+    out = np.empty((len(q), 21, 3))
+    for s in np.unique(subjects):
+        rows = np.flatnonzero(subjects == s)
+        L = (lengths or {}).get(s)
+        h = human.scaled({f: v for f, v in L.items() if f in human.fingers and np.isfinite(v)}) if L else human
+        out[rows] = keypoints21(h, q[rows])
+    return {n: out[:, k] for k, n in enumerate(keypoint_names())}
+
+
+def open_hand_lengths(df, robot: HandModel, fingers: Sequence[str]) -> dict[str, dict[str, float]]:
+    """Per-subject finger lengths measured from the rows flagged ``open_hand`` (mean fingertips)."""
+    out = {}
+    if "open_hand" not in df.columns:
+        return out
+    for s, d in df[df["open_hand"].fillna(False).astype(bool)].groupby("subject"):
+        T = np.nanmean(tips_array(d, fingers), axis=0)
+        out[str(s)] = lengths_from_open_hand(robot, T, fingers)
+    return out
+
+
+def joint_map_retarget(df, robot: HandModel, mapping: Mapping[str, Mapping], fingers: Sequence[str], targets: np.ndarray,
+                       reference: HandModel | None, lengths: Mapping[str, Mapping[str, float]] | None,
+                       per_finger: bool, tol: float):
+    """``--method joint-map``: robot joints by the linear map of the glove's human24 joints, with the fingertip
+    errors against the (aligned) human fingertips, manipulability and fidelity columns as for IK."""
+    from handpipe.schemas import HUMAN24_JOINTS
+
+    N = len(df)
+    q = joint_map(df[list(HUMAN24_JOINTS)].to_numpy(dtype=float), HUMAN24_JOINTS, mapping, robot)
+    ferr = np.full((N, len(fingers)), np.nan)
+    man = {f: (np.full(N, np.nan), np.full(N, np.nan)) for f in fingers}
+    fid: dict[str, np.ndarray] = {}
+    subj = df["subject"].astype(str).to_numpy()
+    human_tips = np.array(targets, float)
+    targets = human_tips.copy()
+    for s in np.unique(subj):
+        rows = np.flatnonzero(subj == s)
+        h, fmap = subject_robot(robot, reference, (lengths or {}).get(s), fingers, per_finger)
+        targets[rows] = fmap.apply(targets[rows], fingers)
+        qs = np.nan_to_num(q[rows])
+        reached = h.fingertips(qs)[:, [robot.fingers.index(f) for f in fingers]]
+        ferr[rows] = np.linalg.norm(reached - targets[rows], axis=2)
+        for f, (s1, s2) in finger_manipulability(h, qs, fingers).items():
+            man[f][0][rows], man[f][1][rows] = s1, s2
+        pts = {"wrist": np.zeros((rows.size, 3)), **{f"{f}_tip": human_tips[rows, j] for j, f in enumerate(fingers)}}
+        for k, v in fidelity(h, qs, pts, fmap.R, fingers).items():
+            fid.setdefault(k, np.full(N, np.nan))[rows] = v
+    return build_output(df, robot, q, fingers, targets, ferr, np.zeros(N, np.int64), man, tol, fid)
+
+
+def retarget_summary(table, fingers: Sequence[str], tol: float, solve_s: float, notes: Sequence[str]) -> dict:
+    """The numbers the command prints and the run manifest keeps."""
+    N = len(table)
+    res = table["residual_m"].to_numpy(dtype=float)
+    ok = np.isfinite(res)
+    return {"frames": int(N), "fingers": list(fingers), "reached": int(table["reached"].sum()),
+            "solve_s": round(solve_s, 4), "frames_per_s": round(N / solve_s, 1) if solve_s > 0 else None,
+            "median_residual_mm": float(np.median(res[ok]) * 1e3) if ok.any() else None,
+            "p95_residual_mm": float(np.percentile(res[ok], 95) * 1e3) if ok.any() else None,
+            "fidelity": fidelity_summary(table, tol), "notes": list(notes)}
+
+
 HUMAN_FINGERS_ORDER = ("thumb", "index", "middle", "ring", "little")
-
-
-def kabsch(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
-    """Rigid (R, t) minimising |R·src + t − dst| over corresponding points (n, 3); returns R, t, rms residual (m)."""
-    cs, cd = src.mean(0), dst.mean(0)
-    H = (src - cs).T @ (dst - cd)
-    U, _, Vt = np.linalg.svd(H)
-    d = np.sign(np.linalg.det(Vt.T @ U.T)) or 1.0
-    R = Vt.T @ np.diag([1.0, 1.0, d]) @ U.T
-    t = cd - R @ cs
-    rms = float(np.sqrt(np.mean(np.sum((src @ R.T + t - dst) ** 2, axis=1))))
-    return R, t, rms
 
 
 def open_hand_alignment(reference: HandModel, robot: HandModel, fingers: Sequence[str]) -> tuple[np.ndarray, np.ndarray, float]:
@@ -624,4 +615,5 @@ def open_hand_alignment(reference: HandModel, robot: HandModel, fingers: Sequenc
         dst += [bb[f] for f in fs]
     if len(src) < 3:
         return np.eye(3), np.zeros(3), float("nan")
-    return kabsch(np.array(src), np.array(dst))
+    R, t, rms = kabsch(np.array(src), np.array(dst))
+    return R, t, float(rms)

@@ -22,7 +22,6 @@ import pytest
 from handpipe.pipeline import io, snapshot
 
 REPO = Path(__file__).resolve().parents[1]
-
 GLOVE_SRC = REPO / "sample_data" / "glove" / "graspdb"
 RGBD_SRC = REPO / "sample_data" / "rgbd"
 KILL_POINTS = sorted(snapshot.POINTS)
@@ -87,7 +86,7 @@ def state(ds: Path, rels: list[str]) -> dict:
 
 
 @pytest.fixture(scope="module")
-def glove_case(run_cli, tmp_path_factory):
+def glove_case(tmp_path_factory, run_cli):
     root = tmp_path_factory.mktemp("glove")
     a, b = _glove_inputs(root)
     base = root / "base"
@@ -96,12 +95,12 @@ def glove_case(run_cli, tmp_path_factory):
     shutil.copytree(base, ref, symlinks=True)
     assert run_cli("-q", "ingest", "glove", str(b), "--out", str(ref))[0] == 0
     rels = TABLES["ingest glove"]
-    return {"root": root, "base": base, "args": ["ingest", "glove", str(b)], "rels": rels,
+    return {"root": root, "base": base, "args": ["ingest", "glove", str(b)], "rels": rels, "cli": run_cli,
             "old": state(base, rels), "new": state(ref, rels)}
 
 
 @pytest.fixture(scope="module")
-def rgbd_case(run_cli, tmp_path_factory):
+def rgbd_case(tmp_path_factory, run_cli):
     root = tmp_path_factory.mktemp("rgbd")
     a, b = _rgbd_inputs(root)
     base = root / "base"
@@ -110,41 +109,37 @@ def rgbd_case(run_cli, tmp_path_factory):
     shutil.copytree(base, ref, symlinks=True)
     assert run_cli("-q", "ingest", "rgbd", str(b), "--out", str(ref), "--jobs", "1")[0] == 0
     rels = TABLES["ingest rgbd"]
-    return {"root": root, "base": base, "args": ["ingest", "rgbd", str(b), "--jobs", "1"], "rels": rels,
+    return {"root": root, "base": base, "args": ["ingest", "rgbd", str(b), "--jobs", "1"], "rels": rels, "cli": run_cli,
             "old": state(base, rels), "new": state(ref, rels)}
 
 
-@pytest.fixture
-def kill_and_check(run_cli):
-    def kill_and_check(case: dict, point: int, tmp_path: Path, extra: list[str] = ()) -> None:
-        ds = tmp_path / "ds"
-        shutil.copytree(case["base"], ds, symlinks=True)
-        args = [*case["args"], "--out", str(ds), *extra]
-        code, out, err = hp_run(*args, env={snapshot.FAULT_ENV: f"kill:{point}"})
-        STATS["kills"] += 1
-        assert code == -signal.SIGKILL, (code, err)
-        seen = state(ds, case["rels"])
-        want = case["old"] if point < 6 else case["new"]
-        assert seen["tables"] == want["tables"], f"kill at point {point} ({snapshot.POINTS[point]}): not one whole snapshot"
-        assert seen["runs"] == want["runs"]
-        STATS["whole"] += 1
-        # the next command cleans up and ends where an uninterrupted run ends
-        code, out, err = run_cli("-q", *args)
-        assert code == 0, err
-        assert state(ds, case["rels"])["tables"] == case["new"]["tables"]
-        assert snapshot.leftovers(ds) == [], snapshot.leftovers(ds)
-
-    return kill_and_check
+def _kill_and_check(case: dict, point: int, tmp_path: Path, extra: list[str] = ()) -> None:
+    ds = tmp_path / "ds"
+    shutil.copytree(case["base"], ds, symlinks=True)
+    args = [*case["args"], "--out", str(ds), *extra]
+    code, out, err = hp_run(*args, env={snapshot.FAULT_ENV: f"kill:{point}"})
+    STATS["kills"] += 1
+    assert code == -signal.SIGKILL, (code, err)
+    seen = state(ds, case["rels"])
+    want = case["old"] if point < 6 else case["new"]
+    assert seen["tables"] == want["tables"], f"kill at point {point} ({snapshot.POINTS[point]}): not one whole snapshot"
+    assert seen["runs"] == want["runs"]
+    STATS["whole"] += 1
+    # the next command cleans up and ends where an uninterrupted run ends
+    code, out, err = case["cli"]("-q", *args)
+    assert code == 0, err
+    assert state(ds, case["rels"])["tables"] == case["new"]["tables"]
+    assert snapshot.leftovers(ds) == [], snapshot.leftovers(ds)
 
 
 @pytest.mark.parametrize("point", KILL_POINTS)
-def test_kill_ingest_glove_at_every_commit_point(kill_and_check, glove_case, point, tmp_path):
-    kill_and_check(glove_case, point, tmp_path)
+def test_kill_ingest_glove_at_every_commit_point(glove_case, point, tmp_path):
+    _kill_and_check(glove_case, point, tmp_path)
 
 
 @pytest.mark.parametrize("point", KILL_POINTS)
-def test_kill_ingest_rgbd_at_every_commit_point(kill_and_check, rgbd_case, point, tmp_path):
-    kill_and_check(rgbd_case, point, tmp_path)
+def test_kill_ingest_rgbd_at_every_commit_point(rgbd_case, point, tmp_path):
+    _kill_and_check(rgbd_case, point, tmp_path)
 
 
 FITS = {"synergies": (["fit", "synergies", "--no-weights"], "synergies/glove/synergies.parquet"),
@@ -152,7 +147,7 @@ FITS = {"synergies": (["fit", "synergies", "--no-weights"], "synergies/glove/syn
 
 
 @pytest.mark.parametrize("fit,point", [("synergies", 2), ("synergies", 4), ("synergies", 6), ("shm", 3), ("shm", 6)])
-def test_kill_fit_at_commit_points(run_cli, glove_case, fit, point, tmp_path):
+def test_kill_fit_at_commit_points(glove_case, fit, point, tmp_path, run_cli):
     ds = tmp_path / "ds"
     shutil.copytree(glove_case["base"], ds, symlinks=True)
     cmd, table = FITS[fit]
@@ -171,7 +166,7 @@ def test_kill_fit_at_commit_points(run_cli, glove_case, fit, point, tmp_path):
     assert snapshot.leftovers(ds) == [] and io.table_exists(ds / table)
 
 
-def test_repair_after_a_kill(run_cli, glove_case, tmp_path):
+def test_repair_after_a_kill(glove_case, tmp_path, run_cli):
     ds = tmp_path / "ds"
     shutil.copytree(glove_case["base"], ds, symlinks=True)
     code, _, _ = hp_run(*glove_case["args"], "--out", str(ds), env={snapshot.FAULT_ENV: "kill:4"})
@@ -206,7 +201,7 @@ def test_interrupt_exits_130_and_leaves_the_dataset_unchanged(glove_case, sig, t
 
 
 @pytest.mark.parametrize("point", [1, 2, 3, 4, 5])
-def test_disk_error_while_writing_is_one_line_and_keeps_the_old_snapshot(run_cli, glove_case, point, tmp_path, monkeypatch):
+def test_disk_error_while_writing_is_one_line_and_keeps_the_old_snapshot(glove_case, point, tmp_path, monkeypatch, run_cli):
     ds = tmp_path / "ds"
     shutil.copytree(glove_case["base"], ds, symlinks=True)
     monkeypatch.setenv(snapshot.FAULT_ENV, f"oserror:{point}")
@@ -220,7 +215,7 @@ def test_disk_error_while_writing_is_one_line_and_keeps_the_old_snapshot(run_cli
     assert snapshot.leftovers(ds) == []
 
 
-def test_real_write_error_names_the_path(run_cli, glove_case, tmp_path, monkeypatch):
+def test_real_write_error_names_the_path(glove_case, tmp_path, monkeypatch, run_cli):
     """A real OSError from the filesystem layer (EROFS on the staging directory) is one line naming the path."""
     ds = tmp_path / "ds"
     shutil.copytree(glove_case["base"], ds, symlinks=True)
@@ -257,7 +252,7 @@ def test_two_ingests_at_once_lose_nothing(glove_case, rep, tmp_path):
     CONC["complete"] += 1
 
 
-def test_second_writer_stops_naming_the_holder(run_cli, glove_case, tmp_path):
+def test_second_writer_stops_naming_the_holder(glove_case, tmp_path, run_cli):
     ds = tmp_path / "ds"
     shutil.copytree(glove_case["base"], ds, symlinks=True)
     holder = hp(*glove_case["args"], "--out", str(ds), env={snapshot.FAULT_ENV: "sleep:1", "HANDPIPE_FAULT_SLEEP": "60"})
@@ -297,6 +292,47 @@ def test_fit_while_ingesting_records_what_it_read(glove_case, tmp_path):
     want = {glove_case["old"]["snapshot"]: glove_case["old"]["hashes"]["glove"], 2: m["entries"]["glove"]["sha256"]}
     assert fit_run["input_tables"]["glove"] == want[fit_run["input_snapshot"]]
     CONC["complete"] += 1
+
+
+def test_ctrl_c_with_worker_processes_is_one_line(rgbd_case, tmp_path):
+    """Ctrl-C reaches the whole process group: workers stay quiet, the parent stops them and says one line."""
+    ds = tmp_path / "new"
+    p = hp("ingest", "rgbd", str(rgbd_case["root"] / "A"), "--out", str(ds), "--jobs", "2", "--chunk", "1",
+           start_new_session=True)
+    deadline = time.monotonic() + 60
+    kids = []
+    while not kids and time.monotonic() < deadline and p.poll() is None:
+        kids = subprocess.run(["pgrep", "-P", str(p.pid)], capture_output=True, text=True).stdout.split()
+        time.sleep(0.05)
+    if p.poll() is not None:
+        pytest.skip("the ingest finished before its workers could be interrupted")
+    os.killpg(p.pid, signal.SIGINT)
+    out, err = p.communicate(timeout=60)
+    assert p.returncode == 130 and err.strip() == f"interrupted; {ds} unchanged", err
+    assert not ds.exists()   # a new dataset with nothing committed is not left behind
+    time.sleep(0.5)
+    assert all(not os.path.exists(f"/proc/{k}") or "zombie" in open(f"/proc/{k}/status").read().lower() for k in kids)
+
+
+@pytest.mark.parametrize("point", [3, 5, 6])
+def test_kill_while_importing_an_older_dataset_loses_nothing(glove_case, point, tmp_path, run_cli):
+    """A dataset of an older handpipe (real directories + manifest.json) is imported as snapshot 1 by the next
+    writer; a kill during that import leaves its tables readable and the repair ends with nothing left over."""
+    legacy = tmp_path / "legacy"
+    df = io.read_table(glove_case["base"] / "glove")
+    io.write_table(legacy / "glove", df, "glove")
+    (legacy / "manifest.json").write_text(json.dumps({"handpipe_manifest": 1, "runs": [
+        {"stage": "ingest.glove", "key": None, "fingerprint": "x", "finished": "then",
+         "outputs": {"glove": {"path": "glove", "rows": len(df)}}}]}))
+    code, _, err = hp_run(*glove_case["args"], "--out", str(legacy), env={snapshot.FAULT_ENV: f"kill:{point}"})
+    STATS["kills"] += 1
+    assert code == -signal.SIGKILL, err
+    snapshot.release_all_pins()
+    assert len(io.read_table(legacy / "glove")) == len(df) and len(pd.read_parquet(legacy / "glove")) == len(df)
+    STATS["whole"] += 1
+    code, out, err = run_cli("dataset", "check", str(legacy), "--repair")
+    assert code == 0, out + err
+    assert len(io.read_table(legacy / "glove")) == len(df) and snapshot.leftovers(legacy) == []
 
 
 def test_zz_report_counts(capsys):
