@@ -6,7 +6,6 @@ import json
 from pathlib import Path
 from typing import Optional
 
-import numpy as np
 import typer
 
 from . import catalog, io, runner, ui
@@ -87,6 +86,8 @@ def fit_glove_calibration_cmd(
     so that FK of the subject-scaled human24 model through the glove matches the camera fingertips in the hand frame
     (robust least squares, regularised toward the prior). Writes glove_calibration/glove_calibration.parquet and, per
     subject, glove_calibration/<subject>.json for `handpipe ingest glove --calibration`."""
+    import numpy as np
+
     from handpipe.stages.glove.calibration import load_calibration
     from handpipe.stages.glove.calibration_fit import compose, fit_subjects
     from handpipe.stages.glove.layouts import load_layout

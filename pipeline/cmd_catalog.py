@@ -5,7 +5,6 @@ import json
 from pathlib import Path
 
 import typer
-from rich.table import Table
 from rich.text import Text
 
 from . import catalog, io, runner, ui
@@ -16,6 +15,8 @@ def catalog_cmd(
     as_json: bool = typer.Option(False, "--json", help="Print the declaration as JSON (for scripts and the Makefile)."),
 ) -> None:
     """List every stage with the tables it reads and writes (paths relative to a dataset)."""
+    from rich.table import Table
+
     if as_json:
         ui.out.print_json(json.dumps({
             "stages": {n: {"command": s.command, "description": s.description,
@@ -76,6 +77,8 @@ def card_cmd(
     as_json: bool = typer.Option(False, "--json", help="Print as JSON."),
 ) -> None:
     """Dataset card: which tables exist (rows), which are missing, and the stage runs recorded in manifest.json."""
+    from rich.table import Table
+
     s = dataset_summary(dataset)
     if as_json:
         ui.out.print_json(json.dumps(s, default=str))

@@ -6,13 +6,6 @@ from pathlib import Path
 from typing import List, Optional
 
 import typer
-from rich.table import Table
-
-from handpipe.stages.glove import annotations as ann
-from handpipe.stages.glove import formats as fmt
-from handpipe.stages.glove import sources
-from handpipe.stages.glove.layouts import load_layout
-from handpipe.stages.glove.mapping import DEFAULT_MAPPING
 
 from . import glove_partitions as parts
 from . import io, options, runner, ui
@@ -24,6 +17,9 @@ _SKIP_SUFFIXES = {".json", ".yaml", ".yml", ".cal", ".xml", ".md", ".py", ".toml
 
 def discover(paths: list[Path], forced: str | None) -> list[tuple[Path, str, Path]]:
     """(file, format, root) for every recording in ``paths`` (directories searched recursively)."""
+    from handpipe.stages.glove import annotations as ann
+    from handpipe.stages.glove import formats as fmt
+
     out: list[tuple[Path, str, Path]] = []
     for p in paths:
         if not p.exists():
@@ -60,6 +56,8 @@ def discover(paths: list[Path], forced: str | None) -> list[tuple[Path, str, Pat
 
 
 def _detect(p: Path) -> str | None:
+    from handpipe.stages.glove import formats as fmt
+
     try:
         return fmt.detect_format(p)
     except OSError as e:
@@ -103,6 +101,13 @@ def ingest_glove_cmd(
 ) -> None:
     """Ingest CyberGlove recordings into a dataset: calibrated sensor angles (glove_sensors/, rad), the 24-DoF human
     model joints + wrist (glove/, rad, t in s), and rejected rows with reasons (quarantine/glove.parquet)."""
+    from rich.table import Table
+
+    from handpipe.stages.glove import formats as fmt
+    from handpipe.stages.glove import sources
+    from handpipe.stages.glove.layouts import load_layout
+    from handpipe.stages.glove.mapping import DEFAULT_MAPPING
+
     if format != "auto" and format not in fmt.FORMATS:
         raise HandpipeError(f"--format: expected auto, {', '.join(fmt.FORMATS)}, found {format!r}")
     if units not in ("auto", "rad", "deg", "raw"):

@@ -5,14 +5,8 @@ import json
 from pathlib import Path
 from typing import Optional
 
-import numpy as np
 import typer
-from rich.table import Table
 from rich.text import Text
-
-from handpipe.stages import retarget_config as rt_config
-from handpipe.stages.handmodel import list_hands, list_joint_maps, load_hand
-from handpipe.stages.urdf_hand import parse_tips, tip_link_problems
 
 from . import ui
 from .errors import HandpipeError
@@ -24,6 +18,10 @@ hands_app = typer.Typer(help="Hand models: list the shipped ones, show joints, l
 @hands_app.command("list")
 def list_cmd(as_json: bool = typer.Option(False, "--json", help="Print as JSON.")) -> None:
     """List shipped hand models (joints, fingers, finger lengths at zero in mm, check result)."""
+    from rich.table import Table
+
+    from handpipe.stages.handmodel import list_hands, list_joint_maps, load_hand
+
     rows = []
     for n in list_hands():
         h = load_hand(n)
@@ -53,6 +51,13 @@ def show_cmd(
 ) -> None:
     """Joints with limits (deg; prismatic mm), fingers with their joints, fingertips and lengths at zero (mm), and a model check
     (limits, analytic Jacobian against finite differences)."""
+    import numpy as np
+    from rich.table import Table
+
+    from handpipe.stages import retarget_config as rt_config
+    from handpipe.stages.handmodel import load_hand
+    from handpipe.stages.urdf_hand import parse_tips
+
     h = load_hand(name, tips=parse_tips(tips)) if tips else rt_config.with_config_tips(load_hand(name))
     problems = h.check()
     s = h.summary()
@@ -118,6 +123,10 @@ def add_cmd(
 ) -> None:
     """Add a URDF hand in one step: propose fingertip links, check FK and the Jacobian, write the retargeting
     config beside the model (fit retarget --robot ROBOT.urdf then uses it) and print what was found."""
+    from handpipe.stages import retarget_config as rt_config
+    from handpipe.stages.handmodel import load_hand
+    from handpipe.stages.urdf_hand import parse_tips, tip_link_problems
+
     if not urdf.is_file():
         raise HandpipeError(f"{urdf}: URDF file not found")
     h = load_hand(str(urdf.resolve()), tips=parse_tips(tips)) if tips else load_hand(str(urdf.resolve()))

@@ -11,15 +11,16 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-from typing import Any, Optional
+from typing import TYPE_CHECKING, Any, Optional
 
-import pandas as pd
-import pyarrow.parquet as pq
 import typer
 
 from . import catalog, io, runner, ui
 from .cmd_catalog import dataset_summary
 from .errors import HandpipeError
+
+if TYPE_CHECKING:  # for annotations only: the modules are imported inside the functions that use them
+    import pandas as pd
 
 DEFAULT_RRD = "report/handpipe.rrd"
 DEFAULT_HTML = "report/html"
@@ -32,6 +33,8 @@ _FIT_TABLES = ("synergies", "synergy_weights", "synergy_ranges", "synergy_trajec
 
 
 def _columns(path: Path) -> list[str]:
+    import pyarrow.parquet as pq
+
     files = [path] if path.is_file() else sorted(path.rglob("*.parquet"))
     names = list(pq.read_schema(files[0]).names)
     # hive partition columns are in the directory names, not the files
@@ -130,6 +133,7 @@ def robust_summary(dataset: Path) -> dict:
     """``dataset_summary`` (the ``report card`` numbers), still answering when a table file is damaged:
     such a table is listed with rows ``None`` and the reason goes to ``unreadable``."""
     import pyarrow as pa
+    import pyarrow.parquet as pq
 
     try:
         return dataset_summary(dataset)

@@ -8,28 +8,29 @@ from __future__ import annotations
 import json
 import time
 from pathlib import Path
-from typing import Optional
+from typing import TYPE_CHECKING, Optional
 
-import numpy as np
-import pandas as pd
 import typer
 
+from handpipe.schemas import FINGERS as _FINGERS
 from handpipe.schemas import HUMAN24_JOINTS
-from handpipe.stages import retarget as rt
-from handpipe.stages import retarget_config as rt_config
-from handpipe.stages.handmodel import HandModel, HandModelError, load_hand
-from handpipe.stages.subjects import subject_lengths
-from handpipe.stages.urdf_hand import parse_tips
 
 from . import catalog, io, runner, ui
 from .errors import HandpipeError, InputError
 
-FINGERS = rt.HUMAN_FINGERS_ORDER
+if TYPE_CHECKING:  # for annotations only: the modules are imported inside the functions that use them
+    import pandas as pd
+
+    from handpipe.stages.handmodel import HandModel
+
+FINGERS = _FINGERS  # thumb … little, the order of retarget.HUMAN_FINGERS_ORDER
 
 
 # --------------------------------------------------------------------------- inputs
 def read_any_table(path: Path) -> pd.DataFrame:
     """A Parquet file/dataset (handpipe table or plain) or a CSV file."""
+    import pandas as pd
+
     path = Path(path)
     if not path.exists():
         raise InputError(f"{path}: file not found")
@@ -52,6 +53,11 @@ def read_any_table(path: Path) -> pd.DataFrame:
 
 def check_fingertips(df: pd.DataFrame, src: str) -> list[str]:
     """Required id columns, numeric tip columns; returns the fingers present."""
+    import numpy as np
+    import pandas as pd
+
+    from handpipe.stages import retarget as rt
+
     for c in ("subject", "sample"):
         if c not in df.columns:
             raise InputError(f"{src}: expected id column {c!r} in the fingertips table, found columns {list(df.columns)[:12]}",)
@@ -95,6 +101,9 @@ def _sort(df: pd.DataFrame) -> pd.DataFrame:
 
 
 def _resolve_robot(robot: str, tips: Optional[str]) -> HandModel:
+    from handpipe.stages.handmodel import HandModelError, load_hand
+    from handpipe.stages.urdf_hand import parse_tips
+
     if robot.lower().endswith((".urdf", ".xml", ".json")) and Path(robot).is_file():
         # the model file by its absolute path: the tables record it (robot_source) for the report and
         # `fit synergies`, which may run from another directory
@@ -109,6 +118,8 @@ def _resolve_robot(robot: str, tips: Optional[str]) -> HandModel:
 
 def load_joint_map(path: Optional[Path], robot: HandModel) -> tuple[dict, str]:
     """A mapping file (given, or the shipped human24_to_<robot>.map.json): robot joint → {terms, offset} (rad)."""
+    import numpy as np
+
     from handpipe.schemas import resource_dir
 
     if path is None:
@@ -168,6 +179,11 @@ def retarget_cmd(
     force: bool = typer.Option(False, "--force", help="Re-run even if inputs and parameters are unchanged."),
 ) -> None:
     """Retarget human fingertips (or 21 keypoints) onto a robot hand by closed-loop IK; writes retarget/<robot>.parquet (radians, distances in m) and prints the fidelity summary."""
+    from handpipe.stages import retarget as rt
+    from handpipe.stages import retarget_config as rt_config
+    from handpipe.stages.handmodel import load_hand
+    from handpipe.stages.subjects import subject_lengths
+
     t0 = time.perf_counter()
     if method not in ("dls", "clik", "joint-map"):
         raise HandpipeError(f"--method: expected dls, clik or joint-map, found {method!r}")

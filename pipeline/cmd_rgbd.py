@@ -5,20 +5,23 @@ import csv
 import os
 import tempfile
 from pathlib import Path
-from typing import Optional
+from typing import TYPE_CHECKING, Optional
 
-import numpy as np
-import pandas as pd
 import typer
 
 from . import options, runner, ui
 from .errors import InputError
+
+if TYPE_CHECKING:  # for annotations only: the modules are imported inside the functions that use them
+    import pandas as pd
 
 FIT_METHODS = ("rigid", "affine")
 
 
 def _parse_clicks(path: Path, label_index: dict[str, int]):
     """CSV frame,label,u,v[,trial][,subject] → {(subject|None, trial|None, frame): [(label idx, u, v)]}, quarantine rows."""
+    import numpy as np
+
     rows: dict = {}
     bad = []
     try:
@@ -85,6 +88,9 @@ def ingest_rgbd_cmd(
                                    "(width x height; checked before decoding)."),
 ) -> None:
     """Detect fingertip and palm-panel markers in RGB-D frames; write fingertips in the hand frame (m) and subject finger lengths (m)."""
+    import numpy as np
+    import pandas as pd
+
     from handpipe.stages.handmodel import load_hand
     from handpipe.stages.rgbd import frames as fr
     from handpipe.stages.rgbd.ingest import ChunkTask, build_tables, concat_results, process_chunk, single_threaded_opencv

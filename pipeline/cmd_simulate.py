@@ -10,8 +10,6 @@ from typing import Optional
 
 import typer
 
-from handpipe.stages.simulate import run_simulation
-
 from . import ui
 from .recordings import RecordingWriter
 
@@ -44,6 +42,8 @@ def simulate_cmd(
     """Simulate a recording session with known truth: CyberGlove logs (GraspDB14 text and raw serial captures with
     calibrations), Kinect-like RGB-D frames with markers, and ground-truth tables (joint angles in rad, positions in m)."""
     import os
+
+    from handpipe.stages.simulate import run_simulation
 
     with ui.progress("simulating subjects", total=subjects) as bar:
         s = run_simulation(out, subjects, grasps, seed, rgbd, glove, rate, image_size, jobs or os.cpu_count() or 1, faults,

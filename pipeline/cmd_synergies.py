@@ -17,19 +17,20 @@ import json
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterator, Optional
+from typing import TYPE_CHECKING, Any, Callable, Iterator, Optional
 
-import numpy as np
-import pandas as pd
-import pyarrow as pa
-import pyarrow.parquet as pq
 import typer
 
 from handpipe.schemas import HUMAN24_JOINTS, load_table_schema, schema_from_arrow
-from handpipe.stages.batches import Batch, select_rows
 
 from . import catalog, io, runner, ui
 from .errors import HandpipeError, InputError
+
+if TYPE_CHECKING:  # for annotations only: the modules are imported inside the functions that use them
+    import numpy as np
+    import pandas as pd
+
+    from handpipe.stages.batches import Batch
 
 BATCH_ROWS = 1 << 17  # rows per batch: bounds memory (~30 MB of float64 per batch for 24 joints)
 
@@ -82,6 +83,9 @@ def resolve_source(inp: Path, table: Optional[str]) -> Source:
 
 
 def _inspect(src: Source) -> None:
+    import pandas as pd
+    import pyarrow.parquet as pq
+
     p = src.path
     if p.is_file() and p.suffix.lower() == ".csv":
         head = pd.read_csv(p, nrows=0)
@@ -157,6 +161,10 @@ def iter_batches(src: Source, joints: list[str], others: list[str]) -> Iterator[
 
     Joint columns go from Arrow straight into one float64 matrix (nulls become NaN); only the
     id columns that are asked for are converted to pandas."""
+    import numpy as np
+    import pandas as pd
+    import pyarrow as pa
+
     if src.path.suffix.lower() == ".csv":
         for df in pd.read_csv(src.path, usecols=[c for c in joints + others if c in src.columns], chunksize=BATCH_ROWS):
             yield _numeric(df[joints], src, joints), df[[c for c in others if c in df.columns]]
@@ -176,6 +184,8 @@ def iter_batches(src: Source, joints: list[str], others: list[str]) -> Iterator[
 
 
 def _numeric(df: pd.DataFrame, src: Source, joints: list[str]) -> np.ndarray:
+    import numpy as np
+
     try:
         return df.to_numpy(dtype=np.float64)
     except (ValueError, TypeError) as e:
@@ -185,6 +195,8 @@ def _numeric(df: pd.DataFrame, src: Source, joints: list[str]) -> np.ndarray:
 def iter_rows(src: Source, joints: list[str], id_cols: list[str], filters: Optional[dict[str, list[str]]], counter: dict) -> Iterator[Batch]:
     """Joint matrix + id columns per batch (``stages.batches.select_rows``: rows failing ``filters``, from
     --phase / --where, or with non-finite joints are left out and counted)."""
+    from handpipe.stages.batches import select_rows
+
     missing = [c for c in (filters or {}) if c not in src.columns]
     if missing:
         raise HandpipeError(f"{src.label}: expected column(s) {', '.join(missing)} to filter on (--phase/--where), "
@@ -247,6 +259,8 @@ def hand_for(src: Source, joints: list[str], hand: Optional[str], by_names: bool
 
 def limits_for(joints: list[str], hand, limits_file: Optional[Path]) -> tuple[Optional[np.ndarray], Optional[np.ndarray], str]:
     """(lower, upper) in rad per joint, -inf/inf where unknown; None when nothing is known."""
+    import numpy as np
+
     lo = np.full(len(joints), -np.inf)
     hi = np.full(len(joints), np.inf)
     what = "none"
@@ -269,6 +283,8 @@ def limits_for(joints: list[str], hand, limits_file: Optional[Path]) -> tuple[Op
 
 def read_limits(path: Path) -> dict[str, tuple[float, float]]:
     """Joint limits in rad: JSON ``{"joint": [lower, upper], …}`` or CSV with columns joint, lower, upper."""
+    import pandas as pd
+
     path = Path(path)
     if not path.exists():
         raise HandpipeError(f"{path}: limits file not found")
@@ -336,6 +352,9 @@ def synergy_tables(src: Source, joints: list[str], group_by: Optional[list[str]]
                    weights_rel: str = "synergy_weights.parquet") -> runner.StageOutput:
     """The synergy fit (``stages.synergy_tables``); frame-level weights stream into a compressed in-memory
     Parquet file, so memory stays at the compressed size (~40 MB per million frames), not a DataFrame of every frame."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
     from handpipe.stages.synergy_tables import fit_synergy_tables
 
     wschema = load_table_schema("synergy_weights")
@@ -445,6 +464,9 @@ def shm_cmd(
     force: bool = typer.Option(False, "--force", help="Re-run even if inputs and parameters are unchanged."),
 ) -> None:
     """Joint ranking and simplified hand models (1..N DoF, Cobos Table III presets, fixed rules) with cross-validated errors; or --apply one."""
+    import numpy as np
+    import pandas as pd
+
     src = resolve_source(inp, table)
     fit = name or _default_name(src)
     if apply:
@@ -475,6 +497,9 @@ def shm_cmd(
 
 
 def _apply(src: Source, model: str, constraints: Optional[Path], fit: str, out: Optional[Path]) -> None:
+    import pandas as pd
+    import pyarrow.parquet as pq
+
     from handpipe.stages.shm import apply_model
 
     if constraints is None:
@@ -517,6 +542,8 @@ def compare_cmd(
     force: bool = typer.Option(False, "--force", help="Re-run even if inputs and parameters are unchanged."),
 ) -> None:
     """Principal angles between the first K synergies of two fits over the same joints (synergy_comparison table, rad)."""
+    import numpy as np
+
     from handpipe.stages.compare import compare_loadings, map_postures, synergy_postures
     from handpipe.stages.synergies import Synergies
 

@@ -14,19 +14,15 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Any, Callable
-
-import numpy as np
-import pandas as pd
+from typing import TYPE_CHECKING, Any, Callable
 
 from handpipe.schemas import load_table_schema
-from handpipe.stages.glove import formats as fmt
-from handpipe.stages.glove import sources
-from handpipe.stages.glove.ingest import dip_evidence, dips_are_estimates_merged, finite_slots, ingest_recording
-from handpipe.stages.glove.layouts import load_layout
 
 from . import io
 from .errors import InputError
+
+if TYPE_CHECKING:  # for annotations only: the modules are imported inside the functions that use them
+    import pandas as pd
 
 TABLES = ("glove_sensors", "glove")
 _MAX_ROUNDS = 4
@@ -35,6 +31,9 @@ _STATE_KEYS = ("layout", "line0", "data0", "tick0", "tick_fk", "prefmax")
 
 def plan(found: list[tuple[Path, str, Path]], opts: dict[str, Any], auto_format: bool, chunk_bytes: int) -> list[dict[str, Any]]:
     """One task per file; GraspDB files larger than ``chunk_bytes`` get one task per byte range."""
+    from handpipe.stages.glove import formats as fmt
+    from handpipe.stages.glove import sources
+
     tasks: list[dict[str, Any]] = []
     for fi, (p, f, r) in enumerate(found):
         # sidecars are read here, with the paths as given (what the tables record); workers only load files
@@ -68,6 +67,8 @@ def plan(found: list[tuple[Path, str, Path]], opts: dict[str, Any], auto_format:
 
 def _t(tick: int | None, tick0: int | None) -> float | None:
     """A timestamp as the whole-file reader computes it: (ticks - first ticks) as float64 * 1e-5."""
+    import numpy as np
+
     if tick is None or tick0 is None:
         return None
     return float((np.array([tick - tick0], dtype=np.int64)).astype(np.float64)[0] * 1e-5)
@@ -84,6 +85,13 @@ def run_task(task: dict[str, Any]) -> dict[str, Any]:
 
 def _run_task(task: dict[str, Any]) -> dict[str, Any]:
     # a worker's working directory is not the command's: open by absolute path, record the path as given
+    import numpy as np
+    import pandas as pd
+
+    from handpipe.stages.glove import formats as fmt
+    from handpipe.stages.glove import sources
+    from handpipe.stages.glove.ingest import dip_evidence, dips_are_estimates_merged, finite_slots, ingest_recording
+
     shown, cwd = task["path"], Path(task["cwd"])
     path, f, o = cwd / shown, task["format"], task["options"]
     st, chunk, ctx = task["state"], task["chunk"], task["ctx"]
@@ -186,6 +194,8 @@ def _run_task(task: dict[str, Any]) -> dict[str, Any]:
 
 def _exact_states(tasks: list[dict[str, Any]], results: list[dict[str, Any]]) -> dict[int, dict[str, Any]]:
     """The true state of every chunk task from the stats its file's chunks reported."""
+    from handpipe.stages.glove.ingest import dips_are_estimates_merged
+
     exact: dict[int, dict[str, Any]] = {}
     by_file: dict[int, list[int]] = {}
     for i, t in enumerate(tasks):
@@ -312,6 +322,8 @@ def merge_recordings(tasks: list[dict[str, Any]], results: list[dict[str, Any]])
 
 def _merged_rate(kept: list[dict[str, Any]]) -> float | None:
     """1 / median step of the kept t's of the whole recording, from the chunks' step counts (exact)."""
+    import numpy as np
+
     vals = [np.asarray(s["dt_values"], dtype=np.float64) for s in kept]
     cnts = [np.asarray(s["dt_counts"], dtype=np.int64) for s in kept]
     for a, b in zip(kept[:-1], kept[1:]):   # the step across each chunk boundary
@@ -327,6 +339,8 @@ def _merged_rate(kept: list[dict[str, Any]]) -> float | None:
 
 
 def quarantine_table(recs: list[dict[str, Any]]) -> pd.DataFrame:
+    import pandas as pd
+
     qs = [q for m in recs for g in m["quarantine"] for q in g]
     if not qs:
         return pd.DataFrame({"source": pd.Series(dtype=str), "line": pd.Series(dtype="int64"),
@@ -335,5 +349,7 @@ def quarantine_table(recs: list[dict[str, Any]]) -> pd.DataFrame:
 
 
 def layouts_check(name: str | None) -> None:
+    from handpipe.stages.glove.layouts import load_layout
+
     if name:
         load_layout(name)

@@ -14,16 +14,15 @@ import shutil
 import uuid
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any, Iterator
-
-import pandas as pd
-import pyarrow as pa
-import pyarrow.dataset as pads
-import pyarrow.parquet as pq
+from typing import TYPE_CHECKING, Any, Iterator
 
 from handpipe.schemas import SCHEMA_METADATA_KEY, SchemaError, TableSchema, load_table_schema, schema_from_arrow
 
 from .errors import HandpipeError
+
+if TYPE_CHECKING:  # for annotations only: the modules are imported inside the functions that use them
+    import pandas as pd
+    import pyarrow as pa
 
 
 def _tmp_sibling(path: Path) -> Path:
@@ -66,6 +65,9 @@ def write_json_atomic(path: Path, obj: Any) -> None:
 
 def to_arrow(df: pd.DataFrame, schema: TableSchema, extra_metadata: dict[str, Any] | None = None) -> pa.Table:
     """Validate and convert column by column (no intermediate DataFrame copy)."""
+    import pandas as pd
+    import pyarrow as pa
+
     schema.validate(df)
     names = schema.column_names + [c for c in df.columns if c not in schema.column_names]
     aschema = schema.arrow_schema(names)
@@ -147,6 +149,8 @@ def data_files(root: Path) -> list[Path]:
 
 def count_rows(root: Path) -> int:
     """Rows of a table from its Parquet footers (no data read)."""
+    import pyarrow.parquet as pq
+
     return sum(pq.ParquetFile(f).metadata.num_rows for f in data_files(root))
 
 
@@ -164,6 +168,8 @@ def _path_partitions(f: Path, root: Path) -> dict[str, str]:
 
 def check_staged(root: Path, schema: TableSchema) -> None:
     """A staged table's footers say it is ``schema`` (name and columns): checked without reading data."""
+    import pyarrow.parquet as pq
+
     files = data_files(root)
     if not files:
         raise SchemaError(f"{root}: staged table {schema.name!r} has no Parquet files")
@@ -188,6 +194,9 @@ def _key_groups(f: Path, root: Path, columns: tuple[str, ...]):
     Vectorised (factorize per column, codes re-densified after each): millions of rows in a fraction of a second.
     """
     import numpy as np
+    import pandas as pd
+    import pyarrow as pa
+    import pyarrow.parquet as pq
 
     parts = _path_partitions(f, root)
     inner = [c for c in columns if c not in parts]
@@ -229,6 +238,8 @@ def merge_into(staged_root: Path, old_root: Path, schema: TableSchema, columns: 
     replaced rows are rewritten without them.  Returns counts of keys added / replaced / kept.
     """
     import numpy as np
+    import pyarrow as pa
+    import pyarrow.parquet as pq
 
     keys = {tuple(str(x) for x in k) for k in keys}
     new_keys: set[tuple[str, ...]] = set()
@@ -303,6 +314,8 @@ def write_common_metadata(root: Path | str, schema: TableSchema | str, columns: 
     """``root/_common_metadata``: the table's Arrow schema and metadata (as a part's footer, plus the
     ``extra_metadata`` of the whole table) for a table whose parts were written one by one.  Parquet
     readers skip files starting with ``_``; ``table_metadata`` reads it first."""
+    import pyarrow.parquet as pq
+
     root = Path(root)
     if isinstance(schema, str):
         schema = load_table_schema(schema)
@@ -320,6 +333,9 @@ def write_common_metadata(root: Path | str, schema: TableSchema | str, columns: 
 def _write_parquet(table: pa.Table, path: Path, byte_stream_split: bool = False) -> None:
     # dictionary-encode only the string columns: trying it on float joint angles costs
     # several times the whole write and never pays off
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
     dict_cols = [f.name for f in table.schema if pa.types.is_string(f.type)]
     # parts of frame tables: float columns byte-stream-split before zstd (2.5x faster to write than zstd
     # alone on joint angles, files ~15 % larger); every Parquet reader (pyarrow, DuckDB, Polars) decodes it
@@ -335,6 +351,9 @@ def _write_partitioned(table: pa.Table, root: Path, part: list[str], name: str) 
     """
     from concurrent.futures import ThreadPoolExecutor
     from urllib.parse import quote
+
+    import pandas as pd
+    import pyarrow as pa
 
     for c in part:
         if table.column(c).null_count:
@@ -357,6 +376,8 @@ def _write_partitioned(table: pa.Table, root: Path, part: list[str], name: str) 
 
 
 def _stored_schema(path: Path) -> pa.Schema:
+    import pyarrow.parquet as pq
+
     if path.is_file():
         return pq.read_schema(path)
     if (path / COMMON_METADATA).is_file():   # a table written in parts: its schema and whole-table metadata
@@ -378,6 +399,11 @@ def read_table(path: Path | str, schema: TableSchema | str | None = None, column
 
     A table of a dataset is read from the snapshot this process pinned (never half of a newer commit).
     """
+    import pandas as pd
+    import pyarrow as pa
+    import pyarrow.dataset as pads
+    import pyarrow.parquet as pq
+
     path = pinned_path(path)
     if not table_exists(path):
         raise HandpipeError(f"{path}: table not found (expected a .parquet file or a directory of Parquet files)")
@@ -448,6 +474,9 @@ def scan_batches(path: Path | str, columns: list[str], batch_rows: int,
     pre-buffering, in 1 MiB pieces, so memory stays at one batch rather than one row group.
     Columns a file does not have are left out of its batches.
     """
+    import pyarrow as pa
+    import pyarrow.dataset as pads
+
     p = Path(path)
     files = table_files(p) if files is None else files
     keys = partition_keys(p, files)

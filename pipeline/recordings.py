@@ -7,15 +7,14 @@ from __future__ import annotations
 import csv
 import json
 from pathlib import Path
-from typing import Any
-
-import cv2
-import numpy as np
-
-from handpipe.stages.rgbd.frames import LAYOUT_FORMAT
-from handpipe.stages.rgbd.intrinsics import Intrinsics
+from typing import TYPE_CHECKING, Any
 
 from .io import replace_path
+
+if TYPE_CHECKING:  # for annotations only: the modules are imported inside the functions that use them
+    import numpy as np
+
+    from handpipe.stages.rgbd.intrinsics import Intrinsics
 
 
 class RecordingWriter:
@@ -41,6 +40,9 @@ class RecordingWriter:
         self.rows: list[dict[str, Any]] = []
 
     def write(self, color_rgb: np.ndarray, depth_m: np.ndarray, t: float, **meta: Any) -> int:
+        import cv2
+        import numpy as np
+
         i = len(self.rows)
         h, w = depth_m.shape
         if color_rgb.shape != (h, w, 3) or color_rgb.dtype != np.uint8:
@@ -63,6 +65,8 @@ class RecordingWriter:
         return i
 
     def close(self) -> None:
+        from handpipe.stages.rgbd.frames import LAYOUT_FORMAT
+
         cols = ["frame", "t", "color", "depth"]
         for r in self.rows:
             cols += [k for k in r if k not in cols]

@@ -24,10 +24,8 @@ from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from importlib import metadata
 from pathlib import Path
-from typing import Any, Callable, Iterable, Sequence
+from typing import TYPE_CHECKING, Any, Callable, Iterable, Sequence
 from urllib.parse import quote
-
-import pandas as pd
 
 from handpipe.schemas import load_table_schema
 
@@ -412,11 +410,16 @@ def _stage_outputs(dataset: Path, staging: Path, spec: catalog.StageSpec, rels: 
 
 
 def schema_empty_frame(schema) -> pd.DataFrame:
+    import pandas as pd
+
     return pd.DataFrame({c.name: pd.Series(dtype=io.PANDAS_EMPTY.get(c.dtype, object)) for c in schema.columns})
 
 
 # where partition tasks run (local pool or Dask): pipeline/executors.py; re-exported for the commands
 from .executors import SCHEDULER_ENV, _worker_init, partition_executor, resolve_scheduler, run_partitions  # noqa: E402,F401
+
+if TYPE_CHECKING:  # for annotations only: the modules are imported inside the functions that use them
+    import pandas as pd
 
 
 def map_partitions(fn: Callable[[Any], Any], items: Sequence[Any], jobs: int = 1,

@@ -1,0 +1,70 @@
+"""`handpipe --help`, every command's --help and shell completion start without the heavy libraries.
+
+The start-up time itself is measured by bench/bench_startup.py; this checks the import graph, which is
+what makes it fast: the libraries are imported inside the commands that compute.
+"""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+HEAVY = ("numpy", "pandas", "pyarrow", "open3d", "rerun", "matplotlib", "scipy", "sklearn", "cv2", "yourdfpy", "h5py", "distributed")
+
+# In one fresh interpreter: build the CLI, print the help of the app, of every group and of every command,
+# then report which heavy libraries got imported. Imports are cumulative, so none at the end means none for
+# any of them.
+PROBE = r"""
+import contextlib, io, json, sys
+import typer
+from handpipe.pipeline import cli
+
+root = typer.main.get_command(cli.app)
+paths = []
+def walk(cmd, path):
+    paths.append(path)
+    for name, sub in sorted(getattr(cmd, "commands", {}).items()):
+        walk(sub, path + [name])
+walk(root, [])
+codes = {}
+for p in paths:
+    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+        codes[" ".join(p)] = cli.main(p + ["--help"])
+print(json.dumps({"codes": codes, "heavy": sorted(m for m in HEAVY if m in sys.modules)}))
+"""
+
+
+def _run(code: str, env: dict[str, str] | None = None) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-c", f"HEAVY = {HEAVY!r}\n" + code], capture_output=True, text=True,
+                          env={**os.environ, **(env or {})}, timeout=300)
+
+
+def test_every_help_starts_without_heavy_libraries():
+    r = _run(PROBE)
+    assert r.returncode == 0, r.stderr[-2000:]
+    out = json.loads(r.stdout.strip().splitlines()[-1])
+    codes = out["codes"]
+    # the walk reached the whole tree (so the check below is not vacuous) and every help answered
+    assert {"", "ingest", "fit", "report", "ingest glove", "ingest rgbd", "fit retarget", "fit synergies"} <= set(codes)
+    assert len(codes) >= 15 and set(codes.values()) == {0}, codes
+    assert out["heavy"] == [], f"--help imported {out['heavy']}: import them inside the command that computes"
+
+
+def test_shell_completion_starts_without_heavy_libraries():
+    code = ("import sys\nfrom handpipe.pipeline.cli import app\n"
+            "try:\n    app(prog_name='handpipe')\nexcept SystemExit:\n    pass\n"
+            "print('HEAVY:' + ','.join(m for m in HEAVY if m in sys.modules))")
+    r = _run(code, {"_HANDPIPE_COMPLETE": "complete_bash", "COMP_WORDS": "handpipe fit re", "COMP_CWORD": "2"})
+    assert "retarget" in r.stdout, r.stdout + r.stderr[-1000:]
+    heavy = r.stdout.strip().splitlines()[-1]
+    assert heavy == "HEAVY:", heavy
+
+
+def test_a_command_still_imports_what_it_needs(tmp_path):
+    """The lazy imports are real imports: a command that computes runs (and loads pandas/pyarrow then)."""
+    code = ("import sys\nfrom handpipe.pipeline.cli import main\n"
+            "rc = main(['catalog', '--json'])\n"
+            "print('RC:%d' % rc)")
+    r = _run(code)
+    assert "RC:0" in r.stdout, r.stdout[-1000:] + r.stderr[-1000:]
