@@ -23,7 +23,7 @@ def _need(dataset: Path, table: str, hint: str):
 
 
 def _lengths(dataset: Path) -> dict:
-    from .cmd_retarget import subject_lengths
+    from handpipe.stages.subjects import subject_lengths
 
     p = dataset / catalog.TABLES["subjects"].path
     return subject_lengths(io.read_table(p)) if io.table_exists(p) else {}

@@ -263,7 +263,7 @@ def test_format_files_are_permutations_and_errors_name_the_field(run_cli, tmp_pa
 
 
 def test_simulate_keypoints_is_opt_in_and_leaves_the_other_files_alone(run_cli, tmp_path):
-    from handpipe.pipeline.cmd_simulate import run_simulation
+    from handpipe.stages.simulate import run_simulation
 
     run_simulation(tmp_path / "a", n_subjects=1, grasps="pen:write", seed=3, rgbd=False, rate=40.0)
     run_simulation(tmp_path / "b", n_subjects=1, grasps="pen:write", seed=3, rgbd=False, rate=40.0, keypoints=0.002)
