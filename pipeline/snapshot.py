@@ -35,6 +35,7 @@ from pathlib import Path
 from typing import Any, Callable, Iterator
 
 from .errors import HandpipeError
+from .io import sha256_file  # the one file hash (io imports this module only inside functions)
 
 META = ".handpipe"
 MANIFEST = "manifest.json"
@@ -324,15 +325,6 @@ def holds_lock(dataset: Path) -> bool:
 
 
 # ---------------------------------------------------------------------------------------------- hashing
-def sha256_file(path: Path, chunk: int = 1 << 22) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while True:
-            b = f.read(chunk)
-            if not b:
-                break
-            h.update(b)
-    return h.hexdigest()
 
 
 def entry_hash(files: dict[str, str]) -> str:

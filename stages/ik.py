@@ -68,25 +68,32 @@ def _groups(hand: HandModel, fingers: Sequence[str]) -> list[_Group]:
     return hand._cache[key]
 
 
-def _make_groups(hand: HandModel, fingers: Sequence[str]) -> list[_Group]:
-    chains = [hand.chain(f) for f in fingers]
-    sets = [set(c.vars.tolist()) for c in chains]
-    parent = list(range(len(chains)))
+def _overlap_components(sets: Sequence[set], skip_empty: bool = False) -> list[list[int]]:
+    """Indices of ``sets`` grouped so that sets sharing an element (directly or through others) are together
+    (union–find), in order of first appearance; with ``skip_empty`` empty sets are left out."""
+    parent = list(range(len(sets)))
 
     def find(i):
         while parent[i] != i:
             parent[i] = parent[parent[i]]
             i = parent[i]
         return i
-    for i in range(len(chains)):
-        for j in range(i + 1, len(chains)):
+    for i in range(len(sets)):
+        for j in range(i + 1, len(sets)):
             if sets[i] & sets[j]:
                 parent[find(i)] = find(j)
     comps: dict[int, list[int]] = {}
-    for i in range(len(chains)):
-        comps.setdefault(find(i), []).append(i)
+    for i in range(len(sets)):
+        if sets[i] or not skip_empty:
+            comps.setdefault(find(i), []).append(i)
+    return list(comps.values())
+
+
+def _make_groups(hand: HandModel, fingers: Sequence[str]) -> list[_Group]:
+    chains = [hand.chain(f) for f in fingers]
+    sets = [set(c.vars.tolist()) for c in chains]
     out = []
-    for members in comps.values():
+    for members in _overlap_components(sets):
         v = np.array(sorted(set().union(*(sets[i] for i in members))), dtype=int)
         sub = tuple(replace(chains[i], C=chains[i].C[:, v]) for i in members)
         out.append(_Group(tuple(members), sub, v))
@@ -545,22 +552,8 @@ def _task_groups(hand: HandModel, tasks: Sequence[VectorTask]) -> list[tuple[lis
                 s |= set(hand.chain(p.finger).vars.tolist())
         return s
     sets = [vars_of(t) for t in tasks]
-    parent = list(range(len(tasks)))
-
-    def find(i):
-        while parent[i] != i:
-            parent[i] = parent[parent[i]]
-            i = parent[i]
-        return i
-    for i in range(len(tasks)):
-        for j in range(i + 1, len(tasks)):
-            if sets[i] & sets[j]:
-                parent[find(i)] = find(j)
-    comps: dict[int, list[int]] = {}
-    for i in range(len(tasks)):
-        if sets[i]:
-            comps.setdefault(find(i), []).append(i)
-    return [(ks, np.array(sorted(set().union(*(sets[k] for k in ks))), dtype=int)) for ks in comps.values()]
+    comps = _overlap_components(sets, skip_empty=True)
+    return [(ks, np.array(sorted(set().union(*(sets[k] for k in ks))), dtype=int)) for ks in comps]
 
 
 def _solve_task_group(hand, tasks, chains, T, W, q_init, lo, hi, pos, lam, scale, huber_delta, chunk, max_iter, stop_tol):
