@@ -24,7 +24,9 @@ from . import config as config_mod
 from . import ui
 from .errors import HandpipeError, cli_message
 
-app = typer.Typer(
+# rich_markup_mode=None everywhere: plain help text (typer's rich help formatter alone costs more than the
+# 0.35 s start-up budget, bench/bench_startup.py)
+app = typer.Typer(rich_markup_mode=None,
     name="handpipe",
     help="Human grasp datasets: CyberGlove and RGB-D ingest, retargeting onto robot hands, "
          "postural synergies and simplified hand models, as Parquet tables and Rerun recordings.",
@@ -32,9 +34,9 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
     context_settings={"help_option_names": ["-h", "--help"]},
 )
-ingest_app = typer.Typer(help="Turn raw recordings (CyberGlove logs, RGB-D frames) into dataset tables.", no_args_is_help=True)
-fit_app = typer.Typer(help="Fit models on dataset tables: retargeting, workspace, synergies, simplified hand models.", no_args_is_help=True)
-report_app = typer.Typer(help="Report a dataset: dataset card, Rerun recording, static HTML report.", no_args_is_help=True)
+ingest_app = typer.Typer(rich_markup_mode=None, help="Turn raw recordings (CyberGlove logs, RGB-D frames) into dataset tables.", no_args_is_help=True)
+fit_app = typer.Typer(rich_markup_mode=None, help="Fit models on dataset tables: retargeting, workspace, synergies, simplified hand models.", no_args_is_help=True)
+report_app = typer.Typer(rich_markup_mode=None, help="Report a dataset: dataset card, Rerun recording, static HTML report.", no_args_is_help=True)
 app.add_typer(ingest_app, name="ingest")
 app.add_typer(fit_app, name="fit")
 app.add_typer(report_app, name="report")

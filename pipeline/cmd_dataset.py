@@ -9,7 +9,7 @@ import typer
 from . import io, runner, snapshot, ui
 from .errors import HandpipeError
 
-dataset_app = typer.Typer(help="Inspect and repair datasets: snapshots, leftovers of interrupted runs, the writer lock.",
+dataset_app = typer.Typer(rich_markup_mode=None, help="Inspect and repair datasets: snapshots, leftovers of interrupted runs, the writer lock.",
                           no_args_is_help=True)
 
 

@@ -2,10 +2,12 @@
 from __future__ import annotations
 
 from contextlib import contextmanager
-from typing import Iterator
+from typing import TYPE_CHECKING, Iterator
 
 from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+if TYPE_CHECKING:  # rich.progress is imported when a bar is shown (start-up time)
+    from rich.progress import Progress
 
 # no markup and no emoji codes: paths and file contents in messages are printed as they are ("[x]", ":x:")
 console = Console(stderr=True, highlight=False, markup=False, emoji=False)
@@ -46,7 +48,7 @@ class _NullProgress:
 
 
 class _Bar:
-    def __init__(self, progress: Progress, task) -> None:
+    def __init__(self, progress: "Progress", task) -> None:
         self._p, self._t = progress, task
 
     def advance(self, n: int = 1) -> None:
@@ -62,6 +64,8 @@ def progress(description: str, total: int | None) -> Iterator[_Bar | _NullProgre
     if _level == 0 or not console.is_terminal:
         yield _NullProgress()
         return
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
     with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                   TimeRemainingColumn(), console=console, transient=True) as p:
         yield _Bar(p, p.add_task(description, total=total))
