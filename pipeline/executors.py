@@ -177,3 +177,12 @@ def _worker_init() -> None:
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    single_threaded_blas()
+
+
+def single_threaded_blas() -> None:
+    """One BLAS thread in a process that runs partition tasks: the processes already fill the cores, and OpenBLAS's
+    own threads (two per worker on a 2-core host) only spin and contend beside them."""
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(limits=1, user_api="blas")

@@ -267,3 +267,37 @@ def test_ninapro_mat_via_cli(run_cli, tmp_path):
     assert gl.grasp.iloc[150] == "ninapro_4" and pd.isna(gl.grasp.iloc[0]) and gl.phase.iloc[350] == "movement_rep2"
     s = io.read_table(ds / "glove_sensors").sort_values("frame")
     np.testing.assert_allclose(s[list(L22.sensors)].to_numpy(), 0.01 * (g - 100.0))
+
+
+@pytest.mark.parametrize("value", ["grasp", "", "Tasse mit Henkel ☕", None])
+def test_constant_string_columns_equal_arrow_built_ones(value):
+    """The per-chunk label columns are built from buffers (no cast): the same array Arrow builds from Python strings,
+    valid, of Arrow's string type, and for a 0-row chunk too."""
+    import pyarrow as pa
+
+    from handpipe.stages.glove.ingest import _const_str
+
+    for m in (0, 1, 7, 1000):
+        a = _const_str(value, m)
+        a.validate(full=True)
+        assert a.type == pa.string()
+        assert a.equals(pa.array([value] * m, type=pa.string()))
+
+
+def test_part_hash_is_the_hash_of_the_file_written(tmp_path):
+    """write_part streams the encoder's pages to the file and its hash: the digest it returns is the file's sha256."""
+    import hashlib
+
+    import pyarrow as pa
+
+    from handpipe.schemas import load_table_schema
+
+    schema = load_table_schema("quarantine")
+    rng = np.random.default_rng(3)
+    t = pa.table({"source": ["f.txt"] * 500, "line": rng.integers(1, 10**6, 500), "reason": ["bad"] * 500,
+                  "content": [f"x{i}" * (i % 9) for i in range(500)]})
+    p = tmp_path / "part-00000.parquet"
+    rows, digest = io.write_part(p, t, schema, digest=True)
+    assert rows == 500
+    assert digest == hashlib.sha256(p.read_bytes()).hexdigest()
+    assert io.read_table(p)["content"].tolist() == t.column("content").to_pylist()

@@ -195,12 +195,17 @@ def _strings(values) -> pa.Array:
 
 
 def _const_str(value: str | None, m: int) -> pa.Array:
-    """A string column holding one value (or nulls), built in Arrow: 5x faster than from Python objects."""
+    """A string column holding one value (or nulls), built from its buffers: no Python object per row, and no
+    dictionary cast (a cast imports pyarrow.compute: ~0.15 s in every fresh worker process)."""
     import pyarrow as pa
 
     if value is None:
         return pa.nulls(m, pa.string())
-    return pa.DictionaryArray.from_arrays(_numeric(np.zeros(m, dtype=np.int32)), _strings([value])).cast(pa.string())
+    b = str(value).encode()
+    if m * len(b) >= 2**31 - 1:   # past 32-bit string offsets (gigabytes of one label): the cast path, as before
+        return pa.DictionaryArray.from_arrays(_numeric(np.zeros(m, dtype=np.int32)), _strings([value])).cast(pa.string())
+    offsets = np.arange(m + 1, dtype=np.int32) * np.int32(len(b))
+    return pa.Array.from_buffers(pa.string(), m, [None, pa.py_buffer(offsets), pa.py_buffer(b * m)])
 
 
 def _str_array(values: np.ndarray) -> pa.Array:
