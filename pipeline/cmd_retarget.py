@@ -130,6 +130,9 @@ def retarget_cmd(
     smooth: bool = typer.Option(True, "--smooth/--no-smooth", help="Sequences (a frame column): couple neighbouring frames by the config's step regulariser (smoothing.step_weight) so redundant fingers do not jump between equivalent postures. --no-smooth: each frame on its own (position: the fastest, exact)."),
     lowpass_alpha: Optional[float] = options.number(None, "--lowpass", gt=0, le=1, help="Exponential low-pass filter of the joint trajectories, y = ALPHA*q + (1-ALPHA)*y_prev per trial (0 < ALPHA <= 1; 1 = off). Default off."),
     jobs: int = options.number(1, "--jobs", "-j", ge=0, le=4096, integer=True, help="Local worker processes, one recording each (0: one per CPU). The table is the same whatever the number."),
+    scheduler: Optional[str] = typer.Option(None, "--scheduler", help="Run the recordings on a Dask cluster: tcp://HOST:8786, "
+                                            "or local:N for N local worker processes (default: $HANDPIPE_SCHEDULER, "
+                                            "[runner] scheduler, else the local pool of --jobs). See docs/cluster.md."),
     force: bool = typer.Option(False, "--force", help="Re-run even if inputs and parameters are unchanged."),
     wait: Optional[float] = options.wait(),
 ) -> None:
@@ -227,6 +230,7 @@ def retarget_cmd(
               "lowpass": lowpass_alpha, "config": {k: v for k, v in cfg.items() if k != "sources"}}
 
     njobs = (os.cpu_count() or 1) if jobs == 0 else max(1, jobs)
+    sched = runner.resolve_scheduler(scheduler)
 
     def compute(ctx: runner.StageContext) -> runner.StageOutput:
         from handpipe.stages import retarget as rt
@@ -253,15 +257,20 @@ def retarget_cmd(
                        mapping=mapping, reference=reference, align_fingers=align_fingers, tol=tol, max_iter=max_iter,
                        restarts=restarts, objective=objective, config=cfg, smooth=smooth, lowpass_alpha=lowpass_alpha, **kw)
         kw = None
-        parts_dir = ctx.staging / pieces.PARTS_DIR
+        # absolute paths: a worker of a cluster runs in another directory (on another host: the same shared filesystem)
+        parts_dir = (ctx.staging / pieces.PARTS_DIR).resolve()
         parts_dir.mkdir(parents=True, exist_ok=True)
-        src = {k: p[k] for k in ("root", "files", "columns")} if "root" in p else None
+        src = None
+        if "root" in p:
+            src = {"root": Path(p["root"]).resolve(), "files": [Path(f).resolve() for f in p["files"]], "columns": p["columns"],
+                   "shown": source}
         n_ex = min(njobs, len(tasks)) or 1
+        inline = n_ex == 1 and sched is None
         with ui.progress(f"retarget → {name} ({objective})", total=p["rows"]) as bar, \
-                runner.partition_executor(n_ex, None, len(tasks)) as ex:
+                runner.partition_executor(n_ex, sched, len(tasks)) as ex:
             for t in tasks:
                 t.update(setup=st, parts_dir=str(parts_dir), source=src)
-                if n_ex == 1:
+                if inline:
                     t["progress"] = bar.advance   # in this process: the bar follows the solves
             results = runner.run_partitions(ex, pieces.run_task, tasks)
         info = rtt.merge_info([r["info"] for r in results])

@@ -225,6 +225,7 @@ def run_task(task: dict[str, Any]) -> dict[str, Any]:
     reader = None
     schema = None
     if "frame" not in task["recs"][0]:
+        _check_readable(src, {fi for r in task["recs"] for fi, _, _ in r["runs"]})
         reader = io.RowReader(src["root"], src["files"], src["columns"], SCAN_ROWS)
         schema = schema_from_arrow(io._stored_schema(Path(src["root"])))
 
@@ -249,6 +250,23 @@ def run_task(task: dict[str, Any]) -> dict[str, Any]:
     if reader is not None:
         reader.close()
     return {"index": task["index"], "parts": parts, "info": merge_info(infos), "frames": task["n"]}
+
+
+def _check_readable(src: dict[str, Any], files: set[int]) -> None:
+    """The input files of a task, as the worker that runs it sees them: one that it cannot open is one line naming it
+    (the command saw it; a cluster worker on another host sees only what a shared filesystem gives it)."""
+    import os
+
+    from .errors import InputError
+
+    for fi in sorted(files):
+        f = Path(src["files"][fi])
+        if not os.access(f, os.R_OK):
+            import socket
+
+            raise InputError.at(f, None, f"a file of the input table {src.get('shown') or src['root']} that every worker can "
+                                "read (inputs and dataset on a shared filesystem, see docs/cluster.md)",
+                                f"no readable file there on worker host {socket.gethostname()}")
 
 
 def summary_reader(path: Path, columns: list[str]) -> Callable:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import threading
 import time
@@ -345,3 +346,39 @@ def test_rgbd_tables_are_the_same_on_a_local_cluster(cluster, tmp_path):
     for t in ("frames", "markers", "palm_pose", "fingertips"):
         assert sorted(k for k in runs["j1"] if k.startswith(t + "/") and k.endswith(".parquet")) == \
             [f"{t}/subject=S2/session=1/part-{i:05d}.parquet" for i in range(-(-n // 2))]
+
+
+def test_retarget_table_is_the_same_on_a_local_cluster(cluster, make_glove, tmp_path, monkeypatch):
+    """fit retarget's recordings (pieces of a long one continuing each other's state) on a Dask cluster: the same
+    table file, byte for byte, as in this process and on the local pool."""
+    from handpipe.pipeline import retarget_pieces as pieces
+
+    monkeypatch.setattr(pieces, "PIECE_ROWS", 256)   # planned here: the long recording is cut into pieces
+    src = tmp_path / "src"
+    g = make_glove(n_subjects=2, trials_per_grasp=1, frames=300, seed=4)
+    io.write_table(src / "glove", g, "glove")
+    addr = cluster[0].scheduler_address
+    files = {}
+    for name, extra in (("j1", ("--jobs", "1")), ("j2", ("--jobs", "2")), ("cluster", ("--scheduler", addr))):
+        ds = tmp_path / name
+        shutil.copytree(src, ds, symlinks=True)
+        code, out, err = run_cli("fit", "retarget", "--in", str(ds), "--robot", "dexmart", "--max-iter", "20", *extra)
+        assert code == 0, err
+        files[name] = io.pinned_path(ds / "retarget" / "dexmart.parquet").read_bytes()
+        assert _manifest(ds)["summary"]["frames"] == len(g)
+    assert files["j2"] == files["j1"] and files["cluster"] == files["j1"]
+
+
+def test_a_retarget_worker_that_cannot_open_the_input_names_the_file(cluster, make_glove, tmp_path):
+    from handpipe.pipeline import retarget_pieces as pieces
+    from handpipe.pipeline.errors import InputError
+
+    io.write_table(tmp_path / "ds" / "glove", make_glove(n_subjects=1, trials_per_grasp=1, frames=40, seed=2), "glove")
+    p = pieces.plan(tmp_path / "ds" / "glove", tips=False)
+    src = {"root": p["root"], "files": p["files"], "columns": p["columns"], "shown": "ds/glove"}
+    task = {**p["tasks"][0], "setup": None, "parts_dir": str(tmp_path / "parts"), "source": src}
+    victim = Path(p["files"][task["recs"][0]["runs"][0][0]])
+    victim.unlink()   # the coordinator planned from it; the worker does not see it
+    with runner.partition_executor(1, cluster[0].scheduler_address) as ex, pytest.raises(InputError, match=str(victim)) as e:
+        runner.run_partitions(ex, pieces.run_task, [task])
+    assert "\n" not in str(e.value) and "ds/glove" in str(e.value)
