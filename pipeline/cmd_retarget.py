@@ -23,6 +23,10 @@ if TYPE_CHECKING:  # for annotations only: the modules are imported inside the f
 
 
 # --------------------------------------------------------------------------- inputs
+CSV_INPUT = "input.csv.parquet"   # a CSV --fingertips / --keypoints file, converted in the staging area
+CSV_TEXT_COLUMNS = ("subject", "session", "trial", "grasp", "object", "phase")   # ids and labels: text, as the file has them
+
+
 def read_any_table(path: Path) -> pd.DataFrame:
     """A Parquet file/dataset (handpipe table or plain) or a CSV file."""
     import pandas as pd
@@ -62,7 +66,7 @@ def _tips_facts(p: dict, source: str) -> dict:
     from handpipe.stages import retarget as rt
     from handpipe.stages.retarget_table import check_fingertips
 
-    empty = _empty_like(p, None)
+    empty = _empty_like(p)
     check_fingertips(empty, source)
     cols = rt.tip_columns(empty)
     if not cols:
@@ -75,13 +79,11 @@ def _tips_facts(p: dict, source: str) -> dict:
     return {"tip_fingers": present, "tip_columns": cols, "open_hand": p["open_hand"]}
 
 
-def _empty_like(p: dict, df) -> pd.DataFrame:
+def _empty_like(p: dict) -> pd.DataFrame:
     """No rows, the input's columns and types."""
     import pandas as pd
     import pyarrow.parquet as pq
 
-    if df is not None:
-        return df.iloc[:0].copy()
     files = p["files"]
     if not files:
         return io.read_table(p["root"])
@@ -183,12 +185,14 @@ def retarget_cmd(
     # the input is streamed piece by piece (pipeline/retarget_pieces.py): here only where it is
     source = ""
     tips_path: Optional[Path] = None     # a fingertips / keypoints table (a dataset's, or a Parquet file)
-    tips_df = None                       # a CSV file of fingertips: read whole by pandas
+    tips_csv: Optional[Path] = None      # a CSV file of fingertips / keypoints: converted to Parquet batch by batch
     glove_path: Optional[Path] = None
     if method != "joint-map":
         if fingertips is not None:
-            if not fingertips.exists() or fingertips.suffix.lower() == ".csv":
-                tips_df = read_any_table(fingertips)
+            if not fingertips.exists():
+                raise InputError(f"{fingertips}: file not found")
+            if fingertips.suffix.lower() == ".csv":
+                tips_csv = fingertips
             else:
                 _check_parquet(fingertips)
                 tips_path = fingertips
@@ -203,7 +207,7 @@ def retarget_cmd(
             tips_path = dataset / catalog.TABLES["keypoints"].path
             input_tables.append("keypoints")
             source = str(dataset / "keypoints")
-    if tips_df is None and tips_path is None:
+    if tips_csv is None and tips_path is None:
         if dataset is None or not io.table_exists(dataset / catalog.TABLES["glove"].path):
             where = dataset or fingertips
             raise HandpipeError(f"{where}: expected a fingertips/ or glove/ table to retarget, found neither "
@@ -242,17 +246,16 @@ def retarget_cmd(
         if glove_path is not None:
             p = pieces.plan(glove_path, tips=False)
             tasks = p["tasks"]
-        elif tips_path is not None:
-            p = pieces.plan(tips_path, tips=True)
+        else:
+            path = tips_path
+            if tips_csv is not None:
+                # a CSV file streams like a Parquet table: converted batch by batch into the staging area (memory:
+                # one batch), removed before the commit; its rows keep the file's order, so errors name its lines
+                path = ctx.staging / CSV_INPUT
+                io.csv_to_parquet(tips_csv, path, strings=CSV_TEXT_COLUMNS, floats=lambda c: c[-2:] in ("_x", "_y", "_z"))
+            p = pieces.plan(path, tips=True)
             tasks = p["tasks"]
             kw = _tips_facts(p, source)
-        else:
-            df = rtt.sort_frames(tips_df.copy())
-            if "sample" not in df.columns and "frame" in df.columns:
-                df["sample"] = df["frame"]
-            kw = {"tip_fingers": rtt.check_fingertips(df, source), "tip_columns": rt.tip_columns(df), "open_hand": df}
-            tasks = pieces.frame_plan(df)
-            p = {"rows": len(df)}
         st = rtt.setup(hand, glove=glove_path is not None, source=source, lengths=lengths, scale=scale, method=method,
                        mapping=mapping, reference=reference, align_fingers=align_fingers, tol=tol, max_iter=max_iter,
                        restarts=restarts, objective=objective, config=cfg, smooth=smooth, lowpass_alpha=lowpass_alpha, **kw)
@@ -260,10 +263,8 @@ def retarget_cmd(
         # absolute paths: a worker of a cluster runs in another directory (on another host: the same shared filesystem)
         parts_dir = (ctx.staging / pieces.PARTS_DIR).resolve()
         parts_dir.mkdir(parents=True, exist_ok=True)
-        src = None
-        if "root" in p:
-            src = {"root": Path(p["root"]).resolve(), "files": [Path(f).resolve() for f in p["files"]], "columns": p["columns"],
-                   "shown": source}
+        src = {"root": Path(p["root"]).resolve(), "files": [Path(f).resolve() for f in p["files"]], "columns": p["columns"],
+               "shown": source}
         n_ex = min(njobs, len(tasks)) or 1
         inline = n_ex == 1 and sched is None
         with ui.progress(f"retarget → {name} ({objective})", total=p["rows"]) as bar, \
@@ -280,8 +281,12 @@ def retarget_cmd(
         if parts:
             io.write_parts_as_file(parts, final, "retarget", meta)
         else:   # an input without rows: the empty table of one empty piece
-            table, _ = rtt.retarget_piece(st, _empty_like(p, tips_df))
+            table, _ = rtt.retarget_piece(st, _empty_like(p))
             io.write_table(final, table, "retarget", meta, atomic=False)
+        # the snapshot holds the table only: not the (emptied) pieces directory, not a converted CSV input
+        parts_dir.rmdir()
+        if tips_csv is not None:
+            (ctx.staging / CSV_INPUT).unlink()
         summary = rt.retarget_summary_batches(pieces.summary_reader(final, list(rt.SUMMARY_COLUMNS)), st.fingers, tol,
                                               info["solve_s"], notes)
         return runner.StageOutput(staged={"retarget": final}, summary=summary)

@@ -13,12 +13,12 @@ import os
 import shutil
 import uuid
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Callable, Iterator
+from typing import TYPE_CHECKING, Any, Callable, Iterator, Sequence
 
 from handpipe.schemas import SCHEMA_METADATA_KEY, SchemaError, TableSchema, load_table_schema, schema_from_arrow
 from handpipe.schemas.files import _tmp_sibling, replace_path, staged_path  # noqa: F401  (io's API)
 
-from .errors import HandpipeError
+from .errors import HandpipeError, InputError
 
 if TYPE_CHECKING:  # for annotations only: the modules are imported inside the functions that use them
     import pandas as pd
@@ -693,6 +693,74 @@ class RowReader:
 
     def close(self) -> None:
         self._scan.clear()
+
+
+CSV_BATCH_ROWS = 1 << 16
+
+
+def csv_to_parquet(src: Path | str, dest: Path | str, *, strings: Sequence[str] = (), floats: Callable[[str], bool] = lambda c: False,
+                   batch_rows: int | None = None) -> int:
+    """A CSV table as one Parquet file at ``dest``, read and written ``batch_rows`` rows at a time (memory: one batch,
+    whatever the file's size).  Column types: ``strings`` always text, columns where ``floats(name)`` float64, the
+    others as pandas infers them from the first batch; later batches are cast to those types.  A parse error or a
+    value that does not fit its column's type is an InputError naming the file and the lines.  Returns the rows."""
+    import numpy as np
+    import pandas as pd
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    src, dest = Path(src), Path(dest)
+    batch_rows = batch_rows or CSV_BATCH_ROWS
+
+    def parse_error(e: Exception) -> InputError:
+        return InputError(f"{src}: expected a CSV table, found a parse error: {' '.join(str(e).split())}")
+    try:
+        head = list(pd.read_csv(src, nrows=0).columns)
+    except Exception as e:  # noqa: BLE001 - pandas raises several parser error types
+        raise parse_error(e) from e
+    dtype = {c: str for c in head if c in strings}
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    schema = None
+    writer = None
+    n = 0
+    try:
+        for chunk in pd.read_csv(src, chunksize=batch_rows, dtype=dtype):
+            t = pa.Table.from_pandas(chunk, preserve_index=False)
+            if schema is None:
+                schema = pa.schema([pa.field(f.name, pa.float64() if floats(f.name) and f.name not in strings else
+                                             pa.string() if pa.types.is_large_string(f.type) or f.name in strings
+                                             else f.type) for f in t.schema])
+                writer = pq.ParquetWriter(dest, schema, compression="zstd")
+            cols = []
+            for f in schema:
+                try:
+                    cols.append(t.column(f.name).cast(f.type))
+                except (pa.ArrowInvalid, pa.ArrowNotImplementedError) as e:
+                    col = chunk[f.name]
+                    where = f"{n + 2}-{n + 1 + t.num_rows}"    # lines (the header is line 1)
+                    found = f"values that do not convert ({' '.join(str(e).split())[:120]})"
+                    if pa.types.is_integer(f.type) or pa.types.is_floating(f.type):
+                        bad = np.flatnonzero(pd.to_numeric(col, errors="coerce").isna().to_numpy() & col.notna().to_numpy())
+                        if bad.size:
+                            where, found = str(n + 2 + int(bad[0])), f"{str(col.iloc[int(bad[0])])[:40]!r}"
+                    raise InputError(f"{src}:{where}: expected a number in column {f.name!r} ({f.type}"
+                                     + ("" if floats(f.name) else f", as in the first {batch_rows} rows") + f"), found {found}"
+                                     if pa.types.is_integer(f.type) or pa.types.is_floating(f.type) else
+                                     f"{src}:{where}: expected column {f.name!r} as in the first {batch_rows} rows ({f.type}), "
+                                     f"found {found}") from None
+            writer.write_table(pa.Table.from_arrays(cols, schema=schema))
+            n += t.num_rows
+    except InputError:
+        raise
+    except (ValueError, pd.errors.ParserError) as e:
+        raise parse_error(e) from e
+    finally:
+        if writer is not None:
+            writer.close()
+    if writer is None:   # a header without rows
+        pq.write_table(pa.Table.from_pandas(pd.DataFrame({c: pd.Series([], dtype=object if c in strings else float)
+                                                          for c in head}), preserve_index=False), dest)
+    return n
 
 
 def write_parts_as_file(parts: list[Path], path: Path | str, schema: TableSchema | str,

@@ -11,8 +11,9 @@ each piece as a part file into the staging area, returning only the small per-pi
 independent: with ``--jobs`` they run in parallel; the parts are then copied in table order into the one table
 file ``retarget/<robot>.parquet`` (``io.write_parts_as_file``), so the table is the same whatever ``--jobs``.
 
-A recording whose rows are not stored in frame order (or a CSV input, read whole by pandas) is read whole and
-sorted in memory: memory is then bounded by the largest such recording, not by the table.
+A recording whose rows are not stored in frame order is read whole and sorted in memory: memory is then bounded
+by the largest such recording, not by the table.  A CSV input is first converted to Parquet batch by batch
+(``io.csv_to_parquet``, by the command) and then streamed the same way.
 """
 from __future__ import annotations
 
@@ -143,27 +144,6 @@ def pa_is_number(t) -> bool:
     return pa.types.is_integer(t) or pa.types.is_floating(t)
 
 
-def frame_plan(df: pd.DataFrame, piece_rows: int | None = None) -> list[dict[str, Any]]:
-    """Tasks of a table already in memory and sorted (a CSV file): one per recording, its rows as a DataFrame."""
-    import numpy as np
-
-    piece_rows = piece_rows or PIECE_ROWS
-    ids = [c for c in IDS if c in df.columns]
-    n = len(df)
-    if not ids or not n:
-        starts = [0]
-    else:
-        change = np.zeros(n - 1, bool)
-        for c in ids:
-            v = df[c].to_numpy(dtype=object)
-            change |= ~((v[1:] == v[:-1]) | (df[c].isna().to_numpy()[1:] & df[c].isna().to_numpy()[:-1]))
-        starts = [0] + (np.flatnonzero(change) + 1).tolist()
-    ends = starts[1:] + [n]
-    subj = df["subject"].to_numpy(dtype=object) if "subject" in df.columns and n else None
-    return group_recordings([{"key": (subj[a],) if subj is not None else (), "frame": df.iloc[a:b], "n": b - a, "row0": a,
-                              "streamable": True} for a, b in zip(starts, ends)], piece_rows)
-
-
 def group_recordings(recs: list[dict[str, Any]], piece_rows: int) -> list[dict[str, Any]]:
     """Tasks from recordings in table order: consecutive short recordings of one subject together (one batched
     solve, as the whole table would be solved) up to ``piece_rows`` rows; a longer recording alone, in pieces."""
@@ -179,7 +159,7 @@ def group_recordings(recs: list[dict[str, Any]], piece_rows: int) -> list[dict[s
     return tasks
 
 
-def _pieces(task: dict[str, Any], reader: io.RowReader | None, conform: Callable) -> Any:
+def _pieces(task: dict[str, Any], reader: io.RowReader, conform: Callable) -> Any:
     """(first row within the recording, piece DataFrame) in order."""
     import pandas as pd
     import pyarrow as pa
@@ -190,14 +170,12 @@ def _pieces(task: dict[str, Any], reader: io.RowReader | None, conform: Callable
     recs = task["recs"]
 
     def whole(rec):
-        if "frame" in rec:
-            return rec["frame"]
         return conform(pa.concat_tables([reader.read(*r) for r in rec["runs"]], promote_options="permissive").to_pandas())
     if len(recs) > 1 or task["n"] <= step:   # whole short recordings: one piece
         yield 0, pd.concat([whole(r) for r in recs], ignore_index=True) if len(recs) > 1 else whole(recs[0]).reset_index(drop=True)
         return
     rec = recs[0]
-    if "frame" in rec or not rec["streamable"]:   # in memory, or not in frame order in the files: read whole, sorted
+    if not rec["streamable"]:   # not in frame order in the files: read whole, sorted
         df = sort_frames(whole(rec))
         for a in range(0, max(len(df), 1), step):
             yield a, df.iloc[a:a + step].reset_index(drop=True)
@@ -222,19 +200,14 @@ def run_task(task: dict[str, Any]) -> dict[str, Any]:
     from handpipe.stages.retarget_table import merge_info, retarget_piece
 
     src = task["source"]
-    reader = None
-    schema = None
-    if "frame" not in task["recs"][0]:
-        _check_readable(src, {fi for r in task["recs"] for fi, _, _ in r["runs"]})
-        reader = io.RowReader(src["root"], src["files"], src["columns"], SCAN_ROWS)
-        schema = schema_from_arrow(io._stored_schema(Path(src["root"])))
+    _check_readable(src, {fi for r in task["recs"] for fi, _, _ in r["runs"]})
+    reader = io.RowReader(src["root"], src["files"], src["columns"], SCAN_ROWS)
+    schema = schema_from_arrow(io._stored_schema(Path(src["root"])))
 
     def conform(df):
         if df is None:
             raise RuntimeError("retarget: a piece without rows")
-        if schema is not None:
-            return io._conformed(df, schema, Path(src["root"]), True)
-        return df
+        return io._conformed(df, schema, Path(src["root"]), True)
 
     carry = None
     infos, parts = [], []
@@ -247,8 +220,7 @@ def run_task(task: dict[str, Any]) -> dict[str, Any]:
         parts.append(str(p))
         infos.append(info)
         del table, df
-    if reader is not None:
-        reader.close()
+    reader.close()
     return {"index": task["index"], "parts": parts, "info": merge_info(infos), "frames": task["n"]}
 
 

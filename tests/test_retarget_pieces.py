@@ -140,9 +140,11 @@ def test_rows_stored_out_of_order_are_sorted_per_recording(make_glove, glove_row
     pd.testing.assert_frame_equal(df, _as_table(whole, tmp_path / "whole.parquet"), check_exact=True)
 
 
-def test_fingertips_parquet_streamed_equals_csv_read_whole(run_cli, tmp_path, small_pieces):
+def test_fingertips_parquet_and_csv_give_the_same_table(run_cli, tmp_path, small_pieces, monkeypatch):
     """A fingertips table with open-hand rows (the finger lengths to scale to): streamed from Parquet (plan's
-    open-hand rows and finger scan) and read whole from CSV give the same table."""
+    open-hand rows and finger scan) and from CSV (converted in batches of 100 rows, then streamed) give the same
+    table; the snapshot keeps neither the converted CSV nor the pieces."""
+    monkeypatch.setattr(io, "CSV_BATCH_ROWS", 100)
     h = load_hand("human24")
     rng = np.random.default_rng(5)
     rows = []
@@ -170,6 +172,8 @@ def test_fingertips_parquet_streamed_equals_csv_read_whole(run_cli, tmp_path, sm
         assert code == 0, err
         out[ext] = io.read_table(ds / "retarget" / "dexmart.parquet")
         assert "finger lengths measured from open-hand frames of 2 subject(s)" in err + o
+        obj = io.pinned_path(ds / "retarget" / "dexmart.parquet").parents[1]
+        assert sorted(p.name for p in obj.iterdir()) == ["retarget"], "only the table in the snapshot"
     pd.testing.assert_frame_equal(out["csv"], out["parquet"], check_exact=True)
     assert out["csv"]["little_err_m"].isna().all() and out["csv"]["residual_m"].notna().all()
 
@@ -216,3 +220,32 @@ def test_solve_tasks_continues_across_a_chunk_boundary():
                     pos0=128, q_before=a.q[-1])
     # chunks are solved one after another in both: the same problems, the same solution
     np.testing.assert_allclose(np.vstack([a.q, b.q]), whole.q, atol=1e-9, rtol=0)
+
+
+def test_csv_to_parquet_in_batches(tmp_path):
+    """A CSV converted batch by batch: ids stay text whatever a batch looks like, a column that gains blanks later keeps
+    its type (nulls), coordinates are float64; a value that does not fit is one line naming the file's line."""
+    import pyarrow.parquet as pq
+
+    n = 250
+    df = pd.DataFrame({"subject": ["01"] * 100 + ["B"] * 150, "frame": np.arange(n), "open_hand": np.arange(n) < 3,
+                       "thumb_tip_x": np.r_[np.zeros(100), np.linspace(0, 0.1, 150)]})
+    df["frame"] = df["frame"].astype(object)
+    df.loc[180, "frame"] = None
+    df.to_csv(tmp_path / "a.csv", index=False)
+    assert io.csv_to_parquet(tmp_path / "a.csv", tmp_path / "a.parquet", strings=("subject",),
+                             floats=lambda c: c.endswith("_x"), batch_rows=64) == n
+    t = pq.read_table(tmp_path / "a.parquet")
+    assert [str(f.type) for f in t.schema] == ["string", "int64", "bool", "double"]
+    assert t.column("subject").to_pylist() == df["subject"].tolist() and t.column("frame").null_count == 1
+    np.testing.assert_array_equal(t.column("thumb_tip_x").to_numpy(), df["thumb_tip_x"].to_numpy())
+    (tmp_path / "b.csv").write_text("subject,frame\n" + "A,1\n" * 70 + "A,x1\n")
+    with pytest.raises(io.InputError, match=r"b\.csv:72: expected a number in column 'frame'.*'x1'"):
+        io.csv_to_parquet(tmp_path / "b.csv", tmp_path / "b.parquet", strings=("subject",), batch_rows=64)
+    (tmp_path / "c.csv").write_text("subject,frame\nA,1\nA,2,3\n")
+    with pytest.raises(io.InputError, match=r"c\.csv: expected a CSV table, found a parse error: .*line 3") as e:
+        io.csv_to_parquet(tmp_path / "c.csv", tmp_path / "c.parquet")
+    assert "\n" not in str(e.value)
+    (tmp_path / "h.csv").write_text("subject,thumb_tip_x\n")
+    assert io.csv_to_parquet(tmp_path / "h.csv", tmp_path / "h.parquet", strings=("subject",), floats=lambda c: c.endswith("_x")) == 0
+    assert pq.read_table(tmp_path / "h.parquet").num_rows == 0
