@@ -116,6 +116,7 @@ def ingest_glove_cmd(
 ) -> None:
     """Ingest CyberGlove recordings into a dataset: calibrated sensor angles (glove_sensors/, rad), the 24-DoF human
     model joints + wrist (glove/, rad, t in s), and rejected rows with reasons (quarantine/glove.parquet)."""
+    runner.prehash(paths)   # the recording files named: hashed while the rest starts up
     from handpipe.stages.glove import formats as fmt
     from handpipe.stages.glove import sources
     from handpipe.stages.glove.layouts import load_layout
@@ -139,6 +140,7 @@ def ingest_glove_cmd(
             "allow_outside": allow_outside_paths}
     files = [p for p, _, _ in found]
     inputs = files + sources.sidecar_inputs(found, allow_outside_paths) + [Path(v) for v in (opts["calibration"], opts["mapping"], opts["annotations"]) if v]
+    runner.prehash(inputs)
     params = {**opts, "paths": [str(p.resolve()) for p in files], "formats": [f for _, f, _ in found], "max_bad_fraction": max_bad_fraction,
               "replace": replace}
     njobs = (os.cpu_count() or 1) if jobs == 0 else max(1, jobs)

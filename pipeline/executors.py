@@ -62,6 +62,11 @@ def partition_executor(jobs: int = 1, scheduler: str | None = None, n_tasks: int
             return
         from concurrent.futures import ProcessPoolExecutor  # multiprocessing: not at start-up
 
+        from threadpoolctl import threadpool_limits
+
+        # one BLAS thread in the workers: the processes fill the cores already.  Set here, before they fork: a worker
+        # then starts none, where setting it in the worker starts an OpenBLAS thread that spins ~0.1 s CPU (measured)
+        blas = threadpool_limits(limits=1, user_api="blas")
         ex = ProcessPoolExecutor(max_workers=n, initializer=_worker_init)
         try:
             yield ex
@@ -72,6 +77,8 @@ def partition_executor(jobs: int = 1, scheduler: str | None = None, n_tasks: int
             for p in procs:
                 p.terminate()
             raise
+        finally:
+            blas.restore_original_limits()
         ex.shutdown(wait=True)
         return
     import logging
@@ -177,12 +184,3 @@ def _worker_init() -> None:
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
-    single_threaded_blas()
-
-
-def single_threaded_blas() -> None:
-    """One BLAS thread in a process that runs partition tasks: the processes already fill the cores, and OpenBLAS's
-    own threads (two per worker on a 2-core host) only spin and contend beside them."""
-    from threadpoolctl import threadpool_limits
-
-    threadpool_limits(limits=1, user_api="blas")

@@ -211,13 +211,54 @@ def fingerprint(stage: str, params: dict[str, Any], inputs: Sequence[dict[str, A
     return h.hexdigest()
 
 
+_PREHASHED: dict[str, tuple[Any, tuple[int, int]]] = {}   # resolved path -> (future of its record, (size, mtime_ns))
+
+
+def _stat_key(p: Path) -> tuple[int, int]:
+    st = p.stat()
+    return st.st_size, st.st_mtime_ns
+
+
+def prehash(paths: Iterable[Path]) -> None:
+    """Start hashing input files now, in a background thread (file reads and hashlib release the GIL).  A command
+    calls it as soon as it knows its inputs: the hashing then overlaps the command's start-up (imports, argument
+    checks, planning; one core is idle then) instead of taking CPU from its work.  ``run_stage`` takes these
+    records; a file changed since is hashed again."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    todo = []
+    for p in paths:
+        p = Path(p)
+        if p.is_file() and str(p.resolve()) not in _PREHASHED:
+            todo.append(p.resolve())
+    if not todo:
+        return
+    ex = ThreadPoolExecutor(max_workers=1)
+    for p in todo:
+        _PREHASHED[str(p)] = (ex.submit(io.file_record, p), _stat_key(p))
+    ex.shutdown(wait=False)
+
+
+def _record(p: Path) -> dict[str, Any]:
+    hit = _PREHASHED.pop(str(Path(p).resolve()), None)
+    if hit is not None:
+        fut, key = hit
+        try:
+            rec = fut.result()
+            if _stat_key(Path(rec["path"])) == key:
+                return rec
+        except OSError:
+            pass   # hashed again below: the error, if any, comes from there
+    return io.file_record(p)
+
+
 def _hash_inputs(paths: list[Path]) -> list[dict[str, Any]]:
     """Input records (path, size, sha256); many files are hashed on all cores (hashlib releases the GIL)."""
     if len(paths) < 8:
-        return [io.file_record(p) for p in paths]
+        return [_record(p) for p in paths]
     from concurrent.futures import ThreadPoolExecutor
     with ThreadPoolExecutor(max_workers=os.cpu_count() or 1) as ex:
-        return list(ex.map(io.file_record, paths))
+        return list(ex.map(_record, paths))
 
 
 def _legacy_rels(dataset: Path) -> list[str]:

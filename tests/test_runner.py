@@ -104,3 +104,27 @@ def test_conform_ignores_the_frame_index(tmp_path):
     io.write_table(tmp_path / "q.parquet", q, "quarantine")
     back = io.read_table(tmp_path / "q.parquet")
     assert back["source"].tolist() == ["a", "b", "c"] and back["line"].tolist() == [1, 2, 3]
+
+
+def test_prehashed_inputs_are_the_hashes_of_the_files_run_stage_sees(_glove_df, tmp_path):
+    """prehash starts hashing early; run_stage takes those records, but hashes a file again if it changed since
+    (or vanished and came back), so the manifest always holds the hash of the file as the stage found it."""
+    import hashlib
+    import os
+
+    a, b = tmp_path / "a.txt", tmp_path / "b.txt"
+    a.write_bytes(b"x" * 5_000_000)
+    b.write_bytes(b"first")
+    runner.prehash([a, b, tmp_path / "missing.txt", tmp_path])   # files only; a missing one is left to the stage
+    assert sorted(runner._PREHASHED) == sorted(str(p.resolve()) for p in (a, b))
+    runner._PREHASHED[str(b.resolve())][0].result()   # b hashed as it was, then changed
+    b.write_bytes(b"second, longer")
+    os.utime(b, ns=(1, 1))
+
+    def compute():
+        return {"glove": _glove_df(), "glove_quarantine": pd.DataFrame({"source": [], "line": [], "reason": [], "content": []})}
+
+    runner.run_stage("ingest.glove", tmp_path / "ds", {}, [a, b], compute)
+    rec = json.loads((tmp_path / "ds" / "manifest.json").read_text())["runs"][-1]["inputs"]
+    assert [r["sha256"] for r in rec] == [hashlib.sha256(p.read_bytes()).hexdigest() for p in (a, b)]
+    assert rec[1]["size"] == len(b"second, longer") and not runner._PREHASHED
