@@ -106,7 +106,7 @@ def test_conform_ignores_the_frame_index(tmp_path):
     assert back["source"].tolist() == ["a", "b", "c"] and back["line"].tolist() == [1, 2, 3]
 
 
-def test_prehashed_inputs_are_the_hashes_of_the_files_run_stage_sees(_glove_df, tmp_path):
+def test_prehashed_inputs_are_the_hashes_of_the_files_run_stage_sees(_glove_df, tmp_path, monkeypatch):
     """prehash starts hashing early; run_stage takes those records, but hashes a file again if it changed since
     (or vanished and came back), so the manifest always holds the hash of the file as the stage found it."""
     import hashlib
@@ -115,6 +115,7 @@ def test_prehashed_inputs_are_the_hashes_of_the_files_run_stage_sees(_glove_df, 
     a, b = tmp_path / "a.txt", tmp_path / "b.txt"
     a.write_bytes(b"x" * 5_000_000)
     b.write_bytes(b"first")
+    monkeypatch.setattr(runner, "_PREHASHED", {})   # (commands of other tests that stopped early leave theirs)
     runner.prehash([a, b, tmp_path / "missing.txt", tmp_path])   # files only; a missing one is left to the stage
     assert sorted(runner._PREHASHED) == sorted(str(p.resolve()) for p in (a, b))
     runner._PREHASHED[str(b.resolve())][0].result()   # b hashed as it was, then changed
