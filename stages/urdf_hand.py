@@ -13,9 +13,15 @@
   limits) and are not model joints.
 * Mimic joints are couplings: chain joint = multiplier · master + offset.
 * Revolute and continuous (limits ±π) joints, prismatic joints; joint limits are read.
+* The compiled model is kept in a cache file (``model_cache_dir()``), keyed by the URDF's bytes, the ``tips`` and
+  ``base_link`` arguments and the code that builds it, so a command loads a URDF hand it has seen before without
+  importing yourdfpy (and trimesh, which it imports: ~0.5 s of a command's start-up).
 """
 from __future__ import annotations
 
+import hashlib
+import json
+import os
 import re
 from collections import defaultdict
 from pathlib import Path
@@ -123,8 +129,104 @@ def parse_tips(spec: str | None) -> dict[str, str] | None:
     return out
 
 
+CACHE_FORMAT = 1  # the cache file's layout (``_to_json``); the code that fills it is part of the key anyway
+
+
+def model_cache_dir() -> Path:
+    """Where compiled URDF hands are cached: ``$HANDPIPE_CACHE_DIR``, else ``$XDG_CACHE_HOME/handpipe``, else
+    ``~/.cache/handpipe``."""
+    d = os.environ.get("HANDPIPE_CACHE_DIR")
+    if d:
+        return Path(d)
+    x = os.environ.get("XDG_CACHE_HOME")
+    return (Path(x) if x else Path.home() / ".cache") / "handpipe"
+
+
+def _cache_key(data: bytes, tips: Mapping[str, str] | None, base_link: str | None) -> str:
+    """sha256 of everything the compiled model depends on: the URDF's bytes, the arguments, the cache format and the
+    source of the code that builds it (this module, ``handmodel`` and yourdfpy's parser, found without importing it)."""
+    from importlib.util import find_spec
+
+    from . import handmodel
+
+    h = hashlib.sha256()
+    h.update(json.dumps([CACHE_FORMAT, None if tips is None else list(tips.items()), base_link]).encode())
+    spec = find_spec("yourdfpy")
+    parser = [Path(spec.origin).with_name("urdf.py")] if spec is not None and spec.origin else []
+    for f in [Path(__file__), Path(handmodel.__file__), *parser]:
+        try:
+            h.update(f.read_bytes())
+        except OSError:
+            h.update(b"?")
+    h.update(data)
+    return h.hexdigest()
+
+
+def _to_json(hand: HandModel) -> dict:
+    """The path-independent part of a compiled URDF hand, exactly (floats as JSON reprs round-trip bit for bit)."""
+    def step(s: Step) -> dict:
+        return {"kind": s.kind, "M": None if s.M is None else s.M.ravel().tolist(), "joint": s.joint,
+                "scalable": s.scalable}
+    return {"format": CACHE_FORMAT, "joint_names": list(hand.joint_names), "lower": hand.lower.tolist(),
+            "upper": hand.upper.tolist(), "joint_types": list(hand.joint_types),
+            "base_link": hand.meta["base_link"], "tips": hand.meta["tips"], "proposal": hand.meta["proposal"],
+            "chains": [{"finger": c.finger, "steps": [step(s) for s in c.steps], "joint_names": list(c.joint_names),
+                        "C": c.C.tolist(), "n_indep": int(c.C.shape[1]), "c0": c.c0.tolist(), "tip_link": c.tip_link}
+                       for c in hand.chains]}
+
+
+def _from_json(d: dict, src: str, name: str | None) -> HandModel:
+    if d.get("format") != CACHE_FORMAT:
+        raise ValueError(f"cache format {d.get('format')!r}")
+    chains = []
+    for c in d["chains"]:
+        steps = tuple(Step(s["kind"], None if s["M"] is None else np.array(s["M"], float).reshape(4, 4),
+                           int(s["joint"]), bool(s["scalable"])) for s in c["steps"])
+        C = np.array(c["C"], float).reshape(len(c["joint_names"]), int(c["n_indep"]))
+        chains.append(Chain(c["finger"], steps, tuple(c["joint_names"]), C, np.array(c["c0"], float), c["tip_link"]))
+    return _model(src, name, tuple(d["joint_names"]), np.array(d["lower"], float), np.array(d["upper"], float),
+                  tuple(chains), tuple(d["joint_types"]), d["base_link"], dict(d["tips"]), d["proposal"])
+
+
+def _model(src, name, joint_names, lower, upper, chains, types, base_link, tips, proposal) -> HandModel:
+    return HandModel(name=name or Path(src).stem, joint_names=joint_names, lower=lower, upper=upper, chains=chains,
+                     joint_types=types, description=f"URDF hand {Path(src).name}", source=src,
+                     meta={"file": src, "base_link": base_link, "tips": dict(tips), "proposal": proposal})
+
+
 def load_urdf_hand(path: str | Path, tips: Mapping[str, str] | None = None, base_link: str | None = None,
-                   name: str | None = None) -> HandModel:
+                   name: str | None = None, cache: bool = True) -> HandModel:
+    """The URDF hand at ``path`` (see the module docstring).  With ``cache`` a model compiled before from the same
+    bytes, arguments and code is read from ``model_cache_dir()`` instead of parsing the file again: the strict XML
+    check is then covered too, since an entry is written only after these very bytes passed it and compiled.  A
+    damaged or unreadable entry is ignored (and rewritten); a cache directory that cannot be written is skipped."""
+    p = Path(path)
+    src = str(path)
+    if not cache:
+        return _build(src, tips, base_link, name)
+    try:
+        data = p.read_bytes()
+    except FileNotFoundError:
+        raise HandModelError(f"{p}: URDF file not found") from None
+    except OSError as e:
+        raise HandModelError(f"{p}: expected a readable URDF file, found {type(e).__name__}: {e}") from None
+    entry = model_cache_dir() / "urdf" / f"{_cache_key(data, tips, base_link)}.json"
+    try:
+        return _from_json(json.loads(entry.read_text()), src, name)
+    except (OSError, ValueError, KeyError, TypeError, IndexError, AttributeError):  # no entry yet, or a damaged one
+        pass
+    hand = _build(src, tips, base_link, name)
+    try:
+        from handpipe.schemas.files import staged_path
+
+        with staged_path(entry) as tmp:
+            tmp.write_text(json.dumps(_to_json(hand)))
+    except OSError:  # a read-only or full cache directory costs the next run the parse, nothing else
+        pass
+    return hand
+
+
+def _build(path: str, tips: Mapping[str, str] | None, base_link: str | None, name: str | None) -> HandModel:
     u = _load(str(path))
     robot = u.robot
     src = str(path)
@@ -267,10 +369,8 @@ def load_urdf_hand(path: str | Path, tips: Mapping[str, str] | None = None, base
         steps = [Step("M", np.eye(4), scalable=False)] + steps
         chains.append(Chain(f, _compile(_split_first(steps)), tuple(cj), np.array(rows), np.array(offs), tip_link=tips[f]))
 
-    hand = HandModel(name=name or Path(src).stem, joint_names=tuple(indep), lower=np.array(lower), upper=np.array(upper),
-                     chains=tuple(chains), joint_types=tuple(types), description=f"URDF hand {Path(src).name}", source=src,
-                     meta={"file": src, "base_link": base_link, "tips": dict(tips), "proposal": proposal})
-    return hand
+    return _model(src, name, tuple(indep), np.array(lower), np.array(upper), tuple(chains), tuple(types), base_link,
+                  tips, proposal)
 
 
 def _split_first(steps: list[Step]) -> list[Step]:

@@ -29,6 +29,15 @@ def repo() -> Path:
     return REPO
 
 
+@pytest.fixture(autouse=True, scope="session")
+def _private_model_cache(tmp_path_factory):
+    """Compiled URDF hands are cached under $HANDPIPE_CACHE_DIR (``stages/urdf_hand.py``): the tests use a cache
+    of their own (shared by the session and the CLI processes it starts), never the user's ~/.cache/handpipe."""
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("HANDPIPE_CACHE_DIR", str(tmp_path_factory.mktemp("handpipe-cache")))
+        yield
+
+
 def _table_of(rel: str) -> list[str]:
     """Catalog tables whose path template matches a dataset-relative path."""
     from handpipe.pipeline import catalog
