@@ -535,20 +535,14 @@ def _banded_solve(A: np.ndarray, off: np.ndarray, rhs: np.ndarray) -> np.ndarray
         return np.linalg.solve(A, rhs[:, :, None])[:, :, 0]
     from scipy.linalg import solveh_banded
 
+    # LAPACK upper band storage ab[n + i − j, j] = A[i, j] (i <= j): row n − d of the band holds the d-th
+    # superdiagonal of each block (a strided view of A); band row 0 (d = n) the coupling to the frame before
     ab = np.empty((n + 1, B, n))
-    iu, ju = np.triu_indices(n)
-    lower = np.tril_indices(n, -1)
-    # LAPACK upper band storage ab[n + i − j, j] = A[i, j]: row n − d of the band holds the d-th superdiagonal,
-    # i.e. A[:, j − d, j]; the band rows above a block's own entries hold the coupling to the frame before
-    Ab = A.copy()
-    Ab[:, lower[0], lower[1]] = 0.0
-    for d in range(n + 1):
-        if d < n:
-            ab[n - d, :, d:] = Ab[:, np.arange(n - d), np.arange(d, n)]
-            ab[n - d, :, :d] = 0.0
-        else:
-            ab[0] = 0.0
-    ab[0, 1:, :] = -off[:-1]
+    for d in range(n):
+        ab[n - d, :, d:] = A.diagonal(d, 1, 2)
+        ab[n - d, :, :d] = 0.0
+    ab[0, 0] = 0.0
+    ab[0, 1:] = -off[:-1]
     return solveh_banded(ab.reshape(n + 1, B * n), rhs.reshape(-1), lower=False, check_finite=False).reshape(B, n)
 
 
@@ -594,14 +588,20 @@ def solve_tasks(hand: HandModel, tasks: Sequence[VectorTask], targets: np.ndarra
     err = np.full((N, K), np.nan)
     iters = np.zeros(N, dtype=np.int64)
     # tasks that share no joint variable are independent problems (a palm → tip vector per finger): each group is
-    # solved on its own variables, so the systems stay small (block-diagonal structure left out)
+    # solved on its own variables, so the systems stay small (block-diagonal structure left out).  Groups of the
+    # same size (joints, tasks) are stacked into one batched solve, as if they were trials of their own: one
+    # Levenberg–Marquardt loop for all fingers instead of one per finger
+    buckets: dict[tuple[int, int], list] = {}
     for ks, v in _task_groups(hand, tasks):
-        chains = {c.finger: replace(c, C=c.C[:, v]) for c in hand.chains}
-        qg, eg, ig = _solve_task_group(hand, [tasks[k] for k in ks], chains, T[:, ks], W[:, ks], q[:, v],
-                                       hand.lower[v], hand.upper[v], pos, lam, L * L, huber_delta, chunk, max_iter,
-                                       stop_tol, np.asarray(q_before, float)[v] if cont else None)
-        q[:, v], err[:, ks] = qg, eg
-        iters += ig
+        buckets.setdefault((len(ks), len(v)), []).append((ks, v))
+    for members in buckets.values():
+        parts = [([tasks[k] for k in ks], {c.finger: replace(c, C=c.C[:, v]) for c in hand.chains}, T[:, ks], W[:, ks],
+                  q[:, v], hand.lower[v], hand.upper[v], np.asarray(q_before, float)[v] if cont else None)
+                 for ks, v in members]
+        res = _solve_task_group(hand, parts, pos, lam, L * L, huber_delta, chunk, max_iter, stop_tol)
+        for (ks, v), (qg, eg, ig) in zip(members, res):
+            q[:, v], err[:, ks] = qg, eg
+            iters += ig
     if progress:
         progress(N)
     return TaskResult(q, err, iters)
@@ -620,32 +620,47 @@ def _task_groups(hand: HandModel, tasks: Sequence[VectorTask]) -> list[tuple[lis
     return [(ks, np.array(sorted(set().union(*(sets[k] for k in ks))), dtype=int)) for ks in comps]
 
 
-def _solve_task_group(hand, tasks, chains, T, W, q_init, lo, hi, pos, lam, scale, huber_delta, chunk, max_iter, stop_tol,
-                      q_before=None):
-    N, K = T.shape[:2]
-    n = q_init.shape[1]
+def _solve_task_group(hand, parts, pos, lam, scale, huber_delta, chunk, max_iter, stop_tol):
+    """Solve G task groups of equal size at once; ``parts``: per group (tasks, chains, T (N, K, 3), W (N, K),
+    q_init (N, n), lo (n,), hi (n,), q_before (n,) or None).  In each chunk the groups' frames are stacked group
+    after group (G·B rows), each group's rows a trial of its own for the step term and the step acceptance.
+    Returns per group (q, err, iterations)."""
+    G = len(parts)
+    N, K = parts[0][2].shape[:2]
+    n = parts[0][4].shape[1]
     ck = pos // max(1, int(chunk))
-    q = q_init.copy()
-    err = np.full((N, K), np.nan)
+    qs = [pt[4].copy() for pt in parts]
+    errs = [np.full((N, K), np.nan) for _ in parts]
     iters = np.zeros(N, dtype=np.int64)
     for k in (np.unique(ck).tolist() if N else []):
         R = np.flatnonzero(ck == k)
-        B = R.size
+        B1 = R.size
+        B = G * B1
         p = pos[R]
-        prev_in = p % chunk != 0                    # the frame before is in this solve (same chunk)
-        prev_fixed = (p == k * chunk) & (p > 0)     # the frame before ends the previous chunk (solved)
-        qprev_fixed = q[np.maximum(R - 1, 0)]
-        if q_before is not None and R[0] == 0:      # row 0 continues a trial: the frame before is the piece before's
-            prev_in[0], prev_fixed[0] = False, True
-            qprev_fixed[0] = q_before
+        prev_in1 = p % chunk != 0                   # the frame before is in this solve (same chunk)
+        prev_fixed1 = (p == k * chunk) & (p > 0)    # the frame before ends the previous chunk (solved)
+        prev_in, prev_fixed = np.tile(prev_in1, G), np.tile(prev_fixed1, G)
+        qprev_fixed = np.concatenate([q[np.maximum(R - 1, 0)] for q in qs])
+        for gi, pt in enumerate(parts):
+            if pt[7] is not None and R[0] == 0:     # row 0 continues a trial: the frame before is the piece before's
+                prev_in[gi * B1], prev_fixed[gi * B1] = False, True
+                qprev_fixed[gi * B1] = pt[7]
         next_in = np.r_[prev_in[1:], False]
-        qc = np.clip(q_init[R], lo, hi)
+        next_in[B1 - 1::B1] = False                 # a group's last row: the next group's first is no neighbour
+        lo = np.repeat(np.stack([pt[5] for pt in parts]), B1, axis=0)
+        hi = np.repeat(np.stack([pt[6] for pt in parts]), B1, axis=0)
+        qc = np.clip(np.concatenate([pt[4][R] for pt in parts]), lo, hi)
         cm = (prev_in | prev_fixed).astype(float)
         cp = next_in.astype(float)
-        tg, wt = T[R], W[R]
+        tg = np.concatenate([pt[2][R] for pt in parts])
+        wt = np.concatenate([pt[3][R] for pt in parts])
 
-        def evaluate(qv, tg=tg, wt=wt):
-            V, JV = _points_fk(hand, tasks, qv, chains)
+        def evaluate(qv, tg=tg, wt=wt, B1=B1):
+            if G == 1:
+                V, JV = _points_fk(hand, parts[0][0], qv, parts[0][1])
+            else:
+                fk = [_points_fk(hand, pt[0], qv[gi * B1:(gi + 1) * B1], pt[1]) for gi, pt in enumerate(parts)]
+                V, JV = np.concatenate([a for a, _ in fk]), np.concatenate([b for _, b in fk])
             r = tg - V
             rn = np.sqrt(np.einsum("bki,bki->bk", r, r))
             loss, irls = _huber(rn, huber_delta)
@@ -669,38 +684,61 @@ def _solve_task_group(hand, tasks, chains, T, W, q_init, lo, hi, pos, lam, scale
         mu = np.full(nseg, 1e-3 * scale)
         diag = np.arange(n)
         it = 0
+        base = None
         for _ in range(max_iter):
             it += 1
-            # Gauss–Newton blocks Σ ω JᵀJ and gradients Σ ω Jᵀr, plus the step terms to both neighbours
-            Jw = (JV * np.sqrt(om)[:, :, None, None]).reshape(B, 3 * len(tasks), n)
-            A = np.swapaxes(Jw, 1, 2) @ Jw
-            g = np.einsum("bkin,bki->bn", JV * om[:, :, None, None], r)
-            if lam:
-                qnext = np.r_[qc[1:], qc[-1:]]
-                g -= lam * (cm[:, None] * (qc - prev_of(qc)) + cp[:, None] * (qc - qnext))
-            A[:, diag, diag] += (mu[seg] + lam * (cm + cp))[:, None]
+            if base is None:
+                # Gauss–Newton blocks Σ ω JᵀJ and gradients Σ ω Jᵀr, plus the step terms to both neighbours (kept
+                # while steps are rejected: only the damping changes then)
+                so = np.sqrt(om)
+                Jw = (JV * so[:, :, None, None]).reshape(B, 3 * K, n)
+                A0 = np.swapaxes(Jw, 1, 2) @ Jw
+                g = (np.swapaxes(Jw, 1, 2) @ (r * so[:, :, None]).reshape(B, 3 * K, 1))[:, :, 0]
+                if lam:
+                    qnext = np.r_[qc[1:], qc[-1:]]
+                    g -= lam * (cm[:, None] * (qc - prev_of(qc)) + cp[:, None] * (qc - qnext))
+                    A0[:, diag, diag] += (lam * (cm + cp))[:, None]
+                lo_, hi_ = qc <= lo + 1e-12, qc >= hi - 1e-12
+                base = A0, g, lo_, hi_
+            A0, g, lo_, hi_ = base
+            A = A0.copy()
+            A[:, diag, diag] += mu[seg][:, None]
             off = np.broadcast_to((lam * cp)[:, None], (B, n))
-            dq = _banded_solve(A, off, g)
-            out = ((qc <= lo + 1e-12) & (dq < 0)) | ((qc >= hi - 1e-12) & (dq > 0))
-            if out.any():
-                # joints on a limit pushed outwards leave the step: their rows and columns become identity
+            # active set: joints on a limit that the step pushes outwards leave it (their rows and columns become
+            # identity).  First guess: those the gradient pushes outwards; a joint on a limit that the reduced
+            # step still pushes outwards joins them and the step is solved again
+            out = (lo_ & (g < 0)) | (hi_ & (g > 0))
+            for _a in range(2):
                 keep = ~out
-                A = A * keep[:, :, None] * keep[:, None, :]
-                bi, ji = np.nonzero(out)
-                A[bi, ji, ji] = 1.0
-                off = off * np.r_[keep[:-1] & keep[1:], np.ones((1, n), bool)]
-                dq = _banded_solve(A, off, np.where(keep, g, 0.0))
+                if out.any():
+                    Ak = A * keep[:, :, None] * keep[:, None, :]
+                    bi, ji = np.nonzero(out)
+                    Ak[bi, ji, ji] = 1.0
+                    dq = _banded_solve(Ak, off * np.r_[keep[:-1] & keep[1:], np.ones((1, n), bool)],
+                                       np.where(keep, g, 0.0))
+                else:
+                    dq = _banded_solve(A, off, g)
+                more = keep & ((lo_ & (dq < 0)) | (hi_ & (dq > 0)))
+                if not more.any():
+                    break
+                out = out | more
+            dq = np.where(out, 0.0, dq)
             qn = np.clip(qc + dq, lo, hi)
             r2, rn2, f2, JV2, om2 = evaluate(qn)
             F2 = np.bincount(seg, f2 + step_cost(qn), nseg)
             oks = F2 <= F
             ok = oks[seg]
             gain = np.where(oks, F - F2, 0.0)
-            qc = np.where(ok[:, None], qn, qc)
-            r = np.where(ok[:, None, None], r2, r)
-            rn = np.where(ok[:, None], rn2, rn)
-            JV = np.where(ok[:, None, None, None], JV2, JV)
-            om = np.where(ok[:, None], om2, om)
+            if ok.all():
+                qc, r, rn, JV, om = qn, r2, rn2, JV2, om2
+            elif ok.any():
+                qc = np.where(ok[:, None], qn, qc)
+                r = np.where(ok[:, None, None], r2, r)
+                rn = np.where(ok[:, None], rn2, rn)
+                JV = np.where(ok[:, None, None, None], JV2, JV)
+                om = np.where(ok[:, None], om2, om)
+            if ok.any():
+                base = None
             F = np.where(oks, F2, F)
             mu = np.where(oks, np.maximum(mu * 0.2, 1e-12 * scale), mu * 8.0)
             step = np.zeros(nseg)
@@ -708,7 +746,9 @@ def _solve_task_group(hand, tasks, chains, T, W, q_init, lo, hi, pos, lam, scale
             # done: no step moves any more, or the damping is so large that no step helps (a local minimum)
             if np.all((oks & ((step < stop_tol) | (gain <= 1e-15 * scale * np.maximum(F, 1e-30)))) | (mu > 1e8 * scale)):
                 break
-        q[R] = qc
-        err[R] = np.where(W[R] > 0, rn, np.nan)
+        for gi in range(G):
+            rows = slice(gi * B1, (gi + 1) * B1)
+            qs[gi][R] = qc[rows]
+            errs[gi][R] = np.where(wt[rows] > 0, rn[rows], np.nan)
         iters[R] = it
-    return q, err, iters
+    return [(qs[gi], errs[gi], iters.copy()) for gi in range(G)]
