@@ -149,7 +149,8 @@ def _dls_step(J: np.ndarray, e: np.ndarray, mu: np.ndarray) -> np.ndarray:
 
 
 def _solve_group(hand: HandModel, g: _Group, targets: np.ndarray, q0: np.ndarray, lo: np.ndarray, hi: np.ndarray,
-                 method: str, max_iter: int, stop_tol: float, gain: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                 method: str, max_iter: int, stop_tol: float, gain: float,
+                 stall_tol: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Solve one finger group for all frames. targets (N,k,3), q0 (N,nv). Returns q, per-finger error (N,k), iterations."""
     N, k = targets.shape[:2]
     q = np.clip(q0, lo, hi)
@@ -189,6 +190,7 @@ def _solve_group(hand: HandModel, g: _Group, targets: np.ndarray, q0: np.ndarray
         iters[active] += 1
         if method == "dls":
             ok = En < E[active]
+            stall = ok & (E[active] - En < stall_tol * E[active])
             acc = active[ok]
             mu[acc] = np.maximum(mu[acc] * 0.2, 1e-12 * scale[acc])
             rej = active[~ok]
@@ -202,7 +204,7 @@ def _solve_group(hand: HandModel, g: _Group, targets: np.ndarray, q0: np.ndarray
         step = np.max(np.abs(qn - qa), axis=1)
         if method == "dls":
             # done: converged, or damping so large that no step helps any more (a local minimum / unreachable target)
-            stalled = (mu[active] > 1e6 * scale[active]) | (ok & (step < 1e-13))
+            stalled = (mu[active] > 1e6 * scale[active]) | (ok & (step < 1e-13)) | stall
         else:
             stalled = (step < 1e-13) | slow
         done = (ferr[active].max(axis=1) <= stop_tol) | stalled
@@ -240,11 +242,12 @@ def _frame_uniform(keys: np.ndarray, r: int, n: int) -> np.ndarray:
 
 def solve_ik(hand: HandModel, targets: np.ndarray, fingers: Sequence[str], q0: np.ndarray | None = None, *,
              method: str = "dls", tol: float = 1e-3, stop_tol: float = 1e-6, max_iter: int | None = None,
-             gain: float = 1.0, restarts: int = 12, seed: int = 0) -> IKResult:
+             gain: float = 1.0, restarts: int = 12, seed: int = 0, stall_tol: float = 0.0) -> IKResult:
     """Joint angles whose fingertips reach ``targets`` (N, F, 3) m for ``fingers`` (robot finger names).
 
     ``q0`` (N, n) or (n,) is the start (default: the middle of the joint ranges); joints that move no
-    targeted finger keep their start value (clipped into the limits)."""
+    targeted finger keep their start value (clipped into the limits).  ``stall_tol`` > 0 (DLS): a frame also stops
+    when an accepted step improved its squared error by less than that fraction (for starts of another solve)."""
     if method not in ("dls", "clik"):
         raise ValueError(f"method must be 'dls' or 'clik', found {method!r}")
     targets = np.asarray(targets, float)
@@ -287,7 +290,7 @@ def solve_ik(hand: HandModel, targets: np.ndarray, fingers: Sequence[str], q0: n
             # (only for a clear jump: a nearby warm start keeps the solver on the branch of the previous frame)
             jump = (dw > 4 * dist[:, 0]) & (dw > 0.01)
             start = np.where(jump[:, None], Q[near[:, 0]], warm)
-        qg, fe, it = _solve_group(hand, g, tg, start, lo, hi, method, max_iter, stop_tol, gain)
+        qg, fe, it = _solve_group(hand, g, tg, start, lo, hi, method, max_iter, stop_tol, gain, stall_tol)
         iters[valid] += it
         # frames that stopped above the convergence threshold sit in a local minimum (often on a joint limit) or
         # have an unreachable target: retry them from random in-limit starts and keep the best pose.  A frame
@@ -631,7 +634,7 @@ def _solve_task_group(hand, parts, pos, lam, scale, huber_delta, chunk, max_iter
     ck = pos // max(1, int(chunk))
     qs = [pt[4].copy() for pt in parts]
     errs = [np.full((N, K), np.nan) for _ in parts]
-    iters = np.zeros(N, dtype=np.int64)
+    its = [np.zeros(N, dtype=np.int64) for _ in parts]
     for k in (np.unique(ck).tolist() if N else []):
         R = np.flatnonzero(ck == k)
         B1 = R.size
@@ -655,55 +658,65 @@ def _solve_task_group(hand, parts, pos, lam, scale, huber_delta, chunk, max_iter
         tg = np.concatenate([pt[2][R] for pt in parts])
         wt = np.concatenate([pt[3][R] for pt in parts])
 
-        def evaluate(qv, tg=tg, wt=wt, B1=B1):
+        # frames coupled by the step term form segments (a trial's part of the chunk, one group's): a step is accepted
+        # or rejected per segment, on the segment's whole cost, as Levenberg–Marquardt on the coupled problem; a
+        # segment that has converged leaves the solve (its rows drop out of every array), the others go on
+        seg = np.cumsum(~prev_in) - 1
+        nseg = int(seg[-1]) + 1 if B else 0
+        ia = np.arange(B)                       # the rows still solved
+        qfull, rnfull = qc.copy(), np.zeros((B, K))
+        itrow = np.zeros(B, dtype=np.int64)
+        tga, wta, loa, hia, cma, cpa = tg, wt, lo, hi, cm, cp
+        pin, pfix, qpf, sega = prev_in, prev_fixed, qprev_fixed, seg
+
+        def evaluate(qv, rows, tga, wta, B1=B1):
             if G == 1:
                 V, JV = _points_fk(hand, parts[0][0], qv, parts[0][1])
             else:
-                fk = [_points_fk(hand, pt[0], qv[gi * B1:(gi + 1) * B1], pt[1]) for gi, pt in enumerate(parts)]
+                cut = np.searchsorted(rows, np.arange(G + 1) * B1)
+                fk = [_points_fk(hand, pt[0], qv[cut[gi]:cut[gi + 1]], pt[1]) for gi, pt in enumerate(parts)
+                      if cut[gi + 1] > cut[gi]]
                 V, JV = np.concatenate([a for a, _ in fk]), np.concatenate([b for _, b in fk])
-            r = tg - V
+            r = tga - V
             rn = np.sqrt(np.einsum("bki,bki->bk", r, r))
             loss, irls = _huber(rn, huber_delta)
-            return r, rn, np.einsum("bk,bk->b", wt, loss), JV, wt * irls
+            return r, rn, np.einsum("bk,bk->b", wta, loss), JV, wta * irls
 
-        def prev_of(qv, prev_fixed=prev_fixed, qprev_fixed=qprev_fixed, prev_in=prev_in):
-            out = np.where(prev_fixed[:, None], qprev_fixed, qv)
-            out[1:] = np.where(prev_in[1:, None], qv[:-1], out[1:])
+        def prev_of(qv, pin, pfix, qpf):
+            out = np.where(pfix[:, None], qpf, qv)
+            out[1:] = np.where(pin[1:, None], qv[:-1], out[1:])
             return out
 
-        def step_cost(qv, cm=cm, prev_of=prev_of):
-            d = qv - prev_of(qv)
-            return 0.5 * lam * cm * np.einsum("bi,bi->b", d, d)
+        def step_cost(qv, cma, *links):
+            d = qv - prev_of(qv, *links)
+            return 0.5 * lam * cma * np.einsum("bi,bi->b", d, d)
 
-        # frames coupled by the step term form segments (a trial's part of the chunk): a step is accepted or
-        # rejected per segment, on the segment's whole cost, as Levenberg–Marquardt on the coupled problem
-        seg = np.cumsum(~prev_in) - 1
-        nseg = int(seg[-1]) + 1 if B else 0
-        r, rn, f, JV, om = evaluate(qc)
-        F = np.bincount(seg, f + step_cost(qc), nseg)
+        links = (pin, pfix, qpf)
+        r, rn, f, JV, om = evaluate(qc, ia, tga, wta)
+        F = np.bincount(sega, f + step_cost(qc, cma, *links), nseg)
         mu = np.full(nseg, 1e-3 * scale)
         diag = np.arange(n)
-        it = 0
         base = None
         for _ in range(max_iter):
-            it += 1
+            Ba = ia.size
+            itrow[ia] += 1
             if base is None:
                 # Gauss–Newton blocks Σ ω JᵀJ and gradients Σ ω Jᵀr, plus the step terms to both neighbours (kept
                 # while steps are rejected: only the damping changes then)
                 so = np.sqrt(om)
-                Jw = (JV * so[:, :, None, None]).reshape(B, 3 * K, n)
+                Jw = (JV * so[:, :, None, None]).reshape(Ba, 3 * K, n)
                 A0 = np.swapaxes(Jw, 1, 2) @ Jw
-                g = (np.swapaxes(Jw, 1, 2) @ (r * so[:, :, None]).reshape(B, 3 * K, 1))[:, :, 0]
+                g = (np.swapaxes(Jw, 1, 2) @ (r * so[:, :, None]).reshape(Ba, 3 * K, 1))[:, :, 0]
                 if lam:
                     qnext = np.r_[qc[1:], qc[-1:]]
-                    g -= lam * (cm[:, None] * (qc - prev_of(qc)) + cp[:, None] * (qc - qnext))
-                    A0[:, diag, diag] += (lam * (cm + cp))[:, None]
-                lo_, hi_ = qc <= lo + 1e-12, qc >= hi - 1e-12
+                    g -= lam * (cma[:, None] * (qc - prev_of(qc, *links)) + cpa[:, None] * (qc - qnext))
+                    A0[:, diag, diag] += (lam * (cma + cpa))[:, None]
+                lo_, hi_ = qc <= loa + 1e-12, qc >= hia - 1e-12
                 base = A0, g, lo_, hi_
             A0, g, lo_, hi_ = base
             A = A0.copy()
-            A[:, diag, diag] += mu[seg][:, None]
-            off = np.broadcast_to((lam * cp)[:, None], (B, n))
+            A[:, diag, diag] += mu[sega][:, None]
+            off = np.broadcast_to((lam * cpa)[:, None], (Ba, n))
             # active set: joints on a limit that the step pushes outwards leave it (their rows and columns become
             # identity).  First guess: those the gradient pushes outwards; a joint on a limit that the reduced
             # step still pushes outwards joins them and the step is solved again
@@ -723,11 +736,11 @@ def _solve_task_group(hand, parts, pos, lam, scale, huber_delta, chunk, max_iter
                     break
                 out = out | more
             dq = np.where(out, 0.0, dq)
-            qn = np.clip(qc + dq, lo, hi)
-            r2, rn2, f2, JV2, om2 = evaluate(qn)
-            F2 = np.bincount(seg, f2 + step_cost(qn), nseg)
+            qn = np.clip(qc + dq, loa, hia)
+            r2, rn2, f2, JV2, om2 = evaluate(qn, ia, tga, wta)
+            F2 = np.bincount(sega, f2 + step_cost(qn, cma, *links), nseg)
             oks = F2 <= F
-            ok = oks[seg]
+            ok = oks[sega]
             gain = np.where(oks, F - F2, 0.0)
             if ok.all():
                 qc, r, rn, JV, om = qn, r2, rn2, JV2, om2
@@ -742,13 +755,26 @@ def _solve_task_group(hand, parts, pos, lam, scale, huber_delta, chunk, max_iter
             F = np.where(oks, F2, F)
             mu = np.where(oks, np.maximum(mu * 0.2, 1e-12 * scale), mu * 8.0)
             step = np.zeros(nseg)
-            np.maximum.at(step, seg, np.abs(dq).max(axis=1))
-            # done: no step moves any more, or the damping is so large that no step helps (a local minimum)
-            if np.all((oks & ((step < stop_tol) | (gain <= 1e-15 * scale * np.maximum(F, 1e-30)))) | (mu > 1e8 * scale)):
+            np.maximum.at(step, sega, np.abs(dq).max(axis=1))
+            # a segment is done when no step moves it any more, or its damping is so large that no step helps
+            # (a local minimum)
+            done = (oks & ((step < stop_tol) | (gain <= 1e-15 * scale * np.maximum(F, 1e-30)))) | (mu > 1e8 * scale)
+            if done.all():
                 break
+            if done.any():
+                fin = done[sega]
+                qfull[ia[fin]], rnfull[ia[fin]] = qc[fin], rn[fin]
+                kp = ~fin
+                newid = np.cumsum(~done) - 1
+                ia, qc, r, rn, JV, om = ia[kp], qc[kp], r[kp], rn[kp], JV[kp], om[kp]
+                tga, wta, loa, hia, cma, cpa = tga[kp], wta[kp], loa[kp], hia[kp], cma[kp], cpa[kp]
+                links, sega = tuple(x[kp] for x in links), newid[sega[kp]]
+                mu, F, nseg = mu[~done], F[~done], int((~done).sum())
+                base = None
+        qfull[ia], rnfull[ia] = qc, rn
         for gi in range(G):
             rows = slice(gi * B1, (gi + 1) * B1)
-            qs[gi][R] = qc[rows]
-            errs[gi][R] = np.where(wt[rows] > 0, rn[rows], np.nan)
-        iters[R] = it
-    return [(qs[gi], errs[gi], iters.copy()) for gi in range(G)]
+            qs[gi][R] = qfull[rows]
+            errs[gi][R] = np.where(wt[rows] > 0, rnfull[rows], np.nan)
+            its[gi][R] = itrow[rows]
+    return [(qs[gi], errs[gi], its[gi]) for gi in range(G)]

@@ -316,6 +316,7 @@ def fidelity(robot: HandModel, q: np.ndarray, human_pts: Mapping[str, np.ndarray
 
 
 INIT_ITER = 15  # iterations of the position solve that starts the vector / DexPilot solves
+INIT_STALL = 1e-2  # ... which stops a frame whose accepted step improved its squared error by less than this fraction
 
 
 def retarget_frame(robot: HandModel, df, fingers: Sequence[str], targets: np.ndarray, *,
@@ -414,7 +415,11 @@ def _retarget_frame(robot, df, fingers, targets, *, lengths, method, tol, refere
                     # only a start for the objective's own solve: a short position solve, no hunt for unreachable tips
                     # (15 iterations, not 30: −15 % time at equal error and jumps on the Allegro/Shadow benchmark;
                     # 3 or 8 leave Shadow's vector start off its branch: more jumps)
-                    kw = {**kw, "restarts": 0, "max_iter": min(kw.get("max_iter") or INIT_ITER, INIT_ITER)}
+                    # and a frame stops once an accepted step improves its squared error by less than 1 % (an
+                    # unreachable, scaled target plateaus after a few steps: −30 % time of the vector solve on the
+                    # benchmark, errors and jumps within ±0.01 mm / ±10 of the 15 full iterations)
+                    kw = {**kw, "restarts": 0, "max_iter": min(kw.get("max_iter") or INIT_ITER, INIT_ITER),
+                          "stall_tol": INIT_STALL}
             if objective == "position":
                 r = solve_sequence(h, init, fingers, sq, method=method, tol=tol, progress=progress, pos0=pos0,
                                    history=c_in.get("history"), **kw)
