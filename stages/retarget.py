@@ -340,10 +340,14 @@ def retarget_frame(robot: HandModel, df, fingers: Sequence[str], targets: np.nda
     In pieces: ``df`` holds one trial's next consecutive frames and ``carry`` is ``out.attrs["carry"]`` of the
     piece before (None: the trial's first piece); warm starts, the step regulariser, DexPilot's projection state
     and the low-pass continue from it, so the pieces give the whole trial's solution (``docs/retarget.md``)."""
+    import scipy.linalg  # noqa: F401  (its own OpenBLAS: loaded before the limit below, which covers only loaded libraries)
     from threadpoolctl import threadpool_limits
 
     # the solves are many tiny batched products: BLAS threads only contend (OpenBLAS's, on a loaded 2-core host,
-    # made the Shadow DexPilot solve 40x slower in CPU time: 120 s vs 3 s for 3,000 frames)
+    # made the Shadow DexPilot solve 40x slower in CPU time: 120 s vs 3 s for 3,000 frames).  threadpoolctl limits
+    # the libraries loaded when the block starts, so scipy.linalg's (the banded solve's LAPACK) is imported first:
+    # a URDF hand read from the model cache no longer imports scipy on the way (trimesh did), and its banded
+    # solves ran on unlimited threads (0.2 s instead of 2 ms each at load 3)
     with threadpool_limits(limits=1, user_api="blas"):
         return _retarget_frame(robot, df, fingers, targets, lengths=lengths, method=method, tol=tol,
                                reference=reference, per_finger=per_finger, progress=progress, objective=objective,

@@ -220,3 +220,37 @@ def test_a_well_known_urdf_gets_its_shipped_config_unless_one_sits_beside_it(tmp
     bad.write_text(json.dumps({"urdf": "yes"}))
     with pytest.raises(InputError, match=r"bad.json: field urdf: expected true or false"):
         rc.load_config(h, bad)
+
+
+def test_the_solve_runs_single_threaded_blas_even_when_scipy_is_first_imported_by_it():
+    # threadpoolctl limits only the BLAS libraries loaded when its block starts; scipy.linalg (the banded solve) used to
+    # be loaded first by a URDF load (yourdfpy → trimesh → scipy) and is not when the hand comes from the model cache
+    # or is a shipped model: its OpenBLAS then ran unlimited threads (100x slower banded solves on a loaded host)
+    import subprocess
+    import sys
+    import textwrap
+
+    code = textwrap.dedent("""
+        import sys
+        import numpy as np, pandas as pd
+        from handpipe.stages import ik, retarget as rt
+        from handpipe.stages.handmodel import load_hand
+        assert "scipy.linalg" not in sys.modules, "scipy.linalg imported before the solve"
+        seen, solve = [], ik._banded_solve
+        def recording(*a):
+            from threadpoolctl import threadpool_info
+            seen.extend((i["internal_api"], i["num_threads"], i["filepath"]) for i in threadpool_info()
+                        if i["user_api"] == "blas")
+            return solve(*a)
+        ik._banded_solve = recording
+        h = load_hand("human24")
+        q = h.random_path(60, 4, 2)
+        df = pd.DataFrame({"subject": "S1", "sample": np.arange(60), "trial": "t1", "frame": np.arange(60)})
+        rt.retarget_frame(h, df, list(h.fingers), h.fingertips(q), smooth=True)
+        assert seen and any("scipy" in f for _, _, f in seen), seen
+        print(sorted({(api, n) for api, n, _ in seen}))
+    """)
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr[-2000:]
+    threads = {n for _, n in eval(p.stdout.strip().splitlines()[-1])}
+    assert threads == {1}, f"expected every BLAS library at 1 thread during the solve, found {p.stdout.strip()}"
