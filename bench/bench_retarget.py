@@ -10,7 +10,9 @@ For the Allegro and Shadow URDFs (../shared/data/dex-urdf) both tools get the sa
   configs use), scaled by dex-retargeting's own scaling factor (Allegro 1.6, Shadow 1.2) in both tools.
 
 Columns: frames/s of the whole command in a fresh process (start-up, reading the targets, writing the joints
-included: ``handpipe fit retarget`` vs a script that builds dex-retargeting's SeqRetargeting and runs it), frames/s
+included: ``handpipe fit retarget`` vs a script that builds dex-retargeting's SeqRetargeting and runs it; handpipe's
+compiled URDF read from its model cache, as on every run after the first with that file — the first, with an empty
+cache, is printed below the table for position), frames/s
 in-process (the retargeting call only), the objective's own error (median over frames of the largest vector
 error, mm: position = fingertip residual; vector = |s·human − robot| of the wrist → tip vectors; dexpilot = the
 same over its pinch-projected vectors), jumps (frame-to-frame joint steps > 0.1 rad) and the pinch distance error
@@ -199,17 +201,28 @@ def run_hand(key: str, n: int, work: Path, peer: Path | None, human_tips: np.nda
             tab = rt.retarget_frame(hand, df, fingers, src, objective=mode, config=_cfg(hand, s))
             dt = min(dt, time.perf_counter() - t0)
         q = tab[list(hand.joint_names)].to_numpy()
-        # handpipe whole command, fresh process
+        # handpipe whole command, fresh process; the compiled URDF is in the model cache (the bench's own, filled by
+        # the load_hand above: any run after the first with this file); position also once with an empty cache
         out_ds = work / f"ds_{key}_{mode}"
+        cmd = [*handpipe_cmd(), "fit", "retarget", "--fingertips", str(tfile), "--robot", str(hand.source),
+               "--objective", mode, "--align", "none", "--no-scale", "--config", str(cfg_path), "--out", str(out_ds),
+               "--force"]
+        cold = None
+        if mode == "position":
+            env = {**os.environ, "HANDPIPE_CACHE_DIR": tempfile.mkdtemp(dir=work)}
+            t0 = time.perf_counter()
+            p = subprocess.run(cmd, capture_output=True, text=True, env=env)
+            cold = n / (time.perf_counter() - t0)
+            if p.returncode:
+                raise RuntimeError(p.stderr[-2000:])
         t0 = time.perf_counter()
-        p = subprocess.run([*handpipe_cmd(), "fit", "retarget", "--fingertips", str(tfile),
-                            "--robot", str(hand.source), "--objective", mode, "--align", "none", "--no-scale",
-                            "--config", str(cfg_path), "--out", str(out_ds), "--force"], capture_output=True, text=True)
+        p = subprocess.run(cmd, capture_output=True, text=True)
         wall = time.perf_counter() - t0
         if p.returncode:
             raise RuntimeError(p.stderr[-2000:])
         rows.append(_done({"tool": "handpipe", "hand": key, "mode": mode, "frames": n, "cmd_fps": n / wall,
-                           "inproc_fps": n / dt, **metrics(hand, q, mode, tips_pos, human, s, fingers)}))
+                           "inproc_fps": n / dt, **metrics(hand, q, mode, tips_pos, human, s, fingers),
+                           **({"cold_cmd_fps": cold} if cold else {})}))
         if peer is None:
             continue
         # dex-retargeting: targets in the URDF root frame as (n, 21, 3) keypoint arrays
@@ -289,6 +302,8 @@ def main(argv=None) -> int:
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
+        # a model cache of the bench's own (stages/urdf_hand.py), not the user's ~/.cache/handpipe
+        os.environ["HANDPIPE_CACHE_DIR"] = str(work / "model-cache")
         human = human_sequence(a.frames, work)
         for key in a.hands.split(","):
             if not URDFS[key].exists():
@@ -298,6 +313,10 @@ def main(argv=None) -> int:
     print(HEADER)
     for r in rows:
         print(_row(r))
+    for r in rows:
+        if r.get("cold_cmd_fps"):
+            print(f"{r['hand']} {r['mode']}: whole command with an empty model cache (the first run with this URDF): "
+                  f"{r['cold_cmd_fps']:.0f} f/s")
     print(f"(host: {os.cpu_count()} cpus, load average {load0:.1f} at start, {os.getloadavg()[0]:.1f} at end)")
     return 0
 
