@@ -316,6 +316,7 @@ def fidelity(robot: HandModel, q: np.ndarray, human_pts: Mapping[str, np.ndarray
 
 
 INIT_ITER = 15  # iterations of the position solve that starts the vector / DexPilot solves
+INIT_STALL = 1e-2  # ... which stops a frame whose accepted step improved its squared error by less than this fraction
 
 
 def retarget_frame(robot: HandModel, df, fingers: Sequence[str], targets: np.ndarray, *,
@@ -339,10 +340,14 @@ def retarget_frame(robot: HandModel, df, fingers: Sequence[str], targets: np.nda
     In pieces: ``df`` holds one trial's next consecutive frames and ``carry`` is ``out.attrs["carry"]`` of the
     piece before (None: the trial's first piece); warm starts, the step regulariser, DexPilot's projection state
     and the low-pass continue from it, so the pieces give the whole trial's solution (``docs/retarget.md``)."""
+    import scipy.linalg  # noqa: F401  (its own OpenBLAS: loaded before the limit below, which covers only loaded libraries)
     from threadpoolctl import threadpool_limits
 
     # the solves are many tiny batched products: BLAS threads only contend (OpenBLAS's, on a loaded 2-core host,
-    # made the Shadow DexPilot solve 40x slower in CPU time: 120 s vs 3 s for 3,000 frames)
+    # made the Shadow DexPilot solve 40x slower in CPU time: 120 s vs 3 s for 3,000 frames).  threadpoolctl limits
+    # the libraries loaded when the block starts, so scipy.linalg's (the banded solve's LAPACK) is imported first:
+    # a URDF hand read from the model cache no longer imports scipy on the way (trimesh did), and its banded
+    # solves ran on unlimited threads (0.2 s instead of 2 ms each at load 3)
     with threadpool_limits(limits=1, user_api="blas"):
         return _retarget_frame(robot, df, fingers, targets, lengths=lengths, method=method, tol=tol,
                                reference=reference, per_finger=per_finger, progress=progress, objective=objective,
@@ -414,7 +419,11 @@ def _retarget_frame(robot, df, fingers, targets, *, lengths, method, tol, refere
                     # only a start for the objective's own solve: a short position solve, no hunt for unreachable tips
                     # (15 iterations, not 30: −15 % time at equal error and jumps on the Allegro/Shadow benchmark;
                     # 3 or 8 leave Shadow's vector start off its branch: more jumps)
-                    kw = {**kw, "restarts": 0, "max_iter": min(kw.get("max_iter") or INIT_ITER, INIT_ITER)}
+                    # and a frame stops once an accepted step improves its squared error by less than 1 % (an
+                    # unreachable, scaled target plateaus after a few steps: −30 % time of the vector solve on the
+                    # benchmark, errors and jumps within ±0.01 mm / ±10 of the 15 full iterations)
+                    kw = {**kw, "restarts": 0, "max_iter": min(kw.get("max_iter") or INIT_ITER, INIT_ITER),
+                          "stall_tol": INIT_STALL}
             if objective == "position":
                 r = solve_sequence(h, init, fingers, sq, method=method, tol=tol, progress=progress, pos0=pos0,
                                    history=c_in.get("history"), **kw)
