@@ -752,7 +752,7 @@ def csv_to_parquet(src: Path | str, dest: Path | str, *, strings: Sequence[str] 
             n += t.num_rows
     except InputError:
         raise
-    except (ValueError, pd.errors.ParserError) as e:
+    except (ValueError, TypeError, pd.errors.ParserError) as e:   # pyarrow's ArrowTypeError is a TypeError
         raise parse_error(e) from e
     finally:
         if writer is not None:
