@@ -110,8 +110,12 @@ def _hwm_kb(pid: int) -> int | None:
     return None
 
 
-def run(argv: list[str], env: dict[str, str] | None = None) -> dict:
-    """Run a command; wall time and the peak RSS of each process of its tree (sampled every 20 ms)."""
+def run(argv: list[str], env: dict[str, str] | None = None, interval: float = 0.1) -> dict:
+    """Run a command; wall time, CPU, and peak RSS: of the largest process of its tree exactly (``wait4``'s
+    ``ru_maxrss``: the command and every worker it reaped), and per process (``VmHWM``, sampled every ``interval``
+    s to tell the coordinator from the workers).  The sampler reads /proc in this process, on the same 2 cores as
+    the command: every 20 ms it cost the 3-process handpipe command 0.05-0.1 s of its 1.6 s, so it samples
+    every 0.1 s and the exact peak comes from the kernel."""
     t0 = time.perf_counter()
     p = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env)
     peaks: dict[int, int] = {}
@@ -123,7 +127,7 @@ def run(argv: list[str], env: dict[str, str] | None = None) -> dict:
             h = _hwm_kb(q)
             if h:
                 peaks[q] = max(peaks.get(q, 0), h)
-        time.sleep(0.02)
+        time.sleep(interval)
     wall = time.perf_counter() - t0
     err = p.stderr.read().decode(errors="replace")
     rc = os.waitstatus_to_exitcode(status)
@@ -133,7 +137,17 @@ def run(argv: list[str], env: dict[str, str] | None = None) -> dict:
     workers = [v for k, v in peaks.items() if k != p.pid]
     # CPU of the command and every worker it reaped (wait4): comparable on a busy machine, where wall time is not
     return {"wall_s": wall, "cpu_s": ru.ru_utime + ru.ru_stime, "rss_main_mb": main_rss / 1024,
-            "rss_worker_mb": max(workers, default=0) / 1024, "processes": len(peaks)}
+            "rss_worker_mb": max(workers, default=0) / 1024, "rss_max_mb": ru.ru_maxrss / 1024,
+            "processes": max(1, len(peaks))}
+
+
+def median_run(runs: list[dict]) -> dict:
+    """The run of median wall time, with every run's wall and CPU beside it (``walls_s``, ``cpus_s``)."""
+    ordered = sorted(runs, key=lambda r: r["wall_s"])
+    r = dict(ordered[len(ordered) // 2])
+    r.update({"walls_s": [x["wall_s"] for x in runs], "cpus_s": [x["cpu_s"] for x in runs],
+              "rss_max_mb": max(x["rss_max_mb"] for x in runs)})
+    return r
 
 
 HP = str(Path(sys.executable).with_name("handpipe"))
@@ -148,7 +162,7 @@ df.iloc[:, 7:30].to_parquet(sys.argv[2])
 def _fmt(name: str, r: dict, frames: int | None = None) -> str:
     rate = f"{frames / r['wall_s'] / 1e6:6.2f} M frames/s" if frames else " " * 17
     return (f"  {name:<44} {r['wall_s']:7.2f} s wall {r['cpu_s']:7.2f} s CPU  {rate}  peak RSS: main {r['rss_main_mb']:6.0f} MB, "
-            f"largest worker {r['rss_worker_mb']:6.0f} MB ({r['processes']} processes)")
+            f"largest worker {r['rss_worker_mb']:6.0f} MB ({r['processes']} processes; largest exact {r['rss_max_mb']:.0f} MB)")
 
 
 def glove_cmd(src: Path, out: Path, *extra: str) -> list[str]:
@@ -162,6 +176,7 @@ def main() -> None:
     ap.add_argument("--dir", type=Path, default=Path(tempfile.gettempdir()) / "handpipe-bench-e2e")
     ap.add_argument("--frames", type=int, default=1_000_000, help="frames of the small glove file (x10 for the large)")
     ap.add_argument("--rgbd-frames", type=int, default=6000)
+    ap.add_argument("--repeat", type=int, default=3, help="runs of glove-1M (plain and handpipe alternating); medians")
     ap.add_argument("--clean", action="store_true")
     a = ap.parse_args()
     if a.clean:
@@ -174,22 +189,29 @@ def main() -> None:
     n = a.frames
     if "glove-1M" in a.cases or "glove-10M" in a.cases:
         one = graspdb_file(d / "one" / f"{n}.txt", n)
-        plain = run([sys.executable, "-c", PLAIN, str(one), str(d / "plain.parquet")])
-        hp = run(glove_cmd(one, out / "g1", "--jobs", "2"))
+        # alternating, so a slow minute of the machine hits both; the ratio is of the median runs
+        pr, hr = [], []
+        for _ in range(a.repeat):
+            pr.append(run([sys.executable, "-c", PLAIN, str(one), str(d / "plain.parquet")]))
+            hr.append(run(glove_cmd(one, out / "g1", "--jobs", "2")))
+        plain, hp = median_run(pr), median_run(hr)
         res["glove-1M"] = {"handpipe": hp, "plain": plain}
         if "glove-10M" in a.cases:
             res["report-1M"] = run([HP, "-q", "report", "--in", str(out / "g1"), "--no-html"])
         print(f"ingest glove, {n:,} frames in one file ({one.stat().st_size / 1e6:.0f} MB):")
         print(_fmt("plain pandas read_csv + to_parquet (23 columns)", plain, n))
         print(_fmt("handpipe ingest glove --jobs 2", hp, n))
+        if a.repeat > 1:
+            for name, r in (("plain", plain), ("handpipe", hp)):
+                print(f"  {name} walls (s): {', '.join(f'{w:.2f}' for w in r['walls_s'])}")
         print(f"  -> handpipe / plain speed: {plain['wall_s'] / hp['wall_s']:.2f}x wall, {plain['cpu_s'] / hp['cpu_s']:.2f}x CPU "
-              f"(target >= 2x wall on 2 idle cores)")
+              f"(medians of {a.repeat}; target >= 2x wall on 2 idle cores)")
     if "glove-10M" in a.cases:
         big = graspdb_file(d / "one" / f"{10 * n}.txt", 10 * n, seed=1)
         hp10 = run(glove_cmd(big, out / "g10", "--jobs", "2"))
         res["glove-10M"] = hp10
         small = res["glove-1M"]["handpipe"]
-        peak = lambda r: max(r["rss_main_mb"], r["rss_worker_mb"])   # noqa: E731
+        peak = lambda r: r["rss_max_mb"]   # noqa: E731  (exact: wait4's ru_maxrss, the largest process)
         print(f"ingest glove, {10 * n:,} frames in one file ({big.stat().st_size / 1e9:.2f} GB):")
         print(_fmt("handpipe ingest glove --jobs 2", hp10, 10 * n))
         print(f"  -> largest process peak RSS 10x frames / 1x: {peak(hp10) / peak(small):.2f} (target <= 1.5, and < 1 GB: "

@@ -189,5 +189,7 @@ def serial_chunks(path: Path | str, n_sensors: int | None, chunk_bytes: int) -> 
     size = path.stat().st_size
     if size % R or size <= chunk_bytes:
         return None
-    n, step = size // R, max(1, chunk_bytes // R)
+    n = size // R
+    k = max(1, -(-size // max(1, chunk_bytes)))   # equal ranges of at most chunk_bytes (as graspdb_chunks)
+    step = max(1, -(-n // k))
     return n_sensors, [(a, min(n, a + step)) for a in range(0, n, step)]
