@@ -212,8 +212,22 @@ def _on_sigterm(signum, frame):  # noqa: ARG001 — signal handler signature
     raise KeyboardInterrupt
 
 
+# OpenBLAS threads, unless the user sets them: handpipe runs its work in partition processes and its matrices are
+# small (batched 3x3 .. 24x24 products), so BLAS threads only contend. OpenBLAS also starts its spare threads at
+# import and they spin ~0.1 s after each call before sleeping: 0.2 s of the coordinator's CPU on a 1 M-frame
+# `ingest glove`, taken from the workers on a 2-core machine (bench/bench_e2e.py, docs/benchmarks.md).
+BLAS_THREAD_VARS = ("OPENBLAS_NUM_THREADS", "GOTO_NUM_THREADS", "OMP_NUM_THREADS")
+
+
+def single_thread_blas(environ: dict = os.environ) -> None:   # type: ignore[assignment]
+    """OPENBLAS_NUM_THREADS=1 before numpy loads, unless one of ``BLAS_THREAD_VARS`` is set."""
+    if not any(environ.get(v) for v in BLAS_THREAD_VARS):
+        environ["OPENBLAS_NUM_THREADS"] = "1"
+
+
 def main(argv: list[str] | None = None) -> int:
     """Console-script entry point."""
+    single_thread_blas()
     from . import runner, snapshot
 
     runner.ACTIVE.clear()

@@ -207,7 +207,8 @@ def test_a_well_known_urdf_gets_its_shipped_config_unless_one_sits_beside_it(tmp
     h = load_hand(str(src))
     cfg = rc.load_config(h)
     assert cfg["sources"][-1].endswith("schemas/retarget/allegro_hand_right.json")
-    assert cfg["smoothing"]["step_weight"] == 0.3 and cfg["vector"]["step_weight"] == rc.VECTOR_DEFAULTS["step_weight"]
+    assert cfg["smoothing"]["step_weight"] == 0.3 and cfg["vector"]["step_weight"] == 0.7
+    assert cfg["vector"]["huber_delta"] == rc.VECTOR_DEFAULTS["huber_delta"]   # a partial section keeps the defaults
     other = tmp_path / "my_hand.urdf"
     other.write_text(src.read_text())
     assert rc.load_config(load_hand(str(other)))["sources"] == ["(defaults)"]

@@ -67,3 +67,27 @@ def test_a_command_still_imports_what_it_needs(tmp_path):
             "print('RC:%d' % rc)")
     r = _run(code)
     assert "RC:0" in r.stdout, r.stdout[-1000:] + r.stderr[-1000:]
+
+
+# A command that computes, in a fresh interpreter: which BLAS thread counts numpy's OpenBLAS got
+BLAS_PROBE = r"""
+import contextlib, io, json
+from handpipe.pipeline import cli
+with contextlib.redirect_stdout(io.StringIO()):
+    cli.main(["catalog", "--json"])
+import numpy  # noqa: F401  (loaded after the entry point has run, as in every command that computes)
+from threadpoolctl import threadpool_info
+print(json.dumps(sorted({i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"})))
+"""
+
+
+def test_commands_run_blas_single_threaded_unless_the_user_sets_its_threads():
+    # handpipe parallelises by partition processes: OpenBLAS's spare threads only spun (0.2 s of CPU per command)
+    clean = {k: v for k, v in os.environ.items() if k not in ("OPENBLAS_NUM_THREADS", "GOTO_NUM_THREADS", "OMP_NUM_THREADS")}
+    r = subprocess.run([sys.executable, "-c", BLAS_PROBE], capture_output=True, text=True, env=clean, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout.strip().splitlines()[-1]) == [1]
+    r = subprocess.run([sys.executable, "-c", BLAS_PROBE], capture_output=True, text=True, timeout=300,
+                       env={**clean, "OPENBLAS_NUM_THREADS": "2"})
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout.strip().splitlines()[-1]) == [2]
