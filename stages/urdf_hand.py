@@ -130,6 +130,9 @@ def parse_tips(spec: str | None) -> dict[str, str] | None:
 
 
 CACHE_FORMAT = 1  # the cache file's layout (``_to_json``); the code that fills it is part of the key anyway
+# entries kept in ``urdf/`` (a few kB each; every handpipe upgrade and every edited URDF is a new key): writing a new
+# one removes the least recently used beyond this (a hit refreshes an entry's time)
+CACHE_MAX_ENTRIES = 256
 
 
 def model_cache_dir() -> Path:
@@ -212,18 +215,41 @@ def load_urdf_hand(path: str | Path, tips: Mapping[str, str] | None = None, base
         raise HandModelError(f"{p}: expected a readable URDF file, found {type(e).__name__}: {e}") from None
     entry = model_cache_dir() / "urdf" / f"{_cache_key(data, tips, base_link)}.json"
     try:
-        return _from_json(json.loads(entry.read_text()), src, name)
+        hand = _from_json(json.loads(entry.read_text()), src, name)
     except (OSError, ValueError, KeyError, TypeError, IndexError, AttributeError):  # no entry yet, or a damaged one
         pass
+    else:
+        try:
+            os.utime(entry)   # recently used: kept by the pruning below
+        except OSError:
+            pass
+        return hand
     hand = _build(src, tips, base_link, name)
     try:
         from handpipe.schemas.files import staged_path
 
         with staged_path(entry) as tmp:
             tmp.write_text(json.dumps(_to_json(hand)))
+        _prune_cache(entry.parent, CACHE_MAX_ENTRIES)
     except OSError:  # a read-only or full cache directory costs the next run the parse, nothing else
         pass
     return hand
+
+
+def _prune_cache(d: Path, keep: int) -> None:
+    """Remove the least recently used entries of cache directory ``d`` beyond ``keep`` (another process may remove
+    the same ones at the same time: a vanished file is no error)."""
+    entries = []
+    for f in d.glob("*.json"):
+        try:
+            entries.append((f.stat().st_mtime_ns, f.name, f))
+        except OSError:
+            continue
+    for _, _, f in sorted(entries, reverse=True)[keep:]:
+        try:
+            f.unlink()
+        except OSError:
+            pass
 
 
 def _build(path: str, tips: Mapping[str, str] | None, base_link: str | None, name: str | None) -> HandModel:

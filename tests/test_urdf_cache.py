@@ -140,3 +140,28 @@ def test_a_cached_load_does_not_import_yourdfpy(tmp_path, cache):
             for _ in range(2)]
     assert runs[0][-2:] == ["True", "True"]        # the first load parses (yourdfpy imports trimesh)
     assert runs[1][-2:] == ["False", "False"], runs  # the second reads the cache
+
+
+def test_the_cache_keeps_the_most_recently_used_entries(tmp_path, cache, monkeypatch):
+    # every edited URDF (and every handpipe upgrade) is a new key: writing an entry removes the least recently used
+    # beyond CACHE_MAX_ENTRIES, and a hit counts as a use
+    import os
+
+    from handpipe.stages import urdf_hand
+
+    monkeypatch.setattr(urdf_hand, "CACHE_MAX_ENTRIES", 2)
+    paths = []
+    for k in range(3):
+        p = tmp_path / f"toy{k}.urdf"
+        p.write_text(URDF + f"<!-- variant {k} -->\n")
+        paths.append(p)
+    load_urdf_hand(paths[0])
+    (e0,) = _entries()
+    load_urdf_hand(paths[1])
+    (e1,) = set(_entries()) - {e0}
+    os.utime(e0, ns=(10**18,) * 2)            # toy0 used long ago, toy1 later (whatever the clock's resolution)
+    os.utime(e1, ns=(10**18 + 10**9,) * 2)
+    load_urdf_hand(paths[0])                  # a hit: toy0's entry becomes the most recently used
+    load_urdf_hand(paths[2])                  # a new entry: the least recently used one, toy1's, goes
+    kept = set(_entries())
+    assert len(kept) == 2 and e0 in kept and e1 not in kept
