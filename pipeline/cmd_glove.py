@@ -106,7 +106,7 @@ def ingest_glove_cmd(
                                             "or local:N for N local worker processes (default: $HANDPIPE_SCHEDULER, "
                                             "[runner] scheduler, else the local pool of --jobs). See docs/cluster.md."),
     chunk_mb: float = options.number(32.0, "--chunk-mb", ge=0, le=1e6, help="GraspDB and serial files larger than this (MB) are split into chunks "
-                                   "of about this size (at line / record boundaries), ingested in parallel (0: one task per file)."),
+                                   "of equal size, at most this (at line / record boundaries), ingested in parallel (0: one task per file)."),
     force: bool = typer.Option(False, "--force", help="Re-run even if inputs and parameters are unchanged."),
     replace: bool = typer.Option(False, "--replace", help="Replace the whole tables. Default: replace only the recordings "
                                  "(subject/session/trial) read now and keep the dataset's other recordings."),
