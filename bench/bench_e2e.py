@@ -110,34 +110,52 @@ def _hwm_kb(pid: int) -> int | None:
     return None
 
 
+# The measured command is started by this small launcher, not by the bench itself: the kernel counts the RSS of
+# the process a child was spawned from into the child's ru_maxrss (exec records the old address space's
+# high-water mark, and subprocess spawns with vfork), so a bench process that has grown (rendering the RGB-D
+# session: 320 MB) would show as every command's peak.  The launcher is a fresh ~10 MB interpreter; it times the
+# command itself, so its own start-up is not in the numbers.
+LAUNCH = r"""
+import json, os, subprocess, sys, time
+t0 = time.perf_counter()
+p = subprocess.Popen(sys.argv[1:])
+_, status, ru = os.wait4(p.pid, 0)
+wall = time.perf_counter() - t0
+sys.stderr.write("\nBENCH_RUSAGE " + json.dumps({"wall_s": wall, "cpu_s": ru.ru_utime + ru.ru_stime,
+                                                  "maxrss_kb": ru.ru_maxrss, "pid": p.pid}) + "\n")
+sys.exit(os.waitstatus_to_exitcode(status))
+"""
+
+
 def run(argv: list[str], env: dict[str, str] | None = None, interval: float = 0.1) -> dict:
-    """Run a command; wall time, CPU, and peak RSS: of the largest process of its tree exactly (``wait4``'s
-    ``ru_maxrss``: the command and every worker it reaped), and per process (``VmHWM``, sampled every ``interval``
-    s to tell the coordinator from the workers).  The sampler reads /proc in this process, on the same 2 cores as
-    the command: every 20 ms it cost the 3-process handpipe command 0.05-0.1 s of its 1.6 s, so it samples
-    every 0.1 s and the exact peak comes from the kernel."""
-    t0 = time.perf_counter()
-    p = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env)
+    """Run a command (through ``LAUNCH``); its wall time, CPU and peak RSS: of the largest process of its tree
+    exactly (``wait4``'s ``ru_maxrss`` covers the command and every worker it reaped), and per process
+    (``VmHWM``, sampled every ``interval`` s, to tell the coordinator from the workers).  The sampler reads
+    /proc in this process, on the same 2 cores as the command: every 20 ms it cost the 3-process handpipe
+    command 0.05-0.1 s of its 1.6 s, so it samples every 0.1 s and the exact peak comes from the kernel."""
+    p = subprocess.Popen([sys.executable, "-c", LAUNCH, *argv], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                         env=env)
     peaks: dict[int, int] = {}
     while True:
-        pid, status, ru = os.wait4(p.pid, os.WNOHANG)
+        pid, status, _ = os.wait4(p.pid, os.WNOHANG)
         if pid:
             break
-        for q in _tree(p.pid):
+        for q in _tree(p.pid)[1:]:   # the launcher's command and its workers
             h = _hwm_kb(q)
             if h:
                 peaks[q] = max(peaks.get(q, 0), h)
         time.sleep(interval)
-    wall = time.perf_counter() - t0
     err = p.stderr.read().decode(errors="replace")
     rc = os.waitstatus_to_exitcode(status)
-    if rc:
+    lines = [ln for ln in err.splitlines() if ln.startswith("BENCH_RUSAGE ")]
+    if rc or not lines:
         raise SystemExit(f"{' '.join(argv)} failed ({rc}): {err[-2000:]}")
-    main_rss = peaks.get(p.pid, 0)
-    workers = [v for k, v in peaks.items() if k != p.pid]
+    m = json.loads(lines[-1].split(" ", 1)[1])
+    main_rss = peaks.get(m["pid"], 0)
+    workers = [v for k, v in peaks.items() if k != m["pid"]]
     # CPU of the command and every worker it reaped (wait4): comparable on a busy machine, where wall time is not
-    return {"wall_s": wall, "cpu_s": ru.ru_utime + ru.ru_stime, "rss_main_mb": main_rss / 1024,
-            "rss_worker_mb": max(workers, default=0) / 1024, "rss_max_mb": ru.ru_maxrss / 1024,
+    return {"wall_s": m["wall_s"], "cpu_s": m["cpu_s"], "rss_main_mb": main_rss / 1024,
+            "rss_worker_mb": max(workers, default=0) / 1024, "rss_max_mb": m["maxrss_kb"] / 1024,
             "processes": max(1, len(peaks))}
 
 
