@@ -195,6 +195,7 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=1_000_000, help="frames of the small glove file (x10 for the large)")
     ap.add_argument("--rgbd-frames", type=int, default=6000)
     ap.add_argument("--repeat", type=int, default=3, help="runs of glove-1M (plain and handpipe alternating); medians")
+    ap.add_argument("--cluster-repeat", type=int, default=2, help="rounds of the cluster case (the two modes alternating)")
     ap.add_argument("--clean", action="store_true")
     a = ap.parse_args()
     if a.clean:
@@ -244,21 +245,27 @@ def main() -> None:
     if "cluster" in a.cases:
         gl = glove_files(d, 10, n)
         rg = rgbd_session(d, a.rgbd_frames)
-        rows = {}
-        for name, extra in (("local pool (--jobs 2)", ("--jobs", "2")), ("--scheduler local:2", ("--scheduler", "local:2"))):
-            g = run(glove_cmd(gl, out / "c", *extra))
-            r = run([HP, "-q", "ingest", "rgbd", str(rg), "--out", str(out / "c"), *extra])
-            rows[name] = (g, r)
-        print(f"10 x {n:,} glove frames + {a.rgbd_frames:,} RGB-D frames:")
-        for name, (g, r) in rows.items():
-            print(_fmt(f"ingest glove, {name}", g, 10 * n))
-            print(_fmt(f"ingest rgbd, {name}", r, a.rgbd_frames))
-        tot = {k: g["wall_s"] + r["wall_s"] for k, (g, r) in rows.items()}
+        modes = (("local pool (--jobs 2)", ("--jobs", "2")), ("--scheduler local:2", ("--scheduler", "local:2")))
+        # --cluster-repeat rounds, the order of the two alternating (AB BA ...), so a drift of the machine's speed hits both
+        runs: dict[str, list[tuple[dict, dict]]] = {name: [] for name, _ in modes}
+        for k in range(a.cluster_repeat):
+            for name, extra in (modes if k % 2 == 0 else modes[::-1]):
+                g = run(glove_cmd(gl, out / "c", *extra))
+                r = run([HP, "-q", "ingest", "rgbd", str(rg), "--out", str(out / "c"), *extra])
+                runs[name].append((g, r))
+        print(f"10 x {n:,} glove frames + {a.rgbd_frames:,} RGB-D frames ({a.cluster_repeat} rounds, alternating):")
+        for name, pairs in runs.items():
+            for g, r in pairs:
+                print(_fmt(f"ingest glove, {name}", g, 10 * n))
+                print(_fmt(f"ingest rgbd, {name}", r, a.rgbd_frames))
+        med = lambda xs: float(np.median(xs))   # noqa: E731
+        tot = {k: med([g["wall_s"] + r["wall_s"] for g, r in v]) for k, v in runs.items()}
+        cpu = {k: med([g["cpu_s"] + r["cpu_s"] for g, r in v]) for k, v in runs.items()}
         base, cl = tot["local pool (--jobs 2)"], tot["--scheduler local:2"]
-        cpu = {k: g["cpu_s"] + r["cpu_s"] for k, (g, r) in rows.items()}
         cb, cc = cpu["local pool (--jobs 2)"], cpu["--scheduler local:2"]
-        print(f"  -> total {base:.1f} s local pool, {cl:.1f} s LocalCluster: overhead {100 * (cl / base - 1):+.1f} % wall, "
-              f"{100 * (cc / cb - 1):+.1f} % CPU (target <= 10 %)")
+        print(f"  -> total (median of {a.cluster_repeat}) {base:.1f} s local pool, {cl:.1f} s LocalCluster: overhead "
+              f"{100 * (cl / base - 1):+.1f} % wall, {100 * (cc / cb - 1):+.1f} % CPU (target <= 10 %)")
+        rows = {k: v[-1] for k, v in runs.items()}
         res["cluster"] = {k: {"glove": g, "rgbd": r} for k, (g, r) in rows.items()}
         shutil.rmtree(out / "c", ignore_errors=True)
     print(f"load after: {os.getloadavg()[0]:.2f}")
