@@ -178,7 +178,8 @@ df.iloc[:, 7:30].to_parquet(sys.argv[2])
 
 
 def _fmt(name: str, r: dict, frames: int | None = None) -> str:
-    rate = f"{frames / r['wall_s'] / 1e6:6.2f} M frames/s" if frames else " " * 17
+    fps = frames / r["wall_s"] if frames else 0.0
+    rate = (f"{fps / 1e6:6.2f} M frames/s" if fps >= 1e5 else f"{fps:8,.0f} frames/s") if frames else " " * 17
     return (f"  {name:<44} {r['wall_s']:7.2f} s wall {r['cpu_s']:7.2f} s CPU  {rate}  peak RSS: main {r['rss_main_mb']:6.0f} MB, "
             f"largest worker {r['rss_worker_mb']:6.0f} MB ({r['processes']} processes; largest exact {r['rss_max_mb']:.0f} MB)")
 
