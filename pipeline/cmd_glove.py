@@ -13,6 +13,7 @@ from .errors import HandpipeError, InputError, TooManyBadRows
 from .paths import source_key
 
 STAGE = "ingest.glove"
+MIN_CHUNK_MB = 0.1   # smaller chunks only add tasks (a 236 MB file in 1 kB chunks: 236,000 tasks, ~25 min)
 _SKIP_SUFFIXES = {".json", ".yaml", ".yml", ".cal", ".xml", ".md", ".py", ".toml", ".xmlskel", ".parquet", ".png", ".jpg", ".html"}
 
 
@@ -106,7 +107,7 @@ def ingest_glove_cmd(
                                             "or local:N for N local worker processes (default: $HANDPIPE_SCHEDULER, "
                                             "[runner] scheduler, else the local pool of --jobs). See docs/cluster.md."),
     chunk_mb: float = options.number(32.0, "--chunk-mb", ge=0, le=1e6, help="GraspDB and serial files larger than this (MB) are split into chunks "
-                                   "of equal size, at most this (at line / record boundaries), ingested in parallel (0: one task per file)."),
+                                   "of equal size, at most this (at line / record boundaries), ingested in parallel (0: one task per file; else at least 0.1)."),
     force: bool = typer.Option(False, "--force", help="Re-run even if inputs and parameters are unchanged."),
     replace: bool = typer.Option(False, "--replace", help="Replace the whole tables. Default: replace only the recordings "
                                  "(subject/session/trial) read now and keep the dataset's other recordings."),
@@ -126,6 +127,8 @@ def ingest_glove_cmd(
         raise HandpipeError(f"--format: expected auto, {', '.join(fmt.FORMATS)}, found {format!r}")
     if units not in ("auto", "rad", "deg", "raw"):
         raise HandpipeError(f"--units: expected auto, rad, deg or raw, found {units!r}")
+    if 0 < chunk_mb < MIN_CHUNK_MB:
+        raise HandpipeError(f"--chunk-mb: expected 0 (one task per file) or at least {MIN_CHUNK_MB:g} (MB), found {chunk_mb:g}")
     if layout != "auto":
         load_layout(layout)  # fail early on a bad layout
     for flag, v in (("--calibration", calibration), ("--mapping", mapping), ("--annotations", annotations)):

@@ -382,3 +382,12 @@ def test_a_retarget_worker_that_cannot_open_the_input_names_the_file(cluster, ma
     with runner.partition_executor(1, cluster[0].scheduler_address) as ex, pytest.raises(InputError, match=str(victim)) as e:
         runner.run_partitions(ex, pieces.run_task, [task])
     assert "\n" not in str(e.value) and "ds/glove" in str(e.value)
+
+
+def test_chunks_below_the_floor_are_refused_with_one_line(recordings, tmp_path):
+    # 1 kB chunks would make a task of every 4 lines (a 236 MB file: 236,000 tasks); 0 still means one per file
+    ds = tmp_path / "ds"
+    code, out, err = run_cli("ingest", "glove", str(recordings), "--out", str(ds), "--chunk-mb", "0.001")
+    assert code == 1 and not ds.exists()
+    msg = (err + out).strip()
+    assert len(msg.splitlines()) == 1 and "--chunk-mb: expected 0 (one task per file) or at least 0.1 (MB), found 0.001" in msg
