@@ -116,6 +116,12 @@ def _fk(hand: HandModel, g: _Group, q: np.ndarray) -> np.ndarray:
 
 
 SEED_SAMPLES = 8192
+# a coupled segment of a sequence (step term on) stops once an accepted step lowers its cost by less than this
+# fraction: before, every segment ran all max_iter iterations (the step and absolute-gain tests never held for 512
+# frames at once); on the 10,000-frame benchmark (bench/bench_retarget.py) 1e-4 takes Allegro DexPilot's solve
+# from 3.11 to 2.62 s and Shadow vector's from 1.59 to 1.48 s at equal or lower objective error, jump counts within
+# one, position unchanged; 1e-3 was faster still but above dex-retargeting's error on Allegro DexPilot
+STOP_GAIN = 1e-4
 
 
 def _seed_table(hand: HandModel, g: _Group, seed: int = 12345):
@@ -553,7 +559,7 @@ def solve_tasks(hand: HandModel, tasks: Sequence[VectorTask], targets: np.ndarra
                 q_init: np.ndarray, seq: np.ndarray | None = None, *, huber_delta: float = np.inf,
                 step_weight: float = 0.0, chunk: int = 512, max_iter: int = 10, stop_tol: float = 1e-9,
                 progress: Callable[[int], None] | None = None, pos0: int = 0,
-                q_before: np.ndarray | None = None) -> TaskResult:
+                q_before: np.ndarray | None = None, stop_gain: float = STOP_GAIN) -> TaskResult:
     """Joint angles whose robot vectors match ``targets`` (N, K, 3) m: minimises, per trial,
 
         Σ_t Σ_k w_tk·huber(|target_tk − v_k(q_t)|) + ½·λ·Σ_t |q_t − q_{t−1}|²,   λ = step_weight·L²
@@ -571,7 +577,10 @@ def solve_tasks(hand: HandModel, tasks: Sequence[VectorTask], targets: np.ndarra
     ``weights`` (N, K) (0 switches a task off for a frame; NaN targets must have 0).
 
     A trial solved in pieces: the rows' first trial continues at position ``pos0``, ``q_before`` (n,) the solution
-    of the frame before (the piece before's last): the first row takes its step from it, as from a chunk before."""
+    of the frame before (the piece before's last): the first row takes its step from it, as from a chunk before.
+
+    With the step term, a segment (a trial's frames in a chunk) also stops once an accepted step lowers its cost by
+    less than ``stop_gain`` of it (Levenberg–Marquardt's relative function tolerance; ``STOP_GAIN``)."""
     targets = np.asarray(targets, float)
     N, K = targets.shape[:2]
     W = np.where(np.isfinite(targets).all(axis=2), np.asarray(weights, float), 0.0)
@@ -601,7 +610,8 @@ def solve_tasks(hand: HandModel, tasks: Sequence[VectorTask], targets: np.ndarra
         parts = [([tasks[k] for k in ks], {c.finger: replace(c, C=c.C[:, v]) for c in hand.chains}, T[:, ks], W[:, ks],
                   q[:, v], hand.lower[v], hand.upper[v], np.asarray(q_before, float)[v] if cont else None)
                  for ks, v in members]
-        res = _solve_task_group(hand, parts, pos, lam, L * L, huber_delta, chunk, max_iter, stop_tol)
+        res = _solve_task_group(hand, parts, pos, lam, L * L, huber_delta, chunk, max_iter, stop_tol,
+                                stop_gain if lam else 0.0)
         for (ks, v), (qg, eg, ig) in zip(members, res):
             q[:, v], err[:, ks] = qg, eg
             iters += ig
@@ -623,7 +633,7 @@ def _task_groups(hand: HandModel, tasks: Sequence[VectorTask]) -> list[tuple[lis
     return [(ks, np.array(sorted(set().union(*(sets[k] for k in ks))), dtype=int)) for ks in comps]
 
 
-def _solve_task_group(hand, parts, pos, lam, scale, huber_delta, chunk, max_iter, stop_tol):
+def _solve_task_group(hand, parts, pos, lam, scale, huber_delta, chunk, max_iter, stop_tol, stop_gain=0.0):
     """Solve G task groups of equal size at once; ``parts``: per group (tasks, chains, T (N, K, 3), W (N, K),
     q_init (N, n), lo (n,), hi (n,), q_before (n,) or None).  In each chunk the groups' frames are stacked group
     after group (G·B rows), each group's rows a trial of its own for the step term and the step acceptance.
@@ -758,7 +768,8 @@ def _solve_task_group(hand, parts, pos, lam, scale, huber_delta, chunk, max_iter
             np.maximum.at(step, sega, np.abs(dq).max(axis=1))
             # a segment is done when no step moves it any more, or its damping is so large that no step helps
             # (a local minimum)
-            done = (oks & ((step < stop_tol) | (gain <= 1e-15 * scale * np.maximum(F, 1e-30)))) | (mu > 1e8 * scale)
+            done = (oks & ((step < stop_tol) | (gain <= np.maximum(1e-15 * scale, stop_gain) * np.maximum(F, 1e-30)))) \
+                | (mu > 1e8 * scale)
             if done.all():
                 break
             if done.any():
