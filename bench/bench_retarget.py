@@ -166,7 +166,7 @@ def handpipe_cmd() -> list[str]:
     return [str(exe)] if exe.exists() else [sys.executable, "-m", "handpipe.pipeline"]
 
 
-def run_hand(key: str, n: int, work: Path, peer: Path | None, human_tips: np.ndarray) -> list[dict]:
+def run_hand(key: str, n: int, work: Path, peer: Path | None, human_tips: np.ndarray, repeat: int = 1) -> list[dict]:
     import pandas as pd
 
     from handpipe.stages import retarget as rt
@@ -215,12 +215,15 @@ def run_hand(key: str, n: int, work: Path, peer: Path | None, human_tips: np.nda
             cold = n / (time.perf_counter() - t0)
             if p.returncode:
                 raise RuntimeError(p.stderr[-2000:])
-        t0 = time.perf_counter()
-        p = subprocess.run(cmd, capture_output=True, text=True)
-        wall = time.perf_counter() - t0
-        if p.returncode:
-            raise RuntimeError(p.stderr[-2000:])
-        rows.append(_done({"tool": "handpipe", "hand": key, "mode": mode, "frames": n, "cmd_fps": n / wall,
+        def ours(cmd: list[str] = cmd) -> float:
+            t0 = time.perf_counter()
+            p = subprocess.run(cmd, capture_output=True, text=True)
+            if p.returncode:
+                raise RuntimeError(p.stderr[-2000:])
+            return time.perf_counter() - t0
+
+        walls = [ours()]
+        rows.append(_done({"tool": "handpipe", "hand": key, "mode": mode, "frames": n, "cmd_fps": n / walls[0],
                            "inproc_fps": n / dt, **metrics(hand, q, mode, tips_pos, human, s, fingers),
                            **({"cold_cmd_fps": cold} if cold else {})}))
         if peer is None:
@@ -238,18 +241,38 @@ def run_hand(key: str, n: int, work: Path, peer: Path | None, human_tips: np.nda
                 "root": hand.meta["base_link"] if mode != "position" else root, "scaling": s,
                 "kp": [KP_INDEX[f] for f in fingers], "fixed": wrist_cfg}
         (work / "spec.json").write_text(json.dumps(spec))
-        t0 = time.perf_counter()
-        p = subprocess.run([str(peer), __file__, "--dex-worker", mode, "--spec", str(work / "spec.json"),
-                            "--targets", str(work / "X.npy"), "--out", str(work / "qd.npy")], capture_output=True, text=True)
-        wall = time.perf_counter() - t0
+        argv = [str(peer), __file__, "--dex-worker", mode, "--spec", str(work / "spec.json"),
+                "--targets", str(work / "X.npy"), "--out", str(work / "qd.npy")]
+
+        def theirs(argv: list[str] = argv) -> tuple[float, subprocess.CompletedProcess]:
+            t0 = time.perf_counter()
+            p = subprocess.run(argv, capture_output=True, text=True)
+            return time.perf_counter() - t0, p
+
+        wall, p = theirs()
         if p.returncode:
             rows.append(_done({"tool": "dex-retargeting", "hand": key, "mode": mode,
                                "error": p.stderr.strip().splitlines()[-1][:160]}))
             continue
         solve = json.loads(p.stdout.strip().splitlines()[-1])["solve_s"]
         qd = np.load(work / "qd.npy")
-        rows.append(_done({"tool": "dex-retargeting", "hand": key, "mode": mode, "frames": n, "cmd_fps": n / wall,
-                           "inproc_fps": n / solve, **metrics(hand, qd, mode, tips_pos, human, s, fingers)}))
+        peer_walls = [wall]
+        # more rounds, the two tools in turn (peer first, then handpipe): a drift of the machine's speed hits both;
+        # the whole-command rates are the medians
+        for _ in range(repeat - 1):
+            w, p = theirs()
+            if p.returncode:
+                raise RuntimeError(p.stderr[-2000:])
+            peer_walls.append(w)
+            walls.append(ours())
+        hp_row = next(r for r in reversed(rows) if r["tool"] == "handpipe" and r["mode"] == mode)
+        hp_row["cmd_fps"] = n / float(np.median(walls))
+        rows.append(_done({"tool": "dex-retargeting", "hand": key, "mode": mode, "frames": n,
+                           "cmd_fps": n / float(np.median(peer_walls)), "inproc_fps": n / solve,
+                           **metrics(hand, qd, mode, tips_pos, human, s, fingers)}))
+        if repeat > 1:
+            print(f"  {key} {mode}: whole-command walls (s) handpipe {', '.join(f'{w:.2f}' for w in walls)}; "
+                  f"dex-retargeting {', '.join(f'{w:.2f}' for w in peer_walls)}", flush=True)
     return rows
 
 
@@ -289,6 +312,8 @@ def main(argv=None) -> int:
     ap.add_argument("--peer-python", type=Path, default=PEER_PYTHON,
                     help="interpreter with dex_retargeting (default .venv-peer/bin/python: make peer-venv)")
     ap.add_argument("--hands", default="allegro,shadow")
+    ap.add_argument("--repeat", type=int, default=1,
+                    help="whole-command runs of each tool per mode, in turn; the table gives the medians")
     ap.add_argument("--dex-worker", choices=("position", "vector", "dexpilot"), help=argparse.SUPPRESS)
     ap.add_argument("--spec", help=argparse.SUPPRESS)
     ap.add_argument("--targets", help=argparse.SUPPRESS)
@@ -309,7 +334,7 @@ def main(argv=None) -> int:
             if not URDFS[key].exists():
                 print(f"({URDFS[key]} not found: set HANDPIPE_SHARED_DATA)")
                 continue
-            rows += run_hand(key, a.frames, work, peer, human)
+            rows += run_hand(key, a.frames, work, peer, human, a.repeat)
     print(HEADER)
     for r in rows:
         print(_row(r))
