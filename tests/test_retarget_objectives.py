@@ -255,3 +255,24 @@ def test_the_solve_runs_single_threaded_blas_even_when_scipy_is_first_imported_b
     assert p.returncode == 0, p.stderr[-2000:]
     threads = {n for _, n in eval(p.stdout.strip().splitlines()[-1])}
     assert threads == {1}, f"expected every BLAS library at 1 thread during the solve, found {p.stdout.strip()}"
+
+
+def test_the_relative_stopping_rule_ends_coupled_segments_early_at_the_same_fit():
+    # with the step term, a segment stops once an accepted step lowers its cost by less than STOP_GAIN of it;
+    # stop_gain=0 is the old rule (every segment ran all max_iter iterations); without the step term nothing changes
+    h = load_hand("human24")
+    q = h.random_path(600, 6, 3)
+    tips = h.fingertips(q) * 1.05          # scaled: not reachable exactly, so the cost plateaus instead of reaching 0
+    tasks = [ik.VectorTask(ik.Point("palm"), ik.Point("tip", f)) for f in h.fingers]
+    start = rt.solve_ik(h, tips, h.fingers, max_iter=15).q
+    W = np.ones((600, 5))
+    args = (h, tasks, tips, W, start, np.zeros(600))
+    new = ik.solve_tasks(*args, step_weight=0.1, chunk=64, max_iter=30)
+    old = ik.solve_tasks(*args, step_weight=0.1, chunk=64, max_iter=30, stop_gain=0.0)
+    assert new.iterations.mean() < old.iterations.mean()
+    e_new, e_old = (np.nanmedian(np.nanmax(r.err, axis=1)) for r in (new, old))
+    assert e_new <= e_old + 1e-4                                  # within 0.1 mm of the fully iterated fit
+    assert _jumps(new.q) <= _jumps(old.q) + 1
+    a = ik.solve_tasks(h, tasks, tips, W, start, None, max_iter=30)
+    b = ik.solve_tasks(h, tasks, tips, W, start, None, max_iter=30, stop_gain=0.0)
+    np.testing.assert_array_equal(a.q, b.q)                       # per-frame problems: bit for bit the same

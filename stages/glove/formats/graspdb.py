@@ -644,7 +644,8 @@ def graspdb_chunks(path: Path | str, chunk_bytes: int) -> list[dict[str, Any]]:
         det = _detect_line_length(head)
         L = det[0] if det else None
         # equal ranges of at most ``chunk_bytes`` (not full ones and a short last one): with the pool's workers
-        # taking chunks in turn, a short last chunk leaves a worker idle at the end (-5 % wall on 1 M frames)
+        # taking chunks in turn, a short last chunk leaves a worker idle at the end (on 1 M frames measured neutral,
+        # within the noise: 1.558 vs 1.542 s, means of 5 alternating runs)
         n = max(1, -(-size // max(1, chunk_bytes)))
         even = -(-size // n)
         step = max(L, -(-even // L) * L) if L else max(1 << 16, even)
