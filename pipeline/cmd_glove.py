@@ -190,7 +190,7 @@ def ingest_glove_cmd(
         merge = {}
         if not replace:   # incremental: the recordings read now replace their own rows, all others are kept
             keys = {(i["subject"], i["session"], i["trial"]) for i in per_rec}
-            srcs = {(source_key(t["path"]),) for t in tasks} | {(str(x),) for x in quarantine.column("source").unique().to_pylist()}
+            srcs = {(source_key(t["path"]),) for t in tasks} | {(str(x),) for x in set(quarantine.column("source").to_pylist())}
             merge = {"glove_sensors": runner.Replace(("subject", "session", "trial"), keys, "recording", summarise_sensors),
                      "glove": runner.Replace(("subject", "session", "trial"), keys, "recording", summarise_glove),
                      "glove_quarantine": runner.Replace(("source",), srcs, "source file")}

@@ -301,3 +301,30 @@ def test_part_hash_is_the_hash_of_the_file_written(tmp_path):
     assert rows == 500
     assert digest == hashlib.sha256(p.read_bytes()).hexdigest()
     assert io.read_table(p)["content"].tolist() == t.column("content").to_pylist()
+
+
+def test_rate_median_is_numpys_without_numpy_ma(tmp_path):
+    """The rate's median step is np.median's value (odd, even, NaN), and a large GraspDB file's chunk tasks
+    (here --chunk-mb 0.1) run in a fresh interpreter without importing numpy.ma (np.median does on first use:
+    0.17 s of a 1 M-frame `ingest glove --jobs 2` on 2 cores, where every worker process paid it)."""
+    import subprocess
+    import sys
+
+    from handpipe.stages.glove.ingest import _median
+
+    rng = np.random.default_rng(3)
+    for n in (1, 2, 3, 4, 101, 1000):
+        x = rng.random(n)
+        assert _median(x) == float(np.median(x))
+    assert np.isnan(_median(np.array([1.0, np.nan, 3.0]))) and np.isnan(_median(np.array([])))
+    n = 1500   # 354 kB: 4 chunks
+    slots = np.zeros((n, 23))
+    slots[:, L22.active_slots] = np.radians(20) * np.sin(np.linspace(0, 3, n))[:, None]
+    src = tmp_path / "01_ex01-rad-001-grasp-su01.txt"
+    F.write_graspdb(src, slots, np.arange(n) * 0.01, START)
+    code = ("import sys\nfrom handpipe.pipeline import cli\n"
+            f"rc = cli.main(['-q', 'ingest', 'glove', {str(src)!r}, '--out', {str(tmp_path / 'ds')!r}, '--chunk-mb', '0.1'])\n"
+            "print(rc, 'numpy.ma' in sys.modules)")
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert p.stdout.split()[-2:] == ["0", "False"], p.stdout + p.stderr
+    assert io.read_table(tmp_path / "ds" / "glove").t.iloc[1] == pytest.approx(0.01)

@@ -62,6 +62,19 @@ def _to_pandas(t: pa.Table) -> pd.DataFrame:
     return t.to_pandas(types_mapper={pa.string(): pd.StringDtype("pyarrow")}.get)
 
 
+def _median(x: np.ndarray) -> float:
+    """``np.median`` of a 1-D array, by the same partition and mean.  ``np.median`` imports numpy.ma on its
+    first call (25-40 ms in every fresh worker process of ``ingest glove``, measured); NaNs give NaN as there."""
+    n = len(x)
+    if not n or np.isnan(x).any():
+        return float("nan")
+    k = n // 2
+    if n % 2:
+        return float(np.partition(x, k)[k])
+    p = np.partition(x, (k - 1, k))
+    return float((p[k - 1] + p[k]) / 2)
+
+
 def dips_are_estimates(slots23: np.ndarray) -> bool:
     """True when every DIP slot is a function of its PIP slot (or constant): an 18-sensor glove
     whose software filled the DIP slots in (as in GraspDB14)."""
@@ -293,7 +306,8 @@ def ingest_recording(rec: RawRecording, *, layout: Layout, calibration: Calibrat
             t = t - t_origin
         elif keep.any():
             t = t - t[np.flatnonzero(keep)[0]]   # seconds since the first kept row of the recording
-        rate_hz = float(1.0 / np.median(np.diff(t[keep]))) if keep.sum() > 1 and np.median(np.diff(t[keep])) > 0 else None
+        step = _median(np.diff(t[keep])) if keep.sum() > 1 else 0.0
+        rate_hz = float(1.0 / step) if step > 0 else None
     else:
         r = rate or rec.meta.get("rate_hz")
         if not r or r <= 0:
