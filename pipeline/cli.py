@@ -5,6 +5,7 @@ Commands only parse options, call stages through the runner and print; every
 """
 from __future__ import annotations
 
+import gc
 import importlib
 import os
 import signal
@@ -226,7 +227,20 @@ def single_thread_blas(environ: dict = os.environ) -> None:   # type: ignore[ass
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Console-script entry point."""
+    """Console-script entry point.  Run as the process's command (``argv`` None: the console script,
+    ``python -m handpipe.pipeline``), the process exits right after it returns, so it leaves its objects out of
+    the interpreter's final garbage collection (``gc.freeze``): that collection alone took 0.13 s of a
+    ``fit retarget`` command's 0.9 s, walking pandas', scipy's and typer's objects just before exit.  Open files
+    are flushed and closed, and atexit handlers run, as before; given an ``argv`` (tests, embedding) nothing
+    changes."""
+    try:
+        return _run(argv)
+    finally:
+        if argv is None:
+            gc.freeze()
+
+
+def _run(argv: list[str] | None) -> int:
     single_thread_blas()
     from . import runner, snapshot
 

@@ -91,3 +91,27 @@ def test_commands_run_blas_single_threaded_unless_the_user_sets_its_threads():
                        env={**clean, "OPENBLAS_NUM_THREADS": "2"})
     assert r.returncode == 0, r.stderr
     assert json.loads(r.stdout.strip().splitlines()[-1]) == [2]
+
+
+# The process's own command (no argv: what the console script runs) leaves its objects out of the interpreter's
+# final garbage collection; a call with an argv (tests, embedding) leaves the collector alone.
+FREEZE_PROBE = r"""
+import atexit, contextlib, gc, io, sys
+from handpipe.pipeline import cli
+sys.argv = ["handpipe", "catalog", "--json"]
+argv = None if sys.argv and "{mode}" == "entry" else ["catalog", "--json"]
+with contextlib.redirect_stdout(io.StringIO()):
+    rc = cli.main(argv)
+print("RC", rc, "FROZEN", gc.get_freeze_count())
+"""
+
+
+def test_the_process_command_skips_the_final_garbage_collection():
+    counts = {}
+    for mode in ("entry", "argv"):
+        r = _run(FREEZE_PROBE.replace("{mode}", mode))
+        words = r.stdout.split()
+        assert words[:2] == ["RC", "0"], r.stdout + r.stderr[-1000:]
+        counts[mode] = int(words[-1])
+    # the collector walked pandas', scipy's and typer's objects for 0.13 s of a 0.9 s command before exit
+    assert counts["entry"] > 10_000 and counts["argv"] == 0, counts
