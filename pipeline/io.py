@@ -437,12 +437,13 @@ def _write_parquet(table: pa.Table, path: Path | Any, byte_stream_split: bool = 
     dict_cols = [f.name for f in table.schema if pa.types.is_string(f.type)]
     floats = [f.name for f in table.schema if pa.types.is_floating(f.type)]
     if part:
-        # parts of frame tables (the partition tasks' hot path): float columns byte-stream-split, then LZ4
-        # (the write costs half of zstd's, files ~4 % larger); min/max statistics only where a reader filters
+        # parts of frame tables (the partition tasks' hot path): float columns byte-stream-split, then Snappy
+        # (encoding a 125 k-frame chunk's two glove tables: 57 ms, LZ4 69 ms, zstd-1 108 ms; Snappy's files are 2 %
+        # larger than LZ4's, 5 % than zstd's; 1 M-frame ingest 1.36 -> 1.28 s against LZ4); min/max statistics only where a reader filters
         # (ids, frame, t), not on the value columns (a third of an uncompressed write). Every Parquet reader
         # (pyarrow, DuckDB, Polars) decodes it.
         stats = [f.name for f in table.schema if f.name not in floats or f.name == "t"]
-        pq.write_table(table, path, compression="lz4", use_dictionary=dict_cols or False, use_byte_stream_split=floats or False,
+        pq.write_table(table, path, compression="snappy", use_dictionary=dict_cols or False, use_byte_stream_split=floats or False,
                        write_statistics=stats or False)
         return
     # float columns byte-stream-split before zstd (2.5x faster to write than zstd alone on joint angles,
