@@ -11,8 +11,10 @@ import os
 import signal
 import sys
 from collections.abc import Mapping
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional
+from types import SimpleNamespace
+from typing import Optional, get_args, get_origin
 
 import typer
 import typer.completion
@@ -20,7 +22,8 @@ from typer import _click as click  # typer >= 0.29 ships its own copy of click; 
 from typer._click.exceptions import ClickException
 from typer._click.globals import get_current_context
 from typer._click.utils import make_default_short_help
-from typer._coercion import resolve_type_descriptor
+from typer._coercion import RuntimeParam, build_runtime_param, resolve_type_descriptor
+from typer._param_types import coerce_cli_path
 from typer.core import TyperGroup, TyperOption
 from typer.models import OptionInfo
 
@@ -65,7 +68,62 @@ def _build(path: tuple[str, ...]) -> click.Command:
         holder.add_typer(sub, name=name)
     else:
         holder.command(name, short_help=row.help)(_function(row))
-    return typer.main.get_command(holder).commands[name]
+    cmd = typer.main.get_command(holder).commands[name]
+    _plain_coercion(cmd)
+    return cmd
+
+
+@dataclass(frozen=True)
+class _PlainRuntimeParam(RuntimeParam):
+    """Typer's conversion of a command-line value, for the annotations handpipe's commands use (str, Path, lists
+    of them, and the numbers of ``options.number``, whose parser keeps the text), without pydantic: typer
+    converts every value through a pydantic TypeAdapter, and importing pydantic and building the adapters cost
+    0.06-0.08 s of every command (``ingest glove``: 1.3 s in all).  Anything else (a bool from the study config,
+    a number, an unknown annotation) goes to typer's own conversion, which then imports pydantic."""
+
+    def _coerce_value(self, value, param, ctx):
+        try:
+            if self.parameter_info.parser is not None:
+                return self.parameter_info.parser(value)
+            if isinstance(value, (list, tuple)) and get_origin(self.annotation) is list:
+                item = get_args(self.annotation)[0]
+                if all(isinstance(v, str) for v in value):
+                    return [self._leaf(item, v, param, ctx) for v in value]
+            elif isinstance(value, str):
+                return self._leaf(self.annotation, value, param, ctx)
+        except _Fallback:
+            pass
+        return build_runtime_param(param.type_descriptor)._coerce_value(value, param=param, ctx=ctx)
+
+    def _leaf(self, annotation, value: str, param, ctx):
+        if annotation is str:
+            return value
+        if annotation is Path and self.parameter_info.path_type in (None, Path):
+            # what pydantic makes of the text, then typer's own checks (exists=, dir_okay=, resolve_path=, ...)
+            return coerce_cli_path(Path(value), self.parameter_info, path_type=Path, param=param, ctx=ctx)
+        raise _Fallback
+
+
+class _Fallback(Exception):
+    pass
+
+
+def _plain_coercion(cmd: click.Command) -> None:
+    """Give every str / Path / list / bool / ``options.number`` parameter of a built command (its --help too,
+    which click makes on first use: made here, with the root's help names) the plain conversion."""
+    params = list(getattr(cmd, "params", ()))
+    if getattr(cmd, "add_help_option", False):
+        params.append(cmd.get_help_option(SimpleNamespace(help_option_names=CONTEXT["help_option_names"])))
+    for p in params:
+        td = getattr(p, "type_descriptor", None)
+        if td is None or td.file_annotation is not None or getattr(p, "_runtime_param", 0) is not None:
+            continue
+        leaf = get_args(td.annotation)[0] if get_origin(td.annotation) is list else td.annotation
+        # bool: flags give bools, which typer passes through, and an absent one None (no conversion either)
+        if td.parameter_info.parser is not None or leaf in (str, Path, bool):
+            p._runtime_param = _PlainRuntimeParam(annotation=td.annotation, parameter_info=td.parameter_info)
+    for sub in getattr(cmd, "commands", {}).values():
+        _plain_coercion(sub)
 
 
 class _LazyCommands(Mapping):

@@ -115,3 +115,38 @@ def test_the_process_command_skips_the_final_garbage_collection():
         counts[mode] = int(words[-1])
     # the collector walked pandas', scipy's and typer's objects for 0.13 s of a 0.9 s command before exit
     assert counts["entry"] > 10_000 and counts["argv"] == 0, counts
+
+
+# A command that computes, given a path argument, a Path option, a str option, numbers and a flag
+PLAIN_PROBE = r"""
+import json, sys
+from handpipe.pipeline import cli
+rc = cli.main(["-q", "ingest", "glove", sys.argv[1], "--out", sys.argv[2], "--subject", "S1", "--chunk-mb", "0.1",
+               "--jobs", "1", "--force"])
+print(json.dumps({"rc": rc, "pydantic": "pydantic" in sys.modules}))
+"""
+
+
+def test_commands_convert_their_options_without_pydantic(tmp_path):
+    """typer converts each value through pydantic (0.06-0.08 s of every command to import it and build the
+    adapters); handpipe's str, Path, list, flag and number parameters are converted plainly, with the same
+    results (the errors of numbers, ranges and paths are the commands' own: tests/test_options.py)."""
+    from datetime import datetime
+
+    import numpy as np
+
+    from handpipe.pipeline import io
+    from handpipe.stages.glove import formats as F
+    from handpipe.stages.glove.layouts import load_layout
+
+    lay = load_layout("cyberglove22")
+    slots = np.zeros((200, 23))
+    slots[:, lay.active_slots] = 0.1
+    src = tmp_path / "01_ex01-rad-001-grasp-su01.txt"
+    F.write_graspdb(src, slots, np.arange(200) * 0.01, datetime(2020, 1, 1))
+    r = subprocess.run([sys.executable, "-c", PLAIN_PROBE, str(src), str(tmp_path / "ds")], capture_output=True,
+                       text=True, timeout=300)
+    out = json.loads(r.stdout.strip().splitlines()[-1])
+    assert out == {"rc": 0, "pydantic": False}, (out, r.stderr[-1000:])
+    g = io.read_table(tmp_path / "ds" / "glove")
+    assert len(g) == 200 and set(g.subject) == {"S1"}
