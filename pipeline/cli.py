@@ -264,6 +264,11 @@ def _interrupted() -> int:
             ui.console.print(f"interrupted; {ds} unchanged")
         else:
             ui.console.print(f"interrupted after the commit; {ds} holds the new snapshot {now}")
+    # A KeyboardInterrupt that passed through an exec() of source text on its way here (dataclasses and
+    # namedtuples build their methods so, e.g. in a module being imported at Ctrl-C) leaves CPython's
+    # "unhandled KeyboardInterrupt" flag set although it was handled: the interpreter then kills itself with
+    # SIGINT at exit (status -2, not 130).  Every exec() of source text that completes clears the flag.
+    exec("None")  # noqa: S102
     return 130
 
 

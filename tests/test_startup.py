@@ -123,14 +123,15 @@ import json, sys
 from handpipe.pipeline import cli
 rc = cli.main(["-q", "ingest", "glove", sys.argv[1], "--out", sys.argv[2], "--subject", "S1", "--chunk-mb", "0.1",
                "--jobs", "1", "--force"])
-print(json.dumps({"rc": rc, "pydantic": "pydantic" in sys.modules}))
+print(json.dumps({"rc": rc, "pydantic": "pydantic" in sys.modules, "rich": "rich" in sys.modules}))
 """
 
 
-def test_commands_convert_their_options_without_pydantic(tmp_path):
+def test_commands_convert_their_options_without_pydantic_and_print_plainly(tmp_path):
     """typer converts each value through pydantic (0.06-0.08 s of every command to import it and build the
     adapters); handpipe's str, Path, list, flag and number parameters are converted plainly, with the same
-    results (the errors of numbers, ranges and paths are the commands' own: tests/test_options.py)."""
+    results (the errors of numbers, ranges and paths are the commands' own: tests/test_options.py).  Results
+    printed to a pipe are plain lines, not wrapped at 80 columns by rich (which is not imported for them)."""
     from datetime import datetime
 
     import numpy as np
@@ -147,6 +148,8 @@ def test_commands_convert_their_options_without_pydantic(tmp_path):
     r = subprocess.run([sys.executable, "-c", PLAIN_PROBE, str(src), str(tmp_path / "ds")], capture_output=True,
                        text=True, timeout=300)
     out = json.loads(r.stdout.strip().splitlines()[-1])
-    assert out == {"rc": 0, "pydantic": False}, (out, r.stderr[-1000:])
+    assert out == {"rc": 0, "pydantic": False, "rich": False}, (out, r.stderr[-1000:])
+    line = next(ln for ln in r.stdout.splitlines() if ln.startswith("dataset: "))
+    assert len(line) > 80 and line.endswith("manifest.json)"), r.stdout
     g = io.read_table(tmp_path / "ds" / "glove")
     assert len(g) == 200 and set(g.subject) == {"S1"}
