@@ -328,3 +328,26 @@ def test_rate_median_is_numpys_without_numpy_ma(tmp_path):
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert p.stdout.split()[-2:] == ["0", "False"], p.stdout + p.stderr
     assert io.read_table(tmp_path / "ds" / "glove").t.iloc[1] == pytest.approx(0.01)
+
+
+def test_finite_rows_and_dip_evidence_fast_paths():
+    """finite_slots keeps exactly the all-finite rows, also when a row's sum overflows (the fast path only
+    settles the all-finite case); dip_evidence's DIP ranges are the columns' own min and max."""
+    from handpipe.stages.glove.formats import RawRecording
+    from handpipe.stages.glove.ingest import _DIP_PIP_SLOTS, dip_evidence, finite_slots
+
+    rng = np.random.default_rng(7)
+    v = rng.normal(size=(5000, 23))
+    rec = RawRecording.__new__(RawRecording)
+    rec.values = v
+    assert finite_slots(rec) is v                      # all finite: no copy
+    v2 = v.copy()
+    v2[3, :2] = 1e308                                  # finite, but the row sum overflows
+    v2[7, 5] = np.nan
+    v2[9, 0] = -np.inf
+    rec.values = v2
+    kept = finite_slots(rec)
+    assert len(kept) == 4998 and np.isfinite(kept).all() and (kept[3, :2] == 1e308).all()
+    ev = dip_evidence(v)
+    for (lo, hi, _, _), (d, _) in zip(ev["pairs"], _DIP_PIP_SLOTS):
+        assert (lo, hi) == (float(v[:, d].min()), float(v[:, d].max()))

@@ -103,12 +103,15 @@ def dip_evidence(slots23: np.ndarray) -> dict:
     the DIP is not a function of the PIP settles that without sorting the whole chunk (a 22-sensor glove)."""
     v = np.asarray(slots23)
     pairs = []
-    for d, p in _DIP_PIP_SLOTS:
+    if len(v):   # the DIP columns gathered into contiguous rows first: min/max of a strided column is 3x slower
+        dips = np.ascontiguousarray(v[:, [d for d, _ in _DIP_PIP_SLOTS]].T)
+        dmin, dmax = dips.min(axis=1), dips.max(axis=1)
+    for k, (d, p) in enumerate(_DIP_PIP_SLOTS):
         pip, dip = v[:, p], v[:, d]
         if not len(v):
             pairs.append((None, None, 0, True))
             continue
-        lo, hi = float(dip.min()), float(dip.max())
+        lo, hi = float(dmin[k]), float(dmax[k])
         head = _pip_function(pip[:4096], dip[:4096])
         if head[1] >= 5 and not head[0]:
             pairs.append((lo, hi, 5, False))
@@ -144,9 +147,19 @@ def dips_are_estimates_merged(evidence: Sequence[dict]) -> bool:
     return True
 
 
+def _rows_finite(v: np.ndarray) -> bool:
+    """True if every value is finite, from the row sums (a sum is finite only if all its terms are): one pass and
+    no (n, k) mask. False may also mean a sum overflowed: the caller then checks the values themselves."""
+    with np.errstate(over="ignore", invalid="ignore"):
+        return bool(np.isfinite(v.sum(axis=1)).all())
+
+
 def finite_slots(rec: RawRecording) -> np.ndarray:
-    fin = np.isfinite(rec.values).all(axis=1)
-    return rec.values if fin.all() else rec.values[fin]   # the usual case: no copy
+    v = rec.values
+    if _rows_finite(v):   # the usual case: no copy
+        return v
+    fin = np.isfinite(v).all(axis=1)
+    return v if fin.all() else v[fin]
 
 
 def auto_layout(rec: RawRecording) -> Layout:
@@ -266,9 +279,9 @@ def ingest_recording(rec: RawRecording, *, layout: Layout, calibration: Calibrat
                                   [b.content for b in rec.bad]), None, None, None]
     keep = np.ones(n, dtype=bool)
     sens = cal.apply(ch) if n else np.zeros((0, len(cal.outputs)))
-    # non-finite readings
-    fin = np.isfinite(sens)
-    bad_nf = ~fin.all(axis=1)
+    # non-finite readings (the usual case, none, settled by the row sums)
+    fin = None if _rows_finite(sens) else np.isfinite(sens)
+    bad_nf = np.zeros(n, dtype=bool) if fin is None else ~fin.all(axis=1)
     if bad_nf.any():
         idx = np.flatnonzero(bad_nf)
         reasons = []
