@@ -442,8 +442,12 @@ def _write_parquet(table: pa.Table, path: Path | Any, byte_stream_split: bool = 
         # larger than LZ4's, 5 % than zstd's; 1 M-frame ingest 1.36 -> 1.28 s against LZ4); min/max statistics only where a reader filters
         # (ids, frame, t), not on the value columns (a third of an uncompressed write). Every Parquet reader
         # (pyarrow, DuckDB, Polars) decodes it.
+        # integer columns (frame numbers: steps of 1) delta-encoded: a few bytes instead of ~0.5 MB per 125 k rows
+        # after Snappy, and 8 ms less per chunk of the two glove tables (encode + sha256 + write)
         stats = [f.name for f in table.schema if f.name not in floats or f.name == "t"]
-        pq.write_table(table, path, compression="snappy", use_dictionary=dict_cols or False, use_byte_stream_split=floats or False,
+        enc = {f.name: "DELTA_BINARY_PACKED" for f in table.schema if pa.types.is_integer(f.type) and f.name not in dict_cols}
+        enc.update({c: "BYTE_STREAM_SPLIT" for c in floats})
+        pq.write_table(table, path, compression="snappy", use_dictionary=dict_cols or False, column_encoding=enc or None,
                        write_statistics=stats or False)
         return
     # float columns byte-stream-split before zstd (2.5x faster to write than zstd alone on joint angles,
