@@ -330,9 +330,10 @@ def test_rate_median_is_numpys_without_numpy_ma(tmp_path):
     assert io.read_table(tmp_path / "ds" / "glove").t.iloc[1] == pytest.approx(0.01)
 
 
-def test_finite_rows_and_dip_evidence_fast_paths():
+def test_finite_rows_dip_evidence_and_channel_fast_paths():
     """finite_slots keeps exactly the all-finite rows, also when a row's sum overflows (the fast path only
-    settles the all-finite case); dip_evidence's DIP ranges are the columns' own min and max."""
+    settles the all-finite case); dip_evidence's DIP ranges are the columns' own min and max; the channel
+    selection's blocked gather is the plain one."""
     from handpipe.stages.glove.formats import RawRecording
     from handpipe.stages.glove.ingest import _DIP_PIP_SLOTS, dip_evidence, finite_slots
 
@@ -351,3 +352,10 @@ def test_finite_rows_and_dip_evidence_fast_paths():
     ev = dip_evidence(v)
     for (lo, hi, _, _), (d, _) in zip(ev["pairs"], _DIP_PIP_SLOTS):
         assert (lo, hi) == (float(v[:, d].min()), float(v[:, d].max()))
+    # the channel columns, gathered block by block into a column-major array: v[:, cols] exactly
+    from handpipe.stages.glove.ingest import _columns_f
+
+    cols = np.array(L22.active_slots)
+    for rows in (0, 1, 4095, 4097, 5000):
+        got = _columns_f(v[:rows], cols)
+        assert got.flags["F_CONTIGUOUS"] and np.array_equal(got, v[:rows, cols])
