@@ -79,7 +79,9 @@ def partition_executor(jobs: int = 1, scheduler: str | None = None, n_tasks: int
             raise
         finally:
             blas.restore_original_limits()
-        ex.shutdown(wait=True)
+        # every task has finished: the workers exit on their own while the command commits (waiting for their
+        # interpreters to shut down took 10-16 ms of the commit's path); the interpreter joins them at exit
+        ex.shutdown(wait=False)
         return
     import logging
     import warnings
