@@ -169,6 +169,19 @@ def test_mapping_apply_with_columns_equals_selected():
     assert np.isfinite(m.apply(x, columns=L22.active_slots)).all()
 
 
+def test_mapping_apply_same_bits_for_row_and_column_major_inputs():
+    """The column-major input (the ingest's sensor table) takes the transposed product, 1,024 frames at a time:
+    the same bits as the row-major one, at any length (the two-thread split from 131,072 frames on)."""
+    for lay in (L22, load_layout("cyberglove18")):
+        m = load_mapping("default", lay)
+        rng = np.random.default_rng(5)
+        for n in (1, 1023, 1025, 140_000):
+            x = rng.normal(size=(n, len(m.inputs)))
+            c, f = m.apply(np.ascontiguousarray(x)), m.apply(np.asfortranarray(x))
+            assert f.flags.f_contiguous and np.array_equal(c, f), (lay.name, n)
+            np.testing.assert_allclose(c, x @ m.matrix.T, atol=1e-12)
+
+
 def test_a_14_sensor_glove_is_one_data_file(tmp_path, monkeypatch):
     """A new glove needs a layout file and nothing else: the channel count picks it, the ingest uses it."""
     import shutil
