@@ -70,9 +70,13 @@ def check_cmd(
         for rel, rec in sorted(m.get("entries", {}).items()):
             obj = snapshot.meta_dir(dataset) / "objects" / rec["object"] / rel
             if os.path.exists(obj):
-                files = {f: snapshot.sha256_file(obj / f if obj.is_dir() else obj) for f in snapshot.list_files(obj)}
+                known = rec.get("files", {})
+                files = {f: snapshot.digest_like(obj / f if obj.is_dir() else obj, known.get(f)) for f in snapshot.list_files(obj)}
                 if snapshot.entry_hash(files) != rec["sha256"]:
-                    problems.append(f"{dataset / rel}: expected sha256 {rec['sha256'][:12]}…, found {snapshot.entry_hash(files)[:12]}…")
+                    bad = sorted(f for f in files if files[f] != known.get(f))
+                    what = f" ({len(bad)} file(s) differ, first {bad[0]})" if bad else ""
+                    problems.append(f"{dataset / rel}: expected content hash {rec['sha256'][:12]}…, found "
+                                    f"{snapshot.entry_hash(files)[:12]}…{what}")
     n = snapshot.current_id(dataset)
     if n is not None:
         m = snapshot.read_manifest(dataset, n)

@@ -97,8 +97,8 @@ def write_part(path: Path | str, df: pd.DataFrame | pa.Table, schema: TableSchem
     writes them, partition columns (in the path) dropped; temp file + rename, so a retried task is idempotent.
 
     ``df`` may be a pyarrow Table (the partition tasks' hot path: no pandas round trip; its column types are
-    checked against the schema).  ``digest=True`` also returns the file's sha256, hashed from the bytes in
-    memory, so the commit need not read the part back."""
+    checked against the schema).  ``digest=True`` also returns the file's digest (as ``part_digest_file`` gives it), hashed from
+    the bytes in memory, so the commit need not read the part back."""
     import pyarrow as pa
 
     path = Path(path)
@@ -116,18 +116,20 @@ def write_part(path: Path | str, df: pd.DataFrame | pa.Table, schema: TableSchem
             sink = _HashingFile(f)
             _write_parquet(table, sink, part=True)
     if digest:
-        return table.num_rows, sink.hash.hexdigest()
+        return table.num_rows, PART_DIGEST + ":" + sink.hash.hexdigest()
     return table.num_rows
 
 
 class _HashingFile:
-    """A binary file for pyarrow's writer that hashes (sha256) what is written through it."""
+    """A binary file for pyarrow's writer that hashes (``PART_DIGEST``) what is written through it."""
 
     def __init__(self, f) -> None:
-        self.f, self.hash = f, hashlib.sha256()
+        import xxhash
+
+        self.f, self.hash = f, xxhash.xxh3_128()
 
     def write(self, b) -> int:
-        self.hash.update(b)   # hashlib releases the GIL on large buffers
+        self.hash.update(b)
         return self.f.write(b)
 
     def flush(self) -> None:
@@ -808,7 +810,11 @@ def table_metadata(path: Path | str) -> dict[str, Any]:
 
 
 def sha256_file(path: Path, chunk: int = 1 << 22) -> str:
-    h = hashlib.sha256()
+    """The sha256 of an input file, as ``sha256sum`` prints it (the manifest's input records)."""
+    return _hash_file(hashlib.sha256(), path, chunk)
+
+
+def _hash_file(h: Any, path: Path, chunk: int = 1 << 22) -> str:
     with open(path, "rb") as f:
         while True:
             b = f.read(chunk)
@@ -816,6 +822,30 @@ def sha256_file(path: Path, chunk: int = 1 << 22) -> str:
                 break
             h.update(b)
     return h.hexdigest()
+
+
+# The digest of the files handpipe writes into a dataset (table parts, extra files): XXH3-128, ~10 GB/s on one
+# core against sha256's 1.2 GB/s with SHA-NI, as ClickHouse checksums its parts with a 128-bit CityHash. These
+# digests catch a damaged or swapped part and tell which table version a stage read; they are not a defence
+# against someone who can rewrite the manifest too.  sha256 stays for input files (their records match
+# sha256sum).  Digests carry their algorithm ("xxh3-128:<hex>"); a bare 64-digit hex digest is a sha256 of an
+# older dataset, and is checked as one.
+PART_DIGEST = "xxh3-128"
+
+
+def part_digest_file(path: Path) -> str:
+    """The digest of a file of a dataset's table: ``"xxh3-128:<hex>"``."""
+    import xxhash
+
+    return PART_DIGEST + ":" + _hash_file(xxhash.xxh3_128(), path)
+
+
+def digest_like(path: Path, recorded: str | None) -> str:
+    """``path``'s digest by the algorithm of ``recorded`` (a digest from a manifest): an older dataset's bare
+    sha256 is recomputed as a sha256, anything else (or nothing recorded) as ``part_digest_file``."""
+    if recorded is not None and ":" not in recorded:
+        return sha256_file(path)
+    return part_digest_file(path)
 
 
 def file_record(path: Path) -> dict[str, Any]:
@@ -830,8 +860,8 @@ def table_fingerprint(path: Path) -> str:
 
     path = pinned_path(Path(path))
     if path.is_file():
-        return entry_hash({path.name: sha256_file(path)})
-    return entry_hash({rel: sha256_file(path / rel) for rel in list_files(path)})
+        return entry_hash({path.name: part_digest_file(path)})
+    return entry_hash({rel: part_digest_file(path / rel) for rel in list_files(path)})
 
 
 def pinned_path(path: Path | str) -> Path:

@@ -34,7 +34,7 @@ from pathlib import Path
 from typing import Any, Callable, Iterator
 
 from .errors import HandpipeError
-from .io import sha256_file  # the one file hash (io imports this module only inside functions)
+from .io import digest_like, part_digest_file  # the one file digest (io imports this module only inside functions)
 
 META = ".handpipe"
 MANIFEST = "manifest.json"
@@ -327,7 +327,7 @@ def holds_lock(dataset: Path) -> bool:
 
 
 def entry_hash(files: dict[str, str]) -> str:
-    """The content hash of a table from its files' hashes (same as ``io.table_fingerprint``)."""
+    """The content hash of a table: sha256 over its files' names and digests (same as ``io.table_fingerprint``)."""
     h = hashlib.sha256()
     for rel in sorted(files):
         h.update(rel.encode())
@@ -356,7 +356,7 @@ class Entry:
     kind: str = "table"        # "table" | "file"
     schema: str | None = None
     rows: int | None = None
-    files: dict[str, str] = field(default_factory=dict)   # relative file -> sha256
+    files: dict[str, str] = field(default_factory=dict)   # relative file -> digest (io.part_digest_file)
     hardlinked: list[str] = field(default_factory=list)   # files linked from an older object (hash reused)
 
     def record(self, oid: str) -> dict[str, Any]:
@@ -387,7 +387,7 @@ def commit(dataset: Path, run_id: str, entries: list[Entry],
         root = staging / e.rel
         todo = [f for f in list_files(root) if f not in e.files]
         for f in todo:
-            e.files[f] = sha256_file(root / f if root.is_dir() else root)
+            e.files[f] = part_digest_file(root / f if root.is_dir() else root)
     fault_point(2)
     obj = md / "objects" / run_id
     obj.parent.mkdir(parents=True, exist_ok=True)

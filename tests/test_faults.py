@@ -202,6 +202,36 @@ def test_repair_after_a_kill(glove_case, tmp_path, run_cli):
     STATS["whole"] += 1
 
 
+def test_deep_check_rehashes_every_part(glove_case, tmp_path, run_cli):
+    """`dataset check --deep` recomputes each file's digest by the algorithm its manifest records: XXH3-128 for
+    parts handpipe writes now, sha256 for an older dataset's bare digests; a changed byte is named."""
+    import hashlib
+
+    ds = tmp_path / "ds"
+    shutil.copytree(glove_case["base"], ds, symlinks=True)
+    n = snapshot.current_id(ds)
+    mpath = snapshot.snapshot_dir(ds, n) / snapshot.MANIFEST
+    m = json.loads(mpath.read_text())
+    rec = m["entries"]["glove"]
+    assert rec["files"] and all(d.startswith("xxh3-128:") for d in rec["files"].values())
+    assert rec["sha256"] == io.table_fingerprint(ds / "glove")
+    code, out, err = run_cli("dataset", "check", str(ds), "--deep")
+    assert code == 0, err
+    obj = snapshot.meta_dir(ds) / "objects" / rec["object"] / "glove"
+    # an older dataset: bare sha256 digests, checked as sha256
+    rec["files"] = {f: hashlib.sha256((obj / f).read_bytes()).hexdigest() for f in rec["files"]}
+    rec["sha256"] = snapshot.entry_hash(rec["files"])
+    mpath.write_text(json.dumps(m))
+    code, out, err = run_cli("dataset", "check", str(ds), "--deep")
+    assert code == 0, err
+    victim = sorted(rec["files"])[0]
+    b = bytearray((obj / victim).read_bytes())
+    b[len(b) // 2] ^= 1
+    (obj / victim).write_bytes(bytes(b))
+    code, out, err = run_cli("dataset", "check", str(ds), "--deep")
+    assert code == 1 and "damaged" in out and victim in out, (out, err)
+
+
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 def test_interrupt_exits_130_and_leaves_the_dataset_unchanged(glove_case, sig, tmp_path):
     ds = tmp_path / "ds"

@@ -285,10 +285,10 @@ def test_constant_string_columns_equal_arrow_built_ones(value):
 
 
 def test_part_hash_is_the_hash_of_the_file_written(tmp_path):
-    """write_part streams the encoder's pages to the file and its hash: the digest it returns is the file's sha256."""
-    import hashlib
-
+    """write_part streams the encoder's pages to the file and its hash: the digest it returns is the file's XXH3-128,
+    computed independently from the bytes on disk, and the one the commit and `dataset check --deep` compute."""
     import pyarrow as pa
+    import xxhash
 
     from handpipe.schemas import load_table_schema
 
@@ -299,7 +299,8 @@ def test_part_hash_is_the_hash_of_the_file_written(tmp_path):
     p = tmp_path / "part-00000.parquet"
     rows, digest = io.write_part(p, t, schema, digest=True)
     assert rows == 500
-    assert digest == hashlib.sha256(p.read_bytes()).hexdigest()
+    assert digest == "xxh3-128:" + xxhash.xxh3_128(p.read_bytes()).hexdigest()
+    assert digest == io.part_digest_file(p)
     assert io.read_table(p)["content"].tolist() == t.column("content").to_pylist()
 
 
