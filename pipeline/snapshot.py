@@ -34,7 +34,7 @@ from pathlib import Path
 from typing import Any, Callable, Iterator
 
 from .errors import HandpipeError
-from .io import digest_like, part_digest_file  # the one file digest (io imports this module only inside functions)
+from .io import part_digest_file  # the one file digest (io imports this module only inside functions)
 
 META = ".handpipe"
 MANIFEST = "manifest.json"
