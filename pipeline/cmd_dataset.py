@@ -71,7 +71,7 @@ def check_cmd(
             obj = snapshot.meta_dir(dataset) / "objects" / rec["object"] / rel
             if os.path.exists(obj):
                 known = rec.get("files", {})
-                files = {f: snapshot.digest_like(obj / f if obj.is_dir() else obj, known.get(f)) for f in snapshot.list_files(obj)}
+                files = {f: io.digest_like(obj / f if obj.is_dir() else obj, known.get(f)) for f in snapshot.list_files(obj)}
                 if snapshot.entry_hash(files) != rec["sha256"]:
                     bad = sorted(f for f in files if files[f] != known.get(f))
                     what = f" ({len(bad)} file(s) differ, first {bad[0]})" if bad else ""
