@@ -36,6 +36,9 @@ TMP_DIR = ".handpipe/staging"
 # importlib.metadata and inspect are imported where used: together they cost about half of the CLI's
 # start-up budget (bench/bench_startup.py), and --help needs neither
 def handpipe_version() -> str:
+    d = _installed().get("handpipe")
+    if d is not None:
+        return d[0]
     from importlib import metadata
 
     try:
@@ -44,15 +47,53 @@ def handpipe_version() -> str:
         return "0+unknown"
 
 
+_INSTALLED: dict[str, tuple[str, str]] | None = None
+
+
+def _installed() -> dict[str, tuple[str, str]]:
+    """Normalised distribution name -> (version, dist-info path), read off the ``NAME-VERSION.dist-info``
+    directory names on ``sys.path`` (the wheel spec's escaped names), first match winning as in importlib.
+    One directory listing per path entry: ``importlib.metadata`` took ~40 ms of every command's commit for the
+    20 versions the manifest records (its first use, and one METADATA parse per name); anything not found here
+    still goes through it."""
+    global _INSTALLED
+    if _INSTALLED is None:
+        import re
+
+        found: dict[str, tuple[str, str]] = {}
+        for entry in sys.path:
+            try:
+                names = os.listdir(entry or ".")
+            except OSError:
+                continue
+            for n in names:
+                stem = n[: -len(".dist-info")]
+                if n.endswith(".dist-info") and stem.count("-") == 1:
+                    name, version = stem.split("-")
+                    found.setdefault(re.sub(r"[-_.]+", "-", name).lower(), (version, os.path.join(entry or ".", n)))
+        _INSTALLED = found
+    return _INSTALLED
+
+
 def _runtime_requirements() -> list[str]:
     """Names of handpipe's declared runtime dependencies (pyproject ``dependencies``, no extras)."""
     import re
-    from importlib import metadata
 
-    try:
-        reqs = metadata.requires("handpipe") or []
-    except metadata.PackageNotFoundError:
-        return []
+    d = _installed().get("handpipe")
+    reqs: list[str] | None = None
+    if d is not None:
+        try:
+            with open(os.path.join(d[1], "METADATA"), encoding="utf-8") as f:
+                reqs = [line[len("Requires-Dist:"):].strip() for line in f if line.startswith("Requires-Dist:")]
+        except OSError:
+            reqs = None
+    if reqs is None:
+        from importlib import metadata
+
+        try:
+            reqs = metadata.requires("handpipe") or []
+        except metadata.PackageNotFoundError:
+            return []
     return sorted({re.split(r"[\s;<>=!~\[(]", r, maxsplit=1)[0] for r in reqs if "extra ==" not in r})
 
 
@@ -65,10 +106,16 @@ def host_info() -> dict[str, Any]:
 def dependency_versions() -> dict[str, str]:
     """Python and every declared runtime dependency (all of them touch data or how it is read/written)."""
     import platform
-    from importlib import metadata
+    import re
 
     out = {"python": platform.python_version()}
     for d in _runtime_requirements():
+        hit = _installed().get(re.sub(r"[-_.]+", "-", d).lower())
+        if hit is not None:
+            out[d] = hit[0]
+            continue
+        from importlib import metadata
+
         try:
             out[d] = metadata.version(d)
         except metadata.PackageNotFoundError:

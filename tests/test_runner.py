@@ -129,3 +129,18 @@ def test_prehashed_inputs_are_the_hashes_of_the_files_run_stage_sees(_glove_df, 
     rec = json.loads((tmp_path / "ds" / "manifest.json").read_text())["runs"][-1]["inputs"]
     assert [r["sha256"] for r in rec] == [hashlib.sha256(p.read_bytes()).hexdigest() for p in (a, b)]
     assert rec[1]["size"] == len(b"second, longer") and not runner._PREHASHED
+
+
+def test_recorded_versions_are_importlib_metadatas():
+    """The manifest's versions come from the dist-info directory names (one listing per sys.path entry), and must
+    be exactly what importlib.metadata reports for handpipe and every declared runtime dependency."""
+    from importlib import metadata
+
+    from handpipe.pipeline import runner
+
+    deps = runner.dependency_versions()
+    assert runner.handpipe_version() == metadata.version("handpipe")
+    declared = sorted({r.split(";")[0].split("[")[0].split(">")[0].split("<")[0].split("=")[0].strip()
+                       for r in metadata.requires("handpipe") if "extra ==" not in r})
+    assert sorted(k for k in deps if k != "python") == declared
+    assert all(deps[d] == metadata.version(d) for d in declared)
