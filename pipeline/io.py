@@ -430,6 +430,29 @@ def write_common_metadata(root: Path | str, schema: TableSchema | str, columns: 
     os.replace(tmp, root / COMMON_METADATA)
 
 
+_SAMPLE_ROWS = 8192
+
+
+def _compresses(col: pa.ChunkedArray) -> bool:
+    """Whether a float column is worth Snappy after byte-stream-split: its first ``_SAMPLE_ROWS`` values,
+    split and compressed, come to under 80 % (~25 µs a column). The choice depends on the part's values only,
+    so a part's bytes do not depend on what ran it."""
+    import numpy as np
+    import pyarrow as pa
+
+    if not col.num_chunks or col.null_count:
+        return True
+    first = col.chunk(0)
+    n = min(len(first), _SAMPLE_ROWS)
+    if not n:
+        return True
+    # straight from the Arrow buffer: Array.to_numpy imports pandas (0.2 s in a worker that has no other use for it)
+    dtype = np.dtype(first.type.to_pandas_dtype())
+    a = np.frombuffer(first.buffers()[1], dtype=dtype, count=n, offset=first.offset * dtype.itemsize)
+    split = np.ascontiguousarray(a.view(np.uint8).reshape(len(a), a.itemsize).T)
+    return len(pa.compress(split, codec="snappy", asbytes=True)) < 0.8 * split.nbytes
+
+
 def _write_parquet(table: pa.Table, path: Path | Any, byte_stream_split: bool = False, part: bool = False) -> None:
     # dictionary-encode only the string columns: trying it on float joint angles costs
     # several times the whole write and never pays off
@@ -439,17 +462,22 @@ def _write_parquet(table: pa.Table, path: Path | Any, byte_stream_split: bool = 
     dict_cols = [f.name for f in table.schema if pa.types.is_string(f.type)]
     floats = [f.name for f in table.schema if pa.types.is_floating(f.type)]
     if part:
-        # parts of frame tables (the partition tasks' hot path): float columns byte-stream-split, then Snappy
-        # (encoding a 125 k-frame chunk's two glove tables: 57 ms, LZ4 69 ms, zstd-1 108 ms; Snappy's files are 2 %
-        # larger than LZ4's, 5 % than zstd's; 1 M-frame ingest 1.36 -> 1.28 s against LZ4); min/max statistics only where a reader filters
-        # (ids, frame, t), not on the value columns (a third of an uncompressed write). Every Parquet reader
-        # (pyarrow, DuckDB, Polars) decodes it.
-        # integer columns (frame numbers: steps of 1) delta-encoded: a few bytes instead of ~0.5 MB per 125 k rows
-        # after Snappy, and 8 ms less per chunk of the two glove tables (encode + sha256 + write)
+        # parts of frame tables (the partition tasks' hot path). A float column that compresses (time stamps,
+        # constant or quantised values) is byte-stream-split, then Snappy (encoding a 125 k-frame chunk's two glove
+        # tables: Snappy 57 ms, LZ4 69 ms, zstd-1 108 ms). One that does not (joint angles at full precision, or
+        # GraspDB's 5 decimals: Snappy saved 13 %) is written plain and uncompressed: its chunk of 1 M-frame
+        # ingest glove encodes + digests in 41 instead of 59 ms for 22 % more bytes. Min/max statistics only where
+        # a reader filters (ids, frame, t), not on the value columns (a third of an uncompressed write).
+        # Integer columns (frame numbers: steps of 1) delta-encoded: a few bytes instead of ~0.5 MB per 125 k rows
+        # after Snappy. Every Parquet reader (pyarrow, DuckDB, Polars) decodes it.
         stats = [f.name for f in table.schema if f.name not in floats or f.name == "t"]
         enc = {f.name: "DELTA_BINARY_PACKED" for f in table.schema if pa.types.is_integer(f.type) and f.name not in dict_cols}
-        enc.update({c: "BYTE_STREAM_SPLIT" for c in floats})
-        pq.write_table(table, path, compression="snappy", use_dictionary=dict_cols or False, column_encoding=enc or None,
+        packed = [c for c in floats if _compresses(table.column(c))]
+        enc.update({c: "BYTE_STREAM_SPLIT" for c in packed})
+        enc.update({c: "PLAIN" for c in floats if c not in enc})
+        comp = {f.name: "snappy" for f in table.schema}
+        comp.update({c: "none" for c in floats if c not in packed})
+        pq.write_table(table, path, compression=comp, use_dictionary=dict_cols or False, column_encoding=enc or None,
                        write_statistics=stats or False)
         return
     # float columns byte-stream-split before zstd (2.5x faster to write than zstd alone on joint angles,

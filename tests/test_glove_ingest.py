@@ -360,3 +360,32 @@ def test_finite_rows_dip_evidence_and_channel_fast_paths():
     for rows in (0, 1, 4095, 4097, 5000):
         got = _columns_f(v[:rows], cols)
         assert got.flags["F_CONTIGUOUS"] and np.array_equal(got, v[:rows, cols])
+
+
+def test_parts_compress_the_float_columns_that_compress(tmp_path):
+    """A part's float columns: time stamps and constant values byte-stream-split + Snappy, full-precision values
+    plain and uncompressed (Snappy saves nothing there and costs a third of the encode); all read back exactly."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from handpipe.schemas import load_table_schema
+
+    schema = load_table_schema("glove")
+    rng = np.random.default_rng(5)
+    n = 20_000
+    chans = [c.name for c in schema.columns if c.dtype == "float64" and c.name != "t"]
+    cols = {c.name: (["a"] * n if c.dtype == "string" else np.arange(n) if c.dtype == "int64" else rng.normal(size=n))
+            for c in schema.columns}
+    cols.update({"t": np.arange(n) / 100.0, chans[1]: np.zeros(n), chans[2]: np.round(rng.normal(size=n), 1)})
+    t = pa.table(cols)
+    p = tmp_path / "part-00000.parquet"
+    io.write_part(p, t, schema)
+    rg = pq.ParquetFile(p).metadata.row_group(0)
+    meta = {rg.column(i).path_in_schema: rg.column(i) for i in range(rg.num_columns)}
+    assert meta[chans[0]].compression == "UNCOMPRESSED" and "PLAIN" in meta[chans[0]].encodings
+    for c in ("t", chans[1], chans[2]):
+        assert meta[c].compression == "SNAPPY" and "BYTE_STREAM_SPLIT" in meta[c].encodings, c
+        assert meta[c].total_compressed_size < 0.8 * n * 8, c
+    back = pq.read_table(p)
+    for c in ("t", *chans):
+        assert np.array_equal(back.column(c).to_numpy(), np.asarray(cols[c])), c
