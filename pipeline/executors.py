@@ -97,10 +97,13 @@ def partition_executor(jobs: int = 1, scheduler: str | None = None, n_tasks: int
             import dask
 
             # no statistical profiler in the workers: it takes the GIL every 10 ms, for a dashboard nobody opens here.
-            # The workers stay spawned (Dask's default): forked ones start 3 s sooner, but a fork while another thread
-            # of this process holds a lock (a stream's, logging's) deadlocks the worker: seen in the test suite.
+            # The workers come from a fork server (a fresh single-threaded process that imports distributed and the
+            # task modules once, then forks each worker): not forked from this process, where another thread may hold
+            # a lock (a stream's, logging's) and deadlock the child (seen in the test suite), and not spawned, where
+            # every worker imports all of it again (~0.9 s CPU per worker for ingest rgbd).
             # Read when a worker (re)starts, so it stays set while the cluster runs.
-            cfg = dask.config.set({"distributed.worker.profile.enabled": False,
+            cfg = dask.config.set({"distributed.worker.multiprocessing-method": "forkserver",
+                                   "distributed.worker.profile.enabled": False,
                                    # the workers' event loops poll for a dashboard and loop-lag warnings (every 20 ms,
                                    # 100 ms, 500 ms): 1.7 s CPU beside 16 glove tasks of 0.5 s, measured; a local cluster
                                    # of chunk tasks needs none of it that often
@@ -108,6 +111,7 @@ def partition_executor(jobs: int = 1, scheduler: str | None = None, n_tasks: int
                                    "distributed.admin.system-monitor.interval": "5s",
                                    "distributed.worker.memory.monitor-interval": "1s"})
             cfg.__enter__()
+            _forkserver_preload()
             try:
                 cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1", protocol="tcp",
                                        dashboard_address=":0", silence_logs=logging.ERROR)
@@ -128,6 +132,25 @@ def partition_executor(jobs: int = 1, scheduler: str | None = None, n_tasks: int
                             f"and workers with 'dask worker {scheduler}'") from None
     with client:
         yield client.get_executor(retries=TASK_RETRIES)
+
+
+def _forkserver_preload() -> None:
+    """What the fork server imports before it forks the workers: distributed, and what the command already
+    imported for its tasks (handpipe's stages, schemas and partition modules, numpy, pyarrow, OpenCV), as a
+    forked pool would have had it. Set before Dask asks for its multiprocessing context; Dask's own list would
+    import its optional packages (pandas & co.) in this process first."""
+    import multiprocessing
+    import sys
+
+    from distributed import utils as dutils
+
+    mods = ["distributed"] + [m for m in ("numpy", "pandas", "pyarrow", "pyarrow.parquet", "xxhash", "cv2", "isal", "pyspng",
+                                          "scipy.linalg", "scipy.spatial") if m in sys.modules]
+    mods += sorted(m for m in sys.modules if m.startswith(("handpipe.stages.", "handpipe.schemas"))
+                   or (m.startswith("handpipe.pipeline.") and m.endswith(("_partitions", "_pieces"))))
+    multiprocessing.get_context("forkserver").set_forkserver_preload(mods)
+    if hasattr(dutils, "_forkserver_preload_set"):
+        dutils._forkserver_preload_set = True
 
 
 def run_partitions(ex, fn: Callable[[Any], Any], items: Sequence[Any],

@@ -181,7 +181,7 @@ class StageOutput:
     staged: dict[str, Path] = field(default_factory=dict)
     # table name -> which rows of the existing table this output replaces (the others are kept)
     replace: dict[str, Replace] = field(default_factory=dict)
-    # table name -> {part path in the table: sha256} of staged parts, as their tasks hashed them while writing
+    # table name -> {part path in the table: digest (io.part_digest_file)} of staged parts, as their tasks hashed them while writing
     # (io.write_part(digest=True)): the commit then does not read the parts back to hash them
     staged_hashes: dict[str, dict[str, str]] = field(default_factory=dict)
 

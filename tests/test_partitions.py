@@ -136,6 +136,16 @@ def test_same_tables_with_jobs_1_jobs_2_and_a_local_cluster(recordings, tmp_path
     assert b"handpipe.schema" in b"".join(pq.read_schema(f).metadata)
 
 
+def test_local_cluster_workers_come_ready_from_a_fork_server():
+    """--scheduler local:N: each worker is forked by a fork server (not by this process, whose other threads may hold
+    locks; not spawned, which imports everything again per worker) that has imported handpipe's modules already."""
+    from handpipe.pipeline import executors
+
+    with executors.partition_executor(2, "local:2", 2) as ex:
+        got = executors.run_partitions(ex, eval, ["(__import__('os').getppid(), 'handpipe.schemas' in __import__('sys').modules)"] * 2)
+    assert all(ppid != os.getpid() and preloaded for ppid, preloaded in got), got
+
+
 def test_a_worker_killed_after_the_first_part_does_not_change_the_result(recordings, cluster, tmp_path):
     c, client = cluster
     ref = tmp_path / "ref"
