@@ -116,20 +116,32 @@ def _hwm_kb(pid: int) -> int | None:
 # session: 320 MB) would show as every command's peak.  The launcher is a fresh ~10 MB interpreter; it times the
 # command itself, so its own start-up is not in the numbers.
 LAUNCH = r"""
-import json, os, subprocess, sys, time
+import ctypes, json, os, resource, subprocess, sys, time
+# a child subreaper: processes the command leaves behind (the fork server of a --scheduler local:N cluster,
+# which forked the workers and reaped them) become this process's children, so their CPU is counted too
+ctypes.CDLL(None).prctl(36, 1, 0, 0, 0)   # PR_SET_CHILD_SUBREAPER
 t0 = time.perf_counter()
 p = subprocess.Popen(sys.argv[1:])
 _, status, ru = os.wait4(p.pid, 0)
 wall = time.perf_counter() - t0
-sys.stderr.write("\nBENCH_RUSAGE " + json.dumps({"wall_s": wall, "cpu_s": ru.ru_utime + ru.ru_stime,
-                                                  "maxrss_kb": ru.ru_maxrss, "pid": p.pid}) + "\n")
+deadline = time.perf_counter() + 30
+while time.perf_counter() < deadline:   # the orphans exit once the command has (their pipe to it closes)
+    try:
+        if os.wait4(-1, os.WNOHANG)[0] == 0:
+            time.sleep(0.01)
+    except ChildProcessError:
+        break
+ch = resource.getrusage(resource.RUSAGE_CHILDREN)
+sys.stderr.write("\nBENCH_RUSAGE " + json.dumps({"wall_s": wall, "cpu_s": ch.ru_utime + ch.ru_stime,
+                                                  "maxrss_kb": ch.ru_maxrss, "pid": p.pid}) + "\n")
 sys.exit(os.waitstatus_to_exitcode(status))
 """
 
 
 def run(argv: list[str], env: dict[str, str] | None = None, interval: float = 0.1) -> dict:
     """Run a command (through ``LAUNCH``); its wall time, CPU and peak RSS: of the largest process of its tree
-    exactly (``wait4``'s ``ru_maxrss`` covers the command and every worker it reaped), and per process
+    exactly (the launcher's ``RUSAGE_CHILDREN`` covers the command, every worker it reaped and, as a child
+    subreaper, the processes left behind: a cluster's fork server and the workers it reaped), and per process
     (``VmHWM``, sampled every ``interval`` s, to tell the coordinator from the workers).  The sampler reads
     /proc in this process, on the same 2 cores as the command: every 20 ms it cost the 3-process handpipe
     command 0.05-0.1 s of its 1.6 s, so it samples every 0.1 s and the exact peak comes from the kernel."""
