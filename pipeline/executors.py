@@ -13,6 +13,8 @@ from .errors import HandpipeError
 SCHEDULER_ENV = "HANDPIPE_SCHEDULER"
 SCHEDULER_TIMEOUT_S = 10   # connecting to a --scheduler address
 TASK_RETRIES = 2   # tasks are idempotent (each part is temp + rename), so a lost worker's task may re-run
+# pure=False in the executors below: every task is submitted once, so Dask need not tokenize its arguments to find
+# duplicates (a chunk's frame table and paths: ~3 ms per task in the command's process, 0.56 s of 188 RGB-D tasks)
 
 
 def resolve_scheduler(flag: str | None) -> str | None:
@@ -120,7 +122,7 @@ def partition_executor(jobs: int = 1, scheduler: str | None = None, n_tasks: int
                 raise
         try:
             with cluster, Client(cluster) as client:
-                yield client.get_executor(retries=TASK_RETRIES)
+                yield client.get_executor(retries=TASK_RETRIES, pure=False)
         finally:
             cfg.__exit__(None, None, None)
         return
@@ -131,7 +133,7 @@ def partition_executor(jobs: int = 1, scheduler: str | None = None, n_tasks: int
                             f"({type(e).__name__}: {' '.join(str(e).split())[:160]}); start one with 'dask scheduler' "
                             f"and workers with 'dask worker {scheduler}'") from None
     with client:
-        yield client.get_executor(retries=TASK_RETRIES)
+        yield client.get_executor(retries=TASK_RETRIES, pure=False)
 
 
 def _forkserver_preload() -> None:
