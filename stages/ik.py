@@ -42,6 +42,13 @@ from .handmodel import Chain, HandModel, lin
 
 COARSE_STRIDE = 256
 CHUNK = 32
+# the warm-start levels of a sequence when the coupled, step-regularised solve follows (solve_sequence's ``chunk``,
+# ``coarse_stride``): that solve joins up the postures across chunk starts, so short chunks and a long coarse stride
+# do (fewer sequential batches: 1 + N/1024 + 7 + 7 instead of 1 + N/256 + 3 + 31); on bench/bench_retarget.py's
+# 10,000-frame position sequences the warm starts take 0.29 instead of 0.46 s (Allegro) and 0.26 instead of 0.45 s
+# (Shadow), jumps and fingertip errors unchanged (0 / 2, 0.0000 mm); chunks of 4 or a stride of 2048 gain no more
+SMOOTHED_CHUNK = 8
+SMOOTHED_STRIDE = 1024
 
 
 @dataclass
@@ -156,8 +163,9 @@ def _dls_step(J: np.ndarray, e: np.ndarray, mu: np.ndarray) -> np.ndarray:
 
 def _solve_group(hand: HandModel, g: _Group, targets: np.ndarray, q0: np.ndarray, lo: np.ndarray, hi: np.ndarray,
                  method: str, max_iter: int, stop_tol: float, gain: float,
-                 stall_tol: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Solve one finger group for all frames. targets (N,k,3), q0 (N,nv). Returns q, per-finger error (N,k), iterations."""
+                 stall_tol: float = 0.0, damping: float = 1e-3) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Solve one finger group for all frames. targets (N,k,3), q0 (N,nv). Returns q, per-finger error (N,k), iterations.
+    ``damping``: the first step's damping, relative to the Jacobian's scale."""
     N, k = targets.shape[:2]
     q = np.clip(q0, lo, hi)
     p, J = _fk_jac(hand, g, q)
@@ -167,7 +175,7 @@ def _solve_group(hand: HandModel, g: _Group, targets: np.ndarray, q0: np.ndarray
     iters = np.zeros(N, dtype=np.int64)
     # initial damping relative to the Jacobian scale (m²/rad²): scale-free across hand sizes
     scale = np.einsum("ijk,ijk->i", J, J) / max(1, J.shape[2]) + 1e-12
-    mu = 1e-3 * scale
+    mu = damping * scale
     active = np.flatnonzero(ferr.max(axis=1) > stop_tol)
     eps_lim = 1e-12
     for _ in range(max_iter):
@@ -332,6 +340,32 @@ def solve_ik(hand: HandModel, targets: np.ndarray, fingers: Sequence[str], q0: n
     return IKResult(q, ferr, res, iters, np.nan_to_num(res, nan=np.inf) < tol, tuple(fingers))
 
 
+def polish_tips(hand: HandModel, targets: np.ndarray, fingers: Sequence[str], q: np.ndarray, *, max_iter: int = 30,
+                stop_tol: float = 1e-9, damping: float = 1e-2) -> IKResult:
+    """Joint angles q (N, n) moved onto fingertip ``targets`` (N, F, 3) by damped least-squares steps from q itself
+    (no restarts, no seeds): a solution that is close already becomes exact and, on a redundant finger, keeps its
+    null-space posture (the steps are minimum-norm, the first one damped by ``damping`` × the Jacobian's scale:
+    1e-2, not 1e-3 as a solve from afar, keeps the Shadow thumb on the coupled solve's path; bench/bench_retarget.py).
+    Frames with a missing target for a finger of a group keep that group's joints."""
+    targets = np.asarray(targets, float)
+    q = np.clip(np.array(q, float), hand.lower, hand.upper)
+    N = len(q)
+    ferr = np.full((N, len(fingers)), np.nan)
+    iters = np.zeros(N, dtype=np.int64)
+    for g in _groups(hand, fingers):
+        fcols = list(g.fingers)
+        valid = np.flatnonzero(np.isfinite(targets[:, fcols]).all(axis=(1, 2)))
+        if not valid.size:
+            continue
+        qg, fe, it = _solve_group(hand, g, targets[valid][:, fcols], q[np.ix_(valid, g.vars)], hand.lower[g.vars],
+                                  hand.upper[g.vars], "dls", max_iter, stop_tol, 1.0, damping=damping)
+        q[np.ix_(valid, g.vars)] = qg
+        ferr[np.ix_(valid, fcols)] = fe
+        iters[valid] += it
+    res = _max_err(ferr)
+    return IKResult(q, ferr, res, iters, np.nan_to_num(res, nan=np.inf) < stop_tol, tuple(fingers))
+
+
 def _max_err(ferr: np.ndarray) -> np.ndarray:
     """Largest finger error per frame, NaN where no finger had a target."""
     res = np.full(ferr.shape[0], np.nan)
@@ -352,24 +386,36 @@ def sequence_positions(keys: np.ndarray) -> np.ndarray:
     return idx - first
 
 
-def continuation_anchors(end: int) -> list[int]:
+def continuation_anchors(end: int, chunk: int = CHUNK, coarse_stride: int = COARSE_STRIDE) -> list[int]:
     """Positions of a trial whose solutions the frames from ``end`` on start from (``solve_sequence``'s levels:
-    a frame starts from the one 1, 32, 64, 128 or 256 positions before it): the frame ``end − 1`` and the last
-    multiple of 64, 128 and 256 before ``end``."""
+    a frame starts from the one 1, chunk, 2·chunk, … or coarse_stride positions before it; by default 1, 32, 64,
+    128 or 256): the frame ``end − 1`` and the last multiple of 2·chunk, 4·chunk, … and coarse_stride before
+    ``end``."""
     if end <= 0:
         return []
-    return sorted({end - 1} | {(end - 1) // m * m for m in (2 * CHUNK, 4 * CHUNK, COARSE_STRIDE)})
+    mults = {coarse_stride}
+    m = 2 * chunk
+    while m < coarse_stride:
+        mults.add(m)
+        m *= 2
+    return sorted({end - 1} | {(end - 1) // m * m for m in mults})
 
 
 def solve_sequence(hand: HandModel, targets: np.ndarray, fingers: Sequence[str], seq: np.ndarray | None = None, *,
                    q_cold: np.ndarray | None = None, progress: Callable[[int], None] | None = None,
-                   pos0: int = 0, history: Mapping[int, tuple[np.ndarray, float]] | None = None, **kw) -> IKResult:
+                   pos0: int = 0, history: Mapping[int, tuple[np.ndarray, float]] | None = None,
+                   chunk: int = CHUNK, coarse_stride: int = COARSE_STRIDE, **kw) -> IKResult:
     """``solve_ik`` with warm starts inside sequences: ``seq`` (N,) labels the trial of each row, rows of a trial
     consecutive and in frame order.  ``seq=None`` treats every row as independent (all cold starts).
 
     A trial solved in pieces: the rows' first trial continues one whose first ``pos0`` frames were solved
     before; ``history`` maps their positions ``continuation_anchors(pos0)`` to (q, residual) of those solutions,
-    so every frame starts from the same solution as in one solve of the whole trial (the same result)."""
+    so every frame starts from the same solution as in one solve of the whole trial (the same result).
+
+    ``chunk`` (a power of two), ``coarse_stride`` (chunk times a power of two): the levels of warm starts below."""
+    if chunk < 1 or coarse_stride < chunk or coarse_stride % chunk or (coarse_stride // chunk) & (coarse_stride // chunk - 1):
+        raise ValueError(f"solve_sequence: expected coarse_stride = chunk x a power of two, found chunk {chunk}, "
+                         f"coarse_stride {coarse_stride}")
     N = targets.shape[0]
     if seq is None:
         r = solve_ik(hand, targets, fingers, q_cold, **kw)
@@ -387,19 +433,19 @@ def solve_sequence(hand: HandModel, targets: np.ndarray, fingers: Sequence[str],
     iters = np.zeros(N, dtype=np.int64)
     res_all = np.zeros(N)
     tol = kw.get("tol", 1e-3)
-    # coarse frames (every COARSE_STRIDE-th of a trial) one after another, each warm-started from the coarse
+    # coarse frames (every coarse_stride-th of a trial) one after another, each warm-started from the coarse
     # frame before it (batched across trials); then the levels in between, each one batched solve
     levels = [(pos == 0, 0)]
-    for c in np.unique(pos[(pos % COARSE_STRIDE == 0) & (pos > 0)]).tolist():
-        levels.append((pos == c, COARSE_STRIDE))
-    s = COARSE_STRIDE // 2
-    while s >= CHUNK:
+    for c in np.unique(pos[(pos % coarse_stride == 0) & (pos > 0)]).tolist():
+        levels.append((pos == c, coarse_stride))
+    s = coarse_stride // 2
+    while s >= chunk:
         levels.append(((pos % (2 * s)) == s, s))
         s //= 2
-    # inside each chunk of CHUNK frames, frame after frame from the previous frame (batched across chunks and
+    # inside each chunk of ``chunk`` frames, frame after frame from the previous frame (batched across chunks and
     # trials): on redundant fingers the solver then stays on one branch, only chunk starts can switch
-    for j in range(1, CHUNK):
-        levels.append((pos % CHUNK == j, 1))
+    for j in range(1, chunk):
+        levels.append((pos % chunk == j, 1))
     for mask, stride in levels:
         rows = np.flatnonzero(mask)
         if not rows.size:
@@ -542,8 +588,6 @@ def _banded_solve(A: np.ndarray, off: np.ndarray, rhs: np.ndarray) -> np.ndarray
     B, n = rhs.shape
     if not off.any():
         return np.linalg.solve(A, rhs[:, :, None])[:, :, 0]
-    from scipy.linalg import solveh_banded
-
     # LAPACK upper band storage ab[n + i − j, j] = A[i, j] (i <= j): row n − d of the band holds the d-th
     # superdiagonal of each block (a strided view of A); band row 0 (d = n) the coupling to the frame before
     ab = np.empty((n + 1, B, n))
@@ -552,7 +596,30 @@ def _banded_solve(A: np.ndarray, off: np.ndarray, rhs: np.ndarray) -> np.ndarray
         ab[n - d, :, :d] = 0.0
     ab[0, 0] = 0.0
     ab[0, 1:] = -off[:-1]
-    return solveh_banded(ab.reshape(n + 1, B * n), rhs.reshape(-1), lower=False, check_finite=False).reshape(B, n)
+    ab = ab.reshape(n + 1, B * n)
+    if n == 1:   # tridiagonal: solveh_banded's ptsv
+        from scipy.linalg import solveh_banded
+
+        return solveh_banded(ab, rhs.reshape(-1), lower=False, check_finite=False).reshape(B, n)
+    _, x, info = _pbsv(ab, rhs)(ab, rhs.reshape(-1), lower=0, overwrite_ab=1, overwrite_b=0)
+    if info:
+        what = f"leading minor {info} not positive definite" if info > 0 else f"illegal value in argument {-info}"
+        raise np.linalg.LinAlgError(f"banded solve (LAPACK pbsv): {what}")
+    return x.reshape(B, n)
+
+
+_PBSV: dict = {}
+
+
+def _pbsv(ab: np.ndarray, rhs: np.ndarray):
+    """LAPACK's banded Cholesky solve (pbsv) itself: scipy's solveh_banded wrapper around it (argument checks and
+    copies) cost 0.03-0.4 ms of each 0.5-1.7 ms call, and the coupled DexPilot solve makes ~600 of them."""
+    key = (ab.dtype.char, rhs.dtype.char)
+    if key not in _PBSV:
+        from scipy.linalg import get_lapack_funcs
+
+        _PBSV[key] = get_lapack_funcs("pbsv", (ab, rhs))
+    return _PBSV[key]
 
 
 def solve_tasks(hand: HandModel, tasks: Sequence[VectorTask], targets: np.ndarray, weights: np.ndarray,

@@ -11,7 +11,7 @@ from typing import Callable, Iterable, Mapping, Sequence
 import numpy as np
 
 from .handmodel import HandModel, manipulability
-from .ik import COARSE_STRIDE, IKResult, _max_err, continuation_anchors, sequence_positions, solve_ik, solve_sequence  # noqa: F401  (public solver API)
+from .ik import CHUNK, COARSE_STRIDE, SMOOTHED_CHUNK, SMOOTHED_STRIDE, IKResult, _max_err, continuation_anchors, sequence_positions, solve_ik, solve_sequence  # noqa: F401  (public solver API)
 from .rigid import kabsch
 
 
@@ -359,7 +359,7 @@ def _retarget_frame(robot, df, fingers, targets, *, lengths, method, tol, refere
                     config, keypoints, smooth, lowpass_alpha, carry=None, **kw):
     import pandas as pd
 
-    from .ik import solve_tasks
+    from .ik import polish_tips, solve_tasks
     from .retarget_config import default_config, smoothing_for
 
     cfg = dict(config) if config is not None else default_config(robot)
@@ -424,9 +424,11 @@ def _retarget_frame(robot, df, fingers, targets, *, lengths, method, tol, refere
                     # benchmark, errors and jumps within ±0.01 mm / ±10 of the 15 full iterations)
                     kw = {**kw, "restarts": 0, "max_iter": min(kw.get("max_iter") or INIT_ITER, INIT_ITER),
                           "stall_tol": INIT_STALL}
+            # the warm-start levels: shorter chunks when the coupled solve below joins the postures up (SMOOTHED_CHUNK)
+            chunk, stride = (SMOOTHED_CHUNK, SMOOTHED_STRIDE) if lam > 0 else (CHUNK, COARSE_STRIDE)
             if objective == "position":
                 r = solve_sequence(h, init, fingers, sq, method=method, tol=tol, progress=progress, pos0=pos0,
-                                   history=c_in.get("history"), **kw)
+                                   history=c_in.get("history"), chunk=chunk, coarse_stride=stride, **kw)
             else:
                 # every frame at once from its nearest workspace sample: the coupled solve below joins them up
                 r = solve_ik(h, init, fingers, None, method=method, tol=tol, **kw)
@@ -443,8 +445,10 @@ def _retarget_frame(robot, df, fingers, targets, *, lengths, method, tol, refere
                 iters[sub] = r.iterations + rt_.iterations
                 if objective == "position":
                     # polish each frame back onto its targets by minimum-norm steps: exact again, and on a redundant
-                    # finger the steps leave the smooth null-space choice where the coupled solve put it
-                    rp = solve_tasks(h, ob.tasks, ob.targets, ob.weights, qs, None, max_iter=int(sm["max_iter"]))
+                    # finger the steps leave the smooth null-space choice where the coupled solve put it (the tip
+                    # solver's own DLS steps: 0.11 instead of 0.25 s on 10,000 Allegro frames, and every tip within
+                    # 1e-9 m where the task solver's 10 iterations left up to 0.27 mm)
+                    rp = polish_tips(h, ob.targets, fingers, qs)
                     qs = rp.q
                     iters[sub] += rp.iterations
             else:
@@ -462,8 +466,9 @@ def _retarget_frame(robot, df, fingers, targets, *, lengths, method, tol, refere
                 hist = dict(c_in.get("history") or {})
                 if objective == "position":
                     hist.update({int(p): (r.q[i].copy(), float(r.residual[i])) for i, p in enumerate(pos.tolist())
-                                 if p >= end - COARSE_STRIDE - 1})
-                carry_out = {"pos0": end, "history": {a: hist[a] for a in continuation_anchors(end) if a in hist},
+                                 if p >= end - stride - 1})
+                carry_out = {"pos0": end, "history": {a: hist[a] for a in continuation_anchors(end, chunk, stride)
+                                                      if a in hist},
                              "q_coupled": q_coupled if ob is not None else None, "y": y_last,
                              "proj": ob.proj_last if ob is not None else None}
             q[sub] = qs

@@ -41,6 +41,44 @@ def test_banded_solve_equals_the_dense_block_tridiagonal_solve():
     assert np.allclose(ik._banded_solve(A, off, rhs).ravel(), np.linalg.solve(D, rhs.ravel()), atol=1e-12)
 
 
+@pytest.mark.parametrize("n", [1, 16])
+def test_banded_solve_of_one_and_many_joints_and_a_matrix_that_is_not_positive_definite(n):
+    rng = np.random.default_rng(n)
+    B = 9
+    M = rng.normal(size=(B, n, n))
+    A = M @ np.swapaxes(M, 1, 2) + 3 * np.eye(n)
+    off, rhs = rng.random((B, n)), rng.normal(size=(B, n))
+    D = np.zeros((B * n, B * n))
+    for t in range(B):
+        D[t * n:(t + 1) * n, t * n:(t + 1) * n] = A[t]
+        if t < B - 1:
+            D[t * n + np.arange(n), (t + 1) * n + np.arange(n)] = -off[t]
+            D[(t + 1) * n + np.arange(n), t * n + np.arange(n)] = -off[t]
+    x = ik._banded_solve(A, off, rhs)
+    np.testing.assert_allclose(D @ x.ravel(), rhs.ravel(), atol=1e-10)
+    with pytest.raises(np.linalg.LinAlgError):
+        ik._banded_solve(A - 100 * np.eye(n), off, rhs)
+
+
+def test_polish_tips_makes_near_solutions_exact_without_leaving_their_posture():
+    # human24 fingers are redundant (four joints, a 3-D tip): from a start near one of the many exact postures the
+    # polish must end on the tips and near that start, not on another posture; a finger without a target keeps its joints
+    h = load_hand("human24")
+    rng = np.random.default_rng(4)
+    q = h.random_path(400, 5, 2)
+    tips = h.fingertips(q)
+    start = np.clip(q + rng.normal(scale=0.01, size=q.shape), h.lower, h.upper)
+    tips[::7, 2] = np.nan
+    r = ik.polish_tips(h, tips, h.fingers, start)
+    ok = np.isfinite(tips).all(axis=2)
+    err = np.linalg.norm(h.fingertips(r.q) - tips, axis=2)[ok]
+    assert err.max() < 1e-8
+    assert np.abs(r.q - start).max() < 0.1 and np.abs(r.q - q).max() < 0.1
+    mid = list(h.chain(h.fingers[2]).vars)
+    np.testing.assert_array_equal(r.q[::7][:, mid], start[::7][:, mid])
+    assert np.isnan(r.finger_err[::7, 2]).all() and r.iterations.max() <= 30
+
+
 def test_smoothing_removes_jumps_on_a_redundant_hand_and_stays_exact():
     # human24 fingers have four joints for a 3-D fingertip: equivalent postures exist, the per-frame solve
     # switches between them; the coupled solve must not (the smoothness target of the issue, short sequence)

@@ -188,20 +188,30 @@ def test_millimetre_fingertips_refused_before_solving(run_cli, tmp_path):
 
 
 # --------------------------------------------------------------------------- the solver's continuation, directly
-def test_solve_sequence_continues_bitwise_across_any_cut():
+@pytest.mark.parametrize("levels", [{}, {"chunk": 8, "coarse_stride": 512}])
+def test_solve_sequence_continues_bitwise_across_any_cut(levels):
+    """The default warm-start levels and the short ones used before the coupled solve (ik.SMOOTHED_CHUNK)."""
     h = load_hand("dexmart")
     n = 1000
     t = np.linspace(0, 4 * np.pi, n)[:, None]
     q = np.clip(h.mid() + 0.3 * np.sin(t * np.linspace(0.5, 1.5, h.n_joints)), h.lower, h.upper)
     tg = h.fingertips(q)
     seq = np.zeros(n)
-    whole = solve_sequence(h, tg, h.fingers, seq)
+    whole = solve_sequence(h, tg, h.fingers, seq, **levels)
     for cut in (256, 300, 513, 999):
-        a = solve_sequence(h, tg[:cut], h.fingers, seq[:cut])
-        hist = {p: (a.q[p], a.residual[p]) for p in continuation_anchors(cut)}
-        b = solve_sequence(h, tg[cut:], h.fingers, seq[cut:], pos0=cut, history=hist)
+        a = solve_sequence(h, tg[:cut], h.fingers, seq[:cut], **levels)
+        hist = {p: (a.q[p], a.residual[p]) for p in continuation_anchors(cut, **levels)}
+        b = solve_sequence(h, tg[cut:], h.fingers, seq[cut:], pos0=cut, history=hist, **levels)
         np.testing.assert_array_equal(np.vstack([a.q, b.q]), whole.q)
         np.testing.assert_array_equal(np.r_[a.iterations, b.iterations], whole.iterations)
+
+
+def test_continuation_anchors_are_the_sources_of_every_level():
+    assert continuation_anchors(1100) == [768, 1024, 1099]                  # sources 64, 128, 256 frames back
+    assert continuation_anchors(1100, 8, 1024) == [1024, 1088, 1096, 1099]   # 16, 32, ... 1024 frames back
+    with pytest.raises(ValueError, match="coarse_stride = chunk x a power of two"):
+        solve_sequence(load_hand("dexmart"), np.zeros((4, 3, 3)), ("thumb", "index", "middle"), np.zeros(4),
+                       chunk=8, coarse_stride=24)
 
 
 def test_solve_tasks_continues_across_a_chunk_boundary():
