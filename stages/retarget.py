@@ -11,7 +11,18 @@ from typing import Callable, Iterable, Mapping, Sequence
 import numpy as np
 
 from .handmodel import HandModel, manipulability
-from .ik import CHUNK, COARSE_STRIDE, SMOOTHED_CHUNK, SMOOTHED_STRIDE, IKResult, _max_err, continuation_anchors, sequence_positions, solve_ik, solve_sequence  # noqa: F401  (public solver API)
+from .ik import (  # noqa: F401  (public solver API)
+    CHUNK,
+    COARSE_STRIDE,
+    SMOOTHED_CHUNK,
+    SMOOTHED_STRIDE,
+    IKResult,
+    _max_err,
+    continuation_anchors,
+    sequence_positions,
+    solve_ik,
+    solve_sequence,
+)
 from .rigid import kabsch
 
 
