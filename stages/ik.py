@@ -801,8 +801,12 @@ def _solve_task_group(hand, parts, pos, lam, scale, huber_delta, chunk, max_iter
             for _a in range(2):
                 keep = ~out
                 if out.any():
-                    Ak = A * keep[:, :, None] * keep[:, None, :]
+                    # only the few rows and columns of the joints left out are cleared (products with the (B, n, n)
+                    # masks were 9 % of the coupled DexPilot solve)
                     bi, ji = np.nonzero(out)
+                    Ak = A.copy()
+                    Ak[bi, ji, :] = 0.0
+                    Ak[bi, :, ji] = 0.0
                     Ak[bi, ji, ji] = 1.0
                     dq = _banded_solve(Ak, off * np.r_[keep[:-1] & keep[1:], np.ones((1, n), bool)],
                                        np.where(keep, g, 0.0))

@@ -207,8 +207,9 @@ def test_solve_sequence_continues_bitwise_across_any_cut(levels):
 
 
 def test_continuation_anchors_are_the_sources_of_every_level():
-    assert continuation_anchors(1100) == [768, 1024, 1099]                  # sources 64, 128, 256 frames back
-    assert continuation_anchors(1100, 8, 1024) == [1024, 1088, 1096, 1099]   # 16, 32, ... 1024 frames back
+    # the last frame, and the last multiple of each level's source spacing: 64, 128, 256 frames (the defaults)
+    assert continuation_anchors(1000) == [768, 896, 960, 999]
+    assert continuation_anchors(1000, 8, 1024) == [0, 512, 768, 896, 960, 992, 999]   # 16, 32, ... 1024 frames
     with pytest.raises(ValueError, match="coarse_stride = chunk x a power of two"):
         solve_sequence(load_hand("dexmart"), np.zeros((4, 3, 3)), ("thumb", "index", "middle"), np.zeros(4),
                        chunk=8, coarse_stride=24)
