@@ -556,14 +556,19 @@ def _points_fk(hand: HandModel, tasks: Sequence[VectorTask], q: np.ndarray, chai
         return np.zeros((B, 3)), None
 
     V = np.empty((B, len(tasks), 3))
-    JV = np.zeros((B, len(tasks), 3, n))
+    # each task's Jacobian written once (not zeros, then += and -=: 8 % of py-spy samples of the DexPilot solve)
+    JV = np.empty((B, len(tasks), 3, n))
     for k, t in enumerate(tasks):
         (pa, Ja), (pb, Jb) = get(t.origin), get(t.task)
         V[:, k] = pb - pa
-        if Jb is not None:
-            JV[:, k] += Jb
-        if Ja is not None:
-            JV[:, k] -= Ja
+        if Jb is not None and Ja is not None:
+            np.subtract(Jb, Ja, out=JV[:, k])
+        elif Jb is not None:
+            JV[:, k] = Jb
+        elif Ja is not None:
+            np.negative(Ja, out=JV[:, k])
+        else:
+            JV[:, k] = 0.0
     return V, JV
 
 
