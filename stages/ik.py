@@ -574,7 +574,31 @@ def _points_fk(hand: HandModel, tasks: Sequence[VectorTask], q: np.ndarray, chai
 
 def robot_vectors(hand: HandModel, tasks: Sequence[VectorTask], q: np.ndarray) -> np.ndarray:
     """The robot vectors (N, K, 3) of ``tasks`` at joint angles q (N, n)."""
-    return _points_fk(hand, tasks, np.atleast_2d(np.asarray(q, float)))[0]
+    q = np.atleast_2d(np.asarray(q, float))
+    B = q.shape[0]
+    # positions only: the solver's _points_fk also builds the (B, K, 3, n) Jacobians, 0.1 s for 8,192 DexPilot
+    # frames that only want their errors
+    need: dict[str, bool] = {}
+    for t in tasks:
+        for p in (t.origin, t.task):
+            if p.kind in ("tip", "joint"):
+                need[p.finger] = need.get(p.finger, False) or p.kind == "joint"
+    fk = {f: hand._chain_fk(hand.chain(f), q, want_axes=j) for f, j in need.items()}
+    bases = hand.finger_bases() if any(p.kind == "base" for t in tasks for p in (t.origin, t.task)) else {}
+
+    def at(p: Point) -> np.ndarray:
+        if p.kind == "tip":
+            return fk[p.finger][0]
+        if p.kind == "joint":
+            return fk[p.finger][3][p.index].T
+        if p.kind == "base":
+            return np.broadcast_to(bases[p.finger], (B, 3))
+        return np.zeros((B, 3))
+
+    V = np.empty((B, len(tasks), 3))
+    for k, t in enumerate(tasks):
+        V[:, k] = at(t.task) - at(t.origin)
+    return V
 
 
 def _huber(r: np.ndarray, delta: float) -> tuple[np.ndarray, np.ndarray]:

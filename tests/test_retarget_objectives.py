@@ -314,3 +314,18 @@ def test_the_relative_stopping_rule_ends_coupled_segments_early_at_the_same_fit(
     a = ik.solve_tasks(h, tasks, tips, W, start, None, max_iter=30)
     b = ik.solve_tasks(h, tasks, tips, W, start, None, max_iter=30, stop_gain=0.0)
     np.testing.assert_array_equal(a.q, b.q)                       # per-frame problems: bit for bit the same
+
+
+@pytest.mark.parametrize("name", ["dexmart", "human24"])
+def test_robot_vectors_are_the_solvers_vectors_without_its_jacobians(name):
+    # robot_vectors (the errors of a solve) runs its own FK pass without Jacobians: every point kind must give the
+    # solver's vectors bit for bit
+    h = load_hand(name)
+    q = h.random_path(300, 5, 1)
+    P = ik.Point
+    tasks = [ik.VectorTask(P("joint", "index", 1), P("tip", "index")), ik.VectorTask(P("base", "middle"), P("joint", "middle", 2)),
+             ik.VectorTask(P("palm"), P("joint", "thumb", 0)), ik.VectorTask(P("tip", "thumb"), P("tip", "ring")),
+             ik.VectorTask(P("palm"), P("tip", "little"))]
+    v = ik.robot_vectors(h, tasks, q)
+    np.testing.assert_array_equal(v, ik._points_fk(h, tasks, q)[0])
+    assert np.abs(v).max() > 0.01
