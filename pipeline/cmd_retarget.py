@@ -17,6 +17,7 @@ from .errors import HandpipeError, InputError
 
 if TYPE_CHECKING:  # for annotations only: the modules are imported inside the functions that use them
     import pandas as pd
+    import pyarrow as pa
 
     from handpipe.stages.handmodel import HandModel
 
@@ -67,7 +68,7 @@ def _tips_facts(p: dict, source: str) -> dict:
     from handpipe.stages.retarget_table import check_fingertips
 
     empty = _empty_like(p)
-    check_fingertips(empty, source)
+    empty, _ = check_fingertips(empty, source)
     cols = rt.tip_columns(empty)
     if not cols:
         raise InputError(f"{source}: expected fingertip columns {{finger}}_tip_x/_y/_z (m, hand frame) for at least one of "
@@ -79,19 +80,19 @@ def _tips_facts(p: dict, source: str) -> dict:
     return {"tip_fingers": present, "tip_columns": cols, "open_hand": p["open_hand"]}
 
 
-def _empty_like(p: dict) -> pd.DataFrame:
-    """No rows, the input's columns and types."""
-    import pandas as pd
+def _empty_like(p: dict) -> pa.Table:
+    """No rows, the input's columns and types (a pyarrow Table; partition columns as text)."""
+    import pyarrow as pa
     import pyarrow.parquet as pq
 
     files = p["files"]
     if not files:
-        return io.read_table(p["root"])
+        return pa.Table.from_pandas(io.read_table(p["root"]), preserve_index=False)
     t = pq.read_schema(files[0]).empty_table()
-    df = t.to_pandas()
     for k in io.partition_keys(p["root"], files):
-        df[k] = pd.Series([], dtype=object)
-    return df
+        if k not in t.column_names:
+            t = t.append_column(k, pa.array([], pa.string()))
+    return t
 
 
 def _resolve_robot(robot: str, tips: Optional[str]) -> HandModel:
@@ -141,7 +142,6 @@ def retarget_cmd(
     """Retarget human fingertips (or 21 keypoints) onto a robot hand by closed-loop IK; writes retarget/<robot>.parquet (radians, distances in m) and prints the fidelity summary."""
     from handpipe.stages import retarget_config as rt_config
     from handpipe.stages.handmodel import load_hand
-    from handpipe.stages.subjects import subject_lengths
 
     t0 = time.perf_counter()
     if method not in ("dls", "clik", "joint-map"):
@@ -180,7 +180,11 @@ def retarget_cmd(
     elif dataset is not None and io.table_exists(dataset / catalog.TABLES["subjects"].path):
         subj_df = io.read_table(dataset / catalog.TABLES["subjects"].path)
         input_tables.append("subjects")
-    lengths = subject_lengths(subj_df)
+    lengths = {}
+    if subj_df is not None:   # (pandas only with a subjects table: a fingertips input is read and solved without it)
+        from handpipe.stages.subjects import subject_lengths
+
+        lengths = subject_lengths(subj_df)
 
     # the input is streamed piece by piece (pipeline/retarget_pieces.py): here only where it is
     source = ""
@@ -281,7 +285,8 @@ def retarget_cmd(
         if parts:
             io.write_parts_as_file(parts, final, "retarget", meta)
         else:   # an input without rows: the empty table of one empty piece
-            table, _ = rtt.retarget_piece(st, _empty_like(p))
+            empty = _empty_like(p)
+            table, _ = rtt.retarget_piece(st, empty.to_pandas() if glove_path is not None else empty)
             io.write_table(final, table, "retarget", meta, atomic=False)
         # the snapshot holds the table only: not the (emptied) pieces directory, not a converted CSV input
         parts_dir.rmdir()

@@ -15,7 +15,7 @@ import uuid
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable, Iterator, Sequence
 
-from handpipe.schemas import SCHEMA_METADATA_KEY, SchemaError, TableSchema, load_table_schema, schema_from_arrow
+from handpipe.schemas import SCHEMA_METADATA_KEY, SchemaError, TableSchema, arrow_type, load_table_schema, schema_from_arrow
 from handpipe.schemas.files import _tmp_sibling, replace_path, staged_path  # noqa: F401  (io's API)
 
 from .errors import HandpipeError, InputError
@@ -604,6 +604,53 @@ def _conformed(df: pd.DataFrame, schema: TableSchema | None, path: Path, whole: 
             schema.validate(df, source=str(path))
             df = schema.conform(df)
     return df
+
+
+def arrow_conformed(table: pa.Table, schema: TableSchema | None, path: Path) -> pa.Table:
+    """``_conformed`` for a pyarrow Table (the pieces of ``fit retarget``: no pandas): columns in schema order (extras
+    after), dictionary columns as their values, each column cast to its declared type where that loses nothing; a
+    missing column, a type that does not fit or nulls in a non-nullable column are a SchemaError naming the file."""
+    import pyarrow as pa
+    import pyarrow.compute as pc
+
+    if schema is None:
+        return table
+    names = table.column_names
+    order = [c for c in schema.column_names if c in names] + [c for c in names if c not in schema.column_names]
+    arrays, fields = [], []
+    for c in order:
+        col = table.column(c)
+        if pa.types.is_dictionary(col.type):
+            col = pc.cast(col, col.type.value_type)
+        want = arrow_type(schema.column(c).dtype) if (c in schema.column_names or schema.extra_columns is not None) else None
+        if want is not None and col.type != want and col.null_count != len(col):
+            fits = ((pa.types.is_integer(want) and (pa.types.is_integer(col.type) or pa.types.is_floating(col.type)))
+                    or (pa.types.is_floating(want) and (pa.types.is_integer(col.type) or pa.types.is_floating(col.type)))
+                    or (pa.types.is_string(want) and pa.types.is_large_string(col.type)))
+            try:
+                if not fits:
+                    raise pa.ArrowInvalid("")
+                if pa.types.is_floating(col.type) and pa.types.is_integer(want):   # nullable ints stored as floats
+                    col = pc.if_else(pc.is_nan(col), pa.scalar(None, col.type), col)
+                col = pc.cast(col, want)
+            except (pa.ArrowInvalid, pa.ArrowNotImplementedError):
+                raise SchemaError(f"{path}: table {schema.name!r} column {c!r}: expected {schema.column(c).dtype}, "
+                                  f"found {table.column(c).type}") from None
+        elif want is not None and col.null_count == len(col) and col.type != want:
+            col = pa.nulls(len(col), want)
+        arrays.append(col)
+        fields.append(pa.field(c, col.type))
+    for c in schema.columns:
+        if c.name not in names:
+            raise SchemaError(f"{path}: table {schema.name!r} is missing column {c.name!r} ({c.dtype}, unit {c.unit})")
+        if not c.nullable and table.column(c.name).null_count:
+            raise SchemaError(f"{path}: table {schema.name!r} column {c.name!r}: {table.column(c.name).null_count} null "
+                              "values in a non-nullable column")
+    extras = [c for c in names if c not in schema.column_names]
+    if extras and schema.extra_columns is None:
+        raise SchemaError(f"{path}: table {schema.name!r} has unexpected column(s) {extras}; schema {schema.version} "
+                          f"allows only {schema.column_names}")
+    return pa.Table.from_arrays(arrays, schema=pa.schema(fields))
 
 
 def read_table_decimated(path: Path | str, max_rows: int, filters: list | None = None) -> tuple[pd.DataFrame, int, int]:

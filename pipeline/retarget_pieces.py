@@ -18,12 +18,9 @@ by the largest such recording, not by the table.  A CSV input is first converted
 from __future__ import annotations
 
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Callable
+from typing import Any, Callable
 
 from . import io
-
-if TYPE_CHECKING:
-    import pandas as pd
 
 # rows per piece: a multiple of the solver's coarse warm-start stride (256) and of the step regulariser's chunk
 # (512 by default), so pieces cut a recording where the solver's own batches are cut anyway
@@ -56,7 +53,7 @@ def plan(path: Path, tips: bool, piece_rows: int | None = None) -> dict[str, Any
     fingertips / keypoints table, the facts of the whole table a piece cannot see: which fingers have data, the
     largest coordinate, the open-hand rows."""
     import numpy as np
-    import pandas as pd
+    import pyarrow as pa
     import pyarrow.compute as pc
 
     from handpipe.stages import retarget as rt
@@ -67,12 +64,12 @@ def plan(path: Path, tips: bool, piece_rows: int | None = None) -> dict[str, Any
     cols = table_columns(root)
     ids = [c for c in IDS if c in cols]
     order = [c for c in ORDER if c in cols]
-    tip_cols = [f"{f}_tip_{a}" for f in rt.tip_columns(pd.DataFrame(columns=cols)) for a in "xyz"] if tips else []
+    tip_cols = [f"{f}_tip_{a}" for f in rt.tip_columns(cols) for a in "xyz"] if tips else []
     extra = (["open_hand"] if tips and "open_hand" in cols else [])
     runs: list[list] = []     # [file, first row, end row, key, first order value, last order value, sorted]
     present = {c: False for c in tip_cols}
     big = 0.0
-    open_rows: list[pd.DataFrame] = []
+    open_rows: list[pa.Table] = []
     for fi, f in enumerate(files):
         off = 0
         for b in io.scan_batches(root, ids + order + tip_cols + extra, SCAN_ROWS, [f]):
@@ -112,10 +109,13 @@ def plan(path: Path, tips: bool, piece_rows: int | None = None) -> dict[str, Any
                 if (~np.isnan(v)).any():
                     big = max(big, float(np.nanmax(np.abs(v))))
             if extra:
-                oh = b.column("open_hand").to_numpy(zero_copy_only=False)
-                sel = np.flatnonzero(pd.Series(oh).fillna(False).astype(bool).to_numpy())
+                oh = b.column("open_hand")
+                if pa.types.is_dictionary(oh.type):
+                    oh = pc.cast(oh, oh.type.value_type)
+                flag = oh if pa.types.is_boolean(oh.type) else pc.not_equal(pc.cast(oh, pa.float64()), 0.0)
+                sel = np.flatnonzero(flag.fill_null(False).to_numpy(zero_copy_only=False))
                 if sel.size:
-                    open_rows.append(b.take(sel).to_pandas())
+                    open_rows.append(pa.Table.from_batches([b.take(pa.array(sel))]))
             off += n
     recs: dict[tuple, list] = {}
     for r in runs:
@@ -130,10 +130,10 @@ def plan(path: Path, tips: bool, piece_rows: int | None = None) -> dict[str, Any
         row0 += n
     tasks = group_recordings(out, piece_rows)
     open_df = None
-    if open_rows:
+    if open_rows:   # the only pandas of a fingertips input: open-hand rows, for the finger lengths (few rows)
         from handpipe.stages.retarget_table import sort_frames
 
-        open_df = sort_frames(pd.concat(open_rows, ignore_index=True))
+        open_df = sort_frames(pa.concat_tables(open_rows, promote_options="permissive")).to_pandas()
     return {"root": root, "files": files, "columns": cols, "tasks": tasks, "rows": row0, "big": big,
             "tip_present": present, "open_hand": open_df}
 
@@ -160,8 +160,7 @@ def group_recordings(recs: list[dict[str, Any]], piece_rows: int) -> list[dict[s
 
 
 def _pieces(task: dict[str, Any], reader: io.RowReader, conform: Callable) -> Any:
-    """(first row within the recording, piece DataFrame) in order."""
-    import pandas as pd
+    """(first row within the recording, piece as a pyarrow Table) in order."""
     import pyarrow as pa
 
     from handpipe.stages.retarget_table import sort_frames
@@ -170,15 +169,15 @@ def _pieces(task: dict[str, Any], reader: io.RowReader, conform: Callable) -> An
     recs = task["recs"]
 
     def whole(rec):
-        return conform(pa.concat_tables([reader.read(*r) for r in rec["runs"]], promote_options="permissive").to_pandas())
+        return conform(pa.concat_tables([reader.read(*r) for r in rec["runs"]], promote_options="permissive"))
     if len(recs) > 1 or task["n"] <= step:   # whole short recordings: one piece
-        yield 0, pd.concat([whole(r) for r in recs], ignore_index=True) if len(recs) > 1 else whole(recs[0]).reset_index(drop=True)
+        yield 0, _concat([whole(r) for r in recs])
         return
     rec = recs[0]
     if not rec["streamable"]:   # not in frame order in the files: read whole, sorted
         df = sort_frames(whole(rec))
         for a in range(0, max(len(df), 1), step):
-            yield a, df.iloc[a:a + step].reset_index(drop=True)
+            yield a, _rows(df, a, step)
         return
     # the recording's rows [a, a + step) from its runs (consecutive in table order)
     bounds = []
@@ -190,7 +189,25 @@ def _pieces(task: dict[str, Any], reader: io.RowReader, conform: Callable) -> An
         b = min(a + step, rec["n"])
         tabs = [reader.read(fi, s + max(a, lo) - lo, s + min(b, hi) - lo) for lo, hi, fi, s in bounds if lo < b and hi > a]
         tabs = [t for t in tabs if t is not None]
-        yield a, conform(pa.concat_tables(tabs, promote_options="permissive").to_pandas() if tabs else None)
+        yield a, conform(pa.concat_tables(tabs, promote_options="permissive") if tabs else None)
+
+
+def _concat(parts: list) -> Any:
+    """Pieces read one after another as one (pyarrow Tables, or the glove path's DataFrames)."""
+    if len(parts) == 1:
+        return parts[0]
+    if hasattr(parts[0], "column_names"):
+        import pyarrow as pa
+
+        return pa.concat_tables(parts, promote_options="permissive")
+    import pandas as pd
+
+    return pd.concat(parts, ignore_index=True)
+
+
+def _rows(df: Any, a: int, n: int) -> Any:
+    """Rows [a, a + n) of a pyarrow Table or a DataFrame."""
+    return df.slice(a, n) if hasattr(df, "column_names") else df.iloc[a:a + n].reset_index(drop=True)
 
 
 def run_task(task: dict[str, Any]) -> dict[str, Any]:
@@ -204,10 +221,14 @@ def run_task(task: dict[str, Any]) -> dict[str, Any]:
     reader = io.RowReader(src["root"], src["files"], src["columns"], SCAN_ROWS)
     schema = schema_from_arrow(io._stored_schema(Path(src["root"])))
 
-    def conform(df):
-        if df is None:
+    glove = task["setup"].glove
+
+    def conform(t):
+        if t is None:
             raise RuntimeError("retarget: a piece without rows")
-        return io._conformed(df, schema, Path(src["root"]), True)
+        if glove:   # the glove path's stage works on DataFrames (the human24 joint columns)
+            return io._conformed(t.to_pandas(), schema, Path(src["root"]), True)
+        return io.arrow_conformed(t, schema, Path(src["root"]))
 
     carry = None
     infos, parts = [], []

@@ -65,17 +65,34 @@ def joint_map(q_src: np.ndarray, src_names: Sequence[str], mapping: Mapping[str,
     return np.clip(q, hand.lower, hand.upper)
 
 
-# --------------------------------------------------------------------------- table level (DataFrames in, DataFrames out)
+# --------------------------------------------------------------------------- table level
+# A table here is a pandas DataFrame (glove input, the public retarget_frame) or a pyarrow Table (the pieces of a
+# fingertips or keypoints input: that path of ``fit retarget`` never imports pandas, 0.17 s of every command)
 ID_COLUMNS = ("subject", "sample", "session", "trial", "frame", "grasp", "object")
 
 
+def column_names(t) -> list[str]:
+    """The columns of a DataFrame or a pyarrow Table (or a list of names)."""
+    if isinstance(t, (list, tuple)):
+        return list(t)
+    names = getattr(t, "column_names", None)
+    return list(names) if names is not None else list(t.columns)
+
+
+def column(t, c: str, dtype=None) -> np.ndarray:
+    """Column ``c`` of a DataFrame or a pyarrow Table as a numpy array (nulls: NaN in numbers, None in text)."""
+    a = t.column(c).to_numpy(zero_copy_only=False) if hasattr(t, "column_names") else t[c].to_numpy()
+    return a if dtype is None else a.astype(dtype)
+
+
 def tip_columns(df, fingers: Sequence[str] = ("thumb", "index", "middle", "ring", "little")) -> list[str]:
-    """Fingers with all three ``{finger}_tip_x/_y/_z`` columns in ``df``."""
-    return [f for f in fingers if all(f"{f}_tip_{a}" in df.columns for a in "xyz")]
+    """Fingers with all three ``{finger}_tip_x/_y/_z`` columns in ``df`` (a table or its column names)."""
+    names = set(column_names(df))
+    return [f for f in fingers if all(f"{f}_tip_{a}" in names for a in "xyz")]
 
 
 def tips_array(df, fingers: Sequence[str]) -> np.ndarray:
-    return np.stack([df[[f"{f}_tip_{a}" for a in "xyz"]].to_numpy(dtype=float) for f in fingers], axis=1)
+    return np.stack([np.stack([column(df, f"{f}_tip_{a}", float) for a in "xyz"], axis=1) for f in fingers], axis=1)
 
 
 def fingertips_from_joints(hand: HandModel, q: np.ndarray, subjects: np.ndarray,
@@ -109,13 +126,29 @@ def lengths_from_open_hand(hand: HandModel, tips_open: np.ndarray, fingers: Sequ
     return out
 
 
+def _codes(t, c: str) -> np.ndarray:
+    """An integer code per row of column ``c``, equal for equal values (missing values: one code of their own)."""
+    if hasattr(t, "column_names"):
+        import pyarrow.compute as pc
+
+        return pc.dictionary_encode(t.column(c)).combine_chunks().indices.fill_null(-1).to_numpy(zero_copy_only=False)
+    import pandas as pd
+
+    return pd.factorize(t[c], use_na_sentinel=True)[0]
+
+
 def sequence_keys(df) -> np.ndarray | None:
     """Trial label per row for warm starts (rows must be sorted by it then frame); None without a frame column."""
-    if "frame" not in df.columns:
+    names = column_names(df)
+    if "frame" not in names:
         return None
-    keys = [c for c in ("subject", "session", "trial") if c in df.columns]
-    # one integer label per trial (groupby.ngroup: vectorised, where joining strings row by row took seconds)
-    return df.groupby(keys, sort=False, dropna=False).ngroup().to_numpy() if keys else np.zeros(len(df))
+    keys = [c for c in ("subject", "session", "trial") if c in names]
+    if not keys:
+        return np.zeros(len(df))
+    # one integer label per trial: the rows' codes of the id columns, numbered (vectorised; joining strings row by
+    # row took seconds)
+    codes = np.stack([_codes(df, c) for c in keys], axis=1)
+    return np.unique(codes, axis=0, return_inverse=True)[1].reshape(-1)
 
 
 @dataclass
@@ -351,6 +384,21 @@ def retarget_frame(robot: HandModel, df, fingers: Sequence[str], targets: np.nda
     In pieces: ``df`` holds one trial's next consecutive frames and ``carry`` is ``out.attrs["carry"]`` of the
     piece before (None: the trial's first piece); warm starts, the step regulariser, DexPilot's projection state
     and the low-pass continue from it, so the pieces give the whole trial's solution (``docs/retarget.md``)."""
+    import pandas as pd
+
+    cols, info = retarget_columns(robot, df, fingers, targets, lengths=lengths, method=method, tol=tol,
+                                  reference=reference, per_finger=per_finger, progress=progress, objective=objective,
+                                  config=config, keypoints=keypoints, smooth=smooth, lowpass_alpha=lowpass_alpha,
+                                  carry=carry, **kw)
+    out = pd.DataFrame(cols)
+    out.attrs.update(info)
+    return out
+
+
+def retarget_columns(robot: HandModel, df, fingers: Sequence[str], targets: np.ndarray, **kw) -> tuple[dict, dict]:
+    """``retarget_frame``'s computation for a DataFrame or a pyarrow Table ``df``: the output columns (name →
+    array) and the info (``carry``, ``alignment_rms_m``, ``notes``, ``scaling``) that retarget_frame puts in its
+    table's attrs."""
     import scipy.linalg  # noqa: F401  (its own OpenBLAS: loaded before the limit below, which covers only loaded libraries)
     from threadpoolctl import threadpool_limits
 
@@ -359,17 +407,15 @@ def retarget_frame(robot: HandModel, df, fingers: Sequence[str], targets: np.nda
     # the libraries loaded when the block starts, so scipy.linalg's (the banded solve's LAPACK) is imported first:
     # a URDF hand read from the model cache no longer imports scipy on the way (trimesh did), and its banded
     # solves ran on unlimited threads (0.2 s instead of 2 ms each at load 3)
+    defaults = {"lengths": None, "method": "dls", "tol": 1e-3, "reference": None, "per_finger": False,
+                "progress": None, "objective": "position", "config": None, "keypoints": None, "smooth": True,
+                "lowpass_alpha": 1.0, "carry": None}
     with threadpool_limits(limits=1, user_api="blas"):
-        return _retarget_frame(robot, df, fingers, targets, lengths=lengths, method=method, tol=tol,
-                               reference=reference, per_finger=per_finger, progress=progress, objective=objective,
-                               config=config, keypoints=keypoints, smooth=smooth, lowpass_alpha=lowpass_alpha,
-                               carry=carry, **kw)
+        return _retarget_frame(robot, df, fingers, targets, **{**defaults, **kw})
 
 
 def _retarget_frame(robot, df, fingers, targets, *, lengths, method, tol, reference, per_finger, progress, objective,
                     config, keypoints, smooth, lowpass_alpha, carry=None, **kw):
-    import pandas as pd
-
     from .ik import polish_tips, solve_tasks
     from .retarget_config import default_config, smoothing_for
 
@@ -387,12 +433,12 @@ def _retarget_frame(robot, df, fingers, targets, *, lengths, method, tol, refere
     obj_err = np.full(N, np.nan)
     notes: list[str] = []
     scalings = {}
-    subj = df["subject"].astype(str).to_numpy()
+    subj = column(df, "subject").astype(str)
     seq = sequence_keys(df)
     carry_out: dict = {}
     if seq is not None and len(np.unique(seq)) > 1 and carry:
         raise ValueError("retarget_frame: a continued piece (carry) must hold one trial")
-    for s in pd.unique(subj):
+    for s in subj[np.sort(np.unique(subj, return_index=True)[1])]:   # in order of appearance
         rows = np.flatnonzero(subj == s)
         h, fmap = subject_robot(robot, reference, (lengths or {}).get(s), fingers, per_finger)
         targets[rows] = fmap.apply(targets[rows], fingers)
@@ -503,24 +549,21 @@ def _retarget_frame(robot, df, fingers, targets, *, lengths, method, tol, refere
                 progress(int((~ok).sum()))
     if seq is not None and carry and not carry_out:   # a piece without a target: the trial continues unchanged
         carry_out = dict(carry)
-    out = build_output(df, robot, q, fingers, targets, ferr, iters, man, tol, fid, obj_err)
-    out.attrs["carry"] = carry_out or None
-    out.attrs["alignment_rms_m"] = self_align
-    out.attrs["notes"] = notes
-    out.attrs["scaling"] = scalings
-    return out
+    out = output_columns(df, robot, q, fingers, targets, ferr, iters, man, tol, fid, obj_err)
+    return out, {"carry": carry_out or None, "alignment_rms_m": self_align, "notes": notes, "scaling": scalings}
 
 
-def build_output(df, robot: HandModel, q: np.ndarray, fingers: Sequence[str], targets: np.ndarray | None,
-                 ferr: np.ndarray, iters: np.ndarray, man: Mapping[str, tuple[np.ndarray, np.ndarray]], tol: float,
-                 fid: Mapping[str, np.ndarray] | None = None, obj_err: np.ndarray | None = None):
-    import pandas as pd
-
+def output_columns(df, robot: HandModel, q: np.ndarray, fingers: Sequence[str], targets: np.ndarray | None,
+                   ferr: np.ndarray, iters: np.ndarray, man: Mapping[str, tuple[np.ndarray, np.ndarray]], tol: float,
+                   fid: Mapping[str, np.ndarray] | None = None, obj_err: np.ndarray | None = None) -> dict[str, object]:
+    """The retarget table's columns (name → array; the ids as ``df`` has them: a pyarrow Table's as Arrow arrays)."""
     N = len(df)
     out: dict[str, object] = {}
+    names = set(column_names(df))
+    arrow = hasattr(df, "column_names")
     for c in ID_COLUMNS:
-        if c in df.columns:
-            out[c] = df[c].to_numpy()
+        if c in names:
+            out[c] = df.column(c) if arrow else df[c].to_numpy()
         else:
             out[c] = np.full(N, None, dtype=object) if c not in ("frame",) else np.full(N, np.nan)
     res = np.full(N, np.nan)
@@ -546,7 +589,7 @@ def build_output(df, robot: HandModel, q: np.ndarray, fingers: Sequence[str], ta
         out[f"{f}_cos"] = fid.get(f"{f}_cos", np.full(N, np.nan))
     for j, n in enumerate(robot.joint_names):
         out[n] = q[:, j]
-    return pd.DataFrame(out)
+    return out
 
 
 def fidelity_summary(table, tol: float) -> dict[str, object]:
@@ -583,10 +626,11 @@ def keypoint_names() -> tuple[str, ...]:
 def human_points_from_table(df) -> dict[str, np.ndarray]:
     """Every keypoint with all three ``{name}_x/_y/_z`` columns in ``df`` (m, hand frame) → (N, 3)."""
     out = {}
+    names = set(column_names(df))
     for k in keypoint_names():
         cols = [f"{k}_{a}" for a in "xyz"]
-        if all(c in df.columns for c in cols):
-            out[k] = df[cols].to_numpy(dtype=float)
+        if all(c in names for c in cols):
+            out[k] = np.stack([column(df, c, float) for c in cols], axis=1)
     return out
 
 
@@ -658,7 +702,7 @@ def joint_map_retarget(df, robot: HandModel, mapping: Mapping[str, Mapping], fin
         pts = {"wrist": np.zeros((rows.size, 3)), **{f"{f}_tip": human_tips[rows, j] for j, f in enumerate(fingers)}}
         for k, v in fidelity(h, qs, pts, fmap.R, fingers).items():
             fid.setdefault(k, np.full(N, np.nan))[rows] = v
-    return build_output(df, robot, q, fingers, targets, ferr, np.zeros(N, np.int64), man, tol, fid)
+    return output_columns(df, robot, q, fingers, targets, ferr, np.zeros(N, np.int64), man, tol, fid)
 
 
 def retarget_summary(table, fingers: Sequence[str], tol: float, solve_s: float, notes: Sequence[str]) -> dict:

@@ -18,59 +18,162 @@ from handpipe.schemas.errors import InputError
 
 if TYPE_CHECKING:
     import pandas as pd
+    import pyarrow as pa
 
     from handpipe.stages.handmodel import HandModel
 
 
-def check_fingertips(df: pd.DataFrame, src: str, row0: int = 0) -> list[str]:
-    """Required id columns, numeric tip columns; returns the fingers present.  ``row0``: the rows' first row in
-    the whole table (a piece of it), for the line numbers of the errors."""
+def _as_text(col):
+    """An id column as text, whatever the file stored: integral numbers without a decimal point (``12``, not ``12.0``)."""
+    import math
+
+    import pyarrow as pa
+    import pyarrow.compute as pc
+
+    if pa.types.is_dictionary(col.type):
+        col = pc.cast(col, col.type.value_type)
+    if pa.types.is_string(col.type) or pa.types.is_large_string(col.type):
+        return col
+
+    def text(v):
+        if v is None or (isinstance(v, float) and math.isnan(v)):
+            return None
+        return str(int(v)) if isinstance(v, float) and v.is_integer() else str(v)
+    return pa.array([text(v) for v in col.to_pylist()], pa.string())
+
+
+def _is_number(t) -> bool:
+    import pyarrow as pa
+
+    return pa.types.is_integer(t) or pa.types.is_floating(t) or pa.types.is_null(t)
+
+
+def _first_not_number(col) -> tuple[int | None, object]:
+    """(row, value) of the first value of a text column that is no number (None: every value parses)."""
+    for i, v in enumerate(col.to_pylist()):
+        if v is None:
+            continue
+        try:
+            float(v)
+        except (TypeError, ValueError):
+            return i, v
+    return None, None
+
+
+def check_fingertips(df: pa.Table, src: str, row0: int = 0) -> tuple[pa.Table, list[str]]:
+    """Required id columns, numeric tip columns; returns the table with its ids as text and the fingers with data.
+    ``row0``: the rows' first row in the whole table (a piece of it), for the line numbers of the errors."""
     import numpy as np
-    import pandas as pd
+    import pyarrow as pa
+    import pyarrow.compute as pc
 
     from handpipe.stages import retarget as rt
 
+    names = df.column_names
     for c in ("subject", "sample"):
-        if c not in df.columns:
-            raise InputError(f"{src}: expected id column {c!r} in the fingertips table, found columns {list(df.columns)[:12]}",)
-    partial = {f: [f"{f}_tip_{a}" for a in "xyz" if f"{f}_tip_{a}" not in df.columns] for f in FINGERS
-               if any(f"{f}_tip_{a}" in df.columns for a in "xyz")}
+        if c not in names:
+            raise InputError(f"{src}: expected id column {c!r} in the fingertips table, found columns {list(names)[:12]}",)
+    partial = {f: [f"{f}_tip_{a}" for a in "xyz" if f"{f}_tip_{a}" not in names] for f in FINGERS
+               if any(f"{f}_tip_{a}" in names for a in "xyz")}
     partial = {f: m for f, m in partial.items() if m}
     if partial:
         missing = [c for m in partial.values() for c in m]
         raise InputError(f"{src}: expected x, y and z columns for every fingertip given, found {', '.join(missing)} missing")
     for c in ("subject", "session", "trial"):   # ids are strings (schema type), whatever the file stored
-        if c in df.columns and not (pd.api.types.is_string_dtype(df[c]) or pd.api.types.is_object_dtype(df[c])):
-            df[c] = df[c].map(lambda v: v if pd.isna(v) else (str(int(v)) if isinstance(v, float) and float(v).is_integer() else str(v)))
-    fingers = rt.tip_columns(df)
+        if c in names:
+            df = df.set_column(names.index(c), c, _as_text(df.column(c)))
+    fingers = rt.tip_columns(names)
     if not fingers:
         raise InputError(f"{src}: expected fingertip columns {{finger}}_tip_x/_y/_z (m, hand frame) for at least one of "
                          f"{', '.join(FINGERS)}, found none")
     for f in fingers:
         for a in "xyz":
             c = f"{f}_tip_{a}"
-            if not pd.api.types.is_numeric_dtype(df[c]):
-                bad = df.index[pd.to_numeric(df[c], errors="coerce").isna() & df[c].notna()]
-                line = row0 + int(bad[0]) + 2 if len(bad) else None
-                raise InputError.at(src, line, f"numbers (metres) in column {c!r}", f"{df[c].iloc[bad[0]]!r}" if len(bad) else str(df[c].dtype))
-    s = pd.to_numeric(df["sample"], errors="coerce")
-    if s.isna().any() or not np.all(s == np.round(s)):
-        i = int(np.flatnonzero(s.isna() | (s != np.round(s)))[0])
-        raise InputError.at(src, row0 + i + 2, "integer sample ids in column 'sample'", repr(df["sample"].iloc[i]))
-    if df["subject"].isna().any():
-        i = int(np.flatnonzero(df["subject"].isna())[0])
+            col = df.column(c)
+            if not _is_number(col.type):
+                i, v = _first_not_number(col) if (pa.types.is_string(col.type) or pa.types.is_large_string(col.type)) else (None, None)
+                line = row0 + i + 2 if i is not None else None
+                raise InputError.at(src, line, f"numbers (metres) in column {c!r}", repr(v) if i is not None else str(col.type))
+    sc = df.column("sample")
+    if _is_number(sc.type):
+        sv = rt.column(df, "sample", float)
+    else:
+        sv = np.array([_number_or_nan(v) for v in sc.to_pylist()], float)
+    badv = np.isnan(sv) | (sv != np.round(sv))
+    if badv.any():
+        i = int(np.flatnonzero(badv)[0])
+        raise InputError.at(src, row0 + i + 2, "integer sample ids in column 'sample'", repr(_pandas_like(sc[i].as_py())))
+    if df.column("subject").null_count:
+        i = int(np.flatnonzero(pc.is_null(df.column("subject")).to_numpy(zero_copy_only=False))[0])
         raise InputError.at(src, row0 + i + 2, "a subject id in column 'subject'", "an empty value")
-    big = np.nanmax(np.abs(rt.tips_array(df, fingers))) if len(df) else 0.0
+    X = rt.tips_array(df, fingers) if len(df) else np.zeros((0, len(fingers), 3))
+    big = np.nanmax(np.abs(X)) if len(df) and np.isfinite(X).any() else 0.0
     if big > 2.0:
         raise InputError(f"{src}: expected fingertip coordinates in metres (|x| < 2 m), found {big:.4g} "
                          "(millimetres? divide by 1000)")
-    return [f for f in fingers if df[[f"{f}_tip_{a}" for a in "xyz"]].notna().any().all()]
+    return df, [f for j, f in enumerate(fingers) if (~np.isnan(X[:, j])).any(axis=0).all()]
 
 
-def sort_frames(df: pd.DataFrame) -> pd.DataFrame:
-    keys = [c for c in ("subject", "session", "trial", "frame", "sample") if c in df.columns]
-    return df.sort_values(keys, kind="stable").reset_index(drop=True) if keys else df.reset_index(drop=True)
+def _number_or_nan(v) -> float:
+    try:
+        return float(v) if v is not None else float("nan")
+    except (TypeError, ValueError):
+        return float("nan")
 
+
+def _pandas_like(v):
+    """A missing value shown as pandas shows it in an error (nan), any other as it is."""
+    return float("nan") if v is None else v
+
+
+def sort_frames(df):
+    """Rows sorted by subject, session, trial, frame, sample (those present; stable, missing values last): a
+    pandas DataFrame or a pyarrow Table."""
+    keys = [c for c in ("subject", "session", "trial", "frame", "sample") if c in rt_column_names(df)]
+    if not hasattr(df, "column_names"):
+        return df.sort_values(keys, kind="stable").reset_index(drop=True) if keys else df.reset_index(drop=True)
+    if not keys or len(df) < 2:
+        return df
+    import pyarrow as pa
+    import pyarrow.compute as pc
+
+    cols = {}
+    for k in keys:   # NaN is a missing value, as in pandas: last, in table order among the others (Arrow: before nulls)
+        c = df.column(k)
+        cols[k] = pc.if_else(pc.is_nan(c), pa.scalar(None, c.type), c) if pa.types.is_floating(c.type) else c
+    idx = pc.sort_indices(pa.table(cols), sort_keys=[(k, "ascending", "at_end") for k in keys])
+    return df.take(idx)
+
+
+def rt_column_names(df) -> list[str]:
+    from handpipe.stages.retarget import column_names
+
+    return column_names(df)
+
+
+def output_table(cols: dict[str, Any]) -> pa.Table:
+    """The retarget columns (``retarget.output_columns``) as a pyarrow Table of the retarget schema's types: text ids
+    as strings, integral ids with missing values as nullable integers."""
+    import pyarrow as pa
+    import pyarrow.compute as pc
+
+    from handpipe.schemas import load_table_schema
+
+    aschema = load_table_schema("retarget").arrow_schema(list(cols))
+    arrays = []
+    for f in aschema:
+        v = cols[f.name]
+        if isinstance(v, (pa.Array, pa.ChunkedArray)):
+            if pa.types.is_dictionary(v.type):
+                v = pc.cast(v, v.type.value_type)
+            if v.type != f.type:
+                if pa.types.is_floating(v.type) and pa.types.is_integer(f.type):
+                    v = pc.if_else(pc.is_nan(v), pa.scalar(None, v.type), v)
+                v = pc.cast(v, f.type)
+            arrays.append(v)
+        else:
+            arrays.append(pa.array(v, type=f.type, from_pandas=True))
+    return pa.Table.from_arrays(arrays, schema=aschema.remove_metadata())
 
 
 @dataclass
@@ -134,26 +237,27 @@ def setup(hand: HandModel, *, glove: bool, source: str, lengths: dict, scale: bo
                          config, smooth, lowpass_alpha, fingers, open_lengths, notes, jm)
 
 
-def retarget_piece(st: RetargetSetup, df: pd.DataFrame, *, carry: dict | None = None, row0: int = 0,
-                   progress: Callable[[int], None] | None = None) -> tuple[pd.DataFrame, dict[str, Any]]:
+def retarget_piece(st: RetargetSetup, df: pd.DataFrame | pa.Table, *, carry: dict | None = None, row0: int = 0,
+                   progress: Callable[[int], None] | None = None) -> tuple[pa.Table, dict[str, Any]]:
     """The ``retarget`` rows of one piece of the input: whole recordings, or the next consecutive frames of one
-    recording with ``carry`` = the previous piece's ``info["carry"]``.  Returns the rows (sorted as the whole
-    table would be) and the piece's info: carry, notes, per-subject alignment rms / scaling / lengths, solve time."""
+    recording with ``carry`` = the previous piece's ``info["carry"]``.  ``df``: a DataFrame (glove input) or a pyarrow
+    Table (a fingertips or keypoints input, as the pieces are read: no pandas on that path).  Returns the rows as a
+    pyarrow Table of the retarget schema (sorted as the whole table would be) and the piece's info: carry, notes,
+    per-subject alignment rms / scaling / lengths, solve time."""
     from handpipe.stages import retarget as rt
     from handpipe.stages.handmodel import load_hand
 
     hand = st.hand
     kps = None
+    df = sort_frames(df)
     if st.glove:
-        df = sort_frames(df)
         if "sample" not in df.columns:
             df["sample"] = df["frame"].astype("int64")
         fingers, targets, hl, _, kps = rt.glove_targets(df, load_hand("human24"), hand, st.lengths)
     else:
-        df = sort_frames(df)
-        if "sample" not in df.columns and "frame" in df.columns:
-            df["sample"] = df["frame"]  # a keypoints table has frames, not samples
-        check_fingertips(df, st.source, row0)
+        if "sample" not in df.column_names and "frame" in df.column_names:
+            df = df.append_column("sample", df.column("frame"))  # a keypoints table has frames, not samples
+        df, _ = check_fingertips(df, st.source, row0)
         fingers = st.fingers
         targets = rt.tips_array(df, fingers)
         kps = rt.human_points_from_table(df)
@@ -161,20 +265,21 @@ def retarget_piece(st: RetargetSetup, df: pd.DataFrame, *, carry: dict | None = 
     use_lengths = hl if st.scale else None
     solve_s = 0.0
     if st.method == "joint-map":
-        table = rt.joint_map_retarget(df, hand, st.joint_map, fingers, targets, st.reference, use_lengths,
-                                      st.align_fingers, st.tol)
+        cols = rt.joint_map_retarget(df, hand, st.joint_map, fingers, targets, st.reference, use_lengths,
+                                     st.align_fingers, st.tol)
+        res: dict[str, Any] = {}
     else:
         t_solve = time.perf_counter()
-        table = rt.retarget_frame(hand, df, fingers, targets, lengths=use_lengths, method=st.method, tol=st.tol,
-                                  reference=st.reference, per_finger=st.align_fingers, progress=progress,
-                                  objective=st.objective, config=st.config, keypoints=kps, smooth=st.smooth,
-                                  lowpass_alpha=st.lowpass_alpha or 1.0, carry=carry, **st.kw)
+        cols, res = rt.retarget_columns(hand, df, fingers, targets, lengths=use_lengths, method=st.method, tol=st.tol,
+                                        reference=st.reference, per_finger=st.align_fingers, progress=progress,
+                                        objective=st.objective, config=st.config, keypoints=kps, smooth=st.smooth,
+                                        lowpass_alpha=st.lowpass_alpha or 1.0, carry=carry, **st.kw)
         solve_s = time.perf_counter() - t_solve
-    info = {"carry": table.attrs.get("carry"), "notes": list(table.attrs.get("notes", [])),
-            "alignment_rms_m": dict(table.attrs.get("alignment_rms_m", {})), "scaling": dict(table.attrs.get("scaling", {})),
+    table = output_table(cols)
+    info = {"carry": res.get("carry"), "notes": list(res.get("notes", [])),
+            "alignment_rms_m": dict(res.get("alignment_rms_m", {})), "scaling": dict(res.get("scaling", {})),
             "scaled_lengths_m": dict(use_lengths or {}),
-            "solve_s": solve_s, "frames": len(table)}
-    table.attrs.clear()
+            "solve_s": solve_s, "frames": table.num_rows}
     return table, info
 
 
@@ -233,16 +338,22 @@ def retarget_table(hand: HandModel, *, glove_df: pd.DataFrame | None = None, tip
 
     if glove_df is None and tips_df is None:
         raise InputError("retarget_table: expected glove_df or tips_df, found neither")
-    df = sort_frames((glove_df if glove_df is not None else tips_df).copy())
     kw = {}
     if glove_df is None:
-        if "sample" not in df.columns and "frame" in df.columns:
-            df["sample"] = df["frame"]
-        kw = {"tip_fingers": check_fingertips(df, source), "tip_columns": rt.tip_columns(df), "open_hand": df}
+        import pyarrow as pa
+
+        df = sort_frames(pa.Table.from_pandas(tips_df, preserve_index=False))
+        if "sample" not in df.column_names and "frame" in df.column_names:
+            df = df.append_column("sample", df.column("frame"))
+        df, present = check_fingertips(df, source)
+        kw = {"tip_fingers": present, "tip_columns": rt.tip_columns(df), "open_hand": df.to_pandas()}
+    else:
+        df = sort_frames(glove_df.copy())
     st = setup(hand, glove=glove_df is not None, source=source, lengths=lengths, scale=scale, method=method,
                mapping=mapping, reference=reference, align_fingers=align_fingers, tol=tol, max_iter=max_iter,
                restarts=restarts, objective=objective, config=config, smooth=bool(smooth), lowpass_alpha=lowpass_alpha, **kw)
     table, info = retarget_piece(st, df, progress=progress)
+    table = table.to_pandas()
     meta, notes = finish(st, merge_info([info]))
     summary = rt.retarget_summary(table, st.fingers, tol, info["solve_s"], notes)
     return table, meta, summary

@@ -392,12 +392,16 @@ def test_fingertips_missing_a_coordinate_and_numeric_ids(tmp_path):
     from handpipe.stages.retarget_table import check_fingertips
     df = pd.DataFrame({"subject": ["S1"], "session": [1], "sample": [0], **{f"{f}_tip_{a}": [0.01] for f in ("thumb", "index")
                                                                            for a in "xyz"}})
+    import pyarrow as pa
+
     COUNTS["tried"] += 1
     with pytest.raises(HandpipeError, match="thumb_tip_z missing"):
-        check_fingertips(df.drop(columns=["thumb_tip_z"]), "tips.csv")
+        check_fingertips(pa.Table.from_pandas(df.drop(columns=["thumb_tip_z"])), "tips.csv")
     COUNTS["one_line"] += 1
-    check_fingertips(df, "tips.csv")
-    assert df["session"].tolist() == ["1"]   # coerced to the schema's string ids before any IK
+    t, fingers = check_fingertips(pa.Table.from_pandas(df), "tips.csv")
+    assert t.column("session").to_pylist() == ["1"] and fingers == ["thumb", "index"]   # string ids before any IK
+    df["session"] = [2.0]
+    assert check_fingertips(pa.Table.from_pandas(df), "tips.csv")[0].column("session").to_pylist() == ["2"]
 
 
 def test_fingerprint_does_not_depend_on_how_paths_are_typed(tmp_path, monkeypatch, run_cli):
