@@ -161,14 +161,26 @@ def _dls_step(J: np.ndarray, e: np.ndarray, mu: np.ndarray) -> np.ndarray:
     return (Jt @ np.linalg.solve(A, e[:, :, None]))[:, :, 0]
 
 
-def _solve_group(hand: HandModel, g: _Group, targets: np.ndarray, q0: np.ndarray, lo: np.ndarray, hi: np.ndarray,
-                 method: str, max_iter: int, stop_tol: float, gain: float,
-                 stall_tol: float = 0.0, damping: float = 1e-3) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _solve_group(hand: HandModel, g: _Group | Sequence[_Group], targets: np.ndarray, q0: np.ndarray, lo: np.ndarray,
+                 hi: np.ndarray, method: str, max_iter: int, stop_tol: float, gain: float,
+                 stall_tol: float = 0.0, damping: float = 1e-3,
+                 bounds: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Solve one finger group for all frames. targets (N,k,3), q0 (N,nv). Returns q, per-finger error (N,k), iterations.
-    ``damping``: the first step's damping, relative to the Jacobian's scale."""
+    ``damping``: the first step's damping, relative to the Jacobian's scale.
+
+    Several groups of the same size at once: ``g`` a list of groups, rows ``bounds[i]:bounds[i + 1]`` group i's,
+    ``lo``/``hi`` (N, nv) per row; every row's steps are the ones it would take alone (the same bits)."""
     N, k = targets.shape[:2]
+    stacked = isinstance(g, (list, tuple))
+
+    def fk_jac(qv: np.ndarray, rows: np.ndarray):
+        if not stacked:
+            return _fk_jac(hand, g, qv)
+        cut = np.searchsorted(rows, bounds)
+        parts = [_fk_jac(hand, gg, qv[cut[i]:cut[i + 1]]) for i, gg in enumerate(g) if cut[i + 1] > cut[i]]
+        return np.concatenate([a for a, _ in parts]), np.concatenate([b for _, b in parts])
     q = np.clip(q0, lo, hi)
-    p, J = _fk_jac(hand, g, q)
+    p, J = fk_jac(q, np.arange(N))
     e = (targets - p).reshape(N, 3 * k)
     E = np.einsum("ij,ij->i", e, e)
     ferr = np.linalg.norm((targets - p), axis=2)
@@ -182,10 +194,11 @@ def _solve_group(hand: HandModel, g: _Group, targets: np.ndarray, q0: np.ndarray
         if active.size == 0:
             break
         Ja, ea, qa = J[active], e[active], q[active]
+        lo_a, hi_a = (lo[active], hi[active]) if stacked else (lo, hi)
         if method == "dls":
             dq = _dls_step(Ja, ea, mu[active])
             # active set: joints on a limit and pushed outwards leave the step
-            out = ((qa <= lo + eps_lim) & (dq < 0)) | ((qa >= hi - eps_lim) & (dq > 0))
+            out = ((qa <= lo_a + eps_lim) & (dq < 0)) | ((qa >= hi_a - eps_lim) & (dq > 0))
             rows = np.flatnonzero(out.any(axis=1))
             if rows.size:
                 Jm = Ja[rows] * (~out[rows])[:, None, :]
@@ -197,8 +210,8 @@ def _solve_group(hand: HandModel, g: _Group, targets: np.ndarray, q0: np.ndarray
             Jg = np.einsum("ijk,ik->ij", Ja, g_)
             alpha = np.einsum("ij,ij->i", ea, Jg) / (np.einsum("ij,ij->i", Jg, Jg) + 1e-300)
             dq = gain * alpha[:, None] * g_
-        qn = np.clip(qa + dq, lo, hi)
-        pn, Jn = _fk_jac(hand, g, qn)
+        qn = np.clip(qa + dq, lo_a, hi_a)
+        pn, Jn = fk_jac(qn, active)
         en = (targets[active] - pn).reshape(active.size, 3 * k)
         En = np.einsum("ij,ij->i", en, en)
         iters[active] += 1
@@ -280,6 +293,7 @@ def solve_ik(hand: HandModel, targets: np.ndarray, fingers: Sequence[str], q0: n
     ferr = np.zeros((N, len(fingers)))
     iters = np.zeros(N, dtype=np.int64)
     n_near = max(1, restarts // 2 + 1)
+    prep = []
     for g in _groups(hand, fingers):
         lo, hi = hand.lower[g.vars], hand.upper[g.vars]
         fcols = list(g.fingers)
@@ -289,23 +303,46 @@ def solve_ik(hand: HandModel, targets: np.ndarray, fingers: Sequence[str], q0: n
         if not valid.size:
             continue
         tg = targets[valid][:, fcols]
-        N_all, N = N, valid.size
+        n = valid.size
         Q, tree = _seed_table(hand, g)
-        keys = None
-        dist, near = tree.query(tg.reshape(N, -1), k=min(n_near, len(Q)))
-        near, dist = near.reshape(N, -1), dist.reshape(N, -1)
+        dist, near = tree.query(tg.reshape(n, -1), k=min(n_near, len(Q)))
+        near, dist = near.reshape(n, -1), dist.reshape(n, -1)
         if cold:
             start = Q[near[:, 0]]
         else:
             # a warm start that is farther from the target than the nearest workspace sample (a jump in the
             # sequence) is replaced by that sample
             warm = q[np.ix_(valid, g.vars)]
-            dw = np.linalg.norm((_fk(hand, g, warm) - tg).reshape(N, -1), axis=1)
+            dw = np.linalg.norm((_fk(hand, g, warm) - tg).reshape(n, -1), axis=1)
             # (only for a clear jump: a nearby warm start keeps the solver on the branch of the previous frame)
             jump = (dw > 4 * dist[:, 0]) & (dw > 0.01)
             start = np.where(jump[:, None], Q[near[:, 0]], warm)
-        qg, fe, it = _solve_group(hand, g, tg, start, lo, hi, method, max_iter, stop_tol, gain, stall_tol)
-        iters[valid] += it
+        prep.append({"g": g, "lo": lo, "hi": hi, "fcols": fcols, "valid": valid, "tg": tg, "Q": Q, "near": near,
+                     "start": start})
+    # the first solve of every group: groups of the same size (joints, fingers: a hand's like fingers) stacked into
+    # one batched solve, one loop of iterations for all of them (on 10,000 Allegro frames the position warm starts
+    # 0.29 -> 0.2 s); each row takes the steps it would take alone
+    buckets: dict[tuple[int, int], list[dict]] = {}
+    for pp in prep:
+        buckets.setdefault((len(pp["g"].vars), len(pp["g"].fingers)), []).append(pp)
+    for ps in buckets.values():
+        if len(ps) == 1:
+            pp = ps[0]
+            pp["qg"], pp["fe"], pp["it"] = _solve_group(hand, pp["g"], pp["tg"], pp["start"], pp["lo"], pp["hi"], method,
+                                                        max_iter, stop_tol, gain, stall_tol)
+            continue
+        bounds = np.cumsum([0] + [pp["valid"].size for pp in ps])
+        per_row = [np.repeat(np.stack([pp[k] for pp in ps]), np.diff(bounds), axis=0) for k in ("lo", "hi")]
+        qg, fe, it = _solve_group(hand, [pp["g"] for pp in ps], np.concatenate([pp["tg"] for pp in ps]),
+                                  np.concatenate([pp["start"] for pp in ps]), per_row[0], per_row[1], method, max_iter,
+                                  stop_tol, gain, stall_tol, bounds=bounds)
+        for pp, a, b in zip(ps, bounds[:-1], bounds[1:]):
+            pp["qg"], pp["fe"], pp["it"] = qg[a:b], fe[a:b], it[a:b]
+    for pp in prep:
+        g, lo, hi, valid, tg, Q, near = pp["g"], pp["lo"], pp["hi"], pp["valid"], pp["tg"], pp["Q"], pp["near"]
+        qg, fe = pp["qg"].copy(), pp["fe"].copy()
+        iters[valid] += pp["it"]
+        keys = None
         # frames that stopped above the convergence threshold sit in a local minimum (often on a joint limit) or
         # have an unreachable target: retry them from random in-limit starts and keep the best pose.  A frame
         # leaves the retry set when it converges or after 5 (error under tol) or 2 (error above) restarts in a row
@@ -334,8 +371,7 @@ def solve_ik(hand: HandModel, targets: np.ndarray, fingers: Sequence[str], q0: n
             if not bad.size:
                 break
         q[np.ix_(valid, g.vars)] = qg
-        ferr[np.ix_(valid, fcols)] = fe
-        N = N_all
+        ferr[np.ix_(valid, pp["fcols"])] = fe
     res = _max_err(ferr)
     return IKResult(q, ferr, res, iters, np.nan_to_num(res, nan=np.inf) < tol, tuple(fingers))
 

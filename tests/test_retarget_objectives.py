@@ -329,3 +329,20 @@ def test_robot_vectors_are_the_solvers_vectors_without_its_jacobians(name):
     v = ik.robot_vectors(h, tasks, q)
     np.testing.assert_array_equal(v, ik._points_fk(h, tasks, q)[0])
     assert np.abs(v).max() > 0.01
+
+
+@pytest.mark.parametrize("name", ["dexmart", "human24"])
+def test_stacked_finger_groups_solve_as_each_finger_alone(name):
+    # solve_ik stacks the fingers of equal size into one batched solve: each frame's result must be bit for bit the
+    # one of solving that finger on its own (cold starts from the seed table, restarts, some targets out of reach)
+    h = load_hand(name)
+    rng = np.random.default_rng(7)
+    q = h.random_path(300, 4, 3)
+    tips = h.fingertips(q) + rng.normal(scale=0.004, size=(300, len(h.fingers), 3))
+    both = rt.solve_ik(h, tips, h.fingers)
+    for i, f in enumerate(h.fingers):
+        alone = rt.solve_ik(h, tips[:, [i]], [f])
+        v = list(h.chain(f).vars)
+        np.testing.assert_array_equal(both.q[:, v], alone.q[:, v])
+        np.testing.assert_array_equal(both.finger_err[:, i], alone.finger_err[:, 0])
+    assert len({(len(g.vars), len(g.fingers)) for g in ik._groups(h, h.fingers)}) < len(h.fingers)   # some are stacked
