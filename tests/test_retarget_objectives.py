@@ -26,9 +26,9 @@ def _frame(n, trials=1):
                          "frame": np.tile(np.arange(per), trials)})
 
 
-def test_banded_solve_equals_the_dense_block_tridiagonal_solve():
-    rng = np.random.default_rng(0)
-    B, n = 7, 4
+def _block_tridiagonal(B, n, seed):
+    """Random SPD diagonal blocks A (B, n, n), couplings off (B, n), a right-hand side, and the dense matrix."""
+    rng = np.random.default_rng(seed)
     M = rng.normal(size=(B, n, n))
     A = M @ np.swapaxes(M, 1, 2) + 3 * np.eye(n)
     off, rhs = rng.random((B, n)), rng.normal(size=(B, n))
@@ -38,22 +38,17 @@ def test_banded_solve_equals_the_dense_block_tridiagonal_solve():
         if t < B - 1:
             D[t * n + np.arange(n), (t + 1) * n + np.arange(n)] = -off[t]
             D[(t + 1) * n + np.arange(n), t * n + np.arange(n)] = -off[t]
+    return A, off, rhs, D
+
+
+def test_banded_solve_equals_the_dense_block_tridiagonal_solve():
+    A, off, rhs, D = _block_tridiagonal(7, 4, 0)
     assert np.allclose(ik._banded_solve(A, off, rhs).ravel(), np.linalg.solve(D, rhs.ravel()), atol=1e-12)
 
 
 @pytest.mark.parametrize("n", [1, 16])
 def test_banded_solve_of_one_and_many_joints_and_a_matrix_that_is_not_positive_definite(n):
-    rng = np.random.default_rng(n)
-    B = 9
-    M = rng.normal(size=(B, n, n))
-    A = M @ np.swapaxes(M, 1, 2) + 3 * np.eye(n)
-    off, rhs = rng.random((B, n)), rng.normal(size=(B, n))
-    D = np.zeros((B * n, B * n))
-    for t in range(B):
-        D[t * n:(t + 1) * n, t * n:(t + 1) * n] = A[t]
-        if t < B - 1:
-            D[t * n + np.arange(n), (t + 1) * n + np.arange(n)] = -off[t]
-            D[(t + 1) * n + np.arange(n), t * n + np.arange(n)] = -off[t]
+    A, off, rhs, D = _block_tridiagonal(9, n, n)
     x = ik._banded_solve(A, off, rhs)
     np.testing.assert_allclose(D @ x.ravel(), rhs.ravel(), atol=1e-10)
     with pytest.raises(np.linalg.LinAlgError):
