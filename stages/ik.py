@@ -320,8 +320,8 @@ def solve_ik(hand: HandModel, targets: np.ndarray, fingers: Sequence[str], q0: n
         prep.append({"g": g, "lo": lo, "hi": hi, "fcols": fcols, "valid": valid, "tg": tg, "Q": Q, "near": near,
                      "start": start})
     # the first solve of every group: groups of the same size (joints, fingers: a hand's like fingers) stacked into
-    # one batched solve, one loop of iterations for all of them (on 10,000 Allegro frames the position warm starts
-    # 0.29 -> 0.2 s); each row takes the steps it would take alone
+    # one batched solve, one loop of iterations for all of them (10,000 Allegro frames in-process: position
+    # 1.14 -> 1.09 s, DexPilot 2.38 -> 2.31 s, single runs); each row takes the steps it would take alone
     buckets: dict[tuple[int, int], list[dict]] = {}
     for pp in prep:
         buckets.setdefault((len(pp["g"].vars), len(pp["g"].fingers)), []).append(pp)

@@ -67,7 +67,8 @@ def joint_map(q_src: np.ndarray, src_names: Sequence[str], mapping: Mapping[str,
 
 # --------------------------------------------------------------------------- table level
 # A table here is a pandas DataFrame (glove input, the public retarget_frame) or a pyarrow Table (the pieces of a
-# fingertips or keypoints input: that path of ``fit retarget`` never imports pandas, 0.17 s of every command)
+# fingertips or keypoints input, read, checked and written without DataFrame conversions; pandas itself is still
+# imported, by pyarrow's own conversions)
 ID_COLUMNS = ("subject", "sample", "session", "trial", "frame", "grasp", "object")
 
 
@@ -398,7 +399,7 @@ def retarget_frame(robot: HandModel, df, fingers: Sequence[str], targets: np.nda
 def retarget_columns(robot: HandModel, df, fingers: Sequence[str], targets: np.ndarray, **kw) -> tuple[dict, dict]:
     """``retarget_frame``'s computation for a DataFrame or a pyarrow Table ``df``: the output columns (name →
     array) and the info (``carry``, ``alignment_rms_m``, ``notes``, ``scaling``) that retarget_frame puts in its
-    table's attrs."""
+    table's attrs.  The keywords are retarget_frame's, every one given."""
     import scipy.linalg  # noqa: F401  (its own OpenBLAS: loaded before the limit below, which covers only loaded libraries)
     from threadpoolctl import threadpool_limits
 
@@ -407,11 +408,8 @@ def retarget_columns(robot: HandModel, df, fingers: Sequence[str], targets: np.n
     # the libraries loaded when the block starts, so scipy.linalg's (the banded solve's LAPACK) is imported first:
     # a URDF hand read from the model cache no longer imports scipy on the way (trimesh did), and its banded
     # solves ran on unlimited threads (0.2 s instead of 2 ms each at load 3)
-    defaults = {"lengths": None, "method": "dls", "tol": 1e-3, "reference": None, "per_finger": False,
-                "progress": None, "objective": "position", "config": None, "keypoints": None, "smooth": True,
-                "lowpass_alpha": 1.0, "carry": None}
     with threadpool_limits(limits=1, user_api="blas"):
-        return _retarget_frame(robot, df, fingers, targets, **{**defaults, **kw})
+        return _retarget_frame(robot, df, fingers, targets, **kw)
 
 
 def _retarget_frame(robot, df, fingers, targets, *, lengths, method, tol, reference, per_finger, progress, objective,

@@ -90,7 +90,8 @@ def check_fingertips(df: pa.Table, src: str, row0: int = 0) -> tuple[pa.Table, l
         for a in "xyz":
             c = f"{f}_tip_{a}"
             col = df.column(c)
-            if not _is_number(col.type):
+            # (a table without rows, the command's check of the columns: the pieces' check names the bad value's line)
+            if not _is_number(col.type) and len(df):
                 i, v = _first_not_number(col) if (pa.types.is_string(col.type) or pa.types.is_large_string(col.type)) else (None, None)
                 line = row0 + i + 2 if i is not None else None
                 raise InputError.at(src, line, f"numbers (metres) in column {c!r}", repr(v) if i is not None else str(col.type))
@@ -129,7 +130,9 @@ def _pandas_like(v):
 def sort_frames(df):
     """Rows sorted by subject, session, trial, frame, sample (those present; stable, missing values last): a
     pandas DataFrame or a pyarrow Table."""
-    keys = [c for c in ("subject", "session", "trial", "frame", "sample") if c in rt_column_names(df)]
+    from handpipe.stages.retarget import column_names
+
+    keys = [c for c in ("subject", "session", "trial", "frame", "sample") if c in column_names(df)]
     if not hasattr(df, "column_names"):
         return df.sort_values(keys, kind="stable").reset_index(drop=True) if keys else df.reset_index(drop=True)
     if not keys or len(df) < 2:
@@ -143,12 +146,6 @@ def sort_frames(df):
         cols[k] = pc.if_else(pc.is_nan(c), pa.scalar(None, c.type), c) if pa.types.is_floating(c.type) else c
     idx = pc.sort_indices(pa.table(cols), sort_keys=[(k, "ascending", "at_end") for k in keys])
     return df.take(idx)
-
-
-def rt_column_names(df) -> list[str]:
-    from handpipe.stages.retarget import column_names
-
-    return column_names(df)
 
 
 def output_table(cols: dict[str, Any]) -> pa.Table:

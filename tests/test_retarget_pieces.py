@@ -187,6 +187,22 @@ def test_millimetre_fingertips_refused_before_solving(run_cli, tmp_path):
     assert not (tmp_path / "ds" / "retarget").exists()
 
 
+@pytest.mark.parametrize("column,values,message", [
+    ("index_tip_y", ["0.01", "0.02", "x", "0.03"], "tips.parquet:4: expected numbers (metres) in column 'index_tip_y', found 'x'"),
+    ("sample", [0, 1, 2.5, 3], "tips.parquet:4: expected integer sample ids in column 'sample', found 2.5"),
+    ("subject", ["A", None, "A", "A"], "tips.parquet:5: expected a subject id in column 'subject', found an empty value"),
+], ids=["text-coordinate", "fractional-sample", "empty-subject"])
+def test_bad_fingertip_values_name_their_line_and_write_nothing(run_cli, tmp_path, column, values, message):
+    d = pd.DataFrame({"subject": ["A"] * 4, "sample": [0, 1, 2, 3], "frame": [0, 1, 2, 3],
+                      **{f"{f}_tip_{a}": [0.01, 0.02, 0.03, 0.04] for f in ("thumb", "index") for a in "xyz"}})
+    d[column] = values
+    d.to_parquet(tmp_path / "tips.parquet")
+    code, out, err = run_cli("fit", "retarget", "--fingertips", str(tmp_path / "tips.parquet"), "--out", str(tmp_path / "ds"),
+                             "--robot", "dexmart")
+    assert code != 0 and message in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "ds" / "retarget").exists()
+
+
 # --------------------------------------------------------------------------- the solver's continuation, directly
 @pytest.mark.parametrize("levels", [{}, {"chunk": 8, "coarse_stride": 512}])
 def test_solve_sequence_continues_bitwise_across_any_cut(levels):
