@@ -56,7 +56,16 @@ $(UV):
 # --compile-bytecode: write every package's .pyc at install time, as pip does; uv does not by default, and
 # where PYTHONDONTWRITEBYTECODE is set (containers, CI) Python would then compile typer, rich, pandas ...
 # from source in every process: 0.1-1 s of start-up per command (bench/bench_startup.py).
+# A new .venv takes ~2.9 GB (Open3D 0.9, Rerun 0.5, pyarrow, OpenCV, scipy ...): say so before the install runs
+# out of space half-way (uv hard-links from its cache when both share a disk, so the cache adds little).
+NEED_MB := 3300
 $(STAMP): pyproject.toml uv.lock Makefile | $(UV)
+	@if [ ! -d $(VENV) ]; then \
+	  free=$$(df -Pm . | awk 'NR==2 {print $$4}'); \
+	  if [ -n "$$free" ] && [ "$$free" -lt $(NEED_MB) ]; then \
+	    echo "error: creating $(VENV) needs about $(NEED_MB) MB free on the disk of $$(pwd), found $$free MB; free some space and run make again" >&2; exit 1; \
+	  fi; \
+	fi
 	$(UV) sync --locked --extra test --python $(PYTHON) --compile-bytecode
 	@touch $(STAMP)
 
