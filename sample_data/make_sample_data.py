@@ -6,7 +6,8 @@ Runs ``handpipe simulate`` with the fixed arguments below into this folder
 (replacing glove/, rgbd/, truth/, README.md, simulation.json; this script is
 kept), then the synchronised session into sync/, and checks the 20 MB budget.  ``--check`` regenerates into a temporary
 folder and compares sha256 of every file with what is here (exit 1 on any
-difference), which is how CI proves the committed files come from this code.
+difference; a JSON or Parquet file whose floats differ by less than TOL, as they do on a CPU with other SIMD
+kernels, passes), which is how CI proves the committed files come from this code.
 """
 from __future__ import annotations
 
@@ -48,6 +49,67 @@ def tree(root: Path) -> dict[str, str]:
     return out
 
 
+# Floats differ between CPUs: numpy and OpenBLAS pick SIMD kernels (AVX2, AVX-512) per machine and round their sums
+# and transcendental functions differently, and the simulation's iterative solves (grasp postures, sensor fits)
+# carry that to their own tolerance (seen on an AVX2-only host against files made on an AVX-512 one: 1 ulp in JSON
+# files, up to 3e-8 rad in truth joints and 1e-6 px in marker pixels). A JSON or Parquet file whose bytes differ still
+# passes when every float equals to TOL (relative and absolute); a change to the generator moves values far more.
+TOL = 1e-6
+
+
+def _close_json(a, b) -> bool:
+    import math
+
+    if isinstance(a, float) or isinstance(b, float):
+        return isinstance(a, (int, float)) and isinstance(b, (int, float)) and (
+            math.isclose(a, b, rel_tol=TOL, abs_tol=TOL) or (math.isnan(a) and math.isnan(b)))
+    if isinstance(a, dict):
+        return isinstance(b, dict) and a.keys() == b.keys() and all(_close_json(a[k], b[k]) for k in a)
+    if isinstance(a, list):
+        return isinstance(b, list) and len(a) == len(b) and all(_close_json(x, y) for x, y in zip(a, b))
+    return a == b
+
+
+def _close_parquet(a: Path, b: Path) -> bool:
+    import json
+
+    import numpy as np
+    import pyarrow.parquet as pq
+
+    ta, tb = pq.read_table(a, partitioning=None), pq.read_table(b, partitioning=None)
+    if not ta.schema.remove_metadata().equals(tb.schema.remove_metadata()) or ta.num_rows != tb.num_rows:
+        return False
+    ma, mb = ta.schema.metadata or {}, tb.schema.metadata or {}
+    if ma.keys() != mb.keys():
+        return False
+    for k in ma:
+        if ma[k] != mb[k]:
+            try:
+                if not _close_json(json.loads(ma[k]), json.loads(mb[k])):
+                    return False
+            except ValueError:
+                return False
+    for name in ta.column_names:
+        x, y = ta.column(name), tb.column(name)
+        if x.type.equals(y.type) and str(x.type) in ("double", "float"):
+            if not np.allclose(x.to_numpy(), y.to_numpy(), rtol=TOL, atol=TOL, equal_nan=True):
+                return False
+        elif not x.equals(y):
+            return False
+    return True
+
+
+def same_values(a: Path, b: Path) -> bool:
+    """Two files with different bytes hold the same values (floats to TOL): JSON and Parquet only."""
+    import json
+
+    if a.suffix == ".json":
+        return _close_json(json.loads(a.read_text()), json.loads(b.read_text()))
+    if a.suffix == ".parquet":
+        return _close_parquet(a, b)
+    return False
+
+
 def main(argv: list[str]) -> int:
     if "--check" in argv:
         with tempfile.TemporaryDirectory() as d:
@@ -55,11 +117,14 @@ def main(argv: list[str]) -> int:
             if code:
                 return code
             want, have = tree(Path(d)), tree(HERE)
-        diff = sorted(k for k in set(want) | set(have) if want.get(k) != have.get(k))
+            diff = sorted(k for k in set(want) | set(have) if want.get(k) != have.get(k))
+            close = [k for k in diff if k in want and k in have and same_values(Path(d) / k, HERE / k)]
+        diff = [k for k in diff if k not in close]
         if diff:
             print(f"sample_data differs from what the code generates in {len(diff)} file(s), e.g. {diff[:5]}; run make sample-data")
             return 1
-        print(f"sample_data: {len(want)} files identical to a fresh run")
+        note = f" ({len(close)} of them equal to {TOL:g} in their floats, not byte for byte: this CPU's rounding)" if close else ""
+        print(f"sample_data: {len(want)} files identical to a fresh run{note}")
         return 0
     code = generate(HERE)
     if code:

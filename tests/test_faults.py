@@ -339,8 +339,9 @@ def test_fit_while_ingesting_records_what_it_read(glove_case, tmp_path):
 def test_ctrl_c_with_worker_processes_is_one_line(tmp_path):
     """Ctrl-C reaches the whole process group: workers stay quiet, the parent stops them and says one line."""
     ds = tmp_path / "new"
-    p = hp("ingest", "rgbd", str(RGBD_SRC / "su01"), "--out", str(ds), "--jobs", "2", "--chunk", "1",   # all 15 frames
-           start_new_session=True)
+    # every subject's frames, a task each (75): the run outlasts the signal on a fast host (one subject's 15 finished
+    # before it once, under a full test run)
+    p = hp("ingest", "rgbd", str(RGBD_SRC), "--out", str(ds), "--jobs", "2", "--chunk", "1", start_new_session=True)
     deadline = time.monotonic() + 60
     kids = []
     while not kids and time.monotonic() < deadline and p.poll() is None:
