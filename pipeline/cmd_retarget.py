@@ -88,10 +88,11 @@ def _empty_like(p: dict) -> pa.Table:
     files = p["files"]
     if not files:
         return pa.Table.from_pandas(io.read_table(p["root"]), preserve_index=False)
-    t = pq.read_schema(files[0]).empty_table()
+    # (Schema.empty_table and pa.array go through pyarrow's pandas shim, which imports pandas: 0.2-0.4 s)
+    t = pa.Table.from_batches([], schema=pq.read_schema(files[0]))
     for k in io.partition_keys(p["root"], files):
         if k not in t.column_names:
-            t = t.append_column(k, pa.array([], pa.string()))
+            t = t.append_column(k, pa.chunked_array([], pa.string()))
     return t
 
 

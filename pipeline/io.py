@@ -702,32 +702,56 @@ def partition_keys(path: Path | str, files: list[Path] | None = None) -> list[st
     return [part.split("=", 1)[0] for part in files[0].relative_to(p).parts[:-1] if "=" in part]
 
 
+def _file_batches(f: Path, root: Path, keys: list[str], columns: list[str], batch_rows: int) -> Iterator[pa.RecordBatch]:
+    """One Parquet file's batches (the ``columns`` it has, in that order), its hive partition values (``k=v``
+    folders under ``root``, as pyarrow.dataset decodes them) added as string columns.
+
+    Read with ``pq.ParquetFile`` rather than ``pyarrow.dataset``: importing the latter makes pyarrow import pandas
+    (0.2-0.4 s of a ``fit retarget`` that needs none); no pre-buffering, 1 MiB reads, so memory stays at one batch."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from handpipe.schemas import arrays
+
+    pf = pq.ParquetFile(f, pre_buffer=False, buffer_size=1 << 20)
+    names = pf.schema_arrow.names
+    parts = {k: v for k, v in _path_partitions(f, root).items() if k in keys and k not in names} if keys else {}
+    have = [c for c in columns if c in names or c in parts]
+    stored = [c for c in have if c in names]
+    it = pf.iter_batches(batch_size=batch_rows, columns=stored, use_threads=False) if stored else None
+    if it is None:  # only partition columns asked for: as many rows as the file has
+        left = pf.metadata.num_rows
+        while left > 0:
+            n = min(batch_rows, left)
+            yield pa.RecordBatch.from_arrays([arrays.const_string(parts[c], n) for c in have], names=have)
+            left -= n
+        return
+    for b in it:
+        if parts:
+            cols = [b.column(c) if c in names else arrays.const_string(parts[c], b.num_rows) for c in have]
+            b = pa.RecordBatch.from_arrays(cols, names=have)
+        elif b.schema.names != have:
+            b = b.select(have)
+        yield b
+
+
 def scan_batches(path: Path | str, columns: list[str], batch_rows: int,
                  files: list[Path] | None = None) -> Iterator[pa.RecordBatch]:
     """A table's rows in a fixed order (file by file, in path order), in batches of at most ``batch_rows``.
 
-    ``pyarrow.dataset`` reads the files (hive partition columns come back as strings) without
-    pre-buffering, in 1 MiB pieces, so memory stays at one batch rather than one row group.
+    Hive partition columns come back as strings; memory stays at one batch rather than one row group.
     Columns a file does not have are left out of its batches.
     """
-    import pyarrow as pa
-    import pyarrow.dataset as pads
-
     p = Path(path)
     files = table_files(p) if files is None else files
     keys = partition_keys(p, files)
-    part = pads.partitioning(pa.schema([(k, pa.string()) for k in keys]), flavor="hive") if keys else None
-    opts = pads.ParquetFragmentScanOptions(pre_buffer=False, buffer_size=1 << 20)
     for f in files:
-        ds = pads.dataset([str(f)], format="parquet", partitioning=part,
-                          partition_base_dir=str(p) if keys else None)
-        have = [c for c in columns if c in ds.schema.names]
-        yield from ds.to_batches(columns=have, batch_size=batch_rows, fragment_scan_options=opts, use_threads=False)
+        yield from _file_batches(Path(f), p, keys, columns, batch_rows)
 
 
 class RowReader:
-    """Rows ``[a, b)`` of the Parquet files of a table, read in batches through ``pyarrow.dataset`` (hive partition
-    columns as strings, as ``scan_batches`` gives them): one open scan (of the file read last) that later reads continue, so reading
+    """Rows ``[a, b)`` of the Parquet files of a table, read in batches as ``scan_batches`` reads them (hive partition
+    columns as strings): one open scan (of the file read last) that later reads continue, so reading
     a file's rows piece after piece in order reads it once; memory holds one batch plus the rows asked for."""
 
     def __init__(self, root: Path | str, files: list[Path], columns: list[str], batch_rows: int = 1 << 16):
@@ -736,16 +760,7 @@ class RowReader:
         self._scan: dict[int, list] = {}   # file -> [batch iterator, current batch, its first row]
 
     def _open(self, fi: int) -> list:
-        import pyarrow as pa
-        import pyarrow.dataset as pads
-
-        part = pads.partitioning(pa.schema([(k, pa.string()) for k in self.keys]), flavor="hive") if self.keys else None
-        ds = pads.dataset([str(self.files[fi])], format="parquet", partitioning=part,
-                          partition_base_dir=str(self.root) if self.keys else None)
-        have = [c for c in self.columns if c in ds.schema.names]
-        opts = pads.ParquetFragmentScanOptions(pre_buffer=False, buffer_size=1 << 20)
-        it = iter(ds.to_batches(columns=have, batch_size=self.batch_rows, fragment_scan_options=opts, use_threads=False))
-        return [it, None, 0]
+        return [_file_batches(Path(self.files[fi]), self.root, self.keys, self.columns, self.batch_rows), None, 0]
 
     def read(self, fi: int, a: int, b: int) -> pa.Table:
         import pyarrow as pa
@@ -864,7 +879,7 @@ def write_parts_as_file(parts: list[Path], path: Path | str, schema: TableSchema
     n = 0
     with pq.ParquetWriter(path, aschema, compression="zstd", use_dictionary=dict_cols or False) as w:
         for p in parts:
-            t = pq.read_table(p)
+            t = pq.ParquetFile(p).read()   # (pq.read_table goes through pyarrow.dataset, which imports pandas)
             w.write_table(arrow_part(t, schema).select(names).cast(aschema))
             n += t.num_rows
             if remove:

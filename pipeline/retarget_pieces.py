@@ -56,6 +56,7 @@ def plan(path: Path, tips: bool, piece_rows: int | None = None) -> dict[str, Any
     import pyarrow as pa
     import pyarrow.compute as pc
 
+    from handpipe.schemas import arrays
     from handpipe.stages import retarget as rt
 
     piece_rows = piece_rows or PIECE_ROWS
@@ -79,9 +80,9 @@ def plan(path: Path, tips: bool, piece_rows: int | None = None) -> dict[str, Any
             change = np.zeros(max(n - 1, 0), bool)
             for c in ids:
                 if c in b.schema.names:
-                    idx = pc.dictionary_encode(b.column(c)).indices.fill_null(-1).to_numpy(zero_copy_only=False)
+                    idx = np.nan_to_num(arrays.to_numpy(pc.dictionary_encode(b.column(c)).indices), nan=-1)
                     change |= idx[1:] != idx[:-1]
-            ov = [b.column(c).to_numpy(zero_copy_only=False).astype(float) if c in b.schema.names else np.zeros(n)
+            ov = [arrays.to_numpy(b.column(c)).astype(float) if c in b.schema.names else np.zeros(n)
                   for c in order] or [np.zeros(n)]
             fr, sa = ov[0], (ov[1] if len(ov) > 1 else np.zeros(n))
             ok = (fr[1:] > fr[:-1]) | ((fr[1:] == fr[:-1]) & (sa[1:] >= sa[:-1]))
@@ -104,7 +105,7 @@ def plan(path: Path, tips: bool, piece_rows: int | None = None) -> dict[str, Any
                 if not pa_is_number(a.type):   # not numbers: the piece's check_fingertips says where
                     present[c] = present[c] or a.null_count < n
                     continue
-                v = a.to_numpy(zero_copy_only=False).astype(float)
+                v = arrays.to_numpy(a).astype(float)
                 present[c] = present[c] or bool((~np.isnan(v)).any())
                 if (~np.isnan(v)).any():
                     big = max(big, float(np.nanmax(np.abs(v))))
@@ -112,10 +113,10 @@ def plan(path: Path, tips: bool, piece_rows: int | None = None) -> dict[str, Any
                 oh = b.column("open_hand")
                 if pa.types.is_dictionary(oh.type):
                     oh = pc.cast(oh, oh.type.value_type)
-                flag = oh if pa.types.is_boolean(oh.type) else pc.not_equal(pc.cast(oh, pa.float64()), 0.0)
-                sel = np.flatnonzero(flag.fill_null(False).to_numpy(zero_copy_only=False))
+                v = arrays.to_numpy(oh if pa.types.is_boolean(oh.type) else pc.cast(oh, pa.float64()))
+                sel = np.flatnonzero(v == True if v.dtype == object else np.nan_to_num(v.astype(float)) != 0)  # noqa: E712 (None: not open)
                 if sel.size:
-                    open_rows.append(pa.Table.from_batches([b.take(pa.array(sel))]))
+                    open_rows.append(pa.Table.from_batches([b.take(arrays.from_numpy(sel))]))
             off += n
     recs: dict[tuple, list] = {}
     for r in runs:
@@ -266,9 +267,11 @@ def summary_reader(path: Path, columns: list[str]) -> Callable:
     """``read()`` for ``retarget_summary_batches``: the table file's columns, batch by batch, on every call."""
     import pyarrow.parquet as pq
 
+    from handpipe.schemas import arrays
+
     def read():
         # the one table file this run wrote, row group by row group (no read-ahead: a dataset scan buffers batches)
         pf = pq.ParquetFile(path, pre_buffer=False, buffer_size=1 << 20)
         for b in pf.iter_batches(batch_size=SCAN_ROWS, columns=columns, use_threads=False):
-            yield {c: b.column(c).to_numpy(zero_copy_only=False) for c in columns}
+            yield {c: arrays.to_numpy(b.column(c)) for c in columns}
     return read

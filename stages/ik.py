@@ -131,11 +131,48 @@ SEED_SAMPLES = 8192
 STOP_GAIN = 1e-4
 
 
-def _seed_table(hand: HandModel, g: _Group, seed: int = 12345):
-    """Random in-limit configurations of a finger group and a KD-tree of their fingertips: the nearest
-    samples to a target are cold starts that sit in the right basin far more often than a fixed start."""
-    from scipy.spatial import cKDTree
+class _Seeds:
+    """Random in-limit configurations of a finger group (``Q``) and their fingertips (``P``): the nearest samples to
+    a target are cold starts that sit in the right basin far more often than a fixed start."""
 
+    # rows × samples above which a KD-tree answers (its scipy.spatial import costs ~0.1 s of a command, a numpy
+    # distance block ~20 ns per row and sample): a warm-started sequence asks for a few rows only
+    BRUTE_MAX = 1 << 24
+
+    def __init__(self, Q: np.ndarray, P: np.ndarray):
+        self.Q, self.P = Q, P
+        self._P2 = np.einsum("ij,ij->i", P, P)
+        self._tree = None
+
+    def nearest(self, X: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """(distances, indices), each (n, k), of the ``k`` samples nearest to each row of ``X`` (n, d), nearest first."""
+        k = min(k, len(self.P))
+        n = len(X)
+        if n * len(self.P) > self.BRUTE_MAX:
+            if self._tree is None:
+                from scipy.spatial import cKDTree
+
+                self._tree = cKDTree(self.P)
+            d, i = self._tree.query(X, k=k)
+            return d.reshape(n, k), i.reshape(n, k)
+        idx = np.empty((n, k), dtype=np.int64)
+        rows = max(1, (1 << 21) // len(self.P))   # blocks of ~2 M distances (16 MB)
+        for a in range(0, n, rows):
+            x = X[a:a + rows]
+            D = self._P2[None, :] - 2.0 * (x @ self.P.T)   # + |x|², the same for every sample of a row
+            if k == 1:
+                idx[a:a + rows, 0] = D.argmin(axis=1)
+            else:
+                part = np.argpartition(D, k - 1, axis=1)[:, :k]
+                order = np.argsort(np.take_along_axis(D, part, axis=1), axis=1, kind="stable")
+                idx[a:a + rows] = np.take_along_axis(part, order, axis=1)
+        # distances straight from the differences (the expanded form above loses digits for near samples)
+        dist = np.sqrt(((X[:, None, :] - self.P[idx]) ** 2).sum(axis=2))
+        return dist, idx
+
+
+def _seed_table(hand: HandModel, g: _Group, seed: int = 12345) -> _Seeds:
+    """The group's seed samples (``_Seeds``), made once per hand model."""
     key = f"seed:{tuple(g.vars.tolist())}:{tuple(c.finger for c in g.chains)}"
     if key not in hand._cache:
         lo, hi = hand.lower[g.vars], hand.upper[g.vars]
@@ -144,7 +181,7 @@ def _seed_table(hand: HandModel, g: _Group, seed: int = 12345):
         Q = lo + rng.random((n, len(g.vars))) * (hi - lo)
         Q = np.vstack([0.5 * (lo + hi), np.clip(0.0, lo, hi), Q])
         P = _fk(hand, g, Q).reshape(len(Q), -1)
-        hand._cache[key] = (Q, cKDTree(P))
+        hand._cache[key] = _Seeds(Q, P)
     return hand._cache[key]
 
 
@@ -304,21 +341,28 @@ def solve_ik(hand: HandModel, targets: np.ndarray, fingers: Sequence[str], q0: n
             continue
         tg = targets[valid][:, fcols]
         n = valid.size
-        Q, tree = _seed_table(hand, g)
-        dist, near = tree.query(tg.reshape(n, -1), k=min(n_near, len(Q)))
-        near, dist = near.reshape(n, -1), dist.reshape(n, -1)
+        seeds = _seed_table(hand, g)
+        Q = seeds.Q
         if cold:
+            near = seeds.nearest(tg.reshape(n, -1), n_near)[1]
             start = Q[near[:, 0]]
         else:
             # a warm start that is farther from the target than the nearest workspace sample (a jump in the
             # sequence) is replaced by that sample
             warm = q[np.ix_(valid, g.vars)]
             dw = np.linalg.norm((_fk(hand, g, warm) - tg).reshape(n, -1), axis=1)
-            # (only for a clear jump: a nearby warm start keeps the solver on the branch of the previous frame)
-            jump = (dw > 4 * dist[:, 0]) & (dw > 0.01)
-            start = np.where(jump[:, None], Q[near[:, 0]], warm)
-        prep.append({"g": g, "lo": lo, "hi": hi, "fcols": fcols, "valid": valid, "tg": tg, "Q": Q, "near": near,
-                     "start": start})
+            # (only for a clear jump: a nearby warm start keeps the solver on the branch of the previous frame; so
+            # only frames that moved more than 1 cm need their nearest sample)
+            far = np.flatnonzero(dw > 0.01)
+            start = warm
+            near = np.full((n, min(n_near, len(Q))), -1, dtype=np.int64)   # filled where a restart needs it
+            if far.size:
+                dist, near[far] = seeds.nearest(tg[far].reshape(far.size, -1), n_near)
+                jump = far[dw[far] > 4 * dist[:, 0]]
+                start = warm.copy()
+                start[jump] = Q[near[jump, 0]]
+        prep.append({"g": g, "lo": lo, "hi": hi, "fcols": fcols, "valid": valid, "tg": tg, "seeds": seeds,
+                     "near": near, "start": start})
     # the first solve of every group: groups of the same size (joints, fingers: a hand's like fingers) stacked into
     # one batched solve, one loop of iterations for all of them (10,000 Allegro frames in-process: position
     # 1.14 -> 1.09 s, DexPilot 2.38 -> 2.31 s, single runs); each row takes the steps it would take alone
@@ -339,7 +383,8 @@ def solve_ik(hand: HandModel, targets: np.ndarray, fingers: Sequence[str], q0: n
         for pp, a, b in zip(ps, bounds[:-1], bounds[1:]):
             pp["qg"], pp["fe"], pp["it"] = qg[a:b], fe[a:b], it[a:b]
     for pp in prep:
-        g, lo, hi, valid, tg, Q, near = pp["g"], pp["lo"], pp["hi"], pp["valid"], pp["tg"], pp["Q"], pp["near"]
+        g, lo, hi, valid, tg, near = pp["g"], pp["lo"], pp["hi"], pp["valid"], pp["tg"], pp["near"]
+        Q = pp["seeds"].Q
         qg, fe = pp["qg"].copy(), pp["fe"].copy()
         iters[valid] += pp["it"]
         keys = None
@@ -350,6 +395,9 @@ def solve_ik(hand: HandModel, targets: np.ndarray, fingers: Sequence[str], q0: n
         retry = max(10 * stop_tol, 1e-5)
         bad = np.flatnonzero(fe.max(axis=1) > retry)
         stale = np.zeros(bad.size, dtype=np.int64)
+        todo = bad[near[bad, 0] < 0] if restarts and bad.size else bad[:0]
+        if todo.size:   # warm-started frames to retry: their nearest samples
+            near[todo] = pp["seeds"].nearest(tg[todo].reshape(todo.size, -1), near.shape[1])[1]
         for r in range(restarts if bad.size else 0):
             # first the next-nearest seed samples, then uniform random starts
             col = r + (1 if cold else 0)

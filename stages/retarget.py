@@ -10,6 +10,8 @@ from typing import Callable, Iterable, Mapping, Sequence
 
 import numpy as np
 
+from handpipe.schemas import arrays
+
 from .handmodel import HandModel, manipulability
 from .ik import (  # noqa: F401  (public solver API)
     CHUNK,
@@ -67,8 +69,8 @@ def joint_map(q_src: np.ndarray, src_names: Sequence[str], mapping: Mapping[str,
 
 # --------------------------------------------------------------------------- table level
 # A table here is a pandas DataFrame (glove input, the public retarget_frame) or a pyarrow Table (the pieces of a
-# fingertips or keypoints input, read, checked and written without DataFrame conversions; pandas itself is still
-# imported, by pyarrow's own conversions)
+# fingertips or keypoints input, read, checked and written without DataFrame conversions; their columns go to and
+# from numpy through handpipe.schemas.arrays, so the command never imports pandas: pyarrow's own conversions would)
 ID_COLUMNS = ("subject", "sample", "session", "trial", "frame", "grasp", "object")
 
 
@@ -82,7 +84,7 @@ def column_names(t) -> list[str]:
 
 def column(t, c: str, dtype=None) -> np.ndarray:
     """Column ``c`` of a DataFrame or a pyarrow Table as a numpy array (nulls: NaN in numbers, None in text)."""
-    a = t.column(c).to_numpy(zero_copy_only=False) if hasattr(t, "column_names") else t[c].to_numpy()
+    a = arrays.to_numpy(t.column(c)) if hasattr(t, "column_names") else t[c].to_numpy()
     return a if dtype is None else a.astype(dtype)
 
 
@@ -132,7 +134,8 @@ def _codes(t, c: str) -> np.ndarray:
     if hasattr(t, "column_names"):
         import pyarrow.compute as pc
 
-        return pc.dictionary_encode(t.column(c)).combine_chunks().indices.fill_null(-1).to_numpy(zero_copy_only=False)
+        idx = arrays.to_numpy(pc.dictionary_encode(t.column(c)).combine_chunks().indices)
+        return np.nan_to_num(idx, nan=-1).astype(np.int64)
     import pandas as pd
 
     return pd.factorize(t[c], use_na_sentinel=True)[0]

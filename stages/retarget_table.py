@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable
 
-from handpipe.schemas import FINGERS
+from handpipe.schemas import FINGERS, arrays
 from handpipe.schemas.errors import InputError
 
 if TYPE_CHECKING:
@@ -39,7 +39,7 @@ def _as_text(col):
         if v is None or (isinstance(v, float) and math.isnan(v)):
             return None
         return str(int(v)) if isinstance(v, float) and v.is_integer() else str(v)
-    return pa.array([text(v) for v in col.to_pylist()], pa.string())
+    return arrays.strings([text(v) for v in col.to_pylist()])
 
 
 def _is_number(t) -> bool:
@@ -105,7 +105,7 @@ def check_fingertips(df: pa.Table, src: str, row0: int = 0) -> tuple[pa.Table, l
         i = int(np.flatnonzero(badv)[0])
         raise InputError.at(src, row0 + i + 2, "integer sample ids in column 'sample'", repr(_pandas_like(sc[i].as_py())))
     if df.column("subject").null_count:
-        i = int(np.flatnonzero(pc.is_null(df.column("subject")).to_numpy(zero_copy_only=False))[0])
+        i = int(np.flatnonzero(arrays.to_numpy(pc.is_null(df.column("subject"))))[0])
         raise InputError.at(src, row0 + i + 2, "a subject id in column 'subject'", "an empty value")
     X = rt.tips_array(df, fingers) if len(df) else np.zeros((0, len(fingers), 3))
     big = np.nanmax(np.abs(X)) if len(df) and np.isfinite(X).any() else 0.0
@@ -142,9 +142,9 @@ def sort_frames(df):
 
     cols = {}
     for k in keys:   # NaN is a missing value, as in pandas: last, in table order among the others (Arrow: before nulls)
-        c = df.column(k)
-        cols[k] = pc.if_else(pc.is_nan(c), pa.scalar(None, c.type), c) if pa.types.is_floating(c.type) else c
-    idx = pc.sort_indices(pa.table(cols), sort_keys=[(k, "ascending", "at_end") for k in keys])
+        cols[k] = arrays.nan_as_null(df.column(k))
+    idx = pc.sort_indices(pa.Table.from_arrays(list(cols.values()), names=list(cols)),
+                          sort_keys=[(k, "ascending", "at_end") for k in keys])
     return df.take(idx)
 
 
@@ -157,7 +157,7 @@ def output_table(cols: dict[str, Any]) -> pa.Table:
     from handpipe.schemas import load_table_schema
 
     aschema = load_table_schema("retarget").arrow_schema(list(cols))
-    arrays = []
+    out = []
     for f in aschema:
         v = cols[f.name]
         if isinstance(v, (pa.Array, pa.ChunkedArray)):
@@ -165,12 +165,12 @@ def output_table(cols: dict[str, Any]) -> pa.Table:
                 v = pc.cast(v, v.type.value_type)
             if v.type != f.type:
                 if pa.types.is_floating(v.type) and pa.types.is_integer(f.type):
-                    v = pc.if_else(pc.is_nan(v), pa.scalar(None, v.type), v)
+                    v = arrays.nan_as_null(v)
                 v = pc.cast(v, f.type)
-            arrays.append(v)
+            out.append(v)
         else:
-            arrays.append(pa.array(v, type=f.type, from_pandas=True))
-    return pa.Table.from_arrays(arrays, schema=aschema.remove_metadata())
+            out.append(arrays.from_values(v, f.type))
+    return pa.Table.from_arrays(out, schema=aschema.remove_metadata())
 
 
 @dataclass

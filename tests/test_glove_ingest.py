@@ -275,10 +275,10 @@ def test_constant_string_columns_equal_arrow_built_ones(value):
     valid, of Arrow's string type, and for a 0-row chunk too."""
     import pyarrow as pa
 
-    from handpipe.stages.glove.ingest import _const_str
+    from handpipe.schemas.arrays import const_string
 
     for m in (0, 1, 7, 1000):
-        a = _const_str(value, m)
+        a = const_string(value, m)
         a.validate(full=True)
         assert a.type == pa.string()
         assert a.equals(pa.array([value] * m, type=pa.string()))

@@ -341,3 +341,19 @@ def test_stacked_finger_groups_solve_as_each_finger_alone(name):
         np.testing.assert_array_equal(both.q[:, v], alone.q[:, v])
         np.testing.assert_array_equal(both.finger_err[:, i], alone.finger_err[:, 0])
     assert len({(len(g.vars), len(g.fingers)) for g in ik._groups(h, h.fingers)}) < len(h.fingers)   # some are stacked
+
+
+@pytest.mark.parametrize("k", [1, 3])
+def test_nearest_seed_samples_by_numpy_equal_the_kd_trees(k):
+    """Few rows (a warm-started sequence) find their nearest seed samples with a numpy distance block, many with
+    scipy's KD-tree (its import costs ~0.1 s of a command): the same samples, nearest first, the same distances."""
+    rng = np.random.default_rng(4)
+    P = rng.normal(size=(3000, 6)) * 0.05
+    X = np.vstack([rng.normal(size=(700, 6)) * 0.05, P[:5] + 1e-9])   # and rows next to a sample
+    seeds = ik._Seeds(np.zeros((3000, 4)), P)
+    seeds.BRUTE_MAX = 1 << 40
+    d1, i1 = seeds.nearest(X, k)
+    seeds.BRUTE_MAX = 0
+    d2, i2 = seeds.nearest(X, k)
+    assert i1.shape == (len(X), k) and np.array_equal(i1, i2) and np.allclose(d1, d2, rtol=1e-12, atol=0)
+    assert np.array_equal(i1[-5:, 0], np.arange(5)) and (np.diff(d1, axis=1) >= 0).all()

@@ -12,6 +12,7 @@ from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
 
+from handpipe.schemas import arrays
 from handpipe.schemas.errors import InputError
 
 from .annotations import phase_from_intervals
@@ -205,49 +206,6 @@ def select_channels(rec: RawRecording, layout: Layout) -> np.ndarray:
                         f"{k} channels", "give the matching `layout`", param="layout")
 
 
-# Arrow arrays are built from their buffers here: pa.array() imports pandas (its pandas shim), which costs
-# more than the whole ingest of a chunk in a fresh worker process
-def _numeric(a: np.ndarray) -> pa.Array:
-    """A numpy column as an Arrow array (no copy when contiguous; NaN stays NaN)."""
-    import pyarrow as pa
-
-    a = np.ascontiguousarray(a)
-    typ = {np.dtype(np.float64): pa.float64(), np.dtype(np.int64): pa.int64(), np.dtype(np.int32): pa.int32()}[a.dtype]
-    return pa.Array.from_buffers(typ, len(a), [None, pa.py_buffer(a)])
-
-
-def _strings(values) -> pa.Array:
-    """Python strings (None: null) as an Arrow string array."""
-    import pyarrow as pa
-
-    enc = [None if v is None else str(v).encode() for v in values]
-    lens = np.fromiter((0 if e is None else len(e) for e in enc), dtype=np.int64, count=len(enc))
-    offsets = np.zeros(len(enc) + 1, dtype=np.int32)
-    np.cumsum(lens, out=offsets[1:])
-    valid = np.fromiter((e is not None for e in enc), dtype=bool, count=len(enc))
-    bitmap = None if valid.all() else pa.py_buffer(np.packbits(valid, bitorder="little"))
-    return pa.Array.from_buffers(pa.string(), len(enc), [bitmap, pa.py_buffer(offsets), pa.py_buffer(b"".join(e or b"" for e in enc))],
-                                 null_count=int((~valid).sum()))
-
-
-def _const_str(value: str | None, m: int) -> pa.Array:
-    """A string column holding one value (or nulls), built from its buffers: no Python object per row, and no
-    dictionary cast (a cast imports pyarrow.compute: ~0.15 s in every fresh worker process)."""
-    import pyarrow as pa
-
-    if value is None:
-        return pa.nulls(m, pa.string())
-    b = str(value).encode()
-    if m * len(b) >= 2**31 - 1:   # past 32-bit string offsets (gigabytes of one label): the cast path, as before
-        return pa.DictionaryArray.from_arrays(_numeric(np.zeros(m, dtype=np.int32)), _strings([value])).cast(pa.string())
-    offsets = np.arange(m + 1, dtype=np.int32) * np.int32(len(b))
-    return pa.Array.from_buffers(pa.string(), m, [None, pa.py_buffer(offsets), pa.py_buffer(b * m)])
-
-
-def _str_array(values: np.ndarray) -> pa.Array:
-    return _strings([None if v is None or (isinstance(v, float) and v != v) else v for v in values])
-
-
 def _bad_frame(source: str, line: np.ndarray, idx: np.ndarray, reasons: Sequence[str], content: Sequence[str]) -> pa.Table:
     return quarantine_rows([source] * len(idx), line[idx], reasons, content)
 
@@ -256,7 +214,7 @@ def quarantine_rows(source: Sequence[str], line: Sequence[int], reason: Sequence
     """Quarantine rows (source, line, reason, content) as an Arrow table."""
     import pyarrow as pa
 
-    return pa.Table.from_arrays([_strings(source), _numeric(np.asarray(line, dtype=np.int64)), _strings(reason), _strings(content)],
+    return pa.Table.from_arrays([arrays.strings(source), arrays.from_numpy(np.asarray(line, dtype=np.int64)), arrays.strings(reason), arrays.strings(content)],
                                 names=list(QUARANTINE_COLUMNS))
 
 
@@ -363,12 +321,12 @@ def ingest_recording(rec: RawRecording, *, layout: Layout, calibration: Calibrat
             lab_cols[k] = labels.get(k)
         if k in labels and labels[k] is not None and k != "phase":
             lab_cols[k] = labels[k]   # an explicit sidecar value wins over per-row file labels
-    base = {"subject": _const_str(subject, m), "session": _const_str(session, m), "trial": _const_str(trial, m),
-            "frame": _numeric(frame_k), "t": _numeric(np.asarray(t_k, dtype=np.float64))}
+    base = {"subject": arrays.const_string(subject, m), "session": arrays.const_string(session, m), "trial": arrays.const_string(trial, m),
+            "frame": arrays.from_numpy(frame_k), "t": arrays.from_numpy(np.asarray(t_k, dtype=np.float64))}
     for k, v in lab_cols.items():
-        base[k] = _str_array(v) if isinstance(v, np.ndarray) else _const_str(v, m)
-    scols = {**base, **{s: _numeric(sens_k[:, j]) for j, s in enumerate(cal.outputs)}}
-    gcols = {**base, **{j: _numeric(joints[:, i]) for i, j in enumerate(mapping.outputs)}, "estimated": _const_str(mapping.estimated_label, m)}
+        base[k] = arrays.strings(v) if isinstance(v, np.ndarray) else arrays.const_string(v, m)
+    scols = {**base, **{s: arrays.from_numpy(sens_k[:, j]) for j, s in enumerate(cal.outputs)}}
+    gcols = {**base, **{j: arrays.from_numpy(joints[:, i]) for i, j in enumerate(mapping.outputs)}, "estimated": arrays.const_string(mapping.estimated_label, m)}
     stab = pa.Table.from_arrays(list(scols.values()), names=list(scols))
     gtab = pa.Table.from_arrays(list(gcols.values()), names=list(gcols))
     info = {"layout": layout.name, "calibration": cal.model, "rate_hz": rate_hz, "frames": m,
