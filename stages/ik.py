@@ -712,29 +712,50 @@ def _banded_solve(A: np.ndarray, off: np.ndarray, rhs: np.ndarray) -> np.ndarray
     T[0, :, 0] = 0.0
     T[1:, :, 0] = -off[:-1]
     ab = T.reshape(B * n, n + 1).T
-    if n == 1:   # tridiagonal: solveh_banded's ptsv
-        from scipy.linalg import solveh_banded
-
-        return solveh_banded(ab, rhs.reshape(-1), lower=False, check_finite=False).reshape(B, n)
-    _, x, info = _pbsv(ab, rhs)(ab, rhs.reshape(-1), lower=0, overwrite_ab=1, overwrite_b=0)
+    # LAPACK itself, not scipy's solveh_banded around it: its argument checks and copies cost 0.03-0.4 ms of each
+    # 0.5-1.7 ms call, and the coupled DexPilot solve makes ~600 of them
+    if n == 1:   # tridiagonal: ptsv, as solveh_banded does
+        _, _, x, info = lapack().dptsv(ab[1].copy(), ab[0, 1:].copy(), rhs.reshape(-1), 1, 1, 0)
+    else:
+        _, x, info = lapack().dpbsv(ab, rhs.reshape(-1), lower=0, overwrite_ab=1, overwrite_b=0)
     if info:
         what = f"leading minor {info} not positive definite" if info > 0 else f"illegal value in argument {-info}"
-        raise np.linalg.LinAlgError(f"banded solve (LAPACK pbsv): {what}")
+        raise np.linalg.LinAlgError(f"banded solve (LAPACK {'ptsv' if n == 1 else 'pbsv'}): {what}")
     return x.reshape(B, n)
 
 
-_PBSV: dict = {}
+_LAPACK: list = []
 
 
-def _pbsv(ab: np.ndarray, rhs: np.ndarray):
-    """LAPACK's banded Cholesky solve (pbsv) itself: scipy's solveh_banded wrapper around it (argument checks and
-    copies) cost 0.03-0.4 ms of each 0.5-1.7 ms call, and the coupled DexPilot solve makes ~600 of them."""
-    key = (ab.dtype.char, rhs.dtype.char)
-    if key not in _PBSV:
-        from scipy.linalg import get_lapack_funcs
+def lapack():
+    """scipy's LAPACK wrappers, the module ``scipy.linalg.lapack`` exports (``dpbsv``, ``dptsv``, ...), loaded
+    straight from its extension module ``scipy.linalg._flapack``: importing ``scipy.linalg`` costs 0.2 s of a
+    ``fit retarget`` (its ``__init__`` clones numpy's namespace for the array API, importing ``numpy.f2py`` and
+    ``numpy.testing`` on the way), and the solver needs only these.  Loading it also loads scipy's OpenBLAS, so
+    call it before limiting BLAS threads.  Falls back to ``scipy.linalg.lapack`` where the module is not found."""
+    if not _LAPACK:
+        import sys
 
-        _PBSV[key] = get_lapack_funcs("pbsv", (ab, rhs))
-    return _PBSV[key]
+        name = "scipy.linalg._flapack"
+        mod = sys.modules.get(name)
+        if mod is None:
+            try:
+                import importlib.machinery
+                import importlib.util
+                from pathlib import Path
+
+                spec = importlib.util.find_spec("scipy")   # (finds the package without running its __init__)
+                d = Path(spec.origin).parent / "linalg"
+                f = next(d / f"_flapack{x}" for x in importlib.machinery.EXTENSION_SUFFIXES if (d / f"_flapack{x}").is_file())
+                fspec = importlib.util.spec_from_file_location(name, f)
+                mod = importlib.util.module_from_spec(fspec)
+                fspec.loader.exec_module(mod)
+                mod.dpbsv, mod.dptsv   # noqa: B018  (the functions the solver calls: else the fallback)
+                sys.modules[name] = mod   # (a later `import scipy.linalg` takes this one: loaded once)
+            except (ImportError, AttributeError, StopIteration, OSError):
+                from scipy.linalg import lapack as mod
+        _LAPACK.append(mod)
+    return _LAPACK[0]
 
 
 def solve_tasks(hand: HandModel, tasks: Sequence[VectorTask], targets: np.ndarray, weights: np.ndarray,

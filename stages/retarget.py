@@ -403,12 +403,15 @@ def retarget_columns(robot: HandModel, df, fingers: Sequence[str], targets: np.n
     """``retarget_frame``'s computation for a DataFrame or a pyarrow Table ``df``: the output columns (name →
     array) and the info (``carry``, ``alignment_rms_m``, ``notes``, ``scaling``) that retarget_frame puts in its
     table's attrs.  The keywords are retarget_frame's, every one given."""
-    import scipy.linalg  # noqa: F401  (its own OpenBLAS: loaded before the limit below, which covers only loaded libraries)
     from threadpoolctl import threadpool_limits
+
+    from .ik import lapack
+
+    lapack()   # scipy's LAPACK and its own OpenBLAS: loaded before the limit below, which covers only loaded libraries
 
     # the solves are many tiny batched products: BLAS threads only contend (OpenBLAS's, on a loaded 2-core host,
     # made the Shadow DexPilot solve 40x slower in CPU time: 120 s vs 3 s for 3,000 frames).  threadpoolctl limits
-    # the libraries loaded when the block starts, so scipy.linalg's (the banded solve's LAPACK) is imported first:
+    # the libraries loaded when the block starts, so scipy's LAPACK (the banded solve's) is loaded first:
     # a URDF hand read from the model cache no longer imports scipy on the way (trimesh did), and its banded
     # solves ran on unlimited threads (0.2 s instead of 2 ms each at load 3)
     with threadpool_limits(limits=1, user_api="blas"):
