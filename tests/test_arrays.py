@@ -101,10 +101,26 @@ def test_fit_retarget_of_a_fingertips_table_imports_no_pandas(tmp_path):
             rc = main(["fit", "retarget", "--fingertips", {str(src)!r}, "--robot", "dexmart", "--objective", obj,
                        "--align", "none", "--no-scale", "--out", {str(tmp_path)!r} + "/ds_" + obj])
             assert rc == 0, rc
+            if obj == "position":   # a warm-started sequence: no KD-tree of seeds, LAPACK without scipy.linalg
+                print(sorted(m for m in ("scipy.linalg", "scipy.spatial") if m in sys.modules))
         print(sorted(m for m in sys.modules if m == "pandas" or m.startswith("pandas.")))
     """)
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert p.returncode == 0, p.stderr[-2000:]
-    assert p.stdout.strip().splitlines()[-1] == "[]", p.stdout[-500:]
+    lines = p.stdout.strip().splitlines()
+    assert lines[-1] == "[]" and "[]" in lines[:-1], p.stdout[-500:]
     t = pq.read_table(tmp_path / "ds_position" / "retarget" / "dexmart.parquet")
     assert t.num_rows == 80 and t.column("reached").to_pylist() == [True] * 80
+
+
+def test_the_solvers_lapack_is_scipys_without_importing_scipy_linalg():
+    code = textwrap.dedent("""
+        import sys
+        from handpipe.stages import ik
+        f = ik.lapack()
+        assert "scipy.linalg" not in sys.modules
+        import scipy.linalg.lapack
+        print(f.dpbsv is scipy.linalg.lapack.dpbsv and f.dptsv is scipy.linalg.lapack.dptsv)
+    """)
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert p.returncode == 0 and p.stdout.strip() == "True", p.stderr[-2000:]
