@@ -718,16 +718,9 @@ def _file_batches(f: Path, root: Path, keys: list[str], columns: list[str], batc
     parts = {k: v for k, v in _path_partitions(f, root).items() if k in keys and k not in names} if keys else {}
     have = [c for c in columns if c in names or c in parts]
     stored = [c for c in have if c in names]
-    it = pf.iter_batches(batch_size=batch_rows, columns=stored, use_threads=False) if stored else None
-    if it is None:  # only partition columns asked for: as many rows as the file has
-        left = pf.metadata.num_rows
-        while left > 0:
-            n = min(batch_rows, left)
-            yield pa.RecordBatch.from_arrays([arrays.const_string(parts[c], n) for c in have], names=have)
-            left -= n
-        return
-    for b in it:
-        if parts:
+    # (no stored column asked for: batches of no columns that still count the file's rows, as a dataset scan's)
+    for b in pf.iter_batches(batch_size=batch_rows, columns=stored, use_threads=False):
+        if any(c in parts for c in have):
             cols = [b.column(c) if c in names else arrays.const_string(parts[c], b.num_rows) for c in have]
             b = pa.RecordBatch.from_arrays(cols, names=have)
         elif b.schema.names != have:

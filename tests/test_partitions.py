@@ -401,3 +401,25 @@ def test_chunks_below_the_floor_are_refused_with_one_line(recordings, tmp_path):
     assert code == 1 and not ds.exists()
     msg = (err + out).strip()
     assert len(msg.splitlines()) == 1 and "--chunk-mb: expected 0 (one task per file) or at least 0.1 (MB), found 0.001" in msg
+
+
+def test_scan_batches_reads_what_a_dataset_scan_reads(tmp_path):
+    """io.scan_batches reads the files with pq.ParquetFile (importing pyarrow.dataset imports pandas): the same rows,
+    columns and hive partition values (decoded, as strings) as pyarrow.dataset, and a row count without columns."""
+    import pyarrow as pa
+    import pyarrow.dataset as pads
+
+    for s in ("S1", "S 2"):
+        p = tmp_path / f"subject={s.replace(' ', '%20')}"
+        p.mkdir()
+        pq.write_table(pa.table({"frame": np.arange(5), "x": np.arange(5) * 1.5}), p / "part-0.parquet")
+    ds = pads.dataset(str(tmp_path), format="parquet",
+                      partitioning=pads.partitioning(pa.schema([("subject", pa.string())]), flavor="hive"))
+    for cols in (["subject", "frame", "x"], ["x", "subject"], ["frame"], ["nope"]):
+        batches = list(io.scan_batches(tmp_path, cols, 3))
+        assert max(b.num_rows for b in batches) <= 3
+        got = pa.Table.from_batches(batches)
+        want = ds.to_table(columns=[c for c in cols if c in ds.schema.names])
+        assert got.num_rows == 10 and got.column_names == want.column_names
+        assert got.equals(want)
+    assert sorted(set(pa.Table.from_batches(list(io.scan_batches(tmp_path, ["subject"], 4))).column("subject").to_pylist())) == ["S 2", "S1"]
