@@ -15,8 +15,8 @@ import numpy as np
 if TYPE_CHECKING:
     import pyarrow as pa
 
-_NUMERIC = {"float64": "float64", "float32": "float32", "int64": "int64", "int32": "int32", "int16": "int16",
-            "int8": "int8", "uint64": "uint64", "uint32": "uint32", "uint16": "uint16", "uint8": "uint8"}
+# numpy dtype names that are also pyarrow type factories (pa.float64(), pa.int32(), ...)
+_NUMERIC = frozenset({"float64", "float32", "int64", "int32", "int16", "int8", "uint64", "uint32", "uint16", "uint8"})
 
 
 def from_numpy(a: np.ndarray, null: np.ndarray | None = None) -> pa.Array:
@@ -29,10 +29,9 @@ def from_numpy(a: np.ndarray, null: np.ndarray | None = None) -> pa.Array:
     valid = pa.py_buffer(np.packbits(~null, bitorder="little")) if n_null else None
     if a.dtype == bool:
         return pa.Array.from_buffers(pa.bool_(), len(a), [valid, pa.py_buffer(np.packbits(a, bitorder="little"))], null_count=n_null)
-    name = _NUMERIC.get(a.dtype.name)
-    if name is None or a.dtype.byteorder == ">":
+    if a.dtype.name not in _NUMERIC or a.dtype.byteorder == ">":
         raise TypeError(f"from_numpy: expected a numeric or boolean column in native byte order, found dtype {a.dtype}")
-    return pa.Array.from_buffers(getattr(pa, name)(), len(a), [valid, pa.py_buffer(a)], null_count=n_null)
+    return pa.Array.from_buffers(getattr(pa, a.dtype.name)(), len(a), [valid, pa.py_buffer(a)], null_count=n_null)
 
 
 def nan_as_null(col: pa.Array | pa.ChunkedArray) -> pa.Array | pa.ChunkedArray:

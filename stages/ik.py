@@ -136,7 +136,8 @@ class _Seeds:
     a target are cold starts that sit in the right basin far more often than a fixed start."""
 
     # rows × samples above which a KD-tree answers (its scipy.spatial import costs ~0.1 s of a command, a numpy
-    # distance block ~20 ns per row and sample): a warm-started sequence asks for a few rows only
+    # distance block ~2 ns per row and sample: 0.13 s for 8,192 rows of 8,194 samples): a warm-started sequence
+    # asks for a few rows only
     BRUTE_MAX = 1 << 24
 
     def __init__(self, Q: np.ndarray, P: np.ndarray):
