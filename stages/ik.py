@@ -135,15 +135,20 @@ class _Seeds:
     """Random in-limit configurations of a finger group (``Q``) and their fingertips (``P``): the nearest samples to
     a target are cold starts that sit in the right basin far more often than a fixed start."""
 
-    # rows × samples above which a KD-tree answers (its scipy.spatial import costs ~0.1 s of a command, a numpy
-    # distance block ~2 ns per row and sample: 0.13 s for 8,192 rows of 8,194 samples): a warm-started sequence
-    # asks for a few rows only
-    BRUTE_MAX = 1 << 24
+    # rows × samples above which the KD-tree answers: a numpy distance block costs ~2 ns per row and sample (24 ms
+    # for 1,808 rows of 8,194 samples, the tree's build and query 1 ms), so only a few rows (the frames of a
+    # warm-started sequence that jumped) take it, and a warm-started sequence builds no tree
+    BRUTE_MAX = 1 << 18
 
     def __init__(self, Q: np.ndarray, P: np.ndarray):
         self.Q, self.P = Q, P
         self._P2 = np.einsum("ij,ij->i", P, P)
         self._tree = None
+
+    def __getstate__(self) -> dict:
+        # a hand model (its cache holds its seeds) goes to the --jobs workers pickled; the tree does not pickle and is
+        # rebuilt there in ~1 ms when needed
+        return {**self.__dict__, "_tree": None}
 
     def nearest(self, X: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
         """(distances, indices), each (n, k), of the ``k`` samples nearest to each row of ``X`` (n, d), nearest first."""
@@ -151,11 +156,9 @@ class _Seeds:
         n = len(X)
         if n * len(self.P) > self.BRUTE_MAX:
             if self._tree is None:
-                from scipy.spatial import cKDTree
-
-                self._tree = cKDTree(self.P)
-            d, i = self._tree.query(X, k=k)
-            return d.reshape(n, k), i.reshape(n, k)
+                self._tree = kd_tree()(self.P)
+            d, i = self._tree.query(np.ascontiguousarray(X, dtype=self.P.dtype), k=k)
+            return d.reshape(n, k), i.reshape(n, k).astype(np.int64)
         idx = np.empty((n, k), dtype=np.int64)
         rows = max(1, (1 << 21) // len(self.P))   # blocks of ~2 M distances (16 MB)
         for a in range(0, n, rows):
@@ -170,6 +173,26 @@ class _Seeds:
         # distances straight from the differences (the expanded form above loses digits for near samples)
         dist = np.sqrt(((X[:, None, :] - self.P[idx]) ** 2).sum(axis=2))
         return dist, idx
+
+
+def kd_tree():
+    """pykdtree's ``KDTree`` class (scipy's cKDTree interface: ``KDTree(data).query(x, k)``, the same nearest
+    points and distances; tests/test_retarget_objectives.py), its OpenMP runtime loaded with one thread: its
+    queries take a few ms here, and a libgomp that has started threads hangs in a forked child that uses it (the
+    local ``--jobs`` pool forks).  ``OMP_NUM_THREADS`` is set only while the extension loads (libgomp reads it
+    then), so other OpenMP libraries loaded later keep their own setting."""
+    import os
+
+    prev = os.environ.get("OMP_NUM_THREADS")
+    os.environ["OMP_NUM_THREADS"] = "1"
+    try:
+        from pykdtree.kdtree import KDTree
+    finally:
+        if prev is None:
+            os.environ.pop("OMP_NUM_THREADS", None)
+        else:
+            os.environ["OMP_NUM_THREADS"] = prev
+    return KDTree
 
 
 def _seed_table(hand: HandModel, g: _Group, seed: int = 12345) -> _Seeds:

@@ -101,14 +101,14 @@ def test_fit_retarget_of_a_fingertips_table_imports_no_pandas(tmp_path):
             rc = main(["fit", "retarget", "--fingertips", {str(src)!r}, "--robot", "dexmart", "--objective", obj,
                        "--align", "none", "--no-scale", "--out", {str(tmp_path)!r} + "/ds_" + obj])
             assert rc == 0, rc
-            if obj == "position":   # a warm-started sequence: no KD-tree of seeds, LAPACK without scipy.linalg
-                print(sorted(m for m in ("scipy.linalg", "scipy.spatial") if m in sys.modules))
+            # LAPACK without scipy.linalg; the seeds' KD-tree (every frame of vector / DexPilot) is pykdtree's
+            print(sorted(m for m in ("scipy.linalg", "scipy.spatial") if m in sys.modules))
         print(sorted(m for m in sys.modules if m == "pandas" or m.startswith("pandas.")))
     """)
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert p.returncode == 0, p.stderr[-2000:]
     lines = p.stdout.strip().splitlines()
-    assert lines[-1] == "[]" and "[]" in lines[:-1], p.stdout[-500:]
+    assert lines[-1] == "[]" and lines.count("[]") == 4, p.stdout[-500:]
     t = pq.read_table(tmp_path / "ds_position" / "retarget" / "dexmart.parquet")
     assert t.num_rows == 80 and t.column("reached").to_pylist() == [True] * 80
 

@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
+import textwrap
 
 import numpy as np
 import pandas as pd
@@ -344,16 +347,59 @@ def test_stacked_finger_groups_solve_as_each_finger_alone(name):
 
 
 @pytest.mark.parametrize("k", [1, 3])
-def test_nearest_seed_samples_by_numpy_equal_the_kd_trees(k):
+@pytest.mark.parametrize("d", [3, 6])
+def test_nearest_seed_samples_by_numpy_equal_the_kd_trees(k, d):
     """Few rows (a warm-started sequence) find their nearest seed samples with a numpy distance block, many with
-    scipy's KD-tree (its import costs ~0.1 s of a command): the same samples, nearest first, the same distances."""
+    pykdtree's KD-tree: the same samples, nearest first, the same distances, and the same as scipy's cKDTree (which
+    the solver used before: its import cost 0.15-0.35 s of a command)."""
+    from scipy.spatial import cKDTree
+
     rng = np.random.default_rng(4)
-    P = rng.normal(size=(3000, 6)) * 0.05
-    X = np.vstack([rng.normal(size=(700, 6)) * 0.05, P[:5] + 1e-9])   # and rows next to a sample
+    P = rng.normal(size=(3000, d)) * 0.05
+    X = np.vstack([rng.normal(size=(700, d)) * 0.05, P[:5] + 1e-9, rng.normal(size=(20, d))])   # next to a sample, far
     seeds = ik._Seeds(np.zeros((3000, 4)), P)
     seeds.BRUTE_MAX = 1 << 40
     d1, i1 = seeds.nearest(X, k)
     seeds.BRUTE_MAX = 0
     d2, i2 = seeds.nearest(X, k)
     assert i1.shape == (len(X), k) and np.array_equal(i1, i2) and np.allclose(d1, d2, rtol=1e-12, atol=0)
-    assert np.array_equal(i1[-5:, 0], np.arange(5)) and (np.diff(d1, axis=1) >= 0).all()
+    assert i2.dtype == np.int64 and np.array_equal(i1[-25:-20, 0], np.arange(5)) and (np.diff(d1, axis=1) >= 0).all()
+    d3, i3 = cKDTree(P).query(X, k=k)
+    assert np.array_equal(i2, i3.reshape(len(X), k)) and np.array_equal(d2, d3.reshape(len(X), k))
+
+
+def test_the_kd_tree_runs_one_openmp_thread_and_leaves_the_setting_alone():
+    """pykdtree's libgomp is loaded with one thread (a started OpenMP thread pool hangs a forked child: the local
+    --jobs pool forks), and OMP_NUM_THREADS is as before for the libraries loaded after it."""
+    code = textwrap.dedent("""
+        import os
+        os.environ["OMP_NUM_THREADS"] = "7"
+        import numpy as np
+        from handpipe.stages import ik
+        ik.kd_tree()(np.eye(3)).query(np.zeros((1, 3)), k=1)
+        from threadpoolctl import threadpool_info
+        gomp = [i["num_threads"] for i in threadpool_info() if i["user_api"] == "openmp" and "pykdtree" in i["filepath"]]
+        print(gomp, os.environ["OMP_NUM_THREADS"])
+    """)
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr[-2000:]
+    gomp, env = p.stdout.split("]")
+    if gomp == "[":
+        pytest.skip("this pykdtree build has no OpenMP runtime of its own (its wheels have one on Linux)")
+    assert gomp == "[1" and env.strip() == "7", p.stdout
+
+
+def test_seed_samples_with_their_kd_tree_pickle_for_the_workers():
+    """A hand model goes to the --jobs workers pickled, its cached seed samples with it: the KD-tree (which does not
+    pickle) is left behind and built again there, with the same answers."""
+    import pickle
+
+    rng = np.random.default_rng(5)
+    seeds = ik._Seeds(np.zeros((500, 4)), rng.normal(size=(500, 3)))
+    seeds.BRUTE_MAX = 0
+    X = rng.normal(size=(50, 3))
+    before = seeds.nearest(X, 2)
+    assert seeds._tree is not None
+    again = pickle.loads(pickle.dumps(seeds))
+    after = again.nearest(X, 2)
+    assert np.array_equal(before[0], after[0]) and np.array_equal(before[1], after[1])
