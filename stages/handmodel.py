@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
+from functools import cached_property
 from typing import Any, Mapping
 
 import numpy as np
@@ -155,6 +156,11 @@ class Chain:
         """Independent variables that move this finger."""
         return np.flatnonzero(np.any(self.C != 0, axis=0))
 
+    @cached_property
+    def fk_steps(self) -> tuple[Step, ...]:
+        """``steps`` for FK without link frames: ``_fold_exact`` of them."""
+        return _fold_exact(self.steps)
+
 
 def _compile(steps: list[Step]) -> tuple[Step, ...]:
     """Fold consecutive fixed transforms (keeping frame marks and the base/scalable boundary)."""
@@ -162,6 +168,42 @@ def _compile(steps: list[Step]) -> tuple[Step, ...]:
     for s in steps:
         if s.kind == "M" and out and out[-1].kind == "M" and out[-1].scalable == s.scalable:
             out[-1] = Step("M", out[-1].M @ s.M, scalable=s.scalable)
+        else:
+            out.append(s)
+    return tuple(out)
+
+
+def _signed_permutation(s: Step) -> np.ndarray | None:
+    """(π, sign) of a fixed transform that only permutes axes with signs (a URDF joint axis turned onto z), or None:
+    rows of its Rᵀ with one entry, exactly ±1, and no translation."""
+    if s.kind != "M" or not s.t_zero or s.rot_eye or any(len(t) != 1 or abs(t[0][1]) != 1.0 for t in s.R_terms):
+        return None
+    return np.array([[t[0][0], t[0][1]] for t in s.R_terms])
+
+
+def _fold_exact(steps: tuple[Step, ...]) -> tuple[Step, ...]:
+    """The chain's steps without frame marks, a signed-permutation transform folded into the fixed transform next to
+    it (the frame mark between them kept the two apart): one FK step less per joint of a URDF chain (~10-15 % of its
+    FK), and the same bits — the folded step's terms are the other's, mapped through the permutation, in their own
+    order.  The chain's first transform (its constant base) is left as it is."""
+    out: list[Step] = []
+    for s in steps:
+        if s.kind == "F":
+            continue
+        prev = out[-1] if len(out) > 1 and out[-1].kind == "M" and s.kind == "M" else None
+        pa_, pb = (_signed_permutation(prev), _signed_permutation(s)) if prev is not None else (None, None)
+        if pa_ is not None:      # K_A[j] = s_j·K[π_j]: B's terms (j, v) become (π_j, s_j·v)
+            f = Step("M", prev.M @ s.M, scalable=s.scalable)
+            m = {j: (int(pa_[j, 0]), pa_[j, 1]) for j in range(3)}
+            object.__setattr__(f, "t_terms", tuple((m[j][0], m[j][1] * v) for j, v in s.t_terms))
+            object.__setattr__(f, "R_terms", tuple(tuple((m[j][0], m[j][1] * v) for j, v in r) for r in s.R_terms))
+            out[-1] = f
+        elif pb is not None:     # K_B[i] = s_i·K_A[π_i]: A's row π_i of terms, times s_i
+            f = Step("M", prev.M @ s.M, scalable=prev.scalable)
+            object.__setattr__(f, "R_terms", tuple(tuple((j, pb[i, 1] * v) for j, v in prev.R_terms[int(pb[i, 0])])
+                                                   for i in range(3)))
+            object.__setattr__(f, "t_terms", prev.t_terms)
+            out[-1] = f
         else:
             out.append(s)
     return tuple(out)
@@ -234,7 +276,7 @@ class HandModel:
         origins = np.empty((m, 3, N)) if want_axes else None
         kinds = ["R"] * m
         first = True
-        for s in ch.steps:
+        for s in (ch.steps if want_frames else ch.fk_steps):
             if s.kind == "M":
                 if first:  # the constant base: no batched product
                     K[:] = s.Rt[:, :, None]

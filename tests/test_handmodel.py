@@ -199,3 +199,65 @@ def test_load_from_path_and_unknown_name(tmp_path):
         load_hand(bad)
     with pytest.raises(HandModelError, match="human24"):
         load_hand("no_such_hand")
+
+
+def _unfolded(ch):
+    """The chain with its FK run over its own steps (frame marks and all): the FK before ``fk_steps``."""
+    from dataclasses import replace
+
+    slow = replace(ch)
+    object.__setattr__(slow, "fk_steps", tuple(ch.steps))
+    return slow
+
+
+_TOY_URDF = """<robot name="toy">
+  <link name="palm"/>
+  <link name="a1"/><link name="a2"/><link name="a_tip"/>
+  <link name="b1"/><link name="b2"/><link name="b_tip"/>
+  <joint name="a_j1" type="revolute"><parent link="palm"/><child link="a1"/><origin xyz="0.02 0 0.05" rpy="0 0.3 0"/><axis xyz="0 1 0"/><limit lower="-0.5" upper="1.5" effort="1" velocity="1"/></joint>
+  <joint name="a_j2" type="revolute"><parent link="a1"/><child link="a2"/><origin xyz="0 0.01 0.04" rpy="0.1 0 0.2"/><axis xyz="1 0 0"/><limit lower="-0.5" upper="1.5" effort="1" velocity="1"/></joint>
+  <joint name="a_t" type="fixed"><parent link="a2"/><child link="a_tip"/><origin xyz="0.0037 0.0091 0.0297"/></joint>
+  <joint name="b_j1" type="revolute"><parent link="palm"/><child link="b1"/><origin xyz="-0.02 0 0.05" rpy="0.2 0 0"/><axis xyz="0 -1 0"/><limit lower="-0.5" upper="1.5" effort="1" velocity="1"/></joint>
+  <joint name="b_j2" type="revolute"><parent link="b1"/><child link="b2"/><origin xyz="0.0071 0.0133 0.0419"/><axis xyz="0 0 -1"/><limit lower="-0.5" upper="1.5" effort="1" velocity="1"/></joint>
+  <joint name="b_t" type="fixed"><parent link="b2"/><child link="b_tip"/><origin xyz="0 0 0.03" rpy="0 0 1.0"/></joint>
+</robot>
+"""
+
+
+def _same_fk(h, seed):
+    q = np.random.default_rng(seed).uniform(h.lower, h.upper, (129, h.n_joints))
+    for ch in h.chains:
+        for axes in (False, True):
+            a, b = h._chain_fk(ch, q, want_axes=axes), h._chain_fk(_unfolded(ch), q, want_axes=axes)
+            assert np.array_equal(a[0], b[0]), ch.finger
+            if axes:
+                assert np.array_equal(a[2], b[2]) and np.array_equal(a[3], b[3]), ch.finger
+
+
+def test_fk_over_the_folded_steps_gives_the_same_bits(tmp_path):
+    """FK without link frames runs over ``Chain.fk_steps`` (frame marks dropped, the signed-permutation transforms of
+    URDF joint axes folded into their neighbours, before and after): the same tips, joint axes and origins, bit for
+    bit, on a URDF hand with tilted joint origins and axes along ±x, ±y, ±z, with fewer fixed transforms to apply,
+    and on every shipped hand."""
+    u = tmp_path / "toy.urdf"
+    u.write_text(_TOY_URDF)
+    h = load_hand(u)
+    _same_fk(h, 1)
+    assert all(sum(s.kind == "M" for s in c.fk_steps) < sum(s.kind == "M" for s in c.steps) for c in h.chains)
+    for name in list_hands():
+        _same_fk(load_hand(name), 3)
+
+
+def test_fk_over_the_folded_steps_of_urdf_hands(shared_data):
+    """The same for the dex-urdf hands (Allegro, Shadow, LEAP, ...), whose every joint axis is such a transform."""
+    import glob
+
+    urdfs = sorted(glob.glob(str(shared_data / "dex-urdf" / "*" / "*right.urdf")))
+    assert urdfs
+    for u in urdfs:
+        h = load_hand(u)
+        q = np.random.default_rng(2).uniform(h.lower, h.upper, (129, h.n_joints))
+        for ch in h.chains:
+            a, b = h._chain_fk(ch, q, want_axes=True), h._chain_fk(_unfolded(ch), q, want_axes=True)
+            assert all(np.array_equal(x, y) for x, y in zip((a[0], a[2], a[3]), (b[0], b[2], b[3]))), (u, ch.finger)
+            assert len(ch.fk_steps) < len(ch.steps)
