@@ -326,6 +326,12 @@ def _run(argv: list[str] | None) -> int:
         return 1
     except (typer.Abort, KeyboardInterrupt):
         return _interrupted()
+    except RuntimeError as e:
+        # Ctrl-C while a class is being created (a module imported lazily by the command): Python 3.11 wraps an
+        # exception raised in a descriptor's __set_name__ (dataclass fields, cached_property) in a RuntimeError
+        if isinstance(e.__cause__, KeyboardInterrupt):
+            return _interrupted()
+        raise
     except typer.Exit as e:
         return e.exit_code
     except ClickException as e:

@@ -383,3 +383,35 @@ def test_zz_report_counts(capsys):
     with capsys.disabled():
         print(f"\nfault injection: {STATS['kills']} kills tried / {STATS['whole']} whole snapshots; "
               f"{CONC['pairs']} concurrent pairs / {CONC['complete']} with nothing lost")
+
+
+def test_ctrl_c_while_a_class_is_created_is_an_interrupt(monkeypatch, capsys):
+    """Ctrl-C that lands in a descriptor's __set_name__ (a dataclass field, a cached_property: a module the command
+    imports lazily) reaches the CLI as Python 3.11's RuntimeError around the KeyboardInterrupt: still the
+    one-line interrupt and exit code 130, not a traceback."""
+    from handpipe.pipeline import cli
+
+    class Interrupting:
+        def __set_name__(self, owner, name):
+            raise KeyboardInterrupt
+
+    class Command:
+        def main(self, **kw):
+            type("Lazy", (), {"field": Interrupting()})
+
+    monkeypatch.setattr(cli, "root_command", lambda: Command())
+    assert cli.main(["fit", "retarget"]) == 130
+    cap = capsys.readouterr()
+    assert "interrupted; nothing was written" in cap.out + cap.err and "Traceback" not in cap.out + cap.err
+
+    class Failing:
+        def __set_name__(self, owner, name):
+            raise ValueError("a real error")
+
+    class Other:
+        def main(self, **kw):
+            type("Lazy", (), {"field": Failing()})
+
+    monkeypatch.setattr(cli, "root_command", lambda: Other())
+    with pytest.raises((RuntimeError, ValueError)):   # any other error in __set_name__ is not an interrupt
+        cli.main(["fit", "retarget"])
