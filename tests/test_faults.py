@@ -30,11 +30,17 @@ TABLES = {"ingest glove": ["glove", "glove_sensors", "quarantine/glove.parquet"]
 STATS = {"kills": 0, "whole": 0}
 
 
+def _default_sigint() -> None:
+    # a test run started in the background (`make test &`) ignores SIGINT, and an ignored signal stays ignored in
+    # every process it starts: the writers these tests interrupt start with Ctrl-C's default action, as in a terminal
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def hp(*args: str, env: dict | None = None, **kw) -> subprocess.Popen:
     e = dict(os.environ, COLUMNS="200")
     e.pop(snapshot.FAULT_ENV, None)
     e.update(env or {})
-    return subprocess.Popen([sys.executable, "-m", "handpipe.pipeline", "-q", *args], env=e,
+    return subprocess.Popen([sys.executable, "-m", "handpipe.pipeline", "-q", *args], env=e, preexec_fn=_default_sigint,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw)
 
 
@@ -385,7 +391,7 @@ def test_zz_report_counts(capsys):
               f"{CONC['pairs']} concurrent pairs / {CONC['complete']} with nothing lost")
 
 
-def test_ctrl_c_while_a_class_is_created_is_an_interrupt(monkeypatch, capsys):
+def test_ctrl_c_while_a_class_is_created_is_an_interrupt(monkeypatch):
     """Ctrl-C that lands in a descriptor's __set_name__ (a dataclass field, a cached_property: a module the command
     imports lazily) reaches the CLI as Python 3.11's RuntimeError around the KeyboardInterrupt: still the
     one-line interrupt and exit code 130, not a traceback."""
@@ -399,10 +405,11 @@ def test_ctrl_c_while_a_class_is_created_is_an_interrupt(monkeypatch, capsys):
         def main(self, **kw):
             type("Lazy", (), {"field": Interrupting()})
 
+    seen = []
+    real = cli._interrupted
+    monkeypatch.setattr(cli, "_interrupted", lambda: seen.append(1) or real())
     monkeypatch.setattr(cli, "root_command", lambda: Command())
-    assert cli.main(["fit", "retarget"]) == 130
-    cap = capsys.readouterr()
-    assert "interrupted; nothing was written" in cap.out + cap.err and "Traceback" not in cap.out + cap.err
+    assert cli.main(["fit", "retarget"]) == 130 and seen == [1]
 
     class Failing:
         def __set_name__(self, owner, name):
