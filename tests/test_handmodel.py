@@ -117,6 +117,28 @@ def test_manipulability_indices():
     assert np.all(z1 == 0) and np.all(z2 == 0)
 
 
+def test_manipulability_closed_form_matches_svd():
+    """The closed form (3 x n, n <= 6) against the singular values, also for near-singular and rank-2 Jacobians
+    (where det(JJᵀ) computed from JJᵀ itself would lose the smallest singular value)."""
+    rng = np.random.default_rng(3)
+    for n in (3, 4, 5, 6, 7):     # 7: the SVD path
+        J = rng.normal(size=(200, 3, n)) * 0.05
+        sv = np.linalg.svd(J, compute_uv=False)
+        s1, s2 = manipulability(J)
+        np.testing.assert_allclose(s1, sv[:, 2] / sv[:, 0], rtol=1e-9)
+        np.testing.assert_allclose(s2, np.prod(sv, axis=1), rtol=1e-9)
+    for smin in (1e-4, 1e-8, 0.0):
+        U = np.linalg.qr(rng.normal(size=(50, 3, 3)))[0]
+        V = np.linalg.qr(rng.normal(size=(50, 4, 4)))[0]
+        S = np.zeros((50, 3, 4))
+        S[:, 0, 0], S[:, 1, 1], S[:, 2, 2] = 0.1, 0.03, 0.1 * smin
+        s1, s2 = manipulability(U @ S @ V)
+        np.testing.assert_allclose(s1, smin, rtol=1e-6, atol=1e-15)
+        np.testing.assert_allclose(s2, 0.1 * 0.03 * 0.1 * smin, rtol=1e-6, atol=1e-18)
+    z1, z2 = manipulability(np.zeros((2, 3, 4)))
+    assert np.all(z1 == 0) and np.all(z2 == 0)
+
+
 def _tiny():
     return {"name": "tiny", "units": {"length": "mm", "angle": "deg"},
             "joints": [{"name": "a", "lower": -90, "upper": 90}, {"name": "b", "lower": 0, "upper": 90}],
