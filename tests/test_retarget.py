@@ -315,3 +315,29 @@ def test_cli_align_fingers_retargets_the_human_open_hand_onto_dexmart_zero(run_c
         if reached:  # the open hand is the robot's zero pose
             assert np.abs(df[list(load_hand("dexmart").joint_names)].to_numpy()).max() < 1e-3
         assert io.table_metadata(ds / "retarget" / "dexmart.parquet")["extra"]["aligned_per_finger"] is reached
+
+
+def test_dls_step_of_one_fingertip_matches_the_general_solve():
+    """The 3 x 3 adjugate solve of a fingertip's DLS step against np.linalg.solve of the same system, for 3-6
+    joints, damping from large to the solver's floor, and Jacobians near rank 2 (a straight finger)."""
+    from handpipe.stages import ik
+
+    rng = np.random.default_rng(7)
+    for n in (3, 4, 5, 6):
+        J = rng.normal(size=(300, 3, n)) * 0.05
+        J[:100, 2] = J[:100, 1] * 0.5 + 1e-7 * rng.normal(size=(100, n))   # nearly rank 2
+        e = rng.normal(size=(300, 3)) * 1e-3
+        scale = np.einsum("ijk,ijk->i", J, J) / n
+        Jt = np.swapaxes(J, 1, 2)
+        for f in (1e-1, 1e-3, 1e-9):
+            mu = f * scale
+            want = (Jt @ np.linalg.solve(J @ Jt + mu[:, None, None] * np.eye(3), e[:, :, None]))[:, :, 0]
+            got = ik._dls_step(J, e, mu)
+            if f >= 1e-3:
+                np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-12 * np.abs(want).max())
+            else:   # condition ~1e9: both answers carry rounding; compare how well each solves (JᵀJ + μI)Δq = Jᵀe
+                M, rhs = Jt @ J + mu[:, None, None] * np.eye(n), (Jt @ e[:, :, None])[:, :, 0]
+
+                r_got, r_want = (np.linalg.norm((M @ d[:, :, None])[:, :, 0] - rhs, axis=1).max() for d in (got, want))
+                assert r_got < 50 * r_want
+                np.testing.assert_allclose(got, want, rtol=1e-3, atol=1e-6 * np.abs(want).max())
