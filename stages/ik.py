@@ -747,23 +747,22 @@ def _banded_solve(A: np.ndarray, off: np.ndarray, rhs: np.ndarray) -> np.ndarray
     B, n = rhs.shape
     if not off.any():
         return np.linalg.solve(A, rhs[:, :, None])[:, :, 0]
-    # LAPACK upper band storage ab[n + i − j, j] = A[i, j] (i <= j), built in Fortran order, as LAPACK reads it: the
-    # band column of unknown (frame b, joint j) is row j of block b up to its diagonal (A is symmetric), after the
-    # coupling to the frame before (band row 0) and zeros; no transposing copy by the wrapper (Allegro DexPilot's
-    # 16-joint systems: 1.3 instead of 2.0 ms per solve, the same bits)
-    T = np.empty((B, n, n + 1))
+    # LAPACK lower band storage ab[i − j, j] = A[i, j] (i >= j), built in Fortran order, as LAPACK reads it: the band
+    # column of unknown (frame b, joint j) is row j of block b from its diagonal on (A is symmetric: a contiguous
+    # slice), zeros, and the coupling to the frame after (band row n); no transposing copy by the wrapper.  Lower,
+    # not upper, storage: pbtf2 then scales and updates contiguous columns, not strided rows (Allegro DexPilot's
+    # 16-joint systems of 512 frames: 1.06 instead of 1.42 ms per LAPACK call)
+    T = np.zeros((B, n, n + 1))
     for j in range(n):
-        T[:, j, n - j:] = A[:, j, :j + 1]
-        T[:, j, 1:n - j] = 0.0
-    T[0, :, 0] = 0.0
-    T[1:, :, 0] = -off[:-1]
+        T[:, j, :n - j] = A[:, j, j:]
+    T[:-1, :, n] = -off[:-1]
     ab = T.reshape(B * n, n + 1).T
     # LAPACK itself, not scipy's solveh_banded around it: its argument checks and copies cost 0.03-0.4 ms of each
     # 0.5-1.7 ms call, and the coupled DexPilot solve makes ~600 of them
     if n == 1:   # tridiagonal: ptsv, as solveh_banded does
-        _, _, x, info = lapack().dptsv(ab[1].copy(), ab[0, 1:].copy(), rhs.reshape(-1), 1, 1, 0)
+        _, _, x, info = lapack().dptsv(ab[0].copy(), ab[1, :-1].copy(), rhs.reshape(-1), 1, 1, 0)
     else:
-        _, x, info = lapack().dpbsv(ab, rhs.reshape(-1), lower=0, overwrite_ab=1, overwrite_b=0)
+        _, x, info = lapack().dpbsv(ab, rhs.reshape(-1), lower=1, overwrite_ab=1, overwrite_b=0)
     if info:
         what = f"leading minor {info} not positive definite" if info > 0 else f"illegal value in argument {-info}"
         raise np.linalg.LinAlgError(f"banded solve (LAPACK {'ptsv' if n == 1 else 'pbsv'}): {what}")
