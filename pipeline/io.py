@@ -611,7 +611,8 @@ def arrow_conformed(table: pa.Table, schema: TableSchema | None, path: Path) -> 
     after), dictionary columns as their values, each column cast to its declared type where that loses nothing; a
     missing column, a type that does not fit or nulls in a non-nullable column are a SchemaError naming the file."""
     import pyarrow as pa
-    import pyarrow.compute as pc
+
+    from handpipe.schemas.arrays import cast, compute
 
     if schema is None:
         return table
@@ -621,7 +622,7 @@ def arrow_conformed(table: pa.Table, schema: TableSchema | None, path: Path) -> 
     for c in order:
         col = table.column(c)
         if pa.types.is_dictionary(col.type):
-            col = pc.cast(col, col.type.value_type)
+            col = cast(col, col.type.value_type)
         want = arrow_type(schema.column(c).dtype) if (c in schema.column_names or schema.extra_columns is not None) else None
         if want is not None and col.type != want and col.null_count != len(col):
             fits = ((pa.types.is_integer(want) and (pa.types.is_integer(col.type) or pa.types.is_floating(col.type)))
@@ -631,8 +632,8 @@ def arrow_conformed(table: pa.Table, schema: TableSchema | None, path: Path) -> 
                 if not fits:
                     raise pa.ArrowInvalid("")
                 if pa.types.is_floating(col.type) and pa.types.is_integer(want):   # nullable ints stored as floats
-                    col = pc.if_else(pc.is_nan(col), pa.scalar(None, col.type), col)
-                col = pc.cast(col, want)
+                    col = compute("if_else", compute("is_nan", col), pa.scalar(None, col.type), col)
+                col = cast(col, want)
             except (pa.ArrowInvalid, pa.ArrowNotImplementedError):
                 raise SchemaError(f"{path}: table {schema.name!r} column {c!r}: expected {schema.column(c).dtype}, "
                                   f"found {table.column(c).type}") from None
@@ -868,12 +869,17 @@ def write_parts_as_file(parts: list[Path], path: Path | str, schema: TableSchema
     aschema = _arrow_schema(schema, names, extra_metadata)
     import pyarrow as pa
 
+    from handpipe.schemas.arrays import cast
+
     dict_cols = [f.name for f in aschema if pa.types.is_string(f.type)]
     n = 0
     with pq.ParquetWriter(path, aschema, compression="zstd", use_dictionary=dict_cols or False) as w:
         for p in parts:
             t = pq.ParquetFile(p).read()   # (pq.read_table goes through pyarrow.dataset, which imports pandas)
-            w.write_table(arrow_part(t, schema).select(names).cast(aschema))
+            part = arrow_part(t, schema).select(names)
+            # column by column (Table.cast imports pyarrow.compute: 35-40 ms of a fresh process)
+            w.write_table(pa.Table.from_arrays([c if c.type == f.type else cast(c, f.type)
+                                                for c, f in zip(part.columns, aschema)], schema=aschema))
             n += t.num_rows
             if remove:
                 Path(p).unlink()

@@ -54,7 +54,6 @@ def plan(path: Path, tips: bool, piece_rows: int | None = None) -> dict[str, Any
     largest coordinate, the open-hand rows."""
     import numpy as np
     import pyarrow as pa
-    import pyarrow.compute as pc
 
     from handpipe.schemas import arrays
     from handpipe.stages import retarget as rt
@@ -80,7 +79,7 @@ def plan(path: Path, tips: bool, piece_rows: int | None = None) -> dict[str, Any
             change = np.zeros(max(n - 1, 0), bool)
             for c in ids:
                 if c in b.schema.names:
-                    idx = np.nan_to_num(arrays.to_numpy(pc.dictionary_encode(b.column(c)).indices), nan=-1)
+                    idx = np.nan_to_num(arrays.to_numpy(arrays.compute("dictionary_encode", b.column(c)).indices), nan=-1)
                     change |= idx[1:] != idx[:-1]
             ov = [arrays.to_numpy(b.column(c)).astype(float) if c in b.schema.names else np.zeros(n)
                   for c in order] or [np.zeros(n)]
@@ -112,8 +111,8 @@ def plan(path: Path, tips: bool, piece_rows: int | None = None) -> dict[str, Any
             if extra:
                 oh = b.column("open_hand")
                 if pa.types.is_dictionary(oh.type):
-                    oh = pc.cast(oh, oh.type.value_type)
-                v = arrays.to_numpy(oh if pa.types.is_boolean(oh.type) else pc.cast(oh, pa.float64()))
+                    oh = arrays.cast(oh, oh.type.value_type)
+                v = arrays.to_numpy(oh if pa.types.is_boolean(oh.type) else arrays.cast(oh, pa.float64()))
                 sel = np.flatnonzero(v == True if v.dtype == object else np.nan_to_num(v.astype(float)) != 0)  # noqa: E712 (None: not open)
                 if sel.size:
                     open_rows.append(pa.Table.from_batches([b.take(arrays.from_numpy(sel))]))

@@ -5,6 +5,11 @@ list) go through its pandas shim, which imports pandas on first use: 0.2-0.4 s i
 retarget`` or a partition worker) that has no other use for pandas. These helpers cover the columns handpipe's
 tables hold (floats, integers, booleans, strings, dictionary-encoded strings); anything else falls back to
 pyarrow's own conversion.
+
+The few Arrow compute functions the pieces of ``fit retarget`` use (``cast``, ``compute``) are called by name, without
+importing ``pyarrow.compute``, and ``distinct`` stands in for ``np.unique`` there: each of those imports costs a fresh
+process 35-40 ms and 15-20 ms (``pyarrow.compute`` wraps its ~290 functions with docstrings; ``np.unique`` imports
+numpy.ma for its masked-array check), measured on this project's benchmark host.
 """
 from __future__ import annotations
 
@@ -52,7 +57,7 @@ def from_values(v, type: pa.DataType) -> pa.Array:
 
     if pa.types.is_string(type) or pa.types.is_large_string(type):
         out = strings(v)
-        return out if type == out.type else out.cast(type)
+        return out if type == out.type else cast(out, type)
     v = np.asarray(v)
     if pa.types.is_boolean(type) and v.dtype == bool:
         return from_numpy(v)
@@ -87,8 +92,8 @@ def strings(values: Iterable) -> pa.Array:
     if offsets[-1] < 2**31:
         return pa.Array.from_buffers(pa.string(), len(enc), [bitmap, pa.py_buffer(offsets.astype(np.int32)), data],
                                      null_count=int((~valid).sum()))
-    return pa.Array.from_buffers(pa.large_string(), len(enc), [bitmap, pa.py_buffer(offsets), data],
-                                 null_count=int((~valid).sum())).cast(pa.string())
+    return cast(pa.Array.from_buffers(pa.large_string(), len(enc), [bitmap, pa.py_buffer(offsets), data],
+                                      null_count=int((~valid).sum())), pa.string())
 
 
 def const_string(value: str | None, n: int) -> pa.Array:
@@ -99,9 +104,43 @@ def const_string(value: str | None, n: int) -> pa.Array:
         return pa.nulls(n, pa.string())
     b = str(value).encode()
     if n * len(b) >= 2**31 - 1:   # past 32-bit string offsets (gigabytes of one label)
-        return pa.DictionaryArray.from_arrays(from_numpy(np.zeros(n, dtype=np.int32)), strings([value])).cast(pa.string())
+        return cast(pa.DictionaryArray.from_arrays(from_numpy(np.zeros(n, dtype=np.int32)), strings([value])), pa.string())
     offsets = np.arange(n + 1, dtype=np.int32) * np.int32(len(b))
     return pa.Array.from_buffers(pa.string(), n, [None, pa.py_buffer(offsets), pa.py_buffer(b * n)])
+
+
+def _compute_module():
+    """pyarrow's compute functions without its Python layer (``pyarrow._compute``, which ``pyarrow.compute`` wraps);
+    ``pyarrow.compute`` itself where that module is not found."""
+    try:
+        from pyarrow import _compute as mod
+
+        mod.call_function, mod.CastOptions, mod.SortOptions  # noqa: B018 (the names used below)
+    except (ImportError, AttributeError):
+        import pyarrow.compute as mod
+    return mod
+
+
+def compute(name: str, *args, options=None):
+    """Arrow compute function ``name`` on ``args`` with its options object (``pyarrow.compute.call_function``):
+    ``compute("is_null", col)``, ``compute("sort_indices", table, options=sort_options([...]))``."""
+    return _compute_module().call_function(name, list(args), options)
+
+
+def cast(col, type: pa.DataType):
+    """``pyarrow.compute.cast(col, type)``: a safe cast (an error where values do not fit)."""
+    return compute("cast", col, options=_compute_module().CastOptions.safe(type))
+
+
+def sort_options(sort_keys):
+    """``pyarrow.compute.SortOptions(sort_keys)``: (name, "ascending" | "descending", "at_start" | "at_end") keys."""
+    return _compute_module().SortOptions(sort_keys)
+
+
+def distinct(a) -> np.ndarray:
+    """The sorted distinct values of a 1-D array: ``np.unique(a)`` for numbers and strings (numpy.ma not imported)."""
+    a = np.sort(np.asarray(a).ravel())
+    return a[np.r_[True, a[1:] != a[:-1]]] if a.size else a
 
 
 def _valid(arr: pa.Array) -> np.ndarray:

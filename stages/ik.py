@@ -38,6 +38,8 @@ from typing import Callable, Mapping, Sequence
 
 import numpy as np
 
+from handpipe.schemas import arrays
+
 from .handmodel import Chain, HandModel, lin
 
 COARSE_STRIDE = 256
@@ -566,7 +568,7 @@ def solve_sequence(hand: HandModel, targets: np.ndarray, fingers: Sequence[str],
     # coarse frames (every coarse_stride-th of a trial) one after another, each warm-started from the coarse
     # frame before it (batched across trials); then the levels in between, each one batched solve
     levels = [(pos == 0, 0)]
-    for c in np.unique(pos[(pos % coarse_stride == 0) & (pos > 0)]).tolist():
+    for c in arrays.distinct(pos[(pos % coarse_stride == 0) & (pos > 0)]).tolist():
         levels.append((pos == c, coarse_stride))
     s = coarse_stride // 2
     while s >= chunk:
@@ -893,7 +895,7 @@ def _solve_task_group(hand, parts, pos, lam, scale, huber_delta, chunk, max_iter
     qs = [pt[4].copy() for pt in parts]
     errs = [np.full((N, K), np.nan) for _ in parts]
     its = [np.zeros(N, dtype=np.int64) for _ in parts]
-    for k in (np.unique(ck).tolist() if N else []):
+    for k in (arrays.distinct(ck).tolist() if N else []):
         R = np.flatnonzero(ck == k)
         B1 = R.size
         B = G * B1

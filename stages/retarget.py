@@ -102,7 +102,7 @@ def fingertips_from_joints(hand: HandModel, q: np.ndarray, subjects: np.ndarray,
                            lengths: Mapping[str, Mapping[str, float]] | None) -> np.ndarray:
     """FK of the (per-subject scaled) model: glove joint angles → fingertips (N, F, 3) in the hand frame."""
     out = np.empty((len(q), len(hand.fingers), 3))
-    for s in np.unique(subjects):
+    for s in arrays.distinct(subjects):
         rows = np.flatnonzero(subjects == s)
         L = (lengths or {}).get(s)
         h = hand.scaled({f: v for f, v in L.items() if f in hand.fingers and np.isfinite(v)}) if L else hand
@@ -132,9 +132,7 @@ def lengths_from_open_hand(hand: HandModel, tips_open: np.ndarray, fingers: Sequ
 def _codes(t, c: str) -> np.ndarray:
     """An integer code per row of column ``c``, equal for equal values (missing values: one code of their own)."""
     if hasattr(t, "column_names"):
-        import pyarrow.compute as pc
-
-        idx = arrays.to_numpy(pc.dictionary_encode(t.column(c)).combine_chunks().indices)
+        idx = arrays.to_numpy(arrays.compute("dictionary_encode", t.column(c)).combine_chunks().indices)
         return np.nan_to_num(idx, nan=-1).astype(np.int64)
     import pandas as pd
 
@@ -440,7 +438,7 @@ def _retarget_frame(robot, df, fingers, targets, *, lengths, method, tol, refere
     subj = column(df, "subject").astype(str)
     seq = sequence_keys(df)
     carry_out: dict = {}
-    if seq is not None and len(np.unique(seq)) > 1 and carry:
+    if seq is not None and len(arrays.distinct(seq)) > 1 and carry:
         raise ValueError("retarget_frame: a continued piece (carry) must hold one trial")
     for s in subj[np.sort(np.unique(subj, return_index=True)[1])]:   # in order of appearance
         rows = np.flatnonzero(subj == s)
@@ -649,7 +647,7 @@ def glove_targets(df, human: HandModel, robot: HandModel, lengths: Mapping[str, 
     fingers = [f for f in HUMAN_FINGERS_ORDER if f in robot.fingers]
     targets = tips_h[:, [human.fingers.index(f) for f in fingers]]
     # the subject's hand is the scaled human24: scale the robot to those finger lengths
-    hl = {s: {**human.finger_lengths(), **lengths.get(s, {})} for s in np.unique(subj)}
+    hl = {s: {**human.finger_lengths(), **lengths.get(s, {})} for s in arrays.distinct(subj)}
     notes = [] if lengths else ["no subjects table: glove fingertips from the unscaled human24 model"]
     return fingers, targets, hl, notes, glove_keypoints(human, qh, subj, lengths)
 
@@ -660,7 +658,7 @@ def glove_keypoints(human: HandModel, q: np.ndarray, subjects: np.ndarray,
     from .keypoints.fk import keypoints21
 
     out = np.empty((len(q), 21, 3))
-    for s in np.unique(subjects):
+    for s in arrays.distinct(subjects):
         rows = np.flatnonzero(subjects == s)
         L = (lengths or {}).get(s)
         h = human.scaled({f: v for f, v in L.items() if f in human.fingers and np.isfinite(v)}) if L else human
@@ -694,7 +692,7 @@ def joint_map_retarget(df, robot: HandModel, mapping: Mapping[str, Mapping], fin
     subj = df["subject"].astype(str).to_numpy()
     human_tips = np.array(targets, float)
     targets = human_tips.copy()
-    for s in np.unique(subj):
+    for s in arrays.distinct(subj):
         rows = np.flatnonzero(subj == s)
         h, fmap = subject_robot(robot, reference, (lengths or {}).get(s), fingers, per_finger)
         targets[rows] = fmap.apply(targets[rows], fingers)

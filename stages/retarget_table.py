@@ -28,10 +28,9 @@ def _as_text(col):
     import math
 
     import pyarrow as pa
-    import pyarrow.compute as pc
 
     if pa.types.is_dictionary(col.type):
-        col = pc.cast(col, col.type.value_type)
+        col = arrays.cast(col, col.type.value_type)
     if pa.types.is_string(col.type) or pa.types.is_large_string(col.type):
         return col
 
@@ -65,7 +64,6 @@ def check_fingertips(df: pa.Table, src: str, row0: int = 0) -> tuple[pa.Table, l
     ``row0``: the rows' first row in the whole table (a piece of it), for the line numbers of the errors."""
     import numpy as np
     import pyarrow as pa
-    import pyarrow.compute as pc
 
     from handpipe.stages import retarget as rt
 
@@ -105,7 +103,7 @@ def check_fingertips(df: pa.Table, src: str, row0: int = 0) -> tuple[pa.Table, l
         i = int(np.flatnonzero(badv)[0])
         raise InputError.at(src, row0 + i + 2, "integer sample ids in column 'sample'", repr(_pandas_like(sc[i].as_py())))
     if df.column("subject").null_count:
-        i = int(np.flatnonzero(arrays.to_numpy(pc.is_null(df.column("subject"))))[0])
+        i = int(np.flatnonzero(arrays.to_numpy(arrays.compute("is_null", df.column("subject"))))[0])
         raise InputError.at(src, row0 + i + 2, "a subject id in column 'subject'", "an empty value")
     X = rt.tips_array(df, fingers) if len(df) else np.zeros((0, len(fingers), 3))
     big = np.nanmax(np.abs(X)) if len(df) and np.isfinite(X).any() else 0.0
@@ -138,21 +136,19 @@ def sort_frames(df):
     if not keys or len(df) < 2:
         return df
     import pyarrow as pa
-    import pyarrow.compute as pc
 
     cols = {}
     for k in keys:   # NaN is a missing value, as in pandas: last, in table order among the others (Arrow: before nulls)
         cols[k] = arrays.nan_as_null(df.column(k))
-    idx = pc.sort_indices(pa.Table.from_arrays(list(cols.values()), names=list(cols)),
-                          sort_keys=[(k, "ascending", "at_end") for k in keys])
-    return df.take(idx)
+    idx = arrays.compute("sort_indices", pa.Table.from_arrays(list(cols.values()), names=list(cols)),
+                         options=arrays.sort_options([(k, "ascending", "at_end") for k in keys]))
+    return arrays.compute("take", df, idx)
 
 
 def output_table(cols: dict[str, Any]) -> pa.Table:
     """The retarget columns (``retarget.output_columns``) as a pyarrow Table of the retarget schema's types: text ids
     as strings, integral ids with missing values as nullable integers."""
     import pyarrow as pa
-    import pyarrow.compute as pc
 
     from handpipe.schemas import load_table_schema
 
@@ -162,11 +158,11 @@ def output_table(cols: dict[str, Any]) -> pa.Table:
         v = cols[f.name]
         if isinstance(v, (pa.Array, pa.ChunkedArray)):
             if pa.types.is_dictionary(v.type):
-                v = pc.cast(v, v.type.value_type)
+                v = arrays.cast(v, v.type.value_type)
             if v.type != f.type:
                 if pa.types.is_floating(v.type) and pa.types.is_integer(f.type):
                     v = arrays.nan_as_null(v)
-                v = pc.cast(v, f.type)
+                v = arrays.cast(v, f.type)
             out.append(v)
         else:
             out.append(arrays.from_values(v, f.type))

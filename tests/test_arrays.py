@@ -78,6 +78,27 @@ def test_nan_as_null_and_strings_and_constant_columns():
             assert k.equals(pa.array([value] * m, type=pa.string()))
 
 
+def test_compute_by_name_and_distinct_equal_pyarrow_compute_and_np_unique():
+    import pyarrow.compute as pc
+
+    col = pa.chunked_array([pa.array(["b", None, "a"]).dictionary_encode(), pa.array(["a", "c", None]).dictionary_encode()])
+    assert arrays.cast(col, pa.string()).equals(pc.cast(col, pa.string()))
+    assert arrays.compute("dictionary_encode", pa.array(["x", "y", "x"])).equals(pc.dictionary_encode(pa.array(["x", "y", "x"])))
+    f = pa.array([1.0, np.nan, 3.0])
+    assert arrays.compute("if_else", arrays.compute("is_nan", f), pa.scalar(None, pa.float64()), f).equals(
+        pc.if_else(pc.is_nan(f), pa.scalar(None, pa.float64()), f))
+    with pytest.raises(pa.ArrowInvalid):   # safe, as pc.cast: 1.5 is no integer
+        arrays.cast(pa.array([1.0, 1.5]), pa.int64())
+    t = pa.table({"a": [2, None, 1, 2, 1], "b": [1.0, 2.0, None, 0.0, 5.0]})
+    keys = [("a", "ascending", "at_end"), ("b", "descending", "at_end")]
+    idx = arrays.compute("sort_indices", t, options=arrays.sort_options(keys))
+    assert idx.equals(pc.sort_indices(t, sort_keys=keys)) and idx.to_pylist() == [4, 2, 0, 3, 1]
+    assert arrays.compute("take", t, idx).equals(t.take(idx))
+    rng = np.random.default_rng(3)
+    for v in (rng.integers(0, 5, 40), rng.integers(0, 5, 40).astype(str), np.array([], float), np.array([7])):
+        np.testing.assert_array_equal(arrays.distinct(v), np.unique(v))
+
+
 def test_fit_retarget_of_a_fingertips_table_imports_no_pandas(tmp_path):
     """pyarrow imports pandas (0.2-0.4 s of a fresh process) on its first pa.array / to_numpy / pyarrow.dataset:
     the fingertips command reads, solves and writes without them, for every objective."""
@@ -104,11 +125,13 @@ def test_fit_retarget_of_a_fingertips_table_imports_no_pandas(tmp_path):
             # LAPACK without scipy.linalg; the seeds' KD-tree (every frame of vector / DexPilot) is pykdtree's
             print(sorted(m for m in ("scipy.linalg", "scipy.spatial") if m in sys.modules))
         print(sorted(m for m in sys.modules if m == "pandas" or m.startswith("pandas.")))
+        # Arrow compute functions by name, np.unique's stand-in: neither import is paid (35-40 and 15-20 ms)
+        print(sorted(m for m in ("pyarrow.compute", "numpy.ma") if m in sys.modules))
     """)
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert p.returncode == 0, p.stderr[-2000:]
     lines = p.stdout.strip().splitlines()
-    assert lines[-1] == "[]" and lines.count("[]") == 4, p.stdout[-500:]
+    assert lines[-1] == "[]" and lines[-2] == "[]" and lines.count("[]") == 5, p.stdout[-500:]
     t = pq.read_table(tmp_path / "ds_position" / "retarget" / "dexmart.parquet")
     assert t.num_rows == 80 and t.column("reached").to_pylist() == [True] * 80
 
