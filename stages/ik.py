@@ -665,9 +665,27 @@ def _finger_points(hand: HandModel, ch: Chain, q: np.ndarray, joints: Sequence[i
     return out
 
 
+def task_points(tasks: Sequence[VectorTask]) -> tuple[list[Point], np.ndarray]:
+    """The points of ``tasks`` that move with the joints (tips and knuckles, in order of first use; the palm and the
+    finger bases are fixed in the hand frame) and the incidence D (K, P): task k's Jacobian is Σ_p D[k, p]·J_p."""
+    pts: list[Point] = []
+    for t in tasks:
+        for p in (t.origin, t.task):
+            if p.kind in ("tip", "joint") and p not in pts:
+                pts.append(p)
+    D = np.zeros((len(tasks), len(pts)))
+    for k, t in enumerate(tasks):
+        if t.task in pts:
+            D[k, pts.index(t.task)] += 1.0
+        if t.origin in pts:
+            D[k, pts.index(t.origin)] -= 1.0
+    return pts, D
+
+
 def _points_fk(hand: HandModel, tasks: Sequence[VectorTask], q: np.ndarray, chains: Mapping[str, Chain] | None = None):
-    """Robot vectors (B, K, 3) and their Jacobians (B, K, 3, nv) at q (B, nv); ``chains``: the fingers' chains
-    restricted to the variables of q (default: the hand's own, q all independent joints)."""
+    """Robot vectors (B, K, 3) at q (B, nv) and the Jacobians (B, P, 3, nv) of the tasks' moving points
+    (``task_points``: a task's Jacobian is their difference); ``chains``: the fingers' chains restricted to the
+    variables of q (default: the hand's own, q all independent joints)."""
     B, n = q.shape
     chains = chains or {c.finger: c for c in hand.chains}
     need: dict[str, set] = {}
@@ -688,20 +706,14 @@ def _points_fk(hand: HandModel, tasks: Sequence[VectorTask], q: np.ndarray, chai
         return np.zeros((B, 3)), None
 
     V = np.empty((B, len(tasks), 3))
-    # each task's Jacobian written once (not zeros, then += and -=: 8 % of py-spy samples of the DexPilot solve)
-    JV = np.empty((B, len(tasks), 3, n))
     for k, t in enumerate(tasks):
-        (pa, Ja), (pb, Jb) = get(t.origin), get(t.task)
-        V[:, k] = pb - pa
-        if Jb is not None and Ja is not None:
-            np.subtract(Jb, Ja, out=JV[:, k])
-        elif Jb is not None:
-            JV[:, k] = Jb
-        elif Ja is not None:
-            np.negative(Ja, out=JV[:, k])
-        else:
-            JV[:, k] = 0.0
-    return V, JV
+        V[:, k] = get(t.task)[0] - get(t.origin)[0]
+    # the moving points' Jacobians, not the tasks': DexPilot's 10-15 fingertip pairs share 4-5 tips
+    pts = task_points(tasks)[0]
+    JP = np.empty((B, len(pts), 3, n))
+    for i, p in enumerate(pts):
+        JP[:, i] = get(p)[1]
+    return V, JP
 
 
 def robot_vectors(hand: HandModel, tasks: Sequence[VectorTask], q: np.ndarray) -> np.ndarray:
@@ -731,6 +743,24 @@ def robot_vectors(hand: HandModel, tasks: Sequence[VectorTask], q: np.ndarray) -
     for k, t in enumerate(tasks):
         V[:, k] = at(t.task) - at(t.origin)
     return V
+
+
+def _normal_equations(JP: np.ndarray, om: np.ndarray, r: np.ndarray, D: np.ndarray,
+                      plain: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """Gauss–Newton blocks Σ_k ω_k J_kᵀJ_k (B, n, n) and gradients Σ_k ω_k J_kᵀr_k (B, n) of tasks whose Jacobians
+    are J_k = Σ_p D_kp J_p over their moving points (``task_points``; JP (B, P, 3, n), ω (B, K), r (B, K, 3)).
+    ``plain``: D is the identity (each task one point from the palm)."""
+    B, P, _, n = JP.shape
+    if plain:
+        so = np.sqrt(om)
+        Jw = (JP * so[:, :, None, None]).reshape(B, 3 * P, n)
+        A = np.swapaxes(Jw, 1, 2) @ Jw
+        return A, (np.swapaxes(Jw, 1, 2) @ (r * so[:, :, None]).reshape(B, 3 * P, 1))[:, :, 0]
+    # Σ_pq W_pq J_pᵀJ_q with W = Dᵀ diag(ω) D: products over the P points (3P rows), not the K tasks (3K rows):
+    # DexPilot's 15 vectors on Shadow (fingertip pairs and palm → tip) move 5 tips
+    Jt = np.swapaxes(JP.reshape(B, 3 * P, n), 1, 2)
+    A = Jt @ ((D.T @ (om[:, :, None] * D)) @ JP.reshape(B, P, 3 * n)).reshape(B, 3 * P, n)
+    return A, (Jt @ (D.T @ (om[:, :, None] * r)).reshape(B, 3 * P, 1))[:, :, 0]
 
 
 def _huber(r: np.ndarray, delta: float) -> tuple[np.ndarray, np.ndarray]:
@@ -853,9 +883,10 @@ def solve_tasks(hand: HandModel, tasks: Sequence[VectorTask], targets: np.ndarra
     # solved on its own variables, so the systems stay small (block-diagonal structure left out).  Groups of the
     # same size (joints, tasks) are stacked into one batched solve, as if they were trials of their own: one
     # Levenberg–Marquardt loop for all fingers instead of one per finger
-    buckets: dict[tuple[int, int], list] = {}
+    buckets: dict[tuple, list] = {}
     for ks, v in _task_groups(hand, tasks):
-        buckets.setdefault((len(ks), len(v)), []).append((ks, v))
+        D = task_points([tasks[k] for k in ks])[1]
+        buckets.setdefault((len(ks), len(v), D.shape, D.tobytes()), []).append((ks, v))
     for members in buckets.values():
         parts = [([tasks[k] for k in ks], {c.finger: replace(c, C=c.C[:, v]) for c in hand.chains}, T[:, ks], W[:, ks],
                   q[:, v], hand.lower[v], hand.upper[v], np.asarray(q_before, float)[v] if cont else None)
@@ -929,6 +960,9 @@ def _solve_task_group(hand, parts, pos, lam, scale, huber_delta, chunk, max_iter
         tga, wta, loa, hia, cma, cpa = tg, wt, lo, hi, cm, cp
         pin, pfix, qpf, sega = prev_in, prev_fixed, qprev_fixed, seg
 
+        D = task_points(parts[0][0])[1]
+        plain = D.shape == (K, K) and np.array_equal(D, np.eye(K))   # each task one point from the palm (position, vector)
+
         def evaluate(qv, rows, tga, wta, B1=B1):
             if G == 1:
                 V, JV = _points_fk(hand, parts[0][0], qv, parts[0][1])
@@ -963,10 +997,7 @@ def _solve_task_group(hand, parts, pos, lam, scale, huber_delta, chunk, max_iter
             if base is None:
                 # Gauss–Newton blocks Σ ω JᵀJ and gradients Σ ω Jᵀr, plus the step terms to both neighbours (kept
                 # while steps are rejected: only the damping changes then)
-                so = np.sqrt(om)
-                Jw = (JV * so[:, :, None, None]).reshape(Ba, 3 * K, n)
-                A0 = np.swapaxes(Jw, 1, 2) @ Jw
-                g = (np.swapaxes(Jw, 1, 2) @ (r * so[:, :, None]).reshape(Ba, 3 * K, 1))[:, :, 0]
+                A0, g = _normal_equations(JV, om, r, D, plain)
                 if lam:
                     qnext = np.r_[qc[1:], qc[-1:]]
                     g -= lam * (cma[:, None] * (qc - prev_of(qc, *links)) + cpa[:, None] * (qc - qnext))

@@ -314,6 +314,45 @@ def test_the_relative_stopping_rule_ends_coupled_segments_early_at_the_same_fit(
     np.testing.assert_array_equal(a.q, b.q)                       # per-frame problems: bit for bit the same
 
 
+def test_task_jacobians_from_the_moving_points_match_finite_differences():
+    # the solver builds each task's Jacobian as Σ_p D_kp J_p over the tasks' moving points (task_points): tips and
+    # knuckles shared by several tasks, the palm and a finger base fixed (no column of D)
+    h = load_hand("human24")
+    q = h.random_path(40, 3, 2)
+    P = ik.Point
+    tasks = [ik.VectorTask(P("tip", "index"), P("tip", "thumb")), ik.VectorTask(P("tip", "middle"), P("tip", "thumb")),
+             ik.VectorTask(P("palm"), P("tip", "thumb")), ik.VectorTask(P("joint", "index", 1), P("tip", "index")),
+             ik.VectorTask(P("base", "ring"), P("tip", "ring")), ik.VectorTask(P("tip", "ring"), P("palm"))]
+    pts, D = ik.task_points(tasks)
+    assert [str(p) for p in pts] == ["index_tip", "thumb_tip", "middle_tip", "index_joint1", "ring_tip"]
+    assert D[5].tolist() == [0, 0, 0, 0, -1] and D[4].tolist() == [0, 0, 0, 0, 1] and D[0].tolist() == [-1, 1, 0, 0, 0]
+    V, JP = ik._points_fk(h, tasks, q)
+    assert JP.shape == (40, 5, 3, h.n_joints)
+    J = np.einsum("kp,bpin->bkin", D, JP)
+    eps = 1e-6
+    for j in range(h.n_joints):
+        dq = np.zeros(h.n_joints)
+        dq[j] = eps
+        fd = (ik._points_fk(h, tasks, q + dq)[0] - ik._points_fk(h, tasks, q - dq)[0]) / (2 * eps)
+        np.testing.assert_allclose(J[..., j], fd, atol=1e-7)
+    # the Gauss–Newton blocks over the points (W = Dᵀ diag(ω) D) equal the sums over the tasks
+    rng = np.random.default_rng(4)
+    om, r = rng.random((40, len(tasks))), rng.standard_normal((40, len(tasks), 3))
+    A_tasks = np.einsum("bk,bkin,bkim->bnm", om, J, J)
+    g_tasks = np.einsum("bk,bkin,bki->bn", om, J, r)
+    A_pts, g_pts = ik._normal_equations(JP, om, r, D)
+    np.testing.assert_allclose(A_pts, A_tasks, atol=1e-12)
+    np.testing.assert_allclose(g_pts, g_tasks, atol=1e-12)
+    # each task one point from the palm: the plain form, the same sums
+    plain = tasks[2:3] + [ik.VectorTask(P("palm"), P("tip", "little"))]
+    pts1, D1 = ik.task_points(plain)
+    assert np.array_equal(D1, np.eye(2))
+    JP1 = ik._points_fk(h, plain, q)[1]
+    A1, g1 = ik._normal_equations(JP1, om[:, :2], r[:, :2], D1, plain=True)
+    np.testing.assert_allclose(A1, np.einsum("bk,bkin,bkim->bnm", om[:, :2], JP1, JP1), atol=1e-12)
+    np.testing.assert_allclose(g1, np.einsum("bk,bkin,bki->bn", om[:, :2], JP1, r[:, :2]), atol=1e-12)
+
+
 @pytest.mark.parametrize("name", ["dexmart", "human24"])
 def test_robot_vectors_are_the_solvers_vectors_without_its_jacobians(name):
     # robot_vectors (the errors of a solve) runs its own FK pass without Jacobians: every point kind must give the
