@@ -34,6 +34,7 @@ closest pose found and is flagged ``reached = False``.
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
+from functools import lru_cache
 from typing import Callable, Mapping, Sequence
 
 import numpy as np
@@ -668,6 +669,12 @@ def _finger_points(hand: HandModel, ch: Chain, q: np.ndarray, joints: Sequence[i
 def task_points(tasks: Sequence[VectorTask]) -> tuple[list[Point], np.ndarray]:
     """The points of ``tasks`` that move with the joints (tips and knuckles, in order of first use; the palm and the
     finger bases are fixed in the hand frame) and the incidence D (K, P): task k's Jacobian is Σ_p D[k, p]·J_p."""
+    pts, D = _task_points(tuple(tasks))     # (every evaluation of a solve asks: 2 % of Shadow DexPilot's solve)
+    return list(pts), D.copy()
+
+
+@lru_cache(maxsize=64)
+def _task_points(tasks: tuple[VectorTask, ...]) -> tuple[tuple[Point, ...], np.ndarray]:
     pts: list[Point] = []
     for t in tasks:
         for p in (t.origin, t.task):
@@ -679,7 +686,7 @@ def task_points(tasks: Sequence[VectorTask]) -> tuple[list[Point], np.ndarray]:
             D[k, pts.index(t.task)] += 1.0
         if t.origin in pts:
             D[k, pts.index(t.origin)] -= 1.0
-    return pts, D
+    return tuple(pts), D
 
 
 def _points_fk(hand: HandModel, tasks: Sequence[VectorTask], q: np.ndarray, chains: Mapping[str, Chain] | None = None):
