@@ -64,10 +64,12 @@ def lin(X: np.ndarray, M: np.ndarray) -> np.ndarray:
         cols = _LIN_TERMS[key] = tuple(_terms(M[:, c]) for c in range(M.shape[1]))
         if len(_LIN_TERMS) > 4096:
             _LIN_TERMS.clear()
-    out = np.empty(X.shape[:-1] + (M.shape[1],))
+    # columns without terms stay zero (a finger's Jacobian over a solve's variables: most are another finger's)
+    out = (np.zeros if any(not t for t in cols) else np.empty)(X.shape[:-1] + (M.shape[1],))
     Xt = np.moveaxis(X, -1, 0)
     for c, terms in enumerate(cols):
-        out[..., c] = _combine(terms, Xt)
+        if terms:
+            out[..., c] = _combine(terms, Xt)
     return out
 
 
