@@ -52,11 +52,6 @@ CHUNK = 32
 # (Shadow), jumps and fingertip errors unchanged (0 / 2, 0.0000 mm); chunks of 4 or a stride of 2048 gain no more
 SMOOTHED_CHUNK = 8
 SMOOTHED_STRIDE = 1024
-# ... and those warm starts solve only every KEY_STRIDE-th frame of a trial; the frames between two keys start the
-# coupled solve from the keys' interpolation (``solve_keyed_sequence``).  On the benchmark's 10,000-frame position
-# sequences: 0.76 instead of 1.00 s (Allegro), 0.91 instead of 1.03 s (Shadow) for warm starts + coupled solve +
-# polish, 0 and 0 jumps instead of 0 and 2; every 8th frame left residuals above 1e-6 m on human24 paths
-KEY_STRIDE = 4
 
 
 @dataclass
@@ -619,46 +614,6 @@ def solve_sequence(hand: HandModel, targets: np.ndarray, fingers: Sequence[str],
             progress(rows.size)
     res = _max_err(ferr)
     return IKResult(q, ferr, res, iters, np.nan_to_num(res, nan=np.inf) < tol, tuple(fingers))
-
-
-def solve_keyed_sequence(hand: HandModel, targets: np.ndarray, fingers: Sequence[str], seq: np.ndarray, *,
-                         key_stride: int = KEY_STRIDE, span: int = 512, pos0: int = 0,
-                         history: Mapping[int, tuple[np.ndarray, float]] | None = None,
-                         progress: Callable[[int], None] | None = None, **kw) -> tuple[IKResult, np.ndarray, np.ndarray]:
-    """Starts for the coupled solve of sequences: ``solve_sequence`` (``kw``: its levels, tolerances) on the key
-    frames only — a trial's positions p with p % key_stride == 0, a sequence of their own in key index p // key_stride
-    (``pos0``, ``history``: a continued trial, in key indices) — and every other frame from the linear interpolation
-    of the keys before and after it in the same span of ``span`` frames (the coupled solve's chunk; after a span's
-    last key, that key), so a frame's start does not depend on where a table is cut into pieces.
-
-    Returns the keys' result (rows ``keys``), the row indices of the keys, and the starts q0 (N, n) of every row."""
-    seq = np.asarray(seq)
-    N = len(seq)
-    pos = sequence_positions(seq)
-    first = np.cumsum(np.r_[True, seq[1:] != seq[:-1]]) == 1 if N else np.zeros(0, bool)
-    pos[first] += pos0
-    keys = np.flatnonzero(pos % key_stride == 0)
-    kpos0 = -(-pos0 // key_stride)               # key index of the first key at or after pos0
-    r = solve_sequence(hand, targets[keys], fingers, seq[keys], pos0=kpos0, history=history, **kw)
-    q0 = np.empty((N, hand.n_joints))
-    q0[keys] = r.q
-    if not keys.size and N:   # a short piece between two keys: from the key before it (the piece before's last)
-        q0[:] = history[kpos0 - 1][0]
-    elif keys.size < N:
-        trial = np.cumsum(np.r_[True, seq[1:] != seq[:-1]])   # a trial's number, as the keys' runs
-        kl = np.searchsorted(keys, np.arange(N), side="right") - 1           # the last key at or before each row
-        kr = np.minimum(kl + 1, keys.size - 1)
-        has_l = (kl >= 0) & (trial[keys[np.maximum(kl, 0)]] == trial)
-        kl = np.maximum(kl, 0)
-        inner = has_l & (trial[keys[kr]] == trial) & (pos[keys[kr]] // span == pos[keys[kl]] // span) & (kr > kl)
-        w = np.where(inner, (pos - pos[keys[kl]]) / np.maximum(pos[keys[kr]] - pos[keys[kl]], 1), 0.0)[:, None]
-        # no key before a row in its trial (a piece that starts between keys): the key after it
-        src_l = np.where(has_l, kl, kr)
-        q0[:] = np.where(inner[:, None], r.q[kl] * (1 - w) + r.q[kr] * w, r.q[src_l])
-        q0[keys] = r.q
-    if progress:
-        progress(N)
-    return r, keys, q0
 
 
 # --------------------------------------------------------------------------- vector tasks: the solver of every objective

@@ -16,7 +16,6 @@ from .handmodel import HandModel, manipulability
 from .ik import (  # noqa: F401  (public solver API)
     CHUNK,
     COARSE_STRIDE,
-    KEY_STRIDE,
     SMOOTHED_CHUNK,
     SMOOTHED_STRIDE,
     IKResult,
@@ -24,7 +23,6 @@ from .ik import (  # noqa: F401  (public solver API)
     continuation_anchors,
     sequence_positions,
     solve_ik,
-    solve_keyed_sequence,
     solve_sequence,
 )
 from .rigid import kabsch
@@ -487,17 +485,7 @@ def _retarget_frame(robot, df, fingers, targets, *, lengths, method, tol, refere
                           "stall_tol": INIT_STALL}
             # the warm-start levels: shorter chunks when the coupled solve below joins the postures up (SMOOTHED_CHUNK)
             chunk, stride = (SMOOTHED_CHUNK, SMOOTHED_STRIDE) if lam > 0 else (CHUNK, COARSE_STRIDE)
-            keyed = objective == "position" and lam > 0
-            kpos = None
-            if keyed:
-                # warm starts on every KEY_STRIDE-th frame, the others started from their keys' interpolation: the
-                # coupled solve below starts from every frame anyway (solve_keyed_sequence)
-                r, kidx, q_start = solve_keyed_sequence(h, init, fingers, sq, span=int(sm["chunk"]), method=method,
-                                                        tol=tol, progress=progress, pos0=pos0,
-                                                        history=c_in.get("history"), chunk=chunk,
-                                                        coarse_stride=stride, **kw)
-                kpos = pos[kidx] // KEY_STRIDE
-            elif objective == "position":
+            if objective == "position":
                 r = solve_sequence(h, init, fingers, sq, method=method, tol=tol, progress=progress, pos0=pos0,
                                    history=c_in.get("history"), chunk=chunk, coarse_stride=stride, **kw)
             else:
@@ -505,11 +493,7 @@ def _retarget_frame(robot, df, fingers, targets, *, lengths, method, tol, refere
                 r = solve_ik(h, init, fingers, None, method=method, tol=tol, **kw)
                 if progress:
                     progress(sub.size)
-            qs = q_start if keyed else r.q
-            it0 = r.iterations
-            if keyed:
-                it0 = np.zeros(sub.size, np.int64)
-                it0[kidx] = r.iterations
+            qs = r.q
             q_coupled = None
             if ob is not None:
                 rt_ = solve_tasks(h, ob.tasks, ob.targets, ob.weights, qs, sq, huber_delta=ob.huber_delta,
@@ -517,7 +501,7 @@ def _retarget_frame(robot, df, fingers, targets, *, lengths, method, tol, refere
                                   pos0=pos0, q_before=c_in.get("q_coupled"))
                 qs = rt_.q
                 q_coupled = qs[-1].copy()
-                iters[sub] = it0 + rt_.iterations
+                iters[sub] = r.iterations + rt_.iterations
                 if objective == "position":
                     # polish each frame back onto its targets by minimum-norm steps: exact again, and on a redundant
                     # finger the steps leave the smooth null-space choice where the coupled solve put it (the tip
@@ -539,12 +523,10 @@ def _retarget_frame(robot, df, fingers, targets, *, lengths, method, tol, refere
                 # pose, the low-pass output and DexPilot's projection state of the last frame
                 end = pos0 + sub.size
                 hist = dict(c_in.get("history") or {})
-                # the warm starts' anchors: in key indices for the keyed warm starts
-                hpos, hend = (kpos, -(-end // KEY_STRIDE)) if keyed else (pos, end)
                 if objective == "position":
-                    hist.update({int(p): (r.q[i].copy(), float(r.residual[i])) for i, p in enumerate(hpos.tolist())
-                                 if p >= hend - stride - 1})
-                carry_out = {"pos0": end, "history": {a: hist[a] for a in continuation_anchors(hend, chunk, stride)
+                    hist.update({int(p): (r.q[i].copy(), float(r.residual[i])) for i, p in enumerate(pos.tolist())
+                                 if p >= end - stride - 1})
+                carry_out = {"pos0": end, "history": {a: hist[a] for a in continuation_anchors(end, chunk, stride)
                                                       if a in hist},
                              "q_coupled": q_coupled if ob is not None else None, "y": y_last,
                              "proj": ob.proj_last if ob is not None else None}

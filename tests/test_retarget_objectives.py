@@ -92,33 +92,6 @@ def test_smoothing_removes_jumps_on_a_redundant_hand_and_stays_exact():
     assert sm["residual_m"].median() < 1e-7 and sm["residual_m"].max() < 1e-4  # position still exact
 
 
-def test_keyed_warm_starts_interpolate_between_keys_of_one_span():
-    h = load_hand("human24")
-    q = h.random_path(300, 4, 5)
-    tips = h.fingertips(q)
-    seq = np.r_[np.zeros(170, int), np.ones(130, int)]          # two trials: positions 0..169 and 0..129
-    r, keys, q0 = ik.solve_keyed_sequence(h, tips, h.fingers, seq, key_stride=4, span=64, chunk=8, coarse_stride=64)
-    pos = rt.sequence_positions(seq)
-    np.testing.assert_array_equal(keys, np.flatnonzero(pos % 4 == 0))
-    np.testing.assert_array_equal(q0[keys], r.q)
-    assert np.nanmax(r.residual) < 1e-6                                   # the keys are solved
-    k = {int(i): j for j, i in enumerate(keys)}
-    np.testing.assert_allclose(q0[5], 0.75 * r.q[k[4]] + 0.25 * r.q[k[8]], atol=1e-15)
-    for row in (61, 62, 63):   # after span 0's last key (60): that key; the next key (64) is in the next span
-        np.testing.assert_array_equal(q0[row], r.q[k[60]])
-    for row in (169, 168):     # the end of trial 0 holds its last key (168), never trial 1's first
-        np.testing.assert_array_equal(q0[row], r.q[k[168]])
-    np.testing.assert_allclose(q0[171], 0.75 * r.q[k[170]] + 0.25 * r.q[k[174]], atol=1e-15)   # trial 1: positions 0 and 4
-    # trial 0 continued from position 130 (a piece after 130 frames), its warm starts' anchors in key indices (the
-    # key before: index 32, position 128): the same keys from 132 on; the rows before the first key from the key after
-    hist = {a: (r.q[a], float(r.residual[a])) for a in ik.continuation_anchors(-(-130 // 4), 8, 64)}
-    r2, keys2, q2 = ik.solve_keyed_sequence(h, tips[130:170], h.fingers, np.zeros(40, int), key_stride=4, span=64,
-                                            pos0=130, history=hist, chunk=8, coarse_stride=64)
-    np.testing.assert_array_equal(keys2, np.arange(2, 40, 4))
-    np.testing.assert_allclose(r2.q, r.q[33:43], atol=1e-12)
-    assert np.array_equal(q2[0], r2.q[0]) and np.array_equal(q2[1], r2.q[0])
-
-
 def test_chunk_boundaries_continue_from_the_previous_solution():
     h = load_hand("human24")
     q = h.random_path(600, 6, 3)
