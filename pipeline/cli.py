@@ -8,7 +8,6 @@ from __future__ import annotations
 import gc
 import importlib
 import os
-import signal
 import sys
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -29,7 +28,7 @@ from typer.models import OptionInfo
 
 from handpipe.schemas import SchemaError
 
-from . import commands, options, ui
+from . import commands, executors, interrupts, options, ui
 from . import config as config_mod
 from .errors import HandpipeError, cli_message
 
@@ -269,11 +268,8 @@ def _interrupted() -> int:
     # "unhandled KeyboardInterrupt" flag set although it was handled: the interpreter then kills itself with
     # SIGINT at exit (status -2, not 130).  Every exec() of source text that completes clears the flag.
     exec("None")  # noqa: S102
+    interrupts.clear()
     return 130
-
-
-def _on_sigterm(signum, frame):  # noqa: ARG001 — signal handler signature
-    raise KeyboardInterrupt
 
 
 # OpenBLAS threads, unless the user sets them: handpipe runs its work in partition processes and its matrices are
@@ -308,14 +304,13 @@ def _run(argv: list[str] | None) -> int:
     from . import runner, snapshot
 
     runner.ACTIVE.clear()
-    try:
-        prev_term = signal.signal(signal.SIGTERM, _on_sigterm)
-    except ValueError:  # not the main thread (embedded use): leave signals alone
-        prev_term = None
+    prev_signals = interrupts.install()   # Ctrl-C and SIGTERM raise KeyboardInterrupt and set a latch
     try:
         with snapshot.session():   # every read of a dataset in this command comes from one snapshot
             rv = root_command().main(args=argv, prog_name="handpipe", standalone_mode=False)
-        if rv == 130:   # Typer turns Ctrl-C into exit code 130 and returns it
+        # Typer turns Ctrl-C into exit code 130 and returns it; a latched interrupt that library code swallowed
+        # after the runner's last check (the commit is done then) is still an interrupt
+        if rv == 130 or interrupts.pending():
             return _interrupted()
         return rv if isinstance(rv, int) else 0
     except HandpipeError as e:
@@ -343,8 +338,8 @@ def _run(argv: list[str] | None) -> int:
         return 1
     finally:
         snapshot.release_all_pins()
-        if prev_term is not None:
-            signal.signal(signal.SIGTERM, prev_term)
+        executors.join_pools()   # the worker processes of a pool shut down without waiting: gone before exit
+        interrupts.restore(prev_signals)
 
 
 if __name__ == "__main__":

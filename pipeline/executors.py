@@ -8,6 +8,7 @@ import os
 from contextlib import contextmanager
 from typing import Any, Callable, Sequence
 
+from . import interrupts
 from .errors import HandpipeError
 
 SCHEDULER_ENV = "HANDPIPE_SCHEDULER"
@@ -75,6 +76,7 @@ def partition_executor(jobs: int = 1, scheduler: str | None = None, n_tasks: int
         except BaseException:
             # Ctrl-C / SIGTERM / a failed task: stop the workers now instead of waiting for their tasks
             procs = list((getattr(ex, "_processes", None) or {}).values())
+            _LINGERING.append(getattr(ex, "_executor_manager_thread", None))
             ex.shutdown(wait=False, cancel_futures=True)
             for p in procs:
                 p.terminate()
@@ -82,7 +84,8 @@ def partition_executor(jobs: int = 1, scheduler: str | None = None, n_tasks: int
         finally:
             blas.restore_original_limits()
         # every task has finished: the workers exit on their own while the command commits (waiting for their
-        # interpreters to shut down took 10-16 ms of the commit's path); the interpreter joins them at exit
+        # interpreters to shut down took 10-16 ms of the commit's path); the CLI joins them at the end
+        _LINGERING.append(getattr(ex, "_executor_manager_thread", None))
         ex.shutdown(wait=False)
         return
     import logging
@@ -136,6 +139,21 @@ def partition_executor(jobs: int = 1, scheduler: str | None = None, n_tasks: int
         yield client.get_executor(retries=TASK_RETRIES, pure=False)
 
 
+# the manager threads of process pools shut down without waiting: joined at the end of the command (join_pools).
+# Left to the interpreter's exit, concurrent.futures' atexit hook can write to a pool's wake-up pipe while the
+# manager thread closes it (CPython 3.11: "Exception ignored … OSError: [Errno 9] Bad file descriptor" after a
+# Ctrl-C, ~1 run in 100 of tests/test_faults.py's Ctrl-C test on a loaded host)
+_LINGERING: list[Any] = []
+
+
+def join_pools(timeout: float = 10.0) -> None:
+    """Wait for the process pools this command shut down without waiting (their workers are exiting)."""
+    while _LINGERING:
+        t = _LINGERING.pop()
+        if t is not None:
+            t.join(timeout)
+
+
 def _forkserver_preload() -> None:
     """What the fork server imports before it forks the workers: distributed, and what the command already
     imported for its tasks (handpipe's stages, schemas and partition modules, numpy, pyarrow, OpenCV), as a
@@ -170,6 +188,7 @@ def run_partitions(ex, fn: Callable[[Any], Any], items: Sequence[Any],
         out = []
         for it in items:
             out.append(fn(it))
+            interrupts.check()   # a Ctrl-C that library code swallowed (pipeline/interrupts.py) stops between tasks
             if progress:
                 progress(1)
         return out
@@ -186,6 +205,7 @@ def run_partitions(ex, fn: Callable[[Any], Any], items: Sequence[Any],
     try:
         for f in as_completed(futs):
             results[futs[f]] = f.result()
+            interrupts.check()
             if progress:
                 progress(1)
     except BaseException:

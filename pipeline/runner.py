@@ -26,7 +26,7 @@ from urllib.parse import quote
 
 from handpipe.schemas import load_table_schema
 
-from . import catalog, io, snapshot
+from . import catalog, interrupts, io, snapshot
 from .errors import HandpipeError
 
 MANIFEST = "manifest.json"
@@ -416,6 +416,7 @@ def run_stage(
             try:
                 ctx = StageContext(staging, rels)
                 result = compute(ctx) if _compute_takes_ctx(compute) else compute()
+                interrupts.check()   # a Ctrl-C that library code swallowed while computing stops the run here
                 if files is None:
                     files = hashing.result()
                     fp = fingerprint(stage, params, files, table_hashes)
@@ -454,6 +455,7 @@ def run_stage(
                     }
                     return {**prev_m, "handpipe_manifest": 1, "runs": list(prev_m.get("runs", [])) + [record]}
 
+                interrupts.check()
                 n = snapshot.commit(dataset, run_id, entries, make_manifest)
             finally:
                 shutil.rmtree(staging, ignore_errors=True)
@@ -570,6 +572,7 @@ def write_outputs(out: Path, result: StageOutput, stage: str, log: Callable[[str
             base = Path(rel).name
             (tmp_root / base).write_bytes(data)
             staged.append((Path(rel).stem, tmp_root / base, out / base))
+        interrupts.check()   # nothing renamed into place after a Ctrl-C that library code swallowed
         for _, tmp, final in staged:
             io.replace_path(tmp, final)
     finally:

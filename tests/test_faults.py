@@ -422,3 +422,44 @@ def test_ctrl_c_while_a_class_is_created_is_an_interrupt(monkeypatch):
     monkeypatch.setattr(cli, "root_command", lambda: Other())
     with pytest.raises((RuntimeError, ValueError)):   # any other error in __set_name__ is not an interrupt
         cli.main(["fit", "retarget"])
+
+
+def _swallowed_ctrl_c() -> None:
+    """A Ctrl-C that library code catches and ignores (Cython's module init does, while scipy imports)."""
+    try:
+        signal.raise_signal(signal.SIGINT)
+    except KeyboardInterrupt:
+        pass
+
+
+@pytest.mark.parametrize("where", ["compute", "staging"])
+def test_a_ctrl_c_that_library_code_swallows_still_stops_the_command(glove_case, tmp_path, run_cli, monkeypatch, where):
+    """The handler latches the interrupt (pipeline/interrupts.py): the runner raises it again before the commit,
+    so the command says the one line, exits 130 and the dataset keeps its old snapshot."""
+    import functools
+
+    from handpipe.pipeline import runner
+
+    ds = tmp_path / "ds"
+    shutil.copytree(glove_case["base"], ds, symlinks=True)
+    if where == "compute":
+        real = runner.run_stage
+
+        def run_stage(stage, dataset, params, files, compute, **kw):
+            @functools.wraps(compute)
+            def swallowing(*a):
+                out = compute(*a)
+                _swallowed_ctrl_c()
+                return out
+            return real(stage, dataset, params, files, swallowing, **kw)
+        monkeypatch.setattr(runner, "run_stage", run_stage)
+    else:   # after the tables are staged, before the commit
+        real_fp = snapshot.fault_point
+        monkeypatch.setattr(snapshot, "fault_point", lambda n: _swallowed_ctrl_c() if n == 1 else real_fp(n))
+    before = signal.getsignal(signal.SIGINT)
+    code, out, err = run_cli(*glove_case["args"], "--out", str(ds), "--jobs", "1")
+    assert code == 130 and err.strip() == f"interrupted; {ds} unchanged", err
+    assert state(ds, glove_case["rels"])["tables"] == glove_case["old"]["tables"] and snapshot.leftovers(ds) == []
+    assert signal.getsignal(signal.SIGINT) is before   # the command's handler is gone again
+    monkeypatch.undo()
+    assert run_cli(*glove_case["args"], "--out", str(ds), "--jobs", "1")[0] == 0   # nothing latched for the next command

@@ -136,6 +136,26 @@ def test_same_tables_with_jobs_1_jobs_2_and_a_local_cluster(recordings, tmp_path
     assert b"handpipe.schema" in b"".join(pq.read_schema(f).metadata)
 
 
+def test_a_command_stopped_while_its_workers_run_leaves_no_pool_thread_behind(recordings, tmp_path, monkeypatch):
+    """Ctrl-C while the worker processes run: the pool is shut down without waiting and its workers terminated,
+    and the CLI joins the pool's manager thread before it returns.  Left to the interpreter's exit,
+    concurrent.futures' atexit hook could race that thread closing its wake-up pipe: an 'OSError: Bad file
+    descriptor' traceback after the one-line message (seen ~1 run in 100 on a loaded host)."""
+    import threading
+    from concurrent.futures import process
+
+    from handpipe.pipeline import interrupts
+
+    def ctrl_c_after_the_first_task():
+        raise KeyboardInterrupt
+    monkeypatch.setattr(interrupts, "check", ctrl_c_after_the_first_task)
+    code, out, err = run_cli("ingest", "glove", str(recordings), "--out", str(tmp_path / "ds"), "--chunk-mb", "0.2",
+                             "--jobs", "2")
+    assert code == 130 and err.strip() == f"interrupted; {tmp_path / 'ds'} unchanged", err
+    left = [t for t in threading.enumerate() if isinstance(t, process._ExecutorManagerThread) and t.is_alive()]
+    assert left == [], left
+
+
 def test_local_cluster_workers_come_ready_from_a_fork_server():
     """--scheduler local:N: each worker is forked by a fork server (not by this process, whose other threads may hold
     locks; not spawned, which imports everything again per worker) that has imported handpipe's modules already."""
