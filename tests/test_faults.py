@@ -456,10 +456,15 @@ def test_a_ctrl_c_that_library_code_swallows_still_stops_the_command(glove_case,
     else:   # after the tables are staged, before the commit
         real_fp = snapshot.fault_point
         monkeypatch.setattr(snapshot, "fault_point", lambda n: _swallowed_ctrl_c() if n == 1 else real_fp(n))
-    before = signal.getsignal(signal.SIGINT)
-    code, out, err = run_cli(*glove_case["args"], "--out", str(ds), "--jobs", "1")
-    assert code == 130 and err.strip() == f"interrupted; {ds} unchanged", err
-    assert state(ds, glove_case["rels"])["tables"] == glove_case["old"]["tables"] and snapshot.leftovers(ds) == []
-    assert signal.getsignal(signal.SIGINT) is before   # the command's handler is gone again
+    # Ctrl-C's default action, as in a terminal: a test run started in the background (`make test &`) ignores
+    # SIGINT, and the command leaves an ignored SIGINT ignored
+    ignored = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        code, out, err = run_cli(*glove_case["args"], "--out", str(ds), "--jobs", "1")
+        assert code == 130 and err.strip() == f"interrupted; {ds} unchanged", err
+        assert state(ds, glove_case["rels"])["tables"] == glove_case["old"]["tables"] and snapshot.leftovers(ds) == []
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler   # the command's handler is gone again
+    finally:
+        signal.signal(signal.SIGINT, ignored)
     monkeypatch.undo()
     assert run_cli(*glove_case["args"], "--out", str(ds), "--jobs", "1")[0] == 0   # nothing latched for the next command
