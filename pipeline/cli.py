@@ -5,6 +5,7 @@ Commands only parse options, call stages through the runner and print; every
 """
 from __future__ import annotations
 
+import errno
 import gc
 import importlib
 import os
@@ -334,7 +335,13 @@ def _run(argv: list[str] | None) -> int:
         return e.exit_code
     except OSError as e:   # disk full, permission, a vanished file: one line naming the path
         where = e.filename or "handpipe"
-        _print_error(f"{where}: {e.strerror or e}" + (f" ({e.filename2})" if getattr(e, "filename2", None) else ""))
+        hint = ""
+        if isinstance(e, PermissionError):
+            hint = "; expected a path this user may write (check the permissions of the dataset or output directory)"
+        elif e.errno == errno.ENOSPC:
+            hint = "; free some space or write the dataset elsewhere (--out)"
+        _print_error(f"{where}: {e.strerror or e}" + (f" ({e.filename2})" if getattr(e, "filename2", None) else "")
+                     + hint)
         return 1
     finally:
         snapshot.release_all_pins()

@@ -68,6 +68,8 @@ def _tips_facts(p: dict, source: str) -> dict:
     from handpipe.stages.retarget_table import check_fingertips
 
     empty = _empty_like(p)
+    if "sample" not in empty.column_names and "frame" in empty.column_names:
+        empty = empty.append_column("sample", empty.column("frame"))  # as each piece does: a keypoints table has frames
     empty, _ = check_fingertips(empty, source)
     cols = rt.tip_columns(empty)
     if not cols:
@@ -104,12 +106,28 @@ def _resolve_robot(robot: str, tips: Optional[str]) -> HandModel:
         # the model file by its absolute path: the tables record it (robot_source) for the report and
         # `fit synergies`, which may run from another directory
         robot = str(Path(robot).resolve())
+    _check_hand_name(robot, "--robot")
+    if tips and not robot.lower().endswith((".urdf", ".xml")):
+        raise InputError(f"--tips: fingertip links name links of a URDF hand, found --robot {robot}, whose fingertips "
+                         "its model fixes (leave --tips out, or pass the robot's .urdf)", param="tips")
     try:
         return load_hand(robot, tips=parse_tips(tips)) if tips else load_hand(robot)
     except HandModelError:
         raise
     except Exception as e:
         raise HandpipeError(f"--robot {robot}: could not load the hand model ({e})") from e
+
+
+def _check_hand_name(name: str, flag: str) -> None:
+    """A hand flag's value: a shipped model's name or a model file (.urdf, .json, .yaml)."""
+    from handpipe.schemas import DATA_FILE_SUFFIXES, shipped_names
+
+    p = Path(name)
+    if p.suffix.lower() in (*DATA_FILE_SUFFIXES, ".urdf", ".xml") or p.is_file() or name in shipped_names("hands"):
+        return
+    raise InputError(f"{flag} {name!r}: expected a shipped hand ({', '.join(shipped_names('hands'))}) or a model file "
+                     "(.urdf, .json, .yaml)" + (", or auto / none" if flag == "--align" else ""),
+                     param=flag.lstrip("-"))
 
 
 # --------------------------------------------------------------------------- fit retarget
@@ -130,7 +148,7 @@ def retarget_cmd(
     align_fingers: bool = typer.Option(False, "--align-fingers/--align-hand", help="--align-fingers: match the open hands finger by finger (each reference finger's base, open line and curl onto the robot finger's, lengths scaled) instead of one rigid transform for the hand (the default). For hands whose finger bases are laid out differently from the subject's, e.g. DEXMART vs human24 (docs/retarget.md)."),
     objective: str = typer.Option("position", "--objective", help="position (fingertips onto the robot's; offline data, default), vector (scaled wrist -> fingertip and other vectors of the retargeting config, Huber loss; hands of another size, teleoperation) or dexpilot (thumb-finger and wrist-tip vectors; close pinches are projected so they close). See docs/retargeting.md."),
     config: Optional[Path] = typer.Option(None, "--config", help="Retargeting config (YAML/JSON) whose fields override the robot's own (schemas/retarget/<robot>.json, or <urdf>.retarget.json from `hands add`): vectors, scaling, Huber delta, DexPilot distances and weights, smoothing step_weight and chunk."),
-    keypoints: Optional[Path] = typer.Option(None, "--keypoints", help="21-keypoint table (Parquet/CSV: subject, [session, trial,] frame, J_x/J_y/J_z in metres, hand frame, canonical names wrist, thumb_cmc ... little_tip) as the input instead of fingertips: its tips are the targets, its other keypoints feed vector objectives."),
+    keypoints: Optional[Path] = typer.Option(None, "--keypoints", help="21-keypoint table (Parquet/CSV: subject, [session, trial,] frame [, sample: default frame], J_x/J_y/J_z in metres, hand frame, canonical names wrist, thumb_cmc ... little_tip) as the input instead of fingertips: its tips are the targets, its other keypoints feed vector objectives."),
     smooth: bool = typer.Option(True, "--smooth/--no-smooth", help="Sequences (a frame column): couple neighbouring frames by the config's step regulariser (smoothing.step_weight) so redundant fingers do not jump between equivalent postures. --no-smooth: each frame on its own (position: the fastest, exact)."),
     lowpass_alpha: Optional[float] = options.number(None, "--lowpass", gt=0, le=1, help="Exponential low-pass filter of the joint trajectories, y = ALPHA*q + (1-ALPHA)*y_prev per trial (0 < ALPHA <= 1; 1 = off). Default off."),
     jobs: int = options.number(1, "--jobs", "-j", ge=0, le=4096, integer=True, help="Local worker processes, one recording each (0: one per CPU). The table is the same whatever the number."),
@@ -147,24 +165,35 @@ def retarget_cmd(
     t0 = time.perf_counter()
     if method not in ("dls", "clik", "joint-map"):
         raise HandpipeError(f"--method: expected dls, clik or joint-map, found {method!r}")
-    if dataset is None and fingertips is None:
-        raise HandpipeError("expected --in DATASET or --fingertips FILE, found neither")
+    if keypoints is not None and fingertips is not None:
+        raise HandpipeError("expected --fingertips FILE or --keypoints FILE, found both")
+    if method == "joint-map" and (fingertips or keypoints) is not None:
+        raise HandpipeError("--method joint-map maps glove joint angles: expected --in DATASET with glove/, not "
+                            f"{'--fingertips' if fingertips is not None else '--keypoints'}")
+    if dataset is None and fingertips is None and keypoints is None:
+        raise HandpipeError("expected --in DATASET, --fingertips FILE or --keypoints FILE, found none of them")
     target_ds = out or dataset
     if target_ds is None:
-        raise HandpipeError("--fingertips without --in: expected --out DATASET for retarget/<robot>.parquet")
+        raise HandpipeError(f"{'--keypoints' if keypoints is not None else '--fingertips'} without --in: expected --out DATASET for retarget/<robot>.parquet")
     if dataset is not None and not dataset.is_dir():
         raise HandpipeError(f"{dataset}: expected a dataset directory, found nothing there")
     if objective not in rt_config.OBJECTIVES:
         raise HandpipeError(f"--objective: expected one of {', '.join(rt_config.OBJECTIVES)}, found {objective!r}")
     if method == "joint-map" and objective != "position":
         raise HandpipeError(f"--method joint-map maps joints directly: expected --objective position, found {objective!r}")
-    if keypoints is not None and fingertips is not None:
-        raise HandpipeError("expected --fingertips FILE or --keypoints FILE, found both")
     fingertips = fingertips if keypoints is None else keypoints
     hand = _resolve_robot(robot, tips)
     if not tips:
         hand = rt_config.with_config_tips(hand)
     cfg = rt_config.load_config(hand, config)
+    ctips = cfg.get("tips")
+    if not tips and config is not None and isinstance(ctips, dict) and ctips and ctips != hand.meta.get("tips"):
+        # fingertip links named by the --config file (as by a config beside the URDF): the hand with those tips
+        if not str(hand.meta.get("file") or "").lower().endswith((".urdf", ".xml")):
+            raise InputError(f"{config}: field tips: expected no tips for {hand.name}, whose fingertips its model "
+                             "fixes (tips name links of a URDF hand)", param="config")
+        hand = _resolve_robot(robot, ",".join(f"{f}={link}" for f, link in ctips.items()))
+        cfg = rt_config.load_config(hand, config)
     name = hand.name
     if hand.meta.get("proposal"):
         ui.info(f"{name}: {hand.meta['proposal']}")
@@ -183,9 +212,12 @@ def retarget_cmd(
         input_tables.append("subjects")
     lengths = {}
     if subj_df is not None:   # (pandas only with a subjects table: a fingertips input is read and solved without it)
-        from handpipe.stages.subjects import subject_lengths
+        from handpipe.stages.subjects import check_subject_lengths
 
-        lengths = subject_lengths(subj_df)
+        lengths, subj_notes = check_subject_lengths(subj_df, str(subjects or dataset / catalog.TABLES["subjects"].path))
+        if scale:
+            for n in subj_notes:
+                ui.warn(n)
 
     # the input is streamed piece by piece (pipeline/retarget_pieces.py): here only where it is
     source = ""
@@ -221,8 +253,6 @@ def retarget_cmd(
         input_tables.append("glove")
         source = str(dataset / "glove")
 
-    if method == "joint-map" and fingertips is not None:
-        raise HandpipeError("--method joint-map maps glove joint angles: expected --in DATASET with glove/, not --fingertips")
     ref_name = None
     if align == "auto":
         ref_name = "human24"
@@ -231,6 +261,7 @@ def retarget_cmd(
             if len(models) == 1:
                 ref_name = models.pop()
     elif align != "none":
+        _check_hand_name(align, "--align")
         ref_name = align
     reference = load_hand(ref_name) if ref_name else None
     params = {"robot": name, "robot_source": hand.source, "tips": hand.meta.get("tips"), "method": method, "scale": scale,

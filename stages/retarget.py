@@ -442,6 +442,10 @@ def _retarget_frame(robot, df, fingers, targets, *, lengths, method, tol, refere
         raise ValueError("retarget_frame: a continued piece (carry) must hold one trial")
     for s in subj[np.sort(np.unique(subj, return_index=True)[1])]:   # in order of appearance
         rows = np.flatnonzero(subj == s)
+        if lengths and not (lengths.get(s) or {}):
+            n = f"subject {s}: no finger lengths (subjects table or open-hand frames): robot not scaled for it"
+            if n not in notes:
+                notes.append(n)
         h, fmap = subject_robot(robot, reference, (lengths or {}).get(s), fingers, per_finger)
         targets[rows] = fmap.apply(targets[rows], fingers)
         self_align[str(s)] = fmap.rms

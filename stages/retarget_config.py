@@ -252,7 +252,9 @@ def validate(d: Mapping, hand: HandModel, src: str, partial: bool = False) -> di
     dp = _section(src, d, "dexpilot")
     for k, v in dp.items():
         if k == "fingers":
-            if not (isinstance(v, list) and len(v) >= 2 and all(f in hand.fingers for f in v) and len(set(v)) == len(v)):
+            # the thumb first: DexPilot's vectors pair it with every other finger (Handa et al.)
+            if not (isinstance(v, list) and len(v) >= 2 and all(f in hand.fingers for f in v) and len(set(v)) == len(v)
+                    and (v[0] == "thumb" or "thumb" not in hand.fingers)):
                 raise InputError(f"{src}: field dexpilot.fingers: expected 2 to 5 distinct fingers of {hand.name} "
                                  f"({', '.join(hand.fingers)}), thumb first, found {v!r}")
         elif k in ("scaling", "wrist_weight"):

@@ -103,6 +103,65 @@ def subjects_frame(subjects: list[Subject], models: dict | None = None) -> pd.Da
     return pd.DataFrame(rows)
 
 
+# a human finger from the palm base to the tip (Ficuciello et al. Table 2: 115-200 mm); outside this the table is not
+# in metres (or not finger lengths)
+FINGER_LENGTH_RANGE_M = (0.02, 0.4)
+
+
+def check_subject_lengths(subjects: pd.DataFrame, src: str) -> tuple[dict[str, dict[str, float]], list[str]]:
+    """Finger lengths (m) per subject of a subjects table given for scaling, checked: a ``subject`` column, at least
+    one ``{finger}_length_m`` column of numbers in metres, a subject on several rows only with the same lengths.
+    Returns the lengths (as ``subject_lengths``) and notes on the fingers left unscaled (a column or value missing)."""
+    from handpipe.schemas.errors import InputError
+
+    if "subject" not in subjects.columns:
+        raise InputError(f"{src}: expected a 'subject' column in the subjects table, found columns "
+                         f"{list(subjects.columns)[:12]}")
+    cols = [f"{f}_length_m" for f in FINGERS]
+    have = [c for c in cols if c in subjects.columns]
+    if not have:
+        raise InputError(f"{src}: expected finger length columns {', '.join(cols)} (m) in the subjects table, found "
+                         f"none (columns {list(subjects.columns)[:12]})")
+    if subjects["subject"].isna().any():
+        i = int(np.flatnonzero(subjects["subject"].isna().to_numpy())[0])
+        raise InputError(f"{src}: expected a subject id on every row, found an empty one on row {i + 1}")
+    vals = {}
+    for c in have:
+        v = pd.to_numeric(subjects[c], errors="coerce")
+        bad = v.isna() & subjects[c].notna()
+        if bad.any():
+            i = int(np.flatnonzero(bad.to_numpy())[0])
+            raise InputError(f"{src}: expected numbers (m) in {c}, found {subjects[c].iloc[i]!r} for subject "
+                             f"{subjects['subject'].iloc[i]}")
+        vals[c] = v.to_numpy(float)
+    lo, hi = FINGER_LENGTH_RANGE_M
+    for c, v in vals.items():
+        out = np.flatnonzero(np.isfinite(v) & ((v < lo) | (v > hi)))
+        if out.size:
+            i = int(out[0])
+            hint = " (millimetres? divide by 1000)" if v[i] > 10 else ""
+            raise InputError(f"{src}: expected finger lengths in metres ({lo}-{hi} m), found {c} {v[i]:g} for subject "
+                             f"{subjects['subject'].iloc[i]}{hint}")
+    subj = subjects["subject"].astype(str).to_numpy()
+    first: dict[str, int] = {}
+    for i, s_ in enumerate(subj.tolist()):   # one row per subject, not per frame
+        j = first.setdefault(s_, i)
+        if j != i and any(not (np.isnan(v[i]) and np.isnan(v[j])) and v[i] != v[j] for v in vals.values()):
+            raise InputError(f"{src}: expected one set of finger lengths per subject, found subject {s_} on rows "
+                             f"{j + 1} and {i + 1} with different lengths")
+    lengths = subject_lengths(subjects)
+    notes = []
+    missing: dict[str, list[str]] = {}
+    for s_ in first:
+        for f in FINGERS:
+            if f not in lengths.get(s_, {}):
+                missing.setdefault(f, []).append(s_)
+    for f, ss in missing.items():
+        who = ", ".join(ss[:5]) + (f" and {len(ss) - 5} more" if len(ss) > 5 else "")
+        notes.append(f"{src}: no {f}_length_m for subject(s) {who}: that finger keeps the model's length")
+    return lengths, notes
+
+
 def subject_lengths(subjects: pd.DataFrame | None) -> dict[str, dict[str, float]]:
     """Finger lengths (m) per calibrated subject, from the ``subjects`` table (null lengths dropped)."""
     out: dict[str, dict[str, float]] = {}

@@ -442,3 +442,110 @@ def test_seed_samples_with_their_kd_tree_pickle_for_the_workers():
     again = pickle.loads(pickle.dumps(seeds))
     after = again.nearest(X, 2)
     assert np.array_equal(before[0], after[0]) and np.array_equal(before[1], after[1])
+
+
+def _keypoint_file(h, tmp_path, n=40, wrist=(0.0, 0.0, 0.0)):
+    """A 21-keypoint CSV (no sample column: a keypoints table has frames) whose tips are dexmart's fingertips."""
+    q = h.random_path(n, 4, 11)
+    t = h.fingertips(q)
+    d = {"subject": ["S1"] * n, "trial": ["t1"] * n, "frame": np.arange(n)}
+    for k in rt.keypoint_names():
+        finger, _, part = k.partition("_")
+        p = t[:, h.fingers.index(finger)] if part == "tip" and finger in h.fingers else np.zeros((n, 3)) + 0.02
+        if k == "wrist":
+            p = np.zeros((n, 3)) + np.asarray(wrist)
+        for j, a in enumerate("xyz"):
+            d[f"{k}_{a}"] = p[:, j]
+    path = tmp_path / "kp.csv"
+    pd.DataFrame(d).to_csv(path, index=False)
+    return path
+
+
+def test_keypoints_file_without_a_dataset_as_the_docs_show_it(run_cli, tmp_path):
+    h = load_hand("dexmart")
+    kp = _keypoint_file(h, tmp_path)
+    code, out, err = run_cli("fit", "retarget", "--keypoints", str(kp), "--robot", "dexmart", "--objective", "vector",
+                             "--out", str(tmp_path / "ds"), "--align", "none", "--no-scale")
+    assert code == 0, err
+    assert len(io.read_table(tmp_path / "ds" / "retarget" / "dexmart.parquet")) == 40
+    code, out, err = run_cli("fit", "retarget", "--keypoints", str(kp), "--robot", "dexmart")
+    assert code == 1 and "--keypoints without --in: expected --out DATASET" in err
+    code, out, err = run_cli("fit", "retarget", "--robot", "dexmart", "--out", str(tmp_path / "ds"))
+    assert code == 1 and "expected --in DATASET, --fingertips FILE or --keypoints FILE" in err
+    code, out, err = run_cli("fit", "retarget", "--keypoints", str(kp), "--robot", "dexmart", "--method", "joint-map",
+                             "--out", str(tmp_path / "ds"))
+    assert code == 1 and "not --keypoints" in err
+
+
+def _subjects_csv(tmp_path, rows):
+    p = tmp_path / "subjects.csv"
+    pd.DataFrame(rows).to_csv(p, index=False)
+    return p
+
+
+def test_a_subjects_table_in_millimetres_or_with_two_sets_of_lengths_is_refused(run_cli, tmp_path):
+    h = load_hand("dexmart")
+    kp = _keypoint_file(h, tmp_path)
+    ok = {"subject": "S1", **{f"{f}_length_m": L for f, L in zip(rt.HUMAN_FINGERS_ORDER, (0.115, 0.165, 0.17, 0.16, 0.14))}}
+    cases = [
+        ([{**ok, "index_length_m": 165.0}], "expected finger lengths in metres (0.02-0.4 m), found index_length_m 165 "
+                                              "for subject S1 (millimetres? divide by 1000)"),
+        ([ok, {**ok, "ring_length_m": 0.18}], "expected one set of finger lengths per subject, found subject S1 on rows 1 "
+                                               "and 2 with different lengths"),
+        ([{"subject": "S1", "hand": "right"}], "expected finger length columns thumb_length_m"),
+        ([{**ok, "thumb_length_m": -0.1}], "found thumb_length_m -0.1 for subject S1"),
+    ]
+    for rows, msg in cases:
+        code, out, err = run_cli("fit", "retarget", "--keypoints", str(kp), "--robot", "dexmart", "--out",
+                                 str(tmp_path / "ds"), "--subjects", str(_subjects_csv(tmp_path, rows)))
+        assert code == 1 and msg in err and len(err.strip().splitlines()) == 1, err
+        assert not (tmp_path / "ds" / "retarget").exists()
+    # a missing length and a subject the table lacks: warnings that say what stays unscaled
+    code, out, err = run_cli("fit", "retarget", "--keypoints", str(kp), "--robot", "dexmart", "--out", str(tmp_path / "ds"),
+                             "--subjects", str(_subjects_csv(tmp_path, [{**ok, "ring_length_m": None}, ok | {"subject": "S2"}])))
+    assert code == 0, err
+    assert "no ring_length_m for subject(s) S1: that finger keeps the model's length" in err
+    code, out, err = run_cli("fit", "retarget", "--keypoints", str(kp), "--robot", "dexmart", "--out", str(tmp_path / "ds2"),
+                             "--subjects", str(_subjects_csv(tmp_path, [ok | {"subject": "S2"}])))
+    assert code == 0 and "subject S1: no finger lengths (subjects table or open-hand frames): robot not scaled" in err
+
+
+def test_hand_flags_name_themselves_and_tips_are_for_urdf_hands(run_cli, tmp_path):
+    h = load_hand("dexmart")
+    kp = _keypoint_file(h, tmp_path)
+    base = ("fit", "retarget", "--keypoints", str(kp), "--out", str(tmp_path / "ds"))
+    code, out, err = run_cli(*base, "--robot", "dexmrt")
+    assert code == 1 and "--robot 'dexmrt': expected a shipped hand (dexco, dexmart" in err and ".urdf" in err
+    code, out, err = run_cli(*base, "--robot", "dexmart", "--align", "humn24")
+    assert code == 1 and "--align 'humn24': expected a shipped hand" in err and "auto / none" in err
+    code, out, err = run_cli(*base, "--robot", "dexmart", "--tips", "thumb=foo")
+    assert code == 1 and "--tips: fingertip links name links of a URDF hand, found --robot dexmart" in err
+    cfg = tmp_path / "tips.yaml"
+    cfg.write_text("tips: {thumb: foo}\n")
+    code, out, err = run_cli(*base, "--robot", "dexmart", "--config", str(cfg))
+    assert code == 1 and "field tips: expected no tips for dexmart" in err
+    cfg.write_text("dexpilot: {fingers: [index, thumb]}\n")
+    code, out, err = run_cli(*base, "--robot", "dexmart", "--config", str(cfg), "--objective", "dexpilot")
+    assert code == 1 and "field dexpilot.fingers: expected 2 to 5 distinct fingers of dexmart" in err and "thumb first" in err
+    assert not (tmp_path / "ds" / "retarget").exists()
+
+
+def test_tips_in_a_config_file_choose_the_urdf_fingertips(run_cli, tmp_path, shared_data):
+    urdf = shared_data / "dex-urdf" / "allegro_hand" / "allegro_hand_right.urdf"
+    h = load_hand(str(urdf))
+    q = h.random_path(30, 4, 3)
+    t = h.fingertips(q)
+    d = {"subject": ["S1"] * 30, "sample": np.arange(30), "frame": np.arange(30)}
+    for i, f in enumerate(h.fingers):
+        for k, a in enumerate("xyz"):
+            d[f"{f}_tip_{a}"] = t[:, i, k]
+    tips = tmp_path / "tips.csv"
+    pd.DataFrame(d).to_csv(tips, index=False)
+    cfg = tmp_path / "c.yaml"
+    # the thumb's tip one link up: its fingertip moves, the table records the config's link
+    cfg.write_text("tips: {thumb: link_15.0, index: link_3.0_tip, middle: link_7.0_tip, ring: link_11.0_tip}\n")
+    code, out, err = run_cli("fit", "retarget", "--fingertips", str(tips), "--robot", str(urdf), "--config", str(cfg),
+                             "--out", str(tmp_path / "ds"), "--align", "none", "--no-scale")
+    assert code == 0, err
+    meta = io.table_metadata(tmp_path / "ds" / "retarget" / "allegro_hand_right.parquet")
+    assert meta["extra"]["tips"]["thumb"] == "link_15.0"
