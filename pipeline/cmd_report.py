@@ -226,6 +226,18 @@ def write_html(out_dir: Path, summary: dict, tables: dict, robots: dict, fits: d
     return sections
 
 
+def _check_output(path: Path, flag: str, directory: bool) -> None:
+    """An output path the report can write: a directory (``--html``) or a file (``--save``), under directories."""
+    if path.exists() and path.is_dir() != directory:
+        raise HandpipeError(f"{flag} {path}: expected {'a directory' if directory else 'a file name'}, found "
+                            f"{'a directory' if path.is_dir() else 'a file'} there")
+    for parent in path.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise HandpipeError(f"{flag} {path}: expected {parent} to be a directory, found a file")
+            break
+
+
 def report_cmd(
     ctx: typer.Context,
     dataset: Optional[Path] = typer.Option(None, "--in", help="Dataset directory (required unless a sub-command such as `card` is given)."),
@@ -271,6 +283,10 @@ def report_cmd(
     if rrd.suffix != ".rrd":
         raise HandpipeError(f"--save {rrd}: expected a file name ending in .rrd, found {rrd.suffix or 'no suffix'}")
     out_dir = html_dir or dataset / DEFAULT_HTML
+    # both outputs checked before anything is written: a report never ends half-written on a bad path
+    _check_output(rrd, "--save", directory=False)
+    if not no_html:
+        _check_output(out_dir, "--html", directory=True)
     with ui.progress("report", total=3 + (0 if no_html else 2)) as bar:
         sections = None
         pool = fut = None

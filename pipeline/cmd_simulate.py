@@ -11,6 +11,7 @@ from typing import Optional
 import typer
 
 from . import options, ui
+from .errors import InputError
 from .recordings import RecordingWriter
 
 
@@ -49,6 +50,12 @@ def simulate_cmd(
 
     from handpipe.stages.simulate import run_simulation
 
+    from . import snapshot
+    if (out / snapshot.META).is_dir():
+        # simulate writes raw recordings (what `ingest` reads), never into a dataset's managed tables
+        raise InputError(f"--out {out}: expected a folder for the simulated raw recordings, found a handpipe dataset "
+                         f"({out / snapshot.META}); choose another folder (simulate writes the raw files that `handpipe ingest` "
+                         "reads)")
     with ui.progress("simulating subjects", total=subjects) as bar:
         s = run_simulation(out, subjects, grasps, seed, rgbd, glove, rate, image_size, jobs or os.cpu_count() or 1, faults,
                            progress=bar.advance, camera_rate=camera_rate, clock_offset=clock_offset, clock_drift=clock_drift,

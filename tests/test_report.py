@@ -365,6 +365,15 @@ def test_cli_report_errors_are_one_line(glove_df, run_cli, tmp_path):
     assert code == 1 and ".rrd" in out + err
     code, out, err = run_cli("report", "--in", str(ds), "--robot", "dexmart")
     assert code == 1 and "dexmart" in out + err
+    # an output path that is a file where a directory must be (or the reverse): refused before anything is written
+    (tmp_path / "afile").write_text("x")
+    for args, msg in [(("--html", str(tmp_path / "afile")), "--html {p}/afile: expected a directory, found a file"),
+                      (("--save", str(tmp_path / "afile" / "x.rrd")), "expected {p}/afile to be a directory, found a file"),
+                      (("--save", str(tmp_path / "d.rrd")), "--save {p}/d.rrd: expected a file name, found a directory")]:
+        (tmp_path / "d.rrd").mkdir(exist_ok=True)
+        code, out, err = run_cli("report", "--in", str(ds), *args)
+        assert code == 1 and msg.format(p=tmp_path) in err and len(err.strip().splitlines()) == 1, err
+        assert ".tmp" not in err and not (ds / "report").exists()
 
 
 def test_cli_report_on_an_empty_dataset(run_cli, tmp_path):

@@ -212,6 +212,13 @@ def test_cli_simulate(run_cli, tmp_path):
     assert "1 subjects, 1 trials" in out
     code, out, err = run_cli("simulate", "--out", str(tmp_path), "--glove", "19")
     assert code == 1 and "shipped glove layout (18 or 22), found 19" in (out + err)
+    # into a dataset (ingest's output): refused, nothing written into it
+    ds = tmp_path / "ds"
+    assert run_cli("-q", "ingest", "glove", str(tmp_path / "glove"), "--out", str(ds))[0] == 0
+    before = sorted(p.name for p in ds.iterdir())
+    code, out, err = run_cli("simulate", "--out", str(ds), "--subjects", "1", "--grasps", "pen", "--no-rgbd")
+    assert code == 1 and f"--out {ds}: expected a folder for the simulated raw recordings, found a handpipe dataset" in err
+    assert sorted(p.name for p in ds.iterdir()) == before
 
 
 @pytest.mark.parametrize("glove", [22, 18])
