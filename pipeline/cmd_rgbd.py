@@ -243,7 +243,8 @@ def ingest_rgbd_cmd(
         for r in results:
             for k, v in r["summary"].items():
                 summary[k] = summary.get(k, 0) + v
-        summary.update(subjects=len(cal.mounts), subjects_calibrated=int(cal.table["calibrated"].sum()), quarantined=len(q))
+        summary.update(subjects=len(cal.mounts), subjects_calibrated=int(cal.table["calibrated"].sum()), quarantined=len(q),
+                       depth_scales=[float(x) for x in sorted(meta["depth_scale"].unique())])
         merge = {}
         if not replace:   # incremental: the recordings and subjects read now replace their own rows, all others are kept
             recs = runner.Replace(("subject", "session", "trial"),
@@ -261,6 +262,14 @@ def ingest_rgbd_cmd(
                      f"fingertips {s.get('fingertips_valid', 0)}/{s.get('fingertips_total', 0)}, "
                      f"markers ok {s.get('markers_ok', 0)}, low confidence {s.get('markers_low_confidence', 0)}, "
                      f"missing {s.get('markers_missing', 0)}; {r.seconds:.1f} s")
+        nd, near, far = s.get("marker_depths", 0), s.get("marker_depths_near", 0), s.get("marker_depths_far", 0)
+        if nd and (near + far) > nd / 2:
+            from handpipe.stages.rgbd.ingest import PLAUSIBLE_DEPTH_M
+
+            lo, hi = PLAUSIBLE_DEPTH_M
+            ui.warn(f"{out}: {near + far} of {nd} marker depths are {'nearer than' if near >= far else 'farther than'} "
+                    f"a hand can be ({lo:g}-{hi:g} m from the camera): is the depth scale right? (--depth-scale: depth "
+                    f"PNG units per metre; this run used {', '.join(f'{x:g}' for x in s.get('depth_scales', []))})")
         m = r.merged.get("frames")
         if m:
             ui.out.print(f"frames: added {m['added']}, replaced {m['replaced']}, kept {m['kept']} recording(s) of the dataset "

@@ -309,6 +309,20 @@ def test_affine_palm_fit_option(run_cli, session, tmp_path):
     assert code == 1 and "--fit" in err
 
 
+@pytest.mark.parametrize("scale,word", [(100, "farther than"), (10000, "nearer than"), (None, None)])
+def test_a_wrong_depth_scale_is_named_in_a_warning(run_cli, session, tmp_path, scale, word):
+    root, _, _ = session
+    extra = () if scale is None else ("--depth-scale", str(scale))
+    code, out, err = run_cli("ingest", "rgbd", str(root / "rec"), "--out", str(tmp_path / "ds"), *extra)
+    assert code == 0, err
+    warned = [ln for ln in err.splitlines() if "is the depth scale right?" in ln]
+    if word is None:   # the recording's own scale: no warning
+        assert not warned
+    else:
+        assert len(warned) == 1 and f"marker depths are {word} a hand can be" in warned[0]
+        assert f"this run used {scale}" in warned[0]
+
+
 def test_simulator_sample_session_recovers_truth(run_cli, repo, tmp_path):
     """The committed simulated session (sample_data/, written by handpipe simulate with this renderer) against its truth."""
     rgbd, truth = repo / "sample_data" / "rgbd", repo / "sample_data" / "truth"

@@ -201,6 +201,21 @@ def calibrate_subjects(meta_open: pd.DataFrame, res_open: ChunkResult | None, su
     return SubjectCalibration(pd.DataFrame(subj_rows), T_hp_of, warnings)
 
 
+# a hand grasping in front of an RGB-D camera (grasp recordings: 0.3-1.2 m): marker depths outside this range (m)
+# mean a wrong depth scale, not a far hand
+PLAUSIBLE_DEPTH_M = (0.1, 2.5)
+
+
+def depth_counts(depth: np.ndarray) -> dict[str, int]:
+    """Markers with a depth, and those nearer or farther than a hand can be (``PLAUSIBLE_DEPTH_M``): counts that add
+    up over the frames' chunks (the command warns about the depth scale from them)."""
+    d = np.asarray(depth, float)
+    ok = np.isfinite(d) & (d > 0)
+    lo, hi = PLAUSIBLE_DEPTH_M
+    return {"marker_depths": int(ok.sum()), "marker_depths_near": int((ok & (d < lo)).sum()),
+            "marker_depths_far": int((ok & (d > hi)).sum())}
+
+
 def frame_tables(meta: pd.DataFrame, res: ChunkResult, cfg: MarkerConfig, mounts: dict[str, np.ndarray], *,
                  method: str = "rigid") -> IngestResult:
     """The ``frames``, ``markers``, ``palm_pose`` and ``fingertips`` rows of some frames (every frame on its own:
@@ -248,7 +263,8 @@ def frame_tables(meta: pd.DataFrame, res: ChunkResult, cfg: MarkerConfig, mounts
     summary = {"frames": n, "palm_pose_ok": int(pose_ok.sum()),
                "markers_ok": int((st == OK).sum()), "markers_low_confidence": int((st == LOW).sum()),
                "markers_no_depth": int((st == NO_DEPTH).sum()), "markers_missing": int((st == MISSING).sum()),
-               "fingertips_valid": int(np.isfinite(tips_h).all(-1).sum()), "fingertips_total": int(n * len(FINGERS))}
+               "fingertips_valid": int(np.isfinite(tips_h).all(-1).sum()), "fingertips_total": int(n * len(FINGERS)),
+               **depth_counts(res.depth)}
     return IngestResult({"frames": frames_df, "markers": markers, "palm_pose": palm, "fingertips": ft}, summary)
 
 
