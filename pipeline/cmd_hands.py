@@ -11,7 +11,7 @@ from rich.text import Text
 from . import ui
 from .errors import HandpipeError
 
-hands_app = typer.Typer(rich_markup_mode=None, help="Hand models: list the shipped ones, show joints, limits and finger lengths, and check a model.",
+hands_app = typer.Typer(rich_markup_mode=None, help="Hand models: list the shipped ones; show one with its model check; add a URDF hand.",
                         no_args_is_help=True)
 
 

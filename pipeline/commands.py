@@ -75,7 +75,7 @@ COMMANDS: dict[tuple[str, ...], Group | Command] = {
     ("simulate",): Command("cmd_simulate", "simulate_cmd",
                            "Simulate a recording session with known truth: glove logs, RGB-D frames, truth tables."),
     ("hands",): Command("cmd_hands", "hands_app",
-                        "Hand models: list, show, check, and add a URDF hand.", app=True),
+                        "Hand models: list the shipped ones; show one with its model check; add a URDF hand.", app=True),
     ("dataset",): Command("cmd_dataset", "dataset_app",
                           "Inspect and repair datasets: snapshots, leftovers of interrupted runs, the writer lock.",
                           app=True),

@@ -139,6 +139,25 @@ def test_command_table_matches_the_commands():
                 assert fn in reachable, f"{mod}.{name} looks like a command but no row of pipeline/commands.py reaches it"
 
 
+def test_a_command_groups_summary_names_exactly_its_sub_commands(run_cli):
+    """A Typer app row's summary is the app's own --help text, and the hands group's summary ("VERB ...; VERB ...")
+    names each of its sub-commands and no other (it used to promise a `hands check` and leave out `add`)."""
+    import importlib
+    import re
+
+    from handpipe.pipeline import commands
+
+    for path, row in commands.COMMANDS.items():
+        if isinstance(row, commands.Command) and row.app:
+            app = getattr(importlib.import_module(f"handpipe.pipeline.{row.module}"), row.attr)
+            assert app.info.help == row.help, path
+    summary = commands.COMMANDS[("hands",)].help
+    verbs = [c.split()[0] for c in summary.split(":", 1)[1].split(";")]
+    assert verbs == list(dict(_walk(cli.root_command()))[("hands",)].commands), summary
+    code, out, _ = run_cli("hands", "--help")
+    assert code == 0 and re.search(r"\bcheck a model\b", out) is None and " add " in " ".join(out.split())
+
+
 def test_help_lists_commands_without_importing_their_modules():
     code = ("import sys\nfrom handpipe.pipeline.cli import main\n"
             "for argv in (['--help'], ['fit', '--help'], ['ingest', '--help']):\n"
