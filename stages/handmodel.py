@@ -16,6 +16,7 @@ batched (n_frames, 3, 3) products, with no Python loop over frames.
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import dataclass, field, replace
 from functools import cached_property
 from typing import Any, Mapping
@@ -25,6 +26,14 @@ import numpy as np
 from handpipe.schemas.errors import HandpipeError
 
 HUMAN_FINGERS = ("thumb", "index", "middle", "ring", "little")
+# a robot finger beyond the five human ones (modular6's sixth): it follows no human finger
+EXTRA_FINGER = re.compile(r"^finger([6-9]|[1-9][0-9]+)$")
+FINGER_NAMES = f"{', '.join(HUMAN_FINGERS)}; finger6, finger7, ... for a finger beyond the five, which follows no human finger"
+
+
+def is_finger_name(name: object) -> bool:
+    """A finger name a model may use: a human finger's (retargeting follows it by name) or an extra finger's."""
+    return isinstance(name, str) and (name in HUMAN_FINGERS or EXTRA_FINGER.match(name) is not None)
 _LENGTH = {"m": 1.0, "mm": 1e-3, "cm": 1e-2}
 _ANGLE = {"rad": 1.0, "deg": math.pi / 180.0}
 

@@ -14,7 +14,7 @@ import numpy as np
 from handpipe.schemas import load_data_file, resource_dir
 from handpipe.schemas.errors import InputError
 
-from .handmodel import _ANGLE, _LENGTH, Chain, HandModel, HandModelError, Step, _compile, dh, rot, trans
+from .handmodel import _ANGLE, _LENGTH, FINGER_NAMES, Chain, HandModel, HandModelError, Step, _compile, dh, is_finger_name, rot, trans
 
 
 class _V:
@@ -194,6 +194,8 @@ def hand_from_dict(d: Mapping[str, Any], source: str = "<dict>") -> HandModel:
     for fi, f in enumerate(fingers):
         p = f"fingers[{fi}]"
         fname = v.get(f, "name", p, "string")
+        if not is_finger_name(fname):  # a typo ('indx') would leave the finger out of retargeting without a word
+            raise v.fail(f"{p}.name", f"a finger name ({FINGER_NAMES})", fname)
         if fname in seen_f:
             raise v.fail(f"{p}.name", "a unique finger name", fname)
         seen_f.add(fname)

@@ -226,6 +226,9 @@ def validate(d: Mapping, hand: HandModel, src: str, partial: bool = False) -> di
     tips = d.get("tips")
     if tips is not None and (not isinstance(tips, Mapping) or not all(isinstance(v, str) for v in tips.values())):
         raise InputError(f"{src}: field tips: expected an object finger -> link name, found {tips!r}")
+    for f in tips or {}:
+        if f not in FINGERS:
+            raise InputError(f"{src}: field tips.{f}: expected a human finger name ({', '.join(FINGERS)}), found {f!r}")
     for k, v in _section(src, d, "vector").items():
         if k == "scaling":
             _num(src, "vector.scaling", v, allow_auto=True)

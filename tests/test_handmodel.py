@@ -6,7 +6,7 @@ import json
 import numpy as np
 import pytest
 
-from handpipe.schemas import HUMAN24_JOINTS
+from handpipe.schemas import HUMAN24_JOINTS, resource_dir
 from handpipe.stages.handmodel import HandModelError, hand_from_dict, list_hands, load_hand, manipulability
 
 MM = 1e-3
@@ -165,6 +165,7 @@ def test_coupling_chain_rule_and_tiny_model():
     (("fingers", 0, "base"), [["tq", 3]], r"fingers\[0\]\.base\[0\]"),
     (("couplings", "c"), {"zz": 1}, r"couplings\.c\.terms\.zz"),
     (("units", "length"), "inch", r"units\.length"),
+    (("fingers", 0, "name"), "indx", r"fingers\[0\]\.name: expected a finger name \(thumb, index, middle, ring, little; finger6"),
 ])
 def test_validation_errors_name_the_field(path, value, match):
     d = _tiny()
@@ -174,6 +175,21 @@ def test_validation_errors_name_the_field(path, value, match):
     node[path[-1]] = value
     with pytest.raises(HandModelError, match=match):
         hand_from_dict(d, source="tiny.json")
+
+
+def test_a_misspelt_finger_fails_on_load_not_silently_in_retargeting(run_cli, tmp_path):
+    # a finger 'indx' used to pass `hands show` (check ok) and then drop out of `fit retarget` without a word
+    d = json.loads((resource_dir("hands") / "dexmart.json").read_text())
+    d["fingers"][1]["name"] = "indx"
+    p = tmp_path / "mine.json"
+    p.write_text(json.dumps(d))
+    for args in (("hands", "show", str(p)), ("fit", "retarget", "--fingertips", str(tmp_path / "none.csv"), "--robot", str(p),
+                                             "--out", str(tmp_path / "ds"))):
+        code, out, err = run_cli(*args)
+        msg = " ".join(err.split())
+        assert code != 0 and f"{p}: field fingers[1].name: expected a finger name (thumb, index, middle, ring, little" in msg, args
+        assert "found 'indx'" in msg and len(err.strip().splitlines()) == 1, err
+    assert load_hand("modular6").fingers[-1] == "finger6"   # a finger beyond the five keeps its name
 
 
 def test_coupling_option_makes_a_joint_follow_and_maps_back():

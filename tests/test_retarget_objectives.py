@@ -165,6 +165,9 @@ def test_config_validation_and_yaml_override(tmp_path):
     bad.write_text(json.dumps({"vector": {"vectors": [{"origin": "palm", "task": "pinky_tip", "human": ["wrist", "index_tip"]}]}}))
     with pytest.raises(InputError, match=r"field vector.vectors\[0\].task: expected a finger of dexmart"):
         rc.load_config(h, bad)
+    bad.write_text(json.dumps({"tips": {"indx": "link_3.0_tip"}}))   # a misspelt finger would be a finger of no human finger
+    with pytest.raises(InputError, match=r"bad.json: field tips.indx: expected a human finger name \(thumb, index, middle, ring, little\)"):
+        rc.load_config(h, bad)
     y = tmp_path / "over.yaml"
     y.write_text("smoothing:\n  step_weight: 0.5\ndexpilot:\n  escape_dist: 0.08\n")
     cfg = rc.load_config(h, y)
