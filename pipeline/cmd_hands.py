@@ -123,12 +123,21 @@ def add_cmd(
 ) -> None:
     """Add a URDF hand in one step: propose fingertip links, check FK and the Jacobian, write the retargeting
     config beside the model (fit retarget --robot ROBOT.urdf then uses it) and print what was found."""
+    from handpipe.schemas.files import staged_path
     from handpipe.stages import retarget_config as rt_config
     from handpipe.stages.handmodel import load_hand
     from handpipe.stages.urdf_hand import parse_tips, tip_link_problems
 
     if not urdf.is_file():
         raise HandpipeError(f"{urdf}: URDF file not found")
+    dest = out or urdf.with_name(urdf.stem + ".retarget.json")
+    what = f"--out {out}" if out is not None else f"{dest} (the config beside the URDF)"
+    if dest.is_dir():
+        raise HandpipeError(f"{what}: is a directory, expected a file path (e.g. --out {dest / (urdf.stem + '.retarget.json')})")
+    if not dest.parent.is_dir():
+        raise HandpipeError(f"{what}: directory {dest.parent} does not exist; expected --out in an existing directory (create it first)")
+    if dest.exists() and not force:
+        raise HandpipeError(f"{dest}: a retargeting config exists already; expected --force to overwrite it (or --out FILE)")
     h = load_hand(str(urdf.resolve()), tips=parse_tips(tips)) if tips else load_hand(str(urdf.resolve()))
     bad = tip_link_problems(h)
     if bad:
@@ -138,13 +147,12 @@ def add_cmd(
         raise HandpipeError(f"{urdf}: model check failed: " + "; ".join(problems))
     cfg = rt_config.default_config(h)
     cfg["description"] = f"written by `handpipe hands add {urdf.name}`: " + cfg["description"]
-    dest = out or urdf.with_name(urdf.stem + ".retarget.json")
-    if dest.exists() and not force:
-        raise HandpipeError(f"{dest}: a retargeting config exists already; expected --force to overwrite it (or --out FILE)")
     rt_config.validate(cfg, h, str(dest))
-    tmp = dest.with_name(dest.name + ".tmp")
-    tmp.write_text(json.dumps(cfg, indent=1) + "\n")
-    tmp.replace(dest)
+    try:
+        with staged_path(dest) as tmp:   # a hidden sibling, renamed into place: nothing half-written, nothing left behind
+            tmp.write_text(json.dumps(cfg, indent=1) + "\n")
+    except OSError as e:
+        raise HandpipeError(f"{what}: could not write the config ({e.strerror or e}); expected a writable file path") from None
     ui.out.print(f"[bold]{h.name}[/bold]: {h.n_joints} independent joints, palm link {h.meta.get('base_link')}")
     if h.meta.get("proposal"):
         ui.out.print(h.meta["proposal"])
