@@ -145,15 +145,17 @@ def add_cmd(
     problems = h.check()
     if problems:
         raise HandpipeError(f"{urdf}: model check failed: " + "; ".join(problems))
-    cfg = rt_config.default_config(h)
-    cfg["description"] = f"written by `handpipe hands add {urdf.name}`: " + cfg["description"]
+    cfg, shipped, taken = rt_config.starting_config(h)
+    cfg["description"] = (f"written by `handpipe hands add {urdf.name}`"
+                          + (f" from the shipped config schemas/retarget/{shipped.name} (its measured values; see its description)"
+                             if shipped else "") + ": " + cfg["description"])
     rt_config.validate(cfg, h, str(dest))
     try:
         with staged_path(dest) as tmp:   # a hidden sibling, renamed into place: nothing half-written, nothing left behind
             tmp.write_text(json.dumps(cfg, indent=1) + "\n")
     except OSError as e:
         raise HandpipeError(f"{what}: could not write the config ({e.strerror or e}); expected a writable file path") from None
-    ui.out.print(f"[bold]{h.name}[/bold]: {h.n_joints} independent joints, palm link {h.meta.get('base_link')}")
+    ui.out.print(f"{h.name}: {h.n_joints} independent joints, palm link {h.meta.get('base_link')}")
     if h.meta.get("proposal"):
         ui.out.print(h.meta["proposal"])
     lengths = h.finger_lengths()
@@ -161,4 +163,7 @@ def add_cmd(
         ch = h.chain(f)
         ui.out.print(f"  {f}: tip {ch.tip_link}, joints {' '.join(h.joint_names[i] for i in ch.vars)}, length {lengths[f] * 1e3:.1f} mm")
     ui.out.print("check: ok (limits ordered, analytic Jacobian = finite differences, finite FK)")
+    if shipped:
+        ui.out.print(f"started from the shipped config schemas/retarget/{shipped.name} for this URDF ("
+                     + ", ".join(f"{k} {v}" for k, v in taken.items()) + "; the rest generated)")
     ui.out.print(f"wrote {dest}  (handpipe fit retarget --robot {urdf} --objective position|vector|dexpilot)")

@@ -91,6 +91,23 @@ def shipped_urdf_config(hand: HandModel) -> Path | None:
         return None
 
 
+def starting_config(hand: HandModel) -> tuple[dict[str, Any], Path | None, dict[str, Any]]:
+    """The config ``hands add`` writes beside a URDF: the generated defaults, over them the shipped config of a
+    well-known URDF of that name when there is one (``shipped_urdf_config``: its measured values, which a file
+    beside the URDF would otherwise hide from then on), the hand's tips; the shipped file used (or None) and the
+    fields taken from it (``{"smoothing.step_weight": 0.3, ...}``)."""
+    cfg = default_config(hand)
+    shipped = shipped_urdf_config(hand)
+    taken: dict[str, Any] = {}
+    if shipped is not None:
+        over = validate(_read(shipped), hand, str(shipped), partial=True)
+        over = {k: v for k, v in over.items() if k not in ("urdf", "tips", "robot", "description")}
+        cfg = _merge(cfg, over)
+        for k, v in over.items():
+            taken.update({f"{k}.{kk}": vv for kk, vv in v.items()} if isinstance(v, Mapping) else {k: v})
+    return validate(cfg, hand, str(shipped or "(defaults)")), shipped, taken
+
+
 def _merge(base: dict, over: Mapping) -> dict:
     out = copy.deepcopy(base)
     for k, v in over.items():

@@ -232,6 +232,29 @@ def test_hands_add_urdf_writes_config_and_barrett_gets_the_fix(run_cli, tmp_path
     assert not (tmp_path / "bhand.retarget.json").exists()
 
 
+def test_hands_add_starts_from_the_shipped_config_of_a_well_known_urdf(run_cli, tmp_path, shared_data):
+    # the dex-urdf Allegro has a shipped tuned config (schemas/retarget/allegro_hand_right.json, "urdf": true); `hands add`
+    # used to write the generic step weights beside it (0.01 / 1.0), which from then on replaced the tuning (0.3 / 0.7)
+    import shutil
+
+    urdf = tmp_path / "allegro_hand_right.urdf"
+    shutil.copy(shared_data / "dex-urdf" / "allegro_hand" / "allegro_hand_right.urdf", urdf)
+    before = rc.load_config(load_hand(str(urdf)))
+    assert before["sources"][-1].endswith("schemas/retarget/allegro_hand_right.json")
+    code, out, err = run_cli("hands", "add", str(urdf))
+    assert code == 0, err
+    flat = " ".join(out.split())
+    assert flat.startswith("allegro_hand_right: 16 independent joints") and "[bold]" not in out   # plain output
+    assert "started from the shipped config schemas/retarget/allegro_hand_right.json for this URDF (smoothing.step_weight 0.3, vector.step_weight 0.7" in flat
+    written = json.loads((tmp_path / "allegro_hand_right.retarget.json").read_text())
+    assert written["smoothing"]["step_weight"] == 0.3 and written["vector"]["step_weight"] == 0.7 and "urdf" not in written
+    assert "from the shipped config schemas/retarget/allegro_hand_right.json" in written["description"]
+    after = rc.load_config(load_hand(str(urdf)))
+    assert after["sources"][-1] == str(tmp_path / "allegro_hand_right.retarget.json")
+    same = lambda c: {k: v for k, v in c.items() if k not in ("sources", "description", "urdf")}  # noqa: E731
+    assert same(after) == same(before)   # following the docs changes nothing
+
+
 def _toy_urdf(path, tip_links=True):
     """A three-finger URDF hand (thumb, index, middle; two revolute joints each): with a fixed fingertip link beyond
     each distal joint, or (``tip_links=False``) Barrett-style, the distal joint's own link the finger's last link."""
