@@ -46,7 +46,7 @@ def list_cmd(as_json: bool = typer.Option(False, "--json", help="Print as JSON."
 @hands_app.command("show")
 def show_cmd(
     name: str = typer.Argument(..., help="Shipped model name, a model .json, or a .urdf file."),
-    tips: Optional[str] = typer.Option(None, "--tips", help="URDF only: fingertip link per human finger, e.g. thumb=LINK,index=LINK."),
+    tips: Optional[str] = typer.Option(None, "--tips", help="URDF only: fingertip link per human finger, e.g. thumb=LINK,index=LINK; the fingers not named keep the proposed links (FINGER=none leaves one out)."),
     as_json: bool = typer.Option(False, "--json", help="Print the model summary as JSON (SI units)."),
 ) -> None:
     """Joints with limits (deg; prismatic mm), fingers with their joints, fingertips and lengths at zero (mm), and a model check
@@ -56,9 +56,9 @@ def show_cmd(
 
     from handpipe.stages import retarget_config as rt_config
     from handpipe.stages.handmodel import load_hand
-    from handpipe.stages.urdf_hand import parse_tips
+    from handpipe.stages.urdf_hand import load_with_tips
 
-    h = load_hand(name, tips=parse_tips(tips)) if tips else rt_config.with_config_tips(load_hand(name))
+    h = load_with_tips(name, tips) if tips else rt_config.with_config_tips(load_hand(name))
     problems = h.check()
     s = h.summary()
     s["check"] = problems
@@ -117,7 +117,7 @@ def _print_config(cfg: dict) -> None:
 @hands_app.command("add")
 def add_cmd(
     urdf: Path = typer.Argument(..., help="URDF file of the robot hand."),
-    tips: Optional[str] = typer.Option(None, "--tips", help="Fingertip link per human finger, e.g. thumb=link_15.0_tip,index=link_3.0_tip. Default: proposed (leaf links, named from link names or by geometry)."),
+    tips: Optional[str] = typer.Option(None, "--tips", help="Fingertip link per human finger, e.g. thumb=link_15.0_tip,index=link_3.0_tip; the fingers not named keep the proposed links (leaf links, named from link names or by geometry), FINGER=none leaves one out."),
     out: Optional[Path] = typer.Option(None, "--out", help="Where to write the retargeting config (default: beside the URDF, <stem>.retarget.json)."),
     force: bool = typer.Option(False, "--force", help="Overwrite an existing config."),
 ) -> None:
@@ -126,7 +126,7 @@ def add_cmd(
     from handpipe.schemas.files import staged_path
     from handpipe.stages import retarget_config as rt_config
     from handpipe.stages.handmodel import load_hand
-    from handpipe.stages.urdf_hand import parse_tips, tip_link_problems
+    from handpipe.stages.urdf_hand import load_with_tips, tip_link_problems
 
     if not urdf.is_file():
         raise HandpipeError(f"{urdf}: URDF file not found")
@@ -138,7 +138,7 @@ def add_cmd(
         raise HandpipeError(f"{what}: directory {dest.parent} does not exist; expected --out in an existing directory (create it first)")
     if dest.exists() and not force:
         raise HandpipeError(f"{dest}: a retargeting config exists already; expected --force to overwrite it (or --out FILE)")
-    h = load_hand(str(urdf.resolve()), tips=parse_tips(tips)) if tips else load_hand(str(urdf.resolve()))
+    h = load_with_tips(str(urdf.resolve()), tips) if tips else load_hand(str(urdf.resolve()))
     bad = tip_link_problems(h)
     if bad:
         raise HandpipeError(bad[0] + (f" (and {len(bad) - 1} more finger(s) alike)" if len(bad) > 1 else ""))

@@ -98,14 +98,14 @@ def _empty_like(p: dict) -> pa.Table:
 
 def _resolve_robot(robot: str, tips: Optional[str]) -> HandModel:
     from handpipe.stages.handmodel import HandModelError, load_hand
-    from handpipe.stages.urdf_hand import parse_tips
+    from handpipe.stages.urdf_hand import load_with_tips
 
     if robot.lower().endswith((".urdf", ".xml", ".json")) and Path(robot).is_file():
         # the model file by its absolute path: the tables record it (robot_source) for the report and
         # `fit synergies`, which may run from another directory
         robot = str(Path(robot).resolve())
     try:
-        return load_hand(robot, tips=parse_tips(tips)) if tips else load_hand(robot)
+        return load_with_tips(robot, tips) if tips else load_hand(robot)
     except HandModelError:
         raise
     except Exception as e:
@@ -120,7 +120,7 @@ def retarget_cmd(
     method: str = typer.Option("dls", "--method", help="dls (damped least squares, default), clik (Jacobian-transpose CLIK of Ficuciello et al.) or joint-map (human24 joints → robot joints by a linear map; needs glove/)."),
     scale: bool = typer.Option(True, "--scale/--no-scale", help="Scale each robot finger's linear DH parameters to the subject's finger length (Ficuciello et al.): from subjects/ (or --subjects), else from open-hand frames of the fingertips table."),
     out: Optional[Path] = typer.Option(None, "--out", help="Dataset to write retarget/<robot>.parquet into (default: --in)."),
-    tips: Optional[str] = typer.Option(None, "--tips", help="URDF only: fingertip link per human finger, e.g. thumb=link_15.0_tip,index=link_3.0_tip. Default: leaf links are proposed (the command says which)."),
+    tips: Optional[str] = typer.Option(None, "--tips", help="URDF only: fingertip link per human finger, e.g. thumb=link_15.0_tip,index=link_3.0_tip; the fingers not named keep the proposed links (leaf links; the command says which), FINGER=none leaves one out."),
     subjects: Optional[Path] = typer.Option(None, "--subjects", help="Subjects table (subject, thumb_length_m … little_length_m, metres), instead of the dataset's subjects/."),
     mapping: Optional[Path] = typer.Option(None, "--map", help="--method joint-map: mapping file (JSON robot_joint → {terms: {human24_joint: coefficient}, offset}); default: the shipped human24_to_<robot>.map.json."),
     tol: float = options.number(1e-3, "--tol", gt=0, le=1, help="Fingertip tolerance in metres: residual_m below it is reached = true. Default 0.001 m (1 mm)."),
@@ -326,7 +326,7 @@ def workspace_cmd(
     samples: int = options.number(20000, "--samples", ge=1, le=10**8, help="Joint-space samples (uniform in the limits); one row per sample and finger."),
     grid: bool = typer.Option(False, "--grid", help="A regular grid of about --samples points instead of uniform random samples."),
     seed: int = options.number(0, "--seed", ge=0, le=2**32 - 1, help="Random seed of the samples."),
-    tips: Optional[str] = typer.Option(None, "--tips", help="URDF only: fingertip links, e.g. thumb=LINK,index=LINK."),
+    tips: Optional[str] = typer.Option(None, "--tips", help="URDF only: fingertip links, e.g. thumb=LINK,index=LINK; the fingers not named keep the proposed links, FINGER=none leaves one out."),
     force: bool = typer.Option(False, "--force", help="Re-run even if unchanged."),
     wait: Optional[float] = options.wait(),
 ) -> None:

@@ -114,19 +114,77 @@ def _load(path: str):
         raise HandModelError(f"{p}: expected a valid URDF, found a parse error: {e}") from e
 
 
+NO_TIP = "none"   # --tips FINGER=none: leave a proposed finger out
+
+
 def parse_tips(spec: str | None) -> dict[str, str] | None:
-    """``thumb=LINK,index=LINK`` → dict; fingers must be human finger names."""
+    """``thumb=LINK,index=LINK`` → dict; fingers must be human finger names, each named once, with a link
+    (or ``none``, which leaves a proposed finger out: ``tips_over_proposal``)."""
     if not spec:
         return None
-    out = {}
+    out: dict[str, str] = {}
     for part in spec.split(","):
         if "=" not in part:
             raise HandModelError(f"tips={spec}: expected FINGER=LINK pairs separated by commas, found {part!r}", param="tips")
         f, link = (s.strip() for s in part.split("=", 1))
         if f not in HUMAN_FINGERS:
             raise HandModelError(f"tips={spec}: expected a finger name ({', '.join(HUMAN_FINGERS)}), found {f!r}", param="tips")
+        if not link:
+            raise HandModelError(f"tips={spec}: expected a link name after {f}= (or {f}={NO_TIP} to leave {f} out), found none",
+                                 param="tips")
+        if f in out:
+            raise HandModelError(f"tips={spec}: expected each finger once, found {f} twice ({f}={out[f]}, {f}={link}); "
+                                 f"keep the one you mean", param="tips")
         out[f] = link
     return out
+
+
+def _same_link(tips: Mapping[str, str]) -> tuple[str, str, str] | None:
+    """Two fingers with one fingertip link: (first finger, second finger, link), else None."""
+    seen: dict[str, str] = {}
+    for f, link in tips.items():
+        if link in seen:
+            return seen[link], f, link
+        seen[link] = f
+    return None
+
+
+def tips_over_proposal(path: str | Path, given: Mapping[str, str] | None) -> dict[str, str] | None:
+    """The fingertips of the URDF hand at ``path`` with ``given`` (``--tips``, partial): the given fingers use the
+    given links, ``FINGER=none`` leaves a finger out, the other fingers keep the proposed links.  One link for two
+    fingers is an error naming both.  ``None`` when nothing is given (the proposal)."""
+    if not given:
+        return None
+    spec = ",".join(f"{f}={link}" for f, link in given.items())
+    try:
+        proposed = dict(load_urdf_hand(path).meta["tips"])
+    except HandModelError:  # nothing to propose (no leaf link below two joints): the given fingers are the hand
+        proposed = {}
+    tips = {f: link for f, link in proposed.items() if given.get(f) != NO_TIP}
+    tips.update({f: link for f, link in given.items() if link != NO_TIP})
+    clash = _same_link(tips)
+    if clash:
+        a, b, link = clash
+        if a in given and b in given:
+            raise HandModelError(f"tips={spec}: expected a different fingertip link per finger, found {link!r} for both {a} and {b}",
+                                 param="tips")
+        mine, theirs = (a, b) if a in given else (b, a)
+        raise HandModelError(f"tips={spec}: expected a different fingertip link per finger, found {link!r} for {mine} (given) "
+                             f"and {theirs} (proposed); name {theirs}'s tip too ({mine}={link},{theirs}=LINK) or leave "
+                             f"{theirs} out ({theirs}={NO_TIP})", param="tips")
+    order = [f for f in HUMAN_FINGERS if f in tips]
+    return {f: tips[f] for f in order}
+
+
+def load_with_tips(name_or_path: str | Path, spec: str | None) -> HandModel:
+    """A hand as the ``--tips`` flag asks: a URDF hand with ``tips_over_proposal`` of the parsed ``spec``; any other
+    hand (or no ``spec``) as ``load_hand`` gives it."""
+    from .handmodel_files import load_hand
+
+    given = parse_tips(spec)
+    if given and str(name_or_path).lower().endswith((".urdf", ".xml")):
+        return load_hand(name_or_path, tips=tips_over_proposal(name_or_path, given))
+    return load_hand(name_or_path)
 
 
 CACHE_FORMAT = 1  # the cache file's layout (``_to_json``); the code that fills it is part of the key anyway
@@ -283,6 +341,10 @@ def _build(path: str, tips: Mapping[str, str] | None, base_link: str | None, nam
             raise HandModelError(f"{src}: found no leaf link below two or more movable joints; name the fingertips with tips=thumb=LINK,index=LINK,...",
                                  param="tips")
         tips, proposal = _propose(leaves, path_to, src)
+    clash = _same_link(tips)
+    if clash:
+        raise HandModelError(f"{src}: `tips`: expected a different fingertip link per finger, found {clash[2]!r} for both "
+                             f"{clash[0]} and {clash[1]}", param="tips")
     for f, link in tips.items():
         if link not in links:
             close = [l for l in links if "tip" in l.lower()][:8]
@@ -296,6 +358,10 @@ def _build(path: str, tips: Mapping[str, str] | None, base_link: str | None, nam
         ps = paths[f]
         return ([ps[0].parent] if ps else [tips[f]]) + [j.child for j in ps]
     chains_links = [link_chain(f) for f in fingers]
+    if base_link is None and len(fingers) == 1:
+        f = fingers[0]
+        raise HandModelError(f"{src}: `tips`: expected fingertips of two or more fingers (the palm is the deepest link their "
+                             f"paths share), found only {f} ({tips[f]}); name another finger's tip too", param="tips")
     if base_link is None:
         common = chains_links[0]
         for cl in chains_links[1:]:
@@ -389,7 +455,9 @@ def _build(path: str, tips: Mapping[str, str] | None, base_link: str | None, nam
         if steps and steps[-1].kind == "F":
             steps = steps[:-1]
         if not cj:
-            raise HandModelError(f"{src}: finger {f} ({tips[f]}) has no movable joint below {base_link!r}")
+            raise HandModelError(f"{src}: tips={f}={tips[f]}: expected a fingertip link below movable joints of {f}'s own, found "
+                                 f"no movable joint between the palm {base_link!r} (the deepest link every fingertip path "
+                                 f"shares) and {tips[f]!r}; name a link further out", param="tips")
         # the base (palm → first joint) must not scale: put a non-scalable identity first so
         # _base_origin stops at the first joint's origin
         steps = [Step("M", np.eye(4), scalable=False)] + steps

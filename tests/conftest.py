@@ -125,6 +125,30 @@ def _run_cli(*args: str) -> tuple[int, str, str]:
     return code, out.getvalue(), err.getvalue()
 
 
+@pytest.fixture(scope="session")
+def toy_urdf():
+    """``toy_urdf(path, tip_links=True) -> path``: writes a three-finger URDF hand (thumb, index, middle)."""
+    return _toy_urdf
+
+
+def _toy_urdf(path, tip_links=True):
+    """A three-finger URDF hand (thumb, index, middle; two revolute joints each): with a fixed fingertip link beyond
+    each distal joint, or (``tip_links=False``) Barrett-style, the distal joint's own link the finger's last link."""
+    fingers = {"thumb": (0.03, 0.02, 0.02), "index": (0.01, 0.0, 0.09), "middle": (-0.01, 0.0, 0.09)}
+    xml = ['<?xml version="1.0"?>', '<robot name="toy">', '  <link name="palm"/>']
+    for f, (x, y, z) in fingers.items():
+        xml += [f'  <link name="{f}_prox"/><link name="{f}_dist"/>',
+                f'  <joint name="{f}_j1" type="revolute"><parent link="palm"/><child link="{f}_prox"/><origin xyz="{x} {y} {z}"/>'
+                '<axis xyz="0 1 0"/><limit lower="0" upper="1.5"/></joint>',
+                f'  <joint name="{f}_j2" type="revolute"><parent link="{f}_prox"/><child link="{f}_dist"/><origin xyz="0 0 0.04"/>'
+                '<axis xyz="0 1 0"/><limit lower="0" upper="1.5"/></joint>']
+        if tip_links:
+            xml += [f'  <link name="{f}_tip"/><joint name="{f}_t" type="fixed"><parent link="{f}_dist"/><child link="{f}_tip"/>'
+                    '<origin xyz="0 0 0.03"/></joint>']
+    path.write_text("\n".join(xml + ["</robot>", ""]))
+    return path
+
+
 # --------------------------------------------------------------------------- glove tables
 GLOVE_FAMILIES = ("circular_power", "prismatic_precision", "prismatic_power")
 

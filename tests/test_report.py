@@ -721,9 +721,10 @@ def test_cli_report_draws_a_urdf_robot_and_warns_when_its_file_is_gone(glove_df,
     shutil.copy(src, urdf)
     ds = write_glove_dataset(tmp_path / "ds", glove_df())
     monkeypatch.chdir(tmp_path / "robots")
-    # a relative --robot path and two of the four fingers: the report must use the recorded file and tips
+    # a relative --robot path and two of the four fingers (the fingers --tips does not name keep the proposal, so
+    # the other two are left out with =none): the report must use the recorded file and tips
     code, _, err = run_cli("-q", "fit", "retarget", "--in", str(ds), "--robot", src.name,
-                           "--tips", "thumb=link_15.0_tip,index=link_3.0_tip")
+                           "--tips", "thumb=link_15.0_tip,index=link_3.0_tip,middle=none,ring=none")
     assert code == 0, err
     meta = io.table_metadata(ds / "retarget" / "allegro_hand_right.parquet")["extra"]
     assert meta["robot_source"] == str(urdf.resolve())

@@ -255,28 +255,10 @@ def test_hands_add_starts_from_the_shipped_config_of_a_well_known_urdf(run_cli, 
     assert same(after) == same(before)   # following the docs changes nothing
 
 
-def _toy_urdf(path, tip_links=True):
-    """A three-finger URDF hand (thumb, index, middle; two revolute joints each): with a fixed fingertip link beyond
-    each distal joint, or (``tip_links=False``) Barrett-style, the distal joint's own link the finger's last link."""
-    fingers = {"thumb": (0.03, 0.02, 0.02), "index": (0.01, 0.0, 0.09), "middle": (-0.01, 0.0, 0.09)}
-    xml = ['<?xml version="1.0"?>', '<robot name="toy">', '  <link name="palm"/>']
-    for f, (x, y, z) in fingers.items():
-        xml += [f'  <link name="{f}_prox"/><link name="{f}_dist"/>',
-                f'  <joint name="{f}_j1" type="revolute"><parent link="palm"/><child link="{f}_prox"/><origin xyz="{x} {y} {z}"/>'
-                '<axis xyz="0 1 0"/><limit lower="0" upper="1.5"/></joint>',
-                f'  <joint name="{f}_j2" type="revolute"><parent link="{f}_prox"/><child link="{f}_dist"/><origin xyz="0 0 0.04"/>'
-                '<axis xyz="0 1 0"/><limit lower="0" upper="1.5"/></joint>']
-        if tip_links:
-            xml += [f'  <link name="{f}_tip"/><joint name="{f}_t" type="fixed"><parent link="{f}_dist"/><child link="{f}_tip"/>'
-                    '<origin xyz="0 0 0.03"/></joint>']
-    path.write_text("\n".join(xml + ["</robot>", ""]))
-    return path
-
-
-def test_hands_add_out_is_checked_and_nothing_is_left_behind(run_cli, tmp_path):
+def test_hands_add_out_is_checked_and_nothing_is_left_behind(run_cli, tmp_path, toy_urdf):
     # a directory as --out used to fail with "cfg.tmp: Is a directory" and leave cfg.tmp behind (without --force:
     # "a retargeting config exists already"); a missing directory named the internal x.json.tmp
-    urdf = _toy_urdf(tmp_path / "toy.urdf")
+    urdf = toy_urdf(tmp_path / "toy.urdf")
     (tmp_path / "cfg").mkdir()
     for force in ((), ("--force",)):
         code, out, err = run_cli("hands", "add", str(urdf), "--out", str(tmp_path / "cfg"), *force)

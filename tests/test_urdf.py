@@ -1,12 +1,14 @@
 """URDF hands (../shared/data/dex-urdf): load through yourdfpy, mimic joints as couplings, FK/IK round trip."""
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
 from handpipe.stages.handmodel import HandModelError, load_hand
 from handpipe.stages.retarget import solve_ik
-from handpipe.stages.urdf_hand import parse_tips
+from handpipe.stages.urdf_hand import load_with_tips, parse_tips, tips_over_proposal
 
 
 def test_every_dex_urdf_loads_and_round_trips(shared_data, dex_urdf):  # dex_urdf: one per URDF (conftest)
@@ -78,6 +80,51 @@ def test_parse_tips_errors():
         parse_tips("pinky=a")
     with pytest.raises(HandModelError, match="FINGER=LINK"):
         parse_tips("thumb")
+    # a finger named twice used to be accepted, the last one winning
+    with pytest.raises(HandModelError, match=r"expected each finger once, found index twice \(index=link_3.0_tip, index=link_7.0_tip\)"):
+        parse_tips("index=link_3.0_tip,index=link_7.0_tip")
+    with pytest.raises(HandModelError, match=r"expected a link name after index="):
+        parse_tips("thumb=a,index=")
+
+
+def test_partial_tips_keep_the_proposal_for_the_other_fingers(tmp_path, toy_urdf):
+    # one finger named used to fail: the palm (the deepest link all fingertip paths share) was then the tip link itself,
+    # "finger thumb (thumb_tip) has no movable joint below 'thumb_tip'"
+    p = toy_urdf(tmp_path / "toy.urdf")
+    proposed = load_hand(p).meta["tips"]
+    assert proposed == {"thumb": "thumb_tip", "index": "index_tip", "middle": "middle_tip"}
+    h = load_with_tips(p, "thumb=thumb_tip")
+    assert h.meta["tips"] == proposed and h.meta["base_link"] == "palm" and h.n_joints == 6
+    h = load_with_tips(p, "index=index_dist")           # another link for one finger, the others as proposed
+    assert h.meta["tips"] == {**proposed, "index": "index_dist"} and h.fingers == ("thumb", "index", "middle")
+    h = load_with_tips(p, "middle=none")                 # FINGER=none leaves a finger out
+    assert h.fingers == ("thumb", "index") and h.n_joints == 4
+    assert tips_over_proposal(p, {"index": "middle_tip", "middle": "index_tip"}) == {
+        "thumb": "thumb_tip", "index": "middle_tip", "middle": "index_tip"}   # a swap names both
+    # one link for two fingers: an error naming both (given and given, given and proposed)
+    with pytest.raises(HandModelError, match=r"found 'index_tip' for both thumb and index"):
+        load_with_tips(p, "thumb=index_tip,index=index_tip")
+    with pytest.raises(HandModelError, match=r"found 'middle_tip' for index \(given\) and middle \(proposed\); name middle's tip "
+                                             r"too .* or leave middle out \(middle=none\)"):
+        load_with_tips(p, "index=middle_tip")
+    with pytest.raises(HandModelError, match=r"found 'thumb_tip' for both thumb and index"):   # the API's exact tips too
+        load_hand(p, tips={"thumb": "thumb_tip", "index": "thumb_tip"})
+    with pytest.raises(HandModelError, match=r"expected fingertips of two or more fingers .* found only thumb \(thumb_tip\)"):
+        load_with_tips(p, "index=none,middle=none")
+    with pytest.raises(HandModelError, match=r"tips=index=palm: expected a fingertip link below movable joints of index's own"):
+        load_hand(p, tips={"thumb": "thumb_tip", "index": "palm"})
+
+
+def test_partial_tips_on_the_leap_hand(run_cli, shared_data):
+    p = shared_data / "dex-urdf" / "leap_hand" / "leap_hand_right.urdf"
+    for spec in ("thumb=thumb_tip_head", "index=index_tip_head"):
+        code, out, err = run_cli("hands", "show", str(p), "--tips", spec, "--json")
+        assert code == 0, err
+        assert sorted(json.loads(out)["fingers"]) == ["index", "middle", "ring", "thumb"], spec
+    code, out, err = run_cli("hands", "show", str(p), "--tips", "thumb=index_tip_head")
+    msg = " ".join(err.split())
+    assert code != 0 and "--tips=thumb=index_tip_head: expected a different fingertip link per finger, found 'index_tip_head' for " \
+                         "thumb (given) and index (proposed)" in msg, err
 
 
 def test_bad_urdf_file(tmp_path):
