@@ -126,7 +126,7 @@ def add_cmd(
     from handpipe.schemas.files import staged_path
     from handpipe.stages import retarget_config as rt_config
     from handpipe.stages.handmodel import load_hand
-    from handpipe.stages.urdf_hand import load_with_tips, tip_link_problems
+    from handpipe.stages.urdf_hand import load_with_tips, require_tip_links
 
     if not urdf.is_file():
         raise HandpipeError(f"{urdf}: URDF file not found")
@@ -139,9 +139,7 @@ def add_cmd(
     if dest.exists() and not force:
         raise HandpipeError(f"{dest}: a retargeting config exists already; expected --force to overwrite it (or --out FILE)")
     h = load_with_tips(str(urdf.resolve()), tips) if tips else load_hand(str(urdf.resolve()))
-    bad = tip_link_problems(h)
-    if bad:
-        raise HandpipeError(bad[0] + (f" (and {len(bad) - 1} more finger(s) alike)" if len(bad) > 1 else ""))
+    require_tip_links(h)
     problems = h.check()
     if problems:
         raise HandpipeError(f"{urdf}: model check failed: " + "; ".join(problems))

@@ -143,6 +143,7 @@ def retarget_cmd(
     """Retarget human fingertips (or 21 keypoints) onto a robot hand by closed-loop IK; writes retarget/<robot>.parquet (radians, distances in m) and prints the fidelity summary."""
     from handpipe.stages import retarget_config as rt_config
     from handpipe.stages.handmodel import load_hand
+    from handpipe.stages.urdf_hand import require_tip_links
 
     t0 = time.perf_counter()
     if method not in ("dls", "clik", "joint-map"):
@@ -164,6 +165,7 @@ def retarget_cmd(
     hand = _resolve_robot(robot, tips)
     if not tips:
         hand = rt_config.with_config_tips(hand)
+    require_tip_links(hand)   # the check of `hands add`: a distal joint that moves no fingertip is refused with the fix
     cfg = rt_config.load_config(hand, config)
     name = hand.name
     if hand.meta.get("proposal"):

@@ -535,6 +535,9 @@ def compare_cmd(
         human, robot = _load_hand("human24"), _load_hand(retarget_onto)
         if human is None or robot is None:
             raise HandpipeError("--retarget-onto: expected the hand models (handpipe.stages.handmodel), found none")
+        from handpipe.stages.urdf_hand import require_tip_links
+
+        require_tip_links(robot)
         rng_path = pa_.parent / "synergy_ranges.parquet"
         ranges = io.read_table(rng_path) if rng_path.exists() else None
         lo, hi, _ = limits_for(A.joint_names_, human, None)

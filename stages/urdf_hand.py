@@ -565,3 +565,15 @@ def tip_link_problems(hand: HandModel) -> list[str]:
                        f"</joint><link name=\"{ch.tip_link}_tip\"/> (X Y Z: the fingertip in the {ch.tip_link} frame, m), then "
                        f"--tips {ch.finger}={ch.tip_link}_tip")
     return out
+
+
+def require_tip_links(hand: HandModel) -> None:
+    """Refuse a URDF hand a finger of which has no fingertip link beyond its last joint (``tip_link_problems``): that
+    joint would move no fingertip and retargeting would leave it wherever it starts, without a word.  The one check
+    of ``hands add`` and of loading a URDF hand for retargeting (``fit retarget``, ``fit compare-synergies
+    --retarget-onto``); other hand models are left alone."""
+    if not str(hand.meta.get("file") or hand.source or "").lower().endswith((".urdf", ".xml")):
+        return
+    bad = tip_link_problems(hand)
+    if bad:
+        raise HandModelError(bad[0] + (f" (and {len(bad) - 1} more finger(s) alike)" if len(bad) > 1 else ""))

@@ -232,6 +232,35 @@ def test_hands_add_urdf_writes_config_and_barrett_gets_the_fix(run_cli, tmp_path
     assert not (tmp_path / "bhand.retarget.json").exists()
 
 
+def test_a_urdf_without_tip_links_is_refused_by_fit_retarget_as_by_hands_add(run_cli, tmp_path, toy_urdf):
+    # `hands add` refused a Barrett-style URDF (its distal joints move no fingertip) with the fix, but
+    # `fit retarget --robot` of the same file ran (rc 0, the distal joints left where they start, no warning)
+    urdf = toy_urdf(tmp_path / "claw.urdf", tip_links=False)
+    h = load_hand(str(urdf))
+    t = h.fingertips(h.random_path(40, 2, 3))
+    d = {"subject": ["S1"] * 40, "sample": np.arange(40), "trial": ["t1"] * 40, "frame": np.arange(40)}
+    for i, f in enumerate(h.fingers):
+        for k, a in enumerate("xyz"):
+            d[f"{f}_tip_{a}"] = t[:, i, k]
+    csv = tmp_path / "tips.csv"
+    pd.DataFrame(d).to_csv(csv, index=False)
+    msgs = []
+    for args in (("hands", "add", str(urdf)),
+                 ("fit", "retarget", "--fingertips", str(csv), "--robot", str(urdf), "--out", str(tmp_path / "ds"), "--align", "none")):
+        code, out, err = run_cli(*args)
+        assert code != 0 and len(err.strip().splitlines()) == 1, (args, err)
+        msgs.append(" ".join(err.split()))
+    assert msgs[0] == msgs[1], msgs   # one check, one message
+    assert "finger thumb: tip link 'thumb_dist' is the link of its last joint 'thumb_j2'" in msgs[1] and "fix:" in msgs[1]
+    assert "(and 2 more finger(s) alike)" in msgs[1] and "--tips thumb=thumb_dist_tip" in msgs[1]
+    assert not (tmp_path / "ds" / "retarget").exists() and not (tmp_path / "claw.retarget.json").exists()
+    # the same hand with fingertip links beyond the distal joints retargets
+    good = toy_urdf(tmp_path / "hand.urdf")
+    code, out, err = run_cli("fit", "retarget", "--fingertips", str(csv), "--robot", str(good), "--out", str(tmp_path / "ds2"),
+                             "--align", "none")
+    assert code == 0, err
+
+
 def test_hands_add_starts_from_the_shipped_config_of_a_well_known_urdf(run_cli, tmp_path, shared_data):
     # the dex-urdf Allegro has a shipped tuned config (schemas/retarget/allegro_hand_right.json, "urdf": true); `hands add`
     # used to write the generic step weights beside it (0.01 / 1.0), which from then on replaced the tuning (0.3 / 0.7)
