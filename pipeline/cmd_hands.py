@@ -11,7 +11,7 @@ from rich.text import Text
 from . import ui
 from .errors import HandpipeError
 
-hands_app = typer.Typer(rich_markup_mode=None, help="Hand models: list the shipped ones, show joints, limits and finger lengths, and check a model.",
+hands_app = typer.Typer(rich_markup_mode=None, help="Hand models: list the shipped ones; show one with its model check; add a URDF hand.",
                         no_args_is_help=True)
 
 
@@ -46,7 +46,7 @@ def list_cmd(as_json: bool = typer.Option(False, "--json", help="Print as JSON."
 @hands_app.command("show")
 def show_cmd(
     name: str = typer.Argument(..., help="Shipped model name, a model .json, or a .urdf file."),
-    tips: Optional[str] = typer.Option(None, "--tips", help="URDF only: fingertip link per human finger, e.g. thumb=LINK,index=LINK."),
+    tips: Optional[str] = typer.Option(None, "--tips", help="URDF only: fingertip link per human finger, e.g. thumb=LINK,index=LINK; the fingers not named keep the proposed links (FINGER=none leaves one out)."),
     as_json: bool = typer.Option(False, "--json", help="Print the model summary as JSON (SI units)."),
 ) -> None:
     """Joints with limits (deg; prismatic mm), fingers with their joints, fingertips and lengths at zero (mm), and a model check
@@ -56,9 +56,9 @@ def show_cmd(
 
     from handpipe.stages import retarget_config as rt_config
     from handpipe.stages.handmodel import load_hand
-    from handpipe.stages.urdf_hand import parse_tips
+    from handpipe.stages.urdf_hand import load_with_tips
 
-    h = load_hand(name, tips=parse_tips(tips)) if tips else rt_config.with_config_tips(load_hand(name))
+    h = load_with_tips(name, tips) if tips else rt_config.with_config_tips(load_hand(name))
     problems = h.check()
     s = h.summary()
     s["check"] = problems
@@ -117,35 +117,43 @@ def _print_config(cfg: dict) -> None:
 @hands_app.command("add")
 def add_cmd(
     urdf: Path = typer.Argument(..., help="URDF file of the robot hand."),
-    tips: Optional[str] = typer.Option(None, "--tips", help="Fingertip link per human finger, e.g. thumb=link_15.0_tip,index=link_3.0_tip. Default: proposed (leaf links, named from link names or by geometry)."),
+    tips: Optional[str] = typer.Option(None, "--tips", help="Fingertip link per human finger, e.g. thumb=link_15.0_tip,index=link_3.0_tip; the fingers not named keep the proposed links (leaf links, named from link names or by geometry), FINGER=none leaves one out."),
     out: Optional[Path] = typer.Option(None, "--out", help="Where to write the retargeting config (default: beside the URDF, <stem>.retarget.json)."),
     force: bool = typer.Option(False, "--force", help="Overwrite an existing config."),
 ) -> None:
     """Add a URDF hand in one step: propose fingertip links, check FK and the Jacobian, write the retargeting
     config beside the model (fit retarget --robot ROBOT.urdf then uses it) and print what was found."""
+    from handpipe.schemas.files import staged_path
     from handpipe.stages import retarget_config as rt_config
     from handpipe.stages.handmodel import load_hand
-    from handpipe.stages.urdf_hand import parse_tips, tip_link_problems
+    from handpipe.stages.urdf_hand import load_with_tips, require_tip_links
 
     if not urdf.is_file():
         raise HandpipeError(f"{urdf}: URDF file not found")
-    h = load_hand(str(urdf.resolve()), tips=parse_tips(tips)) if tips else load_hand(str(urdf.resolve()))
-    bad = tip_link_problems(h)
-    if bad:
-        raise HandpipeError(bad[0] + (f" (and {len(bad) - 1} more finger(s) alike)" if len(bad) > 1 else ""))
+    dest = out or urdf.with_name(urdf.stem + ".retarget.json")
+    what = f"--out {out}" if out is not None else f"{dest} (the config beside the URDF)"
+    if dest.is_dir():
+        raise HandpipeError(f"{what}: is a directory, expected a file path (e.g. --out {dest / (urdf.stem + '.retarget.json')})")
+    if not dest.parent.is_dir():
+        raise HandpipeError(f"{what}: directory {dest.parent} does not exist; expected --out in an existing directory (create it first)")
+    if dest.exists() and not force:
+        raise HandpipeError(f"{dest}: a retargeting config exists already; expected --force to overwrite it (or --out FILE)")
+    h = load_with_tips(str(urdf.resolve()), tips) if tips else load_hand(str(urdf.resolve()))
+    require_tip_links(h)
     problems = h.check()
     if problems:
         raise HandpipeError(f"{urdf}: model check failed: " + "; ".join(problems))
-    cfg = rt_config.default_config(h)
-    cfg["description"] = f"written by `handpipe hands add {urdf.name}`: " + cfg["description"]
-    dest = out or urdf.with_name(urdf.stem + ".retarget.json")
-    if dest.exists() and not force:
-        raise HandpipeError(f"{dest}: a retargeting config exists already; expected --force to overwrite it (or --out FILE)")
+    cfg, shipped, taken = rt_config.starting_config(h)
+    cfg["description"] = (f"written by `handpipe hands add {urdf.name}`"
+                          + (f" from the shipped config schemas/retarget/{shipped.name} (its measured values; see its description)"
+                             if shipped else "") + ": " + cfg["description"])
     rt_config.validate(cfg, h, str(dest))
-    tmp = dest.with_name(dest.name + ".tmp")
-    tmp.write_text(json.dumps(cfg, indent=1) + "\n")
-    tmp.replace(dest)
-    ui.out.print(f"[bold]{h.name}[/bold]: {h.n_joints} independent joints, palm link {h.meta.get('base_link')}")
+    try:
+        with staged_path(dest) as tmp:   # a hidden sibling, renamed into place: nothing half-written, nothing left behind
+            tmp.write_text(json.dumps(cfg, indent=1) + "\n")
+    except OSError as e:
+        raise HandpipeError(f"{what}: could not write the config ({e.strerror or e}); expected a writable file path") from None
+    ui.out.print(f"{h.name}: {h.n_joints} independent joints, palm link {h.meta.get('base_link')}")
     if h.meta.get("proposal"):
         ui.out.print(h.meta["proposal"])
     lengths = h.finger_lengths()
@@ -153,4 +161,7 @@ def add_cmd(
         ch = h.chain(f)
         ui.out.print(f"  {f}: tip {ch.tip_link}, joints {' '.join(h.joint_names[i] for i in ch.vars)}, length {lengths[f] * 1e3:.1f} mm")
     ui.out.print("check: ok (limits ordered, analytic Jacobian = finite differences, finite FK)")
+    if shipped:
+        ui.out.print(f"started from the shipped config schemas/retarget/{shipped.name} for this URDF ("
+                     + ", ".join(f"{k} {v}" for k, v in taken.items()) + "; the rest generated)")
     ui.out.print(f"wrote {dest}  (handpipe fit retarget --robot {urdf} --objective position|vector|dexpilot)")

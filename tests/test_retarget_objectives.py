@@ -165,6 +165,9 @@ def test_config_validation_and_yaml_override(tmp_path):
     bad.write_text(json.dumps({"vector": {"vectors": [{"origin": "palm", "task": "pinky_tip", "human": ["wrist", "index_tip"]}]}}))
     with pytest.raises(InputError, match=r"field vector.vectors\[0\].task: expected a finger of dexmart"):
         rc.load_config(h, bad)
+    bad.write_text(json.dumps({"tips": {"indx": "link_3.0_tip"}}))   # a misspelt finger would be a finger of no human finger
+    with pytest.raises(InputError, match=r"bad.json: field tips.indx: expected a human finger name \(thumb, index, middle, ring, little\)"):
+        rc.load_config(h, bad)
     y = tmp_path / "over.yaml"
     y.write_text("smoothing:\n  step_weight: 0.5\ndexpilot:\n  escape_dist: 0.08\n")
     cfg = rc.load_config(h, y)
@@ -227,6 +230,78 @@ def test_hands_add_urdf_writes_config_and_barrett_gets_the_fix(run_cli, tmp_path
     code, out, err = run_cli("hands", "add", str(b))
     assert code != 0 and "no fingertip link beyond it" in err and "fix:" in err
     assert not (tmp_path / "bhand.retarget.json").exists()
+
+
+def test_a_urdf_without_tip_links_is_refused_by_fit_retarget_as_by_hands_add(run_cli, tmp_path, toy_urdf):
+    # `hands add` refused a Barrett-style URDF (its distal joints move no fingertip) with the fix, but
+    # `fit retarget --robot` of the same file ran (rc 0, the distal joints left where they start, no warning)
+    urdf = toy_urdf(tmp_path / "claw.urdf", tip_links=False)
+    h = load_hand(str(urdf))
+    t = h.fingertips(h.random_path(40, 2, 3))
+    d = {"subject": ["S1"] * 40, "sample": np.arange(40), "trial": ["t1"] * 40, "frame": np.arange(40)}
+    for i, f in enumerate(h.fingers):
+        for k, a in enumerate("xyz"):
+            d[f"{f}_tip_{a}"] = t[:, i, k]
+    csv = tmp_path / "tips.csv"
+    pd.DataFrame(d).to_csv(csv, index=False)
+    msgs = []
+    for args in (("hands", "add", str(urdf)),
+                 ("fit", "retarget", "--fingertips", str(csv), "--robot", str(urdf), "--out", str(tmp_path / "ds"), "--align", "none")):
+        code, out, err = run_cli(*args)
+        assert code != 0 and len(err.strip().splitlines()) == 1, (args, err)
+        msgs.append(" ".join(err.split()))
+    assert msgs[0] == msgs[1], msgs   # one check, one message
+    assert "finger thumb: tip link 'thumb_dist' is the link of its last joint 'thumb_j2'" in msgs[1] and "fix:" in msgs[1]
+    assert "(and 2 more finger(s) alike)" in msgs[1] and "--tips thumb=thumb_dist_tip" in msgs[1]
+    assert not (tmp_path / "ds" / "retarget").exists() and not (tmp_path / "claw.retarget.json").exists()
+    # the same hand with fingertip links beyond the distal joints retargets
+    good = toy_urdf(tmp_path / "hand.urdf")
+    code, out, err = run_cli("fit", "retarget", "--fingertips", str(csv), "--robot", str(good), "--out", str(tmp_path / "ds2"),
+                             "--align", "none")
+    assert code == 0, err
+
+
+def test_hands_add_starts_from_the_shipped_config_of_a_well_known_urdf(run_cli, tmp_path, shared_data):
+    # the dex-urdf Allegro has a shipped tuned config (schemas/retarget/allegro_hand_right.json, "urdf": true); `hands add`
+    # used to write the generic step weights beside it (0.01 / 1.0), which from then on replaced the tuning (0.3 / 0.7)
+    import shutil
+
+    urdf = tmp_path / "allegro_hand_right.urdf"
+    shutil.copy(shared_data / "dex-urdf" / "allegro_hand" / "allegro_hand_right.urdf", urdf)
+    before = rc.load_config(load_hand(str(urdf)))
+    assert before["sources"][-1].endswith("schemas/retarget/allegro_hand_right.json")
+    code, out, err = run_cli("hands", "add", str(urdf))
+    assert code == 0, err
+    flat = " ".join(out.split())
+    assert flat.startswith("allegro_hand_right: 16 independent joints") and "[bold]" not in out   # plain output
+    assert "started from the shipped config schemas/retarget/allegro_hand_right.json for this URDF (smoothing.step_weight 0.3, vector.step_weight 0.7" in flat
+    written = json.loads((tmp_path / "allegro_hand_right.retarget.json").read_text())
+    assert written["smoothing"]["step_weight"] == 0.3 and written["vector"]["step_weight"] == 0.7 and "urdf" not in written
+    assert "from the shipped config schemas/retarget/allegro_hand_right.json" in written["description"]
+    after = rc.load_config(load_hand(str(urdf)))
+    assert after["sources"][-1] == str(tmp_path / "allegro_hand_right.retarget.json")
+    same = lambda c: {k: v for k, v in c.items() if k not in ("sources", "description", "urdf")}  # noqa: E731
+    assert same(after) == same(before)   # following the docs changes nothing
+
+
+def test_hands_add_out_is_checked_and_nothing_is_left_behind(run_cli, tmp_path, toy_urdf):
+    # a directory as --out used to fail with "cfg.tmp: Is a directory" and leave cfg.tmp behind (without --force:
+    # "a retargeting config exists already"); a missing directory named the internal x.json.tmp
+    urdf = toy_urdf(tmp_path / "toy.urdf")
+    (tmp_path / "cfg").mkdir()
+    for force in ((), ("--force",)):
+        code, out, err = run_cli("hands", "add", str(urdf), "--out", str(tmp_path / "cfg"), *force)
+        assert code != 0 and f"--out {tmp_path / 'cfg'}: is a directory, expected a file path" in " ".join(err.split()), err
+    code, out, err = run_cli("hands", "add", str(urdf), "--out", str(tmp_path / "nodir" / "x.json"))
+    msg = " ".join(err.split())
+    assert code != 0 and f"--out {tmp_path / 'nodir' / 'x.json'}: directory {tmp_path / 'nodir'} does not exist" in msg, err
+    assert ".tmp" not in err and not (tmp_path / "nodir").exists()
+    assert sorted(p.name for p in tmp_path.rglob("*")) == ["cfg", "toy.urdf"]
+    code, out, err = run_cli("hands", "add", str(urdf), "--out", str(tmp_path / "cfg" / "toy.json"))
+    assert code == 0, err
+    assert sorted(p.name for p in (tmp_path / "cfg").iterdir()) == ["toy.json"]   # no temp file beside it
+    assert json.loads((tmp_path / "cfg" / "toy.json").read_text())["tips"] == {"thumb": "thumb_tip", "index": "index_tip",
+                                                                                 "middle": "middle_tip"}
 
 
 def test_one_rigid_fit():
