@@ -160,7 +160,7 @@ def retarget_cmd(
 ) -> None:
     """Retarget human fingertips (or 21 keypoints) onto a robot hand by closed-loop IK; writes retarget/<robot>.parquet (radians, distances in m) and prints the fidelity summary."""
     from handpipe.stages import retarget_config as rt_config
-    from handpipe.stages.handmodel import load_hand
+    from handpipe.stages.handmodel import HandModelError, load_hand
     from handpipe.stages.urdf_hand import require_tip_links
 
     t0 = time.perf_counter()
@@ -186,16 +186,20 @@ def retarget_cmd(
     hand = _resolve_robot(robot, tips)
     if not tips:
         hand = rt_config.with_config_tips(hand)
-    require_tip_links(hand)   # the check of `hands add`: a distal joint that moves no fingertip is refused with the fix
     cfg = rt_config.load_config(hand, config)
     ctips = cfg.get("tips")
     if not tips and config is not None and isinstance(ctips, dict) and ctips and ctips != hand.meta.get("tips"):
-        # fingertip links named by the --config file (as by a config beside the URDF): the hand with those tips
+        # fingertip links named by the --config file, as by a config beside the URDF (with_config_tips): exactly
+        # those fingers
         if not str(hand.meta.get("file") or "").lower().endswith((".urdf", ".xml")):
             raise InputError(f"{config}: field tips: expected no tips for {hand.name}, whose fingertips its model "
                              "fixes (tips name links of a URDF hand)", param="config")
-        hand = _resolve_robot(robot, ",".join(f"{f}={link}" for f, link in ctips.items()))
+        try:
+            hand = load_hand(str(hand.meta["file"]), tips=dict(ctips))
+        except HandModelError as e:
+            raise InputError(f"{config}: field tips: {e}", param="config") from e
         cfg = rt_config.load_config(hand, config)
+    require_tip_links(hand)   # the check of `hands add`: a distal joint that moves no fingertip is refused with the fix
     name = hand.name
     if hand.meta.get("proposal"):
         ui.info(f"{name}: {hand.meta['proposal']}")

@@ -617,10 +617,14 @@ def test_tips_in_a_config_file_choose_the_urdf_fingertips(run_cli, tmp_path, sha
     tips = tmp_path / "tips.csv"
     pd.DataFrame(d).to_csv(tips, index=False)
     cfg = tmp_path / "c.yaml"
-    # the thumb's tip one link up: its fingertip moves, the table records the config's link
-    cfg.write_text("tips: {thumb: link_15.0, index: link_3.0_tip, middle: link_7.0_tip, ring: link_11.0_tip}\n")
+    # index and middle swapped (the targets are the proposal's): the table records the config's links
+    cfg.write_text("tips: {index: link_7.0_tip, middle: link_3.0_tip}\n")
     code, out, err = run_cli("fit", "retarget", "--fingertips", str(tips), "--robot", str(urdf), "--config", str(cfg),
                              "--out", str(tmp_path / "ds"), "--align", "none", "--no-scale")
     assert code == 0, err
     meta = io.table_metadata(tmp_path / "ds" / "retarget" / "allegro_hand_right.parquet")
-    assert meta["extra"]["tips"]["thumb"] == "link_15.0"
+    assert meta["extra"]["tips"]["index"] == "link_7.0_tip" and meta["extra"]["tips"]["middle"] == "link_3.0_tip"
+    cfg.write_text("tips: {index: link_7.0_tip}\n")   # middle keeps the proposed link_7.0_tip: one link, two fingers
+    code, out, err = run_cli("fit", "retarget", "--fingertips", str(tips), "--robot", str(urdf), "--config", str(cfg),
+                             "--out", str(tmp_path / "ds2"), "--align", "none", "--no-scale")
+    assert code == 1 and "field tips" in err and "'link_7.0_tip' for both index and middle" in err
