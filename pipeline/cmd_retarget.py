@@ -14,6 +14,7 @@ import typer
 
 from . import catalog, io, options, runner, ui
 from .errors import HandpipeError, InputError
+from .paths import is_path_component
 
 if TYPE_CHECKING:  # for annotations only: the modules are imported inside the functions that use them
     import pandas as pd
@@ -105,11 +106,15 @@ def _resolve_robot(robot: str, tips: Optional[str]) -> HandModel:
         # `fit synergies`, which may run from another directory
         robot = str(Path(robot).resolve())
     try:
-        return load_hand(robot, tips=parse_tips(tips)) if tips else load_hand(robot)
+        hand = load_hand(robot, tips=parse_tips(tips)) if tips else load_hand(robot)
     except HandModelError:
         raise
     except Exception as e:
         raise HandpipeError(f"--robot {robot}: could not load the hand model ({e})") from e
+    if not is_path_component(hand.name):   # it names the output file, retarget/<name>.parquet, workspace/<name>.parquet
+        raise HandpipeError(f"--robot {robot}: expected a model name usable as a file name (no '/', not starting with '.'), "
+                            f"found {hand.name!r}; rename the model in its file")
+    return hand
 
 
 # --------------------------------------------------------------------------- fit retarget

@@ -24,6 +24,7 @@ from handpipe.schemas import HUMAN24_JOINTS, load_table_schema, schema_from_arro
 
 from . import catalog, io, options, runner, ui
 from .errors import HandpipeError
+from .paths import NAME_FORM, check_name, is_path_component
 
 if TYPE_CHECKING:  # for annotations only: the modules are imported inside the functions that use them
     import numpy as np
@@ -68,6 +69,9 @@ def resolve_source(inp: Path, table: Optional[str]) -> Source:
             rel = catalog.TABLES[table].path
         elif table.startswith("retarget/"):
             robot = table.split("/", 1)[1].removesuffix(".parquet")
+            if not is_path_component(robot):
+                raise HandpipeError(f"--table: expected retarget/NAME with NAME a robot of the dataset's retarget/ folder "
+                                    f"(no '/', not starting with '.'), found {table!r}")
             rel = catalog.TABLES["retarget"].resolve(robot=robot)
         else:
             raise HandpipeError(f"--table: expected glove, glove_sensors, hand_model or retarget/NAME, found {table!r}")
@@ -291,6 +295,17 @@ def _default_name(src: Source) -> str:
     return re.sub(r"[^A-Za-z0-9_.-]+", "-", src.path.stem if src.path.is_file() else src.path.name)
 
 
+def fit_name(name: Optional[str], src: Source) -> str:
+    """The fit's folder name, synergies/NAME/: --name (checked: one safe path component) or the default."""
+    if name is not None:
+        return check_name(name, "--name")
+    fit = _default_name(src)
+    if not is_path_component(fit):   # e.g. a folder named '..' or '.hidden' given as --in
+        raise HandpipeError(f"--name: expected a fit name for synergies/NAME/, found the default {fit!r} (from --in); "
+                            f"pass --name with {NAME_FORM}")
+    return fit
+
+
 def emit(stage: str, src: Source, out: Optional[Path], name: str, params: dict, compute: Callable[[], runner.StageOutput],
          force: bool) -> tuple[dict[str, Path], dict[str, Any]]:
     """Write the stage's tables into the dataset (runner) or into ``out`` (atomic per file)."""
@@ -397,7 +412,7 @@ def synergies_cmd(
     ph = parse_filters(phase, where)
     h = hand_for(src, js, hand)
     lo, hi, lim_src = limits_for(js, h, limits)
-    fit = name or _default_name(src)
+    fit = fit_name(name, src)
     params = {"joints": js, "group_by": gb, "filters": ph, "components": components, "standardize": standardize,
               "limits": lim_src, "open": open_posture, "t_open": t_open, "t_close": t_close, "rate": rate,
               "weights": weights, "source": str(src.path) if src.dataset is None else src.table}
@@ -441,7 +456,7 @@ def shm_cmd(
     import pandas as pd
 
     src = resolve_source(inp, table)
-    fit = name or _default_name(src)
+    fit = fit_name(name, src)
     if apply:
         return _apply(src, apply, constraints, fit, out)
     js = choose_joints(src, joints)

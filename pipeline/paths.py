@@ -1,8 +1,29 @@
 """Where files named in a dataset's tables are found on disk (the stages only get the resolved paths)."""
 from __future__ import annotations
 
+import re
 from pathlib import Path
 from typing import Any, Callable
+
+from .errors import HandpipeError
+
+# a user-given name that becomes one path component of a dataset (fit synergies/shm --name → synergies/NAME/)
+NAME_RE = re.compile(r"[A-Za-z0-9_-][A-Za-z0-9_.-]{0,99}")
+NAME_FORM = "a name of letters, digits, '_', '-' and '.' (not first, no '..'), at most 100 characters"
+
+
+def check_name(value: str, flag: str) -> str:
+    """``value`` if it is a safe name for one path component (``NAME_FORM``), else a one-line error naming ``flag``
+    (raised before anything is written)."""
+    if not NAME_RE.fullmatch(value) or ".." in value:
+        raise HandpipeError(f"{flag}: expected {NAME_FORM}, found {value!r}; nothing was written")
+    return value
+
+
+def is_path_component(value: str) -> bool:
+    """True if ``value`` names exactly one entry inside its folder: not empty, ``.``, ``..`` or hidden, no
+    separator or NUL (the runner's guard on every ``{placeholder}`` of an output path)."""
+    return bool(value) and not value.startswith(".") and not any(c in value for c in "/\\\0")
 
 
 def source_key(path: Any) -> str:

@@ -28,6 +28,7 @@ from handpipe.schemas import load_table_schema
 
 from . import catalog, interrupts, io, snapshot
 from .errors import HandpipeError
+from .paths import is_path_component
 
 MANIFEST = "manifest.json"
 TMP_DIR = ".handpipe/staging"
@@ -369,6 +370,10 @@ def run_stage(
         raise RuntimeError(f"stage {stage} reads undeclared tables {undeclared}; declare them in pipeline/catalog.py")
     dataset = Path(dataset)
     path_vars = path_vars or {}
+    for k, v in path_vars.items():   # each fills one path component inside the dataset: never a way out of it
+        if not is_path_component(str(v)):
+            raise HandpipeError(f"{stage}: expected a {k} name usable as one folder entry (no '/', not '.', '..' or "
+                                f"starting with '.'), found {v!r}; nothing was written")
     t0 = time.perf_counter()
     # the inputs are hashed in a background thread (hashlib releases the GIL): a run that cannot be skipped (no
     # earlier run of the stage, other parameters, --force) computes meanwhile, and joins the hashes before committing

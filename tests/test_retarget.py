@@ -341,3 +341,22 @@ def test_dls_step_of_one_fingertip_matches_the_general_solve():
                 r_got, r_want = (np.linalg.norm((M @ d[:, :, None])[:, :, 0] - rhs, axis=1).max() for d in (got, want))
                 assert r_got < 50 * r_want
                 np.testing.assert_allclose(got, want, rtol=1e-3, atol=1e-6 * np.abs(want).max())
+
+
+@pytest.mark.parametrize("cmd", ["retarget", "workspace"])
+def test_cli_robot_name_that_leaves_its_folder_is_refused(run_cli, repo, tmp_path, cmd):
+    """A model file's name becomes retarget/<name>.parquet: a name with '/' or '..' is one line, nothing written."""
+    import json
+
+    d = json.loads((repo / "schemas" / "hands" / "modular3.json").read_text())
+    d["name"] = "../../escape"
+    model = tmp_path / "bad.json"
+    model.write_text(json.dumps(d))
+    ds = tmp_path / "ds"
+    args = ("fit", "workspace", "--robot", str(model), "--out", str(ds)) if cmd == "workspace" else \
+        ("fit", "retarget", "--robot", str(model), "--in", str(tmp_path), "--out", str(ds))
+    code, out, err = run_cli(*args)
+    assert code == 1, out + err
+    line, = err.strip().splitlines()
+    assert "--robot" in line and "'../../escape'" in line, line
+    assert not ds.exists() and not (tmp_path.parent / "escape").exists()

@@ -285,6 +285,39 @@ def test_cli_compare_in_dataset_and_errors(run_cli, write_dataset, tmp_path):
     assert not (ds / "synergies" / "glove").exists()
 
 
+@pytest.mark.parametrize("cmd", ["synergies", "shm"])
+def test_cli_fit_name_is_one_safe_path_component(run_cli, make_glove, write_dataset, tmp_path, cmd):
+    """--name becomes synergies/NAME/: '..', '.', 'a/b', a leading '.' are refused (one line naming --name and the
+    allowed form) before anything is written; the dataset stays whole (dataset check: nothing to repair)."""
+    ds = write_dataset(tmp_path, make_glove(n_subjects=2, trials_per_grasp=1, frames=40))
+    for bad in ("../../escape", "..", ".", "a/b", ".hidden", "x/../y", "a..b", "", "sp ace"):
+        code, out, err = run_cli("fit", cmd, "--in", str(ds), "--name", bad, "--fingertip-frames", "0") if cmd == "shm" else \
+            run_cli("fit", cmd, "--in", str(ds), "--name", bad, "--no-weights")
+        assert code == 1, (bad, out, err)
+        line, = err.strip().splitlines()
+        assert line.startswith("error: --name: expected a name of letters, digits") and repr(bad) in line, line
+    assert not (tmp_path / "escape").exists() and not (ds / "synergies").exists() and not (ds / ".handpipe").exists()
+    # --table retarget/NAME feeds the default name: it cannot lead out of retarget/ either
+    code, _, err = run_cli("fit", cmd, "--in", str(ds), "--table", "retarget/../glove")
+    assert code == 1 and "--table" in err and len(err.strip().splitlines()) == 1
+    code, _, err = run_cli("fit", cmd, "--in", str(ds), "--name", "ok_1-a.v2", *(("--fingertip-frames", "0") if cmd == "shm" else ()))
+    assert code == 0, err
+    assert (ds / "synergies" / "ok_1-a.v2" / ("shm.parquet" if cmd == "shm" else "synergies.parquet")).exists()
+    code, out, err = run_cli("dataset", "check", str(ds))
+    assert code == 0, out + err
+
+
+def test_runner_refuses_path_vars_that_leave_their_folder(tmp_path):
+    """The runner's guard behind every {placeholder} of an output path (robot names from model files, fit names)."""
+    from handpipe.pipeline import runner
+    from handpipe.pipeline.errors import HandpipeError
+
+    for bad in ("../x", "..", ".", "a/b", ""):
+        with pytest.raises(HandpipeError, match="nothing was written"):
+            runner.run_stage("fit.synergies", tmp_path / "ds", {}, [], lambda: {}, path_vars={"fit": bad})
+    assert not (tmp_path / "ds").exists()
+
+
 def test_synergy_postures_retargeted_onto_a_hand(make_glove):
     from handpipe.stages.compare import map_postures, synergy_postures
     from handpipe.stages.handmodel import load_hand
