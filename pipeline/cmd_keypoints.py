@@ -13,6 +13,7 @@ import typer
 
 from . import catalog, io, options, runner, ui
 from .errors import InputError
+from .paths import source_key
 
 FORMATS = ("auto", "csv", "npy", "mediapipe", "dexycb", "interhand", "rhd", "coco")
 
@@ -36,6 +37,8 @@ def ingest_keypoints_cmd(
                                        "(default: as the source says, right when it does not)."),
     hand_model: str = typer.Option("human24", "--model", help="Hand model the finger lengths are scaled from."),
     force: bool = typer.Option(False, "--force", help="Re-run even if inputs and parameters are unchanged."),
+    replace: bool = typer.Option(False, "--replace", help="Replace the whole tables. Default: replace only the recordings "
+                                 "(subject/session/trial) and subjects read now and keep the dataset's others."),
     wait: Optional[float] = options.wait(),
 ) -> None:
     """3D hand keypoints (trackers, public datasets) → keypoints, palm_pose, fingertips (hand frame, m), subjects and
@@ -69,7 +72,8 @@ def ingest_keypoints_cmd(
         inputs.append(Path(fmt))
     params = {"format": fmt, "units": units, "frame": frame, "subject": subject, "session": session, "rate": rate,
               "hand": hand, "model": hand_model, "camera": str(camera) if camera else None,
-              "paths": [str(p) for p in paths]}
+              "paths": [str(p) for p in paths], "replace": replace}
+    read_files = {source_key(p) for p in inputs if p != camera and str(p) != fmt}   # the quarantine's sources read now
 
     def compute():
         rec, used = read_keypoints(files, fmt, layout, units=units, frame=frame, camera=cam)
@@ -77,11 +81,22 @@ def ingest_keypoints_cmd(
             raise InputError(f"{files[0]}: expected keypoint rows, found none")
         res = build_tables(rec, layout, model, subject=subject, session=session, hand=hand, rate=rate,
                            hand_model_name=hand_model)
+        tables = res.tables
+        q = tables["keypoints_quarantine"]
+        if not len(tables["keypoints"]):
+            reasons = q["reason"].value_counts()
+            what = str(files[0]) if len(files) == 1 else f"{len(files)} files ({files[0]}, …)"
+            raise InputError(f"{what}: expected frames with a usable hand, found all {len(q)} frames rejected "
+                             f"({'; '.join(f'{n}× {r}' for r, n in reasons.head(2).items())}"
+                             f"{'; …' if len(reasons) > 2 else ''}); nothing written (see docs/keypoints.md, Quarantine)")
+        for t in ("keypoints", "keypoints_quarantine"):   # input files by their resolved path, as glove and rgbd name them
+            tables[t]["source"] = [source_key(x) for x in tables[t]["source"]]
         for w in res.warnings:
             ui.warn(w)
+        merge = _incremental(out, tables, res.recordings, read_files | set(q["source"]), replace)
         summary = dict(res.summary, formats=sorted(set(used.values())))
         meta = {"keypoints": {"camera": {**cam.intrinsics, "file": cam.source}}} if cam and cam.intrinsics else {}
-        return runner.StageOutput(tables=res.tables, summary=summary, metadata=meta)
+        return runner.StageOutput(tables=tables, summary=summary, metadata=meta, replace=merge)
 
     r = runner.run_stage("ingest.keypoints", out, params, inputs, compute, force=force, log=ui.info)
     if not r.skipped:
@@ -89,6 +104,54 @@ def ingest_keypoints_cmd(
         ui.out.print(f"{out}: {s['frames']} frames of {s['subjects']} subject(s) from {len(files)} file(s) "
                      f"({', '.join(s['formats'])}); {s['mirrored']} left hands mirrored; quarantined {s['quarantined']}; "
                      f"palm residual median {s['palm_residual_median_m'] * 1e3:.2f} mm; {r.seconds:.1f} s", soft_wrap=True)
+        for t, unit, what in (("keypoints", "recording", "frames"), ("fingertips", "recording", "frames"),
+                              ("subjects", "subject", "subjects")):
+            m = r.merged.get(t)
+            if m:
+                ui.out.print(f"{t}: added {m['added']}, replaced {m['replaced']}, kept {m['kept']} {unit}(s) of the dataset "
+                             f"({r.rows.get(t)} {what} in all; --replace replaces the whole tables)", soft_wrap=True)
+
+
+def _incremental(out: Path, tables: dict, recordings: set[tuple[str, str, str]], sources: set[str],
+                 replace: bool) -> dict[str, runner.Replace]:
+    """How this run's tables join the dataset's (docs/datasets.md, Incremental ingest): the recordings read now
+    replace their own rows of keypoints, palm_pose and fingertips, the subjects read now their rows of subjects and
+    subjects/bones, the files read now their quarantine rows; the dataset's others are kept.  New samples of a
+    subject are numbered after the ones the dataset keeps for it.  ``palm_pose``, ``fingertips`` and ``subjects``
+    are shared with ``ingest rgbd``: a subject with RGB-D recordings (or ``--replace`` over any) is refused, as its
+    subjects row (panel mount) and fingertips would no longer match its frames/ and markers/."""
+    import numpy as np
+    import pandas as pd
+
+    pp_path = out / catalog.TABLES["palm_pose"].path
+    old = (io.read_table(pp_path, columns=["subject", "session", "trial", "sample", "method"])
+           if io.table_exists(pp_path) else pd.DataFrame(columns=["subject", "session", "trial", "sample", "method"]))
+    for c in ("subject", "session", "trial"):
+        old[c] = old[c].astype(str)
+    rgbd = old[old["method"].astype(str) != "keypoints"]
+    if len(rgbd):
+        n_rec = len(rgbd.groupby(["subject", "session", "trial"]))
+        if replace:
+            raise InputError(f"{out}: --replace expected a dataset without RGB-D recordings, found {n_rec} from ingest rgbd "
+                             f"(palm_pose/, frames/): replacing the whole tables would drop their fingertips and subjects rows "
+                             f"while frames/ and markers/ keep them; nothing written (leave out --replace to add recordings)")
+        clash = sorted(set(tables["subjects"]["subject"].astype(str)) & set(rgbd["subject"]))
+        if clash:
+            raise InputError(f"{out}: expected subjects without RGB-D recordings in the dataset, found subject {clash[0]} from "
+                             f"ingest rgbd (frames/, palm_pose/): its subjects row and fingertips would no longer match its "
+                             f"frames and markers; nothing written (pass --subject with another id, or use another dataset)",
+                             param="subject")
+    if replace:
+        return {}
+    kept = old[np.array([k not in recordings for k in zip(old["subject"], old["session"], old["trial"])], dtype=bool)]
+    top = kept.groupby("subject")["sample"].max()
+    for t in ("keypoints", "palm_pose", "fingertips"):
+        df = tables[t]
+        df["sample"] = df["sample"] + df["subject"].astype(str).map(top + 1).fillna(0).astype("int64").to_numpy()
+    rec = runner.Replace(("subject", "session", "trial"), recordings, "recording")
+    subj = runner.Replace(("subject",), {(str(x),) for x in tables["subjects"]["subject"]}, "subject")
+    return {"keypoints": rec, "palm_pose": rec, "fingertips": rec, "subjects": subj, "subject_bones": subj,
+            "keypoints_quarantine": runner.Replace(("source",), {(x,) for x in sources}, "source file")}
 
 
 def fit_hand_model_cmd(

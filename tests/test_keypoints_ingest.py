@@ -305,3 +305,124 @@ def test_camera_file_extrinsics_move_world_keypoints_into_the_camera(run_cli, tm
     code, out, err = run_cli("ingest", "keypoints", str(tmp_path / "w.csv"), "--camera", str(tmp_path / "bad.json"),
                              "--out", str(tmp_path / "ds2"))
     assert code == 1 and "rotation" in err
+
+
+# --------------------------------------------------------------------------- incremental ingest, rejects, timestamps
+def _kp_csv(path, trial="t1", n=30, seed=0, subject=None):
+    """A keypoints CSV of one trial (no subject column unless given: --subject names it)."""
+    h, q, df = _joints(n, seed=seed)
+    tab = keypoints_from_joints(df, {"S1": h}, 0.0, np.random.default_rng(seed + 1))
+    tab["trial"] = trial
+    tab = tab.drop(columns=["subject"]) if subject is None else tab.assign(subject=subject)
+    tab.to_csv(path, index=False)
+    return tab
+
+
+def _by_subject(ds, table):
+    return io.read_table(ds / table).groupby("subject").size().to_dict()
+
+
+def test_ingest_keypoints_adds_recordings_and_keeps_rgbd_subjects(run_cli, repo, tmp_path, monkeypatch):
+    """ingest keypoints merges per recording as ingest glove / rgbd do: the RGB-D subject's fingertips, palm poses and
+    subjects row stay; a second keypoints file adds its recording; the same file again replaces its own."""
+    rgbd = repo / "sample_data" / "rgbd" / "su01"
+    if not rgbd.is_dir():
+        pytest.skip("sample_data/rgbd is absent (make sample-data)")
+    ds = tmp_path / "ds"
+    code, _, err = run_cli("ingest", "rgbd", str(rgbd), "--out", str(ds), "-j1")
+    assert code == 0, err
+    n_rgbd = _by_subject(ds, "fingertips")
+    (rs,) = n_rgbd   # the RGB-D subject
+    _kp_csv(tmp_path / "a.csv", "t1", 30)
+    _kp_csv(tmp_path / "b.csv", "t2", 20, seed=3)
+    code, out, err = run_cli("ingest", "keypoints", str(tmp_path / "a.csv"), "--out", str(ds), "--subject", "S9")
+    assert code == 0, err
+    assert "subjects: added 1, replaced 0, kept 1 subject(s)" in out
+    code, out, err = run_cli("ingest", "keypoints", str(tmp_path / "b.csv"), "--out", str(ds), "--subject", "S9")
+    assert code == 0, err
+    assert "keypoints: added 1, replaced 0, kept 1 recording(s) of the dataset (50 frames in all" in out
+    for t in ("fingertips", "palm_pose"):
+        assert _by_subject(ds, t) == {**n_rgbd, "S9": 50}, t
+        d = io.read_table(ds / t)
+        assert not d.duplicated(["subject", "sample"]).any()   # S9's samples continue after the kept ones
+    assert _by_subject(ds, "keypoints") == {"S9": 50}
+    assert set(io.read_table(ds / "subjects" / "subjects.parquet")["subject"]) == {rs, "S9"}
+    assert _by_subject(ds, "frames") == n_rgbd and set(_by_subject(ds, "markers")) == {rs}
+    # the same file again (typed another way): its recording replaced, nothing doubled
+    monkeypatch.chdir(tmp_path)
+    code, out, err = run_cli("ingest", "keypoints", "a.csv", "--out", str(ds), "--subject", "S9", "--force")
+    assert code == 0, err
+    assert "keypoints: added 0, replaced 1, kept 1 recording(s)" in out
+    assert _by_subject(ds, "fingertips") == {**n_rgbd, "S9": 50}
+    # the RGB-D subject cannot take keypoints (its subjects row holds the panel mount), nor can --replace drop it
+    for extra in (("--subject", rs), ("--subject", "S9", "--replace")):
+        code, out, err = run_cli("ingest", "keypoints", str(tmp_path / "a.csv"), "--out", str(ds), *extra, "--force")
+        assert code == 1 and len(err.strip().splitlines()) == 1 and "nothing written" in err and "RGB-D" in err, err
+    assert _by_subject(ds, "fingertips") == {**n_rgbd, "S9": 50}
+    code, out, err = run_cli("dataset", "check", str(ds))
+    assert code == 0, out + err
+
+
+def test_ingest_keypoints_replace_and_quarantine_per_source(run_cli, tmp_path, monkeypatch):
+    """Without RGB-D: two files are both kept; --replace keeps only the last; a quarantine row's source is the
+    resolved absolute path, so the same file typed differently replaces its rows instead of doubling them."""
+    tab = _kp_csv(tmp_path / "a.csv", "t1", 30)
+    xyz = [c for c in tab.columns if c.endswith(("_x", "_y", "_z"))]
+    tab.loc[4, xyz] = 0.0
+    tab.drop(columns=["subject"], errors="ignore").to_csv(tmp_path / "a.csv", index=False)
+    _kp_csv(tmp_path / "b.csv", "t2", 20, seed=3)
+    ds = tmp_path / "ds"
+    monkeypatch.chdir(tmp_path)
+    for f in ("a.csv", "b.csv", str(tmp_path / "a.csv")):
+        code, out, err = run_cli("ingest", "keypoints", f, "--out", "ds", "--force")
+        assert code == 0, err
+    assert _by_subject(ds, "keypoints") == {"S01": 49} and _by_subject(ds, "fingertips") == {"S01": 49}
+    q = io.read_table(ds / "quarantine" / "keypoints.parquet")
+    assert list(q["source"]) == [str((tmp_path / "a.csv").resolve())] and list(q["line"]) == [6]
+    kp = io.read_table(ds / "keypoints")
+    assert set(kp["source"]) == {str((tmp_path / n).resolve()) for n in ("a.csv", "b.csv")}
+    code, out, err = run_cli("ingest", "keypoints", "b.csv", "--out", "ds", "--replace")
+    assert code == 0, err
+    assert _by_subject(ds, "keypoints") == {"S01": 20} and len(io.read_table(ds / "quarantine" / "keypoints.parquet")) == 0
+
+
+def test_every_frame_rejected_is_one_line_and_nothing_written(run_cli, tmp_path):
+    np.save(tmp_path / "allzero.npy", np.zeros((10, 21, 3)))
+    code, out, err = run_cli("ingest", "keypoints", str(tmp_path / "allzero.npy"), "--out", str(tmp_path / "X"))
+    assert code == 1, out
+    line, = err.strip().splitlines()
+    assert "allzero.npy" in line and "all 10 frames rejected" in line and "every joint is 0" in line
+    assert "nothing written" in line and "missing column" not in line
+    assert not (tmp_path / "X" / "keypoints").exists()
+
+
+def test_huge_coordinate_is_quarantined_without_numpy_warnings(run_cli, tmp_path):
+    import warnings
+
+    h, q, _ = _joints(10)
+    P = keypoints21(h, q) + np.array([0.0, 0.0, 0.5])
+    P[3, 8, 0], P[5, 0, 1], P[7, 2] = 1e300, -1e300, 1e300   # a fingertip, the wrist (a palm point), a whole joint
+    np.save(tmp_path / "big.npy", P)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        code, out, err = run_cli("ingest", "keypoints", str(tmp_path / "big.npy"), "--out", str(tmp_path / "ds"))
+    assert code == 0, err
+    assert not [w for w in caught if issubclass(w.category, RuntimeWarning)], [str(w.message) for w in caught]
+    assert "Warning" not in err
+    qt = io.read_table(tmp_path / "ds" / "quarantine" / "keypoints.parquet")
+    assert sorted(qt["line"]) == [3, 5, 7] and "quarantined 3" in out
+
+
+def test_timestamps_going_backwards_are_quarantined(run_cli, tmp_path):
+    tab = _kp_csv(tmp_path / "k.csv", "t1", 40)
+    tab.loc[tab["frame"] == 20, "t"] = -5.0
+    tab.loc[tab["frame"] == 30, "t"] = np.inf
+    tab.to_csv(tmp_path / "k.csv", index=False)
+    code, out, err = run_cli("ingest", "keypoints", str(tmp_path / "k.csv"), "--out", str(tmp_path / "ds"))
+    assert code == 0, err
+    qt = io.read_table(tmp_path / "ds" / "quarantine" / "keypoints.parquet").sort_values("line")
+    assert list(qt["line"]) == [22, 32] and "quarantined 2" in out   # header = line 1
+    assert "not going backwards" in qt["reason"].iloc[0] and "t=-5.0" in qt["reason"].iloc[0]
+    assert "finite timestamp" in qt["reason"].iloc[1]
+    kp = io.read_table(tmp_path / "ds" / "keypoints")
+    assert len(kp) == 38 and (np.diff(kp.sort_values("frame")["t"]) > 0).all()

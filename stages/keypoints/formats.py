@@ -178,7 +178,7 @@ def read_csv(path: Path, fmt: KeypointFormat, layout: KeypointLayout, frame: str
         ids["frame"] = [None if not np.isfinite(v) else int(v) for v in num_ids["frame"][0][keep, 0]]
     if "t" in id_cols or "timestamp_ms" in id_cols:
         tv = num_ids["t"][0][keep, 0] if "t" in id_cols else num_ids["timestamp_ms"][0][keep, 0] / 1000.0
-        ids["t"] = [None if not np.isfinite(v) else float(v) for v in tv]
+        ids["t"] = [None if np.isnan(v) else float(v) for v in tv]   # empty / nan: unknown; ±inf: quarantined later
     ids["hand"] = [sides[k] for k in keep]
     n = len(keep)
     if "trial" not in id_cols:

@@ -4,6 +4,7 @@ Steps (all vectorised over frames):
 1. Rows the source marks as "no hand" (DexYCB all −1, InterHand joint_valid all false), hands whose joints
    are all zero or all missing, and rows missing a palm point (wrist, index / middle / little MCP: the hand
    frame needs them) are quarantined with the reason.  A missing non-palm joint stays NaN (confidence 0).
+   So are duplicate frames, infinite timestamps and timestamps going backwards along a recording (in frame order).
 2. Left hands are mirrored into the right-hand convention (``mirrored = True``); the hand frame of every
    row (``handframe.hand_frames``) gives the hand-frame coordinates.
 3. Per subject the median of every bone over its frames; a frame with a bone longer than 2× that median
@@ -38,6 +39,8 @@ class KeypointTables:
     tables: dict[str, pd.DataFrame]
     summary: dict[str, Any]
     warnings: list[str] = field(default_factory=list)
+    # (subject, session, trial) of every row read, kept or quarantined: the recordings an incremental ingest replaces
+    recordings: set[tuple[str, str, str]] = field(default_factory=set)
 
 
 def finger_bones(layout: KeypointLayout) -> dict[str, list[int]]:
@@ -117,8 +120,29 @@ def build_tables(rec: Records, layout: KeypointLayout, model: HandModel, *, subj
         quarantine.append(_quarantine_row(rec, i, f"duplicate of an earlier row for frame {frame[i]} of trial {trial[i]}"))
     bad |= dup
 
-    hf = hand_frames(xyz, mirrored, layout)
-    bones = bone_lengths(xyz, layout)
+    # timestamps (as ingest glove checks them): t is a finite number or unknown (NaN); along each recording, in frame
+    # order, a t below the latest t of its earlier frames goes backwards (its row is quarantined, the others kept)
+    inf_t = np.isinf(t) & ~bad
+    for i in np.flatnonzero(inf_t):
+        quarantine.append(_quarantine_row(rec, i, f"expected a finite timestamp, found t={t[i]}"))
+    bad |= inf_t
+    timed = np.flatnonzero(~bad & np.isfinite(t))
+    if timed.size > 1:
+        g = pd.DataFrame({"s": subj[timed], "e": sess[timed], "r": trial[timed], "f": frame[timed], "t": t[timed],
+                          "i": timed}).sort_values(["s", "e", "r", "f"], kind="stable")
+        keys = [g["s"], g["e"], g["r"]]
+        prev = g.groupby(keys)["t"].cummax().groupby(keys).shift().to_numpy(float)
+        back = g["t"].to_numpy(float) < prev   # NaN (a recording's first timed frame) compares False
+        for i, f, ti, pi in zip(g["i"].to_numpy()[back], g["f"].to_numpy()[back], g["t"].to_numpy()[back], prev[back]):
+            quarantine.append(_quarantine_row(rec, i, f"expected timestamps not going backwards, found t={ti:.6f} s at "
+                                              f"frame {f} after {pi:.6f} s"))
+            bad[i] = True
+
+    # a coordinate like 1e300 overflows to inf here: its bones fail the length check below (quarantined with the
+    # reason), so numpy's overflow warnings would only be noise on stderr
+    with np.errstate(over="ignore", invalid="ignore"):
+        hf = hand_frames(xyz, mirrored, layout)
+        bones = bone_lengths(xyz, layout)
     # per-subject medians over the frames kept so far, then the bone-length check
     med: dict[str, np.ndarray] = {}
     warnings: list[str] = []
@@ -230,8 +254,10 @@ def build_tables(rec: Records, layout: KeypointLayout, model: HandModel, *, subj
     summary = {"rows": n, "frames": len(kp), "subjects": len(subj_rows), "quarantined": len(q),
                "mirrored": n_mir, "missing_joints": int(missing[order].sum()),
                "palm_residual_median_m": float(np.nanmedian(palm_res)) if len(palm_res) else float("nan")}
+    recordings = {(str(a), str(b), str(c)) for a, b, c in zip(subj, sess, trial)}
     return KeypointTables({"keypoints": kp, "palm_pose": pp, "fingertips": ft, "subjects": pd.DataFrame(subj_rows),
-                           "subject_bones": pd.DataFrame(bone_rows), "keypoints_quarantine": q}, summary, warnings)
+                           "subject_bones": pd.DataFrame(bone_rows), "keypoints_quarantine": q}, summary, warnings,
+                          recordings)
 
 
 def bone_columns(layout: KeypointLayout) -> Sequence[str]:
