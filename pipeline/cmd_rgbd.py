@@ -187,6 +187,7 @@ def ingest_rgbd_cmd(
                                  f"(trials: {', '.join(trials)})")
             meta.loc[hit, "open_hand"] = True
     meta["sample"] = meta["sample"].astype(np.int64)
+    _guard_keypoint_rows(out, meta, replace)
     if not replace:
         _continue_sample_numbers(meta, out)
     meta["open_hand"] = meta["open_hand"].astype(bool)
@@ -274,6 +275,31 @@ def ingest_rgbd_cmd(
         if m:
             ui.out.print(f"frames: added {m['added']}, replaced {m['replaced']}, kept {m['kept']} recording(s) of the dataset "
                          f"({r.rows.get('frames')} frames in all; --replace replaces the whole tables)")
+
+
+def _guard_keypoint_rows(out: Path, meta: pd.DataFrame, replace: bool) -> None:
+    """``palm_pose``, ``fingertips`` and ``subjects`` are shared with ``ingest keypoints`` (its rows: method
+    "keypoints"): a subject with keypoint recordings, or ``--replace`` over any, is refused, as ``ingest keypoints``
+    refuses the reverse; its keypoints/ would no longer match those tables."""
+    from . import catalog, io
+
+    pp = out / catalog.TABLES["palm_pose"].path
+    if not io.table_exists(pp):
+        return
+    old = io.read_table(pp, columns=["subject", "session", "trial", "method"])
+    kp = old[old["method"].astype(str) == "keypoints"]
+    if not len(kp):
+        return
+    if replace:
+        n_rec = len(kp.groupby(["subject", "session", "trial"]))
+        raise InputError(f"{out}: --replace expected a dataset without keypoint recordings, found {n_rec} from ingest "
+                         "keypoints (keypoints/, palm_pose/); --replace would drop their fingertips while keypoints/ keeps "
+                         "them: write the RGB-D session into another dataset, or leave out --replace")
+    clash = sorted(set(meta["subject"].astype(str)) & set(kp["subject"].astype(str)))
+    if clash:
+        raise InputError(f"{out}: expected subjects without keypoint recordings in the dataset, found subject {clash[0]} "
+                         "from ingest keypoints (keypoints/, palm_pose/): its subjects row would no longer match its "
+                         "keypoints; give the RGB-D session another --subject, or use another dataset")
 
 
 def _continue_sample_numbers(meta: pd.DataFrame, out: Path) -> None:

@@ -361,6 +361,16 @@ def test_ingest_keypoints_adds_recordings_and_keeps_rgbd_subjects(run_cli, repo,
     assert _by_subject(ds, "fingertips") == {**n_rgbd, "S9": 50}
     code, out, err = run_cli("dataset", "check", str(ds))
     assert code == 0, out + err
+    # and the reverse: ingest rgbd --replace would drop the keypoint subjects' fingertips; a keypoints subject's
+    # RGB-D session would replace its subjects row
+    code, out, err = run_cli("ingest", "rgbd", str(rgbd), "--out", str(ds), "-j1", "--replace", "--force")
+    assert code == 1 and "--replace expected a dataset without keypoint recordings, found 2" in err, err
+    assert _by_subject(ds, "fingertips") == {**n_rgbd, "S9": 50}
+    ds2 = tmp_path / "ds2"
+    assert run_cli("ingest", "keypoints", str(tmp_path / "a.csv"), "--out", str(ds2), "--subject", rs)[0] == 0
+    code, out, err = run_cli("ingest", "rgbd", str(rgbd), "--out", str(ds2), "-j1")
+    assert code == 1 and f"found subject {rs} from ingest keypoints" in err and len(err.strip().splitlines()) == 1, err
+    assert _by_subject(ds2, "keypoints") == {rs: 30} and not (ds2 / "frames").exists()
 
 
 def test_ingest_keypoints_replace_and_quarantine_per_source(run_cli, tmp_path, monkeypatch):
