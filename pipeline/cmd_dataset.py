@@ -35,7 +35,10 @@ def check_dataset(ds: Path) -> list[str]:
             try:
                 rows = io.count_rows(obj)
             except Exception as e:  # noqa: BLE001 — a damaged footer: reported, not raised
-                problems.append(f"{ds / rel}: expected readable Parquet footers, found {type(e).__name__}")
+                bad = getattr(e, "path", None)
+                where = f" in {bad.relative_to(obj)}" if bad is not None and bad.is_relative_to(obj) else ""
+                problems.append(f"{ds / rel}: expected readable Parquet footers, found a truncated or corrupt file{where}"
+                                if bad is not None else f"{ds / rel}: expected readable Parquet footers, found {type(e).__name__}")
                 continue
             if rows != rec["rows"]:
                 problems.append(f"{ds / rel}: expected {rec['rows']} rows as committed, found {rows}")

@@ -56,6 +56,8 @@ def _check_parquet(path: Path) -> None:
     """A --fingertips / --keypoints file that is not CSV: a readable Parquet file (table or plain)."""
     try:
         io.table_metadata(path)
+    except InputError:   # io's own one line (a truncated or corrupt Parquet file)
+        raise
     except Exception as e:  # noqa: BLE001 - pyarrow raises several types for a file that is no Parquet
         raise InputError(f"{path}: expected a Parquet or CSV table, found an unreadable file ({e})") from e
 
@@ -83,13 +85,12 @@ def _tips_facts(p: dict, source: str) -> dict:
 def _empty_like(p: dict) -> pa.Table:
     """No rows, the input's columns and types (a pyarrow Table; partition columns as text)."""
     import pyarrow as pa
-    import pyarrow.parquet as pq
 
     files = p["files"]
     if not files:
         return pa.Table.from_pandas(io.read_table(p["root"]), preserve_index=False)
     # (Schema.empty_table and pa.array go through pyarrow's pandas shim, which imports pandas: 0.2-0.4 s)
-    t = pa.Table.from_batches([], schema=pq.read_schema(files[0]))
+    t = pa.Table.from_batches([], schema=io.read_schema(files[0]))
     for k in io.partition_keys(p["root"], files):
         if k not in t.column_names:
             t = t.append_column(k, pa.chunked_array([], pa.string()))

@@ -27,6 +27,76 @@ if TYPE_CHECKING:  # for annotations only: the modules are imported inside the f
 
 
 
+# --------------------------------------------------------------------------- Parquet files of a table, opened or named
+def unreadable_parquet(f: Path | str, e: BaseException) -> InputError:
+    """The one-line error of a table's Parquet file that pyarrow cannot open or decode (truncated, corrupt, not Parquet)."""
+    if isinstance(e, (PermissionError, FileNotFoundError)):
+        err = InputError.at(f, None, "a readable Parquet file of the table", f"{type(e).__name__}: {e.strerror or e}")
+    else:
+        msg = " ".join(str(e).split())
+        err = InputError.at(f, None, "a Parquet file", f"a truncated or corrupt one ({msg[:160]})",
+                            "in a dataset, run `handpipe dataset check DS`; else rewrite or remove the file")
+    err.path = Path(f)   # (dataset check names the damaged file)
+    return err
+
+
+def _arrow_errors() -> tuple[type[BaseException], ...]:
+    import pyarrow as pa
+
+    return (pa.ArrowException, OSError, ValueError)
+
+
+def parquet_file(f: Path | str, **kw: Any):
+    """``pq.ParquetFile(f, **kw)``; a file that is no readable Parquet file is ``unreadable_parquet``."""
+    import pyarrow.parquet as pq
+
+    try:
+        return pq.ParquetFile(f, **kw)
+    except _arrow_errors() as e:
+        raise unreadable_parquet(f, e) from None
+
+
+def read_schema(f: Path | str):
+    """``pq.read_schema(f)`` (the footer); a file that is no readable Parquet file is ``unreadable_parquet``."""
+    import pyarrow.parquet as pq
+
+    try:
+        return pq.read_schema(f)
+    except _arrow_errors() as e:
+        raise unreadable_parquet(f, e) from None
+
+
+def iter_parquet_batches(pf, f: Path | str, **kw: Any) -> Iterator[pa.RecordBatch]:
+    """``pf.iter_batches(**kw)``, a page that does not decode being ``unreadable_parquet`` of ``f``."""
+    it = pf.iter_batches(**kw)
+    while True:
+        try:
+            b = next(it)
+        except StopIteration:
+            return
+        except _arrow_errors() as e:
+            raise unreadable_parquet(f, e) from None
+        yield b
+
+
+def _read_pf(pf, f: Path | str, **kw: Any) -> pa.Table:
+    """``pf.read(**kw)`` of an open ``pq.ParquetFile`` of ``f``, pages that do not decode being ``unreadable_parquet``."""
+    try:
+        return pf.read(**kw)
+    except _arrow_errors() as e:
+        raise unreadable_parquet(f, e) from None
+
+
+def _read_whole(f: Path | str, **kw: Any) -> pa.Table:
+    """``pq.read_table(f, **kw)`` of one file, an unreadable one being ``unreadable_parquet``."""
+    import pyarrow.parquet as pq
+
+    try:
+        return pq.read_table(f, **kw)
+    except _arrow_errors() as e:
+        raise unreadable_parquet(f, e) from None
+
+
 def write_json_atomic(path: Path, obj: Any) -> None:
     with staged_path(path) as tmp:
         tmp.write_text(json.dumps(obj, indent=2, sort_keys=False, default=str) + "\n")
@@ -193,7 +263,7 @@ def count_rows(root: Path) -> int:
     """Rows of a table from its Parquet footers (no data read)."""
     import pyarrow.parquet as pq
 
-    return sum(pq.ParquetFile(f).metadata.num_rows for f in data_files(root))
+    return sum(parquet_file(f).metadata.num_rows for f in data_files(root))
 
 
 def _path_partitions(f: Path, root: Path) -> dict[str, str]:
@@ -242,14 +312,14 @@ def _key_groups(f: Path, root: Path, columns: tuple[str, ...]):
 
     parts = _path_partitions(f, root)
     inner = [c for c in columns if c not in parts]
-    pf = pq.ParquetFile(f, read_dictionary=inner)   # ids are dictionary-encoded: read codes, not strings
+    pf = parquet_file(f, read_dictionary=inner)   # ids are dictionary-encoded: read codes, not strings
     n = pf.metadata.num_rows
     codes = np.zeros(n, np.int64)
     t = None
     if inner:
         if any(c not in set(pf.schema_arrow.names) for c in inner):
             return None
-        t = pf.read(columns=inner).unify_dictionaries()   # one dictionary per column across row groups
+        t = _read_pf(pf, f, columns=inner).unify_dictionaries()   # one dictionary per column across row groups
         for c in inner:
             col = t.column(c)
             if pa.types.is_dictionary(col.type):
@@ -330,13 +400,13 @@ def merge_into(staged_root: Path, old_root: Path, schema: TableSchema, columns: 
         return np.array([k in keys for k in uniq], dtype=bool)[labels] if len(labels) else np.zeros(0, dtype=bool)
 
     if staged_root.suffix == ".parquet" or Path(old_root).is_file():
-        old = pq.read_table(old_root)
+        old = _read_whole(old_root)
         g = _key_groups(old_root, old_root, columns)
         if g is not None:
             old_keys = set(g[0])
         keep = ~dropped(g) if g is not None else np.ones(old.num_rows, dtype=bool)
         if keep.any():
-            new = pq.read_table(staged_root)
+            new = _read_whole(staged_root)
             kept = old.filter(pa.array(keep))
             both = pa.concat_tables([kept.replace_schema_metadata(new.schema.metadata), new], promote_options="permissive")
             tmp = staged_root.with_name(f".{staged_root.name}.merge-{uuid.uuid4().hex[:6]}")
@@ -360,7 +430,7 @@ def merge_into(staged_root: Path, old_root: Path, schema: TableSchema, columns: 
                 os.replace(dst, new_name)
             dst.parent.mkdir(parents=True, exist_ok=True)
             if len(drop) and drop.any():
-                t = pq.read_table(f, partitioning=None)
+                t = _read_whole(f, partitioning=None)
                 _write_parquet(t.filter(pa.array(~drop)), dst)
             else:
                 try:
@@ -522,13 +592,13 @@ def _stored_schema(path: Path) -> pa.Schema:
     import pyarrow.parquet as pq
 
     if path.is_file():
-        return pq.read_schema(path)
+        return read_schema(path)
     if (path / COMMON_METADATA).is_file():   # a table written in parts: its schema and whole-table metadata
-        return pq.read_schema(path / COMMON_METADATA)
+        return read_schema(path / COMMON_METADATA)
     files = data_files(path)
     if not files:
         raise HandpipeError(f"{path}: expected Parquet files in the table directory, found none")
-    return pq.read_schema(files[0])
+    return read_schema(files[0])
 
 
 def table_exists(path: Path | str) -> bool:
@@ -556,37 +626,63 @@ def read_table(path: Path | str, schema: TableSchema | str | None = None, column
     elif found is not None and found.name != schema.name:
         raise SchemaError(f"{path}: expected table {schema.name!r}, found table {found.name!r}")
     if path.is_file():
-        df = pq.read_table(path, columns=columns, filters=filters).to_pandas()
+        df = _read_whole(path, columns=columns, filters=filters).to_pandas()
     else:
         ds = _table_dataset(path, schema)
         flt = pq.filters_to_expression(filters) if filters else None
-        df = ds.to_table(columns=columns, filter=flt).to_pandas()
+        try:
+            t = ds.to_table(columns=columns, filter=flt)
+        except _arrow_errors() as e:   # a part whose footer reads but whose pages do not decode
+            raise _dataset_error(path, ds, e) from None
+        df = t.to_pandas()
     return _conformed(df, schema, path, columns is None)
 
 
 def _table_dataset(path: Path, schema: TableSchema | None):
+    """A ``pyarrow.dataset`` of a table: its ``data_files`` (every one's footer read first, so a truncated or corrupt
+    part is one line naming it, never silently left out), hive partition columns as strings, the union of the parts'
+    columns."""
     import pyarrow as pa
     import pyarrow.dataset as pads
-    import pyarrow.parquet as pq
 
     if path.is_file():
+        read_schema(path)
         return pads.dataset([str(path)], format="parquet")
     part = [c for c in (schema.partition_by if schema else ()) ]
     partitioning = pads.partitioning(pa.schema([(c, pa.string()) for c in part]), flavor="hive") if part else None
-    ds = pads.dataset(path, format="parquet", partitioning=partitioning, exclude_invalid_files=True)
+    files = [str(f) for f in data_files(path)]
     # parts written by different runs (incremental ingest) may have different extra columns (an 18- and a
     # 22-sensor glove): read them with the union of the columns, not the first file's
-    files = ds.files
-    if 1 < len(files) <= 5000:
-        schemas = {pq.read_schema(f).remove_metadata() for f in files}
-        if len(schemas) > 1:
-            unified = pa.unify_schemas(list(schemas), promote_options="permissive")
-            for c in part:
-                if c not in unified.names:
-                    unified = unified.append(pa.field(c, pa.string()))
-            ds = pads.dataset(files, format="parquet", partitioning=partitioning, partition_base_dir=str(path),
-                              schema=unified.with_metadata(ds.schema.metadata))
-    return ds
+    stored = [read_schema(f) for f in files]
+    schemas = {s.remove_metadata() for s in stored}
+    unified = pa.unify_schemas(list(schemas), promote_options="permissive") if len(schemas) > 1 else None
+    if unified is not None:
+        for c in part:
+            if c not in unified.names:
+                unified = unified.append(pa.field(c, pa.string()))
+        unified = unified.with_metadata(stored[0].metadata)
+    return pads.dataset(files, format="parquet", partitioning=partitioning, partition_base_dir=str(path), schema=unified)
+
+
+def _dataset_batches(path: Path, ds, **kw: Any) -> Iterator[pa.RecordBatch]:
+    it = ds.to_batches(**kw)
+    while True:
+        try:
+            b = next(it)
+        except StopIteration:
+            return
+        except _arrow_errors() as e:
+            raise _dataset_error(path, ds, e) from None
+        yield b
+
+
+def _dataset_error(path: Path, ds, e: BaseException) -> InputError:
+    """A dataset read that failed: the file named in pyarrow's message if it names one, else the table."""
+    msg = " ".join(str(e).split())
+    for f in ds.files:
+        if f in msg:
+            return unreadable_parquet(f, e)
+    return unreadable_parquet(path, e)
 
 
 def _conformed(df: pd.DataFrame, schema: TableSchema | None, path: Path, whole: bool) -> pd.DataFrame:
@@ -671,13 +767,16 @@ def read_table_decimated(path: Path | str, max_rows: int, filters: list | None =
     schema = schema_from_arrow(_stored_schema(path))
     ds = _table_dataset(path, schema)
     flt = pq.filters_to_expression(filters) if filters else None
-    n = ds.count_rows(filter=flt)
+    try:
+        n = ds.count_rows(filter=flt)
+    except _arrow_errors() as e:
+        raise _dataset_error(path, ds, e) from None
     if max_rows <= 0 or n <= max_rows:
         return read_table(path, filters=filters), n, 1
     stride = -(-n // max_rows)
     kept, pos = [], 0
     opts = pads.ParquetFragmentScanOptions(pre_buffer=False, buffer_size=1 << 20)
-    for b in ds.to_batches(filter=flt, batch_size=1 << 16, use_threads=False, fragment_scan_options=opts):
+    for b in _dataset_batches(path, ds, filter=flt, batch_size=1 << 16, use_threads=False, fragment_scan_options=opts):
         idx = np.arange((-pos) % stride, b.num_rows, stride)
         if len(idx):
             kept.append(b.take(pa.array(idx)))
@@ -714,13 +813,13 @@ def _file_batches(f: Path, root: Path, keys: list[str], columns: list[str], batc
 
     from handpipe.schemas import arrays
 
-    pf = pq.ParquetFile(f, pre_buffer=False, buffer_size=1 << 20)
+    pf = parquet_file(f, pre_buffer=False, buffer_size=1 << 20)
     names = pf.schema_arrow.names
     parts = {k: v for k, v in _path_partitions(f, root).items() if k in keys and k not in names} if keys else {}
     have = [c for c in columns if c in names or c in parts]
     stored = [c for c in have if c in names]
     # (no stored column asked for: batches of no columns that still count the file's rows, as a dataset scan's)
-    for b in pf.iter_batches(batch_size=batch_rows, columns=stored, use_threads=False):
+    for b in iter_parquet_batches(pf, f, batch_size=batch_rows, columns=stored, use_threads=False):
         if any(c in parts for c in have):
             cols = [b.column(c) if c in names else arrays.const_string(parts[c], b.num_rows) for c in have]
             b = pa.RecordBatch.from_arrays(cols, names=have)

@@ -40,12 +40,10 @@ def _nan_last(key: tuple) -> tuple:
 
 def table_columns(root: Path) -> list[str]:
     """Column names of a table (a file or a directory of parts), hive partition columns included."""
-    import pyarrow.parquet as pq
-
     files = io.table_files(root)
     if not files:
         return []
-    return list(dict.fromkeys(pq.read_schema(files[0]).names + io.partition_keys(root, files)))
+    return list(dict.fromkeys(io.read_schema(files[0]).names + io.partition_keys(root, files)))
 
 
 def plan(path: Path, tips: bool, piece_rows: int | None = None) -> dict[str, Any]:

@@ -276,3 +276,33 @@ def test_csv_to_parquet_in_batches(tmp_path):
     (tmp_path / "h.csv").write_text("subject,thumb_tip_x\n")
     assert io.csv_to_parquet(tmp_path / "h.csv", tmp_path / "h.parquet", strings=("subject",), floats=lambda c: c.endswith("_x")) == 0
     assert pq.read_table(tmp_path / "h.parquet").num_rows == 0
+
+
+# --------------------------------------------------------------------------- bad fingertips tables (one line, nothing written)
+def _tips_df(n=6, subject="A", trial="t1"):
+    return pd.DataFrame({"subject": [subject] * n, "trial": [trial] * n, "frame": np.arange(n), "sample": np.arange(n),
+                         **{f"{f}_tip_{a}": np.linspace(0.01, 0.05, n) for f in ("thumb", "index") for a in "xyz"}})
+
+
+def _refused(run_cli, tmp_path, src, *extra):
+    ds = tmp_path / "ds-out"
+    code, out, err = run_cli("fit", "retarget", "--fingertips", str(src), "--out", str(ds), "--robot", "dexmart",
+                             "--no-smooth", *extra)
+    assert code == 1 and len(err.strip().splitlines()) == 1, err
+    assert "Traceback" not in err and not (ds / "retarget").exists()
+    return err.strip()
+
+
+def test_truncated_parquet_part_of_a_table_directory_is_one_line_naming_it(run_cli, tmp_path):
+    d = tmp_path / "tips"
+    d.mkdir()
+    _tips_df(subject="A").to_parquet(d / "a.parquet")
+    _tips_df(subject="B").to_parquet(d / "b.parquet")
+    data = (d / "b.parquet").read_bytes()
+    (d / "b.parquet").write_bytes(data[:len(data) // 2])
+    err = _refused(run_cli, tmp_path, d)
+    assert f"{d / 'b.parquet'}: expected a Parquet file, found a truncated or corrupt one" in err
+    # io's readers of a table directory: the same line, never the good parts alone (a dataset scan used to skip it)
+    for read in (io.read_table, io.count_rows, lambda p: io.read_table_decimated(p, 4)):
+        with pytest.raises(io.InputError, match=r"b\.parquet: expected a Parquet file, found a truncated or corrupt one"):
+            read(d)
