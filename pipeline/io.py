@@ -908,6 +908,7 @@ def csv_to_parquet(src: Path | str, dest: Path | str, *, strings: Sequence[str] 
         head = list(pd.read_csv(src, nrows=0).columns)
     except Exception as e:  # noqa: BLE001 - pandas raises several parser error types
         raise parse_error(e) from e
+    _check_csv_fields(src, head)
     dtype = {c: str for c in head if c in strings}
     dest.parent.mkdir(parents=True, exist_ok=True)
     schema = None
@@ -951,6 +952,38 @@ def csv_to_parquet(src: Path | str, dest: Path | str, *, strings: Sequence[str] 
         pq.write_table(pa.Table.from_pandas(pd.DataFrame({c: pd.Series([], dtype=object if c in strings else float)
                                                           for c in head}), preserve_index=False), dest)
     return n
+
+
+def _check_csv_fields(src: Path, head: list[str]) -> None:
+    """Every line of a CSV file has the header's number of fields: a line cut short (pandas fills it with NaN) or
+    with extra fields is an InputError naming the line.  One pass of pyarrow's CSV parser over the first column
+    (single-threaded: it then knows the lines' numbers), streamed: memory holds one block."""
+    import pyarrow as pa
+    import pyarrow.csv as pcsv
+
+    if not head:
+        return
+    bad: list = []
+
+    def invalid(row):
+        if not bad:
+            bad.append(row)
+        return "skip"
+    try:
+        r = pcsv.open_csv(src, read_options=pcsv.ReadOptions(use_threads=False, block_size=1 << 22),
+                          parse_options=pcsv.ParseOptions(invalid_row_handler=invalid),
+                          convert_options=pcsv.ConvertOptions(include_columns=[head[0]],
+                                                              column_types={head[0]: pa.string()}))
+        for _ in r:
+            if bad:
+                break
+    except (pa.ArrowInvalid, OSError):   # not parsable by pyarrow's rules: left to pandas' parser and its errors
+        return
+    if bad:
+        row = bad[0]
+        line = f":{row.number}" if row.number is not None else ""
+        raise InputError(f"{src}{line}: expected {row.expected_columns} fields (as the header has), found "
+                         f"{row.actual_columns} (a line cut short, or a stray delimiter; fix or remove the line)")
 
 
 def write_parts_as_file(parts: list[Path], path: Path | str, schema: TableSchema | str,

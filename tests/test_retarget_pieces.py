@@ -270,9 +270,13 @@ def test_csv_to_parquet_in_batches(tmp_path):
     with pytest.raises(io.InputError, match=r"b\.csv:72: expected a number in column 'frame'.*'x1'"):
         io.csv_to_parquet(tmp_path / "b.csv", tmp_path / "b.parquet", strings=("subject",), batch_rows=64)
     (tmp_path / "c.csv").write_text("subject,frame\nA,1\nA,2,3\n")
-    with pytest.raises(io.InputError, match=r"c\.csv: expected a CSV table, found a parse error: .*line 3") as e:
+    with pytest.raises(io.InputError, match=r"c\.csv:3: expected 2 fields \(as the header has\), found 3") as e:
         io.csv_to_parquet(tmp_path / "c.csv", tmp_path / "c.parquet")
     assert "\n" not in str(e.value)
+    # a line cut short: refused the same way (pandas would fill its missing fields with NaN), also past the first block
+    (tmp_path / "s.csv").write_text("subject,frame,thumb_tip_x\n" + "A,1,0.1\n" * 200 + "A,2\n" + "A,3,0.1\n")
+    with pytest.raises(io.InputError, match=r"s\.csv:202: expected 3 fields \(as the header has\), found 2"):
+        io.csv_to_parquet(tmp_path / "s.csv", tmp_path / "s.parquet", strings=("subject",), batch_rows=64)
     (tmp_path / "h.csv").write_text("subject,thumb_tip_x\n")
     assert io.csv_to_parquet(tmp_path / "h.csv", tmp_path / "h.parquet", strings=("subject",), floats=lambda c: c.endswith("_x")) == 0
     assert pq.read_table(tmp_path / "h.parquet").num_rows == 0
