@@ -67,7 +67,7 @@ def _tips_facts(p: dict, source: str) -> dict:
     columns are checked on an empty frame of the table's columns (the errors of the whole-table check), the
     fingers with data, metres (not millimetres), the open-hand rows."""
     from handpipe.stages import retarget as rt
-    from handpipe.stages.retarget_table import check_fingertips
+    from handpipe.stages.retarget_table import check_fingertips, check_tip_data
 
     empty = _empty_like(p)
     empty, _ = check_fingertips(empty, source)
@@ -75,10 +75,8 @@ def _tips_facts(p: dict, source: str) -> dict:
     if not cols:
         raise InputError(f"{source}: expected fingertip columns {{finger}}_tip_x/_y/_z (m, hand frame) for at least one of "
                          f"thumb, index, middle, ring, little, found none")
-    if p["big"] > 2.0:
-        raise InputError(f"{source}: expected fingertip coordinates in metres (|x| < 2 m), found {p['big']:.4g} "
-                         "(millimetres? divide by 1000)")
     present = [f for f in cols if all(p["tip_present"].get(f"{f}_tip_{a}") for a in "xyz")]
+    check_tip_data(source, p["rows"], cols, present)   # (the values themselves: checked by the plan's scan)
     return {"tip_fingers": present, "tip_columns": cols, "open_hand": p["open_hand"]}
 
 
@@ -259,7 +257,7 @@ def retarget_cmd(
                 # one batch), removed before the commit; its rows keep the file's order, so errors name its lines
                 path = ctx.staging / CSV_INPUT
                 io.csv_to_parquet(tips_csv, path, strings=CSV_TEXT_COLUMNS, floats=lambda c: c[-2:] in ("_x", "_y", "_z"))
-            p = pieces.plan(path, tips=True)
+            p = pieces.plan(path, tips=True, shown=source, csv=tips_csv is not None)
             tasks = p["tasks"]
             kw = _tips_facts(p, source)
         st = rtt.setup(hand, glove=glove_path is not None, source=source, lengths=lengths, scale=scale, method=method,
@@ -276,7 +274,7 @@ def retarget_cmd(
         with ui.progress(f"retarget → {name} ({objective})", total=p["rows"]) as bar, \
                 runner.partition_executor(n_ex, sched, len(tasks)) as ex:
             for t in tasks:
-                t.update(setup=st, parts_dir=str(parts_dir), source=src)
+                t.update(setup=st, parts_dir=str(parts_dir), source=src, places=p.get("places") if glove_path is None else None)
                 if inline:
                     t["progress"] = bar.advance   # in this process: the bar follows the solves
             results = runner.run_partitions(ex, pieces.run_task, tasks)

@@ -261,7 +261,6 @@ def data_files(root: Path) -> list[Path]:
 
 def count_rows(root: Path) -> int:
     """Rows of a table from its Parquet footers (no data read)."""
-    import pyarrow.parquet as pq
 
     return sum(parquet_file(f).metadata.num_rows for f in data_files(root))
 
@@ -308,7 +307,6 @@ def _key_groups(f: Path, root: Path, columns: tuple[str, ...]):
     import numpy as np
     import pandas as pd
     import pyarrow as pa
-    import pyarrow.parquet as pq
 
     parts = _path_partitions(f, root)
     inner = [c for c in columns if c not in parts]
@@ -384,7 +382,6 @@ def merge_into(staged_root: Path, old_root: Path, schema: TableSchema, columns: 
     """
     import numpy as np
     import pyarrow as pa
-    import pyarrow.parquet as pq
 
     keys = {tuple(str(x) for x in k) for k in keys}
     old_extra, new_extra = _extra_of(Path(old_root)), _extra_of(staged_root)   # before old parts join the staged ones
@@ -589,7 +586,6 @@ def _write_partitioned(table: pa.Table, root: Path, part: list[str], name: str) 
 
 
 def _stored_schema(path: Path) -> pa.Schema:
-    import pyarrow.parquet as pq
 
     if path.is_file():
         return read_schema(path)
@@ -809,7 +805,6 @@ def _file_batches(f: Path, root: Path, keys: list[str], columns: list[str], batc
     Read with ``pq.ParquetFile`` rather than ``pyarrow.dataset``: importing the latter makes pyarrow import pandas
     (0.2-0.4 s of a ``fit retarget`` that needs none); no pre-buffering, 1 MiB reads, so memory stays at one batch."""
     import pyarrow as pa
-    import pyarrow.parquet as pq
 
     from handpipe.schemas import arrays
 

@@ -46,19 +46,46 @@ def table_columns(root: Path) -> list[str]:
     return list(dict.fromkeys(io.read_schema(files[0]).names + io.partition_keys(root, files)))
 
 
-def plan(path: Path, tips: bool, piece_rows: int | None = None) -> dict[str, Any]:
+def row_places(root: Path, files: list[Path], shown: str | None, csv: bool) -> dict[str, Any]:
+    """How the errors name a row of the table's files: ``csv``: the CSV file a single converted file came from, by
+    line (the header is line 1); else each file as the user named it (``shown``, or ``shown/<part>`` of a directory)
+    and the row's 0-based index in that file."""
+    root = Path(root)
+    if shown is None:
+        names = [str(f) for f in files]
+    elif root.is_file() or csv:
+        names = [shown for _ in files]
+    else:
+        names = [f"{shown}/{Path(f).relative_to(root).as_posix()}" for f in files]
+    return {"files": names, "csv": bool(csv)}
+
+
+def place(places: dict[str, Any], fi: int, row: int) -> str:
+    """Row ``row`` (0-based, in the file) of file ``fi`` as the errors name it."""
+    f = places["files"][fi]
+    return f"{f}:{row + 2}" if places["csv"] else f"{f}, row index {row}"
+
+
+def plan(path: Path, tips: bool, piece_rows: int | None = None, *, shown: str | None = None,
+         csv: bool = False) -> dict[str, Any]:
     """The recordings of the table at ``path`` (in table order) with the runs of rows that hold them, and, for a
     fingertips / keypoints table, the facts of the whole table a piece cannot see: which fingers have data, the
-    largest coordinate, the open-hand rows."""
+    open-hand rows.  A fingertips table's values are checked here, batch by batch in the files' order, so an error
+    names the file's own line (``csv``: ``path`` was converted from the CSV file ``shown``) or row
+    (``retarget_table.check_tip_rows``); so are the frames of each recording, unique where the rows are stored in
+    frame order (neighbours in a batch and across the recording's runs; a recording stored out of order is checked
+    when ``_pieces`` reads it whole)."""
     import numpy as np
     import pyarrow as pa
 
     from handpipe.schemas import arrays
     from handpipe.stages import retarget as rt
+    from handpipe.stages import retarget_table as rtt
 
     piece_rows = piece_rows or PIECE_ROWS
     root = io.pinned_path(path)
     files = io.table_files(root)
+    places = row_places(root, files, shown, csv)
     cols = table_columns(root)
     ids = [c for c in IDS if c in cols]
     order = [c for c in ORDER if c in cols]
@@ -74,6 +101,8 @@ def plan(path: Path, tips: bool, piece_rows: int | None = None) -> dict[str, Any
             n = b.num_rows
             if not n:
                 continue
+            if tips:
+                rtt.check_tip_rows(b, lambda i, fi=fi, off=off: place(places, fi, off + i))
             change = np.zeros(max(n - 1, 0), bool)
             for c in ids:
                 if c in b.schema.names:
@@ -82,6 +111,11 @@ def plan(path: Path, tips: bool, piece_rows: int | None = None) -> dict[str, Any
             ov = [arrays.to_numpy(b.column(c)).astype(float) if c in b.schema.names else np.zeros(n)
                   for c in order] or [np.zeros(n)]
             fr, sa = ov[0], (ov[1] if len(ov) > 1 else np.zeros(n))
+            if tips and n > 1:   # the same frame twice in a row of one recording
+                k = np.flatnonzero(~change & (fr[1:] == fr[:-1]))
+                if k.size:
+                    t = pa.Table.from_batches([b])
+                    raise rtt.duplicate_error(t, int(k[0]), int(k[0]) + 1, lambda i, fi=fi, off=off: place(places, fi, off + i))
             ok = (fr[1:] > fr[:-1]) | ((fr[1:] == fr[:-1]) & (sa[1:] >= sa[:-1]))
             starts = np.r_[0, np.flatnonzero(change) + 1]
             bad = np.add.reduceat(np.r_[~ok & ~change, False].astype(np.int64), starts) > 0 if n > 1 else np.zeros(1, bool)
@@ -122,6 +156,9 @@ def plan(path: Path, tips: bool, piece_rows: int | None = None) -> dict[str, Any
     row0 = 0
     for key in sorted(recs, key=_nan_last):
         rr = recs[key]
+        for a, b in zip(rr[:-1], rr[1:]) if tips else ():
+            if a[5][0] == b[4][0]:   # a run of the recording ends on the frame the next one starts with
+                _run_duplicate(root, files, cols, places, (a[0], a[2] - 1), (b[0], b[1]))
         streamable = all(r[6] for r in rr) and all(a[5] <= b[4] for a, b in zip(rr[:-1], rr[1:]))
         n = sum(r[2] - r[1] for r in rr)
         out.append({"key": key, "runs": [(r[0], r[1], r[2]) for r in rr], "n": n, "row0": row0, "streamable": streamable})
@@ -133,7 +170,20 @@ def plan(path: Path, tips: bool, piece_rows: int | None = None) -> dict[str, Any
 
         open_df = sort_frames(pa.concat_tables(open_rows, promote_options="permissive")).to_pandas()
     return {"root": root, "files": files, "columns": cols, "tasks": tasks, "rows": row0, "big": big,
-            "tip_present": present, "open_hand": open_df}
+            "tip_present": present, "open_hand": open_df, "places": places}
+
+
+def _run_duplicate(root: Path, files: list[Path], cols: list[str], places: dict[str, Any], a: tuple[int, int],
+                   b: tuple[int, int]) -> None:
+    """Raise the duplicate error of row ``a`` and row ``b`` (file index, row in the file)."""
+    import pyarrow as pa
+
+    from handpipe.stages import retarget_table as rtt
+
+    reader = io.RowReader(root, files, [c for c in (*IDS, *ORDER) if c in cols], SCAN_ROWS)
+    t = pa.concat_tables([reader.read(a[0], a[1], a[1] + 1), reader.read(b[0], b[1], b[1] + 1)], promote_options="permissive")
+    reader.close()
+    raise rtt.duplicate_error(t, 0, 1, lambda i: place(places, *(a, b)[i]))
 
 
 def pa_is_number(t) -> bool:
@@ -167,7 +217,10 @@ def _pieces(task: dict[str, Any], reader: io.RowReader, conform: Callable) -> An
     recs = task["recs"]
 
     def whole(rec):
-        return conform(pa.concat_tables([reader.read(*r) for r in rec["runs"]], promote_options="permissive"))
+        t = pa.concat_tables([reader.read(*r) for r in rec["runs"]], promote_options="permissive")
+        if not rec["streamable"] and task.get("places") is not None:
+            _check_unique(t, rec["runs"], task["places"])
+        return conform(t)
     if len(recs) > 1 or task["n"] <= step:   # whole short recordings: one piece
         yield 0, _concat([whole(r) for r in recs])
         return
@@ -188,6 +241,20 @@ def _pieces(task: dict[str, Any], reader: io.RowReader, conform: Callable) -> An
         tabs = [reader.read(fi, s + max(a, lo) - lo, s + min(b, hi) - lo) for lo, hi, fi, s in bounds if lo < b and hi > a]
         tabs = [t for t in tabs if t is not None]
         yield a, conform(pa.concat_tables(tabs, promote_options="permissive") if tabs else None)
+
+
+def _check_unique(t: Any, runs: list, places: dict[str, Any]) -> None:
+    """A recording stored out of frame order, read whole: each frame once (the plan saw only neighbours)."""
+    import numpy as np
+
+    from handpipe.stages import retarget_table as rtt
+
+    dup = rtt.first_duplicate(t)
+    if dup is None:
+        return
+    fis = np.concatenate([np.full(e - s, fi) for fi, s, e in runs])
+    rows = np.concatenate([np.arange(s, e) for fi, s, e in runs])
+    raise rtt.duplicate_error(t, *dup, lambda i: place(places, int(fis[i]), int(rows[i])))
 
 
 def _concat(parts: list) -> Any:

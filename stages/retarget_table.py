@@ -60,11 +60,10 @@ def _first_not_number(col) -> tuple[int | None, object]:
 
 
 def check_fingertips(df: pa.Table, src: str, row0: int = 0) -> tuple[pa.Table, list[str]]:
-    """Required id columns, numeric tip columns; returns the table with its ids as text and the fingers with data.
-    ``row0``: the rows' first row in the whole table (a piece of it), for the line numbers of the errors."""
-    import numpy as np
-    import pyarrow as pa
-
+    """Required id and tip columns; returns the table with its ids as text and the fingers with data.  The values
+    are checked where the rows are read in their stored order, so the errors name the file's own line or row
+    (``check_tip_rows``, ``first_duplicate``: the command's scan, ``retarget_table`` before it sorts); ``row0`` is
+    kept for callers that pass a piece's first row."""
     from handpipe.stages import retarget as rt
 
     names = df.column_names
@@ -84,33 +83,164 @@ def check_fingertips(df: pa.Table, src: str, row0: int = 0) -> tuple[pa.Table, l
     if not fingers:
         raise InputError(f"{src}: expected fingertip columns {{finger}}_tip_x/_y/_z (m, hand frame) for at least one of "
                          f"{', '.join(FINGERS)}, found none")
-    for f in fingers:
-        for a in "xyz":
-            c = f"{f}_tip_{a}"
-            col = df.column(c)
-            # (a table without rows, the command's check of the columns: the pieces' check names the bad value's line)
-            if not _is_number(col.type) and len(df):
-                i, v = _first_not_number(col) if (pa.types.is_string(col.type) or pa.types.is_large_string(col.type)) else (None, None)
-                line = row0 + i + 2 if i is not None else None
-                raise InputError.at(src, line, f"numbers (metres) in column {c!r}", repr(v) if i is not None else str(col.type))
-    sc = df.column("sample")
-    if _is_number(sc.type):
-        sv = rt.column(df, "sample", float)
-    else:
-        sv = np.array([_number_or_nan(v) for v in sc.to_pylist()], float)
-    badv = np.isnan(sv) | (sv != np.round(sv))
-    if badv.any():
-        i = int(np.flatnonzero(badv)[0])
-        raise InputError.at(src, row0 + i + 2, "integer sample ids in column 'sample'", repr(_pandas_like(sc[i].as_py())))
-    if df.column("subject").null_count:
-        i = int(np.flatnonzero(arrays.to_numpy(arrays.compute("is_null", df.column("subject"))))[0])
-        raise InputError.at(src, row0 + i + 2, "a subject id in column 'subject'", "an empty value")
-    X = rt.tips_array(df, fingers) if len(df) else np.zeros((0, len(fingers), 3))
-    big = np.nanmax(np.abs(X)) if len(df) and np.isfinite(X).any() else 0.0
-    if big > 2.0:
-        raise InputError(f"{src}: expected fingertip coordinates in metres (|x| < 2 m), found {big:.4g} "
-                         "(millimetres? divide by 1000)")
-    return df, [f for j, f in enumerate(fingers) if (~np.isnan(X[:, j])).any(axis=0).all()]
+    if not len(df):
+        return df, []
+    return df, [f for f in fingers if _finite_tips(df, f).all(axis=1).any()]
+
+
+def _finite_tips(t, f: str):
+    """(n, 3) bool: finite x, y, z of finger ``f`` (text columns: False)."""
+    import numpy as np
+
+    out = []
+    for a in "xyz":
+        col = t.column(f"{f}_tip_{a}")
+        out.append(np.isfinite(arrays.to_numpy(col).astype(float)) if _is_number(col.type) else np.zeros(len(col), bool))
+    return np.stack(out, axis=1) if out else np.zeros((len(t), 0), bool)
+
+
+ID_COLUMNS = ("subject", "session", "trial")
+
+
+def _numbers(col):
+    """A column as float64 (nulls NaN; text parsed, what does not parse NaN)."""
+    import numpy as np
+    import pyarrow as pa
+
+    if pa.types.is_dictionary(col.type):
+        col = arrays.cast(col, col.type.value_type)
+    if _is_number(col.type):
+        return arrays.to_numpy(col).astype(float)
+    return np.array([_number_or_nan(v) for v in col.to_pylist()], float)
+
+
+def check_tip_rows(t, where: Callable[[int], str]) -> None:
+    """The values of fingertips rows in the order they are stored (a batch of the command's scan, or a whole table
+    before sorting); ``where(i)`` names row ``i`` (``file:line`` of a CSV, ``file, row index i`` of a Parquet file).
+    Raises an InputError at the first offending row of each check: an empty id (subject, session, trial, frame), a
+    frame or sample that is no integer, a coordinate that is text, infinite or in millimetres, a finger with some but
+    not all of its x, y, z (a missing detection has none of them).  Vectorised: a few numpy passes over the batch."""
+    import numpy as np
+    import pyarrow as pa
+
+    from handpipe.stages import retarget as rt
+
+    names = list(t.schema.names)
+    n = t.num_rows
+    if not n:
+        return
+
+    def first(mask) -> int | None:
+        k = np.flatnonzero(mask)
+        return int(k[0]) if k.size else None
+    for c in ID_COLUMNS:
+        if c in names and t.column(c).null_count:
+            i = first(~arrays.to_numpy(arrays.compute("is_valid", t.column(c))).astype(bool))
+            raise InputError(f"{where(i)}: expected a {c} id in column {c!r}, found an empty value "
+                             "(every row needs its ids: subject [, session, trial, frame])")
+    for c in ("frame", "sample"):
+        if c not in names:
+            continue
+        v = _numbers(t.column(c))
+        bad = first(~np.isfinite(v) | (v != np.round(v)))
+        if bad is not None:
+            x = t.column(c)[bad].as_py()
+            found = "an empty value" if x is None or (isinstance(x, float) and np.isnan(x)) else repr(x)
+            raise InputError(f"{where(bad)}: expected integer {c} ids in column {c!r}, found {found}")
+    for f in rt.tip_columns(names):
+        cols = [f"{f}_tip_{a}" for a in "xyz"]
+        vals = []
+        for c in cols:
+            col = t.column(c)
+            if pa.types.is_dictionary(col.type):
+                col = arrays.cast(col, col.type.value_type)
+            if not _is_number(col.type):
+                i, v = _first_not_number(col) if (pa.types.is_string(col.type) or pa.types.is_large_string(col.type)) else (0, None)
+                if i is not None:
+                    raise InputError(f"{where(i)}: expected numbers (metres) in column {c!r}, found "
+                                     + (repr(v) if v is not None else str(col.type)))
+            vals.append(_numbers(col))
+        X = np.stack(vals, axis=1)
+        nan = np.isnan(X)
+        part = first(nan.any(axis=1) & ~nan.all(axis=1))
+        if part is not None:
+            gone = [c for c, m in zip(cols, nan[part]) if m]
+            raise InputError(f"{where(part)}: expected all of {', '.join(cols)} (a fingertip) or none of them (a missing "
+                             f"detection of the {f}), found {', '.join(gone)} empty; fill or empty the {f}'s coordinates")
+        inf = first(np.isinf(X).any(axis=1))
+        if inf is not None:
+            c = cols[int(np.flatnonzero(np.isinf(X[inf]))[0])]
+            raise InputError(f"{where(inf)}: expected a finite coordinate (metres) in column {c!r}, found "
+                             f"{X[inf, cols.index(c)]:g} (an overflow or division by zero upstream? an empty value marks "
+                             "a missing fingertip)")
+        with np.errstate(invalid="ignore"):
+            big = first((np.abs(X) > 2.0).any(axis=1))
+        if big is not None:
+            k = int(np.argmax(np.abs(np.nan_to_num(X[big]))))
+            raise InputError(f"{where(big)}: expected fingertip coordinates in metres (|x| < 2 m), found {X[big, k]:.4g} "
+                             f"in column {cols[k]!r} (millimetres? divide by 1000)")
+
+
+def order_column(names) -> str | None:
+    """The column that numbers a recording's frames: ``frame``, else ``sample``."""
+    return "frame" if "frame" in names else ("sample" if "sample" in names else None)
+
+
+def first_duplicate(t) -> tuple[int, int] | None:
+    """Rows (i, j), i < j in ``t``'s order, that share their recording (subject, session, trial) and frame (``sample``
+    without a frame column): None if every frame is unique.  One sort of the ids, then neighbours compared."""
+    import numpy as np
+    import pyarrow as pa
+
+    names = list(t.schema.names)
+    o = order_column(names)
+    if o is None or t.num_rows < 2:
+        return None
+    keys = [c for c in ID_COLUMNS if c in names] + [o]
+    cols = {}
+    for k in keys:
+        col = t.column(k)
+        cols[k] = arrays.cast(col, col.type.value_type) if pa.types.is_dictionary(col.type) else col
+    idx = arrays.to_numpy(arrays.compute("sort_indices", pa.Table.from_arrays(list(cols.values()), names=keys),
+                                         options=arrays.sort_options([(k, "ascending", "at_end") for k in keys])))
+    idx = idx.astype(np.int64)
+    same = np.ones(len(idx) - 1, bool)
+    for k in keys:
+        v = arrays.to_numpy(cols[k])
+        v = v[idx]
+        same &= v[1:] == v[:-1]
+    if not same.any():
+        return None
+    a = np.flatnonzero(same)
+    pairs = np.sort(np.stack([idx[a], idx[a + 1]], axis=1), axis=1)
+    j = int(np.argmin(pairs[:, 1]))   # the first row (in t's order) that repeats an earlier one
+    return int(pairs[j, 0]), int(pairs[j, 1])
+
+
+def duplicate_error(t, i: int, j: int, where: Callable[[int], str]) -> InputError:
+    """The one line of rows ``i`` and ``j`` of ``t`` with the same recording and frame."""
+    names = list(t.schema.names)
+    o = order_column(names)
+    ids = ", ".join(f"{c} {t.column(c)[j].as_py()!r}" for c in ID_COLUMNS if c in names)
+    at, first = where(j), where(i)
+    for sep, word in ((", row index ", "row index "), (":", "line ")):   # the same file: its line / row only
+        fa, _, ra = first.rpartition(sep)
+        if fa and fa == at.rpartition(sep)[0] and ra.isdigit():
+            first = word + ra
+            break
+    return InputError(f"{at}: expected a unique {o} per subject/session/trial, found {o} {t.column(o)[j].as_py()} "
+                      f"of {ids} again (first at {first}); remove the duplicate row"
+                      + ("" if o == "frame" else " (without a frame column, sample numbers the frames)"))
+
+
+def check_tip_data(source: str, rows: int, tip_columns: list[str], present: list[str]) -> None:
+    """A fingertips table with rows and at least one finite fingertip (before the fingers are matched to a robot)."""
+    if not rows:
+        raise InputError(f"{source}: expected fingertip rows, found none (an empty table, or a CSV header only)")
+    if tip_columns and not present:
+        raise InputError(f"{source}: expected a finite fingertip in at least one row, found none in {rows} row(s) "
+                         f"(every {'/'.join(tip_columns)} coordinate is empty or NaN)")
+
 
 
 def _number_or_nan(v) -> float:
@@ -335,10 +465,19 @@ def retarget_table(hand: HandModel, *, glove_df: pd.DataFrame | None = None, tip
     if glove_df is None:
         import pyarrow as pa
 
-        df = sort_frames(pa.Table.from_pandas(tips_df, preserve_index=False))
+        df = pa.Table.from_pandas(tips_df, preserve_index=False)
+
+        def where(i: int) -> str:
+            return f"{source}, row index {i}"
+        check_tip_rows(df, where)   # in the rows' own order: the errors name the DataFrame's row
+        dup = first_duplicate(df)
+        if dup is not None:
+            raise duplicate_error(df, *dup, where)
+        df = sort_frames(df)
         if "sample" not in df.column_names and "frame" in df.column_names:
             df = df.append_column("sample", df.column("frame"))
         df, present = check_fingertips(df, source)
+        check_tip_data(source, df.num_rows, rt.tip_columns(df), present)
         kw = {"tip_fingers": present, "tip_columns": rt.tip_columns(df), "open_hand": df.to_pandas()}
     else:
         df = sort_frames(glove_df.copy())

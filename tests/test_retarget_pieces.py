@@ -179,28 +179,91 @@ def test_fingertips_parquet_and_csv_give_the_same_table(run_cli, tmp_path, small
 
 
 def test_millimetre_fingertips_refused_before_solving(run_cli, tmp_path):
-    d = pd.DataFrame({"subject": ["A"] * 3, "sample": [0, 1, 2], **{f"index_tip_{a}": [10.0, 20.0, 900.0] for a in "xyz"}})
+    d = pd.DataFrame({"subject": ["A"] * 3, "sample": [0, 1, 2], **{f"index_tip_{a}": [0.01, 0.02, 900.0] for a in "xyz"}})
     d.to_parquet(tmp_path / "mm.parquet")
     code, out, err = run_cli("fit", "retarget", "--fingertips", str(tmp_path / "mm.parquet"), "--out", str(tmp_path / "ds"),
                              "--robot", "dexmart")
-    assert code != 0 and "found 900 (millimetres? divide by 1000)" in err
+    assert code != 0 and ("mm.parquet, row index 2: expected fingertip coordinates in metres (|x| < 2 m), found 900 in "
+                          "column 'index_tip_x' (millimetres? divide by 1000)") in err
     assert not (tmp_path / "ds" / "retarget").exists()
 
 
-@pytest.mark.parametrize("column,values,message", [
-    ("index_tip_y", ["0.01", "0.02", "x", "0.03"], "tips.parquet:4: expected numbers (metres) in column 'index_tip_y', found 'x'"),
-    ("sample", [0, 1, 2.5, 3], "tips.parquet:4: expected integer sample ids in column 'sample', found 2.5"),
-    ("subject", ["A", None, "A", "A"], "tips.parquet:5: expected a subject id in column 'subject', found an empty value"),
-], ids=["text-coordinate", "fractional-sample", "empty-subject"])
-def test_bad_fingertip_values_name_their_line_and_write_nothing(run_cli, tmp_path, column, values, message):
-    d = pd.DataFrame({"subject": ["A"] * 4, "sample": [0, 1, 2, 3], "frame": [0, 1, 2, 3],
+def _bad(d, column, values, rows=None):
+    d = d.copy()
+    if column is not None:
+        d[column] = pd.Series(values, dtype=object if any(isinstance(v, str) or v is None for v in values) else None)
+    return d if rows is None else d.iloc[rows].reset_index(drop=True)
+
+
+# (column, values, rows taken, the message's row index in the Parquet file) -> message after the location
+BAD_VALUES = {
+    "text-coordinate": ("index_tip_y", ["0.01", "0.02", "x", "0.03"], None, 2,
+                        {"parquet": "expected numbers (metres) in column 'index_tip_y', found 'x'",
+                         "csv": "expected a number in column 'index_tip_y' (double), found 'x'"}),
+    "fractional-sample": ("sample", [0, 1, 2.5, 3], None, 2, "expected integer sample ids in column 'sample', found 2.5"),
+    # the row as stored, not its place after sorting (an empty subject used to sort last: line 5 / the last row)
+    "empty-subject": ("subject", ["A", None, "A", "A"], None, 1, "expected a subject id in column 'subject', found an empty value"),
+    "empty-trial": ("trial", ["t", "t", None, "t"], None, 2, "expected a trial id in column 'trial', found an empty value"),
+    "empty-frame": ("frame", [0, 1, None, 3], None, 2, "expected integer frame ids in column 'frame', found an empty value"),
+    "partial-nan": ("index_tip_x", [0.01, np.nan, 0.03, 0.04], None, 1,
+                    "expected all of index_tip_x, index_tip_y, index_tip_z (a fingertip) or none of them (a missing "
+                    "detection of the index), found index_tip_x empty"),
+    "inf": ("thumb_tip_z", [0.01, 0.02, 0.03, -np.inf], None, 3, "expected a finite coordinate (metres) in column "
+            "'thumb_tip_z', found -inf (an overflow or division by zero upstream?"),
+    "duplicated-row": (None, None, [0, 1, 1, 2, 3], 2, "expected a unique frame per subject/session/trial, found frame 1 of "
+                       "subject 'A', trial 't' again (first at {at1}); remove the duplicate row"),
+    "frame-twice": ("frame", [0, 1, 1, 3], None, 2, "expected a unique frame per subject/session/trial, found frame 1"),
+    "frame-twice-unsorted": ("frame", [3, 1, 0, 1], None, 3, "expected a unique frame per subject/session/trial, found frame 1"),
+}
+
+
+@pytest.mark.parametrize("ext", ["parquet", "csv"])
+@pytest.mark.parametrize("case", list(BAD_VALUES), ids=list(BAD_VALUES))
+def test_bad_fingertip_values_name_their_line_and_write_nothing(run_cli, tmp_path, case, ext):
+    column, values, rows, at, message = BAD_VALUES[case]
+    d = pd.DataFrame({"subject": ["A"] * 4, "trial": ["t"] * 4, "sample": [0, 1, 2, 3], "frame": [0, 1, 2, 3],
                       **{f"{f}_tip_{a}": [0.01, 0.02, 0.03, 0.04] for f in ("thumb", "index") for a in "xyz"}})
-    d[column] = values
-    d.to_parquet(tmp_path / "tips.parquet")
-    code, out, err = run_cli("fit", "retarget", "--fingertips", str(tmp_path / "tips.parquet"), "--out", str(tmp_path / "ds"),
-                             "--robot", "dexmart")
-    assert code != 0 and message in err and len(err.strip().splitlines()) == 1
-    assert not (tmp_path / "ds" / "retarget").exists()
+    d = _bad(d, column, values, rows)
+    src = tmp_path / f"tips.{ext}"
+    d.to_parquet(src) if ext == "parquet" else d.to_csv(src, index=False)
+    loc = (lambda r: f":{r + 2}") if ext == "csv" else (lambda r: f", row index {r}")
+    message = (message[ext] if isinstance(message, dict) else message).format(at1="line 3" if ext == "csv" else "row index 1")
+    err = _refused(run_cli, tmp_path, src)
+    assert f"tips.{ext}{loc(at)}: {message}" in err, err
+
+
+def test_frames_unique_across_files_and_without_a_frame_column(run_cli, tmp_path):
+    d = _tips_df(n=6)
+    (tmp_path / "dir").mkdir()
+    d.iloc[:4].to_parquet(tmp_path / "dir" / "a.parquet")
+    d.iloc[3:].to_parquet(tmp_path / "dir" / "b.parquet")   # frame 3 in both files: a duplicate across two runs
+    err = _refused(run_cli, tmp_path, tmp_path / "dir")
+    assert (f"dir/b.parquet, row index 0: expected a unique frame per subject/session/trial, found frame 3 of subject "
+            f"'A', trial 't1' again (first at {tmp_path / 'dir'}/a.parquet, row index 3)") in err
+    d = _tips_df(n=5).drop(columns=["frame"]).assign(sample=0)   # sample numbers the frames without a frame column
+    d.to_csv(tmp_path / "s.csv", index=False)
+    err = _refused(run_cli, tmp_path, tmp_path / "s.csv")
+    assert "s.csv:3: expected a unique sample per subject/session/trial, found sample 0 of subject 'A', trial 't1' again" in err
+    assert "(without a frame column, sample numbers the frames)" in err
+
+
+@pytest.mark.parametrize("kind", ["empty-parquet", "header-only-csv", "all-nan"])
+def test_tables_without_rows_or_fingertips_say_so(run_cli, tmp_path, kind):
+    d = _tips_df()
+    if kind == "all-nan":
+        for c in d.columns:
+            if "_tip_" in c:
+                d[c] = np.nan
+        d.to_parquet(src := tmp_path / "tips.parquet")
+        want = "tips.parquet: expected a finite fingertip in at least one row, found none in 6 row(s)"
+    elif kind == "empty-parquet":
+        d.iloc[:0].to_parquet(src := tmp_path / "tips.parquet")
+        want = "tips.parquet: expected fingertip rows, found none"
+    else:
+        d.iloc[:0].to_csv(src := tmp_path / "tips.csv", index=False)
+        want = "tips.csv: expected fingertip rows, found none"
+    err = _refused(run_cli, tmp_path, src)
+    assert want in err and "is a finger of" not in err
 
 
 # --------------------------------------------------------------------------- the solver's continuation, directly
