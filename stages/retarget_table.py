@@ -76,6 +76,7 @@ def check_fingertips(df: pa.Table, src: str, row0: int = 0) -> tuple[pa.Table, l
     if partial:
         missing = [c for m in partial.values() for c in m]
         raise InputError(f"{src}: expected x, y and z columns for every fingertip given, found {', '.join(missing)} missing")
+    _check_tip_like(src, names)
     for c in ("subject", "session", "trial"):   # ids are strings (schema type), whatever the file stored
         if c in names:
             df = df.set_column(names.index(c), c, _as_text(df.column(c)))
@@ -86,6 +87,31 @@ def check_fingertips(df: pa.Table, src: str, row0: int = 0) -> tuple[pa.Table, l
     if not len(df):
         return df, []
     return df, [f for f in fingers if _finite_tips(df, f).all(axis=1).any()]
+
+
+def _check_tip_like(src: str, names) -> None:
+    """A finger without ``{f}_tip_x/_y/_z`` columns whose x, y and z are there under another name (``thumb_x``,
+    ``Thumb_Tip_X``, ``thumbtip.x``) would be left out without a word: an InputError naming them and the names
+    expected.  The other keypoints of the canonical 21 (``thumb_mcp_x`` ...) are columns of their own, not tips."""
+    import re
+
+    from handpipe.stages import retarget as rt
+
+    have = set(names)
+    known = {f"{k}_{a}" for k in rt.keypoint_names() for a in "xyz"}
+    for f in FINGERS:
+        want = [f"{f}_tip_{a}" for a in "xyz"]
+        if any(c in have for c in want):
+            continue
+        axes: dict[str, list[str]] = {}
+        for c in names:
+            m = re.fullmatch(rf"{f}(?:[\W_]*(?:tip|end|pos(?:ition)?))?[\W_]*([xyz])", str(c), flags=re.IGNORECASE)
+            if m and c not in known:
+                axes.setdefault(m.group(1).lower(), []).append(str(c))
+        if len(axes) == 3:
+            found = [axes[a][0] for a in "xyz"]
+            raise InputError(f"{src}: expected the {f} fingertip as columns {', '.join(want)}, found {', '.join(found)} "
+                             f"(not used under those names: rename them to {', '.join(want)})")
 
 
 def _finite_tips(t, f: str):

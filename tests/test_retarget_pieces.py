@@ -373,3 +373,12 @@ def test_truncated_parquet_part_of_a_table_directory_is_one_line_naming_it(run_c
     for read in (io.read_table, io.count_rows, lambda p: io.read_table_decimated(p, 4)):
         with pytest.raises(io.InputError, match=r"b\.parquet: expected a Parquet file, found a truncated or corrupt one"):
             read(d)
+
+
+@pytest.mark.parametrize("names", [("thumb_x", "thumb_y", "thumb_z"), ("Thumb_Tip.X", "Thumb_Tip.Y", "Thumb_Tip.Z")])
+def test_fingertip_columns_under_other_names_are_refused_naming_them(run_cli, tmp_path, names):
+    d = _tips_df().rename(columns=dict(zip([f"thumb_tip_{a}" for a in "xyz"], names)))
+    d.to_csv(tmp_path / "tips.csv", index=False)
+    err = _refused(run_cli, tmp_path, tmp_path / "tips.csv")
+    assert (f"tips.csv: expected the thumb fingertip as columns thumb_tip_x, thumb_tip_y, thumb_tip_z, found "
+            f"{', '.join(names)}") in err
