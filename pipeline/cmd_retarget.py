@@ -304,13 +304,20 @@ def retarget_cmd(
         ui.warn(n)
     if not r.skipped:
         dt = time.perf_counter() - t0
-        ui.out.print(f"retarget/{name}.parquet: {s['frames']} frames, fingers {', '.join(s['fingers'])}; reached {s['reached']}/{s['frames']}"
+        missing = s.get("frames_without_tips") or 0
+        solved = s["frames"] - missing
+        ui.out.print(f"retarget/{name}.parquet: {s['frames']} frames"
+                     + (f" ({missing} without any fingertip: written as rows of NaN, not solved)" if missing else "")
+                     + f", fingers {', '.join(s['fingers'])}; reached {s['reached']}/{solved}"
+                     + (" frames with fingertips" if missing else "")
                      + (f"; fingertip residual median {s['median_residual_mm']:.4f} mm, p95 {s['p95_residual_mm']:.4f} mm" if s.get("median_residual_mm") is not None else "")
                      + (f"; solver {s['frames_per_s']:.0f} frames/s" if s.get("frames_per_s") else "")
                      + f"; {dt:.1f} s in all")
         fd = s.get("fidelity") or {}
         if fd:
-            ui.out.print(f"fidelity ({objective}): {fd['within_tol'] * 100:.1f} % of frames with every fingertip within {tol * 1e3:g} mm"
+            ui.out.print(f"fidelity ({objective}): {fd['within_tol'] * 100:.1f} % of "
+                         + (f"the {solved} frames with fingertips" if missing else "frames")
+                         + f" with every fingertip within {tol * 1e3:g} mm"
                          + (f"; objective error median {fd['objective_err_median_mm']:.2f} mm" if fd.get("objective_err_median_mm") is not None else "")
                          + ("; pinch distance error (robot - human) median " + ", ".join(f"{f} {v:.1f}" for f, v in fd["pinch_err_median_mm"].items()) + " mm" if fd.get("pinch_err_median_mm") else "")
                          + ("; direction cosine median " + ", ".join(f"{f} {v:.3f}" for f, v in fd["cos_median"].items()) if fd.get("cos_median") else ""))

@@ -712,7 +712,8 @@ def retarget_summary(table, fingers: Sequence[str], tol: float, solve_s: float, 
     N = len(table)
     res = table["residual_m"].to_numpy(dtype=float)
     ok = np.isfinite(res)
-    return {"frames": int(N), "fingers": list(fingers), "reached": int(table["reached"].sum()),
+    return {"frames": int(N), "frames_without_tips": int(N - ok.sum()), "fingers": list(fingers),
+            "reached": int(table["reached"].sum()),
             "solve_s": round(solve_s, 4), "frames_per_s": round(N / solve_s, 1) if solve_s > 0 else None,
             "median_residual_mm": float(np.median(res[ok]) * 1e3) if ok.any() else None,
             "p95_residual_mm": float(np.percentile(res[ok], 95) * 1e3) if ok.any() else None,
@@ -831,7 +832,10 @@ def retarget_summary_batches(read: Callable[[], Iterable[Mapping[str, np.ndarray
                                   for f in HUMAN_FINGERS_ORDER[1:] if counts.get(f"pinch_{f}_err")}
     fid["cos_median"] = {f: _median(stats[f"{f}_cos"], counts[f"{f}_cos"]) for f in HUMAN_FINGERS_ORDER if counts.get(f"{f}_cos")}
     r = stats.get("residual_m", {})
-    return {"frames": int(n_rows), "fingers": list(fingers), "reached": int(reached),
+    # frames without any fingertip (a missing detection of every finger) are rows of NaN: not solved, not counted in
+    # reached / within_tol, whose denominator is the solved frames (frames - frames_without_tips)
+    return {"frames": int(n_rows), "frames_without_tips": int(n_rows - n_res), "fingers": list(fingers),
+            "reached": int(reached),
             "solve_s": round(solve_s, 4), "frames_per_s": round(n_rows / solve_s, 1) if solve_s > 0 else None,
             "median_residual_mm": _median(r, n_res) * 1e3 if n_res else None,
             "p95_residual_mm": _lerp(r[lo], r[hi], t) * 1e3 if n_res else None,

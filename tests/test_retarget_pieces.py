@@ -382,3 +382,24 @@ def test_fingertip_columns_under_other_names_are_refused_naming_them(run_cli, tm
     err = _refused(run_cli, tmp_path, tmp_path / "tips.csv")
     assert (f"tips.csv: expected the thumb fingertip as columns thumb_tip_x, thumb_tip_y, thumb_tip_z, found "
             f"{', '.join(names)}") in err
+
+
+def test_summary_counts_the_frames_without_any_fingertip(run_cli, tmp_path):
+    """RGB-D frames where no fingertip was detected are rows of NaN: the summary says how many, and its reached and
+    within-tolerance numbers are over the frames with fingertips (the same denominator for both)."""
+    h = load_hand("dexmart")
+    q = np.clip(h.mid() + 0.1 * np.sin(np.linspace(0, 2, 10))[:, None], h.lower, h.upper)
+    tips = h.fingertips(q)
+    d = {"subject": "A", "trial": "t1", "frame": np.arange(10), "sample": np.arange(10)}
+    for j, f in enumerate(h.fingers):
+        for k, a in enumerate("xyz"):
+            d[f"{f}_tip_{a}"] = np.where(np.arange(10) % 3 == 0, np.nan, tips[:, j, k])   # frames 0, 3, 6, 9: none
+    pd.DataFrame(d).to_parquet(tmp_path / "tips.parquet")
+    ds = tmp_path / "ds"
+    code, out, err = run_cli("fit", "retarget", "--fingertips", str(tmp_path / "tips.parquet"), "--out", str(ds),
+                             "--robot", "dexmart", "--align", "none", "--no-scale", "--no-smooth")
+    assert code == 0, err
+    assert "10 frames (4 without any fingertip: written as rows of NaN, not solved)" in out
+    assert "reached 6/6 frames with fingertips" in out
+    assert "100.0 % of the 6 frames with fingertips with every fingertip within 1 mm" in out
+    assert _summary(ds)["frames_without_tips"] == 4
