@@ -57,6 +57,8 @@ def _check_parquet(path: Path) -> None:
     """A --fingertips / --keypoints file that is not CSV: a readable Parquet file (table or plain)."""
     try:
         io.table_metadata(path)
+    except InputError:   # io's own one line (a truncated or corrupt Parquet file)
+        raise
     except Exception as e:  # noqa: BLE001 - pyarrow raises several types for a file that is no Parquet
         raise InputError(f"{path}: expected a Parquet or CSV table, found an unreadable file ({e})") from e
 
@@ -66,7 +68,7 @@ def _tips_facts(p: dict, source: str) -> dict:
     columns are checked on an empty frame of the table's columns (the errors of the whole-table check), the
     fingers with data, metres (not millimetres), the open-hand rows."""
     from handpipe.stages import retarget as rt
-    from handpipe.stages.retarget_table import check_fingertips
+    from handpipe.stages.retarget_table import check_fingertips, check_tip_data
 
     empty = _empty_like(p)
     if "sample" not in empty.column_names and "frame" in empty.column_names:
@@ -76,23 +78,20 @@ def _tips_facts(p: dict, source: str) -> dict:
     if not cols:
         raise InputError(f"{source}: expected fingertip columns {{finger}}_tip_x/_y/_z (m, hand frame) for at least one of "
                          f"thumb, index, middle, ring, little, found none")
-    if p["big"] > 2.0:
-        raise InputError(f"{source}: expected fingertip coordinates in metres (|x| < 2 m), found {p['big']:.4g} "
-                         "(millimetres? divide by 1000)")
     present = [f for f in cols if all(p["tip_present"].get(f"{f}_tip_{a}") for a in "xyz")]
+    check_tip_data(source, p["rows"], cols, present)   # (the values themselves: checked by the plan's scan)
     return {"tip_fingers": present, "tip_columns": cols, "open_hand": p["open_hand"]}
 
 
 def _empty_like(p: dict) -> pa.Table:
     """No rows, the input's columns and types (a pyarrow Table; partition columns as text)."""
     import pyarrow as pa
-    import pyarrow.parquet as pq
 
     files = p["files"]
     if not files:
         return pa.Table.from_pandas(io.read_table(p["root"]), preserve_index=False)
     # (Schema.empty_table and pa.array go through pyarrow's pandas shim, which imports pandas: 0.2-0.4 s)
-    t = pa.Table.from_batches([], schema=pq.read_schema(files[0]))
+    t = pa.Table.from_batches([], schema=io.read_schema(files[0]))
     for k in io.partition_keys(p["root"], files):
         if k not in t.column_names:
             t = t.append_column(k, pa.chunked_array([], pa.string()))
@@ -300,7 +299,7 @@ def retarget_cmd(
                 # one batch), removed before the commit; its rows keep the file's order, so errors name its lines
                 path = ctx.staging / CSV_INPUT
                 io.csv_to_parquet(tips_csv, path, strings=CSV_TEXT_COLUMNS, floats=lambda c: c[-2:] in ("_x", "_y", "_z"))
-            p = pieces.plan(path, tips=True)
+            p = pieces.plan(path, tips=True, shown=source, csv=tips_csv is not None)
             tasks = p["tasks"]
             kw = _tips_facts(p, source)
         st = rtt.setup(hand, glove=glove_path is not None, source=source, lengths=lengths, scale=scale, method=method,
@@ -317,7 +316,7 @@ def retarget_cmd(
         with ui.progress(f"retarget → {name} ({objective})", total=p["rows"]) as bar, \
                 runner.partition_executor(n_ex, sched, len(tasks)) as ex:
             for t in tasks:
-                t.update(setup=st, parts_dir=str(parts_dir), source=src)
+                t.update(setup=st, parts_dir=str(parts_dir), source=src, places=p.get("places") if glove_path is None else None)
                 if inline:
                     t["progress"] = bar.advance   # in this process: the bar follows the solves
             results = runner.run_partitions(ex, pieces.run_task, tasks)
@@ -347,13 +346,20 @@ def retarget_cmd(
         ui.warn(n)
     if not r.skipped:
         dt = time.perf_counter() - t0
-        ui.out.print(f"retarget/{name}.parquet: {s['frames']} frames, fingers {', '.join(s['fingers'])}; reached {s['reached']}/{s['frames']}"
+        missing = s.get("frames_without_tips") or 0
+        solved = s["frames"] - missing
+        ui.out.print(f"retarget/{name}.parquet: {s['frames']} frames"
+                     + (f" ({missing} without any fingertip: written as rows of NaN, not solved)" if missing else "")
+                     + f", fingers {', '.join(s['fingers'])}; reached {s['reached']}/{solved}"
+                     + (" frames with fingertips" if missing else "")
                      + (f"; fingertip residual median {s['median_residual_mm']:.4f} mm, p95 {s['p95_residual_mm']:.4f} mm" if s.get("median_residual_mm") is not None else "")
                      + (f"; solver {s['frames_per_s']:.0f} frames/s" if s.get("frames_per_s") else "")
                      + f"; {dt:.1f} s in all")
         fd = s.get("fidelity") or {}
         if fd:
-            ui.out.print(f"fidelity ({objective}): {fd['within_tol'] * 100:.1f} % of frames with every fingertip within {tol * 1e3:g} mm"
+            ui.out.print(f"fidelity ({objective}): {fd['within_tol'] * 100:.1f} % of "
+                         + (f"the {solved} frames with fingertips" if missing else "frames")
+                         + f" with every fingertip within {tol * 1e3:g} mm"
                          + (f"; objective error median {fd['objective_err_median_mm']:.2f} mm" if fd.get("objective_err_median_mm") is not None else "")
                          + ("; pinch distance error (robot - human) median " + ", ".join(f"{f} {v:.1f}" for f, v in fd["pinch_err_median_mm"].items()) + " mm" if fd.get("pinch_err_median_mm") else "")
                          + ("; direction cosine median " + ", ".join(f"{f} {v:.3f}" for f, v in fd["cos_median"].items()) if fd.get("cos_median") else ""))
