@@ -91,6 +91,7 @@ def plan(path: Path, tips: bool, piece_rows: int | None = None, *, shown: str | 
     order = [c for c in ORDER if c in cols]
     tip_cols = [f"{f}_tip_{a}" for f in rt.tip_columns(cols) for a in "xyz"] if tips else []
     extra = (["open_hand"] if tips and "open_hand" in cols else [])
+    extra += [f"wrist_{a}" for a in "xyz"] if tips and all(f"wrist_{a}" in cols for a in "xyz") else []   # (keypoints)
     runs: list[list] = []     # [file, first row, end row, key, first order value, last order value, sorted]
     present = {c: False for c in tip_cols}
     big = 0.0
@@ -140,7 +141,7 @@ def plan(path: Path, tips: bool, piece_rows: int | None = None, *, shown: str | 
                 present[c] = present[c] or bool((~np.isnan(v)).any())
                 if (~np.isnan(v)).any():
                     big = max(big, float(np.nanmax(np.abs(v))))
-            if extra:
+            if "open_hand" in extra:
                 oh = b.column("open_hand")
                 if pa.types.is_dictionary(oh.type):
                     oh = arrays.cast(oh, oh.type.value_type)

@@ -140,6 +140,9 @@ def _numbers(col):
     return np.array([_number_or_nan(v) for v in col.to_pylist()], float)
 
 
+WRIST_TOLERANCE_M = 1e-3   # a hand-frame keypoints table's wrist: the origin, up to rounding
+
+
 def check_tip_rows(t, where: Callable[[int], str]) -> None:
     """The values of fingertips rows in the order they are stored (a batch of the command's scan, or a whole table
     before sorting); ``where(i)`` names row ``i`` (``file:line`` of a CSV, ``file, row index i`` of a Parquet file).
@@ -205,6 +208,16 @@ def check_tip_rows(t, where: Callable[[int], str]) -> None:
             k = int(np.argmax(np.abs(np.nan_to_num(X[big]))))
             raise InputError(f"{where(big)}: expected fingertip coordinates in metres (|x| < 2 m), found {X[big, k]:.4g} "
                              f"in column {cols[k]!r} (millimetres? divide by 1000)")
+    if all(f"wrist_{a}" in names for a in "xyz"):
+        # a keypoints table in the hand frame has its wrist at the origin (docs/keypoints.md); camera or world
+        # coordinates would be retargeted as if they were hand-frame points
+        W = np.stack([_numbers(t.column(f"wrist_{a}")) for a in "xyz"], axis=1)
+        with np.errstate(invalid="ignore"):
+            off = first(np.linalg.norm(W, axis=1) > WRIST_TOLERANCE_M)
+        if off is not None:
+            raise InputError(f"{where(off)}: expected keypoints in the hand frame (wrist at the origin), found the wrist "
+                             f"{np.linalg.norm(W[off]) * 1e3:.0f} mm from it (camera or world coordinates? `handpipe "
+                             "ingest keypoints` expresses them in the hand frame; docs/keypoints.md)")
 
 
 def order_column(names) -> str | None:

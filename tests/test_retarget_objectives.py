@@ -628,3 +628,11 @@ def test_tips_in_a_config_file_choose_the_urdf_fingertips(run_cli, tmp_path, sha
     code, out, err = run_cli("fit", "retarget", "--fingertips", str(tips), "--robot", str(urdf), "--config", str(cfg),
                              "--out", str(tmp_path / "ds2"), "--align", "none", "--no-scale")
     assert code == 1 and "field tips" in err and "'link_7.0_tip' for both index and middle" in err
+
+
+def test_keypoints_in_camera_coordinates_are_refused_naming_the_row(run_cli, tmp_path):
+    kp = _keypoint_file(load_hand("dexmart"), tmp_path, wrist=(0.02, 0.05, 0.43))
+    code, out, err = run_cli("fit", "retarget", "--keypoints", str(kp), "--robot", "dexmart", "--objective", "vector",
+                             "--out", str(tmp_path / "ds"))
+    assert code == 1 and f"{kp}:2: expected keypoints in the hand frame (wrist at the origin), found the wrist 433 mm" in err
+    assert "handpipe ingest keypoints" in err and not (tmp_path / "ds" / "retarget").exists()
