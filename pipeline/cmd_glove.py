@@ -46,10 +46,10 @@ def discover(paths: list[Path], forced: str | None) -> list[tuple[Path, str, Pat
             if f is None:
                 with open(q, "rb") as fh:
                     binary = b"\0" in fh.read(4096)
-                if binary:   # a damaged capture would otherwise vanish silently
-                    ui.warn(f"skipped {q}: a binary file that does not start with CyberGlove serial records")
-                else:
-                    ui.detail(f"skipped {q} (not a glove recording)")
+                # always a warning (also with -q): a damaged recording must never vanish silently from a folder
+                what = "a binary file that does not start with CyberGlove serial records" if binary else \
+                    f"not a glove recording in any of the formats {', '.join(fmt.FORMATS)}"
+                ui.warn(f"skipped {q}: {what} (give --format to read it as one, or move it out of {p})")
                 continue
             out.append((q, forced or f, p))
     if not out:

@@ -9,6 +9,7 @@ import pandas as pd
 import pytest
 
 from handpipe.pipeline import io
+from handpipe.pipeline.errors import InputError
 from handpipe.schemas import HUMAN24_JOINTS
 from handpipe.stages.glove import formats as F
 from handpipe.stages.glove.calibration import GainOffsetCalibration
@@ -389,3 +390,82 @@ def test_parts_compress_the_float_columns_that_compress(tmp_path):
     back = pq.read_table(p)
     for c in ("t", *chans):
         assert np.array_equal(back.column(c).to_numpy(), np.asarray(cols[c])), c
+
+
+# --------------------------------------------------------------------------- damaged lines that used to hide or fail a file
+def _graspdb_lines(tmp_path, n=200):
+    """A clean fixed-width GraspDB recording's bytes, split into lines (without line ends)."""
+    rng = np.random.default_rng(3)
+    slots = np.zeros((n, 23))
+    slots[:, L22.active_slots] = np.radians(30) * np.sin(np.linspace(0, 3, n))[:, None] * rng.uniform(0.2, 1, 22)
+    p = tmp_path / "_tmp.txt"
+    F.write_graspdb(p, slots, np.arange(n) * 0.016, START)
+    lines = p.read_bytes().split(b"\n")[:-1]
+    p.unlink()
+    return lines
+
+
+def test_undecodable_bytes_quarantine_the_line_not_skip_the_file(run_cli, tmp_path):
+    """One non-UTF-8 byte sequence on line 4: the file is still recognised as GraspDB (alone or in a folder) and
+    only that line is quarantined; before, a folder ingest dropped the whole file with a -v-only note."""
+    lines = _graspdb_lines(tmp_path)
+    (tmp_path / "mix").mkdir()
+    bad = bytearray(b"\n".join(lines) + b"\n")
+    off = sum(len(ln) + 1 for ln in lines[:3]) + 30   # inside line 4's first angle
+    bad[off:off + 3] = b"\xff\xfe\x80"
+    (tmp_path / "mix" / "01_ex01-rad-001-grasp-su01.txt").write_bytes(bytes(bad))
+    (tmp_path / "mix" / "02_ex01-rad-002-grasp-su01.txt").write_bytes(b"\n".join(lines) + b"\n")
+    assert F.detect_format(tmp_path / "mix" / "01_ex01-rad-001-grasp-su01.txt") == "graspdb"
+    for args in (["mix"], ["mix/01_ex01-rad-001-grasp-su01.txt"]):
+        ds = tmp_path / f"ds{len(args[0])}"
+        code, out, err = run_cli("-q", "ingest", "glove", *[str(tmp_path / a) for a in args], "--out", str(ds), "--max-bad-fraction", "0.1")
+        assert code == 0, err
+        q = pd.read_parquet(ds / "quarantine" / "glove.parquet")
+        assert list(q.line) == [4] and q.source.iloc[0].endswith("01_ex01-rad-001-grasp-su01.txt"), q
+        assert len(io.read_table(ds / "glove")) == (2 if args == ["mix"] else 1) * 200 - 1
+
+
+def test_unrecognised_file_in_a_folder_is_a_warning_even_quiet(run_cli, tmp_path):
+    lines = _graspdb_lines(tmp_path)
+    (tmp_path / "in").mkdir()
+    (tmp_path / "in" / "01_ex01-rad-001-grasp-su01.txt").write_bytes(b"\n".join(lines) + b"\n")
+    (tmp_path / "in" / "notes.txt").write_text("measured on monday\nglove felt loose\n")
+    code, out, err = run_cli("-q", "ingest", "glove", str(tmp_path / "in"), "--out", str(tmp_path / "ds"))
+    assert code == 0, err
+    assert "warning:" in err and "skipped" in err and "notes.txt" in err and "--format" in err, err
+
+
+@pytest.mark.parametrize("first", [b"xx", "truncated"])
+def test_bad_first_graspdb_line_is_quarantined(run_cli, tmp_path, first):
+    """A damaged FIRST line used to decide the format / channel count of the whole file (found 1 channels,
+    exit 1); now it is quarantined like the same line mid-file, alone and in a folder."""
+    lines = _graspdb_lines(tmp_path)
+    lines[0] = lines[0][:120] if first == "truncated" else first
+    (tmp_path / "in").mkdir()
+    (tmp_path / "in" / "01_ex01-rad-001-grasp-su01.txt").write_bytes(b"\n".join(lines) + b"\n")
+    (tmp_path / "in" / "02_ex01-rad-002-grasp-su01.txt").write_bytes(b"\n".join(_graspdb_lines(tmp_path)) + b"\n")
+    for target in ("in", "in/01_ex01-rad-001-grasp-su01.txt"):
+        ds = tmp_path / ("ds_" + target.replace("/", "_"))
+        code, out, err = run_cli("ingest", "glove", str(tmp_path / target), "--out", str(ds), "--max-bad-fraction", "0.1")
+        assert code == 0, err
+        q = pd.read_parquet(ds / "quarantine" / "glove.parquet")
+        assert list(q.line) == [1] and "expected 30" in q.reason.iloc[0], q
+        g = io.read_table(ds / "glove")
+        assert len(g[g.trial == "01_ex01-rad-001-grasp-su01"]) == 199
+
+
+def test_bad_first_csv_line_is_quarantined_not_a_header(run_cli, tmp_path):
+    """Delimited text: the field count comes from the majority of the first lines, not the first one."""
+    v = np.radians(20) * np.sin(np.linspace(0, 3, 100))[:, None] * np.linspace(0.2, 1, 22)
+    F.write_delimited(tmp_path / "r.csv", v, t=np.arange(100) * 0.01)
+    good = (tmp_path / "r.csv").read_bytes().split(b"\n")
+    for i, first in enumerate((b"xx", good[0][:40])):
+        p = tmp_path / f"r{i}.csv"
+        p.write_bytes(b"\n".join([first] + good[1:]))
+        rec = F.read_delimited(p, time_column=0)
+        assert rec.values.shape == (99, 22) and [b.line for b in rec.bad] == [1], rec.bad
+    # a file without any consistent field count fails naming a line
+    rows = [",".join(["0.1"] * (18 + i % 7)) for i in range(30)]
+    (tmp_path / "ragged.csv").write_text("\n".join(rows) + "\n")
+    with pytest.raises(InputError, match=r"ragged\.csv:1: expected .*field"):
+        F.read_delimited(tmp_path / "ragged.csv", rate=100)

@@ -171,7 +171,8 @@ def auto_layout(rec: RawRecording) -> Layout:
         estimated = dips_are_estimates(rec.values[np.isfinite(rec.values).all(axis=1)])
     layout = layout_for_sensor_count(k, estimated)
     if layout is None:
-        raise InputError.at(rec.source, None, f"{channel_count_hint()} glove channels (or a `layout` file)", f"{k} channels",
+        line = int(rec.line[0]) if len(rec.line) else None   # the file's field count, as on its first data row
+        raise InputError.at(rec.source, line, f"{channel_count_hint()} glove channels (or a `layout` file)", f"{k} channels",
                             param="layout")
     return layout
 

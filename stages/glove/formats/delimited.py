@@ -26,6 +26,9 @@ def _sniff_delimiter(lines: Sequence[bytes]) -> bytes | None:
         k, m = c.most_common(1)[0]
         if k > 0 and m >= 0.8 * len(lines):   # tolerate a few malformed lines
             return d
+    for d in (b",", b"\t", b";", b"|"):   # on most lines, in varying counts: a ragged file, reported by the reader
+        if sum(d in ln for ln in lines) >= 0.8 * len(lines):
+            return d
     return None
 
 
@@ -56,13 +59,24 @@ def read_delimited(path: Path | str, *, rate: float | None = None, time_column: 
         return [t.strip() for t in ln.strip().split(delim)] if delim else ln.split()
 
     first = split(all_lines[idx[0]])
+    # the field count of the file: the most common one of the first lines (not the first line's: a damaged first
+    # line is quarantined like any other); a first line that is not numeric and has that count is a header
+    from collections import Counter
+
+    head_counts = Counter(len(split(all_lines[i])) for i in idx[1:50])
+    ncols_data, seen = head_counts.most_common(1)[0] if head_counts else (len(first), 1)
+    n_head = sum(head_counts.values())
+    if n_head >= 4 and seen * 2 <= n_head:
+        found = ", ".join(f"{k} fields on {c} line(s)" for k, c in head_counts.most_common(3))
+        raise InputError.at(path, idx[0] + 1, f"the same number of fields on most of the first {n_head} data lines", found,
+                            "a damaged or non-glove file; check the delimiter or give `format`", param="format")
     header: list[str] | None = None
-    if not all(_is_number(t) for t in first):
+    if not all(_is_number(t) for t in first) and len(first) == ncols_data:
         header = [t.decode("utf-8", "replace").strip().strip('"') for t in first]
         idx = idx[1:]
         if not idx:
             raise InputError.at(path, None, "data rows after the header", "none")
-    ncols = len(header) if header else len(split(all_lines[idx[0]]))
+    ncols = len(header) if header else ncols_data
     # which columns are time / labels / channels
     tcol: int | None = None
     label_cols: dict[str, int] = {}

@@ -441,18 +441,24 @@ def _merge_block(fv, ft, fs, fast_idx, other_idx, other_lines, line0: int, data0
     return _GraspdbChunk(vals, ticks, sw, lines, bad, len(data_lines), data0 + np.searchsorted(data_lines, lines))
 
 
-def _detect_line_length(head: bytes) -> tuple[int, bytes] | None:
-    """(line length incl. LF, bytes between the last angle and the LF) if the first line is fixed-width GraspDB."""
-    nl = head.find(b"\n")
-    if nl < 0:
-        return None
-    line = head[:nl]
-    content = line.rstrip(b" \r")
-    if len(content) != _CONTENT_LEN:
-        return None
-    a = np.frombuffer(content, dtype=np.uint8)[None, :].copy()
-    *_, ok = _decode_fixed(a)
-    return (nl + 1, line[_CONTENT_LEN:]) if ok[0] else None
+def _detect_line_length(head: bytes, lines: int = 8) -> tuple[int, bytes] | None:
+    """(line length incl. LF, bytes between the last angle and the LF) of the first fixed-width GraspDB line among
+    the first ``lines`` (a damaged first line goes through the general tokenizer, the rest stay on the fast path)."""
+    start = 0
+    for _ in range(lines):
+        nl = head.find(b"\n", start)
+        if nl < 0:
+            return None
+        line = head[start:nl]
+        start = nl + 1
+        content = line.rstrip(b" \r")
+        if len(content) != _CONTENT_LEN:
+            continue
+        a = np.frombuffer(content, dtype=np.uint8)[None, :].copy()
+        *_, ok = _decode_fixed(a)
+        if ok[0]:
+            return len(line) + 1, line[_CONTENT_LEN:]
+    return None
 
 
 def _fill(f, buf: bytearray, filled: int, src: bytearray | None = None, lo: int = 0, hi: int = 0) -> tuple[int, bool]:
