@@ -383,7 +383,7 @@ def synergies_cmd(
     open_posture: str = typer.Option("zeros", "--open", help="Open-hand posture of the reach-to-grasp: 'zeros' (all joints 0 rad, clipped to the limits) or a grasp label / group value of C."),
     t_open: float = options.number(3.0, "--t-open", gt=0, le=3600, help="Seconds from the zero offset to the open hand."),
     t_close: float = options.number(3.0, "--t-close", gt=0, le=3600, help="Seconds from the open hand to the grasp."),
-    rate: float = options.number(10.0, "--rate", gt=0, le=1e4, help="Samples per second of the trajectories (Hz)."),
+    rate: float = options.number(10.0, "--rate", gt=0, le=1e4, help="Samples per second of the trajectories (Hz); rate x (t-open + t-close) is at most 100,000 samples per trajectory."),
     weights: bool = typer.Option(True, "--weights/--no-weights", help="Write the weights of every row of C (frame-level fits stream them into a compressed file; --no-weights skips them)."),
     name: Optional[str] = typer.Option(None, "--name", help="Fit name: outputs go to DATASET/synergies/NAME/. Default: the table name (glove, glove_sensors, retarget-NAME) or the file stem."),
     out: Optional[Path] = typer.Option(None, "--out", help="Write the tables into this folder instead (no manifest). Default for direct tables: <table folder>/synergies/NAME/."),
@@ -391,6 +391,9 @@ def synergies_cmd(
     wait: Optional[float] = options.wait(),
 ) -> None:
     """Postural synergies (PCA) of a joint-angle table: synergies, synergy_weights, synergy_ranges, synergy_trajectories (Parquet, rad)."""
+    from handpipe.stages.synergies import check_trajectory_size
+
+    check_trajectory_size(t_open, t_close, rate)   # before the table is read: a one-line error, not a 64 GB allocation
     src = resolve_source(inp, table)
     js = choose_joints(src, joints)
     gb = _csv_list(group_by)

@@ -369,6 +369,27 @@ def _polytope(E: np.ndarray, lo: np.ndarray, hi: np.ndarray, cols: dict) -> None
 
 
 # --------------------------------------------------------------------------- reach to grasp
+# samples of one reach-to-grasp trajectory: 1e4 Hz for 10 s, 100 Hz for 1,000 s (the default: 61); each sample
+# holds K weights and J joints per grasp, so the limit keeps a fit's trajectories to megabytes, not gigabytes
+MAX_TRAJECTORY_SAMPLES = 100_000
+
+
+def trajectory_samples(t_open: float, t_close: float, rate: float) -> int:
+    """Samples of one trajectory of ``reach_to_grasp`` (both ends included)."""
+    return max(int(round(t_open * rate)), 1) + max(int(round(t_close * rate)), 1) + 1
+
+
+def check_trajectory_size(t_open: float, t_close: float, rate: float) -> int:
+    """``trajectory_samples``, or a one-line error naming the parameters when it exceeds MAX_TRAJECTORY_SAMPLES
+    (raised before anything is allocated)."""
+    n = trajectory_samples(t_open, t_close, rate)
+    if n > MAX_TRAJECTORY_SAMPLES:
+        raise HandpipeError(f"rate={rate:g} (Hz) x t_open={t_open:g} + t_close={t_close:g} (s) would give {n:,} samples per "
+                            f"trajectory; expected at most {MAX_TRAJECTORY_SAMPLES:,} (lower the rate or the durations)",
+                            param=("rate", "t_open", "t_close"))
+    return n
+
+
 def reach_to_grasp(syn: Synergies, alpha_grasp: np.ndarray, alpha_open: np.ndarray,
                    t_open: float = 3.0, t_close: float = 3.0, rate: float = 10.0) -> dict[str, np.ndarray]:
     """Synergy-space reach-to-grasp (Ficuciello et al. §5.2), by linear interpolation.
@@ -380,6 +401,7 @@ def reach_to_grasp(syn: Synergies, alpha_grasp: np.ndarray, alpha_open: np.ndarr
     """
     alpha_grasp = np.atleast_2d(np.asarray(alpha_grasp, dtype=np.float64))
     alpha_open = np.asarray(alpha_open, dtype=np.float64).reshape(1, -1)
+    check_trajectory_size(t_open, t_close, rate)
     n_open = max(int(round(t_open * rate)), 1)
     n_close = max(int(round(t_close * rate)), 1)
     s_open = np.arange(n_open) / n_open               # 0 … <1 : zero offset → open hand

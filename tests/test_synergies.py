@@ -8,6 +8,7 @@ import pytest
 import scipy.io as sio
 
 from handpipe.pipeline import io
+from handpipe.pipeline.errors import HandpipeError
 from handpipe.schemas import HUMAN24_JOINTS
 from handpipe.stages.compare import compare_loadings, principal_angles
 from handpipe.stages.synergies import Moments, Synergies, reach_to_grasp, sign_convention, weight_ranges
@@ -426,3 +427,15 @@ def test_cli_group_by_a_column_with_nulls(run_cli, make_glove, tmp_path):
     assert code == 0, err
     w = io.read_table(tmp_path / "fit" / "synergy_weights.parquet")
     assert len(w) == len(FAMILIES) + 1 and w["grasp"].isna().sum() == 1
+
+
+def test_cli_trajectory_size_is_refused_before_allocating(run_cli, write_dataset, tmp_path):
+    """--rate 1e4 with 3600 s phases once tried to allocate 64 GiB (a traceback); now a one-line error naming the flags."""
+    ds = write_dataset(tmp_path)
+    code, out, err = run_cli("fit", "synergies", "--in", str(ds), "--rate", "1e4", "--t-open", "3600", "--t-close", "3600")
+    assert code == 1 and "Traceback" not in err and len(err.strip().splitlines()) == 1, err
+    assert "72,000,001 samples per trajectory" in err and "at most 100,000" in err and "--rate" in err and "--t-open" in err, err
+    assert not (ds / "synergies").exists()
+    with pytest.raises(HandpipeError, match="samples per trajectory"):
+        reach_to_grasp(Synergies(n_components=2).fit(np.random.default_rng(0).normal(size=(20, 3)), ["a", "b", "c"]),
+                       np.zeros((1, 2)), np.zeros(2), 3600, 3600, 1e4)
