@@ -66,6 +66,23 @@ def _detect(p: Path) -> str | None:
         raise InputError.at(p, None, "a readable file", f"{type(e).__name__}: {e.strerror or e}") from e
 
 
+SLOWEST_GLOVE_HZ = 1.0   # CyberGloves sample at 10-150 Hz: timestamps a second or more apart are not seconds
+
+
+def unit_warnings(recs: list[dict]) -> None:
+    """A warning per recording whose angles look like degrees read as rad, or whose timestamps look like milliseconds."""
+    for m in recs:
+        i = m["info"]
+        d = i.get("looks_like_degrees")
+        if d:
+            ui.warn(f"{i['file']}: {d['rows']} of {m['n_rows']} rows have angles beyond ±2π rad (up to {d['max']:g}), quarantined: "
+                    f"the values look like degrees read as rad; pass --units deg")
+        rate = i.get("rate_hz")
+        if i.get("format") == "csv" and i.get("has_time") and rate and rate < SLOWEST_GLOVE_HZ:
+            ui.warn(f"{i['file']}: the time column steps {1 / rate:g} per frame ({rate:.3g} Hz, {i.get('duration_s', 0):g} s in all): "
+                    f"it looks like milliseconds read as seconds; pass --time-units ms")
+
+
 def summarise_sensors(recordings: list[dict]) -> dict:
     """glove_sensors/'s table-level metadata from its per-recording records (on write and after a merge)."""
     return {"glove_layouts": sorted({r["layout"] for r in recordings})}
@@ -101,6 +118,7 @@ def ingest_glove_cmd(
                                                       "raw for serial, NinaPro and GraspDB '-raw-')."),
     time_column: Optional[str] = typer.Option(None, "--time-column", help="CSV: name or 0-based index of the time column in seconds "
                                               "(default: a header named t/time/timestamp)."),
+    time_units: str = typer.Option("s", "--time-units", help="CSV: units of the time column: s | ms (milliseconds, divided by 1000)."),
     max_bad_fraction: float = options.number(0.01, "--max-bad-fraction", ge=0, le=1, help="Fail (writing nothing) when more than this fraction of rows is quarantined."),
     jobs: int = options.number(1, "--jobs", "-j", ge=0, le=4096, help="Local worker processes, one file or chunk each (0: one per CPU)."),
     scheduler: Optional[str] = typer.Option(None, "--scheduler", help="Run the partitions on a Dask cluster: tcp://HOST:8786, "
@@ -125,6 +143,8 @@ def ingest_glove_cmd(
 
     if format != "auto" and format not in fmt.FORMATS:
         raise HandpipeError(f"--format: expected auto, {', '.join(fmt.FORMATS)}, found {format!r}")
+    if time_units not in ("s", "ms"):
+        raise HandpipeError(f"--time-units: expected s or ms, found {time_units!r}")
     if units not in ("auto", "rad", "deg", "raw"):
         raise HandpipeError(f"--units: expected auto, rad, deg or raw, found {units!r}")
     if 0 < chunk_mb < MIN_CHUNK_MB:
@@ -141,6 +161,8 @@ def ingest_glove_cmd(
             "mapping": str(mapping.resolve()) if mapping else None, "annotations": str(annotations.resolve()) if annotations else None,
             "subject": subject, "session": session, "rate": rate, "var": var, "units": units, "time_column": time_column,
             "allow_outside": allow_outside_paths}
+    if time_units != "s":   # only then: the parameters (and skip-if-unchanged) of every earlier run stay the same
+        opts["time_units"] = time_units
     files = [p for p, _, _ in found]
     inputs = files + sources.sidecar_inputs(found, allow_outside_paths) + [Path(v) for v in (opts["calibration"], opts["mapping"], opts["annotations"]) if v]
     runner.prehash(inputs)
@@ -164,6 +186,7 @@ def ingest_glove_cmd(
                 runner.partition_executor(njobs, sched, len(tasks)) as ex:
             results = parts.ingest(tasks, ex, progress=bar.advance, runner_mod=runner)
         recs = parts.merge_recordings(tasks, results)
+        unit_warnings(recs)   # before a --max-bad-fraction failure: they usually explain it
         rows = sum(m["n_rows"] for m in recs)
         bad = sum(m["n_bad"] for m in recs)
         quarantine = parts.quarantine_table(recs)

@@ -46,10 +46,11 @@ class Source:
     files: list[Path] = field(default_factory=list)  # the table's Parquet files, in reading order
     schema_joints: Optional[list[str]] = None
     schema_name: Optional[str] = None
+    shown: Optional[Path] = None    # how messages name the table: DATASET/glove, not the pinned snapshot it is read from
 
     @property
     def label(self) -> str:
-        return str(self.path)
+        return str(self.shown or self.path)
 
 
 def _is_dataset(p: Path) -> bool:
@@ -73,8 +74,8 @@ def resolve_source(inp: Path, table: Optional[str]) -> Source:
             raise HandpipeError(f"--table: expected glove, glove_sensors, hand_model or retarget/NAME, found {table!r}")
         path = io.pinned_path(inp / rel)   # the version of the snapshot this command reads (docs/datasets.md)
         if not io.table_exists(path):
-            raise HandpipeError(f"{path}: table {table!r} not found in dataset {inp} (run the stage that writes it first)")
-        src = Source(path, inp, table.split("/")[0], robot)
+            raise HandpipeError(f"{inp / rel}: table {table!r} not found in dataset {inp} (run the stage that writes it first)")
+        src = Source(path, inp, table.split("/")[0], robot, shown=inp / rel)
     else:
         src = Source(inp, None, None)
     _inspect(src)
@@ -94,18 +95,29 @@ def _inspect(src: Source) -> None:
         return
     files = io.table_files(p)
     if not files:
-        raise HandpipeError(f"{p}: expected Parquet files (or a .csv), found none")
+        if p.is_dir() and src.dataset is None:   # a folder that is neither a dataset nor a table
+            raise HandpipeError(f"{p}: expected a dataset (a folder with a glove/ or glove_sensors/ table, or a manifest.json) "
+                                f"or a Parquet/CSV table, found a folder without any (run handpipe ingest glove --out {p} first)")
+        raise HandpipeError(f"{src.label}: expected Parquet files (or a .csv), found none")
     src.files = files
     try:
         sch = pq.read_schema(files[0])
     except Exception as e:  # noqa: BLE001 — pyarrow raises several types for corrupt files
-        raise HandpipeError(f"{files[0]}: expected a Parquet file, found unreadable data ({e})") from e
+        raise HandpipeError(f"{_shown_file(src, files[0])}: expected a Parquet file, found unreadable data ({e})") from e
     src.columns = list(sch.names) + [k for k in io.partition_keys(p, files) if k not in sch.names]
     src.n_rows = sum(pq.ParquetFile(f).metadata.num_rows for f in files)
     ts = schema_from_arrow(sch)
     if ts is not None:
         src.schema_name = ts.name
         src.schema_joints = ts.extra.get("joints")
+
+
+def _shown_file(src: Source, f: Path) -> Path:
+    """A file of the table as messages name it: under DATASET/<table>, not under the pinned snapshot."""
+    try:
+        return (src.shown or src.path) / Path(f).relative_to(src.path)
+    except ValueError:
+        return Path(f)
 
 
 def parse_filters(phase: Optional[str], where: Optional[list[str]]) -> Optional[dict[str, list[str]]]:
@@ -201,7 +213,7 @@ def iter_rows(src: Source, joints: list[str], id_cols: list[str], filters: Optio
         raise HandpipeError(f"{src.label}: expected column(s) {', '.join(missing)} to filter on (--phase/--where), "
                             f"found columns {', '.join(src.columns[:30])}")
     others = [c for c in dict.fromkeys(id_cols + list(filters or {})) if c not in joints]
-    return select_rows(iter_batches(src, joints, others), id_cols, filters, counter)
+    return select_rows(iter_batches(src, joints, others), id_cols, filters, counter, joints=joints, label=src.label)
 
 
 # =========================================================================== hands, limits

@@ -314,6 +314,11 @@ def merge_recordings(tasks: list[dict[str, Any]], results: list[dict[str, Any]])
                 by_key[key] = m
                 recs.append(m)
             m = by_key[key]
+            d = rr["info"].get("looks_like_degrees")
+            if d:   # over the chunks of a recording
+                prev = m["info"].get("looks_like_degrees") if m["n_rows"] else None
+                m["info"]["looks_like_degrees"] = {"rows": d["rows"] + (prev["rows"] if prev else 0),
+                                                   "max": max(d["max"], prev["max"] if prev else 0.0)}
             m["n_rows"] += rr["n_rows"]
             m["n_bad"] += rr["n_bad"]
             for g, q in enumerate(rr["quarantine"]):

@@ -305,6 +305,9 @@ HUMAN24_JOINTS: tuple[str, ...] = (
     *[f"{f}_{j}" for f in FINGERS[1:] for j in ("cmc", "mcp_aa", "mcp_fe", "pip", "dip")],
 )
 WRIST_JOINTS = ("wrist_fe", "wrist_aa")
+# no joint of a hand (or a glove sensor) turns further than a full turn: an angle beyond it is not an angle in rad
+# (a damaged value, or degrees read as rad); ingest quarantines such rows and the fits refuse them
+MAX_ABS_ANGLE = 6.283185307179586   # 2π rad
 
 # Grasp vocabulary (Cobos et al.): the five Cobos families, kept in one place.
 GRASP_FAMILIES = (

@@ -8,10 +8,13 @@ from __future__ import annotations
 
 from contextlib import contextmanager
 from dataclasses import dataclass
-from typing import Callable, ContextManager, Iterable, Iterator, Optional
+from typing import Callable, ContextManager, Iterable, Iterator, Optional, Sequence
 
 import numpy as np
 import pandas as pd
+
+from handpipe.schemas import MAX_ABS_ANGLE
+from handpipe.schemas.errors import HandpipeError
 
 
 @dataclass
@@ -33,14 +36,18 @@ def positions(b: Batch) -> np.ndarray:
 
 
 def select_rows(raw: Iterable[tuple[np.ndarray, pd.DataFrame]], id_cols: list[str],
-                filters: Optional[dict[str, list[str]]], counter: dict) -> Iterator[Batch]:
+                filters: Optional[dict[str, list[str]]], counter: dict, *,
+                joints: Optional[Sequence[str]] = None, label: str = "the table") -> Iterator[Batch]:
     """Joint matrix + id columns per batch; rows failing ``filters`` (column -> allowed values, compared as
-    text) or with non-finite joints are left out and counted in ``counter`` (rows, nonfinite, filtered_out)."""
+    text) or with non-finite joints are left out and counted in ``counter`` (rows, nonfinite, filtered_out).
+    A finite angle no hand can reach (|angle| > ``MAX_ABS_ANGLE``, 2π rad: a damaged value, or degrees) is an
+    error naming ``label``, the joint (of ``joints``) and the row: a fit of it would only give overflows."""
     filters = filters or {}
     row0 = 0
     for X, df in raw:
         n = len(X)
         keep = np.isfinite(X).all(axis=1)
+        _check_reachable(X, row0, joints, label)
         counter["nonfinite"] = counter.get("nonfinite", 0) + int((~keep).sum())
         if filters:
             ok = np.ones(n, dtype=bool)
@@ -57,6 +64,22 @@ def select_rows(raw: Iterable[tuple[np.ndarray, pd.DataFrame]], id_cols: list[st
             counter["rows"] = counter.get("rows", 0) + len(idx)
             yield Batch(X[idx], ids.iloc[idx].reset_index(drop=True), row0, n, idx)
         row0 += n
+
+
+def _check_reachable(X: np.ndarray, row0: int, joints: Optional[Sequence[str]], label: str) -> None:
+    if not X.size:
+        return
+    with np.errstate(invalid="ignore"):
+        hi, lo = np.nanmax(X, initial=-np.inf), np.nanmin(X, initial=np.inf)   # inf rows are the non-finite ones
+    if (np.isfinite(hi) and hi > MAX_ABS_ANGLE) or (np.isfinite(lo) and lo < -MAX_ABS_ANGLE):
+        with np.errstate(invalid="ignore"):
+            bad = np.isfinite(X) & (np.abs(X) > MAX_ABS_ANGLE)
+        r, j = (int(a[0]) for a in np.nonzero(bad))
+        n_bad = int(bad.any(axis=1).sum())
+        name = joints[j] if joints is not None else f"column {j + 1}"
+        raise HandpipeError(f"{label}: row {row0 + r}: expected joint angles within ±{MAX_ABS_ANGLE:.3f} rad (2π), found "
+                            f"{X[r, j]:g} in {name}" + (f" (and in {n_bad - 1} more of rows {row0}-{row0 + len(X) - 1})" if n_bad > 1 else "")
+                            + "; a damaged table or angles in degrees: re-ingest it (ingest quarantines such rows) or convert it to rad")
 
 
 def runs(pos: np.ndarray) -> list[tuple[int, int]]:

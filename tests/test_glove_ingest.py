@@ -469,3 +469,37 @@ def test_bad_first_csv_line_is_quarantined_not_a_header(run_cli, tmp_path):
     (tmp_path / "ragged.csv").write_text("\n".join(rows) + "\n")
     with pytest.raises(InputError, match=r"ragged\.csv:1: expected .*field"):
         F.read_delimited(tmp_path / "ragged.csv", rate=100)
+
+
+# --------------------------------------------------------------------------- values no hand can reach, units that look wrong
+def _csv_recording(path, scale=1.0, t_scale=1.0, big_row=None, n=300):
+    v = np.radians(60) * np.sin(np.linspace(0, 3, n))[:, None] * np.linspace(0.2, 1, 22)
+    if big_row is not None:
+        v[big_row, 3] = 1e308
+    F.write_delimited(path, v * scale, t=np.arange(n) * 0.025 * t_scale, names=list(L22.sensors))
+
+
+def test_unreachable_angle_is_quarantined(run_cli, tmp_path):
+    _csv_recording(tmp_path / "r.csv", big_row=7)
+    code, out, err = run_cli("ingest", "glove", str(tmp_path / "r.csv"), "--out", str(tmp_path / "ds"))
+    assert code == 0, err
+    q = pd.read_parquet(tmp_path / "ds" / "quarantine" / "glove.parquet")
+    assert list(q.line) == [9] and "2π" in q.reason.iloc[0] and "1e+308" in q.reason.iloc[0], q.reason.tolist()
+    g = io.read_table(tmp_path / "ds" / "glove")
+    assert len(g) == 299 and float(g[list(HUMAN24_JOINTS)].abs().max().max()) < 2 * np.pi
+    assert "warning" not in err   # one damaged value is no sign of other units
+
+
+def test_degrees_and_millisecond_files_warn(run_cli, tmp_path):
+    _csv_recording(tmp_path / "deg.csv", scale=180 / np.pi)
+    code, out, err = run_cli("-q", "ingest", "glove", str(tmp_path / "deg.csv"), "--out", str(tmp_path / "d1"))
+    assert code != 0 and "look like degrees" in err and "--units deg" in err, err
+    code, out, err = run_cli("-q", "ingest", "glove", str(tmp_path / "deg.csv"), "--out", str(tmp_path / "d2"), "--units", "deg")
+    assert code == 0 and "warning" not in err and len(io.read_table(tmp_path / "d2" / "glove")) == 300, err
+    _csv_recording(tmp_path / "ms.csv", t_scale=1000)
+    code, out, err = run_cli("-q", "ingest", "glove", str(tmp_path / "ms.csv"), "--out", str(tmp_path / "m1"))
+    assert code == 0 and "looks like milliseconds" in err and "--time-units ms" in err, err
+    code, out, err = run_cli("-q", "ingest", "glove", str(tmp_path / "ms.csv"), "--out", str(tmp_path / "m2"), "--time-units", "ms")
+    assert code == 0 and "warning" not in err, err
+    g = io.read_table(tmp_path / "m2" / "glove")
+    assert g.t.max() == pytest.approx(299 * 0.025)

@@ -439,3 +439,15 @@ def test_cli_trajectory_size_is_refused_before_allocating(run_cli, write_dataset
     with pytest.raises(HandpipeError, match="samples per trajectory"):
         reach_to_grasp(Synergies(n_components=2).fit(np.random.default_rng(0).normal(size=(20, 3)), ["a", "b", "c"]),
                        np.zeros((1, 2)), np.zeros(2), 3600, 3600, 1e4)
+
+
+@pytest.mark.parametrize("cmd", ["synergies", "shm"])
+def test_cli_fits_refuse_unreachable_angles(run_cli, make_glove, write_dataset, tmp_path, cmd):
+    """A finite 1e308 in a glove table (an old dataset, a table written by hand) used to give a traceback in fit shm
+    and an internal schema error in fit synergies; now one line naming the table, the joint and the row."""
+    df = make_glove(n_subjects=2, frames=40)
+    df.loc[17, "index_mcp_fe"] = 1e308
+    ds = write_dataset(tmp_path, df)
+    code, out, err = run_cli("fit", cmd, "--in", str(ds))
+    assert code == 1 and "Traceback" not in err and len(err.strip().splitlines()) == 1, err
+    assert f"{ds / 'glove'}: row 17" in err and "index_mcp_fe" in err and "1e+308" in err and ".handpipe" not in err, err

@@ -2,7 +2,7 @@
 
 ``ingest_recording`` takes a ``RawRecording`` (from ``formats``), selects the
 layout's channels, calibrates (raw readings) or converts (deg) to radians,
-rejects non-finite rows and timestamps going backwards, maps sensors onto the
+rejects non-finite rows, angles no hand can reach (|angle| > 2π rad) and timestamps going backwards, maps sensors onto the
 24-DoF human model (+ wrist) and attaches labels.
 """
 from __future__ import annotations
@@ -12,7 +12,7 @@ from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
 
-from handpipe.schemas import arrays
+from handpipe.schemas import MAX_ABS_ANGLE, arrays
 from handpipe.schemas.errors import InputError
 
 from .annotations import phase_from_intervals
@@ -39,7 +39,7 @@ class IngestResult:
     n_rows: int           # data rows seen (kept + quarantined)
     n_bad: int
     info: dict = field(default_factory=dict)
-    # the quarantine in its four groups (format rejects, non-finite, bad time, time going back): a recording
+    # the quarantine in its four groups (format rejects, non-finite or unreachable values, bad time, time going back): a recording
     # ingested in chunks puts its chunks' groups back in this order
     quarantine_groups: list = field(default_factory=list)
 
@@ -251,9 +251,9 @@ def ingest_recording(rec: RawRecording, *, layout: Layout, calibration: Calibrat
     # non-finite readings (the usual case, none, settled by the row sums)
     fin = None if _rows_finite(sens) else np.isfinite(sens)
     bad_nf = np.zeros(n, dtype=bool) if fin is None else ~fin.all(axis=1)
+    reasons: list[str] = []
     if bad_nf.any():
         idx = np.flatnonzero(bad_nf)
-        reasons = []
         for i in idx:   # only the rejected rows: a loop over failures, not frames
             raw_bad = np.flatnonzero(~np.isfinite(ch[i])) if np.issubdtype(ch.dtype, np.floating) else np.zeros(0, int)
             if len(raw_bad):
@@ -261,8 +261,35 @@ def ingest_recording(rec: RawRecording, *, layout: Layout, calibration: Calibrat
             else:
                 j = int(np.flatnonzero(~fin[i])[0])
                 reasons.append(f"expected a finite calibrated angle, found {sens[i, j]} in {cal.outputs[j]}")
-        quarantine[1] = _bad_frame(src, rec.line, idx, reasons, [" ".join(f"{x:g}" for x in ch[i])[:200] for i in idx])
         keep &= ~bad_nf
+    # angles no hand can reach (|angle| > 2π rad: a damaged value, or degrees read as rad); min/max first, no (n, k) mask
+    kept_sens = sens if keep.all() else sens[keep]
+    big = bool(kept_sens.size) and (kept_sens.max() > MAX_ABS_ANGLE or kept_sens.min() < -MAX_ABS_ANGLE)
+    bad_range = np.zeros(n, dtype=bool)
+    if big:
+        with np.errstate(invalid="ignore"):   # NaN rows are already out
+            over = np.abs(sens) > MAX_ABS_ANGLE
+        bad_range = keep & over.any(axis=1)
+        ridx = np.flatnonzero(bad_range)
+        for i in ridx:
+            j = int(np.flatnonzero(over[i])[0])
+            reasons.append(f"expected a joint angle within ±{MAX_ABS_ANGLE:.3f} rad (2π: beyond any joint's range), "
+                           f"found {sens[i, j]:g} rad in {cal.outputs[j]}")
+        keep &= ~bad_range
+        # most rows out of range: the whole file is in other units (degrees read as rad)
+        if rec.units == "rad" and len(ridx) > 0.01 * n:
+            info_units = {"rows": int(len(ridx)), "max": float(np.nanmax(np.abs(sens[ridx])))}
+        else:
+            info_units = None
+    else:
+        info_units = None
+    bad_vals = bad_nf | bad_range
+    if bad_vals.any():
+        # one quarantine group for both (in row order): non-finite and unreachable readings
+        idx = np.flatnonzero(bad_vals)
+        order = np.argsort(np.concatenate([np.flatnonzero(bad_nf), np.flatnonzero(bad_range)]), kind="stable")
+        reasons = [reasons[k] for k in order]
+        quarantine[1] = _bad_frame(src, rec.line, idx, reasons, [" ".join(f"{x:g}" for x in ch[i])[:200] for i in idx])
     # time
     if rec.t is not None:
         t = np.asarray(rec.t, dtype=np.float64).copy()
@@ -332,6 +359,9 @@ def ingest_recording(rec: RawRecording, *, layout: Layout, calibration: Calibrat
     gtab = pa.Table.from_arrays(list(gcols.values()), names=list(gcols))
     info = {"layout": layout.name, "calibration": cal.model, "rate_hz": rate_hz, "frames": m,
             "duration_s": float(t_k[-1] - t_k[0]) if m > 1 else 0.0, "estimated": list(mapping.estimated)}
+    if info_units:
+        info["looks_like_degrees"] = info_units
+    info["has_time"] = rec.t is not None
     if rec.t is not None and (t_origin is not None or np.isfinite(t_floor)):
         dv, dc = np.unique(np.diff(t_k), return_counts=True)
         info.update(first_valid=first_valid, latest_valid=latest_valid, t_first=float(t_k[0]) if m else None,

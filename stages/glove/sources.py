@@ -108,6 +108,10 @@ def read_recordings(path: Path, f: str, o: dict[str, Any], side: dict[str, Any],
         recs = [fmt.read_graspdb(path, progress=progress, threads=o.get("threads"), **graspdb_range)]
     elif f == "csv":
         recs = [fmt.read_delimited(path, rate=rate, time_column=o["time_column"], units="rad")]
+        if o.get("time_units") == "ms" and recs[0].t is not None:
+            recs[0].t = recs[0].t / 1000.0
+            if "t0" in recs[0].meta:
+                recs[0].meta["t0"] /= 1000.0
     elif f == "serial":
         recs = [fmt.read_serial_capture(path, serial_sensors(o, side), rate=rate, progress=progress,
                                         records=graspdb_range.get("records"))]
