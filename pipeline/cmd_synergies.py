@@ -427,7 +427,16 @@ def synergies_cmd(
                  f"{len(evr)}: " + ", ".join(f"{100 * v:.1f}%" for v in evr) + f" (cumulative {100 * sum(evr):.1f}%)")
     if summary.get("nonfinite_rows_skipped"):
         ui.warn(f"{summary['nonfinite_rows_skipped']} rows with NaN/inf joint angles were left out")
+    _warnings(summary)
     ui.out.print(f"outputs: {Path(outputs['synergies']).parent}")
+
+
+def _warnings(summary: dict) -> None:
+    """The fit's own warnings (rank-deficient data ...), with the stage parameters shown as flags."""
+    from .errors import cli_message
+
+    for w in summary.get("warnings") or []:
+        ui.warn(cli_message(HandpipeError(w, param=("n_components", "rank_components"))))
 
 
 def shm_cmd(
@@ -436,7 +445,7 @@ def shm_cmd(
     joints: Optional[str] = typer.Option(None, "--joints", help=_JOINTS_HELP),
     phase: Optional[str] = typer.Option(None, "--phase", help="Use only frames whose phase is one of these (comma-separated). Default: all frames."),
     where: Optional[list[str]] = typer.Option(None, "--where", help=_WHERE_HELP),
-    family_column: Optional[str] = typer.Option("grasp", "--family-column", help="Column with the grasp family / label: errors are also reported per value. Default: grasp (ignored if absent)."),
+    family_column: Optional[str] = typer.Option(None, "--family-column", help="Column with the grasp family / label: errors are also reported per value (a column the table must have). Default: grasp, when the table has it."),
     rank_components: int = options.number(5, "--rank-components", ge=1, le=1000, help="Principal components m used for the joint ranking (the paper: 5)."),
     variance_threshold: Optional[float] = options.number(None, "--variance-threshold", gt=0, le=1, help="Instead of --rank-components: the smallest m whose cumulative explained variance reaches this fraction (e.g. 0.88)."),
     rank_method: str = typer.Option("cobos", "--rank-method", help="Ranking that orders the joints of the k1..kN models: cobos (weighted standardised loadings), communality or loading."),
@@ -459,9 +468,14 @@ def shm_cmd(
     fit = name or _default_name(src)
     if apply:
         return _apply(src, apply, constraints, fit, out)
+    from handpipe.stages.shm import check_shm_options
+
     js = choose_joints(src, joints)
+    fam = family_column or ("grasp" if "grasp" in src.columns else None)
+    # before the hand model is loaded and any row read
+    check_shm_options(js, src.columns, src.label, family_column=fam, rank_components=rank_components,
+                      variance_threshold=variance_threshold, rank_method=rank_method, selection=selection, cv=cv)
     h = hand_for(src, js, hand, by_names=True)
-    fam = family_column if family_column and family_column in src.columns else None
     flt = parse_filters(phase, where)
     params = {"joints": js, "filters": flt, "family_column": fam, "rank_components": rank_components,
               "variance_threshold": variance_threshold, "rank_method": rank_method, "selection": selection, "cv": cv,
@@ -481,6 +495,7 @@ def shm_cmd(
         tip = "" if pd.isna(r["rms_fingertip_error"]) else f", fingertip RMS {1000 * r['rms_fingertip_error']:.1f} mm"
         ui.out.print(f"  {r['model']:<8} {int(r['k']):>2} DoF: joint RMS {np.degrees(r['rms_joint_error']):.2f} deg, "
                      f"max {np.degrees(r['max_joint_error']):.1f} deg{tip}")
+    _warnings(summary)
     ui.out.print(f"outputs: {Path(outputs['shm']).parent}")
 
 

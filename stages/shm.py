@@ -41,7 +41,7 @@ from handpipe.schemas import HUMAN24_JOINTS
 from handpipe.schemas.errors import HandpipeError
 
 from .batches import Progress, Rows, no_progress, runs
-from .ranking import rank_joints, ranked_order
+from .ranking import METHODS, rank_joints, ranked_order
 from .synergies import Moments
 from .synergy_tables import FitTables
 
@@ -557,16 +557,55 @@ def apply_model(constraints: pd.DataFrame, model: str, df: pd.DataFrame, source:
 
 
 # --------------------------------------------------------------------------- streamed fit of the tables
+SELECTIONS = ("greedy", "ranking")
+CV_MODES = ("auto", "subject", "trial", "block", "none")
+
+
+def check_shm_options(joints: Sequence[str], columns: Sequence[str], label: str, *, family_column: str | None = None,
+                      rank_components: int | None = 5, variance_threshold: float | None = None, rank_method: str = "cobos",
+                      selection: str = "greedy", cv: str = "auto") -> None:
+    """The options of ``fit_shm_tables`` checked against the table before any row is read (one-line errors naming
+    the parameter): the ranking method, joint selection and cv mode, the family column, the ranking components."""
+    if rank_method not in METHODS:
+        raise HandpipeError(f"rank_method={rank_method!r}: expected one of {', '.join(METHODS)}", param="rank_method")
+    if selection not in SELECTIONS:
+        raise HandpipeError(f"selection={selection!r}: expected one of {', '.join(SELECTIONS)}", param="selection")
+    if cv not in CV_MODES:
+        raise HandpipeError(f"cv={cv!r}: expected one of {', '.join(CV_MODES)}", param="cv")
+    if family_column and family_column not in columns:
+        raise HandpipeError(f"family_column={family_column}: expected a column of {label}, found columns "
+                            f"{', '.join(list(columns)[:40])}", param="family_column")
+    if variance_threshold is None and rank_components is not None and rank_components > len(joints):
+        raise HandpipeError(f"rank_components={rank_components}: expected at most {len(joints)} (the number of joints)",
+                            param="rank_components")
+
+
+def check_shm_rows(n: int, J: int, label: str, rank_components: int | None, variance_threshold: float | None) -> list[str]:
+    """An error when ``n`` usable rows are too few for the ranking's components (a PCA of n rows has at most n - 1
+    with variance); the warnings when they are fewer than the joints (rank-deficient: models beyond n - 1
+    independent joints are not determined by the data)."""
+    m = rank_components if variance_threshold is None else None
+    if n < 3 or (m is not None and n <= m):
+        need = max(3, (m or 0) + 1)
+        raise HandpipeError(f"{label}: expected at least {need} usable rows to build simplified hand models"
+                            + (f" with rank_components={m}" if m is not None and m + 1 >= 3 else "")
+                            + f" (a PCA of n rows has at most n - 1 components), found {n}", param="rank_components")
+    if n < J:
+        return [f"{label}: {n} usable rows for {J} joints: the PCA is rank-deficient and models with more than "
+                f"{n - 1} independent joints are not determined by the data"]
+    return []
+
+
 def fit_shm_tables(rows: Rows, joints: list[str], *, columns: list[str], n_rows: int, label: str, hand=None,
                    family_column: str | None = None, rank_components: int = 5, variance_threshold: float | None = None,
                    rank_method: str = "cobos", selection: str = "greedy", cv: str = "auto", fingertip_frames: int = 5_000,
                    progress: Progress = no_progress):
     """The joint_ranking, shm and shm_constraints tables of the joint-angle rows ``rows`` (two streamed passes:
     grouped moments, then held-out errors)."""
+    check_shm_options(joints, columns, label, family_column=family_column, rank_components=rank_components,
+                      variance_threshold=variance_threshold, rank_method=rank_method, selection=selection, cv=cv)
     id_cols = [c for c in ("subject", "trial") if c in columns]
     if family_column:
-        if family_column not in columns:
-            raise HandpipeError(f"family_column={family_column}: expected a column of {label}", param="family_column")
         id_cols.append(family_column)
     counter: dict[str, int] = {}
 
@@ -593,6 +632,7 @@ def fit_shm_tables(rows: Rows, joints: list[str], *, columns: list[str], n_rows:
             gm.update(ch)
             bar.advance(len(ch.X))
     n_used, n_bad = counter.get("rows", 0), counter.get("nonfinite", 0)
+    warnings = check_shm_rows(gm.total().n, len(joints), label, rank_components, variance_threshold)
     model.fit_grouped(gm)
     with progress("shm: held-out errors", n_rows) as bar:
         def counted():
@@ -602,7 +642,8 @@ def fit_shm_tables(rows: Rows, joints: list[str], *, columns: list[str], n_rows:
         model.evaluate(counted)
     summary = {"frames_used": n_used, "nonfinite_rows_skipped": n_bad,
                "cv": model.cv_, "ranking_components": int(model.ranking_["n_components"].iloc[0]),
-               "fingertip_errors": "FK of hand model " + hand.name if model.fingertip_errors_ else "none (no hand model with these joints)"}
+               "fingertip_errors": "FK of hand model " + hand.name if model.fingertip_errors_ else "none (no hand model with these joints)",
+               "warnings": warnings}
     meta = {"joints": joints, "source": label, "cv": model.cv_, "selection": selection, "rank_method": rank_method,
             "order": model.order_, "hand": getattr(hand, "name", None)}
     return FitTables(tables={"joint_ranking": model.ranking_, "shm": model.table_, "shm_constraints": model.constraints_},

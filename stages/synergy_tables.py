@@ -94,6 +94,7 @@ def fit_synergy_tables(rows: Rows, joints: list[str], *, columns: list[str], n_r
                                     f"({counter.get('nonfinite', 0)} non-finite, {counter.get('filtered_out', 0)} left out by the `filters`)",
                                     param="filters")
             syn = Synergies(n_components=n_components, standardize=standardize, solver="moments").fit_moments(mom, joints)
+    warnings = check_synergy_rows(syn, len(C) if group_by else syn.n_samples_, J, label, group_by)
     K = syn.n_components_
     acols = [f"alpha_{k}" for k in range(1, K + 1)]
     # weights of the rows of C
@@ -172,7 +173,7 @@ def fit_synergy_tables(rows: Rows, joints: list[str], *, columns: list[str], n_r
             "group_by": group_by, "filters": filters, "source": label, "open_posture": dict(zip(joints, c_open.tolist()))}
     summary = {"rows_of_C": meta["n_rows_of_C"], "frames_used": counter.get("rows", 0),
                "nonfinite_rows_skipped": counter.get("nonfinite", 0), "rows_filtered_out": counter.get("filtered_out", 0),
-               "explained_variance_ratio": [round(float(x), 6) for x in syn.explained_variance_ratio_[:K]]}
+               "explained_variance_ratio": [round(float(x), 6) for x in syn.explained_variance_ratio_[:K]], "warnings": warnings}
     tables = {"synergies": syn.to_frame(), "synergy_weights": weights_df, "synergy_ranges": ranges, "synergy_trajectories": traj}
     if n_sunk:
         del tables["synergy_weights"]  # streamed to the sink
@@ -180,6 +181,27 @@ def fit_synergy_tables(rows: Rows, joints: list[str], *, columns: list[str], n_r
         tables=tables, summary=summary,
         metadata={"synergies": meta, "synergy_weights": {"n_components": K}, "synergy_trajectories": {"t_open": t_open, "t_close": t_close, "rate_hz": rate}},
     )
+
+
+def check_synergy_rows(syn: Synergies, n: int, J: int, label: str, group_by: Optional[list[str]]) -> list[str]:
+    """An error when the ``n`` rows of C cannot give the requested synergies (a PCA of n rows has at most n - 1
+    with variance; no variance at all); warnings when the PCA is rank-deficient (fewer rows than joints) or a kept
+    synergy explains no variance."""
+    K = syn.n_components_
+    rows = f"{n} rows of C" + (f" (groups of {','.join(group_by)})" if group_by else "")
+    if n <= K:
+        raise HandpipeError(f"{label}: expected more rows of C than n_components={K} (a PCA of n rows has at most n - 1 "
+                            f"synergies), found {rows}; lower `n_components` or use more data", param="n_components")
+    if not syn.eigenvalues_.sum() > 1e-12:   # rad²: below a micro-radian of spread, rounding noise of constant joints
+        raise HandpipeError(f"{label}: expected joint angles that vary, found every joint constant over {rows}")
+    out = []
+    if n < J:
+        out.append(f"{label}: {rows} for {J} joints: the PCA is rank-deficient (at most {n - 1} synergies carry variance)")
+    dead = [k + 1 for k in range(K) if syn.explained_variance_ratio_[k] < 1e-12]
+    if dead:
+        out.append(f"{label}: synergies {', '.join(map(str, dead))} of the {K} kept explain no variance (the data have rank "
+                   f"{K - len(dead)}); lower `n_components`")
+    return out
 
 
 def group_sums(X: np.ndarray, codes: np.ndarray, n_groups: int) -> tuple[np.ndarray, np.ndarray]:

@@ -242,3 +242,23 @@ def test_intended_for_only_for_human24(make_glove):
     sub = SimplifiedHandModels(J24[:8]).fit(df[J24[:8]].to_numpy(), subject=df["subject"].to_numpy())
     assert sub.table_["intended_for"].str.startswith("n/a").all()
     assert not any(m.selection in ("cobos_table_iii", "rules") for m in sub.models_)
+
+
+def test_cli_fit_shm_checks_its_options_and_rows(run_cli, make_glove, write_dataset, tmp_path):
+    """--rank-method bogus (exit 0, an empty ranking), --family-column nocol (silently ignored), --rank-components 100
+    (clipped), and 3 rows (24-DoF models cross-validated) used to pass: now one-line errors naming the flag / counts."""
+    ds = write_dataset(tmp_path, make_glove(n_subjects=2, frames=30))
+    for args, want in ((["--rank-method", "bogus"], "--rank-method='bogus': expected one of cobos, communality, loading"),
+                       (["--family-column", "nocol"], "--family-column=nocol: expected a column of"),
+                       (["--rank-components", "100"], "--rank-components=100: expected at most 24 (the number of joints)")):
+        code, out, err = run_cli("fit", "shm", "--in", str(ds), *args)
+        assert code == 1 and want in err and len(err.strip().splitlines()) == 1 and ".handpipe" not in err, (args, err)
+    code, out, err = run_cli("fit", "shm", "--in", str(ds), "--family-column", "nocol")
+    assert "grasp" in err and "subject" in err   # the table's columns
+    assert not (ds / "synergies").exists()
+    small = write_dataset(tmp_path / "s", make_glove(n_subjects=1, frames=30).iloc[:3].copy())
+    code, out, err = run_cli("fit", "shm", "--in", str(small))
+    assert code == 1 and "expected at least 6 usable rows" in err and "--rank-components=5" in err and "found 3" in err, err
+    few = write_dataset(tmp_path / "f", make_glove(n_subjects=1, frames=20).iloc[:20].copy())
+    code, out, err = run_cli("fit", "shm", "--in", str(few), "--cv", "none")
+    assert code == 0 and "warning:" in err and "20 usable rows for 24 joints" in err, err

@@ -451,3 +451,24 @@ def test_cli_fits_refuse_unreachable_angles(run_cli, make_glove, write_dataset, 
     code, out, err = run_cli("fit", cmd, "--in", str(ds))
     assert code == 1 and "Traceback" not in err and len(err.strip().splitlines()) == 1, err
     assert f"{ds / 'glove'}: row 17" in err and "index_mcp_fe" in err and "1e+308" in err and ".handpipe" not in err, err
+
+
+def test_cli_too_few_rows_for_the_components(run_cli, make_glove, write_dataset, tmp_path):
+    """3 frames used to give 24-joint synergies with a 3rd component at 0.0 %, and --group-by grasp -k 5 on 5 rows a
+    5th at 0.0 %: now an error naming the counts; fewer rows than joints is a warning (rank-deficient PCA)."""
+    df = make_glove(n_subjects=1, frames=40)
+    ds = write_dataset(tmp_path, df.iloc[:3].copy())
+    code, out, err = run_cli("fit", "synergies", "--in", str(ds))
+    assert code == 1 and "--components=3" in err and "found 3 rows of C" in err and len(err.strip().splitlines()) == 1, err
+    five = df.groupby("grasp").head(1).iloc[:3].copy()
+    five = pd.concat([five, five.iloc[:2]], ignore_index=True)
+    five["grasp"] = list("abcde")
+    ds5 = write_dataset(tmp_path / "g5", five)
+    code, out, err = run_cli("fit", "synergies", "--in", str(ds5), "--group-by", "grasp", "-k", "5")
+    assert code == 1 and "--components=5" in err and "found 5 rows of C (groups of grasp)" in err, err
+    code, out, err = run_cli("fit", "synergies", "--in", str(ds5), "--group-by", "grasp", "-k", "2", "--name", "k2")
+    assert code == 0 and "warning:" in err and "5 rows of C (groups of grasp) for 24 joints" in err and "rank-deficient" in err, err
+    const = df.copy()
+    const[list(HUMAN24_JOINTS)] = 0.3
+    code, out, err = run_cli("fit", "synergies", "--in", str(write_dataset(tmp_path / "c", const)))
+    assert code == 1 and "every joint constant" in err, err
