@@ -24,10 +24,32 @@ def flag_for(param: str) -> str:
     return PARAM_FLAGS.get(param, "--" + param.replace("_", "-"))
 
 
+# a path inside a dataset's snapshot store (a table read through the snapshot the command pinned, pipeline/snapshot.py)
+_STORE_PATH = re.compile(r"(?P<root>[^\s:'\"(]*?)/\.handpipe/(?:objects|snapshots)/[^/\s:'\"]+/")
+
+
+def dataset_paths(msg: str) -> str:
+    """``msg`` with every snapshot-store path mapped back to the dataset path the user knows:
+    ``/abs/DS/.handpipe/objects/<run>/glove`` → ``DS/glove`` (relative to the working directory when inside it)."""
+    import os
+
+    def shown(m: re.Match) -> str:
+        root = m.group("root")
+        if os.path.isabs(root):
+            try:
+                rel = os.path.relpath(root)
+                root = rel if not rel.startswith("..") else root
+            except ValueError:
+                pass
+        return root + "/"
+    return _STORE_PATH.sub(shown, msg)
+
+
 def cli_message(e: BaseException) -> str:
     """The error's message as one line, the parameters it names (``error.param``: one name or a tuple)
-    shown as flags: ``n_components=30`` → ``--components=30``, `` `joints` `` → ``--joints``."""
-    msg = " ".join(str(e).split())
+    shown as flags: ``n_components=30`` → ``--components=30``, `` `joints` `` → ``--joints``; paths into a dataset's
+    snapshot store shown as the dataset paths (``dataset_paths``)."""
+    msg = dataset_paths(" ".join(str(e).split()))
     params = getattr(e, "param", None) or ()
     for p in (params,) if isinstance(params, str) else params:
         flag = flag_for(p)

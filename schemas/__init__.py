@@ -74,7 +74,7 @@ def read_data_file(path: str | Path, what: str, error: type[Exception] = InputEr
     try:
         return json.loads(text)
     except json.JSONDecodeError as e:
-        raise error(f"{p}:{e.lineno}: expected a JSON {what}, found invalid JSON ({e.msg})") from None
+        raise error(f"{p}:{e.lineno}: expected a JSON {what}, found invalid JSON ({e.msg} at line {e.lineno}, column {e.colno})") from None
 
 
 @dataclass(frozen=True)

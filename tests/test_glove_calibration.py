@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -217,3 +218,21 @@ def test_a_14_sensor_glove_is_one_data_file(tmp_path, monkeypatch):
             auto_layout(RawRecording("g5.csv", "csv", np.zeros((3, 5)), np.arange(3), np.arange(3)))
     finally:
         layouts._builtin.cache_clear()
+
+
+def test_calibration_errors_name_the_file_and_the_json_position(tmp_path):
+    """A matrix calibration with one input removed said 'matrix calibration: expected a 22 x 21 matrix' without the
+    file; a truncated JSON gave the JSON decoder's message without its line and column."""
+    cal = MatrixCalibration(L22.sensors, np.eye(22) * 0.01, np.zeros(22))
+    p = tmp_path / "cal.json"
+    cal.save(p)
+    d = json.loads(p.read_text())
+    d["inputs"] = d["inputs"][:-1]
+    p.write_text(json.dumps(d, indent=1))
+    with pytest.raises(InputError, match=rf"^{re.escape(str(p))}: matrix calibration: expected a 22 x 21 matrix"):
+        load_calibration(p, L22)
+    cal.save(p)
+    text = p.read_text()
+    p.write_text(text[:text.index('"inputs"') + 5])
+    with pytest.raises(InputError, match=rf"^{re.escape(str(p))}:\d+: .*invalid JSON \(Unterminated string .* at line \d+, column \d+\)"):
+        load_calibration(p, L22)

@@ -472,3 +472,28 @@ def test_cli_too_few_rows_for_the_components(run_cli, make_glove, write_dataset,
     const[list(HUMAN24_JOINTS)] = 0.3
     code, out, err = run_cli("fit", "synergies", "--in", str(write_dataset(tmp_path / "c", const)))
     assert code == 1 and "every joint constant" in err, err
+
+
+def test_cli_fit_errors_name_the_dataset_table_not_the_snapshot(run_cli, tmp_path, monkeypatch):
+    """An ingested dataset's glove/ is read through its pinned snapshot: messages used to name
+    DS/.handpipe/objects/<run>/glove; an empty folder said 'expected Parquet files (or a .csv), found none'."""
+    from datetime import datetime
+
+    from handpipe.pipeline.errors import dataset_paths
+    from handpipe.stages.glove import formats as F
+
+    slots = np.zeros((50, 23))
+    slots[:, :22] = 0.1 * np.sin(np.linspace(0, 3, 50))[:, None] * np.linspace(0.2, 1, 22)
+    F.write_graspdb(tmp_path / "01_ex01-rad-001-grasp-su01.txt", slots, np.arange(50) * 0.016, datetime(2014, 11, 28, 8, 0, 0))
+    monkeypatch.chdir(tmp_path)
+    code, out, err = run_cli("ingest", "glove", "01_ex01-rad-001-grasp-su01.txt", "--out", "dsfit")
+    assert code == 0, err
+    assert list((tmp_path / "dsfit" / ".handpipe" / "objects").iterdir())   # read through the snapshot store
+    for cmd in ("synergies", "shm"):
+        code, out, err = run_cli("fit", cmd, "--in", "dsfit", "--where", "nocol=1")
+        assert code == 1 and "dsfit/glove: expected column(s) nocol" in err and ".handpipe" not in err, err
+    assert dataset_paths(f"{tmp_path}/dsfit/.handpipe/objects/2026-78aa3c5d/glove/subject=S1/p.parquet: bad") == \
+        "dsfit/glove/subject=S1/p.parquet: bad"
+    (tmp_path / "empty").mkdir()
+    code, out, err = run_cli("fit", "synergies", "--in", "empty")
+    assert code == 1 and "expected a dataset" in err and "glove/" in err and "Parquet files (or a .csv), found none" not in err, err

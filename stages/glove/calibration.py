@@ -288,7 +288,7 @@ def _load_native(path: Path, text: str, layout: Layout) -> Calibration:
     try:
         d = json.loads(text)
     except json.JSONDecodeError as e:
-        raise InputError.at(path, e.lineno, "a JSON calibration", f"invalid JSON ({e.msg})") from e
+        raise InputError.at(path, e.lineno, "a JSON calibration", f"invalid JSON ({e.msg} at line {e.lineno}, column {e.colno})") from e
     if d.get("kind") != "glove_calibration":
         raise InputError.at(path, 1, "'kind': 'glove_calibration'", repr(d.get("kind")))
     model = d.get("model")
@@ -394,15 +394,22 @@ def load_calibration(path: Path | str, layout: Layout) -> Calibration:
         raise InputError.at(path, None, "a calibration", "an empty file")
     head = text.lstrip()[:200]
     suffix = path.suffix.lower()
-    if suffix == ".json" or (head.startswith("{") and '"kind"' in head):
-        cal = _load_native(path, text, layout)
-    elif suffix in (".yaml", ".yml") or "cyberglove_calibration" in head:
-        cal = _load_shadow_yaml(path, text, layout)
-    elif suffix in (".cal", ".xml") or head.startswith("<"):
-        cal = _load_shadow_xml(path, text, layout)
-    elif re.match(r"^\s*\d+\s+\d+\s*$", text.lstrip().splitlines()[0]):
-        cal = _load_graspit(path, text, layout)
-    else:
-        # the content of a file of unknown kind is not quoted (it may be any file on the machine)
-        raise InputError.at(path, 1, "a calibration file (.json native, Shadow .yaml/.cal, GraspIt! .txt)", "a file of unknown kind")
-    return _for_layout(cal, layout, path, text)
+    try:
+        if suffix == ".json" or (head.startswith("{") and '"kind"' in head):
+            cal = _load_native(path, text, layout)
+        elif suffix in (".yaml", ".yml") or "cyberglove_calibration" in head:
+            cal = _load_shadow_yaml(path, text, layout)
+        elif suffix in (".cal", ".xml") or head.startswith("<"):
+            cal = _load_shadow_xml(path, text, layout)
+        elif re.match(r"^\s*\d+\s+\d+\s*$", text.lstrip().splitlines()[0]):
+            cal = _load_graspit(path, text, layout)
+        else:
+            # the content of a file of unknown kind is not quoted (it may be any file on the machine)
+            raise InputError.at(path, 1, "a calibration file (.json native, Shadow .yaml/.cal, GraspIt! .txt)", "a file of unknown kind")
+        return _for_layout(cal, layout, path, text)
+    except InputError as e:
+        # the calibration models check their own content ("matrix calibration: expected a 22 x 21 matrix ..."):
+        # every message names the file
+        if str(e).startswith(str(path)):
+            raise
+        raise InputError(f"{path}: {e}", param=e.param) from e
