@@ -23,6 +23,7 @@ def discover(paths: list[Path], forced: str | None) -> list[tuple[Path, str, Pat
     from handpipe.stages.glove import formats as fmt
 
     out: list[tuple[Path, str, Path]] = []
+    skipped: list[str] = []
     for p in paths:
         if not p.exists():
             raise InputError(f"{p}: expected a recording file or a directory, found nothing there")
@@ -49,11 +50,15 @@ def discover(paths: list[Path], forced: str | None) -> list[tuple[Path, str, Pat
                 # always a warning (also with -q): a damaged recording must never vanish silently from a folder
                 what = "a binary file that does not start with CyberGlove serial records" if binary else \
                     f"not a glove recording in any of the formats {', '.join(fmt.FORMATS)}"
-                ui.warn(f"skipped {q}: {what} (give --format to read it as one, or move it out of {p})")
+                skipped.append(f"skipped {q}: {what} (give --format to read it as one, or move it out of {p})")
                 continue
             out.append((q, forced or f, p))
     if not out:
-        raise InputError(f"{', '.join(map(str, paths))}: expected glove recordings ({', '.join(fmt.FORMATS)}), found none")
+        also = f" (skipped {len(skipped)} file(s) that are no recording, e.g. {skipped[0].split(': ', 1)[0][8:]}; " \
+               "give --format to read them as one)" if skipped else ""
+        raise InputError(f"{', '.join(map(str, paths))}: expected glove recordings ({', '.join(fmt.FORMATS)}), found none{also}")
+    for w in skipped:
+        ui.warn(w)
     return out
 
 
