@@ -47,10 +47,11 @@ class Source:
     files: list[Path] = field(default_factory=list)  # the table's Parquet files, in reading order
     schema_joints: Optional[list[str]] = None
     schema_name: Optional[str] = None
+    shown: Optional[Path] = None    # how messages name the table: DATASET/glove, not the pinned snapshot it is read from
 
     @property
     def label(self) -> str:
-        return str(self.path)
+        return str(self.shown or self.path)
 
 
 def _is_dataset(p: Path) -> bool:
@@ -77,8 +78,8 @@ def resolve_source(inp: Path, table: Optional[str]) -> Source:
             raise HandpipeError(f"--table: expected glove, glove_sensors, hand_model or retarget/NAME, found {table!r}")
         path = io.pinned_path(inp / rel)   # the version of the snapshot this command reads (docs/datasets.md)
         if not io.table_exists(path):
-            raise HandpipeError(f"{path}: table {table!r} not found in dataset {inp} (run the stage that writes it first)")
-        src = Source(path, inp, table.split("/")[0], robot)
+            raise HandpipeError(f"{inp / rel}: table {table!r} not found in dataset {inp} (run the stage that writes it first)")
+        src = Source(path, inp, table.split("/")[0], robot, shown=inp / rel)
     else:
         src = Source(inp, None, None)
     _inspect(src)
@@ -98,18 +99,29 @@ def _inspect(src: Source) -> None:
         return
     files = io.table_files(p)
     if not files:
-        raise HandpipeError(f"{p}: expected Parquet files (or a .csv), found none")
+        if p.is_dir() and src.dataset is None:   # a folder that is neither a dataset nor a table
+            raise HandpipeError(f"{p}: expected a dataset (a folder with a glove/ or glove_sensors/ table, or a manifest.json) "
+                                f"or a Parquet/CSV table, found a folder without any (run handpipe ingest glove --out {p} first)")
+        raise HandpipeError(f"{src.label}: expected Parquet files (or a .csv), found none")
     src.files = files
     try:
         sch = pq.read_schema(files[0])
     except Exception as e:  # noqa: BLE001 — pyarrow raises several types for corrupt files
-        raise HandpipeError(f"{files[0]}: expected a Parquet file, found unreadable data ({e})") from e
+        raise HandpipeError(f"{_shown_file(src, files[0])}: expected a Parquet file, found unreadable data ({e})") from e
     src.columns = list(sch.names) + [k for k in io.partition_keys(p, files) if k not in sch.names]
     src.n_rows = sum(pq.ParquetFile(f).metadata.num_rows for f in files)
     ts = schema_from_arrow(sch)
     if ts is not None:
         src.schema_name = ts.name
         src.schema_joints = ts.extra.get("joints")
+
+
+def _shown_file(src: Source, f: Path) -> Path:
+    """A file of the table as messages name it: under DATASET/<table>, not under the pinned snapshot."""
+    try:
+        return (src.shown or src.path) / Path(f).relative_to(src.path)
+    except ValueError:
+        return Path(f)
 
 
 def parse_filters(phase: Optional[str], where: Optional[list[str]]) -> Optional[dict[str, list[str]]]:
@@ -205,7 +217,7 @@ def iter_rows(src: Source, joints: list[str], id_cols: list[str], filters: Optio
         raise HandpipeError(f"{src.label}: expected column(s) {', '.join(missing)} to filter on (--phase/--where), "
                             f"found columns {', '.join(src.columns[:30])}")
     others = [c for c in dict.fromkeys(id_cols + list(filters or {})) if c not in joints]
-    return select_rows(iter_batches(src, joints, others), id_cols, filters, counter)
+    return select_rows(iter_batches(src, joints, others), id_cols, filters, counter, joints=joints, label=src.label)
 
 
 # =========================================================================== hands, limits
@@ -398,7 +410,7 @@ def synergies_cmd(
     open_posture: str = typer.Option("zeros", "--open", help="Open-hand posture of the reach-to-grasp: 'zeros' (all joints 0 rad, clipped to the limits) or a grasp label / group value of C."),
     t_open: float = options.number(3.0, "--t-open", gt=0, le=3600, help="Seconds from the zero offset to the open hand."),
     t_close: float = options.number(3.0, "--t-close", gt=0, le=3600, help="Seconds from the open hand to the grasp."),
-    rate: float = options.number(10.0, "--rate", gt=0, le=1e4, help="Samples per second of the trajectories (Hz)."),
+    rate: float = options.number(10.0, "--rate", gt=0, le=1e4, help="Samples per second of the trajectories (Hz); rate x (t-open + t-close) is at most 100,000 samples per trajectory."),
     weights: bool = typer.Option(True, "--weights/--no-weights", help="Write the weights of every row of C (frame-level fits stream them into a compressed file; --no-weights skips them)."),
     name: Optional[str] = typer.Option(None, "--name", help="Fit name: outputs go to DATASET/synergies/NAME/. Default: the table name (glove, glove_sensors, retarget-NAME) or the file stem."),
     out: Optional[Path] = typer.Option(None, "--out", help="Write the tables into this folder instead (no manifest). Default for direct tables: <table folder>/synergies/NAME/."),
@@ -406,6 +418,9 @@ def synergies_cmd(
     wait: Optional[float] = options.wait(),
 ) -> None:
     """Postural synergies (PCA) of a joint-angle table: synergies, synergy_weights, synergy_ranges, synergy_trajectories (Parquet, rad)."""
+    from handpipe.stages.synergies import check_trajectory_size
+
+    check_trajectory_size(t_open, t_close, rate)   # before the table is read: a one-line error, not a 64 GB allocation
     src = resolve_source(inp, table)
     js = choose_joints(src, joints)
     gb = _csv_list(group_by)
@@ -427,7 +442,16 @@ def synergies_cmd(
                  f"{len(evr)}: " + ", ".join(f"{100 * v:.1f}%" for v in evr) + f" (cumulative {100 * sum(evr):.1f}%)")
     if summary.get("nonfinite_rows_skipped"):
         ui.warn(f"{summary['nonfinite_rows_skipped']} rows with NaN/inf joint angles were left out")
+    _warnings(summary)
     ui.out.print(f"outputs: {Path(outputs['synergies']).parent}")
+
+
+def _warnings(summary: dict) -> None:
+    """The fit's own warnings (rank-deficient data ...), with the stage parameters shown as flags."""
+    from .errors import cli_message
+
+    for w in summary.get("warnings") or []:
+        ui.warn(cli_message(HandpipeError(w, param=("n_components", "rank_components"))))
 
 
 def shm_cmd(
@@ -436,7 +460,7 @@ def shm_cmd(
     joints: Optional[str] = typer.Option(None, "--joints", help=_JOINTS_HELP),
     phase: Optional[str] = typer.Option(None, "--phase", help="Use only frames whose phase is one of these (comma-separated). Default: all frames."),
     where: Optional[list[str]] = typer.Option(None, "--where", help=_WHERE_HELP),
-    family_column: Optional[str] = typer.Option("grasp", "--family-column", help="Column with the grasp family / label: errors are also reported per value. Default: grasp (ignored if absent)."),
+    family_column: Optional[str] = typer.Option(None, "--family-column", help="Column with the grasp family / label: errors are also reported per value (a column the table must have). Default: grasp, when the table has it."),
     rank_components: int = options.number(5, "--rank-components", ge=1, le=1000, help="Principal components m used for the joint ranking (the paper: 5)."),
     variance_threshold: Optional[float] = options.number(None, "--variance-threshold", gt=0, le=1, help="Instead of --rank-components: the smallest m whose cumulative explained variance reaches this fraction (e.g. 0.88)."),
     rank_method: str = typer.Option("cobos", "--rank-method", help="Ranking that orders the joints of the k1..kN models: cobos (weighted standardised loadings), communality or loading."),
@@ -459,9 +483,14 @@ def shm_cmd(
     fit = fit_name(name, src)
     if apply:
         return _apply(src, apply, constraints, fit, out)
+    from handpipe.stages.shm import check_shm_options
+
     js = choose_joints(src, joints)
+    fam = family_column or ("grasp" if "grasp" in src.columns else None)
+    # before the hand model is loaded and any row read
+    check_shm_options(js, src.columns, src.label, family_column=fam, rank_components=rank_components,
+                      variance_threshold=variance_threshold, rank_method=rank_method, selection=selection, cv=cv)
     h = hand_for(src, js, hand, by_names=True)
-    fam = family_column if family_column and family_column in src.columns else None
     flt = parse_filters(phase, where)
     params = {"joints": js, "filters": flt, "family_column": fam, "rank_components": rank_components,
               "variance_threshold": variance_threshold, "rank_method": rank_method, "selection": selection, "cv": cv,
@@ -481,6 +510,7 @@ def shm_cmd(
         tip = "" if pd.isna(r["rms_fingertip_error"]) else f", fingertip RMS {1000 * r['rms_fingertip_error']:.1f} mm"
         ui.out.print(f"  {r['model']:<8} {int(r['k']):>2} DoF: joint RMS {np.degrees(r['rms_joint_error']):.2f} deg, "
                      f"max {np.degrees(r['max_joint_error']):.1f} deg{tip}")
+    _warnings(summary)
     ui.out.print(f"outputs: {Path(outputs['shm']).parent}")
 
 

@@ -8,6 +8,7 @@ import pytest
 import scipy.io as sio
 
 from handpipe.pipeline import io
+from handpipe.pipeline.errors import HandpipeError
 from handpipe.schemas import HUMAN24_JOINTS
 from handpipe.stages.compare import compare_loadings, principal_angles
 from handpipe.stages.synergies import Moments, Synergies, reach_to_grasp, sign_convention, weight_ranges
@@ -459,3 +460,73 @@ def test_cli_group_by_a_column_with_nulls(run_cli, make_glove, tmp_path):
     assert code == 0, err
     w = io.read_table(tmp_path / "fit" / "synergy_weights.parquet")
     assert len(w) == len(FAMILIES) + 1 and w["grasp"].isna().sum() == 1
+
+
+def test_cli_trajectory_size_is_refused_before_allocating(run_cli, write_dataset, tmp_path):
+    """--rate 1e4 with 3600 s phases once tried to allocate 64 GiB (a traceback); now a one-line error naming the flags."""
+    ds = write_dataset(tmp_path)
+    code, out, err = run_cli("fit", "synergies", "--in", str(ds), "--rate", "1e4", "--t-open", "3600", "--t-close", "3600")
+    assert code == 1 and "Traceback" not in err and len(err.strip().splitlines()) == 1, err
+    assert "72,000,001 samples per trajectory" in err and "at most 100,000" in err and "--rate" in err and "--t-open" in err, err
+    assert not (ds / "synergies").exists()
+    with pytest.raises(HandpipeError, match="samples per trajectory"):
+        reach_to_grasp(Synergies(n_components=2).fit(np.random.default_rng(0).normal(size=(20, 3)), ["a", "b", "c"]),
+                       np.zeros((1, 2)), np.zeros(2), 3600, 3600, 1e4)
+
+
+@pytest.mark.parametrize("cmd", ["synergies", "shm"])
+def test_cli_fits_refuse_unreachable_angles(run_cli, make_glove, write_dataset, tmp_path, cmd):
+    """A finite 1e308 in a glove table (an old dataset, a table written by hand) used to give a traceback in fit shm
+    and an internal schema error in fit synergies; now one line naming the table, the joint and the row."""
+    df = make_glove(n_subjects=2, frames=40)
+    df.loc[17, "index_mcp_fe"] = 1e308
+    ds = write_dataset(tmp_path, df)
+    code, out, err = run_cli("fit", cmd, "--in", str(ds))
+    assert code == 1 and "Traceback" not in err and len(err.strip().splitlines()) == 1, err
+    assert f"{ds / 'glove'}: row 17" in err and "index_mcp_fe" in err and "1e+308" in err and ".handpipe" not in err, err
+
+
+def test_cli_too_few_rows_for_the_components(run_cli, make_glove, write_dataset, tmp_path):
+    """3 frames used to give 24-joint synergies with a 3rd component at 0.0 %, and --group-by grasp -k 5 on 5 rows a
+    5th at 0.0 %: now an error naming the counts; fewer rows than joints is a warning (rank-deficient PCA)."""
+    df = make_glove(n_subjects=1, frames=40)
+    ds = write_dataset(tmp_path, df.iloc[:3].copy())
+    code, out, err = run_cli("fit", "synergies", "--in", str(ds))
+    assert code == 1 and "--components=3" in err and "found 3 rows of C" in err and len(err.strip().splitlines()) == 1, err
+    five = df.groupby("grasp").head(1).iloc[:3].copy()
+    five = pd.concat([five, five.iloc[:2]], ignore_index=True)
+    five["grasp"] = list("abcde")
+    ds5 = write_dataset(tmp_path / "g5", five)
+    code, out, err = run_cli("fit", "synergies", "--in", str(ds5), "--group-by", "grasp", "-k", "5")
+    assert code == 1 and "--components=5" in err and "found 5 rows of C (groups of grasp)" in err, err
+    code, out, err = run_cli("fit", "synergies", "--in", str(ds5), "--group-by", "grasp", "-k", "2", "--name", "k2")
+    assert code == 0 and "warning:" in err and "5 rows of C (groups of grasp) for 24 joints" in err and "rank-deficient" in err, err
+    const = df.copy()
+    const[list(HUMAN24_JOINTS)] = 0.3
+    code, out, err = run_cli("fit", "synergies", "--in", str(write_dataset(tmp_path / "c", const)))
+    assert code == 1 and "every joint constant" in err, err
+
+
+def test_cli_fit_errors_name_the_dataset_table_not_the_snapshot(run_cli, tmp_path, monkeypatch):
+    """An ingested dataset's glove/ is read through its pinned snapshot: messages used to name
+    DS/.handpipe/objects/<run>/glove; an empty folder said 'expected Parquet files (or a .csv), found none'."""
+    from datetime import datetime
+
+    from handpipe.pipeline.errors import dataset_paths
+    from handpipe.stages.glove import formats as F
+
+    slots = np.zeros((50, 23))
+    slots[:, :22] = 0.1 * np.sin(np.linspace(0, 3, 50))[:, None] * np.linspace(0.2, 1, 22)
+    F.write_graspdb(tmp_path / "01_ex01-rad-001-grasp-su01.txt", slots, np.arange(50) * 0.016, datetime(2014, 11, 28, 8, 0, 0))
+    monkeypatch.chdir(tmp_path)
+    code, out, err = run_cli("ingest", "glove", "01_ex01-rad-001-grasp-su01.txt", "--out", "dsfit")
+    assert code == 0, err
+    assert list((tmp_path / "dsfit" / ".handpipe" / "objects").iterdir())   # read through the snapshot store
+    for cmd in ("synergies", "shm"):
+        code, out, err = run_cli("fit", cmd, "--in", "dsfit", "--where", "nocol=1")
+        assert code == 1 and "dsfit/glove: expected column(s) nocol" in err and ".handpipe" not in err, err
+    assert dataset_paths(f"{tmp_path}/dsfit/.handpipe/objects/2026-78aa3c5d/glove/subject=S1/p.parquet: bad") == \
+        "dsfit/glove/subject=S1/p.parquet: bad"
+    (tmp_path / "empty").mkdir()
+    code, out, err = run_cli("fit", "synergies", "--in", "empty")
+    assert code == 1 and "expected a dataset" in err and "glove/" in err and "Parquet files (or a .csv), found none" not in err, err
