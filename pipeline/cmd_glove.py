@@ -75,13 +75,22 @@ SLOWEST_GLOVE_HZ = 1.0   # CyberGloves sample at 10-150 Hz: timestamps a second 
 
 
 def unit_warnings(recs: list[dict]) -> None:
-    """A warning per recording whose angles look like degrees read as rad, or whose timestamps look like milliseconds."""
+    """A warning per recording whose angles look like degrees read as rad, or whose timestamps look like milliseconds,
+    and per annotation file with an interval past the recording's end or intervals that overlap."""
     for m in recs:
         i = m["info"]
         d = i.get("looks_like_degrees")
         if d:
             ui.warn(f"{i['file']}: {d['rows']} of {m['n_rows']} rows have angles beyond ±2π rad (up to {d['max']:g}), quarantined: "
                     f"the values look like degrees read as rad; pass --units deg")
+        iv = m.get("intervals")
+        n_frames = m["n_rows"] + m["n_bad"]
+        if iv and iv["last_end"] > n_frames:
+            ui.warn(f"{iv['file']}: an interval ends at frame {iv['last_end']}, past the last frame ({n_frames}) of "
+                    f"{i['file']}: is it this recording's annotation file?")
+        for a1, b1, a2, b2 in (iv or {}).get("overlaps", []):
+            ui.warn(f"{iv['file']}: intervals {a1}-{b1} and {a2}-{b2} overlap: their shared frames take the label of the "
+                    "one listed later")
         rate = i.get("rate_hz")
         if i.get("format") == "csv" and i.get("has_time") and rate and rate < SLOWEST_GLOVE_HZ:
             ui.warn(f"{i['file']}: the time column steps {1 / rate:g} per frame ({rate:.3g} Hz, {i.get('duration_s', 0):g} s in all): "

@@ -93,6 +93,7 @@ def _run_task(task: dict[str, Any]) -> dict[str, Any]:
     import pyarrow as pa
 
     from handpipe.stages.glove import formats as fmt
+    from handpipe.stages.glove import annotations as ann
     from handpipe.stages.glove import sources
     from handpipe.stages.glove.ingest import dip_evidence, dips_are_estimates_merged, finite_slots, ingest_recording
 
@@ -167,7 +168,10 @@ def _run_task(task: dict[str, Any]) -> dict[str, Any]:
                      "calibration_file": s.calibration_file if o["calibration"] or s.calibration_file is None else shown_side["calibration"],
                      "annotations": (str(intervals_file) if o["annotations"] else as_given(intervals_file)) if intervals_file else None})
         out_recs.append({"rec": ri, "info": info, "stats": stats, "n_rows": res.n_rows, "n_bad": res.n_bad,
-                         "quarantine": [q if q is not None and len(q) else None for q in res.quarantine_groups]})
+                         "quarantine": [q if q is not None and len(q) else None for q in res.quarantine_groups],
+                         # the annotation file's extent and overlaps: warnings once the recording's length is known
+                         "intervals": {"file": info["annotations"], "last_end": max(b for _, b, _ in intervals),
+                                       "overlaps": ann.interval_overlaps(intervals)} if intervals else None})
         if res.glove_table.num_rows:
             frames["glove_sensors"].append((s.subject, s.session, res.sensors_table))
             frames["glove"].append((s.subject, s.session, res.glove_table))
@@ -321,6 +325,8 @@ def merge_recordings(tasks: list[dict[str, Any]], results: list[dict[str, Any]])
                                                    "max": max(d["max"], prev["max"] if prev else 0.0)}
             m["n_rows"] += rr["n_rows"]
             m["n_bad"] += rr["n_bad"]
+            if rr.get("intervals"):
+                m["intervals"] = rr["intervals"]
             for g, q in enumerate(rr["quarantine"]):
                 if q is not None:
                     m["quarantine"][g].append(q)

@@ -233,6 +233,15 @@ def test_annotations_flag_interval_and_trials_files(run_cli, tmp_path):
     assert set(g.grasp) == {"circular_precision"} and set(g.object) == {"egg"} and set(g.session) == {"2"}
     code, out, err = run_cli("ingest", "glove", str(p), "--out", str(tmp_path / "c"), "--annotations", str(tmp_path / "nope.txt"))
     assert code == 1 and "--annotations" in err
+    assert "overlap" not in err and "past the last frame" not in err   # the intervals above: within, disjoint
+    # an interval past the recording's end (another recording's file?) and overlapping intervals: warnings
+    F.write_graspdb_annotations(iv, [(1, 30, "rest"), (21, 60, "grasp"), (61, 500, "release")])
+    code, out, err = run_cli("-q", "ingest", "glove", str(p), "--out", str(tmp_path / "d"), "--annotations", str(iv))
+    assert code == 0, err
+    assert f"{iv}: an interval ends at frame 500, past the last frame (50) of" in err
+    assert f"{iv}: intervals 1-30 and 21-60 overlap: their shared frames take the label of the one listed later" in err
+    g = io.read_table(tmp_path / "d" / "glove").sort_values("frame")
+    assert g.phase.iloc[25] == "grasp"
 
 
 def test_serial_capture_with_shadow_calibration(run_cli, shared_data, tmp_path):

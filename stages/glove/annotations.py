@@ -48,6 +48,19 @@ def find_interval_annotations(recording: Path) -> Path | None:
     return None
 
 
+def interval_overlaps(intervals: Sequence[tuple[int, int, str]], limit: int = 3) -> list[tuple[int, int, int, int]]:
+    """Up to ``limit`` pairs of intervals (start, end, start, end; 1-based frames) that share frames, in order of
+    their starts (``phase_from_intervals`` gives the shared frames the later interval's label)."""
+    iv = sorted((int(a), int(b)) for a, b, _ in intervals)
+    out = []
+    for (a1, b1), (a2, b2) in zip(iv, iv[1:]):
+        if a2 <= b1:
+            out.append((a1, b1, a2, b2))
+            if len(out) >= limit:
+                break
+    return out
+
+
 def phase_from_intervals(frame: np.ndarray, intervals: Sequence[tuple[int, int, str]]) -> np.ndarray:
     """Label of each 0-based frame (``None`` outside every interval); later intervals win."""
     out = np.full(len(frame), None, dtype=object)
