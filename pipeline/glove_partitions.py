@@ -92,8 +92,8 @@ def _run_task(task: dict[str, Any]) -> dict[str, Any]:
     import numpy as np
     import pyarrow as pa
 
-    from handpipe.stages.glove import formats as fmt
     from handpipe.stages.glove import annotations as ann
+    from handpipe.stages.glove import formats as fmt
     from handpipe.stages.glove import sources
     from handpipe.stages.glove.ingest import dip_evidence, dips_are_estimates_merged, finite_slots, ingest_recording
 
