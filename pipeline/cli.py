@@ -194,7 +194,7 @@ def _main(quiet: bool, verbose: bool, config: Optional[str], wait: float) -> Non
     cfg = config_mod.apply_runner_section(config_mod.load_config(cfg_path), cfg_path)
     if cfg:
         ui.detail(f"config: {cfg_path}")
-        ctx.default_map = {**(ctx.default_map or {}), **config_mod.to_default_map(cfg, ctx.command, ctx)}
+        ctx.default_map = {**(ctx.default_map or {}), **config_mod.to_default_map(cfg, ctx.command, ctx, cfg_path)}
     ctx.obj = {"config_path": cfg_path, "config": cfg}
 
 

@@ -61,7 +61,7 @@ def load_config(path: Path | None) -> dict[str, Any]:
         raise HandpipeError(f"{path}: expected TOML, found a syntax error: {e}") from e
 
 
-def to_default_map(cfg: dict[str, Any], root: Any, ctx: Any) -> dict[str, Any]:
+def to_default_map(cfg: dict[str, Any], root: Any, ctx: Any, source: Path | str = "config") -> dict[str, Any]:
     """Nested TOML tables → Click ``default_map``.
 
     Keys may be written as the flag (``max-bad-fraction``, ``in``) or the
@@ -75,13 +75,14 @@ def to_default_map(cfg: dict[str, Any], root: Any, ctx: Any) -> dict[str, Any]:
             if isinstance(v, dict):
                 sub = cmd.get_command(ctx, k) if hasattr(cmd, "get_command") else None
                 if sub is None:
-                    raise HandpipeError(f"config [{path}]: no such command 'handpipe {path.replace('.', ' ')}'")
+                    raise HandpipeError(f"{source}: [{path}]: no such command 'handpipe {path.replace('.', ' ')}'")
                 out[k] = conv(v, sub, path)
                 continue
             param = _find_param(cmd, k)
             if param is None:
                 opts = sorted(o for p in cmd.params for o in getattr(p, "opts", []) if o.startswith("--"))
-                raise HandpipeError(f"config [{where or 'handpipe'}] {k}: not an option of 'handpipe {where.replace('.', ' ')}' (options: {', '.join(opts)})")
+                raise HandpipeError(f"{source}: [{where or 'handpipe'}] {k}: not an option of 'handpipe {where.replace('.', ' ')}' "
+                                    f"(options: {', '.join(opts)})")
             out[param.name] = v
         return out
 

@@ -22,21 +22,22 @@ def resolve_scheduler(flag: str | None) -> str | None:
     """The scheduler to use: ``--scheduler`` > ``$HANDPIPE_SCHEDULER`` > ``[runner] scheduler``; None = local pool."""
     from .config import RUNNER  # ``[runner] scheduler`` of the study config (handpipe.toml)
 
-    for v in (flag, os.environ.get(SCHEDULER_ENV), RUNNER.get("scheduler")):
+    for v, where in ((flag, "--scheduler"), (os.environ.get(SCHEDULER_ENV), f"${SCHEDULER_ENV}"),
+                     (RUNNER.get("scheduler"), "the study config's [runner] scheduler")):
         if v is not None and str(v).strip() != "":
-            return _check_scheduler(str(v).strip())
+            return _check_scheduler(str(v).strip(), where)
     return None
 
 
-def _check_scheduler(s: str) -> str:
+def _check_scheduler(s: str, where: str = "--scheduler") -> str:
     if s.startswith("local:"):
         n = s.partition(":")[2]
         if not n.isdigit() or int(n) < 1:
-            raise HandpipeError(f"--scheduler {s}: expected local:N with N >= 1 worker processes, found {n!r}")
+            raise HandpipeError(f"{where} {s}: expected local:N with N >= 1 worker processes, found {n!r}")
         return s
     if "://" in s or (":" in s and s.rpartition(":")[2].isdigit()):
         return s
-    raise HandpipeError(f"--scheduler {s}: expected a Dask scheduler address tcp://HOST:PORT, or local:N "
+    raise HandpipeError(f"{where} {s}: expected a Dask scheduler address tcp://HOST:PORT, or local:N "
                         f"for N local worker processes")
 
 

@@ -84,6 +84,14 @@ def test_study_config_typos_are_errors(run_cli, tmp_path, monkeypatch):
     (tmp_path / "handpipe.toml").write_text('[report\n')
     code, _, err = run_cli("catalog")
     assert code == 1 and "TOML" in err
+    # the errors name the config file (a value from it is no flag the user typed)
+    (tmp_path / "handpipe.toml").write_text('[report.card]\nnot-an-option = 1\n')
+    code, _, err = run_cli("report", "card", "--in", str(tmp_path))
+    assert code == 1 and err.startswith(f"error: {tmp_path / 'handpipe.toml'}: [report.card] not-an-option"), err
+    (tmp_path / "handpipe.toml").write_text('[runner]\nscheduler = "bogus"\n')
+    code, _, err = run_cli("ingest", "glove", str(Path(__file__).resolve().parents[1] / "sample_data" / "glove"), "--out",
+                           str(tmp_path / "ds"))
+    assert code == 1 and "the study config's [runner] scheduler bogus: expected a Dask scheduler address" in err, err
 
 
 def test_catalog_json_lists_every_stage(run_cli):
