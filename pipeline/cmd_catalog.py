@@ -50,26 +50,35 @@ def dataset_summary(dataset: Path) -> dict:
             if found:
                 for p in found:
                     tp = Path(str(p) + tail) if tail.startswith("/") else p
-                    present[str(tp.relative_to(dataset))] = _rows(tp)
+                    present[str(tp.relative_to(dataset))] = _rows(tp, dataset)
             else:
                 missing.append(ref.path)
         else:
             p = dataset / ref.path
             if io.table_exists(p):
-                present[ref.path] = _rows(p)
+                present[ref.path] = _rows(p, dataset)
             else:
                 missing.append(ref.path)
     return {"dataset": str(dataset), "tables": present, "missing": missing, "runs": manifest["runs"]}
 
 
-def _rows(path: Path) -> int | str:
+def _rows(path: Path, dataset: Path) -> int | str:
     """Row count from the Parquet footers, or 'unreadable: …' for a damaged table."""
-    import pyarrow.parquet as pq
     files = [path] if path.is_file() else sorted(path.rglob("*.parquet"))
     try:
-        return sum(pq.ParquetFile(f).metadata.num_rows for f in files)
+        return sum(io.parquet_file(f).metadata.num_rows for f in files)
     except Exception as e:  # a damaged file must not hide the rest of the dataset
-        return f"unreadable: {type(e).__name__}: {' '.join(str(e).split())[:120]}"
+        return f"unreadable: {unreadable_reason(path, e, dataset)}"
+
+
+def unreadable_reason(table: Path, e: BaseException, dataset: Path) -> str:
+    """Why a table of a dataset cannot be read, in words (a damaged Parquet file: which, and what to run)."""
+    bad = getattr(e, "path", None)
+    if bad is not None and not isinstance(e.__cause__ or e.__context__, (PermissionError, FileNotFoundError)) \
+            and "truncated or corrupt" in str(e):
+        where = f" ({Path(bad).relative_to(table)})" if Path(bad).is_relative_to(table) and Path(bad) != table else ""
+        return f"truncated or corrupt Parquet file{where}; run handpipe dataset check {dataset}"
+    return f"{type(e).__name__}: {' '.join(str(e).split())[:120]}"
 
 
 def card_cmd(

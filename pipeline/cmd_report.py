@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING, Any, Optional
 import typer
 
 from . import catalog, io, options, runner, ui
-from .cmd_catalog import dataset_summary
+from .cmd_catalog import dataset_summary, unreadable_reason
 from .errors import HandpipeError
 
 if TYPE_CHECKING:  # for annotations only: the modules are imported inside the functions that use them
@@ -151,7 +151,6 @@ def robust_summary(dataset: Path) -> dict:
     """``dataset_summary`` (the ``report card`` numbers), still answering when a table file is damaged:
     such a table is listed with rows ``None`` and the reason goes to ``unreadable``."""
     import pyarrow as pa
-    import pyarrow.parquet as pq
 
     try:
         return dataset_summary(dataset)
@@ -175,10 +174,10 @@ def robust_summary(dataset: Path) -> dict:
             rel = str(tp.relative_to(dataset))
             try:
                 files = [tp] if tp.is_file() else sorted(tp.rglob("*.parquet"))
-                present[rel] = sum(pq.ParquetFile(f).metadata.num_rows for f in files)
-            except (pa.ArrowException, OSError) as e:
+                present[rel] = sum(io.parquet_file(f).metadata.num_rows for f in files)
+            except (pa.ArrowException, OSError, HandpipeError) as e:
                 present[rel] = None
-                unreadable[rel] = str(e).splitlines()[0][:300]
+                unreadable[rel] = unreadable_reason(tp, e, dataset)
     return {"dataset": str(dataset), "tables": present, "missing": missing, "runs": manifest["runs"],
             "unreadable": unreadable}
 

@@ -49,7 +49,9 @@ def cli_message(e: BaseException) -> str:
     """The error's message as one line, the parameters it names (``error.param``: one name or a tuple)
     shown as flags: ``n_components=30`` → ``--components=30``, `` `joints` `` → ``--joints``; paths into a dataset's
     snapshot store shown as the dataset paths (``dataset_paths``)."""
-    msg = dataset_paths(" ".join(str(e).split()))
+    msg = " ".join(str(e).split())
+    if not getattr(e, "store_paths", False):   # (an error about the store itself names its real paths)
+        msg = dataset_paths(msg)
     params = getattr(e, "param", None) or ()
     for p in (params,) if isinstance(params, str) else params:
         flag = flag_for(p)

@@ -234,6 +234,8 @@ def load_manifest(dataset: Path) -> dict[str, Any]:
     if snapshot.is_snapshot_dataset(dataset):
         p = snapshot.reading_pin(dataset)
         return snapshot.read_manifest(dataset, p.snapshot if p else None)
+    if (d := snapshot.damage(dataset)) is not None:   # its `current` link lost: not an empty dataset
+        raise snapshot.DamagedError(d.line(dataset))
     return snapshot.read_manifest(dataset)
 
 

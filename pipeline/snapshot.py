@@ -40,6 +40,8 @@ META = ".handpipe"
 MANIFEST = "manifest.json"
 CURRENT = "current"
 LEGACY_TMP = ".handpipe-tmp"
+DAMAGED = "damaged"            # .handpipe/damaged/<n>: damaged snapshots a repair set aside (their table versions stay)
+FIRST_COMMIT = "first-commit"  # marker: the dataset's first commit is under way (no current link yet is no damage)
 FAULT_ENV = "HANDPIPE_FAULT"
 # commit points, in order (tests kill at each; docs/datasets.md lists them)
 POINTS = {
@@ -55,6 +57,12 @@ POINTS = {
 
 class LockedError(HandpipeError):
     """Another writer holds the dataset lock."""
+
+
+class DamagedError(HandpipeError):
+    """The snapshot structure is damaged (the current link or a manifest lost or corrupt): nothing reads or writes it."""
+
+    store_paths = True   # its message names .handpipe/snapshots/… as they are (errors.cli_message)
 
 
 # ---------------------------------------------------------------------------------------------- faults
@@ -88,7 +96,8 @@ def current_id(dataset: Path) -> int | None:
         target = os.readlink(meta_dir(dataset) / CURRENT)
     except OSError:
         return None
-    return int(Path(target).name)
+    name = Path(target).name
+    return int(name) if name.isdigit() else None
 
 
 def snapshot_dir(dataset: Path, n: int) -> Path:
@@ -99,7 +108,7 @@ def find_dataset(path: Path) -> tuple[Path, str] | None:
     """(dataset root, path relative to it) when ``path`` lies in a snapshot dataset, else None."""
     path = Path(os.path.abspath(path))
     for root in path.parents:
-        if os.path.islink(root / META / CURRENT):
+        if os.path.islink(root / META / CURRENT) or (os.path.isdir(root / META) and damage(root) is not None):
             rel = path.relative_to(root).as_posix()
             if rel.split("/")[0] == META:
                 return None
@@ -138,15 +147,174 @@ def read_manifest(dataset: Path, n: int | None = None) -> dict[str, Any]:
         n = current_id(dataset)
     p = snapshot_dir(dataset, n) / MANIFEST if n is not None else dataset / MANIFEST
     if not p.exists():
+        if n is not None:
+            # a snapshot without its manifest is a damaged snapshot, not an empty one
+            raise DamagedError(_damage_line(dataset, n, manifest_problem(dataset, n) or f"{p}: expected a manifest"))
         return {"handpipe_manifest": 1, "runs": [], "entries": {}}
     try:
         m = json.loads(p.read_text())
+        if not isinstance(m, dict):
+            raise json.JSONDecodeError("not a JSON object", "", 0)
     except json.JSONDecodeError as e:
-        raise HandpipeError(f"{p}:{e.lineno}: expected a JSON manifest, found invalid JSON ({e.msg}); "
-                            f"run 'handpipe dataset check {dataset} --repair'") from e
+        what = f"{p}:{e.lineno}: expected a JSON manifest, found invalid JSON ({e.msg})"
+        raise DamagedError(_damage_line(dataset, n, what) if n is not None else
+                           f"{what}; restore it from a copy of the dataset") from e
     m.setdefault("runs", [])
     m.setdefault("entries", {})
     return m
+
+
+# ---------------------------------------------------------------------------------------------- damage
+def snapshot_numbers(dataset: Path) -> list[int]:
+    d = meta_dir(dataset) / "snapshots"
+    return sorted(int(x.name) for x in d.iterdir() if x.name.isdigit()) if d.is_dir() else []
+
+
+def manifest_problem(dataset: Path, n: int) -> str | None:
+    """Why snapshot ``n``'s manifest cannot be read (one 'expected …, found …' phrase), or None."""
+    d = snapshot_dir(dataset, n)
+    p = d / MANIFEST
+    if not d.is_dir():
+        return f"{d}: expected snapshot {n}, found nothing there"
+    if not p.is_file():
+        return f"{p}: expected the manifest of snapshot {n}, found nothing there"
+    try:
+        m = json.loads(p.read_text())
+    except json.JSONDecodeError as e:
+        return f"{p}:{e.lineno}: expected a JSON manifest, found invalid JSON ({e.msg}; truncated?)"
+    except (OSError, UnicodeDecodeError) as e:
+        return f"{p}: expected a readable manifest, found {getattr(e, 'strerror', None) or type(e).__name__}"
+    if not isinstance(m, dict) or not isinstance(m.get("entries", {}), dict):
+        return f"{p}: expected a JSON object with 'entries', found a {type(m).__name__}"
+    return None
+
+
+def _intact(dataset: Path, n: int) -> bool:
+    """Snapshot ``n``'s manifest reads and every table version it names exists."""
+    if manifest_problem(dataset, n) is not None:
+        return False
+    m = json.loads((snapshot_dir(dataset, n) / MANIFEST).read_text())
+    objects = meta_dir(dataset) / "objects"
+    return all(isinstance(r, dict) and os.path.lexists(objects / str(r.get("object")) / rel)
+               for rel, r in m.get("entries", {}).items())
+
+
+def _linked_objects(d: Path, objects: Path) -> dict[str, str]:
+    """Links under ``d`` that point into ``objects``: {path relative to d: object id}."""
+    out = {}
+    if not d.is_dir():
+        return out
+    for dirpath, dirnames, filenames in os.walk(d):
+        for name in dirnames + filenames:
+            link = Path(dirpath) / name
+            if os.path.islink(link):
+                target = Path(os.path.normpath(link.parent / os.readlink(link)))
+                if target.is_relative_to(objects) and target != objects:
+                    out[link.relative_to(d).as_posix()] = target.relative_to(objects).parts[0]
+    return out
+
+
+@dataclass
+class Damage:
+    """The current snapshot cannot be read: ``problem`` says why; the repair makes ``target`` current and sets
+    the damaged snapshot ``damaged`` aside (kept, with every table version it links)."""
+    problem: str
+    damaged: int | None
+    target: int | None
+    plan: str
+
+    def line(self, dataset: Path) -> str:
+        if self.target is None:
+            return (f"{self.problem}; cannot be repaired automatically: no intact snapshot to go back to "
+                    f"(restore {meta_dir(dataset)} from a copy of the dataset, or re-run the commands into a new dataset)")
+        return f"{self.problem}; run 'handpipe dataset check {dataset} --repair' to {self.plan}"
+
+
+def _short(rels: list[str], k: int = 4) -> str:
+    return ", ".join(rels[:k]) + (f" and {len(rels) - k} more" if len(rels) > k else "")
+
+
+def _rollback_plan(dataset: Path, n: int, t: int, done: bool = False) -> str:
+    md = meta_dir(dataset)
+    exists = os.path.isdir(snapshot_dir(dataset, n))
+    old = _linked_objects(snapshot_dir(dataset, n), md / "objects")
+    new = {rel: r["object"] for rel, r in read_manifest(dataset, t).get("entries", {}).items()}
+    back = sorted(r for r in old if r in new and new[r] != old[r])
+    gone = sorted(r for r in old if r not in new)
+    runs = f"the run(s) of snapshot {n}" if n == t + 1 else f"the runs of snapshots {t + 1}-{n}"
+    text = (f"{'made' if done else 'make'} snapshot {t} current (the newest intact one): {runs} "
+            f"{'left' if done else 'leave'} the history")
+    if back:
+        text += f", {len(back)} table(s) {'rolled' if done else 'roll'} back to their version in snapshot {t} ({_short(back)})"
+    if gone:
+        text += f", {len(gone)} table(s) snapshot {t} does not have {'disappeared' if done else 'disappear'} ({_short(gone)})"
+    if not exists:
+        text += f" (which tables change is unknown: snapshot {n}'s directory is gone)"
+    elif not back and not gone:
+        text += ", every table keeps its version"
+    if exists:
+        text += (f"; snapshot {n} {'was' if done else 'is'} kept aside in {md / DAMAGED} with the table versions it links "
+                 f"(re-run the commands of the lost runs, then remove it)")
+    return text
+
+
+def damage(dataset: Path) -> Damage | None:
+    """What makes the current snapshot unreadable (its link or manifest lost or corrupt), or None."""
+    dataset = Path(dataset)
+    md = meta_dir(dataset)
+    cur = md / CURRENT
+    nums = snapshot_numbers(dataset)
+    n = current_id(dataset)
+    if n is None:
+        if not os.path.lexists(cur):
+            if not nums or os.path.lexists(md / FIRST_COMMIT):
+                return None   # a new dataset, or its first commit interrupted before the switch (a leftover)
+            problem = (f"{cur}: expected the link to the current snapshot, found nothing "
+                       f"(snapshot(s) {_short([str(x) for x in nums])} exist)")
+        else:
+            found = f"a link to {os.readlink(cur)}" if os.path.islink(cur) else "no link"
+            problem = f"{cur}: expected a link to snapshots/<number>, found {found}"
+        t = next((x for x in reversed(nums) if _intact(dataset, x)), None)
+        return Damage(problem, None, t, f"point it at snapshot {t}, the newest intact one" if t else "")
+    problem = manifest_problem(dataset, n)
+    if problem is None:
+        return None
+    t = next((x for x in reversed(nums) if x < n and _intact(dataset, x)), None)
+    return Damage(problem, n, t, _rollback_plan(dataset, n, t) if t is not None else "")
+
+
+def _damage_line(dataset: Path, n: int, what: str) -> str:
+    d = damage(dataset) if n == current_id(dataset) else None
+    return d.line(dataset) if d is not None else f"{what}; restore it from a copy of the dataset"
+
+
+def repair_damage(dataset: Path) -> list[tuple[Path, str]]:
+    """Holding the writer lock: make the newest intact snapshot current when the current one is damaged (its
+    link or manifest lost or corrupt).  The damaged snapshot is set aside in ``.handpipe/damaged/`` (its table
+    versions stay).  Raises DamagedError when there is no intact snapshot to go back to."""
+    dataset = Path(dataset)
+    d = damage(dataset)
+    if d is None:
+        return []
+    if d.target is None:
+        raise DamagedError(d.line(dataset))
+    md = meta_dir(dataset)
+    done = []
+    what = _rollback_plan(dataset, d.damaged, d.target, done=True) if d.damaged is not None else \
+        f"pointed it at snapshot {d.target}, the newest intact one"
+    if d.damaged is not None and os.path.isdir(snapshot_dir(dataset, d.damaged)):
+        aside = md / DAMAGED / f"{d.damaged:08d}"
+        if os.path.lexists(aside):
+            aside = aside.with_name(f"{aside.name}-{uuid.uuid4().hex[:6]}")
+        aside.parent.mkdir(parents=True, exist_ok=True)
+        os.replace(snapshot_dir(dataset, d.damaged), aside)   # same depth: its relative links still resolve
+        _fsync_dir(aside.parent)
+    cur_tmp = md / f".current.tmp-{uuid.uuid4().hex[:6]}"
+    os.symlink(os.path.join("snapshots", f"{d.target:08d}"), cur_tmp)
+    os.replace(cur_tmp, md / CURRENT)
+    _fsync_dir(md)
+    done.append((md / CURRENT, f"{d.problem}: {what}"))
+    return done
 
 
 # ---------------------------------------------------------------------------------------------- pins
@@ -155,10 +323,29 @@ class Pin:
     dataset: Path
     snapshot: int
     fd: int
+    _entries: dict[str, Any] | None = None
 
     @property
     def dir(self) -> Path:
         return snapshot_dir(self.dataset, self.snapshot)
+
+    def entries(self) -> dict[str, Any]:
+        if self._entries is None:
+            self._entries = read_manifest(self.dataset, self.snapshot).get("entries", {})
+        return self._entries
+
+    def check_link(self, shown: Path, rel: str) -> None:
+        """The snapshot link of entry ``rel`` points at the table version its manifest names (else DamagedError)."""
+        rec = self.entries().get(rel)
+        if rec is None:
+            return
+        link = self.dir / rel
+        found = os.readlink(link) if os.path.islink(link) else None
+        want = _rel_link(link, meta_dir(self.dataset) / "objects" / rec["object"] / rel)
+        if found != want:
+            raise DamagedError(f"{shown}: expected snapshot {self.snapshot}'s link to point at table version {rec['object']} "
+                               f"(as its manifest says), found {('a link to ' + found) if found else 'no link'}; "
+                               f"run 'handpipe dataset check {_shown_root(shown, rel)} --repair' (re-points it)")
 
 
 _PINS: dict[str, Pin] = {}
@@ -191,11 +378,18 @@ def pin(dataset: Path) -> Pin | None:
     for _ in range(100):
         n = current_id(dataset)
         if n is None:
+            d = damage(dataset)
+            if d is not None:
+                raise DamagedError(d.line(dataset))
             return None
         m = snapshot_dir(dataset, n) / MANIFEST
         try:
             fd = os.open(m, os.O_RDONLY | os.O_CLOEXEC)
         except FileNotFoundError:
+            if current_id(dataset) == n:   # current did not move: its manifest is missing, not cleaned away
+                d = damage(dataset)
+                if d is not None:
+                    raise DamagedError(d.line(dataset)) from None
             continue  # switched and cleaned between readlink and open: read the new current
         fcntl.flock(fd, fcntl.LOCK_SH)
         if os.path.exists(m):
@@ -238,9 +432,21 @@ def pinned_path(path: Path | str) -> Path:
         for i in range(len(parts) - 1, 0, -1):
             base = p.dir.joinpath(*parts[:i])
             if os.path.islink(base):
+                p.check_link(root / "/".join(parts[:i]), "/".join(parts[:i]))
                 return Path(os.path.realpath(base)).joinpath(*parts[i:])
+        if rel in p.entries():
+            p.check_link(path, rel)   # an entry whose snapshot link is lost
         return path
+    p.check_link(path, rel)
     return Path(os.path.realpath(target))
+
+
+def _shown_root(shown: Path, rel: str) -> Path:
+    """The dataset root as the user typed it, from a path under it and its relative part."""
+    out = Path(shown)
+    for _ in rel.split("/"):
+        out = out.parent
+    return out
 
 
 def _is_pinned_elsewhere(manifest: Path) -> bool:
@@ -408,6 +614,10 @@ def commit(dataset: Path, run_id: str, entries: list[Entry],
     snap = snapshot_dir(dataset, n)
     tmp = snap.with_name(f".{snap.name}.tmp-{uuid.uuid4().hex[:6]}")
     tmp.mkdir(parents=True)
+    first = md / FIRST_COMMIT
+    if prev_n is None:   # until `current` exists, a snapshot without it is this commit's, not a lost link (damage)
+        first.touch()
+        _fsync_dir(md)
     for rel, rec in all_entries.items():
         link = tmp / rel
         link.parent.mkdir(parents=True, exist_ok=True)
@@ -427,6 +637,7 @@ def commit(dataset: Path, run_id: str, entries: list[Entry],
     os.replace(cur_tmp, md / CURRENT)   # the commit
     _fsync_dir(md)
     fault_point(6)
+    first.unlink(missing_ok=True)
     ensure_links(dataset, list(all_entries) + [MANIFEST])
     return n
 
@@ -485,6 +696,10 @@ def leftovers(dataset: Path) -> list[tuple[Path, str]]:
         out.append((p, "staging area of an interrupted run"))
     for p in sorted(md.glob(".current.tmp-*")):
         out.append((p, "temporary link of an interrupted commit"))
+    if damage(dataset) is not None:
+        return out   # which tables and links are in use is unknown: nothing more is a leftover (repair_damage first)
+    if os.path.lexists(md / FIRST_COMMIT):
+        out.append((md / FIRST_COMMIT, "marker of an interrupted first commit"))
     if (md / "trash").exists():
         out.append((md / "trash", "replaced files"))
     cur = current_id(dataset)
@@ -506,12 +721,13 @@ def leftovers(dataset: Path) -> list[tuple[Path, str]]:
             keep.add(int(s.name))
         else:
             out.append((s, "old snapshot no reader uses"))
-    used = set()
+    used = set(_linked_objects(md / DAMAGED, md / "objects").values())   # snapshots a repair set aside
     for n in keep:
+        used |= set(_linked_objects(snapshot_dir(dataset, n), md / "objects").values())
         try:
             used |= {r["object"] for r in read_manifest(dataset, n).get("entries", {}).values()}
         except HandpipeError:
-            pass
+            pass   # its links (above) say what it uses
     for o in sorted((md / "objects").iterdir()) if (md / "objects").is_dir() else []:
         if o.name not in used:
             out.append((o, "table version no snapshot uses"))
@@ -540,6 +756,29 @@ def leftovers(dataset: Path) -> list[tuple[Path, str]]:
     return out
 
 
+def link_problems(dataset: Path) -> list[tuple[Path, str, str]]:
+    """Snapshot links (of current and the older snapshots kept) that do not point at the table version their
+    manifest names: (link, 'expected …, found …', the right target).  ``recover`` re-points them."""
+    dataset = Path(dataset)
+    md = meta_dir(dataset)
+    cur = current_id(dataset)
+    out = []
+    for n in snapshot_numbers(dataset):
+        if cur is None or n > cur or manifest_problem(dataset, n) is not None:
+            continue
+        for rel, rec in sorted(read_manifest(dataset, n).get("entries", {}).items()):
+            link = snapshot_dir(dataset, n) / rel
+            obj = md / "objects" / rec["object"] / rel
+            if not os.path.lexists(obj):
+                continue   # a missing table version: check_dataset reports it (no link can fix that)
+            want = _rel_link(link, obj)
+            found = os.readlink(link) if os.path.islink(link) else None
+            if found != want:
+                out.append((link, f"expected a link to table version {rec['object']} (as snapshot {n}'s manifest says), "
+                                  f"found {('a link to ' + found) if found else 'no link'}", want))
+    return out
+
+
 def _table_names() -> set[str]:
     from . import catalog
 
@@ -549,6 +788,16 @@ def _table_names() -> set[str]:
 def recover(dataset: Path) -> list[tuple[Path, str]]:
     """Remove the leftovers of interrupted runs and restore missing links (holding the writer lock)."""
     dataset = Path(dataset)
+    d = damage(dataset)
+    if d is not None:
+        raise DamagedError(f"{d.line(dataset)}; nothing was written")
+    repointed = []
+    for link, why, want in link_problems(dataset):
+        tmp = link.with_name(f".{link.name}.link-{uuid.uuid4().hex[:6]}")
+        link.parent.mkdir(parents=True, exist_ok=True)
+        os.symlink(want, tmp)
+        os.replace(tmp, link)
+        repointed.append((link, f"snapshot link re-pointed: {why}"))
     done = leftovers(dataset)
     cur = current_id(dataset)
     relink = []
@@ -574,7 +823,7 @@ def recover(dataset: Path) -> list[tuple[Path, str]]:
     if cur is not None and relink:
         ensure_links(dataset, relink)
         _rm(meta_dir(dataset) / "trash")   # what the links replaced (a legacy table already in the snapshot)
-    return done
+    return repointed + done
 
 
 # ---------------------------------------------------------------------------------------------- legacy

@@ -11,6 +11,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from handpipe.pipeline import io, runner, snapshot
+from handpipe.pipeline.errors import HandpipeError
 from handpipe.schemas import HUMAN24_JOINTS, SchemaError
 
 
@@ -368,3 +369,136 @@ def test_library_reads_follow_current_outside_a_session(tmp_path, src):
     with snapshot.session():
         assert len(io.read_table(ds / "glove")) == 9 and snapshot._PINS
     assert not snapshot._PINS
+
+
+# ---------------------------------------------------------------------------------------------- damaged snapshots
+def _three_snapshots(ds, src):
+    """Snapshot 1: glove + quarantine; 2: a new glove; 3: a new quarantine (snapshots 2 and 3 are kept)."""
+    runner.run_stage("ingest.glove", ds, {}, [src], lambda: {"glove": glove_df(4), "glove_quarantine": quarantine_df(["a"])})
+    runner.run_stage("ingest.glove", ds, {"k": 2}, [src], lambda: {"glove": glove_df(5)})
+    runner.run_stage("ingest.glove", ds, {"k": 3}, [src], lambda: {"glove_quarantine": quarantine_df(["a", "b"])})
+    snapshot.release_all_pins()
+    assert snapshot.current_id(ds) == 3 and sorted(os.listdir(snapshot.meta_dir(ds) / 'snapshots')) == ['00000002', '00000003']
+    return json.loads((snapshot.snapshot_dir(ds, 3) / "manifest.json").read_text())
+
+
+def _objects(ds):
+    return sorted(p.name for p in (snapshot.meta_dir(ds) / "objects").iterdir())
+
+
+@pytest.mark.parametrize("how", ["deleted", "truncated"])
+def test_current_snapshot_without_a_readable_manifest_is_damaged_not_empty(tmp_path, src, run_cli, how):
+    ds = tmp_path / "ds"
+    m3 = _three_snapshots(ds, src)
+    q3 = m3["entries"]["quarantine/glove.parquet"]["object"]
+    objects = _objects(ds)
+    mf = snapshot.snapshot_dir(ds, 3) / "manifest.json"
+    if how == "deleted":
+        mf.unlink()
+    else:
+        mf.write_text(mf.read_text()[:200])
+    # nothing the damaged snapshot links is a leftover: no table link, no object
+    assert snapshot.leftovers(ds) == []
+    code, out, err = run_cli("dataset", "check", str(ds))
+    assert code == 1 and "leftover" not in out and str(mf) in out + err, (out, err)
+    assert "make snapshot 2 current" in err and "quarantine/glove.parquet" in err and "--repair" in err
+    # readers and writers stop naming the manifest (not "the dataset changed 100 times"); nothing is touched
+    with snapshot.session(), pytest.raises(HandpipeError, match="manifest"):
+        io.read_table(ds / "glove")
+    with pytest.raises(HandpipeError, match="nothing was written"):
+        runner.run_stage("ingest.glove", ds, {"k": 4}, [src], lambda: {"glove": glove_df(2)})
+    assert _objects(ds) == objects and os.path.islink(ds / "glove")
+    code, out, err = run_cli("report", "card", "--in", str(ds))
+    assert code == 1 and "manifest" in err
+    # --repair makes the newest intact snapshot current, says what rolls back, keeps the damaged snapshot's data
+    code, out, err = run_cli("dataset", "check", str(ds), "--repair")
+    assert code == 0 and out.strip().endswith("ok"), (out, err)
+    assert "made snapshot 2 current" in err and "quarantine/glove.parquet" in err
+    assert snapshot.current_id(ds) == 2 and _objects(ds) == objects
+    aside = snapshot.meta_dir(ds) / "damaged" / "00000003"
+    assert os.path.realpath(aside / "quarantine" / "glove.parquet").startswith(str(snapshot.meta_dir(ds) / "objects" / q3))
+    assert len(io.read_table(ds / "quarantine" / "glove.parquet")) == 1 and len(io.read_table(ds / "glove")) == 5
+    # the next commit is snapshot 3 again; its clean-up keeps what the set-aside snapshot links
+    runner.run_stage("ingest.glove", ds, {"k": 5}, [src], lambda: {"glove": glove_df(3)})
+    snapshot.release_all_pins()
+    assert snapshot.current_id(ds) == 3 and (snapshot.meta_dir(ds) / "objects" / q3).is_dir()
+    assert snapshot.leftovers(ds) == []
+
+
+def test_damaged_current_without_an_intact_snapshot_is_refused(tmp_path, src, run_cli):
+    ds = tmp_path / "ds"
+    runner.run_stage("ingest.glove", ds, {}, [src], lambda: {"glove": glove_df(4)})
+    snapshot.release_all_pins()
+    (snapshot.snapshot_dir(ds, 1) / "manifest.json").unlink()
+    objects = _objects(ds)
+    code, out, err = run_cli("dataset", "check", str(ds), "--repair")
+    assert code == 1 and "cannot be repaired automatically" in err and "copy of the dataset" in err, err
+    assert _objects(ds) == objects and snapshot.current_id(ds) == 1
+
+
+def test_lost_current_link_is_reported_and_repaired(tmp_path, src, run_cli):
+    ds = tmp_path / "ds"
+    _three_snapshots(ds, src)
+    (snapshot.meta_dir(ds) / "current").unlink()
+    objects = _objects(ds)
+    code, out, err = run_cli("dataset", "check", str(ds))
+    assert code == 1 and "current" in err and "found nothing" in err and "snapshot 3" in err, (out, err)
+    code, out, err = run_cli("report", "card", "--in", str(ds))
+    assert code == 1 and ".handpipe/current" in err   # not every table "missing"
+    with pytest.raises(HandpipeError):
+        runner.run_stage("ingest.glove", ds, {"k": 4}, [src], lambda: {"glove": glove_df(2)})
+    assert _objects(ds) == objects
+    code, out, err = run_cli("dataset", "check", str(ds), "--repair")
+    assert code == 0 and out.strip().endswith("ok") and "snapshot 3" in err, (out, err)
+    assert snapshot.current_id(ds) == 3 and len(io.read_table(ds / "quarantine" / "glove.parquet")) == 2
+
+
+def test_first_commit_killed_before_the_switch_is_a_leftover_not_damage(tmp_path, src):
+    ds = tmp_path / "ds"
+    runner.run_stage("ingest.glove", ds, {}, [src], lambda: {"glove": glove_df(4)})
+    snapshot.release_all_pins()
+    # as a kill at commit point 4/5 of the first commit leaves it: the snapshot, its marker, no current link
+    (snapshot.meta_dir(ds) / "current").unlink()
+    (snapshot.meta_dir(ds) / "first-commit").touch()
+    runner.run_stage("ingest.glove", ds, {}, [src], lambda: {"glove": glove_df(2)})
+    assert snapshot.current_id(ds) == 1 and snapshot.leftovers(ds) == []
+    assert not (snapshot.meta_dir(ds) / "first-commit").exists()
+
+
+def test_snapshot_link_to_another_table_version_is_caught_and_repointed(tmp_path, src, run_cli):
+    ds = tmp_path / "ds"
+    m3 = _three_snapshots(ds, src)
+    link = snapshot.snapshot_dir(ds, 3) / "glove"
+    right = os.readlink(link)
+    other = m3["entries"]["quarantine/glove.parquet"]["object"]
+    os.unlink(link)
+    os.symlink(f"../../objects/{other}/quarantine", link)   # another run's object
+    code, out, err = run_cli("dataset", "check", str(ds))     # the plain check reads the links (cheap)
+    assert code == 1 and str(link) in out and "--repair" in err, (out, err)
+    with snapshot.session(), pytest.raises(HandpipeError, match="expected snapshot 3's link"):
+        io.read_table(ds / "glove")
+    code, out, err = run_cli("dataset", "check", str(ds), "--repair")
+    assert code == 0 and "re-pointed" in err, (out, err)
+    assert os.readlink(link) == right and len(io.read_table(ds / "glove")) == 5
+    assert run_cli("dataset", "check", str(ds), "--deep")[0] == 0
+
+
+def test_damaged_table_messages_name_the_file_and_the_fix(tmp_path, src, run_cli):
+    ds = tmp_path / "ds"
+    runner.run_stage("ingest.glove", ds, {}, [src], _fake_partition_stage)
+    snapshot.release_all_pins()
+    obj = Path(os.path.realpath(ds / "glove"))
+    part = obj / "subject=S01" / "session=2" / "part-00001.parquet"
+    data = part.read_bytes()
+    part.unlink()
+    for args in ((), ("--repair",)):
+        code, out, err = run_cli("dataset", "check", str(ds), *args)
+        assert code == 1 and "subject=S01/session=2/part-00001.parquet" in out, (out, err)
+        assert "--force" in err, err
+    # a truncated part: footer and hash problems of one table count as one damaged table
+    part.write_bytes(data[: len(data) // 2])
+    code, out, err = run_cli("dataset", "check", str(ds), "--deep")
+    assert code == 1 and out.count("damaged:") == 2 and "1 committed table(s) damaged" in err, (out, err)
+    code, out, err = run_cli("report", "card", "--in", str(ds), "--json")
+    rows = json.loads(out)["tables"]["glove"]
+    assert rows.startswith("unreadable: truncated or corrupt Parquet file") and "dataset check" in rows and "Arrow" not in rows
