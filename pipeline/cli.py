@@ -344,6 +344,7 @@ def _run(argv: list[str] | None) -> int:
                      + hint)
         return 1
     finally:
+        runner.release_writer_locks()
         snapshot.release_all_pins()
         executors.join_pools()   # the worker processes of a pool shut down without waiting: gone before exit
         interrupts.restore(prev_signals)

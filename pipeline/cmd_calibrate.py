@@ -42,6 +42,7 @@ def fit_sync_cmd(
     refinement. Writes sync/sync.parquet; fit glove-calibration pairs glove and camera frames through it."""
     from handpipe.stages.sync import sync_sessions
 
+    runner.hold_writer_lock(dataset, log=ui.info)   # the tables below are read holding the lock (docs/datasets.md)
     glove = _need(dataset, "glove", "run handpipe ingest glove first")
     tips = _need(dataset, "fingertips", "a session with no camera frames cannot be aligned: run handpipe ingest rgbd first")
     lengths = _lengths(dataset)
@@ -100,6 +101,7 @@ def fit_glove_calibration_cmd(
 
     if vision not in ("auto", "fingertips", "keypoints"):
         raise HandpipeError(f"--vision: expected auto, fingertips or keypoints, found {vision!r}")
+    runner.hold_writer_lock(dataset, log=ui.info)   # the tables below are read holding the lock (docs/datasets.md)
     sens_df = _need(dataset, "glove_sensors", "run handpipe ingest glove first")
     if vision == "auto":
         vision = "keypoints" if io.table_exists(dataset / catalog.TABLES["keypoints"].path) else "fingertips"

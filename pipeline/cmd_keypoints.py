@@ -171,6 +171,7 @@ def fit_hand_model_cmd(
     from handpipe.stages.handmodel import load_hand
     from handpipe.stages.keypoints.fit import FitSettings, fit_hand_model
 
+    runner.hold_writer_lock(inp, log=ui.info)   # before the first read: it reads the snapshot it commits on top of
     kp_path = inp / catalog.TABLES["keypoints"].path
     if not io.table_exists(kp_path):
         raise InputError(f"{kp_path}: expected the keypoints table, found nothing (run handpipe ingest keypoints --out {inp} first)")

@@ -208,6 +208,7 @@ def retarget_cmd(
     if hand.meta.get("proposal"):
         ui.info(f"{name}: {hand.meta['proposal']}")
 
+    runner.hold_writer_lock(target_ds, log=ui.info)   # the dataset is read below holding the lock (docs/datasets.md)
     input_files: list[Path] = []
     input_tables: list[str] = []
     if Path(robot).exists():

@@ -187,6 +187,7 @@ def ingest_rgbd_cmd(
                                  f"(trials: {', '.join(trials)})")
             meta.loc[hit, "open_hand"] = True
     meta["sample"] = meta["sample"].astype(np.int64)
+    runner.hold_writer_lock(out, log=ui.info)   # the dataset's tables below are read holding the lock (docs/datasets.md)
     _guard_keypoint_rows(out, meta, replace)
     if not replace:
         _continue_sample_numbers(meta, out)

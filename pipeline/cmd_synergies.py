@@ -59,7 +59,9 @@ def _is_dataset(p: Path) -> bool:
         io.table_exists(p / catalog.TABLES[t].path) for t in ("glove", "glove_sensors")) or (p / "retarget").is_dir())
 
 
-def resolve_source(inp: Path, table: Optional[str]) -> Source:
+def resolve_source(inp: Path, table: Optional[str], write: bool = False) -> Source:
+    """The table to fit.  ``write``: the fit is written into the dataset, whose writer lock is then taken before its
+    table is resolved and read (the fit pairs with the snapshot it commits on top of, docs/datasets.md)."""
     inp = Path(inp)
     if not inp.exists():
         raise HandpipeError(f"{inp}: expected a dataset directory or a Parquet/CSV table, found nothing there")
@@ -76,6 +78,8 @@ def resolve_source(inp: Path, table: Optional[str]) -> Source:
             rel = catalog.TABLES["retarget"].resolve(robot=robot)
         else:
             raise HandpipeError(f"--table: expected glove, glove_sensors, hand_model or retarget/NAME, found {table!r}")
+        if write and inp.is_dir():
+            runner.hold_writer_lock(inp, log=ui.info)
         path = io.pinned_path(inp / rel)   # the version of the snapshot this command reads (docs/datasets.md)
         if not io.table_exists(path):
             raise HandpipeError(f"{inp / rel}: table {table!r} not found in dataset {inp} (run the stage that writes it first)")
@@ -421,7 +425,7 @@ def synergies_cmd(
     from handpipe.stages.synergies import check_trajectory_size
 
     check_trajectory_size(t_open, t_close, rate)   # before the table is read: a one-line error, not a 64 GB allocation
-    src = resolve_source(inp, table)
+    src = resolve_source(inp, table, write=out is None)
     js = choose_joints(src, joints)
     gb = _csv_list(group_by)
     ph = parse_filters(phase, where)
@@ -479,7 +483,7 @@ def shm_cmd(
     import numpy as np
     import pandas as pd
 
-    src = resolve_source(inp, table)
+    src = resolve_source(inp, table, write=out is None and not apply)
     fit = fit_name(name, src)
     if apply:
         return _apply(src, apply, constraints, fit, out)
@@ -567,6 +571,10 @@ def compare_cmd(
     from handpipe.stages.synergies import Synergies
 
     pa_, pb_ = (p / "synergies.parquet" if p.is_dir() else p for p in (a, b))
+    ds_a = pa_.parent.parent.parent
+    same_ds = pa_.parent.parent.name == "synergies" and pb_.parent.parent.resolve() == pa_.parent.parent.resolve()
+    if out is None and same_ds and ds_a.is_dir():
+        runner.hold_writer_lock(ds_a, log=ui.info)   # the fits are read holding the lock (docs/datasets.md)
     fits = []
     for p in (pa_, pb_):
         if not p.exists():
@@ -602,8 +610,6 @@ def compare_cmd(
         return runner.StageOutput(tables={"synergy_comparison": t}, metadata={"synergy_comparison": extra},
                                   summary={"similarity": float(t["subspace_similarity"].iloc[0]), **extra})
 
-    ds_a = pa_.parent.parent.parent
-    same_ds = pa_.parent.parent.name == "synergies" and pb_.parent.parent.resolve() == pa_.parent.parent.resolve()
     if out is None and same_ds:
         res = runner.run_stage("fit.compare_synergies", ds_a, {"a": la, "b": lb, "components": K, "retarget_onto": retarget_onto, "steps": steps,
                                                                  "align_fingers": bool(align_fingers and retarget_onto)},

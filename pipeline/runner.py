@@ -228,6 +228,43 @@ ACTIVE: dict[str, Any] = {}
 LOCK_WAIT = 10.0
 
 
+# datasets this command took the writer lock of before reading them (``hold_writer_lock``): (dataset, lock, what the
+# lock created: the dataset folder, its .handpipe folder, or None)
+_HELD: list[tuple[Path, Any, Path | None]] = []
+
+
+def hold_writer_lock(dataset: Path | str, log: Callable[[str], None] = lambda s: None, wait: float | None = None) -> None:
+    """Take ``dataset``'s writer lock now, for the rest of the command (``release_writer_locks``, which the CLI calls
+    at its end), before the command reads anything of it: a command that reads tables or their metadata before
+    ``run_stage`` (plans, checks, incremental numbering) then reads the snapshot it will commit on top of, not one that
+    another writer replaced while this one waited for the lock.  ``run_stage`` refuses a run whose earlier reads came
+    from an older snapshot than the one current under the lock."""
+    dataset = Path(dataset)
+    if snapshot.holds_lock(dataset):
+        return
+    created = dataset if not dataset.exists() else snapshot.meta_dir(dataset) if not snapshot.meta_dir(dataset).exists() else None
+    lock = snapshot.writer_lock(dataset, LOCK_WAIT if wait is None else wait, log=log)
+    lock.__enter__()
+    _HELD.append((dataset, lock, created))
+    # a read before the lock (e.g. whether the folder is a dataset at all) pinned what was current then
+    held = snapshot.held_pin(dataset)
+    if held is not None and held.snapshot != snapshot.current_id(dataset):
+        snapshot.release_pin(dataset)
+
+
+def release_writer_locks() -> None:
+    """Release the locks of ``hold_writer_lock``; the folder a lock created (the dataset, or its ``.handpipe`` in a
+    folder of plain tables) is removed again when the command committed nothing (a failed or refused command leaves
+    nothing behind)."""
+    while _HELD:
+        dataset, lock, created = _HELD.pop()
+        try:
+            if created is not None and snapshot.current_id(dataset) is None:
+                shutil.rmtree(created, ignore_errors=True)
+        finally:
+            lock.__exit__(None, None, None)
+
+
 def load_manifest(dataset: Path) -> dict[str, Any]:
     """The manifest of the snapshot this process reads (``DS/manifest.json``)."""
     dataset = Path(dataset)
@@ -362,7 +399,8 @@ def run_stage(
     ``input_tables`` names catalog tables of the dataset that the stage reads (the hashes of the versions
     this process reads enter the fingerprint). ``path_vars`` fill the ``{placeholders}`` of output paths;
     ``key`` distinguishes several runs of one stage in the manifest (e.g. one per robot). The dataset's
-    writer lock is held from the skip check to the commit (``wait``: seconds to wait for another writer).
+    writer lock is held from the skip check to the commit (``wait``: seconds to wait for another writer); a caller that
+    reads the dataset before takes it first (``hold_writer_lock``), else a snapshot committed meanwhile refuses the run.
     """
     spec = catalog.STAGES[stage]
     undeclared = sorted(set(input_tables) - set(spec.inputs))
@@ -389,6 +427,14 @@ def run_stage(
     ACTIVE.update(dataset=dataset, before=None, writing=False)
     try:
         with snapshot.session(), snapshot.writer_lock(dataset, LOCK_WAIT if wait is None else wait, log=log):
+            held = snapshot.held_pin(dataset)
+            if held is not None and held.snapshot != snapshot.current_id(dataset):
+                # this process read the dataset before the lock, and another writer committed since (while this one
+                # waited): what it read (and would pair its outputs with) is not the snapshot it would commit on top of
+                raise HandpipeError(
+                    f"{dataset}: expected the snapshot this command read ({held.snapshot}) to be current when it got the "
+                    f"writer lock, found snapshot {snapshot.current_id(dataset)} committed by another writer meanwhile; "
+                    f"nothing was written (run the command again)")
             prepare_dataset(dataset, log)
             pin = snapshot.pin(dataset)
             ACTIVE["before"] = pin.snapshot if pin else 0

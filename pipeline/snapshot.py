@@ -210,6 +210,11 @@ def reading_pin(dataset: Path) -> Pin | None:
     return _PINS.get(_key(dataset)) or (pin(dataset) if _SESSION[0] else None)
 
 
+def held_pin(dataset: Path) -> Pin | None:
+    """The pin this process holds on ``dataset`` (None: it has not read it yet)."""
+    return _PINS.get(_key(dataset))
+
+
 def release_pin(dataset: Path) -> None:
     p = _PINS.pop(_key(dataset), None)
     if p is not None:

@@ -144,3 +144,72 @@ def test_recorded_versions_are_importlib_metadatas():
                        for r in metadata.requires("handpipe") if "extra ==" not in r})
     assert sorted(k for k in deps if k != "python") == declared
     assert all(deps[d] == metadata.version(d) for d in declared)
+
+
+# ------------------------------------------------------------------ a writer that waited for the lock
+def _other_writer_commits(ds, src, df):
+    """Another process commits a new glove table into ``ds`` (this process's pin is taken out of the way and put back,
+    as tests/test_snapshot.py does): what happens to a writer waiting for the lock meanwhile."""
+    from handpipe.pipeline import snapshot
+
+    mine = snapshot._PINS.pop(snapshot._key(ds), None)
+    runner.run_stage("ingest.glove", ds, {"other": len(snapshot.read_manifest(ds)["runs"])}, [src], lambda: {"glove": df})
+    snapshot.release_pin(ds)
+    if mine is not None:
+        snapshot._PINS[snapshot._key(ds)] = mine
+
+
+def test_a_writer_that_waited_for_the_lock_works_on_the_snapshot_current_then(tmp_path, make_glove, run_cli, monkeypatch):
+    """fit synergies resolves and reads its table before run_stage; when another writer commits while it waits for the
+    lock, the fit must be of the new table (skip check included), not of the one it saw before the wait."""
+    from contextlib import contextmanager
+
+    from handpipe.pipeline import snapshot
+
+    src = tmp_path / "in.txt"
+    src.write_text("x")
+    ds = tmp_path / "ds"
+    runner.run_stage("ingest.glove", ds, {}, [src], lambda: {"glove": make_glove(n_subjects=2, seed=0)})
+    snapshot.release_all_pins()
+    code, _, err = run_cli("-q", "fit", "synergies", "--in", str(ds), "--table", "glove")
+    assert code == 0, err
+    real, raced = snapshot.writer_lock, []
+
+    @contextmanager
+    def racing_lock(dataset, *a, **k):
+        if not raced and not snapshot.holds_lock(dataset):   # the command's first wait for the lock
+            raced.append(1)
+            _other_writer_commits(dataset, src, make_glove(n_subjects=2, seed=1))
+        with real(dataset, *a, **k):
+            yield
+
+    monkeypatch.setattr(snapshot, "writer_lock", racing_lock)
+    code, _, err = run_cli("fit", "synergies", "--in", str(ds), "--table", "glove")
+    assert code == 0, err
+    assert raced and "skipped" not in err, err
+    m = json.loads((ds / "manifest.json").read_text())
+    run = m["runs"][-1]
+    assert run["stage"] == "fit.synergies" and m["snapshot"] == 4
+    assert run["input_snapshot"] == 3, "the fit pairs with the glove table current when it got the lock"
+    assert run["input_tables"]["glove"] == m["entries"]["glove"]["sha256"]
+
+
+def test_run_stage_refuses_reads_of_a_snapshot_replaced_while_waiting(tmp_path, make_glove):
+    """A caller that read the dataset before run_stage took the lock, and another writer committed meanwhile: one
+    line, nothing written (its reads would not be of the snapshot it commits on top of)."""
+    from handpipe.pipeline import snapshot
+    from handpipe.pipeline.errors import HandpipeError
+
+    src = tmp_path / "in.txt"
+    src.write_text("x")
+    ds = tmp_path / "ds"
+    runner.run_stage("ingest.glove", ds, {}, [src], lambda: {"glove": make_glove(n_subjects=1, seed=0)})
+    snapshot.release_all_pins()
+    calls = []
+    with snapshot.session():
+        df = io.read_table(ds / "glove")   # pins snapshot 1
+        _other_writer_commits(ds, src, make_glove(n_subjects=1, seed=1))
+        with pytest.raises(HandpipeError, match=r"read \(1\).*found snapshot 2.*nothing was written"):
+            runner.run_stage("fit.sync", ds, {}, [], lambda: calls.append(df) or {}, input_tables=["glove"])
+    assert not calls and snapshot.current_id(ds) == 2
+
