@@ -451,9 +451,14 @@ def run_stage(
             may_skip = prev is not None and not force and _canonical(prev.get("parameters")) == _canonical(params)
             files = hashing.result() if may_skip else None
             fp = fingerprint(stage, params, files, table_hashes) if files is not None else None
-            if may_skip and prev.get("fingerprint") == fp and all(
-                o["path"] in entries_now or io.table_exists(dataset / o["path"]) for o in prev["outputs"].values()
-            ):
+            damaged = None
+            if may_skip and prev.get("fingerprint") == fp:
+                damaged = _damaged_outputs(dataset, entries_now, [o["path"] for o in prev["outputs"].values()]
+                                           + list(prev.get("extra_files") or []))
+                if damaged:
+                    log(f"{stage}: inputs and parameters unchanged since {prev['finished']}, but its outputs are not "
+                        f"intact ({damaged}); running it again")
+            if may_skip and prev.get("fingerprint") == fp and not damaged:
                 log(f"{stage}: inputs and parameters unchanged since {prev['finished']}; skipped (use --force to re-run)")
                 return RunResult(stage, True, {n: dataset / o["path"] for n, o in prev["outputs"].items()},
                                  {n: o["rows"] for n, o in prev["outputs"].items()}, prev.get("summary", {}), 0.0,
@@ -532,6 +537,29 @@ def run_stage(
     log(f"{stage}: wrote " + ", ".join(f"{t} ({rows[t]} rows)" for t in sorted(rows)) + f" (snapshot {n})")
     return RunResult(stage, False, {k: out_paths[k] for k in rows}, rows, result.summary, time.perf_counter() - t0,
                      merged=merged, snapshot=n)
+
+
+def _damaged_outputs(dataset: Path, entries: dict[str, Any], rels: list[str]) -> str | None:
+    """Why the committed outputs ``rels`` of a run are not intact, or None: every file the manifest lists for them
+    exists with the size it recorded (no data read; ``handpipe dataset check --deep`` compares the contents)."""
+    for rel in rels:
+        rec = entries.get(rel)
+        if rec is None:
+            if not io.table_exists(dataset / rel) and not (dataset / rel).is_file():
+                return f"{dataset / rel} is missing"
+            continue
+        root = snapshot.meta_dir(dataset) / "objects" / rec["object"] / rel
+        sizes = rec.get("sizes") or {}
+        for f in rec.get("files", {}):
+            p = root if root.is_file() else root / f
+            shown = dataset / rel if root.is_file() else dataset / rel / f
+            try:
+                size = p.stat().st_size
+            except OSError:
+                return f"{shown} is missing"
+            if f in sizes and sizes[f] != size:
+                return f"{shown} has {size} bytes, its run wrote {sizes[f]}"
+    return None
 
 
 def _stage_outputs(dataset: Path, staging: Path, spec: catalog.StageSpec, rels: dict[str, str], result: StageOutput,

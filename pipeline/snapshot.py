@@ -362,11 +362,12 @@ class Entry:
     schema: str | None = None
     rows: int | None = None
     files: dict[str, str] = field(default_factory=dict)   # relative file -> digest (io.part_digest_file)
+    sizes: dict[str, int] = field(default_factory=dict)   # relative file -> bytes (the skip check's cheap look)
     hardlinked: list[str] = field(default_factory=list)   # files linked from an older object (hash reused)
 
     def record(self, oid: str) -> dict[str, Any]:
         return {"object": oid, "kind": self.kind, "schema": self.schema, "rows": self.rows,
-                "sha256": entry_hash(self.files), "files": self.files}
+                "sha256": entry_hash(self.files), "files": self.files, "sizes": self.sizes}
 
 
 def new_run_id() -> str:
@@ -393,6 +394,7 @@ def commit(dataset: Path, run_id: str, entries: list[Entry],
         todo = [f for f in list_files(root) if f not in e.files]
         for f in todo:
             e.files[f] = part_digest_file(root / f if root.is_dir() else root)
+        e.sizes = {f: os.path.getsize(root / f if root.is_dir() else root) for f in e.files}
     fault_point(2)
     obj = md / "objects" / run_id
     obj.parent.mkdir(parents=True, exist_ok=True)

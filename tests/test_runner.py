@@ -213,3 +213,39 @@ def test_run_stage_refuses_reads_of_a_snapshot_replaced_while_waiting(tmp_path, 
             runner.run_stage("fit.sync", ds, {}, [], lambda: calls.append(df) or {}, input_tables=["glove"])
     assert not calls and snapshot.current_id(ds) == 2
 
+
+def test_skip_check_reruns_when_committed_outputs_are_damaged(_glove_df, tmp_path):
+    """Unchanged inputs and parameters skip the run only while the files its outputs' manifest entries list exist with
+    the sizes the commit recorded: a deleted or truncated part re-runs the stage (saying why), which repairs it."""
+    from handpipe.pipeline import snapshot
+
+    src = tmp_path / "in.txt"
+    src.write_text("x")
+    calls, said = [], []
+
+    def compute(ctx):
+        calls.append(1)
+        for i, subject in enumerate(("S01", "S02")):
+            io.write_part(ctx.part_path("glove", i, {"subject": subject}), _glove_df(subject=subject), "glove")
+        return runner.StageOutput(tables={"glove_quarantine": pd.DataFrame({"source": [], "line": [], "reason": [], "content": []})},
+                                  staged={"glove": ctx.table_root("glove")})
+
+    ds = tmp_path / "ds"
+    runner.run_stage("ingest.glove", ds, {}, [src], compute)
+    assert runner.run_stage("ingest.glove", ds, {}, [src], compute).skipped and len(calls) == 1
+
+    def part(i):
+        e = snapshot.read_manifest(ds)["entries"]["glove"]
+        assert set(e["sizes"]) == set(e["files"])
+        return snapshot.meta_dir(ds) / "objects" / e["object"] / "glove" / sorted(e["files"])[i]
+
+    part(1).unlink()
+    r = runner.run_stage("ingest.glove", ds, {}, [src], compute, log=said.append)
+    assert not r.skipped and len(calls) == 2 and len(io.read_table(ds / "glove")) == 20
+    assert "not intact (" + str(ds / "glove" / "subject=S02") in said[0] and "is missing); running it again" in said[0], said
+    with open(part(0), "r+b") as f:
+        f.truncate(100)
+    said.clear()
+    r = runner.run_stage("ingest.glove", ds, {}, [src], compute, log=said.append)
+    assert not r.skipped and len(calls) == 3 and "has 100 bytes, its run wrote" in said[0], said
+    assert runner.run_stage("ingest.glove", ds, {}, [src], compute).skipped and len(calls) == 3
