@@ -12,6 +12,7 @@ from . import interrupts
 from .errors import HandpipeError
 
 SCHEDULER_ENV = "HANDPIPE_SCHEDULER"
+LOG_ENV = "DASK_LOGGING__DISTRIBUTED"   # the log level of distributed in the workers of --scheduler local:N
 SCHEDULER_TIMEOUT_S = 10   # connecting to a --scheduler address
 TASK_RETRIES = 2   # tasks are idempotent (each part is temp + rename), so a lost worker's task may re-run
 # pure=False in the executors below: every task is submitted once, so Dask need not tokenize its arguments to find
@@ -116,11 +117,18 @@ def partition_executor(jobs: int = 1, scheduler: str | None = None, n_tasks: int
                                    "distributed.admin.system-monitor.interval": "5s",
                                    "distributed.worker.memory.monitor-interval": "1s"})
             cfg.__enter__()
-            _forkserver_preload()
+            from distributed.deploy.spec import SpecCluster
+
+            before = set(SpecCluster._instances)
             try:
+                _forkserver_preload()
                 cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1", protocol="tcp",
                                        dashboard_address=":0", silence_logs=logging.ERROR)
             except BaseException:
+                # Ctrl-C while the cluster starts: close the half-started cluster here, so distributed's atexit hook
+                # (close_clusters) finds nothing to close (it failed on workers still starting: "AssertionError:
+                # Status.init", printed at exit after the one-line message)
+                _close_unfinished(set(SpecCluster._instances) - before)
                 cfg.__exit__(None, None, None)
                 raise
         try:
@@ -154,6 +162,59 @@ def join_pools(timeout: float = 10.0) -> None:
             t.join(timeout)
 
 
+def _close_unfinished(clusters: set) -> None:
+    """Close clusters whose start was interrupted; any that will not close is left out of distributed's atexit
+    clean-up (its worker processes are daemonic children of this process, stopped when it exits)."""
+    import time
+
+    from distributed.core import Status
+    from distributed.deploy.spec import SpecCluster
+
+    for c in clusters:
+        # the workers still starting finish first (a second or so): closed half-started, they fail the close
+        # ("AssertionError: Status.init") and their processes, forked after this one exits, print tracebacks
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline and any(w.status == Status.init for w in list(getattr(c, "_created", ()))):
+            time.sleep(0.05)
+        try:
+            c.close(timeout=5)
+        except BaseException:  # noqa: BLE001 - a cluster interrupted while starting may fail to close; we are exiting
+            pass
+        c.shutdown_on_close = False
+        SpecCluster._instances.discard(c)
+
+
+def _start_forkserver() -> None:
+    """Start the fork server now, with SIGINT blocked: it and every worker it forks inherit the blocked signal, so a
+    Ctrl-C to the process group stops only the command (which then closes the cluster), never a worker or the fork
+    server itself while it imports its preload list (a KeyboardInterrupt traceback from inside distributed's or
+    pyarrow's import on stderr).  Blocked, not ignored, here: a Ctrl-C that lands meanwhile is delivered to the command
+    when the mask is restored, not lost."""
+    import signal
+    import threading
+    from multiprocessing import forkserver, resource_tracker
+
+    if threading.current_thread() is not threading.main_thread():
+        forkserver.ensure_running()
+        return
+    # the resource tracker first: starting it unblocks SIGINT and SIGTERM again (bpo-33613), the fork server's start
+    # below then finds it running
+    resource_tracker.ensure_running()
+    # the workers log errors only, as silence_logs makes this process do: a worker still closing when the command
+    # exits after a Ctrl-C printed "distributed.core - INFO - Received 'close-stream' …" after the one-line message
+    # (distributed sets its logging up when the fork server imports it, from the environment)
+    env = {k: os.environ.get(k) for k in (LOG_ENV,)}
+    os.environ.setdefault(LOG_ENV, "error")
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    try:
+        forkserver.ensure_running()
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+        for k, v in env.items():
+            if v is None:
+                os.environ.pop(k, None)
+
+
 def _forkserver_preload() -> None:
     """What the fork server imports before it forks the workers: distributed, and what the command already
     imported for its tasks (handpipe's stages, schemas and partition modules, numpy, pyarrow, OpenCV), as a
@@ -171,6 +232,7 @@ def _forkserver_preload() -> None:
     multiprocessing.get_context("forkserver").set_forkserver_preload(mods)
     if hasattr(dutils, "_forkserver_preload_set"):
         dutils._forkserver_preload_set = True
+    _start_forkserver()
 
 
 def _call_pickled(fn: Callable[[Any], Any], blob: bytes) -> Any:

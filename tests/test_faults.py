@@ -363,6 +363,38 @@ def test_ctrl_c_with_worker_processes_is_one_line(tmp_path):
     assert all(not os.path.exists(f"/proc/{k}") or "zombie" in open(f"/proc/{k}/status").read().lower() for k in kids)
 
 
+@pytest.mark.parametrize("after", [0.0, 0.8])
+def test_ctrl_c_under_a_local_dask_cluster_is_one_line(tmp_path, after):
+    """--scheduler local:2: a Ctrl-C to the process group while the fork server imports distributed (after=0) or while
+    the cluster's workers start (0.8 s later) is the one line too: the fork server and the workers it forks have
+    SIGINT blocked from the start (no KeyboardInterrupt traceback from inside their imports), and the half-started
+    cluster is closed before the command exits (no "Exception ignored in atexit callback: close_clusters …")."""
+    pytest.importorskip("distributed")
+    ds = tmp_path / "g1"
+    p = hp("ingest", "glove", str(REPO / "sample_data" / "glove"), "--out", str(ds), "--scheduler", "local:2",
+           start_new_session=True)
+    deadline, server = time.monotonic() + 60, []
+    while not server and time.monotonic() < deadline and p.poll() is None:
+        kids = subprocess.run(["pgrep", "-P", str(p.pid)], capture_output=True, text=True).stdout.split()
+        server = [k for k in kids if "multiprocessing.forkserver" in _cmdline(k)]
+        time.sleep(0.02)
+    time.sleep(after)
+    if p.poll() is not None:
+        pytest.skip("the ingest finished before it could be interrupted")
+    os.killpg(p.pid, signal.SIGINT)
+    out, err = p.communicate(timeout=90)
+    assert p.returncode == 130 and err.strip() in (f"interrupted; {ds} unchanged", "interrupted; nothing was written"), err
+    assert not ds.exists()
+
+
+def _cmdline(pid: str) -> str:
+    try:
+        with open(f"/proc/{pid}/cmdline", "rb") as f:
+            return f.read().replace(b"\0", b" ").decode(errors="replace")
+    except OSError:
+        return ""
+
+
 @pytest.mark.parametrize("point", [3, 5, 6])
 def test_kill_while_importing_an_older_dataset_loses_nothing(glove_case, point, tmp_path, run_cli):
     """A dataset of an older handpipe (real directories + manifest.json) is imported as snapshot 1 by the next
