@@ -228,6 +228,43 @@ ACTIVE: dict[str, Any] = {}
 LOCK_WAIT = 10.0
 
 
+# datasets this command took the writer lock of before reading them (``hold_writer_lock``): (dataset, lock, what the
+# lock created: the dataset folder, its .handpipe folder, or None)
+_HELD: list[tuple[Path, Any, Path | None]] = []
+
+
+def hold_writer_lock(dataset: Path | str, log: Callable[[str], None] = lambda s: None, wait: float | None = None) -> None:
+    """Take ``dataset``'s writer lock now, for the rest of the command (``release_writer_locks``, which the CLI calls
+    at its end), before the command reads anything of it: a command that reads tables or their metadata before
+    ``run_stage`` (plans, checks, incremental numbering) then reads the snapshot it will commit on top of, not one that
+    another writer replaced while this one waited for the lock.  ``run_stage`` refuses a run whose earlier reads came
+    from an older snapshot than the one current under the lock."""
+    dataset = Path(dataset)
+    if snapshot.holds_lock(dataset):
+        return
+    created = dataset if not dataset.exists() else snapshot.meta_dir(dataset) if not snapshot.meta_dir(dataset).exists() else None
+    lock = snapshot.writer_lock(dataset, LOCK_WAIT if wait is None else wait, log=log)
+    lock.__enter__()
+    _HELD.append((dataset, lock, created))
+    # a read before the lock (e.g. whether the folder is a dataset at all) pinned what was current then
+    held = snapshot.held_pin(dataset)
+    if held is not None and held.snapshot != snapshot.current_id(dataset):
+        snapshot.release_pin(dataset)
+
+
+def release_writer_locks() -> None:
+    """Release the locks of ``hold_writer_lock``; the folder a lock created (the dataset, or its ``.handpipe`` in a
+    folder of plain tables) is removed again when the command committed nothing (a failed or refused command leaves
+    nothing behind)."""
+    while _HELD:
+        dataset, lock, created = _HELD.pop()
+        try:
+            if created is not None and snapshot.current_id(dataset) is None:
+                shutil.rmtree(created, ignore_errors=True)
+        finally:
+            lock.__exit__(None, None, None)
+
+
 def load_manifest(dataset: Path) -> dict[str, Any]:
     """The manifest of the snapshot this process reads (``DS/manifest.json``)."""
     dataset = Path(dataset)
@@ -364,7 +401,8 @@ def run_stage(
     ``input_tables`` names catalog tables of the dataset that the stage reads (the hashes of the versions
     this process reads enter the fingerprint). ``path_vars`` fill the ``{placeholders}`` of output paths;
     ``key`` distinguishes several runs of one stage in the manifest (e.g. one per robot). The dataset's
-    writer lock is held from the skip check to the commit (``wait``: seconds to wait for another writer).
+    writer lock is held from the skip check to the commit (``wait``: seconds to wait for another writer); a caller that
+    reads the dataset before takes it first (``hold_writer_lock``), else a snapshot committed meanwhile refuses the run.
     """
     spec = catalog.STAGES[stage]
     undeclared = sorted(set(input_tables) - set(spec.inputs))
@@ -391,6 +429,14 @@ def run_stage(
     ACTIVE.update(dataset=dataset, before=None, writing=False)
     try:
         with snapshot.session(), snapshot.writer_lock(dataset, LOCK_WAIT if wait is None else wait, log=log):
+            held = snapshot.held_pin(dataset)
+            if held is not None and held.snapshot != snapshot.current_id(dataset):
+                # this process read the dataset before the lock, and another writer committed since (while this one
+                # waited): what it read (and would pair its outputs with) is not the snapshot it would commit on top of
+                raise HandpipeError(
+                    f"{dataset}: expected the snapshot this command read ({held.snapshot}) to be current when it got the "
+                    f"writer lock, found snapshot {snapshot.current_id(dataset)} committed by another writer meanwhile; "
+                    f"nothing was written (run the command again)")
             prepare_dataset(dataset, log)
             pin = snapshot.pin(dataset)
             ACTIVE["before"] = pin.snapshot if pin else 0
@@ -407,9 +453,14 @@ def run_stage(
             may_skip = prev is not None and not force and _canonical(prev.get("parameters")) == _canonical(params)
             files = hashing.result() if may_skip else None
             fp = fingerprint(stage, params, files, table_hashes) if files is not None else None
-            if may_skip and prev.get("fingerprint") == fp and all(
-                o["path"] in entries_now or io.table_exists(dataset / o["path"]) for o in prev["outputs"].values()
-            ):
+            damaged = None
+            if may_skip and prev.get("fingerprint") == fp:
+                damaged = _damaged_outputs(dataset, entries_now, [o["path"] for o in prev["outputs"].values()]
+                                           + list(prev.get("extra_files") or []))
+                if damaged:
+                    log(f"{stage}: inputs and parameters unchanged since {prev['finished']}, but its outputs are not "
+                        f"intact ({damaged}); running it again")
+            if may_skip and prev.get("fingerprint") == fp and not damaged:
                 log(f"{stage}: inputs and parameters unchanged since {prev['finished']}; skipped (use --force to re-run)")
                 return RunResult(stage, True, {n: dataset / o["path"] for n, o in prev["outputs"].items()},
                                  {n: o["rows"] for n, o in prev["outputs"].items()}, prev.get("summary", {}), 0.0,
@@ -488,6 +539,29 @@ def run_stage(
     log(f"{stage}: wrote " + ", ".join(f"{t} ({rows[t]} rows)" for t in sorted(rows)) + f" (snapshot {n})")
     return RunResult(stage, False, {k: out_paths[k] for k in rows}, rows, result.summary, time.perf_counter() - t0,
                      merged=merged, snapshot=n)
+
+
+def _damaged_outputs(dataset: Path, entries: dict[str, Any], rels: list[str]) -> str | None:
+    """Why the committed outputs ``rels`` of a run are not intact, or None: every file the manifest lists for them
+    exists with the size it recorded (no data read; ``handpipe dataset check --deep`` compares the contents)."""
+    for rel in rels:
+        rec = entries.get(rel)
+        if rec is None:
+            if not io.table_exists(dataset / rel) and not (dataset / rel).is_file():
+                return f"{dataset / rel} is missing"
+            continue
+        root = snapshot.meta_dir(dataset) / "objects" / rec["object"] / rel
+        sizes = rec.get("sizes") or {}
+        for f in rec.get("files", {}):
+            p = root if root.is_file() else root / f
+            shown = dataset / rel if root.is_file() else dataset / rel / f
+            try:
+                size = p.stat().st_size
+            except OSError:
+                return f"{shown} is missing"
+            if f in sizes and sizes[f] != size:
+                return f"{shown} has {size} bytes, its run wrote {sizes[f]}"
+    return None
 
 
 def _stage_outputs(dataset: Path, staging: Path, spec: catalog.StageSpec, rels: dict[str, str], result: StageOutput,
