@@ -90,62 +90,85 @@ def partition_executor(jobs: int = 1, scheduler: str | None = None, n_tasks: int
         _LINGERING.append(getattr(ex, "_executor_manager_thread", None))
         ex.shutdown(wait=False)
         return
+    # the Dask cluster starts, runs and closes with Ctrl-C deferred to the latch (interrupts.deferred): the loop
+    # over the tasks stops after the task in flight, and nothing raises inside distributed's callbacks
     import logging
     import warnings
 
-    try:
-        from distributed import Client, LocalCluster
-    except ImportError as e:  # pragma: no cover - distributed is a declared dependency
-        raise HandpipeError(f"--scheduler {scheduler}: needs the 'distributed' package (pip install 'handpipe[cluster]')") from e
-    if scheduler.startswith("local:"):
-        n = int(scheduler.partition(":")[2])
-        with warnings.catch_warnings():   # "port 8787 in use": the dashboard moves to a free port, fine here
-            warnings.simplefilter("ignore")
-            import dask
-
-            # no statistical profiler in the workers: it takes the GIL every 10 ms, for a dashboard nobody opens here.
-            # The workers come from a fork server (a fresh single-threaded process that imports distributed and the
-            # task modules once, then forks each worker): not forked from this process, where another thread may hold
-            # a lock (a stream's, logging's) and deadlock the child (seen in the test suite), and not spawned, where
-            # every worker imports all of it again (~0.9 s CPU per worker for ingest rgbd).
-            # Read when a worker (re)starts, so it stays set while the cluster runs.
-            cfg = dask.config.set({"distributed.worker.multiprocessing-method": "forkserver",
-                                   "distributed.worker.profile.enabled": False,
-                                   # the workers' event loops poll for a dashboard and loop-lag warnings (every 20 ms,
-                                   # 100 ms, 500 ms): 1.7 s CPU beside 16 glove tasks of 0.5 s, measured; a local cluster
-                                   # of chunk tasks needs none of it that often
-                                   "distributed.admin.tick.interval": "1s",
-                                   "distributed.admin.system-monitor.interval": "5s",
-                                   "distributed.worker.memory.monitor-interval": "1s"})
-            cfg.__enter__()
-            from distributed.deploy.spec import SpecCluster
-
-            before = set(SpecCluster._instances)
-            try:
-                _forkserver_preload()
-                cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1", protocol="tcp",
-                                       dashboard_address=":0", silence_logs=logging.ERROR)
-            except BaseException:
-                # Ctrl-C while the cluster starts: close the half-started cluster here, so distributed's atexit hook
-                # (close_clusters) finds nothing to close (it failed on workers still starting: "AssertionError:
-                # Status.init", printed at exit after the one-line message)
-                _close_unfinished(set(SpecCluster._instances) - before)
-                cfg.__exit__(None, None, None)
-                raise
+    with interrupts.deferred():
         try:
-            with cluster, Client(cluster) as client:
+            from distributed import Client, LocalCluster
+        except ImportError as e:  # pragma: no cover - distributed is a declared dependency
+            raise HandpipeError(f"--scheduler {scheduler}: needs the 'distributed' package (pip install 'handpipe[cluster]')") from e
+        if scheduler.startswith("local:"):
+            n = int(scheduler.partition(":")[2])
+            with warnings.catch_warnings():   # "port 8787 in use": the dashboard moves to a free port, fine here
+                warnings.simplefilter("ignore")
+                import dask
+
+                # no statistical profiler in the workers: it takes the GIL every 10 ms, for a dashboard nobody opens here.
+                # The workers come from a fork server (a fresh single-threaded process that imports distributed and the
+                # task modules once, then forks each worker): not forked from this process, where another thread may hold
+                # a lock (a stream's, logging's) and deadlock the child (seen in the test suite), and not spawned, where
+                # every worker imports all of it again (~0.9 s CPU per worker for ingest rgbd).
+                # Read when a worker (re)starts, so it stays set while the cluster runs.
+                cfg = dask.config.set({"distributed.worker.multiprocessing-method": "forkserver",
+                                       "distributed.worker.profile.enabled": False,
+                                       # the workers' event loops poll for a dashboard and loop-lag warnings (every 20 ms,
+                                       # 100 ms, 500 ms): 1.7 s CPU beside 16 glove tasks of 0.5 s, measured; a local cluster
+                                       # of chunk tasks needs none of it that often
+                                       "distributed.admin.tick.interval": "1s",
+                                       "distributed.admin.system-monitor.interval": "5s",
+                                       "distributed.worker.memory.monitor-interval": "1s"})
+                cfg.__enter__()
+                from distributed.deploy.spec import SpecCluster
+
+                before = set(SpecCluster._instances)
+                try:
+                    _forkserver_preload()
+                    cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1", protocol="tcp",
+                                           dashboard_address=":0", silence_logs=logging.ERROR)
+                except BaseException:
+                    # Ctrl-C while the cluster starts: close the half-started cluster here, so distributed's atexit hook
+                    # (close_clusters) finds nothing to close (it failed on workers still starting: "AssertionError:
+                    # Status.init", printed at exit after the one-line message)
+                    _close_unfinished(set(SpecCluster._instances) - before)
+                    cfg.__exit__(None, None, None)
+                    raise
+            try:
+                with cluster, Client(cluster) as client:
+                    try:
+                        yield client.get_executor(retries=TASK_RETRIES, pure=False)
+                    except BaseException:
+                        _quiet_cancelled_futures()
+                        raise
+            finally:
+                cfg.__exit__(None, None, None)
+            return
+        try:
+            client = Client(scheduler, timeout=f"{SCHEDULER_TIMEOUT_S}s")
+        except (OSError, TimeoutError, ValueError) as e:
+            raise HandpipeError(f"--scheduler {scheduler}: could not reach a Dask scheduler at that address "
+                                f"({type(e).__name__}: {' '.join(str(e).split())[:160]}); start one with 'dask scheduler' "
+                                f"and workers with 'dask worker {scheduler}'") from None
+        with client:
+            try:
                 yield client.get_executor(retries=TASK_RETRIES, pure=False)
-        finally:
-            cfg.__exit__(None, None, None)
-        return
-    try:
-        client = Client(scheduler, timeout=f"{SCHEDULER_TIMEOUT_S}s")
-    except (OSError, TimeoutError, ValueError) as e:
-        raise HandpipeError(f"--scheduler {scheduler}: could not reach a Dask scheduler at that address "
-                            f"({type(e).__name__}: {' '.join(str(e).split())[:160]}); start one with 'dask scheduler' "
-                            f"and workers with 'dask worker {scheduler}'") from None
-    with client:
-        yield client.get_executor(retries=TASK_RETRIES, pure=False)
+            except BaseException:
+                _quiet_cancelled_futures()
+                raise
+
+
+def _quiet_cancelled_futures() -> None:
+    """A run stopped (Ctrl-C, a failed task): the client closes with its executor's futures cancelled, and
+    distributed's cfexecutor can still set a result on one from its event loop, which tornado logs as an ERROR with
+    a traceback (InvalidStateError: CANCELLED), and the scheduler logs the keys it can no longer gather, after the
+    command's one-line message: 4-7 Ctrl-Cs in 16 of tests/test_faults.py's Dask test.  The command reports the stop
+    itself (a failed task: its own error)."""
+    import logging
+
+    for name in ("tornado.application", "distributed"):   # (distributed.scheduler: "Couldn't gather keys …")
+        logging.getLogger(name).setLevel(logging.CRITICAL + 1)
 
 
 # the manager threads of process pools shut down without waiting: joined at the end of the command (join_pools).
@@ -272,6 +295,8 @@ def run_partitions(ex, fn: Callable[[Any], Any], items: Sequence[Any],
             if progress:
                 progress(1)
     except BaseException:
+        if type(ex).__module__.startswith("distributed"):
+            _quiet_cancelled_futures()   # before the cancels: their callbacks log from the client's event loop
         for f in futs:
             f.cancel()
         raise

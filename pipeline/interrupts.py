@@ -9,15 +9,35 @@ where handpipe can still stop cleanly: between partition tasks and before the co
 from __future__ import annotations
 
 import signal
-from typing import Any
+from contextlib import contextmanager
+from typing import Any, Iterator
 
 _PENDING = False
+_DEFER = 0
 
 
 def on_signal(signum: int, frame: Any) -> None:  # noqa: ARG001 — signal handler signature
     global _PENDING
+    again = _PENDING
     _PENDING = True
-    raise KeyboardInterrupt
+    if not _DEFER or again:   # inside ``deferred``: the latch only, unless it is the second Ctrl-C
+        raise KeyboardInterrupt
+
+
+@contextmanager
+def deferred() -> Iterator[None]:
+    """Inside, a Ctrl-C / SIGTERM only sets the latch (a second one raises at once); ``check`` raises it where the
+    code can stop, and it is raised on leaving.  For code that a KeyboardInterrupt at an arbitrary bytecode breaks:
+    a Dask cluster starting, running and closing (it landed in weakref and tornado callbacks, which printed
+    "Exception ignored in …" or an ERROR traceback after the one-line message: 4 runs in 16 of
+    ``tests/test_faults.py``'s Dask Ctrl-C test); the command's loop over the tasks checks after each one."""
+    global _DEFER
+    _DEFER += 1
+    try:
+        yield
+    finally:
+        _DEFER -= 1
+    check()
 
 
 def pending() -> bool:
