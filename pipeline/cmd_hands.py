@@ -10,6 +10,7 @@ from rich.text import Text
 
 from . import ui
 from .errors import HandpipeError
+from .paths import check_out_file
 
 hands_app = typer.Typer(rich_markup_mode=None, help="Hand models: list the shipped ones; show one with its model check; add a URDF hand.",
                         no_args_is_help=True)
@@ -132,12 +133,8 @@ def add_cmd(
         raise HandpipeError(f"{urdf}: URDF file not found")
     dest = out or urdf.with_name(urdf.stem + ".retarget.json")
     what = f"--out {out}" if out is not None else f"{dest} (the config beside the URDF)"
-    if dest.is_dir():
-        raise HandpipeError(f"{what}: is a directory, expected a file path (e.g. --out {dest / (urdf.stem + '.retarget.json')})")
-    if not dest.parent.is_dir():
-        raise HandpipeError(f"{what}: directory {dest.parent} does not exist; expected --out in an existing directory (create it first)")
-    if dest.exists() and not force:
-        raise HandpipeError(f"{dest}: a retargeting config exists already; expected --force to overwrite it (or --out FILE)")
+    check_out_file(dest, "--out", example=urdf.stem + ".retarget.json", may_replace=lambda p: force, label=what,
+                   exists=f"{dest}: a retargeting config exists already; expected --force to overwrite it (or --out FILE)")
     h = load_with_tips(str(urdf.resolve()), tips) if tips else load_hand(str(urdf.resolve()))
     require_tip_links(h)
     problems = h.check()

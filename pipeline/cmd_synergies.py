@@ -24,7 +24,7 @@ from handpipe.schemas import HUMAN24_JOINTS, load_table_schema, schema_from_arro
 
 from . import catalog, io, options, runner, ui
 from .errors import HandpipeError
-from .paths import NAME_FORM, check_name, is_path_component
+from .paths import NAME_FORM, check_name, check_out_file, is_path_component
 
 if TYPE_CHECKING:  # for annotations only: the modules are imported inside the functions that use them
     import numpy as np
@@ -549,11 +549,21 @@ def _apply(src: Source, model: str, constraints: Optional[Path], fit: str, out: 
                  f"independent ones; wrote {out} ({n} rows)")
 
 
+def _is_comparison(p: Path) -> bool:
+    """An existing --out file compare-synergies may replace: a synergy_comparison table (its own earlier output)."""
+    if not p.is_file():
+        return False
+    try:
+        return (io.table_metadata(p).get("schema") or {}).get("name") == "synergy_comparison"
+    except Exception:  # noqa: BLE001 — not a Parquet file (or unreadable): not ours
+        return False
+
+
 def compare_cmd(
     a: Path = typer.Argument(..., help="Fit A: a synergies.parquet or its folder (DATASET/synergies/NAME)."),
     b: Path = typer.Argument(..., help="Fit B: a synergies.parquet or its folder."),
     components: Optional[int] = options.number(None, "--components", "-k", ge=1, le=1000, integer=True, help="K: compare the first K synergies. Default: the smaller number kept by the two fits."),
-    out: Optional[Path] = typer.Option(None, "--out", help="Output .parquet. Default: DATASET/synergies/comparisons/A__B.parquet when both fits are in one dataset."),
+    out: Optional[Path] = typer.Option(None, "--out", help="Output file FILE.parquet (a new file, or an earlier comparison it replaces; never a folder). Default: DATASET/synergies/comparisons/A__B.parquet when both fits are in one dataset."),
     retarget_onto: Optional[str] = typer.Option(None, "--retarget-onto", help="A is a human24 fit and B a fit of this robot's joints (hand name or path): A's synergy postures are retargeted onto the robot (scaled to human24 finger lengths, open hands matched, fingertip IK) and their synergies compared with B's."),
     steps: int = options.number(9, "--steps", ge=2, le=1000, help="With --retarget-onto: postures per synergy, evenly spaced over its range (alpha_min/max_limits, else ±2 sd)."),
     align_fingers: bool = typer.Option(False, "--align-fingers/--align-hand", help="With --retarget-onto: match the open hands finger by finger instead of one rigid transform for the hand (see fit retarget --align-fingers)."),
@@ -575,14 +585,26 @@ def compare_cmd(
     A, B = fits
     K = components or min(A.n_components_, B.n_components_)
     la, lb = pa_.parent.name, pb_.parent.name
+    ds_a = pa_.parent.parent.parent
+    same_ds = pa_.parent.parent.name == "synergies" and pb_.parent.parent.resolve() == pa_.parent.parent.resolve()
+    path = None
+    if out is not None or not same_ds:   # the output file, checked before anything is computed (and nothing else replaced)
+        if out is None:
+            raise HandpipeError("compare-synergies: expected --out FILE.parquet (the two fits are not in the same dataset)")
+        path = check_out_file(out, "--out", suffixes=(".parquet",), example=f"{la}__{lb}.parquet", may_replace=_is_comparison,
+                              exists=f"--out {out}: a file that is not a synergy_comparison table exists there; expected a new "
+                                     ".parquet path or an earlier output of compare-synergies to replace (nothing was written)")
     extra: dict[str, Any] = {}
     if retarget_onto:
         human, robot = _load_hand("human24"), _load_hand(retarget_onto)
         if human is None or robot is None:
             raise HandpipeError("--retarget-onto: expected the hand models (handpipe.stages.handmodel), found none")
+        from handpipe.stages.compare import check_same_joints
         from handpipe.stages.urdf_hand import require_tip_links
 
         require_tip_links(robot)
+        # B must be a fit of the robot's joints: checked before the (slow) retargeting of A's postures
+        check_same_joints(robot.joint_names, f"--retarget-onto {retarget_onto}", B.joint_names_, str(pb_))
         rng_path = pa_.parent / "synergy_ranges.parquet"
         ranges = io.read_table(rng_path) if rng_path.exists() else None
         lo, hi, _ = limits_for(A.joint_names_, human, None)
@@ -602,19 +624,18 @@ def compare_cmd(
         return runner.StageOutput(tables={"synergy_comparison": t}, metadata={"synergy_comparison": extra},
                                   summary={"similarity": float(t["subspace_similarity"].iloc[0]), **extra})
 
-    ds_a = pa_.parent.parent.parent
-    same_ds = pa_.parent.parent.name == "synergies" and pb_.parent.parent.resolve() == pa_.parent.parent.resolve()
-    if out is None and same_ds:
+    if path is None:
         res = runner.run_stage("fit.compare_synergies", ds_a, {"a": la, "b": lb, "components": K, "retarget_onto": retarget_onto, "steps": steps,
                                                                  "align_fingers": bool(align_fingers and retarget_onto)},
                                [pa_, pb_], compute, force=force, path_vars={"pair": f"{la}__{lb}"}, key=f"{la}__{lb}", log=ui.info)
         path = res.outputs["synergy_comparison"]
     else:
-        if out is None:
-            raise HandpipeError("compare-synergies: expected --out FILE.parquet (the two fits are not in the same dataset)")
-        path = Path(out)
         r = compute()
-        io.write_table(path, r.tables["synergy_comparison"], "synergy_comparison", r.metadata.get("synergy_comparison"))
+        try:   # a hidden sibling renamed onto --out: nothing half-written, nothing but --out replaced
+            io.write_table(path, r.tables["synergy_comparison"], "synergy_comparison", r.metadata.get("synergy_comparison"))
+        except OSError as e:
+            raise HandpipeError(f"--out {out}: could not write the table ({e.strerror or e}); expected a writable "
+                                ".parquet path") from None
     t = io.read_table(path)
     ui.out.print(f"principal angles between the first {K} synergies of {la} and {lb}: "
                  + ", ".join(f"{np.degrees(x):.1f}°" for x in t["principal_angle"])

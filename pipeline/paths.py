@@ -81,3 +81,25 @@ def robot_source_file(src: Any, dataset: Any = None) -> Path | None:
 
 def model_file_resolver(dataset: Any = None) -> Callable[[Any], Path | None]:
     return lambda src: robot_source_file(src, dataset)
+
+
+def check_out_file(path: Any, flag: str, *, suffixes: tuple[str, ...] = (), example: str = "out",
+                   may_replace: Callable[[Path], bool] | None = None, exists: str = "", label: str = "") -> Path:
+    """An output FILE path given by ``flag`` (``hands add --out``, ``fit compare-synergies --out``), checked before
+    anything is computed or written: not an existing directory (nothing inside one is touched), one of
+    ``suffixes``, in an existing directory, and not an existing file unless ``may_replace(path)`` says it is this
+    command's own earlier output.  ``exists``: the message for a file that may not be replaced; ``label``: how
+    messages name the path (default ``FLAG PATH``)."""
+    p = Path(path)
+    label = label or f"{flag} {p}"
+    if p.is_dir():
+        raise HandpipeError(f"{label}: is a directory, expected a file path (e.g. {flag} {p / example}); nothing was written")
+    if suffixes and p.suffix.lower() not in suffixes:
+        raise HandpipeError(f"{label}: expected a {' or '.join(suffixes)} file path, found a {p.suffix or 'name without suffix'} "
+                            f"(e.g. {flag} {p.with_name(p.stem + suffixes[0])}); nothing was written")
+    if not p.parent.is_dir():
+        raise HandpipeError(f"{label}: directory {p.parent} does not exist; expected {flag} in an existing directory "
+                            "(create it first)")
+    if (p.exists() or p.is_symlink()) and not (may_replace is not None and may_replace(p)):
+        raise HandpipeError(exists or f"{label}: a file exists there; expected a new file path (nothing was written)")
+    return p

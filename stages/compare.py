@@ -24,15 +24,20 @@ def principal_angles(EA: np.ndarray, EB: np.ndarray) -> np.ndarray:
     return np.sort(subspace_angles(np.asarray(EA, dtype=np.float64), np.asarray(EB, dtype=np.float64)))
 
 
+def check_same_joints(joints_a: Sequence[str], a: str, joints_b: Sequence[str], b: str) -> None:
+    """Both fits over the same joints (any order), else one line naming what only each has."""
+    ja, jb = set(joints_a), set(joints_b)
+    if ja != jb:
+        only_a, only_b = sorted(ja - jb), sorted(jb - ja)
+        raise HandpipeError(f"compare-synergies: expected both fits over the same joints, found {only_a or 'none'} only in {a} "
+                            f"and {only_b or 'none'} only in {b} (refit with the same `joints`)", param="joints")
+
+
 def compare_loadings(EA: np.ndarray, joints_a: Sequence[str], EB: np.ndarray, joints_b: Sequence[str],
                      n_components: int, a: str = "A", b: str = "B") -> pd.DataFrame:
     """The ``synergy_comparison`` table for the first ``n_components`` columns of EA and EB (J × K each)."""
     ja, jb = list(joints_a), list(joints_b)
-    if set(ja) != set(jb):
-        only_a = sorted(set(ja) - set(jb))
-        only_b = sorted(set(jb) - set(ja))
-        raise HandpipeError(f"compare-synergies: expected both fits over the same joints, found {only_a or 'none'} only in {a} "
-                            f"and {only_b or 'none'} only in {b} (refit with the same `joints`)", param="joints")
+    check_same_joints(ja, a, jb, b)
     K = int(n_components)
     if not 1 <= K <= min(EA.shape[1], EB.shape[1]):
         raise HandpipeError(f"n_components={K}: expected 1..{min(EA.shape[1], EB.shape[1])}", param="n_components")

@@ -259,6 +259,62 @@ def test_cli_direct_table_and_compare(run_cli, make_glove, tmp_path):
     assert code == 1 and "same joints" in err and len(err.strip().splitlines()) == 1
 
 
+def test_cli_compare_out_is_one_file_and_deletes_nothing(run_cli, make_glove, tmp_path):
+    """--out is the comparison table's FILE.parquet: an existing folder (with the user's files) is refused and left
+    whole, a .csv or another suffix is refused (no folder named cmp.csv), an existing file that is not a
+    synergy_comparison table is refused and kept; an earlier comparison is replaced.  One line naming --out each."""
+    df = make_glove(n_subjects=2)
+    a = tmp_path / "a.parquet"
+    df[J24[:8]].to_parquet(a)
+    for o in ("fa", "fb"):
+        code, _, err = run_cli("fit", "synergies", "--in", str(a), "--joints", ",".join(J24[:8]), "--out", str(tmp_path / o),
+                               "--no-weights")
+        assert code == 0, err
+    fa, fb = str(tmp_path / "fa"), str(tmp_path / "fb")
+    d = tmp_path / "results"
+    (d / "sub").mkdir(parents=True)
+    (d / "notes.txt").write_text("mine")
+    (d / "sub" / "x.txt").write_text("mine too")
+    victim = tmp_path / "victim.py"
+    victim.write_text("print('keep me')\n")
+    for bad, want in ((d, "is a directory, expected a file path"), (tmp_path / "cmp.csv", "expected a .parquet file path"),
+                      (victim, "expected a .parquet file path"), (tmp_path / "no" / "c.parquet", "does not exist"),
+                      (tmp_path / "fa" / "synergies.parquet", "not a synergy_comparison table")):
+        before = (tmp_path / "fa" / "synergies.parquet").read_bytes()
+        code, out, err = run_cli("fit", "compare-synergies", fa, fb, "--out", str(bad))
+        assert code == 1, (bad, out, err)
+        line, = err.strip().splitlines()
+        assert line.startswith(f"error: --out {bad}") and want in line, line
+        assert (tmp_path / "fa" / "synergies.parquet").read_bytes() == before
+    assert sorted(p.relative_to(d).as_posix() for p in d.rglob("*")) == ["notes.txt", "sub", "sub/x.txt"]
+    assert victim.read_text() == "print('keep me')\n" and not (tmp_path / "cmp.csv").exists()
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]   # no temp siblings left
+    cmp = tmp_path / "cmp.parquet"
+    for _ in range(2):   # a new file, then its own earlier output replaced
+        code, out, err = run_cli("fit", "compare-synergies", fa, fb, "--out", str(cmp))
+        assert code == 0, err
+        assert cmp.is_file() and len(io.read_table(cmp)) == 3
+
+
+def test_cli_compare_retarget_onto_checks_joints_first(run_cli, make_glove, write_dataset, tmp_path, monkeypatch):
+    """B over other joints than the robot's: refused before A's postures are retargeted (the slow step)."""
+    from handpipe.stages import compare
+
+    ds = write_dataset(tmp_path, make_glove(n_subjects=2))
+    code, _, err = run_cli("fit", "synergies", "--in", str(ds), "--name", "human", "--no-weights")
+    assert code == 0, err
+
+    def boom(*a, **k):
+        raise AssertionError("retargeted before the joints were checked")
+    monkeypatch.setattr(compare, "map_postures", boom)
+    code, out, err = run_cli("fit", "compare-synergies", str(ds / "synergies" / "human"), str(ds / "synergies" / "human"),
+                             "--retarget-onto", "dexmart", "--out", str(tmp_path / "c.parquet"))
+    assert code == 1, out + err
+    line, = err.strip().splitlines()
+    assert "same joints" in line and "--retarget-onto dexmart" in line, line
+    assert not (tmp_path / "c.parquet").exists()
+
+
 def test_cli_compare_in_dataset_and_errors(run_cli, write_dataset, tmp_path):
     ds = write_dataset(tmp_path)
     for name, sub in (("ga", "S01,S02"), ("gb", "S03,S04"), ("gc", "S01,S02")):
