@@ -25,6 +25,7 @@ if TYPE_CHECKING:  # for annotations only: the modules are imported inside the f
 
 
 # --------------------------------------------------------------------------- inputs
+MAX_WORKSPACE_SAMPLES = 10**7   # stages.workspace.MAX_SAMPLES (not imported here: the CLI starts without numpy)
 CSV_INPUT = "input.csv.parquet"   # a CSV --fingertips / --keypoints file, converted in the staging area
 CSV_TEXT_COLUMNS = ("subject", "session", "trial", "grasp", "object", "phase")   # ids and labels: text, as the file has them
 
@@ -369,33 +370,61 @@ def retarget_cmd(
 # --------------------------------------------------------------------------- fit workspace
 def workspace_cmd(
     robot: str = typer.Option(..., "--robot", help="Robot hand: shipped model name, model .json or .urdf."),
-    dataset: Optional[Path] = typer.Option(None, "--in", help="Dataset to write workspace/<robot>.parquet into."),
-    out: Optional[Path] = typer.Option(None, "--out", help="Same as --in (dataset to write into)."),
-    samples: int = options.number(20000, "--samples", ge=1, le=10**8, help="Joint-space samples (uniform in the limits); one row per sample and finger."),
-    grid: bool = typer.Option(False, "--grid", help="A regular grid of about --samples points instead of uniform random samples."),
+    dataset: Optional[Path] = typer.Option(None, "--in", help="Dataset directory to write workspace/<robot>.parquet into."),
+    out: Optional[Path] = typer.Option(None, "--out", help="Same as --in (dataset directory to write into)."),
+    samples: int = options.number(20000, "--samples", ge=1, le=MAX_WORKSPACE_SAMPLES, help="Joint-space samples per finger (uniform in the limits); one row per sample and finger. Streamed: memory stays at one block of 65,536 samples."),
+    grid: bool = typer.Option(False, "--grid", help="Per finger a regular grid over the joints of its chain, with about --samples points (at least 2 per joint), instead of uniform random samples."),
     seed: int = options.number(0, "--seed", ge=0, le=2**32 - 1, help="Random seed of the samples."),
     tips: Optional[str] = typer.Option(None, "--tips", help="URDF only: fingertip links, e.g. thumb=LINK,index=LINK; the fingers not named keep the proposed links, FINGER=none leaves one out."),
     force: bool = typer.Option(False, "--force", help="Re-run even if unchanged."),
     wait: Optional[float] = options.wait(),
 ) -> None:
     """Sample the joint space and write fingertip workspace points (m) with manipulability σ1 = 1/cond(J), σ2 = sqrt(det(J·Jᵀ))."""
-    from handpipe.stages.workspace import sample_workspace
+    from handpipe.stages.urdf_hand import require_tip_links
+    from handpipe.stages.workspace import iter_workspace, plan_workspace
 
+    if dataset is not None and out is not None and Path(dataset).resolve() != Path(out).resolve():
+        raise HandpipeError(f"expected one dataset to write workspace/<robot>.parquet into, found --in {dataset} and --out {out}")
     target = out or dataset
+    flag = "--out" if out is not None else "--in"
     if target is None:
         raise HandpipeError("expected --in DATASET or --out DATASET to write workspace/<robot>.parquet")
+    if target.exists() and not target.is_dir():
+        raise HandpipeError(f"{flag} {target}: expected a dataset directory (to write workspace/<robot>.parquet into), "
+                            f"found a file; pass the dataset's folder (e.g. {flag} {target.parent})")
     hand = _resolve_robot(robot, tips)
+    require_tip_links(hand)   # as fit retarget: a distal joint that moves no fingertip is refused with the fix
+    plan = plan_workspace(hand, samples, "grid" if grid else "uniform")   # before anything is computed
+    for n in plan["notes"]:
+        ui.warn(n)
     files = [Path(robot)] if Path(robot).exists() else []
     params = {"robot": hand.name, "samples": samples, "grid": grid, "seed": seed, "tips": hand.meta.get("tips")}
 
-    def compute():
-        with ui.progress(f"workspace {hand.name}", total=1) as bar:
-            df = sample_workspace(hand, samples, seed, "grid" if grid else "uniform")
-            bar.advance()
-        summ = {"rows": len(df), "fingers": list(hand.fingers),
-                "sigma1_median": {f: float(d["sigma1"].median()) for f, d in df.groupby("finger")}}
-        return runner.StageOutput(tables={"workspace": df}, metadata={"workspace": {"robot": hand.name, "robot_source": hand.source}},
-                                  summary=summ)
+    def compute(ctx: runner.StageContext) -> runner.StageOutput:
+        import numpy as np
+
+        final = ctx.table_root("workspace")
+        median: dict[str, float] = {}
+        cur: dict[str, list] = {}   # σ1 of the finger being written (blocks come finger by finger): 8 bytes a sample
+
+        def blocks():
+            with ui.progress(f"workspace {hand.name}", total=plan["rows"]) as bar:
+                for b in iter_workspace(hand, samples, seed, plan["method"]):
+                    f = b["finger"].iloc[0]
+                    cur.setdefault(f, []).append(b["sigma1"].to_numpy(copy=True))   # (a copy: not a view of the block)
+                    bar.advance(len(b))
+                    yield b
+                    if sum(len(v) for v in cur[f]) == plan["fingers"][f]["samples"]:   # the finger's last block
+                        median[f] = float(np.median(np.concatenate(cur.pop(f))))
+
+        meta = {"robot": hand.name, "robot_source": hand.source, "method": plan["method"],
+                "samples_per_finger": {f: p["samples"] for f, p in plan["fingers"].items()}, "notes": plan["notes"]}
+        if grid:
+            meta["grid_points_per_joint"] = {f: p["points_per_joint"] for f, p in plan["fingers"].items()}
+        rows = io.write_blocks_as_file(blocks(), final, "workspace", meta)
+        summ = {"rows": rows, "fingers": list(hand.fingers), "notes": plan["notes"],
+                "sigma1_median": median}
+        return runner.StageOutput(staged={"workspace": final}, summary=summ)
 
     r = runner.run_stage("fit.workspace", target, params, files, compute, force=force, path_vars={"robot": hand.name},
                          key=hand.name, log=ui.info)

@@ -13,7 +13,7 @@ import os
 import shutil
 import uuid
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Callable, Iterator, Sequence
+from typing import TYPE_CHECKING, Any, Callable, Iterable, Iterator, Sequence
 
 from handpipe.schemas import SCHEMA_METADATA_KEY, SchemaError, TableSchema, arrow_type, load_table_schema, schema_from_arrow
 from handpipe.schemas.files import _tmp_sibling, replace_path, staged_path  # noqa: F401  (io's API)
@@ -988,28 +988,51 @@ def write_parts_as_file(parts: list[Path], path: Path | str, schema: TableSchema
     holds one part.  ``remove``: each part is deleted once copied.  Returns the row count."""
     import pyarrow.parquet as pq
 
+    def tables() -> Iterator[pa.Table]:
+        for p in parts:
+            yield pq.ParquetFile(p).read()   # (pq.read_table goes through pyarrow.dataset, which imports pandas)
+            if remove:
+                Path(p).unlink()
+
+    names = [f.name for f in pq.read_schema(parts[0])] if parts else None
+    return write_blocks_as_file(tables(), path, schema, extra_metadata, names=names)
+
+
+def write_blocks_as_file(blocks: Iterable[pa.Table | pd.DataFrame], path: Path | str, schema: TableSchema | str,
+                         extra_metadata: dict[str, Any] | None = None, names: list[str] | None = None) -> int:
+    """One Parquet table file at ``path`` from blocks of rows (Arrow tables or DataFrames, e.g. a stage's generator)
+    in order, one row group each, as ``write_table`` writes a ``.parquet`` table (zstd, the schema and
+    ``extra_metadata`` in the footer); memory holds one block.  ``names``: the column order (default: the first
+    block's).  Not atomic: write into a staging area (``StageContext.table_root``).  Returns the row count."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from handpipe.schemas.arrays import cast
+
     if isinstance(schema, str):
         schema = load_table_schema(schema)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    names = [f.name for f in pq.read_schema(parts[0])] if parts else schema.column_names
-    aschema = _arrow_schema(schema, names, extra_metadata)
-    import pyarrow as pa
-
-    from handpipe.schemas.arrays import cast
-
-    dict_cols = [f.name for f in aschema if pa.types.is_string(f.type)]
-    n = 0
-    with pq.ParquetWriter(path, aschema, compression="zstd", use_dictionary=dict_cols or False) as w:
-        for p in parts:
-            t = pq.ParquetFile(p).read()   # (pq.read_table goes through pyarrow.dataset, which imports pandas)
+    w, aschema, n = None, None, 0
+    try:
+        for b in blocks:
+            t = b if isinstance(b, pa.Table) else to_arrow(b, schema)   # (validated, the schema's types)
+            if w is None:
+                names = names or t.column_names
+                aschema = _arrow_schema(schema, names, extra_metadata)
+                dict_cols = [f.name for f in aschema if pa.types.is_string(f.type)]
+                w = pq.ParquetWriter(path, aschema, compression="zstd", use_dictionary=dict_cols or False)
             part = arrow_part(t, schema).select(names)
             # column by column (Table.cast imports pyarrow.compute: 35-40 ms of a fresh process)
             w.write_table(pa.Table.from_arrays([c if c.type == f.type else cast(c, f.type)
                                                 for c, f in zip(part.columns, aschema)], schema=aschema))
             n += t.num_rows
-            if remove:
-                Path(p).unlink()
+        if w is None:   # no blocks: the empty table
+            aschema = _arrow_schema(schema, names or schema.column_names, extra_metadata)
+            w = pq.ParquetWriter(path, aschema, compression="zstd")
+    finally:
+        if w is not None:
+            w.close()
     return n
 
 

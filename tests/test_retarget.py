@@ -218,6 +218,84 @@ def test_cli_workspace_and_hands(run_cli, tmp_path):
     assert code == 1 and "unknown hand" in err
 
 
+def test_workspace_streams_blocks_and_keeps_the_samples(run_cli, tmp_path, monkeypatch):
+    """fit workspace writes block by block (one row group per block, memory of one block), the uniform samples are
+    HandModel.random_q(n, seed) whatever the block size, rows ordered by finger then sample."""
+    import pyarrow.parquet as pq
+
+    from handpipe.stages import workspace
+
+    h = load_hand("dexco")
+    small = workspace.sample_workspace(h, 50, seed=3, chunk=7)
+    big = workspace.sample_workspace(h, 50, seed=3, chunk=1000)
+    pd.testing.assert_frame_equal(small, big)
+    q = h.random_q(50, 3)
+    for f in h.fingers:
+        d = small[small["finger"] == f]
+        np.testing.assert_array_equal(d["sample"], np.arange(50))
+        np.testing.assert_allclose(d[list(h.joint_names)].to_numpy(), q)
+        np.testing.assert_allclose(d[["x", "y", "z"]].to_numpy(), h.fingertips(q)[:, list(h.fingers).index(f)], atol=1e-12)
+    assert list(dict.fromkeys(small["finger"])) == list(h.fingers)
+    monkeypatch.setattr(workspace, "CHUNK", 100)
+    ds = tmp_path / "ds"
+    code, out, err = run_cli("fit", "workspace", "--robot", "dexco", "--out", str(ds), "--samples", "1000")
+    assert code == 0, err
+    f = ds / "workspace" / "dexco.parquet"
+    assert pq.ParquetFile(f).metadata.num_row_groups == 20   # 2 fingers x 10 blocks: streamed, never one DataFrame
+    assert len(io.read_table(f)) == 2000
+    # the range accepted is the one that works (streamed): 10^8 is refused by --samples, before anything runs
+    code, out, err = run_cli("fit", "workspace", "--robot", "dexco", "--out", str(ds), "--samples", "100000000")
+    assert code != 0 and "--samples" in err and len(err.strip().splitlines()) == 1
+
+
+def test_workspace_grid_has_about_samples_points_per_finger(run_cli, tmp_path):
+    from handpipe.schemas.errors import InputError
+    from handpipe.stages import workspace
+
+    h = load_hand("dexco")
+    ds = tmp_path / "ds"
+    code, out, err = run_cli("fit", "workspace", "--robot", "dexco", "--out", str(ds), "--samples", "10000", "--grid")
+    assert code == 0, err
+    ws = io.read_table(ds / "workspace" / "dexco.parquet")
+    for f in h.fingers:
+        d = ws[ws["finger"] == f]
+        v = [h.joint_names[i] for i in h.chain(f).vars]
+        assert len(d) == 10 ** len(v) == 10000                 # 10 points on each of the chain's 4 joints
+        assert all(d[j].nunique() == 10 for j in v)
+        others = [j for j in h.joint_names if j not in v]
+        assert d[others].isna().all().all()                    # not part of this finger's grid
+    # even 2 per joint is more than --samples: a warning naming the count
+    code, out, err = run_cli("fit", "workspace", "--robot", "dexco", "--out", str(ds), "--samples", "3", "--grid")
+    assert code == 0 and "even 2 points per joint give 16 samples" in err, err
+    assert len(io.read_table(ds / "workspace" / "dexco.parquet")) == 32
+    # a chain too long for any grid within the limit: refused before anything is computed
+    with pytest.raises(InputError, match="even 2 points per joint make 16 samples, more than 10"):
+        workspace.plan_workspace(h, 5, "grid", max_samples=10)
+
+
+def test_workspace_notes_fingers_below_three_joints_and_refuses_bad_in(run_cli, tmp_path):
+    ds = tmp_path / "ds"
+    code, out, err = run_cli("fit", "workspace", "--robot", "modular3", "--out", str(ds), "--samples", "20")
+    assert code == 0, err
+    assert "sigma1 = sigma2 = 0 everywhere for fingers with fewer than 3 joints" in err and "thumb (1)" in err, err
+    f = tmp_path / "manifest.json"
+    f.write_text("{}")
+    code, out, err = run_cli("fit", "workspace", "--robot", "dexco", "--in", str(f))
+    line, = err.strip().splitlines()
+    assert code == 1 and line.startswith(f"error: --in {f}: expected a dataset directory"), line
+    assert f.read_text() == "{}"
+
+
+def test_workspace_refuses_urdf_without_tip_links(run_cli, tmp_path, shared_data):
+    ds = tmp_path / "ds"
+    code, out, err = run_cli("fit", "workspace", "--robot", str(shared_data / "dex-urdf" / "barrett_hand" / "bhand_model.urdf"),
+                             "--out", str(ds), "--samples", "10")
+    assert code == 1, out + err
+    line, = err.strip().splitlines()
+    assert "moves no fingertip" in line and "fix:" in line, line
+    assert not ds.exists()
+
+
 def test_compliance_congruence_round_trip():
     from handpipe.stages import compliance as cp
 
