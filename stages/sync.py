@@ -13,8 +13,9 @@ Clock model (one per glove recording)::
 
 1. coarse: the lag (on a grid of one glove sample) maximising the mean Pearson
    correlation over fingers of the camera signal and the glove signal interpolated at
-   ``t_camera + lag``, over ``|lag| ≤ max_offset``;
-2. refined: robust non-linear least squares (``scipy.optimize.least_squares``, soft-L1)
+   ``t_camera + lag``, over ``|lag| ≤ max_offset`` (a best lag on the bound is *unobservable*: the peak may lie
+   beyond it);
+2. refined, within the same bound (an offset that runs into it is *unobservable* too): robust non-linear least squares (``scipy.optimize.least_squares``, soft-L1)
    of offset and drift, with per trial and finger a cubic map between the standardised
    signals solved linearly at every step (variable projection), the glove interpolated
    linearly at the modelled glove times; standard errors from the Jacobian.
@@ -87,10 +88,18 @@ def _standardise(x: np.ndarray) -> np.ndarray:
     return (x - m) / np.where(s > 0, s, 1.0)
 
 
-def _coarse_lag(t_glove, zg, t_cam, zc, max_offset: float, step: float, min_overlap: int) -> tuple[float, float]:
-    """Lag maximising the mean (over fingers) Pearson correlation of the overlapping samples."""
-    lags = np.arange(-max_offset, max_offset + step / 2, step)
-    best_lag, best = float("nan"), -np.inf
+def _lag_grid(max_offset: float, step: float) -> np.ndarray:
+    """The lags searched: one glove sample apart, symmetric, both bounds ±max_offset included."""
+    k = int(np.floor(max_offset / step + 1e-9))
+    inner = np.arange(-k, k + 1) * step
+    return np.unique(np.concatenate([[-max_offset], inner, [max_offset]]))
+
+
+def _coarse_lag(t_glove, zg, t_cam, zc, max_offset: float, step: float, min_overlap: int) -> tuple[float, float, bool]:
+    """Lag within ±max_offset maximising the mean (over fingers) Pearson correlation of the overlapping samples,
+    its score, and whether it lies on the bound (the first or last lag searched: the peak may be beyond it)."""
+    lags = _lag_grid(max_offset, step)
+    best_lag, best, best_k = float("nan"), -np.inf, -1
     # blocks of lags keep the (lags x frames) matrices small
     for lo in range(0, len(lags), 512):
         L = lags[lo:lo + 512]
@@ -119,8 +128,8 @@ def _coarse_lag(t_glove, zg, t_cam, zc, max_offset: float, step: float, min_over
             mean = np.where(used == zc.shape[1], score / np.maximum(used, 1), -np.inf)
         k = int(np.argmax(mean))
         if mean[k] > best:
-            best, best_lag = float(mean[k]), float(L[k])
-    return best_lag, best
+            best, best_lag, best_k = float(mean[k]), float(L[k]), lo + k
+    return best_lag, best, best_k in (0, len(lags) - 1)
 
 
 def fit_clock(t_glove: np.ndarray, sig_glove: np.ndarray, t_camera: np.ndarray, sig_camera: np.ndarray, *,
@@ -153,10 +162,16 @@ def fit_clock(t_glove: np.ndarray, sig_glove: np.ndarray, t_camera: np.ndarray, 
     zc = _standardise(sc[:, moving])
     zg = _standardise(sg[:, moving])
     dt = float(np.median(np.diff(t_glove)))
-    lag, r0 = _coarse_lag(t_glove, zg, t_camera, zc, max_offset, dt, MIN_FRAMES)
+    n_frames = int(finite_c.any(axis=1).sum())
+    lag, r0, at_bound = _coarse_lag(t_glove, zg, t_camera, zc, max_offset, dt, MIN_FRAMES)
     if not np.isfinite(lag):
         return ClockFit(np.nan, np.nan, np.nan, "unobservable: the camera frames never overlap the glove recording "
-                        f"within ±{max_offset:g} s (raise --max-offset)", frames=int(finite_c.any(axis=1).sum()))
+                        f"within ±{max_offset:g} s (raise --max-offset)", frames=n_frames)
+    if at_bound:   # the correlation still rises toward the bound: the offset is at or beyond it, never reported
+        small = f"; it is less than one glove sample, {dt * 1e3:.0f} ms" if max_offset < dt else ""
+        return ClockFit(np.nan, np.nan, np.nan, f"unobservable: the best lag is at the search bound ({lag:+.3f} s of "
+                        f"±{max_offset:g} s, correlation {r0:.3f}), so the offset is at or beyond --max-offset "
+                        f"(raise --max-offset{small})", frames=n_frames)
     F = len(moving)
     # parametrised by the glove time at the middle of the camera recording: the offset at t_camera = 0 and the
     # drift would be strongly correlated
@@ -209,8 +224,11 @@ def fit_clock(t_glove: np.ndarray, sig_glove: np.ndarray, t_camera: np.ndarray, 
         return np.stack(cols, axis=1)
 
     x0 = np.array([tc0 + lag, 0.0]) if drift else np.array([tc0 + lag])
+    # the refinement stays within the searched lags too (the glove time at tc0: tc0 + lag, |lag| <= max_offset)
+    lo_b = np.array([tc0 - max_offset, -np.inf])[: len(x0)]
+    hi_b = np.array([tc0 + max_offset, np.inf])[: len(x0)]
     res = least_squares(resid, x0, jac=jac, loss="soft_l1", f_scale=0.5, method="trf", max_nfev=100,
-                        x_scale=np.array([dt, 10.0]) if drift else np.array([dt]))
+                        x_scale=np.array([dt, 10.0]) if drift else np.array([dt]), bounds=(lo_b, hi_b))
     x = res.x
     r = zc - model(x)
     ok = np.isfinite(r)
@@ -219,6 +237,10 @@ def fit_clock(t_glove: np.ndarray, sig_glove: np.ndarray, t_camera: np.ndarray, 
     s2 = float(np.sum(r[ok] ** 2) / max(n - len(x) - n_seg * F * V, 1))
     d = float(x[1]) if drift else 0.0
     offset = float(x[0] - (1 + 1e-6 * d) * tc0)
+    if res.active_mask[0] != 0 or not abs(offset) <= max_offset:
+        return ClockFit(np.nan, np.nan, np.nan, f"unobservable: the refined offset runs into the search bound "
+                        f"({offset:+.3f} s of ±{max_offset:g} s), so it is at or beyond --max-offset (raise --max-offset)",
+                        frames=n_frames)
     try:
         cov = np.linalg.inv(res.jac.T @ res.jac) * s2
         # offset = m - (1 + 1e-6 d)·tc0: first-order propagation from (m, d)

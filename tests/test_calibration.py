@@ -64,6 +64,19 @@ def test_fit_clock_recovers_offset_and_drift():
     assert fixed.method.endswith("(no drift)") and fixed.drift_ppm == 0.0 and abs(fixed.offset_s - 0.42) < 0.002
 
 
+def test_fit_clock_never_reports_an_offset_outside_max_offset():
+    """The lag is searched within ±max_offset: a true offset of 0.42 s with a bound of 0.1 s (or less than one glove
+    sample) is unobservable with the reason, never a fit outside the bound; a bound above it finds it."""
+    sig = _signals(np.random.default_rng(3), n_glove=4000)
+    for bound in (0.001, 0.1, 0.4):
+        fit = S.fit_clock(*sig, max_offset=bound)
+        assert not fit.observable and np.isnan(fit.offset_s), (bound, fit)
+        assert "search bound" in fit.method and f"±{bound:g} s" in fit.method and "raise --max-offset" in fit.method
+    assert "less than one glove sample" in S.fit_clock(*sig, max_offset=0.001).method
+    fit = S.fit_clock(*sig, max_offset=0.5)
+    assert fit.observable and abs(fit.offset_s - 0.42) < 0.005, fit
+
+
 def test_fit_clock_static_is_unobservable():
     t_g, sig, t_c, cam = _signals(np.random.default_rng(4))
     still = np.full_like(sig, 0.12)
