@@ -9,17 +9,22 @@ from typing import Optional
 import typer
 
 from . import catalog, io, options, runner, ui
-from .errors import HandpipeError, InputError
+from .errors import HandpipeError, InputError, SchemaError
 
 SYNC_STAGE = "fit.sync"
 CAL_STAGE = "fit.glove_calibration"
 
 
 def _need(dataset: Path, table: str, hint: str):
+    """The dataset's ``table``, read through its schema (a table of other columns is one line naming it and what
+    is missing, not a KeyError deep inside a stage)."""
     p = dataset / catalog.TABLES[table].path
     if not io.table_exists(p):
         raise InputError(f"{dataset}: expected a {table}/ table, found none ({hint})")
-    return io.read_table(p)
+    try:
+        return io.read_table(p, catalog.TABLES[table].schema)
+    except SchemaError as e:
+        raise InputError(f"{e}; rewrite the table ({hint})") from None
 
 
 def _lengths(dataset: Path) -> dict:
@@ -75,6 +80,26 @@ def _prior_calibrations(dataset: Path) -> dict[str, str]:
     return out
 
 
+def _check_aligned(dataset: Path, sync_df, subjects: Optional[list[str]]) -> None:
+    """At least one glove recording of the subjects to calibrate has a clock alignment, else one line with the count
+    and a reason (a calibration from no camera frame would be the prior, written as a fit); a subject with none is a
+    warning (its rows keep the prior: gain 1, offset 0)."""
+    import numpy as np
+
+    from handpipe.stages.glove.calibration_fit import unaligned_reason
+
+    sel = sync_df if subjects is None else sync_df[sync_df["subject"].astype(str).isin(subjects)]
+    ok = np.isfinite(sel["offset_s"].to_numpy(float))
+    if not ok.any():
+        why = list(dict.fromkeys(str(m).removeprefix("unobservable: ") for m in sel["method"]))
+        raise InputError(f"{dataset / 'sync'}: no session could be aligned: {len(sel)} of {len(sel)} unobservable"
+                         + (f"; e.g. {why[0]}" if why else "") + "; expected at least one glove recording with a clock "
+                         "alignment (nothing was written; see handpipe fit sync and docs/calibration.md)")
+    for subj, g in sel.groupby(sel["subject"].astype(str), sort=True):
+        if not np.isfinite(g["offset_s"].to_numpy(float)).any():
+            ui.warn(f"glove calibration {subj}: {unaligned_reason(g)}; its sensors keep the prior (gain 1, offset 0)")
+
+
 def fit_glove_calibration_cmd(
     dataset: Path = typer.Option(..., "--in", help="Dataset with glove_sensors/, fingertips/, subjects/ and sync/ (run fit sync first)."),
     subject: Optional[list[str]] = typer.Option(None, "--subject", help="Subject(s) to calibrate (repeatable; default: every subject in sync/)."),
@@ -128,6 +153,7 @@ def fit_glove_calibration_cmd(
     for s in subjects or []:
         if s not in known:
             raise HandpipeError(f"--subject: expected a subject of {dataset / 'sync'} ({', '.join(sorted(known))}), found {s!r}")
+    _check_aligned(dataset, sync_df, subjects)   # before anything is fitted or written
     priors = _prior_calibrations(dataset)
     params = {"subjects": subjects, "sensors": only, "prior_gain_sd": prior_gain_sd, "prior_offset_deg": prior_offset_deg,
               "priors": priors, "mapping": mapping.name, "vision": vision}

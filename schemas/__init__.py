@@ -188,12 +188,18 @@ class TableSchema:
 
     # -- validation -------------------------------------------------------
     def validate(self, df: "pd.DataFrame", source: str | None = None) -> None:
-        """Raise SchemaError naming the first missing/mistyped/null column."""
+        """Raise SchemaError naming every missing column (with the columns found), else the first mistyped/null one."""
         where = f"{source}: " if source else ""
         cols = list(df.columns)
+        missing = [c for c in self.columns if c.name not in cols]
+        if len(missing) == 1:
+            c = missing[0]
+            raise SchemaError(f"{where}table {self.name!r} is missing column {c.name!r} ({c.dtype}, unit {c.unit})")
+        if missing:
+            raise SchemaError(f"{where}expected table {self.name!r} with columns {', '.join(self.column_names)}, found "
+                              f"columns {', '.join(map(str, cols[:20])) or 'none'}: missing "
+                              f"{', '.join(repr(c.name) for c in missing)}")
         for c in self.columns:
-            if c.name not in cols:
-                raise SchemaError(f"{where}table {self.name!r} is missing column {c.name!r} ({c.dtype}, unit {c.unit})")
             s = df[c.name]
             if not _dtype_compatible(s, c.dtype):
                 raise SchemaError(f"{where}table {self.name!r} column {c.name!r}: expected {c.dtype}, found {s.dtype}")

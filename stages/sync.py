@@ -155,10 +155,8 @@ def fit_clock(t_glove: np.ndarray, sig_glove: np.ndarray, t_camera: np.ndarray, 
     moving = [f for f in range(sc.shape[1])
               if finite_c[:, f].sum() >= MIN_FRAMES and np.nanstd(sc[:, f]) >= min_motion and np.nanstd(sg[:, f]) >= min_motion]
     if not moving:
-        sd = np.nanmax(np.nanstd(sc, axis=0)) if finite_c.any() else 0.0
-        return ClockFit(np.nan, np.nan, np.nan, f"unobservable: too little motion (largest fingertip-to-base s.d. "
-                        f"{1e3 * sd:.1f} mm over {int(finite_c.any(axis=1).sum())} camera frames; needs {1e3 * min_motion:.0f} mm "
-                        f"and {MIN_FRAMES} frames)", frames=int(finite_c.any(axis=1).sum()))
+        return ClockFit(np.nan, np.nan, np.nan, "unobservable: " + _why_no_finger(sc, sg, min_motion),
+                        frames=int(finite_c.any(axis=1).sum()))
     zc = _standardise(sc[:, moving])
     zg = _standardise(sg[:, moving])
     dt = float(np.median(np.diff(t_glove)))
@@ -262,6 +260,28 @@ def fit_clock(t_glove: np.ndarray, sig_glove: np.ndarray, t_camera: np.ndarray, 
     return ClockFit(offset, d, score, "xcorr+refine" if drift else "xcorr+refine (no drift)", offset_se, drift_se,
                     int(np.isfinite(zc).any(axis=1).sum()), float(np.sqrt(np.mean(r[ok] ** 2))) if n else float("nan"),
                     tuple(fingers[m] for m in moving))
+
+
+def _why_no_finger(sc: np.ndarray, sg: np.ndarray, min_motion: float) -> str:
+    """Which condition no finger met (MIN_FRAMES camera frames, ``min_motion`` s.d. in the camera, in the glove)."""
+    n = np.isfinite(sc).sum(axis=0)
+    enough = n >= MIN_FRAMES
+    with np.errstate(all="ignore"):
+        sd_c = np.array([np.nanstd(sc[:, f]) if n[f] else 0.0 for f in range(sc.shape[1])])
+        sd_g = np.array([np.nanstd(sg[:, f]) if np.isfinite(sg[:, f]).any() else 0.0 for f in range(sg.shape[1])])
+    mm = 1e3 * min_motion
+    if not enough.any():
+        return (f"too few camera frames: at most {int(n.max()) if len(n) else 0} with a finger's fingertip seen, needs "
+                f"{MIN_FRAMES} (the motion would suffice: fingertip-to-base s.d. up to {1e3 * np.max(sd_c, initial=0):.1f} mm)"
+                if np.max(sd_c, initial=0) >= min_motion else
+                f"too few camera frames ({int(n.max()) if len(n) else 0} with a fingertip, needs {MIN_FRAMES}) and too "
+                f"little motion (fingertip-to-base s.d. up to {1e3 * np.max(sd_c, initial=0):.1f} mm, needs {mm:.0f} mm)")
+    cam_ok = enough & (sd_c >= min_motion)
+    if not cam_ok.any():
+        return (f"too little motion in the camera: fingertip-to-base s.d. up to {1e3 * sd_c[enough].max():.1f} mm over "
+                f"{int(n.max())} frames, needs {mm:.0f} mm")
+    return (f"too little motion in the glove: fingertip-to-base s.d. up to {1e3 * sd_g[cam_ok].max():.1f} mm (FK of the "
+            f"glove) on the fingers the camera sees move, needs {mm:.0f} mm")
 
 
 def _pearson(a: np.ndarray, b: np.ndarray) -> float:

@@ -77,6 +77,17 @@ def test_fit_clock_never_reports_an_offset_outside_max_offset():
     assert fit.observable and abs(fit.offset_s - 0.42) < 0.005, fit
 
 
+def test_fit_clock_says_which_condition_failed():
+    """Few camera frames of a moving hand: the reason is the frame count, not 'too little motion'."""
+    t_g, sig, t_c, cam = _signals(np.random.default_rng(3), n_glove=4000)
+    cam = cam.copy()
+    cam[8:] = np.nan
+    cam[:8] = np.nan_to_num(cam[:8], nan=0.1) + np.linspace(0, 0.05, 8)[:, None]   # 8 frames, plenty of motion
+    fit = S.fit_clock(t_g, sig, t_c, cam, max_offset=5.0)
+    assert not fit.observable and "too few camera frames" in fit.method and "needs 20" in fit.method, fit.method
+    assert "too little motion" not in fit.method, fit.method
+
+
 def test_fit_clock_static_is_unobservable():
     t_g, sig, t_c, cam = _signals(np.random.default_rng(4))
     still = np.full_like(sig, 0.12)
@@ -292,3 +303,49 @@ def test_report_section_shows_alignment_and_before_after():
     s = calibration_section({"sync": sync, "glove_calibration": cal}, runs)
     assert "+370.0" in s.html and "6.7" in s.html and "2.0" in s.html and "does not move a fingertip" in s.html
     assert calibration_section({}, []) is None
+
+
+# --------------------------------------------------------------------------- CLI on the synchronised sample session
+@pytest.fixture(scope="module")
+def sample_sync_ds(tmp_path_factory, repo, run_cli):
+    ds = tmp_path_factory.mktemp("sync") / "ds"
+    for kind in ("glove", "rgbd"):
+        code, out, err = run_cli("--quiet", "ingest", kind, str(repo / "sample_data" / "sync" / kind), "--out", str(ds))
+        assert code == 0, err
+    return ds
+
+
+def _copy_ds(ds, tmp_path):
+    import shutil
+
+    shutil.copytree(ds, tmp_path / "ds", symlinks=True)
+    return tmp_path / "ds"
+
+
+def test_glove_calibration_refuses_when_no_session_is_aligned(sample_sync_ds, run_cli, tmp_path):
+    """fit sync within a bound below the true 0.37 s: unobservable; glove-calibration then fails with one line (count and a
+    reason), writes nothing, instead of a 'fit' of the prior from 0 frames."""
+    ds = _copy_ds(sample_sync_ds, tmp_path)
+    code, out, err = run_cli("fit", "sync", "--in", str(ds), "--max-offset", "0.1")
+    assert code == 0 and "search bound" in err and "offset +" not in out, out + err
+    code, out, err = run_cli("fit", "glove-calibration", "--in", str(ds))
+    assert code == 1, out + err
+    line, = err.strip().splitlines()
+    assert "no session could be aligned: 1 of 1 unobservable; e.g. the best lag is at the search bound" in line, line
+    assert not (ds / "glove_calibration").exists()
+
+
+def test_glove_calibration_names_a_sync_table_of_other_columns(sample_sync_ds, run_cli, tmp_path):
+    import os
+
+    ds = _copy_ds(sample_sync_ds, tmp_path)
+    code, out, err = run_cli("fit", "sync", "--in", str(ds))
+    assert code == 0, err
+    real = os.path.realpath(ds / "sync" / "sync.parquet")   # the committed file of the snapshot, replaced by another table
+    os.chmod(real, 0o644)
+    os.unlink(real)
+    pd.DataFrame({"subject": ["S1"], "foo": [1]}).to_parquet(real)
+    code, out, err = run_cli("fit", "glove-calibration", "--in", str(ds))
+    assert code == 1, out + err
+    line, = err.strip().splitlines()
+    assert "sync" in line and "found columns subject, foo" in line and "'offset_s'" in line and "fit sync" in line, line

@@ -440,6 +440,13 @@ def paired_frames(sensors_df, vision_df, sync_df, subject: str, sensor_names, mo
     return np.vstack(S_out), np.concatenate(T_out), np.concatenate(t_out)
 
 
+def unaligned_reason(sync_rows) -> str:
+    """One line for sync rows none of which could be aligned: how many, and each distinct reason once."""
+    why = list(dict.fromkeys(str(m).removeprefix("unobservable: ") for m in sync_rows["method"]))
+    return (f"clock alignment unobservable for {len(sync_rows)} of {len(sync_rows)} glove recordings"
+            + (f": {why[0]}" if why else "") + (f" (and {len(why) - 1} other reason(s))" if len(why) > 1 else ""))
+
+
 def fit_subjects(sensors_df, vision_df, sync_df, lengths: dict, sensor_names, mapping_matrix, *,
                  subjects=None, only_sensors=None, points: str = "fingertips", **settings):
     """Fit every subject (or ``subjects``): the ``glove_calibration`` table and subject -> fitted estimator.
@@ -459,8 +466,7 @@ def fit_subjects(sensors_df, vision_df, sync_df, lengths: dict, sensor_names, ma
         model = subject_model(human, lengths.get(subj))
         S, T, t = paired_frames(sensors_df, vision_df, sync_df, subj, sensor_names, model, points)
         rows_sync = sync_df[sync_df["subject"] == subj]
-        why_not = None if np.isfinite(rows_sync["offset_s"].to_numpy(float)).any() else \
-            f"clock alignment unobservable ({'; '.join(rows_sync['method'].astype(str))})"
+        why_not = None if np.isfinite(rows_sync["offset_s"].to_numpy(float)).any() else unaligned_reason(rows_sync)
         mask = None if only_sensors is None else np.array([n in only_sensors for n in sensor_names])
         est = GloveCalibrationFit(points=points, **settings).fit(S, T, model, A, tuple(sensor_names), mask, times=t)
         if only_sensors is not None:
