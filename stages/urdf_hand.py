@@ -6,8 +6,10 @@
   (thumb/th, index/ff, middle/mf, ring/rf, little/pinky/lf); leaves whose names say
   nothing (Allegro ``link_3.0_tip``, Barrett ``finger_1_dist_link``) are named by
   geometry: the thumb is the finger whose base lies farthest from the others, the
-  rest go index → little starting next to the thumb.  ``proposal`` on the model
-  says what was chosen.
+  rest go index → little starting next to the thumb.  Allegro's numbers
+  (0-3 index, 8-11 ring) name places, not fingers: of the two, the one whose base
+  is nearer the thumb's is the index (a left Allegro: ``link_11.0_tip``).
+  ``proposal`` on the model says what was chosen.
 * The hand frame is the deepest link common to every fingertip path (the palm):
   joints above it (a Shadow hand's wrist) are held at zero (clipped into their
   limits) and are not model joints.
@@ -482,7 +484,8 @@ def _split_first(steps: list[Step]) -> list[Step]:
     return out
 
 
-# Allegro names links by joint index: 0-3 index, 4-7 middle, 8-11 ring, 12-15 thumb (Wonik convention).
+# Allegro names links by joint index: 0-3 index, 4-7 middle, 8-11 ring, 12-15 thumb (Wonik convention, right hand;
+# a left hand swaps index and ring: ``_propose`` checks which is next to the thumb).
 _ALLEGRO = re.compile(r"^link_(3|7|11|15)\.0_tip$")
 _ALLEGRO_FINGER = {"3": "index", "7": "middle", "11": "ring", "15": "thumb"}
 
@@ -491,6 +494,16 @@ def _propose(leaves: list[str], path_to, src: str) -> tuple[dict[str, str], str]
     named: dict[str, str] = {}
     unnamed = []
     notes = []
+    by_number = set()   # fingers named by Allegro's joint numbers, which say nothing about the side of the hand
+
+    def base_pos(leaf):
+        """The finger's base (first movable joint origin) in the root frame at zero."""
+        T = np.eye(4)
+        for j in path_to(leaf):
+            T = T @ np.asarray(j.origin if j.origin is not None else np.eye(4))
+            if j.type != "fixed":
+                return T[:3, 3]
+        return T[:3, 3]
     for leaf in leaves:
         m = _ALLEGRO.match(leaf)
         hits = [_ALLEGRO_FINGER[m.group(1)]] if m else [f for f, rx in _NAME_RULES if rx.search(leaf)]
@@ -499,17 +512,21 @@ def _propose(leaves: list[str], path_to, src: str) -> tuple[dict[str, str], str]
                 notes.append(f"{leaf} also looks like the {hits[0]}, kept {named[hits[0]]}")
                 continue
             named[hits[0]] = leaf
+            if m:
+                by_number.add(hits[0])
         else:
             unnamed.append(leaf)
+    if {"thumb", "index", "ring"} <= by_number:
+        # Allegro numbers its chains by place, not by finger: the dex-urdf left hand mirrors only the thumb, so
+        # joints 0-3 (the right hand's index) are there the finger farthest from the thumb.  The index is the
+        # one next to the thumb.
+        t = base_pos(named["thumb"])
+        if np.linalg.norm(base_pos(named["ring"]) - t) < np.linalg.norm(base_pos(named["index"]) - t):
+            named["index"], named["ring"] = named["ring"], named["index"]
+            notes.append(f"{named['index']} is the finger next to the thumb (a left hand): index={named['index']}, "
+                         f"ring={named['ring']}")
     if unnamed and len(named) < 5:
-        # name by geometry: bases (first movable joint origin) in the root frame at zero
-        def base_pos(leaf):
-            T = np.eye(4)
-            for j in path_to(leaf):
-                T = T @ np.asarray(j.origin if j.origin is not None else np.eye(4))
-                if j.type != "fixed":
-                    return T[:3, 3]
-            return T[:3, 3]
+        # name by geometry
         free = [f for f in HUMAN_FINGERS if f not in named]
         P = np.array([base_pos(l) for l in unnamed])
         order = list(range(len(unnamed)))

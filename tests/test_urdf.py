@@ -67,6 +67,17 @@ def test_allegro_proposal_and_explicit_tips(shared_data):
         load_hand(p, tips={"index": "link_99"})
 
 
+def test_left_allegro_index_is_the_finger_next_to_the_thumb(shared_data):
+    # the dex-urdf left Allegro keeps the right hand's chain numbers but mirrors the thumb: joints 8-11 are the
+    # chain next to it (QA: index and ring were swapped; with them swapped back the open-hand match improved)
+    p = shared_data / "dex-urdf" / "allegro_hand" / "allegro_hand_left.urdf"
+    h = load_hand(p)
+    assert h.meta["tips"] == {"thumb": "link_15.0_tip", "index": "link_11.0_tip", "middle": "link_7.0_tip", "ring": "link_3.0_tip"}
+    assert "link_11.0_tip is the finger next to the thumb" in h.meta["proposal"]
+    b = h.finger_bases()
+    assert np.linalg.norm(b["index"] - b["thumb"]) < np.linalg.norm(b["ring"] - b["thumb"])
+
+
 def test_barrett_named_by_geometry_and_shadow_wrist_locked(shared_data):
     b = load_hand(shared_data / "dex-urdf" / "barrett_hand" / "bhand_model.urdf")
     assert b.meta["tips"]["thumb"] == "finger_3_dist_link"
