@@ -336,6 +336,7 @@ def retarget_cmd(
             (ctx.staging / CSV_INPUT).unlink()
         summary = rt.retarget_summary_batches(pieces.summary_reader(final, list(rt.SUMMARY_COLUMNS)), st.fingers, tol,
                                               info["solve_s"], notes)
+        summary["mirrored"] = meta["mirrored"]   # a left robot hand: the targets were mirrored (the note says why)
         return runner.StageOutput(staged={"retarget": final}, summary=summary)
 
     r = runner.run_stage("fit.retarget", target_ds, params, input_files, compute, force=force,

@@ -162,6 +162,7 @@ class FrameMap:
     t: np.ndarray                     # (3,)
     rms: float                        # open-hand match residual of the whole-hand transform (m)
     fingers: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = field(default_factory=dict)  # f → (M, b_ref, b_rob)
+    mirrored: bool = False            # a left robot hand: R (and every M) include the mirror x → −x (det −1)
 
     def apply(self, targets: np.ndarray, finger_names: Sequence[str]) -> np.ndarray:
         out = targets @ self.R.T + self.t
@@ -192,11 +193,13 @@ def finger_frame(hand: HandModel, finger: str) -> tuple[np.ndarray, np.ndarray, 
     return b, np.stack([x, y, np.cross(x, y)], axis=1), length
 
 
-def finger_alignment(reference: HandModel, robot: HandModel, fingers: Sequence[str]) -> dict[str, tuple]:
+def finger_alignment(reference: HandModel, robot: HandModel, fingers: Sequence[str], mirror: bool = False) -> dict[str, tuple]:
     """Per finger, the similarity p_robot = M·(p_ref − b_ref) + b_rob that puts the reference finger's
     base on the robot finger's, its open line on the robot's open line (lengths scaled) and its curl
     on the robot's curl: M = s·F_rob·F_refᵀ.  The open hands then coincide finger by finger, where
-    one rigid transform for the hand leaves every difference in finger-base layout as target error."""
+    one rigid transform for the hand leaves every difference in finger-base layout as target error.
+    ``mirror`` (a left robot hand, ``chirality``): the reference finger's side axis goes onto the robot's
+    opposite side, M = s·F_rob·diag(1, 1, −1)·F_refᵀ (det −1: the mirrored finger's frame)."""
     out = {}
     for f in fingers:
         if f not in reference.fingers or f not in robot.fingers:
@@ -205,8 +208,70 @@ def finger_alignment(reference: HandModel, robot: HandModel, fingers: Sequence[s
         if a is None or b is None:
             continue
         (b_ref, F_ref, l_ref), (b_rob, F_rob, l_rob) = a, b
+        if mirror:
+            F_ref = F_ref * np.array([1.0, 1.0, -1.0])   # columns x, y, −z: the mirror image's right-handed frame
         out[f] = ((l_rob / l_ref) * F_rob @ F_ref.T, b_ref, b_rob)
     return out
+
+
+# x → −x in the human hand frame (docs/keypoints.md, "Hand frame"): a right hand's mirror image is a left hand
+MIRROR = np.diag([-1.0, 1.0, 1.0])
+# a robot hand is taken for a left hand when the mirrored reference's directions fit it with an rms below this
+# fraction of the unmirrored fit's.  Measured against human24 (docs/retarget.md, Frames): the six dex-urdf left
+# hands 0.45-0.73, their right twins and every shipped model 1.00-1.79
+MIRROR_RATIO = 0.85
+
+
+@dataclass(frozen=True)
+class Chirality:
+    """Whether the robot is the mirror image of the reference hand (a left robot hand for right-hand data), from
+    the rms of the best proper (det +1) and improper (det −1) rotation between their finger directions."""
+    mirrored: bool
+    rms_proper: float     # rms of unit vectors (chord length, 0..2)
+    rms_mirrored: float
+
+    def note(self, robot: str) -> str:
+        deg = [np.degrees(2 * np.arcsin(min(r / 2, 1.0))) for r in (self.rms_proper, self.rms_mirrored)]
+        return (f"{robot}: a left hand (the mirrored open hand's finger directions fit {deg[0]:.0f}° -> {deg[1]:.0f}° "
+                f"rms): human targets mirrored (x -> -x in the hand frame)")
+
+
+def hand_directions(hand: HandModel, fingers: Sequence[str]) -> np.ndarray:
+    """Unit vectors (K, 3) that fix a hand's handedness: per finger its open line and curl (``finger_frame``),
+    and the direction between each pair of finger bases (NaN rows where a finger has none)."""
+    out = []
+    for f in fingers:
+        fr = finger_frame(hand, f)
+        out += [fr[1][:, 0], fr[1][:, 1]] if fr is not None else [np.full(3, np.nan)] * 2
+    B = hand.finger_bases()
+    for i, a in enumerate(fingers):
+        for b in fingers[i + 1:]:
+            d = B[b] - B[a]
+            n = float(np.linalg.norm(d))
+            out.append(d / n if n > 1e-9 else np.full(3, np.nan))   # bases in one place (DEXMART's) give no direction
+    return np.array(out).reshape(-1, 3)
+
+
+def chirality(reference: HandModel, robot: HandModel, fingers: Sequence[str]) -> Chirality:
+    """Is ``robot`` the mirror image of ``reference``?  Positions cannot tell: the open hand at zero is flat for
+    human24 (every fingertip and base at z = 0), and a flat hand and its mirror image fit any robot alike (the
+    mirror is then a half turn).  The curl of the fingers (towards the palm) and the order of the finger bases can:
+    the best rotation of the reference's finger directions onto the robot's, with and without the mirror
+    (unit vectors: scale-free, so hands of another size compare too).  Mirrored when that fit's rms is below
+    ``MIRROR_RATIO`` of the unmirrored one's; the same model, or fewer than two shared fingers, never."""
+    fs = [f for f in HUMAN_FINGERS_ORDER if f in fingers and f in reference.fingers and f in robot.fingers]
+    if len(fs) < 2 or (reference.name == robot.name and not reference.meta.get("scale_factors")
+                       and not robot.meta.get("scale_factors")):
+        return Chirality(False, 0.0, float("nan"))
+    P, Q = hand_directions(reference, fs), hand_directions(robot, fs)
+    ok = np.isfinite(P).all(axis=1) & np.isfinite(Q).all(axis=1)
+    if ok.sum() < 3:
+        return Chirality(False, float("nan"), float("nan"))
+    # directions have no origin: each set with its negatives is centred, so the fit is a pure rotation
+    P, Q = np.vstack([P[ok], -P[ok]]), np.vstack([Q[ok], -Q[ok]])
+    rp = float(kabsch(P, Q)[2])
+    rm = float(kabsch(P @ MIRROR, Q)[2])
+    return Chirality(bool(rm < MIRROR_RATIO * rp), rp, rm)
 
 
 def subject_robot(robot: HandModel, reference: HandModel | None, L: Mapping[str, float] | None,
@@ -217,9 +282,11 @@ def subject_robot(robot: HandModel, reference: HandModel | None, L: Mapping[str,
     if reference is None:
         return h, FrameMap(np.eye(3), np.zeros(3), 0.0)
     ref = reference.scaled({f: v for f, v in L.items() if f in reference.fingers}) if L else reference
-    R, t, rms = open_hand_alignment(ref, h, fingers)
+    # handedness is the hand's, not the subject's: decided on the unscaled models, the same for every subject
+    mirror = chirality(reference, robot, fingers).mirrored
+    R, t, rms = open_hand_alignment(ref, h, fingers, mirror)
     same = reference.name == robot.name and not reference.meta.get("scale_factors") and not robot.meta.get("scale_factors")
-    return h, FrameMap(R, t, rms, finger_alignment(ref, h, fingers) if per_finger and not same else {})
+    return h, FrameMap(R, t, rms, finger_alignment(ref, h, fingers, mirror) if per_finger and not same else {}, mirror)
 
 
 @dataclass
@@ -851,10 +918,13 @@ SUMMARY_COLUMNS = (["residual_m", "reached", "objective_err_m"]
                    + [f"{f}_cos" for f in HUMAN_FINGERS_ORDER])
 
 
-def open_hand_alignment(reference: HandModel, robot: HandModel, fingers: Sequence[str]) -> tuple[np.ndarray, np.ndarray, float]:
+def open_hand_alignment(reference: HandModel, robot: HandModel, fingers: Sequence[str],
+                        mirror: bool = False) -> tuple[np.ndarray, np.ndarray, float]:
     """Transform from the reference hand frame (the frame the fingertips are in, e.g. human24) to the robot hand
     frame: the reference open hand (all joints zero) is matched to the robot at zero (Ficuciello et al.'s open-hand
-    calibration).  Fingertips of the shared fingers; finger bases too when fewer than three fingers are shared."""
+    calibration).  Fingertips of the shared fingers; finger bases too when fewer than three fingers are shared.
+    ``mirror`` (a left robot hand, ``chirality``): the reference points are mirrored first, R = R_fit·MIRROR
+    (det −1), so p_robot = R·p + t maps right-hand data onto the left hand."""
     fs = [f for f in fingers if f in reference.fingers and f in robot.fingers]
     if reference.name == robot.name and not reference.meta.get("scale_factors") and not robot.meta.get("scale_factors"):
         return np.eye(3), np.zeros(3), 0.0
@@ -868,5 +938,8 @@ def open_hand_alignment(reference: HandModel, robot: HandModel, fingers: Sequenc
         dst += [bb[f] for f in fs]
     if len(src) < 3:
         return np.eye(3), np.zeros(3), float("nan")
+    if mirror:
+        R, t, rms = kabsch(np.array(src) @ MIRROR, np.array(dst))
+        return R @ MIRROR, t, float(rms)
     R, t, rms = kabsch(np.array(src), np.array(dst))
     return R, t, float(rms)

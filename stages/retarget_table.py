@@ -460,8 +460,14 @@ def merge_info(infos: list[dict[str, Any]]) -> dict[str, Any]:
 
 def finish(st: RetargetSetup, info: dict[str, Any]) -> tuple[dict[str, Any], list[str]]:
     """The table's metadata and the run's notes from the merged info of all pieces."""
+    from handpipe.stages import retarget as rt
+
     hand, name, reference = st.hand, st.hand.name, st.reference
     notes = list(st.notes)
+    # the decision subject_robot took for every piece (a function of the two models)
+    chir = rt.chirality(reference, hand, st.fingers) if reference is not None else None
+    if chir is not None and chir.mirrored:
+        notes.append(chir.note(name))
     if st.method != "joint-map":
         notes.extend(info["notes"])
         rms = info["alignment_rms_m"]
@@ -480,7 +486,10 @@ def finish(st: RetargetSetup, info: dict[str, Any]) -> tuple[dict[str, Any], lis
             "joints": list(hand.joint_names), "joint_units": joint_units, "method": st.method, "tol_m": st.tol,
             "scaled_lengths_m": info["scaled_lengths_m"] if st.scale else {}, "fingers": list(st.fingers),
             "objective": st.objective, "scaling": info["scaling"], "smooth": st.smooth, "lowpass": st.lowpass_alpha,
-            "config_sources": st.config["sources"]}
+            "config_sources": st.config["sources"],
+            # a left robot hand: the (right-hand) targets were mirrored; with --align none nothing is
+            "mirrored": bool(chir is not None and chir.mirrored),
+            "chirality_rms": None if chir is None else [chir.rms_proper, chir.rms_mirrored]}
     return meta, notes
 
 

@@ -360,3 +360,200 @@ def test_cli_robot_name_that_leaves_its_folder_is_refused(run_cli, repo, tmp_pat
     line, = err.strip().splitlines()
     assert "--robot" in line and "'../../escape'" in line, line
     assert not ds.exists() and not (tmp_path.parent / "escape").exists()
+
+
+# --------------------------------------------------------------------------- left robot hands (mirrored targets)
+def _right_hand_urdf(path):
+    """A four-finger right hand in the human hand frame's convention (fingers along +y, index → ring along +x,
+    thumb on the −x side, the back of the hand +z): abduction then two flexion joints a finger, curling to −z."""
+    fingers = {"thumb": ((-0.035, 0.02, -0.01), (-0.6, 0.8, -0.2)), "index": ((-0.02, 0.09, 0.0), (0, 1, 0)),
+               "middle": ((0.0, 0.095, 0.0), (0, 1, 0)), "ring": ((0.02, 0.088, 0.0), (0, 1, 0))}
+    xml = ['<?xml version="1.0"?>', '<robot name="toy_right">', '  <link name="palm"/>']
+    for f, (b, d) in fingers.items():
+        d = np.array(d, float) / np.linalg.norm(d)
+        side = np.cross([0, 0, 1.0], d)  # flexion axis z × d: a positive angle curls the finger to −z
+        side /= np.linalg.norm(side)
+        seg = [0.04, 0.03, 0.025]
+        xml += [f'  <link name="{f}_base"/><link name="{f}_prox"/><link name="{f}_dist"/><link name="{f}_tip"/>',
+                f'  <joint name="{f}_abd" type="revolute"><parent link="palm"/><child link="{f}_base"/>'
+                f'<origin xyz="{b[0]} {b[1]} {b[2]}"/><axis xyz="0 0 1"/><limit lower="-0.3" upper="0.3"/></joint>',
+                f'  <joint name="{f}_mcp" type="revolute"><parent link="{f}_base"/><child link="{f}_prox"/>'
+                f'<origin xyz="0 0 0"/><axis xyz="{side[0]} {side[1]} {side[2]}"/><limit lower="0" upper="1.5"/></joint>']
+        for a, c, L in (("prox", "dist", seg[0]), ("dist", "tip", seg[1])):
+            p = d * L
+            kind = "revolute" if c == "dist" else "fixed"
+            lim = '<limit lower="0" upper="1.5"/>' if kind == "revolute" else ""
+            ax = f'<axis xyz="{side[0]} {side[1]} {side[2]}"/>' if kind == "revolute" else ""
+            xml.append(f'  <joint name="{f}_{c}_j" type="{kind}"><parent link="{f}_{a}"/><child link="{f}_{c}"/>'
+                       f'<origin xyz="{p[0]} {p[1]} {p[2]}"/>{ax}{lim}</joint>')
+    path.write_text("\n".join(xml + ["</robot>", ""]))
+    return path
+
+
+def _mirror_urdf(src, dst, name):
+    """The mirror image (x → −x) of the URDF at ``src``: every frame T becomes S·T·S (S = diag(−1, 1, 1): proper
+    frames again), so an origin's xyz → S·xyz, its rotation → S·R·S, and a joint axis a → −S·a (a rotation by q about
+    a, mirrored, is one by q about −S·a: the joint angles stay the same).  FK of the mirror = S·FK for any q."""
+    import xml.etree.ElementTree as ET
+
+    from scipy.spatial.transform import Rotation
+
+    S = np.diag([-1.0, 1.0, 1.0])
+    tree = ET.parse(src)
+    root = tree.getroot()
+    root.set("name", name)
+    for j in root.iter("joint"):
+        o = j.find("origin")
+        if o is not None:
+            xyz = np.array([float(v) for v in o.get("xyz", "0 0 0").split()])
+            R = Rotation.from_euler("xyz", [float(v) for v in o.get("rpy", "0 0 0").split()]).as_matrix()
+            o.set("xyz", " ".join(repr(float(v)) for v in S @ xyz))
+            o.set("rpy", " ".join(repr(float(v)) for v in Rotation.from_matrix(S @ R @ S).as_euler("xyz")))
+        a = j.find("axis")
+        if a is not None and j.get("type") in ("revolute", "continuous"):
+            a.set("xyz", " ".join(repr(float(v)) for v in -S @ np.array([float(v) for v in a.get("xyz").split()])))
+        elif a is not None:  # prismatic: a translation along a, mirrored, is one along S·a
+            a.set("xyz", " ".join(repr(float(v)) for v in S @ np.array([float(v) for v in a.get("xyz").split()])))
+    tree.write(dst)
+    return dst
+
+
+def test_mirrored_urdf_is_the_mirror_image(tmp_path):
+    right = load_hand(_right_hand_urdf(tmp_path / "toy_right.urdf"))
+    left = load_hand(_mirror_urdf(tmp_path / "toy_right.urdf", tmp_path / "toy_left.urdf", "toy_left"))
+    q = right.random_q(50, 3)
+    np.testing.assert_allclose(left.fingertips(q), right.fingertips(q) * [-1, 1, 1], atol=1e-12)
+    assert left.meta["tips"] == right.meta["tips"]
+
+
+def _toy_pair(tmp_path):
+    right = _right_hand_urdf(tmp_path / "toy_right.urdf")
+    return load_hand(right), load_hand(_mirror_urdf(right, tmp_path / "toy_left.urdf", "toy_left"))
+
+
+def test_chirality_left_robot_hands_only(tmp_path):
+    from handpipe.stages.retarget import MIRROR_RATIO, chirality
+
+    human = load_hand("human24")
+    right, left = _toy_pair(tmp_path)
+    c = chirality(human, left, list(left.fingers))
+    assert c.mirrored and c.rms_mirrored < 0.6 * c.rms_proper, c
+    assert not chirality(human, right, list(right.fingers)).mirrored
+    c = chirality(right, left, list(left.fingers))   # exact mirror images: the mirrored directions fit exactly
+    assert c.mirrored and c.rms_mirrored < 1e-12
+    for name in list_hands():   # every shipped model is a right hand (or symmetric): unchanged
+        h = load_hand(name)
+        c = chirality(human, h, list(h.fingers))
+        assert not c.mirrored and not c.rms_mirrored < MIRROR_RATIO * c.rms_proper, (name, c)
+
+
+def _rt(robot, targets, fingers, reference, **kw):
+    from handpipe.stages.retarget import retarget_frame
+
+    n = len(targets)
+    df = pd.DataFrame({"subject": ["S1"] * n, "sample": np.arange(n), "trial": ["t1"] * n, "frame": np.arange(n)})
+    return retarget_frame(robot, df, fingers, targets, reference=reference, **kw)
+
+
+def test_right_postures_retargeted_onto_the_mirrored_hand_come_back(tmp_path):
+    # the reference is the right toy hand, the robot its mirror image: the mirrored targets are the left hand's
+    # fingertips at the very same joint angles, so IK recovers them exactly
+    right, left = _toy_pair(tmp_path)
+    fingers = list(right.fingers)
+    q = right.random_q(40, 11, margin=0.05)
+    out = _rt(left, right.fingertips(q), fingers, right, smooth=False)
+    assert out["residual_m"].max() < 1e-6
+    np.testing.assert_allclose(out[list(left.joint_names)].to_numpy(), q, atol=1e-3)   # the tips are exact (above)
+    for f in fingers:
+        assert out[f"{f}_cos"].min() > 1 - 1e-9, f
+    for f in fingers[1:]:
+        np.testing.assert_allclose(out[f"pinch_{f}_robot_m"], out[f"pinch_{f}_human_m"], atol=1e-6)
+    # without the mirror (the old behaviour) the same data is far off
+    import handpipe.stages.retarget as rtm
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(rtm, "MIRROR_RATIO", 0.0)
+        old = _rt(left, right.fingertips(q), fingers, right, smooth=False)
+    assert old["residual_m"].median() > 0.01
+
+
+@pytest.mark.parametrize("objective,per_finger", [("position", False), ("position", True), ("vector", False),
+                                                  ("dexpilot", False), ("dexpilot", True)])
+def test_left_hand_result_is_the_right_hands(tmp_path, objective, per_finger):
+    # human24 data onto a right hand and onto its mirror image: the mirror (R with det −1, per-finger maps too)
+    # makes the two problems one, so the joints, fidelity cosines and pinch distances agree
+    human = load_hand("human24")
+    right, left = _toy_pair(tmp_path)
+    fingers = list(right.fingers)
+    qh = _smooth(human, 60, 5)
+    tips = human.fingertips(qh)[:, [human.fingers.index(f) for f in fingers]]
+    a = _rt(right, tips, fingers, human, objective=objective, per_finger=per_finger)
+    b = _rt(left, tips, fingers, human, objective=objective, per_finger=per_finger)
+    np.testing.assert_allclose(b[list(left.joint_names)].to_numpy(), a[list(right.joint_names)].to_numpy(), atol=1e-5)
+    for c in [f"{f}_cos" for f in fingers] + [f"pinch_{f}_robot_m" for f in fingers[1:]] + ["residual_m", "objective_err_m"]:
+        np.testing.assert_allclose(b[c], a[c], atol=1e-6, err_msg=c)
+    np.testing.assert_allclose(b[[f"{f}_target_x" for f in fingers]].to_numpy(),
+                               -a[[f"{f}_target_x" for f in fingers]].to_numpy(), atol=1e-9)
+    assert min(b[f"{f}_cos"].median() for f in fingers) > 0.8
+
+
+@pytest.mark.parametrize("robot", ["dexmart", "modular6", "right"])
+def test_right_hands_unchanged_by_the_mirror_check(tmp_path, robot):
+    # where no mirror is used the table is bit for bit the one without the chirality check at all
+    import handpipe.stages.retarget as rtm
+
+    human = load_hand("human24")
+    h = _toy_pair(tmp_path)[0] if robot == "right" else load_hand(robot)
+    fingers = [f for f in h.fingers if f in human.fingers]
+    tips = human.fingertips(_smooth(human, 30, 2))[:, [human.fingers.index(f) for f in fingers]]
+    a = _rt(h, tips, fingers, human, objective="vector")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(rtm, "MIRROR_RATIO", 0.0)
+        b = _rt(h, tips, fingers, human, objective="vector")
+    pd.testing.assert_frame_equal(a, b, check_exact=True)
+    _, fmap = rtm.subject_robot(h, human, None, fingers)
+    R, t, _ = rtm.open_hand_alignment(human, h, fingers)
+    assert not fmap.mirrored and np.array_equal(fmap.R, R) and np.linalg.det(fmap.R) > 0
+
+
+def test_cli_left_hand_mirrored_noted_recorded_and_not_with_align_none(run_cli, tmp_path):
+    _, left = _toy_pair(tmp_path)
+    human = load_hand("human24")
+    csv = tmp_path / "tips.csv"
+    _tips_csv(csv, human, _smooth(human, 20, 3))
+    for align, mirrored in (("auto", True), ("none", False)):
+        ds = tmp_path / align
+        code, out, err = run_cli("fit", "retarget", "--fingertips", str(csv), "--robot", left.source, "--out", str(ds),
+                                 "--align", align)
+        assert code == 0, err
+        meta = io.table_metadata(ds / "retarget" / "toy_left.parquet")["extra"]
+        assert meta["mirrored"] is mirrored
+        assert ("toy_left: a left hand" in out + err) is mirrored, out + err
+        assert ("human targets mirrored" in out + err) is mirrored
+
+
+def _left_hand_cosines(urdf, objective, mirror_ratio=None):
+    import handpipe.stages.retarget as rtm
+
+    human, robot = load_hand("human24"), load_hand(urdf)
+    fingers = list(robot.fingers)
+    tips = human.fingertips(_smooth(human, 40, 6))[:, [human.fingers.index(f) for f in fingers]]
+    with pytest.MonkeyPatch.context() as mp:
+        if mirror_ratio is not None:
+            mp.setattr(rtm, "MIRROR_RATIO", mirror_ratio)
+        out = _rt(robot, tips, fingers, human, objective=objective)
+    return {f: float(out[f"{f}_cos"].median()) for f in fingers}
+
+
+@pytest.mark.parametrize("hand", ["allegro_hand/allegro_hand", "shadow_hand/shadow_hand"])
+@pytest.mark.parametrize("objective", ["position", "vector"])
+def test_dex_urdf_left_hands_follow_the_human_directions(shared_data, hand, objective):
+    # measured: vector, left = right twin, every finger >= 0.95; position, allegro left thumb 0.79 / right 0.81 (the
+    # Allegro thumb's reach), shadow >= 0.93; without the mirror allegro left ring 0.40, shadow left middle 0.54 / 0.47
+    left, right = (shared_data / "dex-urdf" / f"{hand}_{side}.urdf" for side in ("left", "right"))
+    cos, twin = _left_hand_cosines(left, objective), _left_hand_cosines(right, objective)
+    for f in cos:
+        assert abs(cos[f] - twin[f]) < 0.05, (f, cos, twin)
+    assert min(cos.values()) > (0.9 if objective == "vector" else 0.75), cos
+    before = _left_hand_cosines(left, objective, mirror_ratio=0.0)   # no mirror: a rigid map of a right hand onto a left
+    assert min(before.values()) < min(cos.values()) - 0.02, (before, cos)
