@@ -536,4 +536,5 @@ def retarget_table(hand: HandModel, *, glove_df: pd.DataFrame | None = None, tip
     table = table.to_pandas()
     meta, notes = finish(st, merge_info([info]))
     summary = rt.retarget_summary(table, st.fingers, tol, info["solve_s"], notes)
+    summary["mirrored"] = meta["mirrored"]   # as fit retarget's summary
     return table, meta, summary
