@@ -557,3 +557,18 @@ def test_dex_urdf_left_hands_follow_the_human_directions(shared_data, hand, obje
     assert min(cos.values()) > (0.9 if objective == "vector" else 0.75), cos
     before = _left_hand_cosines(left, objective, mirror_ratio=0.0)   # no mirror: a rigid map of a right hand onto a left
     assert min(before.values()) < min(cos.values()) - 0.02, (before, cos)
+
+
+@pytest.mark.parametrize("hand", ["allegro_hand/allegro_hand_right", "leap_hand/leap_hand_right"])
+def test_exact_mirror_of_a_dex_urdf_right_hand_retargets_as_the_right_hand(shared_data, tmp_path, hand):
+    # the exact mirror image of a right hand gets the right hand's joints (the dex-urdf left twins are not exact
+    # mirrors: the left LEAP's fingers are copies of the right's and its thumb sits elsewhere, so its numbers differ)
+    human = load_hand("human24")
+    right = load_hand(shared_data / "dex-urdf" / f"{hand}.urdf")
+    left = load_hand(_mirror_urdf(shared_data / "dex-urdf" / f"{hand}.urdf", tmp_path / "m.urdf", "mirrored_twin"))
+    fingers = list(right.fingers)
+    tips = human.fingertips(_smooth(human, 30, 8))[:, [human.fingers.index(f) for f in fingers]]
+    a, b = (_rt(h, tips, fingers, human, objective="vector") for h in (right, left))
+    np.testing.assert_allclose(b[list(left.joint_names)].to_numpy(), a[list(right.joint_names)].to_numpy(), atol=1e-5)
+    for f in fingers:
+        np.testing.assert_allclose(b[f"{f}_cos"], a[f"{f}_cos"], atol=1e-6)
