@@ -66,17 +66,21 @@ def read_schema(f: Path | str):
         raise unreadable_parquet(f, e) from None
 
 
-def iter_parquet_batches(pf, f: Path | str, **kw: Any) -> Iterator[pa.RecordBatch]:
-    """``pf.iter_batches(**kw)``, a page that does not decode being ``unreadable_parquet`` of ``f``."""
-    it = pf.iter_batches(**kw)
+def _guarded_batches(it: Iterator[pa.RecordBatch], error: Callable[[BaseException], Exception]) -> Iterator[pa.RecordBatch]:
+    """The batches of ``it``; an Arrow error while one decodes is raised as ``error(e)`` (one line naming the file)."""
     while True:
         try:
             b = next(it)
         except StopIteration:
             return
         except _arrow_errors() as e:
-            raise unreadable_parquet(f, e) from None
+            raise error(e) from None
         yield b
+
+
+def iter_parquet_batches(pf, f: Path | str, **kw: Any) -> Iterator[pa.RecordBatch]:
+    """``pf.iter_batches(**kw)``, a page that does not decode being ``unreadable_parquet`` of ``f``."""
+    yield from _guarded_batches(pf.iter_batches(**kw), lambda e: unreadable_parquet(f, e))
 
 
 def _read_pf(pf, f: Path | str, **kw: Any) -> pa.Table:
@@ -661,15 +665,7 @@ def _table_dataset(path: Path, schema: TableSchema | None):
 
 
 def _dataset_batches(path: Path, ds, **kw: Any) -> Iterator[pa.RecordBatch]:
-    it = ds.to_batches(**kw)
-    while True:
-        try:
-            b = next(it)
-        except StopIteration:
-            return
-        except _arrow_errors() as e:
-            raise _dataset_error(path, ds, e) from None
-        yield b
+    yield from _guarded_batches(ds.to_batches(**kw), lambda e: _dataset_error(path, ds, e))
 
 
 def _dataset_error(path: Path, ds, e: BaseException) -> InputError:
