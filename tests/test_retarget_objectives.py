@@ -531,8 +531,11 @@ def _keypoint_file(h, tmp_path, n=40, wrist=(0.0, 0.0, 0.0)):
             p = np.zeros((n, 3)) + np.asarray(wrist)
         for j, a in enumerate("xyz"):
             d[f"{k}_{a}"] = p[:, j]
-    path = tmp_path / "kp.csv"
-    pd.DataFrame(d).to_csv(path, index=False)
+    return _csv(tmp_path / "kp.csv", d)
+
+
+def _csv(path, data):
+    pd.DataFrame(data).to_csv(path, index=False)
     return path
 
 
@@ -553,9 +556,7 @@ def test_keypoints_file_without_a_dataset_as_the_docs_show_it(run_cli, tmp_path)
 
 
 def _subjects_csv(tmp_path, rows):
-    p = tmp_path / "subjects.csv"
-    pd.DataFrame(rows).to_csv(p, index=False)
-    return p
+    return _csv(tmp_path / "subjects.csv", rows)
 
 
 def test_a_subjects_table_in_millimetres_or_with_two_sets_of_lengths_is_refused(run_cli, tmp_path):
