@@ -180,16 +180,22 @@ def test_config_validation_and_yaml_override(tmp_path):
         assert rc.load_config(load_hand(name))["sources"][-1].endswith(f"{name}.json")
 
 
+def _tips_csv(path, h, t):
+    """A one-trial fingertips CSV of hand ``h``'s fingertips ``t`` (N, F, 3)."""
+    n = len(t)
+    d = {"subject": ["S1"] * n, "sample": np.arange(n), "trial": ["t1"] * n, "frame": np.arange(n)}
+    for i, f in enumerate(h.fingers):
+        for k, a in enumerate("xyz"):
+            d[f"{f}_tip_{a}"] = t[:, i, k]
+    pd.DataFrame(d).to_csv(path, index=False)
+    return path
+
+
 def test_cli_objectives_write_fidelity_columns(run_cli, tmp_path):
     h = load_hand("dexmart")
     q = h.random_path(150, 4, 7)
     t = h.fingertips(q)
-    d = {"subject": ["S1"] * 150, "sample": np.arange(150), "trial": ["t1"] * 150, "frame": np.arange(150)}
-    for i, f in enumerate(h.fingers):
-        for k, a in enumerate("xyz"):
-            d[f"{f}_tip_{a}"] = t[:, i, k]
-    csv = tmp_path / "tips.csv"
-    pd.DataFrame(d).to_csv(csv, index=False)
+    csv = _tips_csv(tmp_path / "tips.csv", h, t)
     for obj in ("position", "vector", "dexpilot"):
         ds = tmp_path / f"ds_{obj}"
         code, out, err = run_cli("fit", "retarget", "--fingertips", str(csv), "--robot", "dexmart", "--out", str(ds),
@@ -238,12 +244,7 @@ def test_a_urdf_without_tip_links_is_refused_by_fit_retarget_as_by_hands_add(run
     urdf = toy_urdf(tmp_path / "claw.urdf", tip_links=False)
     h = load_hand(str(urdf))
     t = h.fingertips(h.random_path(40, 2, 3))
-    d = {"subject": ["S1"] * 40, "sample": np.arange(40), "trial": ["t1"] * 40, "frame": np.arange(40)}
-    for i, f in enumerate(h.fingers):
-        for k, a in enumerate("xyz"):
-            d[f"{f}_tip_{a}"] = t[:, i, k]
-    csv = tmp_path / "tips.csv"
-    pd.DataFrame(d).to_csv(csv, index=False)
+    csv = _tips_csv(tmp_path / "tips.csv", h, t)
     msgs = []
     for args in (("hands", "add", str(urdf)),
                  ("fit", "retarget", "--fingertips", str(csv), "--robot", str(urdf), "--out", str(tmp_path / "ds"), "--align", "none")):
@@ -611,12 +612,7 @@ def test_tips_in_a_config_file_choose_the_urdf_fingertips(run_cli, tmp_path, sha
     h = load_hand(str(urdf))
     q = h.random_path(30, 4, 3)
     t = h.fingertips(q)
-    d = {"subject": ["S1"] * 30, "sample": np.arange(30), "frame": np.arange(30)}
-    for i, f in enumerate(h.fingers):
-        for k, a in enumerate("xyz"):
-            d[f"{f}_tip_{a}"] = t[:, i, k]
-    tips = tmp_path / "tips.csv"
-    pd.DataFrame(d).to_csv(tips, index=False)
+    tips = _tips_csv(tmp_path / "tips.csv", h, t)
     cfg = tmp_path / "c.yaml"
     # index and middle swapped (the targets are the proposal's): the table records the config's links
     cfg.write_text("tips: {index: link_7.0_tip, middle: link_3.0_tip}\n")
