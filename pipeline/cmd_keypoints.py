@@ -139,7 +139,8 @@ def _incremental(out: Path, tables: dict, recordings: set[tuple[str, str, str]],
         if clash:
             raise InputError(f"{out}: expected subjects without RGB-D recordings in the dataset, found subject {clash[0]} from "
                              f"ingest rgbd (frames/, palm_pose/): its subjects row and fingertips would no longer match its "
-                             f"frames and markers; nothing written (pass --subject with another id, or use another dataset)",
+                             f"frames and markers; nothing written (give the keypoints another subject id: in the file's subject column, or --subject for "
+                             "a file that names none; or use another dataset)",
                              param="subject")
     if replace:
         return {}

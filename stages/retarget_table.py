@@ -69,7 +69,7 @@ def check_fingertips(df: pa.Table, src: str, row0: int = 0) -> tuple[pa.Table, l
     names = df.column_names
     for c in ("subject", "sample"):
         if c not in names:
-            raise InputError(f"{src}: expected id column {c!r} in the fingertips table, found columns {list(names)[:12]}",)
+            raise InputError(f"{src}: expected id column {c!r} in the fingertips / keypoints table, found columns {list(names)[:12]}",)
     partial = {f: [f"{f}_tip_{a}" for a in "xyz" if f"{f}_tip_{a}" not in names] for f in FINGERS
                if any(f"{f}_tip_{a}" in names for a in "xyz")}
     partial = {f: m for f, m in partial.items() if m}

@@ -124,7 +124,8 @@ def check_subject_lengths(subjects: pd.DataFrame, src: str) -> tuple[dict[str, d
                          f"none (columns {list(subjects.columns)[:12]})")
     if subjects["subject"].isna().any():
         i = int(np.flatnonzero(subjects["subject"].isna().to_numpy())[0])
-        raise InputError(f"{src}: expected a subject id on every row, found an empty one on row {i + 1}")
+        where = f"line {i + 2}" if str(src).lower().endswith(".csv") else f"row index {i}"
+        raise InputError(f"{src}: expected a subject id on every row, found an empty one on {where}")
     vals = {}
     for c in have:
         v = pd.to_numeric(subjects[c], errors="coerce")
@@ -147,8 +148,10 @@ def check_subject_lengths(subjects: pd.DataFrame, src: str) -> tuple[dict[str, d
     for i, s_ in enumerate(subj.tolist()):   # one row per subject, not per frame
         j = first.setdefault(s_, i)
         if j != i and any(not (np.isnan(v[i]) and np.isnan(v[j])) and v[i] != v[j] for v in vals.values()):
-            raise InputError(f"{src}: expected one set of finger lengths per subject, found subject {s_} on rows "
-                             f"{j + 1} and {i + 1} with different lengths")
+            where = (f"lines {j + 2} and {i + 2}" if str(src).lower().endswith(".csv")
+                     else f"row indices {j} and {i}")   # (a CSV's header is line 1)
+            raise InputError(f"{src}: expected one set of finger lengths per subject, found subject {s_} on {where} "
+                             "with different lengths")
     lengths = subject_lengths(subjects)
     notes = []
     missing: dict[str, list[str]] = {}

@@ -567,8 +567,8 @@ def test_a_subjects_table_in_millimetres_or_with_two_sets_of_lengths_is_refused(
     cases = [
         ([{**ok, "index_length_m": 165.0}], "expected finger lengths in metres (0.02-0.4 m), found index_length_m 165 "
                                               "for subject S1 (millimetres? divide by 1000)"),
-        ([ok, {**ok, "ring_length_m": 0.18}], "expected one set of finger lengths per subject, found subject S1 on rows 1 "
-                                               "and 2 with different lengths"),
+        ([ok, {**ok, "ring_length_m": 0.18}], "expected one set of finger lengths per subject, found subject S1 on lines 2 "
+                                               "and 3 with different lengths"),
         ([{"subject": "S1", "hand": "right"}], "expected finger length columns thumb_length_m"),
         ([{**ok, "thumb_length_m": -0.1}], "found thumb_length_m -0.1 for subject S1"),
     ]
