@@ -616,9 +616,15 @@ def compare_cmd(
         lo, hi, _ = limits_for(A.joint_names_, human, None)
         P = synergy_postures(A, steps, ranges, lo, hi, n_components=min(max(K, A.n_components_), len(A.joint_names_)))
         Q, resid, fingers = map_postures(P, A.joint_names_, human, robot, per_finger=align_fingers)
+        from handpipe.stages.retarget import chirality
+
+        hand_side = chirality(human, robot, fingers)   # as map_postures' frame map decided it (fit retarget's note)
+        if hand_side.mirrored:
+            ui.warn(hand_side.note(robot.name))
         A = Synergies(n_components=K).fit(Q, list(robot.joint_names))
         la = f"{la}@{robot.name}"
         extra = {"postures": len(P), "fingers": fingers, "aligned_per_finger": bool(align_fingers),
+                 "mirrored": bool(hand_side.mirrored),
                  "median_fingertip_residual_m": float(np.median(resid)),
                  "max_fingertip_residual_m": float(np.max(resid))}
         ui.info(f"retargeted {len(P)} synergy postures of {pa_.parent.name} onto {robot.name} ({', '.join(fingers)}): "

@@ -650,3 +650,26 @@ def test_exact_mirror_of_a_dex_urdf_right_hand_retargets_as_the_right_hand(share
     np.testing.assert_allclose(b[list(left.joint_names)].to_numpy(), a[list(right.joint_names)].to_numpy(), atol=1e-5)
     for f in fingers:
         np.testing.assert_allclose(b[f"{f}_cos"], a[f"{f}_cos"], atol=1e-6)
+
+
+def test_compare_synergies_onto_a_left_hand_says_it_mirrored(run_cli, make_glove, write_dataset, tmp_path):
+    """fit compare-synergies --retarget-onto goes through the same frame map as fit retarget: a left robot hand's
+    postures come from mirrored targets, and the command says so (it mirrored without a word)."""
+    right = _right_hand_urdf(tmp_path / "toy_right.urdf")
+    left = _mirror_urdf(right, tmp_path / "toy_left.urdf", "toy_left")
+    ds = write_dataset(tmp_path, make_glove(n_subjects=2))
+    code, _, err = run_cli("fit", "synergies", "--in", str(ds), "--group-by", "grasp,subject", "--name", "human")
+    assert code == 0, err
+    for urdf, name in ((left, "toy_left"), (right, "toy_right")):
+        robot = load_hand(str(urdf))
+        rob = tmp_path / f"{name}.parquet"
+        pd.DataFrame(robot.random_q(300, rng=1, margin=0.1), columns=list(robot.joint_names)).to_parquet(rob)
+        code, _, err = run_cli("fit", "synergies", "--in", str(rob), "--joints", ",".join(robot.joint_names),
+                               "--out", str(tmp_path / f"fit_{name}"))
+        assert code == 0, err
+        out = tmp_path / f"cmp_{name}.parquet"
+        code, _, err = run_cli("fit", "compare-synergies", str(ds / "synergies" / "human"), str(tmp_path / f"fit_{name}"),
+                               "--retarget-onto", str(urdf), "--steps", "3", "--out", str(out))
+        assert code == 0, err
+        assert ("toy_left: a left hand" in err) == (name == "toy_left"), err
+        assert io.table_metadata(out)["extra"]["mirrored"] == (name == "toy_left")
